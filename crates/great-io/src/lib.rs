@@ -1,0 +1,1 @@
+//! great-io (in progress).

@@ -1,0 +1,1 @@
+//! great-kernels (in progress).

@@ -1,0 +1,1 @@
+//! great-model (in progress).

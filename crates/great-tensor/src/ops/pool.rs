@@ -1,0 +1,99 @@
+//! Pooling: avg_pool2d (torch semantics, floor mode) and 1x1 adaptive pools.
+
+use crate::{Result, Tensor, TensorError};
+use rayon::prelude::*;
+
+/// Parameters of a 2-D average pool, in (height, width) order.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pool2d {
+    pub kernel: (usize, usize),
+    pub stride: (usize, usize),
+    pub padding: (usize, usize),
+    pub count_include_pad: bool,
+}
+
+impl Pool2d {
+    /// `F.avg_pool2d(x, k, stride=s, padding=p)` (torch's default count_include_pad=True).
+    pub fn square(k: usize, s: usize, p: usize) -> Self {
+        Self {
+            kernel: (k, k),
+            stride: (s, s),
+            padding: (p, p),
+            count_include_pad: true,
+        }
+    }
+
+    fn out_len(op: &'static str, n: usize, k: usize, s: usize, p: usize) -> Result<usize> {
+        if s == 0 || k == 0 || n + 2 * p < k || p * 2 > k {
+            return Err(TensorError::Invalid {
+                op,
+                msg: format!("kernel {k}, stride {s}, padding {p} do not fit an axis of {n}"),
+            });
+        }
+        Ok((n + 2 * p - k) / s + 1)
+    }
+}
+
+/// Average pool over the last two axes of an N,C,H,W tensor.
+pub fn avg_pool2d(x: &Tensor, p: Pool2d) -> Result<Tensor> {
+    let (n, c, h, w) = x.dims4("avg_pool2d")?;
+    let oh = Pool2d::out_len("avg_pool2d", h, p.kernel.0, p.stride.0, p.padding.0)?;
+    let ow = Pool2d::out_len("avg_pool2d", w, p.kernel.1, p.stride.1, p.padding.1)?;
+    let mut out = Tensor::zeros(&[n, c, oh, ow]);
+    let src = x.data();
+    out.data_mut()
+        .par_chunks_mut(oh * ow)
+        .enumerate()
+        .for_each(|(plane, dst)| {
+            let s = &src[plane * h * w..(plane + 1) * h * w];
+            for oy in 0..oh {
+                let y0 = (oy * p.stride.0) as isize - p.padding.0 as isize;
+                let y1 = (y0 + p.kernel.0 as isize).min((h + p.padding.0) as isize);
+                for ox in 0..ow {
+                    let x0 = (ox * p.stride.1) as isize - p.padding.1 as isize;
+                    let x1 = (x0 + p.kernel.1 as isize).min((w + p.padding.1) as isize);
+                    let padded_count = ((y1 - y0) * (x1 - x0)) as f32;
+                    let (cy0, cy1) = (y0.max(0) as usize, (y1 as usize).min(h));
+                    let (cx0, cx1) = (x0.max(0) as usize, (x1 as usize).min(w));
+                    let mut sum = 0.0f32;
+                    for yy in cy0..cy1 {
+                        for xx in cx0..cx1 {
+                            sum += s[yy * w + xx];
+                        }
+                    }
+                    let div = if p.count_include_pad {
+                        padded_count
+                    } else {
+                        ((cy1 - cy0) * (cx1 - cx0)) as f32
+                    };
+                    dst[oy * ow + ox] = sum / div;
+                }
+            }
+        });
+    Ok(out)
+}
+
+/// `nn.AdaptiveAvgPool2d(1)`: mean of each plane, shape [N, C, 1, 1].
+pub fn adaptive_avg_pool1(x: &Tensor) -> Result<Tensor> {
+    let (n, c, h, w) = x.dims4("adaptive_avg_pool1")?;
+    let hw = h * w;
+    let data = (0..n * c)
+        .map(|p| x.data()[p * hw..(p + 1) * hw].iter().sum::<f32>() / hw as f32)
+        .collect();
+    Tensor::new(&[n, c, 1, 1], data)
+}
+
+/// `nn.AdaptiveMaxPool2d(1)`: max of each plane, shape [N, C, 1, 1].
+pub fn adaptive_max_pool1(x: &Tensor) -> Result<Tensor> {
+    let (n, c, h, w) = x.dims4("adaptive_max_pool1")?;
+    let hw = h * w;
+    let data = (0..n * c)
+        .map(|p| {
+            x.data()[p * hw..(p + 1) * hw]
+                .iter()
+                .copied()
+                .fold(f32::NEG_INFINITY, f32::max)
+        })
+        .collect();
+    Tensor::new(&[n, c, 1, 1], data)
+}

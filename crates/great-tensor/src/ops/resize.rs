@@ -1,0 +1,98 @@
+//! Resizing of the last two axes: nearest and bilinear (align_corners=True), torch semantics.
+
+use crate::{Result, Tensor, TensorError};
+use rayon::prelude::*;
+
+fn plane_dims(
+    op: &'static str,
+    x: &Tensor,
+    oh: usize,
+    ow: usize,
+) -> Result<(usize, usize, usize, Vec<usize>)> {
+    let r = x.rank();
+    if r < 3 {
+        return Err(TensorError::Rank {
+            op,
+            expected: 4,
+            found: x.shape().to_vec(),
+        });
+    }
+    let (h, w) = (x.shape()[r - 2], x.shape()[r - 1]);
+    if h == 0 || w == 0 || oh == 0 || ow == 0 {
+        return Err(TensorError::Invalid {
+            op,
+            msg: format!("cannot resize {:?} to {oh}x{ow}", x.shape()),
+        });
+    }
+    let mut shape = x.shape().to_vec();
+    shape[r - 2] = oh;
+    shape[r - 1] = ow;
+    Ok((h, w, x.len() / (h * w), shape))
+}
+
+/// `F.interpolate(x, (oh, ow), mode="nearest")`: source index floor(dst * in / out).
+pub fn interpolate_nearest(x: &Tensor, oh: usize, ow: usize) -> Result<Tensor> {
+    let (h, w, _planes, shape) = plane_dims("interpolate_nearest", x, oh, ow)?;
+    let sy = h as f32 / oh as f32;
+    let sx = w as f32 / ow as f32;
+    let ys: Vec<usize> = (0..oh)
+        .map(|o| ((o as f32 * sy).floor() as usize).min(h - 1))
+        .collect();
+    let xs: Vec<usize> = (0..ow)
+        .map(|o| ((o as f32 * sx).floor() as usize).min(w - 1))
+        .collect();
+    let mut out = Tensor::zeros(&shape);
+    out.data_mut()
+        .par_chunks_mut(oh * ow)
+        .enumerate()
+        .for_each(|(p, dst)| {
+            let s = &x.data()[p * h * w..(p + 1) * h * w];
+            for (oy, &iy) in ys.iter().enumerate() {
+                for (ox, &ix) in xs.iter().enumerate() {
+                    dst[oy * ow + ox] = s[iy * w + ix];
+                }
+            }
+        });
+    Ok(out)
+}
+
+/// Source position, lower index, upper index and weight of the upper one, per output index,
+/// for align_corners=True.
+fn ac_taps(n_in: usize, n_out: usize) -> Vec<(usize, usize, f32)> {
+    let scale = if n_out > 1 {
+        (n_in - 1) as f32 / (n_out - 1) as f32
+    } else {
+        0.0
+    };
+    (0..n_out)
+        .map(|o| {
+            let src = scale * o as f32;
+            let i0 = (src.floor() as usize).min(n_in - 1);
+            let i1 = if i0 < n_in - 1 { i0 + 1 } else { i0 };
+            (i0, i1, src - i0 as f32)
+        })
+        .collect()
+}
+
+/// `F.interpolate(x, (oh, ow), mode="bilinear", align_corners=True)`.
+pub fn interpolate_bilinear_ac(x: &Tensor, oh: usize, ow: usize) -> Result<Tensor> {
+    let (h, w, _planes, shape) = plane_dims("interpolate_bilinear", x, oh, ow)?;
+    let ty = ac_taps(h, oh);
+    let tx = ac_taps(w, ow);
+    let mut out = Tensor::zeros(&shape);
+    out.data_mut()
+        .par_chunks_mut(oh * ow)
+        .enumerate()
+        .for_each(|(p, dst)| {
+            let s = &x.data()[p * h * w..(p + 1) * h * w];
+            for (oy, &(y0, y1, ly)) in ty.iter().enumerate() {
+                let hy = 1.0 - ly;
+                for (ox, &(x0, x1, lx)) in tx.iter().enumerate() {
+                    let hx = 1.0 - lx;
+                    dst[oy * ow + ox] = hy * (hx * s[y0 * w + x0] + lx * s[y0 * w + x1])
+                        + ly * (hx * s[y1 * w + x0] + lx * s[y1 * w + x1]);
+                }
+            }
+        });
+    Ok(out)
+}

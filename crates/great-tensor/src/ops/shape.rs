@@ -1,0 +1,246 @@
+//! Layout ops: permute, concat, split, narrow, roll, padding.
+
+use crate::{Result, Tensor, TensorError};
+use ndarray::{Axis, Slice};
+
+/// Reorders axes (`torch.permute`), producing a contiguous copy.
+pub fn permute(x: &Tensor, axes: &[usize]) -> Result<Tensor> {
+    let mut seen = vec![false; x.rank()];
+    if axes.len() != x.rank()
+        || axes
+            .iter()
+            .any(|&a| a >= x.rank() || std::mem::replace(&mut seen[a], true))
+    {
+        return Err(TensorError::Invalid {
+            op: "permute",
+            msg: format!(
+                "axes {axes:?} are not a permutation for shape {:?}",
+                x.shape()
+            ),
+        });
+    }
+    Ok(Tensor::from_array(x.view().permuted_axes(axes.to_vec())))
+}
+
+/// Concatenates along `axis`; all other sizes must agree.
+pub fn cat(xs: &[&Tensor], axis: usize) -> Result<Tensor> {
+    let first = xs.first().ok_or(TensorError::Invalid {
+        op: "cat",
+        msg: "no tensors".into(),
+    })?;
+    if axis >= first.rank() {
+        return Err(TensorError::Axis {
+            op: "cat",
+            axis,
+            shape: first.shape().to_vec(),
+        });
+    }
+    let mut shape = first.shape().to_vec();
+    shape[axis] = 0;
+    for x in xs {
+        let ok = x.rank() == first.rank()
+            && x.shape()
+                .iter()
+                .zip(first.shape())
+                .enumerate()
+                .all(|(i, (a, b))| i == axis || a == b);
+        if !ok {
+            return Err(TensorError::ShapeMismatch {
+                op: "cat",
+                expected: format!("{:?} except on axis {axis}", first.shape()),
+                found: x.shape().to_vec(),
+            });
+        }
+        shape[axis] += x.shape()[axis];
+    }
+    // Copy in blocks: outer = product of sizes before axis, inner block = axis*rest.
+    let outer: usize = shape[..axis].iter().product();
+    let rest: usize = shape[axis + 1..].iter().product();
+    let mut data = Vec::with_capacity(shape.iter().product());
+    for o in 0..outer {
+        for x in xs {
+            let blk = x.shape()[axis] * rest;
+            data.extend_from_slice(&x.data()[o * blk..(o + 1) * blk]);
+        }
+    }
+    Tensor::new(&shape, data)
+}
+
+/// The slice `start..start+len` along `axis`, copied.
+pub fn narrow(x: &Tensor, axis: usize, start: usize, len: usize) -> Result<Tensor> {
+    let size = x.dim(axis)?;
+    if start + len > size {
+        return Err(TensorError::Invalid {
+            op: "narrow",
+            msg: format!(
+                "range {start}..{} beyond size {size} of axis {axis} in {:?}",
+                start + len,
+                x.shape()
+            ),
+        });
+    }
+    let shape = x.shape();
+    let outer: usize = shape[..axis].iter().product();
+    let rest: usize = shape[axis + 1..].iter().product();
+    let mut out_shape = shape.to_vec();
+    out_shape[axis] = len;
+    let mut data = Vec::with_capacity(outer * len * rest);
+    for o in 0..outer {
+        let base = (o * size + start) * rest;
+        data.extend_from_slice(&x.data()[base..base + len * rest]);
+    }
+    Tensor::new(&out_shape, data)
+}
+
+/// Splits along `axis` into pieces of the given sizes (`torch.split` with a list).
+pub fn split(x: &Tensor, sizes: &[usize], axis: usize) -> Result<Vec<Tensor>> {
+    let total: usize = sizes.iter().sum();
+    if total != x.dim(axis)? {
+        return Err(TensorError::Invalid {
+            op: "split",
+            msg: format!(
+                "sizes {sizes:?} do not sum to axis {axis} of {:?}",
+                x.shape()
+            ),
+        });
+    }
+    let mut start = 0;
+    sizes
+        .iter()
+        .map(|&len| {
+            let t = narrow(x, axis, start, len);
+            start += len;
+            t
+        })
+        .collect()
+}
+
+/// Splits into `n` equal chunks along `axis` (`torch.chunk` when the size divides).
+pub fn chunk(x: &Tensor, n: usize, axis: usize) -> Result<Vec<Tensor>> {
+    let size = x.dim(axis)?;
+    if n == 0 || size % n != 0 {
+        return Err(TensorError::Invalid {
+            op: "chunk",
+            msg: format!(
+                "axis {axis} of {:?} does not split into {n} equal chunks",
+                x.shape()
+            ),
+        });
+    }
+    split(x, &vec![size / n; n], axis)
+}
+
+/// `torch.roll`: element i moves to (i + shift) mod size, per axis; shifts may be negative.
+pub fn roll(x: &Tensor, shifts: &[isize], axes: &[usize]) -> Result<Tensor> {
+    if shifts.len() != axes.len() {
+        return Err(TensorError::Invalid {
+            op: "roll",
+            msg: format!("{} shifts for {} axes", shifts.len(), axes.len()),
+        });
+    }
+    let mut cur = x.clone();
+    for (&s, &axis) in shifts.iter().zip(axes) {
+        let size = cur.dim(axis)? as isize;
+        if size == 0 {
+            continue;
+        }
+        let s = s.rem_euclid(size);
+        if s == 0 {
+            continue;
+        }
+        // out[i] = in[(i - s) mod size]: the last s elements come first.
+        let v = cur.view();
+        let tail = v.slice_axis(Axis(axis), Slice::from((size - s)..));
+        let head = v.slice_axis(Axis(axis), Slice::from(..(size - s)));
+        let joined =
+            ndarray::concatenate(Axis(axis), &[tail, head]).map_err(|e| TensorError::Invalid {
+                op: "roll",
+                msg: e.to_string(),
+            })?;
+        cur = Tensor::from_array(joined.view());
+    }
+    Ok(cur)
+}
+
+/// Replicate padding of the last two axes (`F.pad(x, [left, right, top, bottom], "replicate")`).
+pub fn pad_replicate2d(
+    x: &Tensor,
+    left: usize,
+    right: usize,
+    top: usize,
+    bottom: usize,
+) -> Result<Tensor> {
+    let r = x.rank();
+    if r < 2 || x.shape()[r - 1] == 0 || x.shape()[r - 2] == 0 {
+        return Err(TensorError::Invalid {
+            op: "pad_replicate2d",
+            msg: format!("needs non-empty last two axes, found {:?}", x.shape()),
+        });
+    }
+    let (h, w) = (x.shape()[r - 2], x.shape()[r - 1]);
+    let (oh, ow) = (h + top + bottom, w + left + right);
+    let planes = x.len() / (h * w);
+    let mut shape = x.shape().to_vec();
+    shape[r - 2] = oh;
+    shape[r - 1] = ow;
+    let mut data = vec![0.0; planes * oh * ow];
+    for p in 0..planes {
+        let src = &x.data()[p * h * w..(p + 1) * h * w];
+        let dst = &mut data[p * oh * ow..(p + 1) * oh * ow];
+        for y in 0..oh {
+            let sy = y.saturating_sub(top).min(h - 1);
+            for xx in 0..ow {
+                let sx = xx.saturating_sub(left).min(w - 1);
+                dst[y * ow + xx] = src[sy * w + sx];
+            }
+        }
+    }
+    Tensor::new(&shape, data)
+}
+
+/// Zero padding of the last two axes.
+pub fn pad_zeros2d(
+    x: &Tensor,
+    left: usize,
+    right: usize,
+    top: usize,
+    bottom: usize,
+) -> Result<Tensor> {
+    let r = x.rank();
+    if r < 2 {
+        return Err(TensorError::Rank {
+            op: "pad_zeros2d",
+            expected: 2,
+            found: x.shape().to_vec(),
+        });
+    }
+    let (h, w) = (x.shape()[r - 2], x.shape()[r - 1]);
+    let (oh, ow) = (h + top + bottom, w + left + right);
+    let planes = if h * w == 0 { 0 } else { x.len() / (h * w) };
+    let mut shape = x.shape().to_vec();
+    shape[r - 2] = oh;
+    shape[r - 1] = ow;
+    let mut data = vec![0.0; planes * oh * ow];
+    for p in 0..planes {
+        for y in 0..h {
+            let s = &x.data()[p * h * w + y * w..p * h * w + (y + 1) * w];
+            let d0 = p * oh * ow + (y + top) * ow + left;
+            data[d0..d0 + w].copy_from_slice(s);
+        }
+    }
+    Tensor::new(&shape, data)
+}
+
+/// Crops the last two axes to rows `top..top+h`, columns `left..left+w`.
+pub fn crop2d(x: &Tensor, top: usize, left: usize, h: usize, w: usize) -> Result<Tensor> {
+    let r = x.rank();
+    if r < 2 {
+        return Err(TensorError::Rank {
+            op: "crop2d",
+            expected: 2,
+            found: x.shape().to_vec(),
+        });
+    }
+    let y = narrow(x, r - 2, top, h)?;
+    narrow(&y, r - 1, left, w)
+}

@@ -1,0 +1,1 @@
+//! great-volume (in progress).

@@ -1,0 +1,1 @@
+//! great-weights (in progress).
