@@ -1,1 +1,34 @@
-//! great-weights (in progress).
+//! great-weights: everything between a checkpoint file and the tensors a model is built from.
+//!
+//! It reads safetensors files (F32, F16, BF16, F64 converted to f32; the integer
+//! `num_batches_tracked` buffers kept as known keys), strips the `module.` prefix that every
+//! official (DataParallel) GREAT-Stereo checkpoint carries with one explicit all-or-none
+//! remap, and hands tensors to the model builder through [`Weights`] / [`WeightPath`], a
+//! candle-`VarBuilder`-like lookup by full key with a shape check. Every lookup is recorded,
+//! so that after the model is built [`Weights::report`] (or, up front,
+//! [`Weights::missing_keys_for`] against the model's key list) gives a [`LoadReport`] of
+//! applied, missing, mismatched and unused keys with "did you mean" suggestions; the
+//! `norm3` / `downsample.1` twins and the training-only keys of the official models are
+//! accepted. It also folds eval-mode BatchNorm into convolutions ([`fold_batchnorm`]),
+//! implements the synth-v1 synthetic weights ([`synth`]) bit-identically to
+//! `tools/synth_v1.py`, and writes safetensors files ([`write_safetensors`],
+//! [`write_synth_file`]). PyTorch `.pth` files are converted once by
+//! `tools/export_checkpoint.py`.
+
+mod error;
+mod file;
+mod fold;
+mod report;
+pub mod synth;
+mod weights;
+mod write;
+
+pub use error::WeightError;
+pub use file::{bf16_to_f32, f16_to_f32, strip_module_prefix, WeightFile, MODULE_PREFIX};
+pub use fold::{fold_batchnorm, fold_batchnorm_transposed};
+pub use report::{closest_key, LoadReport};
+pub use weights::{alias_of, is_training_only, BatchNormParams, WeightPath, Weights};
+pub use write::{write_raw, write_safetensors, write_synth_file};
+
+/// Re-exported so callers of [`write_raw`] need no direct safetensors dependency.
+pub use safetensors::Dtype;

@@ -1,0 +1,502 @@
+//! [`Weights`]: tensors by full key, looked up shape-checked, with a record of every lookup.
+
+use std::collections::{BTreeSet, HashMap};
+use std::fmt::Display;
+use std::path::Path;
+use std::sync::{Mutex, MutexGuard};
+
+use great_tensor::Tensor;
+
+use crate::file::{strip_module_prefix, WeightFile};
+use crate::report::{closest_key, LoadReport};
+use crate::synth::{is_num_batches_tracked, synth_tensor};
+use crate::WeightError;
+
+/// How many failed `get`s compute a "did you mean" (each scans every key).
+const GET_SUGGESTIONS: usize = 16;
+
+/// What `get` has seen so far.
+#[derive(Debug, Default)]
+struct Log {
+    used: BTreeSet<String>,
+    /// Twins of used keys (the same module registered twice): neither applied nor unused.
+    aliased: BTreeSet<String>,
+    missing: Vec<(String, Vec<usize>)>,
+    mismatched: Vec<(String, Vec<usize>, Vec<usize>)>,
+    alias_warnings: Vec<String>,
+    suggestions_made: usize,
+}
+
+/// Tensors by full key (after the `module.` remap), with a record of which keys the model
+/// used and which lookups failed, so that [`Weights::report`] can list every problem at once.
+///
+/// Lookups take `&self`; the record sits behind a mutex, so a `Weights` can be shared by
+/// threads that build parts of a model in parallel.
+#[derive(Debug)]
+pub struct Weights {
+    source: String,
+    tensors: HashMap<String, Tensor>,
+    int_keys: BTreeSet<String>,
+    prefix_stripped: bool,
+    log: Mutex<Log>,
+}
+
+impl Weights {
+    fn build(
+        source: String,
+        tensors: HashMap<String, Tensor>,
+        int_keys: BTreeSet<String>,
+        prefix_stripped: bool,
+    ) -> Self {
+        Self {
+            source,
+            tensors,
+            int_keys,
+            prefix_stripped,
+            log: Mutex::new(Log::default()),
+        }
+    }
+
+    /// Reads a safetensors file and strips the `module.` prefix when every key has it.
+    pub fn from_file(path: &Path) -> Result<Self, WeightError> {
+        Ok(Self::from_weight_file(WeightFile::open(path)?))
+    }
+
+    /// Parses safetensors bytes (`source` names them in errors); strips `module.` like
+    /// [`Weights::from_file`].
+    pub fn from_bytes(bytes: &[u8], source: &str) -> Result<Self, WeightError> {
+        Ok(Self::from_weight_file(WeightFile::from_bytes(
+            bytes, source,
+        )?))
+    }
+
+    /// Takes a parsed file, applying the `module.` remap.
+    pub fn from_weight_file(file: WeightFile) -> Self {
+        let WeightFile {
+            source,
+            mut tensors,
+            mut int_keys,
+        } = file;
+        let stripped = strip_module_prefix(&mut tensors, &mut int_keys);
+        Self::build(source, tensors.into_iter().collect(), int_keys, stripped)
+    }
+
+    /// Tensors given in memory, keys taken as they are (no remap).
+    pub fn from_tensors(map: HashMap<String, Tensor>) -> Self {
+        Self::build("in-memory tensors".into(), map, BTreeSet::new(), false)
+    }
+
+    /// synth-v1 weights (seed `seed`) for a key list whose keys carry no `module.` prefix;
+    /// `num_batches_tracked` keys become known integer keys, like in a file.
+    pub fn synth(keys: &[(String, Vec<usize>)], seed: u64) -> Self {
+        let mut tensors = HashMap::with_capacity(keys.len());
+        let mut int_keys = BTreeSet::new();
+        for (key, shape) in keys {
+            if is_num_batches_tracked(key) {
+                int_keys.insert(key.clone());
+            } else {
+                let v = synth_tensor(key, shape, seed);
+                tensors.insert(key.clone(), Tensor::from_fn(shape, |i| v[i]));
+            }
+        }
+        Self::build(format!("synth-v1 seed {seed}"), tensors, int_keys, false)
+    }
+
+    /// Where these weights came from (a path, or a description).
+    pub fn source(&self) -> &str {
+        &self.source
+    }
+
+    /// Whether the `module.` prefix was stripped from every key.
+    pub fn prefix_stripped(&self) -> bool {
+        self.prefix_stripped
+    }
+
+    /// A view under `prefix` (like candle's `vb.pp`): `w.pp("cnet").pp("layer1").pp(0)`.
+    pub fn pp(&self, prefix: &str) -> WeightPath<'_> {
+        WeightPath {
+            weights: self,
+            prefix: prefix.to_string(),
+        }
+    }
+
+    fn log(&self) -> MutexGuard<'_, Log> {
+        // A panic elsewhere while holding the lock leaves the log usable.
+        self.log.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// The key that holds `key`'s values: itself, or its `norm3` / `downsample.1` twin.
+    fn resolve(&self, key: &str) -> Option<(String, &Tensor)> {
+        if let Some(t) = self.tensors.get(key) {
+            return Some((key.to_string(), t));
+        }
+        let twin = alias_of(key)?;
+        let t = self.tensors.get(&twin)?;
+        Some((twin, t))
+    }
+
+    /// The tensor stored under the full key `key`, checked against `shape`. A key absent
+    /// from the file is also looked up under its `norm3` / `downsample.1` twin. Every
+    /// success marks the key used; every failure is returned AND recorded for
+    /// [`Weights::report`].
+    pub fn get(&self, key: &str, shape: &[usize]) -> Result<Tensor, WeightError> {
+        let Some((actual, t)) = self.resolve(key) else {
+            if self.int_keys.contains(key) {
+                return Err(WeightError::UnsupportedDtype {
+                    source_name: self.source.clone(),
+                    key: key.to_string(),
+                    dtype: "I64 (an integer buffer)".into(),
+                });
+            }
+            let mut log = self.log();
+            let suggestion = if log.suggestions_made < GET_SUGGESTIONS {
+                log.suggestions_made += 1;
+                closest_key(
+                    key,
+                    self.tensors
+                        .keys()
+                        .filter(|k| !log.used.contains(*k))
+                        .map(String::as_str),
+                )
+                .map(str::to_string)
+            } else {
+                None
+            };
+            log.missing.push((key.to_string(), shape.to_vec()));
+            return Err(WeightError::Missing {
+                source_name: self.source.clone(),
+                key: key.to_string(),
+                expected: shape.to_vec(),
+                suggestion,
+            });
+        };
+        if t.shape() != shape {
+            self.log()
+                .mismatched
+                .push((actual.clone(), shape.to_vec(), t.shape().to_vec()));
+            return Err(WeightError::ShapeMismatch {
+                source_name: self.source.clone(),
+                key: actual,
+                expected: shape.to_vec(),
+                found: t.shape().to_vec(),
+            });
+        }
+        let mut log = self.log();
+        if let Some(twin) = alias_of(&actual) {
+            if let Some(other) = self.tensors.get(&twin) {
+                if log.aliased.insert(twin.clone()) && other != t {
+                    log.alias_warnings.push(format!(
+                        "`{actual}` and its alias `{twin}` differ; used `{actual}`"
+                    ));
+                }
+            }
+        }
+        log.used.insert(actual);
+        Ok(t.clone())
+    }
+
+    /// A 1-D tensor's values (biases, norm parameters), checked to have `len` of them.
+    pub fn get_vec(&self, key: &str, len: usize) -> Result<Vec<f32>, WeightError> {
+        Ok(self.get(key, &[len])?.into_data())
+    }
+
+    /// Like [`Weights::get`] for a tensor the model may do without: `Ok(None)` (and nothing
+    /// recorded) when neither the key nor its alias is present; a wrong shape is still an
+    /// error.
+    pub fn get_opt(&self, key: &str, shape: &[usize]) -> Result<Option<Tensor>, WeightError> {
+        if self.resolve(key).is_none() {
+            return Ok(None);
+        }
+        self.get(key, shape).map(Some)
+    }
+
+    /// Whether `key` (or its alias) holds a float tensor, or is a known integer buffer.
+    pub fn contains(&self, key: &str) -> bool {
+        self.resolve(key).is_some() || self.int_keys.contains(key)
+    }
+
+    /// The shape stored under `key`, if any (no alias lookup, nothing recorded).
+    pub fn shape_of(&self, key: &str) -> Option<&[usize]> {
+        self.tensors.get(key).map(Tensor::shape)
+    }
+
+    /// Every key: float tensors and integer buffers, sorted.
+    pub fn keys(&self) -> impl Iterator<Item = &str> {
+        let mut all: Vec<&str> = self
+            .tensors
+            .keys()
+            .chain(self.int_keys.iter())
+            .map(String::as_str)
+            .collect();
+        all.sort_unstable();
+        all.into_iter()
+    }
+
+    /// Number of float tensors.
+    pub fn len(&self) -> usize {
+        self.tensors.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.tensors.is_empty() && self.int_keys.is_empty()
+    }
+
+    /// The load report after the model was built from these weights: every key applied,
+    /// every failed lookup, and every float key nobody asked for (`unused`) unless
+    /// `optional(key)` says it is a training-only key (listed as `optional_unused`).
+    /// `num_batches_tracked` buffers are never required and never unused.
+    pub fn report(&self, optional: &dyn Fn(&str) -> bool) -> LoadReport {
+        let log = self.log();
+        let mismatched_keys: BTreeSet<&str> =
+            log.mismatched.iter().map(|(k, _, _)| k.as_str()).collect();
+        let mut unused = Vec::new();
+        let mut optional_unused = Vec::new();
+        let mut sorted: Vec<&String> = self.tensors.keys().collect();
+        sorted.sort_unstable();
+        for k in sorted {
+            if log.used.contains(k)
+                || log.aliased.contains(k)
+                || mismatched_keys.contains(k.as_str())
+            {
+                continue;
+            }
+            if optional(k) {
+                optional_unused.push(k.clone());
+            } else {
+                unused.push(k.clone());
+            }
+        }
+        let mut missing: Vec<(String, Vec<usize>)> = Vec::new();
+        for m in &log.missing {
+            if !missing.contains(m) {
+                missing.push(m.clone());
+            }
+        }
+        let mut mismatched = Vec::new();
+        for m in &log.mismatched {
+            if !mismatched.contains(m) {
+                mismatched.push(m.clone());
+            }
+        }
+        LoadReport::new(
+            self.source.clone(),
+            log.used.iter().cloned().collect(),
+            missing,
+            mismatched,
+            unused,
+            optional_unused,
+            log.alias_warnings.clone(),
+            self.prefix_stripped,
+        )
+    }
+
+    /// Compares the file against the model's complete expected key list without building
+    /// anything, so an error can name every missing key at once. Only `num_batches_tracked`
+    /// keys are optional; see [`Weights::missing_keys_for_with`] for training-only keys.
+    pub fn missing_keys_for(&self, expected: &[(String, Vec<usize>)]) -> LoadReport {
+        self.missing_keys_for_with(expected, &|_| false)
+    }
+
+    /// [`Weights::missing_keys_for`] where an expected key with `optional(key)` true is
+    /// accepted when present and not required when absent; a file key that is not expected
+    /// is `optional_unused` when `optional(key)`, else `unused`.
+    pub fn missing_keys_for_with(
+        &self,
+        expected: &[(String, Vec<usize>)],
+        optional: &dyn Fn(&str) -> bool,
+    ) -> LoadReport {
+        let mut applied = BTreeSet::new();
+        let mut covered: BTreeSet<String> = BTreeSet::new();
+        let mut missing = Vec::new();
+        let mut mismatched = Vec::new();
+        let mut alias_warnings = Vec::new();
+        for (key, shape) in expected {
+            let opt = optional(key) || is_num_batches_tracked(key);
+            match self.resolve(key) {
+                None => {
+                    if !opt && !self.int_keys.contains(key) {
+                        missing.push((key.clone(), shape.clone()));
+                    }
+                }
+                Some((actual, t)) => {
+                    covered.insert(actual.clone());
+                    if t.shape() != shape.as_slice() {
+                        mismatched.push((actual, shape.clone(), t.shape().to_vec()));
+                        continue;
+                    }
+                    if let Some(twin) = alias_of(&actual) {
+                        if let Some(other) = self.tensors.get(&twin) {
+                            covered.insert(twin.clone());
+                            let w = if actual < twin {
+                                format!("`{actual}` and its alias `{twin}` differ")
+                            } else {
+                                format!("`{twin}` and its alias `{actual}` differ")
+                            };
+                            if other != t && !alias_warnings.contains(&w) {
+                                alias_warnings.push(w);
+                            }
+                        }
+                    }
+                    if opt {
+                        covered.insert(actual);
+                    } else {
+                        applied.insert(actual);
+                    }
+                }
+            }
+        }
+        let mut unused = Vec::new();
+        let mut optional_unused = Vec::new();
+        let mut sorted: Vec<&String> = self.tensors.keys().collect();
+        sorted.sort_unstable();
+        for k in sorted {
+            if applied.contains(k) || covered.contains(k) {
+                continue;
+            }
+            if optional(k) {
+                optional_unused.push(k.clone());
+            } else {
+                unused.push(k.clone());
+            }
+        }
+        LoadReport::new(
+            self.source.clone(),
+            applied.into_iter().collect(),
+            missing,
+            mismatched,
+            unused,
+            optional_unused,
+            alias_warnings,
+            self.prefix_stripped,
+        )
+    }
+}
+
+/// The other name of a key in a residual block with a downsample: `X.norm3.S` <->
+/// `X.downsample.1.S` (one module registered twice upstream). `None` for other keys.
+pub fn alias_of(key: &str) -> Option<String> {
+    let parts: Vec<&str> = key.split('.').collect();
+    for i in 0..parts.len() {
+        if parts[i] == "downsample" && parts.get(i + 1) == Some(&"1") && i + 2 < parts.len() {
+            let mut out: Vec<&str> = parts[..i].to_vec();
+            out.push("norm3");
+            out.extend_from_slice(&parts[i + 2..]);
+            return Some(out.join("."));
+        }
+        if parts[i] == "norm3" && i + 1 < parts.len() {
+            let mut out: Vec<&str> = parts[..i].to_vec();
+            out.push("downsample");
+            out.push("1");
+            out.extend_from_slice(&parts[i + 1..]);
+            return Some(out.join("."));
+        }
+    }
+    None
+}
+
+/// The training-only modules of GREAT-IGEV and GREAT-Selective (`spx`, `spx_2`, `spx_4`,
+/// not the `spx_gru` / `spx_2_gru` heads that inference uses) and every
+/// `num_batches_tracked` buffer. The model adds the BatchNorms of its `BasicConv(bn=False)`.
+pub fn is_training_only(key: &str) -> bool {
+    is_num_batches_tracked(key)
+        || ["spx.", "spx_2.", "spx_4."]
+            .iter()
+            .any(|p| key.starts_with(p))
+}
+
+/// A path of key segments inside a [`Weights`], like candle's `VarBuilder` after `pp`.
+#[derive(Debug, Clone)]
+pub struct WeightPath<'a> {
+    weights: &'a Weights,
+    prefix: String,
+}
+
+/// The 1-D parameters of one BatchNorm module.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BatchNormParams {
+    pub weight: Vec<f32>,
+    pub bias: Vec<f32>,
+    pub running_mean: Vec<f32>,
+    pub running_var: Vec<f32>,
+}
+
+impl BatchNormParams {
+    /// Folds this BatchNorm (eval mode) into the preceding conv; see
+    /// [`fold_batchnorm`](crate::fold_batchnorm).
+    pub fn fold_into(
+        &self,
+        conv_w: &Tensor,
+        conv_b: Option<&[f32]>,
+        eps: f32,
+    ) -> Result<(Tensor, Vec<f32>), WeightError> {
+        crate::fold_batchnorm(
+            conv_w,
+            conv_b,
+            &self.weight,
+            &self.bias,
+            &self.running_mean,
+            &self.running_var,
+            eps,
+        )
+    }
+}
+
+impl<'a> WeightPath<'a> {
+    /// One level deeper: `prefix.s`.
+    pub fn pp(&self, s: impl Display) -> WeightPath<'a> {
+        WeightPath {
+            weights: self.weights,
+            prefix: self.key(&s.to_string()),
+        }
+    }
+
+    /// The full key of `name` under this path.
+    pub fn key(&self, name: &str) -> String {
+        if self.prefix.is_empty() {
+            name.to_string()
+        } else if name.is_empty() {
+            self.prefix.clone()
+        } else {
+            format!("{}.{name}", self.prefix)
+        }
+    }
+
+    /// [`Weights::get`] of `prefix.name`.
+    pub fn get(&self, name: &str, shape: &[usize]) -> Result<Tensor, WeightError> {
+        self.weights.get(&self.key(name), shape)
+    }
+
+    /// [`Weights::get_vec`] of `prefix.name`.
+    pub fn get_vec(&self, name: &str, len: usize) -> Result<Vec<f32>, WeightError> {
+        self.weights.get_vec(&self.key(name), len)
+    }
+
+    /// [`Weights::get_opt`] of `prefix.name`.
+    pub fn get_opt(&self, name: &str, shape: &[usize]) -> Result<Option<Tensor>, WeightError> {
+        self.weights.get_opt(&self.key(name), shape)
+    }
+
+    /// The four tensors of a BatchNorm with `channels` channels under this path.
+    pub fn batchnorm(&self, channels: usize) -> Result<BatchNormParams, WeightError> {
+        Ok(BatchNormParams {
+            weight: self.get_vec("weight", channels)?,
+            bias: self.get_vec("bias", channels)?,
+            running_mean: self.get_vec("running_mean", channels)?,
+            running_var: self.get_vec("running_var", channels)?,
+        })
+    }
+
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+
+    /// [`Weights::contains`] of `prefix.name`.
+    pub fn contains(&self, name: &str) -> bool {
+        self.weights.contains(&self.key(name))
+    }
+
+    /// The weights this path reads from.
+    pub fn weights(&self) -> &'a Weights {
+        self.weights
+    }
+}
