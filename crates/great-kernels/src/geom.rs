@@ -31,22 +31,11 @@ impl ConvGeom {
     pub fn og(&self) -> usize {
         self.o / self.groups
     }
-    pub fn in_plane(&self) -> usize {
-        self.i[0] * self.i[1] * self.i[2]
-    }
     pub fn out_plane(&self) -> usize {
         self.out[0] * self.out[1] * self.out[2]
     }
     pub fn ksize(&self) -> usize {
         self.k[0] * self.k[1] * self.k[2]
-    }
-    /// Multiply-adds x 2 of the whole convolution.
-    pub fn flops(&self) -> f64 {
-        2.0 * self.n as f64
-            * self.o as f64
-            * self.out_plane() as f64
-            * self.cg() as f64
-            * self.ksize() as f64
     }
 }
 
@@ -102,6 +91,12 @@ pub(crate) fn conv2d_geom(
     const OP: &str = "conv2d";
     let (n, c, h, wd) = x.dims4(OP)?;
     let (o, cgw, kh, kw) = w.dims4(OP)?;
+    if c == 0 || o == 0 {
+        return Err(invalid(
+            OP,
+            format!("zero channels (input {c}, output {o})"),
+        ));
+    }
     let g = p.groups;
     if g == 0 || c % g != 0 || o % g != 0 {
         return Err(invalid(
@@ -145,6 +140,12 @@ pub(crate) fn conv3d_geom(
     const OP: &str = "conv3d";
     let (n, c, d, h, wd) = x.dims5(OP)?;
     let (o, cw, kd, kh, kw) = w.dims5(OP)?;
+    if c == 0 || o == 0 {
+        return Err(invalid(
+            OP,
+            format!("zero channels (input {c}, output {o})"),
+        ));
+    }
     if cw != c {
         return Err(TensorError::ShapeMismatch {
             op: OP,
@@ -181,14 +182,6 @@ pub(crate) struct TransGeom {
     pub stride: [usize; 3],
     pub pad: [usize; 3],
     pub out: [usize; 3],
-}
-
-impl TransGeom {
-    pub fn flops(&self) -> f64 {
-        2.0 * (self.n * self.c * self.o) as f64
-            * (self.i[0] * self.i[1] * self.i[2]) as f64
-            * (self.k[0] * self.k[1] * self.k[2]) as f64
-    }
 }
 
 fn trans_out(
@@ -417,6 +410,12 @@ pub(crate) fn attention_geom(
             expected: format!("v [{b}, {lk}, Dv]"),
             found: v.shape().to_vec(),
         });
+    }
+    if lk == 0 {
+        return Err(invalid(
+            OP,
+            "no keys (Lk = 0): softmax over an empty axis".into(),
+        ));
     }
     let masks = match mask {
         None => 0,

@@ -14,13 +14,19 @@
 //! same sequence of f32 operations for any thread count: results are bit-identical
 //! whether one thread runs or sixteen.
 
+mod attention;
+mod conv;
 mod gemm;
 mod geom;
 pub mod reference;
+mod sample;
+mod transpose;
 
+pub use conv::ConvStrategy;
 pub use gemm::{gemm, sgemm, sgemm_serial};
 
 pub use great_tensor::{Result, Tensor, TensorError};
+use rayon::prelude::*;
 
 /// Parameters of a 2-D convolution (PyTorch `nn.Conv2d`), per axis (height, width).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -76,12 +82,57 @@ impl Conv3dParams {
 /// 2-D convolution: x [N, C, H, W], w [O, C/groups, kh, kw] (kernels may be asymmetric),
 /// bias of length O. Output [N, O, OH, OW] with OH = (H + 2p - d(kh-1) - 1)/s + 1.
 pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&[f32]>, p: &Conv2dParams) -> Result<Tensor> {
-    reference::conv2d(x, w, bias, p)
+    let g = geom::conv2d_geom(x, w, bias, p)?;
+    let mut out = Tensor::zeros(&[g.n, g.o, g.out[1], g.out[2]]);
+    conv::conv_forward(x.data(), w.data(), bias, &g, out.data_mut());
+    Ok(out)
+}
+
+/// [`conv2d`] into a caller's tensor of the output shape (its content is overwritten,
+/// never read), so a model can reuse buffers.
+pub fn conv2d_into(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&[f32]>,
+    p: &Conv2dParams,
+    out: &mut Tensor,
+) -> Result<()> {
+    let g = geom::conv2d_geom(x, w, bias, p)?;
+    out.expect_shape("conv2d_into", &[g.n, g.o, g.out[1], g.out[2]])?;
+    conv::conv_forward(x.data(), w.data(), bias, &g, out.data_mut());
+    Ok(())
+}
+
+/// The strategy [`conv2d`] uses for these operands (for profiles and tests).
+pub fn conv2d_strategy(x: &Tensor, w: &Tensor, p: &Conv2dParams) -> Result<ConvStrategy> {
+    Ok(conv::strategy(&geom::conv2d_geom(x, w, None, p)?))
 }
 
 /// 3-D convolution: x [N, C, D, H, W], w [O, C, kd, kh, kw], bias of length O.
 pub fn conv3d(x: &Tensor, w: &Tensor, bias: Option<&[f32]>, p: &Conv3dParams) -> Result<Tensor> {
-    reference::conv3d(x, w, bias, p)
+    let g = geom::conv3d_geom(x, w, bias, p)?;
+    let mut out = Tensor::zeros(&[g.n, g.o, g.out[0], g.out[1], g.out[2]]);
+    conv::conv_forward(x.data(), w.data(), bias, &g, out.data_mut());
+    Ok(out)
+}
+
+/// [`conv3d`] into a caller's tensor of the output shape (overwritten, never read).
+pub fn conv3d_into(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&[f32]>,
+    p: &Conv3dParams,
+    out: &mut Tensor,
+) -> Result<()> {
+    let g = geom::conv3d_geom(x, w, bias, p)?;
+    out.expect_shape("conv3d_into", &[g.n, g.o, g.out[0], g.out[1], g.out[2]])?;
+    conv::conv_forward(x.data(), w.data(), bias, &g, out.data_mut());
+    Ok(())
+}
+
+/// The strategy [`conv3d`] uses for these operands.
+pub fn conv3d_strategy(x: &Tensor, w: &Tensor, p: &Conv3dParams) -> Result<ConvStrategy> {
+    Ok(conv::strategy(&geom::conv3d_geom(x, w, None, p)?))
 }
 
 /// PyTorch `ConvTranspose2d`: x [N, C, H, W], w [C, O, kh, kw]; output size per axis
@@ -93,7 +144,10 @@ pub fn conv_transpose2d(
     stride: (usize, usize),
     padding: (usize, usize),
 ) -> Result<Tensor> {
-    reference::conv_transpose2d(x, w, bias, stride, padding)
+    let g = geom::trans2d_geom(x, w, bias, stride, padding)?;
+    let mut out = Tensor::zeros(&[g.n, g.o, g.out[1], g.out[2]]);
+    transpose::conv_transpose_forward(x.data(), w.data(), bias, &g, out.data_mut());
+    Ok(out)
 }
 
 /// PyTorch `ConvTranspose3d`: x [N, C, D, H, W], w [C, O, kd, kh, kw].
@@ -104,18 +158,125 @@ pub fn conv_transpose3d(
     stride: (usize, usize, usize),
     padding: (usize, usize, usize),
 ) -> Result<Tensor> {
-    reference::conv_transpose3d(x, w, bias, stride, padding)
+    let g = geom::trans3d_geom(x, w, bias, stride, padding)?;
+    let mut out = Tensor::zeros(&[g.n, g.o, g.out[0], g.out[1], g.out[2]]);
+    transpose::conv_transpose_forward(x.data(), w.data(), bias, &g, out.data_mut());
+    Ok(out)
+}
+
+/// [`conv_transpose2d`] into a caller's tensor of the output shape (overwritten).
+pub fn conv_transpose2d_into(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&[f32]>,
+    stride: (usize, usize),
+    padding: (usize, usize),
+    out: &mut Tensor,
+) -> Result<()> {
+    let g = geom::trans2d_geom(x, w, bias, stride, padding)?;
+    out.expect_shape("conv_transpose2d_into", &[g.n, g.o, g.out[1], g.out[2]])?;
+    transpose::conv_transpose_forward(x.data(), w.data(), bias, &g, out.data_mut());
+    Ok(())
+}
+
+/// [`conv_transpose3d`] into a caller's tensor of the output shape (overwritten).
+pub fn conv_transpose3d_into(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&[f32]>,
+    stride: (usize, usize, usize),
+    padding: (usize, usize, usize),
+    out: &mut Tensor,
+) -> Result<()> {
+    let g = geom::trans3d_geom(x, w, bias, stride, padding)?;
+    out.expect_shape(
+        "conv_transpose3d_into",
+        &[g.n, g.o, g.out[0], g.out[1], g.out[2]],
+    )?;
+    transpose::conv_transpose_forward(x.data(), w.data(), bias, &g, out.data_mut());
+    Ok(())
 }
 
 /// `nn.Linear` over the last axis: x [..., in], w [out, in] -> [..., out].
 pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&[f32]>) -> Result<Tensor> {
-    reference::linear(x, w, bias)
+    let (rows, inp, outn) = geom::linear_geom(x, w, bias)?;
+    let mut shape = x.shape().to_vec();
+    *shape.last_mut().expect("rank >= 1") = outn;
+    let mut out = Tensor::zeros(&shape);
+    gemm(
+        rows,
+        inp,
+        outn,
+        1.0,
+        x.data(),
+        w.data(),
+        true,
+        0.0,
+        out.data_mut(),
+    );
+    if let Some(b) = bias {
+        for row in out.data_mut().chunks_exact_mut(outn.max(1)) {
+            for (v, &bv) in row.iter_mut().zip(b) {
+                *v += bv;
+            }
+        }
+    }
+    Ok(out)
 }
 
 /// Batched matmul: a [B, M, K] (or [M, K]), b [B, K, N] (or [K, N]); with `trans_b`, b is
 /// [B, N, K]. A batch of 1 on either side broadcasts.
 pub fn matmul(a: &Tensor, b: &Tensor, trans_b: bool) -> Result<Tensor> {
-    reference::matmul(a, b, trans_b)
+    let g = geom::matmul_geom(a, b, trans_b)?;
+    let shape: Vec<usize> = if g.rank2 {
+        vec![g.m, g.n]
+    } else {
+        vec![g.batch, g.m, g.n]
+    };
+    let mut out = Tensor::zeros(&shape);
+    let (mk, kn, mn) = (g.m * g.k, g.k * g.n, g.m * g.n);
+    let (ad, bd) = (a.data(), b.data());
+    let one = |i: usize, c: &mut [f32], serial: bool| {
+        let a0 = if g.ba == 1 { 0 } else { i * mk };
+        let b0 = if g.bb == 1 { 0 } else { i * kn };
+        let (rsb, csb) = if trans_b {
+            (1, g.k as isize)
+        } else {
+            (g.n as isize, 1)
+        };
+        // SAFETY: a0.. is an [m, k] block of a, b0.. a [k, n] (or [n, k]) block of b, and
+        // c an [m, n] block of the output; the geometry check guarantees the sizes.
+        unsafe {
+            let f = if serial { sgemm_serial } else { sgemm };
+            f(
+                g.m,
+                g.k,
+                g.n,
+                1.0,
+                ad.as_ptr().add(a0),
+                g.k as isize,
+                1,
+                bd.as_ptr().add(b0),
+                rsb,
+                csb,
+                0.0,
+                c.as_mut_ptr(),
+                g.n as isize,
+                1,
+            )
+        }
+    };
+    if mn > 0 {
+        if g.batch == 1 {
+            one(0, out.data_mut(), false);
+        } else {
+            out.data_mut()
+                .par_chunks_mut(mn)
+                .enumerate()
+                .for_each(|(i, c)| one(i, c, true));
+        }
+    }
+    Ok(out)
 }
 
 /// Attention core: q [B, Lq, D], k [B, Lk, D], v [B, Lk, Dv] -> [B, Lq, Dv].
@@ -131,7 +292,19 @@ pub fn attention(
     mask: Option<&Tensor>,
     sink_eps: Option<f32>,
 ) -> Result<Tensor> {
-    reference::attention(q, k, v, scale, mask, sink_eps)
+    let g = geom::attention_geom(q, k, v, mask)?;
+    let mut out = Tensor::zeros(&[g.b, g.lq, g.dv]);
+    attention::attention_forward(
+        q.data(),
+        k.data(),
+        v.data(),
+        scale,
+        mask.map(|m| m.data()),
+        sink_eps,
+        &g,
+        out.data_mut(),
+    );
+    Ok(out)
 }
 
 /// The stereo lookup: `F.grid_sample` (bilinear, zero padding, align_corners=True) on an
@@ -139,5 +312,8 @@ pub fn attention(
 /// -> [N, C, K]. A neighbour outside [0, W-1] contributes zero, so x = -0.5 gives
 /// 0.5 * input[0] and x = -1 or x = W gives 0.
 pub fn grid_sample_1d(input: &Tensor, xs: &Tensor) -> Result<Tensor> {
-    reference::grid_sample_1d(input, xs)
+    let (n, c, w, k) = geom::sample_geom(input, xs)?;
+    let mut out = Tensor::zeros(&[n, c, k]);
+    sample::grid_sample_1d_forward(input.data(), xs.data(), (n, c, w, k), out.data_mut());
+    Ok(out)
 }

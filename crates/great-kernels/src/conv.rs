@@ -1,0 +1,275 @@
+//! Fast forward convolutions (2-D as depth-1 3-D), chosen per call by [`ConvStrategy`].
+//!
+//! The im2col path never builds the patch matrix of a whole image or volume: it works on
+//! output tiles of one (batch, group, output depth plane, block of output rows), sized so
+//! the patch matrix of a tile stays around [`TILE_FLOATS`] floats. Tiles are independent
+//! and run in parallel; each output element is one dot product computed inside one tile's
+//! GEMM, so the result is the same for any thread count.
+
+use crate::gemm::{sgemm, sgemm_serial, SendPtr};
+use crate::geom::ConvGeom;
+use rayon::prelude::*;
+
+/// How a convolution is computed (named so a profile reads).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ConvStrategy {
+    /// 1x1(x1) kernel, stride 1, no padding, one group: out[n] = W [O, C] * x[n] [C, P].
+    Pointwise,
+    /// groups == C == O on a 2-D input: a direct loop per channel plane (im2col would
+    /// spend more time copying than the 1-row GEMMs spend computing).
+    Depthwise,
+    /// Patch matrix per output tile, then GEMM with the weights of the group.
+    Im2colGemm,
+}
+
+/// Target size of one tile's patch matrix (floats): 2 MiB, about one core's L2.
+const TILE_FLOATS: usize = 1 << 19;
+
+pub(crate) fn strategy(g: &ConvGeom) -> ConvStrategy {
+    if g.k == [1, 1, 1] && g.stride == [1, 1, 1] && g.pad == [0, 0, 0] && g.groups == 1 {
+        ConvStrategy::Pointwise
+    } else if g.groups == g.c && g.groups == g.o && g.k[0] == 1 && g.i[0] == 1 {
+        ConvStrategy::Depthwise
+    } else {
+        ConvStrategy::Im2colGemm
+    }
+}
+
+/// Runs the convolution into `out` ([N, O, OD, OH, OW], write-only: any prior content,
+/// NaN included, is overwritten).
+pub(crate) fn conv_forward(
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    g: &ConvGeom,
+    out: &mut [f32],
+) {
+    match strategy(g) {
+        ConvStrategy::Pointwise => pointwise(x, w, bias, g, out),
+        ConvStrategy::Depthwise => depthwise(x, w, bias, g, out),
+        ConvStrategy::Im2colGemm => im2col_gemm(x, w, bias, g, out),
+    }
+}
+
+fn add_bias(out: &mut [f32], bias: Option<&[f32]>, o: usize, plane: usize) {
+    if let Some(b) = bias {
+        out.par_chunks_mut(plane).enumerate().for_each(|(i, p)| {
+            let bv = b[i % o];
+            for v in p {
+                *v += bv;
+            }
+        });
+    }
+}
+
+fn pointwise(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &ConvGeom, out: &mut [f32]) {
+    let p = g.out_plane();
+    for n in 0..g.n {
+        let xs = &x[n * g.c * p..(n + 1) * g.c * p];
+        let os = &mut out[n * g.o * p..(n + 1) * g.o * p];
+        // SAFETY: w is [O, C], xs is [C, P], os is [O, P], all row-major and in bounds.
+        unsafe {
+            sgemm(
+                g.o,
+                g.c,
+                p,
+                1.0,
+                w.as_ptr(),
+                g.c as isize,
+                1,
+                xs.as_ptr(),
+                p as isize,
+                1,
+                0.0,
+                os.as_mut_ptr(),
+                p as isize,
+                1,
+            );
+        }
+    }
+    add_bias(out, bias, g.o, p);
+}
+
+/// The valid output range [lo, hi) along one axis for tap offset `off` (= tap*dil - pad):
+/// those `o` with 0 <= o*s + off < len.
+#[inline]
+fn valid_range(off: isize, s: usize, len: usize, nout: usize) -> (usize, usize) {
+    let s = s as isize;
+    let lo = if off < 0 { (-off + s - 1) / s } else { 0 };
+    let hi = if (len as isize) - off <= 0 {
+        0
+    } else {
+        ((len as isize - off - 1) / s + 1).min(nout as isize)
+    };
+    let lo = lo.min(nout as isize) as usize;
+    (lo, (hi.max(lo as isize)) as usize)
+}
+
+fn depthwise(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &ConvGeom, out: &mut [f32]) {
+    let [_, ih, iw] = g.i;
+    let [_, kh, kw] = g.k;
+    let [_, oh, ow] = g.out;
+    let (sh, sw) = (g.stride[1], g.stride[2]);
+    let (ph, pw) = (g.pad[1] as isize, g.pad[2] as isize);
+    let (dh, dw) = (g.dil[1] as isize, g.dil[2] as isize);
+    out.par_chunks_mut(oh * ow)
+        .enumerate()
+        .for_each(|(plane, op)| {
+            let c = plane % g.c;
+            let xp = &x[plane * ih * iw..(plane + 1) * ih * iw];
+            let wk = &w[c * kh * kw..(c + 1) * kh * kw];
+            op.fill(0.0);
+            for y in 0..oh {
+                let orow = &mut op[y * ow..(y + 1) * ow];
+                for b in 0..kh {
+                    let yi = (y * sh) as isize + b as isize * dh - ph;
+                    if yi < 0 || yi >= ih as isize {
+                        continue;
+                    }
+                    let xrow = &xp[yi as usize * iw..(yi as usize + 1) * iw];
+                    for e in 0..kw {
+                        let wv = wk[b * kw + e];
+                        let off = e as isize * dw - pw;
+                        let (lo, hi) = valid_range(off, sw, iw, ow);
+                        if lo >= hi {
+                            continue;
+                        }
+                        if sw == 1 {
+                            let start = (lo as isize + off) as usize;
+                            let src = &xrow[start..start + (hi - lo)];
+                            for (o, &xv) in orow[lo..hi].iter_mut().zip(src) {
+                                *o += xv * wv;
+                            }
+                        } else {
+                            for (ox, o) in orow[lo..hi].iter_mut().enumerate() {
+                                let xi = ((ox + lo) * sw) as isize + off;
+                                *o += xrow[xi as usize] * wv;
+                            }
+                        }
+                    }
+                }
+            }
+            if let Some(bs) = bias {
+                let bv = bs[c];
+                for v in op.iter_mut() {
+                    *v += bv;
+                }
+            }
+        });
+}
+
+/// Fills the patch matrix [K, rows * OW] of output rows [y0, y0 + rows) of plane `z` for
+/// the channels `c0..c0 + cg` of batch `n`. Row r = ((ci * kd + a) * kh + b) * kw + e.
+#[allow(clippy::too_many_arguments)]
+fn fill_patches(
+    x: &[f32],
+    g: &ConvGeom,
+    n: usize,
+    c0: usize,
+    z: usize,
+    y0: usize,
+    rows: usize,
+    buf: &mut [f32],
+) {
+    let [id, ih, iw] = g.i;
+    let [kd, kh, kw] = g.k;
+    let ow = g.out[2];
+    let cols = rows * ow;
+    let sw = g.stride[2];
+    let mut r = 0;
+    for ci in 0..g.cg() {
+        let xc = &x[(n * g.c + c0 + ci) * id * ih * iw..][..id * ih * iw];
+        for a in 0..kd {
+            let zi = (z * g.stride[0] + a * g.dil[0]) as isize - g.pad[0] as isize;
+            for b in 0..kh {
+                for e in 0..kw {
+                    let dst = &mut buf[r * cols..(r + 1) * cols];
+                    r += 1;
+                    if zi < 0 || zi >= id as isize {
+                        dst.fill(0.0);
+                        continue;
+                    }
+                    let xz = &xc[zi as usize * ih * iw..][..ih * iw];
+                    let off = (e * g.dil[2]) as isize - g.pad[2] as isize;
+                    let (lo, hi) = valid_range(off, sw, iw, ow);
+                    for yy in 0..rows {
+                        let d = &mut dst[yy * ow..(yy + 1) * ow];
+                        let yi =
+                            ((y0 + yy) * g.stride[1] + b * g.dil[1]) as isize - g.pad[1] as isize;
+                        if yi < 0 || yi >= ih as isize || lo >= hi {
+                            d.fill(0.0);
+                            continue;
+                        }
+                        let xr = &xz[yi as usize * iw..][..iw];
+                        d[..lo].fill(0.0);
+                        d[hi..].fill(0.0);
+                        if sw == 1 {
+                            let s = (lo as isize + off) as usize;
+                            d[lo..hi].copy_from_slice(&xr[s..s + hi - lo]);
+                        } else {
+                            for (ox, v) in d[lo..hi].iter_mut().enumerate() {
+                                *v = xr[(((ox + lo) * sw) as isize + off) as usize];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn im2col_gemm(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &ConvGeom, out: &mut [f32]) {
+    let [od, oh, ow] = g.out;
+    let kdim = g.cg() * g.ksize();
+    let rows = (TILE_FLOATS / (kdim * ow).max(1)).clamp(1, oh);
+    let row_blocks = oh.div_ceil(rows);
+    let tiles = g.n * g.groups * od * row_blocks;
+    let (og, plane) = (g.og(), g.out_plane());
+    let optr = SendPtr(out.as_mut_ptr());
+    (0..tiles).into_par_iter().for_each_init(
+        || vec![0.0f32; kdim * rows * ow],
+        |buf, t| {
+            let rb = t % row_blocks;
+            let z = (t / row_blocks) % od;
+            let grp = (t / (row_blocks * od)) % g.groups;
+            let n = t / (row_blocks * od * g.groups);
+            let y0 = rb * rows;
+            let nr = rows.min(oh - y0);
+            let cols = nr * ow;
+            fill_patches(x, g, n, grp * g.cg(), z, y0, nr, &mut buf[..kdim * cols]);
+            let o0 = n * g.o + grp * og;
+            let c_off = o0 * plane + z * oh * ow + y0 * ow;
+            // SAFETY: the weights of the group are [og, kdim] row-major; the patch matrix
+            // is [kdim, cols]; C is og rows of `cols` contiguous outputs, `plane` apart,
+            // and tiles cover disjoint (n, o, z, y) ranges.
+            unsafe {
+                let c = optr.get().add(c_off);
+                sgemm_serial(
+                    og,
+                    kdim,
+                    cols,
+                    1.0,
+                    w.as_ptr().add(grp * og * kdim),
+                    kdim as isize,
+                    1,
+                    buf.as_ptr(),
+                    cols as isize,
+                    1,
+                    0.0,
+                    c,
+                    plane as isize,
+                    1,
+                );
+                if let Some(bs) = bias {
+                    for oi in 0..og {
+                        let bv = bs[grp * og + oi];
+                        let row = std::slice::from_raw_parts_mut(c.add(oi * plane), cols);
+                        for v in row {
+                            *v += bv;
+                        }
+                    }
+                }
+            }
+        },
+    );
+}

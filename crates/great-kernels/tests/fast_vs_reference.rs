@@ -1,0 +1,323 @@
+//! Every fast path against its plain reference on awkward shapes (odd sizes, channels
+//! that are not multiples of 8, batch 2, stride 2 on odd input, padding, groups), with
+//! fixed seeds. Where the fast path writes into a buffer we NaN-poison it first; every
+//! output is also checked for NaN so an element nobody wrote cannot pass.
+
+use great_kernels::{self as k, reference as r, Conv2dParams, Conv3dParams, Tensor};
+use great_tensor::testing::{assert_close, nan_poisoned, Rng, FAST_VS_REFERENCE};
+
+fn no_nan(name: &str, t: &Tensor) {
+    assert!(
+        t.data().iter().all(|v| v.is_finite()),
+        "{name}: non-finite output"
+    );
+}
+
+fn check(name: &str, fast: &Tensor, reference: &Tensor) {
+    no_nan(name, fast);
+    assert_close(name, fast, reference, FAST_VS_REFERENCE);
+}
+
+#[test]
+fn conv2d_fast_matches_reference() {
+    let mut rng = Rng::new(11);
+    // (n, c, h, w, o, kh, kw, stride, pad, dil, groups, bias)
+    let cases: &[(
+        usize,
+        usize,
+        usize,
+        usize,
+        usize,
+        usize,
+        usize,
+        (usize, usize),
+        (usize, usize),
+        usize,
+        usize,
+        bool,
+    )] = &[
+        (2, 5, 9, 11, 7, 3, 3, (1, 1), (1, 1), 1, 1, true),
+        (1, 3, 13, 10, 9, 3, 3, (2, 2), (1, 1), 1, 1, false),
+        (1, 3, 17, 15, 8, 7, 7, (2, 2), (3, 3), 1, 1, true),
+        (2, 13, 7, 9, 11, 1, 1, (1, 1), (0, 0), 1, 1, true),
+        (1, 12, 7, 9, 6, 1, 1, (2, 2), (0, 0), 1, 1, false),
+        (1, 6, 8, 13, 5, 1, 5, (1, 1), (0, 2), 1, 1, true),
+        (1, 6, 13, 8, 5, 5, 1, (1, 1), (2, 0), 1, 1, true),
+        (2, 12, 9, 7, 20, 3, 3, (1, 1), (1, 1), 1, 4, true),
+        (2, 17, 11, 13, 17, 3, 3, (1, 1), (1, 1), 1, 17, true),
+        (1, 19, 12, 9, 19, 5, 5, (2, 2), (2, 2), 1, 19, false),
+        (1, 10, 15, 14, 10, 7, 7, (1, 1), (3, 3), 1, 10, true),
+        (1, 9, 13, 11, 9, 3, 3, (1, 1), (2, 2), 2, 9, true),
+        (1, 7, 14, 13, 6, 3, 3, (1, 1), (2, 2), 2, 1, true),
+        (1, 4, 5, 6, 3, 3, 3, (3, 2), (0, 1), 1, 1, true),
+        // A patch matrix larger than one tile: several row blocks per plane.
+        (1, 40, 33, 70, 9, 5, 5, (1, 1), (2, 2), 1, 1, true),
+    ];
+    for (i, &(n, c, h, w, o, kh, kw, s, p, d, g, b)) in cases.iter().enumerate() {
+        let x = rng.tensor(&[n, c, h, w]);
+        let wt = rng.tensor(&[o, c / g, kh, kw]);
+        let bias: Vec<f32> = (0..o).map(|_| rng.uniform()).collect();
+        let bias = b.then_some(&bias[..]);
+        let prm = Conv2dParams::hw(s, p).dilation(d).groups(g);
+        let slow = r::conv2d(&x, &wt, bias, &prm).unwrap();
+        let mut fast = nan_poisoned(slow.shape());
+        k::conv2d_into(&x, &wt, bias, &prm, &mut fast).unwrap();
+        check(&format!("conv2d case {i} {prm:?}"), &fast, &slow);
+        let expect = if g == c && g == o {
+            k::ConvStrategy::Depthwise
+        } else if (kh, kw, s, p, g) == (1, 1, (1, 1), (0, 0), 1) {
+            k::ConvStrategy::Pointwise
+        } else {
+            k::ConvStrategy::Im2colGemm
+        };
+        assert_eq!(
+            k::conv2d_strategy(&x, &wt, &prm).unwrap(),
+            expect,
+            "case {i}"
+        );
+    }
+}
+
+#[test]
+fn conv3d_fast_matches_reference() {
+    let mut rng = Rng::new(12);
+    // (n, c, d, h, w, o, k, stride, pad)
+    let cases: &[(
+        usize,
+        usize,
+        usize,
+        usize,
+        usize,
+        usize,
+        (usize, usize, usize),
+        (usize, usize, usize),
+        (usize, usize, usize),
+    )] = &[
+        (2, 5, 6, 7, 9, 7, (3, 3, 3), (1, 1, 1), (1, 1, 1)),
+        (1, 3, 7, 9, 11, 6, (3, 3, 3), (2, 2, 2), (1, 1, 1)),
+        (1, 6, 5, 8, 7, 5, (1, 3, 3), (1, 1, 1), (0, 1, 1)),
+        (1, 4, 3, 9, 10, 3, (1, 5, 5), (1, 1, 1), (0, 2, 2)),
+        (2, 9, 4, 5, 6, 11, (1, 1, 1), (1, 1, 1), (0, 0, 0)),
+        (1, 5, 5, 5, 7, 4, (3, 3, 3), (1, 2, 1), (0, 1, 2)),
+        (1, 20, 4, 30, 60, 3, (3, 3, 3), (1, 1, 1), (1, 1, 1)),
+    ];
+    for (i, &(n, c, d, h, w, o, kk, s, p)) in cases.iter().enumerate() {
+        let x = rng.tensor(&[n, c, d, h, w]);
+        let wt = rng.tensor(&[o, c, kk.0, kk.1, kk.2]);
+        let bias: Vec<f32> = (0..o).map(|_| rng.uniform()).collect();
+        let prm = Conv3dParams {
+            stride: s,
+            padding: p,
+        };
+        for b in [Some(&bias[..]), None] {
+            let slow = r::conv3d(&x, &wt, b, &prm).unwrap();
+            let mut fast = nan_poisoned(slow.shape());
+            k::conv3d_into(&x, &wt, b, &prm, &mut fast).unwrap();
+            check(
+                &format!("conv3d case {i} {prm:?} bias {}", b.is_some()),
+                &fast,
+                &slow,
+            );
+        }
+    }
+}
+
+#[test]
+fn conv_transpose_fast_matches_reference() {
+    let mut rng = Rng::new(13);
+    // 2-D: (n, c, h, w, o, k, s, p)
+    for (i, &(n, c, h, w, o, kk, s, p)) in [
+        (2, 5, 6, 7, 3, (4, 4), (2, 2), (1, 1)),
+        (1, 9, 5, 9, 10, (4, 4), (2, 2), (1, 1)),
+        (1, 4, 5, 4, 3, (3, 3), (2, 2), (1, 1)),
+        (1, 3, 4, 5, 2, (3, 2), (1, 3), (0, 1)),
+        (1, 3, 3, 4, 5, (2, 5), (3, 2), (2, 1)),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let x = rng.tensor(&[n, c, h, w]);
+        let wt = rng.tensor(&[c, o, kk.0, kk.1]);
+        let bias: Vec<f32> = (0..o).map(|_| rng.uniform()).collect();
+        for b in [Some(&bias[..]), None] {
+            let slow = r::conv_transpose2d(&x, &wt, b, s, p).unwrap();
+            let mut fast = nan_poisoned(slow.shape());
+            k::conv_transpose2d_into(&x, &wt, b, s, p, &mut fast).unwrap();
+            check(&format!("conv_transpose2d case {i}"), &fast, &slow);
+        }
+    }
+    // 3-D: (n, c, d, h, w, o, k, s, p)
+    for (i, &(n, c, d, h, w, o, kk, s, p)) in [
+        (2, 5, 3, 4, 5, 3, (4, 4, 4), (2, 2, 2), (1, 1, 1)),
+        (1, 12, 3, 5, 7, 9, (4, 4, 4), (2, 2, 2), (1, 1, 1)),
+        (1, 3, 2, 3, 4, 2, (3, 4, 2), (2, 1, 3), (1, 0, 0)),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let x = rng.tensor(&[n, c, d, h, w]);
+        let wt = rng.tensor(&[c, o, kk.0, kk.1, kk.2]);
+        let bias: Vec<f32> = (0..o).map(|_| rng.uniform()).collect();
+        for b in [Some(&bias[..]), None] {
+            let slow = r::conv_transpose3d(&x, &wt, b, s, p).unwrap();
+            let mut fast = nan_poisoned(slow.shape());
+            k::conv_transpose3d_into(&x, &wt, b, s, p, &mut fast).unwrap();
+            check(&format!("conv_transpose3d case {i}"), &fast, &slow);
+        }
+    }
+}
+
+#[test]
+fn linear_and_matmul_fast_match_reference() {
+    let mut rng = Rng::new(14);
+    let x = rng.tensor(&[2, 7, 13]);
+    let w = rng.tensor(&[9, 13]);
+    let b: Vec<f32> = (0..9).map(|_| rng.uniform()).collect();
+    check(
+        "linear",
+        &k::linear(&x, &w, Some(&b)).unwrap(),
+        &r::linear(&x, &w, Some(&b)).unwrap(),
+    );
+    check(
+        "linear no bias",
+        &k::linear(&x, &w, None).unwrap(),
+        &r::linear(&x, &w, None).unwrap(),
+    );
+    // (a shape, b shape, trans_b)
+    let cases: &[(&[usize], &[usize], bool)] = &[
+        (&[3, 7, 5], &[3, 5, 9], false),
+        (&[3, 7, 5], &[3, 9, 5], true),
+        (&[1, 7, 5], &[4, 5, 9], false),
+        (&[4, 7, 5], &[1, 9, 5], true),
+        (&[7, 5], &[5, 9], false),
+        (&[7, 5], &[2, 9, 5], true),
+        // Large enough that sgemm splits over rayon (columns, then rows).
+        (&[70, 130], &[130, 300], false),
+        (&[300, 130], &[70, 130], true),
+    ];
+    for (i, &(sa, sb, t)) in cases.iter().enumerate() {
+        let a = rng.tensor(sa);
+        let bb = rng.tensor(sb);
+        check(
+            &format!("matmul case {i}"),
+            &k::matmul(&a, &bb, t).unwrap(),
+            &r::matmul(&a, &bb, t).unwrap(),
+        );
+    }
+}
+
+#[test]
+fn gemm_writes_every_element_of_a_poisoned_output() {
+    let mut rng = Rng::new(15);
+    for &(m, kk, n) in &[
+        (1, 1, 1),
+        (17, 3, 33),
+        (130, 70, 300),
+        (300, 70, 130),
+        (5, 0, 4),
+    ] {
+        let a = rng.tensor(&[m, kk]);
+        let b = rng.tensor(&[kk, n]);
+        let mut c = nan_poisoned(&[m, n]);
+        k::gemm(m, kk, n, 1.0, a.data(), b.data(), false, 0.0, c.data_mut());
+        let expect = r::matmul(&a, &b, false).unwrap();
+        check(&format!("gemm {m}x{kk}x{n}"), &c, &expect);
+        // beta = 1 accumulates onto what is there.
+        k::gemm(m, kk, n, 2.0, a.data(), b.data(), false, 1.0, c.data_mut());
+        let triple = Tensor::from_fn(&[m, n], |i| 3.0 * expect.data()[i]);
+        check(&format!("gemm beta 1 {m}x{kk}x{n}"), &c, &triple);
+    }
+}
+
+#[test]
+fn attention_fast_matches_reference() {
+    let mut rng = Rng::new(16);
+    // (b, lq, lk, d, dv, masks)
+    for &(b, lq, lk, d, dv, masks) in &[
+        (3, 5, 7, 4, 6, 0),
+        (4, 9, 9, 8, 8, 2),
+        (2, 70, 33, 13, 5, 1),
+        (1, 130, 1, 3, 7, 0),
+    ] {
+        let q = rng.tensor(&[b, lq, d]);
+        let kk = rng.tensor(&[b, lk, d]);
+        let v = rng.tensor(&[b, lk, dv]);
+        let mask = (masks > 0).then(|| {
+            Tensor::from_fn(&[masks, lq, lk], |i| {
+                if (i * 7) % 5 == 0 {
+                    -100.0
+                } else {
+                    0.0
+                }
+            })
+        });
+        for sink in [None, Some(1e-6f32)] {
+            let fast = k::attention(&q, &kk, &v, 0.35, mask.as_ref(), sink).unwrap();
+            let slow = r::attention(&q, &kk, &v, 0.35, mask.as_ref(), sink).unwrap();
+            check(
+                &format!("attention b{b} lq{lq} lk{lk} masks{masks} sink {sink:?}"),
+                &fast,
+                &slow,
+            );
+        }
+    }
+}
+
+#[test]
+fn grid_sample_1d_fast_is_the_reference_bit_for_bit() {
+    let mut rng = Rng::new(17);
+    let input = rng.tensor(&[2, 5, 11]);
+    let xs = Tensor::from_fn(&[2, 40], |i| match i % 8 {
+        0 => -1.0,
+        1 => -0.5,
+        2 => 10.0,
+        3 => 10.25,
+        4 => 11.0,
+        5 => 0.0,
+        _ => rng.uniform() * 14.0 - 2.0,
+    });
+    let fast = k::grid_sample_1d(&input, &xs).unwrap();
+    let slow = r::grid_sample_1d(&input, &xs).unwrap();
+    no_nan("grid_sample_1d", &fast);
+    assert_eq!(fast.data(), slow.data());
+}
+
+/// Results must not depend on how many threads run them.
+#[test]
+fn results_do_not_depend_on_the_thread_count() {
+    let mut rng = Rng::new(18);
+    let x = rng.tensor(&[1, 24, 5, 20, 30]);
+    let w = rng.tensor(&[10, 24, 3, 3, 3]);
+    let x2 = rng.tensor(&[2, 16, 21, 23]);
+    let w2 = rng.tensor(&[16, 16, 3, 3]);
+    let wd = rng.tensor(&[16, 1, 5, 5]);
+    let wt = rng.tensor(&[16, 8, 4, 4]);
+    let a = rng.tensor(&[300, 200]);
+    let b = rng.tensor(&[200, 250]);
+    let run = || {
+        vec![
+            k::conv3d(&x, &w, None, &Conv3dParams::new(1, 1)).unwrap(),
+            k::conv2d(&x2, &w2, None, &Conv2dParams::new(1, 1)).unwrap(),
+            k::conv2d(&x2, &wd, None, &Conv2dParams::new(1, 2).groups(16)).unwrap(),
+            k::conv_transpose2d(&x2, &wt, None, (2, 2), (1, 1)).unwrap(),
+            k::matmul(&a, &b, false).unwrap(),
+        ]
+    };
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap()
+        .install(run);
+    let three = rayon::ThreadPoolBuilder::new()
+        .num_threads(3)
+        .build()
+        .unwrap()
+        .install(run);
+    for (i, (p, q)) in one.iter().zip(&three).enumerate() {
+        assert_eq!(
+            p.data(),
+            q.data(),
+            "output {i} differs between 1 and 3 threads"
+        );
+    }
+}
