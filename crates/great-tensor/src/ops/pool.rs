@@ -73,17 +73,25 @@ pub fn avg_pool2d(x: &Tensor, p: Pool2d) -> Result<Tensor> {
     Ok(out)
 }
 
-/// `nn.AdaptiveAvgPool2d(1)`: mean of each plane, shape [N, C, 1, 1].
+/// `nn.AdaptiveAvgPool2d(1)`: mean of each plane, shape [N, C, 1, 1]. Accumulated in f64:
+/// planes reach ~10^5 elements at full resolution, where an f32 running sum loses digits.
 pub fn adaptive_avg_pool1(x: &Tensor) -> Result<Tensor> {
     let (n, c, h, w) = x.dims4("adaptive_avg_pool1")?;
     let hw = h * w;
     let data = (0..n * c)
-        .map(|p| x.data()[p * hw..(p + 1) * hw].iter().sum::<f32>() / hw as f32)
+        .map(|p| {
+            let s: f64 = x.data()[p * hw..(p + 1) * hw]
+                .iter()
+                .map(|&v| v as f64)
+                .sum();
+            (s / hw as f64) as f32
+        })
         .collect();
     Tensor::new(&[n, c, 1, 1], data)
 }
 
-/// `nn.AdaptiveMaxPool2d(1)`: max of each plane, shape [N, C, 1, 1].
+/// `nn.AdaptiveMaxPool2d(1)`: max of each plane, shape [N, C, 1, 1]. A NaN in the plane
+/// gives NaN, as in torch (`f32::max` alone would skip it and hide the NaN).
 pub fn adaptive_max_pool1(x: &Tensor) -> Result<Tensor> {
     let (n, c, h, w) = x.dims4("adaptive_max_pool1")?;
     let hw = h * w;
@@ -92,7 +100,13 @@ pub fn adaptive_max_pool1(x: &Tensor) -> Result<Tensor> {
             x.data()[p * hw..(p + 1) * hw]
                 .iter()
                 .copied()
-                .fold(f32::NEG_INFINITY, f32::max)
+                .fold(f32::NEG_INFINITY, |m, v| {
+                    if m.is_nan() || v.is_nan() {
+                        f32::NAN
+                    } else {
+                        m.max(v)
+                    }
+                })
         })
         .collect();
     Tensor::new(&[n, c, 1, 1], data)

@@ -6,7 +6,7 @@ use crate::{Result, Tensor, TensorError};
 /// Embedding of shape [1, channels, h, w] (channels = 2 * num_pos_feats, even).
 /// Computed in f32 like the reference, which builds it in float32 whatever the model dtype.
 pub fn sine_position_embedding(channels: usize, h: usize, w: usize) -> Result<Tensor> {
-    if channels % 2 != 0 || channels == 0 {
+    if channels == 0 || channels % 2 == 1 {
         return Err(TensorError::Invalid {
             op: "sine_position_embedding",
             msg: format!("channels must be even and positive, found {channels}"),

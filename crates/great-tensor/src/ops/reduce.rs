@@ -25,7 +25,9 @@ pub fn axis_split(op: &'static str, shape: &[usize], axis: usize) -> Result<(usi
 pub fn softmax_with(x: &Tensor, axis: usize, sink_eps: Option<f32>) -> Result<Tensor> {
     let (outer, size, inner) = axis_split("softmax", x.shape(), axis)?;
     let mut out = x.clone();
-    if size == 0 {
+    // An empty axis or empty trailing block has nothing to normalise (and a zero chunk
+    // length would make `par_chunks_mut` panic).
+    if size == 0 || inner == 0 {
         return Ok(out);
     }
     out.data_mut()
@@ -105,14 +107,39 @@ fn reduce_axis(
     Tensor::new(&shape, data)
 }
 
-/// Mean along `axis`, keeping it as size 1.
+/// Sum along `axis` in f64 accumulators, rounded once to f32. Channel means over C = 128
+/// and plane sums over ~10^4 elements would otherwise carry an f32 error growing with the
+/// length; f64 keeps the result within one rounding of the truth at no measurable cost
+/// (the op is memory-bound).
+fn sum_axis_f64(op: &'static str, x: &Tensor, axis: usize, scale_by_len: bool) -> Result<Tensor> {
+    let (outer, size, inner) = axis_split(op, x.shape(), axis)?;
+    let mut shape = x.shape().to_vec();
+    shape[axis] = 1;
+    let src = x.data();
+    let mut acc = vec![0.0f64; inner];
+    let mut data = Vec::with_capacity(outer * inner);
+    for o in 0..outer {
+        acc.iter_mut().for_each(|a| *a = 0.0);
+        for i in 0..size {
+            let row = &src[(o * size + i) * inner..(o * size + i + 1) * inner];
+            for (a, &v) in acc.iter_mut().zip(row) {
+                *a += v as f64;
+            }
+        }
+        let div = if scale_by_len { size as f64 } else { 1.0 };
+        data.extend(acc.iter().map(|&a| (a / div) as f32));
+    }
+    Tensor::new(&shape, data)
+}
+
+/// Mean along `axis`, keeping it as size 1 (NaN for an empty axis, like torch).
 pub fn mean_axis(x: &Tensor, axis: usize) -> Result<Tensor> {
-    reduce_axis("mean_axis", x, axis, 0.0, |a, b| a + b, |s, n| s / n as f32)
+    sum_axis_f64("mean_axis", x, axis, true)
 }
 
 /// Sum along `axis`, keeping it as size 1.
 pub fn sum_axis(x: &Tensor, axis: usize) -> Result<Tensor> {
-    reduce_axis("sum_axis", x, axis, 0.0, |a, b| a + b, |s, _| s)
+    sum_axis_f64("sum_axis", x, axis, false)
 }
 
 /// Max along `axis`, keeping it as size 1 (NaN-propagating like torch.max).

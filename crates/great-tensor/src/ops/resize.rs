@@ -56,20 +56,27 @@ pub fn interpolate_nearest(x: &Tensor, oh: usize, ow: usize) -> Result<Tensor> {
     Ok(out)
 }
 
-/// Source position, lower index, upper index and weight of the upper one, per output index,
-/// for align_corners=True.
+/// Lower index, upper index and weight of the upper one, per output index, for
+/// align_corners=True.
+///
+/// The source coordinate `o * (n_in - 1) / (n_out - 1)` is formed in f64 and only the
+/// final weight is rounded to f32. torch's float32 kernel forms it in f32, whose rounding
+/// (|src| * 2^-24) moves the weight by ~5e-6 at the 1/8-resolution widths of a 384x1248 input
+/// (src up to ~150) — several times the f32 error of the blend itself. Doing it in f64 costs
+/// nothing (the taps are computed once per axis) and keeps the op within a few ulps of the
+/// float64 truth.
 fn ac_taps(n_in: usize, n_out: usize) -> Vec<(usize, usize, f32)> {
     let scale = if n_out > 1 {
-        (n_in - 1) as f32 / (n_out - 1) as f32
+        (n_in - 1) as f64 / (n_out - 1) as f64
     } else {
         0.0
     };
     (0..n_out)
         .map(|o| {
-            let src = scale * o as f32;
+            let src = scale * o as f64;
             let i0 = (src.floor() as usize).min(n_in - 1);
             let i1 = if i0 < n_in - 1 { i0 + 1 } else { i0 };
-            (i0, i1, src - i0 as f32)
+            (i0, i1, (src - i0 as f64) as f32)
         })
         .collect()
 }

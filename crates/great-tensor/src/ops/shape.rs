@@ -69,12 +69,14 @@ pub fn cat(xs: &[&Tensor], axis: usize) -> Result<Tensor> {
 /// The slice `start..start+len` along `axis`, copied.
 pub fn narrow(x: &Tensor, axis: usize, start: usize, len: usize) -> Result<Tensor> {
     let size = x.dim(axis)?;
-    if start + len > size {
+    // checked_add: start and len come from callers and must not wrap around.
+    let fits = matches!(start.checked_add(len), Some(end) if end <= size);
+    if !fits {
         return Err(TensorError::Invalid {
             op: "narrow",
             msg: format!(
                 "range {start}..{} beyond size {size} of axis {axis} in {:?}",
-                start + len,
+                start.saturating_add(len),
                 x.shape()
             ),
         });
@@ -94,8 +96,8 @@ pub fn narrow(x: &Tensor, axis: usize, start: usize, len: usize) -> Result<Tenso
 
 /// Splits along `axis` into pieces of the given sizes (`torch.split` with a list).
 pub fn split(x: &Tensor, sizes: &[usize], axis: usize) -> Result<Vec<Tensor>> {
-    let total: usize = sizes.iter().sum();
-    if total != x.dim(axis)? {
+    let total = sizes.iter().try_fold(0usize, |a, &b| a.checked_add(b));
+    if total != Some(x.dim(axis)?) {
         return Err(TensorError::Invalid {
             op: "split",
             msg: format!(
@@ -216,7 +218,9 @@ pub fn pad_zeros2d(
     }
     let (h, w) = (x.shape()[r - 2], x.shape()[r - 1]);
     let (oh, ow) = (h + top + bottom, w + left + right);
-    let planes = if h * w == 0 { 0 } else { x.len() / (h * w) };
+    // Counted from the leading axes, not len / (h * w), so an empty input plane still
+    // pads to a plane of zeros.
+    let planes: usize = x.shape()[..r - 2].iter().product();
     let mut shape = x.shape().to_vec();
     shape[r - 2] = oh;
     shape[r - 1] = ow;

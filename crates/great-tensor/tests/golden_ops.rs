@@ -1,0 +1,442 @@
+//! Every op of great-tensor against torch goldens (tools/goldens/tensor_ops.py).
+//!
+//! The golden file stores float32 inputs, float64 results computed by torch from exactly
+//! those inputs, and the integer parameters of each case. Each op is compared with the
+//! tolerance of `great_tensor::testing` that covers its f32 rounding; layout ops, max and
+//! nearest resizing move values without arithmetic and must be bit-exact.
+//! `every_golden_tensor_is_checked` runs all checks on one file and fails if a tensor in it
+//! was never read, so a case added to the script cannot go silently untested.
+
+use great_tensor::ops::{self, Pool2d};
+use great_tensor::testing::{
+    assert_close, diff_stats, load_golden, testdata, Tolerance, ELEMENTWISE, REDUCTION,
+};
+use great_tensor::Tensor;
+use std::cell::RefCell;
+use std::collections::{HashMap, HashSet};
+
+type Copying = fn(&Tensor) -> Tensor;
+type InPlace = fn(&mut Tensor);
+type Check = fn(&Goldens);
+
+struct Goldens {
+    map: HashMap<String, Tensor>,
+    used: RefCell<HashSet<String>>,
+}
+
+impl Goldens {
+    fn load() -> Self {
+        Self {
+            map: load_golden(&testdata("ops/tensor_ops.safetensors")),
+            used: RefCell::new(HashSet::new()),
+        }
+    }
+
+    fn has(&self, name: &str) -> bool {
+        self.map.contains_key(name)
+    }
+
+    fn t(&self, name: &str) -> &Tensor {
+        self.used.borrow_mut().insert(name.to_string());
+        self.map.get(name).unwrap_or_else(|| {
+            panic!("golden tensor {name} missing; rerun tools/goldens/tensor_ops.py")
+        })
+    }
+
+    fn ints(&self, name: &str) -> Vec<i64> {
+        self.t(name).data().iter().map(|&v| v as i64).collect()
+    }
+
+    fn usizes(&self, name: &str) -> Vec<usize> {
+        self.ints(name).into_iter().map(|v| v as usize).collect()
+    }
+
+    /// Compares `actual` with golden `name` within `tol`. With GOLDEN_VERBOSE set, prints
+    /// how much of the tolerance each case uses (worst ratio 1.0 = at the bound).
+    fn close(&self, name: &str, actual: &Tensor, tol: Tolerance) {
+        let e = self.t(name);
+        if std::env::var_os("GOLDEN_VERBOSE").is_some() && actual.shape() == e.shape() {
+            let s = diff_stats(actual.data(), e.data(), tol);
+            eprintln!(
+                "{name:32} max |d| {:.2e}  worst ratio {:.3}",
+                s.max, s.worst_ratio
+            );
+        }
+        assert_close(name, actual, e, tol);
+    }
+
+    /// Bit-exact comparison (values only moved, never computed).
+    fn exact(&self, name: &str, actual: &Tensor) {
+        let e = self.t(name);
+        assert_eq!(actual.shape(), e.shape(), "{name}: shape");
+        for (i, (a, b)) in actual.data().iter().zip(e.data()).enumerate() {
+            assert!(
+                a.to_bits() == b.to_bits(),
+                "{name}: element {i}: {a} != {b}"
+            );
+        }
+    }
+
+    fn unused(&self) -> Vec<String> {
+        let used = self.used.borrow();
+        let mut v: Vec<String> = self
+            .map
+            .keys()
+            .filter(|k| !used.contains(*k))
+            .cloned()
+            .collect();
+        v.sort();
+        v
+    }
+}
+
+fn check_activations(g: &Goldens) {
+    let x = g.t("act.x");
+    g.close("relu.out", &ops::relu(x), ELEMENTWISE);
+    g.close("relu6.out", &ops::relu6(x), ELEMENTWISE);
+    g.close(
+        "leaky_relu.out",
+        &ops::leaky_relu(x, ops::LEAKY_SLOPE),
+        ELEMENTWISE,
+    );
+    g.close("silu.out", &ops::silu(x), ELEMENTWISE);
+    g.close("sigmoid.out", &ops::sigmoid(x), ELEMENTWISE);
+    g.close("tanh.out", &ops::tanh(x), ELEMENTWISE);
+    // The in-place forms must agree with the copying ones bit for bit.
+    let pairs: [(Copying, InPlace); 5] = [
+        (ops::relu, ops::relu_),
+        (ops::relu6, ops::relu6_),
+        (ops::sigmoid, ops::sigmoid_),
+        (ops::silu, ops::silu_),
+        (ops::tanh, ops::tanh_),
+    ];
+    for (f, f_) in pairs {
+        let mut y = x.clone();
+        f_(&mut y);
+        assert_eq!(y, f(x));
+    }
+    let mut y = x.clone();
+    ops::leaky_relu_(&mut y, ops::LEAKY_SLOPE);
+    assert_eq!(y, ops::leaky_relu(x, ops::LEAKY_SLOPE));
+}
+
+fn check_binary(g: &Goldens) {
+    for tag in ["same", "chan", "trail", "scalar", "both"] {
+        let a = g.t(&format!("binary.{tag}.a"));
+        let b = g.t(&format!("binary.{tag}.b"));
+        let p = format!("binary.{tag}");
+        g.close(&format!("{p}.add"), &ops::add(a, b).unwrap(), ELEMENTWISE);
+        g.close(&format!("{p}.sub"), &ops::sub(a, b).unwrap(), ELEMENTWISE);
+        g.close(&format!("{p}.mul"), &ops::mul(a, b).unwrap(), ELEMENTWISE);
+        g.close(&format!("{p}.div"), &ops::div(a, b).unwrap(), ELEMENTWISE);
+        // In place: `b` broadcasts into `a` whenever the result has `a`'s shape.
+        if ops::broadcast_shape("test", a.shape(), b.shape()).unwrap() == a.shape() {
+            let mut s = a.clone();
+            ops::add_(&mut s, b).unwrap();
+            g.close(&format!("{p}.add"), &s, ELEMENTWISE);
+            let mut m = a.clone();
+            ops::mul_(&mut m, b).unwrap();
+            g.close(&format!("{p}.mul"), &m, ELEMENTWISE);
+        }
+    }
+}
+
+fn check_layout(g: &Goldens) {
+    for tag in ["a", "b"] {
+        let x = g.t(&format!("permute.{tag}.x"));
+        let axes = g.usizes(&format!("permute.{tag}.p"));
+        g.exact(
+            &format!("permute.{tag}.out"),
+            &ops::permute(x, &axes).unwrap(),
+        );
+    }
+    for axis in 0..4 {
+        let parts: Vec<&Tensor> = (0..3).map(|i| g.t(&format!("cat.ax{axis}.x{i}"))).collect();
+        let a = g.usizes(&format!("cat.ax{axis}.p"))[0];
+        g.exact(&format!("cat.ax{axis}.out"), &ops::cat(&parts, a).unwrap());
+    }
+    let x = g.t("narrow.x");
+    for tag in ["c", "w", "n"] {
+        let p = g.usizes(&format!("narrow.{tag}.p"));
+        g.exact(
+            &format!("narrow.{tag}.out"),
+            &ops::narrow(x, p[0], p[1], p[2]).unwrap(),
+        );
+    }
+    let x = g.t("split.x");
+    let sizes = g.usizes("split.sizes");
+    let parts = ops::split(x, &sizes, 1).unwrap();
+    assert_eq!(parts.len(), 3);
+    for (i, t) in parts.iter().enumerate() {
+        g.exact(&format!("split.out{i}"), t);
+    }
+    let parts = ops::chunk(x, 3, 1).unwrap();
+    assert_eq!(parts.len(), 3);
+    for (i, t) in parts.iter().enumerate() {
+        g.exact(&format!("chunk.out{i}"), t);
+    }
+    for (xname, tag) in [
+        ("roll.x", "neg"),
+        ("roll.x", "big"),
+        ("roll.x", "full"),
+        ("roll.x", "chan"),
+        ("roll.swin.x", "swin"),
+    ] {
+        let x = g.t(xname);
+        let shifts: Vec<isize> = g
+            .ints(&format!("roll.{tag}.shifts"))
+            .into_iter()
+            .map(|v| v as isize)
+            .collect();
+        let dims = g.usizes(&format!("roll.{tag}.dims"));
+        g.exact(
+            &format!("roll.{tag}.out"),
+            &ops::roll(x, &shifts, &dims).unwrap(),
+        );
+    }
+    let x = g.t("pad.x");
+    for tag in ["a", "b", "c"] {
+        let p = g.usizes(&format!("pad.{tag}.p"));
+        let r = ops::pad_replicate2d(x, p[0], p[1], p[2], p[3]).unwrap();
+        g.exact(&format!("pad.{tag}.replicate"), &r);
+        let z = ops::pad_zeros2d(x, p[0], p[1], p[2], p[3]).unwrap();
+        g.exact(&format!("pad.{tag}.zeros"), &z);
+        // Cropping the padding off again gives the input back (InputPadder.unpad).
+        let h = x.shape()[2];
+        let w = x.shape()[3];
+        assert_eq!(&ops::crop2d(&r, p[2], p[0], h, w).unwrap(), x);
+        assert_eq!(&ops::crop2d(&z, p[2], p[0], h, w).unwrap(), x);
+    }
+    let p = g.usizes("crop.p");
+    g.exact("crop.out", &ops::crop2d(x, p[0], p[1], p[2], p[3]).unwrap());
+}
+
+fn check_reductions(g: &Goldens) {
+    let x = g.t("softmax.x");
+    for axis in 0..4 {
+        let a = g.usizes(&format!("softmax.ax{axis}.p"))[0];
+        g.close(
+            &format!("softmax.ax{axis}.out"),
+            &ops::softmax(x, a).unwrap(),
+            REDUCTION,
+        );
+        g.close(
+            &format!("sink_softmax.ax{axis}.out"),
+            &ops::sink_softmax(x, a, 1e-6).unwrap(),
+            REDUCTION,
+        );
+    }
+    let x = g.t("softmax.row312.x");
+    g.close(
+        "softmax.row312.out",
+        &ops::softmax(x, 1).unwrap(),
+        REDUCTION,
+    );
+    g.close(
+        "sink_softmax.row312.out",
+        &ops::sink_softmax(x, 1, 1e-6).unwrap(),
+        REDUCTION,
+    );
+    let x = g.t("sink_softmax.vol.x");
+    g.close(
+        "sink_softmax.vol.out",
+        &ops::sink_softmax(x, 1, 1e-6).unwrap(),
+        REDUCTION,
+    );
+
+    let x = g.t("reduce.x");
+    for axis in 0..4 {
+        let a = g.usizes(&format!("reduce.ax{axis}.p"))[0];
+        g.close(
+            &format!("mean.ax{axis}.out"),
+            &ops::mean_axis(x, a).unwrap(),
+            REDUCTION,
+        );
+        g.close(
+            &format!("sum.ax{axis}.out"),
+            &ops::sum_axis(x, a).unwrap(),
+            REDUCTION,
+        );
+        g.exact(&format!("max.ax{axis}.out"), &ops::max_axis(x, a).unwrap());
+    }
+    let x = g.t("reduce.long.x");
+    g.close("mean.long.out", &ops::mean_axis(x, 2).unwrap(), REDUCTION);
+    g.close("sum.long.out", &ops::sum_axis(x, 2).unwrap(), REDUCTION);
+}
+
+fn check_norms(g: &Goldens) {
+    let x = g.t("batch_norm.x");
+    let v = |n: &str| g.t(&format!("batch_norm.{n}")).data().to_vec();
+    let y = ops::batch_norm(x, &v("mean"), &v("var"), &v("weight"), &v("bias"), 1e-5).unwrap();
+    g.close("batch_norm.out", &y, ELEMENTWISE);
+    for tag in ["4d", "5d", "offset", "big"] {
+        let x = g.t(&format!("instance_norm.{tag}.x"));
+        let y = ops::instance_norm(x, 1e-5).unwrap();
+        g.close(&format!("instance_norm.{tag}.out"), &y, REDUCTION);
+        let mut z = x.clone();
+        ops::instance_norm_(&mut z, 1e-5).unwrap();
+        assert_eq!(z, y, "instance_norm_ must equal instance_norm");
+    }
+    for tag in ["chan", "last", "c128"] {
+        let x = g.t(&format!("layer_norm.{tag}.x"));
+        let w = g.t(&format!("layer_norm.{tag}.weight")).data().to_vec();
+        let b = g.t(&format!("layer_norm.{tag}.bias")).data().to_vec();
+        let p = g.usizes(&format!("layer_norm.{tag}.p"));
+        let eps = p[1] as f32 * 1e-6;
+        let y = ops::layer_norm_axis(x, p[0], &w, &b, eps).unwrap();
+        g.close(&format!("layer_norm.{tag}.out"), &y, REDUCTION);
+    }
+}
+
+fn check_pooling(g: &Goldens) {
+    for tag in [
+        "pool2x_odd",
+        "pool2x_even",
+        "pool4x_odd",
+        "pool4x_even",
+        "row_odd",
+        "row_even",
+        "exclude_pad",
+        "k1",
+    ] {
+        let x = g.t(&format!("avg_pool.{tag}.x"));
+        let p = g.usizes(&format!("avg_pool.{tag}.p"));
+        let pool = Pool2d {
+            kernel: (p[0], p[1]),
+            stride: (p[2], p[3]),
+            padding: (p[4], p[5]),
+            count_include_pad: p[6] == 1,
+        };
+        g.close(
+            &format!("avg_pool.{tag}.out"),
+            &ops::avg_pool2d(x, pool).unwrap(),
+            ELEMENTWISE,
+        );
+    }
+    assert_eq!(Pool2d::square(3, 2, 1), {
+        Pool2d {
+            kernel: (3, 3),
+            stride: (2, 2),
+            padding: (1, 1),
+            count_include_pad: true,
+        }
+    });
+    for tag in ["small", "big"] {
+        let x = g.t(&format!("adaptive.{tag}.x"));
+        let avg = ops::adaptive_avg_pool1(x).unwrap();
+        g.close(&format!("adaptive.{tag}.avg"), &avg, REDUCTION);
+        g.exact(
+            &format!("adaptive.{tag}.max"),
+            &ops::adaptive_max_pool1(x).unwrap(),
+        );
+    }
+}
+
+fn check_resize(g: &Goldens) {
+    for tag in ["up2", "up_frac", "down", "to1"] {
+        let x = g.t(&format!("nearest.{tag}.x"));
+        let p = g.usizes(&format!("nearest.{tag}.p"));
+        g.exact(
+            &format!("nearest.{tag}.out"),
+            &ops::interpolate_nearest(x, p[0], p[1]).unwrap(),
+        );
+    }
+    for tag in ["up4", "up_frac", "gru", "down", "to1", "from1", "gru_full"] {
+        let x = g.t(&format!("bilinear.{tag}.x"));
+        let p = g.usizes(&format!("bilinear.{tag}.p"));
+        g.close(
+            &format!("bilinear.{tag}.out"),
+            &ops::interpolate_bilinear_ac(x, p[0], p[1]).unwrap(),
+            ELEMENTWISE,
+        );
+    }
+}
+
+fn check_unfold_fold(g: &Goldens) {
+    for tag in ["k3", "k5", "k7", "k1"] {
+        let x = g.t(&format!("unfold.{tag}.x"));
+        let p = g.usizes(&format!("unfold.{tag}.p"));
+        g.exact(
+            &format!("unfold.{tag}.out"),
+            &ops::unfold(x, p[0], p[1], p[2]).unwrap(),
+        );
+        let cols = g.t(&format!("fold.{tag}.x"));
+        let p = g.usizes(&format!("fold.{tag}.p"));
+        let y = ops::fold(cols, p[0], p[1], p[2], p[3], p[4]).unwrap();
+        g.close(&format!("fold.{tag}.out"), &y, ELEMENTWISE);
+    }
+}
+
+fn check_position(g: &Goldens) {
+    for tag in ["a", "b", "c", "d"] {
+        let p = g.usizes(&format!("position.{tag}.p"));
+        let y = ops::sine_position_embedding(p[0], p[1], p[2]).unwrap();
+        // Against the float64 truth, and against the float32 embedding the official module
+        // actually adds (it is built in float32 even when the model runs in float64).
+        g.close(&format!("position.{tag}.out"), &y, ELEMENTWISE);
+        g.close(&format!("position.{tag}.f32"), &y, ELEMENTWISE);
+    }
+}
+
+const ALL: [(&str, Check); 9] = [
+    ("activations", check_activations),
+    ("binary", check_binary),
+    ("layout", check_layout),
+    ("reductions", check_reductions),
+    ("norms", check_norms),
+    ("pooling", check_pooling),
+    ("resize", check_resize),
+    ("unfold_fold", check_unfold_fold),
+    ("position", check_position),
+];
+
+#[test]
+fn activations() {
+    check_activations(&Goldens::load());
+}
+#[test]
+fn binary_broadcasting() {
+    check_binary(&Goldens::load());
+}
+#[test]
+fn layout() {
+    check_layout(&Goldens::load());
+}
+#[test]
+fn reductions() {
+    check_reductions(&Goldens::load());
+}
+#[test]
+fn norms() {
+    check_norms(&Goldens::load());
+}
+#[test]
+fn pooling() {
+    check_pooling(&Goldens::load());
+}
+#[test]
+fn resize() {
+    check_resize(&Goldens::load());
+}
+#[test]
+fn unfold_fold() {
+    check_unfold_fold(&Goldens::load());
+}
+#[test]
+fn position_embedding() {
+    check_position(&Goldens::load());
+}
+
+#[test]
+fn every_golden_tensor_is_checked() {
+    let g = Goldens::load();
+    assert!(g.has("act.x"), "golden file looks empty");
+    for (_, f) in ALL {
+        f(&g);
+    }
+    let unused = g.unused();
+    assert!(
+        unused.is_empty(),
+        "golden tensors never checked: {unused:?}"
+    );
+}
