@@ -6,7 +6,9 @@ every named intermediate of the 64x128 1-iteration float64 case.
 
 Pass criteria: our f64 disparity within 1e-9 relative (max |diff| / max |ref|) of theirs; our f32
 within the reference README acceptance rule against their f64 (t from their error_stats.json);
-every intermediate within 1e-5 relative (they are f64 computations stored as float32).
+every intermediate within 1e-7 of its max |value| (f64 computations stored as float32:
+rounding alone is <= 6e-8; a missing outlook sink competition gives 2e-7..6e-7, f64 position
+embeddings break the 1e-9 end-to-end match).
 Exit status 1 on any failure.
 """
 from __future__ import annotations
@@ -82,7 +84,7 @@ def check_e2e(g: Path, rows: list) -> bool:
     return ok
 
 
-def check_intermediates(g: Path, rows: list, tol: float = 1e-5) -> bool:
+def check_intermediates(g: Path, rows: list, tol: float = 1e-7) -> bool:
     d = g / "intermediates"
     ref = load_file(str(d / "great_igev_intermediates_f64.safetensors"))
     names = [ln.split("\t")[0] for ln in (d / "INDEX.txt").read_text().splitlines()
