@@ -142,9 +142,10 @@ impl fmt::Display for LoadReport {
             }
             more(f, self.unused.len())?;
         }
-        for w in &self.alias_warnings {
+        for w in self.alias_warnings.iter().take(SHOW) {
             writeln!(f, "  warning: {w}")?;
         }
+        more(f, self.alias_warnings.len())?;
         Ok(())
     }
 }
@@ -172,18 +173,19 @@ fn shared_suffix(a: &str, b: &str) -> usize {
         .count()
 }
 
-/// The candidate closest to `key`: smallest edit distance, ties broken by more shared
-/// trailing segments. A candidate that ends with the whole key, or whose whole text the
-/// key ends with (a prefix problem), always qualifies; otherwise the distance must be at
-/// most a third of the key's length, so unrelated keys are not offered.
+/// The candidate closest to `key`. A candidate that ends with `.key`, or that `key` ends
+/// with after a dot (a prefix problem), comes first; then the smallest edit distance, ties
+/// broken by more shared trailing segments. Apart from prefix problems the distance must be
+/// at most a third of the key's length, so unrelated keys are not offered.
 pub fn closest_key<'c>(key: &str, candidates: impl Iterator<Item = &'c str>) -> Option<&'c str> {
     let limit = (key.len() / 3).max(2);
     candidates
         .filter_map(|c| {
             let d = edit_distance(key.as_bytes(), c.as_bytes());
             let prefix_problem = c.ends_with(&format!(".{key}")) || key.ends_with(&format!(".{c}"));
-            (d <= limit || prefix_problem).then(|| (d, usize::MAX - shared_suffix(key, c), c))
+            (d <= limit || prefix_problem)
+                .then(|| (!prefix_problem, d, usize::MAX - shared_suffix(key, c), c))
         })
         .min()
-        .map(|(_, _, c)| c)
+        .map(|(_, _, _, c)| c)
 }

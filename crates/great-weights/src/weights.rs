@@ -310,6 +310,7 @@ impl Weights {
         let mut missing = Vec::new();
         let mut mismatched = Vec::new();
         let mut alias_warnings = Vec::new();
+        let mut optional_unused: Vec<String> = Vec::new();
         for (key, shape) in expected {
             let opt = optional(key) || is_num_batches_tracked(key);
             match self.resolve(key) {
@@ -327,18 +328,21 @@ impl Weights {
                     if let Some(twin) = alias_of(&actual) {
                         if let Some(other) = self.tensors.get(&twin) {
                             covered.insert(twin.clone());
-                            let w = if actual < twin {
-                                format!("`{actual}` and its alias `{twin}` differ")
+                            let (ds, n3) = if actual.contains(".norm3.") {
+                                (&twin, &actual)
                             } else {
-                                format!("`{twin}` and its alias `{actual}` differ")
+                                (&actual, &twin)
                             };
+                            let w = format!("`{ds}` and its alias `{n3}` differ; used `{ds}`");
                             if other != t && !alias_warnings.contains(&w) {
                                 alias_warnings.push(w);
                             }
                         }
                     }
                     if opt {
-                        covered.insert(actual);
+                        if !optional_unused.contains(&actual) {
+                            optional_unused.push(actual);
+                        }
                     } else {
                         applied.insert(actual);
                     }
@@ -346,11 +350,10 @@ impl Weights {
             }
         }
         let mut unused = Vec::new();
-        let mut optional_unused = Vec::new();
         let mut sorted: Vec<&String> = self.tensors.keys().collect();
         sorted.sort_unstable();
         for k in sorted {
-            if applied.contains(k) || covered.contains(k) {
+            if applied.contains(k) || covered.contains(k) || optional_unused.contains(k) {
                 continue;
             }
             if optional(k) {
@@ -359,6 +362,7 @@ impl Weights {
                 unused.push(k.clone());
             }
         }
+        optional_unused.sort_unstable();
         LoadReport::new(
             self.source.clone(),
             applied.into_iter().collect(),

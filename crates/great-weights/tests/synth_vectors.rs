@@ -53,7 +53,10 @@ fn rust_synth_matches_python_bit_for_bit() {
 fn offset_amp_follows_rule_order() {
     assert_eq!(offset_amp("a.running_var", &[4]), (1.0, 0.5));
     assert_eq!(offset_amp("a.running_mean", &[4]), (0.0, 0.1));
-    assert_eq!(offset_amp("a.weight", &[8, 4, 3, 3]).1, (3.0f64 / 36.0).sqrt());
+    assert_eq!(
+        offset_amp("a.weight", &[8, 4, 3, 3]).1,
+        (3.0f64 / 36.0).sqrt()
+    );
     assert_eq!(offset_amp("a.weight", &[4]), (1.0, 0.2));
     assert_eq!(offset_amp("a.bias", &[4]), (0.0, 0.1));
     // values stay inside offset +- amp
