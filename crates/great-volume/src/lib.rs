@@ -1,1 +1,15 @@
-//! great-volume (in progress).
+//! great-volume: the stereo-specific parts of GREAT-Stereo between features and updates.
+//!
+//! * the concat volume and an exact factorisation of the first 3-D stem conv over it, so
+//!   the 2C-channel volume itself is never built;
+//! * the all-pairs (local) correlation volume and the `CombinedVolumeSampler` that looks
+//!   up 162 features per pixel from the global (excitive attention) and local pyramids;
+//! * the ConvGRU gate arithmetic shared by the three GRUs of the update block.
+
+mod concat;
+mod gru;
+mod sampler;
+
+pub use concat::{build_concat_volume, concat_volume_conv};
+pub use gru::{gru_combine, gru_gates};
+pub use sampler::{local_correlation, CombinedVolumeSampler};

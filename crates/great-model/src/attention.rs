@@ -1,0 +1,463 @@
+//! GREAT's attention layers: row cross-attention (`AttentionLayer`), window attention
+//! (`WindowAttentionLayer`, 2-D), outlook attention (`OutlookAttentionLayer`), volume
+//! attention (`VolumeAttentionLayer`), the conv feed-forward (`FeedForwardLayer`) and the
+//! blocks built from them.
+//!
+//! 1x1 convolutions on NCHW are the same map as a Linear on NHWC, so the q/k/v/out
+//! projections run as Linear on a channels-last copy: one permute in, one out.
+
+use crate::layers::{Act, Conv2d, LayerNorm, Linear};
+use crate::Result;
+use great_kernels::{attention, matmul, Conv2dParams};
+use great_tensor::{ops, Tensor};
+use great_weights::WeightPath;
+
+/// Sink-competition epsilon of every GREAT attention (softmax, +eps, renormalise).
+pub const SINK_EPS: f32 = 1e-6;
+/// LayerNorm eps inside attention layers.
+pub const ATTN_LN_EPS: f32 = 1e-6;
+/// LayerNorm eps of feed-forward layers and `VolumeTransformerBlock` (PyTorch default).
+pub const FFN_LN_EPS: f32 = 1e-5;
+
+/// A 1x1 conv loaded as a Linear over channels.
+fn pointwise(vb: &WeightPath<'_>, cin: usize, cout: usize) -> Result<Linear> {
+    let w = vb
+        .get("weight", &[cout, cin, 1, 1])?
+        .reshape(&[cout, cin])?;
+    let b = vb.get("bias", &[cout])?.into_data();
+    Ok(Linear::from_parts(w, Some(b)))
+}
+
+fn to_nhwc(x: &Tensor) -> Result<Tensor> {
+    Ok(ops::permute(x, &[0, 2, 3, 1])?)
+}
+
+fn to_nchw(x: &Tensor) -> Result<Tensor> {
+    Ok(ops::permute(x, &[0, 3, 1, 2])?)
+}
+
+/// Splits the last axis of `kv` ([..., 2c]) into k and v ([..., c] each).
+fn split_kv(kv: &Tensor) -> Result<(Tensor, Tensor)> {
+    let r = kv.rank() - 1;
+    let c = kv.shape()[r] / 2;
+    let mut parts = ops::split(kv, &[c, c], r)?;
+    let v = parts.pop().expect("two parts");
+    let k = parts.pop().expect("two parts");
+    Ok((k, v))
+}
+
+/// `AttentionLayer` (pre-norm, one head, sink competition): every row of `x` attends over
+/// the full width of the same row of `ctx`.
+pub struct AttentionLayer {
+    norm: LayerNorm,
+    norm_context: LayerNorm,
+    to_q: Linear,
+    to_kv: Linear,
+    to_out: Linear,
+    scale: f32,
+}
+
+impl AttentionLayer {
+    pub fn load(vb: &WeightPath<'_>, c: usize) -> Result<Self> {
+        Ok(Self {
+            norm: LayerNorm::load(&vb.pp("norm"), c, ATTN_LN_EPS)?,
+            norm_context: LayerNorm::load(&vb.pp("norm_context"), c, ATTN_LN_EPS)?,
+            to_q: pointwise(&vb.pp("to_q"), c, c)?,
+            to_kv: pointwise(&vb.pp("to_kv"), c, 2 * c)?,
+            to_out: pointwise(&vb.pp("to_out"), c, c)?,
+            scale: (c as f32).powf(-0.5),
+        })
+    }
+
+    /// # Shapes
+    /// x, ctx `[N, C, H, W]` -> update `[N, C, H, W]`
+    pub fn forward(&self, x: &Tensor, ctx: &Tensor) -> Result<Tensor> {
+        let (n, c, h, w) = x.dims4("AttentionLayer")?;
+        let xq = self.norm.forward(&to_nhwc(x)?, 3)?;
+        let xc = self.norm_context.forward(&to_nhwc(ctx)?, 3)?;
+        let q = self.to_q.forward(&xq)?.reshape(&[n * h, w, c])?;
+        let (k, v) = split_kv(&self.to_kv.forward(&xc)?)?;
+        let k = k.reshape(&[n * h, w, c])?;
+        let v = v.reshape(&[n * h, w, c])?;
+        let o = attention(&q, &k, &v, self.scale, None, Some(SINK_EPS))?.reshape(&[n, h, w, c])?;
+        to_nchw(&self.to_out.forward(&o)?)
+    }
+}
+
+/// `FeedForwardLayer(c, c, expansion 2, receptive_aug="conv")`.
+pub struct FeedForwardLayer {
+    norm: LayerNorm,
+    in_conv: Conv2d,
+    dw: [Conv2d; 3],
+    pointwise_conv: Conv2d,
+    out_conv: Conv2d,
+}
+
+impl FeedForwardLayer {
+    pub fn load(vb: &WeightPath<'_>, c: usize) -> Result<Self> {
+        let e = 2 * c;
+        let dw = |k: usize| {
+            Conv2d::load(
+                &vb.pp(format!("dw_conv_{k}")),
+                e,
+                e,
+                (k, k),
+                Conv2dParams::new(1, k / 2).groups(e),
+                true,
+            )
+        };
+        Ok(Self {
+            norm: LayerNorm::load(&vb.pp("norm"), c, FFN_LN_EPS)?,
+            in_conv: Conv2d::square(&vb.pp("in_conv"), c, e, 1, 1, 0, true)?,
+            dw: [dw(3)?, dw(5)?, dw(7)?],
+            pointwise_conv: Conv2d::square(
+                &vb.pp("pointwise_conv").pp(0),
+                3 * e,
+                e,
+                1,
+                1,
+                0,
+                true,
+            )?,
+            out_conv: Conv2d::square(&vb.pp("out_conv"), e, c, 1, 1, 0, true)?,
+        })
+    }
+
+    /// # Shapes
+    /// `[N, C, H, W] -> [N, C, H, W]` (the update; the caller adds the residual)
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let x = self.norm.forward(x, 1)?;
+        let mut h = self.in_conv.forward_act(&x, Act::Silu)?;
+        let f: Vec<Tensor> = self
+            .dw
+            .iter()
+            .map(|c| c.forward(&h))
+            .collect::<Result<_>>()?;
+        let p = self
+            .pointwise_conv
+            .forward_act(&ops::cat(&[&f[0], &f[1], &f[2]], 1)?, Act::Silu)?;
+        ops::add_(&mut h, &p)?;
+        self.out_conv.forward(&h)
+    }
+}
+
+/// `TransformerBlock` with bi-directional cross attention: (a, b) attend to (b, a).
+pub struct TransformerBlock {
+    cross_attn: AttentionLayer,
+    feedforward: FeedForwardLayer,
+}
+
+impl TransformerBlock {
+    pub fn load(vb: &WeightPath<'_>, c: usize) -> Result<Self> {
+        Ok(Self {
+            cross_attn: AttentionLayer::load(&vb.pp("cross_attn"), c)?,
+            feedforward: FeedForwardLayer::load(&vb.pp("feedforward"), c)?,
+        })
+    }
+
+    /// # Shapes
+    /// `pair` = cat([left, right], batch) `[2N, C, H, W]` -> same.
+    pub fn forward(&self, pair: &Tensor) -> Result<Tensor> {
+        let n2 = pair.dim(0)?;
+        let halves = ops::split(pair, &[n2 / 2, n2 - n2 / 2], 0)?;
+        let swapped = ops::cat(&[&halves[1], &halves[0]], 0)?;
+        let mut x = pair.clone();
+        ops::add_(&mut x, &self.cross_attn.forward(pair, &swapped)?)?;
+        let f = self.feedforward.forward(&x)?;
+        ops::add_(&mut x, &f)?;
+        Ok(x)
+    }
+}
+
+/// `OutlookAttentionLayer` (pre-norm, one head, stride 1) as GREAT uses it.
+///
+/// The attention logits come from `to_attn` as NCHW and are reshaped straight to
+/// (positions, k*k, k*k) with no permute, so each position reads a scrambled slice of
+/// the logit map. That is what the checkpoints were trained with, so it is reproduced.
+pub struct OutlookAttentionLayer {
+    norm: LayerNorm,
+    to_v: Conv2d,
+    to_attn: Conv2d,
+    to_out: Conv2d,
+    k: usize,
+    pad: usize,
+    scale: f32,
+    sink: bool,
+}
+
+impl OutlookAttentionLayer {
+    pub fn load(vb: &WeightPath<'_>, c: usize, k: usize, pad: usize, sink: bool) -> Result<Self> {
+        Ok(Self {
+            norm: LayerNorm::load(&vb.pp("norm"), c, ATTN_LN_EPS)?,
+            to_v: Conv2d::square(&vb.pp("to_v"), c, c, 1, 1, 0, true)?,
+            to_attn: Conv2d::square(&vb.pp("to_attn"), c, k * k * k * k, 1, 1, 0, true)?,
+            to_out: Conv2d::square(&vb.pp("to_out"), c, c, 1, 1, 0, true)?,
+            k,
+            pad,
+            scale: (c as f32).powf(-0.5),
+            sink,
+        })
+    }
+
+    /// # Shapes
+    /// `[N, C, H, W] -> [N, C, H, W]` (the update)
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, c, h, w) = x.dims4("OutlookAttentionLayer")?;
+        let (kk, hw) = (self.k * self.k, h * w);
+        let feats = self.norm.forward(x, 1)?;
+        // value windows: [N, C*kk, HW] -> [N*HW, kk, C]
+        let v = ops::unfold(&self.to_v.forward(&feats)?, self.k, self.pad, 1)?
+            .reshape(&[n, c, kk, hw])?;
+        let v = ops::permute(&v, &[0, 3, 2, 1])?.reshape(&[n * hw, kk, c])?;
+        // logits: the raw NCHW buffer [N, kk*kk, H, W] read as [N*HW, kk, kk] (the quirk).
+        let mut a = self.to_attn.forward(&feats)?.reshape(&[n * hw, kk, kk])?;
+        let s = self.scale;
+        a.map_inplace(move |v| v * s);
+        let a = ops::softmax_with(&a, 2, self.sink.then_some(SINK_EPS))?;
+        let o = matmul(&a, &v, false)?.reshape(&[n, hw, kk, c])?;
+        let o = ops::permute(&o, &[0, 3, 2, 1])?.reshape(&[n, c * kk, hw])?;
+        let folded = ops::fold(&o, h, w, self.k, self.pad, 1)?;
+        self.to_out.forward(&folded)
+    }
+}
+
+/// Python slice `[start:stop]` (None = open) on a length-`len` axis, as a range.
+fn py_slice(start: Option<isize>, stop: Option<isize>, len: usize) -> std::ops::Range<usize> {
+    let l = len as isize;
+    let norm = |v: isize| if v < 0 { (v + l).max(0) } else { v.min(l) };
+    let a = start.map_or(0, norm);
+    let b = stop.map_or(l, norm);
+    (a as usize)..(b.max(a) as usize)
+}
+
+/// `generate_shift_window_attn_mask` (2-D): [K*K, L, L] with 0 inside a region and -100
+/// across regions, where the three regions per axis follow the Swin slices, including
+/// their Python-slice behaviour when a window is a single pixel (shift 0).
+pub fn shift_window_mask(
+    h: usize,
+    w: usize,
+    wh: usize,
+    ww: usize,
+    sh: usize,
+    sw: usize,
+) -> Result<Tensor> {
+    let (wh_i, ww_i, sh_i, sw_i) = (wh as isize, ww as isize, sh as isize, sw as isize);
+    let hs = [
+        py_slice(Some(0), Some(-wh_i), h),
+        py_slice(Some(-wh_i), Some(-sh_i), h),
+        py_slice(Some(-sh_i), None, h),
+    ];
+    let ws = [
+        py_slice(Some(0), Some(-ww_i), w),
+        py_slice(Some(-ww_i), Some(-sw_i), w),
+        py_slice(Some(-sw_i), None, w),
+    ];
+    let mut label = vec![0f32; h * w];
+    let mut cnt = 0.0;
+    for hr in &hs {
+        for wr in &ws {
+            for y in hr.clone() {
+                for x in wr.clone() {
+                    label[y * w + x] = cnt;
+                }
+            }
+            cnt += 1.0;
+        }
+    }
+    let (kh, kw) = (h / wh, w / ww);
+    let l = wh * ww;
+    let mut mask = vec![0f32; kh * kw * l * l];
+    for wy in 0..kh {
+        for wx in 0..kw {
+            let win = wy * kw + wx;
+            let lab: Vec<f32> = (0..l)
+                .map(|i| label[(wy * wh + i / ww) * w + wx * ww + i % ww])
+                .collect();
+            for i in 0..l {
+                for j in 0..l {
+                    if lab[j] != lab[i] {
+                        mask[(win * l + i) * l + j] = -100.0;
+                    }
+                }
+            }
+        }
+    }
+    Ok(Tensor::new(&[kh * kw, l, l], mask)?)
+}
+
+/// `WindowAttentionLayer` in its 2-D form (swin_1d=False), self-attention.
+pub struct WindowAttentionLayer {
+    norm: LayerNorm,
+    norm_context: LayerNorm,
+    to_q: Linear,
+    to_kv: Linear,
+    to_out: Linear,
+    scale: f32,
+}
+
+impl WindowAttentionLayer {
+    pub fn load(vb: &WeightPath<'_>, c: usize) -> Result<Self> {
+        Ok(Self {
+            norm: LayerNorm::load(&vb.pp("norm"), c, ATTN_LN_EPS)?,
+            norm_context: LayerNorm::load(&vb.pp("norm_context"), c, ATTN_LN_EPS)?,
+            to_q: pointwise(&vb.pp("to_q"), c, c)?,
+            to_kv: pointwise(&vb.pp("to_kv"), c, 2 * c)?,
+            to_out: pointwise(&vb.pp("to_out"), c, c)?,
+            scale: (c as f32).powf(-0.5),
+        })
+    }
+
+    /// # Shapes
+    /// x, ctx `[N, C, H, W]` with H, W divisible by `splits` -> update `[N, C, H, W]`
+    pub fn forward(&self, x: &Tensor, ctx: &Tensor, splits: usize, shift: bool) -> Result<Tensor> {
+        let (n, c, h, w) = x.dims4("WindowAttentionLayer")?;
+        if splits == 0 || h % splits != 0 || w % splits != 0 {
+            return Err(crate::ModelError::Input(format!(
+                "window attention: {h}x{w} does not split into {splits}x{splits} windows"
+            )));
+        }
+        let (wh, ww) = (h / splits, w / splits);
+        let (sh, sw) = (wh / 2, ww / 2);
+        let xq = self.norm.forward(&to_nhwc(x)?, 3)?;
+        let xc = self.norm_context.forward(&to_nhwc(ctx)?, 3)?;
+        let q = self.to_q.forward(&xq)?;
+        let (k, v) = split_kv(&self.to_kv.forward(&xc)?)?;
+        let shifts = [-(sh as isize), -(sw as isize)];
+        let windows = |t: Tensor| -> Result<Tensor> {
+            let t = if shift {
+                ops::roll(&t, &shifts, &[1, 2])?
+            } else {
+                t
+            };
+            let t = t.reshape(&[n, splits, wh, splits, ww, c])?;
+            Ok(ops::permute(&t, &[0, 1, 3, 2, 4, 5])?.reshape(&[
+                n * splits * splits,
+                wh * ww,
+                c,
+            ])?)
+        };
+        let (q, k, v) = (windows(q)?, windows(k)?, windows(v)?);
+        let mask = if shift {
+            Some(shift_window_mask(h, w, wh, ww, sh, sw)?)
+        } else {
+            None
+        };
+        let o = attention(&q, &k, &v, self.scale, mask.as_ref(), Some(SINK_EPS))?;
+        let o = o.reshape(&[n, splits, splits, wh, ww, c])?;
+        let mut o = ops::permute(&o, &[0, 1, 3, 2, 4, 5])?.reshape(&[n, h, w, c])?;
+        if shift {
+            o = ops::roll(&o, &[sh as isize, sw as isize], &[1, 2])?;
+        }
+        to_nchw(&self.to_out.forward(&o)?)
+    }
+}
+
+/// `VolumeAttentionLayer` (pre-norm, one head, sink): at every pixel the D disparity
+/// samples of the volume are queries and the pixel's context feature is the only key, so
+/// the softmax runs over the query (disparity) axis.
+pub struct VolumeAttentionLayer {
+    norm: LayerNorm,
+    norm_context: LayerNorm,
+    to_q: Linear,
+    to_kv: Linear,
+    to_out: Linear,
+    scale: f32,
+}
+
+impl VolumeAttentionLayer {
+    pub fn load(vb: &WeightPath<'_>, c: usize) -> Result<Self> {
+        Ok(Self {
+            norm: LayerNorm::load(&vb.pp("norm"), c, ATTN_LN_EPS)?,
+            norm_context: LayerNorm::load(&vb.pp("norm_context"), c, ATTN_LN_EPS)?,
+            to_q: Linear::load(&vb.pp("to_q"), c, c, true)?,
+            to_kv: Linear::load(&vb.pp("to_kv"), c, 2 * c, true)?,
+            to_out: Linear::load(&vb.pp("to_out"), c, c, true)?,
+            scale: (c as f32).powf(-0.5),
+        })
+    }
+
+    /// # Shapes
+    /// vol `[P, D, C]` (P = N*H*W pixels), ctx `[P, C]` -> update `[P, D, C]`
+    pub fn forward(&self, vol: &Tensor, ctx: &Tensor) -> Result<Tensor> {
+        let (p, d, c) = match vol.shape() {
+            &[p, d, c] => (p, d, c),
+            s => {
+                return Err(great_tensor::TensorError::Rank {
+                    op: "VolumeAttentionLayer",
+                    expected: 3,
+                    found: s.to_vec(),
+                }
+                .into())
+            }
+        };
+        let q = self.to_q.forward(&self.norm.forward(vol, 2)?)?;
+        let kv = self.to_kv.forward(&self.norm_context.forward(ctx, 1)?)?;
+        let (k, v) = split_kv(&kv)?;
+        let mut out = Tensor::zeros(&[p, d, c]);
+        let (qd, kd, vd) = (q.data(), k.data(), v.data());
+        let scale = self.scale;
+        use rayon::prelude::*;
+        out.data_mut()
+            .par_chunks_mut(d * c)
+            .enumerate()
+            .for_each(|(pi, o)| {
+                let kp = &kd[pi * c..(pi + 1) * c];
+                let vp = &vd[pi * c..(pi + 1) * c];
+                let mut s: Vec<f32> = (0..d)
+                    .map(|di| {
+                        qd[(pi * d + di) * c..(pi * d + di + 1) * c]
+                            .iter()
+                            .zip(kp)
+                            .map(|(a, b)| a * b)
+                            .sum::<f32>()
+                            * scale
+                    })
+                    .collect();
+                ops::softmax_slice(&mut s, Some(SINK_EPS));
+                for di in 0..d {
+                    for ci in 0..c {
+                        o[di * c + ci] = s[di] * vp[ci];
+                    }
+                }
+            });
+        self.to_out.forward(&out)
+    }
+}
+
+/// `VolumeTransformerBlock`: volume attention then LayerNorm-Linear-SiLU-Linear, both residual.
+pub struct VolumeTransformerBlock {
+    volume_attn: VolumeAttentionLayer,
+    ff_norm: LayerNorm,
+    ff1: Linear,
+    ff2: Linear,
+}
+
+impl VolumeTransformerBlock {
+    pub fn load(vb: &WeightPath<'_>, c: usize) -> Result<Self> {
+        let ff = vb.pp("feedforward");
+        Ok(Self {
+            volume_attn: VolumeAttentionLayer::load(&vb.pp("volume_attn"), c)?,
+            ff_norm: LayerNorm::load(&ff.pp(0), c, FFN_LN_EPS)?,
+            ff1: Linear::load(&ff.pp(1), c, 2 * c, true)?,
+            ff2: Linear::load(&ff.pp(3), 2 * c, c, true)?,
+        })
+    }
+
+    /// # Shapes
+    /// volume `[N, C, D, H, W]`, feats `[N, C, H, W]` -> `[N, C, D, H, W]`
+    pub fn forward(&self, volume: &Tensor, feats: &Tensor) -> Result<Tensor> {
+        let (n, c, d, h, w) = volume.dims5("VolumeTransformerBlock")?;
+        let mut v = ops::permute(volume, &[0, 3, 4, 2, 1])?.reshape(&[n * h * w, d, c])?;
+        let ctx = ops::permute(feats, &[0, 2, 3, 1])?.reshape(&[n * h * w, c])?;
+        let upd = self.volume_attn.forward(&v, &ctx)?;
+        ops::add_(&mut v, &upd)?;
+        let mut f = self.ff1.forward(&self.ff_norm.forward(&v, 2)?)?;
+        ops::silu_(&mut f);
+        let f = self.ff2.forward(&f)?;
+        ops::add_(&mut v, &f)?;
+        Ok(ops::permute(
+            &v.reshape(&[n, h, w, d, c])?,
+            &[0, 4, 3, 1, 2],
+        )?)
+    }
+}

@@ -1,0 +1,533 @@
+//! Building blocks shared by the networks: convolutions with optional folded BatchNorm,
+//! the `BasicConv` / `BasicConvIN` / `Conv2x` family, LayerNorm and Linear.
+//!
+//! Each layer is a struct built from a [`WeightPath`] that walks the checkpoint key path
+//! (`vb.pp("conv")` ~ `<prefix>.conv.weight`), with a `forward`. BatchNorm (eval) is
+//! folded into the preceding convolution once, at load.
+
+use crate::Result;
+use great_kernels::{Conv2dParams, Conv3dParams};
+use great_tensor::ops;
+use great_tensor::Tensor;
+use great_weights::{fold_batchnorm, fold_batchnorm_transposed, WeightPath};
+
+/// BatchNorm eps used everywhere in GREAT-Stereo (PyTorch default).
+pub const BN_EPS: f32 = 1e-5;
+/// InstanceNorm eps (PyTorch default).
+pub const IN_EPS: f32 = 1e-5;
+
+/// Post-conv activation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Act {
+    None,
+    Relu,
+    Relu6,
+    /// LeakyReLU(0.01), the activation of every BasicConv / BasicConvIN.
+    Leaky,
+    Silu,
+    Sigmoid,
+    Tanh,
+}
+
+impl Act {
+    pub fn apply_(self, x: &mut Tensor) {
+        match self {
+            Act::None => {}
+            Act::Relu => ops::relu_(x),
+            Act::Relu6 => ops::relu6_(x),
+            Act::Leaky => ops::leaky_relu_(x, ops::LEAKY_SLOPE),
+            Act::Silu => ops::silu_(x),
+            Act::Sigmoid => ops::sigmoid_(x),
+            Act::Tanh => ops::tanh_(x),
+        }
+    }
+}
+
+fn vec_of(t: Tensor) -> Vec<f32> {
+    t.into_data()
+}
+
+fn load_bn(vb: &WeightPath<'_>, c: usize) -> Result<[Vec<f32>; 4]> {
+    Ok([
+        vec_of(vb.get("weight", &[c])?),
+        vec_of(vb.get("bias", &[c])?),
+        vec_of(vb.get("running_mean", &[c])?),
+        vec_of(vb.get("running_var", &[c])?),
+    ])
+}
+
+/// A 2-D convolution (`nn.Conv2d`), possibly with a BatchNorm folded in.
+#[derive(Debug, Clone)]
+pub struct Conv2d {
+    weight: Tensor,
+    bias: Option<Vec<f32>>,
+    params: Conv2dParams,
+}
+
+impl Conv2d {
+    /// Loads `<vb>.weight` [out, in/groups, kh, kw] and, with `bias`, `<vb>.bias`.
+    pub fn load(
+        vb: &WeightPath<'_>,
+        cin: usize,
+        cout: usize,
+        k: (usize, usize),
+        params: Conv2dParams,
+        bias: bool,
+    ) -> Result<Self> {
+        let weight = vb.get("weight", &[cout, cin / params.groups, k.0, k.1])?;
+        let bias = if bias {
+            Some(vec_of(vb.get("bias", &[cout])?))
+        } else {
+            None
+        };
+        Ok(Self {
+            weight,
+            bias,
+            params,
+        })
+    }
+
+    /// Square kernel `k`, stride `s`, padding `p`.
+    pub fn square(
+        vb: &WeightPath<'_>,
+        cin: usize,
+        cout: usize,
+        k: usize,
+        s: usize,
+        p: usize,
+        bias: bool,
+    ) -> Result<Self> {
+        Self::load(vb, cin, cout, (k, k), Conv2dParams::new(s, p), bias)
+    }
+
+    /// Folds the eval-mode BatchNorm at `bn` into this conv.
+    pub fn fold_bn(self, bn: &WeightPath<'_>) -> Result<Self> {
+        let c = self.weight.shape()[0];
+        let [g, b, m, v] = load_bn(bn, c)?;
+        let (weight, bias) =
+            fold_batchnorm(&self.weight, self.bias.as_deref(), &g, &b, &m, &v, BN_EPS)?;
+        Ok(Self {
+            weight,
+            bias: Some(bias),
+            params: self.params,
+        })
+    }
+
+    pub fn out_channels(&self) -> usize {
+        self.weight.shape()[0]
+    }
+
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    pub fn bias(&self) -> Option<&[f32]> {
+        self.bias.as_deref()
+    }
+
+    /// # Shapes
+    /// `[N, Cin, H, W] -> [N, Cout, H', W']`
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(great_kernels::conv2d(
+            x,
+            &self.weight,
+            self.bias.as_deref(),
+            &self.params,
+        )?)
+    }
+
+    pub fn forward_act(&self, x: &Tensor, act: Act) -> Result<Tensor> {
+        let mut y = self.forward(x)?;
+        act.apply_(&mut y);
+        Ok(y)
+    }
+}
+
+/// A 3-D convolution (`nn.Conv3d`), possibly with a BatchNorm folded in.
+#[derive(Debug, Clone)]
+pub struct Conv3d {
+    weight: Tensor,
+    bias: Option<Vec<f32>>,
+    params: Conv3dParams,
+}
+
+impl Conv3d {
+    pub fn load(
+        vb: &WeightPath<'_>,
+        cin: usize,
+        cout: usize,
+        k: (usize, usize, usize),
+        stride: (usize, usize, usize),
+        padding: (usize, usize, usize),
+        bias: bool,
+    ) -> Result<Self> {
+        let weight = vb.get("weight", &[cout, cin, k.0, k.1, k.2])?;
+        let bias = if bias {
+            Some(vec_of(vb.get("bias", &[cout])?))
+        } else {
+            None
+        };
+        Ok(Self {
+            weight,
+            bias,
+            params: Conv3dParams { stride, padding },
+        })
+    }
+
+    pub fn fold_bn(self, bn: &WeightPath<'_>) -> Result<Self> {
+        let c = self.weight.shape()[0];
+        let [g, b, m, v] = load_bn(bn, c)?;
+        let (weight, bias) =
+            fold_batchnorm(&self.weight, self.bias.as_deref(), &g, &b, &m, &v, BN_EPS)?;
+        Ok(Self {
+            weight,
+            bias: Some(bias),
+            params: self.params,
+        })
+    }
+
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    pub fn bias(&self) -> Option<&[f32]> {
+        self.bias.as_deref()
+    }
+
+    /// # Shapes
+    /// `[N, Cin, D, H, W] -> [N, Cout, D', H', W']`
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(great_kernels::conv3d(
+            x,
+            &self.weight,
+            self.bias.as_deref(),
+            &self.params,
+        )?)
+    }
+}
+
+/// `nn.ConvTranspose2d` / `nn.ConvTranspose3d` with kernel 4, stride 2, padding 1 (the only
+/// transposed convolutions GREAT-Stereo uses), possibly with a BatchNorm folded in.
+#[derive(Debug, Clone)]
+pub struct ConvTranspose {
+    weight: Tensor,
+    bias: Option<Vec<f32>>,
+    is_3d: bool,
+}
+
+impl ConvTranspose {
+    pub fn load(
+        vb: &WeightPath<'_>,
+        cin: usize,
+        cout: usize,
+        is_3d: bool,
+        bias: bool,
+    ) -> Result<Self> {
+        let shape: Vec<usize> = if is_3d {
+            vec![cin, cout, 4, 4, 4]
+        } else {
+            vec![cin, cout, 4, 4]
+        };
+        let weight = vb.get("weight", &shape)?;
+        let bias = if bias {
+            Some(vec_of(vb.get("bias", &[cout])?))
+        } else {
+            None
+        };
+        Ok(Self {
+            weight,
+            bias,
+            is_3d,
+        })
+    }
+
+    pub fn fold_bn(self, bn: &WeightPath<'_>) -> Result<Self> {
+        let c = self.weight.shape()[1];
+        let [g, b, m, v] = load_bn(bn, c)?;
+        let (weight, bias) =
+            fold_batchnorm_transposed(&self.weight, self.bias.as_deref(), &g, &b, &m, &v, BN_EPS)?;
+        Ok(Self {
+            weight,
+            bias: Some(bias),
+            is_3d: self.is_3d,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let b = self.bias.as_deref();
+        Ok(if self.is_3d {
+            great_kernels::conv_transpose3d(x, &self.weight, b, (2, 2, 2), (1, 1, 1))?
+        } else {
+            great_kernels::conv_transpose2d(x, &self.weight, b, (2, 2), (1, 1))?
+        })
+    }
+}
+
+/// Kernel/stride/padding of a BasicConv, 2-D or 3-D.
+#[derive(Debug, Clone, Copy)]
+pub struct ConvSpec {
+    pub k: (usize, usize, usize),
+    pub stride: (usize, usize, usize),
+    pub padding: (usize, usize, usize),
+}
+
+impl ConvSpec {
+    /// Cubic (3-D) or square (2-D; the first entry is ignored) kernel.
+    pub const fn cube(k: usize, s: usize, p: usize) -> Self {
+        Self {
+            k: (k, k, k),
+            stride: (s, s, s),
+            padding: (p, p, p),
+        }
+    }
+}
+
+enum ConvAny {
+    D2(Conv2d),
+    D3(Conv3d),
+    T(ConvTranspose),
+}
+
+impl ConvAny {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            ConvAny::D2(c) => c.forward(x),
+            ConvAny::D3(c) => c.forward(x),
+            ConvAny::T(c) => c.forward(x),
+        }
+    }
+}
+
+/// Normalisation of a BasicConv-family block.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Norm {
+    /// BatchNorm at `<prefix>.bn`, folded into the conv.
+    Batch,
+    /// InstanceNorm (no parameters).
+    Instance,
+    None,
+}
+
+/// `BasicConv` / `BasicConvIN`: conv (no bias) -> BN or IN -> LeakyReLU(0.01), each optional.
+pub struct BasicConv {
+    conv: ConvAny,
+    norm: Norm,
+    relu: bool,
+}
+
+impl BasicConv {
+    /// `deconv` selects the transposed conv (kernel 4, stride 2, padding 1).
+    pub fn load(
+        vb: &WeightPath<'_>,
+        cin: usize,
+        cout: usize,
+        is_3d: bool,
+        deconv: bool,
+        spec: ConvSpec,
+        norm: Norm,
+        relu: bool,
+    ) -> Result<Self> {
+        let cv = vb.pp("conv");
+        let mut conv = if deconv {
+            ConvAny::T(ConvTranspose::load(&cv, cin, cout, is_3d, false)?)
+        } else if is_3d {
+            ConvAny::D3(Conv3d::load(
+                &cv,
+                cin,
+                cout,
+                spec.k,
+                spec.stride,
+                spec.padding,
+                false,
+            )?)
+        } else {
+            ConvAny::D2(Conv2d::load(
+                &cv,
+                cin,
+                cout,
+                (spec.k.1, spec.k.2),
+                Conv2dParams::hw(
+                    (spec.stride.1, spec.stride.2),
+                    (spec.padding.1, spec.padding.2),
+                ),
+                false,
+            )?)
+        };
+        if norm == Norm::Batch {
+            let bn = vb.pp("bn");
+            conv = match conv {
+                ConvAny::D2(c) => ConvAny::D2(c.fold_bn(&bn)?),
+                ConvAny::D3(c) => ConvAny::D3(c.fold_bn(&bn)?),
+                ConvAny::T(c) => ConvAny::T(c.fold_bn(&bn)?),
+            };
+        }
+        Ok(Self { conv, norm, relu })
+    }
+
+    /// 2-D, square kernel, BatchNorm + LeakyReLU (the common `BasicConv(...)` call).
+    pub fn bn2d(
+        vb: &WeightPath<'_>,
+        cin: usize,
+        cout: usize,
+        k: usize,
+        s: usize,
+        p: usize,
+    ) -> Result<Self> {
+        Self::load(
+            vb,
+            cin,
+            cout,
+            false,
+            false,
+            ConvSpec::cube(k, s, p),
+            Norm::Batch,
+            true,
+        )
+    }
+
+    /// 2-D, square kernel, InstanceNorm + LeakyReLU (`BasicConvIN(...)`).
+    pub fn in2d(
+        vb: &WeightPath<'_>,
+        cin: usize,
+        cout: usize,
+        k: usize,
+        s: usize,
+        p: usize,
+    ) -> Result<Self> {
+        Self::load(
+            vb,
+            cin,
+            cout,
+            false,
+            false,
+            ConvSpec::cube(k, s, p),
+            Norm::Instance,
+            true,
+        )
+    }
+
+    /// 3-D, BatchNorm + LeakyReLU.
+    pub fn bn3d(vb: &WeightPath<'_>, cin: usize, cout: usize, spec: ConvSpec) -> Result<Self> {
+        Self::load(vb, cin, cout, true, false, spec, Norm::Batch, true)
+    }
+
+    /// # Shapes
+    /// `[N, Cin, (D,) H, W] -> [N, Cout, (D',) H', W']`
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut y = self.conv.forward(x)?;
+        if self.norm == Norm::Instance {
+            ops::instance_norm_(&mut y, IN_EPS)?;
+        }
+        if self.relu {
+            ops::leaky_relu_(&mut y, ops::LEAKY_SLOPE);
+        }
+        Ok(y)
+    }
+}
+
+/// `Conv2x` / `Conv2xIN` with deconv=True, concat=True, keep_concat=True (the only form
+/// GREAT-IGEV uses): deconv(x) -> [nearest-resize to rem] -> cat(., rem) -> 3x3 conv.
+pub struct Conv2x {
+    conv1: BasicConv,
+    conv2: BasicConv,
+}
+
+impl Conv2x {
+    pub fn load(vb: &WeightPath<'_>, cin: usize, cout: usize, norm: Norm) -> Result<Self> {
+        let conv1 = BasicConv::load(
+            &vb.pp("conv1"),
+            cin,
+            cout,
+            false,
+            true,
+            ConvSpec::cube(4, 2, 1),
+            norm,
+            true,
+        )?;
+        let conv2 = BasicConv::load(
+            &vb.pp("conv2"),
+            cout * 2,
+            cout * 2,
+            false,
+            false,
+            ConvSpec::cube(3, 1, 1),
+            norm,
+            true,
+        )?;
+        Ok(Self { conv1, conv2 })
+    }
+
+    /// # Shapes
+    /// x `[N, Cin, H/2, W/2]`, rem `[N, Cout, H, W]` -> `[N, 2*Cout, H, W]`
+    pub fn forward(&self, x: &Tensor, rem: &Tensor) -> Result<Tensor> {
+        let mut y = self.conv1.forward(x)?;
+        let (_, _, rh, rw) = rem.dims4("Conv2x")?;
+        let (_, _, yh, yw) = y.dims4("Conv2x")?;
+        if (yh, yw) != (rh, rw) {
+            y = ops::interpolate_nearest(&y, rh, rw)?;
+        }
+        self.conv2.forward(&ops::cat(&[&y, rem], 1)?)
+    }
+}
+
+/// `nn.LayerNorm(c)` applied over the channel axis (`axis`) of a tensor.
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+    eps: f32,
+}
+
+impl LayerNorm {
+    pub fn load(vb: &WeightPath<'_>, c: usize, eps: f32) -> Result<Self> {
+        Ok(Self {
+            weight: vec_of(vb.get("weight", &[c])?),
+            bias: vec_of(vb.get("bias", &[c])?),
+            eps,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor, axis: usize) -> Result<Tensor> {
+        Ok(ops::layer_norm_axis(
+            x,
+            axis,
+            &self.weight,
+            &self.bias,
+            self.eps,
+        )?)
+    }
+}
+
+/// `nn.Linear(cin, cout)`.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Option<Vec<f32>>,
+}
+
+impl Linear {
+    pub fn load(vb: &WeightPath<'_>, cin: usize, cout: usize, bias: bool) -> Result<Self> {
+        let weight = vb.get("weight", &[cout, cin])?;
+        let bias = if bias {
+            Some(vec_of(vb.get("bias", &[cout])?))
+        } else {
+            None
+        };
+        Ok(Self { weight, bias })
+    }
+
+    /// From an already-shaped `[cout, cin]` weight (e.g. a 1x1 conv kernel reshaped).
+    pub fn from_parts(weight: Tensor, bias: Option<Vec<f32>>) -> Self {
+        Self { weight, bias }
+    }
+
+    /// # Shapes
+    /// `[..., cin] -> [..., cout]`
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(great_kernels::linear(
+            x,
+            &self.weight,
+            self.bias.as_deref(),
+        )?)
+    }
+}

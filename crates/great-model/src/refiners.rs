@@ -1,0 +1,387 @@
+//! Feature refiners of the excitive attention volume: `AdaptiveGlobalRefiner`,
+//! `GlobalAttentionFeatureEncoder` / `GlobalAttentionFeatureRefiner`, and the
+//! `ExcitiveAttentionHourglassEncoder` that aggregates the cost volume.
+
+use crate::attention::{
+    FeedForwardLayer, OutlookAttentionLayer, VolumeTransformerBlock, WindowAttentionLayer,
+};
+use crate::layers::{Act, BasicConv, Conv2d, ConvSpec, ConvTranspose, Norm};
+use crate::trace::Trace;
+use crate::Result;
+use great_tensor::{ops, Tensor};
+use great_weights::WeightPath;
+
+/// `AdaptiveGlobalRefiner(c)`: channel attention, then a spatial mask choosing between a
+/// 3x3 and a 5x5 branch, then a residual fusion.
+pub struct AdaptiveGlobalRefiner {
+    pre_channel_agg: Conv2d,
+    sam_conv: Conv2d,
+    cam_conv0: Conv2d,
+    cam_conv2: Conv2d,
+    small_reception_conv: BasicConv,
+    large_repcetion_conv: BasicConv,
+    final_fusion0: BasicConv,
+    final_fusion1: Conv2d,
+}
+
+impl AdaptiveGlobalRefiner {
+    pub fn load(vb: &WeightPath<'_>, c: usize) -> Result<Self> {
+        let cam = vb.pp("cam_conv");
+        Ok(Self {
+            pre_channel_agg: Conv2d::square(&vb.pp("pre_channel_agg").pp(0), c, c, 3, 1, 1, true)?,
+            sam_conv: Conv2d::square(&vb.pp("sam_conv"), 2, 1, 7, 1, 3, false)?,
+            cam_conv0: Conv2d::square(&cam.pp(0), c, c / 4, 1, 1, 0, false)?,
+            cam_conv2: Conv2d::square(&cam.pp(2), c / 4, c, 1, 1, 0, false)?,
+            small_reception_conv: BasicConv::in2d(&vb.pp("small_reception_conv"), c, c, 3, 1, 1)?,
+            large_repcetion_conv: BasicConv::in2d(&vb.pp("large_repcetion_conv"), c, c, 5, 1, 2)?,
+            final_fusion0: BasicConv::in2d(&vb.pp("final_fusion").pp(0), c, c, 3, 1, 1)?,
+            final_fusion1: Conv2d::square(&vb.pp("final_fusion").pp(1), c, c, 1, 1, 0, true)?,
+        })
+    }
+
+    fn cam(&self, pooled: &Tensor) -> Result<Tensor> {
+        let h = self.cam_conv0.forward_act(pooled, Act::Relu)?;
+        self.cam_conv2.forward(&h)
+    }
+
+    /// # Shapes
+    /// `[N, C, H, W] -> [N, C, H, W]`
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut f = self.pre_channel_agg.forward(x)?;
+        ops::instance_norm_(&mut f, crate::layers::IN_EPS)?;
+        ops::relu_(&mut f);
+        let mut cam = self.cam(&ops::adaptive_avg_pool1(&f)?)?;
+        ops::add_(&mut cam, &self.cam(&ops::adaptive_max_pool1(&f)?)?)?;
+        ops::sigmoid_(&mut cam);
+        ops::mul_(&mut f, &cam)?;
+        let pooled = ops::cat(&[&ops::mean_axis(&f, 1)?, &ops::max_axis(&f, 1)?], 1)?;
+        let mask = self.sam_conv.forward_act(&pooled, Act::Sigmoid)?;
+        let small = self.small_reception_conv.forward(&f)?;
+        let large = self.large_repcetion_conv.forward(&f)?;
+        // refined = small * m + large * (1 - m), then + residual
+        let mut mixed = large.clone();
+        {
+            let (s, l, m) = (small.data(), large.data(), mask.data());
+            let (n, c, h, w) = small.dims4("AdaptiveGlobalRefiner")?;
+            let hw = h * w;
+            let md = mixed.data_mut();
+            for b in 0..n {
+                for ch in 0..c {
+                    let o = (b * c + ch) * hw;
+                    for i in 0..hw {
+                        let mv = m[b * hw + i];
+                        md[o + i] = s[o + i] * mv + l[o + i] * (1.0 - mv);
+                    }
+                }
+            }
+        }
+        let mut fused_in = x.clone();
+        ops::add_(&mut fused_in, &mixed)?;
+        let y = self.final_fusion0.forward(&fused_in)?;
+        self.final_fusion1.forward(&y)
+    }
+}
+
+/// `GlobalAttentionFeatureEncoder`: channel squeeze, outlook self-attention, then window
+/// and shifted-window self-attention, each followed by a conv feed-forward.
+pub struct GlobalAttentionFeatureEncoder {
+    channels_agg0: BasicConv,
+    channels_agg1: Conv2d,
+    outlook_self_attn: OutlookAttentionLayer,
+    outlook_self_ffn: FeedForwardLayer,
+    win_self_attn: WindowAttentionLayer,
+    win_self_ffn: FeedForwardLayer,
+    swin_self_attn: WindowAttentionLayer,
+    swin_self_ffn: FeedForwardLayer,
+    cv: usize,
+    splits: usize,
+}
+
+impl GlobalAttentionFeatureEncoder {
+    pub fn load(
+        vb: &WeightPath<'_>,
+        cin: usize,
+        cv: usize,
+        splits: usize,
+        k: usize,
+        pad: usize,
+    ) -> Result<Self> {
+        let agg = vb.pp("channels_agg");
+        Ok(Self {
+            channels_agg0: BasicConv::bn2d(&agg.pp(0), cin, cin / 2, 1, 1, 0)?,
+            channels_agg1: Conv2d::square(&agg.pp(1), cin / 2, cv, 1, 1, 0, true)?,
+            outlook_self_attn: OutlookAttentionLayer::load(
+                &vb.pp("outlook_self_attn"),
+                cv,
+                k,
+                pad,
+                true,
+            )?,
+            outlook_self_ffn: FeedForwardLayer::load(&vb.pp("outlook_self_ffn"), cv)?,
+            win_self_attn: WindowAttentionLayer::load(&vb.pp("win_self_attn"), cv)?,
+            win_self_ffn: FeedForwardLayer::load(&vb.pp("win_self_ffn"), cv)?,
+            swin_self_attn: WindowAttentionLayer::load(&vb.pp("swin_self_attn"), cv)?,
+            swin_self_ffn: FeedForwardLayer::load(&vb.pp("swin_self_ffn"), cv)?,
+            cv,
+            splits,
+        })
+    }
+
+    /// # Shapes
+    /// `[N, Cin, H, W] -> [N, cv, H, W]`
+    pub fn forward(&self, x: &Tensor, trace: &mut Trace, name: &str) -> Result<Tensor> {
+        let mut f = self
+            .channels_agg1
+            .forward(&self.channels_agg0.forward(x)?)?;
+        trace.put(format!("{name}.channels_agg"), &f);
+        let u = self.outlook_self_attn.forward(&f)?;
+        trace.put(format!("{name}.outlook_self_attn"), &u);
+        ops::add_(&mut f, &u)?;
+        let u = self.outlook_self_ffn.forward(&f)?;
+        trace.put(format!("{name}.outlook_self_ffn"), &u);
+        ops::add_(&mut f, &u)?;
+        let (_, _, h, w) = f.dims4("GlobalAttentionFeatureEncoder")?;
+        let pos = ops::sine_position_embedding(self.cv, h, w)?;
+        trace.put(format!("{name}.feature_pos"), &pos);
+        ops::add_(&mut f, &pos)?;
+        for (attn, ffn, shift, an, fname) in [
+            (
+                &self.win_self_attn,
+                &self.win_self_ffn,
+                false,
+                "win_self_attn",
+                "win_self_ffn",
+            ),
+            (
+                &self.swin_self_attn,
+                &self.swin_self_ffn,
+                true,
+                "swin_self_attn",
+                "swin_self_ffn",
+            ),
+        ] {
+            let u = attn.forward(&f, &f, self.splits, shift)?;
+            trace.put(format!("{name}.{an}"), &u);
+            ops::add_(&mut f, &u)?;
+            let u = ffn.forward(&f)?;
+            trace.put(format!("{name}.{fname}"), &u);
+            ops::add_(&mut f, &u)?;
+        }
+        Ok(f)
+    }
+}
+
+/// `GlobalAttentionFeatureRefiner(8)`: one encoder per feature level (1/4 ... 1/32).
+pub struct GlobalAttentionFeatureRefiner {
+    encoders: [GlobalAttentionFeatureEncoder; 4],
+}
+
+impl GlobalAttentionFeatureRefiner {
+    pub fn load(vb: &WeightPath<'_>, cv: usize) -> Result<Self> {
+        Ok(Self {
+            encoders: [
+                GlobalAttentionFeatureEncoder::load(&vb.pp("feature_encoder_4"), 96, cv, 8, 7, 3)?,
+                GlobalAttentionFeatureEncoder::load(
+                    &vb.pp("feature_encoder_8"),
+                    64,
+                    cv * 2,
+                    4,
+                    5,
+                    2,
+                )?,
+                GlobalAttentionFeatureEncoder::load(
+                    &vb.pp("feature_encoder_16"),
+                    192,
+                    cv * 4,
+                    2,
+                    3,
+                    1,
+                )?,
+                GlobalAttentionFeatureEncoder::load(
+                    &vb.pp("feature_encoder_32"),
+                    160,
+                    cv * 6,
+                    1,
+                    3,
+                    1,
+                )?,
+            ],
+        })
+    }
+
+    /// # Shapes
+    /// features `[[N,96,H/4,W/4], [N,64,..], [N,192,..], [N,160,..]]` ->
+    /// `[[N,8,..], [N,16,..], [N,32,..], [N,48,..]]`
+    pub fn forward(&self, feats: &[Tensor], trace: &mut Trace) -> Result<Vec<Tensor>> {
+        let names = [
+            "eav.gcr.enc4",
+            "eav.gcr.enc8",
+            "eav.gcr.enc16",
+            "eav.gcr.enc32",
+        ];
+        self.encoders
+            .iter()
+            .zip(feats)
+            .zip(names)
+            .map(|((e, f), n)| e.forward(f, trace, n))
+            .collect()
+    }
+}
+
+fn seq(convs: &[BasicConv], x: &Tensor) -> Result<Tensor> {
+    let mut h = x.clone();
+    for c in convs {
+        h = c.forward(&h)?;
+    }
+    Ok(h)
+}
+
+/// `ExcitiveAttentionHourglassEncoder(c)`: a 3-D hourglass whose every stage is excited by
+/// volume attention against the refined context features of the same resolution.
+pub struct ExcitiveAttentionHourglassEncoder {
+    conv0: BasicConv,
+    conv1: Vec<BasicConv>,
+    conv2: Vec<BasicConv>,
+    conv3: Vec<BasicConv>,
+    conv3_up: BasicConv,
+    conv2_up: BasicConv,
+    conv1_up: ConvTranspose,
+    agg_0: Vec<BasicConv>,
+    agg_1: Vec<BasicConv>,
+    feature_attn_4: VolumeTransformerBlock,
+    feature_attn_8: VolumeTransformerBlock,
+    feature_attn_16: VolumeTransformerBlock,
+    feature_attn_32: VolumeTransformerBlock,
+    feature_attn_up_16: VolumeTransformerBlock,
+    feature_attn_up_8: VolumeTransformerBlock,
+}
+
+impl ExcitiveAttentionHourglassEncoder {
+    pub fn load(vb: &WeightPath<'_>, c: usize) -> Result<Self> {
+        let k3 = ConvSpec::cube(3, 1, 1);
+        let k3s2 = ConvSpec::cube(3, 2, 1);
+        let k1 = ConvSpec::cube(1, 1, 0);
+        let pair = |name: &str, cin: usize, cout: usize| -> Result<Vec<BasicConv>> {
+            let p = vb.pp(name);
+            Ok(vec![
+                BasicConv::bn3d(&p.pp(0), cin, cout, k3s2)?,
+                BasicConv::bn3d(&p.pp(1), cout, cout, k3)?,
+            ])
+        };
+        let agg = |name: &str, cin: usize, cout: usize| -> Result<Vec<BasicConv>> {
+            let p = vb.pp(name);
+            Ok(vec![
+                BasicConv::bn3d(&p.pp(0), cin, cout, k1)?,
+                BasicConv::bn3d(&p.pp(1), cout, cout, k3)?,
+                BasicConv::bn3d(&p.pp(2), cout, cout, k3)?,
+            ])
+        };
+        let up = |name: &str, cin: usize, cout: usize| {
+            BasicConv::load(
+                &vb.pp(name),
+                cin,
+                cout,
+                true,
+                true,
+                ConvSpec::cube(4, 2, 1),
+                Norm::Batch,
+                true,
+            )
+        };
+        let vt = |name: &str, ch: usize| VolumeTransformerBlock::load(&vb.pp(name), ch);
+        Ok(Self {
+            conv0: BasicConv::bn3d(&vb.pp("conv0"), c, c, k3)?,
+            conv1: pair("conv1", c, 2 * c)?,
+            conv2: pair("conv2", 2 * c, 4 * c)?,
+            conv3: pair("conv3", 4 * c, 6 * c)?,
+            conv3_up: up("conv3_up", 6 * c, 4 * c)?,
+            conv2_up: up("conv2_up", 4 * c, 2 * c)?,
+            // bn=False, relu=False: its BatchNorm keys exist in checkpoints but are unused.
+            conv1_up: ConvTranspose::load(&vb.pp("conv1_up").pp("conv"), 2 * c, 8, true, false)?,
+            agg_0: agg("agg_0", 8 * c, 4 * c)?,
+            agg_1: agg("agg_1", 4 * c, 2 * c)?,
+            feature_attn_4: vt("feature_attn_4", c)?,
+            feature_attn_8: vt("feature_attn_8", 2 * c)?,
+            feature_attn_16: vt("feature_attn_16", 4 * c)?,
+            feature_attn_32: vt("feature_attn_32", 6 * c)?,
+            feature_attn_up_16: vt("feature_attn_up_16", 4 * c)?,
+            feature_attn_up_8: vt("feature_attn_up_8", 2 * c)?,
+        })
+    }
+
+    /// # Shapes
+    /// x `[N, c, D, H, W]`, ctx = refined context features at 1/4..1/32 ->
+    /// (volume `[N, 8, D, H, W]`, probability `[N, D, H, W]`)
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        ctx: &[Tensor],
+        trace: &mut Trace,
+    ) -> Result<(Tensor, Tensor)> {
+        let conv0 = self.conv0.forward(x)?;
+        trace.put("eav.agg.conv0", &conv0);
+        let conv0 = self.feature_attn_4.forward(&conv0, &ctx[0])?;
+        trace.put("eav.agg.feature_attn_4", &conv0);
+        let conv1 = seq(&self.conv1, &conv0)?;
+        trace.put("eav.agg.conv1", &conv1);
+        let conv1 = self.feature_attn_8.forward(&conv1, &ctx[1])?;
+        trace.put("eav.agg.feature_attn_8", &conv1);
+        let conv2 = seq(&self.conv2, &conv1)?;
+        trace.put("eav.agg.conv2", &conv2);
+        let conv2 = self.feature_attn_16.forward(&conv2, &ctx[2])?;
+        trace.put("eav.agg.feature_attn_16", &conv2);
+        let conv3 = seq(&self.conv3, &conv2)?;
+        trace.put("eav.agg.conv3", &conv3);
+        let conv3 = self.feature_attn_32.forward(&conv3, &ctx[3])?;
+        trace.put("eav.agg.feature_attn_32", &conv3);
+
+        let conv3_up = self.conv3_up.forward(&conv3)?;
+        trace.put("eav.agg.conv3_up", &conv3_up);
+        let conv2 = seq(&self.agg_0, &ops::cat(&[&conv3_up, &conv2], 1)?)?;
+        trace.put("eav.agg.agg_0", &conv2);
+        let conv2 = self.feature_attn_up_16.forward(&conv2, &ctx[2])?;
+        trace.put("eav.agg.feature_attn_up_16", &conv2);
+        let conv2_up = self.conv2_up.forward(&conv2)?;
+        trace.put("eav.agg.conv2_up", &conv2_up);
+        let conv1 = seq(&self.agg_1, &ops::cat(&[&conv2_up, &conv1], 1)?)?;
+        trace.put("eav.agg.agg_1", &conv1);
+        let conv1 = self.feature_attn_up_8.forward(&conv1, &ctx[1])?;
+        trace.put("eav.agg.feature_attn_up_8", &conv1);
+        let conv = self.conv1_up.forward(&conv1)?;
+        trace.put("eav.agg.conv1_up", &conv);
+
+        let prob = excitive_probability(&conv, &ctx[0])?;
+        Ok((conv, prob))
+    }
+}
+
+/// softmax over d of sum_c vol[c, d] * ctx[c] * 8^-0.5, then +1e-6 and renormalised.
+///
+/// # Shapes
+/// vol `[N, C, D, H, W]`, ctx `[N, C, H, W]` -> `[N, D, H, W]`
+pub fn excitive_probability(vol: &Tensor, ctx: &Tensor) -> Result<Tensor> {
+    let (n, c, d, h, w) = vol.dims5("excitive_probability")?;
+    ctx.expect_shape("excitive_probability", &[n, c, h, w])?;
+    let hw = h * w;
+    let scale = 8f32.powf(-0.5);
+    let mut out = Tensor::zeros(&[n, d, h, w]);
+    let (v, x) = (vol.data(), ctx.data());
+    let o = out.data_mut();
+    let mut col = vec![0f32; d];
+    for b in 0..n {
+        for p in 0..hw {
+            for (di, s) in col.iter_mut().enumerate() {
+                let mut acc = 0f32;
+                for ci in 0..c {
+                    acc += v[((b * c + ci) * d + di) * hw + p] * x[(b * c + ci) * hw + p];
+                }
+                *s = acc * scale;
+            }
+            ops::softmax_slice(&mut col, Some(crate::attention::SINK_EPS));
+            for (di, s) in col.iter().enumerate() {
+                o[(b * d + di) * hw + p] = *s;
+            }
+        }
+    }
+    Ok(out)
+}

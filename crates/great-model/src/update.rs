@@ -1,0 +1,146 @@
+//! The update block of GREAT-IGEV: motion encoder, three ConvGRUs (1/4, 1/8, 1/16) and
+//! the disparity and mask heads (`BasicMultiUpdateBlock`).
+
+use crate::layers::{Act, Conv2d};
+use crate::trace::Trace;
+use crate::Result;
+use great_tensor::ops::{self, Pool2d};
+use great_tensor::Tensor;
+use great_volume::{gru_combine, gru_gates};
+use great_weights::WeightPath;
+
+/// `pool2x`: avg_pool2d(3, stride 2, padding 1), count_include_pad.
+pub fn pool2x(x: &Tensor) -> Result<Tensor> {
+    Ok(ops::avg_pool2d(x, Pool2d::square(3, 2, 1))?)
+}
+
+/// `interp`: bilinear, align_corners=True, to `like`'s size.
+pub fn interp(x: &Tensor, like: &Tensor) -> Result<Tensor> {
+    let (_, _, h, w) = like.dims4("interp")?;
+    Ok(ops::interpolate_bilinear_ac(x, h, w)?)
+}
+
+/// `ConvGRU(c, cin)`, 3x3 gates, with context biases cz, cr, cq.
+pub struct ConvGru {
+    convz: Conv2d,
+    convr: Conv2d,
+    convq: Conv2d,
+}
+
+impl ConvGru {
+    pub fn load(vb: &WeightPath<'_>, c: usize, cin: usize) -> Result<Self> {
+        let conv = |n: &str| Conv2d::square(&vb.pp(n), c + cin, c, 3, 1, 1, true);
+        Ok(Self {
+            convz: conv("convz")?,
+            convr: conv("convr")?,
+            convq: conv("convq")?,
+        })
+    }
+
+    /// # Shapes
+    /// h `[N, c, H, W]`, ctx = [cz, cr, cq] each `[N, c, H, W]`, inputs concatenated on
+    /// channels to `cin` -> new h
+    pub fn forward(&self, h: &Tensor, ctx: &[Tensor], inputs: &[&Tensor]) -> Result<Tensor> {
+        let x = ops::cat(inputs, 1)?;
+        let hx = ops::cat(&[h, &x], 1)?;
+        let mut z = self.convz.forward(&hx)?;
+        let mut r = self.convr.forward(&hx)?;
+        gru_gates(&mut z, &ctx[0], &mut r, &ctx[1])?;
+        ops::mul_(&mut r, h)?;
+        let q = self.convq.forward(&ops::cat(&[&r, &x], 1)?)?;
+        let mut out = h.clone();
+        gru_combine(&mut out, &z, &q, &ctx[2])?;
+        Ok(out)
+    }
+}
+
+/// `BasicMotionEncoder`: lookup features and disparity -> 128 motion channels (127 + disp).
+pub struct BasicMotionEncoder {
+    convc1: Conv2d,
+    convc2: Conv2d,
+    convd1: Conv2d,
+    convd2: Conv2d,
+    conv: Conv2d,
+}
+
+impl BasicMotionEncoder {
+    pub fn load(vb: &WeightPath<'_>, cv_channels: usize) -> Result<Self> {
+        Ok(Self {
+            convc1: Conv2d::square(&vb.pp("convc1"), cv_channels, 64, 1, 1, 0, true)?,
+            convc2: Conv2d::square(&vb.pp("convc2"), 64, 64, 3, 1, 1, true)?,
+            convd1: Conv2d::square(&vb.pp("convd1"), 1, 64, 7, 1, 3, true)?,
+            convd2: Conv2d::square(&vb.pp("convd2"), 64, 64, 3, 1, 1, true)?,
+            conv: Conv2d::square(&vb.pp("conv"), 128, 127, 3, 1, 1, true)?,
+        })
+    }
+
+    /// # Shapes
+    /// disp `[N, 1, H, W]`, cv `[N, 162, H, W]` -> `[N, 128, H, W]`
+    pub fn forward(&self, disp: &Tensor, cv: &Tensor) -> Result<Tensor> {
+        let c = self.convc1.forward_act(cv, Act::Relu)?;
+        let c = self.convc2.forward_act(&c, Act::Relu)?;
+        let d = self.convd1.forward_act(disp, Act::Relu)?;
+        let d = self.convd2.forward_act(&d, Act::Relu)?;
+        let o = self.conv.forward_act(&ops::cat(&[&c, &d], 1)?, Act::Relu)?;
+        Ok(ops::cat(&[&o, disp], 1)?)
+    }
+}
+
+/// `BasicMultiUpdateBlock` with n_gru_layers = 3, IGEV variant (mask_feat_4 returned as is).
+pub struct BasicMultiUpdateBlock {
+    encoder: BasicMotionEncoder,
+    gru04: ConvGru,
+    gru08: ConvGru,
+    gru16: ConvGru,
+    disp_head1: Conv2d,
+    disp_head2: Conv2d,
+    mask_feat_4: Conv2d,
+}
+
+/// Result of one update: new delta disparity and the mask features for upsampling.
+pub struct UpdateOut {
+    pub delta: Tensor,
+    pub mask_feat_4: Tensor,
+}
+
+impl BasicMultiUpdateBlock {
+    pub fn load(vb: &WeightPath<'_>, c: usize, cv_channels: usize) -> Result<Self> {
+        Ok(Self {
+            encoder: BasicMotionEncoder::load(&vb.pp("encoder"), cv_channels)?,
+            gru04: ConvGru::load(&vb.pp("gru04"), c, 128 + c)?,
+            gru08: ConvGru::load(&vb.pp("gru08"), c, 2 * c)?,
+            gru16: ConvGru::load(&vb.pp("gru16"), c, c)?,
+            disp_head1: Conv2d::square(&vb.pp("disp_head").pp("conv1"), c, 256, 3, 1, 1, true)?,
+            disp_head2: Conv2d::square(&vb.pp("disp_head").pp("conv2"), 256, 1, 3, 1, 1, true)?,
+            mask_feat_4: Conv2d::square(&vb.pp("mask_feat_4").pp(0), c, 32, 3, 1, 1, true)?,
+        })
+    }
+
+    /// One iteration: gru16, gru08, motion encoder + gru04, heads. `net` is updated in place.
+    pub fn forward(
+        &self,
+        net: &mut [Tensor; 3],
+        inp: &[Vec<Tensor>],
+        cv: &Tensor,
+        disp: &Tensor,
+        trace: &mut Trace,
+        name: &str,
+    ) -> Result<UpdateOut> {
+        net[2] = self.gru16.forward(&net[2], &inp[2], &[&pool2x(&net[1])?])?;
+        net[1] = self.gru08.forward(
+            &net[1],
+            &inp[1],
+            &[&pool2x(&net[0])?, &interp(&net[2], &net[1])?],
+        )?;
+        let motion = self.encoder.forward(disp, cv)?;
+        trace.put(format!("{name}.motion_features"), &motion);
+        net[0] = self
+            .gru04
+            .forward(&net[0], &inp[0], &[&motion, &interp(&net[1], &net[0])?])?;
+        let delta = self
+            .disp_head2
+            .forward(&self.disp_head1.forward_act(&net[0], Act::Relu)?)?;
+        let mask_feat_4 = self.mask_feat_4.forward_act(&net[0], Act::Relu)?;
+        Ok(UpdateOut { delta, mask_feat_4 })
+    }
+}

@@ -1,0 +1,73 @@
+//! Shared helpers of the model tests: images, synth weights, the acceptance rule.
+#![allow(dead_code)]
+
+use great_model::{GreatIgev, IgevConfig, IGEV_KEYS};
+use great_tensor::Tensor;
+use great_weights::{synth::parse_key_list, Weights};
+use std::path::Path;
+
+/// An 8-bit RGB PNG as `[1, 3, H, W]` with values 0..255.
+pub fn load_rgb(path: &Path) -> Tensor {
+    let img = image::open(path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+        .to_rgb8();
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let mut data = vec![0f32; 3 * h * w];
+    for (x, y, p) in img.enumerate_pixels() {
+        for c in 0..3 {
+            data[(c * h + y as usize) * w + x as usize] = p[c] as f32;
+        }
+    }
+    Tensor::new(&[1, 3, h, w], data).unwrap()
+}
+
+pub fn igev_keys() -> Vec<(String, Vec<usize>)> {
+    parse_key_list(IGEV_KEYS)
+        .unwrap()
+        .into_iter()
+        .map(|(k, s, _)| (k, s))
+        .collect()
+}
+
+pub fn synth_igev(seed: u64) -> GreatIgev {
+    let w = Weights::synth(&igev_keys(), seed);
+    GreatIgev::load(&w, IgevConfig::default()).expect("model builds from synth weights")
+}
+
+/// mean, p99, max of |a - b|.
+pub fn err_stats(a: &[f32], b: &[f32]) -> (f64, f64, f64) {
+    let mut d: Vec<f64> = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| {
+            if x.is_finite() {
+                (*x as f64 - *y as f64).abs()
+            } else {
+                f64::INFINITY
+            }
+        })
+        .collect();
+    let mean = d.iter().sum::<f64>() / d.len() as f64;
+    d.sort_by(|x, y| x.partial_cmp(y).unwrap());
+    let p99 = d[((d.len() as f64 * 0.99).ceil() as usize).saturating_sub(1)];
+    (mean, p99, *d.last().unwrap())
+}
+
+/// The acceptance rule of the reference README: with t = torch-f32's error against the
+/// float64 truth, ours must satisfy mean <= max(4 t_mean, 2e-5), p99 <= max(4 t_p99, 1e-4),
+/// max <= max(8 t_max, 1e-3).
+pub fn accept(name: &str, ours: (f64, f64, f64), torch: (f64, f64, f64)) {
+    let lim = (
+        (4.0 * torch.0).max(2e-5),
+        (4.0 * torch.1).max(1e-4),
+        (8.0 * torch.2).max(1e-3),
+    );
+    eprintln!(
+        "{name}: ours mean {:.3e} p99 {:.3e} max {:.3e} | limits {:.3e} {:.3e} {:.3e} | torch f32 {:.3e} {:.3e} {:.3e}",
+        ours.0, ours.1, ours.2, lim.0, lim.1, lim.2, torch.0, torch.1, torch.2
+    );
+    assert!(
+        ours.0 <= lim.0 && ours.1 <= lim.1 && ours.2 <= lim.2,
+        "{name}: outside the acceptance rule"
+    );
+}

@@ -1,0 +1,131 @@
+use great_kernels::{conv2d, Conv2dParams};
+use great_tensor::{Result, Tensor, TensorError};
+use rayon::prelude::*;
+
+/// `build_concat_volume`: `[N, 2C, D, H, W]` with channels 0..C = left (for every d; the
+/// official code does not zero columns < d) and C..2C = right shifted right by d, zero-filled.
+/// Plain version, kept as the oracle for [`concat_volume_conv`].
+pub fn build_concat_volume(left: &Tensor, right: &Tensor, d: usize) -> Result<Tensor> {
+    let (n, c, h, w) = left.dims4("build_concat_volume")?;
+    right.expect_shape("build_concat_volume", &[n, c, h, w])?;
+    let hw = h * w;
+    let mut out = Tensor::zeros(&[n, 2 * c, d, h, w]);
+    let o = out.data_mut();
+    for b in 0..n {
+        for ch in 0..c {
+            let l = &left.data()[(b * c + ch) * hw..(b * c + ch + 1) * hw];
+            let r = &right.data()[(b * c + ch) * hw..(b * c + ch + 1) * hw];
+            for di in 0..d {
+                let lo = ((b * 2 * c + ch) * d + di) * hw;
+                o[lo..lo + hw].copy_from_slice(l);
+                let ro = ((b * 2 * c + c + ch) * d + di) * hw;
+                for y in 0..h {
+                    for x in di..w {
+                        o[ro + y * w + x] = r[y * w + x - di];
+                    }
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The (1, kh, kw) 3-D convolution (stride 1, padding (0, kh/2, kw/2)) of the concat
+/// volume, computed without building it.
+///
+/// Because the kernel has depth 1 and the left half is the same for every d, the left
+/// half contributes one 2-D conv `L`. The right half at disparity d is the right features
+/// shifted by d, so each kernel column kx contributes a vertical-only conv `Y_kx` of the
+/// unshifted right features, read at x + kx - pad - d. The only subtlety is the image
+/// border: a tap at x' = x + kx - pad outside [0, W) is padding in the volume, and a tap
+/// with x' - d < 0 is the shift's zero fill; both are skipped. This is exact: every
+/// product of the 3-D conv appears once, in the same per-(kx) grouping.
+///
+/// # Shapes
+/// left, right `[N, C, H, W]`, weight `[O, 2C, 1, kh, kw]` -> `[N, O, D, H, W]`
+pub fn concat_volume_conv(
+    left: &Tensor,
+    right: &Tensor,
+    weight: &Tensor,
+    bias: Option<&[f32]>,
+    d: usize,
+) -> Result<Tensor> {
+    let (n, c, h, w) = left.dims4("concat_volume_conv")?;
+    right.expect_shape("concat_volume_conv", &[n, c, h, w])?;
+    let (o, kh, kw) = match weight.shape() {
+        &[o, c2, 1, kh, kw] if c2 == 2 * c && kh % 2 == 1 && kw % 2 == 1 => (o, kh, kw),
+        s => {
+            return Err(TensorError::ShapeMismatch {
+                op: "concat_volume_conv",
+                expected: format!("[O, {}, 1, odd kh, odd kw]", 2 * c),
+                found: s.to_vec(),
+            })
+        }
+    };
+    let (ph, pw) = (kh / 2, kw / 2);
+    // Split the kernel: left half [O, C, kh, kw]; right half per column [O, C, kh, 1].
+    let wd = weight.data();
+    let mut wl = vec![0f32; o * c * kh * kw];
+    let mut wr: Vec<Vec<f32>> = vec![vec![0f32; o * c * kh]; kw];
+    for oc in 0..o {
+        for ic in 0..2 * c {
+            for y in 0..kh {
+                for x in 0..kw {
+                    let v = wd[((oc * 2 * c + ic) * kh + y) * kw + x];
+                    if ic < c {
+                        wl[((oc * c + ic) * kh + y) * kw + x] = v;
+                    } else {
+                        wr[x][(oc * c + ic - c) * kh + y] = v;
+                    }
+                }
+            }
+        }
+    }
+    let lconv = conv2d(
+        left,
+        &Tensor::new(&[o, c, kh, kw], wl)?,
+        bias,
+        &Conv2dParams::hw((1, 1), (ph, pw)),
+    )?;
+    let ycols: Vec<Tensor> = wr
+        .into_iter()
+        .map(|col| {
+            conv2d(
+                right,
+                &Tensor::new(&[o, c, kh, 1], col)?,
+                None,
+                &Conv2dParams::hw((1, 1), (ph, 0)),
+            )
+        })
+        .collect::<Result<_>>()?;
+    let hw = h * w;
+    let mut out = Tensor::zeros(&[n, o, d, h, w]);
+    out.data_mut()
+        .par_chunks_mut(d * hw)
+        .enumerate()
+        .for_each(|(plane, dst)| {
+            // plane = b * o + oc
+            let l = &lconv.data()[plane * hw..(plane + 1) * hw];
+            let ys: Vec<&[f32]> = ycols
+                .iter()
+                .map(|t| &t.data()[plane * hw..(plane + 1) * hw])
+                .collect();
+            for di in 0..d {
+                let dd = &mut dst[di * hw..(di + 1) * hw];
+                dd.copy_from_slice(l);
+                for (kx, yk) in ys.iter().enumerate() {
+                    for y in 0..h {
+                        let row = &mut dd[y * w..(y + 1) * w];
+                        let src = &yk[y * w..(y + 1) * w];
+                        // x' = x + kx - pw must be in [0, W) and x' - d >= 0.
+                        let lo = (di + pw).saturating_sub(kx);
+                        let hi = (w + pw).saturating_sub(kx).min(w);
+                        for x in lo..hi {
+                            row[x] += src[x + kx - pw - di];
+                        }
+                    }
+                }
+            }
+        });
+    Ok(out)
+}

@@ -1,0 +1,148 @@
+use great_kernels::{grid_sample_1d, matmul};
+use great_tensor::{ops, Result, Tensor, TensorError};
+use rayon::prelude::*;
+
+/// All-pairs correlation along rows, not scaled (GREAT-IGEV's local volume):
+/// `corr[b, y, x1, x2] = sum_c left[b, c, y, x1] * right[b, c, y, x2]`.
+///
+/// # Shapes
+/// left `[B, C, H, W1]`, right `[B, C, H, W2]` -> `[B*H*W1, W2]`
+pub fn local_correlation(left: &Tensor, right: &Tensor) -> Result<Tensor> {
+    let (b, c, h, w1) = left.dims4("local_correlation")?;
+    let (b2, c2, h2, w2) = right.dims4("local_correlation")?;
+    if (b, c, h) != (b2, c2, h2) {
+        return Err(TensorError::ShapeMismatch {
+            op: "local_correlation",
+            expected: format!("[{b}, {c}, {h}, W2]"),
+            found: right.shape().to_vec(),
+        });
+    }
+    let l = ops::permute(left, &[0, 2, 3, 1])?.reshape(&[b * h, w1, c])?;
+    let r = ops::permute(right, &[0, 2, 3, 1])?.reshape(&[b * h, w2, c])?;
+    matmul(&l, &r, true)?.reshape(&[b * h * w1, w2])
+}
+
+/// Average pool with kernel and stride 2 along the last axis (`avg_pool2d([1,2])`).
+fn halve_last(x: &Tensor) -> Result<Tensor> {
+    let r = x.rank();
+    let w = x.shape()[r - 1];
+    let wo = w / 2;
+    let rows = if w == 0 { 0 } else { x.len() / w };
+    let mut shape = x.shape().to_vec();
+    shape[r - 1] = wo;
+    let mut out = vec![0f32; rows * wo];
+    for i in 0..rows {
+        for j in 0..wo {
+            out[i * wo + j] = (x.data()[i * w + 2 * j] + x.data()[i * w + 2 * j + 1]) / 2.0;
+        }
+    }
+    Tensor::new(&shape, out)
+}
+
+/// `CombinedVolumeSampler` of GREAT-IGEV / -Selective: pyramids of the global (excitive
+/// attention) volume over disparity and of the local all-pairs volume over the right
+/// image's columns, sampled around the current disparity at every GRU iteration.
+pub struct CombinedVolumeSampler {
+    /// Per level: `[P, C, D_l]`, P = B*H*W.
+    global: Vec<Tensor>,
+    /// Per level: `[P, 1, W2_l]`.
+    local: Vec<Tensor>,
+    radius: usize,
+    dims: (usize, usize, usize),
+    channels: usize,
+}
+
+impl CombinedVolumeSampler {
+    /// # Shapes
+    /// match features `[B, C, H, W]`, global volume `[B, Cg, D, H, W]`
+    pub fn new(
+        match_left: &Tensor,
+        match_right: &Tensor,
+        global_volume: &Tensor,
+        radius: usize,
+        levels: usize,
+    ) -> Result<Self> {
+        let (b, cg, d, h, w) = global_volume.dims5("CombinedVolumeSampler")?;
+        let (lb, _, lh, lw) = match_left.dims4("CombinedVolumeSampler")?;
+        if (lb, lh, lw) != (b, h, w) || levels == 0 {
+            return Err(TensorError::ShapeMismatch {
+                op: "CombinedVolumeSampler",
+                expected: format!("features [{b}, C, {h}, {w}] and >= 1 level"),
+                found: match_left.shape().to_vec(),
+            });
+        }
+        let p = b * h * w;
+        let g0 = ops::permute(global_volume, &[0, 3, 4, 1, 2])?.reshape(&[p, cg, d])?;
+        let corr = local_correlation(match_left, match_right)?;
+        let w2 = corr.shape()[1];
+        let l0 = corr.reshape(&[p, 1, w2])?;
+        let mut global = vec![g0];
+        let mut local = vec![l0];
+        for _ in 1..levels {
+            global.push(halve_last(global.last().expect("level 0"))?);
+            local.push(halve_last(local.last().expect("level 0"))?);
+        }
+        Ok(Self {
+            global,
+            local,
+            radius,
+            dims: (b, h, w),
+            channels: cg,
+        })
+    }
+
+    /// The pyramid levels, for tests: (global `[P, C, D_l]`, local `[P, 1, W2_l]`).
+    pub fn pyramids(&self) -> (&[Tensor], &[Tensor]) {
+        (&self.global, &self.local)
+    }
+
+    /// Number of features per pixel: levels * (C + 1) * (2r + 1).
+    pub fn out_channels(&self) -> usize {
+        self.global.len() * (self.channels + 1) * (2 * self.radius + 1)
+    }
+
+    /// Samples `[global level 0 (C x taps, channel-major), local level 0 (taps), global
+    /// level 1, local level 1, ...]` with global taps at d/2^l + dx and local taps at
+    /// (x - d)/2^l + dx, dx in -r..=r, bilinear with zero padding (grid_sample,
+    /// align_corners=True).
+    ///
+    /// # Shapes
+    /// disp `[B, 1, H, W]` -> `[B, levels*(C+1)*(2r+1), H, W]`
+    pub fn lookup(&self, disp: &Tensor) -> Result<Tensor> {
+        let (b, h, w) = self.dims;
+        disp.expect_shape("CombinedVolumeSampler::lookup", &[b, 1, h, w])?;
+        let p = b * h * w;
+        let taps = 2 * self.radius + 1;
+        let r = self.radius as f32;
+        let per_level = (self.channels + 1) * taps;
+        let total = self.out_channels();
+        let mut pixel_major = vec![0f32; p * total];
+        for (lvl, (g, l)) in self.global.iter().zip(&self.local).enumerate() {
+            let s = (1u32 << lvl) as f32;
+            let mut gx = Vec::with_capacity(p * taps);
+            let mut lx = Vec::with_capacity(p * taps);
+            for (i, &dv) in disp.data().iter().enumerate() {
+                let x = (i % w) as f32;
+                for t in 0..taps {
+                    let dx = t as f32 - r;
+                    gx.push(dx + dv / s);
+                    lx.push(x / s - dv / s + dx);
+                }
+            }
+            let gs = grid_sample_1d(g, &Tensor::new(&[p, taps], gx)?)?; // [P, C, taps]
+            let ls = grid_sample_1d(l, &Tensor::new(&[p, taps], lx)?)?; // [P, 1, taps]
+            let gc = self.channels * taps;
+            pixel_major
+                .par_chunks_mut(total)
+                .enumerate()
+                .for_each(|(pi, row)| {
+                    let base = lvl * per_level;
+                    row[base..base + gc].copy_from_slice(&gs.data()[pi * gc..(pi + 1) * gc]);
+                    row[base + gc..base + per_level]
+                        .copy_from_slice(&ls.data()[pi * taps..(pi + 1) * taps]);
+                });
+        }
+        let t = Tensor::new(&[b, h, w, total], pixel_major)?;
+        ops::permute(&t, &[0, 3, 1, 2])
+    }
+}
