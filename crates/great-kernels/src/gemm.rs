@@ -24,8 +24,8 @@ impl<T> SendPtr<T> {
 
 /// Below this many multiply-adds a GEMM runs on the calling thread.
 const PAR_MIN_MACS: usize = 1 << 18;
-/// Target multiply-adds per parallel block: enough to amortise packing of A or B.
-const BLOCK_MACS: usize = 1 << 21;
+/// Smallest multiply-adds per parallel block: enough to amortise packing of A or B.
+const BLOCK_MACS: usize = 1 << 22;
 
 /// C = alpha * A * B + beta * C on the calling thread (matrixmultiply::sgemm).
 ///
@@ -57,9 +57,9 @@ pub unsafe fn sgemm_serial(
 }
 
 /// Strided GEMM C = alpha * A * B + beta * C, split over rayon into blocks of rows of C
-/// (when m >= n) or of columns. Block sizes depend only on (m, k, n), and matrixmultiply
-/// sums each element in the same order in any block, so the result does not depend on the
-/// thread count.
+/// (when m >= n) or of columns. matrixmultiply sums each element over k in the same
+/// fixed blocks whatever the block of C it sits in, so the result does not depend on the
+/// split or the thread count.
 ///
 /// # Safety
 /// As [`sgemm_serial`]: valid matrices, C not aliasing A or B, and C's elements distinct
@@ -87,10 +87,12 @@ pub unsafe fn sgemm(
         return;
     }
     let split_rows = m >= n;
-    let (len, other) = if split_rows { (m, n) } else { (n, m) };
-    // Blocks are multiples of 32 (a whole number of micro-tiles on every ISA).
-    let per = (BLOCK_MACS / (other * k.max(1))).max(1);
-    let block = per.div_ceil(32).max(1) * 32;
+    let (len, _) = if split_rows { (m, n) } else { (n, m) };
+    // Few, large blocks: every block re-packs the whole other operand, so splitting finer
+    // than a few blocks per thread only adds packing. (Using the thread count here is
+    // safe: the arithmetic of each element does not depend on the split.)
+    let want = (macs / BLOCK_MACS).clamp(1, 4 * rayon::current_num_threads());
+    let block = len.div_ceil(want).div_ceil(32) * 32;
     let blocks = len.div_ceil(block);
     if blocks <= 1 {
         sgemm_serial(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc);

@@ -52,6 +52,9 @@ fn conv2d_fast_matches_reference() {
         (1, 4, 5, 6, 3, 3, 3, (3, 2), (0, 1), 1, 1, true),
         // A patch matrix larger than one tile: several row blocks per plane.
         (1, 40, 33, 70, 9, 5, 5, (1, 1), (2, 2), 1, 1, true),
+        // >= 64 output channels per group: the untransposed GEMM of the im2col path.
+        (2, 5, 7, 9, 70, 3, 3, (1, 1), (1, 1), 1, 1, true),
+        (1, 6, 9, 8, 130, 3, 3, (2, 1), (1, 0), 1, 2, true),
     ];
     for (i, &(n, c, h, w, o, kh, kw, s, p, d, g, b)) in cases.iter().enumerate() {
         let x = rng.tensor(&[n, c, h, w]);
@@ -100,6 +103,7 @@ fn conv3d_fast_matches_reference() {
         (2, 9, 4, 5, 6, 11, (1, 1, 1), (1, 1, 1), (0, 0, 0)),
         (1, 5, 5, 5, 7, 4, (3, 3, 3), (1, 2, 1), (0, 1, 2)),
         (1, 20, 4, 30, 60, 3, (3, 3, 3), (1, 1, 1), (1, 1, 1)),
+        (1, 3, 3, 5, 6, 67, (3, 3, 3), (1, 1, 1), (1, 1, 1)),
     ];
     for (i, &(n, c, d, h, w, o, kk, s, p)) in cases.iter().enumerate() {
         let x = rng.tensor(&[n, c, d, h, w]);

@@ -1,0 +1,117 @@
+//! Kernel baseline at the real GREAT-IGEV shapes for a 384x1248 input (not a test).
+//!
+//! `cargo run --release -p great-kernels --example bench_kernels [--quick]`
+//!
+//! Prints one row per kernel: name, shape, best time and GFLOP/s, in the same format as
+//! tools/bench_kernels_torch.py so the two tables line up. The big square sgemm row is the
+//! machine's measured f32 peak through matrixmultiply. `--quick` shrinks every spatial
+//! size 4x for a smoke run.
+
+use great_kernels::{self as k, Conv2dParams, Conv3dParams, Tensor};
+use great_tensor::Tensor as T;
+use std::time::Instant;
+
+fn rand(shape: &[usize], seed: u64) -> Tensor {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    T::from_fn(shape, |_| {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        ((s >> 40) as f32 / (1u64 << 23) as f32) - 1.0
+    })
+}
+
+/// Best wall time of `reps` runs (after one warm-up run when `warm`).
+fn time(reps: usize, warm: bool, mut f: impl FnMut()) -> f64 {
+    if warm {
+        f();
+    }
+    (0..reps)
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64()
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+fn row(name: &str, shape: &str, secs: f64, flops: f64) {
+    println!(
+        "{name:<28} {shape:<36} {:>10.1} {:>10.1}",
+        secs * 1e3,
+        flops / secs / 1e9
+    );
+}
+
+fn conv2d_case(name: &str, c: usize, o: usize, h: usize, w: usize, kk: usize, s: usize, reps: usize) {
+    let x = rand(&[1, c, h, w], 1);
+    let wt = rand(&[o, c, kk, kk], 2);
+    let b = vec![0.1f32; o];
+    let p = Conv2dParams::new(s, kk / 2);
+    let (oh, ow) = ((h + 2 * (kk / 2) - kk) / s + 1, (w + 2 * (kk / 2) - kk) / s + 1);
+    let flops = 2.0 * (o * c * kk * kk * oh * ow) as f64;
+    let t = time(reps, true, || {
+        std::hint::black_box(k::conv2d(&x, &wt, Some(&b), &p).unwrap());
+    });
+    row(name, &format!("{c}->{o} {kk}x{kk} s{s} @ {h}x{w}"), t, flops);
+}
+
+#[allow(clippy::too_many_arguments)]
+fn conv3d_case(name: &str, c: usize, o: usize, d: usize, h: usize, w: usize, s: usize, reps: usize, warm: bool) {
+    let x = rand(&[1, c, d, h, w], 3);
+    let wt = rand(&[o, c, 3, 3, 3], 4);
+    let p = Conv3dParams::new(s, 1);
+    let out = |n: usize| (n + 2 - 3) / s + 1;
+    let flops = 2.0 * (o * c * 27) as f64 * (out(d) * out(h) * out(w)) as f64;
+    let t = time(reps, warm, || {
+        std::hint::black_box(k::conv3d(&x, &wt, None, &p).unwrap());
+    });
+    row(name, &format!("{c}->{o} 3x3x3 s{s} @ {d}x{h}x{w}"), t, flops);
+}
+
+fn main() {
+    let quick = std::env::args().any(|a| a == "--quick");
+    let q = if quick { 4 } else { 1 };
+    let (h4, w4) = (96 / q, 312 / q);
+    println!(
+        "great-kernels, {} rayon threads ({})",
+        rayon::current_num_threads(),
+        if quick { "quick: sizes / 4" } else { "GREAT-IGEV at 384x1248" }
+    );
+    println!("{:<28} {:<36} {:>10} {:>10}", "name", "shape", "best ms", "GFLOP/s");
+
+    let n = 2048 / q;
+    let a = rand(&[n, n], 5);
+    let b = rand(&[n, n], 6);
+    let mut c = T::zeros(&[n, n]);
+    let t = time(3, true, || {
+        k::gemm(n, n, n, 1.0, a.data(), b.data(), false, 0.0, c.data_mut());
+    });
+    row("sgemm_peak", &format!("{n}x{n}x{n}"), t, 2.0 * (n * n * n) as f64);
+
+    conv2d_case("conv2d_3x3_128_gru", 128, 128, h4, w4, 3, 1, 3);
+    conv2d_case("conv2d_3x3_384_128_gru", 384, 128, h4, w4, 3, 1, 2);
+    conv2d_case("conv2d_7x7_3_64_stem", 3, 64, 384 / q, 1248 / q, 7, 1, 2);
+    conv3d_case("conv3d_3x3x3_8_8", 8, 8, 48 / q, h4, w4, 1, 2, true);
+    conv3d_case("conv3d_3x3x3_8_16_s2", 8, 16, 48 / q, h4, w4, 2, 2, true);
+    conv3d_case("conv3d_3x3x3_96_48", 96, 48, 48 / q, h4, w4, 1, 1, false);
+
+    let x = rand(&[1, 16, 24 / q, 48 / q, 156 / q], 7);
+    let wt = rand(&[16, 8, 4, 4, 4], 8);
+    let flops = 2.0 * (16 * 8 * 64) as f64 * x.len() as f64 / 16.0;
+    let t = time(2, true, || {
+        std::hint::black_box(k::conv_transpose3d(&x, &wt, None, (2, 2, 2), (1, 1, 1)).unwrap());
+    });
+    row("deconv3d_k4s2_16_8", &format!("16->8 k4 s2 @ {}x{}x{}", 24 / q, 48 / q, 156 / q), t, flops);
+
+    // Matching attention: one row of W = 312 pixels per image row, 2 images x 96 rows.
+    let (bq, l, dd) = (192 / q, w4, 128);
+    let qq = rand(&[bq, l, dd], 9);
+    let kk = rand(&[bq, l, dd], 10);
+    let vv = rand(&[bq, l, dd], 11);
+    let flops = 4.0 * (bq * l * l * dd) as f64;
+    let t = time(3, true, || {
+        std::hint::black_box(k::attention(&qq, &kk, &vv, 0.088, None, Some(1e-6)).unwrap());
+    });
+    row("attention_row_sink", &format!("{bq}x{l}x{l} d{dd}"), t, flops);
+}
