@@ -43,21 +43,49 @@ fn row(name: &str, shape: &str, secs: f64, flops: f64) {
     );
 }
 
-fn conv2d_case(name: &str, c: usize, o: usize, h: usize, w: usize, kk: usize, s: usize, reps: usize) {
+#[allow(clippy::too_many_arguments)]
+fn conv2d_case(
+    name: &str,
+    c: usize,
+    o: usize,
+    h: usize,
+    w: usize,
+    kk: usize,
+    s: usize,
+    reps: usize,
+) {
     let x = rand(&[1, c, h, w], 1);
     let wt = rand(&[o, c, kk, kk], 2);
     let b = vec![0.1f32; o];
     let p = Conv2dParams::new(s, kk / 2);
-    let (oh, ow) = ((h + 2 * (kk / 2) - kk) / s + 1, (w + 2 * (kk / 2) - kk) / s + 1);
+    let (oh, ow) = (
+        (h + 2 * (kk / 2) - kk) / s + 1,
+        (w + 2 * (kk / 2) - kk) / s + 1,
+    );
     let flops = 2.0 * (o * c * kk * kk * oh * ow) as f64;
     let t = time(reps, true, || {
         std::hint::black_box(k::conv2d(&x, &wt, Some(&b), &p).unwrap());
     });
-    row(name, &format!("{c}->{o} {kk}x{kk} s{s} @ {h}x{w}"), t, flops);
+    row(
+        name,
+        &format!("{c}->{o} {kk}x{kk} s{s} @ {h}x{w}"),
+        t,
+        flops,
+    );
 }
 
 #[allow(clippy::too_many_arguments)]
-fn conv3d_case(name: &str, c: usize, o: usize, d: usize, h: usize, w: usize, s: usize, reps: usize, warm: bool) {
+fn conv3d_case(
+    name: &str,
+    c: usize,
+    o: usize,
+    d: usize,
+    h: usize,
+    w: usize,
+    s: usize,
+    reps: usize,
+    warm: bool,
+) {
     let x = rand(&[1, c, d, h, w], 3);
     let wt = rand(&[o, c, 3, 3, 3], 4);
     let p = Conv3dParams::new(s, 1);
@@ -66,7 +94,12 @@ fn conv3d_case(name: &str, c: usize, o: usize, d: usize, h: usize, w: usize, s: 
     let t = time(reps, warm, || {
         std::hint::black_box(k::conv3d(&x, &wt, None, &p).unwrap());
     });
-    row(name, &format!("{c}->{o} 3x3x3 s{s} @ {d}x{h}x{w}"), t, flops);
+    row(
+        name,
+        &format!("{c}->{o} 3x3x3 s{s} @ {d}x{h}x{w}"),
+        t,
+        flops,
+    );
 }
 
 fn main() {
@@ -76,9 +109,16 @@ fn main() {
     println!(
         "great-kernels, {} rayon threads ({})",
         rayon::current_num_threads(),
-        if quick { "quick: sizes / 4" } else { "GREAT-IGEV at 384x1248" }
+        if quick {
+            "quick: sizes / 4"
+        } else {
+            "GREAT-IGEV at 384x1248"
+        }
     );
-    println!("{:<28} {:<36} {:>10} {:>10}", "name", "shape", "best ms", "GFLOP/s");
+    println!(
+        "{:<28} {:<36} {:>10} {:>10}",
+        "name", "shape", "best ms", "GFLOP/s"
+    );
 
     let n = 2048 / q;
     let a = rand(&[n, n], 5);
@@ -87,7 +127,12 @@ fn main() {
     let t = time(3, true, || {
         k::gemm(n, n, n, 1.0, a.data(), b.data(), false, 0.0, c.data_mut());
     });
-    row("sgemm_peak", &format!("{n}x{n}x{n}"), t, 2.0 * (n * n * n) as f64);
+    row(
+        "sgemm_peak",
+        &format!("{n}x{n}x{n}"),
+        t,
+        2.0 * (n * n * n) as f64,
+    );
 
     conv2d_case("conv2d_3x3_128_gru", 128, 128, h4, w4, 3, 1, 3);
     conv2d_case("conv2d_3x3_384_128_gru", 384, 128, h4, w4, 3, 1, 2);
@@ -102,7 +147,12 @@ fn main() {
     let t = time(2, true, || {
         std::hint::black_box(k::conv_transpose3d(&x, &wt, None, (2, 2, 2), (1, 1, 1)).unwrap());
     });
-    row("deconv3d_k4s2_16_8", &format!("16->8 k4 s2 @ {}x{}x{}", 24 / q, 48 / q, 156 / q), t, flops);
+    row(
+        "deconv3d_k4s2_16_8",
+        &format!("16->8 k4 s2 @ {}x{}x{}", 24 / q, 48 / q, 156 / q),
+        t,
+        flops,
+    );
 
     // Matching attention: one row of W = 312 pixels per image row, 2 images x 96 rows.
     let (bq, l, dd) = (192 / q, w4, 128);
@@ -113,5 +163,10 @@ fn main() {
     let t = time(3, true, || {
         std::hint::black_box(k::attention(&qq, &kk, &vv, 0.088, None, Some(1e-6)).unwrap());
     });
-    row("attention_row_sink", &format!("{bq}x{l}x{l} d{dd}"), t, flops);
+    row(
+        "attention_row_sink",
+        &format!("{bq}x{l}x{l} d{dd}"),
+        t,
+        flops,
+    );
 }

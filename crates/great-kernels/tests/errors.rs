@@ -3,6 +3,9 @@
 
 use great_kernels::{self as k, reference as r, Conv2dParams, Conv3dParams, Tensor, TensorError};
 
+/// (name, input, weight, bias, params) of one bad call.
+type Case<P> = (&'static str, Tensor, Tensor, Option<Vec<f32>>, P);
+
 fn z(shape: &[usize]) -> Tensor {
     Tensor::zeros(shape)
 }
@@ -17,7 +20,7 @@ fn is_err<T: std::fmt::Debug>(name: &str, a: Result<T, TensorError>, b: Result<T
 #[test]
 fn conv2d_rejects_bad_shapes() {
     let p = Conv2dParams::new(1, 1);
-    let cases: Vec<(&str, Tensor, Tensor, Option<Vec<f32>>, Conv2dParams)> = vec![
+    let cases: Vec<Case<Conv2dParams>> = vec![
         ("rank-3 input", z(&[3, 8, 8]), z(&[4, 3, 3, 3]), None, p),
         (
             "rank-5 weight",
@@ -99,7 +102,7 @@ fn conv2d_rejects_bad_shapes() {
 #[test]
 fn conv3d_rejects_bad_shapes() {
     let p = Conv3dParams::new(1, 1);
-    let cases: Vec<(&str, Tensor, Tensor, Option<Vec<f32>>, Conv3dParams)> = vec![
+    let cases: Vec<Case<Conv3dParams>> = vec![
         (
             "rank-4 input",
             z(&[1, 3, 8, 8]),

@@ -6,6 +6,34 @@
 use great_kernels::{self as k, reference as r, Conv2dParams, Conv3dParams, Tensor};
 use great_tensor::testing::{assert_close, nan_poisoned, Rng, FAST_VS_REFERENCE};
 
+/// (n, c, h, w, o, kh, kw, stride, pad, dilation, groups, bias)
+type Conv2dCase = (
+    usize,
+    usize,
+    usize,
+    usize,
+    usize,
+    usize,
+    usize,
+    (usize, usize),
+    (usize, usize),
+    usize,
+    usize,
+    bool,
+);
+/// (n, c, d, h, w, o, kernel, stride, pad)
+type Conv3dCase = (
+    usize,
+    usize,
+    usize,
+    usize,
+    usize,
+    usize,
+    (usize, usize, usize),
+    (usize, usize, usize),
+    (usize, usize, usize),
+);
+
 fn no_nan(name: &str, t: &Tensor) {
     assert!(
         t.data().iter().all(|v| v.is_finite()),
@@ -22,20 +50,7 @@ fn check(name: &str, fast: &Tensor, reference: &Tensor) {
 fn conv2d_fast_matches_reference() {
     let mut rng = Rng::new(11);
     // (n, c, h, w, o, kh, kw, stride, pad, dil, groups, bias)
-    let cases: &[(
-        usize,
-        usize,
-        usize,
-        usize,
-        usize,
-        usize,
-        usize,
-        (usize, usize),
-        (usize, usize),
-        usize,
-        usize,
-        bool,
-    )] = &[
+    let cases: &[Conv2dCase] = &[
         (2, 5, 9, 11, 7, 3, 3, (1, 1), (1, 1), 1, 1, true),
         (1, 3, 13, 10, 9, 3, 3, (2, 2), (1, 1), 1, 1, false),
         (1, 3, 17, 15, 8, 7, 7, (2, 2), (3, 3), 1, 1, true),
@@ -85,17 +100,7 @@ fn conv2d_fast_matches_reference() {
 fn conv3d_fast_matches_reference() {
     let mut rng = Rng::new(12);
     // (n, c, d, h, w, o, k, stride, pad)
-    let cases: &[(
-        usize,
-        usize,
-        usize,
-        usize,
-        usize,
-        usize,
-        (usize, usize, usize),
-        (usize, usize, usize),
-        (usize, usize, usize),
-    )] = &[
+    let cases: &[Conv3dCase] = &[
         (2, 5, 6, 7, 9, 7, (3, 3, 3), (1, 1, 1), (1, 1, 1)),
         (1, 3, 7, 9, 11, 6, (3, 3, 3), (2, 2, 2), (1, 1, 1)),
         (1, 6, 5, 8, 7, 5, (1, 3, 3), (1, 1, 1), (0, 1, 1)),

@@ -257,3 +257,23 @@ fn grid_sample_1d_matches_torch_grid_sample() {
         assert_eq!(o[8], 0.0);
     }
 }
+
+/// A case the script adds under a new op name would otherwise go unchecked.
+#[test]
+fn every_golden_belongs_to_a_tested_op() {
+    let g = Golden::load();
+    let known = [
+        "conv2d",
+        "conv3d",
+        "conv_transpose2d",
+        "conv_transpose3d",
+        "linear",
+        "matmul",
+        "attention",
+        "grid_sample_1d",
+    ];
+    for key in g.0.keys() {
+        let op = key.split('.').next().unwrap_or("");
+        assert!(known.contains(&op), "golden {key} is not read by any test");
+    }
+}
