@@ -1,1 +1,373 @@
-fn main() {}
+//! great-infer: GREAT-Stereo disparity from a rectified stereo pair, on the CPU.
+//!
+//! `great-infer --weights great_igev.safetensors left.png right.png -o disp.pfm` runs one
+//! pair; `great-infer batch` runs folders of pairs (one bad pair is reported and skipped);
+//! `great-infer synth` writes synth-v1 weights for a model's key list. This binary is the
+//! only place that uses anyhow: everything below it returns typed errors.
+
+mod memory;
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use great_model::{igev_optional_key, GreatIgev, IgevConfig, ModelKind, Trace};
+use great_tensor::Tensor;
+use great_weights::{synth::parse_key_list, Weights};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(Parser)]
+#[command(
+    name = "great-infer",
+    version,
+    about = "GREAT-Stereo disparity on the CPU: great-infer --weights W.safetensors LEFT RIGHT -o OUT.pfm",
+    args_conflicts_with_subcommands = true
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    run: RunArgs,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Runs every pair of two folders (files with the same name in both).
+    Batch(BatchArgs),
+    /// Writes synth-v1 weights for a model's official key list to a safetensors file.
+    Synth(SynthArgs),
+}
+
+#[derive(Args, Clone)]
+struct ModelArgs {
+    /// Network; inferred from the checkpoint's keys when left out.
+    #[arg(long, value_parser = ["great-igev", "great-raft", "great-selective"])]
+    model: Option<String>,
+    /// Weights: a safetensors file exported with tools/export_checkpoint.py, or
+    /// `synth:SEED` for synth-v1 synthetic weights (pipeline check only, not real depth).
+    #[arg(long, short = 'w')]
+    weights: Option<String>,
+    /// GRU iterations.
+    #[arg(long, default_value_t = 32)]
+    iters: usize,
+    /// Maximum disparity in pixels at full resolution (a multiple of 32).
+    #[arg(long, default_value_t = 192)]
+    max_disp: usize,
+    /// Fail on checkpoint keys the model does not use (warned about otherwise).
+    #[arg(long)]
+    strict: bool,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Print the time of each stage and the peak memory.
+    #[arg(long)]
+    timings: bool,
+}
+
+#[derive(Args)]
+struct RunArgs {
+    #[command(flatten)]
+    model: ModelArgs,
+    /// Left image (PNG, JPEG, PPM/PGM or TIFF).
+    left: Option<PathBuf>,
+    /// Right image, same size as the left one.
+    right: Option<PathBuf>,
+    /// Output disparity: .pfm (float32), .png (KITTI uint16, disp*256), .exr or .npy.
+    #[arg(long, short = 'o')]
+    output: Option<PathBuf>,
+    /// Also write a colour-mapped PNG preview here.
+    #[arg(long)]
+    preview: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct BatchArgs {
+    #[command(flatten)]
+    model: ModelArgs,
+    /// Folder of left images.
+    left_dir: PathBuf,
+    /// Folder of right images (matched to the left ones by file name).
+    right_dir: PathBuf,
+    /// Output folder (created if missing).
+    #[arg(long, short = 'o')]
+    out_dir: PathBuf,
+    /// Output format: pfm, png, exr or npy.
+    #[arg(long, default_value = "pfm", value_parser = ["pfm", "png", "exr", "npy"])]
+    format: String,
+}
+
+#[derive(Args)]
+struct SynthArgs {
+    /// Which official key list to fill.
+    #[arg(long, default_value = "great-igev", value_parser = ["great-igev", "great-raft", "great-selective"])]
+    model: String,
+    /// synth-v1 global seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Prefix for every key, e.g. `module.` to mimic an official DataParallel checkpoint.
+    #[arg(long, default_value = "")]
+    prefix: String,
+    /// Output safetensors file.
+    #[arg(long, short = 'o')]
+    output: PathBuf,
+}
+
+fn main() {
+    if let Err(e) = run() {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Some(Command::Synth(a)) => synth(a),
+        Some(Command::Batch(a)) => batch(a),
+        None => single(cli.run),
+    }
+}
+
+fn init_threads(threads: Option<usize>) -> Result<()> {
+    if let Some(n) = threads {
+        if n == 0 {
+            bail!("--threads must be at least 1");
+        }
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build_global()
+            .context("cannot start the worker threads")?;
+    }
+    Ok(())
+}
+
+fn synth(a: SynthArgs) -> Result<()> {
+    let kind = ModelKind::from_name(&a.model).context("unknown model")?;
+    let keys = parse_key_list(kind.key_list()).context("embedded key list")?;
+    great_weights::write_synth_file(&keys, a.seed, &a.prefix, &a.output)
+        .with_context(|| format!("writing synth-v1 weights to {}", a.output.display()))?;
+    eprintln!(
+        "wrote {} synth-v1 tensors (seed {}) for {} to {}",
+        keys.len(),
+        a.seed,
+        kind,
+        a.output.display()
+    );
+    Ok(())
+}
+
+/// A loaded network, ready for pairs.
+struct Engine {
+    model: GreatIgev,
+    iters: usize,
+    timings: bool,
+}
+
+fn load_engine(m: &ModelArgs) -> Result<Engine> {
+    init_threads(m.threads)?;
+    if m.iters == 0 {
+        bail!("--iters must be at least 1");
+    }
+    let spec = m
+        .weights
+        .as_deref()
+        .context("no weights given: pass --weights FILE.safetensors (see README: exporting the authors' checkpoints) or --weights synth:SEED")?;
+    let requested = m.model.as_deref().and_then(ModelKind::from_name);
+    let t0 = Instant::now();
+    let (weights, kind) = if let Some(seed) = spec.strip_prefix("synth:") {
+        let seed: u64 = seed
+            .parse()
+            .with_context(|| format!("--weights synth:SEED needs an integer seed, got {seed:?}"))?;
+        let kind = requested.unwrap_or(ModelKind::GreatIgev);
+        let keys: Vec<(String, Vec<usize>)> = parse_key_list(kind.key_list())?
+            .into_iter()
+            .map(|(k, s, _)| (k, s))
+            .collect();
+        eprintln!(
+            "note: synth-v1 weights (seed {seed}): the output shows the pipeline, not real depth"
+        );
+        (Weights::synth(&keys, seed), kind)
+    } else {
+        let path = Path::new(spec);
+        let w = Weights::from_file(path)
+            .with_context(|| format!("loading weights {}", path.display()))?;
+        let detected = ModelKind::detect(w.keys());
+        let kind = match (requested, detected) {
+            (Some(r), Some(d)) if r != d => bail!("{}: --model {r} given, but the checkpoint's keys are those of {d}", path.display()),
+            (Some(r), _) => r,
+            (None, Some(d)) => d,
+            (None, None) => bail!(
+                "{}: the keys match no GREAT-Stereo model (is this a GREAT-IGEV/-RAFT/-Selective checkpoint?); pass --model to see which keys are missing",
+                path.display()
+            ),
+        };
+        (w, kind)
+    };
+    if kind != ModelKind::GreatIgev {
+        bail!("{kind} checkpoints are recognised but not supported yet; only great-igev runs in this version");
+    }
+    let expected: Vec<(String, Vec<usize>)> = parse_key_list(kind.key_list())?
+        .into_iter()
+        .filter(|(k, _, _)| !igev_optional_key(k))
+        .map(|(k, s, _)| (k, s))
+        .collect();
+    let pre = weights.missing_keys_for(&expected);
+    if !pre.is_ok() {
+        bail!(
+            "{}: not a complete {kind} checkpoint:\n{pre}",
+            weights.source()
+        );
+    }
+    let cfg = IgevConfig {
+        max_disp: m.max_disp,
+        ..IgevConfig::default()
+    };
+    let model = GreatIgev::load(&weights, cfg)
+        .with_context(|| format!("building {kind} from {}", weights.source()))?;
+    let report = weights.report(&igev_optional_key);
+    report
+        .check(m.strict)
+        .with_context(|| format!("{}: load report:\n{report}", weights.source()))?;
+    if !report.unused.is_empty() {
+        eprintln!(
+            "warning: {} checkpoint keys are not used by {kind} (use --strict to fail):\n{report}",
+            report.unused.len()
+        );
+    }
+    if m.timings {
+        eprintln!("loaded {kind} in {:.2} s", t0.elapsed().as_secs_f64());
+    }
+    Ok(Engine {
+        model,
+        iters: m.iters,
+        timings: m.timings,
+    })
+}
+
+impl Engine {
+    /// Reads a pair, runs the network and writes `out` (atomically: a failure leaves nothing).
+    fn run_pair(
+        &self,
+        left: &Path,
+        right: &Path,
+        out: &Path,
+        preview: Option<&Path>,
+    ) -> Result<()> {
+        let l = great_io::read_image(left)?;
+        let r = great_io::read_image(right)?;
+        if l.shape() != r.shape() {
+            bail!(
+                "{} is {}x{} but {} is {}x{}: a stereo pair must have equal sizes",
+                left.display(),
+                l.shape()[3],
+                l.shape()[2],
+                right.display(),
+                r.shape()[3],
+                r.shape()[2]
+            );
+        }
+        let mut trace = if self.timings {
+            Trace::timed()
+        } else {
+            Trace::off()
+        };
+        let t0 = Instant::now();
+        let out_t = self
+            .model
+            .infer(&l, &r, self.iters, &mut trace)
+            .with_context(|| format!("running on {} / {}", left.display(), right.display()))?;
+        let disp = squeeze_map(out_t.disparity)?;
+        great_io::write_disparity(out, &disp)?;
+        if let Some(p) = preview {
+            great_io::write_colormap_png(p, &disp, None)?;
+        }
+        if self.timings {
+            for (stage, d) in trace.laps() {
+                eprintln!("  {stage:<18} {:8.3} s", d.as_secs_f64());
+            }
+            eprintln!("  {:<18} {:8.3} s", "total", t0.elapsed().as_secs_f64());
+            match memory::peak_rss_bytes() {
+                Some(b) => eprintln!(
+                    "  peak memory        {:8.1} MiB",
+                    b as f64 / (1024.0 * 1024.0)
+                ),
+                None => eprintln!("  peak memory        unavailable on this platform"),
+            }
+        }
+        Ok(())
+    }
+}
+
+fn squeeze_map(t: Tensor) -> Result<Tensor> {
+    let (_, _, h, w) = t.dims4("disparity")?;
+    Ok(t.reshape(&[h, w])?)
+}
+
+fn single(a: RunArgs) -> Result<()> {
+    let (Some(left), Some(right)) = (a.left.as_ref(), a.right.as_ref()) else {
+        bail!("need LEFT and RIGHT images (see --help)");
+    };
+    let out = a
+        .output
+        .as_ref()
+        .context("need an output file: -o disp.pfm")?;
+    // Check the output extension before minutes of compute.
+    great_io::DisparityFormat::from_path(out)?;
+    let engine = load_engine(&a.model)?;
+    engine.run_pair(left, right, out, a.preview.as_deref())?;
+    eprintln!("wrote {}", out.display());
+    Ok(())
+}
+
+fn batch(a: BatchArgs) -> Result<()> {
+    let mut names: Vec<PathBuf> = std::fs::read_dir(&a.left_dir)
+        .with_context(|| format!("reading folder {}", a.left_dir.display()))?
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| p.is_file())
+        .collect();
+    names.sort();
+    if names.is_empty() {
+        bail!("{}: no images", a.left_dir.display());
+    }
+    std::fs::create_dir_all(&a.out_dir)
+        .with_context(|| format!("creating {}", a.out_dir.display()))?;
+    let engine = load_engine(&a.model)?;
+    let bar = ProgressBar::new(names.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} pairs, {elapsed} elapsed, eta {eta} {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let mut failed = Vec::new();
+    for left in &names {
+        let file = left.file_name().map(PathBuf::from).unwrap_or_default();
+        let right = a.right_dir.join(&file);
+        let out = a.out_dir.join(file.with_extension(&a.format));
+        let res = if right.is_file() {
+            engine.run_pair(left, &right, &out, None)
+        } else {
+            Err(anyhow::anyhow!(
+                "{}: no right image of that name",
+                right.display()
+            ))
+        };
+        if let Err(e) = res {
+            bar.println(format!("error: {}: {e:#}", left.display()));
+            failed.push(left.clone());
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let ok = names.len() - failed.len();
+    eprintln!(
+        "{ok} of {} pairs written to {}",
+        names.len(),
+        a.out_dir.display()
+    );
+    if !failed.is_empty() {
+        bail!("{} pairs failed", failed.len());
+    }
+    Ok(())
+}

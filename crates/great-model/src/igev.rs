@@ -49,9 +49,6 @@ pub fn igev_optional_key(key: &str) -> bool {
         || key.ends_with("num_batches_tracked")
 }
 
-/// The official key list (with shapes and dtypes) of GREAT-IGEV.
-pub const IGEV_KEYS: &str = include_str!("../../../testdata/keys/great_igev.txt");
-
 /// The excitive attention volume (`ExcitiveAttentionVolume(96, max_disp, 8)`).
 struct ExcitiveAttentionVolume {
     global_spatial_refiner: AdaptiveGlobalRefiner,
@@ -383,11 +380,13 @@ impl GreatIgev {
         left_feats[0] = ops::narrow(&feat0_pair, 0, 0, 1)?;
         let stem_2x_left = ops::narrow(&stem_2x, 0, 0, 1)?;
         drop(feats);
+        trace.lap("features");
 
         let eav = self
             .excitive_attention_volume
             .forward(&feat0_pair, &left_feats, trace)?;
         drop(left_feats);
+        trace.lap("attention volume");
 
         let x = norm(left);
         let cnet = self.cnet.forward(&x)?;
@@ -404,6 +403,7 @@ impl GreatIgev {
         let mut net: [Tensor; 3] = net
             .try_into()
             .map_err(|_| ModelError::Input("context levels".into()))?;
+        trace.lap("context");
 
         let sampler = CombinedVolumeSampler::new(
             &eav.match_left,
@@ -455,7 +455,9 @@ impl GreatIgev {
         }
         let mask_feat =
             mask_feat.ok_or_else(|| ModelError::Input("iterations must be at least 1".into()))?;
+        trace.lap("GRU iterations");
         let up = self.upsample_disp(&disp, &mask_feat, &stem_2x_left)?;
+        trace.lap("upsampling");
         if iters == 1 {
             trace.put("gru_iter0.disp_up", &up);
         }

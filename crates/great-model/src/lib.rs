@@ -11,6 +11,7 @@ pub mod attention;
 pub mod encoder;
 mod error;
 pub mod igev;
+mod kind;
 pub mod layers;
 pub mod mobilenet;
 pub mod padder;
@@ -19,6 +20,7 @@ pub mod trace;
 pub mod update;
 
 pub use error::{ModelError, Result};
-pub use igev::{igev_optional_key, GreatIgev, IgevConfig, IgevOutput, IGEV_KEYS};
+pub use igev::{igev_optional_key, GreatIgev, IgevConfig, IgevOutput};
+pub use kind::{ModelKind, IGEV_KEYS, RAFT_KEYS, SELECTIVE_KEYS};
 pub use padder::InputPadder;
 pub use trace::Trace;

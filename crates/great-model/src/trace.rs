@@ -3,12 +3,15 @@
 
 use great_tensor::Tensor;
 use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
 
-/// Collects named intermediates when enabled; costs nothing but a branch when off.
+/// Collects named intermediates when enabled, and per-stage wall times when asked;
+/// costs nothing but a branch when off.
 #[derive(Debug, Default)]
 pub struct Trace {
     enabled: bool,
     tensors: BTreeMap<String, Tensor>,
+    laps: Option<(Instant, Vec<(&'static str, Duration)>)>,
 }
 
 impl Trace {
@@ -19,8 +22,30 @@ impl Trace {
     pub fn on() -> Self {
         Self {
             enabled: true,
-            tensors: BTreeMap::new(),
+            ..Self::default()
         }
+    }
+
+    /// No tensors, but wall time per stage (see [`Trace::lap`]).
+    pub fn timed() -> Self {
+        Self {
+            laps: Some((Instant::now(), Vec::new())),
+            ..Self::default()
+        }
+    }
+
+    /// Ends the stage `name`: records the time since the previous lap (or creation).
+    pub fn lap(&mut self, name: &'static str) {
+        if let Some((last, laps)) = &mut self.laps {
+            let now = Instant::now();
+            laps.push((name, now - *last));
+            *last = now;
+        }
+    }
+
+    /// Stage times recorded by [`Trace::lap`], in order.
+    pub fn laps(&self) -> &[(&'static str, Duration)] {
+        self.laps.as_ref().map_or(&[], |(_, l)| l.as_slice())
     }
 
     pub fn enabled(&self) -> bool {
