@@ -13,6 +13,11 @@
 //! rayon over independent output blocks so that every output element is computed by the
 //! same sequence of f32 operations for any thread count: results are bit-identical
 //! whether one thread runs or sixteen.
+//!
+//! There is no hand-written SIMD yet: matrixmultiply selects its AVX-512 / AVX2+FMA /
+//! SSE micro-kernel at run time (so a portable binary still uses AVX-512), and the direct
+//! loops (depthwise conv, sampling) already beat torch as plain Rust. docs/performance.md
+//! has the measurements.
 
 mod attention;
 mod conv;
