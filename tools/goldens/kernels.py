@@ -151,4 +151,5 @@ put("grid_sample_1d.edges", input=inp, xs=xs, out=out.squeeze(2))
 
 os.makedirs(os.path.dirname(OUT), exist_ok=True)
 save_file(T, OUT)
+assert os.path.getsize(OUT) < 2 << 20, "kernel goldens must stay under 2 MB"
 print(f"wrote {OUT}: {len(T)} tensors, {os.path.getsize(OUT)} bytes")
