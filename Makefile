@@ -1,0 +1,53 @@
+# great-infer: build, test, goldens, benchmarks. `make help` lists the targets.
+# Targets that regenerate goldens or run torch need a Python with torch (tools/README.md);
+# the tests and CI never do.
+PYTHON ?= /opt/torchenv/bin/python
+CARGO  ?= cargo
+PAIR   := testdata/official/e2e/left.png testdata/official/e2e/right.png
+
+.PHONY: help build demo test lint golden check-official bench bench-kernels test-tools ci
+
+help:
+	@echo "build          release binary target/release/great-infer"
+	@echo "demo           run great-infer on the bundled pair (synth-v1 weights) -> disp.pfm, disp_preview.png"
+	@echo "test           the whole test suite (no torch needed)"
+	@echo "lint           rustfmt --check and clippy -D warnings"
+	@echo "golden         regenerate every golden under testdata/ from torch (needs PYTHON with torch)"
+	@echo "check-official our torch reference against the authors' golden outputs"
+	@echo "bench          great-infer vs the torch reference, 384x1248, 32 iterations, 2 threads"
+	@echo "bench-kernels  conv / GEMM GFLOP/s of ours and torch on GREAT-IGEV's real shapes"
+	@echo "test-tools     tests of the Python tools (needs torch)"
+
+build:
+	$(CARGO) build --release -p great-infer
+
+demo: build
+	./target/release/great-infer --weights synth:0 --timings $(PAIR) -o disp.pfm --preview disp_preview.png
+
+test:
+	$(CARGO) test --workspace
+
+lint:
+	$(CARGO) fmt --all -- --check
+	$(CARGO) clippy --workspace --all-targets -- -D warnings
+
+golden:
+	$(PYTHON) tools/goldens/tensor_ops.py
+	$(PYTHON) tools/goldens/kernels.py
+	$(PYTHON) tools/gen_synth_vectors.py
+	$(PYTHON) tools/gen_model_goldens.py
+
+check-official:
+	$(PYTHON) tools/check_official.py
+
+bench: build
+	$(PYTHON) tools/bench_compare.py
+
+bench-kernels:
+	$(CARGO) run --release -p great-kernels --example bench_kernels
+	$(PYTHON) tools/bench_kernels_torch.py
+
+test-tools:
+	$(PYTHON) tools/test_export_checkpoint.py
+
+ci: lint test
