@@ -1,1 +1,95 @@
-//! great-io (in progress).
+//! great-io: the files at both ends of a great-infer run.
+//!
+//! In: stereo images (PNG, JPEG, TIFF, PNM) become the `[1, 3, H, W]` tensor of 0..255
+//! values the networks expect, with grayscale, alpha and 16-bit images reduced to 8-bit RGB
+//! by one documented rule ([`read_image`]). Out: a disparity map `[H, W]` is written in the
+//! format its extension names ([`write_disparity`]): `.pfm` (Middlebury), `.png` (KITTI
+//! 16-bit), `.exr` (float32) or `.npy` (NumPy), plus an optional colour preview
+//! ([`write_colormap_png`]). Every writer encodes in memory, writes a temporary file beside
+//! the target and renames it into place, so a failed run never leaves a partial or stray
+//! file. Every error is an [`IoError`] that names the file; nothing here panics on user input.
+
+mod atomic;
+mod colormap;
+mod error;
+mod pfm;
+mod read;
+mod write;
+
+pub use colormap::{cubehelix, write_colormap_png};
+pub use error::IoError;
+pub use pfm::{decode_pfm, encode_pfm, read_pfm, write_pfm};
+pub use read::{image_to_tensor, read_image};
+pub use write::{
+    encode_exr, encode_kitti_png, encode_npy, kitti_u16, write_exr, write_kitti_png, write_npy,
+};
+
+use great_tensor::Tensor;
+use std::path::Path;
+
+/// The output formats, chosen by file extension (case-insensitive).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DisparityFormat {
+    /// `.pfm`: float32, Middlebury layout.
+    Pfm,
+    /// `.png`: KITTI uint16, `round(d * 256)`, 0 = invalid.
+    KittiPng,
+    /// `.exr`: single-channel float32 OpenEXR.
+    Exr,
+    /// `.npy`: float32 `[H, W]` NumPy array.
+    Npy,
+}
+
+impl DisparityFormat {
+    /// The format an output path's extension selects.
+    pub fn from_path(path: &Path) -> Result<Self, IoError> {
+        let ext = path
+            .extension()
+            .map(|e| e.to_string_lossy().to_ascii_lowercase())
+            .unwrap_or_default();
+        match ext.as_str() {
+            "pfm" => Ok(Self::Pfm),
+            "png" => Ok(Self::KittiPng),
+            "exr" => Ok(Self::Exr),
+            "npy" => Ok(Self::Npy),
+            _ => Err(IoError::UnsupportedExtension {
+                path: path.to_path_buf(),
+                ext,
+            }),
+        }
+    }
+}
+
+/// Writes a disparity map (`[H, W]`, `[1, H, W]` or `[1, 1, H, W]`) in the format its
+/// extension selects, atomically. The extension is checked before anything is encoded.
+pub fn write_disparity(path: impl AsRef<Path>, disp: &Tensor) -> Result<(), IoError> {
+    let path = path.as_ref();
+    match DisparityFormat::from_path(path)? {
+        DisparityFormat::Pfm => write_pfm(path, disp),
+        DisparityFormat::KittiPng => write_kitti_png(path, disp),
+        DisparityFormat::Exr => write_exr(path, disp),
+        DisparityFormat::Npy => write_npy(path, disp),
+    }
+}
+
+/// (H, W) of a single map: leading axes of size 1 are allowed (the model's `[1, 1, H, W]`),
+/// anything with more than one map, or an empty one, is an error.
+pub(crate) fn map_dims(path: &Path, t: &Tensor) -> Result<(usize, usize), IoError> {
+    let s = t.shape();
+    let err = |msg: &str| IoError::Shape {
+        path: path.to_path_buf(),
+        shape: s.to_vec(),
+        msg: msg.into(),
+    };
+    if s.len() < 2 {
+        return Err(err("need [H, W], [1, H, W] or [1, 1, H, W]"));
+    }
+    if s[..s.len() - 2].iter().any(|&d| d != 1) {
+        return Err(err("more than one map; leading axes must have size 1"));
+    }
+    let (h, w) = (s[s.len() - 2], s[s.len() - 1]);
+    if h == 0 || w == 0 {
+        return Err(err("empty map"));
+    }
+    Ok((h, w))
+}
