@@ -8,7 +8,10 @@ defaults to testdata/bench/{left,right}.png: the official testdata/official/e2e 
 to 1248x384 with PIL bicubic (made here if missing; committed when < 2 MB, else written to a temp
 dir whose path is printed). Prints each run, then a machine-readable last line:
 
-  torch_ref seconds=<median of runs> peak_rss_mib=<getrusage maxrss> iters=32 threads=2 size=384x1248
+  torch_ref seconds=<median of runs> min_seconds=<fastest run> peak_rss_mib=<getrusage maxrss> iters=32 threads=2 size=384x1248
+
+On a shared machine the runs vary a lot (other processes on the same cores); min_seconds is the
+least disturbed figure.
 
 Note: the reference README says the authors' own code takes about 35 s and 4.3 GB on this
 machine for the same job (2 threads, 32 iterations, 384x1248).
@@ -81,7 +84,7 @@ def main() -> int:
             times.append(dt)
     rss_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
     print("note: the authors' code takes about 35 s and 4.3 GB here (reference README)")
-    print(f"torch_ref seconds={statistics.median(times):.2f} peak_rss_mib={rss_mib:.0f} "
+    print(f"torch_ref seconds={statistics.median(times):.2f} min_seconds={min(times):.2f} peak_rss_mib={rss_mib:.0f} "
           f"iters={a.iters} threads={a.threads} size={h}x{w}")
     return 0
 
