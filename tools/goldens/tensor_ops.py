@@ -186,7 +186,9 @@ def reductions() -> None:
 def norms() -> None:
     x = inp("batch_norm.x", rand(2, 5, 7, 9, scale=2.0, offset=0.3))
     mean = inp("batch_norm.mean", rand(5, scale=0.3))
-    var = inp("batch_norm.var", rand(5, scale=0.5, offset=1.0))
+    var = rand(5, scale=0.5, offset=1.0)
+    var[2] = 3e-5  # a channel where eps (1e-5) matters, so a wrong eps is caught
+    var = inp("batch_norm.var", var)
     w = inp("batch_norm.weight", rand(5, scale=0.2, offset=1.0))
     b = inp("batch_norm.bias", rand(5, scale=0.1))
     out("batch_norm.out", F.batch_norm(x, mean, var, w, b, training=False, eps=1e-5))
@@ -195,8 +197,10 @@ def norms() -> None:
     # case has a large mean relative to its spread, which breaks a one-pass f32 variance.
     for tag, shape, off in (("4d", (2, 3, 9, 11), 0.0), ("5d", (1, 2, 3, 5, 7), 0.0),
                             ("offset", (1, 2, 16, 24), 40.0),
-                            ("big", (1, 1, 48, 156), 5.0)):
-        x = inp(f"instance_norm.{tag}.x", rand(*shape, scale=1.5, offset=off))
+                            ("big", (1, 1, 48, 156), 5.0), ("small_var", (1, 2, 6, 9), 0.01)):
+        # small_var: variance ~5e-6, below eps, so the eps of 1e-5 shapes the result.
+        scale = 0.004 if tag == "small_var" else 1.5
+        x = inp(f"instance_norm.{tag}.x", rand(*shape, scale=scale, offset=off))
         out(f"instance_norm.{tag}.out", F.instance_norm(x, eps=1e-5))
 
     # LayerNorm over the channel axis of NCHW (GREAT's to_3d / to_4d pattern) with eps 1e-6,
@@ -219,6 +223,19 @@ def norms() -> None:
     params("layer_norm.c128.p", 1, 1)
     y = F.layer_norm(x.permute(0, 2, 3, 1), (128,), w, b, eps=1e-6).permute(0, 3, 1, 2)
     out("layer_norm.c128.out", y)
+    # Variance ~1e-6, comparable to eps: 1e-5 and 1e-6 give clearly different results, so a
+    # swapped eps fails. Channel axis with eps 1e-6, last axis with eps 1e-5.
+    x = inp("layer_norm.tiny_chan.x", rand(1, 16, 3, 4, scale=2e-3, offset=1e-3))
+    w = inp("layer_norm.tiny_chan.weight", rand(16, scale=0.3, offset=1.0))
+    b = inp("layer_norm.tiny_chan.bias", rand(16, scale=0.2))
+    params("layer_norm.tiny_chan.p", 1, 1)
+    y = F.layer_norm(x.permute(0, 2, 3, 1), (16,), w, b, eps=1e-6).permute(0, 3, 1, 2)
+    out("layer_norm.tiny_chan.out", y)
+    x = inp("layer_norm.tiny_last.x", rand(2, 3, 32, scale=2e-3, offset=-1e-3))
+    w = inp("layer_norm.tiny_last.weight", rand(32, scale=0.3, offset=1.0))
+    b = inp("layer_norm.tiny_last.bias", rand(32, scale=0.2))
+    params("layer_norm.tiny_last.p", 2, 10)
+    out("layer_norm.tiny_last.out", F.layer_norm(x, (32,), w, b, eps=1e-5))
 
 
 # ---------------------------------------------------------------- pooling

@@ -14,11 +14,11 @@ use std::path::Path;
 /// - 8-bit RGB: as is. 8-bit RGBA: alpha dropped.
 /// - 8-bit grayscale (with or without alpha): the gray value replicated to R, G and B.
 /// - 16-bit images: each sample becomes `value >> 8` (its high byte, truncating). This is
-///   exactly what Pillow (checked with 13.0) does when it opens a 16-bit RGB/RGBA PNG (it unpacks to 8 bits by
-///   keeping the most significant byte). For 16-bit *grayscale* Pillow keeps 16 bits and the
-///   upstream `astype(np.uint8)` then wraps modulo 256 (keeps the low byte), which turns a
-///   smooth image into noise; we deliberately use the high byte there too, so all 16-bit
-///   images follow one rule.
+///   exactly what Pillow (checked with 13.0) does when it opens a 16-bit RGB/RGBA PNG: it
+///   unpacks to 8 bits keeping the most significant byte. For 16-bit *grayscale* Pillow keeps
+///   16 bits (mode `I;16`) and the upstream `astype(np.uint8)` then wraps modulo 256 (keeps
+///   the low byte), which turns a smooth image into noise; we deliberately use the high byte
+///   there too, so all 16-bit images follow one rule.
 /// - Anything else the decoder yields (float TIFF, ...) goes through the `image` crate's own
 ///   8-bit RGB conversion. Palette images are expanded to their colours.
 ///

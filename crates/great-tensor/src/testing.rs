@@ -28,6 +28,16 @@ pub const REDUCTION: Tolerance = Tolerance {
     abs: 2e-5,
     rel: 2e-5,
 };
+/// Softmax outputs (probabilities), element by element. Each p_i = exp(x_i - m) / S: the
+/// rounding of x_i - m (|x_i - m| * 2^-24, with |x_i - m| <= ~40 in the goldens) becomes a
+/// relative error of exp, and the f32 sum S of n <= ~300 terms adds <= n * 2^-24 / 2 in the
+/// typical case; together well under 2e-5 *relative*. The absolute part is tiny on purpose:
+/// REDUCTION's 2e-5 would accept any error below 2e-5 in a probability, which hides the
+/// sink-competition +1e-6 (a plain softmax would pass as a sink softmax).
+pub const PROBABILITY: Tolerance = Tolerance {
+    abs: 1e-9,
+    rel: 2e-5,
+};
 /// Dot products of length K up to ~5000 (convolutions, GEMM, attention) with unit-scale
 /// inputs: the f32 error of a K-term sum is about sqrt(K) * 6e-8 * sum|a_i b_i|, i.e.
 /// ~1e-5 relative to the terms for K = 5000.

@@ -9,7 +9,7 @@
 
 use great_tensor::ops::{self, Pool2d};
 use great_tensor::testing::{
-    assert_close, diff_stats, load_golden, testdata, Tolerance, ELEMENTWISE, REDUCTION,
+    assert_close, diff_stats, load_golden, testdata, Tolerance, ELEMENTWISE, PROBABILITY, REDUCTION,
 };
 use great_tensor::Tensor;
 use std::cell::RefCell;
@@ -218,30 +218,30 @@ fn check_reductions(g: &Goldens) {
         g.close(
             &format!("softmax.ax{axis}.out"),
             &ops::softmax(x, a).unwrap(),
-            REDUCTION,
+            PROBABILITY,
         );
         g.close(
             &format!("sink_softmax.ax{axis}.out"),
             &ops::sink_softmax(x, a, 1e-6).unwrap(),
-            REDUCTION,
+            PROBABILITY,
         );
     }
     let x = g.t("softmax.row312.x");
     g.close(
         "softmax.row312.out",
         &ops::softmax(x, 1).unwrap(),
-        REDUCTION,
+        PROBABILITY,
     );
     g.close(
         "sink_softmax.row312.out",
         &ops::sink_softmax(x, 1, 1e-6).unwrap(),
-        REDUCTION,
+        PROBABILITY,
     );
     let x = g.t("sink_softmax.vol.x");
     g.close(
         "sink_softmax.vol.out",
         &ops::sink_softmax(x, 1, 1e-6).unwrap(),
-        REDUCTION,
+        PROBABILITY,
     );
 
     let x = g.t("reduce.x");
@@ -269,7 +269,7 @@ fn check_norms(g: &Goldens) {
     let v = |n: &str| g.t(&format!("batch_norm.{n}")).data().to_vec();
     let y = ops::batch_norm(x, &v("mean"), &v("var"), &v("weight"), &v("bias"), 1e-5).unwrap();
     g.close("batch_norm.out", &y, ELEMENTWISE);
-    for tag in ["4d", "5d", "offset", "big"] {
+    for tag in ["4d", "5d", "offset", "big", "small_var"] {
         let x = g.t(&format!("instance_norm.{tag}.x"));
         let y = ops::instance_norm(x, 1e-5).unwrap();
         g.close(&format!("instance_norm.{tag}.out"), &y, REDUCTION);
@@ -277,7 +277,7 @@ fn check_norms(g: &Goldens) {
         ops::instance_norm_(&mut z, 1e-5).unwrap();
         assert_eq!(z, y, "instance_norm_ must equal instance_norm");
     }
-    for tag in ["chan", "last", "c128"] {
+    for tag in ["chan", "last", "c128", "tiny_chan", "tiny_last"] {
         let x = g.t(&format!("layer_norm.{tag}.x"));
         let w = g.t(&format!("layer_norm.{tag}.weight")).data().to_vec();
         let b = g.t(&format!("layer_norm.{tag}.bias")).data().to_vec();
@@ -439,4 +439,62 @@ fn every_golden_tensor_is_checked() {
         unused.is_empty(),
         "golden tensors never checked: {unused:?}"
     );
+}
+
+/// The goldens and tolerances are sharp enough to reject the plausible wrong versions of an
+/// op: plain softmax for sink softmax, a swapped LayerNorm eps, a missing InstanceNorm or
+/// BatchNorm eps, count_include_pad ignored, nearest for bilinear.
+#[test]
+fn goldens_reject_near_misses() {
+    let g = Goldens::load();
+    let rejects = |name: &str, wrong: &Tensor, tol: Tolerance| {
+        let s = diff_stats(wrong.data(), g.t(name).data(), tol);
+        assert!(
+            s.worst_ratio > 1.0,
+            "{name}: a wrong op passes (ratio {})",
+            s.worst_ratio
+        );
+    };
+    let x = g.t("sink_softmax.vol.x");
+    rejects(
+        "sink_softmax.vol.out",
+        &ops::softmax(x, 1).unwrap(),
+        PROBABILITY,
+    );
+    let x = g.t("softmax.row312.x");
+    rejects(
+        "sink_softmax.row312.out",
+        &ops::softmax(x, 1).unwrap(),
+        PROBABILITY,
+    );
+
+    for (tag, wrong_eps) in [("tiny_chan", 1e-5), ("tiny_last", 1e-6)] {
+        let x = g.t(&format!("layer_norm.{tag}.x"));
+        let w = g.t(&format!("layer_norm.{tag}.weight")).data().to_vec();
+        let b = g.t(&format!("layer_norm.{tag}.bias")).data().to_vec();
+        let axis = g.usizes(&format!("layer_norm.{tag}.p"))[0];
+        let y = ops::layer_norm_axis(x, axis, &w, &b, wrong_eps).unwrap();
+        rejects(&format!("layer_norm.{tag}.out"), &y, REDUCTION);
+    }
+    let x = g.t("instance_norm.small_var.x");
+    let y = ops::instance_norm(x, 0.0).unwrap();
+    rejects("instance_norm.small_var.out", &y, REDUCTION);
+    let v = |n: &str| g.t(&format!("batch_norm.{n}")).data().to_vec();
+    let y = ops::batch_norm(
+        g.t("batch_norm.x"),
+        &v("mean"),
+        &v("var"),
+        &v("weight"),
+        &v("bias"),
+        0.0,
+    )
+    .unwrap();
+    rejects("batch_norm.out", &y, ELEMENTWISE);
+
+    let x = g.t("avg_pool.exclude_pad.x");
+    let y = ops::avg_pool2d(x, Pool2d::square(3, 2, 1)).unwrap();
+    rejects("avg_pool.exclude_pad.out", &y, ELEMENTWISE);
+    let x = g.t("bilinear.up_frac.x");
+    let y = ops::interpolate_nearest(x, 11, 17).unwrap();
+    rejects("bilinear.up_frac.out", &y, ELEMENTWISE);
 }
