@@ -2,7 +2,9 @@
 
 use crate::attention::TransformerBlock;
 use crate::encoder::MultiBasicEncoder;
-use crate::layers::{Act, BasicConv, Conv2d, Conv2x, Conv3d, ConvSpec, ConvTranspose, Norm};
+use crate::layers::{
+    Act, BasicConv, Conv2d, Conv2x, Conv3d, ConvKind, ConvSpec, ConvTranspose, Norm,
+};
 use crate::mobilenet::Mobilenetv2Encoder;
 use crate::padder::InputPadder;
 use crate::refiners::{
@@ -111,8 +113,7 @@ impl ExcitiveAttentionVolume {
                 &vb.pp("fuse_stem"),
                 groups,
                 groups,
-                true,
-                false,
+                ConvKind::Conv3d,
                 ConvSpec {
                     k: (1, 5, 5),
                     stride: (1, 1, 1),
@@ -259,7 +260,7 @@ pub struct GreatIgev {
 impl GreatIgev {
     /// Builds the network from `weights` (keys without `module.`).
     pub fn load(weights: &Weights, cfg: IgevConfig) -> Result<Self> {
-        if cfg.max_disp == 0 || cfg.max_disp % 32 != 0 {
+        if cfg.max_disp == 0 || !cfg.max_disp.is_multiple_of(32) {
             return Err(ModelError::Input(format!(
                 "max disparity must be a positive multiple of 32 (the volume is halved three times at 1/4 resolution), got {}",
                 cfg.max_disp

@@ -308,6 +308,17 @@ pub enum Norm {
     None,
 }
 
+/// Which convolution a BasicConv wraps.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ConvKind {
+    Conv2d,
+    Conv3d,
+    /// ConvTranspose2d, kernel 4, stride 2, padding 1.
+    Deconv2d,
+    /// ConvTranspose3d, kernel 4, stride 2, padding 1.
+    Deconv3d,
+}
+
 /// `BasicConv` / `BasicConvIN`: conv (no bias) -> BN or IN -> LeakyReLU(0.01), each optional.
 pub struct BasicConv {
     conv: ConvAny,
@@ -316,22 +327,26 @@ pub struct BasicConv {
 }
 
 impl BasicConv {
-    /// `deconv` selects the transposed conv (kernel 4, stride 2, padding 1).
+    /// `spec` is ignored for the transposed kinds (always kernel 4, stride 2, padding 1).
     pub fn load(
         vb: &WeightPath<'_>,
         cin: usize,
         cout: usize,
-        is_3d: bool,
-        deconv: bool,
+        kind: ConvKind,
         spec: ConvSpec,
         norm: Norm,
         relu: bool,
     ) -> Result<Self> {
         let cv = vb.pp("conv");
-        let mut conv = if deconv {
-            ConvAny::T(ConvTranspose::load(&cv, cin, cout, is_3d, false)?)
-        } else if is_3d {
-            ConvAny::D3(Conv3d::load(
+        let mut conv = match kind {
+            ConvKind::Deconv2d | ConvKind::Deconv3d => ConvAny::T(ConvTranspose::load(
+                &cv,
+                cin,
+                cout,
+                kind == ConvKind::Deconv3d,
+                false,
+            )?),
+            ConvKind::Conv3d => ConvAny::D3(Conv3d::load(
                 &cv,
                 cin,
                 cout,
@@ -339,9 +354,8 @@ impl BasicConv {
                 spec.stride,
                 spec.padding,
                 false,
-            )?)
-        } else {
-            ConvAny::D2(Conv2d::load(
+            )?),
+            ConvKind::Conv2d => ConvAny::D2(Conv2d::load(
                 &cv,
                 cin,
                 cout,
@@ -351,7 +365,7 @@ impl BasicConv {
                     (spec.padding.1, spec.padding.2),
                 ),
                 false,
-            )?)
+            )?),
         };
         if norm == Norm::Batch {
             let bn = vb.pp("bn");
@@ -377,8 +391,7 @@ impl BasicConv {
             vb,
             cin,
             cout,
-            false,
-            false,
+            ConvKind::Conv2d,
             ConvSpec::cube(k, s, p),
             Norm::Batch,
             true,
@@ -398,8 +411,7 @@ impl BasicConv {
             vb,
             cin,
             cout,
-            false,
-            false,
+            ConvKind::Conv2d,
             ConvSpec::cube(k, s, p),
             Norm::Instance,
             true,
@@ -408,7 +420,7 @@ impl BasicConv {
 
     /// 3-D, BatchNorm + LeakyReLU.
     pub fn bn3d(vb: &WeightPath<'_>, cin: usize, cout: usize, spec: ConvSpec) -> Result<Self> {
-        Self::load(vb, cin, cout, true, false, spec, Norm::Batch, true)
+        Self::load(vb, cin, cout, ConvKind::Conv3d, spec, Norm::Batch, true)
     }
 
     /// # Shapes
@@ -438,8 +450,7 @@ impl Conv2x {
             &vb.pp("conv1"),
             cin,
             cout,
-            false,
-            true,
+            ConvKind::Deconv2d,
             ConvSpec::cube(4, 2, 1),
             norm,
             true,
@@ -448,8 +459,7 @@ impl Conv2x {
             &vb.pp("conv2"),
             cout * 2,
             cout * 2,
-            false,
-            false,
+            ConvKind::Conv2d,
             ConvSpec::cube(3, 1, 1),
             norm,
             true,

@@ -5,7 +5,7 @@
 use crate::attention::{
     FeedForwardLayer, OutlookAttentionLayer, VolumeTransformerBlock, WindowAttentionLayer,
 };
-use crate::layers::{Act, BasicConv, Conv2d, ConvSpec, ConvTranspose, Norm};
+use crate::layers::{Act, BasicConv, Conv2d, ConvKind, ConvSpec, ConvTranspose, Norm};
 use crate::trace::Trace;
 use crate::Result;
 use great_tensor::{ops, Tensor};
@@ -281,8 +281,7 @@ impl ExcitiveAttentionHourglassEncoder {
                 &vb.pp(name),
                 cin,
                 cout,
-                true,
-                true,
+                ConvKind::Deconv3d,
                 ConvSpec::cube(4, 2, 1),
                 Norm::Batch,
                 true,

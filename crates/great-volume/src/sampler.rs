@@ -27,7 +27,7 @@ fn halve_last(x: &Tensor) -> Result<Tensor> {
     let r = x.rank();
     let w = x.shape()[r - 1];
     let wo = w / 2;
-    let rows = if w == 0 { 0 } else { x.len() / w };
+    let rows = x.len().checked_div(w).unwrap_or(0);
     let mut shape = x.shape().to_vec();
     shape[r - 1] = wo;
     let mut out = vec![0f32; rows * wo];
