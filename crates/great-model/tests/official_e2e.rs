@@ -25,7 +25,10 @@ fn run(iters: usize) {
     // init_disp comes before any GRU iteration; it gets the rule's bound on the max.
     let t_init = common::torch_init_error(&stats, &case);
     eprintln!("init max {init_max:.3e} (torch f32 {t_init:.3e})");
-    assert!(init_max <= (8.0 * t_init).max(1e-3), "init_disp max error {init_max}");
+    assert!(
+        init_max <= (8.0 * t_init).max(1e-3),
+        "init_disp max error {init_max}"
+    );
 }
 
 #[test]

@@ -13,17 +13,26 @@ fn case(pair: &str, seed: u64, iters: usize) {
     let left = common::load_rgb(&dir.join(format!("{pair}_left.png")));
     let right = common::load_rgb(&dir.join(format!("{pair}_right.png")));
     let model = common::synth_igev(seed);
-    let out = model.infer(&left, &right, iters, &mut Trace::off()).unwrap();
+    let out = model
+        .infer(&left, &right, iters, &mut Trace::off())
+        .unwrap();
     let tag = format!("s{seed}_it{iters}");
     let truth = &golden[&format!("disp_{tag}_f64")];
     assert_eq!(out.disparity.len(), truth.len(), "{pair}: output size");
     let name = format!("great_igev_{pair}_{tag}");
-    common::accept(&name, common::err_stats(out.disparity.data(), truth.data()), common::torch_f32_error(&stats, &name));
+    common::accept(
+        &name,
+        common::err_stats(out.disparity.data(), truth.data()),
+        common::torch_f32_error(&stats, &name),
+    );
     let init = &golden[&format!("init_{tag}_f64")];
     assert_eq!(out.init_disp.shape(), init.shape());
     let (_, _, init_max) = common::err_stats(out.init_disp.data(), init.data());
     let t_init = common::torch_init_error(&stats, &name);
-    assert!(init_max <= (8.0 * t_init).max(1e-3), "{name}: init_disp max error {init_max:.3e} (torch f32 {t_init:.3e})");
+    assert!(
+        init_max <= (8.0 * t_init).max(1e-3),
+        "{name}: init_disp max error {init_max:.3e} (torch f32 {t_init:.3e})"
+    );
 }
 
 #[test]

@@ -76,14 +76,22 @@ pub fn accept(name: &str, ours: (f64, f64, f64), torch: (f64, f64, f64)) {
 /// error_stats.json written by the reference tools.
 pub fn torch_f32_error(stats: &serde_json::Value, case: &str) -> (f64, f64, f64) {
     let c = &stats[case];
-    let f = |k: &str| c[k].as_f64().unwrap_or_else(|| panic!("{case}.{k} missing in error_stats.json"));
+    let f = |k: &str| {
+        c[k].as_f64()
+            .unwrap_or_else(|| panic!("{case}.{k} missing in error_stats.json"))
+    };
     (f("disp_meanabs"), f("disp_p99abs"), f("disp_maxabs"))
 }
 
 pub fn torch_init_error(stats: &serde_json::Value, case: &str) -> f64 {
-    stats[case]["init_maxabs"].as_f64().unwrap_or_else(|| panic!("{case}.init_maxabs missing"))
+    stats[case]["init_maxabs"]
+        .as_f64()
+        .unwrap_or_else(|| panic!("{case}.init_maxabs missing"))
 }
 
 pub fn read_json(path: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
+    serde_json::from_str(
+        &std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())),
+    )
+    .unwrap()
 }
