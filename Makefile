@@ -36,6 +36,7 @@ golden:
 	$(PYTHON) tools/goldens/kernels.py
 	$(PYTHON) tools/gen_synth_vectors.py
 	$(PYTHON) tools/gen_model_goldens.py
+	$(PYTHON) tools/gen_intermediate_tolerances.py
 
 check-official:
 	$(PYTHON) tools/check_official.py
