@@ -361,6 +361,9 @@ impl GreatIgev {
         iters: usize,
         trace: &mut Trace,
     ) -> Result<(Tensor, Tensor)> {
+        if iters == 0 {
+            return Err(ModelError::Input("iterations must be at least 1".into()));
+        }
         let norm = |x: &Tensor| x.map(|v| 2.0 * (v / 255.0) - 1.0);
         let pair = ops::cat(&[&norm(left), &norm(right)], 0)?;
 
@@ -424,7 +427,6 @@ impl GreatIgev {
         }
         drop(eav.volume);
         let mut disp = eav.init_disp.clone();
-        let mut mask_feat = None;
         for it in 0..iters {
             let name = format!("gru_iter{it}");
             let first = it == 0;
@@ -443,19 +445,19 @@ impl GreatIgev {
             let upd = self
                 .update_block
                 .forward(&mut net, &inp, &geo, &disp, t, &name)?;
-            ops::add_(&mut disp, &upd.delta)?;
+            ops::add_(&mut disp, &upd)?;
             if first {
                 for (i, n) in net.iter().enumerate() {
                     trace.put(format!("{name}.update_block.0.{i}"), n);
                 }
-                trace.put(format!("{name}.update_block.1"), &upd.mask_feat_4);
-                trace.put(format!("{name}.update_block.2"), &upd.delta);
+                trace.put_with(format!("{name}.update_block.1"), || {
+                    self.update_block.mask_features(&net[0]).ok()
+                });
+                trace.put(format!("{name}.update_block.2"), &upd);
                 trace.put(format!("{name}.disp_out_lowres"), &disp);
             }
-            mask_feat = Some(upd.mask_feat_4);
         }
-        let mask_feat =
-            mask_feat.ok_or_else(|| ModelError::Input("iterations must be at least 1".into()))?;
+        let mask_feat = self.update_block.mask_features(&net[0])?;
         trace.lap("GRU iterations");
         let up = self.upsample_disp(&disp, &mask_feat, &stem_2x_left)?;
         trace.lap("upsampling");

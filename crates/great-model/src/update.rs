@@ -97,12 +97,6 @@ pub struct BasicMultiUpdateBlock {
     mask_feat_4: Conv2d,
 }
 
-/// Result of one update: new delta disparity and the mask features for upsampling.
-pub struct UpdateOut {
-    pub delta: Tensor,
-    pub mask_feat_4: Tensor,
-}
-
 impl BasicMultiUpdateBlock {
     pub fn load(vb: &WeightPath<'_>, c: usize, cv_channels: usize) -> Result<Self> {
         Ok(Self {
@@ -116,7 +110,15 @@ impl BasicMultiUpdateBlock {
         })
     }
 
-    /// One iteration: gru16, gru08, motion encoder + gru04, heads. `net` is updated in place.
+    /// The mask features for context upsampling. In test mode only the last iteration's
+    /// are used, so they are computed once from the final hidden state instead of every
+    /// iteration (same values: they depend on net[0] alone).
+    pub fn mask_features(&self, net04: &Tensor) -> Result<Tensor> {
+        self.mask_feat_4.forward_act(net04, Act::Relu)
+    }
+
+    /// One iteration: gru16, gru08, motion encoder + gru04, disparity head; returns the
+    /// disparity update. `net` is updated in place.
     pub fn forward(
         &self,
         net: &mut [Tensor; 3],
@@ -125,7 +127,7 @@ impl BasicMultiUpdateBlock {
         disp: &Tensor,
         trace: &mut Trace,
         name: &str,
-    ) -> Result<UpdateOut> {
+    ) -> Result<Tensor> {
         net[2] = self.gru16.forward(&net[2], &inp[2], &[&pool2x(&net[1])?])?;
         net[1] = self.gru08.forward(
             &net[1],
@@ -140,7 +142,6 @@ impl BasicMultiUpdateBlock {
         let delta = self
             .disp_head2
             .forward(&self.disp_head1.forward_act(&net[0], Act::Relu)?)?;
-        let mask_feat_4 = self.mask_feat_4.forward_act(&net[0], Act::Relu)?;
-        Ok(UpdateOut { delta, mask_feat_4 })
+        Ok(delta)
     }
 }
