@@ -114,10 +114,31 @@ struct SynthArgs {
 
 fn main() {
     if let Err(e) = run() {
-        eprintln!("error: {e:#}");
+        eprintln!("error: {}", error_message(&e));
         std::process::exit(1);
     }
 }
+
+/// The error and its causes joined by ": ", like `{:#}`, but a cause whose text the
+/// message already holds is left out: several of the typed errors below print their
+/// source in their own message as well, which `{:#}` would show twice.
+fn error_message(e: &anyhow::Error) -> String {
+    let mut msg = String::new();
+    for cause in e.chain() {
+        let s = cause.to_string();
+        if msg.contains(&s) {
+            continue;
+        }
+        if !msg.is_empty() {
+            msg.push_str(": ");
+        }
+        msg.push_str(&s);
+    }
+    msg
+}
+
+/// The smallest input the command line accepts (README: "at least 32x32").
+const MIN_SIDE: usize = 32;
 
 fn run() -> Result<()> {
     let cli = Cli::parse();
@@ -168,6 +189,13 @@ fn load_engine(m: &ModelArgs) -> Result<Engine> {
     if m.iters == 0 {
         bail!("--iters must be at least 1");
     }
+    // Checked before a checkpoint of hundreds of MB is read.
+    if m.max_disp == 0 || !m.max_disp.is_multiple_of(32) {
+        bail!(
+            "--max-disp must be a positive multiple of 32, got {}",
+            m.max_disp
+        );
+    }
     let spec = m
         .weights
         .as_deref()
@@ -204,7 +232,10 @@ fn load_engine(m: &ModelArgs) -> Result<Engine> {
         (w, kind)
     };
     if kind != ModelKind::GreatIgev {
-        bail!("{kind} checkpoints are recognised but not supported yet; only great-igev runs in this version");
+        bail!(
+            "{}: this is a {kind} checkpoint; {kind} is recognised but not supported yet, only great-igev runs in this version",
+            weights.source()
+        );
     }
     let expected: Vec<(String, Vec<usize>)> = parse_key_list(kind.key_list())?
         .into_iter()
@@ -266,6 +297,14 @@ impl Engine {
                 r.shape()[2]
             );
         }
+        let (h, w) = (l.shape()[2], l.shape()[3]);
+        if h < MIN_SIDE || w < MIN_SIDE {
+            bail!(
+                "{} and {} are {w}x{h}: too small, the network needs at least {MIN_SIDE}x{MIN_SIDE} pixels",
+                left.display(),
+                right.display()
+            );
+        }
         let mut trace = if self.timings {
             Trace::timed()
         } else {
@@ -279,7 +318,11 @@ impl Engine {
         let disp = squeeze_map(out_t.disparity)?;
         great_io::write_disparity(out, &disp)?;
         if let Some(p) = preview {
-            great_io::write_colormap_png(p, &disp, None)?;
+            if let Err(e) = great_io::write_colormap_png(p, &disp, None) {
+                // The run failed: the disparity just written must not stay behind.
+                let _ = std::fs::remove_file(out);
+                return Err(e.into());
+            }
         }
         if self.timings {
             for (stage, d) in trace.laps() {
@@ -354,7 +397,15 @@ fn batch(a: BatchArgs) -> Result<()> {
             ))
         };
         if let Err(e) = res {
-            bar.println(format!("error: {}: {e:#}", left.display()));
+            // Not bar.println: that prints nothing when stderr is not a terminal (logs, CI).
+            let msg = error_message(&e);
+            let name = left.display().to_string();
+            let line = if msg.contains(&name) {
+                format!("error: {msg}")
+            } else {
+                format!("error: {name}: {msg}")
+            };
+            bar.suspend(|| eprintln!("{line}"));
             failed.push(left.clone());
         }
         bar.inc(1);
@@ -367,7 +418,7 @@ fn batch(a: BatchArgs) -> Result<()> {
         a.out_dir.display()
     );
     if !failed.is_empty() {
-        bail!("{} pairs failed", failed.len());
+        bail!("{} of {} pairs failed", failed.len(), names.len());
     }
     Ok(())
 }

@@ -1,0 +1,799 @@
+//! End-to-end tests of the `great-infer` binary: outputs against the torch goldens under
+//! the acceptance rule, every output format, `module.`-prefixed checkpoints, and the
+//! errors a user can run into (each must exit nonzero, say what is wrong with which file,
+//! never panic, and leave no output or temporary file behind).
+//!
+//! Every run uses the 64x128 crop of testdata/igev (or smaller images) and one GRU
+//! iteration unless a golden needs more, so the whole file runs in seconds.
+
+use great_tensor::testing::{load_golden_f64, testdata};
+use great_weights::synth::parse_key_list;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+const BIN: &str = env!("CARGO_BIN_EXE_great-infer");
+
+// ---------------------------------------------------------------------------------------
+// helpers
+
+/// A fresh, empty scratch folder for one test, removed again when the test passes (kept
+/// for a look when it fails). The weights files in them are tens of MB each.
+struct Scratch(PathBuf);
+
+impl std::ops::Deref for Scratch {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(&self.0);
+            // The per-process parent goes once the last test has cleaned up.
+            if let Some(parent) = self.0.parent() {
+                let _ = std::fs::remove_dir(parent);
+            }
+        }
+    }
+}
+
+fn scratch(name: &str) -> Scratch {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("great-infer-cli-{}", std::process::id()))
+        .join(name);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    Scratch(dir)
+}
+
+/// A fresh, empty folder `sub` inside `dir`.
+fn subdir(dir: &Path, sub: &str) -> PathBuf {
+    let d = dir.join(sub);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn pair(name: &str) -> (PathBuf, PathBuf) {
+    (
+        testdata(&format!("igev/{name}_left.png")),
+        testdata(&format!("igev/{name}_right.png")),
+    )
+}
+
+fn run<I, S>(args: I) -> Output
+where
+    I: IntoIterator<Item = S>,
+    S: AsRef<std::ffi::OsStr>,
+{
+    Command::new(BIN)
+        .args(args)
+        .output()
+        .expect("great-infer starts")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Asserts a clean success (exit 0, no panic) and returns stderr.
+#[track_caller]
+fn assert_ok(o: &Output) -> String {
+    let err = stderr(o);
+    assert!(
+        o.status.success(),
+        "great-infer failed ({:?}):\n{err}",
+        o.status
+    );
+    assert!(!err.contains("panicked"), "panic on stderr:\n{err}");
+    err
+}
+
+/// Asserts a clean failure: a nonzero exit code (not a signal), no panic, and every word
+/// of `words` in stderr (case-insensitive). Returns stderr.
+#[track_caller]
+fn assert_fails(o: &Output, words: &[&str]) -> String {
+    let err = stderr(o);
+    assert!(
+        !o.status.success(),
+        "great-infer should have failed:\n{err}"
+    );
+    assert!(
+        matches!(o.status.code(), Some(c) if c != 0),
+        "exit status {:?} (killed?):\n{err}",
+        o.status
+    );
+    assert!(!err.contains("panicked"), "panic on stderr:\n{err}");
+    assert!(err.contains("error"), "no error message on stderr:\n{err}");
+    let lower = err.to_lowercase();
+    for w in words {
+        assert!(
+            lower.contains(&w.to_lowercase()),
+            "stderr lacks {w:?}:\n{err}"
+        );
+    }
+    err
+}
+
+/// The names in a folder (temporary files included: they start with a dot).
+fn entries(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    v.sort();
+    v
+}
+
+#[track_caller]
+fn assert_empty(dir: &Path) {
+    let e = entries(dir);
+    assert!(
+        e.is_empty(),
+        "{} should be empty, holds {e:?}",
+        dir.display()
+    );
+}
+
+/// The IGEV key list of testdata/keys (the official checkpoint format).
+fn igev_key_list() -> Vec<(String, Vec<usize>, String)> {
+    let text = std::fs::read_to_string(testdata("keys/great_igev.txt")).unwrap();
+    parse_key_list(&text).unwrap()
+}
+
+/// (mean, p99, max) of |ours - truth|; a non-finite value of ours counts as infinite.
+fn err_stats(ours: &[f32], truth: &[f64]) -> (f64, f64, f64) {
+    assert_eq!(ours.len(), truth.len(), "length");
+    let mut d: Vec<f64> = ours
+        .iter()
+        .zip(truth)
+        .map(|(&a, &b)| {
+            if a.is_finite() {
+                (a as f64 - b).abs()
+            } else {
+                f64::INFINITY
+            }
+        })
+        .collect();
+    let mean = d.iter().sum::<f64>() / d.len() as f64;
+    d.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let p99 = d[((d.len() as f64 * 0.99).ceil() as usize).saturating_sub(1)];
+    (mean, p99, d[d.len() - 1])
+}
+
+/// torch-f32's (mean, p99, max) error against float64 for a case of error_stats.json.
+fn torch_error(case: &str) -> (f64, f64, f64) {
+    let path = testdata("igev/error_stats.json");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let f = |k: &str| {
+        v[case][k]
+            .as_f64()
+            .unwrap_or_else(|| panic!("{case}.{k} missing in {}", path.display()))
+    };
+    (f("disp_meanabs"), f("disp_p99abs"), f("disp_maxabs"))
+}
+
+/// The limits of the acceptance rule for torch-f32 error t.
+fn limits(t: (f64, f64, f64)) -> (f64, f64, f64) {
+    (
+        (4.0 * t.0).max(2e-5),
+        (4.0 * t.1).max(1e-4),
+        (8.0 * t.2).max(1e-3),
+    )
+}
+
+/// The acceptance rule of the reference README against the `_f64` golden.
+#[track_caller]
+fn assert_accepted(what: &str, ours: &[f32], truth: &[f64], case: &str) {
+    let e = err_stats(ours, truth);
+    let l = limits(torch_error(case));
+    assert!(
+        e.0 <= l.0 && e.1 <= l.1 && e.2 <= l.2,
+        "{what} vs {case}: mean {:.3e} p99 {:.3e} max {:.3e} outside the limits {:.3e} {:.3e} {:.3e}",
+        e.0,
+        e.1,
+        e.2,
+        l.0,
+        l.1,
+        l.2
+    );
+}
+
+/// The float64 golden disparity `name` of testdata/igev/<pair>.safetensors, [H, W].
+fn golden(pair: &str, name: &str) -> (Vec<usize>, Vec<f64>) {
+    load_golden_f64(&testdata(&format!("igev/{pair}.safetensors")), name)
+}
+
+/// Runs synth:0, 1 iteration, on crop64x128 into `out` with extra arguments.
+fn run_crop64(out: &Path, extra: &[&str]) -> Output {
+    let (l, r) = pair("crop64x128");
+    let mut args: Vec<std::ffi::OsString> = ["--weights", "synth:0", "--iters", "1"]
+        .iter()
+        .map(Into::into)
+        .collect();
+    args.extend(extra.iter().map(Into::into));
+    args.extend([l.into(), r.into(), "-o".into(), out.into()]);
+    run(args)
+}
+
+/// Writes a gray 8-bit RGB PNG of `w x h`.
+fn write_png(path: &Path, w: u32, h: u32) {
+    image::RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 7) as u8, (y * 5) as u8, 90]))
+        .save(path)
+        .unwrap();
+}
+
+// ---------------------------------------------------------------------------------------
+// 1. happy path
+
+#[test]
+fn pfm_matches_golden_with_preview_and_timings() {
+    let dir = scratch("pfm");
+    let out = dir.join("disp.pfm");
+    let preview = dir.join("preview.png");
+    let o = run_crop64(&out, &["--timings", "--preview", preview.to_str().unwrap()]);
+    let err = assert_ok(&o);
+
+    let disp = great_io::read_pfm(&out).unwrap();
+    let (shape, truth) = golden("crop64x128", "disp_s0_it1_f64");
+    assert_eq!(shape, [64, 128]);
+    assert_eq!(disp.shape(), [64, 128], "output has the input size");
+    assert_accepted(
+        "disp.pfm",
+        disp.data(),
+        &truth,
+        "great_igev_crop64x128_s0_it1",
+    );
+
+    let img = image::open(&preview).unwrap();
+    assert_eq!((img.width(), img.height()), (128, 64), "preview size");
+    assert_eq!(img.color(), image::ColorType::Rgb8);
+
+    for stage in [
+        "loaded great-igev",
+        "features",
+        "attention volume",
+        "context",
+        "GRU iterations",
+        "upsampling",
+        "total",
+        "peak memory",
+    ] {
+        assert!(err.contains(stage), "--timings lacks {stage:?}:\n{err}");
+    }
+    let mib = err
+        .lines()
+        .find(|l| l.contains("peak memory"))
+        .and_then(|l| l.split_whitespace().nth(2))
+        .and_then(|v| v.parse::<f64>().ok())
+        .unwrap_or_else(|| panic!("no peak memory figure:\n{err}"));
+    assert!(mib > 1.0 && mib < 4096.0, "peak memory {mib} MiB");
+    assert_eq!(
+        entries(&dir),
+        ["disp.pfm", "preview.png"],
+        "no temporary left"
+    );
+}
+
+#[test]
+fn kitti_png_output() {
+    let dir = scratch("kitti");
+    let out = dir.join("disp.png");
+    assert_ok(&run_crop64(&out, &[]));
+    let g = match image::open(&out).unwrap() {
+        image::DynamicImage::ImageLuma16(g) => g,
+        other => panic!("expected 16-bit grayscale, got {:?}", other.color()),
+    };
+    assert_eq!(g.dimensions(), (128, 64));
+    let (_, truth) = golden("crop64x128", "disp_s0_it1_f64");
+    let lim = limits(torch_error("great_igev_crop64x128_s0_it1")).2;
+    for (i, (&k, &t)) in g.as_raw().iter().zip(&truth).enumerate() {
+        // round(d * 256) of a d within the acceptance rule's max of the truth.
+        assert!(
+            (k as f64 - t * 256.0).abs() <= 0.5 + 256.0 * lim,
+            "pixel {i}: KITTI {k} for a true disparity {t}"
+        );
+    }
+    assert_eq!(entries(&dir), ["disp.png"]);
+}
+
+#[test]
+fn npy_output() {
+    let dir = scratch("npy");
+    let out = dir.join("disp.npy");
+    assert_ok(&run_crop64(&out, &[]));
+    let b = std::fs::read(&out).unwrap();
+    assert_eq!(&b[..8], b"\x93NUMPY\x01\x00", "npy magic");
+    let hl = u16::from_le_bytes([b[8], b[9]]) as usize;
+    let header = std::str::from_utf8(&b[10..10 + hl]).unwrap();
+    assert!(header.contains("'descr': '<f4'"), "{header}");
+    assert!(header.contains("'fortran_order': False"), "{header}");
+    assert!(header.contains("'shape': (64, 128)"), "{header}");
+    let vals: Vec<f32> = b[10 + hl..]
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+        .collect();
+    assert_eq!(vals.len(), 64 * 128);
+    let (_, truth) = golden("crop64x128", "disp_s0_it1_f64");
+    assert_accepted("disp.npy", &vals, &truth, "great_igev_crop64x128_s0_it1");
+    assert_eq!(entries(&dir), ["disp.npy"]);
+}
+
+#[test]
+fn exr_output() {
+    use exr::prelude::*;
+    let dir = scratch("exr");
+    let out = dir.join("disp.exr");
+    assert_ok(&run_crop64(&out, &[]));
+    let img = read()
+        .no_deep_data()
+        .largest_resolution_level()
+        .all_channels()
+        .first_valid_layer()
+        .all_attributes()
+        .from_file(&out)
+        .unwrap();
+    let layer = &img.layer_data;
+    assert_eq!(layer.size, Vec2(128, 64));
+    assert_eq!(layer.channel_data.list.len(), 1, "one channel");
+    let vals = match &layer.channel_data.list[0].sample_data {
+        FlatSamples::F32(v) => v.clone(),
+        other => panic!("expected f32 samples, got {other:?}"),
+    };
+    let (_, truth) = golden("crop64x128", "disp_s0_it1_f64");
+    assert_accepted("disp.exr", &vals, &truth, "great_igev_crop64x128_s0_it1");
+    assert_eq!(entries(&dir), ["disp.exr"]);
+}
+
+// ---------------------------------------------------------------------------------------
+// 2. a DataParallel-style checkpoint file
+
+#[test]
+fn module_prefixed_checkpoint_seed7_it4() {
+    let dir = scratch("module");
+    let w = dir.join("W.safetensors");
+    let o = run([
+        "synth".as_ref(),
+        "--prefix".as_ref(),
+        "module.".as_ref(),
+        "--seed".as_ref(),
+        "7".as_ref(),
+        "-o".as_ref(),
+        w.as_os_str(),
+    ]);
+    assert_ok(&o);
+    let st = std::fs::read(&w).unwrap();
+    let hl = u64::from_le_bytes(st[..8].try_into().unwrap()) as usize;
+    let header = std::str::from_utf8(&st[8..8 + hl]).unwrap();
+    assert!(
+        header.contains("\"module.cnet.norm1.weight\""),
+        "keys carry the prefix"
+    );
+
+    let out_dir = subdir(&dir, "out");
+    let out = out_dir.join("disp.pfm");
+    let (l, r) = pair("crop64x128");
+    let o = run([
+        "--weights".as_ref(),
+        w.as_os_str(),
+        "--iters".as_ref(),
+        "4".as_ref(),
+        l.as_os_str(),
+        r.as_os_str(),
+        "-o".as_ref(),
+        out.as_os_str(),
+    ]);
+    let err = assert_ok(&o);
+    assert!(!err.contains("warning"), "a complete checkpoint:\n{err}");
+    let disp = great_io::read_pfm(&out).unwrap();
+    assert_eq!(disp.shape(), [64, 128]);
+    let (_, truth) = golden("crop64x128", "disp_s7_it4_f64");
+    assert_accepted(
+        "module. checkpoint",
+        disp.data(),
+        &truth,
+        "great_igev_crop64x128_s7_it4",
+    );
+}
+
+// ---------------------------------------------------------------------------------------
+// 3. errors: nonzero exit, a clear message, nothing written
+
+/// Runs with `--weights weights --iters 1 left right -o out_dir/disp.pfm` and checks the
+/// failure, that `out_dir` stays empty, and returns stderr.
+#[track_caller]
+fn assert_run_fails(
+    weights: &str,
+    left: &Path,
+    right: &Path,
+    out_dir: &Path,
+    extra: &[&str],
+    words: &[&str],
+) -> String {
+    let out = out_dir.join("disp.pfm");
+    let mut args: Vec<std::ffi::OsString> = vec!["--weights".into(), weights.into()];
+    args.extend(["--iters", "1"].iter().map(Into::into));
+    args.extend(extra.iter().map(Into::into));
+    args.extend([left.into(), right.into(), "-o".into(), out.into()]);
+    let err = assert_fails(&run(args), words);
+    assert_empty(out_dir);
+    err
+}
+
+#[test]
+fn left_and_right_of_different_sizes() {
+    let dir = scratch("sizes");
+    let (l, _) = pair("crop64x128");
+    let (_, r) = pair("crop27x61");
+    let err = assert_run_fails(
+        "synth:0",
+        &l,
+        &r,
+        &dir,
+        &[],
+        &[
+            "crop64x128_left.png",
+            "crop27x61_right.png",
+            "128x64",
+            "61x27",
+            "size",
+        ],
+    );
+    assert!(err.contains("equal sizes"), "{err}");
+}
+
+#[test]
+fn missing_left_image() {
+    let dir = scratch("missing-left");
+    let out = subdir(&dir, "out");
+    let (_, r) = pair("crop64x128");
+    assert_run_fails(
+        "synth:0",
+        &dir.join("no_such_left.png"),
+        &r,
+        &out,
+        &[],
+        &["no_such_left.png", "no such file"],
+    );
+}
+
+#[test]
+fn text_file_named_png() {
+    let dir = scratch("text-png");
+    let out = subdir(&dir, "out");
+    let fake = dir.join("notes.png");
+    std::fs::write(&fake, "these are notes, not pixels\n").unwrap();
+    let (l, _) = pair("crop64x128");
+    assert_run_fails(
+        "synth:0",
+        &l,
+        &fake,
+        &out,
+        &[],
+        &["notes.png", "not an image"],
+    );
+}
+
+#[test]
+fn directory_given_as_image() {
+    let dir = scratch("dir-image");
+    let out = subdir(&dir, "out");
+    let d = subdir(&dir, "folder.png");
+    let (_, r) = pair("crop64x128");
+    let err = assert_run_fails("synth:0", &d, &r, &out, &[], &["folder.png", "directory"]);
+    // The OS message once, not once per level of the error chain.
+    assert_eq!(
+        err.to_lowercase().matches("is a directory").count(),
+        1,
+        "repeated cause:\n{err}"
+    );
+}
+
+#[test]
+fn missing_weights_file() {
+    let dir = scratch("missing-weights");
+    let w = dir.join("absent.safetensors");
+    let (l, r) = pair("crop64x128");
+    assert_run_fails(
+        w.to_str().unwrap(),
+        &l,
+        &r,
+        &dir,
+        &[],
+        &["absent.safetensors", "does not exist"],
+    );
+}
+
+#[test]
+fn truncated_weights_file() {
+    let dir = scratch("truncated");
+    let out = subdir(&dir, "out");
+    let whole = dir.join("whole.safetensors");
+    assert_ok(&run(["synth".as_ref(), "-o".as_ref(), whole.as_os_str()]));
+    let full = std::fs::read(&whole).unwrap();
+    std::fs::remove_file(&whole).unwrap();
+    let w = dir.join("half.safetensors");
+    std::fs::write(&w, &full[..full.len() / 2]).unwrap();
+    let (l, r) = pair("crop64x128");
+    assert_run_fails(
+        w.to_str().unwrap(),
+        &l,
+        &r,
+        &out,
+        &[],
+        &[
+            "half.safetensors",
+            "not a valid safetensors file",
+            "truncated",
+        ],
+    );
+}
+
+#[test]
+fn corrupt_weights_file() {
+    let dir = scratch("corrupt");
+    let out = subdir(&dir, "out");
+    let mut rng = great_tensor::testing::Rng::new(42);
+    let bytes: Vec<u8> = (0..65536).map(|_| rng.next_u64() as u8).collect();
+    let w = dir.join("noise.safetensors");
+    std::fs::write(&w, bytes).unwrap();
+    let (l, r) = pair("crop64x128");
+    assert_run_fails(
+        w.to_str().unwrap(),
+        &l,
+        &r,
+        &out,
+        &[],
+        &["noise.safetensors", "not a valid safetensors file"],
+    );
+}
+
+#[test]
+fn weights_of_another_model() {
+    let dir = scratch("raft");
+    let out = subdir(&dir, "out");
+    let w = dir.join("raft.safetensors");
+    assert_ok(&run([
+        "synth".as_ref(),
+        "--model".as_ref(),
+        "great-raft".as_ref(),
+        "-o".as_ref(),
+        w.as_os_str(),
+    ]));
+    let (l, r) = pair("crop64x128");
+    assert_run_fails(
+        w.to_str().unwrap(),
+        &l,
+        &r,
+        &out,
+        &[],
+        &["raft.safetensors", "great-raft", "not supported"],
+    );
+    // Asking for IGEV explicitly names what the file holds instead.
+    assert_run_fails(
+        w.to_str().unwrap(),
+        &l,
+        &r,
+        &out,
+        &["--model", "great-igev"],
+        &["raft.safetensors", "great-raft", "great-igev"],
+    );
+}
+
+#[test]
+fn weights_with_missing_keys_are_listed() {
+    let dir = scratch("missing-keys");
+    let out = subdir(&dir, "out");
+    let keys = igev_key_list();
+    // One required tensor from each of three parts of the network.
+    let removed: Vec<String> = ["cnet.", "feature.", "update_block."]
+        .iter()
+        .map(|p| {
+            keys.iter()
+                .find(|(k, _, _)| k.starts_with(p) && k.ends_with(".weight") && !k.contains("norm"))
+                .unwrap_or_else(|| panic!("no {p} weight in the key list"))
+                .0
+                .clone()
+        })
+        .collect();
+    let kept: Vec<_> = keys
+        .into_iter()
+        .filter(|(k, _, _)| !removed.contains(k))
+        .collect();
+    let w = dir.join("partial.safetensors");
+    great_weights::write_synth_file(&kept, 0, "", &w).unwrap();
+    let (l, r) = pair("crop64x128");
+    let mut words = vec!["partial.safetensors", "missing"];
+    words.extend(removed.iter().map(String::as_str));
+    assert_run_fails(w.to_str().unwrap(), &l, &r, &out, &[], &words);
+}
+
+#[test]
+fn unknown_output_extension() {
+    let dir = scratch("jpg");
+    let (l, r) = pair("crop64x128");
+    let o = run([
+        "--weights".as_ref(),
+        "synth:0".as_ref(),
+        "--iters".as_ref(),
+        "1".as_ref(),
+        l.as_os_str(),
+        r.as_os_str(),
+        "-o".as_ref(),
+        dir.join("disp.jpg").as_os_str(),
+    ]);
+    assert_fails(&o, &["disp.jpg", "unsupported output extension", ".pfm"]);
+    assert_empty(&dir);
+}
+
+#[test]
+fn images_too_small_for_the_network() {
+    let dir = scratch("small");
+    let out = subdir(&dir, "out");
+    let (l, r) = (dir.join("tiny_l.png"), dir.join("tiny_r.png"));
+    write_png(&l, 16, 16);
+    write_png(&r, 16, 16);
+    assert_run_fails(
+        "synth:0",
+        &l,
+        &r,
+        &out,
+        &[],
+        &["tiny_l.png", "16x16", "too small", "32x32"],
+    );
+}
+
+#[test]
+fn zero_iterations() {
+    let dir = scratch("iters0");
+    let (l, r) = pair("crop64x128");
+    let out = dir.join("disp.pfm");
+    let o = run([
+        "--weights".as_ref(),
+        "synth:0".as_ref(),
+        "--iters".as_ref(),
+        "0".as_ref(),
+        l.as_os_str(),
+        r.as_os_str(),
+        "-o".as_ref(),
+        out.as_os_str(),
+    ]);
+    assert_fails(&o, &["--iters", "at least 1"]);
+    assert_empty(&dir);
+}
+
+#[test]
+fn max_disp_not_a_multiple_of_32() {
+    let dir = scratch("maxdisp");
+    let (l, r) = pair("crop64x128");
+    assert_run_fails(
+        "synth:0",
+        &l,
+        &r,
+        &dir,
+        &["--max-disp", "100"],
+        &["--max-disp", "multiple of 32", "100"],
+    );
+}
+
+/// A preview that cannot be written fails the run, and the disparity written just before
+/// it must not stay behind.
+#[test]
+fn unwritable_preview_leaves_nothing() {
+    let dir = scratch("preview-fail");
+    let out = dir.join("disp.pfm");
+    let preview = dir.join("no_such_folder").join("p.png");
+    let o = run_crop64(&out, &["--preview", preview.to_str().unwrap()]);
+    let err = assert_fails(&o, &["p.png", "no such file or directory"]);
+    assert_eq!(
+        err.to_lowercase()
+            .matches("no such file or directory")
+            .count(),
+        1,
+        "repeated cause:\n{err}"
+    );
+    assert_empty(&dir);
+}
+
+// ---------------------------------------------------------------------------------------
+// 4. unused keys: a warning, an error under --strict
+
+#[test]
+fn strict_fails_on_an_unused_key_and_plain_run_warns() {
+    let dir = scratch("strict");
+    let mut keys = igev_key_list();
+    keys.push(("extra_head.weight".into(), vec![4, 3], "float32".into()));
+    let w = dir.join("extra.safetensors");
+    great_weights::write_synth_file(&keys, 0, "", &w).unwrap();
+    let (l, r) = pair("crop64x128");
+
+    let strict_out = subdir(&dir, "strict");
+    assert_run_fails(
+        w.to_str().unwrap(),
+        &l,
+        &r,
+        &strict_out,
+        &["--strict"],
+        &["extra.safetensors", "extra_head.weight", "unused"],
+    );
+
+    let out_dir = subdir(&dir, "plain");
+    let out = out_dir.join("disp.pfm");
+    let o = run([
+        "--weights".as_ref(),
+        w.as_os_str(),
+        "--iters".as_ref(),
+        "1".as_ref(),
+        l.as_os_str(),
+        r.as_os_str(),
+        "-o".as_ref(),
+        out.as_os_str(),
+    ]);
+    let err = assert_ok(&o);
+    assert!(
+        err.contains("warning") && err.contains("extra_head.weight"),
+        "no warning about the unused key:\n{err}"
+    );
+    let disp = great_io::read_pfm(&out).unwrap();
+    let (_, truth) = golden("crop64x128", "disp_s0_it1_f64");
+    assert_accepted(
+        "with an unused key",
+        disp.data(),
+        &truth,
+        "great_igev_crop64x128_s0_it1",
+    );
+}
+
+// ---------------------------------------------------------------------------------------
+// 5. batch: one bad pair is reported and skipped
+
+/// Three pairs a, b, c; `break_b` spoils b's right image. The two good ones are written,
+/// b is named on stderr and written nowhere, and the run fails with "2 of 3".
+fn batch_with_one_bad_pair(name: &str, break_b: impl FnOnce(&Path)) {
+    let dir = scratch(name);
+    let (ld, rd) = (subdir(&dir, "left"), subdir(&dir, "right"));
+    let out = dir.join("out");
+    let (l, r) = pair("crop64x128");
+    for n in ["a.png", "b.png", "c.png"] {
+        std::fs::copy(&l, ld.join(n)).unwrap();
+        std::fs::copy(&r, rd.join(n)).unwrap();
+    }
+    break_b(&rd.join("b.png"));
+    let o = run([
+        "batch".as_ref(),
+        "--weights".as_ref(),
+        "synth:0".as_ref(),
+        "--iters".as_ref(),
+        "1".as_ref(),
+        ld.as_os_str(),
+        rd.as_os_str(),
+        "-o".as_ref(),
+        out.as_os_str(),
+    ]);
+    let err = assert_fails(&o, &["b.png", "2 of 3"]);
+    assert!(
+        !err.contains("a.png") && !err.contains("c.png"),
+        "only b is reported:\n{err}"
+    );
+    assert_eq!(entries(&out), ["a.pfm", "c.pfm"], "b written nowhere");
+    let (_, truth) = golden("crop64x128", "disp_s0_it1_f64");
+    for n in ["a.pfm", "c.pfm"] {
+        let disp = great_io::read_pfm(out.join(n)).unwrap();
+        assert_eq!(disp.shape(), [64, 128]);
+        assert_accepted(n, disp.data(), &truth, "great_igev_crop64x128_s0_it1");
+    }
+}
+
+#[test]
+fn batch_with_a_missing_right_image() {
+    batch_with_one_bad_pair("batch-missing", |b| std::fs::remove_file(b).unwrap());
+}
+
+#[test]
+fn batch_with_a_pair_of_different_sizes() {
+    batch_with_one_bad_pair("batch-sizes", |b| {
+        std::fs::copy(pair("crop27x61").1, b).unwrap();
+    });
+}
