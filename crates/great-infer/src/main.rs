@@ -137,8 +137,8 @@ fn error_message(e: &anyhow::Error) -> String {
     msg
 }
 
-/// The smallest input the command line accepts (README: "at least 32x32").
-const MIN_SIDE: usize = 32;
+/// The smallest input the command line accepts (the model's rule; README: "at least 16x16").
+const MIN_SIDE: usize = great_model::MIN_INPUT_SIDE;
 
 fn run() -> Result<()> {
     let cli = Cli::parse();

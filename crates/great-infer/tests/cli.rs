@@ -633,15 +633,15 @@ fn images_too_small_for_the_network() {
     let dir = scratch("small");
     let out = subdir(&dir, "out");
     let (l, r) = (dir.join("tiny_l.png"), dir.join("tiny_r.png"));
-    write_png(&l, 16, 16);
-    write_png(&r, 16, 16);
+    write_png(&l, 12, 12);
+    write_png(&r, 12, 12);
     assert_run_fails(
         "synth:0",
         &l,
         &r,
         &out,
         &[],
-        &["tiny_l.png", "16x16", "too small", "32x32"],
+        &["tiny_l.png", "12x12", "too small", "16x16"],
     );
 }
 

@@ -17,6 +17,11 @@ use great_tensor::{ops, Tensor};
 use great_volume::{concat_volume_conv, CombinedVolumeSampler};
 use great_weights::{WeightPath, Weights};
 
+/// Smallest image side accepted. Inputs are padded to a multiple of 32 (the 1/32 level of
+/// the feature pyramid must exist); below 16 pixels more than half of the padded image
+/// would be replicated border, and the result would say little about the input.
+pub const MIN_INPUT_SIDE: usize = 16;
+
 /// Hyper-parameters of the official evaluator (great_igev_evaluator.sh).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct IgevConfig {
@@ -337,10 +342,9 @@ impl GreatIgev {
             return Err(ModelError::Input("iterations must be at least 1".into()));
         }
         let padder = InputPadder::new(h, w, 32);
-        let (ph, pw) = padder.padded();
-        if ph < 32 || pw < 32 {
+        if h < MIN_INPUT_SIDE || w < MIN_INPUT_SIDE {
             return Err(ModelError::Input(format!(
-                "images of {w}x{h} are too small: at least 32x32 pixels are needed"
+                "images of {w}x{h} are too small: at least {MIN_INPUT_SIDE}x{MIN_INPUT_SIDE} pixels are needed"
             )));
         }
         let l = padder.pad(left)?;

@@ -20,7 +20,7 @@ pub mod trace;
 pub mod update;
 
 pub use error::{ModelError, Result};
-pub use igev::{igev_optional_key, GreatIgev, IgevConfig, IgevOutput};
+pub use igev::{igev_optional_key, GreatIgev, IgevConfig, IgevOutput, MIN_INPUT_SIDE};
 pub use kind::{ModelKind, IGEV_KEYS, RAFT_KEYS, SELECTIVE_KEYS};
 pub use padder::InputPadder;
 pub use trace::Trace;
