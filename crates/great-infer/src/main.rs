@@ -101,6 +101,10 @@ struct SynthArgs {
     /// Which official key list to fill.
     #[arg(long, default_value = "great-igev", value_parser = ["great-igev", "great-raft", "great-selective"])]
     model: String,
+    /// Any other key list instead (`key<TAB>[shape]<TAB>dtype` per line, like
+    /// testdata/keys/*.txt).
+    #[arg(long, conflicts_with = "model")]
+    keys: Option<PathBuf>,
     /// synth-v1 global seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -163,15 +167,28 @@ fn init_threads(threads: Option<usize>) -> Result<()> {
 }
 
 fn synth(a: SynthArgs) -> Result<()> {
-    let kind = ModelKind::from_name(&a.model).context("unknown model")?;
-    let keys = parse_key_list(kind.key_list()).context("embedded key list")?;
+    let (keys, what) = match &a.keys {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading key list {}", path.display()))?;
+            let keys = parse_key_list(&text)
+                .with_context(|| format!("parsing key list {}", path.display()))?;
+            (keys, path.display().to_string())
+        }
+        None => {
+            let kind = ModelKind::from_name(&a.model).context("unknown model")?;
+            (
+                parse_key_list(kind.key_list()).context("embedded key list")?,
+                kind.to_string(),
+            )
+        }
+    };
     great_weights::write_synth_file(&keys, a.seed, &a.prefix, &a.output)
         .with_context(|| format!("writing synth-v1 weights to {}", a.output.display()))?;
     eprintln!(
-        "wrote {} synth-v1 tensors (seed {}) for {} to {}",
+        "wrote {} synth-v1 tensors (seed {}) for {what} to {}",
         keys.len(),
         a.seed,
-        kind,
         a.output.display()
     );
     Ok(())

@@ -797,3 +797,45 @@ fn batch_with_a_pair_of_different_sizes() {
         std::fs::copy(pair("crop27x61").1, b).unwrap();
     });
 }
+
+/// `synth --keys` fills any key list, with a prefix, bit-identically to synth-v1.
+#[test]
+fn synth_for_a_custom_key_list() {
+    let dir = scratch("synth_keys");
+    let list = dir.join("keys.txt");
+    std::fs::write(&list, "a.conv.weight\t[4, 3, 3, 3]\tfloat32\nb.bn.running_var\t[4]\tfloat32\nb.bn.num_batches_tracked\t[]\tint64\n").unwrap();
+    let out = dir.join("w.safetensors");
+    assert_ok(&run([
+        "synth".as_ref(),
+        "--keys".as_ref(),
+        list.as_os_str(),
+        "--seed".as_ref(),
+        "5".as_ref(),
+        "--prefix".as_ref(),
+        "module.".as_ref(),
+        "-o".as_ref(),
+        out.as_os_str(),
+    ]));
+    let w = great_weights::Weights::from_file(&out).unwrap();
+    assert!(w.prefix_stripped());
+    let t = w.get("a.conv.weight", &[4, 3, 3, 3]).unwrap();
+    let expect = great_weights::synth::synth_tensor("a.conv.weight", &[4, 3, 3, 3], 5);
+    assert!(t
+        .data()
+        .iter()
+        .zip(&expect)
+        .all(|(a, b)| a.to_bits() == b.to_bits()));
+    let v = w.get("b.bn.running_var", &[4]).unwrap();
+    assert!(v.data().iter().all(|x| (0.5..=1.5).contains(x)));
+    // A malformed key list is an error naming the file.
+    std::fs::write(&list, "no tabs here\n").unwrap();
+    let o = run([
+        "synth".as_ref(),
+        "--keys".as_ref(),
+        list.as_os_str(),
+        "-o".as_ref(),
+        dir.join("bad.safetensors").as_os_str(),
+    ]);
+    assert_fails(&o, &["keys.txt"]);
+    assert!(!dir.join("bad.safetensors").exists());
+}
