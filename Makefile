@@ -34,6 +34,7 @@ lint:
 golden:
 	$(PYTHON) tools/goldens/tensor_ops.py
 	$(PYTHON) tools/goldens/kernels.py
+	$(PYTHON) tools/goldens/blocks.py
 	$(PYTHON) tools/gen_synth_vectors.py
 	$(PYTHON) tools/gen_model_goldens.py
 	$(PYTHON) tools/gen_intermediate_tolerances.py

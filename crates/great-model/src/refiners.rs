@@ -87,11 +87,13 @@ impl AdaptiveGlobalRefiner {
 pub struct GlobalAttentionFeatureEncoder {
     channels_agg0: BasicConv,
     channels_agg1: Conv2d,
-    outlook_self_attn: OutlookAttentionLayer,
+    /// Public so the block tests (tests/blocks.rs) can run these layers exactly
+    /// as this encoder builds them.
+    pub outlook_self_attn: OutlookAttentionLayer,
     outlook_self_ffn: FeedForwardLayer,
-    win_self_attn: WindowAttentionLayer,
+    pub win_self_attn: WindowAttentionLayer,
     win_self_ffn: FeedForwardLayer,
-    swin_self_attn: WindowAttentionLayer,
+    pub swin_self_attn: WindowAttentionLayer,
     swin_self_ffn: FeedForwardLayer,
     cv: usize,
     splits: usize,
@@ -173,7 +175,8 @@ impl GlobalAttentionFeatureEncoder {
 
 /// `GlobalAttentionFeatureRefiner(8)`: one encoder per feature level (1/4 ... 1/32).
 pub struct GlobalAttentionFeatureRefiner {
-    encoders: [GlobalAttentionFeatureEncoder; 4],
+    /// feature_encoder_4, _8, _16, _32.
+    pub encoders: [GlobalAttentionFeatureEncoder; 4],
 }
 
 impl GlobalAttentionFeatureRefiner {

@@ -45,9 +45,34 @@ pub const DOT: Tolerance = Tolerance {
     abs: 1e-4,
     rel: 1e-4,
 };
+/// One network block (great-model's tests/blocks.rs) in f32 against float64 on the same
+/// f32 inputs and weights; `abs` is in units of the block's largest |output| (apply it with
+/// [`Tolerance::scaled`]). A block is a short chain of f32 dot products of K <= ~3500
+/// terms (ConvGRU: 384 x 3x3) and norms / softmaxes over <= ~1000 elements; a K-term sum
+/// of mixed-sign terms rounds to ~sqrt(K) * 2^-24 of its largest partial sums, which for
+/// these unit-scale blocks is of order 1e-6 of the output scale. Measured: torch's own f32
+/// forward stays within 8.3e-7 of the scale on every block (tools/goldens/blocks.py
+/// records it per case), ours within 1.0e-6; the bound is 2x that. DOT (1e-4) is far too
+/// loose here: it accepts attention without its +1e-6 sink competition, which moves these
+/// outputs by 0.4e-5..3e-5 of their scale.
+pub const BLOCK: Tolerance = Tolerance {
+    abs: 2e-6,
+    rel: 2e-6,
+};
 /// Fast kernels against their own plain reference (both f32; they differ only in
 /// summation order): same bound as DOT.
 pub const FAST_VS_REFERENCE: Tolerance = DOT;
+
+impl Tolerance {
+    /// The same bound with `abs` multiplied by `scale` (for bounds, like [`BLOCK`], whose
+    /// absolute part is relative to the size of the values compared).
+    pub fn scaled(self, scale: f32) -> Tolerance {
+        Tolerance {
+            abs: self.abs * scale,
+            rel: self.rel,
+        }
+    }
+}
 
 /// Summary of |actual - expected| over all elements.
 #[derive(Debug, Clone, Copy)]
