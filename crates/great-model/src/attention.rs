@@ -46,9 +46,10 @@ fn split_kv(kv: &Tensor) -> Result<(Tensor, Tensor)> {
     Ok((k, v))
 }
 
-/// `AttentionLayer` (pre-norm, one head, sink competition): every row of `x` attends over
-/// the full width of the same row of `ctx`.
-pub struct AttentionLayer {
+/// The parameters every pre-norm GREAT attention layer has: LayerNorms of query and
+/// context (eps 1e-6), q / kv / out projections and the 1/sqrt(c) scale. Works on
+/// channels-last tensors (`[..., C]`).
+struct Projections {
     norm: LayerNorm,
     norm_context: LayerNorm,
     to_q: Linear,
@@ -57,15 +58,46 @@ pub struct AttentionLayer {
     scale: f32,
 }
 
-impl AttentionLayer {
-    pub fn load(vb: &WeightPath<'_>, c: usize) -> Result<Self> {
+impl Projections {
+    /// `linear`: projections are `nn.Linear` (volume attention) rather than 1x1 convs.
+    fn load(vb: &WeightPath<'_>, c: usize, linear: bool) -> Result<Self> {
+        let proj = |name: &str, cout: usize| {
+            if linear {
+                Linear::load(&vb.pp(name), c, cout, true)
+            } else {
+                pointwise(&vb.pp(name), c, cout)
+            }
+        };
         Ok(Self {
             norm: LayerNorm::load(&vb.pp("norm"), c, ATTN_LN_EPS)?,
             norm_context: LayerNorm::load(&vb.pp("norm_context"), c, ATTN_LN_EPS)?,
-            to_q: pointwise(&vb.pp("to_q"), c, c)?,
-            to_kv: pointwise(&vb.pp("to_kv"), c, 2 * c)?,
-            to_out: pointwise(&vb.pp("to_out"), c, c)?,
+            to_q: proj("to_q", c)?,
+            to_kv: proj("to_kv", 2 * c)?,
+            to_out: proj("to_out", c)?,
             scale: (c as f32).powf(-0.5),
+        })
+    }
+
+    /// (q, k, v) of channels-last `x` (queries) and `ctx` (keys and values).
+    fn qkv(&self, x: &Tensor, ctx: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+        let last = x.rank() - 1;
+        let q = self.to_q.forward(&self.norm.forward(x, last)?)?;
+        let last = ctx.rank() - 1;
+        let (k, v) = split_kv(&self.to_kv.forward(&self.norm_context.forward(ctx, last)?)?)?;
+        Ok((q, k, v))
+    }
+}
+
+/// `AttentionLayer` (pre-norm, one head, sink competition): every row of `x` attends over
+/// the full width of the same row of `ctx`.
+pub struct AttentionLayer {
+    p: Projections,
+}
+
+impl AttentionLayer {
+    pub fn load(vb: &WeightPath<'_>, c: usize) -> Result<Self> {
+        Ok(Self {
+            p: Projections::load(vb, c, false)?,
         })
     }
 
@@ -73,14 +105,18 @@ impl AttentionLayer {
     /// x, ctx `[N, C, H, W]` -> update `[N, C, H, W]`
     pub fn forward(&self, x: &Tensor, ctx: &Tensor) -> Result<Tensor> {
         let (n, c, h, w) = x.dims4("AttentionLayer")?;
-        let xq = self.norm.forward(&to_nhwc(x)?, 3)?;
-        let xc = self.norm_context.forward(&to_nhwc(ctx)?, 3)?;
-        let q = self.to_q.forward(&xq)?.reshape(&[n * h, w, c])?;
-        let (k, v) = split_kv(&self.to_kv.forward(&xc)?)?;
-        let k = k.reshape(&[n * h, w, c])?;
-        let v = v.reshape(&[n * h, w, c])?;
-        let o = attention(&q, &k, &v, self.scale, None, Some(SINK_EPS))?.reshape(&[n, h, w, c])?;
-        to_nchw(&self.to_out.forward(&o)?)
+        let (q, k, v) = self.p.qkv(&to_nhwc(x)?, &to_nhwc(ctx)?)?;
+        let rows = |t: Tensor| t.reshape(&[n * h, w, c]);
+        let o = attention(
+            &rows(q)?,
+            &rows(k)?,
+            &rows(v)?,
+            self.p.scale,
+            None,
+            Some(SINK_EPS),
+        )?
+        .reshape(&[n, h, w, c])?;
+        to_nchw(&self.p.to_out.forward(&o)?)
     }
 }
 
@@ -287,23 +323,13 @@ pub fn shift_window_mask(
 
 /// `WindowAttentionLayer` in its 2-D form (swin_1d=False), self-attention.
 pub struct WindowAttentionLayer {
-    norm: LayerNorm,
-    norm_context: LayerNorm,
-    to_q: Linear,
-    to_kv: Linear,
-    to_out: Linear,
-    scale: f32,
+    p: Projections,
 }
 
 impl WindowAttentionLayer {
     pub fn load(vb: &WeightPath<'_>, c: usize) -> Result<Self> {
         Ok(Self {
-            norm: LayerNorm::load(&vb.pp("norm"), c, ATTN_LN_EPS)?,
-            norm_context: LayerNorm::load(&vb.pp("norm_context"), c, ATTN_LN_EPS)?,
-            to_q: pointwise(&vb.pp("to_q"), c, c)?,
-            to_kv: pointwise(&vb.pp("to_kv"), c, 2 * c)?,
-            to_out: pointwise(&vb.pp("to_out"), c, c)?,
-            scale: (c as f32).powf(-0.5),
+            p: Projections::load(vb, c, false)?,
         })
     }
 
@@ -318,10 +344,7 @@ impl WindowAttentionLayer {
         }
         let (wh, ww) = (h / splits, w / splits);
         let (sh, sw) = (wh / 2, ww / 2);
-        let xq = self.norm.forward(&to_nhwc(x)?, 3)?;
-        let xc = self.norm_context.forward(&to_nhwc(ctx)?, 3)?;
-        let q = self.to_q.forward(&xq)?;
-        let (k, v) = split_kv(&self.to_kv.forward(&xc)?)?;
+        let (q, k, v) = self.p.qkv(&to_nhwc(x)?, &to_nhwc(ctx)?)?;
         let shifts = [-(sh as isize), -(sw as isize)];
         let windows = |t: Tensor| -> Result<Tensor> {
             let t = if shift {
@@ -342,13 +365,13 @@ impl WindowAttentionLayer {
         } else {
             None
         };
-        let o = attention(&q, &k, &v, self.scale, mask.as_ref(), Some(SINK_EPS))?;
+        let o = attention(&q, &k, &v, self.p.scale, mask.as_ref(), Some(SINK_EPS))?;
         let o = o.reshape(&[n, splits, splits, wh, ww, c])?;
         let mut o = ops::permute(&o, &[0, 1, 3, 2, 4, 5])?.reshape(&[n, h, w, c])?;
         if shift {
             o = ops::roll(&o, &[sh as isize, sw as isize], &[1, 2])?;
         }
-        to_nchw(&self.to_out.forward(&o)?)
+        to_nchw(&self.p.to_out.forward(&o)?)
     }
 }
 
@@ -356,23 +379,13 @@ impl WindowAttentionLayer {
 /// samples of the volume are queries and the pixel's context feature is the only key, so
 /// the softmax runs over the query (disparity) axis.
 pub struct VolumeAttentionLayer {
-    norm: LayerNorm,
-    norm_context: LayerNorm,
-    to_q: Linear,
-    to_kv: Linear,
-    to_out: Linear,
-    scale: f32,
+    p: Projections,
 }
 
 impl VolumeAttentionLayer {
     pub fn load(vb: &WeightPath<'_>, c: usize) -> Result<Self> {
         Ok(Self {
-            norm: LayerNorm::load(&vb.pp("norm"), c, ATTN_LN_EPS)?,
-            norm_context: LayerNorm::load(&vb.pp("norm_context"), c, ATTN_LN_EPS)?,
-            to_q: Linear::load(&vb.pp("to_q"), c, c, true)?,
-            to_kv: Linear::load(&vb.pp("to_kv"), c, 2 * c, true)?,
-            to_out: Linear::load(&vb.pp("to_out"), c, c, true)?,
-            scale: (c as f32).powf(-0.5),
+            p: Projections::load(vb, c, true)?,
         })
     }
 
@@ -390,12 +403,10 @@ impl VolumeAttentionLayer {
                 .into())
             }
         };
-        let q = self.to_q.forward(&self.norm.forward(vol, 2)?)?;
-        let kv = self.to_kv.forward(&self.norm_context.forward(ctx, 1)?)?;
-        let (k, v) = split_kv(&kv)?;
+        let (q, k, v) = self.p.qkv(vol, ctx)?;
         let mut out = Tensor::zeros(&[p, d, c]);
         let (qd, kd, vd) = (q.data(), k.data(), v.data());
-        let scale = self.scale;
+        let scale = self.p.scale;
         use rayon::prelude::*;
         out.data_mut()
             .par_chunks_mut(d * c)
@@ -420,7 +431,7 @@ impl VolumeAttentionLayer {
                     }
                 }
             });
-        self.to_out.forward(&out)
+        self.p.to_out.forward(&out)
     }
 }
 
