@@ -20,6 +20,8 @@ pub enum ConvStrategy {
     Depthwise,
     /// Patch matrix per output tile, then GEMM with the weights of the group.
     Im2colGemm,
+    /// 3x3, stride 1, padding 1, one group, >= 16 channels each way: Winograd F(2x2, 3x3).
+    Winograd3x3,
 }
 
 /// Target size of one tile's patch matrix (floats): 2 MiB, about one core's L2.
@@ -32,6 +34,8 @@ pub(crate) fn strategy(g: &ConvGeom) -> ConvStrategy {
         ConvStrategy::Pointwise
     } else if g.groups == g.c && g.groups == g.o && g.k[0] == 1 && g.i[0] == 1 {
         ConvStrategy::Depthwise
+    } else if crate::winograd::applies(g) && winograd_enabled() {
+        ConvStrategy::Winograd3x3
     } else {
         ConvStrategy::Im2colGemm
     }
@@ -50,7 +54,15 @@ pub(crate) fn conv_forward(
         ConvStrategy::Pointwise => pointwise(x, w, bias, g, out),
         ConvStrategy::Depthwise => depthwise(x, w, bias, g, out),
         ConvStrategy::Im2colGemm => im2col_gemm(x, w, bias, g, out),
+        ConvStrategy::Winograd3x3 => crate::winograd::winograd_3x3(x, w, bias, g, out),
     }
+}
+
+/// `GREAT_KERNELS_WINOGRAD=0` turns the Winograd path off (to compare, or to test the
+/// im2col path on shapes Winograd would take).
+fn winograd_enabled() -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ON.get_or_init(|| std::env::var("GREAT_KERNELS_WINOGRAD").map_or(true, |v| v != "0"))
 }
 
 fn add_bias(out: &mut [f32], bias: Option<&[f32]>, o: usize, plane: usize) {

@@ -26,6 +26,7 @@ mod geom;
 pub mod reference;
 mod sample;
 mod transpose;
+mod winograd;
 
 pub use conv::ConvStrategy;
 pub use gemm::{gemm, sgemm, sgemm_serial};

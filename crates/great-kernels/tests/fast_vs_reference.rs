@@ -70,6 +70,13 @@ fn conv2d_fast_matches_reference() {
         // >= 64 output channels per group: the untransposed GEMM of the im2col path.
         (2, 5, 7, 9, 70, 3, 3, (1, 1), (1, 1), 1, 1, true),
         (1, 6, 9, 8, 130, 3, 3, (2, 1), (1, 0), 1, 2, true),
+        // Winograd F(2x2, 3x3): odd sizes (clipped 2x2 blocks), N = 2, a 1x1 image, no
+        // bias, and more tiles than one work block (20 x 35 = 700 > 256).
+        (2, 24, 7, 9, 20, 3, 3, (1, 1), (1, 1), 1, 1, true),
+        (1, 16, 1, 1, 16, 3, 3, (1, 1), (1, 1), 1, 1, true),
+        (3, 16, 5, 3, 17, 3, 3, (1, 1), (1, 1), 1, 1, false),
+        (1, 33, 12, 17, 70, 3, 3, (1, 1), (1, 1), 1, 1, true),
+        (1, 64, 40, 70, 64, 3, 3, (1, 1), (1, 1), 1, 1, true),
     ];
     for (i, &(n, c, h, w, o, kh, kw, s, p, d, g, b)) in cases.iter().enumerate() {
         let x = rng.tensor(&[n, c, h, w]);
@@ -85,6 +92,8 @@ fn conv2d_fast_matches_reference() {
             k::ConvStrategy::Depthwise
         } else if (kh, kw, s, p, g) == (1, 1, (1, 1), (0, 0), 1) {
             k::ConvStrategy::Pointwise
+        } else if (kh, kw, s, p, d, g) == (3, 3, (1, 1), (1, 1), 1, 1) && c >= 16 && o >= 16 {
+            k::ConvStrategy::Winograd3x3
         } else {
             k::ConvStrategy::Im2colGemm
         };
