@@ -56,47 +56,11 @@ fn transform_kernel(g: &[f32]) -> [f32; 16] {
     u
 }
 
-/// V = B^T d B for one 4x4 tile, B^T = [[1,0,-1,0],[0,1,1,0],[0,-1,1,0],[0,1,0,-1]].
-#[inline(always)]
-fn transform_input(d: &[f32; 16]) -> [f32; 16] {
-    let mut t = [0f32; 16];
-    for j in 0..4 {
-        let (d0, d1, d2, d3) = (d[j], d[4 + j], d[8 + j], d[12 + j]);
-        t[j] = d0 - d2;
-        t[4 + j] = d1 + d2;
-        t[8 + j] = d2 - d1;
-        t[12 + j] = d1 - d3;
-    }
-    let mut v = [0f32; 16];
-    for i in 0..4 {
-        let (t0, t1, t2, t3) = (t[i * 4], t[i * 4 + 1], t[i * 4 + 2], t[i * 4 + 3]);
-        v[i * 4] = t0 - t2;
-        v[i * 4 + 1] = t1 + t2;
-        v[i * 4 + 2] = t2 - t1;
-        v[i * 4 + 3] = t1 - t3;
-    }
-    v
-}
-
-/// Y = A^T m A for one 4x4 product tile, A^T = [[1,1,1,0],[0,1,-1,-1]].
-#[inline(always)]
-fn transform_output(m: &[f32; 16]) -> [f32; 4] {
-    let mut r = [0f32; 8];
-    for j in 0..4 {
-        let (m0, m1, m2, m3) = (m[j], m[4 + j], m[8 + j], m[12 + j]);
-        r[j] = m0 + m1 + m2;
-        r[4 + j] = m1 - m2 - m3;
-    }
-    let mut y = [0f32; 4];
-    for i in 0..2 {
-        let (r0, r1, r2, r3) = (r[i * 4], r[i * 4 + 1], r[i * 4 + 2], r[i * 4 + 3]);
-        y[i * 2] = r0 + r1 + r2;
-        y[i * 2 + 1] = r1 - r2 - r3;
-    }
-    y
-}
-
 /// Runs the convolution into `out` ([N, O, H, W], write-only).
+///
+/// Work blocks are whole rows of 2x2 output tiles of one image (about [`TILE_BLOCK`]
+/// tiles), so the transforms run along image rows: the vertical half of each transform
+/// on contiguous rows, the horizontal half with stride 2, both vectorisable.
 pub(crate) fn winograd_3x3(
     x: &[f32],
     w: &[f32],
@@ -107,8 +71,8 @@ pub(crate) fn winograd_3x3(
     let (c, o) = (g.c, g.o);
     let (h, wd) = (g.i[1], g.i[2]);
     let (ty, tx) = (h.div_ceil(2), wd.div_ceil(2));
-    let per_img = ty * tx;
-    let total = g.n * per_img;
+    let rows_per_block = (TILE_BLOCK / tx).clamp(1, ty);
+    let blocks_per_img = ty.div_ceil(rows_per_block);
     // U[k][o][c] for the 16 positions k of the 4x4 transformed kernel.
     let mut u = vec![0f32; 16 * o * c];
     for oc in 0..o {
@@ -119,49 +83,75 @@ pub(crate) fn winograd_3x3(
             }
         }
     }
+    let cap = rows_per_block * tx;
+    // Padded row length: one zero column left, and enough right for the last tile.
+    let pw = 2 * tx + 2;
     let optr = SendPtr(out.as_mut_ptr());
-    let blocks = total.div_ceil(TILE_BLOCK);
-    (0..blocks).into_par_iter().for_each_init(
+    (0..g.n * blocks_per_img).into_par_iter().for_each_init(
         || {
             (
-                vec![0f32; 16 * c * TILE_BLOCK],
-                vec![0f32; 16 * o * TILE_BLOCK],
+                vec![0f32; 16 * c * cap],
+                vec![0f32; 16 * o * cap],
+                vec![0f32; 4 * pw],
+                vec![0f32; 4 * tx],
             )
         },
-        |(v, m), b| {
-            let t0 = b * TILE_BLOCK;
-            let tb = TILE_BLOCK.min(total - t0);
-            // Input transform: v[k][ic][t].
+        |(v, m, rows, outrows), blk| {
+            let img = blk / blocks_per_img;
+            let r0 = (blk % blocks_per_img) * rows_per_block;
+            let nr = rows_per_block.min(ty - r0);
+            let tb = nr * tx;
+            // Input transform: v[k][ic][t], t = (tile row - r0) * tx + tile column.
             for ic in 0..c {
-                for t in 0..tb {
-                    let tile = t0 + t;
-                    let (img, r) = (tile / per_img, tile % per_img);
-                    let (y0, x0) = (2 * (r / tx) as isize - 1, 2 * (r % tx) as isize - 1);
-                    let plane = &x[(img * c + ic) * h * wd..(img * c + ic + 1) * h * wd];
-                    let mut d = [0f32; 16];
-                    for dy in 0..4 {
+                let plane = &x[(img * c + ic) * h * wd..(img * c + ic + 1) * h * wd];
+                for tr in 0..nr {
+                    let y0 = 2 * (r0 + tr) as isize - 1;
+                    // Vertical B^T over the 4 input rows (zero outside the image):
+                    // B^T = [[1,0,-1,0],[0,1,1,0],[0,-1,1,0],[0,1,0,-1]].
+                    let row = |dy: usize| -> Option<&[f32]> {
                         let yy = y0 + dy as isize;
-                        if yy < 0 || yy >= h as isize {
-                            continue;
-                        }
-                        let row = &plane[yy as usize * wd..(yy as usize + 1) * wd];
-                        for dx in 0..4 {
-                            let xx = x0 + dx as isize;
-                            if xx >= 0 && xx < wd as isize {
-                                d[dy * 4 + dx] = row[xx as usize];
-                            }
-                        }
+                        (yy >= 0 && yy < h as isize)
+                            .then(|| &plane[yy as usize * wd..(yy as usize + 1) * wd])
+                    };
+                    let (a0, a1, a2, a3) = (row(0), row(1), row(2), row(3));
+                    let (t0, rest) = rows.split_at_mut(pw);
+                    let (t1, rest) = rest.split_at_mut(pw);
+                    let (t2, t3) = rest.split_at_mut(pw);
+                    for buf in [&mut *t0, &mut *t1, &mut *t2, &mut *t3] {
+                        buf[0] = 0.0;
+                        buf[wd + 1..].iter_mut().for_each(|v| *v = 0.0);
                     }
-                    let tv = transform_input(&d);
-                    for (k, &val) in tv.iter().enumerate() {
-                        v[(k * c + ic) * tb + t] = val;
+                    let get = |a: Option<&[f32]>, i: usize| a.map_or(0.0, |r| r[i]);
+                    for i in 0..wd {
+                        let (d0, d1, d2, d3) = (get(a0, i), get(a1, i), get(a2, i), get(a3, i));
+                        t0[i + 1] = d0 - d2;
+                        t1[i + 1] = d1 + d2;
+                        t2[i + 1] = d2 - d1;
+                        t3[i + 1] = d1 - d3;
+                    }
+                    // Horizontal B over each tile's 4 columns (2*tc .. 2*tc + 3, padded).
+                    for (i, ti) in [&*t0, &*t1, &*t2, &*t3].into_iter().enumerate() {
+                        let base = tr * tx;
+                        let (k0, k1, k2, k3) = (i * 4, i * 4 + 1, i * 4 + 2, i * 4 + 3);
+                        let s0 = (k0 * c + ic) * tb + base;
+                        let s1 = (k1 * c + ic) * tb + base;
+                        let s2 = (k2 * c + ic) * tb + base;
+                        let s3 = (k3 * c + ic) * tb + base;
+                        for tc in 0..tx {
+                            let (e0, e1, e2, e3) =
+                                (ti[2 * tc], ti[2 * tc + 1], ti[2 * tc + 2], ti[2 * tc + 3]);
+                            v[s0 + tc] = e0 - e2;
+                            v[s1 + tc] = e1 + e2;
+                            v[s2 + tc] = e2 - e1;
+                            v[s3 + tc] = e1 - e3;
+                        }
                     }
                 }
             }
             // 16 GEMMs: m[k] (O x tb) = U[k] (O x C) * v[k] (C x tb).
             for k in 0..16 {
                 // SAFETY: u[k] is O x C row-major, v[k] is C x tb row-major (inside the
-                // 16*C*TILE_BLOCK buffer), m[k] is O x tb row-major; no aliasing.
+                // 16*C*cap buffer), m[k] is O x tb row-major; no aliasing.
                 unsafe {
                     sgemm_serial(
                         o,
@@ -181,31 +171,39 @@ pub(crate) fn winograd_3x3(
                     );
                 }
             }
-            // Output transform, bias, store the 2x2 block (clipped at odd edges).
+            // Output transform A^T m A (A^T = [[1,1,1,0],[0,1,-1,-1]]), bias, store the two output rows of each tile row.
             for oc in 0..o {
                 let bv = bias.map_or(0.0, |b| b[oc]);
-                for t in 0..tb {
-                    let mut mm = [0f32; 16];
-                    for (k, slot) in mm.iter_mut().enumerate() {
-                        *slot = m[(k * o + oc) * tb + t];
-                    }
-                    let y = transform_output(&mm);
-                    let tile = t0 + t;
-                    let (img, r) = (tile / per_img, tile % per_img);
-                    let (oy, ox) = (2 * (r / tx), 2 * (r % tx));
-                    let base = (img * o + oc) * h * wd;
-                    for dy in 0..2 {
-                        if oy + dy >= h {
-                            continue;
+                let mk = |k: usize, t: usize| m[(k * o + oc) * tb + t];
+                for tr in 0..nr {
+                    let (y_top, y_bot) = outrows.split_at_mut(2 * tx);
+                    for tc in 0..tx {
+                        let t = tr * tx + tc;
+                        // r = A^T m (rows), then Y = r A (columns).
+                        let mut r = [0f32; 8];
+                        for j in 0..4 {
+                            let (m0, m1, m2, m3) =
+                                (mk(j, t), mk(4 + j, t), mk(8 + j, t), mk(12 + j, t));
+                            r[j] = m0 + m1 + m2;
+                            r[4 + j] = m1 - m2 - m3;
                         }
-                        for dx in 0..2 {
-                            if ox + dx < wd {
-                                // SAFETY: each (img, oc, pixel) belongs to exactly one tile,
-                                // and tiles are split into disjoint blocks.
-                                unsafe {
-                                    *optr.get().add(base + (oy + dy) * wd + ox + dx) =
-                                        y[dy * 2 + dx] + bv;
-                                }
+                        y_top[2 * tc] = r[0] + r[1] + r[2] + bv;
+                        y_top[2 * tc + 1] = r[1] - r[2] - r[3] + bv;
+                        y_bot[2 * tc] = r[4] + r[5] + r[6] + bv;
+                        y_bot[2 * tc + 1] = r[5] - r[6] - r[7] + bv;
+                    }
+                    let oy = 2 * (r0 + tr);
+                    let base = (img * o + oc) * h * wd;
+                    for (dy, src) in [&*y_top, &*y_bot].into_iter().enumerate() {
+                        if oy + dy < h {
+                            // SAFETY: output rows of (img, oc) in this block's tile rows are
+                            // written by this block only.
+                            unsafe {
+                                let dst = std::slice::from_raw_parts_mut(
+                                    optr.get().add(base + (oy + dy) * wd),
+                                    wd,
+                                );
+                                dst.copy_from_slice(&src[..wd]);
                             }
                         }
                     }

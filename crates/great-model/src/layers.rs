@@ -117,6 +117,32 @@ impl Conv2d {
         self.weight.shape()[0]
     }
 
+    /// Two convolutions of the same input as one, output channels of `a` first. Each
+    /// output channel is the same dot product as before; the input is read (and for
+    /// im2col / Winograd, transformed) once instead of twice.
+    pub fn stacked(a: &Conv2d, b: &Conv2d) -> Result<Conv2d> {
+        if a.params != b.params
+            || a.weight.shape()[1..] != b.weight.shape()[1..]
+            || a.bias.is_some() != b.bias.is_some()
+        {
+            return Err(crate::ModelError::Input(format!(
+                "cannot stack convolutions {:?} and {:?}",
+                a.weight.shape(),
+                b.weight.shape()
+            )));
+        }
+        let weight = ops::cat(&[&a.weight, &b.weight], 0)?;
+        let bias = match (&a.bias, &b.bias) {
+            (Some(x), Some(y)) => Some([x.as_slice(), y.as_slice()].concat()),
+            _ => None,
+        };
+        Ok(Conv2d {
+            weight,
+            bias,
+            params: a.params,
+        })
+    }
+
     pub fn weight(&self) -> &Tensor {
         &self.weight
     }

@@ -22,18 +22,19 @@ pub fn interp(x: &Tensor, like: &Tensor) -> Result<Tensor> {
 
 /// `ConvGRU(c, cin)`, 3x3 gates, with context biases cz, cr, cq.
 pub struct ConvGru {
-    convz: Conv2d,
-    convr: Conv2d,
+    /// convz and convr stacked: both read the same [h, x].
+    convzr: Conv2d,
     convq: Conv2d,
+    c: usize,
 }
 
 impl ConvGru {
     pub fn load(vb: &WeightPath<'_>, c: usize, cin: usize) -> Result<Self> {
         let conv = |n: &str| Conv2d::square(&vb.pp(n), c + cin, c, 3, 1, 1, true);
         Ok(Self {
-            convz: conv("convz")?,
-            convr: conv("convr")?,
+            convzr: Conv2d::stacked(&conv("convz")?, &conv("convr")?)?,
             convq: conv("convq")?,
+            c,
         })
     }
 
@@ -43,8 +44,8 @@ impl ConvGru {
     pub fn forward(&self, h: &Tensor, ctx: &[Tensor], inputs: &[&Tensor]) -> Result<Tensor> {
         let x = ops::cat(inputs, 1)?;
         let hx = ops::cat(&[h, &x], 1)?;
-        let mut z = self.convz.forward(&hx)?;
-        let mut r = self.convr.forward(&hx)?;
+        let zr = ops::split(&self.convzr.forward(&hx)?, &[self.c, self.c], 1)?;
+        let [mut z, mut r]: [Tensor; 2] = zr.try_into().expect("two halves");
         gru_gates(&mut z, &ctx[0], &mut r, &ctx[1])?;
         ops::mul_(&mut r, h)?;
         let q = self.convq.forward(&ops::cat(&[&r, &x], 1)?)?;
