@@ -93,7 +93,7 @@ pub(crate) fn winograd_3x3(
                 vec![0f32; 16 * c * cap],
                 vec![0f32; 16 * o * cap],
                 vec![0f32; 4 * pw],
-                vec![0f32; 4 * tx],
+                vec![0f32; 12 * tx],
             )
         },
         |(v, m, rows, outrows), blk| {
@@ -131,19 +131,25 @@ pub(crate) fn winograd_3x3(
                     }
                     // Horizontal B over each tile's 4 columns (2*tc .. 2*tc + 3, padded).
                     for (i, ti) in [&*t0, &*t1, &*t2, &*t3].into_iter().enumerate() {
-                        let base = tr * tx;
-                        let (k0, k1, k2, k3) = (i * 4, i * 4 + 1, i * 4 + 2, i * 4 + 3);
-                        let s0 = (k0 * c + ic) * tb + base;
-                        let s1 = (k1 * c + ic) * tb + base;
-                        let s2 = (k2 * c + ic) * tb + base;
-                        let s3 = (k3 * c + ic) * tb + base;
+                        let at = |k: usize| (k * c + ic) * tb + tr * tx;
+                        let (s0, s1, s2, s3) =
+                            (at(i * 4), at(i * 4 + 1), at(i * 4 + 2), at(i * 4 + 3));
+                        assert!(s3 + tx <= v.len() && 2 * tx + 1 < ti.len());
+                        let vp = v.as_mut_ptr();
                         for tc in 0..tx {
-                            let (e0, e1, e2, e3) =
-                                (ti[2 * tc], ti[2 * tc + 1], ti[2 * tc + 2], ti[2 * tc + 3]);
-                            v[s0 + tc] = e0 - e2;
-                            v[s1 + tc] = e1 + e2;
-                            v[s2 + tc] = e2 - e1;
-                            v[s3 + tc] = e1 - e3;
+                            // SAFETY: 2*tc + 3 <= 2*tx + 1 < ti.len() = 2*tx + 2, and
+                            // s_k + tc < s3 + tx <= v.len() (asserted above); the four
+                            // destinations are distinct rows of v.
+                            unsafe {
+                                let e0 = *ti.get_unchecked(2 * tc);
+                                let e1 = *ti.get_unchecked(2 * tc + 1);
+                                let e2 = *ti.get_unchecked(2 * tc + 2);
+                                let e3 = *ti.get_unchecked(2 * tc + 3);
+                                *vp.add(s0 + tc) = e0 - e2;
+                                *vp.add(s1 + tc) = e1 + e2;
+                                *vp.add(s2 + tc) = e2 - e1;
+                                *vp.add(s3 + tc) = e1 - e3;
+                            }
                         }
                     }
                 }
@@ -171,27 +177,37 @@ pub(crate) fn winograd_3x3(
                     );
                 }
             }
-            // Output transform A^T m A (A^T = [[1,1,1,0],[0,1,-1,-1]]), bias, store the two output rows of each tile row.
+            // Output transform A^T m A (A^T = [[1,1,1,0],[0,1,-1,-1]]), bias, then the two
+            // output rows of each tile row are stored. First r = A^T m along whole tile rows
+            // (contiguous), then Y = r A with stride 2.
             for oc in 0..o {
                 let bv = bias.map_or(0.0, |b| b[oc]);
-                let mk = |k: usize, t: usize| m[(k * o + oc) * tb + t];
                 for tr in 0..nr {
-                    let (y_top, y_bot) = outrows.split_at_mut(2 * tx);
-                    for tc in 0..tx {
-                        let t = tr * tx + tc;
-                        // r = A^T m (rows), then Y = r A (columns).
-                        let mut r = [0f32; 8];
-                        for j in 0..4 {
+                    let ms: [&[f32]; 16] = std::array::from_fn(|k| {
+                        let at = (k * o + oc) * tb + tr * tx;
+                        &m[at..at + tx]
+                    });
+                    let (rs, ys) = outrows.split_at_mut(8 * tx);
+                    for j in 0..4 {
+                        let (top, rest) = rs[j * tx..].split_at_mut(tx);
+                        let bot = &mut rest[3 * tx..4 * tx];
+                        for (tc, (t, b)) in top.iter_mut().zip(bot.iter_mut()).enumerate() {
                             let (m0, m1, m2, m3) =
-                                (mk(j, t), mk(4 + j, t), mk(8 + j, t), mk(12 + j, t));
-                            r[j] = m0 + m1 + m2;
-                            r[4 + j] = m1 - m2 - m3;
+                                (ms[j][tc], ms[4 + j][tc], ms[8 + j][tc], ms[12 + j][tc]);
+                            *t = m0 + m1 + m2;
+                            *b = m1 - m2 - m3;
                         }
-                        y_top[2 * tc] = r[0] + r[1] + r[2] + bv;
-                        y_top[2 * tc + 1] = r[1] - r[2] - r[3] + bv;
-                        y_bot[2 * tc] = r[4] + r[5] + r[6] + bv;
-                        y_bot[2 * tc + 1] = r[5] - r[6] - r[7] + bv;
                     }
+                    let (y_top, y_bot) = ys.split_at_mut(2 * tx);
+                    for (half, yrow) in [y_top, y_bot].into_iter().enumerate() {
+                        let r = |q: usize| &rs[(half * 4 + q) * tx..(half * 4 + q + 1) * tx];
+                        let (ra, rb, rc, rd) = (r(0), r(1), r(2), r(3));
+                        for (tc, pair) in yrow.chunks_exact_mut(2).enumerate() {
+                            pair[0] = ra[tc] + rb[tc] + rc[tc] + bv;
+                            pair[1] = rb[tc] - rc[tc] - rd[tc] + bv;
+                        }
+                    }
+                    let (y_top, y_bot) = (&ys[..2 * tx], &ys[2 * tx..4 * tx]);
                     let oy = 2 * (r0 + tr);
                     let base = (img * o + oc) * h * wd;
                     for (dy, src) in [&*y_top, &*y_bot].into_iter().enumerate() {
