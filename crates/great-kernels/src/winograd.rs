@@ -210,7 +210,7 @@ pub(crate) fn winograd_3x3(
                     let (y_top, y_bot) = (&ys[..2 * tx], &ys[2 * tx..4 * tx]);
                     let oy = 2 * (r0 + tr);
                     let base = (img * o + oc) * h * wd;
-                    for (dy, src) in [&*y_top, &*y_bot].into_iter().enumerate() {
+                    for (dy, src) in [y_top, y_bot].into_iter().enumerate() {
                         if oy + dy < h {
                             // SAFETY: output rows of (img, oc) in this block's tile rows are
                             // written by this block only.
