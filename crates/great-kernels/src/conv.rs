@@ -54,13 +54,32 @@ pub(crate) fn conv_forward(
         ConvStrategy::Pointwise => pointwise(x, w, bias, g, out),
         ConvStrategy::Depthwise => depthwise(x, w, bias, g, out),
         ConvStrategy::Im2colGemm => im2col_gemm(x, w, bias, g, out),
-        ConvStrategy::Winograd3x3 => crate::winograd::winograd_3x3(x, w, bias, g, out),
+        ConvStrategy::Winograd3x3 => {
+            let u = crate::winograd::transform_weights(w, g.o, g.c);
+            crate::winograd::winograd_3x3(x, &u, bias, g, out)
+        }
+    }
+}
+
+/// [`conv_forward`] with the Winograd kernels already transformed (when the strategy is
+/// Winograd3x3 and `winograd_u` is given).
+pub(crate) fn conv_forward_prepared(
+    x: &[f32],
+    w: &[f32],
+    winograd_u: Option<&[f32]>,
+    bias: Option<&[f32]>,
+    g: &ConvGeom,
+    out: &mut [f32],
+) {
+    match (strategy(g), winograd_u) {
+        (ConvStrategy::Winograd3x3, Some(u)) => crate::winograd::winograd_3x3(x, u, bias, g, out),
+        _ => conv_forward(x, w, bias, g, out),
     }
 }
 
 /// `GREAT_KERNELS_WINOGRAD=0` turns the Winograd path off (to compare, or to test the
 /// im2col path on shapes Winograd would take).
-fn winograd_enabled() -> bool {
+pub(crate) fn winograd_enabled() -> bool {
     static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *ON.get_or_init(|| std::env::var("GREAT_KERNELS_WINOGRAD").map_or(true, |v| v != "0"))
 }

@@ -109,6 +109,70 @@ pub fn conv2d_into(
     Ok(())
 }
 
+/// A 2-D convolution whose weights are prepared once for the strategy that runs them
+/// (today: the Winograd-transformed kernels of 3x3 stride-1 convolutions), for layers that
+/// are called many times, such as the GRU convolutions of every iteration. Same results
+/// as [`conv2d`] with the same operands.
+#[derive(Debug, Clone)]
+pub struct PreparedConv2d {
+    weight: Tensor,
+    bias: Option<Vec<f32>>,
+    params: Conv2dParams,
+    winograd_u: Option<Vec<f32>>,
+}
+
+impl PreparedConv2d {
+    /// Checks `weight` [O, C/groups, kh, kw] and `bias` (length O) against `params`.
+    pub fn new(weight: Tensor, bias: Option<Vec<f32>>, params: Conv2dParams) -> Result<Self> {
+        let (o, cg, kh, kw) = weight.dims4("PreparedConv2d")?;
+        // A probe input of one pixel per kernel tap checks groups, bias and sizes.
+        let probe = Tensor::zeros(&[1, cg * params.groups, kh.max(1), kw.max(1)]);
+        let g = geom::conv2d_geom(&probe, &weight, bias.as_deref(), &params)?;
+        let winograd = g.k == [1, 3, 3]
+            && g.stride == [1, 1, 1]
+            && g.pad == [0, 1, 1]
+            && g.dil == [1, 1, 1]
+            && g.groups == 1
+            && g.c >= 16
+            && g.o >= 16
+            && conv::winograd_enabled();
+        let winograd_u = winograd.then(|| winograd::transform_weights(weight.data(), o, cg));
+        Ok(Self {
+            weight,
+            bias,
+            params,
+            winograd_u,
+        })
+    }
+
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    pub fn bias(&self) -> Option<&[f32]> {
+        self.bias.as_deref()
+    }
+
+    pub fn params(&self) -> &Conv2dParams {
+        &self.params
+    }
+
+    /// x [N, C, H, W] -> [N, O, H', W']
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let g = geom::conv2d_geom(x, &self.weight, self.bias.as_deref(), &self.params)?;
+        let mut out = Tensor::zeros(&[g.n, g.o, g.out[1], g.out[2]]);
+        conv::conv_forward_prepared(
+            x.data(),
+            self.weight.data(),
+            self.winograd_u.as_deref(),
+            self.bias.as_deref(),
+            &g,
+            out.data_mut(),
+        );
+        Ok(out)
+    }
+}
+
 /// The strategy [`conv2d`] uses for these operands (for profiles and tests).
 pub fn conv2d_strategy(x: &Tensor, w: &Tensor, p: &Conv2dParams) -> Result<ConvStrategy> {
     Ok(conv::strategy(&geom::conv2d_geom(x, w, None, p)?))

@@ -56,24 +56,9 @@ fn transform_kernel(g: &[f32]) -> [f32; 16] {
     u
 }
 
-/// Runs the convolution into `out` ([N, O, H, W], write-only).
-///
-/// Work blocks are whole rows of 2x2 output tiles of one image (about [`TILE_BLOCK`]
-/// tiles), so the transforms run along image rows: the vertical half of each transform
-/// on contiguous rows, the horizontal half with stride 2, both vectorisable.
-pub(crate) fn winograd_3x3(
-    x: &[f32],
-    w: &[f32],
-    bias: Option<&[f32]>,
-    g: &ConvGeom,
-    out: &mut [f32],
-) {
-    let (c, o) = (g.c, g.o);
-    let (h, wd) = (g.i[1], g.i[2]);
-    let (ty, tx) = (h.div_ceil(2), wd.div_ceil(2));
-    let rows_per_block = (TILE_BLOCK / tx).clamp(1, ty);
-    let blocks_per_img = ty.div_ceil(rows_per_block);
-    // U[k][o][c] for the 16 positions k of the 4x4 transformed kernel.
+/// The transformed kernels U[k][o][c] (16 positions k of the 4x4 tile) of weights
+/// [O, C, 3, 3]; computed once per layer by [`crate::PreparedConv2d`].
+pub(crate) fn transform_weights(w: &[f32], o: usize, c: usize) -> Vec<f32> {
     let mut u = vec![0f32; 16 * o * c];
     for oc in 0..o {
         for ic in 0..c {
@@ -83,6 +68,27 @@ pub(crate) fn winograd_3x3(
             }
         }
     }
+    u
+}
+
+/// Runs the convolution into `out` ([N, O, H, W], write-only), with the transformed
+/// kernels `u` of [`transform_weights`].
+///
+/// Work blocks are whole rows of 2x2 output tiles of one image (about [`TILE_BLOCK`]
+/// tiles), so the transforms run along image rows: the vertical half of each transform
+/// on contiguous rows, the horizontal half with stride 2, both vectorisable.
+pub(crate) fn winograd_3x3(
+    x: &[f32],
+    u: &[f32],
+    bias: Option<&[f32]>,
+    g: &ConvGeom,
+    out: &mut [f32],
+) {
+    let (c, o) = (g.c, g.o);
+    let (h, wd) = (g.i[1], g.i[2]);
+    let (ty, tx) = (h.div_ceil(2), wd.div_ceil(2));
+    let rows_per_block = (TILE_BLOCK / tx).clamp(1, ty);
+    let blocks_per_img = ty.div_ceil(rows_per_block);
     let cap = rows_per_block * tx;
     // Padded row length: one zero column left, and enough right for the last tile.
     let pw = 2 * tx + 2;

@@ -339,3 +339,39 @@ fn results_do_not_depend_on_the_thread_count() {
         );
     }
 }
+
+#[test]
+fn prepared_conv2d_is_conv2d() {
+    let mut rng = Rng::new(31);
+    // Winograd-eligible, im2col, depthwise and pointwise layers: same bits as conv2d.
+    for (c, o, k, s, p, g) in [
+        (24, 20, 3, 1, 1, 1),
+        (16, 16, 3, 2, 1, 1),
+        (8, 8, 5, 1, 2, 8),
+        (12, 18, 1, 1, 0, 1),
+    ] {
+        let x = rng.tensor(&[2, c, 9, 11]);
+        let w = rng.tensor(&[o, c / g, k, k]);
+        let b: Vec<f32> = (0..o).map(|_| rng.uniform()).collect();
+        let prm = Conv2dParams::new(s, p).groups(g);
+        let direct = k::conv2d(&x, &w, Some(&b), &prm).unwrap();
+        let prepared = k::PreparedConv2d::new(w.clone(), Some(b.clone()), prm).unwrap();
+        let via = prepared.forward(&x).unwrap();
+        assert_eq!(direct.shape(), via.shape());
+        assert!(
+            direct
+                .data()
+                .iter()
+                .zip(via.data())
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "c={c} o={o} k={k}"
+        );
+    }
+    // Bad bias length and a channel mismatch are errors, not panics.
+    let w = rng.tensor(&[4, 3, 3, 3]);
+    assert!(
+        k::PreparedConv2d::new(w.clone(), Some(vec![0.0; 3]), Conv2dParams::new(1, 1)).is_err()
+    );
+    let p = k::PreparedConv2d::new(w, None, Conv2dParams::new(1, 1)).unwrap();
+    assert!(p.forward(&rng.tensor(&[1, 5, 8, 8])).is_err());
+}

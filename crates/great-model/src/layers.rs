@@ -6,7 +6,7 @@
 //! folded into the preceding convolution once, at load.
 
 use crate::Result;
-use great_kernels::{Conv2dParams, Conv3dParams};
+use great_kernels::{Conv2dParams, Conv3dParams, PreparedConv2d};
 use great_tensor::ops;
 use great_tensor::Tensor;
 use great_weights::{fold_batchnorm, fold_batchnorm_transposed, WeightPath};
@@ -59,12 +59,17 @@ fn load_bn(vb: &WeightPath<'_>, c: usize) -> Result<[Vec<f32>; 4]> {
 /// A 2-D convolution (`nn.Conv2d`), possibly with a BatchNorm folded in.
 #[derive(Debug, Clone)]
 pub struct Conv2d {
-    weight: Tensor,
-    bias: Option<Vec<f32>>,
-    params: Conv2dParams,
+    /// Weights (BatchNorm folded) prepared once for the kernel strategy that runs them.
+    conv: PreparedConv2d,
 }
 
 impl Conv2d {
+    fn new(weight: Tensor, bias: Option<Vec<f32>>, params: Conv2dParams) -> Result<Self> {
+        Ok(Self {
+            conv: PreparedConv2d::new(weight, bias, params)?,
+        })
+    }
+
     /// Loads `<vb>.weight` [out, in/groups, kh, kw] and, with `bias`, `<vb>.bias`.
     pub fn load(
         vb: &WeightPath<'_>,
@@ -80,11 +85,7 @@ impl Conv2d {
         } else {
             None
         };
-        Ok(Self {
-            weight,
-            bias,
-            params,
-        })
+        Self::new(weight, bias, params)
     }
 
     /// Square kernel `k`, stride `s`, padding `p`.
@@ -102,64 +103,50 @@ impl Conv2d {
 
     /// Folds the eval-mode BatchNorm at `bn` into this conv.
     pub fn fold_bn(self, bn: &WeightPath<'_>) -> Result<Self> {
-        let c = self.weight.shape()[0];
+        let c = self.weight().shape()[0];
         let [g, b, m, v] = load_bn(bn, c)?;
-        let (weight, bias) =
-            fold_batchnorm(&self.weight, self.bias.as_deref(), &g, &b, &m, &v, BN_EPS)?;
-        Ok(Self {
-            weight,
-            bias: Some(bias),
-            params: self.params,
-        })
+        let (weight, bias) = fold_batchnorm(self.weight(), self.bias(), &g, &b, &m, &v, BN_EPS)?;
+        Self::new(weight, Some(bias), *self.conv.params())
     }
 
     pub fn out_channels(&self) -> usize {
-        self.weight.shape()[0]
+        self.weight().shape()[0]
     }
 
     /// Two convolutions of the same input as one, output channels of `a` first. Each
     /// output channel is the same dot product as before; the input is read (and for
     /// im2col / Winograd, transformed) once instead of twice.
     pub fn stacked(a: &Conv2d, b: &Conv2d) -> Result<Conv2d> {
-        if a.params != b.params
-            || a.weight.shape()[1..] != b.weight.shape()[1..]
-            || a.bias.is_some() != b.bias.is_some()
+        if a.conv.params() != b.conv.params()
+            || a.weight().shape()[1..] != b.weight().shape()[1..]
+            || a.bias().is_some() != b.bias().is_some()
         {
             return Err(crate::ModelError::Input(format!(
                 "cannot stack convolutions {:?} and {:?}",
-                a.weight.shape(),
-                b.weight.shape()
+                a.weight().shape(),
+                b.weight().shape()
             )));
         }
-        let weight = ops::cat(&[&a.weight, &b.weight], 0)?;
-        let bias = match (&a.bias, &b.bias) {
-            (Some(x), Some(y)) => Some([x.as_slice(), y.as_slice()].concat()),
+        let weight = ops::cat(&[a.weight(), b.weight()], 0)?;
+        let bias = match (a.bias(), b.bias()) {
+            (Some(x), Some(y)) => Some([x, y].concat()),
             _ => None,
         };
-        Ok(Conv2d {
-            weight,
-            bias,
-            params: a.params,
-        })
+        Self::new(weight, bias, *a.conv.params())
     }
 
     pub fn weight(&self) -> &Tensor {
-        &self.weight
+        self.conv.weight()
     }
 
     pub fn bias(&self) -> Option<&[f32]> {
-        self.bias.as_deref()
+        self.conv.bias()
     }
 
     /// # Shapes
     /// `[N, Cin, H, W] -> [N, Cout, H', W']`
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(great_kernels::conv2d(
-            x,
-            &self.weight,
-            self.bias.as_deref(),
-            &self.params,
-        )?)
+        Ok(self.conv.forward(x)?)
     }
 
     pub fn forward_act(&self, x: &Tensor, act: Act) -> Result<Tensor> {
