@@ -254,8 +254,11 @@ fn pfm_matches_golden_with_preview_and_timings() {
     for stage in [
         "loaded great-igev",
         "features",
-        "attention volume",
-        "context",
+        "matching attention",
+        "context attention",
+        "cost volume stems",
+        "excitive hourglass",
+        "context network",
         "GRU iterations",
         "upsampling",
         "total",

@@ -159,7 +159,9 @@ impl ExcitiveAttentionVolume {
         let match_right = halves.pop().expect("two halves");
         let match_left = halves.pop().expect("two halves");
 
+        trace.lap("matching attention");
         let ctx = self.global_context_refiner.forward(left_feats, trace)?;
+        trace.lap("context attention");
         for (i, t) in ctx.iter().enumerate() {
             trace.put(format!("eav.context_left.{i}"), t);
         }
@@ -182,6 +184,7 @@ impl ExcitiveAttentionVolume {
         let fv = fv.unsqueeze(2)?;
         let cfc = self.fuse_stem.forward(&ops::mul(&fv, &cc)?)?;
         trace.put("eav.fuse_stem", &cfc);
+        trace.lap("cost volume stems");
         let (volume, prob) = self.eav_agg.forward(&cfc, &ctx, trace)?;
         trace.put("eav.agg.out.0", &volume);
         trace.put("eav.agg.out.1", &prob);
@@ -394,7 +397,7 @@ impl GreatIgev {
             .excitive_attention_volume
             .forward(&feat0_pair, &left_feats, trace)?;
         drop(left_feats);
-        trace.lap("attention volume");
+        trace.lap("excitive hourglass");
 
         let x = norm(left);
         let cnet = self.cnet.forward(&x)?;
@@ -411,7 +414,7 @@ impl GreatIgev {
         let mut net: [Tensor; 3] = net
             .try_into()
             .map_err(|_| ModelError::Input("context levels".into()))?;
-        trace.lap("context");
+        trace.lap("context network");
 
         let sampler = CombinedVolumeSampler::new(
             &eav.match_left,
