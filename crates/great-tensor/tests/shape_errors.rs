@@ -177,3 +177,27 @@ fn regression_adaptive_max_propagates_nan() {
     let z = ops::max_axis(&x, 3).unwrap();
     assert!(z.data()[0].is_nan());
 }
+
+/// The batched-transpose fast path of `permute` (NCHW <-> NHWC and other block swaps)
+/// gives exactly what the general ndarray path gives.
+#[test]
+fn permute_block_swaps_match_the_general_path() {
+    use great_tensor::ops::permute;
+    use great_tensor::Tensor;
+    let cases: &[(&[usize], &[usize])] = &[
+        (&[2, 5, 7, 3], &[0, 2, 3, 1]),
+        (&[2, 7, 3, 5], &[0, 3, 1, 2]),
+        (&[33, 70], &[1, 0]),
+        (&[3, 40, 65], &[0, 2, 1]),
+        (&[2, 3, 4, 5, 6], &[0, 1, 4, 2, 3]),
+        (&[2, 3, 4, 5, 6], &[3, 4, 0, 1, 2]),
+        (&[1, 162, 1, 1], &[0, 2, 3, 1]),
+    ];
+    for (shape, axes) in cases {
+        let x = Tensor::from_fn(shape, |i| i as f32 * 0.5 - 3.0);
+        let fast = permute(&x, axes).unwrap();
+        let general = Tensor::from_array(x.view().permuted_axes(axes.to_vec()));
+        assert_eq!(fast.shape(), general.shape(), "{shape:?} {axes:?}");
+        assert_eq!(fast.data(), general.data(), "{shape:?} {axes:?}");
+    }
+}

@@ -19,7 +19,73 @@ pub fn permute(x: &Tensor, axes: &[usize]) -> Result<Tensor> {
             ),
         });
     }
+    if let Some((_outer, r, c)) = as_batched_transpose(x.shape(), axes) {
+        let out_shape: Vec<usize> = axes.iter().map(|&a| x.shape()[a]).collect();
+        return Tensor::new(&out_shape, batched_transpose(x.data(), r, c));
+    }
     Ok(Tensor::from_array(x.view().permuted_axes(axes.to_vec())))
+}
+
+/// When `axes` keeps a leading run of axes in place and swaps the two blocks after it
+/// (e.g. NCHW -> NHWC is (0, 2, 3, 1), NHWC -> NCHW is (0, 3, 1, 2)), the permute is a
+/// batch of 2-D transposes `[outer, r, c] -> [outer, c, r]`: returns (outer, r, c).
+fn as_batched_transpose(shape: &[usize], axes: &[usize]) -> Option<(usize, usize, usize)> {
+    let n = axes.len();
+    let a = axes
+        .iter()
+        .enumerate()
+        .take_while(|&(i, &v)| i == v)
+        .count();
+    if a == n {
+        return None;
+    }
+    // axes[a..] must be b, b+1, .., n-1, a, a+1, .., b-1 for some a < b < n.
+    let b = axes[a];
+    let rotated = (a..n).all(|i| {
+        let k = i - a;
+        let expect = if k < n - b { b + k } else { a + (k - (n - b)) };
+        axes[i] == expect
+    });
+    if !rotated || b <= a {
+        return None;
+    }
+    let outer = shape[..a].iter().product();
+    let r = shape[a..b].iter().product();
+    let c = shape[b..].iter().product();
+    Some((outer, r, c))
+}
+
+/// `[outer, r, c] -> [outer, c, r]` in cache blocks, planes in parallel.
+fn batched_transpose(src: &[f32], r: usize, c: usize) -> Vec<f32> {
+    use rayon::prelude::*;
+    const B: usize = 32;
+    let mut out = vec![0f32; src.len()];
+    if r == 0 || c == 0 {
+        return out;
+    }
+    // Parallel over (plane, block of B output rows): each writes a disjoint slab.
+    out.par_chunks_mut(r * c)
+        .enumerate()
+        .for_each(|(o, plane_out)| {
+            let plane = &src[o * r * c..(o + 1) * r * c];
+            plane_out
+                .par_chunks_mut(B * r)
+                .enumerate()
+                .for_each(|(jb, slab)| {
+                    let j0 = jb * B;
+                    let nj = slab.len() / r;
+                    for i0 in (0..r).step_by(B) {
+                        let ni = B.min(r - i0);
+                        for jj in 0..nj {
+                            let dst = &mut slab[jj * r + i0..jj * r + i0 + ni];
+                            for (ii, d) in dst.iter_mut().enumerate() {
+                                *d = plane[(i0 + ii) * c + j0 + jj];
+                            }
+                        }
+                    }
+                });
+        });
+    out
 }
 
 /// Concatenates along `axis`; all other sizes must agree.
