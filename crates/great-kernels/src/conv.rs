@@ -56,7 +56,8 @@ pub(crate) fn conv_forward(
         ConvStrategy::Im2colGemm => im2col_gemm(x, w, bias, g, out),
         ConvStrategy::Winograd3x3 => {
             let u = crate::winograd::transform_weights(w, g.o, g.c);
-            crate::winograd::winograd_3x3(x, &u, bias, g, out)
+            let parts = crate::winograd::Parts::new(vec![(x, g.c)]);
+            crate::winograd::winograd_3x3(&parts, &u, bias, g, out)
         }
     }
 }
@@ -72,7 +73,10 @@ pub(crate) fn conv_forward_prepared(
     out: &mut [f32],
 ) {
     match (strategy(g), winograd_u) {
-        (ConvStrategy::Winograd3x3, Some(u)) => crate::winograd::winograd_3x3(x, u, bias, g, out),
+        (ConvStrategy::Winograd3x3, Some(u)) => {
+            let parts = crate::winograd::Parts::new(vec![(x, g.c)]);
+            crate::winograd::winograd_3x3(&parts, u, bias, g, out)
+        }
         _ => conv_forward(x, w, bias, g, out),
     }
 }

@@ -88,8 +88,27 @@ pub(crate) fn conv2d_geom(
     bias: Option<&[f32]>,
     p: &Conv2dParams,
 ) -> Result<ConvGeom> {
+    conv2d_geom_dims(x.shape(), w, bias, p)
+}
+
+/// [`conv2d_geom`] from the input's shape alone.
+pub(crate) fn conv2d_geom_dims(
+    x: &[usize],
+    w: &Tensor,
+    bias: Option<&[f32]>,
+    p: &Conv2dParams,
+) -> Result<ConvGeom> {
     const OP: &str = "conv2d";
-    let (n, c, h, wd) = x.dims4(OP)?;
+    let (n, c, h, wd) = match *x {
+        [n, c, h, wd] => (n, c, h, wd),
+        _ => {
+            return Err(TensorError::Rank {
+                op: OP,
+                expected: 4,
+                found: x.to_vec(),
+            })
+        }
+    };
     let (o, cgw, kh, kw) = w.dims4(OP)?;
     if c == 0 || o == 0 {
         return Err(invalid(

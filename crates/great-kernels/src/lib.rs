@@ -125,9 +125,9 @@ impl PreparedConv2d {
     /// Checks `weight` [O, C/groups, kh, kw] and `bias` (length O) against `params`.
     pub fn new(weight: Tensor, bias: Option<Vec<f32>>, params: Conv2dParams) -> Result<Self> {
         let (o, cg, kh, kw) = weight.dims4("PreparedConv2d")?;
-        // A probe input of one pixel per kernel tap checks groups, bias and sizes.
-        let probe = Tensor::zeros(&[1, cg * params.groups, kh.max(1), kw.max(1)]);
-        let g = geom::conv2d_geom(&probe, &weight, bias.as_deref(), &params)?;
+        // The geometry of an input the kernel's size checks groups, bias and sizes.
+        let probe = [1, cg * params.groups, kh.max(1), kw.max(1)];
+        let g = geom::conv2d_geom_dims(&probe, &weight, bias.as_deref(), &params)?;
         let winograd = g.k == [1, 3, 3]
             && g.stride == [1, 1, 1]
             && g.pad == [0, 1, 1]
@@ -170,6 +170,44 @@ impl PreparedConv2d {
             out.data_mut(),
         );
         Ok(out)
+    }
+
+    /// [`PreparedConv2d::forward`] of the channel concatenation of `parts` (each
+    /// [N, C_i, H, W]), without building it when the Winograd path runs.
+    pub fn forward_cat(&self, parts: &[&Tensor]) -> Result<Tensor> {
+        let first = parts.first().ok_or(TensorError::Invalid {
+            op: "PreparedConv2d::forward_cat",
+            msg: "no inputs".into(),
+        })?;
+        let (n, _, h, w) = first.dims4("PreparedConv2d::forward_cat")?;
+        let mut channels = 0;
+        for p in parts {
+            let (pn, pc, ph, pw) = p.dims4("PreparedConv2d::forward_cat")?;
+            if (pn, ph, pw) != (n, h, w) {
+                return Err(TensorError::ShapeMismatch {
+                    op: "PreparedConv2d::forward_cat",
+                    expected: format!("[{n}, C, {h}, {w}]"),
+                    found: p.shape().to_vec(),
+                });
+            }
+            channels += pc;
+        }
+        let g = geom::conv2d_geom_dims(
+            &[n, channels, h, w],
+            &self.weight,
+            self.bias.as_deref(),
+            &self.params,
+        )?;
+        match (conv::strategy(&g), self.winograd_u.as_deref()) {
+            (ConvStrategy::Winograd3x3, Some(u)) => {
+                let mut out = Tensor::zeros(&[g.n, g.o, g.out[1], g.out[2]]);
+                let parts =
+                    winograd::Parts::new(parts.iter().map(|p| (p.data(), p.shape()[1])).collect());
+                winograd::winograd_3x3(&parts, u, self.bias.as_deref(), &g, out.data_mut());
+                Ok(out)
+            }
+            _ => self.forward(&great_tensor::ops::cat(parts, 1)?),
+        }
     }
 }
 

@@ -56,6 +56,31 @@ fn transform_kernel(g: &[f32]) -> [f32; 16] {
     u
 }
 
+/// An input given as channel blocks (conceptually concatenated along channels), so a
+/// caller can feed `cat([h, x])` without building it. Each part is [N, C_i, H, W].
+pub(crate) struct Parts<'a> {
+    parts: Vec<(&'a [f32], usize)>,
+    /// For each input channel: (part, channel within the part).
+    map: Vec<(usize, usize)>,
+}
+
+impl<'a> Parts<'a> {
+    pub(crate) fn new(parts: Vec<(&'a [f32], usize)>) -> Self {
+        let map = parts
+            .iter()
+            .enumerate()
+            .flat_map(|(p, &(_, ch))| (0..ch).map(move |c| (p, c)))
+            .collect();
+        Self { parts, map }
+    }
+
+    fn plane(&self, img: usize, ic: usize, hw: usize) -> &'a [f32] {
+        let (p, c) = self.map[ic];
+        let (data, ch) = self.parts[p];
+        &data[(img * ch + c) * hw..(img * ch + c + 1) * hw]
+    }
+}
+
 /// The transformed kernels U[k][o][c] (16 positions k of the 4x4 tile) of weights
 /// [O, C, 3, 3]; computed once per layer by [`crate::PreparedConv2d`].
 pub(crate) fn transform_weights(w: &[f32], o: usize, c: usize) -> Vec<f32> {
@@ -78,7 +103,7 @@ pub(crate) fn transform_weights(w: &[f32], o: usize, c: usize) -> Vec<f32> {
 /// tiles), so the transforms run along image rows: the vertical half of each transform
 /// on contiguous rows, the horizontal half with stride 2, both vectorisable.
 pub(crate) fn winograd_3x3(
-    x: &[f32],
+    x: &Parts<'_>,
     u: &[f32],
     bias: Option<&[f32]>,
     g: &ConvGeom,
@@ -109,7 +134,7 @@ pub(crate) fn winograd_3x3(
             let tb = nr * tx;
             // Input transform: v[k][ic][t], t = (tile row - r0) * tx + tile column.
             for ic in 0..c {
-                let plane = &x[(img * c + ic) * h * wd..(img * c + ic + 1) * h * wd];
+                let plane = x.plane(img, ic, h * wd);
                 for tr in 0..nr {
                     let y0 = 2 * (r0 + tr) as isize - 1;
                     // Vertical B^T over the 4 input rows (zero outside the image):

@@ -375,3 +375,39 @@ fn prepared_conv2d_is_conv2d() {
     let p = k::PreparedConv2d::new(w, None, Conv2dParams::new(1, 1)).unwrap();
     assert!(p.forward(&rng.tensor(&[1, 5, 8, 8])).is_err());
 }
+
+#[test]
+fn forward_cat_reads_channel_blocks_in_place() {
+    let mut rng = Rng::new(32);
+    // Winograd (3x3 s1) and im2col (stride 2) layers over 3 blocks of 8 + 4 + 12 channels.
+    for s in [1, 2] {
+        let parts: Vec<_> = [8, 4, 12]
+            .iter()
+            .map(|&c| rng.tensor(&[2, c, 7, 10]))
+            .collect();
+        let refs: Vec<&great_tensor::Tensor> = parts.iter().collect();
+        let w = rng.tensor(&[20, 24, 3, 3]);
+        let b: Vec<f32> = (0..20).map(|_| rng.uniform()).collect();
+        let conv = k::PreparedConv2d::new(w, Some(b), Conv2dParams::new(s, 1)).unwrap();
+        let whole = conv
+            .forward(&great_tensor::ops::cat(&refs, 1).unwrap())
+            .unwrap();
+        let split = conv.forward_cat(&refs).unwrap();
+        assert_eq!(whole.shape(), split.shape());
+        assert!(
+            whole
+                .data()
+                .iter()
+                .zip(split.data())
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "stride {s}"
+        );
+    }
+    // Blocks of different sizes or a wrong channel total are errors.
+    let w = rng.tensor(&[16, 20, 3, 3]);
+    let conv = k::PreparedConv2d::new(w, None, Conv2dParams::new(1, 1)).unwrap();
+    let (a, b) = (rng.tensor(&[1, 10, 6, 6]), rng.tensor(&[1, 10, 6, 7]));
+    assert!(conv.forward_cat(&[&a, &b]).is_err());
+    assert!(conv.forward_cat(&[&a]).is_err());
+    assert!(conv.forward_cat(&[]).is_err());
+}

@@ -149,6 +149,12 @@ impl Conv2d {
         Ok(self.conv.forward(x)?)
     }
 
+    /// [`Conv2d::forward`] of the channel concatenation of `parts`, without building it
+    /// where the kernel can read the parts in place.
+    pub fn forward_cat(&self, parts: &[&Tensor]) -> Result<Tensor> {
+        Ok(self.conv.forward_cat(parts)?)
+    }
+
     pub fn forward_act(&self, x: &Tensor, act: Act) -> Result<Tensor> {
         let mut y = self.forward(x)?;
         act.apply_(&mut y);

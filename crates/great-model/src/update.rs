@@ -25,7 +25,6 @@ pub struct ConvGru {
     /// convz and convr stacked: both read the same [h, x].
     convzr: Conv2d,
     convq: Conv2d,
-    c: usize,
 }
 
 impl ConvGru {
@@ -34,7 +33,6 @@ impl ConvGru {
         Ok(Self {
             convzr: Conv2d::stacked(&conv("convz")?, &conv("convr")?)?,
             convq: conv("convq")?,
-            c,
         })
     }
 
@@ -42,15 +40,15 @@ impl ConvGru {
     /// h `[N, c, H, W]`, ctx = [cz, cr, cq] each `[N, c, H, W]`, inputs concatenated on
     /// channels to `cin` -> new h
     pub fn forward(&self, h: &Tensor, ctx: &[Tensor], inputs: &[&Tensor]) -> Result<Tensor> {
-        let x = ops::cat(inputs, 1)?;
-        let hx = ops::cat(&[h, &x], 1)?;
-        let zr = ops::split(&self.convzr.forward(&hx)?, &[self.c, self.c], 1)?;
-        let [mut z, mut r]: [Tensor; 2] = zr.try_into().expect("two halves");
-        gru_gates(&mut z, &ctx[0], &mut r, &ctx[1])?;
-        ops::mul_(&mut r, h)?;
-        let q = self.convq.forward(&ops::cat(&[&r, &x], 1)?)?;
+        // [h, x] and [r * h, x] are fed as channel blocks: the convolutions read them
+        // in place instead of from concatenated copies.
+        let hx: Vec<&Tensor> = std::iter::once(h).chain(inputs.iter().copied()).collect();
+        let mut zr = self.convzr.forward_cat(&hx)?;
+        let rh = gru_gates(&mut zr, &ctx[0], &ctx[1], h)?;
+        let rhx: Vec<&Tensor> = std::iter::once(&rh).chain(inputs.iter().copied()).collect();
+        let q = self.convq.forward_cat(&rhx)?;
         let mut out = h.clone();
-        gru_combine(&mut out, &z, &q, &ctx[2])?;
+        gru_combine(&mut out, &zr, &q, &ctx[2])?;
         Ok(out)
     }
 }
