@@ -44,12 +44,15 @@ PAIRS = {
     "crop47x101": ("crop", (77, 40, 178, 87)),      # pads to 64x128 (8/9 rows, 13/14 cols)
     "crop27x61": ("crop", (100, 50, 161, 77)),      # pads to 32x64 (2/3, 1/2): 1-pixel-high windows at 1/4, D > W/4
 }
-# (pair, seed, iterations)
+# (pair, seed, iterations[, max_disp]); max_disp defaults to the evaluator's 192. Other values
+# are tagged _md<max_disp> in the tensor and error_stats names (384: D = 96; 768, used for
+# Middlebury at full resolution: D = 192, far more disparities than columns at 1/4).
 CASES = [
     ("crop64x128", 0, 1), ("crop64x128", 0, 4), ("crop64x128", 7, 4),
     ("resize50x90", 0, 4), ("resize50x90", 7, 1), ("resize50x90", 7, 4),
     ("crop47x101", 0, 1), ("crop47x101", 0, 4), ("crop47x101", 0, 32), ("crop47x101", 7, 4),
     ("crop27x61", 0, 1),
+    ("crop64x128", 3, 4, 384), ("crop27x61", 5, 2, 768),
 ]
 INTERMEDIATES_PAIR = "crop27x61"
 
@@ -83,14 +86,17 @@ def gen_e2e(out: Path, remake: bool) -> None:
     models = {}
     tensors: dict[str, dict[str, np.ndarray]] = {}
     all_stats = {}
-    for pair, seed, iters in CASES:
+    for case in CASES:
+        pair, seed, iters = case[:3]
+        max_disp = case[3] if len(case) > 3 else 192
+        md = "" if max_disp == 192 else f"_md{max_disp}"
         lp, rp = make_pair(out, pair, remake)
         left, right = load_image(lp), load_image(rp)
         res = {}
         for dtype, tag in ((torch.float64, "f64"), (torch.float32, "f32")):
-            key = (seed, tag)
+            key = (seed, tag, max_disp)
             if key not in models:
-                models[key] = load_synth(build_model(dtype=dtype), seed=seed)
+                models[key] = load_synth(build_model(max_disp=max_disp, dtype=dtype), seed=seed)
             t0 = time.time()
             init, disp = run_pair(models[key], left, right, iters=iters)
             np_dtype = np.float64 if tag == "f64" else np.float32
@@ -98,9 +104,9 @@ def gen_e2e(out: Path, remake: bool) -> None:
             print(f"  {pair} s{seed} it{iters} {tag}: {time.time() - t0:.1f}s", flush=True)
         t = tensors.setdefault(pair, {})
         for tag in ("f64", "f32"):
-            t[f"disp_s{seed}_it{iters}_{tag}"] = np.ascontiguousarray(res[tag][0])
-            t[f"init_s{seed}_it{iters}_{tag}"] = np.ascontiguousarray(res[tag][1])
-        all_stats[f"great_igev_{pair}_s{seed}_it{iters}"] = stats(res["f32"][0], res["f64"][0], res["f32"][1], res["f64"][1])
+            t[f"disp_s{seed}_it{iters}{md}_{tag}"] = np.ascontiguousarray(res[tag][0])
+            t[f"init_s{seed}_it{iters}{md}_{tag}"] = np.ascontiguousarray(res[tag][1])
+        all_stats[f"great_igev_{pair}_s{seed}_it{iters}{md}"] = stats(res["f32"][0], res["f64"][0], res["f32"][1], res["f64"][1])
     for pair, t in tensors.items():
         h, w = next(v for k, v in t.items() if k.startswith("disp")).shape
         pad = InputPadder((h, w), 32).pad_value

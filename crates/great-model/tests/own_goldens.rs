@@ -7,16 +7,26 @@ use great_model::Trace;
 use great_tensor::testing::{load_golden, testdata};
 
 fn case(pair: &str, seed: u64, iters: usize) {
+    case_max_disp(pair, seed, iters, 192);
+}
+
+/// `max_disp` other than 192 is tagged `_md<max_disp>` in the golden names.
+fn case_max_disp(pair: &str, seed: u64, iters: usize, max_disp: usize) {
     let dir = testdata("igev");
     let golden = load_golden(&dir.join(format!("{pair}.safetensors")));
     let stats = common::read_json(&dir.join("error_stats.json"));
     let left = common::load_rgb(&dir.join(format!("{pair}_left.png")));
     let right = common::load_rgb(&dir.join(format!("{pair}_right.png")));
-    let model = common::synth_igev(seed);
+    let model = common::synth_igev_max_disp(seed, max_disp);
     let out = model
         .infer(&left, &right, iters, &mut Trace::off())
         .unwrap();
-    let tag = format!("s{seed}_it{iters}");
+    let md = if max_disp == 192 {
+        String::new()
+    } else {
+        format!("_md{max_disp}")
+    };
+    let tag = format!("s{seed}_it{iters}{md}");
     let truth = &golden[&format!("disp_{tag}_f64")];
     assert_eq!(out.disparity.len(), truth.len(), "{pair}: output size");
     let name = format!("great_igev_{pair}_{tag}");
@@ -64,4 +74,11 @@ fn crop47x101_32_iterations() {
 #[test]
 fn crop27x61_smallest_windows() {
     case("crop27x61", 0, 1);
+}
+
+#[test]
+fn max_disp_384_and_768() {
+    case_max_disp("crop64x128", 3, 4, 384);
+    // Middlebury's setting: 192 disparities at 1/4 over a 16-column volume.
+    case_max_disp("crop27x61", 5, 2, 768);
 }

@@ -30,8 +30,16 @@ pub fn igev_keys() -> Vec<(String, Vec<usize>)> {
 }
 
 pub fn synth_igev(seed: u64) -> GreatIgev {
+    synth_igev_max_disp(seed, 192)
+}
+
+pub fn synth_igev_max_disp(seed: u64, max_disp: usize) -> GreatIgev {
     let w = Weights::synth(&igev_keys(), seed);
-    GreatIgev::load(&w, IgevConfig::default()).expect("model builds from synth weights")
+    let cfg = IgevConfig {
+        max_disp,
+        ..IgevConfig::default()
+    };
+    GreatIgev::load(&w, cfg).expect("model builds from synth weights")
 }
 
 /// mean, p99, max of |a - b|.
