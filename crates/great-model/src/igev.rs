@@ -3,7 +3,8 @@
 use crate::attention::TransformerBlock;
 use crate::encoder::MultiBasicEncoder;
 use crate::layers::{
-    Act, BasicConv, Conv2d, Conv2x, Conv3d, ConvKind, ConvSpec, ConvTranspose, Norm,
+    Act, BasicConv, Conv2d, Conv2x, Conv3d, ConvKind, ConvSpec, ConvTranspose, DepthSlicedConv3d,
+    Norm,
 };
 use crate::mobilenet::Mobilenetv2Encoder;
 use crate::padder::InputPadder;
@@ -14,7 +15,7 @@ use crate::trace::Trace;
 use crate::update::BasicMultiUpdateBlock;
 use crate::{ModelError, Result};
 use great_tensor::{ops, Tensor};
-use great_volume::{concat_volume_conv, CombinedVolumeSampler};
+use great_volume::{put_depth_slice, CombinedVolumeSampler, ConcatVolumeConv};
 use great_weights::{WeightPath, Weights};
 
 /// Smallest image side accepted. Inputs are padded to a multiple of 32 (the 1/32 level of
@@ -62,7 +63,9 @@ struct ExcitiveAttentionVolume {
     refinements: Vec<TransformerBlock>,
     global_context_refiner: GlobalAttentionFeatureRefiner,
     cc_stem0: Conv3d,
-    cc_stem1: BasicConv,
+    /// 3x3x3 96 -> 48 (BatchNorm folded, LeakyReLU applied by the caller), by depth slices.
+    cc_stem1: DepthSlicedConv3d,
+    cc_stem1_channels: usize,
     cc_stem2: BasicConv,
     feat_stem0: BasicConv,
     feat_stem1: Conv2d,
@@ -110,7 +113,19 @@ impl ExcitiveAttentionVolume {
                 groups,
             )?,
             cc_stem0,
-            cc_stem1: BasicConv::bn3d(&cc.pp(1), c, c / 2, ConvSpec::cube(3, 1, 1))?,
+            cc_stem1: DepthSlicedConv3d::from_conv3d(
+                &Conv3d::load(
+                    &cc.pp(1).pp("conv"),
+                    c,
+                    c / 2,
+                    (3, 3, 3),
+                    (1, 1, 1),
+                    (1, 1, 1),
+                    false,
+                )?
+                .fold_bn(&cc.pp(1).pp("bn"))?,
+            )?,
+            cc_stem1_channels: c / 2,
             cc_stem2: BasicConv::bn3d(&cc.pp(2), c / 2, groups, ConvSpec::cube(3, 1, 1))?,
             feat_stem0: BasicConv::bn2d(&vb.pp("feat_stem").pp(0), groups, groups, 3, 1, 1)?,
             feat_stem1: Conv2d::square(&vb.pp("feat_stem").pp(1), groups, groups, 1, 1, 0, false)?,
@@ -166,16 +181,34 @@ impl ExcitiveAttentionVolume {
             trace.put(format!("eav.context_left.{i}"), t);
         }
 
+        // cc_stem.0 (factorised, one disparity slice at a time) feeds cc_stem.1 slice by
+        // slice: neither the 192-channel concat volume nor the 96-channel first stem
+        // output is ever built.
         let d = self.disparities;
-        let mut cc = concat_volume_conv(
+        let stem0 = ConcatVolumeConv::new(
             &match_left,
             &match_right,
             self.cc_stem0.weight(),
             self.cc_stem0.bias(),
             d,
         )?;
-        Act::Leaky.apply_(&mut cc);
-        let cc = self.cc_stem2.forward(&self.cc_stem1.forward(&cc)?)?;
+        let (_, _, h, w) = match_left.dims4("cc_stem")?;
+        let mut cc1 = Tensor::zeros(&[1, self.cc_stem1_channels, d, h, w]);
+        self.cc_stem1.forward_slices(
+            d,
+            |di| {
+                let mut s = stem0.slice(di)?;
+                Act::Leaky.apply_(&mut s);
+                Ok(s)
+            },
+            |di, mut y| {
+                Act::Leaky.apply_(&mut y);
+                Ok(put_depth_slice(&mut cc1, di, &y)?)
+            },
+        )?;
+        drop(stem0);
+        let cc = self.cc_stem2.forward(&cc1)?;
+        drop(cc1);
         trace.put("eav.cc_stem", &cc);
         let fv = self
             .feat_stem1

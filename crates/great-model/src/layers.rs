@@ -225,6 +225,82 @@ impl Conv3d {
     }
 }
 
+/// A 3x3x3, stride-1, padding-1 convolution evaluated one output depth slice at a time:
+/// `out[d] = W1 * x[d] + W0 * x[d-1] + W2 * x[d+1]`, each term a 2-D 3x3 convolution with
+/// the kernel's depth tap (zero slices outside the volume). The 2-D parts run on the fast
+/// 2-D kernels (Winograd), and the input only has to exist three slices at a time, so a
+/// producer can hand slices over without the whole input volume ever being built.
+pub struct DepthSlicedConv3d {
+    /// Depth taps 0, 1, 2; the bias sits on tap 1.
+    taps: [Conv2d; 3],
+}
+
+impl DepthSlicedConv3d {
+    pub fn from_conv3d(c: &Conv3d) -> Result<Self> {
+        let w = c.weight();
+        let (o, ci) = match w.shape() {
+            &[o, ci, 3, 3, 3] if c.params.stride == (1, 1, 1) && c.params.padding == (1, 1, 1) => {
+                (o, ci)
+            }
+            s => return Err(crate::ModelError::Input(format!(
+                "depth slicing needs a 3x3x3 stride-1 padding-1 conv, got weight {s:?} with {:?}",
+                c.params
+            ))),
+        };
+        let tap = |kd: usize| -> Result<Conv2d> {
+            let mut t = vec![0f32; o * ci * 9];
+            for (i, chunk) in t.chunks_exact_mut(9).enumerate() {
+                let src = (i * 3 + kd) * 9;
+                chunk.copy_from_slice(&w.data()[src..src + 9]);
+            }
+            let bias = if kd == 1 {
+                c.bias().map(<[f32]>::to_vec)
+            } else {
+                None
+            };
+            Conv2d::new(
+                Tensor::new(&[o, ci, 3, 3], t)?,
+                bias,
+                Conv2dParams::new(1, 1),
+            )
+        };
+        Ok(Self {
+            taps: [tap(0)?, tap(1)?, tap(2)?],
+        })
+    }
+
+    /// Runs over `d` depth slices: `input(i)` is asked for slice i (`[N, C, H, W]`) once,
+    /// in order; `output(i, y)` receives output slice i (`[N, O, H, W]`) in order.
+    pub fn forward_slices(
+        &self,
+        d: usize,
+        mut input: impl FnMut(usize) -> Result<Tensor>,
+        mut output: impl FnMut(usize, Tensor) -> Result<()>,
+    ) -> Result<()> {
+        if d == 0 {
+            return Ok(());
+        }
+        let mut prev: Option<Tensor> = None;
+        let mut cur = input(0)?;
+        for i in 0..d {
+            let next = if i + 1 < d { Some(input(i + 1)?) } else { None };
+            let mut y = self.taps[1].forward(&cur)?;
+            if let Some(p) = &prev {
+                ops::add_(&mut y, &self.taps[0].forward(p)?)?;
+            }
+            if let Some(n) = &next {
+                ops::add_(&mut y, &self.taps[2].forward(n)?)?;
+            }
+            output(i, y)?;
+            match next {
+                Some(n) => prev = Some(std::mem::replace(&mut cur, n)),
+                None => break,
+            }
+        }
+        Ok(())
+    }
+}
+
 /// `nn.ConvTranspose2d` / `nn.ConvTranspose3d` with kernel 4, stride 2, padding 1 (the only
 /// transposed convolutions GREAT-Stereo uses), possibly with a BatchNorm folded in.
 #[derive(Debug, Clone)]

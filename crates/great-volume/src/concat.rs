@@ -31,7 +31,7 @@ pub fn build_concat_volume(left: &Tensor, right: &Tensor, d: usize) -> Result<Te
 }
 
 /// The (1, kh, kw) 3-D convolution (stride 1, padding (0, kh/2, kw/2)) of the concat
-/// volume, computed without building it.
+/// volume, computed without building it, one disparity slice at a time.
 ///
 /// Because the kernel has depth 1 and the left half is the same for every d, the left
 /// half contributes one 2-D conv `L`. The right half at disparity d is the right features
@@ -40,92 +40,130 @@ pub fn build_concat_volume(left: &Tensor, right: &Tensor, d: usize) -> Result<Te
 /// border: a tap at x' = x + kx - pad outside [0, W) is padding in the volume, and a tap
 /// with x' - d < 0 is the shift's zero fill; both are skipped. This is exact: every
 /// product of the 3-D conv appears once, in the same per-(kx) grouping.
-///
-/// # Shapes
-/// left, right `[N, C, H, W]`, weight `[O, 2C, 1, kh, kw]` -> `[N, O, D, H, W]`
-pub fn concat_volume_conv(
-    left: &Tensor,
-    right: &Tensor,
-    weight: &Tensor,
-    bias: Option<&[f32]>,
-    d: usize,
-) -> Result<Tensor> {
-    let (n, c, h, w) = left.dims4("concat_volume_conv")?;
-    right.expect_shape("concat_volume_conv", &[n, c, h, w])?;
-    let (o, kh, kw) = match weight.shape() {
-        &[o, c2, 1, kh, kw] if c2 == 2 * c && kh % 2 == 1 && kw % 2 == 1 => (o, kh, kw),
-        s => {
-            return Err(TensorError::ShapeMismatch {
-                op: "concat_volume_conv",
-                expected: format!("[O, {}, 1, odd kh, odd kw]", 2 * c),
-                found: s.to_vec(),
-            })
-        }
-    };
-    let (ph, pw) = (kh / 2, kw / 2);
-    // Split the kernel: left half [O, C, kh, kw]; right half per column [O, C, kh, 1].
-    let wd = weight.data();
-    let mut wl = vec![0f32; o * c * kh * kw];
-    let mut wr: Vec<Vec<f32>> = vec![vec![0f32; o * c * kh]; kw];
-    for oc in 0..o {
-        for ic in 0..2 * c {
-            for y in 0..kh {
-                for x in 0..kw {
-                    let v = wd[((oc * 2 * c + ic) * kh + y) * kw + x];
-                    if ic < c {
-                        wl[((oc * c + ic) * kh + y) * kw + x] = v;
-                    } else {
-                        wr[x][(oc * c + ic - c) * kh + y] = v;
-                    }
-                }
+pub struct ConcatVolumeConv {
+    /// `L` with the bias added: [N, O, H, W].
+    left: Tensor,
+    /// `Y_kx` for each kernel column: [N, O, H, W].
+    cols: Vec<Tensor>,
+    pw: usize,
+    disparities: usize,
+}
+
+impl ConcatVolumeConv {
+    /// # Shapes
+    /// left, right `[N, C, H, W]`, weight `[O, 2C, 1, kh, kw]`, `d` disparities
+    pub fn new(left: &Tensor, right: &Tensor, weight: &Tensor, bias: Option<&[f32]>, d: usize) -> Result<Self> {
+        let (n, c, h, w) = left.dims4("concat_volume_conv")?;
+        right.expect_shape("concat_volume_conv", &[n, c, h, w])?;
+        let (o, kh, kw) = match weight.shape() {
+            &[o, c2, 1, kh, kw] if c2 == 2 * c && kh % 2 == 1 && kw % 2 == 1 => (o, kh, kw),
+            s => {
+                return Err(TensorError::ShapeMismatch {
+                    op: "concat_volume_conv",
+                    expected: format!("[O, {}, 1, odd kh, odd kw]", 2 * c),
+                    found: s.to_vec(),
+                })
             }
-        }
-    }
-    let lconv = conv2d(
-        left,
-        &Tensor::new(&[o, c, kh, kw], wl)?,
-        bias,
-        &Conv2dParams::hw((1, 1), (ph, pw)),
-    )?;
-    let ycols: Vec<Tensor> = wr
-        .into_iter()
-        .map(|col| {
-            conv2d(
-                right,
-                &Tensor::new(&[o, c, kh, 1], col)?,
-                None,
-                &Conv2dParams::hw((1, 1), (ph, 0)),
-            )
-        })
-        .collect::<Result<_>>()?;
-    let hw = h * w;
-    let mut out = Tensor::zeros(&[n, o, d, h, w]);
-    out.data_mut()
-        .par_chunks_mut(d * hw)
-        .enumerate()
-        .for_each(|(plane, dst)| {
-            // plane = b * o + oc
-            let l = &lconv.data()[plane * hw..(plane + 1) * hw];
-            let ys: Vec<&[f32]> = ycols
-                .iter()
-                .map(|t| &t.data()[plane * hw..(plane + 1) * hw])
-                .collect();
-            for di in 0..d {
-                let dd = &mut dst[di * hw..(di + 1) * hw];
-                dd.copy_from_slice(l);
-                for (kx, yk) in ys.iter().enumerate() {
-                    for y in 0..h {
-                        let row = &mut dd[y * w..(y + 1) * w];
-                        let src = &yk[y * w..(y + 1) * w];
-                        // x' = x + kx - pw must be in [0, W) and x' - d >= 0.
-                        let lo = (di + pw).saturating_sub(kx);
-                        let hi = (w + pw).saturating_sub(kx).min(w);
-                        for x in lo..hi {
-                            row[x] += src[x + kx - pw - di];
+        };
+        let (ph, pw) = (kh / 2, kw / 2);
+        // Split the kernel: left half [O, C, kh, kw]; right half per column [O, C, kh, 1].
+        let wd = weight.data();
+        let mut wl = vec![0f32; o * c * kh * kw];
+        let mut wr: Vec<Vec<f32>> = vec![vec![0f32; o * c * kh]; kw];
+        for oc in 0..o {
+            for ic in 0..2 * c {
+                for y in 0..kh {
+                    for x in 0..kw {
+                        let v = wd[((oc * 2 * c + ic) * kh + y) * kw + x];
+                        if ic < c {
+                            wl[((oc * c + ic) * kh + y) * kw + x] = v;
+                        } else {
+                            wr[x][(oc * c + ic - c) * kh + y] = v;
                         }
                     }
                 }
             }
+        }
+        let left = conv2d(left, &Tensor::new(&[o, c, kh, kw], wl)?, bias, &Conv2dParams::hw((1, 1), (ph, pw)))?;
+        let cols = wr
+            .into_iter()
+            .map(|col| conv2d(right, &Tensor::new(&[o, c, kh, 1], col)?, None, &Conv2dParams::hw((1, 1), (ph, 0))))
+            .collect::<Result<_>>()?;
+        Ok(Self {
+            left,
+            cols,
+            pw,
+            disparities: d,
+        })
+    }
+
+    pub fn disparities(&self) -> usize {
+        self.disparities
+    }
+
+    /// The output at disparity `di`.
+    ///
+    /// # Shapes
+    /// `-> [N, O, H, W]`
+    pub fn slice(&self, di: usize) -> Result<Tensor> {
+        if di >= self.disparities {
+            return Err(TensorError::Invalid {
+                op: "ConcatVolumeConv::slice",
+                msg: format!("disparity {di} of {}", self.disparities),
+            });
+        }
+        let (_, _, h, w) = self.left.dims4("ConcatVolumeConv::slice")?;
+        let hw = h * w;
+        let pw = self.pw;
+        let mut out = self.left.clone();
+        out.data_mut().par_chunks_mut(hw).enumerate().for_each(|(plane, dd)| {
+            for (kx, yk) in self.cols.iter().enumerate() {
+                let yk = &yk.data()[plane * hw..(plane + 1) * hw];
+                for y in 0..h {
+                    let row = &mut dd[y * w..(y + 1) * w];
+                    let src = &yk[y * w..(y + 1) * w];
+                    // x' = x + kx - pw must be in [0, W) and x' - d >= 0.
+                    let lo = (di + pw).saturating_sub(kx);
+                    let hi = (w + pw).saturating_sub(kx).min(w);
+                    for x in lo..hi {
+                        row[x] += src[x + kx - pw - di];
+                    }
+                }
+            }
         });
+        Ok(out)
+    }
+}
+
+/// All disparity slices of [`ConcatVolumeConv`] as one volume.
+///
+/// # Shapes
+/// left, right `[N, C, H, W]`, weight `[O, 2C, 1, kh, kw]` -> `[N, O, D, H, W]`
+pub fn concat_volume_conv(left: &Tensor, right: &Tensor, weight: &Tensor, bias: Option<&[f32]>, d: usize) -> Result<Tensor> {
+    let stem = ConcatVolumeConv::new(left, right, weight, bias, d)?;
+    let (n, o, h, w) = stem.left.dims4("concat_volume_conv")?;
+    let mut out = Tensor::zeros(&[n, o, d, h, w]);
+    for di in 0..d {
+        put_depth_slice(&mut out, di, &stem.slice(di)?)?;
+    }
     Ok(out)
+}
+
+/// Writes `slice` [N, O, H, W] into depth `di` of `volume` [N, O, D, H, W].
+pub fn put_depth_slice(volume: &mut Tensor, di: usize, slice: &Tensor) -> Result<()> {
+    let (n, o, d, h, w) = volume.dims5("put_depth_slice")?;
+    slice.expect_shape("put_depth_slice", &[n, o, h, w])?;
+    if di >= d {
+        return Err(TensorError::Invalid {
+            op: "put_depth_slice",
+            msg: format!("depth {di} of {d}"),
+        });
+    }
+    let hw = h * w;
+    volume
+        .data_mut()
+        .par_chunks_mut(d * hw)
+        .zip(slice.data().par_chunks(hw))
+        .for_each(|(dst, src)| dst[di * hw..(di + 1) * hw].copy_from_slice(src));
+    Ok(())
 }

@@ -10,6 +10,6 @@ mod concat;
 mod gru;
 mod sampler;
 
-pub use concat::{build_concat_volume, concat_volume_conv};
+pub use concat::{build_concat_volume, concat_volume_conv, put_depth_slice, ConcatVolumeConv};
 pub use gru::{gru_combine, gru_gates};
 pub use sampler::{local_correlation, CombinedVolumeSampler};
