@@ -249,8 +249,9 @@ impl OutlookAttentionLayer {
         let mut a = self.to_attn.forward(&feats)?.reshape(&[n * hw, kk, kk])?;
         let s = self.scale;
         a.map_inplace(move |v| v * s);
-        let a = ops::softmax_with(&a, 2, self.sink.then_some(SINK_EPS))?;
+        ops::softmax_with_(&mut a, 2, self.sink.then_some(SINK_EPS))?;
         let o = matmul(&a, &v, false)?.reshape(&[n, hw, kk, c])?;
+        drop(a);
         let o = ops::permute(&o, &[0, 3, 2, 1])?.reshape(&[n, c * kk, hw])?;
         let folded = ops::fold(&o, h, w, self.k, self.pad, 1)?;
         self.to_out.forward(&folded)

@@ -242,10 +242,12 @@ impl DepthSlicedConv3d {
             &[o, ci, 3, 3, 3] if c.params.stride == (1, 1, 1) && c.params.padding == (1, 1, 1) => {
                 (o, ci)
             }
-            s => return Err(crate::ModelError::Input(format!(
+            s => {
+                return Err(crate::ModelError::Input(format!(
                 "depth slicing needs a 3x3x3 stride-1 padding-1 conv, got weight {s:?} with {:?}",
                 c.params
-            ))),
+            )))
+            }
         };
         let tap = |kd: usize| -> Result<Conv2d> {
             let mut t = vec![0f32; o * ci * 9];

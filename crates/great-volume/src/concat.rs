@@ -52,7 +52,13 @@ pub struct ConcatVolumeConv {
 impl ConcatVolumeConv {
     /// # Shapes
     /// left, right `[N, C, H, W]`, weight `[O, 2C, 1, kh, kw]`, `d` disparities
-    pub fn new(left: &Tensor, right: &Tensor, weight: &Tensor, bias: Option<&[f32]>, d: usize) -> Result<Self> {
+    pub fn new(
+        left: &Tensor,
+        right: &Tensor,
+        weight: &Tensor,
+        bias: Option<&[f32]>,
+        d: usize,
+    ) -> Result<Self> {
         let (n, c, h, w) = left.dims4("concat_volume_conv")?;
         right.expect_shape("concat_volume_conv", &[n, c, h, w])?;
         let (o, kh, kw) = match weight.shape() {
@@ -84,10 +90,22 @@ impl ConcatVolumeConv {
                 }
             }
         }
-        let left = conv2d(left, &Tensor::new(&[o, c, kh, kw], wl)?, bias, &Conv2dParams::hw((1, 1), (ph, pw)))?;
+        let left = conv2d(
+            left,
+            &Tensor::new(&[o, c, kh, kw], wl)?,
+            bias,
+            &Conv2dParams::hw((1, 1), (ph, pw)),
+        )?;
         let cols = wr
             .into_iter()
-            .map(|col| conv2d(right, &Tensor::new(&[o, c, kh, 1], col)?, None, &Conv2dParams::hw((1, 1), (ph, 0))))
+            .map(|col| {
+                conv2d(
+                    right,
+                    &Tensor::new(&[o, c, kh, 1], col)?,
+                    None,
+                    &Conv2dParams::hw((1, 1), (ph, 0)),
+                )
+            })
             .collect::<Result<_>>()?;
         Ok(Self {
             left,
@@ -116,21 +134,24 @@ impl ConcatVolumeConv {
         let hw = h * w;
         let pw = self.pw;
         let mut out = self.left.clone();
-        out.data_mut().par_chunks_mut(hw).enumerate().for_each(|(plane, dd)| {
-            for (kx, yk) in self.cols.iter().enumerate() {
-                let yk = &yk.data()[plane * hw..(plane + 1) * hw];
-                for y in 0..h {
-                    let row = &mut dd[y * w..(y + 1) * w];
-                    let src = &yk[y * w..(y + 1) * w];
-                    // x' = x + kx - pw must be in [0, W) and x' - d >= 0.
-                    let lo = (di + pw).saturating_sub(kx);
-                    let hi = (w + pw).saturating_sub(kx).min(w);
-                    for x in lo..hi {
-                        row[x] += src[x + kx - pw - di];
+        out.data_mut()
+            .par_chunks_mut(hw)
+            .enumerate()
+            .for_each(|(plane, dd)| {
+                for (kx, yk) in self.cols.iter().enumerate() {
+                    let yk = &yk.data()[plane * hw..(plane + 1) * hw];
+                    for y in 0..h {
+                        let row = &mut dd[y * w..(y + 1) * w];
+                        let src = &yk[y * w..(y + 1) * w];
+                        // x' = x + kx - pw must be in [0, W) and x' - d >= 0.
+                        let lo = (di + pw).saturating_sub(kx);
+                        let hi = (w + pw).saturating_sub(kx).min(w);
+                        for x in lo..hi {
+                            row[x] += src[x + kx - pw - di];
+                        }
                     }
                 }
-            }
-        });
+            });
         Ok(out)
     }
 }
@@ -139,7 +160,13 @@ impl ConcatVolumeConv {
 ///
 /// # Shapes
 /// left, right `[N, C, H, W]`, weight `[O, 2C, 1, kh, kw]` -> `[N, O, D, H, W]`
-pub fn concat_volume_conv(left: &Tensor, right: &Tensor, weight: &Tensor, bias: Option<&[f32]>, d: usize) -> Result<Tensor> {
+pub fn concat_volume_conv(
+    left: &Tensor,
+    right: &Tensor,
+    weight: &Tensor,
+    bias: Option<&[f32]>,
+    d: usize,
+) -> Result<Tensor> {
     let stem = ConcatVolumeConv::new(left, right, weight, bias, d)?;
     let (n, o, h, w) = stem.left.dims4("concat_volume_conv")?;
     let mut out = Tensor::zeros(&[n, o, d, h, w]);

@@ -23,17 +23,27 @@ pub fn axis_split(op: &'static str, shape: &[usize], axis: usize) -> Result<(usi
 /// Softmax along `axis`. With `sink_eps = Some(e)` it is the "sink competition" variant
 /// used by GREAT's attentions: softmax, add `e`, divide by the new sum.
 pub fn softmax_with(x: &Tensor, axis: usize, sink_eps: Option<f32>) -> Result<Tensor> {
-    let (outer, size, inner) = axis_split("softmax", x.shape(), axis)?;
     let mut out = x.clone();
+    softmax_with_(&mut out, axis, sink_eps)?;
+    Ok(out)
+}
+
+/// [`softmax_with`] in place (for large logit tensors that need not be kept).
+pub fn softmax_with_(x: &mut Tensor, axis: usize, sink_eps: Option<f32>) -> Result<()> {
+    let (outer, size, inner) = axis_split("softmax", x.shape(), axis)?;
     // An empty axis or empty trailing block has nothing to normalise (and a zero chunk
     // length would make `par_chunks_mut` panic).
     if size == 0 || inner == 0 {
-        return Ok(out);
+        return Ok(());
     }
-    out.data_mut()
+    x.data_mut()
         .par_chunks_mut(size * inner)
         .take(outer)
         .for_each(|blk| {
+            if inner == 1 {
+                softmax_slice(blk, sink_eps);
+                return;
+            }
             let mut col = vec![0.0f32; size];
             for k in 0..inner {
                 for i in 0..size {
@@ -45,7 +55,7 @@ pub fn softmax_with(x: &Tensor, axis: usize, sink_eps: Option<f32>) -> Result<Te
                 }
             }
         });
-    Ok(out)
+    Ok(())
 }
 
 pub fn softmax(x: &Tensor, axis: usize) -> Result<Tensor> {
