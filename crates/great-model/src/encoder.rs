@@ -37,15 +37,19 @@ impl ResidualBlock {
     /// # Shapes
     /// `[N, Cin, H, W] -> [N, C, H/stride, W/stride]`
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = self.conv1.forward_act(x, Act::Relu)?;
-        let y = self.conv2.forward_act(&y, Act::Relu)?;
-        let mut s = match &self.downsample {
-            Some(d) => d.forward(x)?,
-            None => x.clone(),
+        // At full resolution each map is 64 x H x W: the first conv's output is dropped
+        // as soon as the second has run, and the skip is added into the second's output
+        // (x + y == y + x) instead of into a copy of x.
+        let mut y = {
+            let y1 = self.conv1.forward_act(x, Act::Relu)?;
+            self.conv2.forward_act(&y1, Act::Relu)?
         };
-        ops::add_(&mut s, &y)?;
-        ops::relu_(&mut s);
-        Ok(s)
+        match &self.downsample {
+            Some(d) => ops::add_(&mut y, &d.forward(x)?)?,
+            None => ops::add_(&mut y, x)?,
+        }
+        ops::relu_(&mut y);
+        Ok(y)
     }
 }
 
