@@ -125,17 +125,11 @@ impl PreparedConv2d {
     /// Checks `weight` [O, C/groups, kh, kw] and `bias` (length O) against `params`.
     pub fn new(weight: Tensor, bias: Option<Vec<f32>>, params: Conv2dParams) -> Result<Self> {
         let (o, cg, kh, kw) = weight.dims4("PreparedConv2d")?;
-        // The geometry of an input the kernel's size checks groups, bias and sizes.
+        // The geometry of an input of the kernel's size checks groups, bias and sizes.
         let probe = [1, cg * params.groups, kh.max(1), kw.max(1)];
         let g = geom::conv2d_geom_dims(&probe, &weight, bias.as_deref(), &params)?;
-        let winograd = g.k == [1, 3, 3]
-            && g.stride == [1, 1, 1]
-            && g.pad == [0, 1, 1]
-            && g.dil == [1, 1, 1]
-            && g.groups == 1
-            && g.c >= 16
-            && g.o >= 16
-            && conv::winograd_enabled();
+        // The strategy does not depend on the input's spatial size, so the probe decides.
+        let winograd = conv::strategy(&g) == ConvStrategy::Winograd3x3;
         let winograd_u = winograd.then(|| winograd::transform_weights(weight.data(), o, cg));
         Ok(Self {
             weight,
