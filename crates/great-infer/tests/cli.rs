@@ -842,3 +842,29 @@ fn synth_for_a_custom_key_list() {
     assert_fails(&o, &["keys.txt"]);
     assert!(!dir.join("bad.safetensors").exists());
 }
+
+/// Every kernel splits work over independent output blocks, so the disparity is the same
+/// bits for any thread count.
+#[test]
+fn output_does_not_depend_on_the_thread_count() {
+    let dir = scratch("threads");
+    let (l, r) = pair("crop27x61");
+    let mut outs = Vec::new();
+    for t in ["1", "3"] {
+        let out = dir.join(format!("t{t}.pfm"));
+        assert_ok(&run([
+            "--threads".as_ref(),
+            t.as_ref(),
+            "--weights".as_ref(),
+            "synth:0".as_ref(),
+            "--iters".as_ref(),
+            "2".as_ref(),
+            l.as_os_str(),
+            r.as_os_str(),
+            "-o".as_ref(),
+            out.as_os_str(),
+        ]));
+        outs.push(std::fs::read(&out).unwrap());
+    }
+    assert_eq!(outs[0], outs[1], "1 and 3 threads differ");
+}
