@@ -76,12 +76,19 @@ impl BasicMotionEncoder {
     /// # Shapes
     /// disp `[N, 1, H, W]`, cv `[N, 162, H, W]` -> `[N, 128, H, W]`
     pub fn forward(&self, disp: &Tensor, cv: &Tensor) -> Result<Tensor> {
+        Ok(ops::cat(&[&self.features(disp, cv)?, disp], 1)?)
+    }
+
+    /// The 127 channels before `disp` is appended: the caller passes (these, disp) as
+    /// channel blocks to the GRU instead of concatenating them.
+    pub fn features(&self, disp: &Tensor, cv: &Tensor) -> Result<Tensor> {
         let c = self.convc1.forward_act(cv, Act::Relu)?;
         let c = self.convc2.forward_act(&c, Act::Relu)?;
         let d = self.convd1.forward_act(disp, Act::Relu)?;
         let d = self.convd2.forward_act(&d, Act::Relu)?;
-        let o = self.conv.forward_act(&ops::cat(&[&c, &d], 1)?, Act::Relu)?;
-        Ok(ops::cat(&[&o, disp], 1)?)
+        let mut o = self.conv.forward_cat(&[&c, &d])?;
+        Act::Relu.apply_(&mut o);
+        Ok(o)
     }
 }
 
@@ -133,11 +140,16 @@ impl BasicMultiUpdateBlock {
             &inp[1],
             &[&pool2x(&net[0])?, &interp(&net[2], &net[1])?],
         )?;
-        let motion = self.encoder.forward(disp, cv)?;
-        trace.put(format!("{name}.motion_features"), &motion);
-        net[0] = self
-            .gru04
-            .forward(&net[0], &inp[0], &[&motion, &interp(&net[1], &net[0])?])?;
+        // motion features = cat(features, disp), fed to gru04 as two channel blocks.
+        let motion = self.encoder.features(disp, cv)?;
+        trace.put_with(format!("{name}.motion_features"), || {
+            ops::cat(&[&motion, disp], 1).ok()
+        });
+        net[0] = self.gru04.forward(
+            &net[0],
+            &inp[0],
+            &[&motion, disp, &interp(&net[1], &net[0])?],
+        )?;
         let delta = self
             .disp_head2
             .forward(&self.disp_head1.forward_act(&net[0], Act::Relu)?)?;
