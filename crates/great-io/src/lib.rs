@@ -72,6 +72,22 @@ pub fn write_disparity(path: impl AsRef<Path>, disp: &Tensor) -> Result<(), IoEr
     }
 }
 
+/// The bytes of an input file; a missing file is `NotFound`, anything else `Read`.
+pub(crate) fn read_file(path: &Path) -> Result<Vec<u8>, IoError> {
+    std::fs::read(path).map_err(|source| {
+        if source.kind() == std::io::ErrorKind::NotFound {
+            IoError::NotFound {
+                path: path.to_path_buf(),
+            }
+        } else {
+            IoError::Read {
+                path: path.to_path_buf(),
+                source,
+            }
+        }
+    })
+}
+
 /// (H, W) of a single map: leading axes of size 1 are allowed (the model's `[1, 1, H, W]`),
 /// anything with more than one map, or an empty one, is an error.
 pub(crate) fn map_dims(path: &Path, t: &Tensor) -> Result<(usize, usize), IoError> {

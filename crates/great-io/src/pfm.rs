@@ -36,18 +36,7 @@ pub fn write_pfm(path: impl AsRef<Path>, disp: &Tensor) -> Result<(), IoError> {
 /// row 0 is the top of the image.
 pub fn read_pfm(path: impl AsRef<Path>) -> Result<Tensor, IoError> {
     let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|source| {
-        if source.kind() == std::io::ErrorKind::NotFound {
-            IoError::NotFound {
-                path: path.to_path_buf(),
-            }
-        } else {
-            IoError::Read {
-                path: path.to_path_buf(),
-                source,
-            }
-        }
-    })?;
+    let bytes = crate::read_file(path)?;
     decode_pfm(&bytes).map_err(|msg| IoError::Malformed {
         path: path.to_path_buf(),
         format: "PFM",

@@ -29,18 +29,7 @@ use std::path::Path;
 /// `[1, 3, H, W]`, channel order R, G, B.
 pub fn read_image(path: impl AsRef<Path>) -> Result<Tensor, IoError> {
     let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|source| {
-        if source.kind() == std::io::ErrorKind::NotFound {
-            IoError::NotFound {
-                path: path.to_path_buf(),
-            }
-        } else {
-            IoError::Read {
-                path: path.to_path_buf(),
-                source,
-            }
-        }
-    })?;
+    let bytes = crate::read_file(path)?;
     let reader = ImageReader::new(Cursor::new(&bytes))
         .with_guessed_format()
         .map_err(|source| IoError::Read {
