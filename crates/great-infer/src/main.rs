@@ -141,9 +141,6 @@ fn error_message(e: &anyhow::Error) -> String {
     msg
 }
 
-/// The smallest input the command line accepts (the model's rule; README: "at least 16x16").
-const MIN_SIDE: usize = great_model::MIN_INPUT_SIDE;
-
 fn run() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
@@ -303,25 +300,7 @@ impl Engine {
     ) -> Result<()> {
         let l = great_io::read_image(left)?;
         let r = great_io::read_image(right)?;
-        if l.shape() != r.shape() {
-            bail!(
-                "{} is {}x{} but {} is {}x{}: a stereo pair must have equal sizes",
-                left.display(),
-                l.shape()[3],
-                l.shape()[2],
-                right.display(),
-                r.shape()[3],
-                r.shape()[2]
-            );
-        }
-        let (h, w) = (l.shape()[2], l.shape()[3]);
-        if h < MIN_SIDE || w < MIN_SIDE {
-            bail!(
-                "{} and {} are {w}x{h}: too small, the network needs at least {MIN_SIDE}x{MIN_SIDE} pixels",
-                left.display(),
-                right.display()
-            );
-        }
+        // Sizes (equal, large enough) are checked by the model, before any work.
         let mut trace = if self.timings {
             Trace::timed()
         } else {

@@ -361,7 +361,7 @@ impl GreatIgev {
         let (n, c, h, w) = left.dims4("GreatIgev::infer")?;
         if left.shape() != right.shape() {
             return Err(ModelError::Input(format!(
-                "left and right images differ in size: {}x{} vs {}x{}",
+                "left is {}x{} but right is {}x{}: a stereo pair must have equal sizes",
                 w,
                 h,
                 right.shape().get(3).copied().unwrap_or(0),
