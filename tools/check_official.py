@@ -1,8 +1,13 @@
 """Checks tools/great_ref against the authors' own outputs (../shared/reference/golden or its
-copy testdata/official): end to end at 128x256 (4 and 32 iterations, float64 and float32) and
-every named intermediate of the 64x128 1-iteration float64 case.
+copy testdata/official): end to end at 128x256 (4 and 32 iterations, float64 and float32) for
+GREAT-IGEV, GREAT-RAFT and GREAT-Selective, and every named intermediate of the 64x128
+1-iteration float64 GREAT-IGEV case.
 
-  /opt/torchenv/bin/python tools/check_official.py [--golden DIR] [--skip-e2e] [--skip-intermediates]
+  /opt/torchenv/bin/python tools/check_official.py [--golden DIR] [--models great_igev,great_raft,great_selective]
+                                                   [--skip-e2e] [--skip-intermediates] [--skip-f32]
+
+The 4-iteration result of each dtype is a snapshot of the 32-iteration run (run_pair_multi:
+the same operations in the same order as a separate 4-iteration run).
 
 Pass criteria: our f64 disparity within 1e-9 relative (max |diff| / max |ref|) of theirs; our f32
 within the reference README acceptance rule against their f64 (t from their error_stats.json);
@@ -24,7 +29,7 @@ import torch
 from safetensors.numpy import load_file
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from great_ref import build_model, capture_intermediates, load_image, load_synth, run_pair  # noqa: E402
+from great_ref import MODELS, build_model, capture_intermediates, load_image, load_synth, run_pair_multi  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -47,19 +52,24 @@ def acceptance(e: dict, t: dict) -> bool:
             and e["max"] <= max(8 * t["disp_maxabs"], 1e-3))
 
 
-def check_e2e(g: Path, rows: list) -> bool:
-    ref = load_file(str(g / "e2e" / "great_igev.safetensors"))
+def check_e2e(g: Path, rows: list, name: str = "great_igev", dtypes=(torch.float64, torch.float32)) -> bool:
+    """Official e2e case of model `name`. For GREAT-RAFT `init` is the low-resolution x flow
+    (coords1 - coords0 after the last iteration, minus the disparity), as in the official file."""
+    ref = load_file(str(g / "e2e" / f"{name}.safetensors"))
     stats = json.loads((g / "e2e" / "error_stats.json").read_text())
     left, right = load_image(g / "e2e" / "left.png"), load_image(g / "e2e" / "right.png")
     ok = True
-    for dtype, tag in ((torch.float64, "f64"), (torch.float32, "f32")):
-        model = load_synth(build_model(dtype=dtype), seed=0)
+    for dtype in dtypes:
+        tag = "f64" if dtype == torch.float64 else "f32"
+        model = load_synth(build_model(name, dtype=dtype), seed=0)
+        t0 = time.time()
+        runs = run_pair_multi(model, left, right, (4, 32))
+        print(f"  ran {name} e2e {tag} it4+it32 in {time.time() - t0:.1f}s", flush=True)
         for iters in (4, 32):
-            t0 = time.time()
-            init, disp = run_pair(model, left, right, iters=iters)
+            init, disp = runs[iters]
             disp = disp[0, 0].double().numpy()
             init = init.double().numpy()
-            t_case = stats[f"great_igev_it{iters}"]
+            t_case = stats[f"{name}_it{iters}"]
             for what, ours, key in (("disp", disp, f"disp_it{iters}"), ("init", init, f"init_it{iters}")):
                 theirs64 = ref[f"{key}_f64"].reshape(ours.shape)
                 e = err_stats(ours, theirs64)
@@ -69,18 +79,18 @@ def check_e2e(g: Path, rows: list) -> bool:
                     rule = "max <= 1e-9*|ref|"
                 elif what == "disp":
                     good = acceptance(e, t_case)
-                    rule = "README rule"
+                    rule = (f"README rule (limits {max(4 * t_case['disp_meanabs'], 2e-5):.2e} "
+                            f"{max(4 * t_case['disp_p99abs'], 1e-4):.2e} {max(8 * t_case['disp_maxabs'], 1e-3):.2e})")
                 else:
                     good = e["max"] <= max(8 * t_case["init_maxabs"], 1e-3)
-                    rule = "max <= 8 t_init"
+                    rule = f"max <= max(8 t_init, 1e-3) = {max(8 * t_case['init_maxabs'], 1e-3):.2e}"
                 ok &= good
-                rows.append((f"e2e {what} it{iters} ours-{tag} vs f64", e["mean"], e["p99"], e["max"],
+                rows.append((f"{name} e2e {what} it{iters} ours-{tag} vs f64", e["mean"], e["p99"], e["max"],
                              e["max"] / scale, rule, good))
                 if tag == "f32":  # for information: theirs f32 vs ours f32
                     e2 = err_stats(ours, ref[f"{key}_f32"].reshape(ours.shape))
-                    rows.append((f"  (info) {what} it{iters} ours-f32 vs theirs-f32", e2["mean"], e2["p99"],
+                    rows.append((f"  (info) {name} {what} it{iters} ours-f32 vs theirs-f32", e2["mean"], e2["p99"],
                                  e2["max"], e2["max"] / scale, "-", None))
-            print(f"  ran e2e {tag} it{iters} in {time.time() - t0:.1f}s", flush=True)
     return ok
 
 
@@ -89,7 +99,7 @@ def check_intermediates(g: Path, rows: list, tol: float = 1e-7) -> bool:
     ref = load_file(str(d / "great_igev_intermediates_f64.safetensors"))
     names = [ln.split("\t")[0] for ln in (d / "INDEX.txt").read_text().splitlines()
              if ln.strip() and not ln.startswith("#")]
-    model = load_synth(build_model(dtype=torch.float64), seed=0)
+    model = load_synth(build_model("great_igev", dtype=torch.float64), seed=0)
     ours = capture_intermediates(model, load_image(d / "left.png"), load_image(d / "right.png"), names, iters=1)
     ok = True
     for n in names:
@@ -123,6 +133,8 @@ def main() -> int:
     ap.add_argument("--golden", type=Path, default=None)
     ap.add_argument("--skip-e2e", action="store_true")
     ap.add_argument("--skip-intermediates", action="store_true")
+    ap.add_argument("--skip-f32", action="store_true", help="float64 end-to-end runs only")
+    ap.add_argument("--models", default=",".join(MODELS), help="comma-separated subset of " + ",".join(MODELS))
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -133,7 +145,13 @@ def main() -> int:
     if not a.skip_intermediates:
         ok &= check_intermediates(g, rows)
     if not a.skip_e2e:
-        ok &= check_e2e(g, rows)
+        dtypes = (torch.float64,) if a.skip_f32 else (torch.float64, torch.float32)
+        for name in a.models.split(","):
+            if not (g / "e2e" / f"{name}.safetensors").exists():
+                print(f"  {name}: no official e2e golden in {g / 'e2e'}; FAIL")
+                ok = False
+                continue
+            ok &= check_e2e(g, rows, name, dtypes)
     w = max(len(r[0]) for r in rows)
     print(f"{'case':<{w}}  {'mean':>10} {'p99':>10} {'max':>10} {'max/|ref|':>10}  rule / result")
     for name, mean, p99, mx, rel, rule, good in rows:

@@ -122,3 +122,49 @@ class CombinedVolumeSampler:
             loc = sample_1d(self.local_volume_pyramid[i], xs / s - dp / s + dx)
             parts += [glob.reshape(b, h, w, -1), loc.reshape(b, h, w, -1)]
         return torch.cat(parts, dim=-1).permute(0, 3, 1, 2).contiguous()
+
+
+# The official RAFT volume divides by torch.sqrt(torch.tensor(C).float()). The authors' float64
+# goldens match (bit for bit at 128x256, 4 iterations) only with sqrt(C) in the run's own precision
+# (None: a Python float, so float64 in a float64 run); the float32 scalar (torch.float32 here)
+# misses them by 2.5e-8 relative. A float32 run divides by float32(sqrt(C)) either way.
+RAFT_SQRT_DTYPE: torch.dtype | None = None
+
+
+class CostVolumeSampler:
+    """GREAT-RAFT's lookup (RAFT-Stereo CorrBlock1D; official: cost_volumes.py CostVolumeSampler,
+    called CostVolume in some commits).
+
+    corr[b, y, x1, x2] = <left[:, y, x1], right[:, y, x2]> / sqrt(C); pyramid of num_levels + 1
+    levels by avg_pool [1, 2] (the last one is built and never read); lookup at the ABSOLUTE
+    x coordinate coords1.x (not x - d): level i taps at coords1.x / 2^i + dx, dx = -r..r, linear
+    along x with align_corners=True and zero padding. Features per pixel: [level 0: 2r+1 taps,
+    level 1: 2r+1, ...] = num_levels * (2r + 1) (36 for 4 levels, radius 4).
+    """
+
+    def __init__(self, left: torch.Tensor, right: torch.Tensor, num_levels: int = 4, radius: int = 4):
+        self.num_levels, self.radius = num_levels, radius
+        b, c, h, w1 = left.shape
+        w2 = right.shape[-1]
+        corr = torch.matmul(left.permute(0, 2, 3, 1), right.permute(0, 2, 1, 3))  # [B, H, W1, W2]
+        if RAFT_SQRT_DTYPE is None:
+            corr = corr / (c ** 0.5)
+        else:
+            corr = corr / torch.sqrt(torch.tensor(float(c), dtype=RAFT_SQRT_DTYPE)).item()
+        v = corr.reshape(b * h * w1, 1, 1, w2)
+        self.cost_volume_pyramid = [v]
+        for _ in range(num_levels):
+            v = F.avg_pool2d(v, [1, 2], stride=[1, 2])
+            self.cost_volume_pyramid.append(v)
+
+    def __call__(self, coords1: torch.Tensor) -> torch.Tensor:
+        """# Shapes
+        coords1 [B, 2, H, W] (absolute x, y pixel coordinates; only x is read) -> [B, L * (2r + 1), H, W]
+        """
+        b, _, h, w = coords1.shape
+        r = self.radius
+        dx = torch.arange(-r, r + 1, dtype=coords1.dtype, device=coords1.device).view(1, 1, 2 * r + 1, 1)
+        x = coords1[:, 0].reshape(b * h * w, 1, 1, 1)
+        parts = [sample_1d(self.cost_volume_pyramid[i], dx + x / 2 ** i).reshape(b, h, w, -1)
+                 for i in range(self.num_levels)]
+        return torch.cat(parts, dim=-1).permute(0, 3, 1, 2).contiguous()

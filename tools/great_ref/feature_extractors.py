@@ -1,4 +1,4 @@
-"""Feature networks of GREAT-IGEV (official: models/great_stereo/feature_extractors.py; the
+"""Feature networks of GREAT-Stereo (official: models/great_stereo/feature_extractors.py; the
 MobileNetV2 trunk is timm's mobilenetv2_100, features_only, blocks 0..5).
 """
 from __future__ import annotations
@@ -137,19 +137,22 @@ class AdaptiveGlobalRefiner(nn.Module):
 # ---------------------------------------------------------------- context network
 
 class ResidualBlock(nn.Module):
-    """RAFT residual block with BatchNorm; `downsample.1` is the same module as `norm3`."""
+    """RAFT residual block. norm_fn "batch" (context networks) or "instance" (GREAT-RAFT's fnet:
+    InstanceNorm2d without affine, eps 1e-5, so no keys). `downsample.1` is the same module as
+    `norm3` (registered twice, as upstream)."""
 
     def __init__(self, in_ch: int, ch: int, norm_fn: str = "batch", stride: int = 1):
         super().__init__()
-        assert norm_fn == "batch"
+        assert norm_fn in ("batch", "instance"), norm_fn
+        norm = nn.BatchNorm2d if norm_fn == "batch" else nn.InstanceNorm2d
         self.conv1 = nn.Conv2d(in_ch, ch, 3, padding=1, stride=stride)
         self.conv2 = nn.Conv2d(ch, ch, 3, padding=1)
-        self.norm1 = nn.BatchNorm2d(ch)
-        self.norm2 = nn.BatchNorm2d(ch)
+        self.norm1 = norm(ch)
+        self.norm2 = norm(ch)
         if stride == 1 and in_ch == ch:
             self.downsample = None
         else:
-            self.norm3 = nn.BatchNorm2d(ch)
+            self.norm3 = norm(ch)
             self.downsample = nn.Sequential(nn.Conv2d(in_ch, ch, 1, stride=stride), self.norm3)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -161,6 +164,74 @@ class ResidualBlock(nn.Module):
         if self.downsample is not None:
             x = self.downsample(x)
         return F.relu(x + y)
+
+
+class BasicEncoder(nn.Module):
+    """GREAT-RAFT's matching feature network `fnet` (RAFT-Stereo BasicEncoder, non-pyramid
+    mode): 7x7 conv (stride 1 with n_downsample 2, so full resolution) -> norm1 -> ReLU ->
+    layer1 (64, s1) -> layer2 (96, s2) -> layer3 (128, s2) -> 1x1 conv2 to `out_channels`.
+    A list/tuple input is concatenated on the batch axis and the output split back (the left and
+    right images go through as one batch; InstanceNorm is per sample, so this is only batching)."""
+
+    def __init__(self, out_channels: int = 96, norm_fn: str = "instance", downsample: int = 2):
+        super().__init__()
+        assert norm_fn == "instance", "GREAT-RAFT builds its fnet with instance norm"
+        self.norm1 = nn.InstanceNorm2d(64)
+        self.conv1 = nn.Conv2d(3, 64, 7, stride=1 + (downsample > 2), padding=3)
+        self.layer1 = self._layer(64, 64, 1, norm_fn)
+        self.layer2 = self._layer(64, 96, 1 + (downsample > 1), norm_fn)
+        self.layer3 = self._layer(96, 128, 1 + (downsample > 0), norm_fn)
+        self.conv2 = nn.Conv2d(128, out_channels, 1)
+
+    @staticmethod
+    def _layer(in_ch: int, ch: int, stride: int, norm_fn: str) -> nn.Sequential:
+        return nn.Sequential(ResidualBlock(in_ch, ch, norm_fn, stride=stride), ResidualBlock(ch, ch, norm_fn, stride=1))
+
+    def forward(self, x):
+        """# Shapes
+        [B, 3, H, W] -> [B, C, H/4, W/4]; a list [l, r] -> tuple (l', r') of that shape
+        """
+        is_list = isinstance(x, (list, tuple))
+        if is_list:
+            n = x[0].shape[0]
+            x = torch.cat(list(x), dim=0)
+        x = F.relu(self.norm1(self.conv1(x)))
+        x = self.conv2(self.layer3(self.layer2(self.layer1(x))))
+        return tuple(x.split(n, dim=0)) if is_list else x
+
+
+# ---------------------------------------------------------------- GREAT-Selective context attention
+
+class SpatialAttentionExtractor(nn.Module):
+    """Selective-Stereo's spatial attention `sam`: sigmoid(7x7 conv([mean_c x, max_c x]))."""
+
+    def __init__(self, kernel_size: int = 7):
+        super().__init__()
+        self.samconv = nn.Conv2d(2, 1, kernel_size, padding=kernel_size // 2, bias=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """# Shapes
+        [B, C, H, W] -> [B, 1, H, W]
+        """
+        s = torch.cat([x.mean(dim=1, keepdim=True), x.amax(dim=1, keepdim=True)], dim=1)
+        return torch.sigmoid(self.samconv(s))
+
+
+class ChannelAttentionEnhancement(nn.Module):
+    """Selective-Stereo's channel attention `cam`: sigmoid(fc(avgpool x) + fc(maxpool x)), with
+    fc = 1x1 (C -> C/16, no bias), ReLU, 1x1 (C/16 -> C, no bias). The official constructor takes
+    a `ratio` argument and ignores it (always C // 16)."""
+
+    def __init__(self, in_channels: int, ratio: int = 16):
+        super().__init__()
+        c = in_channels
+        self.fc = nn.Sequential(nn.Conv2d(c, c // 16, 1, bias=False), nn.ReLU(), nn.Conv2d(c // 16, c, 1, bias=False))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """# Shapes
+        [B, C, H, W] -> [B, C, 1, 1]
+        """
+        return torch.sigmoid(self.fc(x.mean(dim=(2, 3), keepdim=True)) + self.fc(x.amax(dim=(2, 3), keepdim=True)))
 
 
 class MultiBasicEncoder(nn.Module):

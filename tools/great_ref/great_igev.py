@@ -34,6 +34,8 @@ def _in_stem(i: int, o: int) -> nn.Sequential:
 class GREATStereo(nn.Module):
     """GREAT-IGEV. forward() takes uint8-valued float images already padded to a multiple of 32."""
 
+    NAME = "great_igev"
+
     def __init__(self, cfg: Config | None = None):
         super().__init__()
         self.cfg = cfg = cfg or Config()
@@ -64,7 +66,9 @@ class GREATStereo(nn.Module):
 
     def forward(self, left: torch.Tensor, right: torch.Tensor, iters: int = 32, taps: dict | None = None):
         """Test mode: (init_disp [B,1,H/4,W/4], disp_up [B,1,H,W]); only the last iteration is
-        upsampled. `taps`, if given, receives the non-module intermediates of iteration 0.
+        upsampled. `taps`, if given, receives the non-module intermediates of iteration 0, and
+        for each n in taps["upsample_at"] (if set) the outputs a run with iters = n would give,
+        as taps[f"snapshot_it{n}"].
 
         # Shapes
         left, right [B, 3, H, W] (0..255, H and W multiples of 32)
@@ -105,6 +109,9 @@ class GREATStereo(nn.Module):
             disp = disp + delta
             if taps is not None and it == 0:
                 taps["gru_iter0.disp_out_lowres"] = disp
+            if taps is not None and it + 1 < iters and it + 1 in taps.get("upsample_at", ()):
+                # what a test-mode run with iters = it + 1 returns (same operations, same order)
+                taps[f"snapshot_it{it + 1}"] = (init_disp, self.upsample_disp(disp, mask_feat_4, stem_2x))
         disp_up = self.upsample_disp(disp, mask_feat_4, stem_2x)
         if taps is not None and iters == 1:
             taps["gru_iter0.disp_up"] = disp_up

@@ -1,8 +1,14 @@
-"""Iterative update block of GREAT-IGEV (official: models/great_stereo/updaters.py).
+"""Iterative update blocks of GREAT-Stereo (official: models/great_stereo/updaters.py).
 
-Order per iteration (n_gru_layers 3): gru16(pool2x(net08)), gru08(pool2x(net04), interp(net16)),
-gru04(motion, interp(net08)), then disp head. pool2x = avg_pool 3 / stride 2 / pad 1 counting
-padding; interp = bilinear, align_corners=True. IGEV returns mask_feat_4 unscaled.
+Order per iteration (n_gru_layers 3, all three models): gru16(pool2x(net08)),
+gru08(pool2x(net04), interp(net16)), gru04(motion, interp(net08)), then the head.
+pool2x = avg_pool 3 / stride 2 / pad 1 counting padding; interp = bilinear, align_corners=True.
+- GREAT-IGEV (BasicMultiUpdateBlock): ConvGRUs with context biases; returns mask_feat_4 unscaled.
+- GREAT-RAFT (BasicRAFTMultiUpdateBlock): same GRUs, RAFT motion encoder over the 2-channel
+  flow, FlowHead (2 channels), convex-upsampling mask 0.25 * mask(net04) (144 = 9 * 4 * 4).
+- GREAT-Selective (BasicSelectiveMultiUpdateBlock): SelectiveGRUs (1x1 and 3x3 ConvGRUs
+  without context biases, mixed by the spatial attention); the context enters as a GRU input;
+  returns 0.25 * mask_feat_4.
 """
 from __future__ import annotations
 
@@ -54,6 +60,81 @@ class ConvGRU(nn.Module):
         return (1 - z) * h + z * q
 
 
+class FlowHead(nn.Module):
+    """GREAT-RAFT's delta head: two channels (x, y); the y channel is zeroed by the caller."""
+
+    def __init__(self, in_channels: int = 128, channels: int = 256, out_channels: int = 2):
+        super().__init__()
+        self.conv1 = nn.Conv2d(in_channels, channels, 3, padding=1)
+        self.conv2 = nn.Conv2d(channels, out_channels, 3, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """# Shapes
+        [B, 128, H, W] -> [B, 2, H, W]
+        """
+        return self.conv2(F.relu(self.conv1(x)))
+
+
+class SelectiveConvGRU(nn.Module):
+    """ConvGRU without context biases (Selective-Stereo): h' = (1 - z) h + z q."""
+
+    def __init__(self, channels: int, in_channels: int, kernel_size: int = 3):
+        super().__init__()
+        p = kernel_size // 2
+        self.convz = nn.Conv2d(channels + in_channels, channels, kernel_size, padding=p)
+        self.convr = nn.Conv2d(channels + in_channels, channels, kernel_size, padding=p)
+        self.convq = nn.Conv2d(channels + in_channels, channels, kernel_size, padding=p)
+
+    def forward(self, h: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """# Shapes
+        h [B, C, H, W], x [B, Cin, H, W] -> [B, C, H, W]
+        """
+        hx = torch.cat([h, x], dim=1)
+        z = torch.sigmoid(self.convz(hx))
+        r = torch.sigmoid(self.convr(hx))
+        q = torch.tanh(self.convq(torch.cat([r * h, x], dim=1)))
+        return (1 - z) * h + z * q
+
+
+class SelectiveGRU(nn.Module):
+    """h' = small_gru(h, x) * attn + large_gru(h, x) * (1 - attn), x = cat(inputs); small is
+    1x1, large 3x3; attn [B, 1, H, W] is the context's spatial attention (sam)."""
+
+    def __init__(self, channels: int, in_channels: int, small_kernel_size: int = 1, large_kernel_size: int = 3):
+        super().__init__()
+        self.small_gru = SelectiveConvGRU(channels, in_channels, small_kernel_size)
+        self.large_gru = SelectiveConvGRU(channels, in_channels, large_kernel_size)
+
+    def forward(self, attn: torch.Tensor, h: torch.Tensor, *inputs: torch.Tensor) -> torch.Tensor:
+        """# Shapes
+        attn [B, 1, H, W], h [B, C, H, W], inputs [B, Ci, H, W]... (sum Ci = in_channels) -> [B, C, H, W]
+        """
+        x = torch.cat(inputs, dim=1)
+        return self.small_gru(h, x) * attn + self.large_gru(h, x) * (1 - attn)
+
+
+class RAFTMotionEncoder(nn.Module):
+    """GREAT-RAFT: lookup features (L * 9 = 36) and the 2-channel flow -> 126 channels, with the
+    flow appended (128)."""
+
+    def __init__(self, cv_levels: int = 4, cv_radius: int = 4):
+        super().__init__()
+        cv_ch = cv_levels * (2 * cv_radius + 1)
+        self.convc1 = nn.Conv2d(cv_ch, 64, 1, padding=0)
+        self.convc2 = nn.Conv2d(64, 64, 3, padding=1)
+        self.convf1 = nn.Conv2d(2, 64, 7, padding=3)
+        self.convf2 = nn.Conv2d(64, 64, 3, padding=1)
+        self.conv = nn.Conv2d(128, 126, 3, padding=1)
+
+    def forward(self, flow: torch.Tensor, cv: torch.Tensor) -> torch.Tensor:
+        """# Shapes
+        flow [B, 2, H, W], cv [B, 36, H, W] -> [B, 128, H, W]
+        """
+        c = F.relu(self.convc2(F.relu(self.convc1(cv))))
+        f = F.relu(self.convf2(F.relu(self.convf1(flow))))
+        return torch.cat([F.relu(self.conv(torch.cat([c, f], dim=1))), flow], dim=1)
+
+
 class BasicMotionEncoder(nn.Module):
     """Lookup features (162) and disparity -> 127 channels, with the disparity appended."""
 
@@ -99,3 +180,68 @@ class BasicMultiUpdateBlock(nn.Module):
         motion = self.encoder(disp, cv)
         net[0] = self.gru04(net[0], *inp[0], motion, interp(net[1], net[0]))
         return net, self.mask_feat_4(net[0]), self.disp_head(net[0])
+
+
+class BasicRAFTMultiUpdateBlock(nn.Module):
+    """GREAT-RAFT's update block: ConvGRUs with context biases (as IGEV), RAFTMotionEncoder,
+    FlowHead, and the convex-upsampling mask scaled by 0.25."""
+
+    def __init__(self, channels=(128, 128, 128), n_gru_layers: int = 3, cv_levels: int = 4, cv_radius: int = 4,
+                 n_downsample: int = 2):
+        super().__init__()
+        assert n_gru_layers == 3, "the official evaluator uses three GRU levels"
+        factor = 2 ** n_downsample
+        self.encoder = RAFTMotionEncoder(cv_levels, cv_radius)
+        self.gru04 = ConvGRU(channels[2], 128 + channels[1])
+        self.gru08 = ConvGRU(channels[1], channels[0] + channels[2])
+        self.gru16 = ConvGRU(channels[0], channels[1])
+        self.flow_head = FlowHead(channels[2], 256, 2)
+        self.mask = nn.Sequential(nn.Conv2d(channels[2], 256, 3, padding=1), nn.ReLU(inplace=True),
+                                  nn.Conv2d(256, factor * factor * 9, 1, padding=0))
+
+    def forward(self, net: list[torch.Tensor], inp: list[list[torch.Tensor]], cv: torch.Tensor, flow: torch.Tensor):
+        """# Shapes
+        net [[B,128,h,w], [B,128,h/2,w/2], [B,128,h/4,w/4]], inp: 3 x (cz, cr, cq) of those shapes,
+        cv [B,36,h,w], flow [B,2,h,w] -> (net, mask [B,144,h,w] (already * 0.25), delta_flow [B,2,h,w])
+        """
+        net = list(net)
+        net[2] = self.gru16(net[2], *inp[2], pool2x(net[1]))
+        net[1] = self.gru08(net[1], *inp[1], pool2x(net[0]), interp(net[2], net[1]))
+        motion = self.encoder(flow, cv)
+        net[0] = self.gru04(net[0], *inp[0], motion, interp(net[1], net[0]))
+        return net, 0.25 * self.mask(net[0]), self.flow_head(net[0])
+
+
+class SelectiveMotionEncoder(BasicMotionEncoder):
+    """GREAT-Selective's motion encoder: for a model name without "raft" it is BasicMotionEncoder
+    (convc1/convc2 over the 162 lookup features, convd1/convd2 over the disparity, 127 + disp)."""
+
+
+class BasicSelectiveMultiUpdateBlock(nn.Module):
+    """GREAT-Selective's update block (non-"raft" branch): SelectiveGRUs; the context features
+    are a GRU input (no context_zqr_convs); gru04 reads cat(context04, motion) and interp(net08);
+    the mask features are 0.25 * ReLU(conv(net04))."""
+
+    def __init__(self, channels=(128, 128, 128), n_gru_layers: int = 3, cv_levels: int = 2, cv_radius: int = 4):
+        super().__init__()
+        assert n_gru_layers == 3, "the official evaluator uses three GRU levels"
+        c = channels
+        self.encoder = SelectiveMotionEncoder(cv_levels, cv_radius)
+        self.gru16 = SelectiveGRU(c[0], c[0] + c[1])
+        self.gru08 = SelectiveGRU(c[1], c[0] + c[1] + c[2])
+        self.gru04 = SelectiveGRU(c[2], 128 + c[1] + c[2])
+        self.disp_head = DispHead(c[2], 256)
+        self.mask_feat_4 = nn.Sequential(nn.Conv2d(c[2], 32, 3, padding=1), nn.ReLU(inplace=True))
+
+    def forward(self, net: list[torch.Tensor], inp: list[torch.Tensor], cv: torch.Tensor, disp: torch.Tensor,
+                attn: list[torch.Tensor]):
+        """# Shapes
+        net, inp [[B,128,h,w], [B,128,h/2,w/2], [B,128,h/4,w/4]], attn [[B,1,h,w], ...] (same sizes),
+        cv [B,162,h,w], disp [B,1,h,w] -> (net, mask_feat_4 [B,32,h,w] (already * 0.25), delta_disp [B,1,h,w])
+        """
+        net = list(net)
+        net[2] = self.gru16(attn[2], net[2], inp[2], pool2x(net[1]))
+        net[1] = self.gru08(attn[1], net[1], inp[1], pool2x(net[0]), interp(net[2], net[1]))
+        motion = torch.cat([inp[0], self.encoder(disp, cv)], dim=1)
+        net[0] = self.gru04(attn[0], net[0], motion, interp(net[1], net[0]))
+        return net, 0.25 * self.mask_feat_4(net[0]), self.disp_head(net[0])
