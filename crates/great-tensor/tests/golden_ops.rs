@@ -498,3 +498,53 @@ fn goldens_reject_near_misses() {
     let y = ops::interpolate_nearest(x, 11, 17).unwrap();
     rejects("bilinear.up_frac.out", &y, ELEMENTWISE);
 }
+
+/// torch's activations keep NaN (and map +-inf as the formula says); a port that turns NaN
+/// into 0 (`f32::max(NaN, 0.0)` does) hides a broken weight or input behind a plausible
+/// output. Checked for the copying and the in-place form of each.
+#[test]
+fn activations_propagate_nan_like_torch() {
+    let x = Tensor::new(&[4], vec![f32::NAN, f32::INFINITY, f32::NEG_INFINITY, -0.5]).unwrap();
+    type Case = (&'static str, Copying, InPlace, [f32; 3]);
+    let cases: [Case; 5] = [
+        ("relu", ops::relu, ops::relu_, [f32::INFINITY, 0.0, 0.0]),
+        ("relu6", ops::relu6, ops::relu6_, [6.0, 0.0, 0.0]),
+        (
+            "sigmoid",
+            ops::sigmoid,
+            ops::sigmoid_,
+            [1.0, 0.0, 0.377_540_67],
+        ),
+        ("tanh", ops::tanh, ops::tanh_, [1.0, -1.0, -0.462_117_16]),
+        (
+            "silu",
+            ops::silu,
+            ops::silu_,
+            [f32::INFINITY, f32::NAN, -0.188_770_33],
+        ),
+    ];
+    for (name, f, f_, rest) in cases {
+        let mut y = x.clone();
+        f_(&mut y);
+        for out in [f(&x), y] {
+            let d = out.data();
+            assert!(d[0].is_nan(), "{name}(NaN) = {}", d[0]);
+            for (i, want) in rest.iter().enumerate() {
+                let got = d[i + 1];
+                let same = (want.is_nan() && got.is_nan()) || (got - want).abs() <= 1e-6;
+                assert!(
+                    same,
+                    "{name}({}) = {got}, torch gives {want}",
+                    x.data()[i + 1]
+                );
+            }
+        }
+    }
+    let mut y = x.clone();
+    ops::leaky_relu_(&mut y, ops::LEAKY_SLOPE);
+    for out in [ops::leaky_relu(&x, ops::LEAKY_SLOPE), y] {
+        let d = out.data();
+        assert!(d[0].is_nan(), "leaky_relu(NaN) = {}", d[0]);
+        assert_eq!(&d[1..], &[f32::INFINITY, f32::NEG_INFINITY, -0.005]);
+    }
+}

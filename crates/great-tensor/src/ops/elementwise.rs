@@ -4,9 +4,15 @@ use crate::{Result, Tensor, TensorError};
 use ndarray::{IxDyn, Zip};
 use rayon::prelude::*;
 
+/// ReLU that passes NaN through as torch does (`f32::max(NaN, 0)` would give 0 and hide a
+/// broken input).
 #[inline]
 pub fn relu_f(x: f32) -> f32 {
-    x.max(0.0)
+    if x < 0.0 {
+        0.0
+    } else {
+        x
+    }
 }
 #[inline]
 pub fn relu6_f(x: f32) -> f32 {
