@@ -40,6 +40,17 @@ pub enum WeightError {
         dtype: String,
     },
 
+    /// A tensor holds NaN or infinite values.
+    #[error("weights file `{source_name}`: tensor `{key}` holds {count} non-finite value(s) of {len} (first: {value} at flat index {index}); a NaN or Inf weight would silently give a wrong disparity")]
+    NonFinite {
+        source_name: String,
+        key: String,
+        count: usize,
+        len: usize,
+        index: usize,
+        value: f32,
+    },
+
     // ---- lookups ----
     /// The model asked for a key that is not there.
     #[error("weights `{source_name}`: missing tensor `{key}` (expected shape {expected:?}){}", suggestion_text(.suggestion))]

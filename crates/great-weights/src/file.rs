@@ -46,7 +46,7 @@ impl WeightFile {
         let st = SafeTensors::deserialize(bytes).map_err(|e| WeightError::Corrupt {
             source_name: source.to_string(),
             size: bytes.len(),
-            detail: describe_parse_error(&e, bytes.len()),
+            detail: describe_parse_error(&e, bytes),
             hint: format_hint(bytes),
         })?;
         let mut tensors = Vec::with_capacity(st.len());
@@ -71,6 +71,18 @@ impl WeightFile {
                     })
                 }
             };
+            // A NaN or Inf weight gives a plausible-looking, wrong disparity (NaN turns into
+            // 0 or vanishes in a max somewhere): refuse it here, by name.
+            if let Some(index) = values.iter().position(|v| !v.is_finite()) {
+                return Err(WeightError::NonFinite {
+                    source_name: source.to_string(),
+                    key: key.to_string(),
+                    count: values.iter().filter(|v| !v.is_finite()).count(),
+                    len: values.len(),
+                    index,
+                    value: values[index],
+                });
+            }
             let t = Tensor::new(&shape, values).map_err(|e| WeightError::Tensor {
                 source_name: source.to_string(),
                 key: key.to_string(),
@@ -123,18 +135,105 @@ pub fn bf16_to_f32(h: u16) -> f32 {
     f32::from_bits(u32::from(h) << 16)
 }
 
-fn describe_parse_error(e: &safetensors::SafeTensorError, size: usize) -> String {
+/// The safetensors parse error in words: what is wrong with the file, not the variant name.
+fn describe_parse_error(e: &safetensors::SafeTensorError, bytes: &[u8]) -> String {
     use safetensors::SafeTensorError as E;
+    let size = bytes.len();
     match e {
         E::HeaderTooSmall => "file is shorter than the 8-byte header length (truncated?)".into(),
         E::InvalidHeaderLength => {
             format!("the header length points past the end of the {size}-byte file (truncated?)")
         }
         E::MetadataIncompleteBuffer => {
-            "the tensor data ends before the offsets in the header say (truncated?)".into()
+            "the tensor data does not end where the offsets in the header say: the file is truncated or has bytes appended".into()
         }
-        E::HeaderTooLarge => "header length is implausibly large (not a safetensors file?)".into(),
-        other => format!("{other:?}"),
+        E::HeaderTooLarge => "the header length field is larger than 100 MB (not a safetensors file?)".into(),
+        E::InvalidHeader => "the header is not valid UTF-8 text (not a safetensors file?)".into(),
+        E::InvalidHeaderStart => "the header does not start with `{` (not a safetensors file?)".into(),
+        E::InvalidHeaderDeserialization => {
+            format!("the header is not a safetensors tensor table: {}", header_json_problem(bytes))
+        }
+        E::TensorInvalidInfo => "a tensor's byte range in the header does not match its dtype and shape".into(),
+        E::InvalidOffset(key) => format!(
+            "tensor `{key}`: its data offsets overlap another tensor, leave a gap or point outside the file"
+        ),
+        E::ValidationOverflow => {
+            "a tensor's shape in the header is so large that its size overflows".into()
+        }
+        E::InvalidTensorView(dtype, shape, n) => format!(
+            "a {dtype:?} tensor of shape {shape:?} cannot be built from {n} bytes"
+        ),
+        E::TensorNotFound(key) => format!("tensor `{key}` is listed but not found"),
+        E::IoError(err) => format!("I/O error: {err}"),
+        E::JsonError(err) => format!("the header is not valid JSON: {err}"),
+    }
+}
+
+/// Why the header (whose length the 8-byte prefix gives) failed to deserialise: invalid
+/// JSON (with serde's line and column) or JSON of the wrong shape.
+fn header_json_problem(bytes: &[u8]) -> String {
+    let header = bytes
+        .get(..8)
+        .map(|b| u64::from_le_bytes(b.try_into().unwrap_or([0; 8])))
+        .and_then(|n| usize::try_from(n).ok())
+        .and_then(|n| bytes.get(8..8usize.checked_add(n)?))
+        .and_then(|h| std::str::from_utf8(h).ok());
+    let Some(header) = header else {
+        return "unreadable header".into();
+    };
+    match serde_json::from_str::<serde_json::Value>(header) {
+        Err(e) => format!("invalid JSON ({e})"),
+        Ok(serde_json::Value::Object(map)) => {
+            for (k, v) in &map {
+                if k == "__metadata__" {
+                    let ok = v
+                        .as_object()
+                        .is_some_and(|m| m.values().all(|x| x.is_string()));
+                    if !ok {
+                        return "`__metadata__` must map names to strings".into();
+                    }
+                    continue;
+                }
+                let Some(t) = v.as_object() else {
+                    return format!(
+                        "entry `{k}` is not an object with dtype, shape and data_offsets"
+                    );
+                };
+                for field in ["dtype", "shape", "data_offsets"] {
+                    if !t.contains_key(field) {
+                        return format!("tensor `{k}` has no `{field}`");
+                    }
+                }
+                if !t["dtype"].is_string() {
+                    return format!("tensor `{k}`: `dtype` is not a string");
+                }
+                let known = [
+                    "BOOL", "U8", "I8", "F8_E5M2", "F8_E4M3", "I16", "U16", "F16", "BF16", "I32",
+                    "U32", "F32", "F64", "I64", "U64",
+                ];
+                if let Some(d) = t["dtype"].as_str() {
+                    if !known.contains(&d) {
+                        return format!("tensor `{k}` has the unknown dtype {d:?}");
+                    }
+                }
+                let non_negative_ints = |v: &serde_json::Value| {
+                    v.as_array()
+                        .is_some_and(|a| a.iter().all(|x| x.as_u64().is_some()))
+                };
+                if !non_negative_ints(&t["shape"]) {
+                    return format!("tensor `{k}`: `shape` is not a list of non-negative integers");
+                }
+                if !non_negative_ints(&t["data_offsets"])
+                    || t["data_offsets"].as_array().map(Vec::len) != Some(2)
+                {
+                    return format!(
+                        "tensor `{k}`: `data_offsets` is not a pair of non-negative integers"
+                    );
+                }
+            }
+            "unexpected layout".into()
+        }
+        Ok(_) => "the header is JSON but not an object".into(),
     }
 }
 

@@ -28,7 +28,9 @@ pub use file::{bf16_to_f32, f16_to_f32, strip_module_prefix, WeightFile, MODULE_
 pub use fold::{fold_batchnorm, fold_batchnorm_transposed};
 pub use report::{closest_key, LoadReport};
 pub use weights::{alias_of, is_training_only, BatchNormParams, WeightPath, Weights};
-pub use write::{write_raw, write_safetensors, write_synth_file};
+pub use write::{
+    safetensors_bytes, synth_file_bytes, write_raw, write_safetensors, write_synth_file,
+};
 
 /// Re-exported so callers of [`write_raw`] need no direct safetensors dependency.
 pub use safetensors::Dtype;

@@ -18,10 +18,20 @@ pub fn write_safetensors(
     tensors: &[(String, Tensor)],
     int64_zeros: &[(String, Vec<usize>)],
 ) -> Result<(), WeightError> {
-    let fail = |detail: String| WeightError::Write {
+    let bytes = safetensors_bytes(tensors, int64_zeros).map_err(|detail| WeightError::Write {
         path: path.to_path_buf(),
         detail,
-    };
+    })?;
+    write_bytes(path, &bytes)
+}
+
+/// The safetensors file of [`write_safetensors`], in memory (for callers that write it
+/// themselves); the error is a description.
+pub fn safetensors_bytes(
+    tensors: &[(String, Tensor)],
+    int64_zeros: &[(String, Vec<usize>)],
+) -> Result<Vec<u8>, String> {
+    let fail = |detail: String| detail;
     let mut names = BTreeSet::new();
     let mut buffers: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
     for (name, t) in tensors {
@@ -38,7 +48,7 @@ pub fn write_safetensors(
         let n: usize = shape.iter().product();
         buffers.push((name.clone(), Dtype::I64, shape.clone(), vec![0u8; n * 8]));
     }
-    write_raw(path, &buffers)
+    raw_bytes(&buffers)
 }
 
 /// Writes raw little-endian buffers of any dtype (used for F16/BF16 test files too).
@@ -46,10 +56,15 @@ pub fn write_raw(
     path: &Path,
     buffers: &[(String, Dtype, Vec<usize>, Vec<u8>)],
 ) -> Result<(), WeightError> {
-    let fail = |detail: String| WeightError::Write {
+    let bytes = raw_bytes(buffers).map_err(|detail| WeightError::Write {
         path: path.to_path_buf(),
         detail,
-    };
+    })?;
+    write_bytes(path, &bytes)
+}
+
+fn raw_bytes(buffers: &[(String, Dtype, Vec<usize>, Vec<u8>)]) -> Result<Vec<u8>, String> {
+    let fail = |detail: String| detail;
     let views = buffers
         .iter()
         .map(|(name, dtype, shape, bytes)| {
@@ -58,9 +73,16 @@ pub fn write_raw(
                 .map_err(|e| fail(format!("tensor `{name}`: {e:?}")))
         })
         .collect::<Result<Vec<_>, _>>()?;
-    let bytes = safetensors::serialize(views, &None).map_err(|e| fail(format!("{e:?}")))?;
+    safetensors::serialize(views, &None).map_err(|e| fail(format!("{e:?}")))
+}
+
+fn write_bytes(path: &Path, bytes: &[u8]) -> Result<(), WeightError> {
+    let fail = |detail: String| WeightError::Write {
+        path: path.to_path_buf(),
+        detail,
+    };
     let tmp = temp_name(path);
-    let result = std::fs::write(&tmp, &bytes).and_then(|_| std::fs::rename(&tmp, path));
+    let result = std::fs::write(&tmp, bytes).and_then(|_| std::fs::rename(&tmp, path));
     if let Err(e) = result {
         let _ = std::fs::remove_file(&tmp);
         return Err(fail(e.to_string()));
@@ -85,6 +107,26 @@ pub fn write_synth_file(
     prefix: &str,
     path: &Path,
 ) -> Result<(), WeightError> {
+    let (tensors, ints) = synth_tensors(keys, seed, prefix);
+    write_safetensors(path, &tensors, &ints)
+}
+
+/// The file [`write_synth_file`] writes, in memory.
+pub fn synth_file_bytes(
+    keys: &[(String, Vec<usize>, String)],
+    seed: u64,
+    prefix: &str,
+) -> Result<Vec<u8>, WeightError> {
+    let (tensors, ints) = synth_tensors(keys, seed, prefix);
+    safetensors_bytes(&tensors, &ints).map_err(|detail| WeightError::Write {
+        path: PathBuf::from("<memory>"),
+        detail,
+    })
+}
+
+type SynthTensors = (Vec<(String, Tensor)>, Vec<(String, Vec<usize>)>);
+
+fn synth_tensors(keys: &[(String, Vec<usize>, String)], seed: u64, prefix: &str) -> SynthTensors {
     let mut tensors = Vec::with_capacity(keys.len());
     let mut ints = Vec::new();
     for (key, shape, _dtype) in keys {
@@ -96,5 +138,5 @@ pub fn write_synth_file(
             tensors.push((name, Tensor::from_fn(shape, |i| v[i])));
         }
     }
-    write_safetensors(path, &tensors, &ints)
+    (tensors, ints)
 }

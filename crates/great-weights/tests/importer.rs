@@ -339,9 +339,10 @@ fn mixed_prefix_is_not_stripped() {
 #[test]
 fn f16_bf16_f64_are_converted_to_f32() {
     let f = TempFile::new("halfs.safetensors");
-    // binary16: 1, -2, 0.5, 65504 (max), 2^-24 (smallest subnormal), -0, +inf, 2^-14 (min normal)
+    // binary16: 1, -2, 0.5, 65504 (max), 2^-24 (smallest subnormal), -0, -65504, 2^-14 (min
+    // normal). Infinity converts too (checked below) but a file holding one is refused.
     let f16_bits: [u16; 8] = [
-        0x3C00, 0xC000, 0x3800, 0x7BFF, 0x0001, 0x8000, 0x7C00, 0x0400,
+        0x3C00, 0xC000, 0x3800, 0x7BFF, 0x0001, 0x8000, 0xFBFF, 0x0400,
     ];
     let f16_vals = [
         1.0,
@@ -350,7 +351,7 @@ fn f16_bf16_f64_are_converted_to_f32() {
         65504.0,
         2f32.powi(-24),
         -0.0,
-        f32::INFINITY,
+        -65504.0,
         2f32.powi(-14),
     ];
     // bfloat16: 1, -3.5, 1/128 + ..., the top halves of f32 bit patterns
@@ -406,6 +407,8 @@ fn f16_bf16_f64_are_converted_to_f32() {
         );
     }
     assert!(great_weights::f16_to_f32(0x7E00).is_nan());
+    assert_eq!(great_weights::f16_to_f32(0x7C00), f32::INFINITY);
+    assert_eq!(great_weights::f16_to_f32(0xFC00), f32::NEG_INFINITY);
 }
 
 #[test]
@@ -601,4 +604,157 @@ fn batchnorm_params_via_path() {
     let rep = w.report(&|_| false);
     assert_eq!(rep.applied.len(), 5);
     assert_eq!(rep.mismatched.len(), 1); // the batchnorm(5) attempt
+}
+
+/// NaN and +-inf are refused by key, in every float dtype (an f16 inf is an inf too).
+#[test]
+fn non_finite_values_are_refused_by_key() {
+    let f = TempFile::new("nonfinite.safetensors");
+    let f32s = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+    let cases: Vec<(Dtype, Vec<u8>, usize, &str)> = vec![
+        (Dtype::F32, f32s(&[1.0, f32::NAN, 2.0, f32::NAN]), 1, "NaN"),
+        (
+            Dtype::F32,
+            f32s(&[f32::NEG_INFINITY, 0.0, 0.0, 0.0]),
+            0,
+            "-inf",
+        ),
+        (
+            Dtype::F16,
+            [0x3c00u16, 0x3c00, 0x7c00, 0]
+                .iter()
+                .flat_map(|h| h.to_le_bytes())
+                .collect(),
+            2,
+            "inf",
+        ),
+        (
+            Dtype::BF16,
+            [0u16, 0, 0, 0x7fc0]
+                .iter()
+                .flat_map(|h| h.to_le_bytes())
+                .collect(),
+            3,
+            "NaN",
+        ),
+        (
+            Dtype::F64,
+            [1.0f64, f64::INFINITY, 0.0, 0.0]
+                .iter()
+                .flat_map(|x| x.to_le_bytes())
+                .collect(),
+            1,
+            "inf",
+        ),
+    ];
+    for (dtype, bytes, index, word) in cases {
+        write_raw(
+            f.path(),
+            &[
+                ("ok.weight".into(), Dtype::F32, vec![2], f32s(&[1.0, 2.0])),
+                ("net.conv1.weight".into(), dtype, vec![2, 2], bytes),
+            ],
+        )
+        .unwrap();
+        let err = Weights::from_file(f.path()).unwrap_err();
+        match &err {
+            WeightError::NonFinite { key, index: i, .. } => {
+                assert_eq!(key, "net.conv1.weight");
+                assert_eq!(*i, index, "{dtype:?}");
+            }
+            other => panic!("{dtype:?}: expected NonFinite, got {other:?}"),
+        }
+        let msg = err.to_string();
+        assert!(
+            msg.contains("nonfinite.safetensors") && msg.contains(word),
+            "{msg}"
+        );
+    }
+}
+
+/// Every way a header can be wrong is said in words, never as a safetensors variant name.
+#[test]
+fn header_errors_are_described_in_words() {
+    let file = |h: &[u8], data: usize| {
+        let mut b = (h.len() as u64).to_le_bytes().to_vec();
+        b.extend_from_slice(h);
+        b.extend(std::iter::repeat_n(0u8, data));
+        b
+    };
+    let cases: Vec<(Vec<u8>, &str)> = vec![
+        (file(b"{\"a\": [1, 2", 0), "invalid JSON"),
+        (file(b"[1, 2]", 0), "not an object"),
+        (file(br#"{"a": 5}"#, 0), "entry `a` is not an object"),
+        (
+            file(br#"{"a":{"shape":[1],"data_offsets":[0,4]}}"#, 4),
+            "has no `dtype`",
+        ),
+        (
+            file(br#"{"a":{"dtype":"F32","data_offsets":[0,4]}}"#, 4),
+            "has no `shape`",
+        ),
+        (
+            file(br#"{"a":{"dtype":"F32","shape":[1]}}"#, 4),
+            "has no `data_offsets`",
+        ),
+        (
+            file(
+                br#"{"a":{"dtype":"Q4","shape":[1],"data_offsets":[0,4]}}"#,
+                4,
+            ),
+            "unknown dtype \"Q4\"",
+        ),
+        (
+            file(
+                br#"{"a":{"dtype":"F32","shape":[-1],"data_offsets":[0,4]}}"#,
+                4,
+            ),
+            "`shape` is not a list",
+        ),
+        (
+            file(
+                br#"{"a":{"dtype":"F32","shape":[1],"data_offsets":[0]}}"#,
+                4,
+            ),
+            "`data_offsets` is not a pair",
+        ),
+        (file(br#"{"__metadata__":{"x":1}}"#, 0), "`__metadata__`"),
+        (file(&[0xff, 0xfe], 0), "UTF-8"),
+        (
+            file(
+                br#"{"a":{"dtype":"F32","shape":[2],"data_offsets":[0,4]}}"#,
+                4,
+            ),
+            "does not match its dtype and shape",
+        ),
+        (
+            file(
+                br#"{"a":{"dtype":"F32","shape":[1],"data_offsets":[0,4]}}"#,
+                8,
+            ),
+            "truncated or has bytes appended",
+        ),
+        (
+            file(
+                br#"{"a":{"dtype":"F32","shape":[1],"data_offsets":[4,8]}}"#,
+                8,
+            ),
+            "`a`",
+        ),
+    ];
+    for (bytes, words) in cases {
+        let msg = Weights::from_bytes(&bytes, "case.safetensors")
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains(words), "expected {words:?} in: {msg}");
+        for raw in [
+            "InvalidHeader",
+            "TensorInvalidInfo",
+            "Deserialization",
+            "InvalidOffset",
+            "MetadataIncompleteBuffer",
+        ] {
+            assert!(!msg.contains(raw), "raw name {raw} in: {msg}");
+        }
+    }
 }
