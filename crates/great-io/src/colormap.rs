@@ -23,35 +23,44 @@ pub fn cubehelix(t: f32) -> [u8; 3] {
     [q(r), q(g), q(b)]
 }
 
-/// Writes a colour-mapped 8-bit RGB PNG preview of a disparity map, atomically.
-///
-/// `range` maps `lo..hi` onto the ramp; `None` uses the smallest and largest finite
-/// positive values. Non-finite and non-positive values (invalid disparities) are black.
-pub fn write_colormap_png(
-    path: impl AsRef<Path>,
+/// The colour of pixels without a finite value: magenta, which the cubehelix ramp never
+/// reaches (its saturated middle stays far from (255, 0, 255)), so it cannot be mistaken
+/// for a disparity.
+pub const INVALID_RGB: [u8; 3] = [255, 0, 255];
+
+/// The value range a preview maps onto the ramp when none is given: the smallest and
+/// largest finite values present, so a map that is mostly negative (synth-v1 weights) or
+/// far from the usual 0..192 is still shown in full. `None` when no value is finite.
+pub fn finite_range(disp: &Tensor) -> Option<(f32, f32)> {
+    let (lo, hi) = disp
+        .data()
+        .iter()
+        .copied()
+        .filter(|d| d.is_finite())
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), d| {
+            (lo.min(d), hi.max(d))
+        });
+    (lo <= hi).then_some((lo, hi))
+}
+
+/// Encodes a colour-mapped 8-bit RGB PNG preview of a disparity map (`path` names the file
+/// in errors). `range` maps `lo..hi` onto the ramp (values outside are clamped); `None`
+/// uses [`finite_range`]. Non-finite values are drawn in [`INVALID_RGB`].
+pub fn encode_preview_png(
+    path: &Path,
     disp: &Tensor,
     range: Option<(f32, f32)>,
-) -> Result<(), IoError> {
-    let path = path.as_ref();
+) -> Result<Vec<u8>, IoError> {
     let (h, w) = map_dims(path, disp)?;
-    let valid = |d: f32| d.is_finite() && d > 0.0;
-    let (lo, hi) = range.unwrap_or_else(|| {
-        disp.data()
-            .iter()
-            .copied()
-            .filter(|&d| valid(d))
-            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), d| {
-                (lo.min(d), hi.max(d))
-            })
-    });
-    // A constant map (or none valid) has no spread; show it mid-ramp rather than divide by 0.
+    let (lo, hi) = range.or_else(|| finite_range(disp)).unwrap_or((0.0, 0.0));
+    // A constant map has no spread; show it mid-ramp rather than divide by 0.
     let span = hi - lo;
     let rgb: Vec<u8> = disp
         .data()
         .iter()
         .flat_map(|&d| {
-            if !valid(d) {
-                [0, 0, 0]
+            if !d.is_finite() {
+                INVALID_RGB
             } else if !(span.is_finite() && span > 0.0) {
                 cubehelix(0.5)
             } else {
@@ -59,10 +68,19 @@ pub fn write_colormap_png(
             }
         })
         .collect();
-    let bytes = encode_rgb8_png(h, w, &rgb).map_err(|msg| IoError::Encode {
+    encode_rgb8_png(h, w, &rgb).map_err(|msg| IoError::Encode {
         path: path.to_path_buf(),
         format: "PNG",
         msg,
-    })?;
-    write_atomic(path, &bytes)
+    })
+}
+
+/// Writes the preview of [`encode_preview_png`], atomically.
+pub fn write_colormap_png(
+    path: impl AsRef<Path>,
+    disp: &Tensor,
+    range: Option<(f32, f32)>,
+) -> Result<(), IoError> {
+    let path = path.as_ref();
+    write_atomic(path, &encode_preview_png(path, disp, range)?)
 }

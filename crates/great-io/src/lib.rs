@@ -16,7 +16,8 @@ mod pfm;
 mod read;
 mod write;
 
-pub use colormap::{cubehelix, write_colormap_png};
+pub use atomic::{probe_writable, remove_pending_files, StagedOutputs};
+pub use colormap::{cubehelix, encode_preview_png, finite_range, write_colormap_png, INVALID_RGB};
 pub use error::IoError;
 pub use pfm::{decode_pfm, encode_pfm, read_pfm, write_pfm};
 pub use read::{image_to_tensor, read_image};
@@ -60,16 +61,32 @@ impl DisparityFormat {
     }
 }
 
-/// Writes a disparity map (`[H, W]`, `[1, H, W]` or `[1, 1, H, W]`) in the format its
-/// extension selects, atomically. The extension is checked before anything is encoded.
+/// Encodes a disparity map (`[H, W]`, `[1, H, W]` or `[1, 1, H, W]`) in the format its
+/// extension selects; `path` is only read for the extension and to name errors.
+pub fn encode_disparity(path: &Path, disp: &Tensor) -> Result<Vec<u8>, IoError> {
+    let format = DisparityFormat::from_path(path)?;
+    let (h, w) = map_dims(path, disp)?;
+    let data = disp.data();
+    let encode_err = |format: &'static str| {
+        move |msg| IoError::Encode {
+            path: path.to_path_buf(),
+            format,
+            msg,
+        }
+    };
+    match format {
+        DisparityFormat::Pfm => Ok(encode_pfm(h, w, data)),
+        DisparityFormat::KittiPng => encode_kitti_png(h, w, data).map_err(encode_err("PNG")),
+        DisparityFormat::Exr => encode_exr(h, w, data).map_err(encode_err("EXR")),
+        DisparityFormat::Npy => Ok(encode_npy(h, w, data)),
+    }
+}
+
+/// Writes a disparity map in the format its extension selects, atomically. The extension
+/// is checked before anything is encoded.
 pub fn write_disparity(path: impl AsRef<Path>, disp: &Tensor) -> Result<(), IoError> {
     let path = path.as_ref();
-    match DisparityFormat::from_path(path)? {
-        DisparityFormat::Pfm => write_pfm(path, disp),
-        DisparityFormat::KittiPng => write_kitti_png(path, disp),
-        DisparityFormat::Exr => write_exr(path, disp),
-        DisparityFormat::Npy => write_npy(path, disp),
-    }
+    atomic::write_atomic(path, &encode_disparity(path, disp)?)
 }
 
 /// The bytes of an input file; a missing file is `NotFound`, anything else `Read`.

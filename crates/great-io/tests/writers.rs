@@ -271,14 +271,30 @@ fn overwrite_replaces_the_file() {
 fn colormap_preview() {
     let dir = scratch("colormap");
     let p = dir.join("c.png");
-    let data = [0.0, 1.0, 2.0, 3.0, f32::NAN, 5.0];
-    write_colormap_png(&p, &map(2, 3, &data), None).unwrap();
+    // The automatic range covers every finite value, negative ones too (synth-v1 maps are
+    // mostly negative and used to come out black); non-finite values get the marker colour.
+    let data = [-3.0, 1.0, 2.0, 3.0, f32::NAN, 5.0, f32::INFINITY, -1.0];
+    write_colormap_png(&p, &map(2, 4, &data), None).unwrap();
     let img = image::open(&p).unwrap().to_rgb8();
-    assert_eq!(img.dimensions(), (3, 2));
-    assert_eq!(img.get_pixel(0, 0).0, [0, 0, 0], "0 is invalid: black");
-    assert_eq!(img.get_pixel(1, 1).0, [0, 0, 0], "NaN is invalid: black");
-    assert_eq!(img.get_pixel(1, 0).0, cubehelix(0.0));
-    assert_eq!(img.get_pixel(2, 1).0, cubehelix(1.0));
+    assert_eq!(img.dimensions(), (4, 2));
+    assert_eq!(img.get_pixel(0, 0).0, cubehelix(0.0), "the minimum, -3");
+    assert_eq!(img.get_pixel(1, 1).0, cubehelix(1.0), "the maximum, 5");
+    assert_eq!(img.get_pixel(1, 0).0, cubehelix(0.5), "1 is mid-range");
+    assert_eq!(img.get_pixel(3, 1).0, cubehelix(0.25), "-1");
+    assert_eq!(img.get_pixel(0, 1).0, INVALID_RGB, "NaN is marked");
+    assert_eq!(img.get_pixel(2, 1).0, INVALID_RGB, "inf is marked");
+    assert_eq!(finite_range(&map(1, 2, &[f32::NAN, f32::NAN])), None);
+    // The marker is far from every colour of the ramp.
+    for i in 0..=256 {
+        let c = cubehelix(i as f32 / 256.0);
+        let d: i32 = (0..3)
+            .map(|k| (c[k] as i32 - INVALID_RGB[k] as i32).abs())
+            .sum();
+        assert!(
+            d > 120,
+            "ramp colour {c:?} at {i}/256 is close to the invalid marker"
+        );
+    }
     assert_eq!(cubehelix(0.0), [0, 0, 0]);
     assert_eq!(cubehelix(1.0), [255, 255, 255]);
     // Brightness (Rec. 601 luma) rises monotonically along the ramp.
