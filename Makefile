@@ -25,7 +25,7 @@ demo: build
 	./target/release/great-infer --weights synth:0 --timings $(PAIR) -o disp.pfm --preview disp_preview.png
 
 test:
-	$(CARGO) test --workspace
+	$(CARGO) test --release --workspace
 
 lint:
 	$(CARGO) fmt --all -- --check

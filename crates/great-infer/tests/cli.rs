@@ -6,224 +6,9 @@
 //! Every run uses the 64x128 crop of testdata/igev (or smaller images) and one GRU
 //! iteration unless a golden needs more, so the whole file runs in seconds.
 
-use great_tensor::testing::{load_golden_f64, testdata};
-use great_weights::synth::parse_key_list;
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
-
-const BIN: &str = env!("CARGO_BIN_EXE_great-infer");
-
-// ---------------------------------------------------------------------------------------
-// helpers
-
-/// A fresh, empty scratch folder for one test, removed again when the test passes (kept
-/// for a look when it fails). The weights files in them are tens of MB each.
-struct Scratch(PathBuf);
-
-impl std::ops::Deref for Scratch {
-    type Target = Path;
-    fn deref(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        if !std::thread::panicking() {
-            let _ = std::fs::remove_dir_all(&self.0);
-            // The per-process parent goes once the last test has cleaned up.
-            if let Some(parent) = self.0.parent() {
-                let _ = std::fs::remove_dir(parent);
-            }
-        }
-    }
-}
-
-fn scratch(name: &str) -> Scratch {
-    let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
-        .join(format!("great-infer-cli-{}", std::process::id()))
-        .join(name);
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    Scratch(dir)
-}
-
-/// A fresh, empty folder `sub` inside `dir`.
-fn subdir(dir: &Path, sub: &str) -> PathBuf {
-    let d = dir.join(sub);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn pair(name: &str) -> (PathBuf, PathBuf) {
-    (
-        testdata(&format!("igev/{name}_left.png")),
-        testdata(&format!("igev/{name}_right.png")),
-    )
-}
-
-fn run<I, S>(args: I) -> Output
-where
-    I: IntoIterator<Item = S>,
-    S: AsRef<std::ffi::OsStr>,
-{
-    Command::new(BIN)
-        .args(args)
-        .output()
-        .expect("great-infer starts")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-/// Asserts a clean success (exit 0, no panic) and returns stderr.
-#[track_caller]
-fn assert_ok(o: &Output) -> String {
-    let err = stderr(o);
-    assert!(
-        o.status.success(),
-        "great-infer failed ({:?}):\n{err}",
-        o.status
-    );
-    assert!(!err.contains("panicked"), "panic on stderr:\n{err}");
-    err
-}
-
-/// Asserts a clean failure: a nonzero exit code (not a signal), no panic, and every word
-/// of `words` in stderr (case-insensitive). Returns stderr.
-#[track_caller]
-fn assert_fails(o: &Output, words: &[&str]) -> String {
-    let err = stderr(o);
-    assert!(
-        !o.status.success(),
-        "great-infer should have failed:\n{err}"
-    );
-    assert!(
-        matches!(o.status.code(), Some(c) if c != 0),
-        "exit status {:?} (killed?):\n{err}",
-        o.status
-    );
-    assert!(!err.contains("panicked"), "panic on stderr:\n{err}");
-    assert!(err.contains("error"), "no error message on stderr:\n{err}");
-    let lower = err.to_lowercase();
-    for w in words {
-        assert!(
-            lower.contains(&w.to_lowercase()),
-            "stderr lacks {w:?}:\n{err}"
-        );
-    }
-    err
-}
-
-/// The names in a folder (temporary files included: they start with a dot).
-fn entries(dir: &Path) -> Vec<String> {
-    let mut v: Vec<String> = std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-        .collect();
-    v.sort();
-    v
-}
-
-#[track_caller]
-fn assert_empty(dir: &Path) {
-    let e = entries(dir);
-    assert!(
-        e.is_empty(),
-        "{} should be empty, holds {e:?}",
-        dir.display()
-    );
-}
-
-/// The IGEV key list of testdata/keys (the official checkpoint format).
-fn igev_key_list() -> Vec<(String, Vec<usize>, String)> {
-    let text = std::fs::read_to_string(testdata("keys/great_igev.txt")).unwrap();
-    parse_key_list(&text).unwrap()
-}
-
-/// (mean, p99, max) of |ours - truth|; a non-finite value of ours counts as infinite.
-fn err_stats(ours: &[f32], truth: &[f64]) -> (f64, f64, f64) {
-    assert_eq!(ours.len(), truth.len(), "length");
-    let mut d: Vec<f64> = ours
-        .iter()
-        .zip(truth)
-        .map(|(&a, &b)| {
-            if a.is_finite() {
-                (a as f64 - b).abs()
-            } else {
-                f64::INFINITY
-            }
-        })
-        .collect();
-    let mean = d.iter().sum::<f64>() / d.len() as f64;
-    d.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    let p99 = d[((d.len() as f64 * 0.99).ceil() as usize).saturating_sub(1)];
-    (mean, p99, d[d.len() - 1])
-}
-
-/// torch-f32's (mean, p99, max) error against float64 for a case of error_stats.json.
-fn torch_error(case: &str) -> (f64, f64, f64) {
-    let path = testdata("igev/error_stats.json");
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-    let f = |k: &str| {
-        v[case][k]
-            .as_f64()
-            .unwrap_or_else(|| panic!("{case}.{k} missing in {}", path.display()))
-    };
-    (f("disp_meanabs"), f("disp_p99abs"), f("disp_maxabs"))
-}
-
-/// The limits of the acceptance rule for torch-f32 error t.
-fn limits(t: (f64, f64, f64)) -> (f64, f64, f64) {
-    (
-        (4.0 * t.0).max(2e-5),
-        (4.0 * t.1).max(1e-4),
-        (8.0 * t.2).max(1e-3),
-    )
-}
-
-/// The acceptance rule of the reference README against the `_f64` golden.
-#[track_caller]
-fn assert_accepted(what: &str, ours: &[f32], truth: &[f64], case: &str) {
-    let e = err_stats(ours, truth);
-    let l = limits(torch_error(case));
-    assert!(
-        e.0 <= l.0 && e.1 <= l.1 && e.2 <= l.2,
-        "{what} vs {case}: mean {:.3e} p99 {:.3e} max {:.3e} outside the limits {:.3e} {:.3e} {:.3e}",
-        e.0,
-        e.1,
-        e.2,
-        l.0,
-        l.1,
-        l.2
-    );
-}
-
-/// The float64 golden disparity `name` of testdata/igev/<pair>.safetensors, [H, W].
-fn golden(pair: &str, name: &str) -> (Vec<usize>, Vec<f64>) {
-    load_golden_f64(&testdata(&format!("igev/{pair}.safetensors")), name)
-}
-
-/// Runs synth:0, 1 iteration, on crop64x128 into `out` with extra arguments.
-fn run_crop64(out: &Path, extra: &[&str]) -> Output {
-    let (l, r) = pair("crop64x128");
-    let mut args: Vec<std::ffi::OsString> = ["--weights", "synth:0", "--iters", "1"]
-        .iter()
-        .map(Into::into)
-        .collect();
-    args.extend(extra.iter().map(Into::into));
-    args.extend([l.into(), r.into(), "-o".into(), out.into()]);
-    run(args)
-}
-
-/// Writes a gray 8-bit RGB PNG of `w x h`.
-fn write_png(path: &Path, w: u32, h: u32) {
-    image::RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 7) as u8, (y * 5) as u8, 90]))
-        .save(path)
-        .unwrap();
-}
+mod common;
+use common::*;
+use std::path::Path;
 
 // ---------------------------------------------------------------------------------------
 // 1. happy path
@@ -681,19 +466,21 @@ fn max_disp_not_a_multiple_of_32() {
     );
 }
 
-/// A preview that cannot be written fails the run, and the disparity written just before
-/// it must not stay behind.
+/// A preview into a missing folder fails the run before any work (the folder is named),
+/// and no disparity is written.
 #[test]
 fn unwritable_preview_leaves_nothing() {
     let dir = scratch("preview-fail");
     let out = dir.join("disp.pfm");
     let preview = dir.join("no_such_folder").join("p.png");
     let o = run_crop64(&out, &["--preview", preview.to_str().unwrap()]);
-    let err = assert_fails(&o, &["p.png", "no such file or directory"]);
+    let err = assert_fails(&o, &["--preview", "no_such_folder", "does not exist"]);
+    assert!(
+        !err.contains("loaded"),
+        "failed after loading the weights:\n{err}"
+    );
     assert_eq!(
-        err.to_lowercase()
-            .matches("no such file or directory")
-            .count(),
+        err.matches("does not exist").count(),
         1,
         "repeated cause:\n{err}"
     );
@@ -789,9 +576,37 @@ fn batch_with_one_bad_pair(name: &str, break_b: impl FnOnce(&Path)) {
     }
 }
 
+/// A left image without a right namesake is not a pair: the others are written, the name is
+/// listed in the summary, and the exit code says that not everything ran.
 #[test]
 fn batch_with_a_missing_right_image() {
-    batch_with_one_bad_pair("batch-missing", |b| std::fs::remove_file(b).unwrap());
+    let dir = scratch("batch-missing");
+    let (ld, rd) = (subdir(&dir, "left"), subdir(&dir, "right"));
+    let out = dir.join("out");
+    let (l, r) = pair("crop27x61");
+    for n in ["a.png", "b.png", "c.png"] {
+        std::fs::copy(&l, ld.join(n)).unwrap();
+        std::fs::copy(&r, rd.join(n)).unwrap();
+    }
+    std::fs::remove_file(rd.join("b.png")).unwrap();
+    std::fs::copy(&r, rd.join("d.png")).unwrap();
+    let o = run([
+        "batch".as_ref(),
+        "--weights".as_ref(),
+        "synth:0".as_ref(),
+        "--iters".as_ref(),
+        "1".as_ref(),
+        ld.as_os_str(),
+        rd.as_os_str(),
+        "-o".as_ref(),
+        out.as_os_str(),
+    ]);
+    let err = assert_fails(
+        &o,
+        &["2 of 2 pairs written", "b.png", "d.png", "no partner"],
+    );
+    assert!(!err.contains("a.png") && !err.contains("c.png"), "{err}");
+    assert_eq!(entries(&out), ["a.pfm", "c.pfm"]);
 }
 
 #[test]

@@ -1,0 +1,179 @@
+//! Bounds on the numbers a user types (a typo must not start hours of compute or spawn
+//! thousands of threads) and the memory check made before a pair is computed.
+
+use anyhow::{bail, Result};
+
+/// The official evaluators run 32 iterations; far more only costs time (the GRU converges).
+pub const ITERS_WARN: usize = 128;
+/// Beyond this it is a typo, not a choice: 10,000 iterations are hours at KITTI size.
+pub const ITERS_MAX: usize = 10_000;
+/// Threads beyond this multiple of the cores only add scheduling overhead.
+pub const THREADS_PER_CORE_MAX: usize = 4;
+
+/// clap value parser for counts that must be at least 1 (`--iters`, `--threads`): reads
+/// signed text so `-1` gets "must be at least 1", not clap's hint to write `-- -1`.
+pub fn positive(s: &str) -> std::result::Result<usize, String> {
+    match s.trim().parse::<i128>() {
+        Ok(v) if v >= 1 => usize::try_from(v).map_err(|_| format!("{v} is too large")),
+        Ok(v) => Err(format!("must be at least 1, got {v}")),
+        Err(_) => Err(format!("expected a whole number, got {s:?}")),
+    }
+}
+
+/// clap value parser for `--max-disp`: a positive multiple of 32 (the volume is halved three
+/// times at 1/4 resolution).
+pub fn max_disp(s: &str) -> std::result::Result<usize, String> {
+    let v = positive(s)?;
+    if !v.is_multiple_of(32) {
+        return Err(format!(
+            "must be a positive multiple of 32 (e.g. 192, the default, or {}), got {v}",
+            v.div_ceil(32) * 32
+        ));
+    }
+    Ok(v)
+}
+
+/// clap value parser for `--max-memory`: bytes with an optional K/M/G/T suffix (binary
+/// units; `8G` = 8 GiB), or `unlimited` to skip the memory check.
+pub fn memory_size(s: &str) -> std::result::Result<u64, String> {
+    let t = s.trim();
+    if t.eq_ignore_ascii_case("unlimited") {
+        return Ok(u64::MAX);
+    }
+    let lower = t.to_ascii_lowercase();
+    let body = lower.trim_end_matches("ib").trim_end_matches('b');
+    let (num, shift) = match body.chars().last() {
+        Some('k') => (&body[..body.len() - 1], 10),
+        Some('m') => (&body[..body.len() - 1], 20),
+        Some('g') => (&body[..body.len() - 1], 30),
+        Some('t') => (&body[..body.len() - 1], 40),
+        _ => (body, 0),
+    };
+    let v: f64 = num
+        .trim()
+        .parse()
+        .map_err(|_| format!("expected a size such as 6G, 800M or 'unlimited', got {s:?}"))?;
+    if !(v.is_finite() && v > 0.0) {
+        return Err(format!("must be a positive size, got {s:?}"));
+    }
+    Ok((v * (1u64 << shift) as f64).min(u64::MAX as f64) as u64)
+}
+
+/// The number of cores this process may use.
+pub fn cores() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+}
+
+/// `--threads` within `THREADS_PER_CORE_MAX` times the cores.
+pub fn check_threads(n: usize) -> Result<()> {
+    let max = THREADS_PER_CORE_MAX * cores();
+    if n > max {
+        bail!(
+            "--threads {n} is far more than the {} cores here (at most {max}); leave it out to use every core",
+            cores()
+        );
+    }
+    Ok(())
+}
+
+/// `--iters`: refused beyond `ITERS_MAX`; a warning beyond `ITERS_WARN`.
+pub fn check_iters(n: usize) -> Result<()> {
+    if n > ITERS_MAX {
+        bail!(
+            "--iters {n}: more than {ITERS_MAX} GRU iterations is not a useful setting (the official evaluators use 32; each iteration is about 0.6 s at 384x1248)"
+        );
+    }
+    if n > ITERS_WARN {
+        eprintln!(
+            "warning: --iters {n}: the official evaluators use 32 iterations; time grows linearly with the count"
+        );
+    }
+    Ok(())
+}
+
+/// `--max-disp` against the image: a disparity cannot exceed the (padded) width, so a larger
+/// maximum is a typo that would only grow the cost volume. The default (192) is always
+/// allowed, so small images run without a flag.
+pub fn check_max_disp(max_disp: usize, padded_width: usize, default: usize) -> Result<()> {
+    let limit = padded_width.max(default);
+    if max_disp > limit {
+        bail!(
+            "--max-disp {max_disp} is larger than the image ({padded_width} px wide after padding): a disparity cannot exceed the width; use at most {limit}"
+        );
+    }
+    Ok(())
+}
+
+/// Bytes of memory this process can still use: the least of the kernel's MemAvailable, the
+/// cgroup's limit minus its usage (v2 and v1), and the address-space limit (`ulimit -v`).
+/// `None` where none of them can be read (not Linux).
+pub fn available_memory() -> Option<u64> {
+    let mut best: Option<u64> = None;
+    let mut take = |v: Option<u64>| {
+        if let Some(v) = v {
+            best = Some(best.map_or(v, |b| b.min(v)));
+        }
+    };
+    take(meminfo_available());
+    take(cgroup_headroom());
+    take(address_space_headroom());
+    best
+}
+
+fn meminfo_available() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = s.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+fn read_u64(path: &str) -> Option<u64> {
+    std::fs::read_to_string(path).ok()?.trim().parse().ok()
+}
+
+fn cgroup_headroom() -> Option<u64> {
+    // v2: the process's own group from /proc/self/cgroup ("0::/path").
+    let own = std::fs::read_to_string("/proc/self/cgroup").ok();
+    let v2_path = own
+        .as_deref()
+        .and_then(|s| s.lines().find_map(|l| l.strip_prefix("0::")))
+        .map(|p| format!("/sys/fs/cgroup{}", p.trim_end_matches('/')));
+    if let Some(dir) = v2_path {
+        if let Some(limit) = read_u64(&format!("{dir}/memory.max")) {
+            let used = read_u64(&format!("{dir}/memory.current")).unwrap_or(0);
+            return Some(limit.saturating_sub(used));
+        }
+    }
+    let limit = read_u64("/sys/fs/cgroup/memory/memory.limit_in_bytes")?;
+    // v1 reports "no limit" as a huge number near 2^63.
+    if limit >= 1 << 60 {
+        return None;
+    }
+    let used = read_u64("/sys/fs/cgroup/memory/memory.usage_in_bytes").unwrap_or(0);
+    Some(limit.saturating_sub(used))
+}
+
+fn address_space_headroom() -> Option<u64> {
+    let limits = std::fs::read_to_string("/proc/self/limits").ok()?;
+    let line = limits
+        .lines()
+        .find(|l| l.starts_with("Max address space"))?;
+    let soft = line.split_whitespace().nth(3)?;
+    let limit: u64 = soft.parse().ok()?; // "unlimited" does not parse: no limit
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let vm_kb: u64 = status
+        .lines()
+        .find(|l| l.starts_with("VmSize:"))?
+        .split_whitespace()
+        .nth(1)?
+        .parse()
+        .ok()?;
+    Some(limit.saturating_sub(vm_kb * 1024))
+}
+
+/// MiB, for messages.
+pub fn mib(bytes: u64) -> String {
+    format!("{:.0} MiB", bytes as f64 / (1024.0 * 1024.0))
+}

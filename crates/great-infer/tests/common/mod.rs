@@ -1,0 +1,222 @@
+//! Shared by the binary's integration tests: scratch folders, running the binary, clean
+//! success / failure assertions, and the acceptance rule against the torch goldens.
+#![allow(dead_code)] // each test file uses its own subset
+
+use great_tensor::testing::{load_golden_f64, testdata};
+use great_weights::synth::parse_key_list;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+pub const BIN: &str = env!("CARGO_BIN_EXE_great-infer");
+
+// ---------------------------------------------------------------------------------------
+// helpers
+
+/// A fresh, empty scratch folder for one test, removed again when the test passes (kept
+/// for a look when it fails). The weights files in them are tens of MB each.
+pub struct Scratch(pub PathBuf);
+
+impl std::ops::Deref for Scratch {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(&self.0);
+            // The per-process parent goes once the last test has cleaned up.
+            if let Some(parent) = self.0.parent() {
+                let _ = std::fs::remove_dir(parent);
+            }
+        }
+    }
+}
+
+pub fn scratch(name: &str) -> Scratch {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("great-infer-cli-{}", std::process::id()))
+        .join(name);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    Scratch(dir)
+}
+
+/// A fresh, empty folder `sub` inside `dir`.
+pub fn subdir(dir: &Path, sub: &str) -> PathBuf {
+    let d = dir.join(sub);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+pub fn pair(name: &str) -> (PathBuf, PathBuf) {
+    (
+        testdata(&format!("igev/{name}_left.png")),
+        testdata(&format!("igev/{name}_right.png")),
+    )
+}
+
+pub fn run<I, S>(args: I) -> Output
+where
+    I: IntoIterator<Item = S>,
+    S: AsRef<std::ffi::OsStr>,
+{
+    Command::new(BIN)
+        .args(args)
+        .output()
+        .expect("great-infer starts")
+}
+
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Asserts a clean success (exit 0, no panic) and returns stderr.
+#[track_caller]
+pub fn assert_ok(o: &Output) -> String {
+    let err = stderr(o);
+    assert!(
+        o.status.success(),
+        "great-infer failed ({:?}):\n{err}",
+        o.status
+    );
+    assert!(!err.contains("panicked"), "panic on stderr:\n{err}");
+    err
+}
+
+/// Asserts a clean failure: a nonzero exit code (not a signal), no panic, and every word
+/// of `words` in stderr (case-insensitive). Returns stderr.
+#[track_caller]
+pub fn assert_fails(o: &Output, words: &[&str]) -> String {
+    let err = stderr(o);
+    assert!(
+        !o.status.success(),
+        "great-infer should have failed:\n{err}"
+    );
+    assert!(
+        matches!(o.status.code(), Some(c) if c != 0),
+        "exit status {:?} (killed?):\n{err}",
+        o.status
+    );
+    assert!(!err.contains("panicked"), "panic on stderr:\n{err}");
+    assert!(err.contains("error"), "no error message on stderr:\n{err}");
+    let lower = err.to_lowercase();
+    for w in words {
+        assert!(
+            lower.contains(&w.to_lowercase()),
+            "stderr lacks {w:?}:\n{err}"
+        );
+    }
+    err
+}
+
+/// The names in a folder (temporary files included: they start with a dot).
+pub fn entries(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    v.sort();
+    v
+}
+
+#[track_caller]
+pub fn assert_empty(dir: &Path) {
+    let e = entries(dir);
+    assert!(
+        e.is_empty(),
+        "{} should be empty, holds {e:?}",
+        dir.display()
+    );
+}
+
+/// The IGEV key list of testdata/keys (the official checkpoint format).
+pub fn igev_key_list() -> Vec<(String, Vec<usize>, String)> {
+    let text = std::fs::read_to_string(testdata("keys/great_igev.txt")).unwrap();
+    parse_key_list(&text).unwrap()
+}
+
+/// (mean, p99, max) of |ours - truth|; a non-finite value of ours counts as infinite.
+pub fn err_stats(ours: &[f32], truth: &[f64]) -> (f64, f64, f64) {
+    assert_eq!(ours.len(), truth.len(), "length");
+    let mut d: Vec<f64> = ours
+        .iter()
+        .zip(truth)
+        .map(|(&a, &b)| {
+            if a.is_finite() {
+                (a as f64 - b).abs()
+            } else {
+                f64::INFINITY
+            }
+        })
+        .collect();
+    let mean = d.iter().sum::<f64>() / d.len() as f64;
+    d.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let p99 = d[((d.len() as f64 * 0.99).ceil() as usize).saturating_sub(1)];
+    (mean, p99, d[d.len() - 1])
+}
+
+/// torch-f32's (mean, p99, max) error against float64 for a case of error_stats.json.
+pub fn torch_error(case: &str) -> (f64, f64, f64) {
+    let path = testdata("igev/error_stats.json");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let f = |k: &str| {
+        v[case][k]
+            .as_f64()
+            .unwrap_or_else(|| panic!("{case}.{k} missing in {}", path.display()))
+    };
+    (f("disp_meanabs"), f("disp_p99abs"), f("disp_maxabs"))
+}
+
+/// The limits of the acceptance rule for torch-f32 error t.
+pub fn limits(t: (f64, f64, f64)) -> (f64, f64, f64) {
+    (
+        (4.0 * t.0).max(2e-5),
+        (4.0 * t.1).max(1e-4),
+        (8.0 * t.2).max(1e-3),
+    )
+}
+
+/// The acceptance rule of the reference README against the `_f64` golden.
+#[track_caller]
+pub fn assert_accepted(what: &str, ours: &[f32], truth: &[f64], case: &str) {
+    let e = err_stats(ours, truth);
+    let l = limits(torch_error(case));
+    assert!(
+        e.0 <= l.0 && e.1 <= l.1 && e.2 <= l.2,
+        "{what} vs {case}: mean {:.3e} p99 {:.3e} max {:.3e} outside the limits {:.3e} {:.3e} {:.3e}",
+        e.0,
+        e.1,
+        e.2,
+        l.0,
+        l.1,
+        l.2
+    );
+}
+
+/// The float64 golden disparity `name` of testdata/igev/<pair>.safetensors, [H, W].
+pub fn golden(pair: &str, name: &str) -> (Vec<usize>, Vec<f64>) {
+    load_golden_f64(&testdata(&format!("igev/{pair}.safetensors")), name)
+}
+
+/// Runs synth:0, 1 iteration, on crop64x128 into `out` with extra arguments.
+pub fn run_crop64(out: &Path, extra: &[&str]) -> Output {
+    let (l, r) = pair("crop64x128");
+    let mut args: Vec<std::ffi::OsString> = ["--weights", "synth:0", "--iters", "1"]
+        .iter()
+        .map(Into::into)
+        .collect();
+    args.extend(extra.iter().map(Into::into));
+    args.extend([l.into(), r.into(), "-o".into(), out.into()]);
+    run(args)
+}
+
+/// Writes a gray 8-bit RGB PNG of `w x h`.
+pub fn write_png(path: &Path, w: u32, h: u32) {
+    image::RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 7) as u8, (y * 5) as u8, 90]))
+        .save(path)
+        .unwrap();
+}

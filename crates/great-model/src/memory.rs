@@ -1,0 +1,41 @@
+//! An estimate of a run's peak memory, made before the compute so that a pair too large
+//! for the machine is refused with a number instead of being killed halfway.
+//!
+//! The estimate is a fit of measured peak resident memory (`VmHWM`) to the sizes that
+//! drive it: the fixed part (weights, prepared kernels, the program), a part proportional
+//! to the padded pixel count (feature maps, the full-resolution context network), and a
+//! part proportional to pixels times disparity levels (the cost volumes). The coefficients
+//! and the measurements behind them are in docs/performance.md ("Memory estimate").
+
+use crate::{InputPadder, ModelKind};
+
+/// Per-model coefficients of `bytes = fixed + per_pixel * P + per_pixel_disparity * P * D`
+/// with P the padded pixel count and D = max_disp.
+#[derive(Debug, Clone, Copy)]
+struct MemoryModel {
+    fixed: f64,
+    per_pixel: f64,
+    per_pixel_disparity: f64,
+}
+
+fn memory_model(kind: ModelKind) -> MemoryModel {
+    match kind {
+        // Least-squares fit (relative error) of 9 runs from 64x128 to 768x1024 and
+        // max_disp 192..768 on the 2-core Xeon: every run within 8% of its VmHWM.
+        ModelKind::GreatIgev | ModelKind::GreatRaft | ModelKind::GreatSelective => MemoryModel {
+            fixed: 184e6,
+            per_pixel: 676.0,
+            per_pixel_disparity: 4.40,
+        },
+    }
+}
+
+/// Estimated peak resident memory in bytes of one pair of `h x w` images through `kind`
+/// with maximum disparity `max_disp`, any number of iterations (the GRU loop does not grow
+/// the peak).
+pub fn estimate_peak_bytes(kind: ModelKind, h: usize, w: usize, max_disp: usize) -> u64 {
+    let (ph, pw) = InputPadder::new(h, w, 32).padded();
+    let p = (ph * pw) as f64;
+    let m = memory_model(kind);
+    (m.fixed + m.per_pixel * p + m.per_pixel_disparity * p * max_disp as f64) as u64
+}
