@@ -223,11 +223,12 @@ def raft_names(iters: int = 2) -> list[str]:
 
 
 def selective_names(iters: int = 2) -> list[str]:
-    official = REPO / "testdata" / "official" / "intermediates" / "INDEX.txt"
-    if not official.exists():
-        official = REPO.parent / "shared" / "reference" / "golden" / "intermediates" / "INDEX.txt"
-    base = [ln.split("\t")[0] for ln in official.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
-    n = [x for x in base if not x.startswith(("context_zqr_convs", "gru_iter0"))]
+    """Everything up to the GRU loop is GREAT-IGEV's (same modules, same key names, so under
+    synth-v1 the same weights; same outputs as capture_intermediates of great_igev): only its
+    outputs are listed (cnet, the excitive attention volume's 4 outputs, the lookup pyramids)."""
+    n = [f"cnet.{i}.{j}" for i in range(3) for j in range(2)]
+    n += [f"eav.out.{i}" for i in range(4)]
+    n += [f"cv.global_volume_pyramid.{i}" for i in range(2)] + [f"cv.local_volume_pyramid.{i}" for i in range(2)]
     n += [f"cam.{i}" for i in range(3)] + [f"inp.{i}" for i in range(3)] + [f"sam.{i}" for i in range(3)]
     n += ["gru_iter0.coords"]
     for k in range(iters):
