@@ -531,7 +531,8 @@ fn activations_propagate_nan_like_torch() {
             assert!(d[0].is_nan(), "{name}(NaN) = {}", d[0]);
             for (i, want) in rest.iter().enumerate() {
                 let got = d[i + 1];
-                let same = (want.is_nan() && got.is_nan()) || (got - want).abs() <= 1e-6;
+                let same =
+                    got == *want || (want.is_nan() && got.is_nan()) || (got - want).abs() <= 1e-6;
                 assert!(
                     same,
                     "{name}({}) = {got}, torch gives {want}",
