@@ -4,18 +4,17 @@
 //! touched by a run that did not ask for it.
 
 use anyhow::{bail, Context, Result};
+use std::collections::HashMap;
 use std::path::{Component, Path, PathBuf};
 
 /// A file the run reads and must never write.
 struct Input {
     role: String,
     given: PathBuf,
-    resolved: PathBuf,
-    id: Option<FileId>,
 }
 
 /// (device, inode): the same file under two names, hard links included.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 struct FileId(u64, u64);
 
 #[cfg(unix)]
@@ -72,11 +71,14 @@ pub fn resolve(path: &Path) -> PathBuf {
     out
 }
 
-/// The inputs of a run and the outputs it has claimed so far.
+/// The inputs of a run and the outputs it has claimed so far, indexed by resolved path and
+/// by file id so that a batch of thousands of pairs is checked in linear time.
 #[derive(Default)]
 pub struct OutputGuard {
     inputs: Vec<Input>,
-    outputs: Vec<(String, PathBuf, PathBuf)>,
+    input_by_path: HashMap<PathBuf, usize>,
+    input_by_id: HashMap<FileId, usize>,
+    outputs: HashMap<PathBuf, (String, PathBuf)>,
 }
 
 impl OutputGuard {
@@ -86,39 +88,41 @@ impl OutputGuard {
 
     /// Registers a file the run reads (`role`: "left image", "weights", ...).
     pub fn input(&mut self, role: impl Into<String>, path: &Path) {
+        let i = self.inputs.len();
         self.inputs.push(Input {
             role: role.into(),
             given: path.to_path_buf(),
-            resolved: resolve(path),
-            id: file_id(path),
         });
+        self.input_by_path.entry(resolve(path)).or_insert(i);
+        if let Some(id) = file_id(path) {
+            self.input_by_id.entry(id).or_insert(i);
+        }
     }
 
     /// Claims `path` as an output (`flag`: "-o", "--preview", ...): refused when it is one of
     /// the inputs, an output already claimed, or an existing folder.
     pub fn output(&mut self, flag: &str, path: &Path) -> Result<()> {
         let resolved = resolve(path);
-        let id = file_id(path);
-        for i in &self.inputs {
-            let same_id = id.is_some() && id == i.id;
-            if resolved == i.resolved || same_id {
-                bail!(
-                    "refusing to write {flag} {}: it is the {} {} (resolved: {}); choose another output path",
-                    path.display(),
-                    i.role,
-                    i.given.display(),
-                    resolved.display()
-                );
-            }
+        let hit = self
+            .input_by_path
+            .get(&resolved)
+            .or_else(|| file_id(path).and_then(|id| self.input_by_id.get(&id)));
+        if let Some(&i) = hit {
+            let input = &self.inputs[i];
+            bail!(
+                "refusing to write {flag} {}: it is the {} {} (resolved: {}); choose another output path",
+                path.display(),
+                input.role,
+                input.given.display(),
+                resolved.display()
+            );
         }
-        for (other_flag, other, other_resolved) in &self.outputs {
-            if *other_resolved == resolved {
-                bail!(
-                    "{flag} {} and {other_flag} {} are the same file: one would overwrite the other",
-                    path.display(),
-                    other.display()
-                );
-            }
+        if let Some((other_flag, other)) = self.outputs.get(&resolved) {
+            bail!(
+                "{flag} {} and {other_flag} {} are the same file: one would overwrite the other",
+                path.display(),
+                other.display()
+            );
         }
         if path.is_dir() {
             bail!(
@@ -128,7 +132,7 @@ impl OutputGuard {
             );
         }
         self.outputs
-            .push((flag.to_string(), path.to_path_buf(), resolved));
+            .insert(resolved, (flag.to_string(), path.to_path_buf()));
         Ok(())
     }
 }
