@@ -1,136 +1,257 @@
-//! Which pairs a `batch` run will compute, worked out in full before any weights are read:
-//! images are paired by file name across the two folders, other files are skipped with a
-//! note, names found on one side only are listed, and two pairs that would write the same
-//! output file are an error.
+//! `great-infer batch`: many pairs, from two folders, two globs or a benchmark's folder
+//! structure, into a plain mirror or a submission layout. Everything that can be checked
+//! is checked before the weights are read (folders, globs, clashing outputs, outputs that
+//! are inputs); pairs whose outputs exist are skipped unless `--overwrite` (so a killed run
+//! resumes); `--shard I/N` takes every N-th pair; one bad pair is reported and the run goes
+//! on.
 
+use crate::paths::{self, OutputGuard};
+use crate::{
+    check_model_args, commit_files, error_message, load_engine, read_pair, weights_file, BatchArgs,
+};
 use anyhow::{bail, Context, Result};
-use std::collections::BTreeMap;
+use great_data::{Dataset, Discovery, Layout, Pair, PairOutputs};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
 
-/// The extensions `great_io::read_image` decodes (compared case-insensitively).
-pub const IMAGE_EXTENSIONS: &[&str] = &["png", "jpg", "jpeg", "ppm", "pgm", "pnm", "tif", "tiff"];
-
-/// One pair of a batch and where its result goes.
-#[derive(Debug, Clone)]
-pub struct Pair {
-    pub left: PathBuf,
-    pub right: PathBuf,
-    pub out: PathBuf,
-}
-
-/// Everything a batch run will do, and what it leaves out.
-#[derive(Debug, Default)]
-pub struct Plan {
-    pub pairs: Vec<Pair>,
-    /// Files in either folder that are not images (by extension).
-    pub not_images: Vec<PathBuf>,
-    /// Image names found only in the left folder.
-    pub left_only: Vec<String>,
-    /// Image names found only in the right folder.
-    pub right_only: Vec<String>,
-}
-
-fn is_image(path: &Path) -> bool {
-    path.extension()
-        .map(|e| e.to_string_lossy().to_ascii_lowercase())
-        .is_some_and(|e| IMAGE_EXTENSIONS.contains(&e.as_str()))
-}
-
-/// The files of `dir` (not recursive, sorted), split into images by name and the rest.
-fn list(dir: &Path, side: &str) -> Result<(BTreeMap<String, PathBuf>, Vec<PathBuf>)> {
-    match std::fs::metadata(dir) {
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            bail!("{side} folder {} does not exist", dir.display())
-        }
-        Err(e) => bail!("{side} folder {}: {e}", dir.display()),
-        Ok(m) if !m.is_dir() => bail!("{side} folder {} is not a folder", dir.display()),
-        Ok(_) => {}
+/// The pairs of the run's input mode (exactly one of folders, globs, data set).
+fn discover(a: &BatchArgs) -> Result<Discovery> {
+    let folders = a.left_dir.is_some() || a.right_dir.is_some();
+    let globs = a.left_imgs.is_some();
+    let modes = usize::from(folders) + usize::from(globs) + usize::from(a.dataset.is_some());
+    if modes != 1 {
+        bail!("give the pairs one way: LEFT_DIR RIGHT_DIR, or -l 'GLOB' -r 'GLOB', or --dataset NAME ROOT");
     }
-    let mut images = BTreeMap::new();
-    let mut others = Vec::new();
-    let entries = std::fs::read_dir(dir)
-        .with_context(|| format!("reading {side} folder {}", dir.display()))?;
-    for entry in entries {
-        let entry = entry.with_context(|| format!("reading {side} folder {}", dir.display()))?;
-        let path = entry.path();
-        // Sub-folders are not pairs; symlinks to files are followed.
-        if !path.is_file() {
-            continue;
-        }
-        if is_image(&path) {
-            images.insert(entry.file_name().to_string_lossy().into_owned(), path);
-        } else {
-            others.push(path);
-        }
+    if folders {
+        let (Some(l), Some(r)) = (&a.left_dir, &a.right_dir) else {
+            bail!("need both LEFT_DIR and RIGHT_DIR");
+        };
+        return Ok(great_data::from_folders(l, r)?);
     }
-    others.sort();
-    Ok((images, others))
+    if let (Some(l), Some(r)) = (&a.left_imgs, &a.right_imgs) {
+        return Ok(great_data::from_globs(l, r)?);
+    }
+    let (dataset, root) = dataset_arg(a.dataset.as_deref())?;
+    Ok(great_data::from_dataset(
+        dataset,
+        &root,
+        a.split.as_deref(),
+    )?)
 }
 
-/// Pairs `left_dir` and `right_dir` by file name; each result is `out_dir/<stem>.<ext>`.
-pub fn plan(left_dir: &Path, right_dir: &Path, out_dir: &Path, ext: &str) -> Result<Plan> {
-    let (left, mut not_images) = list(left_dir, "left")?;
-    let (right, right_others) = list(right_dir, "right")?;
-    not_images.extend(right_others);
-    let mut plan = Plan {
-        not_images,
-        ..Plan::default()
+/// `--dataset NAME ROOT`.
+pub fn dataset_arg(v: Option<&[PathBuf]>) -> Result<(Dataset, PathBuf)> {
+    match v {
+        Some([name, root]) => Ok((Dataset::from_name(&name.to_string_lossy())?, root.clone())),
+        _ => bail!("--dataset needs NAME ROOT"),
+    }
+}
+
+/// What happened to one pair.
+enum Outcome {
+    Done(Duration),
+    Failed(String),
+}
+
+pub fn run(a: BatchArgs) -> Result<()> {
+    check_model_args(&a.model)?;
+    let found = discover(&a)?;
+    let layout = Layout::from_name(&a.layout, &a.method)?;
+    let requested = if a.save_numpy {
+        Some("npy")
+    } else {
+        a.format.as_deref()
     };
-    for (name, l) in &left {
-        match right.get(name) {
-            Some(r) => {
-                let out = out_dir.join(Path::new(name).with_extension(ext));
-                plan.pairs.push(Pair {
-                    left: l.clone(),
-                    right: r.clone(),
-                    out,
-                });
-            }
-            None => plan.left_only.push(name.clone()),
+    let format = layout.format(requested)?;
+    let outputs: Vec<PairOutputs> = found
+        .pairs
+        .iter()
+        .map(|p| layout.outputs(p, &a.out_dir, &format))
+        .collect();
+    // Over the whole list, before sharding: every shard sees the same clashes.
+    great_data::check_unique(&found.pairs, &outputs)?;
+    let mut guard = OutputGuard::new();
+    for p in &found.pairs {
+        guard.input("left image", &p.left);
+        guard.input("right image", &p.right);
+    }
+    if let Some(w) = weights_file(&a.model) {
+        guard.input("weights file", w);
+    }
+    for o in &outputs {
+        for path in o.paths() {
+            guard.output("output", path)?;
         }
     }
-    plan.right_only = right
-        .keys()
-        .filter(|n| !left.contains_key(*n))
-        .cloned()
-        .collect();
-    if plan.pairs.is_empty() {
-        bail!(
-            "no pairs: {} and {} have no image file names in common ({} left, {} right images)",
-            left_dir.display(),
-            right_dir.display(),
-            left.len(),
-            right.len()
+    paths::check_creatable_dir(&a.out_dir, "-o")?;
+    let mut jobs: Vec<(Pair, PairOutputs)> = found.pairs.iter().cloned().zip(outputs).collect();
+    if let Some(spec) = &a.shard {
+        jobs = great_data::shard(&jobs, spec)?;
+    }
+    for f in &found.not_images {
+        eprintln!(
+            "note: skipping {} (not an image: {})",
+            f.display(),
+            great_data::IMAGE_EXTENSIONS.join(", ")
         );
     }
-    // `a.png` and `a.ppm` both map to `a.pfm`: a run would silently keep only one.
-    let mut by_out: BTreeMap<&Path, Vec<&Pair>> = BTreeMap::new();
-    for p in &plan.pairs {
-        by_out.entry(p.out.as_path()).or_default().push(p);
+    let (todo, skipped): (Vec<_>, Vec<_>) = jobs
+        .into_iter()
+        .partition(|(_, o)| a.overwrite || !o.paths().iter().all(|p| p.exists()));
+    if !skipped.is_empty() {
+        eprintln!(
+            "{} pair(s) already have their output and are skipped (--overwrite to redo them)",
+            skipped.len()
+        );
     }
-    let clashes: Vec<String> = by_out
+    let mut results: Vec<(&Pair, Outcome)> = Vec::with_capacity(todo.len());
+    if !todo.is_empty() {
+        let engine = load_engine(&a.model)?;
+        let tty = std::io::stderr().is_terminal();
+        let bar = if tty {
+            let b = ProgressBar::new(todo.len() as u64);
+            b.set_style(
+                ProgressStyle::with_template(
+                    "{bar:40} {pos}/{len} pairs  {per_sec}  {elapsed} elapsed  eta {eta}",
+                )
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+            );
+            b
+        } else {
+            ProgressBar::hidden()
+        };
+        for (k, (pair, out)) in todo.iter().enumerate() {
+            let t0 = Instant::now();
+            let res = run_one(&engine, pair, out, &a.out_dir);
+            let outcome = match res {
+                Ok(compute) => {
+                    if !tty {
+                        eprintln!(
+                            "[{}/{}] {} -> {} ({:.2} s)",
+                            k + 1,
+                            todo.len(),
+                            pair.rel.display(),
+                            out.disparity.display(),
+                            t0.elapsed().as_secs_f64()
+                        );
+                    }
+                    Outcome::Done(compute)
+                }
+                Err(e) => {
+                    // Not bar.println: that prints nothing when stderr is not a terminal.
+                    let msg = error_message(&e);
+                    let name = pair.left.display().to_string();
+                    let line = if msg.contains(&name) {
+                        format!("error: {msg}")
+                    } else {
+                        format!("error: {name}: {msg}")
+                    };
+                    bar.suspend(|| eprintln!("{line}"));
+                    Outcome::Failed(msg)
+                }
+            };
+            results.push((pair, outcome));
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
+    }
+    summary(&a, &found, &results, skipped.len())
+}
+
+/// One pair: read, check, infer, write all of its files together. Returns the compute time.
+fn run_one(
+    engine: &crate::Engine,
+    pair: &Pair,
+    out: &PairOutputs,
+    out_dir: &Path,
+) -> Result<Duration> {
+    let input = read_pair(&pair.left, &pair.right, engine.max_disp)?;
+    let t0 = Instant::now();
+    let disp = engine.infer(&input, (&pair.left, &pair.right))?;
+    let compute = t0.elapsed();
+    let mut files = vec![(
+        out.disparity.clone(),
+        great_io::encode_disparity(&out.disparity, &disp)?,
+    )];
+    if let Some(t) = &out.time {
+        files.push((
+            t.path().to_path_buf(),
+            t.content(compute.as_secs_f64()).into_bytes(),
+        ));
+    }
+    // Folders are created only now that there is something to write.
+    for (path, _) in &files {
+        let dir = paths::parent_dir(path);
+        std::fs::create_dir_all(&dir).with_context(|| {
+            format!("creating {} (inside {})", dir.display(), out_dir.display())
+        })?;
+    }
+    commit_files(&files)?;
+    Ok(compute)
+}
+
+fn summary(
+    a: &BatchArgs,
+    found: &Discovery,
+    results: &[(&Pair, Outcome)],
+    skipped: usize,
+) -> Result<()> {
+    let done: Vec<Duration> = results
         .iter()
-        .filter(|(_, ps)| ps.len() > 1)
-        .map(|(out, ps)| {
-            let names: Vec<String> = ps
-                .iter()
-                .map(|p| {
-                    p.left
-                        .file_name()
-                        .unwrap_or_default()
-                        .to_string_lossy()
-                        .into_owned()
-                })
-                .collect();
-            format!("  {} <- {}", out.display(), names.join(", "))
+        .filter_map(|(_, o)| match o {
+            Outcome::Done(d) => Some(*d),
+            Outcome::Failed(_) => None,
         })
         .collect();
-    if !clashes.is_empty() {
-        bail!(
-            "{} output file(s) would be written by more than one pair (rename or move the inputs, or run them in separate batches):\n{}",
-            clashes.len(),
-            clashes.join("\n")
+    let failed: Vec<(&Pair, &str)> = results
+        .iter()
+        .filter_map(|(p, o)| match o {
+            Outcome::Failed(m) => Some((*p, m.as_str())),
+            Outcome::Done(_) => None,
+        })
+        .collect();
+    let total = results.len();
+    let mean = if done.is_empty() {
+        String::new()
+    } else {
+        let s: f64 = done.iter().map(Duration::as_secs_f64).sum();
+        format!(", {:.2} s per pair", s / done.len() as f64)
+    };
+    eprintln!(
+        "{} of {total} pairs written to {}{mean}; {skipped} skipped (output present), {} failed",
+        done.len(),
+        a.out_dir.display(),
+        failed.len()
+    );
+    for (p, msg) in &failed {
+        eprintln!("  failed: {}: {msg}", p.rel.display());
+    }
+    let one_sided = |names: &[String], here: &Option<PathBuf>, there: &Option<PathBuf>| {
+        if let (false, Some(here), Some(there)) = (names.is_empty(), here, there) {
+            eprintln!(
+                "not run: {} image(s) of {} have no namesake in {}: {}",
+                names.len(),
+                here.display(),
+                there.display(),
+                names.join(", ")
+            );
+        }
+    };
+    one_sided(&found.left_only, &a.left_dir, &a.right_dir);
+    one_sided(&found.right_only, &a.right_dir, &a.left_dir);
+    if !found.not_images.is_empty() {
+        eprintln!(
+            "skipped: {} file(s) that are not images",
+            found.not_images.len()
         );
     }
-    Ok(plan)
+    let unpaired = found.left_only.len() + found.right_only.len();
+    match (failed.len(), unpaired) {
+        (0, 0) => Ok(()),
+        (0, u) => bail!("{u} image(s) had no partner and were not run (listed above)"),
+        (f, 0) => bail!("{f} of {total} pairs failed"),
+        (f, u) => bail!("{f} of {total} pairs failed, and {u} image(s) had no partner"),
+    }
 }

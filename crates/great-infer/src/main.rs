@@ -6,6 +6,7 @@
 //! only place that uses anyhow: everything below it returns typed errors.
 
 mod batch;
+mod eval;
 mod limits;
 mod memory;
 mod paths;
@@ -17,7 +18,6 @@ use great_model::{
 };
 use great_tensor::Tensor;
 use great_weights::{synth::parse_key_list, Weights};
-use indicatif::{ProgressBar, ProgressStyle};
 use paths::OutputGuard;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -38,8 +38,11 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Runs every pair of two folders (files with the same name in both).
+    /// Runs many pairs: two folders (same file names), two globs (-l/-r, paired in sorted
+    /// order) or a benchmark's folder structure (--dataset NAME ROOT).
     Batch(BatchArgs),
+    /// Scores disparity maps against ground truth: EPE, D1, bad-0.5/1/2/3/4.
+    Eval(EvalArgs),
     /// Writes synth-v1 weights for a model's official key list to a safetensors file.
     Synth(SynthArgs),
 }
@@ -51,14 +54,14 @@ struct ModelArgs {
     model: Option<String>,
     /// Weights: a safetensors file exported with tools/export_checkpoint.py, or
     /// `synth:SEED` for synth-v1 synthetic weights (pipeline check only, not real depth).
-    #[arg(long, short = 'w')]
+    #[arg(long, short = 'w', alias = "restore_ckpt")]
     weights: Option<String>,
     /// GRU iterations.
-    #[arg(long, default_value_t = 32, value_parser = limits::positive, allow_hyphen_values = true)]
+    #[arg(long, alias = "valid_iters", default_value_t = 32, value_parser = limits::positive, allow_hyphen_values = true)]
     iters: usize,
     /// Maximum disparity in pixels at full resolution (a multiple of 32, at most the image
     /// width).
-    #[arg(long, default_value_t = DEFAULT_MAX_DISP, value_parser = limits::max_disp, allow_hyphen_values = true)]
+    #[arg(long, alias = "max_disp", default_value_t = DEFAULT_MAX_DISP, value_parser = limits::max_disp, allow_hyphen_values = true)]
     max_disp: usize,
     /// Fail on checkpoint keys the model does not use (warned about otherwise).
     #[arg(long)]
@@ -96,15 +99,95 @@ struct BatchArgs {
     #[command(flatten)]
     model: ModelArgs,
     /// Folder of left images.
-    left_dir: PathBuf,
+    left_dir: Option<PathBuf>,
     /// Folder of right images (matched to the left ones by file name).
-    right_dir: PathBuf,
-    /// Output folder (created if missing).
-    #[arg(long, short = 'o')]
+    right_dir: Option<PathBuf>,
+    /// Left images as a glob, e.g. 'data/*/im0.png' (sorted; paired in order with
+    /// --right-imgs, as upstream's demo `-l`).
+    #[arg(
+        short = 'l',
+        long = "left-imgs",
+        alias = "left_imgs",
+        requires = "right_imgs"
+    )]
+    left_imgs: Option<String>,
+    /// Right images as a glob (sorted).
+    #[arg(
+        short = 'r',
+        long = "right-imgs",
+        alias = "right_imgs",
+        requires = "left_imgs"
+    )]
+    right_imgs: Option<String>,
+    /// A benchmark in its own folder structure: kitti2015, kitti2012, middlebury (MiddEval3),
+    /// eth3d (two-view) or sceneflow (FlyingThings3D TEST), and its root folder.
+    #[arg(long, num_args = 2, value_names = ["NAME", "ROOT"])]
+    dataset: Option<Vec<PathBuf>>,
+    /// The data set's split (kitti: training|testing; middlebury: trainingH|trainingF|
+    /// trainingQ|testH|testF|testQ; eth3d: training|test; sceneflow: finalpass|cleanpass).
+    #[arg(long, requires = "dataset")]
+    split: Option<String>,
+    /// Output folder (created when the first result is written).
+    #[arg(long = "output-directory", short = 'o', alias = "output_directory")]
     out_dir: PathBuf,
-    /// Output format: pfm, png, exr or npy.
-    #[arg(long, default_value = "pfm", value_parser = ["pfm", "png", "exr", "npy"])]
-    format: String,
+    /// Output format: pfm, png (KITTI uint16), exr or npy (default pfm; the kitti,
+    /// middlebury and eth3d layouts fix their own).
+    #[arg(long, value_parser = ["pfm", "png", "exr", "npy"])]
+    format: Option<String>,
+    /// Write .npy (upstream's --save_numpy): the same as --format npy.
+    #[arg(long = "save-numpy", alias = "save_numpy", conflicts_with = "format")]
+    save_numpy: bool,
+    /// Output layout: plain (mirror of the inputs), kitti (disp_0/NAME.png), middlebury
+    /// (SCENE/disp0METHOD.pfm + timeMETHOD.txt) or eth3d (SCENE.pfm + SCENE.txt).
+    #[arg(long, default_value = "plain", value_parser = ["plain", "kitti", "middlebury", "eth3d"])]
+    layout: String,
+    /// Method name in the Middlebury file names.
+    #[arg(long, default_value = "GREAT")]
+    method: String,
+    /// Recompute pairs whose output exists (by default they are skipped, so an interrupted
+    /// run resumes).
+    #[arg(long)]
+    overwrite: bool,
+    /// Only shard I of N of the sorted pairs (pair k runs in shard k mod N; 0 <= I < N),
+    /// e.g. --shard $SLURM_ARRAY_TASK_ID/8.
+    #[arg(long, value_name = "I/N")]
+    shard: Option<String>,
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    /// PRED GT for one map, or with --dataset the folder of predictions.
+    #[arg(value_name = "PRED [GT]")]
+    paths: Vec<PathBuf>,
+    /// Non-occluded pixels of a single pair: an 8-bit mask (255 = non-occluded, as
+    /// Middlebury's mask0nocc.png) or a KITTI disp_noc PNG.
+    #[arg(long)]
+    mask: Option<PathBuf>,
+    /// Score a whole benchmark split: NAME ROOT (as for batch), predictions in PRED.
+    #[arg(long, num_args = 2, value_names = ["NAME", "ROOT"])]
+    dataset: Option<Vec<PathBuf>>,
+    /// The data set's split (as for batch; only training splits have ground truth).
+    #[arg(long, requires = "dataset")]
+    split: Option<String>,
+    /// How the predictions are laid out in PRED (as batch wrote them).
+    #[arg(long, default_value = "plain", value_parser = ["plain", "kitti", "middlebury", "eth3d"])]
+    layout: String,
+    /// Method name in Middlebury file names.
+    #[arg(long, default_value = "GREAT")]
+    method: String,
+    /// Format of the predictions in PRED (plain layout; default pfm).
+    #[arg(long, value_parser = ["pfm", "png", "exr", "npy"])]
+    format: Option<String>,
+    /// Leave out ground truth with |d| at or above this (default: 192 for KITTI and
+    /// SceneFlow as upstream, none otherwise).
+    #[arg(long)]
+    max_gt_disp: Option<f32>,
+    /// Print JSON instead of a table.
+    #[arg(long, conflicts_with = "csv")]
+    json: bool,
+    /// Print CSV instead of a table.
+    #[arg(long)]
+    csv: bool,
 }
 
 #[derive(Args)]
@@ -173,7 +256,7 @@ fn error_message(e: &anyhow::Error) -> String {
     msg
 }
 
-const SUBCOMMANDS: [&str; 2] = ["batch", "synth"];
+const SUBCOMMANDS: [&str; 3] = ["batch", "eval", "synth"];
 
 /// A first argument that is no file and looks like a misspelt subcommand (`bach`) gets its
 /// own message; clap would otherwise read it as the left image and complain about the rest.
@@ -216,7 +299,8 @@ fn run() -> Result<()> {
     let cli = Cli::parse_from(args);
     match cli.command {
         Some(Command::Synth(a)) => synth(a),
-        Some(Command::Batch(a)) => batch(a),
+        Some(Command::Batch(a)) => batch::run(a),
+        Some(Command::Eval(a)) => eval::run(a),
         None => single(cli.run),
     }
 }
@@ -484,10 +568,21 @@ impl Engine {
 /// Writes the disparity (and the preview) all or nothing: both are encoded, staged and then
 /// renamed into place together, so a failure leaves every earlier file as it was.
 fn write_outputs(out: &Path, preview: Option<&Path>, disp: &Tensor) -> Result<()> {
-    let mut staged = great_io::StagedOutputs::new();
-    staged.stage(out, &great_io::encode_disparity(out, disp)?)?;
+    let mut files = vec![(out.to_path_buf(), great_io::encode_disparity(out, disp)?)];
     if let Some(p) = preview {
-        staged.stage(p, &great_io::encode_preview_png(p, disp, None)?)?;
+        files.push((
+            p.to_path_buf(),
+            great_io::encode_preview_png(p, disp, None)?,
+        ));
+    }
+    commit_files(&files)
+}
+
+/// Stages every file, then renames them into place together.
+fn commit_files(files: &[(PathBuf, Vec<u8>)]) -> Result<()> {
+    let mut staged = great_io::StagedOutputs::new();
+    for (path, bytes) in files {
+        staged.stage(path, bytes)?;
     }
     // A test hook: hold the staged temporaries for a while so a test can interrupt the
     // process exactly here and check that nothing is left behind.
@@ -573,94 +668,6 @@ fn check_preview_extension(p: &Path) -> Result<()> {
             "--preview {}: the preview is a PNG image; name it *.png",
             p.display()
         );
-    }
-    Ok(())
-}
-
-fn batch(a: BatchArgs) -> Result<()> {
-    check_model_args(&a.model)?;
-    // The folders and every pair's output are checked before the weights are read.
-    let plan = batch::plan(&a.left_dir, &a.right_dir, &a.out_dir, &a.format)?;
-    let mut guard = OutputGuard::new();
-    for p in &plan.pairs {
-        guard.input("left image", &p.left);
-        guard.input("right image", &p.right);
-    }
-    if let Some(w) = weights_file(&a.model) {
-        guard.input("weights file", w);
-    }
-    for p in &plan.pairs {
-        guard.output("output", &p.out)?;
-    }
-    paths::check_creatable_dir(&a.out_dir, "-o")?;
-    for f in &plan.not_images {
-        eprintln!(
-            "note: skipping {} (not an image: {})",
-            f.display(),
-            batch::IMAGE_EXTENSIONS.join(", ")
-        );
-    }
-    let engine = load_engine(&a.model)?;
-    let bar = ProgressBar::new(plan.pairs.len() as u64);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{bar:40} {pos}/{len} pairs, {elapsed} elapsed, eta {eta} {msg}",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    let mut failed = Vec::new();
-    for p in &plan.pairs {
-        let res = (|| -> Result<()> {
-            let pair = read_pair(&p.left, &p.right, engine.max_disp)?;
-            let disp = engine.infer(&pair, (&p.left, &p.right))?;
-            // Created only now that there is something to write.
-            std::fs::create_dir_all(&a.out_dir)
-                .with_context(|| format!("creating {}", a.out_dir.display()))?;
-            write_outputs(&p.out, None, &disp)
-        })();
-        if let Err(e) = res {
-            // Not bar.println: that prints nothing when stderr is not a terminal (logs, CI).
-            let msg = error_message(&e);
-            let name = p.left.display().to_string();
-            let line = if msg.contains(&name) {
-                format!("error: {msg}")
-            } else {
-                format!("error: {name}: {msg}")
-            };
-            bar.suspend(|| eprintln!("{line}"));
-            failed.push(p.left.clone());
-        }
-        bar.inc(1);
-    }
-    bar.finish_and_clear();
-    let total = plan.pairs.len();
-    let ok = total - failed.len();
-    eprintln!("{ok} of {total} pairs written to {}", a.out_dir.display());
-    let one_sided = |names: &[String], here: &Path, there: &Path| {
-        if !names.is_empty() {
-            eprintln!(
-                "not run: {} image(s) of {} have no namesake in {}: {}",
-                names.len(),
-                here.display(),
-                there.display(),
-                names.join(", ")
-            );
-        }
-    };
-    one_sided(&plan.left_only, &a.left_dir, &a.right_dir);
-    one_sided(&plan.right_only, &a.right_dir, &a.left_dir);
-    if !plan.not_images.is_empty() {
-        eprintln!(
-            "skipped: {} file(s) that are not images",
-            plan.not_images.len()
-        );
-    }
-    let unpaired = plan.left_only.len() + plan.right_only.len();
-    match (failed.len(), unpaired) {
-        (0, 0) => {}
-        (0, u) => bail!("{u} image(s) had no partner and were not run (listed above)"),
-        (f, 0) => bail!("{f} of {total} pairs failed"),
-        (f, u) => bail!("{f} of {total} pairs failed, and {u} image(s) had no partner"),
     }
     Ok(())
 }

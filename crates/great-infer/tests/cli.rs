@@ -563,8 +563,11 @@ fn batch_with_one_bad_pair(name: &str, break_b: impl FnOnce(&Path)) {
         out.as_os_str(),
     ]);
     let err = assert_fails(&o, &["b.png", "2 of 3"]);
+    let errors: Vec<&str> = err.lines().filter(|l| l.starts_with("error")).collect();
     assert!(
-        !err.contains("a.png") && !err.contains("c.png"),
+        errors
+            .iter()
+            .all(|l| !l.contains("a.png") && !l.contains("c.png")),
         "only b is reported:\n{err}"
     );
     assert_eq!(entries(&out), ["a.pfm", "c.pfm"], "b written nowhere");
@@ -605,7 +608,13 @@ fn batch_with_a_missing_right_image() {
         &o,
         &["2 of 2 pairs written", "b.png", "d.png", "no partner"],
     );
-    assert!(!err.contains("a.png") && !err.contains("c.png"), "{err}");
+    let not_run = err.lines().filter(|l| l.contains("no namesake"));
+    assert!(
+        not_run
+            .into_iter()
+            .all(|l| !l.contains("a.png") && !l.contains("c.png")),
+        "{err}"
+    );
     assert_eq!(entries(&out), ["a.pfm", "c.pfm"]);
 }
 

@@ -14,6 +14,7 @@ mod colormap;
 mod error;
 mod pfm;
 mod read;
+mod read_disp;
 mod write;
 
 pub use atomic::{probe_writable, remove_pending_files, StagedOutputs};
@@ -21,6 +22,7 @@ pub use colormap::{cubehelix, encode_preview_png, finite_range, write_colormap_p
 pub use error::IoError;
 pub use pfm::{decode_pfm, encode_pfm, read_pfm, write_pfm};
 pub use read::{image_to_tensor, read_image};
+pub use read_disp::{decode_npy, read_disparity, read_kitti_png, read_mask};
 pub use write::{
     encode_exr, encode_kitti_png, encode_npy, kitti_u16, write_exr, write_kitti_png, write_npy,
 };
