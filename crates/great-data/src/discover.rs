@@ -35,6 +35,9 @@ pub struct Pair {
     /// reports.
     pub scene: String,
     pub gt: Option<GroundTruth>,
+    /// The pair's own calibration file, where the data set ships one (Middlebury and ETH3D
+    /// `calib.txt` beside the images, KITTI `calib_cam_to_cam/NNNNNN.txt`); it may not exist.
+    pub calib: Option<PathBuf>,
 }
 
 /// The pairs found, and what was left out.
@@ -132,6 +135,7 @@ pub fn from_folders(left_dir: &Path, right_dir: &Path) -> Result<Discovery, Data
                 rel: PathBuf::from(name),
                 scene: stem_of(l),
                 gt: None,
+                calib: None,
             }),
             None => d.left_only.push(name.clone()),
         }
@@ -223,6 +227,7 @@ pub fn from_globs(left: &str, right: &str) -> Result<Discovery, DataError> {
             left,
             right,
             gt: None,
+            calib: None,
         })
         .collect();
     Ok(Discovery {
@@ -286,9 +291,12 @@ pub fn from_dataset(
                         root.join("training").join(noc).join(&name),
                     )),
                 });
+                let id = stem_of(&left);
+                let id = id.strip_suffix("_10").unwrap_or(&id).to_string();
                 pairs.push(Pair {
                     rel: rel(&left),
                     scene: stem_of(&left),
+                    calib: Some(base.join("calib_cam_to_cam").join(format!("{id}.txt"))),
                     left,
                     right,
                     gt,
@@ -339,6 +347,7 @@ pub fn from_dataset(
                 pairs.push(Pair {
                     rel: rel(&left),
                     scene,
+                    calib: Some(left.with_file_name("calib.txt")),
                     left,
                     right,
                     gt,
@@ -364,6 +373,7 @@ pub fn from_dataset(
                 pairs.push(Pair {
                     rel: rel(&left),
                     scene,
+                    calib: Some(left.with_file_name("calib.txt")),
                     left,
                     right,
                     gt,
@@ -404,6 +414,7 @@ pub fn from_dataset(
                     left,
                     right,
                     gt: Some(gt),
+                    calib: None,
                 });
             }
         }

@@ -6,11 +6,13 @@
 //! on.
 
 use crate::paths::{self, OutputGuard};
+use crate::products::{self, Options, Outputs};
 use crate::{
     check_model_args, commit_files, error_message, load_engine, read_pair, weights_file, BatchArgs,
 };
 use anyhow::{bail, Context, Result};
 use great_data::{Dataset, Discovery, Layout, Pair, PairOutputs};
+use great_depth::Calibration;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -65,13 +67,25 @@ pub fn run(a: BatchArgs) -> Result<()> {
         a.format.as_deref()
     };
     let format = layout.format(requested)?;
-    let outputs: Vec<PairOutputs> = found
+    let planned: Vec<PairOutputs> = found
         .pairs
         .iter()
         .map(|p| layout.outputs(p, &a.out_dir, &format))
         .collect();
     // Over the whole list, before sharding: every shard sees the same clashes.
-    great_data::check_unique(&found.pairs, &outputs)?;
+    great_data::check_unique(&found.pairs, &planned)?;
+    let opts = Options::from_args(&a.view)?;
+    let extras = a.save_preview
+        || a.save_depth.is_some()
+        || a.save_depth_preview
+        || a.save_ply
+        || a.save_confidence
+        || a.save_lr_mask;
+    if extras && layout != Layout::Plain {
+        bail!("--save-* outputs go beside the disparity in the plain layout; the {} layout is a benchmark submission and takes nothing else", layout.name());
+    }
+    let outputs: Vec<Outputs> = planned.into_iter().map(|o| extra_outputs(&a, o)).collect();
+    let calib = calibration_source(&a, &outputs)?;
     let mut guard = OutputGuard::new();
     for p in &found.pairs {
         guard.input("left image", &p.left);
@@ -80,13 +94,16 @@ pub fn run(a: BatchArgs) -> Result<()> {
     if let Some(w) = weights_file(&a.model) {
         guard.input("weights file", w);
     }
+    if let CalibSource::File(path, _) = &calib {
+        guard.input("calibration file", path);
+    }
     for o in &outputs {
-        for path in o.paths() {
+        for (_, path) in o.all() {
             guard.output("output", path)?;
         }
     }
     paths::check_creatable_dir(&a.out_dir, "-o")?;
-    let mut jobs: Vec<(Pair, PairOutputs)> = found.pairs.iter().cloned().zip(outputs).collect();
+    let mut jobs: Vec<(Pair, Outputs)> = found.pairs.iter().cloned().zip(outputs).collect();
     if let Some(spec) = &a.shard {
         jobs = great_data::shard(&jobs, spec)?;
     }
@@ -99,7 +116,7 @@ pub fn run(a: BatchArgs) -> Result<()> {
     }
     let (todo, skipped): (Vec<_>, Vec<_>) = jobs
         .into_iter()
-        .partition(|(_, o)| a.overwrite || !o.paths().iter().all(|p| p.exists()));
+        .partition(|(_, o)| a.overwrite || !o.all().iter().all(|(_, p)| p.exists()));
     if !skipped.is_empty() {
         eprintln!(
             "{} pair(s) already have their output and are skipped (--overwrite to redo them)",
@@ -124,7 +141,7 @@ pub fn run(a: BatchArgs) -> Result<()> {
         };
         for (k, (pair, out)) in todo.iter().enumerate() {
             let t0 = Instant::now();
-            let res = run_one(&engine, pair, out, &a.out_dir);
+            let res = run_one(&engine, pair, out, &a.out_dir, &calib, &opts);
             let outcome = match res {
                 Ok(compute) => {
                     if !tty {
@@ -160,36 +177,101 @@ pub fn run(a: BatchArgs) -> Result<()> {
     summary(&a, &found, &results, skipped.len())
 }
 
+/// Where each pair's calibration comes from.
+enum CalibSource {
+    None,
+    /// One file for every pair (`--calib FILE`), parsed once.
+    File(PathBuf, Calibration),
+    /// Each pair's own file (`--calib auto` with --dataset).
+    PerPair,
+}
+
+/// `--calib`: required when depth or point clouds are asked for; `auto` only for data sets
+/// that ship per-scene files.
+fn calibration_source(a: &BatchArgs, outputs: &[Outputs]) -> Result<CalibSource> {
+    let needed = outputs.first().is_some_and(Outputs::needs_calibration);
+    match a.view.calib.as_deref() {
+        None if needed => bail!("--save-depth, --save-depth-preview and --save-ply need the cameras: add --calib FILE, or --calib auto with --dataset"),
+        None => Ok(CalibSource::None),
+        Some("auto") => {
+            if a.dataset.is_none() {
+                bail!("--calib auto takes each pair's own calibration file, which only --dataset knows; give --calib FILE");
+            }
+            Ok(CalibSource::PerPair)
+        }
+        Some(p) => {
+            let path = PathBuf::from(p);
+            let c = Calibration::from_file(&path)?;
+            Ok(CalibSource::File(path, c))
+        }
+    }
+}
+
+/// A pair's layout outputs plus the `--save-*` products beside the disparity.
+fn extra_outputs(a: &BatchArgs, o: PairOutputs) -> Outputs {
+    let stem = o.disparity.with_extension("");
+    let beside = |suffix: &str| -> PathBuf {
+        let mut s = stem.clone().into_os_string();
+        s.push(suffix);
+        PathBuf::from(s)
+    };
+    Outputs {
+        preview: a.save_preview.then(|| beside("_preview.png")),
+        depth: a
+            .save_depth
+            .as_ref()
+            .map(|f| beside(&format!("_depth.{f}"))),
+        depth_preview: a.save_depth_preview.then(|| beside("_depth_preview.png")),
+        ply: a.save_ply.then(|| beside(".ply")),
+        confidence: a.save_confidence.then(|| beside("_confidence.png")),
+        lr_mask: a.save_lr_mask.then(|| beside("_lrmask.png")),
+        time: o.time,
+        disparity: o.disparity,
+    }
+}
+
 /// One pair: read, check, infer, write all of its files together. Returns the compute time.
 fn run_one(
     engine: &crate::Engine,
     pair: &Pair,
-    out: &PairOutputs,
+    out: &Outputs,
     out_dir: &Path,
+    calib: &CalibSource,
+    opts: &Options,
 ) -> Result<Duration> {
     let input = read_pair(&pair.left, &pair.right, engine.max_disp)?;
-    let t0 = Instant::now();
-    let disp = engine.infer(&input, (&pair.left, &pair.right))?;
-    let compute = t0.elapsed();
-    let mut files = vec![(
-        out.disparity.clone(),
-        great_io::encode_disparity(&out.disparity, &disp)?,
-    )];
-    if let Some(t) = &out.time {
-        files.push((
-            t.path().to_path_buf(),
-            t.content(compute.as_secs_f64()).into_bytes(),
-        ));
-    }
+    let (h, w) = input.size;
+    let calib = match calib {
+        CalibSource::None => None,
+        CalibSource::File(path, c) => {
+            c.check_size(path, w, h)?;
+            Some(*c)
+        }
+        CalibSource::PerPair => {
+            let path = pair
+                .calib
+                .as_ref()
+                .context("this data set has no per-scene calibration files; give --calib FILE")?;
+            Some(products::load_calibration(path, w, h)?)
+        }
+    };
+    let produced = products::produce(
+        engine,
+        &input,
+        (&pair.left, &pair.right),
+        calib.as_ref(),
+        opts,
+        out,
+    )?;
     // Folders are created only now that there is something to write.
-    for (path, _) in &files {
+    for (path, _) in &produced.files {
         let dir = paths::parent_dir(path);
         std::fs::create_dir_all(&dir).with_context(|| {
             format!("creating {} (inside {})", dir.display(), out_dir.display())
         })?;
     }
-    commit_files(&files)?;
-    Ok(compute)
+    commit_files(&produced.files)?;
+    Ok(produced.compute)
 }
 
 fn summary(

@@ -10,6 +10,7 @@ mod eval;
 mod limits;
 mod memory;
 mod paths;
+mod products;
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
@@ -40,7 +41,7 @@ struct Cli {
 enum Command {
     /// Runs many pairs: two folders (same file names), two globs (-l/-r, paired in sorted
     /// order) or a benchmark's folder structure (--dataset NAME ROOT).
-    Batch(BatchArgs),
+    Batch(Box<BatchArgs>),
     /// Scores disparity maps against ground truth: EPE, D1, bad-0.5/1/2/3/4.
     Eval(EvalArgs),
     /// Writes synth-v1 weights for a model's official key list to a safetensors file.
@@ -89,9 +90,28 @@ struct RunArgs {
     /// Output disparity: .pfm (float32), .png (KITTI uint16, disp*256), .exr or .npy.
     #[arg(long, short = 'o')]
     output: Option<PathBuf>,
-    /// Also write a colour-mapped PNG preview here.
+    /// Also write a colour-mapped PNG preview of the disparity here (--color, --range).
     #[arg(long)]
     preview: Option<PathBuf>,
+    /// Metric depth (needs --calib): .pfm / .exr / .npy in metres (inf = no depth), or .png
+    /// as uint16 millimetres (0 = no depth).
+    #[arg(long)]
+    depth: Option<PathBuf>,
+    /// A colour-mapped PNG of the depth (needs --calib; --color, --depth-range).
+    #[arg(long)]
+    depth_preview: Option<PathBuf>,
+    /// A binary PLY point cloud in the left camera's frame, metres, coloured from the left
+    /// image (needs --calib; --max-depth).
+    #[arg(long)]
+    ply: Option<PathBuf>,
+    /// With --lr-check: an 8-bit confidence PNG, 255 * exp(-|d_L - d_R| / THRESHOLD).
+    #[arg(long, requires = "lr_check")]
+    confidence: Option<PathBuf>,
+    /// With --lr-check: an 8-bit mask PNG, 255 = consistent, 0 = rejected.
+    #[arg(long, requires = "lr_check")]
+    lr_mask: Option<PathBuf>,
+    #[command(flatten)]
+    view: products::ViewArgs,
 }
 
 #[derive(Args)]
@@ -148,6 +168,27 @@ struct BatchArgs {
     /// run resumes).
     #[arg(long)]
     overwrite: bool,
+    #[command(flatten)]
+    view: products::ViewArgs,
+    /// Also write `<output>_preview.png` for each pair (plain layout).
+    #[arg(long)]
+    save_preview: bool,
+    /// Also write metric depth `<output>_depth.FORMAT` (pfm, exr, npy, or png in uint16
+    /// millimetres; needs --calib; plain layout).
+    #[arg(long, value_name = "FORMAT", value_parser = ["pfm", "exr", "npy", "png"])]
+    save_depth: Option<String>,
+    /// Also write `<output>_depth_preview.png` (needs --calib; plain layout).
+    #[arg(long)]
+    save_depth_preview: bool,
+    /// Also write a point cloud `<output>.ply` (needs --calib; plain layout).
+    #[arg(long)]
+    save_ply: bool,
+    /// With --lr-check: also write `<output>_confidence.png` (plain layout).
+    #[arg(long, requires = "lr_check")]
+    save_confidence: bool,
+    /// With --lr-check: also write `<output>_lrmask.png` (plain layout).
+    #[arg(long, requires = "lr_check")]
+    save_lr_mask: bool,
     /// Only shard I of N of the sorted pairs (pair k runs in shard k mod N; 0 <= I < N),
     /// e.g. --shard $SLURM_ARRAY_TASK_ID/8.
     #[arg(long, value_name = "I/N")]
@@ -299,7 +340,7 @@ fn run() -> Result<()> {
     let cli = Cli::parse_from(args);
     match cli.command {
         Some(Command::Synth(a)) => synth(a),
-        Some(Command::Batch(a)) => batch::run(a),
+        Some(Command::Batch(a)) => batch::run(*a),
         Some(Command::Eval(a)) => eval::run(a),
         None => single(cli.run),
     }
@@ -565,19 +606,6 @@ impl Engine {
     }
 }
 
-/// Writes the disparity (and the preview) all or nothing: both are encoded, staged and then
-/// renamed into place together, so a failure leaves every earlier file as it was.
-fn write_outputs(out: &Path, preview: Option<&Path>, disp: &Tensor) -> Result<()> {
-    let mut files = vec![(out.to_path_buf(), great_io::encode_disparity(out, disp)?)];
-    if let Some(p) = preview {
-        files.push((
-            p.to_path_buf(),
-            great_io::encode_preview_png(p, disp, None)?,
-        ));
-    }
-    commit_files(&files)
-}
-
 /// Stages every file, then renames them into place together.
 fn commit_files(files: &[(PathBuf, Vec<u8>)]) -> Result<()> {
     let mut staged = great_io::StagedOutputs::new();
@@ -633,41 +661,55 @@ fn single(a: RunArgs) -> Result<()> {
         .as_ref()
         .context("need an output file: -o disp.pfm")?;
     check_model_args(&a.model)?;
+    let opts = products::Options::from_args(&a.view)?;
+    let outs = products::Outputs {
+        disparity: out.clone(),
+        preview: a.preview.clone(),
+        depth: a.depth.clone(),
+        depth_preview: a.depth_preview.clone(),
+        ply: a.ply.clone(),
+        confidence: a.confidence.clone(),
+        lr_mask: a.lr_mask.clone(),
+        time: None,
+    };
     // Every output is checked before any work: format, not an input, not twice, a folder
     // that exists and takes files.
-    great_io::DisparityFormat::from_path(out)?;
+    outs.check_extensions()?;
+    let calib_path = match a.view.calib.as_deref() {
+        Some("auto") => bail!("--calib auto takes each scene's own file in a --dataset batch; give the calibration file here"),
+        Some(p) => Some(PathBuf::from(p)),
+        None => None,
+    };
+    if outs.needs_calibration() && calib_path.is_none() {
+        bail!("--depth, --depth-preview and --ply need the cameras: add --calib FILE (Middlebury calib.txt, KITTI calib_cam_to_cam.txt or `fx cx cy baseline`)");
+    }
     let mut guard = OutputGuard::new();
     guard.input("left image", left);
     guard.input("right image", right);
     if let Some(w) = weights_file(&a.model) {
         guard.input("weights file", w);
     }
-    guard.output("-o", out)?;
-    paths::check_writable_dir(&paths::parent_dir(out), "-o")?;
-    if let Some(p) = &a.preview {
-        check_preview_extension(p)?;
-        guard.output("--preview", p)?;
-        paths::check_writable_dir(&paths::parent_dir(p), "--preview")?;
+    if let Some(c) = &calib_path {
+        guard.input("calibration file", c);
+    }
+    for (flag, p) in outs.all() {
+        guard.output(flag, p)?;
+        paths::check_writable_dir(&paths::parent_dir(p), flag)?;
     }
     let pair = read_pair(left, right, a.model.max_disp)?;
-    let engine = load_engine(&a.model)?;
-    let disp = engine.infer(&pair, (left, right))?;
-    write_outputs(out, a.preview.as_deref(), &disp)?;
-    note_non_positive(out, &disp);
-    eprintln!("wrote {}", out.display());
-    if let Some(p) = &a.preview {
-        eprintln!("wrote {}", p.display());
+    let calib = match &calib_path {
+        Some(c) => Some(products::load_calibration(c, pair.size.1, pair.size.0)?),
+        None => None,
+    };
+    if calib.is_some() && !outs.needs_calibration() {
+        eprintln!("note: --calib is only used by --depth, --depth-preview and --ply");
     }
-    Ok(())
-}
-
-fn check_preview_extension(p: &Path) -> Result<()> {
-    let png = p.extension().is_some_and(|e| e.eq_ignore_ascii_case("png"));
-    if !png {
-        bail!(
-            "--preview {}: the preview is a PNG image; name it *.png",
-            p.display()
-        );
+    let engine = load_engine(&a.model)?;
+    let produced = products::produce(&engine, &pair, (left, right), calib.as_ref(), &opts, &outs)?;
+    commit_files(&produced.files)?;
+    note_non_positive(out, &produced.disparity);
+    for (path, _) in &produced.files {
+        eprintln!("wrote {}", path.display());
     }
     Ok(())
 }

@@ -23,10 +23,93 @@ pub fn cubehelix(t: f32) -> [u8; 3] {
     [q(r), q(g), q(b)]
 }
 
-/// The colour of pixels without a finite value: magenta, which the cubehelix ramp never
-/// reaches (its saturated middle stays far from (255, 0, 255)), so it cannot be mistaken
-/// for a disparity.
-pub const INVALID_RGB: [u8; 3] = [255, 0, 255];
+/// The colour maps a preview can use. Turbo and magma are given by anchor colours taken
+/// every tenth (turbo) or eighth (magma) of the way along the published maps and joined
+/// linearly in RGB: close to the originals, not their exact 256-entry tables.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ColorMap {
+    /// Google's turbo: dark blue, cyan, green, yellow, red (the default).
+    Turbo,
+    /// The classic jet: blue, cyan, yellow, red (piecewise linear).
+    Jet,
+    /// matplotlib's magma: black, purple, orange, pale yellow (perceptually ordered).
+    Magma,
+    /// Black to white.
+    Gray,
+    /// Cubehelix (D. A. Green): black to white with brightness rising monotonically.
+    Cubehelix,
+}
+
+const TURBO: [[u8; 3]; 11] = [
+    [48, 18, 59],
+    [69, 91, 205],
+    [62, 156, 254],
+    [24, 214, 203],
+    [70, 247, 131],
+    [164, 252, 60],
+    [225, 221, 55],
+    [254, 163, 49],
+    [239, 90, 17],
+    [194, 36, 3],
+    [122, 4, 3],
+];
+
+const MAGMA: [[u8; 3]; 9] = [
+    [0, 0, 4],
+    [28, 16, 68],
+    [79, 18, 123],
+    [129, 37, 129],
+    [181, 54, 122],
+    [229, 80, 100],
+    [251, 135, 97],
+    [254, 194, 135],
+    [252, 253, 191],
+];
+
+fn anchors(table: &[[u8; 3]], t: f32) -> [u8; 3] {
+    let x = t.clamp(0.0, 1.0) * (table.len() - 1) as f32;
+    let i = (x.floor() as usize).min(table.len() - 2);
+    let f = x - i as f32;
+    let (a, b) = (table[i], table[i + 1]);
+    std::array::from_fn(|k| (a[k] as f32 + f * (b[k] as f32 - a[k] as f32)).round() as u8)
+}
+
+impl ColorMap {
+    pub const NAMES: [&'static str; 5] = ["turbo", "jet", "magma", "gray", "cubehelix"];
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name.to_ascii_lowercase().as_str() {
+            "turbo" => Some(ColorMap::Turbo),
+            "jet" => Some(ColorMap::Jet),
+            "magma" => Some(ColorMap::Magma),
+            "gray" | "grey" => Some(ColorMap::Gray),
+            "cubehelix" => Some(ColorMap::Cubehelix),
+            _ => None,
+        }
+    }
+
+    /// The colour of `t` in [0, 1] (clamped).
+    pub fn color(self, t: f32) -> [u8; 3] {
+        let t = if t.is_nan() { 0.0 } else { t.clamp(0.0, 1.0) };
+        match self {
+            ColorMap::Turbo => anchors(&TURBO, t),
+            ColorMap::Magma => anchors(&MAGMA, t),
+            ColorMap::Jet => {
+                let c =
+                    |x: f32| ((1.5 - (4.0 * t - x).abs()).clamp(0.0, 1.0) * 255.0).round() as u8;
+                [c(3.0), c(2.0), c(1.0)]
+            }
+            ColorMap::Gray => {
+                let g = (t * 255.0).round() as u8;
+                [g, g, g]
+            }
+            ColorMap::Cubehelix => cubehelix(t),
+        }
+    }
+}
+
+/// The colour of pixels without a finite value (invalid disparities or depths): black.
+pub const INVALID_RGB: [u8; 3] = [0, 0, 0];
 
 /// The value range a preview maps onto the ramp when none is given: the smallest and
 /// largest finite values present, so a map that is mostly negative (synth-v1 weights) or
@@ -43,12 +126,13 @@ pub fn finite_range(disp: &Tensor) -> Option<(f32, f32)> {
     (lo <= hi).then_some((lo, hi))
 }
 
-/// Encodes a colour-mapped 8-bit RGB PNG preview of a disparity map (`path` names the file
-/// in errors). `range` maps `lo..hi` onto the ramp (values outside are clamped); `None`
-/// uses [`finite_range`]. Non-finite values are drawn in [`INVALID_RGB`].
+/// Encodes a colour-mapped 8-bit RGB PNG preview of a map (disparity or depth; `path`
+/// names the file in errors). `range` maps `lo..hi` onto the ramp (values outside are
+/// clamped); `None` uses [`finite_range`]. Non-finite values are [`INVALID_RGB`].
 pub fn encode_preview_png(
     path: &Path,
     disp: &Tensor,
+    map: ColorMap,
     range: Option<(f32, f32)>,
 ) -> Result<Vec<u8>, IoError> {
     let (h, w) = map_dims(path, disp)?;
@@ -62,9 +146,9 @@ pub fn encode_preview_png(
             if !d.is_finite() {
                 INVALID_RGB
             } else if !(span.is_finite() && span > 0.0) {
-                cubehelix(0.5)
+                map.color(0.5)
             } else {
-                cubehelix((d - lo) / span)
+                map.color((d - lo) / span)
             }
         })
         .collect();
@@ -79,8 +163,9 @@ pub fn encode_preview_png(
 pub fn write_colormap_png(
     path: impl AsRef<Path>,
     disp: &Tensor,
+    map: ColorMap,
     range: Option<(f32, f32)>,
 ) -> Result<(), IoError> {
     let path = path.as_ref();
-    write_atomic(path, &encode_preview_png(path, disp, range)?)
+    write_atomic(path, &encode_preview_png(path, disp, map, range)?)
 }

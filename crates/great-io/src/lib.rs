@@ -18,13 +18,16 @@ mod read_disp;
 mod write;
 
 pub use atomic::{probe_writable, remove_pending_files, StagedOutputs};
-pub use colormap::{cubehelix, encode_preview_png, finite_range, write_colormap_png, INVALID_RGB};
+pub use colormap::{
+    cubehelix, encode_preview_png, finite_range, write_colormap_png, ColorMap, INVALID_RGB,
+};
 pub use error::IoError;
 pub use pfm::{decode_pfm, encode_pfm, read_pfm, write_pfm};
 pub use read::{image_to_tensor, read_image};
 pub use read_disp::{decode_npy, read_disparity, read_kitti_png, read_mask};
 pub use write::{
-    encode_exr, encode_kitti_png, encode_npy, kitti_u16, write_exr, write_kitti_png, write_npy,
+    depth_mm_u16, encode_depth_png, encode_exr, encode_gray8_png, encode_kitti_png, encode_npy,
+    kitti_u16, write_exr, write_kitti_png, write_npy,
 };
 
 use great_tensor::Tensor;
@@ -81,6 +84,23 @@ pub fn encode_disparity(path: &Path, disp: &Tensor) -> Result<Vec<u8>, IoError> 
         DisparityFormat::KittiPng => encode_kitti_png(h, w, data).map_err(encode_err("PNG")),
         DisparityFormat::Exr => encode_exr(h, w, data).map_err(encode_err("EXR")),
         DisparityFormat::Npy => Ok(encode_npy(h, w, data)),
+    }
+}
+
+/// Encodes a depth map (metres) by extension: `.pfm`, `.exr`, `.npy` as float32 (invalid
+/// depths as they are, +inf), `.png` as uint16 millimetres with 0 = invalid
+/// ([`depth_mm_u16`]).
+pub fn encode_depth(path: &Path, depth: &Tensor) -> Result<Vec<u8>, IoError> {
+    match DisparityFormat::from_path(path)? {
+        DisparityFormat::KittiPng => {
+            let (h, w) = map_dims(path, depth)?;
+            encode_depth_png(h, w, depth.data()).map_err(|msg| IoError::Encode {
+                path: path.to_path_buf(),
+                format: "PNG",
+                msg,
+            })
+        }
+        _ => encode_disparity(path, depth),
     }
 }
 

@@ -46,6 +46,45 @@ pub fn write_kitti_png(path: impl AsRef<Path>, disp: &Tensor) -> Result<(), IoEr
     write_atomic(path, &bytes)
 }
 
+/// Encodes an 8-bit grayscale image (`h * w` bytes) as PNG (masks, confidence maps).
+pub fn encode_gray8_png(h: usize, w: usize, gray: &[u8]) -> Result<Vec<u8>, String> {
+    let (w32, h32) = dims_u32(h, w)?;
+    let mut out = Vec::new();
+    PngEncoder::new(&mut out)
+        .write_image(gray, w32, h32, ExtendedColorType::L8)
+        .map_err(|e| e.to_string())?;
+    Ok(out)
+}
+
+/// Depth in metres as the uint16 millimetres of a depth PNG: `round(z * 1000)`, and 0
+/// ("no depth") for non-finite or non-positive depths and for depths beyond 65.535 m, which
+/// the format cannot hold (clamping would store a wrong depth).
+pub fn depth_mm_u16(z: f32) -> u16 {
+    if !z.is_finite() || z <= 0.0 {
+        return 0;
+    }
+    let mm = (z as f64 * 1000.0).round();
+    if mm > 65535.0 {
+        0
+    } else {
+        mm as u16
+    }
+}
+
+/// Encodes an `h x w` depth map (metres) as a 16-bit grayscale PNG of millimetres.
+pub fn encode_depth_png(h: usize, w: usize, data: &[f32]) -> Result<Vec<u8>, String> {
+    let (w32, h32) = dims_u32(h, w)?;
+    let raw: Vec<u8> = data
+        .iter()
+        .flat_map(|&z| depth_mm_u16(z).to_ne_bytes())
+        .collect();
+    let mut out = Vec::new();
+    PngEncoder::new(&mut out)
+        .write_image(&raw, w32, h32, ExtendedColorType::L16)
+        .map_err(|e| e.to_string())?;
+    Ok(out)
+}
+
 /// Encodes an 8-bit RGB image (interleaved, `h * w * 3` bytes) as PNG.
 pub(crate) fn encode_rgb8_png(h: usize, w: usize, rgb: &[u8]) -> Result<Vec<u8>, String> {
     let (w32, h32) = dims_u32(h, w)?;

@@ -225,7 +225,13 @@ fn bad_shapes_are_errors_and_write_nothing() {
         assert!(matches!(e, IoError::Shape { .. }), "{name}: {e}");
         assert!(e.to_string().contains(name));
     }
-    assert!(write_colormap_png(dir.join("c.png"), &Tensor::zeros(&[3]), None).is_err());
+    assert!(write_colormap_png(
+        dir.join("c.png"),
+        &Tensor::zeros(&[3]),
+        ColorMap::Turbo,
+        None
+    )
+    .is_err());
     assert!(listing(&dir).is_empty(), "{:?}", listing(&dir));
 }
 
@@ -244,7 +250,7 @@ fn failed_writes_leave_nothing_behind() {
         assert!(target.is_dir(), "the directory is untouched");
         std::fs::remove_dir(&target).unwrap();
     }
-    let e = write_colormap_png(dir.join("prev.png"), &t, None);
+    let e = write_colormap_png(dir.join("prev.png"), &t, ColorMap::Turbo, None);
     assert!(e.is_ok());
     std::fs::remove_file(dir.join("prev.png")).unwrap();
     assert!(listing(&dir).is_empty(), "stray files: {:?}", listing(&dir));
@@ -272,9 +278,9 @@ fn colormap_preview() {
     let dir = scratch("colormap");
     let p = dir.join("c.png");
     // The automatic range covers every finite value, negative ones too (synth-v1 maps are
-    // mostly negative and used to come out black); non-finite values get the marker colour.
+    // mostly negative and used to come out black); non-finite values are black.
     let data = [-3.0, 1.0, 2.0, 3.0, f32::NAN, 5.0, f32::INFINITY, -1.0];
-    write_colormap_png(&p, &map(2, 4, &data), None).unwrap();
+    write_colormap_png(&p, &map(2, 4, &data), ColorMap::Cubehelix, None).unwrap();
     let img = image::open(&p).unwrap().to_rgb8();
     assert_eq!(img.dimensions(), (4, 2));
     assert_eq!(img.get_pixel(0, 0).0, cubehelix(0.0), "the minimum, -3");
@@ -284,17 +290,7 @@ fn colormap_preview() {
     assert_eq!(img.get_pixel(0, 1).0, INVALID_RGB, "NaN is marked");
     assert_eq!(img.get_pixel(2, 1).0, INVALID_RGB, "inf is marked");
     assert_eq!(finite_range(&map(1, 2, &[f32::NAN, f32::NAN])), None);
-    // The marker is far from every colour of the ramp.
-    for i in 0..=256 {
-        let c = cubehelix(i as f32 / 256.0);
-        let d: i32 = (0..3)
-            .map(|k| (c[k] as i32 - INVALID_RGB[k] as i32).abs())
-            .sum();
-        assert!(
-            d > 120,
-            "ramp colour {c:?} at {i}/256 is close to the invalid marker"
-        );
-    }
+    assert_eq!(INVALID_RGB, [0, 0, 0], "invalid pixels are black");
     assert_eq!(cubehelix(0.0), [0, 0, 0]);
     assert_eq!(cubehelix(1.0), [255, 255, 255]);
     // Brightness (Rec. 601 luma) rises monotonically along the ramp.
@@ -306,9 +302,63 @@ fn colormap_preview() {
         prev = l;
     }
     // A fixed range, and a constant map.
-    write_colormap_png(&p, &map(1, 2, &[4.0, 4.0]), None).unwrap();
-    write_colormap_png(&p, &map(1, 2, &[0.5, 9.0]), Some((0.0, 1.0))).unwrap();
+    write_colormap_png(&p, &map(1, 2, &[4.0, 4.0]), ColorMap::Cubehelix, None).unwrap();
+    write_colormap_png(
+        &p,
+        &map(1, 2, &[0.5, 9.0]),
+        ColorMap::Cubehelix,
+        Some((0.0, 1.0)),
+    )
+    .unwrap();
     let img = image::open(&p).unwrap().to_rgb8();
     assert_eq!(img.get_pixel(1, 0).0, cubehelix(1.0), "clamped to the top");
     assert_eq!(listing(&dir), ["c.png"]);
+}
+
+/// Every map's ends and known points; the range is clamped; NaN in is the low end.
+#[test]
+fn colour_maps() {
+    assert_eq!(ColorMap::Gray.color(0.0), [0, 0, 0]);
+    assert_eq!(ColorMap::Gray.color(1.0), [255, 255, 255]);
+    assert_eq!(ColorMap::Gray.color(0.5), [128, 128, 128]);
+    assert_eq!(ColorMap::Jet.color(0.0), [0, 0, 128]);
+    assert_eq!(ColorMap::Jet.color(0.5), [128, 255, 128]);
+    assert_eq!(ColorMap::Jet.color(1.0), [128, 0, 0]);
+    assert_eq!(ColorMap::Turbo.color(0.0), [48, 18, 59]);
+    assert_eq!(ColorMap::Turbo.color(1.0), [122, 4, 3]);
+    assert_eq!(ColorMap::Turbo.color(0.5), [164, 252, 60]);
+    assert_eq!(ColorMap::Magma.color(0.0), [0, 0, 4]);
+    assert_eq!(ColorMap::Magma.color(1.0), [252, 253, 191]);
+    assert_eq!(ColorMap::Cubehelix.color(0.3), cubehelix(0.3));
+    for m in ColorMap::NAMES {
+        let m = ColorMap::from_name(m).unwrap();
+        assert_eq!(m.color(-1.0), m.color(0.0));
+        assert_eq!(m.color(2.0), m.color(1.0));
+        assert_eq!(m.color(f32::NAN), m.color(0.0));
+    }
+    assert_eq!(ColorMap::from_name("GREY"), Some(ColorMap::Gray));
+    assert_eq!(ColorMap::from_name("viridis"), None);
+    // Magma's brightness rises along the map (it is perceptually ordered).
+    let luma = |c: [u8; 3]| 0.299 * c[0] as f32 + 0.587 * c[1] as f32 + 0.114 * c[2] as f32;
+    for i in 0..64 {
+        let (a, b) = (
+            ColorMap::Magma.color(i as f32 / 64.0),
+            ColorMap::Magma.color((i + 1) as f32 / 64.0),
+        );
+        assert!(luma(b) >= luma(a) - 0.5, "magma luma falls at {i}/64");
+    }
+    // A preview: turbo, fixed range, NaN black.
+    let dir = scratch("colour_maps");
+    let p = dir.join("t.png");
+    write_colormap_png(
+        &p,
+        &map(1, 3, &[0.0, 10.0, f32::NAN]),
+        ColorMap::Turbo,
+        Some((0.0, 10.0)),
+    )
+    .unwrap();
+    let img = image::open(&p).unwrap().to_rgb8();
+    assert_eq!(img.get_pixel(0, 0).0, [48, 18, 59]);
+    assert_eq!(img.get_pixel(1, 0).0, [122, 4, 3]);
+    assert_eq!(img.get_pixel(2, 0).0, [0, 0, 0]);
 }
