@@ -252,6 +252,29 @@ fn under(root: &Path, pattern: &str) -> Result<Vec<PathBuf>, DataError> {
     Ok(v)
 }
 
+/// A left image's path below `root`.
+fn rel_to(root: &Path) -> impl Fn(&Path) -> PathBuf + '_ {
+    move |p: &Path| p.strip_prefix(root).unwrap_or(p).to_path_buf()
+}
+
+/// A pair of a scene folder (Middlebury, ETH3D): named after the folder, with the
+/// folder's `calib.txt`.
+fn scene_pair(
+    left: PathBuf,
+    right: PathBuf,
+    rel: impl Fn(&Path) -> PathBuf,
+    gt: Option<GroundTruth>,
+) -> Pair {
+    Pair {
+        rel: rel(&left),
+        scene: scene_of(&left),
+        calib: Some(left.with_file_name("calib.txt")),
+        left,
+        right,
+        gt,
+    }
+}
+
 /// The first of `candidates` that is a folder.
 fn first_dir(candidates: &[PathBuf]) -> Option<PathBuf> {
     candidates.iter().find(|p| p.is_dir()).cloned()
@@ -267,7 +290,7 @@ pub fn from_dataset(
 ) -> Result<Discovery, DataError> {
     check_dir(root, "data set root")?;
     let split = dataset.split(split)?;
-    let rel = |p: &Path| p.strip_prefix(root).unwrap_or(p).to_path_buf();
+    let rel = rel_to(root);
     let mut pairs = Vec::new();
     let missing = |what: &'static str, path: PathBuf| DataError::Missing { what, path };
     match dataset {
@@ -344,14 +367,7 @@ pub fn from_dataset(
                         noc: Some(NocSource::Mask(gdir.join("mask0nocc.png"))),
                     }
                 });
-                pairs.push(Pair {
-                    rel: rel(&left),
-                    scene,
-                    calib: Some(left.with_file_name("calib.txt")),
-                    left,
-                    right,
-                    gt,
-                });
+                pairs.push(scene_pair(left, right, rel_to(root), gt));
             }
         }
         Dataset::Eth3d => {
@@ -370,14 +386,7 @@ pub fn from_dataset(
                         noc: Some(NocSource::Mask(gdir.join("mask0nocc.png"))),
                     }
                 });
-                pairs.push(Pair {
-                    rel: rel(&left),
-                    scene,
-                    calib: Some(left.with_file_name("calib.txt")),
-                    left,
-                    right,
-                    gt,
-                });
+                pairs.push(scene_pair(left, right, rel_to(root), gt));
             }
         }
         Dataset::Sceneflow => {

@@ -176,12 +176,7 @@ fn kitti_dataset_layout_and_eval() {
         );
     }
     let sub = dir.join("submission");
-    let o = run(args(&[
-        "batch",
-        "-w",
-        "synth:0",
-        "--iters",
-        "1",
+    let o = synth_batch(&[
         "--dataset",
         "kitti2015",
         s(&root),
@@ -189,7 +184,7 @@ fn kitti_dataset_layout_and_eval() {
         "kitti",
         "-o",
         s(&sub),
-    ]));
+    ]);
     assert_ok(&o);
     assert_eq!(
         files_under(&sub),
@@ -303,12 +298,7 @@ fn middlebury_dataset_layout_and_eval() {
         );
     }
     let sub = dir.join("sub");
-    assert_ok(&run(args(&[
-        "batch",
-        "-w",
-        "synth:0",
-        "--iters",
-        "1",
+    assert_ok(&synth_batch(&[
         "--dataset",
         "middlebury",
         s(&root),
@@ -318,7 +308,7 @@ fn middlebury_dataset_layout_and_eval() {
         "Ours",
         "-o",
         s(&sub),
-    ])));
+    ]));
     assert_eq!(
         files_under(&sub),
         [
@@ -413,12 +403,7 @@ fn eth3d_layout_writes_runtime_files() {
         "two_view_test/lakeside_1l/im1.png",
     );
     let sub = dir.join("sub");
-    assert_ok(&run(args(&[
-        "batch",
-        "-w",
-        "synth:0",
-        "--iters",
-        "1",
+    assert_ok(&synth_batch(&[
         "--dataset",
         "eth3d",
         s(&root),
@@ -428,7 +413,7 @@ fn eth3d_layout_writes_runtime_files() {
         "eth3d",
         "-o",
         s(&sub),
-    ])));
+    ]));
     assert_eq!(files_under(&sub), ["lakeside_1l.pfm", "lakeside_1l.txt"]);
     let t = std::fs::read_to_string(sub.join("lakeside_1l.txt")).unwrap();
     assert!(
@@ -484,19 +469,14 @@ fn shards_split_a_batch_exactly() {
     let mut seen = Vec::new();
     for i in 0..2 {
         let spec = format!("{i}/2");
-        let err = assert_ok(&run(args(&[
-            "batch",
-            "-w",
-            "synth:0",
-            "--iters",
-            "1",
+        let err = assert_ok(&synth_batch(&[
             "--shard",
             &spec,
             s(&dir.join("L")),
             s(&dir.join("R")),
             "-o",
             s(&out),
-        ])));
+        ]));
         let written: Vec<String> = files_under(&out)
             .into_iter()
             .filter(|f| !seen.contains(f))

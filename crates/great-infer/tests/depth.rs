@@ -321,26 +321,24 @@ fn batch_products_and_per_scene_calibration() {
     }
     let calib = plain_calib(&dir);
     let out = dir.join("out");
-    let o = run([
-        "batch",
-        "-w",
-        "synth:0",
-        "--iters",
-        "1",
-        s(&dir.join("L")),
-        s(&dir.join("R")),
-        "-o",
-        s(&out),
-        "--calib",
-        s(&calib),
-        "--save-depth",
-        "npy",
-        "--save-ply",
-        "--save-preview",
-        "--lr-check",
-        "2",
-        "--save-lr-mask",
-    ]);
+    let products = || {
+        synth_batch(&[
+            s(&dir.join("L")),
+            s(&dir.join("R")),
+            "-o",
+            s(&out),
+            "--calib",
+            s(&calib),
+            "--save-depth",
+            "npy",
+            "--save-ply",
+            "--save-preview",
+            "--lr-check",
+            "2",
+            "--save-lr-mask",
+        ])
+    };
+    let o = products();
     assert_ok(&o);
     assert_eq!(
         entries(&out),
@@ -360,26 +358,7 @@ fn batch_products_and_per_scene_calibration() {
     let z = great_io::decode_npy(&std::fs::read(out.join("a_depth.npy")).unwrap()).unwrap();
     assert_eq!(z.shape(), [27, 61]);
     // Resume sees every product: nothing to redo.
-    let o = run([
-        "batch",
-        "-w",
-        "synth:0",
-        "--iters",
-        "1",
-        s(&dir.join("L")),
-        s(&dir.join("R")),
-        "-o",
-        s(&out),
-        "--calib",
-        s(&calib),
-        "--save-depth",
-        "npy",
-        "--save-ply",
-        "--save-preview",
-        "--lr-check",
-        "2",
-        "--save-lr-mask",
-    ]);
+    let o = products();
     assert!(assert_ok(&o).contains("2 pair(s) already have their output"));
 
     let root = dir.join("MiddEval3");
@@ -391,12 +370,7 @@ fn batch_products_and_per_scene_calibration() {
         std::fs::write(sd.join("calib.txt"), format!("cam0=[{f} 0 30; 0 {f} 13; 0 0 1]\ncam1=[{f} 0 31; 0 {f} 13; 0 0 1]\ndoffs=1\nbaseline=200\nwidth=61\nheight=27\n")).unwrap();
     }
     let mb = dir.join("mb");
-    assert_ok(&run([
-        "batch",
-        "-w",
-        "synth:0",
-        "--iters",
-        "1",
+    assert_ok(&synth_batch(&[
         "--dataset",
         "middlebury",
         s(&root),

@@ -21,12 +21,18 @@ pub fn kitti_u16(d: f32) -> u16 {
 
 /// Encodes an `h x w` map as a KITTI 16-bit grayscale PNG.
 pub fn encode_kitti_png(h: usize, w: usize, data: &[f32]) -> Result<Vec<u8>, String> {
+    encode_l16_png(h, w, data.iter().map(|&d| kitti_u16(d)))
+}
+
+/// A 16-bit grayscale PNG of `h * w` samples.
+fn encode_l16_png(
+    h: usize,
+    w: usize,
+    samples: impl Iterator<Item = u16>,
+) -> Result<Vec<u8>, String> {
     let (w32, h32) = dims_u32(h, w)?;
     // PngEncoder takes 16-bit samples in native byte order and writes them big-endian.
-    let raw: Vec<u8> = data
-        .iter()
-        .flat_map(|&d| kitti_u16(d).to_ne_bytes())
-        .collect();
+    let raw: Vec<u8> = samples.flat_map(u16::to_ne_bytes).collect();
     let mut out = Vec::new();
     PngEncoder::new(&mut out)
         .write_image(&raw, w32, h32, ExtendedColorType::L16)
@@ -73,16 +79,7 @@ pub fn depth_mm_u16(z: f32) -> u16 {
 
 /// Encodes an `h x w` depth map (metres) as a 16-bit grayscale PNG of millimetres.
 pub fn encode_depth_png(h: usize, w: usize, data: &[f32]) -> Result<Vec<u8>, String> {
-    let (w32, h32) = dims_u32(h, w)?;
-    let raw: Vec<u8> = data
-        .iter()
-        .flat_map(|&z| depth_mm_u16(z).to_ne_bytes())
-        .collect();
-    let mut out = Vec::new();
-    PngEncoder::new(&mut out)
-        .write_image(&raw, w32, h32, ExtendedColorType::L16)
-        .map_err(|e| e.to_string())?;
-    Ok(out)
+    encode_l16_png(h, w, data.iter().map(|&z| depth_mm_u16(z)))
 }
 
 /// Encodes an 8-bit RGB image (interleaved, `h * w * 3` bytes) as PNG.

@@ -220,3 +220,10 @@ pub fn write_png(path: &Path, w: u32, h: u32) {
         .save(path)
         .unwrap();
 }
+
+/// `great-infer batch --weights synth:0 --iters 1` plus `extra`.
+pub fn synth_batch(extra: &[&str]) -> Output {
+    let mut a = vec!["batch", "--weights", "synth:0", "--iters", "1"];
+    a.extend_from_slice(extra);
+    run(a)
+}
