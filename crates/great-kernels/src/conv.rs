@@ -20,7 +20,8 @@ pub enum ConvStrategy {
     Depthwise,
     /// Patch matrix per output tile, then GEMM with the weights of the group.
     Im2colGemm,
-    /// 3x3, stride 1, padding 1, one group, >= 16 channels each way: Winograd F(2x2, 3x3).
+    /// 3x3, stride 1, padding 1, one group, >= 16 channels each way: Winograd F(4x4, 3x3)
+    /// (or F(2x2, 3x3) with GREAT_KERNELS_WINOGRAD=2).
     Winograd3x3,
 }
 
@@ -67,7 +68,7 @@ pub(crate) fn conv_forward(
 pub(crate) fn conv_forward_prepared(
     x: &[f32],
     w: &[f32],
-    winograd_u: Option<&[f32]>,
+    winograd_u: Option<&crate::winograd::WinogradWeights>,
     bias: Option<&[f32]>,
     g: &ConvGeom,
     out: &mut [f32],
@@ -82,7 +83,8 @@ pub(crate) fn conv_forward_prepared(
 }
 
 /// `GREAT_KERNELS_WINOGRAD=0` turns the Winograd path off (to compare, or to test the
-/// im2col path on shapes Winograd would take).
+/// im2col path on shapes Winograd would take); `=2` and `=4` choose its tile
+/// (`crate::winograd::tile`).
 pub(crate) fn winograd_enabled() -> bool {
     static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *ON.get_or_init(|| std::env::var("GREAT_KERNELS_WINOGRAD").map_or(true, |v| v != "0"))

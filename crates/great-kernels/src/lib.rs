@@ -30,6 +30,7 @@ mod winograd;
 
 pub use conv::ConvStrategy;
 pub use gemm::{gemm, sgemm, sgemm_serial};
+pub use winograd::Tile as WinogradTile;
 
 pub use great_tensor::{Result, Tensor, TensorError};
 use rayon::prelude::*;
@@ -118,19 +119,33 @@ pub struct PreparedConv2d {
     weight: Tensor,
     bias: Option<Vec<f32>>,
     params: Conv2dParams,
-    winograd_u: Option<Vec<f32>>,
+    winograd_u: Option<winograd::WinogradWeights>,
 }
 
 impl PreparedConv2d {
-    /// Checks `weight` [O, C/groups, kh, kw] and `bias` (length O) against `params`.
+    /// Checks `weight` [O, C/groups, kh, kw] and `bias` (length O) against `params`. A
+    /// Winograd layer uses F(2x2, 3x3).
     pub fn new(weight: Tensor, bias: Option<Vec<f32>>, params: Conv2dParams) -> Result<Self> {
+        Self::with_winograd_tile(weight, bias, params, WinogradTile::F2)
+    }
+
+    /// [`PreparedConv2d::new`] with the Winograd tile a layer should use if it runs on the
+    /// Winograd path (GREAT_KERNELS_WINOGRAD=2 / =4 override it for every layer).
+    pub fn with_winograd_tile(
+        weight: Tensor,
+        bias: Option<Vec<f32>>,
+        params: Conv2dParams,
+        tile: WinogradTile,
+    ) -> Result<Self> {
         let (o, cg, kh, kw) = weight.dims4("PreparedConv2d")?;
         // The geometry of an input of the kernel's size checks groups, bias and sizes.
         let probe = [1, cg * params.groups, kh.max(1), kw.max(1)];
         let g = geom::conv2d_geom_dims(&probe, &weight, bias.as_deref(), &params)?;
         // The strategy does not depend on the input's spatial size, so the probe decides.
         let winograd = conv::strategy(&g) == ConvStrategy::Winograd3x3;
-        let winograd_u = winograd.then(|| winograd::transform_weights(weight.data(), o, cg));
+        let tile = winograd::effective_tile(tile);
+        let winograd_u =
+            winograd.then(|| winograd::transform_weights_for(tile, weight.data(), o, cg));
         Ok(Self {
             weight,
             bias,
@@ -141,6 +156,11 @@ impl PreparedConv2d {
 
     pub fn weight(&self) -> &Tensor {
         &self.weight
+    }
+
+    /// The Winograd tile this layer runs with, if it runs on the Winograd path.
+    pub fn winograd_tile(&self) -> Option<WinogradTile> {
+        self.winograd_u.as_ref().map(|u| u.tile())
     }
 
     pub fn bias(&self) -> Option<&[f32]> {
@@ -158,7 +178,7 @@ impl PreparedConv2d {
         conv::conv_forward_prepared(
             x.data(),
             self.weight.data(),
-            self.winograd_u.as_deref(),
+            self.winograd_u.as_ref(),
             self.bias.as_deref(),
             &g,
             out.data_mut(),
@@ -192,7 +212,7 @@ impl PreparedConv2d {
             self.bias.as_deref(),
             &self.params,
         )?;
-        match (conv::strategy(&g), self.winograd_u.as_deref()) {
+        match (conv::strategy(&g), self.winograd_u.as_ref()) {
             (ConvStrategy::Winograd3x3, Some(u)) => {
                 let mut out = Tensor::zeros(&[g.n, g.o, g.out[1], g.out[2]]);
                 let parts =

@@ -1,25 +1,80 @@
-//! Winograd F(2x2, 3x3) for 3x3, stride-1, padding-1, single-group 2-D convolutions
-//! (Lavin & Gray, "Fast Algorithms for Convolutional Neural Networks", 2016).
+//! Winograd convolution for 3x3, stride-1, padding-1, single-group 2-D convolutions
+//! (Lavin & Gray, "Fast Algorithms for Convolutional Neural Networks", 2016), in two tile
+//! sizes:
 //!
-//! Each 2x2 block of outputs is computed from the 4x4 input tile around it with 16
-//! element-wise products per (input, output) channel pair instead of 36: the kernel is
-//! transformed to U = G g G^T (once per call, in f64), the input tile to V = B^T d B, the
-//! 16 products become 16 GEMMs over channels, and Y = A^T M A gives the outputs. GREAT's
-//! 3x3 convolutions (the ConvGRUs, the heads, the context network) are 2.25x cheaper this
-//! way. The transforms only add and halve, so the result stays within a few ulps of the
-//! direct sum (checked against the reference and the torch goldens).
+//! - F(2x2, 3x3): each 2x2 block of outputs from a 4x4 input tile with 16 products per
+//!   (input, output) channel pair instead of 36 (2.25x fewer multiplies than direct);
+//! - F(4x4, 3x3): each 4x4 block from a 6x6 tile with 36 products instead of 144 (4x fewer).
 //!
-//! Work is split into blocks of [`TILE_BLOCK`] tiles; each output element is produced in
-//! one block by a fixed sequence of operations, so results do not depend on the thread
-//! count.
+//! The kernel is transformed to U = G g G^T (once per layer, in f64), the input tile to
+//! V = B^T d B, the products become one GEMM over channels per tile position, and
+//! Y = A^T M A gives the outputs. The transforms only add, subtract and scale by small
+//! powers of two (F(4x4) also by 4, 5 and 8, all exact in f32), so the rounding that
+//! differs from the direct sum is a few ulps for F(2x2) and somewhat more for F(4x4);
+//! both are held to the torch goldens. [`Tile`] says which runs.
+//!
+//! Work is split into blocks of whole rows of output tiles of one image; each output
+//! element is produced in one block by a fixed sequence of operations, so results do not
+//! depend on the thread count.
 
 use crate::gemm::{sgemm_serial, SendPtr};
 use crate::geom::ConvGeom;
 use rayon::prelude::*;
 
-/// Output tiles (2x2 each) per work block: the block's transformed input is
-/// 16 * C * TILE_BLOCK floats (6 MiB at C = 384).
-const TILE_BLOCK: usize = 256;
+/// The output tile of a Winograd convolution. F(4x4) does 1.78x fewer multiplies than
+/// F(2x2) but rounds about 10x more (measured on 384-channel layers: 1.2e-5 against 1.1e-6
+/// of the output scale, where a direct f32 sum is a few 1e-6); the model uses it only in
+/// the update block, whose iterations do not amplify that error (docs/numerics.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Tile {
+    /// F(2x2, 3x3): 4x4 input tiles, 16 GEMMs.
+    F2,
+    /// F(4x4, 3x3): 6x6 input tiles, 36 GEMMs.
+    F4,
+}
+
+impl Tile {
+    /// Outputs per tile side.
+    fn m(self) -> usize {
+        match self {
+            Tile::F2 => 2,
+            Tile::F4 => 4,
+        }
+    }
+
+    /// Input tile side, m + 2.
+    fn t(self) -> usize {
+        self.m() + 2
+    }
+
+    /// Tile positions (GEMMs per block).
+    fn kk(self) -> usize {
+        self.t() * self.t()
+    }
+
+    /// Output tiles per work block: the block's transformed input is kk * C * tiles floats
+    /// (6 MiB at C = 384 for both sizes).
+    fn block_tiles(self) -> usize {
+        match self {
+            Tile::F2 => 256,
+            Tile::F4 => 112,
+        }
+    }
+}
+
+/// A tile forced for every layer: `GREAT_KERNELS_WINOGRAD=2` F(2x2, 3x3), `=4` F(4x4, 3x3)
+/// (for tests and comparisons); otherwise each layer gets what it asks for (F(2x2) unless
+/// the model chose F(4x4) for it, see [`crate::PreparedConv2d::with_winograd_tile`]).
+fn forced_tile() -> Option<Tile> {
+    static TILE: std::sync::OnceLock<Option<Tile>> = std::sync::OnceLock::new();
+    *TILE.get_or_init(
+        || match std::env::var("GREAT_KERNELS_WINOGRAD").as_deref() {
+            Ok("2") => Some(Tile::F2),
+            Ok("4") => Some(Tile::F4),
+            _ => None,
+        },
+    )
+}
 
 /// Whether the Winograd path computes this convolution (and is worth it: with few
 /// channels the transforms cost more than the saved multiplies).
@@ -34,24 +89,42 @@ pub(crate) fn applies(g: &ConvGeom) -> bool {
         && g.o >= 16
 }
 
-/// U = G g G^T for one 3x3 kernel, G = [[1,0,0],[1/2,1/2,1/2],[1/2,-1/2,1/2],[0,0,1]].
-fn transform_kernel(g: &[f32]) -> [f32; 16] {
-    let g: Vec<f64> = g.iter().map(|&v| v as f64).collect();
-    let mut s = [[0f64; 3]; 4];
-    for j in 0..3 {
-        let (a, b, c) = (g[j], g[3 + j], g[6 + j]);
-        s[0][j] = a;
-        s[1][j] = 0.5 * (a + b + c);
-        s[2][j] = 0.5 * (a - b + c);
-        s[3][j] = c;
+/// The rows of G (t x 3) for each tile, applied in f64.
+fn g_rows(tile: Tile) -> Vec<[f64; 3]> {
+    match tile {
+        Tile::F2 => vec![
+            [1.0, 0.0, 0.0],
+            [0.5, 0.5, 0.5],
+            [0.5, -0.5, 0.5],
+            [0.0, 0.0, 1.0],
+        ],
+        Tile::F4 => vec![
+            [0.25, 0.0, 0.0],
+            [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
+            [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
+            [1.0 / 24.0, 1.0 / 12.0, 1.0 / 6.0],
+            [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
+            [0.0, 0.0, 1.0],
+        ],
     }
-    let mut u = [0f32; 16];
-    for i in 0..4 {
-        let [a, b, c] = s[i];
-        u[i * 4] = a as f32;
-        u[i * 4 + 1] = (0.5 * (a + b + c)) as f32;
-        u[i * 4 + 2] = (0.5 * (a - b + c)) as f32;
-        u[i * 4 + 3] = c as f32;
+}
+
+/// U = G g G^T for one 3x3 kernel (t x t, row-major), computed in f64, rounded once.
+fn transform_kernel(tile: Tile, g: &[f32]) -> Vec<f32> {
+    let rows = g_rows(tile);
+    let t = rows.len();
+    // s = G g: t x 3
+    let mut s = vec![[0f64; 3]; t];
+    for (i, r) in rows.iter().enumerate() {
+        for j in 0..3 {
+            s[i][j] = (0..3).map(|k| r[k] * g[k * 3 + j] as f64).sum();
+        }
+    }
+    let mut u = vec![0f32; t * t];
+    for i in 0..t {
+        for (j, r) in rows.iter().enumerate() {
+            u[i * t + j] = (0..3).map(|k| s[i][k] * r[k]).sum::<f64>() as f32;
+        }
     }
     u
 }
@@ -81,114 +154,216 @@ impl<'a> Parts<'a> {
     }
 }
 
-/// The transformed kernels U[k][o][c] (16 positions k of the 4x4 tile) of weights
-/// [O, C, 3, 3]; computed once per layer by [`crate::PreparedConv2d`].
-pub(crate) fn transform_weights(w: &[f32], o: usize, c: usize) -> Vec<f32> {
-    let mut u = vec![0f32; 16 * o * c];
+/// The transformed kernels of a layer: U[k][o][c] for the kk positions k of the tile.
+#[derive(Debug, Clone)]
+pub(crate) struct WinogradWeights {
+    tile: Tile,
+    u: Vec<f32>,
+}
+
+impl WinogradWeights {
+    pub(crate) fn tile(&self) -> Tile {
+        self.tile
+    }
+}
+
+/// The transformed kernels of weights [O, C, 3, 3] for the tile in use; computed once per
+/// layer by [`crate::PreparedConv2d`].
+pub(crate) fn transform_weights(w: &[f32], o: usize, c: usize) -> WinogradWeights {
+    transform_weights_for(effective_tile(Tile::F2), w, o, c)
+}
+
+/// The tile a layer that asks for `wanted` gets: the environment's choice if it makes one.
+pub(crate) fn effective_tile(wanted: Tile) -> Tile {
+    forced_tile().unwrap_or(wanted)
+}
+
+pub(crate) fn transform_weights_for(tile: Tile, w: &[f32], o: usize, c: usize) -> WinogradWeights {
+    let kk = tile.kk();
+    let mut u = vec![0f32; kk * o * c];
     for oc in 0..o {
         for ic in 0..c {
-            let t = transform_kernel(&w[(oc * c + ic) * 9..(oc * c + ic + 1) * 9]);
+            let t = transform_kernel(tile, &w[(oc * c + ic) * 9..(oc * c + ic + 1) * 9]);
             for (k, &v) in t.iter().enumerate() {
                 u[(k * o + oc) * c + ic] = v;
             }
         }
     }
-    u
+    WinogradWeights { tile, u }
+}
+
+/// B^T applied down the columns of `t` input rows (`None` = a zero row outside the image),
+/// element by element, into `out[0..t]` (each row written at offset 1: column 0 and the
+/// columns past the image stay zero).
+fn input_rows(tile: Tile, rows: &[Option<&[f32]>], out: &mut [&mut [f32]], wd: usize) {
+    let get = |r: Option<&[f32]>, i: usize| r.map_or(0.0, |r| r[i]);
+    match tile {
+        Tile::F2 => {
+            // B^T = [[1,0,-1,0],[0,1,1,0],[0,-1,1,0],[0,1,0,-1]]
+            for i in 0..wd {
+                let (d0, d1, d2, d3) = (
+                    get(rows[0], i),
+                    get(rows[1], i),
+                    get(rows[2], i),
+                    get(rows[3], i),
+                );
+                out[0][i + 1] = d0 - d2;
+                out[1][i + 1] = d1 + d2;
+                out[2][i + 1] = d2 - d1;
+                out[3][i + 1] = d1 - d3;
+            }
+        }
+        Tile::F4 => {
+            for i in 0..wd {
+                let d: [f32; 6] = std::array::from_fn(|k| get(rows[k], i));
+                let v = bt6(d);
+                for (o, x) in out.iter_mut().zip(v) {
+                    o[i + 1] = x;
+                }
+            }
+        }
+    }
+}
+
+/// B^T d for F(4x4, 3x3):
+/// B^T = [[4,0,-5,0,1,0],[0,-4,-4,1,1,0],[0,4,-4,-1,1,0],[0,-2,-1,2,1,0],[0,2,-1,-2,1,0],
+/// [0,4,0,-5,0,1]].
+#[inline(always)]
+fn bt6(d: [f32; 6]) -> [f32; 6] {
+    [
+        4.0 * d[0] - 5.0 * d[2] + d[4],
+        -4.0 * d[1] - 4.0 * d[2] + d[3] + d[4],
+        4.0 * d[1] - 4.0 * d[2] - d[3] + d[4],
+        -2.0 * d[1] - d[2] + 2.0 * d[3] + d[4],
+        2.0 * d[1] - d[2] - 2.0 * d[3] + d[4],
+        4.0 * d[1] - 5.0 * d[3] + d[5],
+    ]
+}
+
+/// A^T m for F(4x4, 3x3): A^T = [[1,1,1,1,1,0],[0,1,-1,2,-2,0],[0,1,1,4,4,0],[0,1,-1,8,-8,1]].
+#[inline(always)]
+fn at6(m: [f32; 6]) -> [f32; 4] {
+    let (s12, d12) = (m[1] + m[2], m[1] - m[2]);
+    let (s34, d34) = (m[3] + m[4], m[3] - m[4]);
+    [
+        m[0] + s12 + s34,
+        d12 + 2.0 * d34,
+        s12 + 4.0 * s34,
+        d12 + 8.0 * d34 + m[5],
+    ]
+}
+
+/// Per-thread buffers of one work block.
+struct Scratch {
+    v: Vec<f32>,
+    m: Vec<f32>,
+    rows: Vec<f32>,
+    out: Vec<f32>,
 }
 
 /// Runs the convolution into `out` ([N, O, H, W], write-only), with the transformed
-/// kernels `u` of [`transform_weights`].
+/// kernels `w` of [`transform_weights`].
 ///
-/// Work blocks are whole rows of 2x2 output tiles of one image (about [`TILE_BLOCK`]
-/// tiles), so the transforms run along image rows: the vertical half of each transform
-/// on contiguous rows, the horizontal half with stride 2, both vectorisable.
+/// Work blocks are whole rows of output tiles of one image, so the transforms run along
+/// image rows: the vertical half of each transform on contiguous rows, the horizontal
+/// half with a stride of the tile size, both vectorisable.
 pub(crate) fn winograd_3x3(
     x: &Parts<'_>,
-    u: &[f32],
+    w: &WinogradWeights,
     bias: Option<&[f32]>,
     g: &ConvGeom,
     out: &mut [f32],
 ) {
+    let tile = w.tile;
+    let (m, t, kk) = (tile.m(), tile.t(), tile.kk());
+    let u = &w.u;
     let (c, o) = (g.c, g.o);
     let (h, wd) = (g.i[1], g.i[2]);
-    let (ty, tx) = (h.div_ceil(2), wd.div_ceil(2));
-    let rows_per_block = (TILE_BLOCK / tx).clamp(1, ty);
+    let (ty, tx) = (h.div_ceil(m), wd.div_ceil(m));
+    let rows_per_block = (tile.block_tiles() / tx).clamp(1, ty);
     let blocks_per_img = ty.div_ceil(rows_per_block);
     let cap = rows_per_block * tx;
     // Padded row length: one zero column left, and enough right for the last tile.
-    let pw = 2 * tx + 2;
+    let pw = m * tx + 2;
     let optr = SendPtr(out.as_mut_ptr());
     (0..g.n * blocks_per_img).into_par_iter().for_each_init(
-        || {
-            (
-                vec![0f32; 16 * c * cap],
-                vec![0f32; 16 * o * cap],
-                vec![0f32; 4 * pw],
-                vec![0f32; 12 * tx],
-            )
+        || Scratch {
+            v: vec![0f32; kk * c * cap],
+            m: vec![0f32; kk * o * cap],
+            rows: vec![0f32; t * pw],
+            out: vec![0f32; (m * t + m * m) * tx],
         },
-        |(v, m, rows, outrows), blk| {
+        |s, blk| {
             let img = blk / blocks_per_img;
             let r0 = (blk % blocks_per_img) * rows_per_block;
             let nr = rows_per_block.min(ty - r0);
             let tb = nr * tx;
-            // Input transform: v[k][ic][t], t = (tile row - r0) * tx + tile column.
+            // Input transform: v[k][ic][tile], tile = (tile row - r0) * tx + tile column.
             for ic in 0..c {
                 let plane = x.plane(img, ic, h * wd);
                 for tr in 0..nr {
-                    let y0 = 2 * (r0 + tr) as isize - 1;
-                    // Vertical B^T over the 4 input rows (zero outside the image):
-                    // B^T = [[1,0,-1,0],[0,1,1,0],[0,-1,1,0],[0,1,0,-1]].
-                    let row = |dy: usize| -> Option<&[f32]> {
-                        let yy = y0 + dy as isize;
-                        (yy >= 0 && yy < h as isize)
-                            .then(|| &plane[yy as usize * wd..(yy as usize + 1) * wd])
-                    };
-                    let (a0, a1, a2, a3) = (row(0), row(1), row(2), row(3));
-                    let (t0, rest) = rows.split_at_mut(pw);
-                    let (t1, rest) = rest.split_at_mut(pw);
-                    let (t2, t3) = rest.split_at_mut(pw);
-                    for buf in [&mut *t0, &mut *t1, &mut *t2, &mut *t3] {
+                    let y0 = (m * (r0 + tr)) as isize - 1;
+                    let input: Vec<Option<&[f32]>> = (0..t)
+                        .map(|dy| {
+                            let yy = y0 + dy as isize;
+                            (yy >= 0 && yy < h as isize)
+                                .then(|| &plane[yy as usize * wd..(yy as usize + 1) * wd])
+                        })
+                        .collect();
+                    let mut trows: Vec<&mut [f32]> = s.rows.chunks_exact_mut(pw).collect();
+                    for buf in trows.iter_mut() {
                         buf[0] = 0.0;
                         buf[wd + 1..].iter_mut().for_each(|v| *v = 0.0);
                     }
-                    let get = |a: Option<&[f32]>, i: usize| a.map_or(0.0, |r| r[i]);
-                    for i in 0..wd {
-                        let (d0, d1, d2, d3) = (get(a0, i), get(a1, i), get(a2, i), get(a3, i));
-                        t0[i + 1] = d0 - d2;
-                        t1[i + 1] = d1 + d2;
-                        t2[i + 1] = d2 - d1;
-                        t3[i + 1] = d1 - d3;
-                    }
-                    // Horizontal B over each tile's 4 columns (2*tc .. 2*tc + 3, padded).
-                    for (i, ti) in [&*t0, &*t1, &*t2, &*t3].into_iter().enumerate() {
+                    input_rows(tile, &input, &mut trows, wd);
+                    // Horizontal B over each tile's t columns (m*tc .. m*tc + t, padded).
+                    let vp = s.v.as_mut_ptr();
+                    let vlen = s.v.len();
+                    for (i, ti) in trows.iter().enumerate() {
                         let at = |k: usize| (k * c + ic) * tb + tr * tx;
-                        let (s0, s1, s2, s3) =
-                            (at(i * 4), at(i * 4 + 1), at(i * 4 + 2), at(i * 4 + 3));
-                        assert!(s3 + tx <= v.len() && 2 * tx + 1 < ti.len());
-                        let vp = v.as_mut_ptr();
-                        for tc in 0..tx {
-                            // SAFETY: 2*tc + 3 <= 2*tx + 1 < ti.len() = 2*tx + 2, and
-                            // s_k + tc < s3 + tx <= v.len() (asserted above); the four
-                            // destinations are distinct rows of v.
-                            unsafe {
-                                let e0 = *ti.get_unchecked(2 * tc);
-                                let e1 = *ti.get_unchecked(2 * tc + 1);
-                                let e2 = *ti.get_unchecked(2 * tc + 2);
-                                let e3 = *ti.get_unchecked(2 * tc + 3);
-                                *vp.add(s0 + tc) = e0 - e2;
-                                *vp.add(s1 + tc) = e1 + e2;
-                                *vp.add(s2 + tc) = e2 - e1;
-                                *vp.add(s3 + tc) = e1 - e3;
+                        assert!(at(i * t + t - 1) + tx <= vlen && m * (tx - 1) + t <= ti.len());
+                        match tile {
+                            Tile::F2 => {
+                                let (s0, s1, s2, s3) =
+                                    (at(i * 4), at(i * 4 + 1), at(i * 4 + 2), at(i * 4 + 3));
+                                for tc in 0..tx {
+                                    // SAFETY: 2*tc + 3 < ti.len() and s_k + tc < vlen
+                                    // (asserted above); the destinations are distinct rows.
+                                    unsafe {
+                                        let e0 = *ti.get_unchecked(2 * tc);
+                                        let e1 = *ti.get_unchecked(2 * tc + 1);
+                                        let e2 = *ti.get_unchecked(2 * tc + 2);
+                                        let e3 = *ti.get_unchecked(2 * tc + 3);
+                                        *vp.add(s0 + tc) = e0 - e2;
+                                        *vp.add(s1 + tc) = e1 + e2;
+                                        *vp.add(s2 + tc) = e2 - e1;
+                                        *vp.add(s3 + tc) = e1 - e3;
+                                    }
+                                }
+                            }
+                            Tile::F4 => {
+                                let dst: [usize; 6] = std::array::from_fn(|j| at(i * 6 + j));
+                                for tc in 0..tx {
+                                    // SAFETY: 4*tc + 5 < ti.len() and dst_j + tc < vlen
+                                    // (asserted above); the destinations are distinct rows.
+                                    unsafe {
+                                        let e: [f32; 6] =
+                                            std::array::from_fn(|j| *ti.get_unchecked(4 * tc + j));
+                                        let v = bt6(e);
+                                        for j in 0..6 {
+                                            *vp.add(dst[j] + tc) = v[j];
+                                        }
+                                    }
+                                }
                             }
                         }
                     }
                 }
             }
-            // 16 GEMMs: m[k] (O x tb) = U[k] (O x C) * v[k] (C x tb).
-            for k in 0..16 {
+            // kk GEMMs: m[k] (O x tb) = U[k] (O x C) * v[k] (C x tb).
+            for k in 0..kk {
                 // SAFETY: u[k] is O x C row-major, v[k] is C x tb row-major (inside the
-                // 16*C*cap buffer), m[k] is O x tb row-major; no aliasing.
+                // kk*C*cap buffer), m[k] is O x tb row-major; no aliasing.
                 unsafe {
                     sgemm_serial(
                         o,
@@ -198,59 +373,92 @@ pub(crate) fn winograd_3x3(
                         u.as_ptr().add(k * o * c),
                         c as isize,
                         1,
-                        v.as_ptr().add(k * c * tb),
+                        s.v.as_ptr().add(k * c * tb),
                         tb as isize,
                         1,
                         0.0,
-                        m.as_mut_ptr().add(k * o * tb),
+                        s.m.as_mut_ptr().add(k * o * tb),
                         tb as isize,
                         1,
                     );
                 }
             }
-            // Output transform A^T m A (A^T = [[1,1,1,0],[0,1,-1,-1]]), bias, then the two
-            // output rows of each tile row are stored. First r = A^T m along whole tile rows
-            // (contiguous), then Y = r A with stride 2.
+            // Output transform A^T m A, bias, then the m output rows of each tile row are
+            // stored. First r = A^T m down the tile (contiguous rows), then Y = r A across
+            // with a stride of m.
             for oc in 0..o {
                 let bv = bias.map_or(0.0, |b| b[oc]);
                 for tr in 0..nr {
-                    let ms: [&[f32]; 16] = std::array::from_fn(|k| {
-                        let at = (k * o + oc) * tb + tr * tx;
-                        &m[at..at + tx]
-                    });
-                    let (rs, ys) = outrows.split_at_mut(8 * tx);
-                    for j in 0..4 {
-                        let (top, rest) = rs[j * tx..].split_at_mut(tx);
-                        let bot = &mut rest[3 * tx..4 * tx];
-                        for (tc, (t, b)) in top.iter_mut().zip(bot.iter_mut()).enumerate() {
-                            let (m0, m1, m2, m3) =
-                                (ms[j][tc], ms[4 + j][tc], ms[8 + j][tc], ms[12 + j][tc]);
-                            *t = m0 + m1 + m2;
-                            *b = m1 - m2 - m3;
+                    let ms: Vec<&[f32]> = (0..kk)
+                        .map(|k| {
+                            let at = (k * o + oc) * tb + tr * tx;
+                            &s.m[at..at + tx]
+                        })
+                        .collect();
+                    let (rs, ys) = s.out.split_at_mut(m * t * tx);
+                    // rs[a * t + j][tc]: output row a of the tile, tile column j.
+                    match tile {
+                        Tile::F2 => {
+                            for j in 0..4 {
+                                let (top, rest) = rs[j * tx..].split_at_mut(tx);
+                                let bot = &mut rest[3 * tx..4 * tx];
+                                for (tc, (tp, b)) in top.iter_mut().zip(bot.iter_mut()).enumerate()
+                                {
+                                    let (m0, m1, m2, m3) =
+                                        (ms[j][tc], ms[4 + j][tc], ms[8 + j][tc], ms[12 + j][tc]);
+                                    *tp = m0 + m1 + m2;
+                                    *b = m1 - m2 - m3;
+                                }
+                            }
+                        }
+                        Tile::F4 => {
+                            for j in 0..6 {
+                                for tc in 0..tx {
+                                    let col: [f32; 6] = std::array::from_fn(|i| ms[i * 6 + j][tc]);
+                                    let r = at6(col);
+                                    for (a, v) in r.iter().enumerate() {
+                                        rs[(a * 6 + j) * tx + tc] = *v;
+                                    }
+                                }
+                            }
                         }
                     }
-                    let (y_top, y_bot) = ys.split_at_mut(2 * tx);
-                    for (half, yrow) in [y_top, y_bot].into_iter().enumerate() {
-                        let r = |q: usize| &rs[(half * 4 + q) * tx..(half * 4 + q + 1) * tx];
-                        let (ra, rb, rc, rd) = (r(0), r(1), r(2), r(3));
-                        for (tc, pair) in yrow.chunks_exact_mut(2).enumerate() {
-                            pair[0] = ra[tc] + rb[tc] + rc[tc] + bv;
-                            pair[1] = rb[tc] - rc[tc] - rd[tc] + bv;
+                    // ys[a][m * tc + b]
+                    let rw = m * tx;
+                    for a in 0..m {
+                        let yrow = &mut ys[a * rw..(a + 1) * rw];
+                        let r = |j: usize| &rs[(a * t + j) * tx..(a * t + j + 1) * tx];
+                        match tile {
+                            Tile::F2 => {
+                                let (ra, rb, rc, rd) = (r(0), r(1), r(2), r(3));
+                                for (tc, pair) in yrow.chunks_exact_mut(2).enumerate() {
+                                    pair[0] = ra[tc] + rb[tc] + rc[tc] + bv;
+                                    pair[1] = rb[tc] - rc[tc] - rd[tc] + bv;
+                                }
+                            }
+                            Tile::F4 => {
+                                let rr: [&[f32]; 6] = std::array::from_fn(r);
+                                for (tc, quad) in yrow.chunks_exact_mut(4).enumerate() {
+                                    let y = at6(std::array::from_fn(|j| rr[j][tc]));
+                                    for (q, v) in quad.iter_mut().zip(y) {
+                                        *q = v + bv;
+                                    }
+                                }
+                            }
                         }
                     }
-                    let (y_top, y_bot) = (&ys[..2 * tx], &ys[2 * tx..4 * tx]);
-                    let oy = 2 * (r0 + tr);
+                    let oy = m * (r0 + tr);
                     let base = (img * o + oc) * h * wd;
-                    for (dy, src) in [y_top, y_bot].into_iter().enumerate() {
-                        if oy + dy < h {
+                    for a in 0..m {
+                        if oy + a < h {
                             // SAFETY: output rows of (img, oc) in this block's tile rows are
                             // written by this block only.
                             unsafe {
                                 let dst = std::slice::from_raw_parts_mut(
-                                    optr.get().add(base + (oy + dy) * wd),
+                                    optr.get().add(base + (oy + a) * wd),
                                     wd,
                                 );
-                                dst.copy_from_slice(&src[..wd]);
+                                dst.copy_from_slice(&ys[a * rw..a * rw + wd]);
                             }
                         }
                     }

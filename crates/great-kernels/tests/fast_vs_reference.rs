@@ -411,3 +411,56 @@ fn forward_cat_reads_channel_blocks_in_place() {
     assert!(conv.forward_cat(&[&a]).is_err());
     assert!(conv.forward_cat(&[]).is_err());
 }
+
+/// Both Winograd tiles against the plain reference: F(2x2, 3x3) under FAST_VS_REFERENCE,
+/// F(4x4, 3x3) under its own WINOGRAD_F4 bound (docs/numerics.md), on sizes that are not
+/// multiples of either tile (clipped tiles), a 1x1 image, N = 3, no bias, more tiles than
+/// one work block of either size (F2: 256, F4: 112), and channel blocks read in place.
+#[test]
+fn winograd_tiles_match_reference() {
+    use great_tensor::testing::WINOGRAD_F4;
+    let mut rng = Rng::new(41);
+    // (n, c, h, w, o, bias)
+    let cases = [
+        (2, 24, 7, 9, 20, true),
+        (1, 16, 1, 1, 16, true),
+        (3, 16, 5, 3, 17, false),
+        (1, 33, 13, 17, 70, true),
+        (1, 20, 30, 201, 16, true),
+        (1, 64, 40, 70, 64, false),
+    ];
+    for (i, &(n, c, h, w, o, b)) in cases.iter().enumerate() {
+        let x = rng.tensor(&[n, c, h, w]);
+        let wt = rng.tensor(&[o, c, 3, 3]);
+        let bias: Vec<f32> = (0..o).map(|_| rng.uniform()).collect();
+        let bias = b.then(|| bias.clone());
+        let prm = Conv2dParams::new(1, 1);
+        let slow = r::conv2d(&x, &wt, bias.as_deref(), &prm).unwrap();
+        for (tile, tol) in [
+            (k::WinogradTile::F2, FAST_VS_REFERENCE),
+            (k::WinogradTile::F4, WINOGRAD_F4),
+        ] {
+            let conv =
+                k::PreparedConv2d::with_winograd_tile(wt.clone(), bias.clone(), prm, tile).unwrap();
+            let name = format!("case {i} {tile:?} (running {:?})", conv.winograd_tile());
+            assert!(
+                conv.winograd_tile().is_some(),
+                "{name}: not on the Winograd path"
+            );
+            let fast = conv.forward(&x).unwrap();
+            no_nan(&name, &fast);
+            assert_close(&name, &fast, &slow, tol);
+            // The same through channel blocks.
+            let split = great_tensor::ops::split(&x, &[c / 2, c - c / 2], 1).unwrap();
+            let refs: Vec<&Tensor> = split.iter().collect();
+            let cat = conv.forward_cat(&refs).unwrap();
+            assert!(
+                cat.data()
+                    .iter()
+                    .zip(fast.data())
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{name}: forward_cat"
+            );
+        }
+    }
+}

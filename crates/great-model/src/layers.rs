@@ -6,7 +6,7 @@
 //! folded into the preceding convolution once, at load.
 
 use crate::Result;
-use great_kernels::{Conv2dParams, Conv3dParams, PreparedConv2d};
+use great_kernels::{Conv2dParams, Conv3dParams, PreparedConv2d, WinogradTile};
 use great_tensor::ops;
 use great_tensor::Tensor;
 use great_weights::{fold_batchnorm, fold_batchnorm_transposed, WeightPath};
@@ -70,6 +70,17 @@ impl Conv2d {
         })
     }
 
+    fn with_tile(
+        weight: Tensor,
+        bias: Option<Vec<f32>>,
+        params: Conv2dParams,
+        tile: WinogradTile,
+    ) -> Result<Self> {
+        Ok(Self {
+            conv: PreparedConv2d::with_winograd_tile(weight, bias, params, tile)?,
+        })
+    }
+
     /// Loads `<vb>.weight` [out, in/groups, kh, kw] and, with `bias`, `<vb>.bias`.
     pub fn load(
         vb: &WeightPath<'_>,
@@ -101,12 +112,31 @@ impl Conv2d {
         Self::load(vb, cin, cout, (k, k), Conv2dParams::new(s, p), bias)
     }
 
+    /// The same layer on Winograd F(4x4, 3x3) (when it runs on the Winograd path): 1.78x
+    /// fewer multiplies, about 10x the rounding of F(2x2). For the update block's layers,
+    /// whose error the iterations do not amplify; the feature and context networks'
+    /// errors are amplified by the attention and the cost volume, so they keep F(2x2)
+    /// (measured: docs/numerics.md).
+    pub fn fast_winograd(self) -> Result<Self> {
+        let conv = PreparedConv2d::with_winograd_tile(
+            self.weight().clone(),
+            self.bias().map(<[f32]>::to_vec),
+            *self.conv.params(),
+            WinogradTile::F4,
+        )?;
+        Ok(Self { conv })
+    }
+
+    fn tile(&self) -> WinogradTile {
+        self.conv.winograd_tile().unwrap_or(WinogradTile::F2)
+    }
+
     /// Folds the eval-mode BatchNorm at `bn` into this conv.
     pub fn fold_bn(self, bn: &WeightPath<'_>) -> Result<Self> {
         let c = self.weight().shape()[0];
         let [g, b, m, v] = load_bn(bn, c)?;
         let (weight, bias) = fold_batchnorm(self.weight(), self.bias(), &g, &b, &m, &v, BN_EPS)?;
-        Self::new(weight, Some(bias), *self.conv.params())
+        Self::with_tile(weight, Some(bias), *self.conv.params(), self.tile())
     }
 
     pub fn out_channels(&self) -> usize {
@@ -132,7 +162,7 @@ impl Conv2d {
             (Some(x), Some(y)) => Some([x, y].concat()),
             _ => None,
         };
-        Self::new(weight, bias, *a.conv.params())
+        Self::with_tile(weight, bias, *a.conv.params(), a.tile())
     }
 
     pub fn weight(&self) -> &Tensor {

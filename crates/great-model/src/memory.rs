@@ -21,9 +21,12 @@ struct MemoryModel {
 fn memory_model(kind: ModelKind) -> MemoryModel {
     match kind {
         // Least-squares fit (relative error) of 9 runs from 64x128 to 768x1024 and
-        // max_disp 192..768 on the 2-core Xeon: every run within 8% of its VmHWM.
+        // max_disp 192..768 on the 2-core Xeon: every run within 8% of its VmHWM; the fixed
+        // part then grew by 54 MB with the update block on Winograd F(4x4) (36 instead of
+        // 16 transformed kernels per layer, larger per-thread tiles), re-measured at three
+        // sizes.
         ModelKind::GreatIgev | ModelKind::GreatRaft | ModelKind::GreatSelective => MemoryModel {
-            fixed: 184e6,
+            fixed: 238e6,
             per_pixel: 676.0,
             per_pixel_disparity: 4.40,
         },

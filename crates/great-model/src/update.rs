@@ -29,7 +29,7 @@ pub struct ConvGru {
 
 impl ConvGru {
     pub fn load(vb: &WeightPath<'_>, c: usize, cin: usize) -> Result<Self> {
-        let conv = |n: &str| Conv2d::square(&vb.pp(n), c + cin, c, 3, 1, 1, true);
+        let conv = |n: &str| Conv2d::square(&vb.pp(n), c + cin, c, 3, 1, 1, true)?.fast_winograd();
         Ok(Self {
             convzr: Conv2d::stacked(&conv("convz")?, &conv("convr")?)?,
             convq: conv("convq")?,
@@ -66,10 +66,10 @@ impl BasicMotionEncoder {
     pub fn load(vb: &WeightPath<'_>, cv_channels: usize) -> Result<Self> {
         Ok(Self {
             convc1: Conv2d::square(&vb.pp("convc1"), cv_channels, 64, 1, 1, 0, true)?,
-            convc2: Conv2d::square(&vb.pp("convc2"), 64, 64, 3, 1, 1, true)?,
+            convc2: Conv2d::square(&vb.pp("convc2"), 64, 64, 3, 1, 1, true)?.fast_winograd()?,
             convd1: Conv2d::square(&vb.pp("convd1"), 1, 64, 7, 1, 3, true)?,
-            convd2: Conv2d::square(&vb.pp("convd2"), 64, 64, 3, 1, 1, true)?,
-            conv: Conv2d::square(&vb.pp("conv"), 128, 127, 3, 1, 1, true)?,
+            convd2: Conv2d::square(&vb.pp("convd2"), 64, 64, 3, 1, 1, true)?.fast_winograd()?,
+            conv: Conv2d::square(&vb.pp("conv"), 128, 127, 3, 1, 1, true)?.fast_winograd()?,
         })
     }
 
@@ -110,7 +110,8 @@ impl BasicMultiUpdateBlock {
             gru04: ConvGru::load(&vb.pp("gru04"), c, 128 + c)?,
             gru08: ConvGru::load(&vb.pp("gru08"), c, 2 * c)?,
             gru16: ConvGru::load(&vb.pp("gru16"), c, c)?,
-            disp_head1: Conv2d::square(&vb.pp("disp_head").pp("conv1"), c, 256, 3, 1, 1, true)?,
+            disp_head1: Conv2d::square(&vb.pp("disp_head").pp("conv1"), c, 256, 3, 1, 1, true)?
+                .fast_winograd()?,
             disp_head2: Conv2d::square(&vb.pp("disp_head").pp("conv2"), 256, 1, 3, 1, 1, true)?,
             mask_feat_4: Conv2d::square(&vb.pp("mask_feat_4").pp(0), c, 32, 3, 1, 1, true)?,
         })

@@ -18,7 +18,9 @@ use great_model::refiners::{
 };
 use great_model::update::{BasicMotionEncoder, ConvGru};
 use great_model::{Trace, IGEV_KEYS};
-use great_tensor::testing::{assert_close, load_golden, testdata, BLOCK};
+use great_tensor::testing::{
+    assert_close, load_golden, testdata, Tolerance, BLOCK, BLOCK_WINOGRAD_F4,
+};
 use great_tensor::{ops, Tensor};
 use great_weights::{synth::parse_key_list, Weights};
 use serde_json::Value;
@@ -68,6 +70,7 @@ fn weights() -> &'static Weights {
 struct Case {
     name: &'static str,
     meta: &'static Value,
+    tolerance: Tolerance,
 }
 
 impl Case {
@@ -77,7 +80,25 @@ impl Case {
             .get(name)
             .unwrap_or_else(|| panic!("{name}: not in the golden file"));
         assert_eq!(meta["block"], block, "{name}: block");
-        Self { name, meta }
+        Self {
+            name,
+            meta,
+            tolerance: BLOCK,
+        }
+    }
+
+    /// For blocks whose convolutions the model runs on Winograd F(4x4, 3x3): its stated
+    /// bound, unless the environment forces F(2x2) (or no Winograd) for every layer, where
+    /// BLOCK applies (CI runs both).
+    fn with_fast_winograd(mut self) -> Self {
+        let f4 = !matches!(
+            std::env::var("GREAT_KERNELS_WINOGRAD").as_deref(),
+            Ok("0") | Ok("2")
+        );
+        if f4 {
+            self.tolerance = BLOCK_WINOGRAD_F4;
+        }
+        self
     }
 
     fn prefix(&self) -> &str {
@@ -116,7 +137,7 @@ impl Case {
             .iter()
             .flat_map(|n| golden().tensors[*n].data().iter())
             .fold(0f32, |m, v| m.max(v.abs()));
-        let tol = BLOCK.scaled(scale);
+        let tol = self.tolerance.scaled(scale);
         for (n, o) in names.iter().zip(outs) {
             let e = &golden().tensors[*n];
             let s = great_tensor::testing::diff_stats(o.data(), e.data(), tol);
@@ -387,7 +408,7 @@ fn residual_same() {
 
 #[test]
 fn conv_gru() {
-    let c = Case::new("conv_gru", "ConvGRU");
+    let c = Case::new("conv_gru", "ConvGRU").with_fast_winograd();
     let h = c.input("h");
     let (x0, x1) = (c.input("x0"), c.input("x1"));
     let l = ConvGru::load(
@@ -406,7 +427,7 @@ fn conv_gru() {
 
 #[test]
 fn motion_encoder() {
-    let c = Case::new("motion_encoder", "BasicMotionEncoder");
+    let c = Case::new("motion_encoder", "BasicMotionEncoder").with_fast_winograd();
     let cv = c.input("cv");
     let l = BasicMotionEncoder::load(&weights().pp(c.prefix()), channels(cv)).unwrap();
     c.check(&[l.forward(c.input("disp"), cv).unwrap()]);

@@ -62,6 +62,25 @@ pub const BLOCK: Tolerance = Tolerance {
 /// Fast kernels against their own plain reference (both f32; they differ only in
 /// summation order): same bound as DOT.
 pub const FAST_VS_REFERENCE: Tolerance = DOT;
+/// Winograd F(4x4, 3x3) against the plain f32 sum, unit-scale inputs. Its transforms scale
+/// by up to 5 and 8 and add six terms per axis before and after the GEMM, which multiplies
+/// the rounding of F(2x2) by about 10: simulated on 384-channel layers, 1.2e-5 against
+/// 1.1e-6 of the output scale (a direct f32 sum: a few 1e-6); measured on the kernel test
+/// cases, at most 2.1e-4 on outputs of scale ~10, twice DOT's bound. This bound is 5x DOT;
+/// a wrong transform coefficient errs by O(1) of the scale.
+pub const WINOGRAD_F4: Tolerance = Tolerance {
+    abs: 5e-4,
+    rel: 5e-4,
+};
+/// A block whose convolutions run on F(4x4, 3x3) (the update block's layers, see
+/// great_model::layers::Conv2d::fast_winograd), against float64, `abs` in units of the
+/// block's largest |output| as for [`BLOCK`]: BLOCK's rule (2x the measured error)
+/// applied to F(4x4)'s measured error, 7.4e-6 of the scale on the ConvGRU block. The same
+/// blocks are held to BLOCK with GREAT_KERNELS_WINOGRAD=2 (every layer on F(2x2)).
+pub const BLOCK_WINOGRAD_F4: Tolerance = Tolerance {
+    abs: 1.5e-5,
+    rel: 2e-6,
+};
 
 impl Tolerance {
     /// The same bound with `abs` multiplied by `scale` (for bounds, like [`BLOCK`], whose
