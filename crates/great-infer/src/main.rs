@@ -9,7 +9,7 @@ mod memory;
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
-use great_model::{igev_optional_key, GreatIgev, IgevConfig, ModelKind, Trace};
+use great_model::{LoadOptions, ModelKind, RunConfig, StereoModel, Trace};
 use great_tensor::Tensor;
 use great_weights::{synth::parse_key_list, Weights};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -193,7 +193,7 @@ fn synth(a: SynthArgs) -> Result<()> {
 
 /// A loaded network, ready for pairs.
 struct Engine {
-    model: GreatIgev,
+    model: Box<dyn StereoModel>,
     iters: usize,
     timings: bool,
 }
@@ -214,65 +214,41 @@ fn load_engine(m: &ModelArgs) -> Result<Engine> {
         .weights
         .as_deref()
         .context("no weights given: pass --weights FILE.safetensors (see README: exporting the authors' checkpoints) or --weights synth:SEED")?;
-    let requested = m.model.as_deref().and_then(ModelKind::from_name);
+    let requested = match m.model.as_deref() {
+        Some(name) => Some(ModelKind::from_name(name).with_context(|| {
+            format!(
+                "unknown --model {name}; known: {}",
+                ModelKind::names().join(", ")
+            )
+        })?),
+        None => None,
+    };
+    let opts = LoadOptions {
+        model: requested,
+        config: RunConfig {
+            max_disp: m.max_disp,
+        },
+        strict: m.strict,
+    };
     let t0 = Instant::now();
-    let (weights, kind) = if let Some(seed) = spec.strip_prefix("synth:") {
+    // The library tells the network from the keys, checks every key, builds it and
+    // reports the load.
+    let loaded = if let Some(seed) = spec.strip_prefix("synth:") {
         let seed: u64 = seed
             .parse()
             .with_context(|| format!("--weights synth:SEED needs an integer seed, got {seed:?}"))?;
-        let kind = requested.unwrap_or(ModelKind::GreatIgev);
-        let keys: Vec<(String, Vec<usize>)> = parse_key_list(kind.key_list())?
-            .into_iter()
-            .map(|(k, s, _)| (k, s))
-            .collect();
         eprintln!(
             "note: synth-v1 weights (seed {seed}): the output shows the pipeline, not real depth"
         );
-        (Weights::synth(&keys, seed), kind)
+        great_model::load_synth(seed, &opts)?
     } else {
         let path = Path::new(spec);
         let w = Weights::from_file(path)
             .with_context(|| format!("loading weights {}", path.display()))?;
-        let detected = ModelKind::detect(w.keys());
-        let kind = match (requested, detected) {
-            (Some(r), Some(d)) if r != d => bail!("{}: --model {r} given, but the checkpoint's keys are those of {d}", path.display()),
-            (Some(r), _) => r,
-            (None, Some(d)) => d,
-            (None, None) => bail!(
-                "{}: the keys match no GREAT-Stereo model (is this a GREAT-IGEV/-RAFT/-Selective checkpoint?); pass --model to see which keys are missing",
-                path.display()
-            ),
-        };
-        (w, kind)
+        great_model::load_model(w, &opts)?
     };
-    if kind != ModelKind::GreatIgev {
-        bail!(
-            "{}: this is a {kind} checkpoint; {kind} is recognised but not supported yet, only great-igev runs in this version",
-            weights.source()
-        );
-    }
-    let expected: Vec<(String, Vec<usize>)> = parse_key_list(kind.key_list())?
-        .into_iter()
-        .filter(|(k, _, _)| !igev_optional_key(k))
-        .map(|(k, s, _)| (k, s))
-        .collect();
-    let pre = weights.missing_keys_for(&expected);
-    if !pre.is_ok() {
-        bail!(
-            "{}: not a complete {kind} checkpoint:\n{pre}",
-            weights.source()
-        );
-    }
-    let cfg = IgevConfig {
-        max_disp: m.max_disp,
-        ..IgevConfig::default()
-    };
-    let model = GreatIgev::load(&weights, cfg)
-        .with_context(|| format!("building {kind} from {}", weights.source()))?;
-    let report = weights.report(&igev_optional_key);
-    report
-        .check(m.strict)
-        .with_context(|| format!("{}: load report:\n{report}", weights.source()))?;
+    let kind = loaded.kind;
+    let report = &loaded.report;
     if !report.unused.is_empty() {
         eprintln!(
             "warning: {} checkpoint keys are not used by {kind} (use --strict to fail):\n{report}",
@@ -283,7 +259,7 @@ fn load_engine(m: &ModelArgs) -> Result<Engine> {
         eprintln!("loaded {kind} in {:.2} s", t0.elapsed().as_secs_f64());
     }
     Ok(Engine {
-        model,
+        model: loaded.model,
         iters: m.iters,
         timings: m.timings,
     })

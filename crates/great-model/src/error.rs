@@ -1,14 +1,34 @@
 use great_tensor::TensorError;
-use great_weights::WeightError;
+use great_weights::{LoadReport, WeightError};
 use thiserror::Error;
 
-/// Errors of building or running a GREAT-Stereo network.
+/// Errors of loading, building or running a GREAT-Stereo network.
 #[derive(Debug, Error)]
 pub enum ModelError {
     #[error(transparent)]
     Tensor(#[from] TensorError),
     #[error(transparent)]
     Weights(#[from] WeightError),
+
+    // ---- which network a checkpoint holds ----
+    /// The keys are far from every network's key list.
+    #[error("{source_name}: the keys match no GREAT-Stereo model (is this a GREAT-IGEV/-RAFT/-Selective checkpoint?); pass --model to see which keys are missing")]
+    UnknownModel { source_name: String },
+    /// A network was asked for, but the keys are another's.
+    #[error("{source_name}: --model {requested} given, but the checkpoint's keys are those of {detected}")]
+    WrongModel {
+        source_name: String,
+        requested: &'static str,
+        detected: &'static str,
+    },
+    /// Keys of the network are missing or have another shape; the report names them all.
+    #[error("{source_name}: not a complete {model} checkpoint:\n{report}")]
+    Incomplete {
+        source_name: String,
+        model: &'static str,
+        report: Box<LoadReport>,
+    },
+
     /// Input images or options the network cannot take (sizes, iteration count, ...).
     #[error("{0}")]
     Input(String),

@@ -2,25 +2,46 @@
 //! and blocks named like the PyTorch modules of the authors' code, so a model file reads
 //! like the Python it mirrors and every weight is looked up by its checkpoint key.
 //!
+//! One file per network, named after the official module ([`great_igev`], [`great_raft`],
+//! [`great_selective`]); the blocks they share in files of their own (layers, attention,
+//! refiners, encoders, cost volumes, context, update blocks, upsampling); and one entry
+//! point, the [`registry`]: [`load_model`] turns a checkpoint into "the model in this
+//! checkpoint" (detection from the keys, key checks, training-only keys, the load report),
+//! and [`StereoModel::infer`] runs it on a pair. The official key lists and the key policy
+//! of the checkpoints live in [`keys`].
+//!
 //! The graph runs in test mode only (no training branches). BatchNorm is folded into the
 //! preceding convolution at load time. Where the official code computes something that
 //! can be computed more cheaply with the same result, the rewrite is documented in
 //! docs/architecture.md (e.g. the concat-volume stem conv).
 
 pub mod attention;
+pub mod context;
+pub mod cost_volumes;
 pub mod encoder;
 mod error;
-pub mod igev;
-mod kind;
+pub mod features;
+pub mod great_igev;
+pub mod great_raft;
+pub mod great_selective;
+pub mod keys;
 pub mod layers;
 pub mod mobilenet;
 pub mod padder;
 pub mod refiners;
+pub mod registry;
 pub mod trace;
 pub mod update;
+pub mod upsample;
 
 pub use error::{ModelError, Result};
-pub use igev::{igev_optional_key, GreatIgev, IgevConfig, IgevOutput, MIN_INPUT_SIDE};
-pub use kind::{ModelKind, IGEV_KEYS, RAFT_KEYS, SELECTIVE_KEYS};
+pub use great_igev::{GreatIgev, IgevConfig};
+pub use great_raft::{GreatRaft, RaftConfig};
+pub use great_selective::GreatSelective;
+pub use keys::{IGEV_KEYS, RAFT_KEYS, SELECTIVE_KEYS};
 pub use padder::InputPadder;
+pub use registry::{
+    load_model, load_synth, LoadOptions, LoadedModel, ModelKind, Network, RunConfig, StereoModel,
+    StereoOutput, MIN_INPUT_SIDE, NETWORKS,
+};
 pub use trace::Trace;

@@ -11,13 +11,76 @@ use crate::Result;
 use great_tensor::{ops, Tensor};
 use great_weights::WeightPath;
 
+/// Channel attention (`ChannelAttentionEnhancement`, and the `cam_*` part of
+/// `AdaptiveGlobalRefiner`): `sigmoid(fc(avg_pool(x)) + fc(max_pool(x)))` per channel, fc =
+/// 1x1 conv -> ReLU -> 1x1 conv, no biases.
+pub struct ChannelAttention {
+    fc0: Conv2d,
+    fc2: Conv2d,
+}
+
+impl ChannelAttention {
+    /// The two convs at `fc0` and `fc2`, `c -> hidden -> c`.
+    pub fn load_parts(
+        fc0: &WeightPath<'_>,
+        fc2: &WeightPath<'_>,
+        c: usize,
+        hidden: usize,
+    ) -> Result<Self> {
+        Ok(Self {
+            fc0: Conv2d::square(fc0, c, hidden, 1, 1, 0, false)?,
+            fc2: Conv2d::square(fc2, hidden, c, 1, 1, 0, false)?,
+        })
+    }
+
+    /// `ChannelAttentionEnhancement(c)` (ratio 16): keys `fc.0`, `fc.2`.
+    pub fn enhancement(vb: &WeightPath<'_>, c: usize) -> Result<Self> {
+        let fc = vb.pp("fc");
+        Self::load_parts(&fc.pp(0), &fc.pp(2), c, c / 16)
+    }
+
+    fn fc(&self, pooled: &Tensor) -> Result<Tensor> {
+        self.fc2.forward(&self.fc0.forward_act(pooled, Act::Relu)?)
+    }
+
+    /// # Shapes
+    /// `[N, C, H, W] -> [N, C, 1, 1]` (the weights; the caller multiplies)
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut a = self.fc(&ops::adaptive_avg_pool1(x)?)?;
+        ops::add_(&mut a, &self.fc(&ops::adaptive_max_pool1(x)?)?)?;
+        ops::sigmoid_(&mut a);
+        Ok(a)
+    }
+}
+
+/// Spatial attention (`SpatialAttentionExtractor`, and the `sam_conv` part of
+/// `AdaptiveGlobalRefiner`): `sigmoid(conv7x7([mean_c(x), max_c(x)]))`, no bias.
+pub struct SpatialAttention {
+    conv: Conv2d,
+}
+
+impl SpatialAttention {
+    /// The 2 -> 1 7x7 conv at `vb` (`samconv` / `sam_conv`).
+    pub fn load(vb: &WeightPath<'_>) -> Result<Self> {
+        Ok(Self {
+            conv: Conv2d::square(vb, 2, 1, 7, 1, 3, false)?,
+        })
+    }
+
+    /// # Shapes
+    /// `[N, C, H, W] -> [N, 1, H, W]`
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let pooled = ops::cat(&[&ops::mean_axis(x, 1)?, &ops::max_axis(x, 1)?], 1)?;
+        self.conv.forward_act(&pooled, Act::Sigmoid)
+    }
+}
+
 /// `AdaptiveGlobalRefiner(c)`: channel attention, then a spatial mask choosing between a
 /// 3x3 and a 5x5 branch, then a residual fusion.
 pub struct AdaptiveGlobalRefiner {
     pre_channel_agg: Conv2d,
-    sam_conv: Conv2d,
-    cam_conv0: Conv2d,
-    cam_conv2: Conv2d,
+    sam: SpatialAttention,
+    cam: ChannelAttention,
     small_reception_conv: BasicConv,
     large_repcetion_conv: BasicConv,
     final_fusion0: BasicConv,
@@ -29,19 +92,13 @@ impl AdaptiveGlobalRefiner {
         let cam = vb.pp("cam_conv");
         Ok(Self {
             pre_channel_agg: Conv2d::square(&vb.pp("pre_channel_agg").pp(0), c, c, 3, 1, 1, true)?,
-            sam_conv: Conv2d::square(&vb.pp("sam_conv"), 2, 1, 7, 1, 3, false)?,
-            cam_conv0: Conv2d::square(&cam.pp(0), c, c / 4, 1, 1, 0, false)?,
-            cam_conv2: Conv2d::square(&cam.pp(2), c / 4, c, 1, 1, 0, false)?,
+            sam: SpatialAttention::load(&vb.pp("sam_conv"))?,
+            cam: ChannelAttention::load_parts(&cam.pp(0), &cam.pp(2), c, c / 4)?,
             small_reception_conv: BasicConv::in2d(&vb.pp("small_reception_conv"), c, c, 3, 1, 1)?,
             large_repcetion_conv: BasicConv::in2d(&vb.pp("large_repcetion_conv"), c, c, 5, 1, 2)?,
             final_fusion0: BasicConv::in2d(&vb.pp("final_fusion").pp(0), c, c, 3, 1, 1)?,
             final_fusion1: Conv2d::square(&vb.pp("final_fusion").pp(1), c, c, 1, 1, 0, true)?,
         })
-    }
-
-    fn cam(&self, pooled: &Tensor) -> Result<Tensor> {
-        let h = self.cam_conv0.forward_act(pooled, Act::Relu)?;
-        self.cam_conv2.forward(&h)
     }
 
     /// # Shapes
@@ -50,31 +107,14 @@ impl AdaptiveGlobalRefiner {
         let mut f = self.pre_channel_agg.forward(x)?;
         ops::instance_norm_(&mut f, crate::layers::IN_EPS)?;
         ops::relu_(&mut f);
-        let mut cam = self.cam(&ops::adaptive_avg_pool1(&f)?)?;
-        ops::add_(&mut cam, &self.cam(&ops::adaptive_max_pool1(&f)?)?)?;
-        ops::sigmoid_(&mut cam);
+        let cam = self.cam.forward(&f)?;
         ops::mul_(&mut f, &cam)?;
-        let pooled = ops::cat(&[&ops::mean_axis(&f, 1)?, &ops::max_axis(&f, 1)?], 1)?;
-        let mask = self.sam_conv.forward_act(&pooled, Act::Sigmoid)?;
+        let mask = self.sam.forward(&f)?;
         let small = self.small_reception_conv.forward(&f)?;
         let large = self.large_repcetion_conv.forward(&f)?;
         // refined = small * m + large * (1 - m), then + residual
-        let mut mixed = large.clone();
-        {
-            let (s, l, m) = (small.data(), large.data(), mask.data());
-            let (n, c, h, w) = small.dims4("AdaptiveGlobalRefiner")?;
-            let hw = h * w;
-            let md = mixed.data_mut();
-            for b in 0..n {
-                for ch in 0..c {
-                    let o = (b * c + ch) * hw;
-                    for i in 0..hw {
-                        let mv = m[b * hw + i];
-                        md[o + i] = s[o + i] * mv + l[o + i] * (1.0 - mv);
-                    }
-                }
-            }
-        }
+        let mut mixed = small;
+        great_volume::selective_mix(&mut mixed, &large, &mask)?;
         let mut fused_in = x.clone();
         ops::add_(&mut fused_in, &mixed)?;
         let y = self.final_fusion0.forward(&fused_in)?;

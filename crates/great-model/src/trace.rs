@@ -68,6 +68,19 @@ impl Trace {
         }
     }
 
+    /// Records a left/right pair on the batch axis `[2, ...]` as `{name}.left`,
+    /// `{name}.right`, `{name}.0` and `{name}.1` (only when enabled).
+    pub fn put_pair(&mut self, name: &str, pair: &Tensor) -> great_tensor::Result<()> {
+        if self.enabled {
+            let halves = great_tensor::ops::split(pair, &[1, 1], 0)?;
+            self.put(format!("{name}.left"), &halves[0]);
+            self.put(format!("{name}.right"), &halves[1]);
+            self.put(format!("{name}.0"), &halves[0]);
+            self.put(format!("{name}.1"), &halves[1]);
+        }
+        Ok(())
+    }
+
     pub fn get(&self, name: &str) -> Option<&Tensor> {
         self.tensors.get(name)
     }

@@ -1,12 +1,15 @@
-//! The update block of GREAT-IGEV: motion encoder, three ConvGRUs (1/4, 1/8, 1/16) and
-//! the disparity and mask heads (`BasicMultiUpdateBlock`).
+//! The update blocks of `updaters.py`: motion encoders, ConvGRUs, heads, and the three
+//! multi-level update blocks built from them (GREAT-IGEV's `BasicMultiUpdateBlock`,
+//! GREAT-RAFT's `BasicRAFTMultiUpdateBlock`, GREAT-Selective's
+//! `BasicSelectiveMultiUpdateBlock`). All run the same GRU order per iteration (reference
+//! README fact 10): gru16(pool2x(net08)), gru08(pool2x(net04), interp(net16)), gru04, head.
 
 use crate::layers::{Act, Conv2d};
 use crate::trace::Trace;
 use crate::Result;
 use great_tensor::ops::{self, Pool2d};
 use great_tensor::Tensor;
-use great_volume::{gru_combine, gru_gates};
+use great_volume::{gru_combine, gru_gates, selective_mix};
 use great_weights::WeightPath;
 
 /// `pool2x`: avg_pool2d(3, stride 2, padding 1), count_include_pad.
@@ -20,7 +23,8 @@ pub fn interp(x: &Tensor, like: &Tensor) -> Result<Tensor> {
     Ok(ops::interpolate_bilinear_ac(x, h, w)?)
 }
 
-/// `ConvGRU(c, cin)`, 3x3 gates, with context biases cz, cr, cq.
+/// `ConvGRU(c, cin, kernel_size)` (IGEV, RAFT: with context biases cz, cr, cq) and
+/// `SelectiveConvGRU` (Selective: the same three convolutions, no context biases).
 pub struct ConvGru {
     /// convz and convr stacked: both read the same [h, x].
     convzr: Conv2d,
@@ -28,8 +32,14 @@ pub struct ConvGru {
 }
 
 impl ConvGru {
+    /// 3x3 gates (`ConvGRU`'s default).
     pub fn load(vb: &WeightPath<'_>, c: usize, cin: usize) -> Result<Self> {
-        let conv = |n: &str| Conv2d::square(&vb.pp(n), c + cin, c, 3, 1, 1, true);
+        Self::load_k(vb, c, cin, 3)
+    }
+
+    /// Gates with a `k`x`k` kernel, padding k / 2 (Selective's small branch: k = 1).
+    pub fn load_k(vb: &WeightPath<'_>, c: usize, cin: usize, k: usize) -> Result<Self> {
+        let conv = |n: &str| Conv2d::square(&vb.pp(n), c + cin, c, k, 1, k / 2, true);
         Ok(Self {
             convzr: Conv2d::stacked(&conv("convz")?, &conv("convr")?)?,
             convq: conv("convq")?,
@@ -37,49 +47,110 @@ impl ConvGru {
     }
 
     /// # Shapes
-    /// h `[N, c, H, W]`, ctx = [cz, cr, cq] each `[N, c, H, W]`, inputs concatenated on
-    /// channels to `cin` -> new h
-    pub fn forward(&self, h: &Tensor, ctx: &[Tensor], inputs: &[&Tensor]) -> Result<Tensor> {
+    /// h `[N, c, H, W]`, ctx = Some([cz, cr, cq]) each `[N, c, H, W]` (None: no context
+    /// biases), inputs concatenated on channels to `cin` -> new h
+    pub fn forward(
+        &self,
+        h: &Tensor,
+        ctx: Option<&[Tensor]>,
+        inputs: &[&Tensor],
+    ) -> Result<Tensor> {
         // [h, x] and [r * h, x] are fed as channel blocks: the convolutions read them
         // in place instead of from concatenated copies.
         let hx: Vec<&Tensor> = std::iter::once(h).chain(inputs.iter().copied()).collect();
         let mut zr = self.convzr.forward_cat(&hx)?;
-        let rh = gru_gates(&mut zr, &ctx[0], &ctx[1], h)?;
+        let (czr, cq) = match ctx {
+            Some([cz, cr, cq, ..]) => (Some((cz, cr)), Some(cq)),
+            Some(other) => {
+                return Err(crate::ModelError::Input(format!(
+                    "ConvGRU needs 3 context maps (cz, cr, cq), got {}",
+                    other.len()
+                )))
+            }
+            None => (None, None),
+        };
+        let rh = gru_gates(&mut zr, czr, h)?;
         let rhx: Vec<&Tensor> = std::iter::once(&rh).chain(inputs.iter().copied()).collect();
         let q = self.convq.forward_cat(&rhx)?;
         let mut out = h.clone();
-        gru_combine(&mut out, &zr, &q, &ctx[2])?;
+        gru_combine(&mut out, &zr, &q, cq)?;
         Ok(out)
     }
 }
 
-/// `BasicMotionEncoder`: lookup features and disparity -> 128 motion channels (127 + disp).
+/// `SelectiveGRU(c, cin)`: a 1x1 `SelectiveConvGRU` and a 3x3 one on the same input,
+/// blended per pixel by the context's spatial attention:
+/// `h = small(h, x) * attn + large(h, x) * (1 - attn)`.
+pub struct SelectiveGru {
+    small_gru: ConvGru,
+    large_gru: ConvGru,
+}
+
+impl SelectiveGru {
+    pub fn load(vb: &WeightPath<'_>, c: usize, cin: usize) -> Result<Self> {
+        Ok(Self {
+            small_gru: ConvGru::load_k(&vb.pp("small_gru"), c, cin, 1)?,
+            large_gru: ConvGru::load_k(&vb.pp("large_gru"), c, cin, 3)?,
+        })
+    }
+
+    /// # Shapes
+    /// attn `[N, 1, H, W]`, h `[N, c, H, W]`, inputs concatenated to `cin` -> new h
+    pub fn forward(&self, attn: &Tensor, h: &Tensor, inputs: &[&Tensor]) -> Result<Tensor> {
+        let mut small = self.small_gru.forward(h, None, inputs)?;
+        let large = self.large_gru.forward(h, None, inputs)?;
+        selective_mix(&mut small, &large, attn)?;
+        Ok(small)
+    }
+}
+
+/// `BasicMotionEncoder` (IGEV), `SelectiveMotionEncoder` (Selective; the same modules and
+/// keys) and `RAFTMotionEncoder` (RAFT: `convf1` / `convf2` read the 2-channel flow):
+/// lookup features and disparity (or flow) -> 128 motion channels (features + disp/flow).
 pub struct BasicMotionEncoder {
     convc1: Conv2d,
     convc2: Conv2d,
+    /// `convd1` (`convf1` in RAFT's encoder).
     convd1: Conv2d,
+    /// `convd2` (`convf2` in RAFT's encoder).
     convd2: Conv2d,
     conv: Conv2d,
 }
 
 impl BasicMotionEncoder {
+    /// IGEV / Selective: `cv_channels` lookup features, 1-channel disparity.
     pub fn load(vb: &WeightPath<'_>, cv_channels: usize) -> Result<Self> {
+        Self::load_named(vb, cv_channels, ("convd1", "convd2"), 1)
+    }
+
+    /// RAFT: `cv_channels` lookup features, 2-channel flow (`convf1`, `convf2`).
+    pub fn load_raft(vb: &WeightPath<'_>, cv_channels: usize) -> Result<Self> {
+        Self::load_named(vb, cv_channels, ("convf1", "convf2"), 2)
+    }
+
+    fn load_named(
+        vb: &WeightPath<'_>,
+        cv_channels: usize,
+        (d1, d2): (&str, &str),
+        flow: usize,
+    ) -> Result<Self> {
         Ok(Self {
             convc1: Conv2d::square(&vb.pp("convc1"), cv_channels, 64, 1, 1, 0, true)?,
             convc2: Conv2d::square(&vb.pp("convc2"), 64, 64, 3, 1, 1, true)?,
-            convd1: Conv2d::square(&vb.pp("convd1"), 1, 64, 7, 1, 3, true)?,
-            convd2: Conv2d::square(&vb.pp("convd2"), 64, 64, 3, 1, 1, true)?,
-            conv: Conv2d::square(&vb.pp("conv"), 128, 127, 3, 1, 1, true)?,
+            convd1: Conv2d::square(&vb.pp(d1), flow, 64, 7, 1, 3, true)?,
+            convd2: Conv2d::square(&vb.pp(d2), 64, 64, 3, 1, 1, true)?,
+            conv: Conv2d::square(&vb.pp("conv"), 128, 128 - flow, 3, 1, 1, true)?,
         })
     }
 
     /// # Shapes
-    /// disp `[N, 1, H, W]`, cv `[N, 162, H, W]` -> `[N, 128, H, W]`
+    /// disp `[N, F, H, W]` (F = 1 disparity, 2 flow), cv `[N, cv_channels, H, W]` ->
+    /// `[N, 128, H, W]`
     pub fn forward(&self, disp: &Tensor, cv: &Tensor) -> Result<Tensor> {
         Ok(ops::cat(&[&self.features(disp, cv)?, disp], 1)?)
     }
 
-    /// The 127 channels before `disp` is appended: the caller passes (these, disp) as
+    /// The 128 - F channels before `disp` is appended: the caller passes (these, disp) as
     /// channel blocks to the GRU instead of concatenating them.
     pub fn features(&self, disp: &Tensor, cv: &Tensor) -> Result<Tensor> {
         let c = self.convc1.forward_act(cv, Act::Relu)?;
@@ -92,14 +163,71 @@ impl BasicMotionEncoder {
     }
 }
 
-/// `BasicMultiUpdateBlock` with n_gru_layers = 3, IGEV variant (mask_feat_4 returned as is).
-pub struct BasicMultiUpdateBlock {
-    encoder: BasicMotionEncoder,
+/// `DispHead` / `FlowHead`: conv 3x3 -> ReLU -> conv 3x3 to `out` channels (1 / 2).
+pub struct DispHead {
+    conv1: Conv2d,
+    conv2: Conv2d,
+}
+
+impl DispHead {
+    pub fn load(vb: &WeightPath<'_>, cin: usize, hidden: usize, out: usize) -> Result<Self> {
+        Ok(Self {
+            conv1: Conv2d::square(&vb.pp("conv1"), cin, hidden, 3, 1, 1, true)?,
+            conv2: Conv2d::square(&vb.pp("conv2"), hidden, out, 3, 1, 1, true)?,
+        })
+    }
+
+    /// # Shapes
+    /// `[N, cin, H, W] -> [N, out, H, W]`
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.conv2.forward(&self.conv1.forward_act(x, Act::Relu)?)
+    }
+}
+
+/// Three context-biased ConvGRUs at 1/4, 1/8, 1/16 (IGEV's and RAFT's update blocks).
+struct ContextGrus {
     gru04: ConvGru,
     gru08: ConvGru,
     gru16: ConvGru,
-    disp_head1: Conv2d,
-    disp_head2: Conv2d,
+}
+
+impl ContextGrus {
+    fn load(vb: &WeightPath<'_>, c: usize, motion: usize) -> Result<Self> {
+        Ok(Self {
+            gru04: ConvGru::load(&vb.pp("gru04"), c, motion + c)?,
+            gru08: ConvGru::load(&vb.pp("gru08"), c, 2 * c)?,
+            gru16: ConvGru::load(&vb.pp("gru16"), c, c)?,
+        })
+    }
+
+    /// gru16, gru08, then `motion()` (its channel blocks) and gru04.
+    fn step(
+        &self,
+        net: &mut [Tensor; 3],
+        inp: &[Vec<Tensor>],
+        motion: impl FnOnce() -> Result<Vec<Tensor>>,
+    ) -> Result<()> {
+        net[2] = self
+            .gru16
+            .forward(&net[2], Some(&inp[2]), &[&pool2x(&net[1])?])?;
+        net[1] = self.gru08.forward(
+            &net[1],
+            Some(&inp[1]),
+            &[&pool2x(&net[0])?, &interp(&net[2], &net[1])?],
+        )?;
+        let m = motion()?;
+        let up = interp(&net[1], &net[0])?;
+        let parts: Vec<&Tensor> = m.iter().chain(std::iter::once(&up)).collect();
+        net[0] = self.gru04.forward(&net[0], Some(&inp[0]), &parts)?;
+        Ok(())
+    }
+}
+
+/// `BasicMultiUpdateBlock` with n_gru_layers = 3, IGEV variant (mask_feat_4 returned as is).
+pub struct BasicMultiUpdateBlock {
+    encoder: BasicMotionEncoder,
+    grus: ContextGrus,
+    disp_head: DispHead,
     mask_feat_4: Conv2d,
 }
 
@@ -107,11 +235,8 @@ impl BasicMultiUpdateBlock {
     pub fn load(vb: &WeightPath<'_>, c: usize, cv_channels: usize) -> Result<Self> {
         Ok(Self {
             encoder: BasicMotionEncoder::load(&vb.pp("encoder"), cv_channels)?,
-            gru04: ConvGru::load(&vb.pp("gru04"), c, 128 + c)?,
-            gru08: ConvGru::load(&vb.pp("gru08"), c, 2 * c)?,
-            gru16: ConvGru::load(&vb.pp("gru16"), c, c)?,
-            disp_head1: Conv2d::square(&vb.pp("disp_head").pp("conv1"), c, 256, 3, 1, 1, true)?,
-            disp_head2: Conv2d::square(&vb.pp("disp_head").pp("conv2"), 256, 1, 3, 1, 1, true)?,
+            grus: ContextGrus::load(vb, c, 128)?,
+            disp_head: DispHead::load(&vb.pp("disp_head"), c, 256, 1)?,
             mask_feat_4: Conv2d::square(&vb.pp("mask_feat_4").pp(0), c, 32, 3, 1, 1, true)?,
         })
     }
@@ -134,25 +259,136 @@ impl BasicMultiUpdateBlock {
         trace: &mut Trace,
         name: &str,
     ) -> Result<Tensor> {
-        net[2] = self.gru16.forward(&net[2], &inp[2], &[&pool2x(&net[1])?])?;
+        self.grus.step(net, inp, || {
+            // motion features = cat(features, disp), fed to gru04 as two channel blocks.
+            let motion = self.encoder.features(disp, cv)?;
+            trace.put_with(format!("{name}.motion_features"), || {
+                ops::cat(&[&motion, disp], 1).ok()
+            });
+            Ok(vec![motion, disp.clone()])
+        })?;
+        self.disp_head.forward(&net[0])
+    }
+}
+
+/// `BasicRAFTMultiUpdateBlock` with n_gru_layers = 3: RAFT's motion encoder on the 2-channel
+/// flow, a flow head, and the convex-upsampling mask head (scaled by 0.25).
+pub struct BasicRaftMultiUpdateBlock {
+    encoder: BasicMotionEncoder,
+    grus: ContextGrus,
+    flow_head: DispHead,
+    mask0: Conv2d,
+    mask2: Conv2d,
+}
+
+impl BasicRaftMultiUpdateBlock {
+    /// `factor`: the upsampling factor 2^n_downsample (the mask has 9 * factor^2 channels).
+    pub fn load(
+        vb: &WeightPath<'_>,
+        c: usize,
+        cv_channels: usize,
+        factor: usize,
+    ) -> Result<Self> {
+        let mask = vb.pp("mask");
+        Ok(Self {
+            encoder: BasicMotionEncoder::load_raft(&vb.pp("encoder"), cv_channels)?,
+            grus: ContextGrus::load(vb, c, 128)?,
+            flow_head: DispHead::load(&vb.pp("flow_head"), c, 256, 2)?,
+            mask0: Conv2d::square(&mask.pp(0), c, 256, 3, 1, 1, true)?,
+            mask2: Conv2d::square(&mask.pp(2), 256, 9 * factor * factor, 1, 1, 0, true)?,
+        })
+    }
+
+    /// `0.25 * mask(net04)`: the convex-upsampling weights (before their softmax). Only the
+    /// last iteration's are used in test mode, so they are computed once, after it.
+    pub fn mask(&self, net04: &Tensor) -> Result<Tensor> {
+        let m = self.mask2.forward(&self.mask0.forward_act(net04, Act::Relu)?)?;
+        Ok(ops::mul_scalar(&m, 0.25))
+    }
+
+    /// One iteration; returns delta_flow `[N, 2, H, W]` (the caller zeroes its y half).
+    pub fn forward(
+        &self,
+        net: &mut [Tensor; 3],
+        inp: &[Vec<Tensor>],
+        cv: &Tensor,
+        flow: &Tensor,
+        trace: &mut Trace,
+        name: &str,
+    ) -> Result<Tensor> {
+        self.grus.step(net, inp, || {
+            let motion = self.encoder.features(flow, cv)?;
+            trace.put_with(format!("{name}.motion_features"), || {
+                ops::cat(&[&motion, flow], 1).ok()
+            });
+            Ok(vec![motion, flow.clone()])
+        })?;
+        self.flow_head.forward(&net[0])
+    }
+}
+
+/// `BasicSelectiveMultiUpdateBlock` with n_gru_layers = 3 (non-RAFT form): Selective GRUs
+/// blended by the context's spatial attention, no context biases (the context map is an
+/// input of every GRU instead), and mask_feat_4 scaled by 0.25.
+pub struct BasicSelectiveMultiUpdateBlock {
+    encoder: BasicMotionEncoder,
+    gru04: SelectiveGru,
+    gru08: SelectiveGru,
+    gru16: SelectiveGru,
+    disp_head: DispHead,
+    mask_feat_4: Conv2d,
+}
+
+impl BasicSelectiveMultiUpdateBlock {
+    pub fn load(vb: &WeightPath<'_>, c: usize, cv_channels: usize) -> Result<Self> {
+        Ok(Self {
+            encoder: BasicMotionEncoder::load(&vb.pp("encoder"), cv_channels)?,
+            gru04: SelectiveGru::load(&vb.pp("gru04"), c, 128 + 2 * c)?,
+            gru08: SelectiveGru::load(&vb.pp("gru08"), c, 3 * c)?,
+            gru16: SelectiveGru::load(&vb.pp("gru16"), c, 2 * c)?,
+            disp_head: DispHead::load(&vb.pp("disp_head"), c, 256, 1)?,
+            mask_feat_4: Conv2d::square(&vb.pp("mask_feat_4").pp(0), c, 32, 3, 1, 1, true)?,
+        })
+    }
+
+    /// `0.25 * relu(mask_feat_4(net04))`, computed once after the last iteration (see
+    /// [`BasicMultiUpdateBlock::mask_features`]).
+    pub fn mask_features(&self, net04: &Tensor) -> Result<Tensor> {
+        let m = self.mask_feat_4.forward_act(net04, Act::Relu)?;
+        Ok(ops::mul_scalar(&m, 0.25))
+    }
+
+    /// One iteration; returns the disparity update. `inp` are the channel-attended context
+    /// maps per level, `attn` their spatial attention `[N, 1, h, w]`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward(
+        &self,
+        net: &mut [Tensor; 3],
+        inp: &[Tensor],
+        attn: &[Tensor],
+        cv: &Tensor,
+        disp: &Tensor,
+        trace: &mut Trace,
+        name: &str,
+    ) -> Result<Tensor> {
+        net[2] = self
+            .gru16
+            .forward(&attn[2], &net[2], &[&inp[2], &pool2x(&net[1])?])?;
         net[1] = self.gru08.forward(
+            &attn[1],
             &net[1],
-            &inp[1],
-            &[&pool2x(&net[0])?, &interp(&net[2], &net[1])?],
+            &[&inp[1], &pool2x(&net[0])?, &interp(&net[2], &net[1])?],
         )?;
-        // motion features = cat(features, disp), fed to gru04 as two channel blocks.
         let motion = self.encoder.features(disp, cv)?;
         trace.put_with(format!("{name}.motion_features"), || {
             ops::cat(&[&motion, disp], 1).ok()
         });
+        // gru04 reads cat(inp04, motion features, interp(net08)), motion = cat(., disp).
         net[0] = self.gru04.forward(
+            &attn[0],
             &net[0],
-            &inp[0],
-            &[&motion, disp, &interp(&net[1], &net[0])?],
+            &[&inp[0], &motion, disp, &interp(&net[1], &net[0])?],
         )?;
-        let delta = self
-            .disp_head2
-            .forward(&self.disp_head1.forward_act(&net[0], Act::Relu)?)?;
-        Ok(delta)
+        self.disp_head.forward(&net[0])
     }
 }

@@ -60,7 +60,7 @@ fn weights() -> &'static Weights {
             .into_iter()
             .map(|(k, s, _)| (k, s))
             .collect();
-        Weights::synth(&keys, 0)
+        Weights::synth(&keys, 0).with_policy(great_model::keys::EXCITIVE_POLICY)
     })
 }
 
@@ -370,6 +370,7 @@ fn residual(name: &'static str) {
         c.p("cin"),
         c.p("c"),
         c.p("stride"),
+        Norm::Batch,
     )
     .unwrap();
     c.check(&[l.forward(c.input("x")).unwrap()]);
@@ -401,7 +402,7 @@ fn conv_gru() {
         c.input("cr").clone(),
         c.input("cq").clone(),
     ];
-    c.check(&[l.forward(h, &ctx, &[x0, x1]).unwrap()]);
+    c.check(&[l.forward(h, Some(&ctx), &[x0, x1]).unwrap()]);
 }
 
 #[test]

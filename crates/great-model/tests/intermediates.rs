@@ -8,7 +8,7 @@
 //! disparity), which a single blanket bound could not follow.
 mod common;
 
-use great_model::Trace;
+use great_model::{StereoModel, Trace};
 use great_tensor::testing::{load_golden, testdata};
 use std::collections::HashMap;
 use std::path::Path;

@@ -3,7 +3,7 @@
 //! each under the same acceptance rule as the official cases.
 mod common;
 
-use great_model::Trace;
+use great_model::{StereoModel, Trace};
 use great_tensor::testing::{load_golden, testdata};
 
 fn case(pair: &str, seed: u64, iters: usize) {
@@ -36,8 +36,8 @@ fn case_max_disp(pair: &str, seed: u64, iters: usize, max_disp: usize) {
         common::torch_f32_error(&stats, &name),
     );
     let init = &golden[&format!("init_{tag}_f64")];
-    assert_eq!(out.init_disp.shape(), init.shape());
-    let (_, _, init_max) = common::err_stats(out.init_disp.data(), init.data());
+    assert_eq!(out.low_res.shape(), init.shape());
+    let (_, _, init_max) = common::err_stats(out.low_res.data(), init.data());
     let t_init = common::torch_init_error(&stats, &name);
     assert!(
         init_max <= (8.0 * t_init).max(1e-3),

@@ -1,6 +1,8 @@
 //! ConvGRU gate arithmetic on the stacked output of the z and r convolutions
 //! (`[N, 2c, H, W]`, z channels first), so neither the gates nor their inputs are copied
-//! out into separate tensors.
+//! out into separate tensors. The context biases cz, cr, cq of IGEV's and RAFT's `ConvGRU`
+//! are optional: Selective's `SelectiveConvGRU` has none. [`selective_mix`] is the blend of
+//! its two branches.
 
 use great_tensor::{ops::sigmoid_f, Result, Tensor, TensorError};
 use rayon::prelude::*;
@@ -21,13 +23,16 @@ fn check(op: &'static str, zr: &Tensor, others: &[&Tensor]) -> Result<(usize, us
     Ok((n, c * h * w))
 }
 
-/// In place on `zr`: `z = sigmoid(z_pre + cz)`, `r = sigmoid(r_pre + cr)`; returns `r * h`,
-/// the hidden-state half of convq's input.
+/// In place on `zr`: `z = sigmoid(z_pre + cz)`, `r = sigmoid(r_pre + cr)` (without `+ cz`,
+/// `+ cr` when `ctx` is `None`); returns `r * h`, the hidden-state half of convq's input.
 ///
 /// # Shapes
-/// zr `[N, 2c, H, W]`, cz, cr, h `[N, c, H, W]` -> `[N, c, H, W]`
-pub fn gru_gates(zr: &mut Tensor, cz: &Tensor, cr: &Tensor, h: &Tensor) -> Result<Tensor> {
-    let (_, block) = check("gru_gates", zr, &[cz, cr, h])?;
+/// zr `[N, 2c, H, W]`, ctx = (cz, cr) and h `[N, c, H, W]` -> `[N, c, H, W]`
+pub fn gru_gates(zr: &mut Tensor, ctx: Option<(&Tensor, &Tensor)>, h: &Tensor) -> Result<Tensor> {
+    let (_, block) = match ctx {
+        Some((cz, cr)) => check("gru_gates", zr, &[cz, cr, h])?,
+        None => check("gru_gates", zr, &[h])?,
+    };
     let mut rh = Tensor::zeros(h.shape());
     zr.data_mut()
         .par_chunks_mut(2 * block)
@@ -36,22 +41,40 @@ pub fn gru_gates(zr: &mut Tensor, cz: &Tensor, cr: &Tensor, h: &Tensor) -> Resul
         .for_each(|(b, (g, rh))| {
             let (z, r) = g.split_at_mut(block);
             let span = b * block..(b + 1) * block;
-            for (z, c) in z.iter_mut().zip(&cz.data()[span.clone()]) {
-                *z = sigmoid_f(*z + c);
-            }
-            let (cr, h) = (&cr.data()[span.clone()], &h.data()[span]);
-            for i in 0..block {
-                r[i] = sigmoid_f(r[i] + cr[i]);
-                rh[i] = r[i] * h[i];
+            let h = &h.data()[span.clone()];
+            match ctx {
+                Some((cz, cr)) => {
+                    for (z, c) in z.iter_mut().zip(&cz.data()[span.clone()]) {
+                        *z = sigmoid_f(*z + c);
+                    }
+                    let cr = &cr.data()[span];
+                    for i in 0..block {
+                        r[i] = sigmoid_f(r[i] + cr[i]);
+                        rh[i] = r[i] * h[i];
+                    }
+                }
+                None => {
+                    for z in z.iter_mut() {
+                        *z = sigmoid_f(*z);
+                    }
+                    for i in 0..block {
+                        r[i] = sigmoid_f(r[i]);
+                        rh[i] = r[i] * h[i];
+                    }
+                }
             }
         });
     Ok(rh)
 }
 
-/// ConvGRU output in place: `q = tanh(q_pre + cq)`, `h = (1 - z) * h + z * q`
-/// (evaluated in that order, as the reference does), z the first half of `zr`.
-pub fn gru_combine(h: &mut Tensor, zr: &Tensor, q_pre: &Tensor, cq: &Tensor) -> Result<()> {
-    let (_, block) = check("gru_combine", zr, &[h, q_pre, cq])?;
+/// ConvGRU output in place: `q = tanh(q_pre + cq)` (`tanh(q_pre)` without context),
+/// `h = (1 - z) * h + z * q` (evaluated in that order, as the reference does), z the first
+/// half of `zr`.
+pub fn gru_combine(h: &mut Tensor, zr: &Tensor, q_pre: &Tensor, cq: Option<&Tensor>) -> Result<()> {
+    let (_, block) = match cq {
+        Some(cq) => check("gru_combine", zr, &[h, q_pre, cq])?,
+        None => check("gru_combine", zr, &[h, q_pre])?,
+    };
     h.data_mut()
         .par_chunks_mut(block)
         .zip(zr.data().par_chunks(2 * block))
@@ -59,10 +82,48 @@ pub fn gru_combine(h: &mut Tensor, zr: &Tensor, q_pre: &Tensor, cq: &Tensor) -> 
         .for_each(|(b, (h, g))| {
             let z = &g[..block];
             let span = b * block..(b + 1) * block;
-            let (q, c) = (&q_pre.data()[span.clone()], &cq.data()[span]);
-            for i in 0..block {
-                let qq = (q[i] + c[i]).tanh();
-                h[i] = (1.0 - z[i]) * h[i] + z[i] * qq;
+            let q = &q_pre.data()[span.clone()];
+            match cq {
+                Some(cq) => {
+                    let c = &cq.data()[span];
+                    for i in 0..block {
+                        let qq = (q[i] + c[i]).tanh();
+                        h[i] = (1.0 - z[i]) * h[i] + z[i] * qq;
+                    }
+                }
+                None => {
+                    for i in 0..block {
+                        let qq = q[i].tanh();
+                        h[i] = (1.0 - z[i]) * h[i] + z[i] * qq;
+                    }
+                }
+            }
+        });
+    Ok(())
+}
+
+/// `SelectiveGRU`'s blend, in place on `small`: `small * attn + large * (1 - attn)`, with
+/// one attention value per pixel shared by all channels.
+///
+/// # Shapes
+/// small, large `[N, C, H, W]`, attn `[N, 1, H, W]`
+pub fn selective_mix(small: &mut Tensor, large: &Tensor, attn: &Tensor) -> Result<()> {
+    let (n, c, h, w) = small.dims4("selective_mix")?;
+    large.expect_shape("selective_mix", &[n, c, h, w])?;
+    attn.expect_shape("selective_mix", &[n, 1, h, w])?;
+    let hw = h * w;
+    if hw == 0 {
+        return Ok(());
+    }
+    small
+        .data_mut()
+        .par_chunks_mut(hw)
+        .zip(large.data().par_chunks(hw))
+        .enumerate()
+        .for_each(|(plane, (s, l))| {
+            let a = &attn.data()[(plane / c.max(1)) * hw..][..hw];
+            for i in 0..hw {
+                s[i] = s[i] * a[i] + l[i] * (1.0 - a[i]);
             }
         });
     Ok(())

@@ -3,13 +3,17 @@
 //! * the concat volume and an exact factorisation of the first 3-D stem conv over it, so
 //!   the 2C-channel volume itself is never built;
 //! * the all-pairs (local) correlation volume and the `CombinedVolumeSampler` that looks
-//!   up 162 features per pixel from the global (excitive attention) and local pyramids;
-//! * the ConvGRU gate arithmetic shared by the three GRUs of the update block.
+//!   up 162 features per pixel from the global (excitive attention) and local pyramids
+//!   (GREAT-IGEV, GREAT-Selective);
+//! * RAFT-Stereo's scaled all-pairs correlation pyramid and its lookup at absolute
+//!   coordinates (`CorrPyramid`, GREAT-RAFT);
+//! * the ConvGRU gate arithmetic of the update blocks (with or without context biases) and
+//!   the Selective GRU's blend of its small and large branches.
 
 mod concat;
 mod gru;
 mod sampler;
 
 pub use concat::{build_concat_volume, concat_volume_conv, put_depth_slice, ConcatVolumeConv};
-pub use gru::{gru_combine, gru_gates};
-pub use sampler::{local_correlation, CombinedVolumeSampler};
+pub use gru::{gru_combine, gru_gates, selective_mix};
+pub use sampler::{local_correlation, CombinedVolumeSampler, CorrPyramid};

@@ -146,3 +146,86 @@ impl CombinedVolumeSampler {
         ops::permute(&t, &[0, 3, 1, 2])
     }
 }
+
+/// RAFT-Stereo's all-pairs correlation pyramid and lookup (GREAT-RAFT's
+/// `CostVolumeSampler`): `corr[b, y, x1, x2] = <left[:, y, x1], right[:, y, x2]> / sqrt(C)`,
+/// avg-pooled by `[1, 2]` `num_levels` times, so `num_levels + 1` levels exist (as upstream;
+/// the last one is never read). Each lookup samples the first `num_levels` of them at the
+/// absolute column `x1' / 2^l + dx`, dx in -r..=r.
+pub struct CorrPyramid {
+    /// Per level: `[P, 1, W2_l]`, P = B*H*W1.
+    levels: Vec<Tensor>,
+    num_levels: usize,
+    radius: usize,
+    dims: (usize, usize, usize),
+}
+
+impl CorrPyramid {
+    /// # Shapes
+    /// left `[B, C, H, W1]`, right `[B, C, H, W2]`
+    pub fn new(left: &Tensor, right: &Tensor, num_levels: usize, radius: usize) -> Result<Self> {
+        let (b, c, h, w) = left.dims4("CorrPyramid")?;
+        if num_levels == 0 {
+            return Err(TensorError::Invalid {
+                op: "CorrPyramid",
+                msg: "at least one level is needed".into(),
+            });
+        }
+        let mut corr = local_correlation(left, right)?;
+        // `cost_volume / torch.sqrt(torch.tensor(D).float())`: a division by the f32 root.
+        let root = (c as f32).sqrt();
+        corr.map_inplace(|v| v / root);
+        let w2 = corr.shape()[1];
+        let mut levels = vec![corr.reshape(&[b * h * w, 1, w2])?];
+        for _ in 0..num_levels {
+            levels.push(halve_last(levels.last().expect("level 0"))?);
+        }
+        Ok(Self {
+            levels,
+            num_levels,
+            radius,
+            dims: (b, h, w),
+        })
+    }
+
+    /// Every level built (`num_levels + 1`), `[P, 1, W2_l]`, for tests.
+    pub fn levels(&self) -> &[Tensor] {
+        &self.levels
+    }
+
+    /// Number of features per pixel: num_levels * (2r + 1).
+    pub fn out_channels(&self) -> usize {
+        self.num_levels * (2 * self.radius + 1)
+    }
+
+    /// Samples `[level 0 taps, level 1 taps, ...]` at `x1 / 2^l + dx` (bilinear, zero
+    /// padding: grid_sample with align_corners=True).
+    ///
+    /// # Shapes
+    /// coords_x (absolute x of the match, `coords1[:, :1]`) `[B, 1, H, W]` ->
+    /// `[B, num_levels*(2r+1), H, W]`
+    pub fn lookup(&self, coords_x: &Tensor) -> Result<Tensor> {
+        let (b, h, w) = self.dims;
+        coords_x.expect_shape("CorrPyramid::lookup", &[b, 1, h, w])?;
+        let p = b * h * w;
+        let taps = 2 * self.radius + 1;
+        let r = self.radius as f32;
+        let total = self.out_channels();
+        let mut pixel_major = vec![0f32; p * total];
+        for (lvl, vol) in self.levels[..self.num_levels].iter().enumerate() {
+            let s = (1u32 << lvl) as f32;
+            let xs: Vec<f32> = coords_x
+                .data()
+                .iter()
+                .flat_map(|&x| (0..taps).map(move |t| (t as f32 - r) + x / s))
+                .collect();
+            let sampled = grid_sample_1d(vol, &Tensor::new(&[p, taps], xs)?)?; // [P, 1, taps]
+            pixel_major
+                .par_chunks_mut(total)
+                .zip(sampled.data().par_chunks(taps))
+                .for_each(|(row, s)| row[lvl * taps..(lvl + 1) * taps].copy_from_slice(s));
+        }
+        let t = Tensor::new(&[b, h, w, total], pixel_major)?;
+        ops::permute(&t, &[0, 3, 1, 2])
+    }
+}

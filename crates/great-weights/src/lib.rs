@@ -7,9 +7,9 @@
 //! candle-`VarBuilder`-like lookup by full key with a shape check. Every lookup is recorded,
 //! so that after the model is built [`Weights::report`] (or, up front,
 //! [`Weights::missing_keys_for`] against the model's key list) gives a [`LoadReport`] of
-//! applied, missing, mismatched and unused keys with "did you mean" suggestions; the
-//! `norm3` / `downsample.1` twins and the training-only keys of the official models are
-//! accepted. It also folds eval-mode BatchNorm into convolutions ([`fold_batchnorm`]),
+//! applied, missing, mismatched and unused keys with "did you mean" suggestions. This crate
+//! knows no network: which keys are twins of one module and which are training-only is a
+//! [`KeyPolicy`] that the model crate installs ([`Weights::with_policy`]). It also folds eval-mode BatchNorm into convolutions ([`fold_batchnorm`]),
 //! implements the synth-v1 synthetic weights ([`synth`]) bit-identically to
 //! `tools/synth_v1.py`, and writes safetensors files ([`write_safetensors`],
 //! [`write_synth_file`]). PyTorch `.pth` files are converted once by
@@ -27,7 +27,7 @@ pub use error::WeightError;
 pub use file::{bf16_to_f32, f16_to_f32, strip_module_prefix, WeightFile, MODULE_PREFIX};
 pub use fold::{fold_batchnorm, fold_batchnorm_transposed};
 pub use report::{closest_key, LoadReport};
-pub use weights::{alias_of, is_training_only, BatchNormParams, WeightPath, Weights};
+pub use weights::{BatchNormParams, KeyPolicy, WeightPath, Weights};
 pub use write::{write_raw, write_safetensors, write_synth_file};
 
 /// Re-exported so callers of [`write_raw`] need no direct safetensors dependency.

@@ -38,7 +38,37 @@ pub struct Weights {
     tensors: HashMap<String, Tensor>,
     int_keys: BTreeSet<String>,
     prefix_stripped: bool,
+    policy: KeyPolicy,
     log: Mutex<Log>,
+}
+
+/// How a family of checkpoints names its tensors beyond "one key, one tensor". This crate
+/// knows no network: the model crate that does supplies the policy
+/// ([`Weights::with_policy`]); the default, [`KeyPolicy::EXACT`], has neither aliases nor
+/// optional keys.
+#[derive(Debug, Clone, Copy)]
+pub struct KeyPolicy {
+    /// The other key of a module registered twice upstream (both keys present with equal
+    /// values in a real checkpoint): a lookup of a key that is absent falls back to it, and
+    /// the twin of a used key is neither applied nor unused.
+    pub alias: fn(&str) -> Option<String>,
+    /// Keys a checkpoint may carry that the model never reads (training-only modules):
+    /// accepted when present, never required, never reported as unused.
+    pub optional: fn(&str) -> bool,
+}
+
+impl KeyPolicy {
+    /// No aliases, no optional keys (`num_batches_tracked` buffers are always optional).
+    pub const EXACT: KeyPolicy = KeyPolicy {
+        alias: |_| None,
+        optional: |_| false,
+    };
+}
+
+impl Default for KeyPolicy {
+    fn default() -> Self {
+        Self::EXACT
+    }
 }
 
 impl Weights {
@@ -53,8 +83,25 @@ impl Weights {
             tensors,
             int_keys,
             prefix_stripped,
+            policy: KeyPolicy::EXACT,
             log: Mutex::new(Log::default()),
         }
+    }
+
+    /// These weights read under `policy` (aliases and optional keys of one model family).
+    pub fn with_policy(mut self, policy: KeyPolicy) -> Self {
+        self.policy = policy;
+        self
+    }
+
+    /// Replaces the key policy (see [`Weights::with_policy`]).
+    pub fn set_policy(&mut self, policy: KeyPolicy) {
+        self.policy = policy;
+    }
+
+    /// The key policy in force.
+    pub fn policy(&self) -> KeyPolicy {
+        self.policy
     }
 
     /// Reads a safetensors file and strips the `module.` prefix when every key has it.
@@ -125,18 +172,18 @@ impl Weights {
         self.log.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// The key that holds `key`'s values: itself, or its `norm3` / `downsample.1` twin.
+    /// The key that holds `key`'s values: itself, or its alias under the policy.
     fn resolve(&self, key: &str) -> Option<(String, &Tensor)> {
         if let Some(t) = self.tensors.get(key) {
             return Some((key.to_string(), t));
         }
-        let twin = alias_of(key)?;
+        let twin = (self.policy.alias)(key)?;
         let t = self.tensors.get(&twin)?;
         Some((twin, t))
     }
 
     /// The tensor stored under the full key `key`, checked against `shape`. A key absent
-    /// from the file is also looked up under its `norm3` / `downsample.1` twin. Every
+    /// from the file is also looked up under its alias (see [`KeyPolicy`]). Every
     /// success marks the key used; every failure is returned AND recorded for
     /// [`Weights::report`].
     pub fn get(&self, key: &str, shape: &[usize]) -> Result<Tensor, WeightError> {
@@ -182,7 +229,7 @@ impl Weights {
             });
         }
         let mut log = self.log();
-        if let Some(twin) = alias_of(&actual) {
+        if let Some(twin) = (self.policy.alias)(&actual) {
             if let Some(other) = self.tensors.get(&twin) {
                 if log.aliased.insert(twin.clone()) && other != t {
                     log.alias_warnings.push(format!(
@@ -242,10 +289,11 @@ impl Weights {
     }
 
     /// The load report after the model was built from these weights: every key applied,
-    /// every failed lookup, and every float key nobody asked for (`unused`) unless
-    /// `optional(key)` says it is a training-only key (listed as `optional_unused`).
-    /// `num_batches_tracked` buffers are never required and never unused.
-    pub fn report(&self, optional: &dyn Fn(&str) -> bool) -> LoadReport {
+    /// every failed lookup, and every float key nobody asked for (`unused`) unless the
+    /// policy marks it optional (listed as `optional_unused`). `num_batches_tracked`
+    /// buffers are never required and never unused.
+    pub fn report(&self) -> LoadReport {
+        let optional = self.policy.optional;
         let log = self.log();
         let mismatched_keys: BTreeSet<&str> =
             log.mismatched.iter().map(|(k, _, _)| k.as_str()).collect();
@@ -291,20 +339,12 @@ impl Weights {
     }
 
     /// Compares the file against the model's complete expected key list without building
-    /// anything, so an error can name every missing key at once. Only `num_batches_tracked`
-    /// keys are optional; see [`Weights::missing_keys_for_with`] for training-only keys.
+    /// anything, so an error can name every missing key at once. An expected key the
+    /// policy marks optional (and every `num_batches_tracked` buffer) is accepted when
+    /// present and not required when absent; a file key that is not expected is
+    /// `optional_unused` when the policy marks it optional, else `unused`.
     pub fn missing_keys_for(&self, expected: &[(String, Vec<usize>)]) -> LoadReport {
-        self.missing_keys_for_with(expected, &|_| false)
-    }
-
-    /// [`Weights::missing_keys_for`] where an expected key with `optional(key)` true is
-    /// accepted when present and not required when absent; a file key that is not expected
-    /// is `optional_unused` when `optional(key)`, else `unused`.
-    pub fn missing_keys_for_with(
-        &self,
-        expected: &[(String, Vec<usize>)],
-        optional: &dyn Fn(&str) -> bool,
-    ) -> LoadReport {
+        let optional = self.policy.optional;
         let mut applied = BTreeSet::new();
         let mut covered: BTreeSet<String> = BTreeSet::new();
         let mut missing = Vec::new();
@@ -325,19 +365,30 @@ impl Weights {
                         mismatched.push((actual, shape.clone(), t.shape().to_vec()));
                         continue;
                     }
-                    if let Some(twin) = alias_of(&actual) {
+                    // An optional key whose non-optional twin is present is that twin's
+                    // alias: neither applied nor accepted as training-only (as in `report`).
+                    let mut alias_of_read = false;
+                    if let Some(twin) = (self.policy.alias)(&actual) {
                         if let Some(other) = self.tensors.get(&twin) {
                             covered.insert(twin.clone());
-                            let (ds, n3) = if actual.contains(".norm3.") {
+                            alias_of_read = opt && !optional(&twin);
+                            // Named from the key the model reads (the non-optional one),
+                            // as `get` would.
+                            let (used, other_key) = if alias_of_read {
                                 (&twin, &actual)
                             } else {
                                 (&actual, &twin)
                             };
-                            let w = format!("`{ds}` and its alias `{n3}` differ; used `{ds}`");
+                            let w = format!(
+                                "`{used}` and its alias `{other_key}` differ; used `{used}`"
+                            );
                             if other != t && !alias_warnings.contains(&w) {
                                 alias_warnings.push(w);
                             }
                         }
+                    }
+                    if alias_of_read {
+                        continue;
                     }
                     if opt {
                         if !optional_unused.contains(&actual) {
@@ -374,38 +425,6 @@ impl Weights {
             self.prefix_stripped,
         )
     }
-}
-
-/// The other name of a key in a residual block with a downsample: `X.norm3.S` <->
-/// `X.downsample.1.S` (one module registered twice upstream). `None` for other keys.
-pub fn alias_of(key: &str) -> Option<String> {
-    let parts: Vec<&str> = key.split('.').collect();
-    for i in 0..parts.len() {
-        if parts[i] == "downsample" && parts.get(i + 1) == Some(&"1") && i + 2 < parts.len() {
-            let mut out: Vec<&str> = parts[..i].to_vec();
-            out.push("norm3");
-            out.extend_from_slice(&parts[i + 2..]);
-            return Some(out.join("."));
-        }
-        if parts[i] == "norm3" && i + 1 < parts.len() {
-            let mut out: Vec<&str> = parts[..i].to_vec();
-            out.push("downsample");
-            out.push("1");
-            out.extend_from_slice(&parts[i + 1..]);
-            return Some(out.join("."));
-        }
-    }
-    None
-}
-
-/// The training-only modules of GREAT-IGEV and GREAT-Selective (`spx`, `spx_2`, `spx_4`,
-/// not the `spx_gru` / `spx_2_gru` heads that inference uses) and every
-/// `num_batches_tracked` buffer. The model adds the BatchNorms of its `BasicConv(bn=False)`.
-pub fn is_training_only(key: &str) -> bool {
-    is_num_batches_tracked(key)
-        || ["spx.", "spx_2.", "spx_4."]
-            .iter()
-            .any(|p| key.starts_with(p))
 }
 
 /// A path of key segments inside a [`Weights`], like candle's `VarBuilder` after `pp`.

@@ -7,9 +7,38 @@ use std::path::{Path, PathBuf};
 use great_tensor::Tensor;
 use great_weights::synth::{parse_key_list, synth_tensor};
 use great_weights::{
-    alias_of, fold_batchnorm, fold_batchnorm_transposed, is_training_only, write_raw,
-    write_safetensors, write_synth_file, Dtype, WeightError, WeightFile, Weights,
+    fold_batchnorm, fold_batchnorm_transposed, write_raw, write_safetensors, write_synth_file,
+    Dtype, KeyPolicy, WeightError, WeightFile, Weights,
 };
+
+/// A policy of the shape GREAT-IGEV's (the real one lives in great-model): `X.norm3.S` and
+/// `X.downsample.1.S` are twins, of which the model reads `downsample.1` (so `norm3` is
+/// optional); `spx`, `spx_2`, `spx_4` are training-only. It exercises the mechanism on a
+/// realistic key list.
+fn alias_of(key: &str) -> Option<String> {
+    if let Some((a, b)) = key.split_once(".downsample.1.") {
+        return Some(format!("{a}.norm3.{b}"));
+    }
+    let (a, b) = key.split_once(".norm3.")?;
+    Some(format!("{a}.downsample.1.{b}"))
+}
+
+fn is_training_only(key: &str) -> bool {
+    ["spx.", "spx_2.", "spx_4."].iter().any(|p| key.starts_with(p))
+}
+
+fn optional(key: &str) -> bool {
+    is_training_only(key) || key.contains(".norm3.")
+}
+
+const POLICY: KeyPolicy = KeyPolicy {
+    alias: alias_of,
+    optional,
+};
+
+fn with_policy(w: Weights) -> Weights {
+    w.with_policy(POLICY)
+}
 
 type KeyList = Vec<(String, Vec<usize>, String)>;
 
@@ -41,11 +70,13 @@ impl Drop for TempFile {
     }
 }
 
-/// What a model would read: every float key that is not training-only and not a `norm3`
-/// twin (the model reads `downsample.1`).
+/// What a model would read: every float key that is not training-only, not a `norm3`
+/// twin (the model reads `downsample.1`) and not a step counter.
 fn model_reads(keys: &KeyList) -> Vec<(String, Vec<usize>)> {
     keys.iter()
-        .filter(|(k, _, _)| !is_training_only(k) && !k.contains(".norm3."))
+        .filter(|(k, _, _)| {
+            !is_training_only(k) && !k.contains(".norm3.") && !k.ends_with("num_batches_tracked")
+        })
         .map(|(k, s, _)| (k.clone(), s.clone()))
         .collect()
 }
@@ -77,7 +108,7 @@ fn whole_igev_list_with_module_prefix_loads() {
     assert!(raw.tensors.iter().all(|(k, _)| k.starts_with("module.")));
     assert_eq!(raw.tensors.len() + raw.int_keys.len(), 1263);
 
-    let w = Weights::from_file(f.path()).unwrap();
+    let w = with_policy(Weights::from_file(f.path()).unwrap());
     assert!(w.prefix_stripped());
     assert_eq!(w.keys().count(), 1263);
     // values are synth-v1 of the bare key
@@ -85,18 +116,20 @@ fn whole_igev_list_with_module_prefix_loads() {
     let shape = w.shape_of(k).unwrap().to_vec();
     assert_eq!(w.get(k, &shape).unwrap().data(), synth_tensor(k, &shape, 0));
 
-    let up_front = w.missing_keys_for_with(&shapes(&keys), &is_training_only);
+    let up_front = w.missing_keys_for(&shapes(&keys));
     assert!(up_front.is_ok(), "{up_front}");
     assert!(up_front.prefix_stripped);
     assert!(up_front.unused.is_empty(), "{up_front}");
     assert!(up_front.check(true).is_ok());
     // training-only keys (spx, spx_2, spx_4) are accepted, not applied
     assert_eq!(up_front.optional_unused.len(), 6, "{up_front}");
-    assert_eq!(up_front.applied.len() + 6, 1263 - 112);
+    // 112 step counters, 6 training-only tensors and 16 `norm3` twins of what is read
+    assert_eq!(up_front.applied.len() + 6 + 16, 1263 - 112);
+    assert_eq!(up_front.applied.len(), model_reads(&keys).len());
 
     let reads = model_reads(&keys);
     assert_eq!(build(&w, &reads), 0);
-    let report = w.report(&is_training_only);
+    let report = w.report();
     assert!(report.is_ok(), "{report}");
     assert!(report.unused.is_empty(), "{report}");
     // synth-v1 hashes each key, so the norm3 / downsample.1 twins differ (a real checkpoint
@@ -142,9 +175,9 @@ fn removed_and_renamed_keys_are_missing_with_did_you_mean() {
     // a plain removal: missing, and no unused key is close enough to suggest
     let removed = "update_block.encoder.convd1.weight";
     assert!(map.remove(removed).is_some());
-    let w = Weights::from_tensors(map);
+    let w = with_policy(Weights::from_tensors(map));
 
-    let rep = w.missing_keys_for_with(&shapes(&keys), &is_training_only);
+    let rep = w.missing_keys_for(&shapes(&keys));
     assert!(!rep.is_ok());
     let names: Vec<&str> = rep.missing.iter().map(|(k, _)| k.as_str()).collect();
     assert_eq!(names, vec![gone, removed], "{rep}");
@@ -172,7 +205,7 @@ fn removed_and_renamed_keys_are_missing_with_did_you_mean() {
         }
         other => panic!("expected Missing, got {other:?}"),
     }
-    let after = w.report(&is_training_only);
+    let after = w.report();
     assert!(after.missing.iter().any(|(k, _)| k == gone), "{after}");
     assert_eq!(after.suggestion(gone), Some("cnet.layer1.0.conv_1.weight"));
 }
@@ -185,7 +218,7 @@ fn wrong_shape_is_mismatched_with_both_shapes() {
     let mut bad = good.clone();
     bad[0] += 1;
     map.insert(key.into(), Tensor::zeros(&bad));
-    let w = Weights::from_tensors(map);
+    let w = with_policy(Weights::from_tensors(map));
     let rep = w.missing_keys_for(&shapes(&keys));
     assert_eq!(
         rep.mismatched,
@@ -207,7 +240,7 @@ fn wrong_shape_is_mismatched_with_both_shapes() {
         }
         other => panic!("expected ShapeMismatch, got {other:?}"),
     }
-    let after = w.report(&is_training_only);
+    let after = w.report();
     assert_eq!(after.mismatched.len(), 1);
     assert!(!after.unused.contains(&key.to_string()));
     assert!(after.check(false).is_err());
@@ -217,8 +250,8 @@ fn wrong_shape_is_mismatched_with_both_shapes() {
 fn extra_key_is_unused_a_warning_and_an_error_under_strict() {
     let (mut map, keys) = igev_map(3);
     map.insert("decoder.extra.weight".into(), Tensor::zeros(&[3]));
-    let w = Weights::from_tensors(map);
-    let rep = w.missing_keys_for_with(&shapes(&keys), &is_training_only);
+    let w = with_policy(Weights::from_tensors(map));
+    let rep = w.missing_keys_for(&shapes(&keys));
     assert!(rep.is_ok());
     assert_eq!(rep.unused, vec!["decoder.extra.weight".to_string()]);
     rep.check(false).unwrap();
@@ -226,7 +259,7 @@ fn extra_key_is_unused_a_warning_and_an_error_under_strict() {
     assert!(err.to_string().contains("decoder.extra.weight"), "{err}");
     // and after a build
     build(&w, &model_reads(&keys));
-    let after = w.report(&is_training_only);
+    let after = w.report();
     assert_eq!(after.unused, vec!["decoder.extra.weight".to_string()]);
     assert!(after.check(false).is_ok() && after.check(true).is_err());
 }
@@ -263,13 +296,13 @@ fn norm3_and_downsample_1_are_aliases() {
     for n in &twins {
         only_norm3.remove(&alias_of(n).unwrap());
     }
-    let w = Weights::from_tensors(only_norm3);
+    let w = with_policy(Weights::from_tensors(only_norm3));
     assert!(w.contains("cnet.layer2.0.downsample.1.weight"));
     assert_eq!(build(&w, &reads), 0);
-    let rep = w.report(&is_training_only);
+    let rep = w.report();
     assert!(rep.is_ok() && rep.unused.is_empty(), "{rep}");
     assert!(w
-        .missing_keys_for_with(&shapes(&keys), &is_training_only)
+        .missing_keys_for(&shapes(&keys))
         .is_ok());
 
     // only downsample.1 present: the full list (which names norm3 too) is still satisfied
@@ -277,14 +310,14 @@ fn norm3_and_downsample_1_are_aliases() {
     for n in &twins {
         only_ds.remove(n);
     }
-    let w = Weights::from_tensors(only_ds);
-    let rep = w.missing_keys_for_with(&shapes(&keys), &is_training_only);
+    let w = with_policy(Weights::from_tensors(only_ds));
+    let rep = w.missing_keys_for(&shapes(&keys));
     assert!(rep.is_ok(), "{rep}");
 
     // both present and equal: no warning, twins neither applied nor unused
-    let w = Weights::from_tensors(equal);
+    let w = with_policy(Weights::from_tensors(equal));
     assert_eq!(build(&w, &reads), 0);
-    let rep = w.report(&is_training_only);
+    let rep = w.report();
     assert!(
         rep.alias_warnings.is_empty() && rep.unused.is_empty(),
         "{rep}"
@@ -292,15 +325,15 @@ fn norm3_and_downsample_1_are_aliases() {
     assert!(!rep.applied.iter().any(|k| k.contains(".norm3.")));
 
     // both present and different: a warning in the report, still ok
-    let w = Weights::from_tensors(full);
+    let w = with_policy(Weights::from_tensors(full));
     assert_eq!(build(&w, &reads), 0);
-    let rep = w.report(&is_training_only);
+    let rep = w.report();
     assert!(rep.is_ok() && rep.unused.is_empty(), "{rep}");
     assert_eq!(rep.alias_warnings.len(), 16, "{rep}");
     assert!(rep
         .to_string()
         .contains("warning: `cnet.layer2.0.downsample.1."));
-    let up_front = w.missing_keys_for_with(&shapes(&keys), &is_training_only);
+    let up_front = w.missing_keys_for(&shapes(&keys));
     assert_eq!(up_front.alias_warnings.len(), 16, "{up_front}");
 }
 
@@ -317,7 +350,7 @@ fn mixed_prefix_is_not_stripped() {
     assert!(w.contains("module.a.weight") && w.contains("b.weight"));
     // the half-prefixed key shows up as a suggestion
     assert!(w.get("a.weight", &[2]).is_err());
-    let rep = w.report(&|_| false);
+    let rep = w.report();
     assert_eq!(rep.suggestion("a.weight"), Some("module.a.weight"));
 
     // all prefixed, num_batches_tracked included: all stripped
@@ -598,7 +631,7 @@ fn batchnorm_params_via_path() {
     assert!(p.pp("bn").batchnorm(5).is_err());
     assert_eq!(p.get_opt("nothing", &[1]).unwrap(), None);
     assert!(p.contains("conv.weight"));
-    let rep = w.report(&|_| false);
+    let rep = w.report();
     assert_eq!(rep.applied.len(), 5);
     assert_eq!(rep.mismatched.len(), 1); // the batchnorm(5) attempt
 }

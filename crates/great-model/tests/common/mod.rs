@@ -1,7 +1,9 @@
 //! Shared helpers of the model tests: images, synth weights, the acceptance rule.
 #![allow(dead_code)]
 
-use great_model::{GreatIgev, IgevConfig, IGEV_KEYS};
+use great_model::{
+    load_synth, GreatIgev, IgevConfig, LoadOptions, ModelKind, RunConfig, StereoModel, IGEV_KEYS,
+};
 use great_tensor::Tensor;
 use great_weights::{synth::parse_key_list, Weights};
 use std::path::Path;
@@ -34,12 +36,25 @@ pub fn synth_igev(seed: u64) -> GreatIgev {
 }
 
 pub fn synth_igev_max_disp(seed: u64, max_disp: usize) -> GreatIgev {
-    let w = Weights::synth(&igev_keys(), seed);
+    let w = Weights::synth(&igev_keys(), seed).with_policy(great_model::keys::EXCITIVE_POLICY);
     let cfg = IgevConfig {
         max_disp,
         ..IgevConfig::default()
     };
     GreatIgev::load(&w, cfg).expect("model builds from synth weights")
+}
+
+/// `model` (a registry name) with synth-v1 weights of `seed`, through the registry.
+pub fn synth_model(model: &str, seed: u64, max_disp: usize) -> Box<dyn StereoModel> {
+    let kind = ModelKind::from_name(model).unwrap_or_else(|| panic!("{model}: not registered"));
+    let opts = LoadOptions {
+        model: Some(kind),
+        config: RunConfig { max_disp },
+        strict: true,
+    };
+    load_synth(seed, &opts)
+        .unwrap_or_else(|e| panic!("{model}: {e}"))
+        .model
 }
 
 /// mean, p99, max of |a - b|.

@@ -1,0 +1,115 @@
+//! The context network of the left image and what the update blocks make of it: the initial
+//! hidden states `tanh(cnet[i][0])` and per-level context, either through
+//! `context_zqr_convs` into the ConvGRU biases (cz, cr, cq; GREAT-IGEV, GREAT-RAFT) or
+//! channel-attended with a spatial attention map (GREAT-Selective's `cam` and `sam`).
+
+use crate::encoder::MultiBasicEncoder;
+use crate::layers::Conv2d;
+use crate::refiners::{ChannelAttention, SpatialAttention};
+use crate::trace::Trace;
+use crate::{ModelError, Result};
+use great_tensor::{ops, Tensor};
+use great_weights::WeightPath;
+
+fn three(v: Vec<Tensor>) -> Result<[Tensor; 3]> {
+    v.try_into()
+        .map_err(|_| ModelError::Input("the context network has three levels".into()))
+}
+
+/// `cnet` + `context_zqr_convs`.
+pub struct ZqrContext {
+    cnet: MultiBasicEncoder,
+    context_zqr_convs: Vec<Conv2d>,
+}
+
+/// Hidden states and ConvGRU context biases per level (1/4, 1/8, 1/16).
+pub struct ZqrContextOut {
+    pub net: [Tensor; 3],
+    /// Per level `[cz, cr, cq]`.
+    pub inp: Vec<Vec<Tensor>>,
+}
+
+impl ZqrContext {
+    /// From the model root, `c` channels per level (hidden = context = 128).
+    pub fn load(root: &WeightPath<'_>, c: usize) -> Result<Self> {
+        Ok(Self {
+            cnet: MultiBasicEncoder::load(&root.pp("cnet"), 2, c)?,
+            context_zqr_convs: (0..3)
+                .map(|i| {
+                    Conv2d::square(&root.pp("context_zqr_convs").pp(i), c, 3 * c, 3, 1, 1, true)
+                })
+                .collect::<Result<_>>()?,
+        })
+    }
+
+    /// # Shapes
+    /// the normalised left image `[1, 3, H, W]`
+    pub fn forward(&self, left: &Tensor, trace: &mut Trace) -> Result<ZqrContextOut> {
+        let cnet = self.cnet.forward(left)?;
+        let mut net = Vec::with_capacity(3);
+        let mut inp = Vec::with_capacity(3);
+        for (i, (level, conv)) in cnet.iter().zip(&self.context_zqr_convs).enumerate() {
+            trace.put(format!("cnet.{i}.0"), &level[0]);
+            trace.put(format!("cnet.{i}.1"), &level[1]);
+            net.push(ops::tanh(&level[0]));
+            let z = conv.forward(&ops::relu(&level[1]))?;
+            trace.put(format!("context_zqr_convs.{i}"), &z);
+            inp.push(ops::chunk(&z, 3, 1)?);
+        }
+        Ok(ZqrContextOut {
+            net: three(net)?,
+            inp,
+        })
+    }
+}
+
+/// `cnet` + `cam` (`ChannelAttentionEnhancement(128)`) + `sam` (`SpatialAttentionExtractor`).
+pub struct SelectiveContext {
+    cnet: MultiBasicEncoder,
+    cam: ChannelAttention,
+    sam: SpatialAttention,
+}
+
+/// Hidden states, context and its spatial attention per level (1/4, 1/8, 1/16).
+pub struct SelectiveContextOut {
+    pub net: [Tensor; 3],
+    /// `cam(x) * x`, x = relu(cnet[i][1]).
+    pub inp: [Tensor; 3],
+    /// `sam(inp[i])` `[1, 1, h, w]`.
+    pub attn: [Tensor; 3],
+}
+
+impl SelectiveContext {
+    pub fn load(root: &WeightPath<'_>, c: usize) -> Result<Self> {
+        Ok(Self {
+            cnet: MultiBasicEncoder::load(&root.pp("cnet"), 2, c)?,
+            cam: ChannelAttention::enhancement(&root.pp("cam"), c)?,
+            sam: SpatialAttention::load(&root.pp("sam").pp("samconv"))?,
+        })
+    }
+
+    /// # Shapes
+    /// the normalised left image `[1, 3, H, W]`
+    pub fn forward(&self, left: &Tensor, trace: &mut Trace) -> Result<SelectiveContextOut> {
+        let cnet = self.cnet.forward(left)?;
+        let (mut net, mut inp, mut attn) = (Vec::new(), Vec::new(), Vec::new());
+        for (i, level) in cnet.iter().enumerate() {
+            trace.put(format!("cnet.{i}.0"), &level[0]);
+            trace.put(format!("cnet.{i}.1"), &level[1]);
+            net.push(ops::tanh(&level[0]));
+            let mut x = ops::relu(&level[1]);
+            let a = self.cam.forward(&x)?;
+            ops::mul_(&mut x, &a)?;
+            trace.put(format!("inp.{i}"), &x);
+            let s = self.sam.forward(&x)?;
+            trace.put(format!("attn.{i}"), &s);
+            inp.push(x);
+            attn.push(s);
+        }
+        Ok(SelectiveContextOut {
+            net: three(net)?,
+            inp: three(inp)?,
+            attn: three(attn)?,
+        })
+    }
+}

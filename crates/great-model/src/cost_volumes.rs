@@ -1,0 +1,255 @@
+//! The matching stage every GREAT network runs on its 1/4 features (Spatial Attention by
+//! `AdaptiveGlobalRefiner`, Matching Attention by the `TransformerFeatureRefiner`), and the
+//! excitive attention volume of GREAT-IGEV and GREAT-Selective (`ExcitiveAttentionVolume`
+//! of cost_volumes.py: concat volume, Volume Attention hourglass, initial disparity).
+
+use crate::attention::TransformerBlock;
+use crate::layers::{Act, BasicConv, Conv2d, Conv3d, ConvKind, ConvSpec, DepthSlicedConv3d, Norm};
+use crate::refiners::{
+    AdaptiveGlobalRefiner, ExcitiveAttentionHourglassEncoder, GlobalAttentionFeatureRefiner,
+};
+use crate::trace::Trace;
+use crate::Result;
+use great_tensor::{ops, Tensor};
+use great_volume::{put_depth_slice, ConcatVolumeConv};
+use great_weights::WeightPath;
+
+/// `global_spatial_refiner` + `matching_pos` + `global_matching_refiner` (a
+/// `TransformerFeatureRefiner(c, 1, 4)`): both images are refined by the same
+/// `AdaptiveGlobalRefiner`, get the sine position embedding, and go through four
+/// bi-directional cross-attention blocks.
+pub struct MatchingAttention {
+    global_spatial_refiner: AdaptiveGlobalRefiner,
+    refinements: Vec<TransformerBlock>,
+}
+
+impl MatchingAttention {
+    /// `vb` is the module holding `global_spatial_refiner` and `global_matching_refiner`
+    /// (the model root in GREAT-RAFT, `excitive_attention_volume` in IGEV / Selective).
+    pub fn load(vb: &WeightPath<'_>, c: usize) -> Result<Self> {
+        Ok(Self {
+            global_spatial_refiner: AdaptiveGlobalRefiner::load(
+                &vb.pp("global_spatial_refiner"),
+                c,
+            )?,
+            refinements: (1..=4)
+                .map(|i| {
+                    TransformerBlock::load(
+                        &vb.pp("global_matching_refiner")
+                            .pp(format!("refinement_{i}")),
+                        c,
+                    )
+                })
+                .collect::<Result<_>>()?,
+        })
+    }
+
+    /// Trace names are `{name}.global_spatial_refiner`, `{name}.matching_pos`,
+    /// `{name}.global_matching_refiner.refinement_{i}` (`name` empty: no prefix).
+    ///
+    /// # Shapes
+    /// pair = cat([left, right], batch) `[2, C, H, W]` -> (match_left, match_right), each
+    /// `[1, C, H, W]`
+    pub fn forward(&self, pair: &Tensor, trace: &mut Trace, name: &str) -> Result<(Tensor, Tensor)> {
+        let n = |s: &str| {
+            if name.is_empty() {
+                s.to_string()
+            } else {
+                format!("{name}.{s}")
+            }
+        };
+        let mut m = self.global_spatial_refiner.forward(pair)?;
+        trace.put_pair(&n("global_spatial_refiner"), &m)?;
+        let (_, c, h, w) = m.dims4("MatchingAttention")?;
+        let pos = ops::sine_position_embedding(c, h, w)?;
+        trace.put(n("matching_pos"), &pos);
+        ops::add_(&mut m, &pos)?;
+        for (i, blk) in self.refinements.iter().enumerate() {
+            m = blk.forward(&m)?;
+            trace.put_pair(
+                &n(&format!("global_matching_refiner.refinement_{}", i + 1)),
+                &m,
+            )?;
+        }
+        let mut halves = ops::split(&m, &[1, 1], 0)?.into_iter();
+        match (halves.next(), halves.next()) {
+            (Some(l), Some(r)) => Ok((l, r)),
+            _ => Err(crate::ModelError::Input(
+                "matching attention needs a left/right pair".into(),
+            )),
+        }
+    }
+}
+
+/// sum over d of d * prob[d].
+///
+/// # Shapes
+/// `[N, D, H, W] -> [N, 1, H, W]`
+pub fn disparity_regression(prob: &Tensor) -> Result<Tensor> {
+    let (n, d, h, w) = prob.dims4("disparity_regression")?;
+    let hw = h * w;
+    let mut out = Tensor::zeros(&[n, 1, h, w]);
+    for b in 0..n {
+        for p in 0..hw {
+            let mut s = 0f32;
+            for di in 0..d {
+                s += prob.data()[(b * d + di) * hw + p] * di as f32;
+            }
+            out.data_mut()[b * hw + p] = s;
+        }
+    }
+    Ok(out)
+}
+
+/// What the excitive attention volume hands on: the matching features (for the local
+/// all-pairs volume), the aggregated volume and the initial disparity, all at 1/4.
+pub struct EavOut {
+    pub match_left: Tensor,
+    pub match_right: Tensor,
+    /// `[1, 8, D, H, W]`
+    pub volume: Tensor,
+    /// `[1, 1, H, W]`
+    pub init_disp: Tensor,
+}
+
+/// The excitive attention volume (`ExcitiveAttentionVolume(96, max_disp, 8)`).
+pub struct ExcitiveAttentionVolume {
+    matching: MatchingAttention,
+    global_context_refiner: GlobalAttentionFeatureRefiner,
+    cc_stem0: Conv3d,
+    /// 3x3x3 96 -> 48 (BatchNorm folded, LeakyReLU applied by the caller), by depth slices.
+    cc_stem1: DepthSlicedConv3d,
+    cc_stem1_channels: usize,
+    cc_stem2: BasicConv,
+    feat_stem0: BasicConv,
+    feat_stem1: Conv2d,
+    fuse_stem: BasicConv,
+    eav_agg: ExcitiveAttentionHourglassEncoder,
+    disparities: usize,
+}
+
+impl ExcitiveAttentionVolume {
+    /// `c` matching channels (96), `max_disp` at full resolution, `groups` volume channels (8).
+    pub fn load(vb: &WeightPath<'_>, c: usize, max_disp: usize, groups: usize) -> Result<Self> {
+        let cc = vb.pp("cc_stem");
+        let cc_stem0 = Conv3d::load(
+            &cc.pp(0).pp("conv"),
+            2 * c,
+            c,
+            (1, 3, 3),
+            (1, 1, 1),
+            (0, 1, 1),
+            false,
+        )?
+        .fold_bn(&cc.pp(0).pp("bn"))?;
+        Ok(Self {
+            matching: MatchingAttention::load(vb, c)?,
+            global_context_refiner: GlobalAttentionFeatureRefiner::load(
+                &vb.pp("global_context_refiner"),
+                groups,
+            )?,
+            cc_stem0,
+            cc_stem1: DepthSlicedConv3d::from_conv3d(
+                &Conv3d::load(
+                    &cc.pp(1).pp("conv"),
+                    c,
+                    c / 2,
+                    (3, 3, 3),
+                    (1, 1, 1),
+                    (1, 1, 1),
+                    false,
+                )?
+                .fold_bn(&cc.pp(1).pp("bn"))?,
+            )?,
+            cc_stem1_channels: c / 2,
+            cc_stem2: BasicConv::bn3d(&cc.pp(2), c / 2, groups, ConvSpec::cube(3, 1, 1))?,
+            feat_stem0: BasicConv::bn2d(&vb.pp("feat_stem").pp(0), groups, groups, 3, 1, 1)?,
+            feat_stem1: Conv2d::square(&vb.pp("feat_stem").pp(1), groups, groups, 1, 1, 0, false)?,
+            fuse_stem: BasicConv::load(
+                &vb.pp("fuse_stem"),
+                groups,
+                groups,
+                ConvKind::Conv3d,
+                ConvSpec {
+                    k: (1, 5, 5),
+                    stride: (1, 1, 1),
+                    padding: (0, 2, 2),
+                },
+                Norm::Batch,
+                true,
+            )?,
+            eav_agg: ExcitiveAttentionHourglassEncoder::load(&vb.pp("eav_agg"), groups)?,
+            disparities: max_disp / 4,
+        })
+    }
+
+    /// # Shapes
+    /// feat0_pair: the left/right 1/4 features on the batch axis `[2, 96, H/4, W/4]`;
+    /// `left_feats` the left features at 1/4 .. 1/32.
+    pub fn forward(
+        &self,
+        feat0_pair: &Tensor,
+        left_feats: &[Tensor],
+        trace: &mut Trace,
+    ) -> Result<EavOut> {
+        let (match_left, match_right) = self.matching.forward(feat0_pair, trace, "eav")?;
+        trace.lap("matching attention");
+        let ctx = self.global_context_refiner.forward(left_feats, trace)?;
+        trace.lap("context attention");
+        for (i, t) in ctx.iter().enumerate() {
+            trace.put(format!("eav.context_left.{i}"), t);
+        }
+
+        // cc_stem.0 (factorised, one disparity slice at a time) feeds cc_stem.1 slice by
+        // slice: neither the 192-channel concat volume nor the 96-channel first stem
+        // output is ever built.
+        let d = self.disparities;
+        let stem0 = ConcatVolumeConv::new(
+            &match_left,
+            &match_right,
+            self.cc_stem0.weight(),
+            self.cc_stem0.bias(),
+            d,
+        )?;
+        let (_, _, h, w) = match_left.dims4("cc_stem")?;
+        let mut cc1 = Tensor::zeros(&[1, self.cc_stem1_channels, d, h, w]);
+        self.cc_stem1.forward_slices(
+            d,
+            |di| {
+                let mut s = stem0.slice(di)?;
+                Act::Leaky.apply_(&mut s);
+                Ok(s)
+            },
+            |di, mut y| {
+                Act::Leaky.apply_(&mut y);
+                Ok(put_depth_slice(&mut cc1, di, &y)?)
+            },
+        )?;
+        drop(stem0);
+        let cc = self.cc_stem2.forward(&cc1)?;
+        drop(cc1);
+        trace.put("eav.cc_stem", &cc);
+        let fv = self
+            .feat_stem1
+            .forward(&self.feat_stem0.forward(&ctx[0])?)?;
+        trace.put("eav.feat_stem", &fv);
+        let fv = fv.unsqueeze(2)?;
+        let cfc = self.fuse_stem.forward(&ops::mul(&fv, &cc)?)?;
+        trace.put("eav.fuse_stem", &cfc);
+        trace.lap("cost volume stems");
+        let (volume, prob) = self.eav_agg.forward(&cfc, &ctx, trace)?;
+        trace.put("eav.agg.out.0", &volume);
+        trace.put("eav.agg.out.1", &prob);
+        let init_disp = disparity_regression(&prob)?;
+        trace.put("eav.out.0", &match_left);
+        trace.put("eav.out.1", &match_right);
+        trace.put("eav.out.2", &volume);
+        trace.put("eav.out.3", &init_disp);
+        Ok(EavOut {
+            match_left,
+            match_right,
+            volume,
+            init_disp,
+        })
+    }
+}

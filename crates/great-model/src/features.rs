@@ -1,0 +1,100 @@
+//! What GREAT-IGEV and GREAT-Selective compute before their GRU iterations, and the same
+//! top-level module names in both (`feature`, `stem_2`, `stem_4`,
+//! `excitive_attention_volume`): the MobileNetV2 feature pyramid with the image stems, then
+//! the excitive attention volume on it.
+
+use crate::cost_volumes::{EavOut, ExcitiveAttentionVolume};
+use crate::layers::{BasicConv, Conv2d, IN_EPS};
+use crate::mobilenet::Mobilenetv2Encoder;
+use crate::trace::Trace;
+use crate::Result;
+use great_tensor::{ops, Tensor};
+use great_weights::WeightPath;
+
+/// `stem_2` / `stem_4`: BasicConvIN (stride 2) -> conv 3x3 -> InstanceNorm -> ReLU.
+struct Stem(BasicConv, Conv2d);
+
+impl Stem {
+    fn load(vb: &WeightPath<'_>, cin: usize, cout: usize) -> Result<Self> {
+        Ok(Self(
+            BasicConv::in2d(&vb.pp(0), cin, cout, 3, 2, 1)?,
+            Conv2d::square(&vb.pp(1), cout, cout, 3, 1, 1, false)?,
+        ))
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut y = self.1.forward(&self.0.forward(x)?)?;
+        ops::instance_norm_(&mut y, IN_EPS)?;
+        ops::relu_(&mut y);
+        Ok(y)
+    }
+}
+
+/// The excitive volume and what the update loop needs besides it.
+pub struct ExcitiveOut {
+    pub eav: EavOut,
+    /// The left image's `stem_2x` `[1, 32, H/2, W/2]`, for the context upsampling.
+    pub stem_2x_left: Tensor,
+}
+
+/// `feature` + `stem_2` + `stem_4` + `excitive_attention_volume(96, max_disp, 8)`.
+pub struct ExcitiveFeatures {
+    feature: Mobilenetv2Encoder,
+    stem_2: Stem,
+    stem_4: Stem,
+    excitive_attention_volume: ExcitiveAttentionVolume,
+}
+
+impl ExcitiveFeatures {
+    /// From the model root.
+    pub fn load(root: &WeightPath<'_>, max_disp: usize) -> Result<Self> {
+        Ok(Self {
+            feature: Mobilenetv2Encoder::load(&root.pp("feature"))?,
+            stem_2: Stem::load(&root.pp("stem_2"), 3, 32)?,
+            stem_4: Stem::load(&root.pp("stem_4"), 32, 48)?,
+            excitive_attention_volume: ExcitiveAttentionVolume::load(
+                &root.pp("excitive_attention_volume"),
+                96,
+                max_disp,
+                8,
+            )?,
+        })
+    }
+
+    /// Left and right run as one batch of two through the trunk and the stems (every op
+    /// there is per sample).
+    ///
+    /// # Shapes
+    /// pair: the normalised left and right images on the batch axis `[2, 3, H, W]`
+    pub fn forward(&self, pair: &Tensor, trace: &mut Trace) -> Result<ExcitiveOut> {
+        let feats = self.feature.forward(pair, trace)?;
+        let stem_2x = self.stem_2.forward(pair)?;
+        let stem_4x = self.stem_4.forward(&stem_2x)?;
+        trace.put_pair("stem_2x", &stem_2x)?;
+        trace.put_pair("stem_4x", &stem_4x)?;
+        let mut left_feats = Vec::with_capacity(4);
+        for (i, f) in feats.iter().enumerate() {
+            trace.put_pair(&format!("feature.{i}"), f)?;
+            let mut halves = ops::split(f, &[1, 1], 0)?.into_iter();
+            let (Some(l), Some(r)) = (halves.next(), halves.next()) else {
+                return Err(crate::ModelError::Input(
+                    "feature pyramid needs a left/right pair".into(),
+                ));
+            };
+            trace.put(format!("feature.left.{i}"), &l);
+            trace.put(format!("feature.right.{i}"), &r);
+            left_feats.push(l);
+        }
+        let feat0_pair = ops::cat(&[&feats[0], &stem_4x], 1)?;
+        left_feats[0] = ops::narrow(&feat0_pair, 0, 0, 1)?;
+        let stem_2x_left = ops::narrow(&stem_2x, 0, 0, 1)?;
+        drop(feats);
+        trace.lap("features");
+
+        let eav = self
+            .excitive_attention_volume
+            .forward(&feat0_pair, &left_feats, trace)?;
+        trace.lap("excitive hourglass");
+        Ok(ExcitiveOut { eav, stem_2x_left })
+    }
+}

@@ -1,0 +1,184 @@
+//! GREAT-RAFT (`GREATStereo` of models/great_stereo/great_raft_stereo.py) in test mode:
+//! RAFT-Stereo with GREAT's Spatial and Matching Attention on its 1/4 matching features
+//! (`global_spatial_refiner`, `global_matching_refiner`), RAFT's 1-D all-pairs correlation
+//! pyramid, the 3-level ConvGRU update block with context biases, and convex upsampling.
+
+use crate::context::ZqrContext;
+use crate::cost_volumes::MatchingAttention;
+use crate::encoder::BasicEncoder;
+use crate::keys::{RAFT_KEYS, RAFT_POLICY};
+use crate::layers::Norm;
+use crate::registry::{check_padded, normalize_image, Network, RunConfig, StereoModel, StereoOutput};
+use crate::trace::Trace;
+use crate::update::BasicRaftMultiUpdateBlock;
+use crate::upsample::convex_upsample;
+use crate::Result;
+use great_tensor::{ops, Tensor};
+use great_volume::CorrPyramid;
+use great_weights::Weights;
+
+/// The registry entry.
+pub const NETWORK: Network = Network {
+    name: "great-raft",
+    official: "models/great_stereo/great_raft_stereo.py",
+    keys: RAFT_KEYS,
+    policy: RAFT_POLICY,
+    build: |w, cfg| Ok(Box::new(GreatRaft::load(w, RaftConfig::from_run(cfg))?)),
+};
+
+/// Hyper-parameters of the official evaluator (great_raft_evaluator.sh).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RaftConfig {
+    pub cv_radius: usize,
+    /// Correlation levels read by the lookup (`cv_levels`; one more is built).
+    pub cv_levels: usize,
+    /// hidden = context channels at every GRU level.
+    pub channels: usize,
+    /// Matching feature channels (`BasicEncoder(out_channels=96)`).
+    pub feature_channels: usize,
+}
+
+impl Default for RaftConfig {
+    fn default() -> Self {
+        Self {
+            cv_radius: 4,
+            cv_levels: 4,
+            channels: 128,
+            feature_channels: 96,
+        }
+    }
+}
+
+impl RaftConfig {
+    /// The evaluator's values; GREAT-RAFT has no disparity range (max_disp only enters its
+    /// training loss), so the run's max_disp does not change the network.
+    pub fn from_run(_run: &RunConfig) -> Self {
+        Self::default()
+    }
+}
+
+/// Upsampling factor 2^n_downsample (n_downsample = 2).
+const FACTOR: usize = 4;
+
+/// GREAT-RAFT with its weights loaded (BatchNorm of the context network folded).
+pub struct GreatRaft {
+    cfg: RaftConfig,
+    context: ZqrContext,
+    fnet: BasicEncoder,
+    matching: MatchingAttention,
+    update_block: BasicRaftMultiUpdateBlock,
+}
+
+impl GreatRaft {
+    /// Builds the network from `weights` (keys without `module.`).
+    pub fn load(weights: &Weights, cfg: RaftConfig) -> Result<Self> {
+        let vb = weights.pp("");
+        let c = cfg.channels;
+        Ok(Self {
+            cfg,
+            context: ZqrContext::load(&vb, c)?,
+            fnet: BasicEncoder::load(&vb.pp("fnet"), cfg.feature_channels, Norm::Instance)?,
+            matching: MatchingAttention::load(&vb, cfg.feature_channels)?,
+            update_block: BasicRaftMultiUpdateBlock::load(
+                &vb.pp("update_block"),
+                c,
+                cfg.cv_levels * (2 * cfg.cv_radius + 1),
+                FACTOR,
+            )?,
+        })
+    }
+
+    pub fn config(&self) -> RaftConfig {
+        self.cfg
+    }
+}
+
+impl StereoModel for GreatRaft {
+    fn forward_padded(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        iters: usize,
+        trace: &mut Trace,
+    ) -> Result<StereoOutput> {
+        check_padded(left, right, iters)?;
+        let x = normalize_image(left);
+        let ctx = self.context.forward(&x, trace)?;
+        let (mut net, inp) = (ctx.net, ctx.inp);
+        trace.lap("context network");
+
+        // fnet runs on [left, right] as one batch upstream; every op in it is per sample,
+        // so the images go one at a time (its full-resolution maps are 64 x H x W each).
+        let fl = self.fnet.forward(&x)?;
+        drop(x);
+        let fr = self.fnet.forward(&normalize_image(right))?;
+        let pair = ops::cat(&[&fl, &fr], 0)?;
+        drop((fl, fr));
+        trace.put_pair("fnet", &pair)?;
+        trace.lap("features");
+        let (match_left, match_right) = self.matching.forward(&pair, trace, "")?;
+        drop(pair);
+        trace.lap("matching attention");
+
+        let corr = CorrPyramid::new(
+            &match_left,
+            &match_right,
+            self.cfg.cv_levels,
+            self.cfg.cv_radius,
+        )?;
+        drop((match_left, match_right));
+        if trace.enabled() {
+            for (i, t) in corr.levels().iter().enumerate() {
+                trace.put(format!("cv.cost_volume_pyramid.{i}"), t);
+            }
+        }
+        let (_, _, h, w) = net[0].dims4("GreatRaft")?;
+        // coords0 / coords1 x (absolute columns); their y halves stay equal, since
+        // delta_flow[:, 1] is forced to 0, so the flow's y channel is exactly 0.
+        let coords0 = Tensor::from_fn(&[1, 1, h, w], |i| (i % w) as f32);
+        let mut coords1 = coords0.clone();
+        for it in 0..iters {
+            let name = format!("gru_iter{it}");
+            let first = it == 0;
+            let cv = corr.lookup(&coords1)?;
+            let flow_x = ops::sub(&coords1, &coords0)?;
+            let flow = ops::cat(&[&flow_x, &Tensor::zeros(&[1, 1, h, w])], 1)?;
+            if first {
+                trace.put(format!("{name}.coords1"), &coords1);
+                trace.put(format!("{name}.geo_feat"), &cv);
+                trace.put(format!("{name}.flow_in"), &flow);
+            }
+            let mut sub = Trace::off();
+            let t = if first { &mut *trace } else { &mut sub };
+            let delta = self
+                .update_block
+                .forward(&mut net, &inp, &cv, &flow, t, &name)?;
+            // delta_flow[:, 1] = 0; coords1 = coords1 + delta_flow.
+            let delta_x = ops::narrow(&delta, 1, 0, 1)?;
+            ops::add_(&mut coords1, &delta_x)?;
+            if first {
+                for (i, n) in net.iter().enumerate() {
+                    trace.put(format!("{name}.update_block.0.{i}"), n);
+                }
+                trace.put_with(format!("{name}.update_block.1"), || {
+                    self.update_block.mask(&net[0]).ok()
+                });
+                trace.put(format!("{name}.update_block.2"), &delta);
+            }
+        }
+        let flow_x = ops::sub(&coords1, &coords0)?;
+        let mask = self.update_block.mask(&net[0])?;
+        trace.lap("GRU iterations");
+        // Convex upsampling is per channel: the x channel alone gives flow_up[:, :1].
+        let up = convex_upsample(&flow_x, &mask, FACTOR)?;
+        let disparity = up.map(|v| -v);
+        trace.lap("upsampling");
+        if iters == 1 {
+            trace.put("gru_iter0.flow_up", &up);
+        }
+        Ok(StereoOutput {
+            disparity,
+            low_res: flow_x,
+        })
+    }
+}

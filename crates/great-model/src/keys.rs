@@ -1,0 +1,84 @@
+//! The official checkpoint format of the GREAT-Stereo networks: their key lists and the key
+//! policy (which keys are one module registered twice, which are training-only).
+//!
+//! The lists live in this crate (`crates/great-model/keys/*.txt`, byte-identical copies of
+//! the reference key lists; `tests/registry.rs` checks them against `testdata/keys`). Each
+//! line is `key<TAB>[shape]<TAB>dtype`, keys without the `module.` prefix of DataParallel
+//! checkpoints.
+
+use great_weights::synth::parse_key_list;
+use great_weights::KeyPolicy;
+
+/// Every key of the official GREAT-IGEV state dict (1263).
+pub const IGEV_KEYS: &str = include_str!("../keys/great_igev.txt");
+/// Every key of the official GREAT-RAFT state dict (443).
+pub const RAFT_KEYS: &str = include_str!("../keys/great_raft.txt");
+/// Every key of the official GREAT-Selective state dict (1278).
+pub const SELECTIVE_KEYS: &str = include_str!("../keys/great_selective.txt");
+
+/// `(key, shape)` of a key list in the format above. The embedded lists are checked by the
+/// tests, so a parse failure here is a broken build, reported as an empty list's error.
+pub fn key_shapes(list: &str) -> crate::Result<Vec<(String, Vec<usize>)>> {
+    Ok(parse_key_list(list)?
+        .into_iter()
+        .map(|(k, s, _)| (k, s))
+        .collect())
+}
+
+/// `X.norm3.S` <-> `X.downsample.1.S`: in every `ResidualBlock` with a downsample, the
+/// official code registers its third norm twice (as `norm3` and inside the `downsample`
+/// Sequential), so a checkpoint holds both keys with equal values. The model reads
+/// `downsample.1`; either key satisfies it.
+pub fn residual_norm3_alias(key: &str) -> Option<String> {
+    let parts: Vec<&str> = key.split('.').collect();
+    for i in 0..parts.len() {
+        if parts[i] == "downsample" && parts.get(i + 1) == Some(&"1") && i + 2 < parts.len() {
+            let mut out: Vec<&str> = parts[..i].to_vec();
+            out.push("norm3");
+            out.extend_from_slice(&parts[i + 2..]);
+            return Some(out.join("."));
+        }
+        if parts[i] == "norm3" && i + 1 < parts.len() {
+            let mut out: Vec<&str> = parts[..i].to_vec();
+            out.extend(["downsample", "1"]);
+            out.extend_from_slice(&parts[i + 1..]);
+            return Some(out.join("."));
+        }
+    }
+    None
+}
+
+/// A `norm3` twin (read through its `downsample.1` alias) or a BatchNorm step counter.
+fn shared_optional(key: &str) -> bool {
+    key.contains(".norm3.") || key.ends_with("num_batches_tracked")
+}
+
+/// GREAT-IGEV / GREAT-Selective keys the test-mode graph does not read: the training-only
+/// upsampling heads `spx`, `spx_2`, `spx_4` (not `spx_gru` / `spx_2_gru`, which inference
+/// uses), and the BatchNorm of the hourglass' `conv1_up` (a `BasicConv(bn=False)` whose
+/// BatchNorm module exists but is never called).
+pub fn excitive_optional_key(key: &str) -> bool {
+    shared_optional(key)
+        || ["spx.", "spx_2.", "spx_4."]
+            .iter()
+            .any(|p| key.starts_with(p))
+        || key.contains("conv1_up.bn.")
+}
+
+/// GREAT-RAFT keys the test-mode graph does not read: only the `norm3` twins of its context
+/// network (its feature network uses InstanceNorm, which has no keys).
+pub fn raft_optional_key(key: &str) -> bool {
+    shared_optional(key)
+}
+
+/// The key policy of GREAT-IGEV and GREAT-Selective checkpoints.
+pub const EXCITIVE_POLICY: KeyPolicy = KeyPolicy {
+    alias: residual_norm3_alias,
+    optional: excitive_optional_key,
+};
+
+/// The key policy of GREAT-RAFT checkpoints.
+pub const RAFT_POLICY: KeyPolicy = KeyPolicy {
+    alias: residual_norm3_alias,
+    optional: raft_optional_key,
+};

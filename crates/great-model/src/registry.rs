@@ -1,0 +1,349 @@
+//! One entry point for every network: the registry turns "these checkpoint keys" into "a
+//! loaded network that infers on a pair" (timm's registry, candle-transformers' one file per
+//! model). The binary asks [`load_model`] for the model in a checkpoint and calls
+//! [`StereoModel::infer`]; it knows no network by type.
+//!
+//! A network is one file that defines a [`Network`] (name, official module, key list, key
+//! policy, constructor) and one line in [`NETWORKS`].
+
+use crate::keys::key_shapes;
+use crate::padder::InputPadder;
+use crate::trace::Trace;
+use crate::{great_igev, great_raft, great_selective, ModelError, Result};
+use great_tensor::Tensor;
+use great_weights::{KeyPolicy, LoadReport, Weights};
+use std::fmt;
+
+/// Smallest image side accepted. Inputs are padded to a multiple of 32 (the 1/32 level of
+/// the feature pyramid must exist); below 16 pixels more than half of the padded image
+/// would be replicated border, and the result would say little about the input.
+pub const MIN_INPUT_SIDE: usize = 16;
+
+/// Inputs are padded to a multiple of this (`InputPadder(divis_by=32)`).
+pub const PAD_MULTIPLE: usize = 32;
+
+/// Options of a run that are not in the checkpoint.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RunConfig {
+    /// Maximum disparity at full resolution (GREAT-IGEV / -Selective: the excitive volume
+    /// has max_disp / 4 levels; GREAT-RAFT has no disparity range and ignores it).
+    pub max_disp: usize,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self { max_disp: 192 }
+    }
+}
+
+/// Output of one forward, in the official test mode.
+#[derive(Debug, Clone)]
+pub struct StereoOutput {
+    /// Disparity `[1, 1, H, W]` (after [`StereoModel::infer`]: at the input size, padding
+    /// cropped; after [`StereoModel::forward_padded`]: at the padded size).
+    pub disparity: Tensor,
+    /// The official forward's first test-mode output, at 1/4 of the padded size
+    /// `[1, 1, H/4, W/4]`: GREAT-IGEV's / -Selective's initial disparity (before any GRU
+    /// iteration), GREAT-RAFT's final low-resolution x-flow (minus the disparity).
+    pub low_res: Tensor,
+}
+
+/// A loaded GREAT-Stereo network.
+pub trait StereoModel: Send + Sync {
+    /// The network on inputs already padded to multiples of [`PAD_MULTIPLE`], values
+    /// 0..255 `[1, 3, H, W]`, `iters` >= 1 GRU iterations.
+    fn forward_padded(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        iters: usize,
+        trace: &mut Trace,
+    ) -> Result<StereoOutput>;
+
+    /// Full inference on one pair of images `[1, 3, H, W]` with values 0..255: checks the
+    /// pair, pads to a multiple of 32 (replicate, centred), runs `iters` GRU iterations and
+    /// crops back.
+    fn infer(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        iters: usize,
+        trace: &mut Trace,
+    ) -> Result<StereoOutput> {
+        let padder = check_pair(left, right, iters)?;
+        let l = padder.pad(left)?;
+        let r = padder.pad(right)?;
+        let out = self.forward_padded(&l, &r, iters, trace)?;
+        Ok(StereoOutput {
+            disparity: padder.unpad(&out.disparity)?,
+            low_res: out.low_res,
+        })
+    }
+}
+
+/// Checks a stereo pair and an iteration count the way every network needs them; returns
+/// the padder for the pair's size.
+pub fn check_pair(left: &Tensor, right: &Tensor, iters: usize) -> Result<InputPadder> {
+    let (n, c, h, w) = left.dims4("infer")?;
+    if left.shape() != right.shape() {
+        return Err(ModelError::Input(format!(
+            "left is {}x{} but right is {}x{}: a stereo pair must have equal sizes",
+            w,
+            h,
+            right.shape().get(3).copied().unwrap_or(0),
+            right.shape().get(2).copied().unwrap_or(0)
+        )));
+    }
+    if n != 1 || c != 3 {
+        return Err(ModelError::Input(format!(
+            "expected one RGB image [1, 3, H, W], got {:?}",
+            left.shape()
+        )));
+    }
+    check_iters(iters)?;
+    if h < MIN_INPUT_SIDE || w < MIN_INPUT_SIDE {
+        return Err(ModelError::Input(format!(
+            "images of {w}x{h} are too small: at least {MIN_INPUT_SIDE}x{MIN_INPUT_SIDE} pixels are needed"
+        )));
+    }
+    Ok(InputPadder::new(h, w, PAD_MULTIPLE))
+}
+
+/// Iteration counts below 1 are refused (the output is the last iteration's upsampling).
+pub fn check_iters(iters: usize) -> Result<()> {
+    if iters == 0 {
+        return Err(ModelError::Input("iterations must be at least 1".into()));
+    }
+    Ok(())
+}
+
+/// Checks padded inputs for [`StereoModel::forward_padded`].
+pub fn check_padded(left: &Tensor, right: &Tensor, iters: usize) -> Result<()> {
+    let (n, c, h, w) = left.dims4("forward_padded")?;
+    if left.shape() != right.shape() || n != 1 || c != 3 {
+        return Err(ModelError::Input(format!(
+            "forward_padded needs two [1, 3, H, W] images of one size, got {:?} and {:?}",
+            left.shape(),
+            right.shape()
+        )));
+    }
+    if h == 0 || w == 0 || h % PAD_MULTIPLE != 0 || w % PAD_MULTIPLE != 0 {
+        return Err(ModelError::Input(format!(
+            "forward_padded needs sizes that are positive multiples of {PAD_MULTIPLE}, got {w}x{h}"
+        )));
+    }
+    check_iters(iters)
+}
+
+/// `2 * (x / 255) - 1`, the input normalisation of every GREAT network.
+pub fn normalize_image(x: &Tensor) -> Tensor {
+    x.map(|v| 2.0 * (v / 255.0) - 1.0)
+}
+
+/// One network of the registry.
+pub struct Network {
+    /// Command-line name (`great-igev`).
+    pub name: &'static str,
+    /// The official model file it mirrors (in JarvisLee0423/GREAT-Stereo).
+    pub official: &'static str,
+    /// Every key of the official state dict (`key<TAB>[shape]<TAB>dtype` per line).
+    pub keys: &'static str,
+    /// Its aliases and training-only keys.
+    pub policy: KeyPolicy,
+    /// Builds the network from weights read under `policy`.
+    pub build: fn(&Weights, &RunConfig) -> Result<Box<dyn StereoModel>>,
+}
+
+/// Every network great-infer runs. A new network is a file defining its [`Network`] and
+/// one line here.
+pub static NETWORKS: &[Network] = &[
+    great_igev::NETWORK,
+    great_raft::NETWORK,
+    great_selective::NETWORK,
+];
+
+/// A network of the registry, by reference (cheap to copy, compared by name).
+#[derive(Clone, Copy)]
+pub struct ModelKind(&'static Network);
+
+impl PartialEq for ModelKind {
+    fn eq(&self, other: &Self) -> bool {
+        self.0.name == other.0.name
+    }
+}
+
+impl Eq for ModelKind {}
+
+impl fmt::Debug for ModelKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "ModelKind({})", self.0.name)
+    }
+}
+
+impl fmt::Display for ModelKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.0.name)
+    }
+}
+
+impl Default for ModelKind {
+    /// The first network of the registry (GREAT-IGEV).
+    fn default() -> Self {
+        ModelKind(&NETWORKS[0])
+    }
+}
+
+/// Below this share of common keys (Jaccard index of key sets) a checkpoint is not taken
+/// for a network at all.
+const DETECT_MIN_OVERLAP: f64 = 0.5;
+
+impl ModelKind {
+    /// Every network, in registry order.
+    pub fn all() -> impl Iterator<Item = ModelKind> {
+        NETWORKS.iter().map(ModelKind)
+    }
+
+    /// Every command-line name, in registry order.
+    pub fn names() -> Vec<&'static str> {
+        NETWORKS.iter().map(|n| n.name).collect()
+    }
+
+    /// The command-line name (`great-igev`, ...).
+    pub fn name(self) -> &'static str {
+        self.0.name
+    }
+
+    /// By command-line name; case and `_` / `-` do not matter.
+    pub fn from_name(s: &str) -> Option<Self> {
+        let s = s.to_ascii_lowercase().replace('_', "-");
+        Self::all().find(|k| k.name() == s)
+    }
+
+    /// The registry entry.
+    pub fn network(self) -> &'static Network {
+        self.0
+    }
+
+    /// The official key list (`key<TAB>[shape]<TAB>dtype` per line).
+    pub fn key_list(self) -> &'static str {
+        self.0.keys
+    }
+
+    /// The key policy of this network's checkpoints.
+    pub fn policy(self) -> KeyPolicy {
+        self.0.policy
+    }
+
+    /// The network whose official key set is closest to `keys` (without `module.`), by the
+    /// Jaccard index of the two sets; `None` when none shares at least half. A checkpoint
+    /// with a few keys missing or renamed is still recognised, so its load can name them.
+    pub fn detect<'a>(keys: impl IntoIterator<Item = &'a str>) -> Option<Self> {
+        let file: std::collections::BTreeSet<&str> = keys.into_iter().collect();
+        let mut best: Option<(f64, ModelKind)> = None;
+        for kind in Self::all() {
+            let own: std::collections::BTreeSet<&str> = kind
+                .key_list()
+                .lines()
+                .filter_map(|l| l.split('\t').next())
+                .filter(|k| !k.is_empty())
+                .collect();
+            let common = own.intersection(&file).count();
+            let union = own.len() + file.len() - common;
+            let score = if union == 0 {
+                0.0
+            } else {
+                common as f64 / union as f64
+            };
+            if best.map_or(true, |(s, _)| score > s) {
+                best = Some((score, kind));
+            }
+        }
+        best.filter(|(s, _)| *s >= DETECT_MIN_OVERLAP)
+            .map(|(_, k)| k)
+    }
+
+    /// synth-v1 weights (seed `seed`) for this network's key list, under its key policy.
+    pub fn synth_weights(self, seed: u64) -> Result<Weights> {
+        Ok(Weights::synth(&key_shapes(self.key_list())?, seed).with_policy(self.policy()))
+    }
+}
+
+/// How to load a checkpoint.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct LoadOptions {
+    /// The network asked for; `None`: told from the keys.
+    pub model: Option<ModelKind>,
+    pub config: RunConfig,
+    /// Fail on checkpoint keys the network does not use (otherwise they are listed in the
+    /// report's `unused` and the caller warns).
+    pub strict: bool,
+}
+
+/// A network built from a checkpoint, with the report of the load.
+pub struct LoadedModel {
+    pub kind: ModelKind,
+    pub model: Box<dyn StereoModel>,
+    /// Applied, unused and training-only keys, alias warnings.
+    pub report: LoadReport,
+}
+
+impl fmt::Debug for LoadedModel {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("LoadedModel")
+            .field("kind", &self.kind)
+            .field("report", &self.report)
+            .finish_non_exhaustive()
+    }
+}
+
+/// The model in this checkpoint: tells the network from the keys (or checks the one asked
+/// for against them), checks the whole key list up front so every missing or mis-shaped
+/// key is named at once, builds the network (BatchNorm folded; the weights are dropped
+/// after), and checks the load report (unused keys fail under `strict`).
+pub fn load_model(mut weights: Weights, opts: &LoadOptions) -> Result<LoadedModel> {
+    let source = weights.source().to_string();
+    let detected = ModelKind::detect(weights.keys());
+    let kind = match (opts.model, detected) {
+        (Some(r), Some(d)) if r != d => {
+            return Err(ModelError::WrongModel {
+                source_name: source,
+                requested: r.name(),
+                detected: d.name(),
+            })
+        }
+        (Some(r), _) => r,
+        (None, Some(d)) => d,
+        (None, None) => return Err(ModelError::UnknownModel { source_name: source }),
+    };
+    weights.set_policy(kind.policy());
+    let expected = key_shapes(kind.key_list())?;
+    let pre = weights.missing_keys_for(&expected);
+    if !pre.is_ok() {
+        return Err(ModelError::Incomplete {
+            source_name: source,
+            model: kind.name(),
+            report: Box::new(pre),
+        });
+    }
+    let model = (kind.network().build)(&weights, &opts.config)?;
+    let report = weights.report();
+    report.check(opts.strict)?;
+    Ok(LoadedModel {
+        kind,
+        model,
+        report,
+    })
+}
+
+/// [`load_model`] of synth-v1 weights: `opts.model` (or the first network) filled with
+/// seed `seed`.
+pub fn load_synth(seed: u64, opts: &LoadOptions) -> Result<LoadedModel> {
+    let kind = opts.model.unwrap_or_default();
+    load_model(
+        kind.synth_weights(seed)?,
+        &LoadOptions {
+            model: Some(kind),
+            ..*opts
+        },
+    )
+}
