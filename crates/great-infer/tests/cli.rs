@@ -566,15 +566,8 @@ fn weights_of_another_model() {
         w.as_os_str(),
     ]));
     let (l, r) = pair("crop64x128");
-    assert_run_fails(
-        w.to_str().unwrap(),
-        &l,
-        &r,
-        &out,
-        &[],
-        &["raft.safetensors", "great-raft", "not supported"],
-    );
-    // Asking for IGEV explicitly names what the file holds instead.
+    // Asking for IGEV explicitly names what the file holds instead (without --model, the
+    // RAFT file runs as GREAT-RAFT: crates/great-model/tests/registry.rs).
     assert_run_fails(
         w.to_str().unwrap(),
         &l,

@@ -1,0 +1,284 @@
+//! The registry: key lists, detection from the keys (with and without `module.`), the key
+//! policy of each network, and every way a checkpoint can fail to fit: a specific, typed
+//! error naming the file and the keys.
+use great_model::keys::{self, key_shapes};
+use great_model::{load_model, LoadOptions, ModelError, ModelKind, RunConfig, NETWORKS};
+use great_tensor::testing::testdata;
+use great_tensor::Tensor;
+use great_weights::synth::{parse_key_list, synth_tensor};
+use great_weights::{write_synth_file, WeightError, Weights};
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+fn kind(name: &str) -> ModelKind {
+    ModelKind::from_name(name).unwrap()
+}
+
+/// A file under the system temp dir, removed on drop.
+struct TempFile(PathBuf);
+impl TempFile {
+    fn new(name: &str) -> Self {
+        let p = std::env::temp_dir().join(format!("great-model-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_file(&p);
+        Self(p)
+    }
+}
+impl Drop for TempFile {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
+}
+
+/// synth-v1 tensors of `model`'s float keys (step counters left out), as in memory.
+fn synth_map(model: &str, seed: u64) -> HashMap<String, Tensor> {
+    key_shapes(kind(model).key_list())
+        .unwrap()
+        .into_iter()
+        .filter(|(k, _)| !k.ends_with("num_batches_tracked"))
+        .map(|(k, s)| {
+            let v = synth_tensor(&k, &s, seed);
+            let t = Tensor::new(&s, v).unwrap();
+            (k, t)
+        })
+        .collect()
+}
+
+fn opts(model: Option<&str>, strict: bool) -> LoadOptions {
+    LoadOptions {
+        model: model.map(kind),
+        config: RunConfig::default(),
+        strict,
+    }
+}
+
+#[test]
+fn registry_lists_the_three_networks() {
+    assert_eq!(
+        ModelKind::names(),
+        ["great-igev", "great-raft", "great-selective"]
+    );
+    for n in NETWORKS {
+        let k = kind(n.name);
+        assert_eq!(k.name(), n.name);
+        assert_eq!(k.to_string(), n.name);
+        assert!(n.official.starts_with("models/great_stereo/great_"));
+    }
+    assert_eq!(ModelKind::from_name("GREAT_RAFT"), Some(kind("great-raft")));
+    assert_eq!(ModelKind::from_name("raft"), None);
+    assert_eq!(ModelKind::default(), kind("great-igev"));
+}
+
+/// The lists the crate embeds are the reference's (mirrored in testdata/keys), with the
+/// reference README's key and learnable-parameter counts.
+#[test]
+fn embedded_key_lists_are_the_official_ones() {
+    for (name, file, keys, params) in [
+        ("great-igev", "great_igev.txt", 1263, 14_436_744u64),
+        ("great-raft", "great_raft.txt", 443, 12_397_970),
+        ("great-selective", "great_selective.txt", 1278, 14_979_562),
+    ] {
+        let text = kind(name).key_list();
+        let mirror = std::fs::read_to_string(testdata("keys").join(file)).unwrap();
+        assert_eq!(text, mirror, "{name}: crate key list differs from testdata/keys/{file}");
+        let list = parse_key_list(text).unwrap();
+        assert_eq!(list.len(), keys, "{name}: keys");
+        let learnable: u64 = list
+            .iter()
+            .filter(|(k, _, _)| {
+                // buffers, and the norm3 twins (one module registered twice: counted once)
+                !k.ends_with("running_mean")
+                    && !k.ends_with("running_var")
+                    && !k.ends_with("num_batches_tracked")
+                    && !k.contains(".norm3.")
+            })
+            .map(|(_, s, _)| s.iter().product::<usize>() as u64)
+            .sum();
+        assert_eq!(learnable, params, "{name}: learnable parameters");
+    }
+}
+
+#[test]
+fn each_key_list_is_detected_as_its_network() {
+    for n in NETWORKS {
+        let list = parse_key_list(n.keys).unwrap();
+        let detected = ModelKind::detect(list.iter().map(|(k, _, _)| k.as_str()));
+        assert_eq!(detected, Some(kind(n.name)), "{}", n.name);
+    }
+    // Unrelated keys match nothing.
+    assert_eq!(ModelKind::detect(["encoder.weight", "decoder.bias"]), None);
+    assert_eq!(ModelKind::detect(std::iter::empty()), None);
+}
+
+#[test]
+fn norm3_alias_both_ways() {
+    assert_eq!(
+        keys::residual_norm3_alias("cnet.layer2.0.norm3.running_var").as_deref(),
+        Some("cnet.layer2.0.downsample.1.running_var")
+    );
+    assert_eq!(
+        keys::residual_norm3_alias("cnet.layer2.0.downsample.1.bias").as_deref(),
+        Some("cnet.layer2.0.norm3.bias")
+    );
+    assert_eq!(
+        keys::residual_norm3_alias("fnet.layer2.0.downsample.0.weight"),
+        None
+    );
+}
+
+/// A `module.`-prefixed synth file of each official list loads as its network without
+/// `--model`, every key accounted for: the training-only keys are accepted (not unused),
+/// the `norm3` twins read through `downsample.1`, strict mode passes.
+#[test]
+fn module_prefixed_checkpoints_load_with_nothing_unused() {
+    for (name, training_only) in [
+        // spx.0 (2), spx_2 (conv1, conv2), spx_4 (0.conv, 1), conv1_up.bn (4 floats)
+        ("great-igev", 10),
+        ("great-raft", 0),
+        ("great-selective", 10),
+    ] {
+        let f = TempFile::new(&format!("{name}.safetensors"));
+        let list = parse_key_list(kind(name).key_list()).unwrap();
+        write_synth_file(&list, 0, "module.", &f.0).unwrap();
+        let w = Weights::from_file(&f.0).unwrap();
+        assert!(w.prefix_stripped());
+        let loaded = load_model(w, &opts(None, true)).unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_eq!(loaded.kind, kind(name));
+        let rep = &loaded.report;
+        assert!(rep.is_ok() && rep.unused.is_empty(), "{name}: {rep}");
+        assert!(rep.prefix_stripped);
+        assert_eq!(rep.optional_unused.len(), training_only, "{name}: {rep}");
+        assert!(
+            rep.optional_unused
+                .iter()
+                .all(|k| (kind(name).policy().optional)(k)),
+            "{name}"
+        );
+        assert!(!rep.applied.iter().any(|k| k.contains(".norm3.")), "{name}");
+        // synth-v1 hashes each key, so the norm3 / downsample.1 twins differ (a real
+        // checkpoint has them equal): warned about, downsample.1 is what was read.
+        assert_eq!(rep.alias_warnings.len(), 16, "{name}: {rep}");
+        assert!(rep.alias_warnings[0].contains("downsample.1"), "{name}");
+        let float_keys = list
+            .iter()
+            .filter(|(k, _, _)| !k.ends_with("num_batches_tracked"))
+            .count();
+        assert_eq!(
+            rep.applied.len() + rep.optional_unused.len() + 16,
+            float_keys,
+            "{name}: every float key applied, training-only or an alias"
+        );
+    }
+}
+
+#[test]
+fn another_networks_checkpoint_given_with_model_names_both() {
+    for (file_model, asked) in [
+        ("great-igev", "great-raft"),
+        ("great-raft", "great-igev"),
+        ("great-igev", "great-selective"),
+        ("great-selective", "great-igev"),
+    ] {
+        let w = Weights::from_tensors(synth_map(file_model, 0));
+        match load_model(w, &opts(Some(asked), false)) {
+            Err(ModelError::WrongModel {
+                requested,
+                detected,
+                ..
+            }) => assert_eq!((requested, detected), (asked, file_model)),
+            other => panic!("{file_model} as {asked}: {:?}", other.map(|l| l.kind)),
+        }
+    }
+}
+
+#[test]
+fn raft_checkpoint_with_a_missing_key_names_it() {
+    let mut map = synth_map("great-raft", 1);
+    // in key-list order (update_block comes before fnet)
+    let gone = ["update_block.mask.2.bias", "fnet.layer2.0.downsample.0.weight"];
+    for k in gone {
+        assert!(map.remove(k).is_some(), "{k}");
+    }
+    // Still recognised as GREAT-RAFT, so the error can say what is missing.
+    let err = load_model(Weights::from_tensors(map), &opts(None, false)).unwrap_err();
+    let msg = err.to_string();
+    match &err {
+        ModelError::Incomplete { model, report, .. } => {
+            assert_eq!(*model, "great-raft");
+            let missing: Vec<&str> = report.missing.iter().map(|(k, _)| k.as_str()).collect();
+            assert_eq!(missing, gone, "{msg}");
+        }
+        other => panic!("expected Incomplete, got {other}"),
+    }
+    assert!(msg.contains("not a complete great-raft checkpoint"), "{msg}");
+    for k in gone {
+        assert!(msg.contains(k), "{msg}");
+    }
+}
+
+#[test]
+fn mis_shaped_key_names_both_shapes() {
+    for (model, key, bad) in [
+        ("great-raft", "update_block.encoder.convf1.weight", vec![64, 1, 7, 7]),
+        (
+            "great-selective",
+            "update_block.gru04.small_gru.convz.weight",
+            vec![128, 512, 3, 3],
+        ),
+        ("great-selective", "cam.fc.0.weight", vec![16, 128, 1, 1]),
+    ] {
+        let mut map = synth_map(model, 2);
+        let good = map[key].shape().to_vec();
+        map.insert(key.into(), Tensor::zeros(&bad));
+        let err = load_model(Weights::from_tensors(map), &opts(Some(model), false)).unwrap_err();
+        match &err {
+            ModelError::Incomplete { report, .. } => {
+                assert_eq!(report.mismatched, vec![(key.to_string(), good, bad)], "{err}")
+            }
+            other => panic!("{model}: expected Incomplete, got {other}"),
+        }
+    }
+}
+
+#[test]
+fn unused_key_is_reported_and_fails_under_strict() {
+    for model in ["great-raft", "great-selective"] {
+        let mut map = synth_map(model, 3);
+        map.insert("extra_head.weight".into(), Tensor::zeros(&[4, 3]));
+        let loaded = load_model(Weights::from_tensors(map.clone()), &opts(None, false)).unwrap();
+        assert_eq!(loaded.kind, kind(model));
+        assert_eq!(loaded.report.unused, vec!["extra_head.weight".to_string()]);
+        match load_model(Weights::from_tensors(map), &opts(None, true)) {
+            Err(ModelError::Weights(WeightError::Load(rep))) => {
+                assert_eq!(rep.unused, vec!["extra_head.weight".to_string()])
+            }
+            other => panic!("{model}: strict accepted an unused key: {:?}", other.err()),
+        }
+    }
+}
+
+#[test]
+fn unrelated_checkpoint_is_no_model() {
+    let mut map = HashMap::new();
+    map.insert("encoder.weight".to_string(), Tensor::zeros(&[2]));
+    match load_model(Weights::from_tensors(map), &opts(None, false)) {
+        Err(e @ ModelError::UnknownModel { .. }) => {
+            assert!(e.to_string().contains("match no GREAT-Stereo model"), "{e}")
+        }
+        other => panic!("expected UnknownModel, got {:?}", other.map(|l| l.kind)),
+    }
+}
+
+#[test]
+fn bad_max_disp_is_refused_by_the_excitive_networks() {
+    for model in ["great-igev", "great-selective"] {
+        let o = LoadOptions {
+            model: Some(kind(model)),
+            config: RunConfig { max_disp: 100 },
+            strict: false,
+        };
+        match great_model::load_synth(0, &o) {
+            Err(ModelError::Input(m)) => assert!(m.contains("multiple of 32"), "{m}"),
+            other => panic!("{model}: {:?}", other.map(|l| l.kind)),
+        }
+    }
+}

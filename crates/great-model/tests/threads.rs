@@ -1,0 +1,61 @@
+//! Reference README fact 13: the forward is bit-reproducible at any thread count. Each
+//! network runs the same padded pair (27x61 -> 32x64, 2 iterations) in rayon pools of 1, 2
+//! and 3 threads; disparity and low-resolution output must be bit-identical.
+mod common;
+
+use great_model::Trace;
+use great_tensor::testing::testdata;
+use great_tensor::Tensor;
+
+fn crop(t: &Tensor, h: usize, w: usize) -> Tensor {
+    great_tensor::ops::crop2d(t, 0, 0, h, w).unwrap()
+}
+
+fn run_threads(model: &str) {
+    let dir = testdata("official/e2e");
+    let left = crop(&common::load_rgb(&dir.join("left.png")), 27, 61);
+    let right = crop(&common::load_rgb(&dir.join("right.png")), 27, 61);
+    let net = common::synth_model(model, 0, 192);
+    let outs: Vec<(Vec<u32>, Vec<u32>)> = [1, 2, 3]
+        .iter()
+        .map(|&n| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(n)
+                .build()
+                .unwrap();
+            let out = pool
+                .install(|| net.infer(&left, &right, 2, &mut Trace::off()))
+                .unwrap();
+            let bits = |t: &Tensor| t.data().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            (bits(&out.disparity), bits(&out.low_res))
+        })
+        .collect();
+    assert_eq!(outs[0].0.len(), 27 * 61, "{model}: output size");
+    for (i, o) in outs.iter().enumerate().skip(1) {
+        assert!(
+            o.0 == outs[0].0,
+            "{model}: disparity differs between 1 and {} threads",
+            i + 1
+        );
+        assert!(
+            o.1 == outs[0].1,
+            "{model}: low-res output differs between 1 and {} threads",
+            i + 1
+        );
+    }
+}
+
+#[test]
+fn great_igev_is_bit_identical_for_1_2_3_threads() {
+    run_threads("great-igev");
+}
+
+#[test]
+fn great_raft_is_bit_identical_for_1_2_3_threads() {
+    run_threads("great-raft");
+}
+
+#[test]
+fn great_selective_is_bit_identical_for_1_2_3_threads() {
+    run_threads("great-selective");
+}
