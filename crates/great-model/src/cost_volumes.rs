@@ -50,7 +50,12 @@ impl MatchingAttention {
     /// # Shapes
     /// pair = cat([left, right], batch) `[2, C, H, W]` -> (match_left, match_right), each
     /// `[1, C, H, W]`
-    pub fn forward(&self, pair: &Tensor, trace: &mut Trace, name: &str) -> Result<(Tensor, Tensor)> {
+    pub fn forward(
+        &self,
+        pair: &Tensor,
+        trace: &mut Trace,
+        name: &str,
+    ) -> Result<(Tensor, Tensor)> {
         let n = |s: &str| {
             if name.is_empty() {
                 s.to_string()

@@ -21,6 +21,7 @@ pub const NETWORK: Network = Network {
     name: "great-igev",
     official: "models/great_stereo/great_igev_stereo.py",
     keys: IGEV_KEYS,
+    memory: crate::memory::MemoryModel::IGEV_FIT,
     policy: EXCITIVE_POLICY,
     build: |w, cfg| Ok(Box::new(GreatIgev::load(w, IgevConfig::from_run(cfg))?)),
 };

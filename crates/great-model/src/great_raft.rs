@@ -8,7 +8,9 @@ use crate::cost_volumes::MatchingAttention;
 use crate::encoder::BasicEncoder;
 use crate::keys::{RAFT_KEYS, RAFT_POLICY};
 use crate::layers::Norm;
-use crate::registry::{check_padded, normalize_image, Network, RunConfig, StereoModel, StereoOutput};
+use crate::registry::{
+    check_padded, normalize_image, Network, RunConfig, StereoModel, StereoOutput,
+};
 use crate::trace::Trace;
 use crate::update::BasicRaftMultiUpdateBlock;
 use crate::upsample::convex_upsample;
@@ -22,6 +24,7 @@ pub const NETWORK: Network = Network {
     name: "great-raft",
     official: "models/great_stereo/great_raft_stereo.py",
     keys: RAFT_KEYS,
+    memory: crate::memory::MemoryModel::IGEV_FIT,
     policy: RAFT_POLICY,
     build: |w, cfg| Ok(Box::new(GreatRaft::load(w, RaftConfig::from_run(cfg))?)),
 };

@@ -22,8 +22,14 @@ pub const NETWORK: Network = Network {
     name: "great-selective",
     official: "models/great_stereo/great_selective_stereo.py",
     keys: SELECTIVE_KEYS,
+    memory: crate::memory::MemoryModel::IGEV_FIT,
     policy: EXCITIVE_POLICY,
-    build: |w, cfg| Ok(Box::new(GreatSelective::load(w, IgevConfig::from_run(cfg))?)),
+    build: |w, cfg| {
+        Ok(Box::new(GreatSelective::load(
+            w,
+            IgevConfig::from_run(cfg),
+        )?))
+    },
 };
 
 /// GREAT-Selective with its weights loaded (BatchNorm folded). Its hyper-parameters are

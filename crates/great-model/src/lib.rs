@@ -26,6 +26,7 @@ pub mod great_raft;
 pub mod great_selective;
 pub mod keys;
 pub mod layers;
+pub mod memory;
 pub mod mobilenet;
 pub mod padder;
 pub mod refiners;
@@ -39,6 +40,7 @@ pub use great_igev::{GreatIgev, IgevConfig};
 pub use great_raft::{GreatRaft, RaftConfig};
 pub use great_selective::GreatSelective;
 pub use keys::{IGEV_KEYS, RAFT_KEYS, SELECTIVE_KEYS};
+pub use memory::estimate_peak_bytes;
 pub use padder::InputPadder;
 pub use registry::{
     load_model, load_synth, LoadOptions, LoadedModel, ModelKind, Network, RunConfig, StereoModel,

@@ -150,6 +150,8 @@ pub struct Network {
     pub keys: &'static str,
     /// Its aliases and training-only keys.
     pub policy: KeyPolicy,
+    /// Its peak-memory estimate (see [`crate::estimate_peak_bytes`]).
+    pub memory: crate::memory::MemoryModel,
     /// Builds the network from weights read under `policy`.
     pub build: fn(&Weights, &RunConfig) -> Result<Box<dyn StereoModel>>,
 }
@@ -313,7 +315,11 @@ pub fn load_model(mut weights: Weights, opts: &LoadOptions) -> Result<LoadedMode
         }
         (Some(r), _) => r,
         (None, Some(d)) => d,
-        (None, None) => return Err(ModelError::UnknownModel { source_name: source }),
+        (None, None) => {
+            return Err(ModelError::UnknownModel {
+                source_name: source,
+            })
+        }
     };
     weights.set_policy(kind.policy());
     let expected = key_shapes(kind.key_list())?;

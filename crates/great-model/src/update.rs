@@ -283,12 +283,7 @@ pub struct BasicRaftMultiUpdateBlock {
 
 impl BasicRaftMultiUpdateBlock {
     /// `factor`: the upsampling factor 2^n_downsample (the mask has 9 * factor^2 channels).
-    pub fn load(
-        vb: &WeightPath<'_>,
-        c: usize,
-        cv_channels: usize,
-        factor: usize,
-    ) -> Result<Self> {
+    pub fn load(vb: &WeightPath<'_>, c: usize, cv_channels: usize, factor: usize) -> Result<Self> {
         let mask = vb.pp("mask");
         Ok(Self {
             encoder: BasicMotionEncoder::load_raft(&vb.pp("encoder"), cv_channels)?,
@@ -302,7 +297,9 @@ impl BasicRaftMultiUpdateBlock {
     /// `0.25 * mask(net04)`: the convex-upsampling weights (before their softmax). Only the
     /// last iteration's are used in test mode, so they are computed once, after it.
     pub fn mask(&self, net04: &Tensor) -> Result<Tensor> {
-        let m = self.mask2.forward(&self.mask0.forward_act(net04, Act::Relu)?)?;
+        let m = self
+            .mask2
+            .forward(&self.mask0.forward_act(net04, Act::Relu)?)?;
         Ok(ops::mul_scalar(&m, 0.25))
     }
 

@@ -1,7 +1,7 @@
 //! From 1/4 resolution to full: IGEV's and Selective's context upsampling (`spx_2_gru`,
 //! `spx_gru`, `context_upsample`) and RAFT's convex upsampling (`upsample_flow`).
 
-use crate::layers::{ConvTranspose, Conv2x, Norm};
+use crate::layers::{Conv2x, ConvTranspose, Norm};
 use crate::{ModelError, Result};
 use great_tensor::{ops, Tensor};
 use great_weights::WeightPath;
@@ -80,7 +80,8 @@ pub fn convex_upsample(flow: &Tensor, mask: &Tensor, factor: usize) -> Result<Te
                     // sum over k in order, as torch.sum(mask * up_flow, dim=2)
                     let mut s = 0f32;
                     for k in 0..9 {
-                        s += md[((b * 9 + k) * ff + ij) * hw + p] * ud[((b * d + c) * 9 + k) * hw + p];
+                        s += md[((b * 9 + k) * ff + ij) * hw + p]
+                            * ud[((b * d + c) * 9 + k) * hw + p];
                     }
                     o[((b * d + c) * oh + y * factor + i) * ow + x * factor + j] = s;
                 }

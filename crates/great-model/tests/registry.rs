@@ -79,7 +79,10 @@ fn embedded_key_lists_are_the_official_ones() {
     ] {
         let text = kind(name).key_list();
         let mirror = std::fs::read_to_string(testdata("keys").join(file)).unwrap();
-        assert_eq!(text, mirror, "{name}: crate key list differs from testdata/keys/{file}");
+        assert_eq!(
+            text, mirror,
+            "{name}: crate key list differs from testdata/keys/{file}"
+        );
         let list = parse_key_list(text).unwrap();
         assert_eq!(list.len(), keys, "{name}: keys");
         let learnable: u64 = list
@@ -194,7 +197,10 @@ fn another_networks_checkpoint_given_with_model_names_both() {
 fn raft_checkpoint_with_a_missing_key_names_it() {
     let mut map = synth_map("great-raft", 1);
     // in key-list order (update_block comes before fnet)
-    let gone = ["update_block.mask.2.bias", "fnet.layer2.0.downsample.0.weight"];
+    let gone = [
+        "update_block.mask.2.bias",
+        "fnet.layer2.0.downsample.0.weight",
+    ];
     for k in gone {
         assert!(map.remove(k).is_some(), "{k}");
     }
@@ -209,7 +215,10 @@ fn raft_checkpoint_with_a_missing_key_names_it() {
         }
         other => panic!("expected Incomplete, got {other}"),
     }
-    assert!(msg.contains("not a complete great-raft checkpoint"), "{msg}");
+    assert!(
+        msg.contains("not a complete great-raft checkpoint"),
+        "{msg}"
+    );
     for k in gone {
         assert!(msg.contains(k), "{msg}");
     }
@@ -218,7 +227,11 @@ fn raft_checkpoint_with_a_missing_key_names_it() {
 #[test]
 fn mis_shaped_key_names_both_shapes() {
     for (model, key, bad) in [
-        ("great-raft", "update_block.encoder.convf1.weight", vec![64, 1, 7, 7]),
+        (
+            "great-raft",
+            "update_block.encoder.convf1.weight",
+            vec![64, 1, 7, 7],
+        ),
         (
             "great-selective",
             "update_block.gru04.small_gru.convz.weight",
@@ -232,7 +245,11 @@ fn mis_shaped_key_names_both_shapes() {
         let err = load_model(Weights::from_tensors(map), &opts(Some(model), false)).unwrap_err();
         match &err {
             ModelError::Incomplete { report, .. } => {
-                assert_eq!(report.mismatched, vec![(key.to_string(), good, bad)], "{err}")
+                assert_eq!(
+                    report.mismatched,
+                    vec![(key.to_string(), good, bad)],
+                    "{err}"
+                )
             }
             other => panic!("{model}: expected Incomplete, got {other}"),
         }
