@@ -14,7 +14,7 @@ use crate::registry::{
 use crate::trace::Trace;
 use crate::update::BasicRaftMultiUpdateBlock;
 use crate::upsample::convex_upsample;
-use crate::Result;
+use crate::{ModelError, Result};
 use great_tensor::{ops, Tensor};
 use great_volume::CorrPyramid;
 use great_weights::Weights;
@@ -63,6 +63,11 @@ impl RaftConfig {
 /// Upsampling factor 2^n_downsample (n_downsample = 2).
 const FACTOR: usize = 4;
 
+/// Smallest padded width: at 32 the 1/4 volume has 8 columns, its fourth level 1 and the
+/// fifth (built, never read) none, which the official code refuses in `avg_pool2d` ("Output
+/// size is too small"; docs/reference.md, edge cases). So do we, before any compute.
+pub const MIN_PADDED_WIDTH: usize = 64;
+
 /// GREAT-RAFT with its weights loaded (BatchNorm of the context network folded).
 pub struct GreatRaft {
     cfg: RaftConfig,
@@ -105,6 +110,13 @@ impl StereoModel for GreatRaft {
         trace: &mut Trace,
     ) -> Result<StereoOutput> {
         check_padded(left, right, iters)?;
+        let w_in = left.shape()[3];
+        if w_in < MIN_PADDED_WIDTH {
+            return Err(ModelError::Input(format!(
+                "GREAT-RAFT needs images wider than {} pixels (padded width at least {MIN_PADDED_WIDTH}): at padded width {w_in} its correlation pyramid runs out of columns",
+                MIN_PADDED_WIDTH / 2
+            )));
+        }
         let x = normalize_image(left);
         let ctx = self.context.forward(&x, trace)?;
         let (mut net, inp) = (ctx.net, ctx.inp);

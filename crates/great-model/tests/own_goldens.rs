@@ -1,26 +1,27 @@
-//! End to end on the goldens of our own torch reference (testdata/igev, written by
-//! tools/gen_model_goldens.py): sizes that need padding, seed 7, 1 / 4 / 32 iterations,
-//! each under the same acceptance rule as the official cases.
+//! End to end on the goldens of our own torch reference (testdata/igev, testdata/raft,
+//! testdata/selective, written by tools/gen_model_goldens.py): sizes that need padding,
+//! several seeds, 1 / 2 / 4 / 32 iterations, other max_disp, each case under the same
+//! acceptance rule as the official ones.
 mod common;
 
-use great_model::{StereoModel, Trace};
+use great_model::Trace;
 use great_tensor::testing::{load_golden, testdata};
 
-fn case(pair: &str, seed: u64, iters: usize) {
-    case_max_disp(pair, seed, iters, 192);
-}
-
-/// `max_disp` other than 192 is tagged `_md<max_disp>` in the golden names.
-fn case_max_disp(pair: &str, seed: u64, iters: usize, max_disp: usize) {
-    let dir = testdata("igev");
+/// One case: `pair` of `testdata/<dir>`, synth-v1 `seed`, `iters` iterations. A `max_disp`
+/// other than 192 is tagged `_md<max_disp>` in the golden names.
+fn case(model: &str, pair: &str, seed: u64, iters: usize, max_disp: usize) {
+    let dir = testdata(match model {
+        "great-igev" => "igev",
+        "great-raft" => "raft",
+        "great-selective" => "selective",
+        other => panic!("{other}: no goldens"),
+    });
     let golden = load_golden(&dir.join(format!("{pair}.safetensors")));
     let stats = common::read_json(&dir.join("error_stats.json"));
     let left = common::load_rgb(&dir.join(format!("{pair}_left.png")));
     let right = common::load_rgb(&dir.join(format!("{pair}_right.png")));
-    let model = common::synth_igev_max_disp(seed, max_disp);
-    let out = model
-        .infer(&left, &right, iters, &mut Trace::off())
-        .unwrap();
+    let net = common::synth_model(model, seed, max_disp);
+    let out = net.infer(&left, &right, iters, &mut Trace::off()).unwrap();
     let md = if max_disp == 192 {
         String::new()
     } else {
@@ -29,56 +30,160 @@ fn case_max_disp(pair: &str, seed: u64, iters: usize, max_disp: usize) {
     let tag = format!("s{seed}_it{iters}{md}");
     let truth = &golden[&format!("disp_{tag}_f64")];
     assert_eq!(out.disparity.len(), truth.len(), "{pair}: output size");
-    let name = format!("great_igev_{pair}_{tag}");
+    let name = format!("{}_{pair}_{tag}", model.replace('-', "_"));
     common::accept(
         &name,
         common::err_stats(out.disparity.data(), truth.data()),
         common::torch_f32_error(&stats, &name),
     );
+    // IGEV / Selective: init_disp; RAFT: the final low-resolution x-flow.
     let init = &golden[&format!("init_{tag}_f64")];
     assert_eq!(out.low_res.shape(), init.shape());
     let (_, _, init_max) = common::err_stats(out.low_res.data(), init.data());
     let t_init = common::torch_init_error(&stats, &name);
     assert!(
         init_max <= (8.0 * t_init).max(1e-3),
-        "{name}: init_disp max error {init_max:.3e} (torch f32 {t_init:.3e})"
+        "{name}: low-res output max error {init_max:.3e} (torch f32 {t_init:.3e})"
     );
 }
 
+// ---- GREAT-IGEV ----
+
 #[test]
-fn crop64x128_no_padding() {
-    case("crop64x128", 0, 1);
-    case("crop64x128", 0, 4);
-    case("crop64x128", 7, 4);
+fn igev_crop64x128_no_padding() {
+    case("great-igev", "crop64x128", 0, 1, 192);
+    case("great-igev", "crop64x128", 0, 4, 192);
+    case("great-igev", "crop64x128", 7, 4, 192);
 }
 
 #[test]
-fn resize50x90_padded() {
-    case("resize50x90", 0, 4);
-    case("resize50x90", 7, 1);
-    case("resize50x90", 7, 4);
+fn igev_resize50x90_padded() {
+    case("great-igev", "resize50x90", 0, 4, 192);
+    case("great-igev", "resize50x90", 7, 1, 192);
+    case("great-igev", "resize50x90", 7, 4, 192);
 }
 
 #[test]
-fn crop47x101_padded_odd() {
-    case("crop47x101", 0, 1);
-    case("crop47x101", 0, 4);
-    case("crop47x101", 7, 4);
+fn igev_crop47x101_padded_odd() {
+    case("great-igev", "crop47x101", 0, 1, 192);
+    case("great-igev", "crop47x101", 0, 4, 192);
+    case("great-igev", "crop47x101", 7, 4, 192);
 }
 
 #[test]
-fn crop47x101_32_iterations() {
-    case("crop47x101", 0, 32);
+fn igev_crop47x101_32_iterations() {
+    case("great-igev", "crop47x101", 0, 32, 192);
 }
 
 #[test]
-fn crop27x61_smallest_windows() {
-    case("crop27x61", 0, 1);
+fn igev_crop27x61_smallest_windows() {
+    case("great-igev", "crop27x61", 0, 1, 192);
 }
 
 #[test]
-fn max_disp_384_and_768() {
-    case_max_disp("crop64x128", 3, 4, 384);
+fn igev_max_disp_384_and_768() {
+    case("great-igev", "crop64x128", 3, 4, 384);
     // Middlebury's setting: 192 disparities at 1/4 over a 16-column volume.
-    case_max_disp("crop27x61", 5, 2, 768);
+    case("great-igev", "crop27x61", 5, 2, 768);
+}
+
+// ---- GREAT-RAFT ----
+
+#[test]
+fn raft_crop64x128_no_padding() {
+    case("great-raft", "crop64x128", 0, 4, 192);
+    case("great-raft", "crop64x128", 7, 1, 192);
+    case("great-raft", "crop64x128", 7, 2, 192);
+}
+
+#[test]
+fn raft_resize50x90_padded_odd_pyramid() {
+    // 1/4 width 24: pyramid widths 24, 12, 6, 3
+    case("great-raft", "resize50x90", 0, 2, 192);
+    case("great-raft", "resize50x90", 3, 4, 192);
+}
+
+#[test]
+fn raft_crop47x101_padded_odd() {
+    case("great-raft", "crop47x101", 0, 1, 192);
+    case("great-raft", "crop47x101", 0, 4, 192);
+    case("great-raft", "crop47x101", 7, 2, 192);
+}
+
+#[test]
+fn raft_32_iterations() {
+    case("great-raft", "crop47x101", 0, 32, 192);
+    case("great-raft", "crop27x61", 3, 32, 192);
+}
+
+#[test]
+fn raft_crop27x61_narrowest_pyramid() {
+    // 1/4 width 16: pyramid widths 16, 8, 4, 2
+    case("great-raft", "crop27x61", 0, 1, 192);
+    case("great-raft", "crop27x61", 3, 4, 192);
+}
+
+// ---- GREAT-Selective ----
+
+#[test]
+fn selective_crop64x128_no_padding() {
+    case("great-selective", "crop64x128", 0, 4, 192);
+    case("great-selective", "crop64x128", 7, 1, 192);
+    case("great-selective", "crop64x128", 7, 2, 192);
+}
+
+#[test]
+fn selective_resize50x90_padded() {
+    case("great-selective", "resize50x90", 0, 2, 192);
+    case("great-selective", "resize50x90", 3, 4, 192);
+}
+
+#[test]
+fn selective_crop47x101_padded_odd() {
+    case("great-selective", "crop47x101", 0, 1, 192);
+    case("great-selective", "crop47x101", 0, 4, 192);
+    case("great-selective", "crop47x101", 7, 2, 192);
+}
+
+#[test]
+fn selective_32_iterations() {
+    case("great-selective", "crop47x101", 0, 32, 192);
+    case("great-selective", "crop27x61", 3, 32, 192);
+}
+
+#[test]
+fn selective_crop27x61_smallest_windows() {
+    case("great-selective", "crop27x61", 0, 1, 192);
+    case("great-selective", "crop27x61", 3, 4, 192);
+}
+
+#[test]
+fn selective_max_disp_768() {
+    case("great-selective", "crop27x61", 5, 2, 768);
+}
+
+/// Every case of the three error_stats.json files is run by a test above.
+#[test]
+fn every_golden_case_is_tested() {
+    let src = include_str!("own_goldens.rs");
+    for (model, dir) in [
+        ("great_igev", "igev"),
+        ("great_raft", "raft"),
+        ("great_selective", "selective"),
+    ] {
+        let stats = common::read_json(&testdata(dir).join("error_stats.json"));
+        for name in stats.as_object().unwrap().keys() {
+            let rest = name.strip_prefix(&format!("{model}_")).unwrap();
+            // <pair>_s<seed>_it<n>[_md<m>]
+            let (pair, tag) = rest.split_once("_s").unwrap();
+            let seed = tag.split('_').next().unwrap();
+            let iters = tag.split("_it").nth(1).unwrap().split('_').next().unwrap();
+            let md = tag.split("_md").nth(1).unwrap_or("192");
+            let call = format!(
+                "case(\"{}\", \"{pair}\", {seed}, {iters}, {md})",
+                model.replace('_', "-")
+            );
+            assert!(src.contains(&call), "{name}: no test runs {call}");
+        }
+    }
 }

@@ -299,3 +299,17 @@ fn bad_max_disp_is_refused_by_the_excitive_networks() {
         }
     }
 }
+
+/// docs/reference.md, edge cases: at a padded width of 32 the official GREAT-RAFT fails
+/// building its fifth pyramid level; ours refuses the pair with a specific error first.
+#[test]
+fn raft_refuses_images_32_pixels_wide() {
+    let net = great_model::load_synth(0, &opts(Some("great-raft"), false))
+        .unwrap()
+        .model;
+    let img = Tensor::from_fn(&[1, 3, 40, 32], |i| (i % 251) as f32);
+    match net.infer(&img, &img, 1, &mut great_model::Trace::off()) {
+        Err(ModelError::Input(m)) => assert!(m.contains("wider than 32"), "{m}"),
+        other => panic!("expected an input error, got {:?}", other.map(|o| o.disparity)),
+    }
+}
