@@ -88,6 +88,18 @@ impl SelectiveContext {
         })
     }
 
+    /// The context path of one level: `inp = cam(x) * x`, `attn = sam(inp)`.
+    ///
+    /// # Shapes
+    /// x = relu(context head) `[N, C, h, w]` -> (`[N, C, h, w]`, `[N, 1, h, w]`)
+    pub fn attend(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        let mut inp = x.clone();
+        let a = self.cam.forward(x)?;
+        ops::mul_(&mut inp, &a)?;
+        let attn = self.sam.forward(&inp)?;
+        Ok((inp, attn))
+    }
+
     /// # Shapes
     /// the normalised left image `[1, 3, H, W]`
     pub fn forward(&self, left: &Tensor, trace: &mut Trace) -> Result<SelectiveContextOut> {
@@ -97,12 +109,10 @@ impl SelectiveContext {
             trace.put(format!("cnet.{i}.0"), &level[0]);
             trace.put(format!("cnet.{i}.1"), &level[1]);
             net.push(ops::tanh(&level[0]));
-            let mut x = ops::relu(&level[1]);
-            let a = self.cam.forward(&x)?;
-            ops::mul_(&mut x, &a)?;
+            trace.put_with(format!("cam.{i}"), || self.cam.forward(&ops::relu(&level[1])).ok());
+            let (x, s) = self.attend(&ops::relu(&level[1]))?;
             trace.put(format!("inp.{i}"), &x);
-            let s = self.sam.forward(&x)?;
-            trace.put(format!("attn.{i}"), &s);
+            trace.put(format!("sam.{i}"), &s);
             inp.push(x);
             attn.push(s);
         }

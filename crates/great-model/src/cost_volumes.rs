@@ -44,6 +44,19 @@ impl MatchingAttention {
         })
     }
 
+    /// `global_matching_refiner` alone (`TransformerFeatureRefiner(c, 1, 4)`): the four
+    /// cross-attention blocks on a left/right pair.
+    ///
+    /// # Shapes
+    /// pair `[2, C, H, W]` -> `[2, C, H, W]`
+    pub fn refine(&self, pair: &Tensor) -> Result<Tensor> {
+        let mut m = self.refinements[0].forward(pair)?;
+        for blk in &self.refinements[1..] {
+            m = blk.forward(&m)?;
+        }
+        Ok(m)
+    }
+
     /// Trace names are `{name}.global_spatial_refiner`, `{name}.matching_pos`,
     /// `{name}.global_matching_refiner.refinement_{i}` (`name` empty: no prefix).
     ///
