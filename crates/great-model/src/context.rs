@@ -109,7 +109,9 @@ impl SelectiveContext {
             trace.put(format!("cnet.{i}.0"), &level[0]);
             trace.put(format!("cnet.{i}.1"), &level[1]);
             net.push(ops::tanh(&level[0]));
-            trace.put_with(format!("cam.{i}"), || self.cam.forward(&ops::relu(&level[1])).ok());
+            trace.put_with(format!("cam.{i}"), || {
+                self.cam.forward(&ops::relu(&level[1])).ok()
+            });
             let (x, s) = self.attend(&ops::relu(&level[1]))?;
             trace.put(format!("inp.{i}"), &x);
             trace.put(format!("sam.{i}"), &s);

@@ -81,6 +81,8 @@ impl MatchingAttention {
         let (_, c, h, w) = m.dims4("MatchingAttention")?;
         let pos = ops::sine_position_embedding(c, h, w)?;
         trace.put(n("matching_pos"), &pos);
+        trace.put(n("matching_pos.left"), &pos);
+        trace.put(n("matching_pos.right"), &pos);
         ops::add_(&mut m, &pos)?;
         for (i, blk) in self.refinements.iter().enumerate() {
             m = blk.forward(&m)?;

@@ -147,16 +147,15 @@ impl StereoModel for GreatIgev {
                     format!("{name}.coords"),
                     &Tensor::from_fn(&[b, h, w, 1], |i| (i % w) as f32),
                 );
-                trace.put(format!("{name}.disp_in"), &disp);
-                trace.put(format!("{name}.geo_feat"), &geo);
             }
-            let mut sub = Trace::off();
-            let t = if first { &mut *trace } else { &mut sub };
+            trace.put(format!("{name}.disp_in"), &disp);
+            trace.put(format!("{name}.geo_feat"), &geo);
+            let t = &mut *trace;
             let upd = self
                 .update_block
                 .forward(&mut net, &inp, &geo, &disp, t, &name)?;
             ops::add_(&mut disp, &upd)?;
-            if first {
+            if trace.enabled() {
                 for (i, n) in net.iter().enumerate() {
                     trace.put(format!("{name}.update_block.0.{i}"), n);
                 }
@@ -173,9 +172,7 @@ impl StereoModel for GreatIgev {
             .upsampler
             .forward(&disp, &mask_feat, &front.stem_2x_left)?;
         trace.lap("upsampling");
-        if iters == 1 {
-            trace.put("gru_iter0.disp_up", &up);
-        }
+        trace.put(format!("gru_iter{}.disp_up", iters - 1), &up);
         Ok(StereoOutput {
             disparity: up,
             low_res: eav.init_disp,

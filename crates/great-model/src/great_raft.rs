@@ -154,24 +154,23 @@ impl StereoModel for GreatRaft {
         let mut coords1 = coords0.clone();
         for it in 0..iters {
             let name = format!("gru_iter{it}");
-            let first = it == 0;
             let cv = corr.lookup(&coords1)?;
             let flow_x = ops::sub(&coords1, &coords0)?;
             let flow = ops::cat(&[&flow_x, &Tensor::zeros(&[1, 1, h, w])], 1)?;
-            if first {
-                trace.put(format!("{name}.coords1"), &coords1);
+            if trace.enabled() {
+                let y = Tensor::from_fn(&[1, 1, h, w], |i| (i / w) as f32);
+                trace.put(format!("{name}.coords1"), &ops::cat(&[&coords1, &y], 1)?);
                 trace.put(format!("{name}.geo_feat"), &cv);
                 trace.put(format!("{name}.flow_in"), &flow);
             }
-            let mut sub = Trace::off();
-            let t = if first { &mut *trace } else { &mut sub };
+            let t = &mut *trace;
             let delta = self
                 .update_block
                 .forward(&mut net, &inp, &cv, &flow, t, &name)?;
             // delta_flow[:, 1] = 0; coords1 = coords1 + delta_flow.
             let delta_x = ops::narrow(&delta, 1, 0, 1)?;
             ops::add_(&mut coords1, &delta_x)?;
-            if first {
+            if trace.enabled() {
                 for (i, n) in net.iter().enumerate() {
                     trace.put(format!("{name}.update_block.0.{i}"), n);
                 }
@@ -179,6 +178,12 @@ impl StereoModel for GreatRaft {
                     self.update_block.mask(&net[0]).ok()
                 });
                 trace.put(format!("{name}.update_block.2"), &delta);
+                let fx = ops::sub(&coords1, &coords0)?;
+                let zeros = Tensor::zeros(&[1, 1, h, w]);
+                trace.put(
+                    format!("{name}.flow_out_lowres"),
+                    &ops::cat(&[&fx, &zeros], 1)?,
+                );
             }
         }
         let flow_x = ops::sub(&coords1, &coords0)?;
@@ -188,9 +193,7 @@ impl StereoModel for GreatRaft {
         let up = convex_upsample(&flow_x, &mask, FACTOR)?;
         let disparity = up.map(|v| -v);
         trace.lap("upsampling");
-        if iters == 1 {
-            trace.put("gru_iter0.flow_up", &up);
-        }
+        trace.put(format!("gru_iter{}.disp_up", iters - 1), &disparity);
         Ok(StereoOutput {
             disparity,
             low_res: flow_x,

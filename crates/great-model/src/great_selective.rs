@@ -93,23 +93,36 @@ impl StereoModel for GreatSelective {
             self.cfg.cv_radius,
             self.cfg.cv_levels,
         )?;
+        if trace.enabled() {
+            let (g, l) = sampler.pyramids();
+            for (i, t) in g.iter().enumerate() {
+                trace.put(format!("cv.global_volume_pyramid.{i}"), t);
+            }
+            for (i, t) in l.iter().enumerate() {
+                trace.put(format!("cv.local_volume_pyramid.{i}"), t);
+            }
+        }
         drop(eav.volume);
         let mut disp = eav.init_disp.clone();
         for it in 0..iters {
             let name = format!("gru_iter{it}");
             let first = it == 0;
             let geo = sampler.lookup(&disp)?;
-            if first {
-                trace.put(format!("{name}.disp_in"), &disp);
-                trace.put(format!("{name}.geo_feat"), &geo);
+            if first && trace.enabled() {
+                let (b, _, h, w) = disp.dims4("coords")?;
+                trace.put(
+                    format!("{name}.coords"),
+                    &Tensor::from_fn(&[b, h, w, 1], |i| (i % w) as f32),
+                );
             }
-            let mut sub = Trace::off();
-            let t = if first { &mut *trace } else { &mut sub };
+            trace.put(format!("{name}.disp_in"), &disp);
+            trace.put(format!("{name}.geo_feat"), &geo);
+            let t = &mut *trace;
             let upd = self
                 .update_block
                 .forward(&mut net, &inp, &attn, &geo, &disp, t, &name)?;
             ops::add_(&mut disp, &upd)?;
-            if first {
+            if trace.enabled() {
                 for (i, n) in net.iter().enumerate() {
                     trace.put(format!("{name}.update_block.0.{i}"), n);
                 }
@@ -126,9 +139,7 @@ impl StereoModel for GreatSelective {
             .upsampler
             .forward(&disp, &mask_feat, &front.stem_2x_left)?;
         trace.lap("upsampling");
-        if iters == 1 {
-            trace.put("gru_iter0.disp_up", &up);
-        }
+        trace.put(format!("gru_iter{}.disp_up", iters - 1), &up);
         Ok(StereoOutput {
             disparity: up,
             low_res: eav.init_disp,

@@ -256,7 +256,7 @@ impl ModelKind {
             } else {
                 common as f64 / union as f64
             };
-            if best.map_or(true, |(s, _)| score > s) {
+            if best.is_none_or(|(s, _)| score > s) {
                 best = Some((score, kind));
             }
         }

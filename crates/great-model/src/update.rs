@@ -97,8 +97,23 @@ impl SelectiveGru {
     /// # Shapes
     /// attn `[N, 1, H, W]`, h `[N, c, H, W]`, inputs concatenated to `cin` -> new h
     pub fn forward(&self, attn: &Tensor, h: &Tensor, inputs: &[&Tensor]) -> Result<Tensor> {
+        self.forward_traced(attn, h, inputs, &mut Trace::off(), "")
+    }
+
+    /// [`SelectiveGru::forward`], recording both branches before the blend as
+    /// `{name}.small_gru` and `{name}.large_gru`.
+    pub fn forward_traced(
+        &self,
+        attn: &Tensor,
+        h: &Tensor,
+        inputs: &[&Tensor],
+        trace: &mut Trace,
+        name: &str,
+    ) -> Result<Tensor> {
         let mut small = self.small_gru.forward(h, None, inputs)?;
         let large = self.large_gru.forward(h, None, inputs)?;
+        trace.put(format!("{name}.small_gru"), &small);
+        trace.put(format!("{name}.large_gru"), &large);
         selective_mix(&mut small, &large, attn)?;
         Ok(small)
     }
@@ -368,23 +383,31 @@ impl BasicSelectiveMultiUpdateBlock {
         trace: &mut Trace,
         name: &str,
     ) -> Result<Tensor> {
-        net[2] = self
-            .gru16
-            .forward(&attn[2], &net[2], &[&inp[2], &pool2x(&net[1])?])?;
-        net[1] = self.gru08.forward(
+        net[2] = self.gru16.forward_traced(
+            &attn[2],
+            &net[2],
+            &[&inp[2], &pool2x(&net[1])?],
+            trace,
+            &format!("{name}.update_block.gru16"),
+        )?;
+        net[1] = self.gru08.forward_traced(
             &attn[1],
             &net[1],
             &[&inp[1], &pool2x(&net[0])?, &interp(&net[2], &net[1])?],
+            trace,
+            &format!("{name}.update_block.gru08"),
         )?;
         let motion = self.encoder.features(disp, cv)?;
         trace.put_with(format!("{name}.motion_features"), || {
             ops::cat(&[&motion, disp], 1).ok()
         });
         // gru04 reads cat(inp04, motion features, interp(net08)), motion = cat(., disp).
-        net[0] = self.gru04.forward(
+        net[0] = self.gru04.forward_traced(
             &attn[0],
             &net[0],
             &[&inp[0], &motion, disp, &interp(&net[1], &net[0])?],
+            trace,
+            &format!("{name}.update_block.gru04"),
         )?;
         self.disp_head.forward(&net[0])
     }

@@ -52,7 +52,13 @@ fn read(file: &str, keys: &str, policy: great_weights::KeyPolicy) -> Golden {
 
 fn raft() -> &'static Golden {
     static G: OnceLock<Golden> = OnceLock::new();
-    G.get_or_init(|| read("blocks_raft.safetensors", keys::RAFT_KEYS, keys::RAFT_POLICY))
+    G.get_or_init(|| {
+        read(
+            "blocks_raft.safetensors",
+            keys::RAFT_KEYS,
+            keys::RAFT_POLICY,
+        )
+    })
 }
 
 fn selective() -> &'static Golden {
@@ -122,7 +128,13 @@ impl Case {
         let tol = BLOCK.scaled(scale);
         for (n, o) in names.iter().zip(outs) {
             let e = &self.g.tensors[*n];
-            assert_eq!(o.len(), e.len(), "{n}: {:?} vs golden {:?}", o.shape(), e.shape());
+            assert_eq!(
+                o.len(),
+                e.len(),
+                "{n}: {:?} vs golden {:?}",
+                o.shape(),
+                e.shape()
+            );
             let o = o.clone().reshape(e.shape()).unwrap();
             let s = great_tensor::testing::diff_stats(o.data(), e.data(), tol);
             eprintln!(
@@ -199,7 +211,11 @@ fn raft_corr_pyramid_and_lookup() {
     );
     let (levels, radius) = (c.p("num_levels"), c.p("radius"));
     let pyr = CorrPyramid::new(c.input("left"), c.input("right"), levels, radius).unwrap();
-    assert_eq!(pyr.levels().len(), levels + 1, "num_levels + 1 levels built");
+    assert_eq!(
+        pyr.levels().len(),
+        levels + 1,
+        "num_levels + 1 levels built"
+    );
     let x = ops::narrow(c.input("coords1"), 1, 0, 1).unwrap();
     let mut outs = vec![pyr.lookup(&x).unwrap()];
     outs.extend(pyr.levels()[..levels].iter().cloned());
@@ -223,8 +239,8 @@ fn raft_residual_block_instance_norm() {
         "residual_instance_down",
         "ResidualBlock (instance, stride 2)",
     );
-    let l = ResidualBlock::load(&c.vb(), c.p("cin"), c.p("c"), c.p("stride"), Norm::Instance)
-        .unwrap();
+    let l =
+        ResidualBlock::load(&c.vb(), c.p("cin"), c.p("c"), c.p("stride"), Norm::Instance).unwrap();
     c.check(&[l.forward(c.input("x")).unwrap()]);
 }
 
@@ -305,7 +321,11 @@ fn raft_update_block() {
 
 #[test]
 fn raft_convex_upsampling() {
-    let c = Case::new(raft(), "upsample_flow", "convex upsampling (RAFT, factor 4)");
+    let c = Case::new(
+        raft(),
+        "upsample_flow",
+        "convex upsampling (RAFT, factor 4)",
+    );
     let out = convex_upsample(c.input("flow"), c.input("mask"), c.p("factor")).unwrap();
     c.check(&[out]);
 }
@@ -357,7 +377,11 @@ fn selective_conv_gru_large_3x3() {
 
 #[test]
 fn selective_gru08_three_inputs() {
-    let c = Case::new(selective(), "selective_gru08", "SelectiveGRU (three inputs)");
+    let c = Case::new(
+        selective(),
+        "selective_gru08",
+        "SelectiveGRU (three inputs)",
+    );
     let h = c.input("h");
     let xs = [c.input("x0"), c.input("x1"), c.input("x2")];
     let l = SelectiveGru::load(&c.vb(), channels(h), xs.iter().map(|x| channels(x)).sum()).unwrap();
@@ -387,16 +411,26 @@ fn selective_motion_encoder() {
 
 #[test]
 fn selective_update_block() {
-    let c = Case::new(selective(), "update_block", "BasicSelectiveMultiUpdateBlock");
+    let c = Case::new(
+        selective(),
+        "update_block",
+        "BasicSelectiveMultiUpdateBlock",
+    );
     let cv = c.input("cv");
     let l = BasicSelectiveMultiUpdateBlock::load(&c.vb(), 128, channels(cv)).unwrap();
-    let get = |k: &str| -> [Tensor; 3] {
-        [0, 1, 2].map(|i| c.input(&format!("{k}{i}")).clone())
-    };
+    let get = |k: &str| -> [Tensor; 3] { [0, 1, 2].map(|i| c.input(&format!("{k}{i}")).clone()) };
     let mut net = get("net");
     let (inp, attn) = (get("inp"), get("attn"));
     let delta = l
-        .forward(&mut net, &inp, &attn, cv, c.input("disp"), &mut Trace::off(), "t")
+        .forward(
+            &mut net,
+            &inp,
+            &attn,
+            cv,
+            c.input("disp"),
+            &mut Trace::off(),
+            "t",
+        )
         .unwrap();
     let mask = l.mask_features(&net[0]).unwrap();
     let [n0, n1, n2] = net;

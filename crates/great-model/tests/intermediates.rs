@@ -1,14 +1,16 @@
 //! Block-by-block comparison with float64 intermediates: the authors' own (official 64x128
-//! pair) and our reference's at 27x61 (padded to 32x64: one-pixel windows at 1/4, more
-//! disparities than columns). Each intermediate is held to the rule the reference README
-//! applies to the final disparity's max: at most 8x the error torch-f32 itself makes at that
-//! point (testdata/igev/intermediates_torch_f32_error.json, tools/gen_intermediate_tolerances.py),
+//! pair, GREAT-IGEV, 1 iteration) and our reference's at 27x61 (padded to 32x64: one-pixel
+//! windows at 1/4, more disparities than columns) for GREAT-IGEV (1 iteration), GREAT-RAFT
+//! and GREAT-Selective (2 iterations each, every tap of both). Each intermediate is held to
+//! the rule the reference README applies to the final disparity's max: at most 8x the error
+//! torch-f32 itself makes at that point (testdata/igev/intermediates_torch_f32_error.json,
+//! testdata/{raft,selective}/crop27x61_intermediates_torch_f32_error.json),
 //! with a floor of 1e-6 of the tensor's largest value (8 ulps) where torch happens to be
 //! nearly exact. Errors grow sharply after the cost-volume lookup (its samples move with the
 //! disparity), which a single blanket bound could not follow.
 mod common;
 
-use great_model::{StereoModel, Trace};
+use great_model::Trace;
 use great_tensor::testing::{load_golden, testdata};
 use std::collections::HashMap;
 use std::path::Path;
@@ -30,23 +32,50 @@ fn index(path: &Path) -> Vec<(String, String)> {
         .collect()
 }
 
-fn check(case: &str, dir: &Path, golden: &str, index_file: &str, left: &str, right: &str) {
+/// One intermediates file: `model` run for `iters` iterations on `left` / `right` of `dir`.
+struct Spec<'a> {
+    case: &'a str,
+    model: &'a str,
+    iters: usize,
+    dir: &'a Path,
+    golden: &'a str,
+    index: &'a str,
+    errors: &'a Path,
+    left: &'a str,
+    right: &'a str,
+    /// The fewest intermediates the index must list (so a truncated file cannot pass).
+    at_least: usize,
+}
+
+fn check(spec: Spec<'_>) {
+    let Spec {
+        case,
+        model,
+        iters,
+        dir,
+        golden,
+        index: index_file,
+        errors,
+        left,
+        right,
+        at_least,
+    } = spec;
     let golden = load_golden(&dir.join(golden));
-    let t = common::read_json(&testdata("igev/intermediates_torch_f32_error.json"));
+    let t = common::read_json(errors);
     let l = common::load_rgb(&dir.join(left));
     let r = common::load_rgb(&dir.join(right));
     let (h, w) = (l.shape()[2], l.shape()[3]);
     let padder = great_model::InputPadder::new(h, w, 32);
     let (lp, rp) = (padder.pad(&l).unwrap(), padder.pad(&r).unwrap());
     let mut trace = Trace::on();
-    common::synth_igev(0)
-        .forward_padded(&lp, &rp, 1, &mut trace)
+    common::synth_model(model, 0, 192)
+        .forward_padded(&lp, &rp, iters, &mut trace)
         .unwrap();
     let ours: HashMap<String, _> = trace.into_map().into_iter().collect();
     let mut failures = Vec::new();
     let names = index(&dir.join(index_file));
     assert!(
-        names.len() > 100,
+        names.len() >= at_least,
         "{case}: index lists {} intermediates",
         names.len()
     );
@@ -77,24 +106,64 @@ fn check(case: &str, dir: &Path, golden: &str, index_file: &str, left: &str, rig
 
 #[test]
 fn official_64x128_intermediates() {
-    check(
-        "official_64x128",
-        &testdata("official/intermediates"),
-        "great_igev_intermediates_f64.safetensors",
-        "INDEX.txt",
-        "left.png",
-        "right.png",
-    );
+    check(Spec {
+        case: "official_64x128",
+        model: "great-igev",
+        iters: 1,
+        dir: &testdata("official/intermediates"),
+        golden: "great_igev_intermediates_f64.safetensors",
+        index: "INDEX.txt",
+        errors: &testdata("igev/intermediates_torch_f32_error.json"),
+        left: "left.png",
+        right: "right.png",
+        at_least: 100,
+    });
 }
 
 #[test]
-fn crop27x61_intermediates() {
-    check(
-        "crop27x61",
-        &testdata("igev"),
-        "crop27x61_intermediates_f32.safetensors",
-        "crop27x61_INDEX.txt",
-        "crop27x61_left.png",
-        "crop27x61_right.png",
-    );
+fn igev_crop27x61_intermediates() {
+    check(Spec {
+        case: "crop27x61",
+        model: "great-igev",
+        iters: 1,
+        dir: &testdata("igev"),
+        golden: "crop27x61_intermediates_f32.safetensors",
+        index: "crop27x61_INDEX.txt",
+        errors: &testdata("igev/intermediates_torch_f32_error.json"),
+        left: "crop27x61_left.png",
+        right: "crop27x61_right.png",
+        at_least: 100,
+    });
+}
+
+#[test]
+fn raft_crop27x61_intermediates_2_iterations() {
+    check(Spec {
+        case: "crop27x61",
+        model: "great-raft",
+        iters: 2,
+        dir: &testdata("raft"),
+        golden: "crop27x61_intermediates_f32.safetensors",
+        index: "crop27x61_INDEX.txt",
+        errors: &testdata("raft/crop27x61_intermediates_torch_f32_error.json"),
+        left: "crop27x61_left.png",
+        right: "crop27x61_right.png",
+        at_least: 48,
+    });
+}
+
+#[test]
+fn selective_crop27x61_intermediates_2_iterations() {
+    check(Spec {
+        case: "crop27x61",
+        model: "great-selective",
+        iters: 2,
+        dir: &testdata("selective"),
+        golden: "crop27x61_intermediates_f32.safetensors",
+        index: "crop27x61_INDEX.txt",
+        errors: &testdata("selective/crop27x61_intermediates_torch_f32_error.json"),
+        left: "crop27x61_left.png",
+        right: "crop27x61_right.png",
+        at_least: 55,
+    });
 }

@@ -310,6 +310,9 @@ fn raft_refuses_images_32_pixels_wide() {
     let img = Tensor::from_fn(&[1, 3, 40, 32], |i| (i % 251) as f32);
     match net.infer(&img, &img, 1, &mut great_model::Trace::off()) {
         Err(ModelError::Input(m)) => assert!(m.contains("wider than 32"), "{m}"),
-        other => panic!("expected an input error, got {:?}", other.map(|o| o.disparity)),
+        other => panic!(
+            "expected an input error, got {:?}",
+            other.map(|o| o.disparity)
+        ),
     }
 }
