@@ -127,6 +127,50 @@ fn pointwise(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &ConvGeom, out: &mut
     add_bias(out, bias, g.o, p);
 }
 
+/// [`pointwise`] of the channel concatenation of `parts` (each `(data [N, C_i, P], C_i)`)
+/// without building it: `out[n] = sum_i W[:, c_i block] * x_i[n]`, one GEMM per part
+/// accumulating into the output (beta = 1 after the first). Each output element is the
+/// same set of products, summed part by part; the order does not depend on the thread
+/// count (each part's GEMM sums over its k in fixed blocks).
+pub(crate) fn pointwise_parts(
+    parts: &[(&[f32], usize)],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    g: &ConvGeom,
+    out: &mut [f32],
+) {
+    let p = g.out_plane();
+    for n in 0..g.n {
+        let os = &mut out[n * g.o * p..(n + 1) * g.o * p];
+        let mut c0 = 0;
+        for (i, &(x, ci)) in parts.iter().enumerate() {
+            let xs = &x[n * ci * p..(n + 1) * ci * p];
+            // SAFETY: W[:, c0..c0 + ci] is [O, ci] with row stride C; xs is [ci, P]; os is
+            // [O, P]; all in bounds (the caller checked the channel sum is C).
+            unsafe {
+                sgemm(
+                    g.o,
+                    ci,
+                    p,
+                    1.0,
+                    w.as_ptr().add(c0),
+                    g.c as isize,
+                    1,
+                    xs.as_ptr(),
+                    p as isize,
+                    1,
+                    if i == 0 { 0.0 } else { 1.0 },
+                    os.as_mut_ptr(),
+                    p as isize,
+                    1,
+                );
+            }
+            c0 += ci;
+        }
+    }
+    add_bias(out, bias, g.o, p);
+}
+
 /// The valid output range [lo, hi) along one axis for tap offset `off` (= tap*dil - pad):
 /// those `o` with 0 <= o*s + off < len.
 #[inline]

@@ -167,7 +167,8 @@ impl PreparedConv2d {
     }
 
     /// [`PreparedConv2d::forward`] of the channel concatenation of `parts` (each
-    /// [N, C_i, H, W]), without building it when the Winograd path runs.
+    /// [N, C_i, H, W]), without building it when the Winograd or the pointwise path runs
+    /// (pointwise: one GEMM per part accumulating into the output).
     pub fn forward_cat(&self, parts: &[&Tensor]) -> Result<Tensor> {
         let first = parts.first().ok_or(TensorError::Invalid {
             op: "PreparedConv2d::forward_cat",
@@ -198,6 +199,19 @@ impl PreparedConv2d {
                 let parts =
                     winograd::Parts::new(parts.iter().map(|p| (p.data(), p.shape()[1])).collect());
                 winograd::winograd_3x3(&parts, u, self.bias.as_deref(), &g, out.data_mut());
+                Ok(out)
+            }
+            (ConvStrategy::Pointwise, _) if parts.len() > 1 => {
+                let mut out = Tensor::zeros(&[g.n, g.o, g.out[1], g.out[2]]);
+                let parts: Vec<(&[f32], usize)> =
+                    parts.iter().map(|p| (p.data(), p.shape()[1])).collect();
+                conv::pointwise_parts(
+                    &parts,
+                    self.weight.data(),
+                    self.bias.as_deref(),
+                    &g,
+                    out.data_mut(),
+                );
                 Ok(out)
             }
             _ => self.forward(&great_tensor::ops::cat(parts, 1)?),

@@ -403,6 +403,27 @@ fn forward_cat_reads_channel_blocks_in_place() {
             "stride {s}"
         );
     }
+    // Pointwise (1x1) layers sum one GEMM per block: the same products, grouped by block,
+    // so they match the concatenated input to FAST_VS_REFERENCE (not bit for bit), and the
+    // plain reference too.
+    let parts: Vec<_> = [128, 127, 1, 128]
+        .iter()
+        .map(|&c| rng.tensor(&[1, c, 5, 9]))
+        .collect();
+    let refs: Vec<&great_tensor::Tensor> = parts.iter().collect();
+    let w = rng.tensor(&[96, 384, 1, 1]);
+    let b: Vec<f32> = (0..96).map(|_| rng.uniform()).collect();
+    let cat = great_tensor::ops::cat(&refs, 1).unwrap();
+    let conv = k::PreparedConv2d::new(w.clone(), Some(b.clone()), Conv2dParams::new(1, 0)).unwrap();
+    let split = conv.forward_cat(&refs).unwrap();
+    let oracle = k::reference::conv2d(&cat, &w, Some(&b), &Conv2dParams::new(1, 0)).unwrap();
+    assert_close("pointwise forward_cat", &split, &oracle, FAST_VS_REFERENCE);
+    assert_close(
+        "pointwise forward_cat vs whole",
+        &split,
+        &conv.forward(&cat).unwrap(),
+        FAST_VS_REFERENCE,
+    );
     // Blocks of different sizes or a wrong channel total are errors.
     let w = rng.tensor(&[16, 20, 3, 3]);
     let conv = k::PreparedConv2d::new(w, None, Conv2dParams::new(1, 1)).unwrap();

@@ -22,7 +22,7 @@ pub struct LoadReport {
     pub unused: Vec<String>,
     /// Unused keys the caller marked optional (training-only modules): accepted silently.
     pub optional_unused: Vec<String>,
-    /// `norm3` / `downsample.1` twins whose values differ.
+    /// Aliased twins (see `KeyPolicy::alias`) whose values differ.
     pub alias_warnings: Vec<String>,
     /// Whether the `module.` prefix was stripped from every key.
     pub prefix_stripped: bool,

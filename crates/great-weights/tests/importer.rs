@@ -791,3 +791,25 @@ fn header_errors_are_described_in_words() {
         }
     }
 }
+
+/// Without a policy the crate knows no aliases and no optional keys: a `norm3` key does not
+/// stand in for `downsample.1`, and a training-only key is plainly unused.
+#[test]
+fn exact_policy_has_no_aliases_or_optional_keys() {
+    let mut map = HashMap::new();
+    map.insert("net.layer2.0.norm3.weight".to_string(), Tensor::zeros(&[4]));
+    map.insert("spx.0.weight".to_string(), Tensor::zeros(&[2]));
+    let exact = Weights::from_tensors(map.clone());
+    assert!(!exact.contains("net.layer2.0.downsample.1.weight"));
+    assert!(exact.get("net.layer2.0.downsample.1.weight", &[4]).is_err());
+    let rep = exact.report();
+    assert_eq!(rep.missing.len(), 1);
+    assert_eq!(rep.unused.len(), 2, "{rep}");
+    assert!(rep.optional_unused.is_empty());
+
+    let with = with_policy(Weights::from_tensors(map));
+    assert!(with.get("net.layer2.0.downsample.1.weight", &[4]).is_ok());
+    let rep = with.report();
+    assert!(rep.is_ok() && rep.unused.is_empty(), "{rep}");
+    assert_eq!(rep.optional_unused, vec!["spx.0.weight".to_string()]);
+}
