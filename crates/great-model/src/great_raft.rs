@@ -24,7 +24,7 @@ pub const NETWORK: Network = Network {
     name: "great-raft",
     official: "models/great_stereo/great_raft_stereo.py",
     keys: RAFT_KEYS,
-    memory: crate::memory::MemoryModel::IGEV_FIT,
+    memory: crate::memory::MemoryModel::RAFT_FIT,
     policy: RAFT_POLICY,
     build: |w, cfg| Ok(Box::new(GreatRaft::load(w, RaftConfig::from_run(cfg))?)),
 };

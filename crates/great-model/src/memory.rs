@@ -21,12 +21,24 @@ pub struct MemoryModel {
 impl MemoryModel {
     /// Least-squares fit (relative error) of 9 GREAT-IGEV runs from 64x128 to 768x1024 and
     /// max_disp 192..768 on the 2-core Xeon: every run within 8% of its VmHWM. Also used for
-    /// GREAT-RAFT and GREAT-Selective: at 384x1248 it gives 871 MiB against their measured
-    /// 795 and 886 MiB.
+    /// GREAT-Selective (the same volumes; at 384x1248 it gives 871 MiB against a measured
+    /// 886-898 MiB).
     pub const IGEV_FIT: MemoryModel = MemoryModel {
         fixed: 184e6,
         per_pixel: 676.0,
         per_pixel_disparity: 4.40,
+    };
+
+    /// GREAT-RAFT: no disparity range, so no per-disparity term; the peak is in the
+    /// full-resolution feature and context networks. Fit to its peak (`--timings`, 1
+    /// iteration, 2 threads) at 192x624 (321 MiB), 384x1248 (790), 512x1536 (1205) and
+    /// 768x1024 (1205): each estimate within +1% of the measurement. The correlation
+    /// pyramid (P * W / 16 floats per level) stays below the full-resolution maps at these
+    /// sizes, as the equal peaks of 512x1536 and 768x1024 show.
+    pub const RAFT_FIT: MemoryModel = MemoryModel {
+        fixed: 172e6,
+        per_pixel: 1390.0,
+        per_pixel_disparity: 0.0,
     };
 }
 
