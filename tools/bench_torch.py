@@ -1,6 +1,7 @@
 """Times our torch reference (tools/great_ref) on a 384x1248 pair, 32 iterations (`make bench`).
 
-  /opt/torchenv/bin/python tools/bench_torch.py [--left L --right R] [--iters 32] [--threads 2]
+  /opt/torchenv/bin/python tools/bench_torch.py [--model great_igev|great_raft|great_selective]
+                                                [--left L --right R] [--iters 32] [--threads 2]
                                                 [--warmup 1] [--runs 2] [--seed 0]
 
 float32, torch.set_num_threads(threads), no grad (inference mode), synth-v1 weights. The pair
@@ -65,13 +66,14 @@ def main() -> int:
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--runs", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--model", default="great_igev", help="great_igev, great_raft or great_selective")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     if a.left is None or a.right is None:
         a.left, a.right = bench_pair()
     left, right = load_image(a.left), load_image(a.right)
     h, w = left.shape[-2:]
-    model = load_synth(build_model(dtype=torch.float32), seed=a.seed)
+    model = load_synth(build_model(a.model, dtype=torch.float32), seed=a.seed)
     times = []
     for i in range(a.warmup + a.runs):
         t0 = time.perf_counter()
@@ -85,7 +87,7 @@ def main() -> int:
     rss_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
     print("note: the authors' code takes about 35 s and 4.3 GB here (reference README)")
     print(f"torch_ref seconds={statistics.median(times):.2f} min_seconds={min(times):.2f} peak_rss_mib={rss_mib:.0f} "
-          f"iters={a.iters} threads={a.threads} size={h}x{w}")
+          f"iters={a.iters} threads={a.threads} size={h}x{w} model={a.model}")
     return 0
 
 
