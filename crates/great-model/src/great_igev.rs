@@ -150,10 +150,9 @@ impl StereoModel for GreatIgev {
             }
             trace.put(format!("{name}.disp_in"), &disp);
             trace.put(format!("{name}.geo_feat"), &geo);
-            let t = &mut *trace;
             let upd = self
                 .update_block
-                .forward(&mut net, &inp, &geo, &disp, t, &name)?;
+                .forward(&mut net, &inp, &geo, &disp, trace, &name)?;
             ops::add_(&mut disp, &upd)?;
             if trace.enabled() {
                 for (i, n) in net.iter().enumerate() {

@@ -163,10 +163,9 @@ impl StereoModel for GreatRaft {
                 trace.put(format!("{name}.geo_feat"), &cv);
                 trace.put(format!("{name}.flow_in"), &flow);
             }
-            let t = &mut *trace;
             let delta = self
                 .update_block
-                .forward(&mut net, &inp, &cv, &flow, t, &name)?;
+                .forward(&mut net, &inp, &cv, &flow, trace, &name)?;
             // delta_flow[:, 1] = 0; coords1 = coords1 + delta_flow.
             let delta_x = ops::narrow(&delta, 1, 0, 1)?;
             ops::add_(&mut coords1, &delta_x)?;

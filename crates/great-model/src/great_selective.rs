@@ -117,10 +117,9 @@ impl StereoModel for GreatSelective {
             }
             trace.put(format!("{name}.disp_in"), &disp);
             trace.put(format!("{name}.geo_feat"), &geo);
-            let t = &mut *trace;
             let upd = self
                 .update_block
-                .forward(&mut net, &inp, &attn, &geo, &disp, t, &name)?;
+                .forward(&mut net, &inp, &attn, &geo, &disp, trace, &name)?;
             ops::add_(&mut disp, &upd)?;
             if trace.enabled() {
                 for (i, n) in net.iter().enumerate() {
