@@ -9,28 +9,44 @@
 
 use crate::{InputPadder, ModelKind};
 
-/// Per-model coefficients of `bytes = fixed + per_pixel * P + per_pixel_disparity * P * D`
-/// with P the padded pixel count and D = max_disp.
-#[derive(Debug, Clone, Copy)]
-struct MemoryModel {
-    fixed: f64,
-    per_pixel: f64,
-    per_pixel_disparity: f64,
+/// Per-network coefficients of `bytes = fixed + per_pixel * P + per_pixel_disparity * P * D`
+/// with P the padded pixel count and D = max_disp (each registry entry holds its own).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MemoryModel {
+    pub fixed: f64,
+    pub per_pixel: f64,
+    pub per_pixel_disparity: f64,
+}
+
+impl MemoryModel {
+    /// Least-squares fit (relative error) of 9 GREAT-IGEV runs from 64x128 to 768x1024 and
+    /// max_disp 192..768 on the 2-core Xeon: every run within 8% of its VmHWM; the fixed part
+    /// then grew by 54 MB with the update block on Winograd F(4x4) (36 instead of 16
+    /// transformed kernels per layer, larger per-thread tiles), re-measured at three sizes.
+    /// Also used for
+    /// GREAT-Selective (the same volumes; at 384x1248 it gives 871 MiB against a measured
+    /// 886-898 MiB).
+    pub const IGEV_FIT: MemoryModel = MemoryModel {
+        fixed: 238e6,
+        per_pixel: 676.0,
+        per_pixel_disparity: 4.40,
+    };
+
+    /// GREAT-RAFT: no disparity range, so no per-disparity term; the peak is in the
+    /// full-resolution feature and context networks. Fit to its peak (`--timings`, 1
+    /// iteration, 2 threads) at 192x624 (321 MiB), 384x1248 (790), 512x1536 (1205) and
+    /// 768x1024 (1205): each estimate within +1% of the measurement. The correlation
+    /// pyramid (P * W / 16 floats per level) stays below the full-resolution maps at these
+    /// sizes, as the equal peaks of 512x1536 and 768x1024 show.
+    pub const RAFT_FIT: MemoryModel = MemoryModel {
+        fixed: 172e6,
+        per_pixel: 1390.0,
+        per_pixel_disparity: 0.0,
+    };
 }
 
 fn memory_model(kind: ModelKind) -> MemoryModel {
-    match kind {
-        // Least-squares fit (relative error) of 9 runs from 64x128 to 768x1024 and
-        // max_disp 192..768 on the 2-core Xeon: every run within 8% of its VmHWM; the fixed
-        // part then grew by 54 MB with the update block on Winograd F(4x4) (36 instead of
-        // 16 transformed kernels per layer, larger per-thread tiles), re-measured at three
-        // sizes.
-        ModelKind::GreatIgev | ModelKind::GreatRaft | ModelKind::GreatSelective => MemoryModel {
-            fixed: 238e6,
-            per_pixel: 676.0,
-            per_pixel_disparity: 4.40,
-        },
-    }
+    kind.network().memory
 }
 
 /// Estimated peak resident memory in bytes of one pair of `h x w` images through `kind`
