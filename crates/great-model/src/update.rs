@@ -161,7 +161,8 @@ impl BasicMotionEncoder {
             convc2: Conv2d::square(&vb.pp("convc2"), 64, 64, 3, 1, 1, true)?.fast_winograd()?,
             convd1: Conv2d::square(&vb.pp(d1), flow, 64, 7, 1, 3, true)?,
             convd2: Conv2d::square(&vb.pp(d2), 64, 64, 3, 1, 1, true)?.fast_winograd()?,
-            conv: Conv2d::square(&vb.pp("conv"), 128, 128 - flow, 3, 1, 1, true)?.fast_winograd()?,
+            conv: Conv2d::square(&vb.pp("conv"), 128, 128 - flow, 3, 1, 1, true)?
+                .fast_winograd()?,
         })
     }
 

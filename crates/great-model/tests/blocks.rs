@@ -19,7 +19,7 @@ use great_model::refiners::{
 use great_model::update::{BasicMotionEncoder, ConvGru};
 use great_model::{Trace, IGEV_KEYS};
 use great_tensor::testing::{
-    assert_close, load_golden, testdata, Tolerance, BLOCK, BLOCK_WINOGRAD_F4,
+    assert_close, block_tolerance_fast_winograd, load_golden, testdata, Tolerance, BLOCK,
 };
 use great_tensor::{ops, Tensor};
 use great_weights::{synth::parse_key_list, Weights};
@@ -87,17 +87,9 @@ impl Case {
         }
     }
 
-    /// For blocks whose convolutions the model runs on Winograd F(4x4, 3x3): its stated
-    /// bound, unless the environment forces F(2x2) (or no Winograd) for every layer, where
-    /// BLOCK applies (CI runs both).
+    /// For blocks whose convolutions the model runs on Winograd F(4x4, 3x3).
     fn with_fast_winograd(mut self) -> Self {
-        let f4 = !matches!(
-            std::env::var("GREAT_KERNELS_WINOGRAD").as_deref(),
-            Ok("0") | Ok("2")
-        );
-        if f4 {
-            self.tolerance = BLOCK_WINOGRAD_F4;
-        }
+        self.tolerance = block_tolerance_fast_winograd();
         self
     }
 

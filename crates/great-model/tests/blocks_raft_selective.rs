@@ -2,8 +2,9 @@
 //! not have (testdata/blocks/blocks_raft.safetensors, blocks_selective.safetensors, written by
 //! tools/goldens/blocks_raft_selective.py): each block built from synth-v1 weights (seed 0)
 //! of its network's key list under its full official key prefix, run on the stored float32
-//! inputs and compared with torch's float64 output under `great_tensor::testing::BLOCK`,
-//! relative to the largest |value| of the block's outputs.
+//! inputs and compared with torch's float64 output under `great_tensor::testing::BLOCK`
+//! (`BLOCK_WINOGRAD_F4` for the update blocks' parts, whose 3x3 convolutions run on
+//! Winograd F(4x4)), relative to the largest |value| of the block's outputs.
 //!
 //! The inputs make details visible: lookup coordinates that are fractional, integer,
 //! negative and beyond the row (zero padding); peaked cross-attention contexts (the +1e-6
@@ -21,7 +22,9 @@ use great_model::update::{
 };
 use great_model::upsample::convex_upsample;
 use great_model::Trace;
-use great_tensor::testing::{assert_close, load_golden, testdata, BLOCK};
+use great_tensor::testing::{
+    assert_close, block_tolerance_fast_winograd, load_golden, testdata, Tolerance, BLOCK,
+};
 use great_tensor::{ops, Tensor};
 use great_volume::CorrPyramid;
 use great_weights::Weights;
@@ -77,6 +80,7 @@ struct Case {
     g: &'static Golden,
     name: &'static str,
     meta: &'static Value,
+    tolerance: Tolerance,
 }
 
 impl Case {
@@ -86,7 +90,19 @@ impl Case {
             .get(name)
             .unwrap_or_else(|| panic!("{name}: not in the golden file"));
         assert_eq!(meta["block"], block, "{name}: block");
-        Self { g, name, meta }
+        Self {
+            g,
+            name,
+            meta,
+            tolerance: BLOCK,
+        }
+    }
+
+    /// For blocks whose 3x3 convolutions the model runs on Winograd F(4x4, 3x3) (the update
+    /// blocks' gates, motion encoders and heads).
+    fn with_fast_winograd(mut self) -> Self {
+        self.tolerance = block_tolerance_fast_winograd();
+        self
     }
 
     fn vb(&self) -> great_weights::WeightPath<'static> {
@@ -125,7 +141,7 @@ impl Case {
             .iter()
             .flat_map(|n| self.g.tensors[*n].data().iter())
             .fold(0f32, |m, v| m.max(v.abs()));
-        let tol = BLOCK.scaled(scale);
+        let tol = self.tolerance.scaled(scale);
         for (n, o) in names.iter().zip(outs) {
             let e = &self.g.tensors[*n];
             assert_eq!(
@@ -274,7 +290,7 @@ fn raft_matching_refiner_four_blocks() {
 
 #[test]
 fn raft_motion_encoder() {
-    let c = Case::new(raft(), "motion_encoder", "RAFTMotionEncoder");
+    let c = Case::new(raft(), "motion_encoder", "RAFTMotionEncoder").with_fast_winograd();
     let cv = c.input("cv");
     let l = BasicMotionEncoder::load_raft(&c.vb(), channels(cv)).unwrap();
     c.check(&[l.forward(c.input("flow"), cv).unwrap()]);
@@ -282,7 +298,7 @@ fn raft_motion_encoder() {
 
 #[test]
 fn raft_conv_gru_with_context() {
-    let c = Case::new(raft(), "conv_gru16", "ConvGRU (one input)");
+    let c = Case::new(raft(), "conv_gru16", "ConvGRU (one input)").with_fast_winograd();
     let (h, x0) = (c.input("h"), c.input("x0"));
     let l = ConvGru::load(&c.vb(), channels(h), channels(x0)).unwrap();
     let ctx = [
@@ -295,7 +311,7 @@ fn raft_conv_gru_with_context() {
 
 #[test]
 fn raft_update_block() {
-    let c = Case::new(raft(), "update_block", "BasicRAFTMultiUpdateBlock");
+    let c = Case::new(raft(), "update_block", "BasicRAFTMultiUpdateBlock").with_fast_winograd();
     let cv = c.input("cv");
     let l = BasicRaftMultiUpdateBlock::load(&c.vb(), 128, channels(cv), 4).unwrap();
     let mut net = [
@@ -360,6 +376,8 @@ fn selective_context_attention() {
 
 fn selective_conv_gru(name: &'static str, block: &str, k: usize) {
     let c = Case::new(selective(), name, block);
+    // Only the 3x3 gates run on Winograd; the 1x1 branch is held to BLOCK.
+    let c = if k == 3 { c.with_fast_winograd() } else { c };
     let (h, x) = (c.input("h"), c.input("x"));
     let l = ConvGru::load_k(&c.vb(), channels(h), channels(x), k).unwrap();
     c.check(&[l.forward(h, None, &[x]).unwrap()]);
@@ -381,7 +399,8 @@ fn selective_gru08_three_inputs() {
         selective(),
         "selective_gru08",
         "SelectiveGRU (three inputs)",
-    );
+    )
+    .with_fast_winograd();
     let h = c.input("h");
     let xs = [c.input("x0"), c.input("x1"), c.input("x2")];
     let l = SelectiveGru::load(&c.vb(), channels(h), xs.iter().map(|x| channels(x)).sum()).unwrap();
@@ -390,7 +409,8 @@ fn selective_gru08_three_inputs() {
 
 #[test]
 fn selective_gru16_two_inputs() {
-    let c = Case::new(selective(), "selective_gru16", "SelectiveGRU (two inputs)");
+    let c =
+        Case::new(selective(), "selective_gru16", "SelectiveGRU (two inputs)").with_fast_winograd();
     let h = c.input("h");
     let xs = [c.input("x0"), c.input("x1")];
     let l = SelectiveGru::load(&c.vb(), channels(h), xs.iter().map(|x| channels(x)).sum()).unwrap();
@@ -403,7 +423,8 @@ fn selective_motion_encoder() {
         selective(),
         "motion_encoder",
         "BasicMotionEncoder (SelectiveMotionEncoder)",
-    );
+    )
+    .with_fast_winograd();
     let cv = c.input("cv");
     let l = BasicMotionEncoder::load(&c.vb(), channels(cv)).unwrap();
     c.check(&[l.forward(c.input("disp"), cv).unwrap()]);
@@ -415,7 +436,8 @@ fn selective_update_block() {
         selective(),
         "update_block",
         "BasicSelectiveMultiUpdateBlock",
-    );
+    )
+    .with_fast_winograd();
     let cv = c.input("cv");
     let l = BasicSelectiveMultiUpdateBlock::load(&c.vb(), 128, channels(cv)).unwrap();
     let get = |k: &str| -> [Tensor; 3] { [0, 1, 2].map(|i| c.input(&format!("{k}{i}")).clone()) };

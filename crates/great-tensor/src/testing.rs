@@ -82,6 +82,16 @@ pub const BLOCK_WINOGRAD_F4: Tolerance = Tolerance {
     rel: 2e-6,
 };
 
+/// The bound for a block whose convolutions the model runs on Winograd F(4x4, 3x3):
+/// [`BLOCK_WINOGRAD_F4`], unless the environment forces F(2x2) (or no Winograd) for every
+/// layer (`GREAT_KERNELS_WINOGRAD=2` or `0`), where [`BLOCK`] applies (CI runs both).
+pub fn block_tolerance_fast_winograd() -> Tolerance {
+    match std::env::var("GREAT_KERNELS_WINOGRAD").as_deref() {
+        Ok("0") | Ok("2") => BLOCK,
+        _ => BLOCK_WINOGRAD_F4,
+    }
+}
+
 impl Tolerance {
     /// The same bound with `abs` multiplied by `scale` (for bounds, like [`BLOCK`], whose
     /// absolute part is relative to the size of the values compared).
