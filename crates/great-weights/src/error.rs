@@ -32,6 +32,16 @@ pub enum WeightError {
         hint: String,
     },
 
+    /// A PyTorch `.pth` checkpoint that cannot be read (or is refused: a pickle that would
+    /// run code).
+    #[error("weights file `{source_name}` ({size} bytes): {error}")]
+    Pth {
+        source_name: String,
+        size: usize,
+        #[source]
+        error: crate::pth::PthError,
+    },
+
     /// A tensor of a dtype this importer does not convert.
     #[error("weights file `{source_name}`: tensor `{key}` has dtype {dtype}, expected F32, F16, BF16 or F64 (I64 only for num_batches_tracked)")]
     UnsupportedDtype {

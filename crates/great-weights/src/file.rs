@@ -1,4 +1,5 @@
-//! Reading safetensors files into f32 tensors, and the `module.` prefix remap.
+//! Reading weights files (safetensors, or `.pth` through [`crate::pth`]) into f32 tensors,
+//! and the `module.` prefix remap.
 
 use std::collections::BTreeSet;
 use std::path::Path;
@@ -6,13 +7,15 @@ use std::path::Path;
 use great_tensor::Tensor;
 use safetensors::{Dtype, SafeTensors};
 
+use crate::pth::{is_bare_pickle, is_legacy_torch, is_zip, read_pth, PthCheckpoint};
 use crate::synth::is_num_batches_tracked;
 use crate::WeightError;
 
 /// The prefix `nn.DataParallel` puts on every key of the official checkpoints.
 pub const MODULE_PREFIX: &str = "module.";
 
-/// The contents of one safetensors file, every float tensor converted to f32.
+/// The contents of one weights file (safetensors or `.pth`), every float tensor converted to
+/// f32.
 ///
 /// Keys are exactly as stored (no remap); [`Weights::from_file`](crate::Weights::from_file)
 /// applies [`strip_module_prefix`].
@@ -24,6 +27,8 @@ pub struct WeightFile {
     pub tensors: Vec<(String, Tensor)>,
     /// Integer `num_batches_tracked` buffers: known keys, no values kept.
     pub int_keys: BTreeSet<String>,
+    /// What the reader wants the user to know (a `.pth` wrapper unpacked, entries skipped).
+    pub notes: Vec<String>,
 }
 
 impl WeightFile {
@@ -41,61 +46,112 @@ impl WeightFile {
         Self::from_bytes(&bytes, &path.display().to_string())
     }
 
-    /// Parses safetensors `bytes`; `source` names them in errors (a path, usually).
+    /// Parses weights `bytes`; `source` names them in errors (a path, usually). The format
+    /// is taken from the content: a zip archive is read as a PyTorch `.pth` checkpoint
+    /// ([`crate::read_pth`]; a legacy or bare-pickle torch file gets its own error),
+    /// anything else as safetensors.
     pub fn from_bytes(bytes: &[u8], source: &str) -> Result<Self, WeightError> {
+        if is_zip(bytes) || is_legacy_torch(bytes) || is_bare_pickle(bytes) {
+            let ckpt = read_pth(bytes).map_err(|error| WeightError::Pth {
+                source_name: source.to_string(),
+                size: bytes.len(),
+                error,
+            })?;
+            return Self::from_pth(ckpt, source);
+        }
         let st = SafeTensors::deserialize(bytes).map_err(|e| WeightError::Corrupt {
             source_name: source.to_string(),
             size: bytes.len(),
             detail: describe_parse_error(&e, bytes),
-            hint: format_hint(bytes),
+            hint: String::new(),
         })?;
-        let mut tensors = Vec::with_capacity(st.len());
-        let mut int_keys = BTreeSet::new();
+        let mut out = Self::empty(source);
         for (key, view) in st.iter() {
-            let shape = view.shape().to_vec();
-            let data = view.data();
-            let values = match view.dtype() {
-                Dtype::F32 => convert::<4>(data, f32::from_le_bytes),
-                Dtype::F64 => convert::<8>(data, |b| f64::from_le_bytes(b) as f32),
-                Dtype::F16 => convert::<2>(data, |b| f16_to_f32(u16::from_le_bytes(b))),
-                Dtype::BF16 => convert::<2>(data, |b| bf16_to_f32(u16::from_le_bytes(b))),
-                Dtype::I64 | Dtype::I32 if is_num_batches_tracked(key) => {
-                    int_keys.insert(key.to_string());
-                    continue;
-                }
-                other => {
-                    return Err(WeightError::UnsupportedDtype {
-                        source_name: source.to_string(),
-                        key: key.to_string(),
-                        dtype: format!("{other:?}"),
-                    })
-                }
-            };
-            // A NaN or Inf weight gives a plausible-looking, wrong disparity (NaN turns into
-            // 0 or vanishes in a max somewhere): refuse it here, by name.
-            if let Some(index) = values.iter().position(|v| !v.is_finite()) {
-                return Err(WeightError::NonFinite {
+            out.add(key, view.dtype(), view.shape(), view.data())?;
+        }
+        out.tensors.sort_by(|a, b| a.0.cmp(&b.0));
+        Ok(out)
+    }
+
+    /// The tensors of a parsed `.pth` checkpoint, converted like a safetensors file's.
+    pub fn from_pth(ckpt: PthCheckpoint, source: &str) -> Result<Self, WeightError> {
+        let mut out = Self::empty(source);
+        for t in &ckpt.tensors {
+            out.add(&t.key, t.dtype.safetensors(), &t.shape, &t.data)?;
+        }
+        out.tensors.sort_by(|a, b| a.0.cmp(&b.0));
+        if ckpt.container != "checkpoint" {
+            out.notes
+                .push(format!("state dict read from {}", ckpt.container));
+        }
+        if !ckpt.skipped.is_empty() {
+            let shown: Vec<&str> = ckpt.skipped.iter().take(10).map(String::as_str).collect();
+            out.notes.push(format!(
+                "{} non-tensor entries of {} skipped: {}{}",
+                ckpt.skipped.len(),
+                ckpt.container,
+                shown.join(", "),
+                if ckpt.skipped.len() > 10 { ", ..." } else { "" }
+            ));
+        }
+        Ok(out)
+    }
+
+    fn empty(source: &str) -> Self {
+        Self {
+            source: source.to_string(),
+            tensors: Vec::new(),
+            int_keys: BTreeSet::new(),
+            notes: Vec::new(),
+        }
+    }
+
+    /// Converts one tensor (little-endian `data` of `dtype`, already checked to hold
+    /// `prod(shape)` elements) to f32, or records an integer `num_batches_tracked` key.
+    fn add(
+        &mut self,
+        key: &str,
+        dtype: Dtype,
+        shape: &[usize],
+        data: &[u8],
+    ) -> Result<(), WeightError> {
+        let source = self.source.as_str();
+        let values = match dtype {
+            Dtype::F32 => convert::<4>(data, f32::from_le_bytes),
+            Dtype::F64 => convert::<8>(data, |b| f64::from_le_bytes(b) as f32),
+            Dtype::F16 => convert::<2>(data, |b| f16_to_f32(u16::from_le_bytes(b))),
+            Dtype::BF16 => convert::<2>(data, |b| bf16_to_f32(u16::from_le_bytes(b))),
+            Dtype::I64 | Dtype::I32 if is_num_batches_tracked(key) => {
+                self.int_keys.insert(key.to_string());
+                return Ok(());
+            }
+            other => {
+                return Err(WeightError::UnsupportedDtype {
                     source_name: source.to_string(),
                     key: key.to_string(),
-                    count: values.iter().filter(|v| !v.is_finite()).count(),
-                    len: values.len(),
-                    index,
-                    value: values[index],
-                });
+                    dtype: format!("{other:?}"),
+                })
             }
-            let t = Tensor::new(&shape, values).map_err(|e| WeightError::Tensor {
+        };
+        // A NaN or Inf weight gives a plausible-looking, wrong disparity (NaN turns into
+        // 0 or vanishes in a max somewhere): refuse it here, by name.
+        if let Some(index) = values.iter().position(|v| !v.is_finite()) {
+            return Err(WeightError::NonFinite {
                 source_name: source.to_string(),
                 key: key.to_string(),
-                source: e,
-            })?;
-            tensors.push((key.to_string(), t));
+                count: values.iter().filter(|v| !v.is_finite()).count(),
+                len: values.len(),
+                index,
+                value: values[index],
+            });
         }
-        tensors.sort_by(|a, b| a.0.cmp(&b.0));
-        Ok(Self {
-            source: source.to_string(),
-            tensors,
-            int_keys,
-        })
+        let t = Tensor::new(shape, values).map_err(|e| WeightError::Tensor {
+            source_name: source.to_string(),
+            key: key.to_string(),
+            source: e,
+        })?;
+        self.tensors.push((key.to_string(), t));
+        Ok(())
     }
 }
 
@@ -234,14 +290,6 @@ fn header_json_problem(bytes: &[u8]) -> String {
             "unexpected layout".into()
         }
         Ok(_) => "the header is JSON but not an object".into(),
-    }
-}
-
-fn format_hint(bytes: &[u8]) -> String {
-    if bytes.starts_with(b"PK\x03\x04") || bytes.starts_with(&[0x80, 0x02]) {
-        "; this looks like a PyTorch .pth checkpoint: convert it once with tools/export_checkpoint.py".into()
-    } else {
-        String::new()
     }
 }
 

@@ -12,18 +12,34 @@
 //! accepted. It also folds eval-mode BatchNorm into convolutions ([`fold_batchnorm`]),
 //! implements the synth-v1 synthetic weights ([`synth`]) bit-identically to
 //! `tools/synth_v1.py`, and writes safetensors files ([`write_safetensors`],
-//! [`write_synth_file`]). PyTorch `.pth` files are converted once by
-//! `tools/export_checkpoint.py`.
+//! [`write_synth_file`]).
+//!
+//! PyTorch `.pth` checkpoints (the zip format of `torch.save`, torch >= 1.6) are read
+//! directly and safely ([`read_pth`], and [`WeightFile::from_bytes`] / [`Weights::from_file`],
+//! which tell the formats apart by content): a restricted unpickler that understands only
+//! what state dicts are made of and refuses any other Python name or opcode by name, so no
+//! code from a checkpoint ever runs. [`convert_pth_to_safetensors`] writes such a checkpoint
+//! as safetensors (`great-infer convert`); `tools/export_checkpoint.py` does the same with
+//! torch, for users who prefer it.
 
+mod convert;
 mod error;
 mod file;
 mod fold;
+mod pickle;
+mod pth;
 mod report;
 pub mod synth;
 mod weights;
 mod write;
 
+pub use convert::{convert_pth_to_safetensors, Conversion};
 pub use error::WeightError;
+pub use pickle::{StorageDtype, StorageRef, TensorRef, ALLOWED_GLOBALS};
+pub use pth::{
+    is_bare_pickle, is_legacy_torch, is_zip, read_pth, PthCheckpoint, PthError, PthTensor,
+    MAX_EXPANSION, WRAPPERS,
+};
 pub use file::{bf16_to_f32, f16_to_f32, strip_module_prefix, WeightFile, MODULE_PREFIX};
 pub use fold::{fold_batchnorm, fold_batchnorm_transposed};
 pub use report::{closest_key, LoadReport};

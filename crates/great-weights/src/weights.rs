@@ -38,6 +38,7 @@ pub struct Weights {
     tensors: HashMap<String, Tensor>,
     int_keys: BTreeSet<String>,
     prefix_stripped: bool,
+    notes: Vec<String>,
     log: Mutex<Log>,
 }
 
@@ -53,16 +54,18 @@ impl Weights {
             tensors,
             int_keys,
             prefix_stripped,
+            notes: Vec::new(),
             log: Mutex::new(Log::default()),
         }
     }
 
-    /// Reads a safetensors file and strips the `module.` prefix when every key has it.
+    /// Reads a weights file (safetensors, or a PyTorch `.pth` zip checkpoint, told apart by
+    /// content) and strips the `module.` prefix when every key has it.
     pub fn from_file(path: &Path) -> Result<Self, WeightError> {
         Ok(Self::from_weight_file(WeightFile::open(path)?))
     }
 
-    /// Parses safetensors bytes (`source` names them in errors); strips `module.` like
+    /// Parses safetensors or `.pth` bytes (`source` names them in errors); strips `module.` like
     /// [`Weights::from_file`].
     pub fn from_bytes(bytes: &[u8], source: &str) -> Result<Self, WeightError> {
         Ok(Self::from_weight_file(WeightFile::from_bytes(
@@ -76,9 +79,12 @@ impl Weights {
             source,
             mut tensors,
             mut int_keys,
+            notes,
         } = file;
         let stripped = strip_module_prefix(&mut tensors, &mut int_keys);
-        Self::build(source, tensors.into_iter().collect(), int_keys, stripped)
+        let mut w = Self::build(source, tensors.into_iter().collect(), int_keys, stripped);
+        w.notes = notes;
+        w
     }
 
     /// Tensors given in memory, keys taken as they are (no remap).
@@ -105,6 +111,12 @@ impl Weights {
     /// Where these weights came from (a path, or a description).
     pub fn source(&self) -> &str {
         &self.source
+    }
+
+    /// What the file reader reported besides the tensors (a `.pth` wrapper unpacked,
+    /// non-tensor entries skipped): worth a line on stderr, never an error.
+    pub fn notes(&self) -> &[String] {
+        &self.notes
     }
 
     /// Whether the `module.` prefix was stripped from every key.
