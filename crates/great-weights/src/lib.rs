@@ -37,7 +37,7 @@ pub use convert::{convert_pth_to_safetensors, Conversion};
 pub use error::WeightError;
 pub use pickle::{StorageDtype, StorageRef, TensorRef, ALLOWED_GLOBALS};
 pub use pth::{
-    is_bare_pickle, is_legacy_torch, is_zip, read_pth, PthCheckpoint, PthError, PthTensor,
+    is_bare_pickle, is_legacy_torch, is_zip, pth_archive_bytes, read_pth, PthCheckpoint, PthError, PthTensor,
     MAX_EXPANSION, WRAPPERS,
 };
 pub use file::{bf16_to_f32, f16_to_f32, strip_module_prefix, WeightFile, MODULE_PREFIX};

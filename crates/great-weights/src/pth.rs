@@ -341,13 +341,13 @@ fn read_entry(
         Err(ZipError::UnsupportedArchive(m)) if m == ZipError::PASSWORD_REQUIRED => {
             return Err(bad("is encrypted".into()))
         }
+        Err(ZipError::CompressionMethodNotSupported(m)) => return Err(bad(compressed(m))),
         Err(e) => return Err(bad(zip_words(&e))),
     };
     if f.compression() != CompressionMethod::Stored {
-        return Err(bad(format!(
-            "is compressed ({:?}); torch.save writes uncompressed entries, so the file was re-packed: re-save it with torch.save",
-            f.compression()
-        )));
+        #[allow(deprecated)]
+        let m = f.compression().to_u16();
+        return Err(bad(compressed(m)));
     }
     let size = f.size();
     if size > max as u64 || size > file_len as u64 {
@@ -365,6 +365,17 @@ fn read_entry(
         )));
     }
     Ok(Some(buf))
+}
+
+fn compressed(method: u16) -> String {
+    let name = match method {
+        8 => "deflate".to_string(),
+        12 => "bzip2".to_string(),
+        14 => "lzma".to_string(),
+        93 => "zstd".to_string(),
+        m => format!("method {m}"),
+    };
+    format!("is compressed ({name}); torch.save writes uncompressed entries, so the file was re-packed by another tool: re-save it with torch.save (great-infer reads only uncompressed entries)")
 }
 
 type Found = (Vec<(String, TensorRef)>, String, Vec<String>);
@@ -392,7 +403,7 @@ fn find_state_dict(u: &Unpickled) -> Result<Found, PthError> {
                 matches!(u.get(v), Value::Dict(_)).then_some((*w, v))
             }) {
                 id = inner;
-                container = format!("{container}[{name:?}]");
+                container = format!("{container}['{name}']");
                 continue;
             }
         }
@@ -533,4 +544,31 @@ fn is_row_major(shape: &[u64], stride: &[u64]) -> bool {
         expected = expected.saturating_mul(d);
     }
     true
+}
+
+/// A zip archive in torch.save's layout: `<name>/data.pkl` = `pickle`, `<name>/byteorder` =
+/// `little`, `<name>/data/<key>` per storage, all stored. For tests and fuzzing: it lets a
+/// hand-written pickle be read exactly as a checkpoint would.
+pub fn pth_archive_bytes(name: &str, pickle: &[u8], storages: &[(&str, &[u8])]) -> Vec<u8> {
+    use std::io::Write;
+    let mut w = zip::ZipWriter::new(Cursor::new(Vec::new()));
+    let opts = zip::write::SimpleFileOptions::default()
+        .compression_method(CompressionMethod::Stored)
+        .last_modified_time(zip::DateTime::default());
+    let mut put = |entry: String, data: &[u8]| -> zip::result::ZipResult<()> {
+        w.start_file(entry, opts)?;
+        w.write_all(data)?;
+        Ok(())
+    };
+    let result = (|| {
+        put(format!("{name}/data.pkl"), pickle)?;
+        put(format!("{name}/byteorder"), b"little")?;
+        for (key, data) in storages {
+            put(format!("{name}/data/{key}"), data)?;
+        }
+        Ok::<_, zip::result::ZipError>(())
+    })();
+    // Writing to memory cannot fail; an error here would be a bug of this function.
+    result.expect("in-memory zip write");
+    w.finish().expect("in-memory zip write").into_inner()
 }

@@ -465,13 +465,13 @@ fn file_errors_name_the_file_and_the_key() {
         WeightError::Corrupt { .. }
     ));
 
-    // a .pth (zip) gets a hint
+    // a zip is read as a .pth checkpoint (tests/pth.rs): a broken one says so
     let mut zip = b"PK\x03\x04".to_vec();
     zip.extend_from_slice(&[0; 60]);
-    let msg = Weights::from_bytes(&zip, "model.pth")
-        .unwrap_err()
-        .to_string();
-    assert!(msg.contains("export_checkpoint.py"), "{msg}");
+    let err = Weights::from_bytes(&zip, "model.pth").unwrap_err();
+    assert!(matches!(err, WeightError::Pth { .. }), "{err:?}");
+    let msg = err.to_string();
+    assert!(msg.contains("model.pth") && msg.contains("not a readable zip archive"), "{msg}");
 
     // unsupported dtype names the key; I64 is accepted only for num_batches_tracked
     let f = TempFile::new("dtypes.safetensors");
