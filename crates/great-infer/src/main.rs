@@ -42,6 +42,21 @@ enum Command {
     Batch(BatchArgs),
     /// Writes synth-v1 weights for a model's official key list to a safetensors file.
     Synth(SynthArgs),
+    /// Converts a PyTorch .pth checkpoint to safetensors, without Python (no code in the
+    /// file is run: only state dicts are read).
+    Convert(ConvertArgs),
+}
+
+#[derive(Args)]
+struct ConvertArgs {
+    /// The .pth checkpoint (torch.save zip format, torch >= 1.6).
+    input: PathBuf,
+    /// The .safetensors file to write.
+    output: PathBuf,
+    /// Remove the `module.` prefix of a DataParallel checkpoint (great-infer strips it on
+    /// load either way).
+    #[arg(long)]
+    strip_module: bool,
 }
 
 #[derive(Args, Clone)]
@@ -49,8 +64,9 @@ struct ModelArgs {
     /// Network; inferred from the checkpoint's keys when left out.
     #[arg(long, value_parser = ["great-igev", "great-raft", "great-selective"])]
     model: Option<String>,
-    /// Weights: a safetensors file exported with tools/export_checkpoint.py, or
-    /// `synth:SEED` for synth-v1 synthetic weights (pipeline check only, not real depth).
+    /// Weights: the authors' PyTorch .pth checkpoint (read directly, no code run), a
+    /// safetensors file, or `synth:SEED` for synth-v1 synthetic weights (pipeline check
+    /// only, not real depth).
     #[arg(long, short = 'w')]
     weights: Option<String>,
     /// GRU iterations.
@@ -173,7 +189,7 @@ fn error_message(e: &anyhow::Error) -> String {
     msg
 }
 
-const SUBCOMMANDS: [&str; 2] = ["batch", "synth"];
+const SUBCOMMANDS: [&str; 3] = ["batch", "synth", "convert"];
 
 /// A first argument that is no file and looks like a misspelt subcommand (`bach`) gets its
 /// own message; clap would otherwise read it as the left image and complain about the rest.
@@ -216,6 +232,7 @@ fn run() -> Result<()> {
     let cli = Cli::parse_from(args);
     match cli.command {
         Some(Command::Synth(a)) => synth(a),
+        Some(Command::Convert(a)) => convert(a),
         Some(Command::Batch(a)) => batch(a),
         None => single(cli.run),
     }
@@ -288,6 +305,36 @@ fn synth(a: SynthArgs) -> Result<()> {
     Ok(())
 }
 
+/// `great-infer convert IN.pth OUT.safetensors`: the restricted .pth reader, then the
+/// tensors with their own dtypes and keys, written all-or-nothing.
+fn convert(a: ConvertArgs) -> Result<()> {
+    let mut guard = OutputGuard::new();
+    guard.input("checkpoint", &a.input);
+    guard.output("OUTPUT", &a.output)?;
+    paths::check_writable_dir(&paths::parent_dir(&a.output), "OUTPUT")?;
+    let bytes = std::fs::read(&a.input)
+        .with_context(|| format!("reading checkpoint {}", a.input.display()))?;
+    let name = a.input.display().to_string();
+    let conv = great_weights::convert_pth_to_safetensors(&bytes, &name, a.strip_module)
+        .with_context(|| format!("converting {name}"))?;
+    drop(bytes);
+    for note in &conv.notes {
+        eprintln!("note: {name}: {note}");
+    }
+    let mut out = great_io::StagedOutputs::new();
+    out.stage(&a.output, &conv.bytes)?;
+    out.commit()?;
+    eprintln!(
+        "wrote {}: {} tensors, {} float values, dtypes {}{}",
+        a.output.display(),
+        conv.tensors,
+        conv.float_values,
+        conv.dtypes.join(", "),
+        if conv.prefix_stripped { ", `module.` prefix removed" } else { "" }
+    );
+    Ok(())
+}
+
 /// A loaded network, ready for pairs.
 struct Engine {
     kind: ModelKind,
@@ -323,6 +370,9 @@ fn load_engine(m: &ModelArgs) -> Result<Engine> {
         let path = Path::new(spec);
         let w = Weights::from_file(path)
             .with_context(|| format!("loading weights {}", path.display()))?;
+        for note in w.notes() {
+            eprintln!("note: {}: {note}", path.display());
+        }
         let detected = ModelKind::detect(w.keys());
         let kind = match (requested, detected) {
             (Some(r), Some(d)) if r != d => bail!("{}: --model {r} given, but the checkpoint's keys are those of {d}", path.display()),

@@ -21,7 +21,7 @@ use std::io::{Cursor, Read};
 use zip::result::ZipError;
 use zip::{CompressionMethod, ZipArchive};
 
-use crate::pickle::{unpickle, StorageDtype, TensorRef, Unpickled, Value, ALLOWED_GLOBALS};
+use crate::pickle::{unpickle, StorageDtype, TensorRef, Unpickled, Value};
 
 /// Names under which a training script may have wrapped the state dict, in the order tried
 /// (the same list as tools/export_checkpoint.py).
@@ -83,7 +83,7 @@ pub enum PthError {
     Pickle { offset: usize, detail: String },
 
     /// The pickle imports a name outside the allow-list.
-    #[error("data.pkl refers to `{name}` (at byte {offset}), which is not part of a state dict: refused. great-infer runs no code from a checkpoint and only reads state dicts (dicts of tensors: {allowed}). If you trust the file, convert it with `python tools/export_checkpoint.py --trust`, or save `model.state_dict()` instead of the whole object", allowed = allowed_list())]
+    #[error("data.pkl refers to `{name}` (at byte {offset}): refused, it is not part of a state dict. great-infer runs no code from a checkpoint and reads only dicts of tensors (collections.OrderedDict, torch._utils._rebuild_tensor_v2 / _rebuild_parameter, the torch.*Storage types). If you trust the file, convert it with `python tools/export_checkpoint.py --trust`, or save `model.state_dict()` rather than the whole object")]
     RefusedGlobal { offset: usize, name: String },
 
     /// The pickle uses an opcode outside the supported subset.
@@ -136,10 +136,6 @@ pub enum PthError {
     /// All tensors together are far larger than the file.
     #[error("the tensors add up to more than {limit} bytes, {MAX_EXPANSION}x the file's size: a state dict's tensors cannot overlap that much (reached at `{key}`)")]
     TooLarge { key: String, limit: usize },
-}
-
-fn allowed_list() -> String {
-    ALLOWED_GLOBALS.join(", ")
 }
 
 /// One tensor of a checkpoint: contiguous, row-major, little-endian.
