@@ -14,13 +14,14 @@ mod colormap;
 mod error;
 mod pfm;
 mod read;
+mod tiffcheck;
 mod write;
 
 pub use atomic::{probe_writable, remove_pending_files, StagedOutputs};
 pub use colormap::{cubehelix, encode_preview_png, finite_range, write_colormap_png, INVALID_RGB};
 pub use error::IoError;
 pub use pfm::{decode_pfm, encode_pfm, read_pfm, write_pfm};
-pub use read::{image_to_tensor, read_image};
+pub use read::{decode_image, image_to_tensor, read_image, MAX_DECODE_RATIO};
 pub use write::{
     encode_exr, encode_kitti_png, encode_npy, kitti_u16, write_exr, write_kitti_png, write_npy,
 };

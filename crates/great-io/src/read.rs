@@ -30,7 +30,20 @@ use std::path::Path;
 pub fn read_image(path: impl AsRef<Path>) -> Result<Tensor, IoError> {
     let path = path.as_ref();
     let bytes = crate::read_file(path)?;
-    let reader = ImageReader::new(Cursor::new(&bytes))
+    decode_image(&bytes, path)
+}
+
+/// How many decoded bytes one byte of an image file may become. No codec we read gets near
+/// it on real data (deflate peaks at 1032:1, baseline JPEG at a few hundred, LZW TIFF below
+/// 4096), so a file whose header claims more pixels than its size can carry is refused up
+/// front instead of allocating for them.
+pub const MAX_DECODE_RATIO: u64 = 4096;
+
+/// [`read_image`] on bytes already in memory; `path` names them in errors. The decoders
+/// may allocate at most [`MAX_DECODE_RATIO`] times the file's size (plus 1 MiB), so a tiny
+/// file with a huge header is an error, not an allocation.
+pub fn decode_image(bytes: &[u8], path: &Path) -> Result<Tensor, IoError> {
+    let mut reader = ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|source| IoError::Read {
             path: path.to_path_buf(),
@@ -41,6 +54,18 @@ pub fn read_image(path: impl AsRef<Path>) -> Result<Tensor, IoError> {
             path: path.to_path_buf(),
         });
     }
+    if reader.format() == Some(image::ImageFormat::Tiff) {
+        crate::tiffcheck::check(bytes).map_err(|msg| IoError::Decode {
+            path: path.to_path_buf(),
+            msg,
+        })?;
+    }
+    let mut limits = image::Limits::default();
+    let budget = (bytes.len() as u64)
+        .saturating_mul(MAX_DECODE_RATIO)
+        .saturating_add(1 << 20);
+    limits.max_alloc = Some(limits.max_alloc.map_or(budget, |m| m.min(budget)));
+    reader.limits(limits);
     let img = reader.decode().map_err(|e| decode_error(path, e))?;
     image_to_tensor(path, &img)
 }

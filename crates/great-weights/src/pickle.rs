@@ -188,11 +188,11 @@ pub(crate) enum Value {
     Bytes,
     Tuple(Vec<Id>),
     List(Vec<Id>),
-    Dict(Dict),
+    Dict(Box<Dict>),
     Set,
     Global(Global),
-    Storage(StorageRef),
-    Tensor(TensorRef),
+    Storage(Box<StorageRef>),
+    Tensor(Box<TensorRef>),
 }
 
 impl Value {
@@ -568,10 +568,10 @@ impl<'a> Machine<'a> {
                         }
                     }
                 }
-                b'}' => self.push(Value::Dict(Dict::default())),
+                b'}' => self.push(Value::Dict(Box::default())),
                 b'd' => {
                     let items = self.pop_mark()?;
-                    self.push(Value::Dict(Dict::default()));
+                    self.push(Value::Dict(Box::default()));
                     let dict = self.top()?;
                     self.dict_insert(dict, &items)?;
                 }
@@ -637,7 +637,7 @@ impl<'a> Machine<'a> {
                 b'Q' => {
                     let pid = self.pop()?;
                     let s = self.persistent_storage(pid)?;
-                    self.push(Value::Storage(s));
+                    self.push(Value::Storage(Box::new(s)));
                 }
                 b'R' => {
                     let args = self.pop()?;
@@ -719,11 +719,11 @@ impl<'a> Machine<'a> {
                 if !a.is_empty() {
                     return Err(self.err("OrderedDict(...) with arguments is not supported"));
                 }
-                self.push(Value::Dict(Dict::default()));
+                self.push(Value::Dict(Box::default()));
             }
             Global::RebuildTensorV2 | Global::RebuildTensor => {
                 let t = self.rebuild_tensor(g, &a)?;
-                self.push(Value::Tensor(t));
+                self.push(Value::Tensor(Box::new(t)));
             }
             Global::RebuildParameter | Global::RebuildParameterWithState => {
                 let want = if g == Global::RebuildParameter { 3 } else { 4 };
@@ -789,7 +789,7 @@ impl<'a> Machine<'a> {
             self.check_no_hooks(a[5])?;
         }
         Ok(TensorRef {
-            storage: storage.clone(),
+            storage: (**storage).clone(),
             offset,
             shape,
             stride,

@@ -420,7 +420,7 @@ fn find_state_dict(u: &Unpickled) -> Result<Found, PthError> {
                 }
             };
             match u.get(v) {
-                Value::Tensor(t) => tensors.push((key, t.clone())),
+                Value::Tensor(t) => tensors.push((key, (**t).clone())),
                 _ => skipped.push(key),
             }
         }
