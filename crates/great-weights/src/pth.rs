@@ -180,6 +180,7 @@ pub fn read_pth(bytes: &[u8]) -> Result<PthCheckpoint, PthError> {
     if !is_zip(bytes) && is_bare_pickle(bytes) {
         return Err(PthError::BarePickle);
     }
+    check_end_record(bytes)?;
     let mut zip = ZipArchive::new(Cursor::new(bytes)).map_err(|e| PthError::Zip {
         detail: zip_words(&e),
     })?;
@@ -264,6 +265,53 @@ pub fn read_pth(bytes: &[u8]) -> Result<PthCheckpoint, PthError> {
         container,
         skipped,
     })
+}
+
+/// The zip end-of-central-directory record must close the file (torch writes no archive
+/// comment) and agree with itself: a directory of `n` entries takes at least `46 n` bytes,
+/// lies before the record and starts with a directory header. The zip reader sizes its
+/// entry table from `n` and, when a record is inconsistent, searches the rest of the file
+/// for another one; checking the record here keeps both within what the file holds.
+/// (Zip64 records, which torch writes only past 4 GiB or 65535 entries, are bounded by the
+/// zip reader itself: `n` at most a 46th of the file.)
+fn check_end_record(bytes: &[u8]) -> Result<(), PthError> {
+    let fail = |detail: &str| {
+        Err(PthError::Zip {
+            detail: detail.to_string(),
+        })
+    };
+    let len = bytes.len();
+    if len < 22 {
+        return fail("the file is shorter than a zip end-of-directory record (truncated?)");
+    }
+    let e = &bytes[len - 22..];
+    if &e[..4] != b"PK\x05\x06" {
+        return fail("the file does not end with a zip end-of-directory record (truncated, or bytes appended?)");
+    }
+    let u16_at = |i: usize| u64::from(u16::from_le_bytes([e[i], e[i + 1]]));
+    let u32_at = |i: usize| u64::from(u32::from_le_bytes([e[i], e[i + 1], e[i + 2], e[i + 3]]));
+    // The reader sizes its table from the count "on this disk" (offset 8), the total is at
+    // offset 10: both are checked.
+    let (entries, cd_size, cd_offset) = (u16_at(8).max(u16_at(10)), u32_at(12), u32_at(16));
+    if entries == 0xffff || cd_size == 0xffff_ffff || cd_offset == 0xffff_ffff {
+        return Ok(()); // zip64
+    }
+    if u16_at(20) != 0 {
+        return fail("the end-of-directory record has a comment that does not fit the file");
+    }
+    let record_at = (len - 22) as u64;
+    if cd_offset.saturating_add(cd_size) > record_at || entries.saturating_mul(46) > cd_size {
+        return fail(&format!(
+            "the end-of-directory record is inconsistent ({entries} entries in a {cd_size}-byte directory at byte {cd_offset} of {len})"
+        ));
+    }
+    let cd = cd_offset as usize;
+    if entries > 0 && bytes.get(cd..cd + 4) != Some(&b"PK\x01\x02"[..]) {
+        return fail(&format!(
+            "no zip directory entry at byte {cd_offset}, where the end-of-directory record points"
+        ));
+    }
+    Ok(())
 }
 
 fn describe_decl((dtype, numel): (StorageDtype, u64)) -> String {

@@ -283,6 +283,25 @@ fn every_truncation_and_bit_flip_is_an_error_not_a_panic() {
     assert!(e.to_string().contains("checksum"), "{e}");
 }
 
+#[test]
+fn an_inflated_zip_directory_count_is_refused_before_the_zip_reader_sizes_a_table() {
+    let whole = fixture("shared_dataparallel.pth");
+    let eocd = whole.len() - 22;
+    for (field, value) in [(8usize, 0xfffeu16), (10, 0xfffe), (8, 40), (10, 40)] {
+        let mut b = whole.clone();
+        b[eocd + field..eocd + field + 2].copy_from_slice(&value.to_le_bytes());
+        let e = read_pth(&b).unwrap_err();
+        assert!(
+            matches!(&e, PthError::Zip { detail } if detail.contains("inconsistent")),
+            "field {field} = {value}: {e:?}"
+        );
+    }
+    // a comment or appended bytes move the record away from the end
+    let mut b = whole.clone();
+    b.extend_from_slice(b"junk");
+    assert!(matches!(read_pth(&b).unwrap_err(), PthError::Zip { .. }));
+}
+
 fn find(hay: &[u8], needle: &[u8]) -> Option<usize> {
     hay.windows(needle.len()).position(|w| w == needle)
 }
