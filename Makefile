@@ -5,7 +5,7 @@ PYTHON ?= /opt/torchenv/bin/python
 CARGO  ?= cargo
 PAIR   := testdata/official/e2e/left.png testdata/official/e2e/right.png
 
-.PHONY: help build demo test lint golden check-official bench bench-kernels test-tools ci
+.PHONY: help build demo test lint golden check-official bench bench-kernels test-tools ci fuzz pth-fixtures check-pth
 
 help:
 	@echo "build          release binary target/release/great-infer"
@@ -17,6 +17,9 @@ help:
 	@echo "bench          great-infer vs the torch reference, 384x1248, 32 iterations, 2 threads"
 	@echo "bench-kernels  conv / GEMM GFLOP/s of ours and torch on GREAT-IGEV's real shapes"
 	@echo "test-tools     tests of the Python tools (needs torch)"
+	@echo "fuzz           long fuzz run of every file reader, FUZZ_SECONDS per target (default 600); figures in docs/fuzzing.md"
+	@echo "pth-fixtures   regenerate testdata/pth (needs PYTHON with torch)"
+	@echo "check-pth      full-size .pth checkpoints saved by torch give byte-identical output (needs torch)"
 
 build:
 	$(CARGO) build --release -p great-infer
@@ -54,5 +57,15 @@ bench-kernels:
 
 test-tools:
 	$(PYTHON) tools/test_export_checkpoint.py
+
+FUZZ_SECONDS ?= 600
+fuzz:
+	$(CARGO) run --profile fuzz -p great-fuzz -- --seconds $(FUZZ_SECONDS)
+
+pth-fixtures:
+	$(PYTHON) tools/gen_pth_fixtures.py
+
+check-pth: build
+	$(PYTHON) tools/check_pth_e2e.py
 
 ci: lint test

@@ -89,9 +89,7 @@ impl Target {
             Target::Safetensors => 16 * len + mib,
             Target::Pth | Target::Pickle => 64 * len + mib,
             Target::Pfm => 8 * len + mib,
-            Target::Image => {
-                16 * (great_io::MAX_DECODE_RATIO as usize * len + mib)
-            }
+            Target::Image => 16 * (great_io::MAX_DECODE_RATIO as usize * len + mib),
             Target::KeyList => 32 * len + mib,
         }
     }
@@ -210,22 +208,33 @@ pub fn fuzz(cfg: &Config) -> Vec<Stats> {
     let current: Arc<Mutex<(Target, Vec<u8>)>> = Arc::new(Mutex::new((Target::Pfm, Vec::new())));
     let epoch = Instant::now();
     let watchdog = {
-        let (started, active, done, current) =
-            (started.clone(), active.clone(), done.clone(), current.clone());
+        let (started, active, done, current) = (
+            started.clone(),
+            active.clone(),
+            done.clone(),
+            current.clone(),
+        );
         let (limit, save_dir) = (cfg.hang_limit, cfg.save_dir.clone());
         std::thread::spawn(move || {
             while !done.load(Relaxed) {
                 std::thread::sleep(Duration::from_millis(50));
                 let now = epoch.elapsed().as_nanos() as u64;
-                if active.load(Relaxed) && now.saturating_sub(started.load(Relaxed)) > limit.as_nanos() as u64 {
-                    let (target, input) = current.lock().map(|c| c.clone()).unwrap_or((Target::Pfm, Vec::new()));
+                if active.load(Relaxed)
+                    && now.saturating_sub(started.load(Relaxed)) > limit.as_nanos() as u64
+                {
+                    let (target, input) = current
+                        .lock()
+                        .map(|c| c.clone())
+                        .unwrap_or((Target::Pfm, Vec::new()));
                     let saved = save(&save_dir, target, "hang", &input);
                     eprintln!(
                         "great-fuzz: HANG: a {}-byte {} input ran longer than {:?}{}",
                         input.len(),
                         target.name(),
                         limit,
-                        saved.map(|p| format!(", saved to {}", p.display())).unwrap_or_default()
+                        saved
+                            .map(|p| format!(", saved to {}", p.display()))
+                            .unwrap_or_default()
                     );
                     std::process::abort();
                 }
@@ -286,7 +295,9 @@ pub fn fuzz(cfg: &Config) -> Vec<Stats> {
             st.slowest_ms = st.slowest_ms.max(dt.as_secs_f64() * 1e3);
             if tracking {
                 st.worst_alloc_bytes = st.worst_alloc_bytes.max(extra);
-                st.worst_alloc_ratio = st.worst_alloc_ratio.max(extra as f64 / bytes.len().max(1) as f64);
+                st.worst_alloc_ratio = st
+                    .worst_alloc_ratio
+                    .max(extra as f64 / bytes.len().max(1) as f64);
             }
             let mut finding = |kind: &'static str, detail: String| {
                 if st.findings.iter().filter(|f| f.kind == kind).count() < 20 {
@@ -309,7 +320,9 @@ pub fn fuzz(cfg: &Config) -> Vec<Stats> {
                 }
                 Ok(false) => {}
                 Err(_) => {
-                    let msg = PANIC_MSG.with(|m| m.borrow_mut().take()).unwrap_or_default();
+                    let msg = PANIC_MSG
+                        .with(|m| m.borrow_mut().take())
+                        .unwrap_or_default();
                     finding("panic", msg);
                 }
             }
@@ -364,9 +377,9 @@ pub fn check_one(target: Target, bytes: &[u8]) -> Result<bool, String> {
 fn save(dir: &Option<PathBuf>, target: Target, kind: &str, input: &[u8]) -> Option<PathBuf> {
     let dir = dir.as_ref()?;
     std::fs::create_dir_all(dir).ok()?;
-    let h = input
-        .iter()
-        .fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3));
+    let h = input.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| {
+        (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3)
+    });
     let p = dir.join(format!("{}-{kind}-{h:016x}.bin", target.name()));
     std::fs::write(&p, input).ok()?;
     Some(p)
@@ -379,7 +392,11 @@ pub fn table(stats: &[Stats], tracking: bool) -> String {
     );
     for st in stats {
         let alloc = if tracking {
-            format!("{:.1}x ({:.1} MiB)", st.worst_alloc_ratio, st.worst_alloc_bytes as f64 / (1 << 20) as f64)
+            format!(
+                "{:.1}x ({:.1} MiB)",
+                st.worst_alloc_ratio,
+                st.worst_alloc_bytes as f64 / (1 << 20) as f64
+            )
         } else {
             "off".into()
         };

@@ -20,16 +20,27 @@ fn main() {
     let mut targets = Vec::new();
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
-        let mut value = || args.next().unwrap_or_else(|| usage(&format!("{a} needs a value")));
+        let mut value = || {
+            args.next()
+                .unwrap_or_else(|| usage(&format!("{a} needs a value")))
+        };
         match a.as_str() {
             "--seconds" => {
-                let s: f64 = value().parse().unwrap_or_else(|_| usage("--seconds takes a number"));
+                let s: f64 = value()
+                    .parse()
+                    .unwrap_or_else(|_| usage("--seconds takes a number"));
                 cfg.per_target = Duration::from_secs_f64(s);
             }
-            "--seed" => cfg.seed = value().parse().unwrap_or_else(|_| usage("--seed takes an integer")),
+            "--seed" => {
+                cfg.seed = value()
+                    .parse()
+                    .unwrap_or_else(|_| usage("--seed takes an integer"))
+            }
             "--target" => {
                 let v = value();
-                targets.push(Target::from_name(&v).unwrap_or_else(|| usage(&format!("unknown target {v}"))));
+                targets.push(
+                    Target::from_name(&v).unwrap_or_else(|| usage(&format!("unknown target {v}"))),
+                );
             }
             "--out" => cfg.save_dir = Some(PathBuf::from(value())),
             "-h" | "--help" => usage(""),
@@ -57,7 +68,10 @@ fn main() {
             f.kind,
             f.detail,
             f.input.len(),
-            f.saved.as_ref().map(|p| format!(", saved to {}", p.display())).unwrap_or_default()
+            f.saved
+                .as_ref()
+                .map(|p| format!(", saved to {}", p.display()))
+                .unwrap_or_default()
         );
     }
     if findings > 0 {

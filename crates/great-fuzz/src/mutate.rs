@@ -10,7 +10,7 @@ impl Rng {
         Self(seed | 1)
     }
 
-    pub fn next(&mut self) -> u64 {
+    pub fn next_u64(&mut self) -> u64 {
         self.0 ^= self.0 >> 12;
         self.0 ^= self.0 << 25;
         self.0 ^= self.0 >> 27;
@@ -22,7 +22,7 @@ impl Rng {
         if n == 0 {
             0
         } else {
-            (self.next() % n as u64) as usize
+            (self.next_u64() % n as u64) as usize
         }
     }
 }
@@ -86,7 +86,7 @@ fn one(d: &mut Vec<u8>, other: &[u8], rng: &mut Rng) {
             let i = rng.below(len);
             d[i] = match rng.below(3) {
                 0 => INTERESTING[rng.below(6)] as u8,
-                _ => rng.next() as u8,
+                _ => rng.next_u64() as u8,
             };
         }
         // a length field: 2, 4 or 8 bytes, either byte order, interesting or near the
@@ -95,7 +95,9 @@ fn one(d: &mut Vec<u8>, other: &[u8], rng: &mut Rng) {
             let w = [2usize, 4, 8][rng.below(3)].min(len);
             let i = rng.below(len - w + 1);
             let v = match rng.below(3) {
-                0 => (len as u64).wrapping_add(rng.below(17) as u64).wrapping_sub(8),
+                0 => (len as u64)
+                    .wrapping_add(rng.below(17) as u64)
+                    .wrapping_sub(8),
                 _ => INTERESTING[rng.below(INTERESTING.len())],
             };
             let b = if rng.below(4) == 0 {
@@ -131,7 +133,7 @@ fn one(d: &mut Vec<u8>, other: &[u8], rng: &mut Rng) {
         8 => {
             let a = rng.below(len + 1);
             let k = 1 + rng.below(16);
-            let bytes: Vec<u8> = (0..k).map(|_| rng.next() as u8).collect();
+            let bytes: Vec<u8> = (0..k).map(|_| rng.next_u64() as u8).collect();
             d.splice(a..a, bytes);
         }
         // duplicate a chunk several times (repeated opcodes, lines, entries)
@@ -141,7 +143,12 @@ fn one(d: &mut Vec<u8>, other: &[u8], rng: &mut Rng) {
             let chunk = d[a..e].to_vec();
             let times = 1 + rng.below(64);
             let at = rng.below(len + 1);
-            let rep: Vec<u8> = chunk.iter().copied().cycle().take(chunk.len() * times).collect();
+            let rep: Vec<u8> = chunk
+                .iter()
+                .copied()
+                .cycle()
+                .take(chunk.len() * times)
+                .collect();
             d.splice(at..at, rep);
         }
         // splice: our head, the other's tail

@@ -24,7 +24,12 @@ fn pth_files() -> Vec<(String, Vec<u8>)> {
             it.filter_map(|e| e.ok())
                 .map(|e| e.path())
                 .filter(|p| p.extension().is_some_and(|x| x == "pth"))
-                .filter_map(|p| Some((p.file_name()?.to_string_lossy().into_owned(), std::fs::read(&p).ok()?)))
+                .filter_map(|p| {
+                    Some((
+                        p.file_name()?.to_string_lossy().into_owned(),
+                        std::fs::read(&p).ok()?,
+                    ))
+                })
                 .collect()
         })
         .unwrap_or_default();
@@ -35,19 +40,46 @@ fn pth_files() -> Vec<(String, Vec<u8>)> {
 fn safetensors_seeds() -> Vec<Vec<u8>> {
     use safetensors::tensor::TensorView;
     use safetensors::Dtype;
-    let f32s: Vec<u8> = [1.0f32, -2.0, 0.5, 3.0, 0.0, -0.0].iter().flat_map(|v| v.to_le_bytes()).collect();
-    let f16s: Vec<u8> = [0x3c00u16, 0xc000, 0x0001, 0x7bff].iter().flat_map(|v| v.to_le_bytes()).collect();
-    let bf16s: Vec<u8> = [0x3f80u16, 0xbf80].iter().flat_map(|v| v.to_le_bytes()).collect();
+    let f32s: Vec<u8> = [1.0f32, -2.0, 0.5, 3.0, 0.0, -0.0]
+        .iter()
+        .flat_map(|v| v.to_le_bytes())
+        .collect();
+    let f16s: Vec<u8> = [0x3c00u16, 0xc000, 0x0001, 0x7bff]
+        .iter()
+        .flat_map(|v| v.to_le_bytes())
+        .collect();
+    let bf16s: Vec<u8> = [0x3f80u16, 0xbf80]
+        .iter()
+        .flat_map(|v| v.to_le_bytes())
+        .collect();
     let f64s: Vec<u8> = 0.25f64.to_le_bytes().to_vec();
     let i64s = vec![0u8; 8];
     let views = vec![
-        ("module.a.weight", TensorView::new(Dtype::F32, vec![2, 3], &f32s).ok()),
-        ("module.a.half", TensorView::new(Dtype::F16, vec![4], &f16s).ok()),
-        ("module.a.bf", TensorView::new(Dtype::BF16, vec![2, 1], &bf16s).ok()),
-        ("module.a.double", TensorView::new(Dtype::F64, vec![], &f64s).ok()),
-        ("module.bn.num_batches_tracked", TensorView::new(Dtype::I64, vec![], &i64s).ok()),
+        (
+            "module.a.weight",
+            TensorView::new(Dtype::F32, vec![2, 3], &f32s).ok(),
+        ),
+        (
+            "module.a.half",
+            TensorView::new(Dtype::F16, vec![4], &f16s).ok(),
+        ),
+        (
+            "module.a.bf",
+            TensorView::new(Dtype::BF16, vec![2, 1], &bf16s).ok(),
+        ),
+        (
+            "module.a.double",
+            TensorView::new(Dtype::F64, vec![], &f64s).ok(),
+        ),
+        (
+            "module.bn.num_batches_tracked",
+            TensorView::new(Dtype::I64, vec![], &i64s).ok(),
+        ),
     ];
-    let views: Vec<(&str, TensorView)> = views.into_iter().filter_map(|(k, v)| Some((k, v?))).collect();
+    let views: Vec<(&str, TensorView)> = views
+        .into_iter()
+        .filter_map(|(k, v)| Some((k, v?)))
+        .collect();
     let meta = std::collections::HashMap::from([("format".to_string(), "pt".to_string())]);
     let mut out = Vec::new();
     if let Ok(b) = safetensors::serialize(views.clone(), &Some(meta)) {
@@ -75,20 +107,25 @@ fn safetensors_seeds() -> Vec<Vec<u8>> {
     out
 }
 
+/// The storages of one archive: (key, bytes).
+type Storages = Vec<(String, Vec<u8>)>;
+
 /// Storage sets of the valid fixtures, for the pickle target's archives.
-fn storage_sets() -> &'static Vec<Vec<(String, Vec<u8>)>> {
-    static SETS: OnceLock<Vec<Vec<(String, Vec<u8>)>>> = OnceLock::new();
+fn storage_sets() -> &'static Vec<Storages> {
+    static SETS: OnceLock<Vec<Storages>> = OnceLock::new();
     SETS.get_or_init(|| pickle_parts().into_iter().map(|(_, s)| s).collect())
 }
 
 /// (data.pkl, storages) of every fixture the reader accepts.
-fn pickle_parts() -> Vec<(Vec<u8>, Vec<(String, Vec<u8>)>)> {
+fn pickle_parts() -> Vec<(Vec<u8>, Storages)> {
     let mut out = Vec::new();
     for (_, bytes) in pth_files() {
         if great_weights::read_pth(&bytes).is_err() {
             continue;
         }
-        let Ok(mut zip) = zip::ZipArchive::new(Cursor::new(&bytes)) else { continue };
+        let Ok(mut zip) = zip::ZipArchive::new(Cursor::new(&bytes)) else {
+            continue;
+        };
         let mut pkl = None;
         let mut storages = Vec::new();
         for i in 0..zip.len() {
@@ -131,7 +168,10 @@ pub fn pickle_archive(entry: &[u8]) -> Vec<u8> {
         Some((&i, rest)) if !sets.is_empty() => (&sets[usize::from(i) % sets.len()], rest),
         _ => return great_weights::pth_archive_bytes("archive", entry, &[]),
     };
-    let refs: Vec<(&str, &[u8])> = set.iter().map(|(k, v)| (k.as_str(), v.as_slice())).collect();
+    let refs: Vec<(&str, &[u8])> = set
+        .iter()
+        .map(|(k, v)| (k.as_str(), v.as_slice()))
+        .collect();
     great_weights::pth_archive_bytes("archive", pkl, &refs)
 }
 
@@ -153,9 +193,15 @@ fn pfm_seeds() -> Vec<Vec<u8>> {
 
 fn image_seeds() -> Vec<Vec<u8>> {
     use image::{DynamicImage, ImageBuffer, ImageFormat};
-    let rgb = DynamicImage::ImageRgb8(ImageBuffer::from_fn(5, 4, |x, y| image::Rgb([x as u8 * 40, y as u8 * 60, 7])));
-    let gray16 = DynamicImage::ImageLuma16(ImageBuffer::from_fn(3, 3, |x, y| image::Luma([(x * 9000 + y * 300) as u16])));
-    let rgba = DynamicImage::ImageRgba8(ImageBuffer::from_fn(4, 2, |x, _| image::Rgba([x as u8, 1, 2, 128])));
+    let rgb = DynamicImage::ImageRgb8(ImageBuffer::from_fn(5, 4, |x, y| {
+        image::Rgb([x as u8 * 40, y as u8 * 60, 7])
+    }));
+    let gray16 = DynamicImage::ImageLuma16(ImageBuffer::from_fn(3, 3, |x, y| {
+        image::Luma([(x * 9000 + y * 300) as u16])
+    }));
+    let rgba = DynamicImage::ImageRgba8(ImageBuffer::from_fn(4, 2, |x, _| {
+        image::Rgba([x as u8, 1, 2, 128])
+    }));
     let mut out = Vec::new();
     for (img, fmt) in [
         (&rgb, ImageFormat::Png),

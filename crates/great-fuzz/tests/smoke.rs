@@ -20,7 +20,10 @@ fn bounded_fuzz_run_finds_nothing() {
         save_dir: Some(std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("fuzz-findings")),
         ..Config::default()
     };
-    assert!(great_fuzz::alloc::installed(), "tracking allocator not installed");
+    assert!(
+        great_fuzz::alloc::installed(),
+        "tracking allocator not installed"
+    );
     let stats = fuzz(&cfg);
     eprintln!("{}", table(&stats, true));
     let findings: Vec<String> = stats
@@ -33,13 +36,29 @@ fn bounded_fuzz_run_finds_nothing() {
                 f.kind,
                 f.detail,
                 f.input.len(),
-                f.saved.as_ref().map(|p| format!(", saved to {}", p.display())).unwrap_or_default()
+                f.saved
+                    .as_ref()
+                    .map(|p| format!(", saved to {}", p.display()))
+                    .unwrap_or_default()
             )
         })
         .collect();
-    assert!(findings.is_empty(), "fuzz findings:\n{}", findings.join("\n"));
+    assert!(
+        findings.is_empty(),
+        "fuzz findings:\n{}",
+        findings.join("\n")
+    );
     for s in &stats {
-        assert!(s.inputs > 50, "{}: only {} inputs ran", s.target.name(), s.inputs);
-        assert!(s.accepted > 0, "{}: no input was accepted (seeds broken?)", s.target.name());
+        assert!(
+            s.inputs > 50,
+            "{}: only {} inputs ran",
+            s.target.name(),
+            s.inputs
+        );
+        assert!(
+            s.accepted > 0,
+            "{}: no input was accepted (seeds broken?)",
+            s.target.name()
+        );
     }
 }

@@ -330,7 +330,11 @@ fn convert(a: ConvertArgs) -> Result<()> {
         conv.tensors,
         conv.float_values,
         conv.dtypes.join(", "),
-        if conv.prefix_stripped { ", `module.` prefix removed" } else { "" }
+        if conv.prefix_stripped {
+            ", `module.` prefix removed"
+        } else {
+            ""
+        }
     );
     Ok(())
 }

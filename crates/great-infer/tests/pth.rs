@@ -12,8 +12,10 @@ use great_weights::{alias_of, pth_archive_bytes};
 use std::path::{Path, PathBuf};
 
 fn key_list(model: &str) -> Vec<(String, Vec<usize>, String)> {
-    let text = std::fs::read_to_string(great_tensor::testing::testdata(&format!("keys/{model}.txt")))
-        .unwrap();
+    let text = std::fs::read_to_string(great_tensor::testing::testdata(&format!(
+        "keys/{model}.txt"
+    )))
+    .unwrap();
     parse_key_list(&text).unwrap()
 }
 
@@ -135,7 +137,10 @@ fn pth_and_converted_safetensors_give_identical_output() {
         if b.status.success() {
             let ea = assert_ok(&a);
             assert!(!ea.contains("warning"), "{model}: {ea}");
-            let (x, y) = (std::fs::read(&out_pth).unwrap(), std::fs::read(&out_st).unwrap());
+            let (x, y) = (
+                std::fs::read(&out_pth).unwrap(),
+                std::fs::read(&out_st).unwrap(),
+            );
             assert_eq!(x, y, "{model}: .pth and converted safetensors differ");
             eprintln!("{model}: .pth == safetensors, {} bytes", x.len());
         } else {
@@ -216,7 +221,10 @@ fn refused_checkpoints_fail_cleanly_and_write_nothing() {
     let out_dir = subdir(&dir, "out");
     for (name, words) in [
         ("os_system.pth", &["posix.system", "refused", "no code"][..]),
-        ("whole_module.pth", &["torch.nn.modules.linear.Linear", "state_dict()"]),
+        (
+            "whole_module.pth",
+            &["torch.nn.modules.linear.Linear", "state_dict()"],
+        ),
         ("legacy.pth", &["legacy", "torch >= 1.6"]),
         ("truncated.pth", &["truncated.pth", "not a readable zip"]),
         ("missing_storage.pth", &["a.bias", "not in the archive"]),
@@ -235,7 +243,11 @@ fn refused_checkpoints_fail_cleanly_and_write_nothing() {
 fn convert_writes_what_the_python_exporter_writes() {
     let dir = scratch("pth_convert");
     let st = dir.join("w.safetensors");
-    let err = assert_ok(&convert(&pth_fixture("wrap_model.pth"), &st, &["--strip-module"]));
+    let err = assert_ok(&convert(
+        &pth_fixture("wrap_model.pth"),
+        &st,
+        &["--strip-module"],
+    ));
     assert!(err.contains("checkpoint['model']"), "{err}");
     assert!(err.contains("`module.` prefix removed"), "{err}");
     let bytes = std::fs::read(&st).unwrap();

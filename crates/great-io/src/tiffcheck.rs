@@ -56,7 +56,11 @@ pub(crate) fn check(bytes: &[u8]) -> Result<(), String> {
             let (Some(tag), Some(ty)) = (rd(base, 2), rd(base + 2, 2)) else {
                 return Ok(());
             };
-            let count = if big { rd(base + 4, 8) } else { rd(base + 4, 4) };
+            let count = if big {
+                rd(base + 4, 8)
+            } else {
+                rd(base + 4, 4)
+            };
             let Some(count) = count else {
                 return Ok(());
             };

@@ -40,7 +40,7 @@ pub fn convert_pth_to_safetensors(
     let ckpt = read_pth(bytes).map_err(|error| WeightError::Pth {
         source_name: source.to_string(),
         size: bytes.len(),
-        error,
+        error: Box::new(error),
     })?;
     let PthCheckpoint {
         mut tensors,
@@ -96,7 +96,8 @@ pub fn convert_pth_to_safetensors(
         ("converter".to_string(), "great-infer convert".to_string()),
         ("source".to_string(), name),
     ]);
-    let out = safetensors::serialize(views, &Some(meta)).map_err(|e| write_err(format!("{e:?}")))?;
+    let out =
+        safetensors::serialize(views, &Some(meta)).map_err(|e| write_err(format!("{e:?}")))?;
     let mut notes = Vec::new();
     if container != "checkpoint" {
         notes.push(format!("state dict read from {container}"));

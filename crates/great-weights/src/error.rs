@@ -39,7 +39,7 @@ pub enum WeightError {
         source_name: String,
         size: usize,
         #[source]
-        error: crate::pth::PthError,
+        error: Box<crate::pth::PthError>,
     },
 
     /// A tensor of a dtype this importer does not convert.

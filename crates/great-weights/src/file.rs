@@ -55,7 +55,7 @@ impl WeightFile {
             let ckpt = read_pth(bytes).map_err(|error| WeightError::Pth {
                 source_name: source.to_string(),
                 size: bytes.len(),
-                error,
+                error: Box::new(error),
             })?;
             return Self::from_pth(ckpt, source);
         }

@@ -35,13 +35,13 @@ mod write;
 
 pub use convert::{convert_pth_to_safetensors, Conversion};
 pub use error::WeightError;
-pub use pickle::{StorageDtype, StorageRef, TensorRef, ALLOWED_GLOBALS};
-pub use pth::{
-    is_bare_pickle, is_legacy_torch, is_zip, pth_archive_bytes, read_pth, PthCheckpoint, PthError, PthTensor,
-    MAX_EXPANSION, WRAPPERS,
-};
 pub use file::{bf16_to_f32, f16_to_f32, strip_module_prefix, WeightFile, MODULE_PREFIX};
 pub use fold::{fold_batchnorm, fold_batchnorm_transposed};
+pub use pickle::{StorageDtype, StorageRef, TensorRef, ALLOWED_GLOBALS};
+pub use pth::{
+    is_bare_pickle, is_legacy_torch, is_zip, pth_archive_bytes, read_pth, PthCheckpoint, PthError,
+    PthTensor, MAX_EXPANSION, WRAPPERS,
+};
 pub use report::{closest_key, LoadReport};
 pub use weights::{alias_of, is_training_only, BatchNormParams, WeightPath, Weights};
 pub use write::{

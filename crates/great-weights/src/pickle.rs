@@ -346,8 +346,8 @@ impl<'a> Machine<'a> {
             .iter()
             .position(|&b| b == b'\n')
             .ok_or_else(|| self.err("GLOBAL name is not terminated by a newline"))?;
-        let s = std::str::from_utf8(&rest[..n])
-            .map_err(|_| self.err("GLOBAL name is not UTF-8"))?;
+        let s =
+            std::str::from_utf8(&rest[..n]).map_err(|_| self.err("GLOBAL name is not UTF-8"))?;
         self.pos += n + 1;
         Ok(s)
     }
@@ -412,7 +412,7 @@ impl<'a> Machine<'a> {
     }
 
     fn dict_insert(&mut self, dict: Id, pairs: &[Id]) -> Result<(), PthError> {
-        if pairs.len() % 2 != 0 {
+        if !pairs.len().is_multiple_of(2) {
             return Err(self.err("SETITEMS has an odd number of values"));
         }
         // Keys are read before the dict is borrowed mutably (a dict may be its own key).
@@ -519,7 +519,8 @@ impl<'a> Machine<'a> {
                     // Python 2 str: text when it is UTF-8.
                     let n = if op == b'T' {
                         let n = self.u32()? as i32;
-                        usize::try_from(n).map_err(|_| self.err("BINSTRING has a negative length"))?
+                        usize::try_from(n)
+                            .map_err(|_| self.err("BINSTRING has a negative length"))?
                     } else {
                         usize::from(self.u8()?)
                     };
@@ -677,7 +678,11 @@ impl<'a> Machine<'a> {
 
     /// `('storage', <dtype>Storage, key, location, numel)`.
     fn persistent_storage(&self, pid: Id) -> Result<StorageRef, PthError> {
-        let bad = |what: &str| self.err(format!("persistent id is not ('storage', <dtype>Storage, key, location, numel): {what}"));
+        let bad = |what: &str| {
+            self.err(format!(
+                "persistent id is not ('storage', <dtype>Storage, key, location, numel): {what}"
+            ))
+        };
         let Value::Tuple(items) = &self.arena[pid] else {
             return Err(bad(&format!("a {}", self.arena[pid].kind())));
         };

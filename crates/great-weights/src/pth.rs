@@ -59,7 +59,9 @@ pub enum PthError {
     Zip { detail: String },
 
     /// The archive has no `<name>/data.pkl`.
-    #[error("the zip archive holds no `<name>/data.pkl`, so it is not a torch.save checkpoint{hint}")]
+    #[error(
+        "the zip archive holds no `<name>/data.pkl`, so it is not a torch.save checkpoint{hint}"
+    )]
     NoPickle { hint: String },
 
     /// More than one `<name>/data.pkl`.
@@ -75,7 +77,9 @@ pub enum PthError {
     Entry { entry: String, detail: String },
 
     /// The byteorder record is neither `little` nor `big`.
-    #[error("zip entry `{entry}` says the byte order is {found:?}, expected \"little\" or \"big\"")]
+    #[error(
+        "zip entry `{entry}` says the byte order is {found:?}, expected \"little\" or \"big\""
+    )]
     ByteOrder { entry: String, found: String },
 
     /// The pickle is malformed (not a refusal: it does not parse).
@@ -102,7 +106,9 @@ pub enum PthError {
     },
 
     /// A tensor's storage entry is absent.
-    #[error("tensor `{key}`: its storage `{entry}` is not in the archive (truncated or edited file?)")]
+    #[error(
+        "tensor `{key}`: its storage `{entry}` is not in the archive (truncated or edited file?)"
+    )]
     MissingStorage { key: String, entry: String },
 
     /// A storage entry's length disagrees with its declaration.
@@ -124,7 +130,9 @@ pub enum PthError {
     },
 
     /// A tensor view reaches outside its storage (or is larger than it).
-    #[error("tensor `{key}` (shape {shape:?}, stride {stride:?}, storage offset {offset}) {detail}")]
+    #[error(
+        "tensor `{key}` (shape {shape:?}, stride {stride:?}, storage offset {offset}) {detail}"
+    )]
     View {
         key: String,
         shape: Vec<u64>,
@@ -233,12 +241,13 @@ pub fn read_pth(bytes: &[u8]) -> Result<PthCheckpoint, PthError> {
         if !storages.contains_key(&entry) {
             let elem = t.storage.dtype.size() as u64;
             let expected = t.storage.numel.checked_mul(elem);
-            let data = read_entry(&mut zip, &entry, bytes.len(), bytes.len())?.ok_or_else(|| {
-                PthError::MissingStorage {
-                    key: key.clone(),
-                    entry: entry.clone(),
-                }
-            })?;
+            let data =
+                read_entry(&mut zip, &entry, bytes.len(), bytes.len())?.ok_or_else(|| {
+                    PthError::MissingStorage {
+                        key: key.clone(),
+                        entry: entry.clone(),
+                    }
+                })?;
             if Some(data.len() as u64) != expected {
                 return Err(PthError::StorageSize {
                     entry,
@@ -400,8 +409,11 @@ fn read_entry(
         )));
     }
     let mut buf = Vec::with_capacity(size as usize);
-    f.read_to_end(&mut buf)
-        .map_err(|e| bad(format!("cannot be read (truncated, or its checksum does not match?): {e}")))?;
+    f.read_to_end(&mut buf).map_err(|e| {
+        bad(format!(
+            "cannot be read (truncated, or its checksum does not match?): {e}"
+        ))
+    })?;
     if buf.len() as u64 != size {
         return Err(bad(format!(
             "holds {} bytes, its header says {size} (truncated?)",
@@ -529,7 +541,9 @@ fn gather(
         .shape
         .iter()
         .zip(&t.stride)
-        .try_fold(t.offset, |acc, (&d, &s)| acc.checked_add((d - 1).checked_mul(s)?))
+        .try_fold(t.offset, |acc, (&d, &s)| {
+            acc.checked_add((d - 1).checked_mul(s)?)
+        })
         .ok_or_else(|| view_err("reaches past 2^64 elements".into()))?;
     if last >= storage_numel {
         return Err(view_err(format!(

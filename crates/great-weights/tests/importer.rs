@@ -471,7 +471,10 @@ fn file_errors_name_the_file_and_the_key() {
     let err = Weights::from_bytes(&zip, "model.pth").unwrap_err();
     assert!(matches!(err, WeightError::Pth { .. }), "{err:?}");
     let msg = err.to_string();
-    assert!(msg.contains("model.pth") && msg.contains("not a readable zip archive"), "{msg}");
+    assert!(
+        msg.contains("model.pth") && msg.contains("not a readable zip archive"),
+        "{msg}"
+    );
 
     // unsupported dtype names the key; I64 is accepted only for num_batches_tracked
     let f = TempFile::new("dtypes.safetensors");

@@ -56,7 +56,10 @@ const VALID: &[&str] = &[
 
 fn pth_err(name: &str) -> PthError {
     match read_pth(&fixture(&format!("{name}.pth"))) {
-        Ok(c) => panic!("{name}: read {} tensors, expected a refusal", c.tensors.len()),
+        Ok(c) => panic!(
+            "{name}: read {} tensors, expected a refusal",
+            c.tensors.len()
+        ),
         Err(e) => e,
     }
 }
@@ -66,8 +69,8 @@ fn every_valid_fixture_matches_torch_bit_for_bit() {
     let want = expected();
     let mut seen = BTreeSet::new();
     for stem in VALID {
-        let ckpt = read_pth(&fixture(&format!("{stem}.pth")))
-            .unwrap_or_else(|e| panic!("{stem}: {e}"));
+        let ckpt =
+            read_pth(&fixture(&format!("{stem}.pth"))).unwrap_or_else(|e| panic!("{stem}: {e}"));
         let keys: BTreeSet<String> = want
             .keys()
             .filter_map(|k| k.strip_prefix(&format!("{stem}/")).map(str::to_string))
@@ -84,7 +87,10 @@ fn every_valid_fixture_matches_torch_bit_for_bit() {
         }
     }
     let unchecked: Vec<&String> = want.keys().filter(|k| !seen.contains(*k)).collect();
-    assert!(unchecked.is_empty(), "expected tensors no test read: {unchecked:?}");
+    assert!(
+        unchecked.is_empty(),
+        "expected tensors no test read: {unchecked:?}"
+    );
 }
 
 #[test]
@@ -173,7 +179,8 @@ fn wrappers_are_unpacked_and_reported() {
 
 #[test]
 fn hostile_and_broken_files_are_refused_by_name() {
-    let cases: &[(&str, fn(&PthError) -> bool, &[&str])] = &[
+    type Case = (&'static str, fn(&PthError) -> bool, &'static [&'static str]);
+    let cases: &[Case] = &[
         (
             "os_system",
             |e| matches!(e, PthError::RefusedGlobal { name, .. } if name == "posix.system"),
@@ -206,8 +213,21 @@ fn hostile_and_broken_files_are_refused_by_name() {
         ),
         (
             "short_storage",
-            |e| matches!(e, PthError::StorageSize { found: 20, numel: 6, .. }),
-            &["short_storage/data/0", "20 bytes", "6 float32 values (24 bytes)"],
+            |e| {
+                matches!(
+                    e,
+                    PthError::StorageSize {
+                        found: 20,
+                        numel: 6,
+                        ..
+                    }
+                )
+            },
+            &[
+                "short_storage/data/0",
+                "20 bytes",
+                "6 float32 values (24 bytes)",
+            ],
         ),
         (
             "huge_numel",
@@ -222,7 +242,12 @@ fn hostile_and_broken_files_are_refused_by_name() {
         (
             "view_out_of_bounds",
             |e| matches!(e, PthError::View { .. }),
-            &["`w`", "stride [3, 1]", "storage offset 2", "reaches element 7"],
+            &[
+                "`w`",
+                "stride [3, 1]",
+                "storage offset 2",
+                "reaches element 7",
+            ],
         ),
         (
             "storage_conflict",
@@ -356,7 +381,10 @@ fn tensor_dict(key: &str, offset: u8, size: &[u8], stride: &[u8]) -> Vec<u8> {
 fn hand_written_state_dict_reads() {
     let c = read_pth(&archive(&tensor_dict("w", 1, &[2, 2], &[1, 2]))).unwrap();
     let t = &c.tensors[0];
-    assert_eq!((t.key.as_str(), t.dtype, t.shape.as_slice()), ("w", StorageDtype::F32, &[2usize, 2][..]));
+    assert_eq!(
+        (t.key.as_str(), t.dtype, t.shape.as_slice()),
+        ("w", StorageDtype::F32, &[2usize, 2][..])
+    );
     let vals: Vec<f32> = t
         .data
         .chunks_exact(4)
@@ -378,7 +406,10 @@ fn opcodes_and_globals_outside_the_subset_are_refused() {
     refused_global(b"cbuiltins\neval\n(X\x01\x00\x00\x001tR.", "builtins.eval");
     refused_global(b"cos\nsystem\n.", "os.system");
     refused_global(b"ctorch\nload\n.", "torch.load");
-    refused_global(b"ctorch._utils\n_rebuild_from_type_v2\n.", "torch._utils._rebuild_from_type_v2");
+    refused_global(
+        b"ctorch._utils\n_rebuild_from_type_v2\n.",
+        "torch._utils._rebuild_from_type_v2",
+    );
     // STACK_GLOBAL (protocol 4) is checked the same way
     let mut sg = unicode("subprocess");
     sg.extend(unicode("Popen"));
@@ -403,13 +434,19 @@ fn opcodes_and_globals_outside_the_subset_are_refused() {
 
     // REDUCE of an allowed name in an unexpected way
     let e = read_pth(&archive(b"ccollections\nOrderedDict\n(K\x01tR.")).unwrap_err();
-    assert!(e.to_string().contains("OrderedDict(...) with arguments"), "{e}");
+    assert!(
+        e.to_string().contains("OrderedDict(...) with arguments"),
+        "{e}"
+    );
     // BUILD on a tensor (a subclass with Python state)
     let mut b = tensor_dict("w", 0, &[6], &[1]);
     let at = b.len() - 2; // before "u.", after the tensor
     b.splice(at..at, b"}b".iter().copied());
     let e = read_pth(&archive(&b)).unwrap_err();
-    assert!(e.to_string().contains("BUILD sets the state of a tensor"), "{e}");
+    assert!(
+        e.to_string().contains("BUILD sets the state of a tensor"),
+        "{e}"
+    );
     // a persistent id that is not a storage
     let e = read_pth(&archive(b"X\x01\x00\x00\x00aQ.")).unwrap_err();
     assert!(e.to_string().contains("persistent id"), "{e}");
@@ -443,13 +480,8 @@ fn malformed_pickles_are_errors_with_offsets() {
 #[test]
 fn deep_nesting_and_cycles_do_not_recurse() {
     // 200k nested lists: built in a flat arena, dropped without recursion
-    let mut body = Vec::new();
-    for _ in 0..200_000 {
-        body.push(b']');
-    }
-    for _ in 0..199_999 {
-        body.push(b'a');
-    }
+    let mut body = vec![b']'; 200_000];
+    body.extend(std::iter::repeat_n(b'a', 199_999));
     body.push(b'.');
     let e = read_pth(&archive(&body)).unwrap_err();
     assert!(e.to_string().contains("is a list"), "{e}");
@@ -466,7 +498,13 @@ fn deep_nesting_and_cycles_do_not_recurse() {
 
 #[test]
 fn convert_keeps_keys_dtypes_and_values() {
-    for stem in ["shared_dataparallel", "dtypes", "views", "wrap_model", "big_endian"] {
+    for stem in [
+        "shared_dataparallel",
+        "dtypes",
+        "views",
+        "wrap_model",
+        "big_endian",
+    ] {
         let bytes = fixture(&format!("{stem}.pth"));
         let conv = convert_pth_to_safetensors(&bytes, &format!("{stem}.pth"), false).unwrap();
         let from_pth = WeightFile::from_bytes(&bytes, "x").unwrap();
@@ -494,8 +532,8 @@ fn convert_keeps_keys_dtypes_and_values() {
     assert_eq!(meta["source"], "shared_dataparallel.pth");
     assert_eq!(meta["format"], "pt");
     // refusals are the reader's
-    let e = convert_pth_to_safetensors(&fixture("os_system.pth"), "os_system.pth", false)
-        .unwrap_err();
+    let e =
+        convert_pth_to_safetensors(&fixture("os_system.pth"), "os_system.pth", false).unwrap_err();
     assert!(e.to_string().contains("posix.system"), "{e}");
 }
 
@@ -514,5 +552,8 @@ fn non_finite_values_are_refused_by_key() {
         "{e:?}"
     );
     let e = convert_pth_to_safetensors(&bytes, "nan.pth", false).unwrap_err();
-    assert!(matches!(&e, WeightError::NonFinite { key, .. } if key == "w"), "{e:?}");
+    assert!(
+        matches!(&e, WeightError::NonFinite { key, .. } if key == "w"),
+        "{e:?}"
+    );
 }
