@@ -7,8 +7,8 @@
 mod common;
 
 use common::*;
+use great_weights::pth_archive_bytes;
 use great_weights::synth::{parse_key_list, synth_tensor};
-use great_weights::{alias_of, pth_archive_bytes};
 use std::path::{Path, PathBuf};
 
 fn key_list(model: &str) -> Vec<(String, Vec<usize>, String)> {
@@ -45,7 +45,9 @@ fn official_pth(keys: &[(String, Vec<usize>, String)]) -> Vec<u8> {
     for (key, shape, dtype) in order {
         let numel: usize = shape.iter().product();
         let long = dtype == "int64";
-        let twin = alias_of(key).filter(|t| key.contains(".norm3.") && names.contains(t.as_str()));
+        // upstream registers `X.norm3` again as `X.downsample.1`: one storage, two keys
+        let twin = Some(key.replace(".norm3.", ".downsample.1."))
+            .filter(|t| key.contains(".norm3.") && names.contains(t.as_str()));
         let sid = match twin.and_then(|t| storage_of.get(&t).copied()) {
             Some(s) => s,
             None => {

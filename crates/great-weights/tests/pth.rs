@@ -135,8 +135,6 @@ fn dataparallel_checkpoint_loads_through_the_same_importer() {
     let n3 = w.get("layer1.0.norm3.running_var", &[3]).unwrap();
     let ds = w.get("layer1.0.downsample.1.running_var", &[3]).unwrap();
     assert_eq!(n3, ds);
-    let report = w.report(&|_| false);
-    assert!(report.alias_warnings.is_empty(), "{report}");
     // the values are torch's (compared through expected.safetensors)
     let want = expected();
     let (_, shape, bytes) = &want["shared_dataparallel/module.head.weight"];
