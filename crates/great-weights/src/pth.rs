@@ -188,7 +188,7 @@ pub fn read_pth(bytes: &[u8]) -> Result<PthCheckpoint, PthError> {
     if !is_zip(bytes) && is_bare_pickle(bytes) {
         return Err(PthError::BarePickle);
     }
-    check_end_record(bytes)?;
+    check_zip_directory(bytes)?;
     let mut zip = ZipArchive::new(Cursor::new(bytes)).map_err(|e| PthError::Zip {
         detail: zip_words(&e),
     })?;
@@ -276,48 +276,93 @@ pub fn read_pth(bytes: &[u8]) -> Result<PthCheckpoint, PthError> {
     })
 }
 
-/// The zip end-of-central-directory record must close the file (torch writes no archive
-/// comment) and agree with itself: a directory of `n` entries takes at least `46 n` bytes,
-/// lies before the record and starts with a directory header. The zip reader sizes its
-/// entry table from `n` and, when a record is inconsistent, searches the rest of the file
-/// for another one; checking the record here keeps both within what the file holds.
-/// (Zip64 records, which torch writes only past 4 GiB or 65535 entries, are bounded by the
-/// zip reader itself: `n` at most a 46th of the file.)
-fn check_end_record(bytes: &[u8]) -> Result<(), PthError> {
-    let fail = |detail: &str| {
-        Err(PthError::Zip {
-            detail: detail.to_string(),
-        })
-    };
+/// The zip directory, checked before the zip reader sees it. The reader sizes its entry table
+/// from the entry count of an end-of-directory record and, when the directory behind a
+/// record does not parse, searches the rest of the file backwards for another record and
+/// tries again, so any `PK\x05\x06` in the data (a float, a spliced file) can become a count
+/// of up to 65535 entries (~16 MiB of table for a 4 KB file; found by great-fuzz). Here the
+/// record must close the file (torch writes no comment), name one disk, agree with itself
+/// (`n` entries take at least `46 n` bytes before the record), and the `n` directory entries
+/// must parse exactly as the reader parses them (signature, lengths within the directory, no
+/// extra fields, no 4 GiB markers, not encrypted), ending where the record says. Then the
+/// reader's first attempt succeeds and it never searches. Files of 4 GiB or more (zip64,
+/// which torch writes only there or past 65535 entries) are left to the reader, whose
+/// zip64 counts are bounded by the file's size.
+fn check_zip_directory(bytes: &[u8]) -> Result<(), PthError> {
+    let fail = |detail: String| Err(PthError::Zip { detail });
     let len = bytes.len();
+    if len as u64 >= 1 << 32 {
+        return Ok(());
+    }
     if len < 22 {
-        return fail("the file is shorter than a zip end-of-directory record (truncated?)");
+        return fail("the file is shorter than a zip end-of-directory record (truncated?)".into());
     }
     let e = &bytes[len - 22..];
     if &e[..4] != b"PK\x05\x06" {
-        return fail("the file does not end with a zip end-of-directory record (truncated, or bytes appended?)");
+        return fail("the file does not end with a zip end-of-directory record (truncated, or bytes appended?)".into());
     }
-    let u16_at = |i: usize| u64::from(u16::from_le_bytes([e[i], e[i + 1]]));
-    let u32_at = |i: usize| u64::from(u32::from_le_bytes([e[i], e[i + 1], e[i + 2], e[i + 3]]));
-    // The reader sizes its table from the count "on this disk" (offset 8), the total is at
-    // offset 10: both are checked.
-    let (entries, cd_size, cd_offset) = (u16_at(8).max(u16_at(10)), u32_at(12), u32_at(16));
-    if entries == 0xffff || cd_size == 0xffff_ffff || cd_offset == 0xffff_ffff {
-        return Ok(()); // zip64
+    let u16_in = |b: &[u8], i: usize| u64::from(u16::from_le_bytes([b[i], b[i + 1]]));
+    let u32_in =
+        |b: &[u8], i: usize| u64::from(u32::from_le_bytes([b[i], b[i + 1], b[i + 2], b[i + 3]]));
+    let (disk, cd_disk, here, total) = (u16_in(e, 4), u16_in(e, 6), u16_in(e, 8), u16_in(e, 10));
+    let (cd_size, cd_offset, comment) = (u32_in(e, 12), u32_in(e, 16), u16_in(e, 20));
+    if here == 0xffff || total == 0xffff || cd_size == 0xffff_ffff || cd_offset == 0xffff_ffff {
+        return fail(
+            "zip64 end-of-directory values in a file under 4 GiB (not written by torch.save)"
+                .into(),
+        );
     }
-    if u16_at(20) != 0 {
-        return fail("the end-of-directory record has a comment that does not fit the file");
-    }
-    let record_at = (len - 22) as u64;
-    if cd_offset.saturating_add(cd_size) > record_at || entries.saturating_mul(46) > cd_size {
-        return fail(&format!(
-            "the end-of-directory record is inconsistent ({entries} entries in a {cd_size}-byte directory at byte {cd_offset} of {len})"
+    if disk != 0 || cd_disk != 0 || here != total || comment != 0 {
+        return fail(format!(
+            "the end-of-directory record is not that of a one-disk archive without comment (disks {disk}/{cd_disk}, entries {here}/{total}, comment {comment} bytes)"
         ));
     }
-    let cd = cd_offset as usize;
-    if entries > 0 && bytes.get(cd..cd + 4) != Some(&b"PK\x01\x02"[..]) {
-        return fail(&format!(
-            "no zip directory entry at byte {cd_offset}, where the end-of-directory record points"
+    let record_at = (len - 22) as u64;
+    if cd_offset + cd_size > record_at || total * 46 > cd_size {
+        return fail(format!(
+            "the end-of-directory record is inconsistent ({total} entries in a {cd_size}-byte directory at byte {cd_offset} of {len})"
+        ));
+    }
+    let end = (cd_offset + cd_size) as usize;
+    let mut at = cd_offset as usize;
+    for i in 0..total {
+        let h = match bytes.get(at..at + 46) {
+            Some(h) if at + 46 <= end && &h[..4] == b"PK\x01\x02" => h,
+            _ => {
+                return fail(format!(
+                    "zip directory entry {i} (byte {at}) is not a directory header"
+                ))
+            }
+        };
+        let (flags, method) = (u16_in(h, 8), u16_in(h, 10));
+        let (csize, usize_, offset) = (u32_in(h, 20), u32_in(h, 24), u32_in(h, 42));
+        let (name, extra, comment) = (
+            u16_in(h, 28) as usize,
+            u16_in(h, 30),
+            u16_in(h, 32) as usize,
+        );
+        if flags & 1 != 0 || method == 99 {
+            return fail(format!("zip directory entry {i} is encrypted"));
+        }
+        if extra != 0 {
+            return fail(format!(
+                "zip directory entry {i} has extra fields (torch.save writes none)"
+            ));
+        }
+        if csize == 0xffff_ffff || usize_ == 0xffff_ffff || offset == 0xffff_ffff {
+            return fail(format!(
+                "zip directory entry {i} has zip64 sizes in a file under 4 GiB"
+            ));
+        }
+        at += 46 + name + comment;
+        if at > end {
+            return fail(format!("zip directory entry {i} runs past the directory"));
+        }
+    }
+    if at != end {
+        return fail(format!(
+            "the zip directory holds {} bytes after its {total} entries",
+            end - at
         ));
     }
     Ok(())

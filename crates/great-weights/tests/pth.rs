@@ -310,15 +310,31 @@ fn every_truncation_and_bit_flip_is_an_error_not_a_panic() {
 fn an_inflated_zip_directory_count_is_refused_before_the_zip_reader_sizes_a_table() {
     let whole = fixture("shared_dataparallel.pth");
     let eocd = whole.len() - 22;
-    for (field, value) in [(8usize, 0xfffeu16), (10, 0xfffe), (8, 40), (10, 40)] {
+    let cases: [(&[usize], u16, &str); 5] = [
+        (&[8, 10], 0xfffe, "inconsistent"),
+        (&[8, 10], 40, "inconsistent"),
+        (&[8], 21, "entries 21/22"),
+        (&[8, 10], 0xffff, "zip64"),
+        (&[4], 1, "one-disk"),
+    ];
+    for (fields, value, words) in cases {
         let mut b = whole.clone();
-        b[eocd + field..eocd + field + 2].copy_from_slice(&value.to_le_bytes());
+        for &f in fields {
+            b[eocd + f..eocd + f + 2].copy_from_slice(&value.to_le_bytes());
+        }
         let e = read_pth(&b).unwrap_err();
         assert!(
-            matches!(&e, PthError::Zip { detail } if detail.contains("inconsistent")),
-            "field {field} = {value}: {e:?}"
+            matches!(&e, PthError::Zip { detail } if detail.contains(words)),
+            "{fields:?} = {value}: {e:?}"
         );
     }
+    // a directory entry that the zip reader would fail on (it would then search the file
+    // for another end record): caught here first
+    let cd = u32::from_le_bytes(whole[eocd + 16..eocd + 20].try_into().unwrap()) as usize;
+    let mut b = whole.clone();
+    b[cd + 30] = 4; // extra field length of entry 0
+    let e = read_pth(&b).unwrap_err();
+    assert!(e.to_string().contains("extra fields"), "{e}");
     // a comment or appended bytes move the record away from the end
     let mut b = whole.clone();
     b.extend_from_slice(b"junk");
