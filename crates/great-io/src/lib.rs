@@ -15,6 +15,7 @@ mod error;
 mod pfm;
 mod read;
 mod read_disp;
+mod tiffcheck;
 mod write;
 
 pub use atomic::{probe_writable, remove_pending_files, StagedOutputs};
@@ -23,7 +24,7 @@ pub use colormap::{
 };
 pub use error::IoError;
 pub use pfm::{decode_pfm, encode_pfm, read_pfm, write_pfm};
-pub use read::{image_to_tensor, read_image};
+pub use read::{decode_image, image_to_tensor, read_image, MAX_DECODE_RATIO};
 pub use read_disp::{decode_npy, read_disparity, read_kitti_png, read_mask};
 pub use write::{
     depth_mm_u16, encode_depth_png, encode_exr, encode_gray8_png, encode_kitti_png, encode_npy,
