@@ -48,8 +48,10 @@ golden:
 check-official:
 	$(PYTHON) tools/check_official.py
 
+# BENCH_ARGS go to tools/bench_compare.py, e.g. BENCH_ARGS="--models great-raft --repeat 5 --no-scaling".
+BENCH_ARGS ?=
 bench: build
-	$(PYTHON) tools/bench_compare.py
+	$(PYTHON) tools/bench_compare.py $(BENCH_ARGS)
 
 bench-kernels:
 	$(CARGO) run --release -p great-kernels --example bench_kernels
