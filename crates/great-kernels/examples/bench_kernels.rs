@@ -74,6 +74,38 @@ fn conv2d_case(
     );
 }
 
+/// A layer prepared once (its Winograd kernels transformed and packed at load, as the
+/// model's GRU layers are), timed per forward call, at the level `GREAT_KERNELS_ISA` leaves.
+fn prepared_case(
+    name: &str,
+    c: usize,
+    o: usize,
+    h: usize,
+    w: usize,
+    tile: k::WinogradTile,
+    reps: usize,
+) {
+    let x = rand(&[1, c, h, w], 1);
+    let wt = rand(&[o, c, 3, 3], 2);
+    let conv = k::PreparedConv2d::with_winograd_tile(
+        wt,
+        Some(vec![0.1f32; o]),
+        Conv2dParams::new(1, 1),
+        tile,
+    )
+    .unwrap();
+    let flops = 2.0 * (o * c * 9 * h * w) as f64;
+    let t = time(reps, true, || {
+        std::hint::black_box(conv.forward(&x).unwrap());
+    });
+    row(
+        name,
+        &format!("{c}->{o} 3x3 @ {h}x{w} {}", k::Isa::current().name()),
+        t,
+        flops,
+    );
+}
+
 #[allow(clippy::too_many_arguments)]
 fn conv3d_case(
     name: &str,
@@ -119,6 +151,31 @@ fn main() {
         "{:<28} {:<36} {:>10} {:>10}",
         "name", "shape", "best ms", "GFLOP/s"
     );
+
+    for (tile, tname) in [(k::WinogradTile::F2, "f2"), (k::WinogradTile::F4, "f4")] {
+        prepared_case(
+            &format!("prep_{tname}_3x3_384_128_gru"),
+            384,
+            128,
+            h4,
+            w4,
+            tile,
+            3,
+        );
+        prepared_case(
+            &format!("prep_{tname}_3x3_256_128_gru"),
+            256,
+            128,
+            h4,
+            w4,
+            tile,
+            3,
+        );
+    }
+    // `--prepared`: only the prepared (load-time packed) GRU layers above.
+    if std::env::args().any(|a| a == "--prepared") {
+        return;
+    }
 
     let n = 2048 / q;
     let a = rand(&[n, n], 5);

@@ -14,15 +14,20 @@
 //! same sequence of f32 operations for any thread count: results are bit-identical
 //! whether one thread runs or sixteen.
 //!
-//! There is no hand-written SIMD yet: matrixmultiply selects its AVX-512 / AVX2+FMA /
-//! SSE micro-kernel at run time (so a portable binary still uses AVX-512), and the direct
-//! loops (depthwise conv, sampling) already beat torch as plain Rust. docs/performance.md
-//! has the measurements.
+//! Hand-written SIMD lives in two places, chosen at run time from what the CPU has
+//! ([`Isa`]: AVX-512F, AVX2+FMA or portable; `GREAT_KERNELS_ISA` caps it): the GEMM
+//! micro-kernels over weights packed once at load ([`PackedMatrix`], used by the Winograd
+//! convolutions), and the Winograd block body, compiled once per level. Everything else is
+//! plain Rust, and matrixmultiply selects its own micro-kernel at run time, so a binary
+//! built for plain x86-64 still runs AVX-512 where it exists. docs/performance.md has
+//! the measurements.
 
 mod attention;
 mod conv;
 mod gemm;
 mod geom;
+mod isa;
+mod packed;
 pub mod reference;
 mod sample;
 mod transpose;
@@ -30,6 +35,8 @@ mod winograd;
 
 pub use conv::ConvStrategy;
 pub use gemm::{gemm, sgemm, sgemm_serial};
+pub use isa::Isa;
+pub use packed::PackedMatrix;
 pub use winograd::Tile as WinogradTile;
 
 pub use great_tensor::{Result, Tensor, TensorError};
@@ -137,6 +144,18 @@ impl PreparedConv2d {
         params: Conv2dParams,
         tile: WinogradTile,
     ) -> Result<Self> {
+        Self::with_kernels(weight, bias, params, tile, Isa::current())
+    }
+
+    /// [`PreparedConv2d::with_winograd_tile`] at an explicit kernel level (tests run every
+    /// level the CPU has; a level above [`Isa::detected`] is lowered to it).
+    pub fn with_kernels(
+        weight: Tensor,
+        bias: Option<Vec<f32>>,
+        params: Conv2dParams,
+        tile: WinogradTile,
+        isa: Isa,
+    ) -> Result<Self> {
         let (o, cg, kh, kw) = weight.dims4("PreparedConv2d")?;
         // The geometry of an input of the kernel's size checks groups, bias and sizes.
         let probe = [1, cg * params.groups, kh.max(1), kw.max(1)];
@@ -145,7 +164,7 @@ impl PreparedConv2d {
         let winograd = conv::strategy(&g) == ConvStrategy::Winograd3x3;
         let tile = winograd::effective_tile(tile);
         let winograd_u =
-            winograd.then(|| winograd::transform_weights_for(tile, weight.data(), o, cg));
+            winograd.then(|| winograd::transform_weights_for(tile, isa, weight.data(), o, cg));
         Ok(Self {
             weight,
             bias,

@@ -17,8 +17,10 @@
 //! element is produced in one block by a fixed sequence of operations, so results do not
 //! depend on the thread count.
 
-use crate::gemm::{sgemm_serial, SendPtr};
+use crate::gemm::SendPtr;
 use crate::geom::ConvGeom;
+use crate::isa::Isa;
+use crate::packed::PackedMatrix;
 use rayon::prelude::*;
 
 /// The output tile of a Winograd convolution. F(4x4) does 1.78x fewer multiplies than
@@ -154,23 +156,28 @@ impl<'a> Parts<'a> {
     }
 }
 
-/// The transformed kernels of a layer: U[k][o][c] for the kk positions k of the tile.
+/// The transformed kernels of a layer: for each of the kk positions k of the tile, U[k]
+/// (O x C) packed for the GEMM of the kernel level in use.
 #[derive(Debug, Clone)]
 pub(crate) struct WinogradWeights {
     tile: Tile,
-    u: Vec<f32>,
+    u: Vec<PackedMatrix>,
 }
 
 impl WinogradWeights {
     pub(crate) fn tile(&self) -> Tile {
         self.tile
     }
+
+    pub(crate) fn isa(&self) -> Isa {
+        self.u[0].isa()
+    }
 }
 
 /// The transformed kernels of weights [O, C, 3, 3] for the tile in use; computed once per
 /// layer by [`crate::PreparedConv2d`].
 pub(crate) fn transform_weights(w: &[f32], o: usize, c: usize) -> WinogradWeights {
-    transform_weights_for(effective_tile(Tile::F2), w, o, c)
+    transform_weights_for(effective_tile(Tile::F2), Isa::current(), w, o, c)
 }
 
 /// The tile a layer that asks for `wanted` gets: the environment's choice if it makes one.
@@ -178,7 +185,13 @@ pub(crate) fn effective_tile(wanted: Tile) -> Tile {
     forced_tile().unwrap_or(wanted)
 }
 
-pub(crate) fn transform_weights_for(tile: Tile, w: &[f32], o: usize, c: usize) -> WinogradWeights {
+pub(crate) fn transform_weights_for(
+    tile: Tile,
+    isa: Isa,
+    w: &[f32],
+    o: usize,
+    c: usize,
+) -> WinogradWeights {
     let kk = tile.kk();
     let mut u = vec![0f32; kk * o * c];
     for oc in 0..o {
@@ -189,6 +202,10 @@ pub(crate) fn transform_weights_for(tile: Tile, w: &[f32], o: usize, c: usize) -
             }
         }
     }
+    let u = u
+        .chunks_exact(o * c)
+        .map(|uk| PackedMatrix::new(isa, uk, o, c))
+        .collect();
     WinogradWeights { tile, u }
 }
 
@@ -261,12 +278,32 @@ struct Scratch {
     out: Vec<f32>,
 }
 
+/// What every work block of one call shares.
+struct Job<'a> {
+    x: &'a Parts<'a>,
+    w: &'a WinogradWeights,
+    bias: Option<&'a [f32]>,
+    c: usize,
+    o: usize,
+    h: usize,
+    wd: usize,
+    ty: usize,
+    tx: usize,
+    rows_per_block: usize,
+    blocks_per_img: usize,
+    /// Padded row length: one zero column left, and enough right for the last tile.
+    pw: usize,
+    out: SendPtr<f32>,
+}
+
 /// Runs the convolution into `out` ([N, O, H, W], write-only), with the transformed
 /// kernels `w` of [`transform_weights`].
 ///
 /// Work blocks are whole rows of output tiles of one image, so the transforms run along
 /// image rows: the vertical half of each transform on contiguous rows, the horizontal
-/// half with a stride of the tile size, both vectorisable.
+/// half with a stride of the tile size, both vectorisable. The block body is compiled
+/// once per kernel level (AVX-512, AVX2+FMA, baseline) and the weights' level picks one:
+/// the transforms only add and scale, so every level gives the same bits for them.
 pub(crate) fn winograd_3x3(
     x: &Parts<'_>,
     w: &WinogradWeights,
@@ -276,194 +313,235 @@ pub(crate) fn winograd_3x3(
 ) {
     let tile = w.tile;
     let (m, t, kk) = (tile.m(), tile.t(), tile.kk());
-    let u = &w.u;
     let (c, o) = (g.c, g.o);
     let (h, wd) = (g.i[1], g.i[2]);
     let (ty, tx) = (h.div_ceil(m), wd.div_ceil(m));
     let rows_per_block = (tile.block_tiles() / tx).clamp(1, ty);
     let blocks_per_img = ty.div_ceil(rows_per_block);
     let cap = rows_per_block * tx;
-    // Padded row length: one zero column left, and enough right for the last tile.
-    let pw = m * tx + 2;
-    let optr = SendPtr(out.as_mut_ptr());
+    // Room for the last, partial column panel of every tile position's v[k].
+    let cap_panels = w.u[0].panel_width().map_or(cap, |pn| cap.div_ceil(pn) * pn);
+    let job = Job {
+        x,
+        w,
+        bias,
+        c,
+        o,
+        h,
+        wd,
+        ty,
+        tx,
+        rows_per_block,
+        blocks_per_img,
+        pw: m * tx + 2,
+        out: SendPtr(out.as_mut_ptr()),
+    };
+    let isa = w.isa();
     (0..g.n * blocks_per_img).into_par_iter().for_each_init(
         || Scratch {
-            v: vec![0f32; kk * c * cap],
+            v: vec![0f32; kk * c * cap_panels],
             m: vec![0f32; kk * o * cap],
-            rows: vec![0f32; t * pw],
+            rows: vec![0f32; t * job.pw],
             out: vec![0f32; (m * t + m * m) * tx],
         },
-        |s, blk| {
-            let img = blk / blocks_per_img;
-            let r0 = (blk % blocks_per_img) * rows_per_block;
-            let nr = rows_per_block.min(ty - r0);
-            let tb = nr * tx;
-            // Input transform: v[k][ic][tile], tile = (tile row - r0) * tx + tile column.
-            for ic in 0..c {
-                let plane = x.plane(img, ic, h * wd);
-                for tr in 0..nr {
-                    let y0 = (m * (r0 + tr)) as isize - 1;
-                    let input: Vec<Option<&[f32]>> = (0..t)
-                        .map(|dy| {
-                            let yy = y0 + dy as isize;
-                            (yy >= 0 && yy < h as isize)
-                                .then(|| &plane[yy as usize * wd..(yy as usize + 1) * wd])
-                        })
-                        .collect();
-                    let mut trows: Vec<&mut [f32]> = s.rows.chunks_exact_mut(pw).collect();
-                    for buf in trows.iter_mut() {
-                        buf[0] = 0.0;
-                        buf[wd + 1..].iter_mut().for_each(|v| *v = 0.0);
-                    }
-                    input_rows(tile, &input, &mut trows, wd);
-                    // Horizontal B over each tile's t columns (m*tc .. m*tc + t, padded).
-                    let vp = s.v.as_mut_ptr();
-                    let vlen = s.v.len();
-                    for (i, ti) in trows.iter().enumerate() {
-                        let at = |k: usize| (k * c + ic) * tb + tr * tx;
-                        assert!(at(i * t + t - 1) + tx <= vlen && m * (tx - 1) + t <= ti.len());
-                        match tile {
-                            Tile::F2 => {
-                                let (s0, s1, s2, s3) =
-                                    (at(i * 4), at(i * 4 + 1), at(i * 4 + 2), at(i * 4 + 3));
-                                for tc in 0..tx {
-                                    // SAFETY: 2*tc + 3 < ti.len() and s_k + tc < vlen
-                                    // (asserted above); the destinations are distinct rows.
-                                    unsafe {
-                                        let e0 = *ti.get_unchecked(2 * tc);
-                                        let e1 = *ti.get_unchecked(2 * tc + 1);
-                                        let e2 = *ti.get_unchecked(2 * tc + 2);
-                                        let e3 = *ti.get_unchecked(2 * tc + 3);
-                                        *vp.add(s0 + tc) = e0 - e2;
-                                        *vp.add(s1 + tc) = e1 + e2;
-                                        *vp.add(s2 + tc) = e2 - e1;
-                                        *vp.add(s3 + tc) = e1 - e3;
-                                    }
-                                }
-                            }
-                            Tile::F4 => {
-                                let dst: [usize; 6] = std::array::from_fn(|j| at(i * 6 + j));
-                                for tc in 0..tx {
-                                    // SAFETY: 4*tc + 5 < ti.len() and dst_j + tc < vlen
-                                    // (asserted above); the destinations are distinct rows.
-                                    unsafe {
-                                        let e: [f32; 6] =
-                                            std::array::from_fn(|j| *ti.get_unchecked(4 * tc + j));
-                                        let v = bt6(e);
-                                        for j in 0..6 {
-                                            *vp.add(dst[j] + tc) = v[j];
-                                        }
-                                    }
-                                }
-                            }
-                        }
-                    }
-                }
+        |s, blk| match isa {
+            // SAFETY: the weights were packed for a level this CPU has (PackedMatrix::new
+            // lowers a higher request to the detected one).
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { block_avx512(&job, s, blk) },
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2Fma => unsafe { block_avx2(&job, s, blk) },
+            _ => block(&job, s, blk),
+        },
+    );
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn block_avx512(job: &Job<'_>, s: &mut Scratch, blk: usize) {
+    block(job, s, blk)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn block_avx2(job: &Job<'_>, s: &mut Scratch, blk: usize) {
+    block(job, s, blk)
+}
+
+/// One work block: input transform, kk GEMMs, output transform and store.
+#[inline(always)]
+fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
+    let tile = job.w.tile;
+    let (m, t, kk) = (tile.m(), tile.t(), tile.kk());
+    let (c, o, h, wd, tx, pw) = (job.c, job.o, job.h, job.wd, job.tx, job.pw);
+    let img = blk / job.blocks_per_img;
+    let r0 = (blk % job.blocks_per_img) * job.rows_per_block;
+    let nr = job.rows_per_block.min(job.ty - r0);
+    let tb = nr * tx;
+    // B's panel width for the GEMMs (the whole row at the portable level) and the stride
+    // of one tile position's C x tb matrix in v.
+    let pn = job.w.u[0].panel_width().unwrap_or(tb);
+    let ks = c * tb.div_ceil(pn) * pn;
+    // Input transform: v[k] (C x tb) in column panels, tile = (tile row - r0) * tx + tile
+    // column.
+    for ic in 0..c {
+        let plane = job.x.plane(img, ic, h * wd);
+        for tr in 0..nr {
+            let y0 = (m * (r0 + tr)) as isize - 1;
+            let input: [Option<&[f32]>; 6] = std::array::from_fn(|dy| {
+                let yy = y0 + dy as isize;
+                (dy < t && yy >= 0 && yy < h as isize)
+                    .then(|| &plane[yy as usize * wd..(yy as usize + 1) * wd])
+            });
+            let mut trows: Vec<&mut [f32]> = s.rows.chunks_exact_mut(pw).collect();
+            for buf in trows.iter_mut() {
+                buf[0] = 0.0;
+                buf[wd + 1..].iter_mut().for_each(|v| *v = 0.0);
             }
-            // kk GEMMs: m[k] (O x tb) = U[k] (O x C) * v[k] (C x tb).
-            for k in 0..kk {
-                // SAFETY: u[k] is O x C row-major, v[k] is C x tb row-major (inside the
-                // kk*C*cap buffer), m[k] is O x tb row-major; no aliasing.
-                unsafe {
-                    sgemm_serial(
-                        o,
-                        c,
-                        tb,
-                        1.0,
-                        u.as_ptr().add(k * o * c),
-                        c as isize,
-                        1,
-                        s.v.as_ptr().add(k * c * tb),
-                        tb as isize,
-                        1,
-                        0.0,
-                        s.m.as_mut_ptr().add(k * o * tb),
-                        tb as isize,
-                        1,
-                    );
-                }
-            }
-            // Output transform A^T m A, bias, then the m output rows of each tile row are
-            // stored. First r = A^T m down the tile (contiguous rows), then Y = r A across
-            // with a stride of m.
-            for oc in 0..o {
-                let bv = bias.map_or(0.0, |b| b[oc]);
-                for tr in 0..nr {
-                    let ms: Vec<&[f32]> = (0..kk)
-                        .map(|k| {
-                            let at = (k * o + oc) * tb + tr * tx;
-                            &s.m[at..at + tx]
-                        })
-                        .collect();
-                    let (rs, ys) = s.out.split_at_mut(m * t * tx);
-                    // rs[a * t + j][tc]: output row a of the tile, tile column j.
+            input_rows(tile, &input[..t], &mut trows, wd);
+            // Horizontal B over each tile's t columns (m*tc .. m*tc + t, padded), written
+            // in the GEMM's column panels: tile j of position k at
+            // k * ks + (j / pn) * c * pn + ic * pn + j % pn, one run per panel.
+            let vp = s.v.as_mut_ptr();
+            let vlen = s.v.len();
+            let mut tc0 = 0;
+            while tc0 < tx {
+                let j0 = tr * tx + tc0;
+                let run = (pn - j0 % pn).min(tx - tc0);
+                let base = (j0 / pn) * c * pn + ic * pn + j0 % pn;
+                for (i, ti) in trows.iter().enumerate() {
+                    let at = |k: usize| k * ks + base;
+                    assert!(at(i * t + t - 1) + run <= vlen && m * (tc0 + run - 1) + t <= ti.len());
+                    let ti = &ti[m * tc0..];
                     match tile {
                         Tile::F2 => {
-                            for j in 0..4 {
-                                let (top, rest) = rs[j * tx..].split_at_mut(tx);
-                                let bot = &mut rest[3 * tx..4 * tx];
-                                for (tc, (tp, b)) in top.iter_mut().zip(bot.iter_mut()).enumerate()
-                                {
-                                    let (m0, m1, m2, m3) =
-                                        (ms[j][tc], ms[4 + j][tc], ms[8 + j][tc], ms[12 + j][tc]);
-                                    *tp = m0 + m1 + m2;
-                                    *b = m1 - m2 - m3;
+                            let (s0, s1, s2, s3) =
+                                (at(i * 4), at(i * 4 + 1), at(i * 4 + 2), at(i * 4 + 3));
+                            for tc in 0..run {
+                                // SAFETY: 2*tc + 3 < ti.len() and s_k + tc < vlen
+                                // (asserted above); the destinations are distinct.
+                                unsafe {
+                                    let e0 = *ti.get_unchecked(2 * tc);
+                                    let e1 = *ti.get_unchecked(2 * tc + 1);
+                                    let e2 = *ti.get_unchecked(2 * tc + 2);
+                                    let e3 = *ti.get_unchecked(2 * tc + 3);
+                                    *vp.add(s0 + tc) = e0 - e2;
+                                    *vp.add(s1 + tc) = e1 + e2;
+                                    *vp.add(s2 + tc) = e2 - e1;
+                                    *vp.add(s3 + tc) = e1 - e3;
                                 }
                             }
                         }
                         Tile::F4 => {
-                            for j in 0..6 {
-                                for tc in 0..tx {
-                                    let col: [f32; 6] = std::array::from_fn(|i| ms[i * 6 + j][tc]);
-                                    let r = at6(col);
-                                    for (a, v) in r.iter().enumerate() {
-                                        rs[(a * 6 + j) * tx + tc] = *v;
+                            let dst: [usize; 6] = std::array::from_fn(|j| at(i * 6 + j));
+                            for tc in 0..run {
+                                // SAFETY: 4*tc + 5 < ti.len() and dst_j + tc < vlen
+                                // (asserted above); the destinations are distinct.
+                                unsafe {
+                                    let e: [f32; 6] =
+                                        std::array::from_fn(|j| *ti.get_unchecked(4 * tc + j));
+                                    let v = bt6(e);
+                                    for j in 0..6 {
+                                        *vp.add(dst[j] + tc) = v[j];
                                     }
                                 }
                             }
                         }
                     }
-                    // ys[a][m * tc + b]
-                    let rw = m * tx;
-                    for a in 0..m {
-                        let yrow = &mut ys[a * rw..(a + 1) * rw];
-                        let r = |j: usize| &rs[(a * t + j) * tx..(a * t + j + 1) * tx];
-                        match tile {
-                            Tile::F2 => {
-                                let (ra, rb, rc, rd) = (r(0), r(1), r(2), r(3));
-                                for (tc, pair) in yrow.chunks_exact_mut(2).enumerate() {
-                                    pair[0] = ra[tc] + rb[tc] + rc[tc] + bv;
-                                    pair[1] = rb[tc] - rc[tc] - rd[tc] + bv;
-                                }
-                            }
-                            Tile::F4 => {
-                                let rr: [&[f32]; 6] = std::array::from_fn(r);
-                                for (tc, quad) in yrow.chunks_exact_mut(4).enumerate() {
-                                    let y = at6(std::array::from_fn(|j| rr[j][tc]));
-                                    for (q, v) in quad.iter_mut().zip(y) {
-                                        *q = v + bv;
-                                    }
-                                }
-                            }
+                }
+                tc0 += run;
+            }
+        }
+    }
+    // kk GEMMs: m[k] (O x tb) = U[k] (O x C) * v[k] (C x tb, in column panels).
+    for (k, uk) in job.w.u.iter().enumerate() {
+        // SAFETY: v[k] holds ceil(tb / pn) panels of C x pn (inside the kk * ks buffer),
+        // m[k] is O x tb row-major; no aliasing.
+        unsafe {
+            uk.gemm_panels(
+                tb,
+                s.v.as_ptr().add(k * ks),
+                s.m.as_mut_ptr().add(k * o * tb),
+                tb,
+            );
+        }
+    }
+    // Output transform A^T m A, bias, then the m output rows of each tile row are
+    // stored. First r = A^T m down the tile (contiguous rows), then Y = r A across
+    // with a stride of m.
+    for oc in 0..o {
+        let bv = job.bias.map_or(0.0, |b| b[oc]);
+        for tr in 0..nr {
+            let ms: [&[f32]; 36] = std::array::from_fn(|k| {
+                let at = ((k % kk) * o + oc) * tb + tr * tx;
+                &s.m[at..at + tx]
+            });
+            let (rs, ys) = s.out.split_at_mut(m * t * tx);
+            // rs[a * t + j][tc]: output row a of the tile, tile column j.
+            match tile {
+                Tile::F2 => {
+                    for j in 0..4 {
+                        let (top, rest) = rs[j * tx..].split_at_mut(tx);
+                        let bot = &mut rest[3 * tx..4 * tx];
+                        for (tc, (tp, b)) in top.iter_mut().zip(bot.iter_mut()).enumerate() {
+                            let (m0, m1, m2, m3) =
+                                (ms[j][tc], ms[4 + j][tc], ms[8 + j][tc], ms[12 + j][tc]);
+                            *tp = m0 + m1 + m2;
+                            *b = m1 - m2 - m3;
                         }
                     }
-                    let oy = m * (r0 + tr);
-                    let base = (img * o + oc) * h * wd;
-                    for a in 0..m {
-                        if oy + a < h {
-                            // SAFETY: output rows of (img, oc) in this block's tile rows are
-                            // written by this block only.
-                            unsafe {
-                                let dst = std::slice::from_raw_parts_mut(
-                                    optr.get().add(base + (oy + a) * wd),
-                                    wd,
-                                );
-                                dst.copy_from_slice(&ys[a * rw..a * rw + wd]);
+                }
+                Tile::F4 => {
+                    for j in 0..6 {
+                        for tc in 0..tx {
+                            let col: [f32; 6] = std::array::from_fn(|i| ms[i * 6 + j][tc]);
+                            let r = at6(col);
+                            for (a, v) in r.iter().enumerate() {
+                                rs[(a * 6 + j) * tx + tc] = *v;
                             }
                         }
                     }
                 }
             }
-        },
-    );
+            // ys[a][m * tc + b]
+            let rw = m * tx;
+            for a in 0..m {
+                let yrow = &mut ys[a * rw..(a + 1) * rw];
+                let r = |j: usize| &rs[(a * t + j) * tx..(a * t + j + 1) * tx];
+                match tile {
+                    Tile::F2 => {
+                        let (ra, rb, rc, rd) = (r(0), r(1), r(2), r(3));
+                        for (tc, pair) in yrow.chunks_exact_mut(2).enumerate() {
+                            pair[0] = ra[tc] + rb[tc] + rc[tc] + bv;
+                            pair[1] = rb[tc] - rc[tc] - rd[tc] + bv;
+                        }
+                    }
+                    Tile::F4 => {
+                        let rr: [&[f32]; 6] = std::array::from_fn(r);
+                        for (tc, quad) in yrow.chunks_exact_mut(4).enumerate() {
+                            let y = at6(std::array::from_fn(|j| rr[j][tc]));
+                            for (q, v) in quad.iter_mut().zip(y) {
+                                *q = v + bv;
+                            }
+                        }
+                    }
+                }
+            }
+            let oy = m * (r0 + tr);
+            let base = (img * o + oc) * h * wd;
+            for a in 0..m {
+                if oy + a < h {
+                    // SAFETY: output rows of (img, oc) in this block's tile rows are
+                    // written by this block only.
+                    unsafe {
+                        let dst = std::slice::from_raw_parts_mut(
+                            job.out.get().add(base + (oy + a) * wd),
+                            wd,
+                        );
+                        dst.copy_from_slice(&ys[a * rw..a * rw + wd]);
+                    }
+                }
+            }
+        }
+    }
 }

@@ -436,7 +436,8 @@ fn forward_cat_reads_channel_blocks_in_place() {
 /// Both Winograd tiles against the plain reference: F(2x2, 3x3) under FAST_VS_REFERENCE,
 /// F(4x4, 3x3) under its own WINOGRAD_F4 bound (docs/numerics.md), on sizes that are not
 /// multiples of either tile (clipped tiles), a 1x1 image, N = 3, no bias, more tiles than
-/// one work block of either size (F2: 256, F4: 112), and channel blocks read in place.
+/// one work block of either size (F2: 256, F4: 112), and channel blocks read in place;
+/// at every kernel level this CPU runs (portable, AVX2+FMA, AVX-512).
 #[test]
 fn winograd_tiles_match_reference() {
     use great_tensor::testing::WINOGRAD_F4;
@@ -461,26 +462,74 @@ fn winograd_tiles_match_reference() {
             (k::WinogradTile::F2, FAST_VS_REFERENCE),
             (k::WinogradTile::F4, WINOGRAD_F4),
         ] {
-            let conv =
-                k::PreparedConv2d::with_winograd_tile(wt.clone(), bias.clone(), prm, tile).unwrap();
-            let name = format!("case {i} {tile:?} (running {:?})", conv.winograd_tile());
+            for isa in k::Isa::available() {
+                let conv =
+                    k::PreparedConv2d::with_kernels(wt.clone(), bias.clone(), prm, tile, isa)
+                        .unwrap();
+                let name = format!(
+                    "case {i} {tile:?} {} (running {:?})",
+                    isa.name(),
+                    conv.winograd_tile()
+                );
+                assert!(
+                    conv.winograd_tile().is_some(),
+                    "{name}: not on the Winograd path"
+                );
+                let fast = conv.forward(&x).unwrap();
+                no_nan(&name, &fast);
+                assert_close(&name, &fast, &slow, tol);
+                // The same through channel blocks.
+                let split = great_tensor::ops::split(&x, &[c / 2, c - c / 2], 1).unwrap();
+                let refs: Vec<&Tensor> = split.iter().collect();
+                let cat = conv.forward_cat(&refs).unwrap();
+                assert!(
+                    cat.data()
+                        .iter()
+                        .zip(fast.data())
+                        .all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{name}: forward_cat"
+                );
+            }
+        }
+    }
+}
+
+/// The pre-packed GEMM at every kernel level this CPU runs, against the plain matmul, on
+/// shapes that leave partial micro-tiles in both directions (rows not a multiple of 6 or
+/// 8, columns not a multiple of 16 or 32), strided B and C, into a NaN-poisoned C.
+#[test]
+fn packed_gemm_matches_reference_at_every_level() {
+    let mut rng = Rng::new(16);
+    for isa in k::Isa::available() {
+        for &(m, kk, n) in &[
+            (1, 1, 1),
+            (8, 5, 32),
+            (6, 7, 16),
+            (17, 3, 33),
+            (13, 70, 47),
+            (130, 200, 113),
+            (64, 384, 112),
+        ] {
+            let name = format!("packed gemm {} {m}x{kk}x{n}", isa.name());
+            let a = rng.tensor(&[m, kk]);
+            let b = rng.tensor(&[kk, n]);
+            let expect = r::matmul(&a, &b, false).unwrap();
+            let packed = k::PackedMatrix::new(isa, a.data(), m, kk);
+            assert_eq!(packed.isa(), isa, "{name}: level");
+            // B and C inside wider rows (strides n + 3 and n + 5).
+            let (ldb, ldc) = (n + 3, n + 5);
+            let mut bw = vec![f32::NAN; kk * ldb];
+            for j in 0..kk {
+                bw[j * ldb..j * ldb + n].copy_from_slice(&b.data()[j * n..(j + 1) * n]);
+            }
+            let mut cw = vec![f32::NAN; m * ldc];
+            // SAFETY: bw is kk rows of ldb >= n, cw is m rows of ldc >= n; no overlap.
+            unsafe { packed.gemm(n, bw.as_ptr(), ldb, cw.as_mut_ptr(), ldc) };
+            let c = Tensor::from_fn(&[m, n], |i| cw[i / n * ldc + i % n]);
+            check(&name, &c, &expect);
             assert!(
-                conv.winograd_tile().is_some(),
-                "{name}: not on the Winograd path"
-            );
-            let fast = conv.forward(&x).unwrap();
-            no_nan(&name, &fast);
-            assert_close(&name, &fast, &slow, tol);
-            // The same through channel blocks.
-            let split = great_tensor::ops::split(&x, &[c / 2, c - c / 2], 1).unwrap();
-            let refs: Vec<&Tensor> = split.iter().collect();
-            let cat = conv.forward_cat(&refs).unwrap();
-            assert!(
-                cat.data()
-                    .iter()
-                    .zip(fast.data())
-                    .all(|(a, b)| a.to_bits() == b.to_bits()),
-                "{name}: forward_cat"
+                (0..m).all(|r| cw[r * ldc + n..(r + 1) * ldc].iter().all(|v| v.is_nan())),
+                "{name}: wrote past a row's n columns"
             );
         }
     }

@@ -134,9 +134,11 @@ impl Case {
             let e = &golden().tensors[*n];
             let s = great_tensor::testing::diff_stats(o.data(), e.data(), tol);
             eprintln!(
-                "{n}: max |d| {:.2e} = {:.2e} of scale {scale:.3} (worst ratio {:.3}; torch f32 {:.2e}, sink effect {})",
+                "{n}: max |d| {:.2e} = {:.2e} of scale {scale:.3}, mean {:.2e}, p99 {:.2e} (worst ratio {:.3}; torch f32 {:.2e}, sink effect {})",
                 s.max,
                 s.max / scale as f64,
+                s.mean,
+                s.p99,
                 s.worst_ratio,
                 self.meta["stats"]["f32_err"].as_f64().unwrap(),
                 self.meta["stats"]["sink_effect"]
