@@ -209,35 +209,112 @@ pub(crate) fn transform_weights_for(
     WinogradWeights { tile, u }
 }
 
-/// B^T applied down the columns of `t` input rows (`None` = a zero row outside the image),
-/// element by element, into `out[0..t]` (each row written at offset 1: column 0 and the
-/// columns past the image stay zero).
-fn input_rows(tile: Tile, rows: &[Option<&[f32]>], out: &mut [&mut [f32]], wd: usize) {
-    let get = |r: Option<&[f32]>, i: usize| r.map_or(0.0, |r| r[i]);
+/// B^T applied down the columns of the tile's input rows (a zero row outside the image),
+/// element by element, into rows 0..t of `out` (row stride `pw`, each row written at
+/// offset 1: column 0 and the columns past the image stay zero). Every slice is cut to
+/// `wd` first so the loops carry no bounds checks and vectorise.
+#[inline(always)]
+fn input_rows(tile: Tile, rows: &[&[f32]; 6], out: &mut [f32], pw: usize, wd: usize) {
+    let mut outs = out.chunks_exact_mut(pw).map(|r| &mut r[1..wd + 1]);
     match tile {
         Tile::F2 => {
             // B^T = [[1,0,-1,0],[0,1,1,0],[0,-1,1,0],[0,1,0,-1]]
+            let d: [&[f32]; 4] = std::array::from_fn(|k| &rows[k][..wd]);
+            let (o0, o1, o2, o3) = (
+                outs.next().unwrap(),
+                outs.next().unwrap(),
+                outs.next().unwrap(),
+                outs.next().unwrap(),
+            );
             for i in 0..wd {
-                let (d0, d1, d2, d3) = (
-                    get(rows[0], i),
-                    get(rows[1], i),
-                    get(rows[2], i),
-                    get(rows[3], i),
-                );
-                out[0][i + 1] = d0 - d2;
-                out[1][i + 1] = d1 + d2;
-                out[2][i + 1] = d2 - d1;
-                out[3][i + 1] = d1 - d3;
+                let (d0, d1, d2, d3) = (d[0][i], d[1][i], d[2][i], d[3][i]);
+                o0[i] = d0 - d2;
+                o1[i] = d1 + d2;
+                o2[i] = d2 - d1;
+                o3[i] = d1 - d3;
             }
         }
         Tile::F4 => {
+            let d: [&[f32]; 6] = std::array::from_fn(|k| &rows[k][..wd]);
+            let mut o: [&mut [f32]; 6] = std::array::from_fn(|_| outs.next().unwrap());
             for i in 0..wd {
-                let d: [f32; 6] = std::array::from_fn(|k| get(rows[k], i));
-                let v = bt6(d);
-                for (o, x) in out.iter_mut().zip(v) {
-                    o[i + 1] = x;
+                let v = bt6(std::array::from_fn(|k| d[k][i]));
+                for (row, x) in o.iter_mut().zip(v) {
+                    row[i] = x;
                 }
             }
+        }
+    }
+}
+
+/// The horizontal half of F(2x2)'s input transform for `run` tiles of one transformed
+/// row (tile tc reads columns 2 tc .. 2 tc + 4). Separate slices, cut to length, so the
+/// compiler sees no aliasing and no bounds checks and vectorises the strided reads.
+#[inline(always)]
+fn rows_bt4(ti: &[f32], d: [&mut [f32]; 4], run: usize) {
+    let ti = &ti[..2 * run + 2];
+    let [d0, d1, d2, d3] = d;
+    let (d0, d1, d2, d3) = (
+        &mut d0[..run],
+        &mut d1[..run],
+        &mut d2[..run],
+        &mut d3[..run],
+    );
+    for tc in 0..run {
+        let (e0, e1, e2, e3) = (ti[2 * tc], ti[2 * tc + 1], ti[2 * tc + 2], ti[2 * tc + 3]);
+        d0[tc] = e0 - e2;
+        d1[tc] = e1 + e2;
+        d2[tc] = e2 - e1;
+        d3[tc] = e1 - e3;
+    }
+}
+
+/// [`rows_bt4`] for F(4x4): tile tc reads columns 4 tc .. 4 tc + 6.
+#[inline(always)]
+fn rows_bt6(ti: &[f32], d: [&mut [f32]; 6], run: usize) {
+    let ti = &ti[..4 * run + 2];
+    let mut d = d.map(|r| &mut r[..run]);
+    for tc in 0..run {
+        let v = bt6(std::array::from_fn(|j| ti[4 * tc + j]));
+        for (row, x) in d.iter_mut().zip(v) {
+            row[tc] = x;
+        }
+    }
+}
+
+/// The vertical half of F(2x2)'s output transform for one column j of the tile:
+/// rows 0 and 1 of A^T m from the four products m[j], m[4 + j], m[8 + j], m[12 + j].
+#[inline(always)]
+fn cols_at4(src: [&[f32]; 4], top: &mut [f32], bot: &mut [f32], tx: usize) {
+    let [m0, m1, m2, m3] = src.map(|r| &r[..tx]);
+    let (top, bot) = (&mut top[..tx], &mut bot[..tx]);
+    for tc in 0..tx {
+        top[tc] = m0[tc] + m1[tc] + m2[tc];
+        bot[tc] = m1[tc] - m2[tc] - m3[tc];
+    }
+}
+
+/// The horizontal half of F(2x2)'s output transform for one output row: the tile
+/// columns' partial sums `r` -> 2 outputs per tile, interleaved into `y`, plus the bias.
+#[inline(always)]
+fn rows_at4(r: [&[f32]; 4], y: &mut [f32], bv: f32, tx: usize) {
+    let [ra, rb, rc, rd] = r.map(|r| &r[..tx]);
+    let y = &mut y[..2 * tx];
+    for tc in 0..tx {
+        y[2 * tc] = ra[tc] + rb[tc] + rc[tc] + bv;
+        y[2 * tc + 1] = rb[tc] - rc[tc] - rd[tc] + bv;
+    }
+}
+
+/// [`rows_at4`] for F(4x4): 4 outputs per tile.
+#[inline(always)]
+fn rows_at6(r: [&[f32]; 6], y: &mut [f32], bv: f32, tx: usize) {
+    let r = r.map(|r| &r[..tx]);
+    let y = &mut y[..4 * tx];
+    for tc in 0..tx {
+        let v = at6(std::array::from_fn(|j| r[j][tc]));
+        for (q, x) in v.into_iter().enumerate() {
+            y[4 * tc + q] = x + bv;
         }
     }
 }
@@ -272,6 +349,8 @@ fn at6(m: [f32; 6]) -> [f32; 4] {
 
 /// Per-thread buffers of one work block.
 struct Scratch {
+    /// A row of zeros: the input rows above and below the image.
+    zero: Vec<f32>,
     v: Vec<f32>,
     m: Vec<f32>,
     rows: Vec<f32>,
@@ -339,6 +418,7 @@ pub(crate) fn winograd_3x3(
     let isa = w.isa();
     (0..g.n * blocks_per_img).into_par_iter().for_each_init(
         || Scratch {
+            zero: vec![0f32; wd],
             v: vec![0f32; kk * c * cap_panels],
             m: vec![0f32; kk * o * cap],
             rows: vec![0f32; t * job.pw],
@@ -388,17 +468,20 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
         let plane = job.x.plane(img, ic, h * wd);
         for tr in 0..nr {
             let y0 = (m * (r0 + tr)) as isize - 1;
-            let input: [Option<&[f32]>; 6] = std::array::from_fn(|dy| {
+            let input: [&[f32]; 6] = std::array::from_fn(|dy| {
                 let yy = y0 + dy as isize;
-                (dy < t && yy >= 0 && yy < h as isize)
-                    .then(|| &plane[yy as usize * wd..(yy as usize + 1) * wd])
+                if dy < t && yy >= 0 && yy < h as isize {
+                    &plane[yy as usize * wd..(yy as usize + 1) * wd]
+                } else {
+                    &s.zero[..wd]
+                }
             });
-            let mut trows: Vec<&mut [f32]> = s.rows.chunks_exact_mut(pw).collect();
-            for buf in trows.iter_mut() {
+            for buf in s.rows.chunks_exact_mut(pw) {
                 buf[0] = 0.0;
                 buf[wd + 1..].iter_mut().for_each(|v| *v = 0.0);
             }
-            input_rows(tile, &input[..t], &mut trows, wd);
+            input_rows(tile, &input, &mut s.rows, pw, wd);
+            let trows: Vec<&[f32]> = s.rows.chunks_exact(pw).collect();
             // Horizontal B over each tile's t columns (m*tc .. m*tc + t, padded), written
             // in the GEMM's column panels: tile j of position k at
             // k * ks + (j / pn) * c * pn + ic * pn + j % pn, one run per panel.
@@ -413,39 +496,15 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                     let at = |k: usize| k * ks + base;
                     assert!(at(i * t + t - 1) + run <= vlen && m * (tc0 + run - 1) + t <= ti.len());
                     let ti = &ti[m * tc0..];
+                    // SAFETY: the t destinations are rows of different tile positions k
+                    // (ks >= c * pn >= run apart), each `run` long inside v (asserted above).
+                    let dst = |j: usize| unsafe {
+                        std::slice::from_raw_parts_mut(vp.add(at(i * t + j)), run)
+                    };
                     match tile {
-                        Tile::F2 => {
-                            let (s0, s1, s2, s3) =
-                                (at(i * 4), at(i * 4 + 1), at(i * 4 + 2), at(i * 4 + 3));
-                            for tc in 0..run {
-                                // SAFETY: 2*tc + 3 < ti.len() and s_k + tc < vlen
-                                // (asserted above); the destinations are distinct.
-                                unsafe {
-                                    let e0 = *ti.get_unchecked(2 * tc);
-                                    let e1 = *ti.get_unchecked(2 * tc + 1);
-                                    let e2 = *ti.get_unchecked(2 * tc + 2);
-                                    let e3 = *ti.get_unchecked(2 * tc + 3);
-                                    *vp.add(s0 + tc) = e0 - e2;
-                                    *vp.add(s1 + tc) = e1 + e2;
-                                    *vp.add(s2 + tc) = e2 - e1;
-                                    *vp.add(s3 + tc) = e1 - e3;
-                                }
-                            }
-                        }
+                        Tile::F2 => rows_bt4(ti, [dst(0), dst(1), dst(2), dst(3)], run),
                         Tile::F4 => {
-                            let dst: [usize; 6] = std::array::from_fn(|j| at(i * 6 + j));
-                            for tc in 0..run {
-                                // SAFETY: 4*tc + 5 < ti.len() and dst_j + tc < vlen
-                                // (asserted above); the destinations are distinct.
-                                unsafe {
-                                    let e: [f32; 6] =
-                                        std::array::from_fn(|j| *ti.get_unchecked(4 * tc + j));
-                                    let v = bt6(e);
-                                    for j in 0..6 {
-                                        *vp.add(dst[j] + tc) = v[j];
-                                    }
-                                }
-                            }
+                            rows_bt6(ti, [dst(0), dst(1), dst(2), dst(3), dst(4), dst(5)], run)
                         }
                     }
                 }
@@ -483,21 +542,22 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                     for j in 0..4 {
                         let (top, rest) = rs[j * tx..].split_at_mut(tx);
                         let bot = &mut rest[3 * tx..4 * tx];
-                        for (tc, (tp, b)) in top.iter_mut().zip(bot.iter_mut()).enumerate() {
-                            let (m0, m1, m2, m3) =
-                                (ms[j][tc], ms[4 + j][tc], ms[8 + j][tc], ms[12 + j][tc]);
-                            *tp = m0 + m1 + m2;
-                            *b = m1 - m2 - m3;
-                        }
+                        cols_at4([ms[j], ms[4 + j], ms[8 + j], ms[12 + j]], top, bot, tx);
                     }
                 }
                 Tile::F4 => {
                     for j in 0..6 {
+                        let src: [&[f32]; 6] = std::array::from_fn(|i| &ms[i * 6 + j][..tx]);
+                        // Rows j, 6 + j, 12 + j, 18 + j of rs (disjoint, each tx long).
+                        let mut dst = rs.chunks_exact_mut(tx).skip(j).step_by(6);
+                        let mut d: [&mut [f32]; 4] = std::array::from_fn(|_| {
+                            let r = dst.next().unwrap();
+                            &mut r[..tx]
+                        });
                         for tc in 0..tx {
-                            let col: [f32; 6] = std::array::from_fn(|i| ms[i * 6 + j][tc]);
-                            let r = at6(col);
-                            for (a, v) in r.iter().enumerate() {
-                                rs[(a * 6 + j) * tx + tc] = *v;
+                            let r = at6(std::array::from_fn(|i| src[i][tc]));
+                            for (row, v) in d.iter_mut().zip(r) {
+                                row[tc] = v;
                             }
                         }
                     }
@@ -509,22 +569,8 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                 let yrow = &mut ys[a * rw..(a + 1) * rw];
                 let r = |j: usize| &rs[(a * t + j) * tx..(a * t + j + 1) * tx];
                 match tile {
-                    Tile::F2 => {
-                        let (ra, rb, rc, rd) = (r(0), r(1), r(2), r(3));
-                        for (tc, pair) in yrow.chunks_exact_mut(2).enumerate() {
-                            pair[0] = ra[tc] + rb[tc] + rc[tc] + bv;
-                            pair[1] = rb[tc] - rc[tc] - rd[tc] + bv;
-                        }
-                    }
-                    Tile::F4 => {
-                        let rr: [&[f32]; 6] = std::array::from_fn(r);
-                        for (tc, quad) in yrow.chunks_exact_mut(4).enumerate() {
-                            let y = at6(std::array::from_fn(|j| rr[j][tc]));
-                            for (q, v) in quad.iter_mut().zip(y) {
-                                *q = v + bv;
-                            }
-                        }
-                    }
+                    Tile::F2 => rows_at4([r(0), r(1), r(2), r(3)], yrow, bv, tx),
+                    Tile::F4 => rows_at6(std::array::from_fn(r), yrow, bv, tx),
                 }
             }
             let oy = m * (r0 + tr);

@@ -98,3 +98,77 @@ impl ExcitiveFeatures {
         Ok(ExcitiveOut { eav, stem_2x_left })
     }
 }
+
+impl ExcitiveOut {
+    /// The disparity loop of the networks on IGEV's volumes (GREAT-IGEV, GREAT-Selective):
+    /// the combined geometry sampler over the excitive volumes, `iters` updates from the
+    /// initial disparity (`step(net, geo, disp, name)` returns the increment and updates
+    /// `net`), and the context upsampling of the last one with the mask features of
+    /// `net[0]`. Traces every tap the official code exposes.
+    #[allow(clippy::too_many_arguments)]
+    pub fn iterate(
+        self,
+        net: &mut [Tensor; 3],
+        cv_radius: usize,
+        cv_levels: usize,
+        iters: usize,
+        upsampler: &crate::upsample::ContextUpsampler,
+        mask_features: impl Fn(&Tensor) -> Result<Tensor>,
+        mut step: impl FnMut(&mut [Tensor; 3], &Tensor, &Tensor, &mut Trace, &str) -> Result<Tensor>,
+        trace: &mut Trace,
+    ) -> Result<crate::registry::StereoOutput> {
+        let eav = self.eav;
+        let sampler = great_volume::CombinedVolumeSampler::new(
+            &eav.match_left,
+            &eav.match_right,
+            &eav.volume,
+            cv_radius,
+            cv_levels,
+        )?;
+        if trace.enabled() {
+            let (g, l) = sampler.pyramids();
+            for (i, t) in g.iter().enumerate() {
+                trace.put(format!("cv.global_volume_pyramid.{i}"), t);
+            }
+            for (i, t) in l.iter().enumerate() {
+                trace.put(format!("cv.local_volume_pyramid.{i}"), t);
+            }
+        }
+        drop(eav.volume);
+        let mut disp = eav.init_disp.clone();
+        for it in 0..iters {
+            let name = format!("gru_iter{it}");
+            let geo = sampler.lookup(&disp)?;
+            if it == 0 && trace.enabled() {
+                let (b, _, h, w) = disp.dims4("coords")?;
+                trace.put(
+                    format!("{name}.coords"),
+                    &Tensor::from_fn(&[b, h, w, 1], |i| (i % w) as f32),
+                );
+            }
+            trace.put(format!("{name}.disp_in"), &disp);
+            trace.put(format!("{name}.geo_feat"), &geo);
+            let upd = step(net, &geo, &disp, trace, &name)?;
+            great_tensor::ops::add_(&mut disp, &upd)?;
+            if trace.enabled() {
+                for (i, n) in net.iter().enumerate() {
+                    trace.put(format!("{name}.update_block.0.{i}"), n);
+                }
+                trace.put_with(format!("{name}.update_block.1"), || {
+                    mask_features(&net[0]).ok()
+                });
+                trace.put(format!("{name}.update_block.2"), &upd);
+                trace.put(format!("{name}.disp_out_lowres"), &disp);
+            }
+        }
+        let mask_feat = mask_features(&net[0])?;
+        trace.lap("GRU iterations");
+        let up = upsampler.forward(&disp, &mask_feat, &self.stem_2x_left)?;
+        trace.lap("upsampling");
+        trace.put(format!("gru_iter{}.disp_up", iters - 1), &up);
+        Ok(crate::registry::StereoOutput {
+            disparity: up,
+            low_res: eav.init_disp,
+        })
+    }
+}

@@ -13,7 +13,6 @@ use crate::update::BasicMultiUpdateBlock;
 use crate::upsample::ContextUpsampler;
 use crate::{ModelError, Result};
 use great_tensor::{ops, Tensor};
-use great_volume::CombinedVolumeSampler;
 use great_weights::Weights;
 
 /// The registry entry.
@@ -112,69 +111,23 @@ impl StereoModel for GreatIgev {
         let pair = ops::cat(&[&x, &normalize_image(right)], 0)?;
         let front = self.front.forward(&pair, trace)?;
         drop(pair);
-        let eav = front.eav;
 
         let ctx = self.context.forward(&x, trace)?;
         drop(x);
         let (mut net, inp) = (ctx.net, ctx.inp);
         trace.lap("context network");
 
-        let sampler = CombinedVolumeSampler::new(
-            &eav.match_left,
-            &eav.match_right,
-            &eav.volume,
+        front.iterate(
+            &mut net,
             self.cfg.cv_radius,
             self.cfg.cv_levels,
-        )?;
-        if trace.enabled() {
-            let (g, l) = sampler.pyramids();
-            for (i, t) in g.iter().enumerate() {
-                trace.put(format!("cv.global_volume_pyramid.{i}"), t);
-            }
-            for (i, t) in l.iter().enumerate() {
-                trace.put(format!("cv.local_volume_pyramid.{i}"), t);
-            }
-        }
-        drop(eav.volume);
-        let mut disp = eav.init_disp.clone();
-        for it in 0..iters {
-            let name = format!("gru_iter{it}");
-            let first = it == 0;
-            let geo = sampler.lookup(&disp)?;
-            if first && trace.enabled() {
-                let (b, _, h, w) = disp.dims4("coords")?;
-                trace.put(
-                    format!("{name}.coords"),
-                    &Tensor::from_fn(&[b, h, w, 1], |i| (i % w) as f32),
-                );
-            }
-            trace.put(format!("{name}.disp_in"), &disp);
-            trace.put(format!("{name}.geo_feat"), &geo);
-            let upd = self
-                .update_block
-                .forward(&mut net, &inp, &geo, &disp, trace, &name)?;
-            ops::add_(&mut disp, &upd)?;
-            if trace.enabled() {
-                for (i, n) in net.iter().enumerate() {
-                    trace.put(format!("{name}.update_block.0.{i}"), n);
-                }
-                trace.put_with(format!("{name}.update_block.1"), || {
-                    self.update_block.mask_features(&net[0]).ok()
-                });
-                trace.put(format!("{name}.update_block.2"), &upd);
-                trace.put(format!("{name}.disp_out_lowres"), &disp);
-            }
-        }
-        let mask_feat = self.update_block.mask_features(&net[0])?;
-        trace.lap("GRU iterations");
-        let up = self
-            .upsampler
-            .forward(&disp, &mask_feat, &front.stem_2x_left)?;
-        trace.lap("upsampling");
-        trace.put(format!("gru_iter{}.disp_up", iters - 1), &up);
-        Ok(StereoOutput {
-            disparity: up,
-            low_res: eav.init_disp,
-        })
+            iters,
+            &self.upsampler,
+            |n| self.update_block.mask_features(n),
+            |net, geo, disp, trace, name| {
+                self.update_block.forward(net, &inp, geo, disp, trace, name)
+            },
+            trace,
+        )
     }
 }
