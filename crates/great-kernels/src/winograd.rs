@@ -348,6 +348,7 @@ fn at6(m: [f32; 6]) -> [f32; 4] {
 }
 
 /// Per-thread buffers of one work block.
+#[derive(Default)]
 struct Scratch {
     /// A row of zeros: the input rows above and below the image.
     zero: Vec<f32>,
@@ -355,6 +356,36 @@ struct Scratch {
     m: Vec<f32>,
     rows: Vec<f32>,
     out: Vec<f32>,
+}
+
+impl Scratch {
+    /// Grows each buffer to at least its size in `sizes` (zero, v, m, rows, out); a block
+    /// uses only the prefix it needs and writes every element before reading it (the zero
+    /// row stays zero), so nothing is cleared between calls.
+    fn reserve(&mut self, sizes: [usize; 5]) {
+        for (buf, n) in [
+            &mut self.zero,
+            &mut self.v,
+            &mut self.m,
+            &mut self.rows,
+            &mut self.out,
+        ]
+        .into_iter()
+        .zip(sizes)
+        {
+            if buf.len() < n {
+                buf.resize(n, 0.0);
+            }
+        }
+    }
+}
+
+thread_local! {
+    /// Each worker thread's buffers, kept between calls: allocating and zeroing ~8 MB per
+    /// rayon split of every call showed as 4% of a GREAT-IGEV run in memset (6.4% -> 2.3%
+    /// with this). Blocks run no nested parallel work, so a thread holds one borrow at a
+    /// time.
+    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::new(Scratch::default());
 }
 
 /// What every work block of one call shares.
@@ -416,24 +447,28 @@ pub(crate) fn winograd_3x3(
         out: SendPtr(out.as_mut_ptr()),
     };
     let isa = w.isa();
-    (0..g.n * blocks_per_img).into_par_iter().for_each_init(
-        || Scratch {
-            zero: vec![0f32; wd],
-            v: vec![0f32; kk * c * cap_panels],
-            m: vec![0f32; kk * o * cap],
-            rows: vec![0f32; t * job.pw],
-            out: vec![0f32; (m * t + m * m) * tx],
-        },
-        |s, blk| match isa {
-            // SAFETY: the weights were packed for a level this CPU has (PackedMatrix::new
-            // lowers a higher request to the detected one).
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => unsafe { block_avx512(&job, s, blk) },
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx2Fma => unsafe { block_avx2(&job, s, blk) },
-            _ => block(&job, s, blk),
-        },
-    );
+    let sizes = [
+        wd,
+        kk * c * cap_panels,
+        kk * o * cap,
+        t * job.pw,
+        (m * t + m * m) * tx,
+    ];
+    (0..g.n * blocks_per_img).into_par_iter().for_each(|blk| {
+        SCRATCH.with(|cell| {
+            let mut s = cell.borrow_mut();
+            s.reserve(sizes);
+            match isa {
+                // SAFETY: the weights were packed for a level this CPU has
+                // (PackedMatrix::new lowers a higher request to the detected one).
+                #[cfg(target_arch = "x86_64")]
+                Isa::Avx512 => unsafe { block_avx512(&job, &mut s, blk) },
+                #[cfg(target_arch = "x86_64")]
+                Isa::Avx2Fma => unsafe { block_avx2(&job, &mut s, blk) },
+                _ => block(&job, &mut s, blk),
+            }
+        })
+    });
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -476,12 +511,13 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                     &s.zero[..wd]
                 }
             });
-            for buf in s.rows.chunks_exact_mut(pw) {
+            let rows = &mut s.rows[..t * pw];
+            for buf in rows.chunks_exact_mut(pw) {
                 buf[0] = 0.0;
                 buf[wd + 1..].iter_mut().for_each(|v| *v = 0.0);
             }
-            input_rows(tile, &input, &mut s.rows, pw, wd);
-            let trows: Vec<&[f32]> = s.rows.chunks_exact(pw).collect();
+            input_rows(tile, &input, rows, pw, wd);
+            let trows: Vec<&[f32]> = rows.chunks_exact(pw).collect();
             // Horizontal B over each tile's t columns (m*tc .. m*tc + t, padded), written
             // in the GEMM's column panels: tile j of position k at
             // k * ks + (j / pn) * c * pn + ic * pn + j % pn, one run per panel.
