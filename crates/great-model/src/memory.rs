@@ -37,9 +37,11 @@ impl MemoryModel {
     /// iteration, 2 threads) at 192x624 (321 MiB), 384x1248 (790), 512x1536 (1205) and
     /// 768x1024 (1205): each estimate within +1% of the measurement. The correlation
     /// pyramid (P * W / 16 floats per level) stays below the full-resolution maps at these
-    /// sizes, as the equal peaks of 512x1536 and 768x1024 show.
+    /// sizes, as the equal peaks of 512x1536 and 768x1024 show. The fixed part was then
+    /// raised by 54 MB, as GREAT-IGEV's, for the update block on Winograd F(4x4): 851 MiB
+    /// estimated against 854 measured at 384x1248 (make bench, 32 iterations).
     pub const RAFT_FIT: MemoryModel = MemoryModel {
-        fixed: 172e6,
+        fixed: 226e6,
         per_pixel: 1390.0,
         per_pixel_disparity: 0.0,
     };
