@@ -139,11 +139,8 @@ impl PackedMatrix {
         }
     }
 
-    /// matrixmultiply on the row-major A.
+    /// matrixmultiply on the row-major A (sgemm_serial returns at once for empty C).
     unsafe fn portable(&self, n: usize, b: *const f32, ldb: usize, c: *mut f32, ldc: usize) {
-        if self.m == 0 || n == 0 {
-            return;
-        }
         crate::gemm::sgemm_serial(
             self.m,
             self.k,

@@ -517,7 +517,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                 buf[wd + 1..].iter_mut().for_each(|v| *v = 0.0);
             }
             input_rows(tile, &input, rows, pw, wd);
-            let trows: Vec<&[f32]> = rows.chunks_exact(pw).collect();
+            let rows = &*rows;
             // Horizontal B over each tile's t columns (m*tc .. m*tc + t, padded), written
             // in the GEMM's column panels: tile j of position k at
             // k * ks + (j / pn) * c * pn + ic * pn + j % pn, one run per panel.
@@ -528,7 +528,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                 let j0 = tr * tx + tc0;
                 let run = (pn - j0 % pn).min(tx - tc0);
                 let base = (j0 / pn) * c * pn + ic * pn + j0 % pn;
-                for (i, ti) in trows.iter().enumerate() {
+                for (i, ti) in rows.chunks_exact(pw).enumerate() {
                     let at = |k: usize| k * ks + base;
                     assert!(at(i * t + t - 1) + run <= vlen && m * (tc0 + run - 1) + t <= ti.len());
                     let ti = &ti[m * tc0..];
