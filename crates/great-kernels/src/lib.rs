@@ -31,6 +31,7 @@ mod packed;
 pub mod reference;
 mod sample;
 mod transpose;
+pub mod vmath;
 mod winograd;
 
 pub use conv::ConvStrategy;

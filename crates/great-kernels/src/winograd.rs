@@ -282,6 +282,148 @@ fn rows_bt6(ti: &[f32], d: [&mut [f32]; 6], run: usize) {
     }
 }
 
+/// [`rows_bt4`], 8 tiles at a time in AVX2 registers where the level has them (the same
+/// operations in the same order, so the same bits), the rest one by one.
+#[inline(always)]
+fn hz_bt4(isa: Isa, ti: &[f32], mut d: [&mut [f32]; 4], run: usize) {
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if isa >= Isa::Avx2Fma {
+        // Group g reads ti[2 * 8g .. 2 * 8g + 18].
+        assert!(ti.len() >= 2 * run + 2 && d.iter().all(|r| r.len() >= run));
+        let ptrs = d.each_mut().map(|r| r.as_mut_ptr());
+        while done + 8 <= run {
+            // SAFETY: the level was detected on this CPU; reads and writes are in bounds
+            // (asserted above).
+            unsafe { simd::bt4_x8(ti.as_ptr().add(2 * done), ptrs.map(|p| p.add(done))) };
+            done += 8;
+        }
+    }
+    let _ = isa;
+    let [d0, d1, d2, d3] = d;
+    rows_bt4(
+        &ti[2 * done..],
+        [
+            &mut d0[done..],
+            &mut d1[done..],
+            &mut d2[done..],
+            &mut d3[done..],
+        ],
+        run - done,
+    );
+}
+
+/// [`rows_bt6`], 8 tiles at a time in AVX2 registers where the level has them (the same
+/// operations in the same order, so the same bits), the rest one by one. `ti` must hold
+/// 4 * run + 4 values on that path (the row padding of [`Job::pw`]).
+#[inline(always)]
+fn hz_bt6(isa: Isa, ti: &[f32], mut d: [&mut [f32]; 6], run: usize) {
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if isa >= Isa::Avx2Fma {
+        // Group g reads ti[4 * 8g .. 4 * 8g + 36].
+        assert!(ti.len() >= 4 * run + 4 && d.iter().all(|r| r.len() >= run));
+        let ptrs = d.each_mut().map(|r| r.as_mut_ptr());
+        while done + 8 <= run {
+            // SAFETY: as in hz_bt4.
+            unsafe { simd::bt6_x8(ti.as_ptr().add(4 * done), ptrs.map(|p| p.add(done))) };
+            done += 8;
+        }
+    }
+    let _ = isa;
+    let [d0, d1, d2, d3, d4, d5] = d;
+    rows_bt6(
+        &ti[4 * done..],
+        [
+            &mut d0[done..],
+            &mut d1[done..],
+            &mut d2[done..],
+            &mut d3[done..],
+            &mut d4[done..],
+            &mut d5[done..],
+        ],
+        run - done,
+    );
+}
+
+/// The horizontal input transforms on 8 tiles in ymm registers. The scalar versions read
+/// each tile's columns with a stride of the tile size, which compiles to scalar loads and
+/// stores (half of all Winograd transform time); here two 4-wide loads per register put
+/// tiles n and n + 4 in its two lanes, and an in-lane 4x4 (F4) or 2-way (F2) transpose
+/// gives one register per column of the tile for 8 consecutive tiles, in order.
+#[cfg(target_arch = "x86_64")]
+mod simd {
+    use std::arch::x86_64::*;
+
+    /// [ti[4a..4a+4] | ti[4b..4b+4]].
+    #[inline(always)]
+    unsafe fn pair(ti: *const f32, a: usize, b: usize) -> __m256 {
+        _mm256_insertf128_ps::<1>(
+            _mm256_castps128_ps256(_mm_loadu_ps(ti.add(a))),
+            _mm_loadu_ps(ti.add(b)),
+        )
+    }
+
+    /// F(2x2): tile n of 8 reads ti[2n .. 2n + 4]; writes d[j][0..8].
+    ///
+    /// # Safety
+    /// AVX2; ti valid for 18 reads, each d[j] for 8 writes.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn bt4_x8(ti: *const f32, d: [*mut f32; 4]) {
+        // Lane 0 holds tiles 0..4 (ti[0..8]), lane 1 tiles 4..8 (ti[8..16]).
+        let (x, y) = (pair(ti, 0, 8), pair(ti, 4, 12));
+        let e0 = _mm256_shuffle_ps::<0x88>(x, y);
+        let e1 = _mm256_shuffle_ps::<0xDD>(x, y);
+        let (x, y) = (pair(ti, 2, 10), pair(ti, 6, 14));
+        let e2 = _mm256_shuffle_ps::<0x88>(x, y);
+        let e3 = _mm256_shuffle_ps::<0xDD>(x, y);
+        _mm256_storeu_ps(d[0], _mm256_sub_ps(e0, e2));
+        _mm256_storeu_ps(d[1], _mm256_add_ps(e1, e2));
+        _mm256_storeu_ps(d[2], _mm256_sub_ps(e2, e1));
+        _mm256_storeu_ps(d[3], _mm256_sub_ps(e1, e3));
+    }
+
+    /// F(4x4): tile n of 8 reads ti[4n .. 4n + 6]; writes d[j][0..8] = bt6 row j, with
+    /// the operations of [`super::bt6`] in its order.
+    ///
+    /// # Safety
+    /// AVX2; ti valid for 36 reads, each d[j] for 8 writes.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn bt6_x8(ti: *const f32, d: [*mut f32; 6]) {
+        // a_n = [tile n | tile n + 4], 4 columns each; a4's tiles give columns 4, 5.
+        let a0 = pair(ti, 0, 16);
+        let a1 = pair(ti, 4, 20);
+        let a2 = pair(ti, 8, 24);
+        let a3 = pair(ti, 12, 28);
+        let a4 = pair(ti, 16, 32);
+        let t0 = _mm256_unpacklo_ps(a0, a1);
+        let t1 = _mm256_unpackhi_ps(a0, a1);
+        let t2 = _mm256_unpacklo_ps(a2, a3);
+        let t3 = _mm256_unpackhi_ps(a2, a3);
+        let c0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+        let c1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+        let c2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+        let c3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+        let u0 = _mm256_unpacklo_ps(a1, a2);
+        let u2 = _mm256_unpacklo_ps(a3, a4);
+        let c4 = _mm256_shuffle_ps::<0x44>(u0, u2);
+        let c5 = _mm256_shuffle_ps::<0xEE>(u0, u2);
+        let k = |v: f32| _mm256_set1_ps(v);
+        let (mul, add, sub) = (_mm256_mul_ps, _mm256_add_ps, _mm256_sub_ps);
+        let o = [
+            add(sub(mul(k(4.0), c0), mul(k(5.0), c2)), c4),
+            add(add(sub(mul(k(-4.0), c1), mul(k(4.0), c2)), c3), c4),
+            add(sub(sub(mul(k(4.0), c1), mul(k(4.0), c2)), c3), c4),
+            add(add(sub(mul(k(-2.0), c1), c2), mul(k(2.0), c3)), c4),
+            add(sub(sub(mul(k(2.0), c1), c2), mul(k(2.0), c3)), c4),
+            add(sub(mul(k(4.0), c1), mul(k(5.0), c3)), c5),
+        ];
+        for (dj, oj) in d.into_iter().zip(o) {
+            _mm256_storeu_ps(dj, oj);
+        }
+    }
+}
+
 /// The vertical half of F(2x2)'s output transform for one column j of the tile:
 /// rows 0 and 1 of A^T m from the four products m[j], m[4 + j], m[8 + j], m[12 + j].
 #[inline(always)]
@@ -401,7 +543,8 @@ struct Job<'a> {
     tx: usize,
     rows_per_block: usize,
     blocks_per_img: usize,
-    /// Padded row length: one zero column left, and enough right for the last tile.
+    /// Padded row length: one zero column left, and enough right for the last tile and
+    /// the vector loads of the last group of tiles.
     pw: usize,
     out: SendPtr<f32>,
 }
@@ -443,7 +586,9 @@ pub(crate) fn winograd_3x3(
         tx,
         rows_per_block,
         blocks_per_img,
-        pw: m * tx + 2,
+        // + 4: the AVX2 horizontal transforms read 8 tiles' t columns plus 2 (F4) past
+        // the last tile's; the extra columns are zeros.
+        pw: m * tx + 4,
         out: SendPtr(out.as_mut_ptr()),
     };
     let isa = w.isa();
@@ -487,6 +632,7 @@ unsafe fn block_avx2(job: &Job<'_>, s: &mut Scratch, blk: usize) {
 #[inline(always)]
 fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     let tile = job.w.tile;
+    let isa = job.w.isa();
     let (m, t, kk) = (tile.m(), tile.t(), tile.kk());
     let (c, o, h, wd, tx, pw) = (job.c, job.o, job.h, job.wd, job.tx, job.pw);
     let img = blk / job.blocks_per_img;
@@ -538,10 +684,13 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                         std::slice::from_raw_parts_mut(vp.add(at(i * t + j)), run)
                     };
                     match tile {
-                        Tile::F2 => rows_bt4(ti, [dst(0), dst(1), dst(2), dst(3)], run),
-                        Tile::F4 => {
-                            rows_bt6(ti, [dst(0), dst(1), dst(2), dst(3), dst(4), dst(5)], run)
-                        }
+                        Tile::F2 => hz_bt4(isa, ti, [dst(0), dst(1), dst(2), dst(3)], run),
+                        Tile::F4 => hz_bt6(
+                            isa,
+                            ti,
+                            [dst(0), dst(1), dst(2), dst(3), dst(4), dst(5)],
+                            run,
+                        ),
                     }
                 }
                 tc0 += run;
@@ -623,6 +772,66 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                         dst.copy_from_slice(&ys[a * rw..a * rw + wd]);
                     }
                 }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Values with many mantissa bits, so a changed order of operations shows in the bits.
+    fn values(n: usize, seed: u32) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(2654435761).wrapping_add(1);
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 17;
+                s ^= s << 5;
+                (s as f32 / u32::MAX as f32 - 0.5) * 7.3
+            })
+            .collect()
+    }
+
+    /// The vector horizontal transforms give the scalar ones' bits, for runs that are
+    /// shorter than, equal to and not multiples of the 8-tile group.
+    #[test]
+    fn horizontal_transforms_match_scalar_bits() {
+        for isa in Isa::available() {
+            for run in [0, 1, 7, 8, 9, 16, 23, 32] {
+                let ti = values(4 * run + 4, run as u32 + 1);
+                let mut want = vec![vec![f32::NAN; run]; 6];
+                let mut got = vec![vec![f32::NAN; run]; 6];
+                {
+                    let [a, b, c, d, e, f] = &mut want[..] else {
+                        unreachable!()
+                    };
+                    rows_bt6(&ti, [a, b, c, d, e, f], run);
+                    let [a, b, c, d, e, f] = &mut got[..] else {
+                        unreachable!()
+                    };
+                    hz_bt6(isa, &ti, [a, b, c, d, e, f], run);
+                }
+                let bits = |v: &[Vec<f32>]| -> Vec<u32> {
+                    v.iter().flatten().map(|x| x.to_bits()).collect()
+                };
+                assert_eq!(bits(&got), bits(&want), "F4 {} run {run}", isa.name());
+
+                let ti = values(2 * run + 2, run as u32 + 9);
+                let mut want = vec![vec![f32::NAN; run]; 4];
+                let mut got = vec![vec![f32::NAN; run]; 4];
+                {
+                    let [a, b, c, d] = &mut want[..] else {
+                        unreachable!()
+                    };
+                    rows_bt4(&ti, [a, b, c, d], run);
+                    let [a, b, c, d] = &mut got[..] else {
+                        unreachable!()
+                    };
+                    hz_bt4(isa, &ti, [a, b, c, d], run);
+                }
+                assert_eq!(bits(&got), bits(&want), "F2 {} run {run}", isa.name());
             }
         }
     }

@@ -4,7 +4,8 @@
 //! are optional: Selective's `SelectiveConvGRU` has none. [`selective_mix`] is the blend of
 //! its two branches.
 
-use great_tensor::{ops::sigmoid_f, Result, Tensor, TensorError};
+use great_kernels::vmath;
+use great_tensor::{Result, Tensor, TensorError};
 use rayon::prelude::*;
 
 fn check(op: &'static str, zr: &Tensor, others: &[&Tensor]) -> Result<(usize, usize)> {
@@ -42,26 +43,14 @@ pub fn gru_gates(zr: &mut Tensor, ctx: Option<(&Tensor, &Tensor)>, h: &Tensor) -
             let (z, r) = g.split_at_mut(block);
             let span = b * block..(b + 1) * block;
             let h = &h.data()[span.clone()];
-            match ctx {
-                Some((cz, cr)) => {
-                    for (z, c) in z.iter_mut().zip(&cz.data()[span.clone()]) {
-                        *z = sigmoid_f(*z + c);
-                    }
-                    let cr = &cr.data()[span];
-                    for i in 0..block {
-                        r[i] = sigmoid_f(r[i] + cr[i]);
-                        rh[i] = r[i] * h[i];
-                    }
-                }
-                None => {
-                    for z in z.iter_mut() {
-                        *z = sigmoid_f(*z);
-                    }
-                    for i in 0..block {
-                        r[i] = sigmoid_f(r[i]);
-                        rh[i] = r[i] * h[i];
-                    }
-                }
+            let (cz, cr) = match ctx {
+                Some((cz, cr)) => (Some(&cz.data()[span.clone()]), Some(&cr.data()[span])),
+                None => (None, None),
+            };
+            vmath::sigmoid_add_(z, cz);
+            vmath::sigmoid_add_(r, cr);
+            for i in 0..block {
+                rh[i] = r[i] * h[i];
             }
         });
     Ok(rh)
@@ -83,19 +72,16 @@ pub fn gru_combine(h: &mut Tensor, zr: &Tensor, q_pre: &Tensor, cq: Option<&Tens
             let z = &g[..block];
             let span = b * block..(b + 1) * block;
             let q = &q_pre.data()[span.clone()];
-            match cq {
-                Some(cq) => {
-                    let c = &cq.data()[span];
-                    for i in 0..block {
-                        let qq = (q[i] + c[i]).tanh();
-                        h[i] = (1.0 - z[i]) * h[i] + z[i] * qq;
-                    }
-                }
-                None => {
-                    for i in 0..block {
-                        let qq = q[i].tanh();
-                        h[i] = (1.0 - z[i]) * h[i] + z[i] * qq;
-                    }
+            let c = cq.map(|cq| &cq.data()[span.clone()]);
+            // tanh in pieces that stay in L1 between the two loops.
+            let mut qq = [0f32; 512];
+            for s in (0..block).step_by(qq.len()) {
+                let e = (s + qq.len()).min(block);
+                let qq = &mut qq[..e - s];
+                vmath::tanh_add(qq, &q[s..e], c.map(|c| &c[s..e]));
+                let (h, z) = (&mut h[s..e], &z[s..e]);
+                for i in 0..qq.len() {
+                    h[i] = (1.0 - z[i]) * h[i] + z[i] * qq[i];
                 }
             }
         });

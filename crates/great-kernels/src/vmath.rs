@@ -1,0 +1,274 @@
+//! sigmoid and tanh over slices, for the ConvGRU gates (32 iterations x 3 levels x every
+//! pixel and channel: libm's scalar expf / tanhf / expm1f were 6.6% of a GREAT-IGEV run).
+//!
+//! exp is evaluated as 2^n * p(r) with x = n ln2 + r, |r| <= ln2 / 2 (Cody-Waite split of
+//! ln2, round-to-nearest by the 1.5 * 2^23 trick) and tanh below 0.625 as an odd
+//! polynomial, above it as 1 - 2 / (exp(2|x|) + 1). The coefficients come from
+//! tools/numerics/fit_vmath.py. Everything is plain branch-free f32 arithmetic without
+//! FMA, so the loops vectorise at every kernel level and every level gives the same bits;
+//! the AVX2 / AVX-512 builds only widen the vectors. Measured against float64 on every
+//! 97th float (tests below): exp within 1 ulp; sigmoid 2.48 ulp, the same as
+//! 1 / (1 + libm expf(-x)) (the formula's own roundings dominate); tanh 1.31 ulp
+//! (libm tanhf: 2.13 on the same sweep). NaN propagates.
+
+use crate::isa::Isa;
+
+const LOG2E: f32 = std::f32::consts::LOG2_E;
+/// ln 2 = LN2_HI + LN2_LO, LN2_HI with 9 significant bits so n * LN2_HI is exact.
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+/// Adding and subtracting 1.5 * 2^23 rounds an f32 of magnitude < 2^22 to an integer;
+/// the sum's low mantissa bits then hold that integer.
+const ROUND: f32 = 12_582_912.0;
+/// exp(r) = 1 + r + r^2 (Q0 + Q1 r + ... + Q4 r^4) on |r| <= ln2 / 2.
+const EXP_Q: [f32; 5] = [
+    0.499_999_94,
+    0.166_665_21,
+    0.041_668_385,
+    0.008_368_677,
+    0.001_381_447_2,
+];
+/// tanh(x) = x + x^3 (P0 + P1 x^2 + ... + P4 x^8) on |x| <= TANH_SMALL.
+const TANH_P: [f32; 5] = [
+    -0.333_332_8,
+    0.133_314_45,
+    -0.053_739_917,
+    0.020_639_762,
+    -0.005_705_754,
+];
+const TANH_SMALL: f32 = 0.625;
+
+/// `lo <= x <= hi` clamped, NaN kept (`f32::clamp` would keep it too, but this form is
+/// two compares and selects the vectoriser maps to min/max-free blends).
+#[inline(always)]
+fn clamp_keep_nan(x: f32, lo: f32, hi: f32) -> f32 {
+    let x = if x > hi { hi } else { x };
+    if x < lo {
+        lo
+    } else {
+        x
+    }
+}
+
+/// e^x for x in [-87, 88] (outside it, the value at the nearer end: 1.6e-38 and 1.7e38;
+/// the gates only need 1 / (1 + e^x) and 2 / (e^x + 1) there, which it keeps exact).
+#[inline(always)]
+fn exp(x: f32) -> f32 {
+    let x = clamp_keep_nan(x, -87.0, 88.0);
+    let v = x * LOG2E + ROUND;
+    let n = v - ROUND;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let q = (((EXP_Q[4] * r + EXP_Q[3]) * r + EXP_Q[2]) * r + EXP_Q[1]) * r + EXP_Q[0];
+    let p = ((r * r) * q + r) + 1.0;
+    // 2^n from the integer in v's low bits (n in -126..=127 after the clamp).
+    let e = (v.to_bits() as i32)
+        .wrapping_sub(ROUND.to_bits() as i32)
+        .wrapping_add(127);
+    p * f32::from_bits((e as u32) << 23)
+}
+
+#[inline(always)]
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + exp(-x))
+}
+
+#[inline(always)]
+pub fn tanh(x: f32) -> f32 {
+    let a = x.abs();
+    let z = x * x;
+    let p = (((TANH_P[4] * z + TANH_P[3]) * z + TANH_P[2]) * z + TANH_P[1]) * z + TANH_P[0];
+    let small = x + (x * z) * p;
+    let big = 1.0 - 2.0 / (exp(2.0 * a) + 1.0);
+    // Both halves are odd; the sign is put back last so that tanh(-0) = -0.
+    let t = if a < TANH_SMALL { small } else { big };
+    t.copysign(x)
+}
+
+/// Runs `body` compiled for the widest level this CPU has and the caller allows.
+macro_rules! per_isa {
+    ($isa:expr, $body:ident ( $($arg:expr),* )) => {{
+        match $isa.min(Isa::detected()) {
+            // SAFETY: the level is one the CPU has.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { x86::$body::avx512($($arg),*) },
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2Fma => unsafe { x86::$body::avx2($($arg),*) },
+            _ => $body($($arg),*),
+        }
+    }};
+}
+
+/// In place: `x = sigmoid(x + c)` (`sigmoid(x)` without `c`). `c` must be as long as `x`.
+pub fn sigmoid_add_(x: &mut [f32], c: Option<&[f32]>) {
+    sigmoid_add_at(Isa::current(), x, c)
+}
+
+/// `out = tanh(x + c)` (`tanh(x)` without `c`); all slices of one length.
+pub fn tanh_add(out: &mut [f32], x: &[f32], c: Option<&[f32]>) {
+    tanh_add_at(Isa::current(), out, x, c)
+}
+
+/// [`sigmoid_add_`] compiled for `isa` (lowered to what the CPU has), for tests.
+pub fn sigmoid_add_at(isa: Isa, x: &mut [f32], c: Option<&[f32]>) {
+    per_isa!(isa, sigmoid_add_body(x, c))
+}
+
+/// [`tanh_add`] compiled for `isa` (lowered to what the CPU has), for tests.
+pub fn tanh_add_at(isa: Isa, out: &mut [f32], x: &[f32], c: Option<&[f32]>) {
+    per_isa!(isa, tanh_add_body(out, x, c))
+}
+
+#[inline(always)]
+fn sigmoid_add_body(x: &mut [f32], c: Option<&[f32]>) {
+    match c {
+        Some(c) => {
+            let c = &c[..x.len()];
+            for (v, &b) in x.iter_mut().zip(c) {
+                *v = sigmoid(*v + b);
+            }
+        }
+        None => x.iter_mut().for_each(|v| *v = sigmoid(*v)),
+    }
+}
+
+#[inline(always)]
+fn tanh_add_body(out: &mut [f32], x: &[f32], c: Option<&[f32]>) {
+    let x = &x[..out.len()];
+    match c {
+        Some(c) => {
+            let c = &c[..out.len()];
+            for ((o, &v), &b) in out.iter_mut().zip(x).zip(c) {
+                *o = tanh(v + b);
+            }
+        }
+        None => {
+            for (o, &v) in out.iter_mut().zip(x) {
+                *o = tanh(v);
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    /// target_feature copies of one body (the arithmetic is the same; only the vector
+    /// width changes, so the bits do not).
+    macro_rules! wrap {
+        ($name:ident ( $($arg:ident : $ty:ty),* )) => {
+            pub(super) mod $name {
+                #[target_feature(enable = "avx2,fma")]
+                pub(crate) unsafe fn avx2($($arg: $ty),*) {
+                    super::super::$name($($arg),*)
+                }
+                #[target_feature(enable = "avx512f")]
+                pub(crate) unsafe fn avx512($($arg: $ty),*) {
+                    super::super::$name($($arg),*)
+                }
+            }
+        };
+    }
+    wrap!(sigmoid_add_body(x: &mut [f32], c: Option<&[f32]>));
+    wrap!(tanh_add_body(out: &mut [f32], x: &[f32], c: Option<&[f32]>));
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Distance in units of the last place of the float32 nearest to `want`.
+    fn ulps(got: f32, want: f64) -> f64 {
+        let w = want as f32;
+        let ulp = (f32::from_bits(w.abs().to_bits() + 1) - w.abs()) as f64;
+        (got as f64 - want).abs() / ulp
+    }
+
+    /// Every 97th float32 in [lo, hi] (~10^6 points per decade of range near 1).
+    fn sweep(lo: f32, hi: f32) -> impl Iterator<Item = f32> {
+        let key = |x: f32| {
+            let b = x.to_bits() as i64;
+            if x < 0.0 {
+                -(b & 0x7fff_ffff)
+            } else {
+                b
+            }
+        };
+        let unkey = |k: i64| {
+            if k < 0 {
+                f32::from_bits(((-k) as u32) | 0x8000_0000)
+            } else {
+                f32::from_bits(k as u32)
+            }
+        };
+        (key(lo)..=key(hi)).step_by(97).map(unkey)
+    }
+
+    fn worst(f: impl Fn(f32) -> f32, truth: impl Fn(f64) -> f64, lo: f32, hi: f32) -> f64 {
+        sweep(lo, hi)
+            .map(|x| ulps(f(x), truth(x as f64)))
+            .fold(0.0, f64::max)
+    }
+
+    #[test]
+    fn exp_is_within_one_ulp() {
+        let w = worst(exp, f64::exp, -87.0, 88.0);
+        assert!(w <= 1.0, "exp: {w} ulp");
+    }
+
+    #[test]
+    fn sigmoid_and_tanh_are_within_a_few_ulps() {
+        let sig = |x: f64| 1.0 / (1.0 + (-x).exp());
+        // Below -87 the true sigmoid is under 1.6e-38, subnormal: not measured in ulps.
+        let w = worst(sigmoid, sig, -87.0, 40.0);
+        let libm = worst(|x| 1.0 / (1.0 + (-x).exp()), sig, -87.0, 40.0);
+        eprintln!("sigmoid: {w} ulp (libm expf: {libm})");
+        assert!(w <= 2.5, "sigmoid: {w} ulp");
+        let w = worst(tanh, f64::tanh, -20.0, 20.0);
+        let libm = worst(f32::tanh, f64::tanh, -20.0, 20.0);
+        eprintln!("tanh: {w} ulp (libm tanhf: {libm})");
+        assert!(w <= 2.0, "tanh: {w} ulp");
+    }
+
+    #[test]
+    fn ends_zero_and_nan() {
+        assert_eq!(tanh(0.0).to_bits(), 0f32.to_bits());
+        assert_eq!(tanh(-0.0).to_bits(), (-0f32).to_bits());
+        assert_eq!(tanh(f32::INFINITY), 1.0);
+        assert_eq!(tanh(f32::NEG_INFINITY), -1.0);
+        assert_eq!(sigmoid(f32::INFINITY), 1.0);
+        assert!(sigmoid(f32::NEG_INFINITY) < 1e-37);
+        assert_eq!(sigmoid(0.0), 0.5);
+        assert!(sigmoid(f32::NAN).is_nan() && tanh(f32::NAN).is_nan());
+        assert!(exp(f32::NAN).is_nan());
+    }
+
+    /// The slice functions at every level this CPU runs give the scalar functions' bits,
+    /// with and without the added context, NaN included.
+    #[test]
+    fn slices_match_the_scalar_functions() {
+        let x: Vec<f32> = (0..1037).map(|i| (i as f32 - 500.0) * 0.037).collect();
+        let c: Vec<f32> = (0..1037)
+            .map(|i| ((i * 7919) % 101) as f32 * 0.01 - 0.5)
+            .collect();
+        let mut xs = x.clone();
+        xs[3] = f32::NAN;
+        for (isa, cc) in Isa::available()
+            .into_iter()
+            .flat_map(|i| [(i, None), (i, Some(&c[..]))])
+        {
+            let add = |i: usize| xs[i] + cc.map_or(0.0, |c| c[i]);
+            let mut s = xs.clone();
+            sigmoid_add_at(isa, &mut s, cc);
+            let mut t = vec![0.0; xs.len()];
+            tanh_add_at(isa, &mut t, &xs, cc);
+            for i in 0..xs.len() {
+                let name = isa.name();
+                assert_eq!(
+                    s[i].to_bits(),
+                    sigmoid(add(i)).to_bits(),
+                    "sigmoid {i} {name}"
+                );
+                assert_eq!(t[i].to_bits(), tanh(add(i)).to_bits(), "tanh {i} {name}");
+            }
+        }
+    }
+}
