@@ -134,6 +134,31 @@ fn conv3d_case(
     );
 }
 
+/// One thread's pre-packed GEMM at the shape of one Winograd work block of the GRU
+/// (O x C weights times C x 112 tiles), B in panels: the micro-kernel's own speed.
+fn packed_gemm_case(m: usize, kd: usize, n: usize) {
+    let isa = k::Isa::current();
+    let a = rand(&[m, kd], 7);
+    let packed = k::PackedMatrix::new(isa, a.data(), m, kd);
+    let pn = packed.panel_width().unwrap_or(n);
+    let b = rand(&[n.div_ceil(pn) * pn * kd], 8);
+    let mut c = vec![0f32; m * n];
+    let reps = 200;
+    let t = time(3, true, || {
+        for _ in 0..reps {
+            // SAFETY: b holds ceil(n / pn) panels of kd x pn, c is m x n.
+            unsafe { packed.gemm_panels(n, b.data().as_ptr(), c.as_mut_ptr(), n) };
+        }
+        std::hint::black_box(&c);
+    });
+    row(
+        "packed_gemm_1thread",
+        &format!("{m}x{kd}x{n} {}", isa.name()),
+        t / reps as f64,
+        2.0 * (m * kd * n) as f64,
+    );
+}
+
 fn main() {
     let quick = std::env::args().any(|a| a == "--quick");
     let q = if quick { 4 } else { 1 };
@@ -172,6 +197,8 @@ fn main() {
             3,
         );
     }
+    packed_gemm_case(128, 384, 112);
+    packed_gemm_case(256, 384, 112);
     // `--prepared`: only the prepared (load-time packed) GRU layers above.
     if std::env::args().any(|a| a == "--prepared") {
         return;

@@ -235,13 +235,20 @@ fn input_rows(tile: Tile, rows: &[&[f32]; 6], out: &mut [f32], pw: usize, wd: us
             }
         }
         Tile::F4 => {
-            let d: [&[f32]; 6] = std::array::from_fn(|k| &rows[k][..wd]);
-            let mut o: [&mut [f32]; 6] = std::array::from_fn(|_| outs.next().unwrap());
+            // Named slices of one length (not arrays of slices): only this form compiled
+            // without bounds checks, to vector code.
+            let (d0, d1, d2) = (&rows[0][..wd], &rows[1][..wd], &rows[2][..wd]);
+            let (d3, d4, d5) = (&rows[3][..wd], &rows[4][..wd], &rows[5][..wd]);
+            let mut next = || &mut outs.next().unwrap()[..wd];
+            let (o0, o1, o2, o3, o4, o5) = (next(), next(), next(), next(), next(), next());
             for i in 0..wd {
-                let v = bt6(std::array::from_fn(|k| d[k][i]));
-                for (row, x) in o.iter_mut().zip(v) {
-                    row[i] = x;
-                }
+                let v = bt6([d0[i], d1[i], d2[i], d3[i], d4[i], d5[i]]);
+                o0[i] = v[0];
+                o1[i] = v[1];
+                o2[i] = v[2];
+                o3[i] = v[3];
+                o4[i] = v[4];
+                o5[i] = v[5];
             }
         }
     }
@@ -283,67 +290,64 @@ fn rows_bt6(ti: &[f32], d: [&mut [f32]; 6], run: usize) {
 }
 
 /// [`rows_bt4`], 8 tiles at a time in AVX2 registers where the level has them (the same
-/// operations in the same order, so the same bits), the rest one by one.
+/// operations in the same order, so the same bits), the rest one by one. On that path `ti`
+/// must hold the columns of whole groups of 8 tiles (the row padding of [`Job::pw`]): a
+/// last, partial group is computed whole into a local buffer.
 #[inline(always)]
 fn hz_bt4(isa: Isa, ti: &[f32], mut d: [&mut [f32]; 4], run: usize) {
-    let mut done = 0;
     #[cfg(target_arch = "x86_64")]
     if isa >= Isa::Avx2Fma {
         // Group g reads ti[2 * 8g .. 2 * 8g + 18].
-        assert!(ti.len() >= 2 * run + 2 && d.iter().all(|r| r.len() >= run));
-        let ptrs = d.each_mut().map(|r| r.as_mut_ptr());
-        while done + 8 <= run {
-            // SAFETY: the level was detected on this CPU; reads and writes are in bounds
-            // (asserted above).
-            unsafe { simd::bt4_x8(ti.as_ptr().add(2 * done), ptrs.map(|p| p.add(done))) };
-            done += 8;
-        }
+        assert!(ti.len() >= 2 * run.next_multiple_of(8) + 2);
+        // SAFETY: the level was detected on this CPU; reads are in bounds (asserted).
+        let group =
+            |at: usize, out: [*mut f32; 4]| unsafe { simd::bt4_x8(ti.as_ptr().add(2 * at), out) };
+        return groups_of_8(&mut d, run, group);
     }
     let _ = isa;
     let [d0, d1, d2, d3] = d;
-    rows_bt4(
-        &ti[2 * done..],
-        [
-            &mut d0[done..],
-            &mut d1[done..],
-            &mut d2[done..],
-            &mut d3[done..],
-        ],
-        run - done,
-    );
+    rows_bt4(ti, [d0, d1, d2, d3], run);
 }
 
-/// [`rows_bt6`], 8 tiles at a time in AVX2 registers where the level has them (the same
-/// operations in the same order, so the same bits), the rest one by one. `ti` must hold
-/// 4 * run + 4 values on that path (the row padding of [`Job::pw`]).
+/// [`rows_bt6`] as [`hz_bt4`] does [`rows_bt4`] (group g reads ti[32g .. 32g + 36]).
 #[inline(always)]
 fn hz_bt6(isa: Isa, ti: &[f32], mut d: [&mut [f32]; 6], run: usize) {
-    let mut done = 0;
     #[cfg(target_arch = "x86_64")]
     if isa >= Isa::Avx2Fma {
-        // Group g reads ti[4 * 8g .. 4 * 8g + 36].
-        assert!(ti.len() >= 4 * run + 4 && d.iter().all(|r| r.len() >= run));
-        let ptrs = d.each_mut().map(|r| r.as_mut_ptr());
-        while done + 8 <= run {
-            // SAFETY: as in hz_bt4.
-            unsafe { simd::bt6_x8(ti.as_ptr().add(4 * done), ptrs.map(|p| p.add(done))) };
-            done += 8;
-        }
+        assert!(ti.len() >= 4 * run.next_multiple_of(8) + 4);
+        // SAFETY: as in hz_bt4.
+        let group =
+            |at: usize, out: [*mut f32; 6]| unsafe { simd::bt6_x8(ti.as_ptr().add(4 * at), out) };
+        return groups_of_8(&mut d, run, group);
     }
     let _ = isa;
     let [d0, d1, d2, d3, d4, d5] = d;
-    rows_bt6(
-        &ti[4 * done..],
-        [
-            &mut d0[done..],
-            &mut d1[done..],
-            &mut d2[done..],
-            &mut d3[done..],
-            &mut d4[done..],
-            &mut d5[done..],
-        ],
-        run - done,
-    );
+    rows_bt6(ti, [d0, d1, d2, d3, d4, d5], run);
+}
+
+/// Calls `group(tile, outputs)` for tiles 0, 8, 16, .. of `run`, each writing 8 values
+/// to each output row: into `d` directly, the last partial group into a local buffer
+/// whose first values are then copied.
+#[inline(always)]
+fn groups_of_8<const R: usize>(
+    d: &mut [&mut [f32]; R],
+    run: usize,
+    group: impl Fn(usize, [*mut f32; R]),
+) {
+    assert!(d.iter().all(|r| r.len() >= run));
+    let mut done = 0;
+    while done + 8 <= run {
+        // Each row has room for 8 values from `done` (asserted above).
+        group(done, std::array::from_fn(|j| d[j][done..].as_mut_ptr()));
+        done += 8;
+    }
+    if done < run {
+        let mut tmp = [[0f32; 8]; R];
+        group(done, tmp.each_mut().map(|r| r.as_mut_ptr()));
+        for (dj, tj) in d.iter_mut().zip(&tmp) {
+            dj[done..run].copy_from_slice(&tj[..run - done]);
+        }
+    }
 }
 
 /// The horizontal input transforms on 8 tiles in ymm registers. The scalar versions read
@@ -422,6 +426,56 @@ mod simd {
             _mm256_storeu_ps(dj, oj);
         }
     }
+
+    /// F(2x2)'s horizontal output transform on 8 tiles: y[2n] = ra + rb + rc + bv,
+    /// y[2n + 1] = rb - rc - rd + bv (in [`super::rows_at4`]'s order), interleaved.
+    ///
+    /// # Safety
+    /// AVX2; each r[j] valid for 8 reads, y for 16 writes.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn at4_x8(r: [*const f32; 4], y: *mut f32, bv: f32) {
+        let [a, b, c, d] = r.map(|p| _mm256_loadu_ps(p));
+        let bias = _mm256_set1_ps(bv);
+        let q0 = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(a, b), c), bias);
+        let q1 = _mm256_add_ps(_mm256_sub_ps(_mm256_sub_ps(b, c), d), bias);
+        // lo = tiles 0, 1 | 4, 5 and hi = tiles 2, 3 | 6, 7, each as (q0, q1) pairs.
+        let lo = _mm256_unpacklo_ps(q0, q1);
+        let hi = _mm256_unpackhi_ps(q0, q1);
+        _mm256_storeu_ps(y, _mm256_permute2f128_ps::<0x20>(lo, hi));
+        _mm256_storeu_ps(y.add(8), _mm256_permute2f128_ps::<0x31>(lo, hi));
+    }
+
+    /// F(4x4)'s horizontal output transform on 8 tiles: y[4n + q] = at6(r[.][n])[q] + bv,
+    /// with the operations of [`super::at6`] in its order, then a 4 x 8 transpose.
+    ///
+    /// # Safety
+    /// AVX2; each r[j] valid for 8 reads, y for 32 writes.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn at6_x8(r: [*const f32; 6], y: *mut f32, bv: f32) {
+        let m = r.map(|p| _mm256_loadu_ps(p));
+        let (add, sub, mul) = (_mm256_add_ps, _mm256_sub_ps, _mm256_mul_ps);
+        let k = |v: f32| _mm256_set1_ps(v);
+        let (s12, d12) = (add(m[1], m[2]), sub(m[1], m[2]));
+        let (s34, d34) = (add(m[3], m[4]), sub(m[3], m[4]));
+        let b = k(bv);
+        let q0 = add(add(add(m[0], s12), s34), b);
+        let q1 = add(add(d12, mul(k(2.0), d34)), b);
+        let q2 = add(add(s12, mul(k(4.0), s34)), b);
+        let q3 = add(add(add(d12, mul(k(8.0), d34)), m[5]), b);
+        // In-lane 4 x 4 transposes: x_n = [tile n | tile n + 4], 4 outputs each.
+        let t0 = _mm256_unpacklo_ps(q0, q1);
+        let t1 = _mm256_unpackhi_ps(q0, q1);
+        let t2 = _mm256_unpacklo_ps(q2, q3);
+        let t3 = _mm256_unpackhi_ps(q2, q3);
+        let x0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+        let x1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+        let x2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+        let x3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+        _mm256_storeu_ps(y, _mm256_permute2f128_ps::<0x20>(x0, x1));
+        _mm256_storeu_ps(y.add(8), _mm256_permute2f128_ps::<0x20>(x2, x3));
+        _mm256_storeu_ps(y.add(16), _mm256_permute2f128_ps::<0x31>(x0, x1));
+        _mm256_storeu_ps(y.add(24), _mm256_permute2f128_ps::<0x31>(x2, x3));
+    }
 }
 
 /// The vertical half of F(2x2)'s output transform for one column j of the tile:
@@ -437,23 +491,59 @@ fn cols_at4(src: [&[f32]; 4], top: &mut [f32], bot: &mut [f32], tx: usize) {
 }
 
 /// The horizontal half of F(2x2)'s output transform for one output row: the tile
-/// columns' partial sums `r` -> 2 outputs per tile, interleaved into `y`, plus the bias.
+/// columns' partial sums `r` -> 2 outputs per tile, interleaved into `y`, plus the bias;
+/// 8 tiles at a time in AVX2 registers where the level has them (same bits).
 #[inline(always)]
-fn rows_at4(r: [&[f32]; 4], y: &mut [f32], bv: f32, tx: usize) {
+fn rows_at4(isa: Isa, r: [&[f32]; 4], y: &mut [f32], bv: f32, tx: usize) {
     let [ra, rb, rc, rd] = r.map(|r| &r[..tx]);
     let y = &mut y[..2 * tx];
-    for tc in 0..tx {
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if isa >= Isa::Avx2Fma {
+        while done + 8 <= tx {
+            // SAFETY: the level was detected on this CPU; 8 values read from each row
+            // and 16 written to y from tile `done` on, all inside (done + 8 <= tx).
+            unsafe {
+                simd::at4_x8(
+                    [ra, rb, rc, rd].map(|rj| rj.as_ptr().add(done)),
+                    y.as_mut_ptr().add(2 * done),
+                    bv,
+                )
+            };
+            done += 8;
+        }
+    }
+    let _ = isa;
+    for tc in done..tx {
         y[2 * tc] = ra[tc] + rb[tc] + rc[tc] + bv;
         y[2 * tc + 1] = rb[tc] - rc[tc] - rd[tc] + bv;
     }
 }
 
-/// [`rows_at4`] for F(4x4): 4 outputs per tile.
+/// [`rows_at4`] for F(4x4): 4 outputs per tile; 8 tiles at a time in AVX2 registers
+/// where the level has them (same operations, same bits).
 #[inline(always)]
-fn rows_at6(r: [&[f32]; 6], y: &mut [f32], bv: f32, tx: usize) {
+fn rows_at6(isa: Isa, r: [&[f32]; 6], y: &mut [f32], bv: f32, tx: usize) {
     let r = r.map(|r| &r[..tx]);
     let y = &mut y[..4 * tx];
-    for tc in 0..tx {
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if isa >= Isa::Avx2Fma {
+        while done + 8 <= tx {
+            // SAFETY: the level was detected on this CPU; 8 values read from each r[j]
+            // and 32 written to y from tile `done` on, all inside (done + 8 <= tx).
+            unsafe {
+                simd::at6_x8(
+                    r.map(|rj| rj.as_ptr().add(done)),
+                    y.as_mut_ptr().add(4 * done),
+                    bv,
+                )
+            };
+            done += 8;
+        }
+    }
+    let _ = isa;
+    for tc in done..tx {
         let v = at6(std::array::from_fn(|j| r[j][tc]));
         for (q, x) in v.into_iter().enumerate() {
             y[4 * tc + q] = x + bv;
@@ -586,9 +676,10 @@ pub(crate) fn winograd_3x3(
         tx,
         rows_per_block,
         blocks_per_img,
-        // + 4: the AVX2 horizontal transforms read 8 tiles' t columns plus 2 (F4) past
-        // the last tile's; the extra columns are zeros.
-        pw: m * tx + 4,
+        // + 32: the AVX2 horizontal transforms read whole groups of 8 tiles (F4: 36
+        // columns from a group's first), also past the last tile; the extra columns are
+        // zeros.
+        pw: m * tx + 32,
         out: SendPtr(out.as_mut_ptr()),
     };
     let isa = w.isa();
@@ -732,18 +823,20 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                 }
                 Tile::F4 => {
                     for j in 0..6 {
-                        let src: [&[f32]; 6] = std::array::from_fn(|i| &ms[i * 6 + j][..tx]);
+                        // Named slices of one length, as in input_rows.
+                        let (m0, m1, m2) = (&ms[j][..tx], &ms[6 + j][..tx], &ms[12 + j][..tx]);
+                        let (m3, m4, m5) =
+                            (&ms[18 + j][..tx], &ms[24 + j][..tx], &ms[30 + j][..tx]);
                         // Rows j, 6 + j, 12 + j, 18 + j of rs (disjoint, each tx long).
                         let mut dst = rs.chunks_exact_mut(tx).skip(j).step_by(6);
-                        let mut d: [&mut [f32]; 4] = std::array::from_fn(|_| {
-                            let r = dst.next().unwrap();
-                            &mut r[..tx]
-                        });
+                        let mut next = || &mut dst.next().unwrap()[..tx];
+                        let (r0, r1, r2, r3) = (next(), next(), next(), next());
                         for tc in 0..tx {
-                            let r = at6(std::array::from_fn(|i| src[i][tc]));
-                            for (row, v) in d.iter_mut().zip(r) {
-                                row[tc] = v;
-                            }
+                            let r = at6([m0[tc], m1[tc], m2[tc], m3[tc], m4[tc], m5[tc]]);
+                            r0[tc] = r[0];
+                            r1[tc] = r[1];
+                            r2[tc] = r[2];
+                            r3[tc] = r[3];
                         }
                     }
                 }
@@ -754,8 +847,8 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                 let yrow = &mut ys[a * rw..(a + 1) * rw];
                 let r = |j: usize| &rs[(a * t + j) * tx..(a * t + j + 1) * tx];
                 match tile {
-                    Tile::F2 => rows_at4([r(0), r(1), r(2), r(3)], yrow, bv, tx),
-                    Tile::F4 => rows_at6(std::array::from_fn(r), yrow, bv, tx),
+                    Tile::F2 => rows_at4(isa, [r(0), r(1), r(2), r(3)], yrow, bv, tx),
+                    Tile::F4 => rows_at6(isa, std::array::from_fn(r), yrow, bv, tx),
                 }
             }
             let oy = m * (r0 + tr);
@@ -799,8 +892,8 @@ mod tests {
     #[test]
     fn horizontal_transforms_match_scalar_bits() {
         for isa in Isa::available() {
-            for run in [0, 1, 7, 8, 9, 16, 23, 32] {
-                let ti = values(4 * run + 4, run as u32 + 1);
+            for run in [0usize, 1, 7, 8, 9, 16, 23, 32] {
+                let ti = values(4 * run.next_multiple_of(8) + 4, run as u32 + 1);
                 let mut want = vec![vec![f32::NAN; run]; 6];
                 let mut got = vec![vec![f32::NAN; run]; 6];
                 {
@@ -818,7 +911,7 @@ mod tests {
                 };
                 assert_eq!(bits(&got), bits(&want), "F4 {} run {run}", isa.name());
 
-                let ti = values(2 * run + 2, run as u32 + 9);
+                let ti = values(2 * run.next_multiple_of(8) + 2, run as u32 + 9);
                 let mut want = vec![vec![f32::NAN; run]; 4];
                 let mut got = vec![vec![f32::NAN; run]; 4];
                 {
@@ -832,6 +925,29 @@ mod tests {
                     hz_bt4(isa, &ti, [a, b, c, d], run);
                 }
                 assert_eq!(bits(&got), bits(&want), "F2 {} run {run}", isa.name());
+            }
+        }
+    }
+
+    /// The same for the horizontal output transforms (bias added), for tile counts
+    /// below, at and past the 8-tile group.
+    #[test]
+    fn output_transform_matches_scalar_bits() {
+        for isa in Isa::available() {
+            for tx in [1, 7, 8, 9, 16, 23, 78] {
+                let r: Vec<Vec<f32>> = (0..6).map(|j| values(tx, (tx * 6 + j) as u32)).collect();
+                let rs: [&[f32]; 6] = std::array::from_fn(|j| &r[j][..]);
+                let mut want = vec![f32::NAN; 4 * tx];
+                let mut got = vec![f32::NAN; 4 * tx];
+                rows_at6(Isa::Portable, rs, &mut want, 0.37, tx);
+                rows_at6(isa, rs, &mut got, 0.37, tx);
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&got), bits(&want), "F4 {} tx {tx}", isa.name());
+                let rs: [&[f32]; 4] = std::array::from_fn(|j| &r[j][..]);
+                let (mut want, mut got) = (vec![f32::NAN; 2 * tx], vec![f32::NAN; 2 * tx]);
+                rows_at4(Isa::Portable, rs, &mut want, -0.61, tx);
+                rows_at4(isa, rs, &mut got, -0.61, tx);
+                assert_eq!(bits(&got), bits(&want), "F2 {} tx {tx}", isa.name());
             }
         }
     }
