@@ -34,7 +34,7 @@ pub(crate) fn grid_sample_1d_forward(
     if k == 0 || c == 0 {
         return;
     }
-    let taps: Vec<Tap> = xs.iter().map(|&x| decode(x, w)).collect();
+    let taps: Vec<Tap> = xs.par_iter().map(|&x| decode(x, w)).collect();
     let wi = w as isize;
     out.par_chunks_mut(k).enumerate().for_each(|(rowi, o)| {
         let b = rowi / c;

@@ -40,10 +40,23 @@ impl Tensor {
     }
 
     pub fn full(shape: &[usize], value: f32) -> Self {
-        let n = shape.iter().product();
+        let n: usize = shape.iter().product();
+        // Large buffers are filled by all threads: calloc clears reused heap memory with
+        // one memset on the calling thread (0.4 s of a GREAT-IGEV run, the pool idle).
+        let data = if n >= 1 << 18 {
+            use rayon::prelude::*;
+            let mut v = Vec::new();
+            (0..n)
+                .into_par_iter()
+                .map(|_| value)
+                .collect_into_vec(&mut v);
+            v
+        } else {
+            vec![value; n]
+        };
         Self {
             shape: shape.to_vec(),
-            data: vec![value; n],
+            data,
         }
     }
 

@@ -8,6 +8,10 @@ use great_kernels::vmath;
 use great_tensor::{Result, Tensor, TensorError};
 use rayon::prelude::*;
 
+/// Elements per parallel piece of the gate loops (results do not depend on it: every
+/// element is computed on its own).
+const PIECE: usize = 1 << 15;
+
 fn check(op: &'static str, zr: &Tensor, others: &[&Tensor]) -> Result<(usize, usize)> {
     let (n, c2, h, w) = zr.dims4(op)?;
     if c2 % 2 != 0 {
@@ -35,24 +39,34 @@ pub fn gru_gates(zr: &mut Tensor, ctx: Option<(&Tensor, &Tensor)>, h: &Tensor) -
         None => check("gru_gates", zr, &[h])?,
     };
     let mut rh = Tensor::zeros(h.shape());
-    zr.data_mut()
-        .par_chunks_mut(2 * block)
-        .zip(rh.data_mut().par_chunks_mut(block))
+    // Pieces of every image in parallel (one chunk per image would run a batch of one
+    // on a single thread).
+    for (b, (g, rh)) in zr
+        .data_mut()
+        .chunks_mut(2 * block)
+        .zip(rh.data_mut().chunks_mut(block))
         .enumerate()
-        .for_each(|(b, (g, rh))| {
-            let (z, r) = g.split_at_mut(block);
-            let span = b * block..(b + 1) * block;
-            let h = &h.data()[span.clone()];
-            let (cz, cr) = match ctx {
-                Some((cz, cr)) => (Some(&cz.data()[span.clone()]), Some(&cr.data()[span])),
-                None => (None, None),
-            };
-            vmath::sigmoid_add_(z, cz);
-            vmath::sigmoid_add_(r, cr);
-            for i in 0..block {
-                rh[i] = r[i] * h[i];
-            }
-        });
+    {
+        let (z, r) = g.split_at_mut(block);
+        z.par_chunks_mut(PIECE)
+            .zip(r.par_chunks_mut(PIECE))
+            .zip(rh.par_chunks_mut(PIECE))
+            .enumerate()
+            .for_each(|(p, ((z, r), rh))| {
+                let at = b * block + p * PIECE;
+                let span = at..at + z.len();
+                let h = &h.data()[span.clone()];
+                let (cz, cr) = match ctx {
+                    Some((cz, cr)) => (Some(&cz.data()[span.clone()]), Some(&cr.data()[span])),
+                    None => (None, None),
+                };
+                vmath::sigmoid_add_(z, cz);
+                vmath::sigmoid_add_(r, cr);
+                for i in 0..rh.len() {
+                    rh[i] = r[i] * h[i];
+                }
+            });
+    }
     Ok(rh)
 }
 
@@ -64,27 +78,34 @@ pub fn gru_combine(h: &mut Tensor, zr: &Tensor, q_pre: &Tensor, cq: Option<&Tens
         Some(cq) => check("gru_combine", zr, &[h, q_pre, cq])?,
         None => check("gru_combine", zr, &[h, q_pre])?,
     };
-    h.data_mut()
-        .par_chunks_mut(block)
-        .zip(zr.data().par_chunks(2 * block))
+    for (b, (h, g)) in h
+        .data_mut()
+        .chunks_mut(block)
+        .zip(zr.data().chunks(2 * block))
         .enumerate()
-        .for_each(|(b, (h, g))| {
-            let z = &g[..block];
-            let span = b * block..(b + 1) * block;
-            let q = &q_pre.data()[span.clone()];
-            let c = cq.map(|cq| &cq.data()[span.clone()]);
-            // tanh in pieces that stay in L1 between the two loops.
-            let mut qq = [0f32; 512];
-            for s in (0..block).step_by(qq.len()) {
-                let e = (s + qq.len()).min(block);
-                let qq = &mut qq[..e - s];
-                vmath::tanh_add(qq, &q[s..e], c.map(|c| &c[s..e]));
-                let (h, z) = (&mut h[s..e], &z[s..e]);
-                for i in 0..qq.len() {
-                    h[i] = (1.0 - z[i]) * h[i] + z[i] * qq[i];
+    {
+        let z = &g[..block];
+        h.par_chunks_mut(PIECE)
+            .zip(z.par_chunks(PIECE))
+            .enumerate()
+            .for_each(|(p, (h, z))| {
+                let at = b * block + p * PIECE;
+                let span = at..at + h.len();
+                let q = &q_pre.data()[span.clone()];
+                let c = cq.map(|cq| &cq.data()[span]);
+                // tanh in pieces that stay in L1 between the two loops.
+                let mut qq = [0f32; 512];
+                for s in (0..h.len()).step_by(qq.len()) {
+                    let e = (s + qq.len()).min(h.len());
+                    let qq = &mut qq[..e - s];
+                    vmath::tanh_add(qq, &q[s..e], c.map(|c| &c[s..e]));
+                    let (h, z) = (&mut h[s..e], &z[s..e]);
+                    for i in 0..qq.len() {
+                        h[i] = (1.0 - z[i]) * h[i] + z[i] * qq[i];
+                    }
                 }
-            }
-        });
+            });
+    }
     Ok(())
 }
 

@@ -119,16 +119,19 @@ impl CombinedVolumeSampler {
         let mut pixel_major = vec![0f32; p * total];
         for (lvl, (g, l)) in self.global.iter().zip(&self.local).enumerate() {
             let s = (1u32 << lvl) as f32;
-            let mut gx = Vec::with_capacity(p * taps);
-            let mut lx = Vec::with_capacity(p * taps);
-            for (i, &dv) in disp.data().iter().enumerate() {
-                let x = (i % w) as f32;
-                for t in 0..taps {
-                    let dx = t as f32 - r;
-                    gx.push(dx + dv / s);
-                    lx.push(x / s - dv / s + dx);
-                }
-            }
+            let (mut gx, mut lx) = (vec![0f32; p * taps], vec![0f32; p * taps]);
+            gx.par_chunks_mut(taps)
+                .zip(lx.par_chunks_mut(taps))
+                .zip(disp.data().par_iter())
+                .enumerate()
+                .for_each(|(i, ((g, l), &dv))| {
+                    let x = (i % w) as f32;
+                    for t in 0..taps {
+                        let dx = t as f32 - r;
+                        g[t] = dx + dv / s;
+                        l[t] = x / s - dv / s + dx;
+                    }
+                });
             let gs = grid_sample_1d(g, &Tensor::new(&[p, taps], gx)?)?; // [P, C, taps]
             let ls = grid_sample_1d(l, &Tensor::new(&[p, taps], lx)?)?; // [P, 1, taps]
             let gc = self.channels * taps;
@@ -214,11 +217,14 @@ impl CorrPyramid {
         let mut pixel_major = vec![0f32; p * total];
         for (lvl, vol) in self.levels[..self.num_levels].iter().enumerate() {
             let s = (1u32 << lvl) as f32;
-            let xs: Vec<f32> = coords_x
-                .data()
-                .iter()
-                .flat_map(|&x| (0..taps).map(move |t| (t as f32 - r) + x / s))
-                .collect();
+            let mut xs = vec![0f32; p * taps];
+            xs.par_chunks_mut(taps)
+                .zip(coords_x.data().par_iter())
+                .for_each(|(o, &x)| {
+                    for (t, v) in o.iter_mut().enumerate() {
+                        *v = (t as f32 - r) + x / s;
+                    }
+                });
             let sampled = grid_sample_1d(vol, &Tensor::new(&[p, taps], xs)?)?; // [P, 1, taps]
             pixel_major
                 .par_chunks_mut(total)

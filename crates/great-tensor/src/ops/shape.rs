@@ -23,7 +23,43 @@ pub fn permute(x: &Tensor, axes: &[usize]) -> Result<Tensor> {
         let out_shape: Vec<usize> = axes.iter().map(|&a| x.shape()[a]).collect();
         return Tensor::new(&out_shape, batched_transpose(x.data(), r, c));
     }
-    Ok(Tensor::from_array(x.view().permuted_axes(axes.to_vec())))
+    let out_shape: Vec<usize> = axes.iter().map(|&a| x.shape()[a]).collect();
+    Tensor::new(&out_shape, strided_permute(x.data(), x.shape(), axes))
+}
+
+/// Any permute as a gather along output rows, rows in parallel (ndarray's standard-layout
+/// copy runs on one thread: 0.5 s of a GREAT-IGEV run with the pool idle).
+fn strided_permute(src: &[f32], shape: &[usize], axes: &[usize]) -> Vec<f32> {
+    use rayon::prelude::*;
+    let rank = shape.len();
+    let mut out = vec![0f32; src.len()];
+    if rank == 0 || src.is_empty() {
+        out.copy_from_slice(src);
+        return out;
+    }
+    let mut stride = vec![1usize; rank];
+    for i in (0..rank - 1).rev() {
+        stride[i] = stride[i + 1] * shape[i + 1];
+    }
+    let out_shape: Vec<usize> = axes.iter().map(|&a| shape[a]).collect();
+    // Source stride of each output axis.
+    let step: Vec<usize> = axes.iter().map(|&a| stride[a]).collect();
+    let row = out_shape[rank - 1];
+    out.par_chunks_mut(row)
+        .with_min_len((1 << 12) / row + 1)
+        .enumerate()
+        .for_each(|(r, dst)| {
+            let (mut rest, mut at) = (r, 0);
+            for k in (0..rank - 1).rev() {
+                at += (rest % out_shape[k]) * step[k];
+                rest /= out_shape[k];
+            }
+            let last = step[rank - 1];
+            for (j, d) in dst.iter_mut().enumerate() {
+                *d = src[at + j * last];
+            }
+        });
+    out
 }
 
 /// When `axes` keeps a leading run of axes in place and swaps the two blocks after it
