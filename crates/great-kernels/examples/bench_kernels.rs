@@ -106,6 +106,23 @@ fn prepared_case(
     );
 }
 
+/// A prepared 1x1 layer (GREAT-Selective's small ConvGRU: packed weights above the
+/// portable level, matrixmultiply at it).
+fn prepared_pointwise_case(name: &str, c: usize, o: usize, h: usize, w: usize) {
+    let x = rand(&[1, c, h, w], 1);
+    let wt = rand(&[o, c, 1, 1], 2);
+    let conv = k::PreparedConv2d::new(wt, Some(vec![0.1f32; o]), Conv2dParams::new(1, 0)).unwrap();
+    let t = time(3, true, || {
+        std::hint::black_box(conv.forward(&x).unwrap());
+    });
+    row(
+        name,
+        &format!("{c}->{o} 1x1 @ {h}x{w} {}", k::Isa::current().name()),
+        t,
+        2.0 * (o * c * h * w) as f64,
+    );
+}
+
 #[allow(clippy::too_many_arguments)]
 fn conv3d_case(
     name: &str,
@@ -197,6 +214,7 @@ fn main() {
             3,
         );
     }
+    prepared_pointwise_case("prep_1x1_512_256_gru", 512, 256, h4, w4);
     packed_gemm_case(128, 384, 112);
     packed_gemm_case(256, 384, 112);
     // `--prepared`: only the prepared (load-time packed) GRU layers above.

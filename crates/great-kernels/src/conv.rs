@@ -8,6 +8,7 @@
 
 use crate::gemm::{sgemm, sgemm_serial, SendPtr};
 use crate::geom::ConvGeom;
+use crate::packed::PackedMatrix;
 use rayon::prelude::*;
 
 /// How a convolution is computed (named so a profile reads).
@@ -171,6 +172,83 @@ pub(crate) fn pointwise_parts(
         }
     }
     add_bias(out, bias, g.o, p);
+}
+
+/// Columns of the output plane per work item of [`pointwise_packed`]: the item's B (C x
+/// these, in panels) stays in L2 (256 KiB at C = 512) while every row panel of the
+/// weights passes over it.
+const POINTWISE_COLS: usize = 128;
+
+thread_local! {
+    /// Each worker's B panels for [`pointwise_packed`], grown on demand; every value a
+    /// call reads is written by it first (stale lanes of a partial last panel only reach
+    /// columns that are not stored).
+    static POINTWISE_PANELS: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// [`pointwise_parts`] with the weights packed once at load for the kernel level's
+/// micro-kernel ([`PackedMatrix`] at a level above portable): work items of
+/// [`POINTWISE_COLS`] columns of one image, each copying its columns of every input
+/// channel into panels and running the packed GEMM into the output. Each output element
+/// is one fixed sequence of chunked sums over all C channels, whatever the split.
+pub(crate) fn pointwise_packed(
+    parts: &[(&[f32], usize)],
+    a: &PackedMatrix,
+    bias: Option<&[f32]>,
+    g: &ConvGeom,
+    out: &mut [f32],
+) {
+    let p = g.out_plane();
+    let (o, c) = (g.o, g.c);
+    let pn = a
+        .panel_width()
+        .expect("pointwise_packed: a level with a micro-kernel");
+    debug_assert!(a.rows() == o && a.depth() == c);
+    debug_assert_eq!(parts.iter().map(|x| x.1).sum::<usize>(), c);
+    if p == 0 || o == 0 {
+        return;
+    }
+    let per_img = p.div_ceil(POINTWISE_COLS);
+    let dst = crate::gemm::SendPtr(out.as_mut_ptr());
+    (0..g.n * per_img).into_par_iter().for_each(|item| {
+        let (img, col0) = (item / per_img, (item % per_img) * POINTWISE_COLS);
+        let cols = POINTWISE_COLS.min(p - col0);
+        let panels = cols.div_ceil(pn);
+        POINTWISE_PANELS.with(|cell| {
+            let mut buf = cell.borrow_mut();
+            if buf.len() < panels * pn * c {
+                buf.resize(panels * pn * c, 0.0);
+            }
+            // Panel q holds, for each channel k, columns col0 + q*pn .. + pn.
+            let mut k = 0;
+            for &(x, ci) in parts {
+                let xs = &x[img * ci * p..(img + 1) * ci * p];
+                for r in 0..ci {
+                    let row = &xs[r * p + col0..r * p + col0 + cols];
+                    for q in 0..panels {
+                        let w = pn.min(cols - q * pn);
+                        let at = (q * c + k + r) * pn;
+                        buf[at..at + w].copy_from_slice(&row[q * pn..q * pn + w]);
+                    }
+                }
+                k += ci;
+            }
+            // SAFETY: buf holds `panels` panels of C x pn; the item's output columns
+            // col0 .. col0 + cols of every row of image img are written by it alone.
+            unsafe {
+                let c0 = dst.get().add(img * o * p + col0);
+                a.gemm_panels(cols, buf.as_ptr(), c0, p);
+                // The bias while the item's outputs are still in cache (a separate pass
+                // over the whole output cost as much again in memory traffic).
+                if let Some(b) = bias {
+                    for (oc, &bv) in b.iter().enumerate() {
+                        let row = std::slice::from_raw_parts_mut(c0.add(oc * p), cols);
+                        row.iter_mut().for_each(|v| *v += bv);
+                    }
+                }
+            }
+        });
+    });
 }
 
 /// The valid output range [lo, hi) along one axis for tap offset `off` (= tap*dil - pad):

@@ -128,6 +128,9 @@ pub struct PreparedConv2d {
     bias: Option<Vec<f32>>,
     params: Conv2dParams,
     winograd_u: Option<winograd::WinogradWeights>,
+    /// A 1x1 layer's weights [O, C] packed for the kernel level's micro-kernel (none at
+    /// the portable level, which runs matrixmultiply).
+    pointwise: Option<PackedMatrix>,
 }
 
 impl PreparedConv2d {
@@ -166,11 +169,15 @@ impl PreparedConv2d {
         let tile = winograd::effective_tile(tile);
         let winograd_u =
             winograd.then(|| winograd::transform_weights_for(tile, isa, weight.data(), o, cg));
+        let pointwise = (conv::strategy(&g) == ConvStrategy::Pointwise
+            && isa.min(Isa::detected()) > Isa::Portable)
+            .then(|| PackedMatrix::new(isa, weight.data(), o, cg));
         Ok(Self {
             weight,
             bias,
             params,
             winograd_u,
+            pointwise,
         })
     }
 
@@ -195,6 +202,11 @@ impl PreparedConv2d {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let g = geom::conv2d_geom(x, &self.weight, self.bias.as_deref(), &self.params)?;
         let mut out = Tensor::zeros(&[g.n, g.o, g.out[1], g.out[2]]);
+        if let Some(a) = &self.pointwise {
+            let parts = [(x.data(), g.c)];
+            conv::pointwise_packed(&parts, a, self.bias.as_deref(), &g, out.data_mut());
+            return Ok(out);
+        }
         conv::conv_forward_prepared(
             x.data(),
             self.weight.data(),
@@ -241,10 +253,14 @@ impl PreparedConv2d {
                 winograd::winograd_3x3(&parts, u, self.bias.as_deref(), &g, out.data_mut());
                 Ok(out)
             }
-            (ConvStrategy::Pointwise, _) if parts.len() > 1 => {
+            (ConvStrategy::Pointwise, _) if self.pointwise.is_some() || parts.len() > 1 => {
                 let mut out = Tensor::zeros(&[g.n, g.o, g.out[1], g.out[2]]);
                 let parts: Vec<(&[f32], usize)> =
                     parts.iter().map(|p| (p.data(), p.shape()[1])).collect();
+                if let Some(a) = &self.pointwise {
+                    conv::pointwise_packed(&parts, a, self.bias.as_deref(), &g, out.data_mut());
+                    return Ok(out);
+                }
                 conv::pointwise_parts(
                     &parts,
                     self.weight.data(),

@@ -534,3 +534,63 @@ fn packed_gemm_matches_reference_at_every_level() {
         }
     }
 }
+
+/// 1x1 convolutions of prepared layers at every kernel level this CPU runs (above the
+/// portable level the weights are packed at load for the micro-kernel): output planes
+/// that are not multiples of the 128-column work item or of a panel, output channels that
+/// are not multiples of a row panel, N = 2, no bias, and channel blocks read in place
+/// (bit for bit the same as the concatenated input). The output tensor is allocated by
+/// the layer; a missed element would be 0 or stale, which the comparison catches.
+#[test]
+fn prepared_pointwise_matches_reference() {
+    let mut rng = Rng::new(43);
+    // (n, c, h, w, o, bias)
+    let cases = [
+        (1, 3, 1, 1, 1, true),
+        (2, 20, 7, 9, 13, true),
+        (1, 70, 11, 31, 64, false),
+        (1, 130, 9, 40, 37, true),
+    ];
+    for (i, &(n, c, h, w, o, b)) in cases.iter().enumerate() {
+        let x = rng.tensor(&[n, c, h, w]);
+        let wt = rng.tensor(&[o, c, 1, 1]);
+        let bias: Vec<f32> = (0..o).map(|_| rng.uniform()).collect();
+        let bias = b.then_some(bias);
+        let prm = Conv2dParams::new(1, 0);
+        let slow = r::conv2d(&x, &wt, bias.as_deref(), &prm).unwrap();
+        for isa in k::Isa::available() {
+            let conv = k::PreparedConv2d::with_kernels(
+                wt.clone(),
+                bias.clone(),
+                prm,
+                k::WinogradTile::F2,
+                isa,
+            )
+            .unwrap();
+            let name = format!("pointwise case {i} {}", isa.name());
+            let fast = conv.forward(&x).unwrap();
+            no_nan(&name, &fast);
+            assert_close(&name, &fast, &slow, FAST_VS_REFERENCE);
+            let split = great_tensor::ops::split(&x, &[c / 3, c - c / 3], 1).unwrap();
+            let refs: Vec<&Tensor> = split.iter().collect();
+            let cat = conv.forward_cat(&refs).unwrap();
+            assert_close(
+                &format!("{name} forward_cat"),
+                &cat,
+                &slow,
+                FAST_VS_REFERENCE,
+            );
+            // The packed path reads the blocks into the same panels; matrixmultiply's
+            // (portable) sums block by block, so only the packed one is bit-identical.
+            if isa > k::Isa::Portable {
+                assert!(
+                    cat.data()
+                        .iter()
+                        .zip(fast.data())
+                        .all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{name}: forward_cat"
+                );
+            }
+        }
+    }
+}
