@@ -215,6 +215,7 @@ fn main() {
         );
     }
     prepared_pointwise_case("prep_1x1_512_256_gru", 512, 256, h4, w4);
+    prepared_pointwise_case("prep_1x1_162_64_motion", 162, 64, h4, w4);
     packed_gemm_case(128, 384, 112);
     packed_gemm_case(256, 384, 112);
     // `--prepared`: only the prepared (load-time packed) GRU layers above.

@@ -190,11 +190,13 @@ thread_local! {
 /// micro-kernel ([`PackedMatrix`] at a level above portable): work items of
 /// [`POINTWISE_COLS`] columns of one image, each copying its columns of every input
 /// channel into panels and running the packed GEMM into the output. Each output element
-/// is one fixed sequence of chunked sums over all C channels, whatever the split.
+/// is one fixed sequence of chunked sums over all C channels, whatever the split; with
+/// `relu`, ReLU follows the bias (the bits of a separate pass).
 pub(crate) fn pointwise_packed(
     parts: &[(&[f32], usize)],
     a: &PackedMatrix,
     bias: Option<&[f32]>,
+    relu: bool,
     g: &ConvGeom,
     out: &mut [f32],
 ) {
@@ -240,10 +242,16 @@ pub(crate) fn pointwise_packed(
                 a.gemm_panels(cols, buf.as_ptr(), c0, p);
                 // The bias while the item's outputs are still in cache (a separate pass
                 // over the whole output cost as much again in memory traffic).
-                if let Some(b) = bias {
-                    for (oc, &bv) in b.iter().enumerate() {
+                if bias.is_some() || relu {
+                    for oc in 0..o {
+                        let bv = bias.map_or(0.0, |b| b[oc]);
                         let row = std::slice::from_raw_parts_mut(c0.add(oc * p), cols);
-                        row.iter_mut().for_each(|v| *v += bv);
+                        match relu {
+                            true => row
+                                .iter_mut()
+                                .for_each(|v| *v = great_tensor::ops::relu_f(*v + bv)),
+                            false => row.iter_mut().for_each(|v| *v += bv),
+                        }
                     }
                 }
             }

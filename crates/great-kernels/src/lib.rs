@@ -200,11 +200,26 @@ impl PreparedConv2d {
 
     /// x [N, C, H, W] -> [N, O, H', W']
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_act(x, false)
+    }
+
+    /// `relu(self.forward(x))` with the ReLU applied as the outputs are stored on the
+    /// Winograd and packed 1x1 paths (one pass over the output less; the same bits).
+    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_act(x, true)
+    }
+
+    fn forward_act(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
         let g = geom::conv2d_geom(x, &self.weight, self.bias.as_deref(), &self.params)?;
         let mut out = Tensor::zeros(&[g.n, g.o, g.out[1], g.out[2]]);
         if let Some(a) = &self.pointwise {
             let parts = [(x.data(), g.c)];
-            conv::pointwise_packed(&parts, a, self.bias.as_deref(), &g, out.data_mut());
+            conv::pointwise_packed(&parts, a, self.bias.as_deref(), relu, &g, out.data_mut());
+            return Ok(out);
+        }
+        if let (ConvStrategy::Winograd3x3, Some(u)) = (conv::strategy(&g), &self.winograd_u) {
+            let parts = winograd::Parts::new(vec![(x.data(), g.c)]);
+            winograd::winograd_3x3_act(&parts, u, self.bias.as_deref(), relu, &g, out.data_mut());
             return Ok(out);
         }
         conv::conv_forward_prepared(
@@ -215,6 +230,9 @@ impl PreparedConv2d {
             &g,
             out.data_mut(),
         );
+        if relu {
+            out.map_inplace(great_tensor::ops::relu_f);
+        }
         Ok(out)
     }
 
@@ -222,6 +240,15 @@ impl PreparedConv2d {
     /// [N, C_i, H, W]), without building it when the Winograd or the pointwise path runs
     /// (pointwise: one GEMM per part accumulating into the output).
     pub fn forward_cat(&self, parts: &[&Tensor]) -> Result<Tensor> {
+        self.forward_cat_act(parts, false)
+    }
+
+    /// `relu(self.forward_cat(parts))`, fused as in [`PreparedConv2d::forward_relu`].
+    pub fn forward_cat_relu(&self, parts: &[&Tensor]) -> Result<Tensor> {
+        self.forward_cat_act(parts, true)
+    }
+
+    fn forward_cat_act(&self, parts: &[&Tensor], relu: bool) -> Result<Tensor> {
         let first = parts.first().ok_or(TensorError::Invalid {
             op: "PreparedConv2d::forward_cat",
             msg: "no inputs".into(),
@@ -250,7 +277,14 @@ impl PreparedConv2d {
                 let mut out = Tensor::zeros(&[g.n, g.o, g.out[1], g.out[2]]);
                 let parts =
                     winograd::Parts::new(parts.iter().map(|p| (p.data(), p.shape()[1])).collect());
-                winograd::winograd_3x3(&parts, u, self.bias.as_deref(), &g, out.data_mut());
+                winograd::winograd_3x3_act(
+                    &parts,
+                    u,
+                    self.bias.as_deref(),
+                    relu,
+                    &g,
+                    out.data_mut(),
+                );
                 Ok(out)
             }
             (ConvStrategy::Pointwise, _) if self.pointwise.is_some() || parts.len() > 1 => {
@@ -258,7 +292,14 @@ impl PreparedConv2d {
                 let parts: Vec<(&[f32], usize)> =
                     parts.iter().map(|p| (p.data(), p.shape()[1])).collect();
                 if let Some(a) = &self.pointwise {
-                    conv::pointwise_packed(&parts, a, self.bias.as_deref(), &g, out.data_mut());
+                    conv::pointwise_packed(
+                        &parts,
+                        a,
+                        self.bias.as_deref(),
+                        relu,
+                        &g,
+                        out.data_mut(),
+                    );
                     return Ok(out);
                 }
                 conv::pointwise_parts(
@@ -268,9 +309,12 @@ impl PreparedConv2d {
                     &g,
                     out.data_mut(),
                 );
+                if relu {
+                    out.map_inplace(great_tensor::ops::relu_f);
+                }
                 Ok(out)
             }
-            _ => self.forward(&great_tensor::ops::cat(parts, 1)?),
+            _ => self.forward_act(&great_tensor::ops::cat(parts, 1)?, relu),
         }
     }
 }

@@ -541,10 +541,24 @@ fn rows_at6(isa: Isa, r: [&[f32]; 6], y: &mut [f32], bv: f32, tx: usize) {
             };
             done += 8;
         }
+        if done < tx {
+            // The last, partial group through local buffers.
+            let rem = tx - done;
+            let mut src = [[0f32; 8]; 6];
+            for (sj, rj) in src.iter_mut().zip(&r) {
+                sj[..rem].copy_from_slice(&rj[done..]);
+            }
+            let mut out = [0f32; 32];
+            // SAFETY: as above, on the local buffers (8 values each, 32 out).
+            unsafe { simd::at6_x8(src.each_ref().map(|sj| sj.as_ptr()), out.as_mut_ptr(), bv) };
+            y[4 * done..].copy_from_slice(&out[..4 * rem]);
+            return;
+        }
     }
     let _ = isa;
+    let [r0, r1, r2, r3, r4, r5] = r;
     for tc in done..tx {
-        let v = at6(std::array::from_fn(|j| r[j][tc]));
+        let v = at6([r0[tc], r1[tc], r2[tc], r3[tc], r4[tc], r5[tc]]);
         for (q, x) in v.into_iter().enumerate() {
             y[4 * tc + q] = x + bv;
         }
@@ -625,6 +639,7 @@ struct Job<'a> {
     x: &'a Parts<'a>,
     w: &'a WinogradWeights,
     bias: Option<&'a [f32]>,
+    relu: bool,
     c: usize,
     o: usize,
     h: usize,
@@ -654,6 +669,19 @@ pub(crate) fn winograd_3x3(
     g: &ConvGeom,
     out: &mut [f32],
 ) {
+    winograd_3x3_act(x, w, bias, false, g, out)
+}
+
+/// [`winograd_3x3`], with ReLU applied as the outputs are stored when `relu` (the same
+/// function as `great_tensor::ops::relu_f`, so the same bits as a separate pass).
+pub(crate) fn winograd_3x3_act(
+    x: &Parts<'_>,
+    w: &WinogradWeights,
+    bias: Option<&[f32]>,
+    relu: bool,
+    g: &ConvGeom,
+    out: &mut [f32],
+) {
     let tile = w.tile;
     let (m, t, kk) = (tile.m(), tile.t(), tile.kk());
     let (c, o) = (g.c, g.o);
@@ -668,6 +696,7 @@ pub(crate) fn winograd_3x3(
         x,
         w,
         bias,
+        relu,
         c,
         o,
         h,
@@ -862,7 +891,14 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                             job.out.get().add(base + (oy + a) * wd),
                             wd,
                         );
-                        dst.copy_from_slice(&ys[a * rw..a * rw + wd]);
+                        let src = &ys[a * rw..a * rw + wd];
+                        if job.relu {
+                            for (d, &v) in dst.iter_mut().zip(src) {
+                                *d = great_tensor::ops::relu_f(v);
+                            }
+                        } else {
+                            dst.copy_from_slice(src);
+                        }
                     }
                 }
             }

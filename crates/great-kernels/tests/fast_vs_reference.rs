@@ -594,3 +594,46 @@ fn prepared_pointwise_matches_reference() {
         }
     }
 }
+
+/// The fused ReLU (forward_relu, forward_cat_relu) gives the bits of ReLU applied after
+/// the convolution, on the Winograd (both tiles), packed 1x1 and im2col paths, at every
+/// kernel level this CPU runs.
+#[test]
+fn fused_relu_is_relu_after_the_convolution() {
+    let mut rng = Rng::new(47);
+    // (c, o, kernel, pad, tile)
+    let cases = [
+        (20, 24, 3, 1, k::WinogradTile::F2),
+        (20, 24, 3, 1, k::WinogradTile::F4),
+        (33, 17, 1, 0, k::WinogradTile::F2),
+        (5, 7, 3, 1, k::WinogradTile::F2),
+        (6, 9, 5, 2, k::WinogradTile::F2),
+    ];
+    for (i, &(c, o, kk, pad, tile)) in cases.iter().enumerate() {
+        let x = rng.tensor(&[2, c, 9, 23]);
+        let wt = rng.tensor(&[o, c, kk, kk]);
+        let bias: Vec<f32> = (0..o).map(|_| rng.uniform() - 0.5).collect();
+        for isa in k::Isa::available() {
+            let conv = k::PreparedConv2d::with_kernels(
+                wt.clone(),
+                Some(bias.clone()),
+                Conv2dParams::new(1, pad),
+                tile,
+                isa,
+            )
+            .unwrap();
+            let name = format!("case {i} {}", isa.name());
+            let want = great_tensor::ops::relu(&conv.forward(&x).unwrap());
+            let bits = |t: &Tensor| t.data().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&conv.forward_relu(&x).unwrap()), bits(&want), "{name}");
+            let split = great_tensor::ops::split(&x, &[c / 2, c - c / 2], 1).unwrap();
+            let refs: Vec<&Tensor> = split.iter().collect();
+            let want = great_tensor::ops::relu(&conv.forward_cat(&refs).unwrap());
+            assert_eq!(
+                bits(&conv.forward_cat_relu(&refs).unwrap()),
+                bits(&want),
+                "{name} cat"
+            );
+        }
+    }
+}

@@ -33,6 +33,9 @@ impl NormedConv {
     }
 
     fn forward(&self, x: &Tensor, act: Act) -> Result<Tensor> {
+        if !self.instance {
+            return self.conv.forward_act(x, act);
+        }
         let mut y = self.conv.forward(x)?;
         if self.instance {
             ops::instance_norm_(&mut y, IN_EPS)?;

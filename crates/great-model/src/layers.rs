@@ -186,7 +186,21 @@ impl Conv2d {
     }
 
     pub fn forward_act(&self, x: &Tensor, act: Act) -> Result<Tensor> {
+        if act == Act::Relu {
+            // Fused into the convolution's store where its path allows.
+            return Ok(self.conv.forward_relu(x)?);
+        }
         let mut y = self.forward(x)?;
+        act.apply_(&mut y);
+        Ok(y)
+    }
+
+    /// `act(forward_cat(parts))`, ReLU fused as in [`Conv2d::forward_act`].
+    pub fn forward_cat_act(&self, parts: &[&Tensor], act: Act) -> Result<Tensor> {
+        if act == Act::Relu {
+            return Ok(self.conv.forward_cat_relu(parts)?);
+        }
+        let mut y = self.forward_cat(parts)?;
         act.apply_(&mut y);
         Ok(y)
     }

@@ -180,9 +180,7 @@ impl BasicMotionEncoder {
         let c = self.convc2.forward_act(&c, Act::Relu)?;
         let d = self.convd1.forward_act(disp, Act::Relu)?;
         let d = self.convd2.forward_act(&d, Act::Relu)?;
-        let mut o = self.conv.forward_cat(&[&c, &d])?;
-        Act::Relu.apply_(&mut o);
-        Ok(o)
+        self.conv.forward_cat_act(&[&c, &d], Act::Relu)
     }
 }
 
