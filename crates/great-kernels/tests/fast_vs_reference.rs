@@ -34,6 +34,15 @@ type Conv3dCase = (
     (usize, usize, usize),
 );
 
+/// Whether two tensors hold the same bits, element by element.
+fn same_bits(a: &Tensor, b: &Tensor) -> bool {
+    a.shape() == b.shape()
+        && a.data()
+            .iter()
+            .zip(b.data())
+            .all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
 fn no_nan(name: &str, t: &Tensor) {
     assert!(
         t.data().iter().all(|v| v.is_finite()),
@@ -343,12 +352,16 @@ fn results_do_not_depend_on_the_thread_count() {
 #[test]
 fn prepared_conv2d_is_conv2d() {
     let mut rng = Rng::new(31);
-    // Winograd-eligible, im2col, depthwise and pointwise layers: same bits as conv2d.
+    // Winograd-eligible, im2col, depthwise and pointwise layers: same bits as conv2d,
+    // except a pointwise layer above the portable level (its weights are packed for the
+    // micro-kernel, which sums in chunks of 64 channels; matrixmultiply does not), which
+    // is held to the fast-path tolerance (and checked bit for bit at the portable level).
     for (c, o, k, s, p, g) in [
         (24, 20, 3, 1, 1, 1),
         (16, 16, 3, 2, 1, 1),
         (8, 8, 5, 1, 2, 8),
         (12, 18, 1, 1, 0, 1),
+        (150, 18, 1, 1, 0, 1),
     ] {
         let x = rng.tensor(&[2, c, 9, 11]);
         let w = rng.tensor(&[o, c / g, k, k]);
@@ -358,14 +371,24 @@ fn prepared_conv2d_is_conv2d() {
         let prepared = k::PreparedConv2d::new(w.clone(), Some(b.clone()), prm).unwrap();
         let via = prepared.forward(&x).unwrap();
         assert_eq!(direct.shape(), via.shape());
-        assert!(
-            direct
-                .data()
-                .iter()
-                .zip(via.data())
-                .all(|(a, b)| a.to_bits() == b.to_bits()),
-            "c={c} o={o} k={k}"
-        );
+        let name = format!("c={c} o={o} k={k}");
+        if k == 1 && k::Isa::current() > k::Isa::Portable {
+            assert_close(&name, &via, &direct, FAST_VS_REFERENCE);
+            let portable = k::PreparedConv2d::with_kernels(
+                w.clone(),
+                Some(b.clone()),
+                prm,
+                k::WinogradTile::F2,
+                k::Isa::Portable,
+            )
+            .unwrap();
+            assert!(
+                same_bits(&direct, &portable.forward(&x).unwrap()),
+                "{name} portable"
+            );
+        } else {
+            assert!(same_bits(&direct, &via), "{name}");
+        }
     }
     // Bad bias length and a channel mismatch are errors, not panics.
     let w = rng.tensor(&[4, 3, 3, 3]);
@@ -394,14 +417,7 @@ fn forward_cat_reads_channel_blocks_in_place() {
             .unwrap();
         let split = conv.forward_cat(&refs).unwrap();
         assert_eq!(whole.shape(), split.shape());
-        assert!(
-            whole
-                .data()
-                .iter()
-                .zip(split.data())
-                .all(|(a, b)| a.to_bits() == b.to_bits()),
-            "stride {s}"
-        );
+        assert!(same_bits(&whole, &split), "stride {s}");
     }
     // Pointwise (1x1) layers sum one GEMM per block: the same products, grouped by block,
     // so they match the concatenated input to FAST_VS_REFERENCE (not bit for bit), and the
@@ -482,13 +498,7 @@ fn winograd_tiles_match_reference() {
                 let split = great_tensor::ops::split(&x, &[c / 2, c - c / 2], 1).unwrap();
                 let refs: Vec<&Tensor> = split.iter().collect();
                 let cat = conv.forward_cat(&refs).unwrap();
-                assert!(
-                    cat.data()
-                        .iter()
-                        .zip(fast.data())
-                        .all(|(a, b)| a.to_bits() == b.to_bits()),
-                    "{name}: forward_cat"
-                );
+                assert!(same_bits(&cat, &fast), "{name}: forward_cat");
             }
         }
     }
@@ -583,13 +593,7 @@ fn prepared_pointwise_matches_reference() {
             // The packed path reads the blocks into the same panels; matrixmultiply's
             // (portable) sums block by block, so only the packed one is bit-identical.
             if isa > k::Isa::Portable {
-                assert!(
-                    cat.data()
-                        .iter()
-                        .zip(fast.data())
-                        .all(|(a, b)| a.to_bits() == b.to_bits()),
-                    "{name}: forward_cat"
-                );
+                assert!(same_bits(&cat, &fast), "{name}: forward_cat");
             }
         }
     }
@@ -624,14 +628,12 @@ fn fused_relu_is_relu_after_the_convolution() {
             .unwrap();
             let name = format!("case {i} {}", isa.name());
             let want = great_tensor::ops::relu(&conv.forward(&x).unwrap());
-            let bits = |t: &Tensor| t.data().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
-            assert_eq!(bits(&conv.forward_relu(&x).unwrap()), bits(&want), "{name}");
+            assert!(same_bits(&conv.forward_relu(&x).unwrap(), &want), "{name}");
             let split = great_tensor::ops::split(&x, &[c / 2, c - c / 2], 1).unwrap();
             let refs: Vec<&Tensor> = split.iter().collect();
             let want = great_tensor::ops::relu(&conv.forward_cat(&refs).unwrap());
-            assert_eq!(
-                bits(&conv.forward_cat_relu(&refs).unwrap()),
-                bits(&want),
+            assert!(
+                same_bits(&conv.forward_cat_relu(&refs).unwrap(), &want),
                 "{name} cat"
             );
         }
