@@ -431,11 +431,16 @@ pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&[f32]>) -> Result<Tensor> {
         out.data_mut(),
     );
     if let Some(b) = bias {
-        for row in out.data_mut().chunks_exact_mut(outn.max(1)) {
-            for (v, &bv) in row.iter_mut().zip(b) {
-                *v += bv;
-            }
-        }
+        // In parallel: on one thread this was serial time with the pool idle.
+        use rayon::prelude::*;
+        out.data_mut()
+            .par_chunks_exact_mut(outn.max(1))
+            .with_min_len((1 << 14) / outn.max(1) + 1)
+            .for_each(|row| {
+                for (v, &bv) in row.iter_mut().zip(b) {
+                    *v += bv;
+                }
+            });
     }
     Ok(out)
 }
