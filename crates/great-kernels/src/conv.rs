@@ -242,16 +242,15 @@ pub(crate) fn pointwise_packed(
                 a.gemm_panels(cols, buf.as_ptr(), c0, p);
                 // The bias while the item's outputs are still in cache (a separate pass
                 // over the whole output cost as much again in memory traffic).
-                if bias.is_some() || relu {
-                    for oc in 0..o {
-                        let bv = bias.map_or(0.0, |b| b[oc]);
-                        let row = std::slice::from_raw_parts_mut(c0.add(oc * p), cols);
-                        match relu {
-                            true => row
-                                .iter_mut()
-                                .for_each(|v| *v = great_tensor::ops::relu_f(*v + bv)),
-                            false => row.iter_mut().for_each(|v| *v += bv),
-                        }
+                // Without a bias nothing is added (x + 0 would turn -0 into +0).
+                let relu_f = great_tensor::ops::relu_f;
+                for oc in 0..o {
+                    let row = std::slice::from_raw_parts_mut(c0.add(oc * p), cols);
+                    match (bias, relu) {
+                        (Some(b), true) => row.iter_mut().for_each(|v| *v = relu_f(*v + b[oc])),
+                        (Some(b), false) => row.iter_mut().for_each(|v| *v += b[oc]),
+                        (None, true) => row.iter_mut().for_each(|v| *v = relu_f(*v)),
+                        (None, false) => break,
                     }
                 }
             }

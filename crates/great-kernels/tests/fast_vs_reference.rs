@@ -614,19 +614,28 @@ fn fused_relu_is_relu_after_the_convolution() {
         (6, 9, 5, 2, k::WinogradTile::F2),
     ];
     for (i, &(c, o, kk, pad, tile)) in cases.iter().enumerate() {
-        let x = rng.tensor(&[2, c, 9, 23]);
-        let wt = rng.tensor(&[o, c, kk, kk]);
+        let mut x = rng.tensor(&[2, c, 9, 23]);
+        // A region of -0.0 inputs, so that some outputs without a bias are -0.0 (ReLU
+        // keeps -0.0; adding a zero bias would not).
+        x.data_mut()[..c * 9 * 23]
+            .iter_mut()
+            .for_each(|v| *v = -0.0);
+        // Positive weights: the -0.0 region's products are all -0.0, so are its sums.
+        let wt = rng.tensor(&[o, c, kk, kk]).map(f32::abs);
         let bias: Vec<f32> = (0..o).map(|_| rng.uniform() - 0.5).collect();
-        for isa in k::Isa::available() {
+        for (isa, bias) in k::Isa::available()
+            .into_iter()
+            .flat_map(|isa| [(isa, Some(bias.clone())), (isa, None)])
+        {
             let conv = k::PreparedConv2d::with_kernels(
                 wt.clone(),
-                Some(bias.clone()),
+                bias.clone(),
                 Conv2dParams::new(1, pad),
                 tile,
                 isa,
             )
             .unwrap();
-            let name = format!("case {i} {}", isa.name());
+            let name = format!("case {i} {} bias {}", isa.name(), bias.is_some());
             let want = great_tensor::ops::relu(&conv.forward(&x).unwrap());
             assert!(same_bits(&conv.forward_relu(&x).unwrap(), &want), "{name}");
             let split = great_tensor::ops::split(&x, &[c / 2, c - c / 2], 1).unwrap();
