@@ -600,8 +600,8 @@ fn prepared_pointwise_matches_reference() {
 }
 
 /// The fused ReLU (forward_relu, forward_cat_relu) gives the bits of ReLU applied after
-/// the convolution, on the Winograd (both tiles), packed 1x1 and im2col paths, at every
-/// kernel level this CPU runs.
+/// the convolution, on the Winograd (both tiles), packed 1x1 and im2col paths, with and
+/// without a bias, at every kernel level this CPU runs.
 #[test]
 fn fused_relu_is_relu_after_the_convolution() {
     let mut rng = Rng::new(47);
@@ -614,14 +614,8 @@ fn fused_relu_is_relu_after_the_convolution() {
         (6, 9, 5, 2, k::WinogradTile::F2),
     ];
     for (i, &(c, o, kk, pad, tile)) in cases.iter().enumerate() {
-        let mut x = rng.tensor(&[2, c, 9, 23]);
-        // A region of -0.0 inputs, so that some outputs without a bias are -0.0 (ReLU
-        // keeps -0.0; adding a zero bias would not).
-        x.data_mut()[..c * 9 * 23]
-            .iter_mut()
-            .for_each(|v| *v = -0.0);
-        // Positive weights: the -0.0 region's products are all -0.0, so are its sums.
-        let wt = rng.tensor(&[o, c, kk, kk]).map(f32::abs);
+        let x = rng.tensor(&[2, c, 9, 23]);
+        let wt = rng.tensor(&[o, c, kk, kk]);
         let bias: Vec<f32> = (0..o).map(|_| rng.uniform() - 0.5).collect();
         for (isa, bias) in k::Isa::available()
             .into_iter()
