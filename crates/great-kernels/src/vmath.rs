@@ -1,5 +1,6 @@
-//! sigmoid and tanh over slices, for the ConvGRU gates (32 iterations x 3 levels x every
-//! pixel and channel: libm's scalar expf / tanhf / expm1f were 6.6% of a GREAT-IGEV run).
+//! sigmoid, tanh and SiLU over slices, for the ConvGRU gates (32 iterations x 3 levels x
+//! every pixel and channel: libm's scalar expf / tanhf / expm1f were 6.6% of a GREAT-IGEV
+//! run) and the attention blocks' activations.
 //!
 //! exp is evaluated as 2^n * p(r) with x = n ln2 + r, |r| <= ln2 / 2 (Cody-Waite split of
 //! ln2, round-to-nearest by the 1.5 * 2^23 trick) and tanh below 0.625 as an odd
@@ -108,6 +109,16 @@ pub fn tanh_add(out: &mut [f32], x: &[f32], c: Option<&[f32]>) {
     tanh_add_at(Isa::current(), out, x, c)
 }
 
+/// In place: `x = x * sigmoid(x)` (SiLU, as `torch.nn.SiLU` computes it).
+pub fn silu_(x: &mut [f32]) {
+    silu_at(Isa::current(), x)
+}
+
+/// [`silu_`] compiled for `isa` (lowered to what the CPU has), for tests.
+pub fn silu_at(isa: Isa, x: &mut [f32]) {
+    per_isa!(isa, silu_body(x))
+}
+
 /// [`sigmoid_add_`] compiled for `isa` (lowered to what the CPU has), for tests.
 pub fn sigmoid_add_at(isa: Isa, x: &mut [f32], c: Option<&[f32]>) {
     per_isa!(isa, sigmoid_add_body(x, c))
@@ -129,6 +140,11 @@ fn sigmoid_add_body(x: &mut [f32], c: Option<&[f32]>) {
         }
         None => x.iter_mut().for_each(|v| *v = sigmoid(*v)),
     }
+}
+
+#[inline(always)]
+fn silu_body(x: &mut [f32]) {
+    x.iter_mut().for_each(|v| *v *= sigmoid(*v));
 }
 
 #[inline(always)]
@@ -169,6 +185,7 @@ mod x86 {
     }
     wrap!(sigmoid_add_body(x: &mut [f32], c: Option<&[f32]>));
     wrap!(tanh_add_body(out: &mut [f32], x: &[f32], c: Option<&[f32]>));
+    wrap!(silu_body(x: &mut [f32]));
 }
 
 #[cfg(test)]
@@ -260,6 +277,8 @@ mod tests {
             sigmoid_add_at(isa, &mut s, cc);
             let mut t = vec![0.0; xs.len()];
             tanh_add_at(isa, &mut t, &xs, cc);
+            let mut u = xs.clone();
+            silu_at(isa, &mut u);
             for i in 0..xs.len() {
                 let name = isa.name();
                 assert_eq!(
@@ -268,6 +287,10 @@ mod tests {
                     "sigmoid {i} {name}"
                 );
                 assert_eq!(t[i].to_bits(), tanh(add(i)).to_bits(), "tanh {i} {name}");
+                let (x, want) = (xs[i], xs[i] * sigmoid(xs[i]));
+                // NaN in, NaN out (its sign bit may differ between the vector and scalar code).
+                let same = u[i].to_bits() == want.to_bits() || (u[i].is_nan() && want.is_nan());
+                assert!(same, "silu {i} {name}: {} vs {want} at {x}", u[i]);
             }
         }
     }

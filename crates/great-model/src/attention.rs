@@ -169,9 +169,11 @@ impl FeedForwardLayer {
             .iter()
             .map(|c| c.forward(&h))
             .collect::<Result<_>>()?;
+        // The three depthwise outputs as channel blocks: no concatenated copy (it was the
+        // run's peak-memory point).
         let p = self
             .pointwise_conv
-            .forward_act(&ops::cat(&[&f[0], &f[1], &f[2]], 1)?, Act::Silu)?;
+            .forward_cat_act(&[&f[0], &f[1], &f[2]], Act::Silu)?;
         ops::add_(&mut h, &p)?;
         self.out_conv.forward(&h)
     }
@@ -464,7 +466,7 @@ impl VolumeTransformerBlock {
         let upd = self.volume_attn.forward(&v, &ctx)?;
         ops::add_(&mut v, &upd)?;
         let mut f = self.ff1.forward(&self.ff_norm.forward(&v, 2)?)?;
-        ops::silu_(&mut f);
+        Act::Silu.apply_(&mut f);
         let f = self.ff2.forward(&f)?;
         ops::add_(&mut v, &f)?;
         Ok(ops::permute(

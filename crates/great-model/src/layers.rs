@@ -36,11 +36,18 @@ impl Act {
             Act::Relu => ops::relu_(x),
             Act::Relu6 => ops::relu6_(x),
             Act::Leaky => ops::leaky_relu_(x, ops::LEAKY_SLOPE),
-            Act::Silu => ops::silu_(x),
-            Act::Sigmoid => ops::sigmoid_(x),
+            // Vectorised (great_kernels::vmath: within 2.5 ulp of float64, as libm's).
+            Act::Silu => par_slices(x, great_kernels::vmath::silu_),
+            Act::Sigmoid => par_slices(x, |s| great_kernels::vmath::sigmoid_add_(s, None)),
             Act::Tanh => ops::tanh_(x),
         }
     }
+}
+
+/// `f` on pieces of `x` in parallel.
+fn par_slices(x: &mut Tensor, f: impl Fn(&mut [f32]) + Sync + Send) {
+    use rayon::prelude::*;
+    x.data_mut().par_chunks_mut(1 << 14).for_each(f);
 }
 
 fn vec_of(t: Tensor) -> Vec<f32> {
