@@ -65,22 +65,38 @@ pub(crate) fn conv_forward(
 }
 
 /// [`conv_forward`] with the Winograd kernels already transformed (when the strategy is
-/// Winograd3x3 and `winograd_u` is given).
+/// Winograd3x3 and `winograd_u` is given), then ReLU when `relu`: fused into the Winograd
+/// store, a separate pass otherwise (the same bits either way).
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn conv_forward_prepared(
     x: &[f32],
     w: &[f32],
     winograd_u: Option<&crate::winograd::WinogradWeights>,
     bias: Option<&[f32]>,
+    relu: bool,
     g: &ConvGeom,
     out: &mut [f32],
 ) {
     match (strategy(g), winograd_u) {
         (ConvStrategy::Winograd3x3, Some(u)) => {
             let parts = crate::winograd::Parts::new(vec![(x, g.c)]);
-            crate::winograd::winograd_3x3(&parts, u, bias, g, out)
+            crate::winograd::winograd_3x3_act(&parts, u, bias, relu, g, out)
         }
-        _ => conv_forward(x, w, bias, g, out),
+        _ => {
+            conv_forward(x, w, bias, g, out);
+            if relu {
+                relu_(out);
+            }
+        }
     }
+}
+
+/// ReLU in place, in parallel (`great_tensor::ops::relu_f`, NaN kept).
+pub(crate) fn relu_(out: &mut [f32]) {
+    out.par_chunks_mut(1 << 14).for_each(|c| {
+        c.iter_mut()
+            .for_each(|v| *v = great_tensor::ops::relu_f(*v))
+    });
 }
 
 /// `GREAT_KERNELS_WINOGRAD=0` turns the Winograd path off (to compare, or to test the

@@ -217,22 +217,15 @@ impl PreparedConv2d {
             conv::pointwise_packed(&parts, a, self.bias.as_deref(), relu, &g, out.data_mut());
             return Ok(out);
         }
-        if let (ConvStrategy::Winograd3x3, Some(u)) = (conv::strategy(&g), &self.winograd_u) {
-            let parts = winograd::Parts::new(vec![(x.data(), g.c)]);
-            winograd::winograd_3x3_act(&parts, u, self.bias.as_deref(), relu, &g, out.data_mut());
-            return Ok(out);
-        }
         conv::conv_forward_prepared(
             x.data(),
             self.weight.data(),
             self.winograd_u.as_ref(),
             self.bias.as_deref(),
+            relu,
             &g,
             out.data_mut(),
         );
-        if relu {
-            out.map_inplace(great_tensor::ops::relu_f);
-        }
         Ok(out)
     }
 
@@ -310,7 +303,7 @@ impl PreparedConv2d {
                     out.data_mut(),
                 );
                 if relu {
-                    out.map_inplace(great_tensor::ops::relu_f);
+                    conv::relu_(out.data_mut());
                 }
                 Ok(out)
             }
@@ -432,7 +425,6 @@ pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&[f32]>) -> Result<Tensor> {
     );
     if let Some(b) = bias {
         // In parallel: on one thread this was serial time with the pool idle.
-        use rayon::prelude::*;
         out.data_mut()
             .par_chunks_exact_mut(outn.max(1))
             .with_min_len((1 << 14) / outn.max(1) + 1)

@@ -37,9 +37,7 @@ impl NormedConv {
             return self.conv.forward_act(x, act);
         }
         let mut y = self.conv.forward(x)?;
-        if self.instance {
-            ops::instance_norm_(&mut y, IN_EPS)?;
-        }
+        ops::instance_norm_(&mut y, IN_EPS)?;
         act.apply_(&mut y);
         Ok(y)
     }
