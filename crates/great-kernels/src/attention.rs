@@ -1,49 +1,97 @@
 //! Fast attention core: per (batch, block of queries), scores by GEMM, softmax in place,
 //! output by GEMM. Rows never depend on the block they are in, so the result does not
 //! depend on the thread count; memory is one [QB, Lk] score block per worker.
+//!
+//! The operands may be strided ([`Strided`]): the same core runs on [B, L, D] tensors and
+//! on the rows of NCHW feature maps (GREAT's row attention), where a row's features are
+//! a channel apart, so no permuted copies are made.
 
 use crate::gemm::{sgemm_serial, SendPtr};
 use crate::geom::AttnGeom;
+use crate::vmath;
 use rayon::prelude::*;
 
 /// Queries per work item.
 const QB: usize = 64;
 
-/// Softmax of one row in place, then the optional sink competition (+ eps, renormalise).
-/// The same operation order as the reference.
-#[inline]
-pub(crate) fn softmax_row(s: &mut [f32], sink_eps: Option<f32>) {
-    let max = s.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    let mut sum = 0.0f32;
-    for v in s.iter_mut() {
-        *v = (*v - max).exp();
-        sum += *v;
-    }
-    for v in s.iter_mut() {
-        *v /= sum;
-    }
-    if let Some(eps) = sink_eps {
-        let mut sum2 = 0.0f32;
-        for v in s.iter_mut() {
-            *v += eps;
-            sum2 += *v;
+/// Where element (b, i, l) of an operand lies: with b = outer * `per_outer` + inner, at
+/// outer * `outer` + inner * `inner` + i * `row` + l * `col`.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Strided {
+    pub per_outer: usize,
+    pub outer: usize,
+    pub inner: usize,
+    pub row: usize,
+    pub col: usize,
+}
+
+impl Strided {
+    /// A contiguous [B, L, D] operand.
+    pub fn contiguous(l: usize, d: usize) -> Self {
+        Self {
+            per_outer: 1,
+            outer: l * d,
+            inner: 0,
+            row: d,
+            col: 1,
         }
-        for v in s.iter_mut() {
-            *v /= sum2;
+    }
+
+    /// Rows of an NCHW map [N, C, H, W] as a [N * H, W, channels] operand, starting at
+    /// channel `c0`: batch b = n * H + y, element (b, x, ch) at ((n * C + c0 + ch) * H + y) * W + x.
+    pub fn nchw_rows(c: usize, h: usize, w: usize, c0: usize) -> (Self, usize) {
+        (
+            Self {
+                per_outer: h,
+                outer: c * h * w,
+                inner: w,
+                row: 1,
+                col: h * w,
+            },
+            c0 * h * w,
+        )
+    }
+
+    fn base(&self, b: usize) -> usize {
+        (b / self.per_outer) * self.outer + (b % self.per_outer) * self.inner
+    }
+}
+
+/// One operand: its data, the offset of its first element and its layout.
+#[derive(Clone, Copy)]
+pub(crate) struct Operand<'a> {
+    pub data: &'a [f32],
+    pub start: usize,
+    pub at: Strided,
+}
+
+impl<'a> Operand<'a> {
+    pub fn contiguous(data: &'a [f32], l: usize, d: usize) -> Self {
+        Self {
+            data,
+            start: 0,
+            at: Strided::contiguous(l, d),
         }
+    }
+
+    /// Channels c0.. of the rows of an NCHW map with `c` channels (see [`Strided::nchw_rows`]).
+    pub fn nchw_rows(data: &'a [f32], c: usize, h: usize, w: usize, c0: usize) -> Self {
+        let (at, start) = Strided::nchw_rows(c, h, w, c0);
+        Self { data, start, at }
     }
 }
 
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn attention_forward(
-    q: &[f32],
-    k: &[f32],
-    v: &[f32],
+    q: Operand<'_>,
+    k: Operand<'_>,
+    v: Operand<'_>,
     scale: f32,
     mask: Option<&[f32]>,
     sink_eps: Option<f32>,
     g: &AttnGeom,
     out: &mut [f32],
+    out_at: Strided,
 ) {
     let blocks = g.lq.div_ceil(QB);
     let optr = SendPtr(out.as_mut_ptr());
@@ -55,20 +103,23 @@ pub(crate) fn attention_forward(
             let nq = QB.min(g.lq - q0);
             s.clear();
             s.resize(nq * g.lk, 0.0);
-            // SAFETY: q rows [q0, q0+nq) of batch b are [nq, d]; k of batch b is [lk, d],
-            // read transposed; s is [nq, lk]; the output block [nq, dv] belongs to this item.
+            let (qa, ka, va, oa) = (q.at, k.at, v.at, out_at);
+            // SAFETY: the geometry check put queries q0..q0+nq of batch b ([nq, d]), keys
+            // ([lk, d], read transposed) and values ([lk, dv]) of batch b inside their
+            // buffers at these strides; s is [nq, lk]; the output block [nq, dv] of batch
+            // b belongs to this item alone.
             unsafe {
                 sgemm_serial(
                     nq,
                     g.d,
                     g.lk,
                     scale,
-                    q.as_ptr().add((b * g.lq + q0) * g.d),
-                    g.d as isize,
-                    1,
-                    k.as_ptr().add(b * g.lk * g.d),
-                    1,
-                    g.d as isize,
+                    q.data.as_ptr().add(q.start + qa.base(b) + q0 * qa.row),
+                    qa.row as isize,
+                    qa.col as isize,
+                    k.data.as_ptr().add(k.start + ka.base(b)),
+                    ka.col as isize,
+                    ka.row as isize,
                     0.0,
                     s.as_mut_ptr(),
                     g.lk as isize,
@@ -82,7 +133,7 @@ pub(crate) fn attention_forward(
                         *x += mv;
                     }
                 }
-                softmax_row(row, sink_eps);
+                vmath::softmax_(row, sink_eps);
             }
             unsafe {
                 sgemm_serial(
@@ -93,13 +144,13 @@ pub(crate) fn attention_forward(
                     s.as_ptr(),
                     g.lk as isize,
                     1,
-                    v.as_ptr().add(b * g.lk * g.dv),
-                    g.dv as isize,
-                    1,
+                    v.data.as_ptr().add(v.start + va.base(b)),
+                    va.row as isize,
+                    va.col as isize,
                     0.0,
-                    optr.get().add((b * g.lq + q0) * g.dv),
-                    g.dv as isize,
-                    1,
+                    optr.get().add(oa.base(b) + q0 * oa.row),
+                    oa.row as isize,
+                    oa.col as isize,
                 );
             }
         });

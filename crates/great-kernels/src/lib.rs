@@ -507,15 +507,66 @@ pub fn attention(
 ) -> Result<Tensor> {
     let g = geom::attention_geom(q, k, v, mask)?;
     let mut out = Tensor::zeros(&[g.b, g.lq, g.dv]);
+    use attention::Operand;
     attention::attention_forward(
-        q.data(),
-        k.data(),
-        v.data(),
+        Operand::contiguous(q.data(), g.lq, g.d),
+        Operand::contiguous(k.data(), g.lk, g.d),
+        Operand::contiguous(v.data(), g.lk, g.dv),
         scale,
         mask.map(|m| m.data()),
         sink_eps,
         &g,
         out.data_mut(),
+        attention::Strided::contiguous(g.lq, g.dv),
+    );
+    Ok(out)
+}
+
+/// Row attention on NCHW maps, as GREAT's `AttentionLayer` computes it: every pixel of row
+/// y of image n attends over row y of the same image of `kv`. q [N, C, H, W]; kv
+/// [N, 2C, H, W] holds the keys in its first C channels and the values in the rest (the
+/// `to_kv` projection's output, unsplit) -> [N, C, H, W]. The same result as [`attention`]
+/// on the rows permuted to [N * H, W, C], without the permuted copies.
+pub fn row_attention_nchw(
+    q: &Tensor,
+    kv: &Tensor,
+    scale: f32,
+    sink_eps: Option<f32>,
+) -> Result<Tensor> {
+    let (n, c, h, w) = q.dims4("row_attention_nchw")?;
+    if kv.shape() != [n, 2 * c, h, w] {
+        return Err(TensorError::ShapeMismatch {
+            op: "row_attention_nchw",
+            expected: format!("kv [{n}, {}, {h}, {w}] (keys then values)", 2 * c),
+            found: kv.shape().to_vec(),
+        });
+    }
+    if w == 0 {
+        return Err(TensorError::Invalid {
+            op: "row_attention_nchw",
+            msg: "rows of width 0: softmax over an empty axis".into(),
+        });
+    }
+    let mut out = Tensor::zeros(&[n, c, h, w]);
+    let g = geom::AttnGeom {
+        b: n * h,
+        lq: w,
+        lk: w,
+        d: c,
+        dv: c,
+        masks: 1,
+    };
+    use attention::Operand;
+    attention::attention_forward(
+        Operand::nchw_rows(q.data(), c, h, w, 0),
+        Operand::nchw_rows(kv.data(), 2 * c, h, w, 0),
+        Operand::nchw_rows(kv.data(), 2 * c, h, w, c),
+        scale,
+        None,
+        sink_eps,
+        &g,
+        out.data_mut(),
+        attention::Strided::nchw_rows(c, h, w, 0).0,
     );
     Ok(out)
 }

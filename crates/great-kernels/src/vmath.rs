@@ -114,6 +114,18 @@ pub fn silu_(x: &mut [f32]) {
     silu_at(Isa::current(), x)
 }
 
+/// In place: the softmax of `x`, then with `sink_eps = Some(e)` GREAT's sink competition
+/// (+ e, divided by the new sum). The sums run in 8 interleaved lanes (the same lanes at
+/// every level, so the same bits), the exponentials are [`exp`]'s. `x` must not be empty.
+pub fn softmax_(x: &mut [f32], sink_eps: Option<f32>) {
+    softmax_at(Isa::current(), x, sink_eps)
+}
+
+/// [`softmax_`] compiled for `isa` (lowered to what the CPU has), for tests.
+pub fn softmax_at(isa: Isa, x: &mut [f32], sink_eps: Option<f32>) {
+    per_isa!(isa, softmax_body(x, sink_eps))
+}
+
 /// [`silu_`] compiled for `isa` (lowered to what the CPU has), for tests.
 pub fn silu_at(isa: Isa, x: &mut [f32]) {
     per_isa!(isa, silu_body(x))
@@ -140,6 +152,58 @@ fn sigmoid_add_body(x: &mut [f32], c: Option<&[f32]>) {
         }
         None => x.iter_mut().for_each(|v| *v = sigmoid(*v)),
     }
+}
+
+/// Lanes of the interleaved sums and maxima (one AVX2 register; two SSE2 ones).
+const LANES: usize = 8;
+
+/// The lanes' sum, in one fixed tree.
+#[inline(always)]
+fn lane_sum(a: &[f32; LANES]) -> f32 {
+    ((a[0] + a[1]) + (a[2] + a[3])) + ((a[4] + a[5]) + (a[6] + a[7]))
+}
+
+#[inline(always)]
+fn softmax_body(x: &mut [f32], sink_eps: Option<f32>) {
+    // The maximum (a NaN is skipped, as f32::max does; it reaches the output through exp).
+    let mut m = [f32::NEG_INFINITY; LANES];
+    let mut chunks = x.chunks_exact(LANES);
+    for c in &mut chunks {
+        for (a, &v) in m.iter_mut().zip(c) {
+            *a = if v > *a { v } else { *a };
+        }
+    }
+    let max = chunks
+        .remainder()
+        .iter()
+        .chain(m.iter())
+        .copied()
+        .fold(f32::NEG_INFINITY, f32::max);
+    let sum = map_lane_sum(x, |v| exp(v - max));
+    x.iter_mut().for_each(|v| *v /= sum);
+    if let Some(eps) = sink_eps {
+        let sum = map_lane_sum(x, |v| v + eps);
+        x.iter_mut().for_each(|v| *v /= sum);
+    }
+}
+
+/// `x = f(x)` element-wise, returning the sum of the results with element i in lane
+/// i % LANES.
+#[inline(always)]
+fn map_lane_sum(x: &mut [f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut s = [0.0f32; LANES];
+    let mut chunks = x.chunks_exact_mut(LANES);
+    for c in &mut chunks {
+        for (a, v) in s.iter_mut().zip(c.iter_mut()) {
+            *v = f(*v);
+            *a += *v;
+        }
+    }
+    for (a, v) in s.iter_mut().zip(chunks.into_remainder()) {
+        *v = f(*v);
+        *a += *v;
+    }
+    lane_sum(&s)
 }
 
 #[inline(always)]
@@ -186,6 +250,7 @@ mod x86 {
     wrap!(sigmoid_add_body(x: &mut [f32], c: Option<&[f32]>));
     wrap!(tanh_add_body(out: &mut [f32], x: &[f32], c: Option<&[f32]>));
     wrap!(silu_body(x: &mut [f32]));
+    wrap!(softmax_body(x: &mut [f32], sink_eps: Option<f32>));
 }
 
 #[cfg(test)]
@@ -293,5 +358,51 @@ mod tests {
                 assert!(same, "silu {i} {name}: {} vs {want} at {x}", u[i]);
             }
         }
+    }
+
+    /// softmax_ against the float64 softmax (and sink) for rows of several lengths: within
+    /// a few float32 roundings relative to the largest probability; the same bits at every
+    /// level; a NaN reaches every element as libm's order does.
+    #[test]
+    fn softmax_matches_float64_at_every_level() {
+        for len in [1usize, 3, 8, 13, 64, 312, 1001] {
+            let x: Vec<f32> = (0..len)
+                .map(|i| ((i * 7919 + 13) % 997) as f32 * 0.021 - 9.0)
+                .collect();
+            for sink in [None, Some(1e-6f32)] {
+                let m = x.iter().fold(f64::NEG_INFINITY, |a, &v| a.max(v as f64));
+                let e: Vec<f64> = x.iter().map(|&v| (v as f64 - m).exp()).collect();
+                let s: f64 = e.iter().sum();
+                let mut p: Vec<f64> = e.iter().map(|v| v / s).collect();
+                if let Some(eps) = sink {
+                    let s2: f64 = p.iter().map(|v| v + eps as f64).sum();
+                    p.iter_mut().for_each(|v| *v = (*v + eps as f64) / s2);
+                }
+                let top = p.iter().copied().fold(0.0, f64::max);
+                let mut first: Option<Vec<f32>> = None;
+                for isa in Isa::available() {
+                    let mut y = x.clone();
+                    softmax_at(isa, &mut y, sink);
+                    for (i, (&a, &b)) in y.iter().zip(&p).enumerate() {
+                        // exp's 1 ulp, the sum's ~log2(len) roundings and two divisions.
+                        let tol = 8.0 * f32::EPSILON as f64 * top;
+                        assert!(
+                            (a as f64 - b).abs() <= tol,
+                            "{isa:?} len {len} sink {sink:?} [{i}]: {a} vs {b}"
+                        );
+                    }
+                    match &first {
+                        None => first = Some(y),
+                        Some(f) => assert!(
+                            f.iter().zip(&y).all(|(a, b)| a.to_bits() == b.to_bits()),
+                            "{isa:?} len {len}: bits differ from the portable level"
+                        ),
+                    }
+                }
+            }
+        }
+        let mut y = vec![0.5, f32::NAN, -1.0];
+        softmax_(&mut y, None);
+        assert!(y.iter().all(|v| v.is_nan()));
     }
 }

@@ -290,6 +290,49 @@ fn attention_fast_matches_reference() {
     }
 }
 
+/// Row attention read straight from NCHW maps equals the reference attention on the
+/// rows permuted to [N * H, W, C] (keys and values split from one [N, 2C, H, W] map).
+#[test]
+fn row_attention_nchw_is_attention_over_rows() {
+    use great_tensor::ops;
+    let mut rng = Rng::new(23);
+    // (n, c, h, w): rows shorter and longer than a query block, odd channel counts.
+    for &(n, c, h, w) in &[(1, 3, 2, 5), (2, 13, 3, 70), (2, 8, 1, 129), (1, 1, 4, 1)] {
+        let q = rng.tensor(&[n, c, h, w]);
+        let kv = rng.tensor(&[n, 2 * c, h, w]);
+        let rows = |t: &Tensor| {
+            ops::permute(t, &[0, 2, 3, 1])
+                .unwrap()
+                .reshape(&[n * h, w, c])
+                .unwrap()
+        };
+        let parts = ops::split(&kv, &[c, c], 1).unwrap();
+        for sink in [None, Some(1e-6f32)] {
+            let fast = k::row_attention_nchw(&q, &kv, 0.41, sink).unwrap();
+            let want = r::attention(
+                &rows(&q),
+                &rows(&parts[0]),
+                &rows(&parts[1]),
+                0.41,
+                None,
+                sink,
+            )
+            .unwrap()
+            .reshape(&[n, h, w, c])
+            .unwrap();
+            let want = ops::permute(&want, &[0, 3, 1, 2]).unwrap();
+            check(
+                &format!("row attention {n}x{c}x{h}x{w} sink {sink:?}"),
+                &fast,
+                &want,
+            );
+        }
+    }
+    let q = rng.tensor(&[1, 4, 2, 3]);
+    assert!(k::row_attention_nchw(&q, &rng.tensor(&[1, 4, 2, 3]), 1.0, None).is_err());
+    assert!(k::row_attention_nchw(&q, &rng.tensor(&[1, 8, 2, 4]), 1.0, None).is_err());
+}
+
 #[test]
 fn grid_sample_1d_fast_is_the_reference_bit_for_bit() {
     let mut rng = Rng::new(17);

@@ -90,33 +90,39 @@ impl Projections {
 
 /// `AttentionLayer` (pre-norm, one head, sink competition): every row of `x` attends over
 /// the full width of the same row of `ctx`.
+///
+/// Runs on NCHW throughout: LayerNorm over the channel axis, the q / kv / out projections
+/// as 1x1 convolutions (weights packed at load), the attention reading each row's
+/// features a channel apart: no channels-last copies, no split of kv.
 pub struct AttentionLayer {
-    p: Projections,
+    norm: LayerNorm,
+    norm_context: LayerNorm,
+    to_q: Conv2d,
+    to_kv: Conv2d,
+    to_out: Conv2d,
+    scale: f32,
 }
 
 impl AttentionLayer {
     pub fn load(vb: &WeightPath<'_>, c: usize) -> Result<Self> {
+        let proj = |name: &str, cout: usize| Conv2d::square(&vb.pp(name), c, cout, 1, 1, 0, true);
         Ok(Self {
-            p: Projections::load(vb, c, false)?,
+            norm: LayerNorm::load(&vb.pp("norm"), c, ATTN_LN_EPS)?,
+            norm_context: LayerNorm::load(&vb.pp("norm_context"), c, ATTN_LN_EPS)?,
+            to_q: proj("to_q", c)?,
+            to_kv: proj("to_kv", 2 * c)?,
+            to_out: proj("to_out", c)?,
+            scale: (c as f32).powf(-0.5),
         })
     }
 
     /// # Shapes
     /// x, ctx `[N, C, H, W]` -> update `[N, C, H, W]`
     pub fn forward(&self, x: &Tensor, ctx: &Tensor) -> Result<Tensor> {
-        let (n, c, h, w) = x.dims4("AttentionLayer")?;
-        let (q, k, v) = self.p.qkv(&to_nhwc(x)?, &to_nhwc(ctx)?)?;
-        let rows = |t: Tensor| t.reshape(&[n * h, w, c]);
-        let o = attention(
-            &rows(q)?,
-            &rows(k)?,
-            &rows(v)?,
-            self.p.scale,
-            None,
-            Some(SINK_EPS),
-        )?
-        .reshape(&[n, h, w, c])?;
-        to_nchw(&self.p.to_out.forward(&o)?)
+        let q = self.to_q.forward(&self.norm.forward(x, 1)?)?;
+        let kv = self.to_kv.forward(&self.norm_context.forward(ctx, 1)?)?;
+        let o = great_kernels::row_attention_nchw(&q, &kv, self.scale, Some(SINK_EPS))?;
+        self.to_out.forward(&o)
     }
 }
 

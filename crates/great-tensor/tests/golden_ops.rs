@@ -549,3 +549,34 @@ fn activations_propagate_nan_like_torch() {
         assert_eq!(&d[1..], &[f32::INFINITY, f32::NEG_INFINITY, -0.005]);
     }
 }
+
+/// LayerNorm over a strided axis (NCHW channels, column blocks side by side) gives the bits
+/// of the same rows normalised as contiguous slices, including a partial column block.
+#[test]
+fn strided_layer_norm_is_the_contiguous_one() {
+    let mut rng = great_tensor::testing::Rng::new(17);
+    for (shape, axis) in [([2, 7, 3, 300], 1), ([1, 96, 1, 257], 1), ([3, 4, 5, 6], 2)] {
+        let x = rng.tensor(&shape);
+        let size = shape[axis];
+        let w: Vec<f32> = (0..size).map(|_| rng.uniform()).collect();
+        let b: Vec<f32> = (0..size).map(|_| rng.uniform()).collect();
+        let strided = ops::layer_norm_axis(&x, axis, &w, &b, 1e-5).unwrap();
+        // Move the axis last, normalise contiguous rows, move it back.
+        let mut to_last: Vec<usize> = (0..4).filter(|&a| a != axis).collect();
+        to_last.push(axis);
+        let mut back = vec![0; 4];
+        for (i, &a) in to_last.iter().enumerate() {
+            back[a] = i;
+        }
+        let rows = ops::layer_norm_axis(&ops::permute(&x, &to_last).unwrap(), 3, &w, &b, 1e-5);
+        let expected = ops::permute(&rows.unwrap(), &back).unwrap();
+        assert_eq!(strided.shape(), expected.shape());
+        for (i, (a, e)) in strided.data().iter().zip(expected.data()).enumerate() {
+            assert_eq!(
+                a.to_bits(),
+                e.to_bits(),
+                "{shape:?} axis {axis}: element {i}"
+            );
+        }
+    }
+}

@@ -105,24 +105,68 @@ pub fn layer_norm_axis(
     if size == 0 || inner == 0 {
         return Ok(out);
     }
-    let _ = outer;
-    out.data_mut().par_chunks_mut(size * inner).for_each(|blk| {
-        if inner == 1 {
-            norm_row(blk, weight, bias, eps);
-        } else {
-            let mut col = vec![0.0f32; size];
-            for k in 0..inner {
-                for i in 0..size {
-                    col[i] = blk[i * inner + k];
-                }
-                norm_row(&mut col, weight, bias, eps);
-                for i in 0..size {
-                    blk[i * inner + k] = col[i];
-                }
-            }
+    if inner == 1 {
+        out.data_mut()
+            .par_chunks_mut(size)
+            .for_each(|row| norm_row(row, weight, bias, eps));
+        return Ok(out);
+    }
+    // Strided (the channel axis of NCHW): work items of NORM_COLS neighbouring columns,
+    // each normalised with norm_row's operations in its order (the same bits), the
+    // columns side by side so the loops vectorise and read whole cache lines.
+    let per_block = inner.div_ceil(NORM_COLS);
+    let dst = SendPtr(out.data_mut().as_mut_ptr());
+    (0..outer * per_block).into_par_iter().for_each(|item| {
+        let (o, j0) = (item / per_block, (item % per_block) * NORM_COLS);
+        let cols = NORM_COLS.min(inner - j0);
+        // SAFETY: block o is [size, inner] at o * size * inner; this item alone touches
+        // its columns j0 .. j0 + cols of every row.
+        let at = |i: usize| unsafe {
+            std::slice::from_raw_parts_mut(dst.get().add((o * size + i) * inner + j0), cols)
+        };
+        let n = size as f32;
+        let mut mean = [0.0f32; NORM_COLS];
+        let mut var = [0.0f32; NORM_COLS];
+        let (mean, var) = (&mut mean[..cols], &mut var[..cols]);
+        for i in 0..size {
+            mean.iter_mut()
+                .zip(at(i).iter())
+                .for_each(|(m, &v)| *m += v);
+        }
+        mean.iter_mut().for_each(|m| *m /= n);
+        for i in 0..size {
+            var.iter_mut()
+                .zip(at(i).iter())
+                .zip(mean.iter())
+                .for_each(|((s, &v), &m)| *s += (v - m) * (v - m));
+        }
+        var.iter_mut()
+            .for_each(|s| *s = 1.0 / (*s / n + eps).sqrt());
+        for i in 0..size {
+            let (w, b) = (weight[i], bias[i]);
+            at(i)
+                .iter_mut()
+                .zip(mean.iter())
+                .zip(var.iter())
+                .for_each(|((v, &m), &inv)| *v = (*v - m) * inv * w + b);
         }
     });
     Ok(out)
+}
+
+/// Columns per work item of the strided LayerNorm (two 1 KiB accumulators on the stack).
+const NORM_COLS: usize = 256;
+
+/// A raw output pointer shared by work items that write disjoint elements.
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+// SAFETY: only used by work items that write disjoint elements of one live buffer.
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+impl SendPtr {
+    fn get(self) -> *mut f32 {
+        self.0
+    }
 }
 
 #[inline]
