@@ -54,7 +54,7 @@ pub(crate) fn conv_forward(
 ) {
     match strategy(g) {
         ConvStrategy::Pointwise => pointwise(x, w, bias, g, out),
-        ConvStrategy::Depthwise => depthwise(x, w, bias, g, out),
+        ConvStrategy::Depthwise => crate::depthwise::depthwise(x, w, bias, g, out),
         ConvStrategy::Im2colGemm => im2col_gemm(x, w, bias, g, out),
         ConvStrategy::Winograd3x3 => {
             let u = crate::winograd::transform_weights(w, g.o, g.c);
@@ -277,7 +277,7 @@ pub(crate) fn pointwise_packed(
 /// The valid output range [lo, hi) along one axis for tap offset `off` (= tap*dil - pad):
 /// those `o` with 0 <= o*s + off < len.
 #[inline]
-fn valid_range(off: isize, s: usize, len: usize, nout: usize) -> (usize, usize) {
+pub(crate) fn valid_range(off: isize, s: usize, len: usize, nout: usize) -> (usize, usize) {
     let s = s as isize;
     let lo = if off < 0 { (-off + s - 1) / s } else { 0 };
     let hi = if (len as isize) - off <= 0 {
@@ -287,59 +287,6 @@ fn valid_range(off: isize, s: usize, len: usize, nout: usize) -> (usize, usize) 
     };
     let lo = lo.min(nout as isize) as usize;
     (lo, (hi.max(lo as isize)) as usize)
-}
-
-fn depthwise(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &ConvGeom, out: &mut [f32]) {
-    let [_, ih, iw] = g.i;
-    let [_, kh, kw] = g.k;
-    let [_, oh, ow] = g.out;
-    let (sh, sw) = (g.stride[1], g.stride[2]);
-    let (ph, pw) = (g.pad[1] as isize, g.pad[2] as isize);
-    let (dh, dw) = (g.dil[1] as isize, g.dil[2] as isize);
-    out.par_chunks_mut(oh * ow)
-        .enumerate()
-        .for_each(|(plane, op)| {
-            let c = plane % g.c;
-            let xp = &x[plane * ih * iw..(plane + 1) * ih * iw];
-            let wk = &w[c * kh * kw..(c + 1) * kh * kw];
-            op.fill(0.0);
-            for y in 0..oh {
-                let orow = &mut op[y * ow..(y + 1) * ow];
-                for b in 0..kh {
-                    let yi = (y * sh) as isize + b as isize * dh - ph;
-                    if yi < 0 || yi >= ih as isize {
-                        continue;
-                    }
-                    let xrow = &xp[yi as usize * iw..(yi as usize + 1) * iw];
-                    for e in 0..kw {
-                        let wv = wk[b * kw + e];
-                        let off = e as isize * dw - pw;
-                        let (lo, hi) = valid_range(off, sw, iw, ow);
-                        if lo >= hi {
-                            continue;
-                        }
-                        if sw == 1 {
-                            let start = (lo as isize + off) as usize;
-                            let src = &xrow[start..start + (hi - lo)];
-                            for (o, &xv) in orow[lo..hi].iter_mut().zip(src) {
-                                *o += xv * wv;
-                            }
-                        } else {
-                            for (ox, o) in orow[lo..hi].iter_mut().enumerate() {
-                                let xi = ((ox + lo) * sw) as isize + off;
-                                *o += xrow[xi as usize] * wv;
-                            }
-                        }
-                    }
-                }
-            }
-            if let Some(bs) = bias {
-                let bv = bs[c];
-                for v in op.iter_mut() {
-                    *v += bv;
-                }
-            }
-        });
 }
 
 /// Fills the patch matrix [K, rows * OW] of output rows [y0, y0 + rows) of plane `z` for

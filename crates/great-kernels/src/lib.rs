@@ -24,6 +24,7 @@
 
 mod attention;
 mod conv;
+mod depthwise;
 mod gemm;
 mod geom;
 mod isa;
@@ -569,6 +570,35 @@ pub fn row_attention_nchw(
         attention::Strided::nchw_rows(c, h, w, 0).0,
     );
     Ok(out)
+}
+
+/// [`grid_sample_1d`] written straight into channels `ch0 .. ch0 + C * K` of an NCHW map:
+/// input [P, C, W] and xs [P, K] with P = N * H * W of `out` [N, CT, H, W]; pixel p =
+/// (n, y, x) puts its sample (c, k) at out[n, ch0 + c * K + k, y, x]. The same values as
+/// [`grid_sample_1d`] followed by the permute, without the intermediate tensors.
+pub fn grid_sample_1d_to_nchw(
+    input: &Tensor,
+    xs: &Tensor,
+    out: &mut Tensor,
+    ch0: usize,
+) -> Result<()> {
+    let (p, c, w, k) = geom::sample_geom(input, xs)?;
+    let (n, ct, h, wo) = out.dims4("grid_sample_1d_to_nchw")?;
+    if n * h * wo != p || ch0 + c * k > ct {
+        return Err(TensorError::ShapeMismatch {
+            op: "grid_sample_1d_to_nchw",
+            expected: format!("out [N, >= {}, H, W] with N*H*W = {p}", ch0 + c * k),
+            found: out.shape().to_vec(),
+        });
+    }
+    sample::grid_sample_1d_to_nchw_forward(
+        input.data(),
+        xs.data(),
+        (p, c, w, k),
+        (h * wo, ct, ch0),
+        out.data_mut(),
+    );
+    Ok(())
 }
 
 /// The stereo lookup: `F.grid_sample` (bilinear, zero padding, align_corners=True) on an

@@ -56,3 +56,60 @@ pub(crate) fn grid_sample_1d_forward(
         }
     });
 }
+
+/// Pixels per work item of [`grid_sample_1d_to_nchw_forward`]: their input rows (C x W
+/// each) stay in L2 while every (channel, tap) plane gets a contiguous run of outputs.
+const PIXEL_BLOCK: usize = 64;
+
+/// [`grid_sample_1d_forward`] with the output written channels-first into an NCHW map:
+/// pixel p = b * hw + j (input row block p of [P, C, W], taps xs[p]) gives element
+/// (b, ch0 + c * K + k, j) of out [B, CT, hw]. The same arithmetic, so the same bits.
+pub(crate) fn grid_sample_1d_to_nchw_forward(
+    input: &[f32],
+    xs: &[f32],
+    dims: (usize, usize, usize, usize),
+    (hw, ct, ch0): (usize, usize, usize),
+    out: &mut [f32],
+) {
+    let (p, c, w, k) = dims;
+    if k == 0 || c == 0 || p == 0 || hw == 0 {
+        return;
+    }
+    let per_img = hw.div_ceil(PIXEL_BLOCK);
+    let items = (p / hw) * per_img;
+    let wi = w as isize;
+    let dst = crate::gemm::SendPtr(out.as_mut_ptr());
+    (0..items)
+        .into_par_iter()
+        .for_each_init(Vec::new, |taps, item| {
+            let (b, j0) = (item / per_img, (item % per_img) * PIXEL_BLOCK);
+            let n = PIXEL_BLOCK.min(hw - j0);
+            let p0 = b * hw + j0;
+            taps.clear();
+            taps.extend(xs[p0 * k..(p0 + n) * k].iter().map(|&x| decode(x, w)));
+            // SAFETY: (b, ch0 .. ch0 + c * k, j0 .. j0 + n) lies inside out (the caller checked
+            // the shapes) and belongs to this item alone.
+            let o = unsafe { dst.get().add((b * ct + ch0) * hw + j0) };
+            for i in 0..n {
+                let rows = &input[(p0 + i) * c * w..(p0 + i + 1) * c * w];
+                let pix_taps = &taps[i * k..(i + 1) * k];
+                for (ci, row) in rows.chunks_exact(w).enumerate() {
+                    let at = |x: isize| {
+                        if x >= 0 && x < wi {
+                            row[x as usize]
+                        } else {
+                            0.0
+                        }
+                    };
+                    for (kk, tap) in pix_taps.iter().enumerate() {
+                        let v = match *tap {
+                            Tap::At(i0, t) => (1.0 - t) * at(i0) + t * at(i0 + 1),
+                            Tap::Zero => 0.0,
+                            Tap::Nan => f32::NAN,
+                        };
+                        unsafe { *o.add((ci * k + kk) * hw + i) = v };
+                    }
+                }
+            }
+        });
+}

@@ -333,6 +333,61 @@ fn row_attention_nchw_is_attention_over_rows() {
     assert!(k::row_attention_nchw(&q, &rng.tensor(&[1, 8, 2, 4]), 1.0, None).is_err());
 }
 
+/// The lookup written into an NCHW map's channel range is grid_sample_1d permuted to
+/// channels-first, bit for bit; the channels outside the range are left as they were.
+#[test]
+fn grid_sample_1d_to_nchw_is_the_permuted_lookup() {
+    use great_tensor::ops;
+    let mut rng = Rng::new(29);
+    // (n, h, w, c, wi, k): blocks of pixels that do not divide the image, taps off the ends.
+    for &(n, h, w, c, wi, k) in &[
+        (1, 3, 50, 4, 9, 5),
+        (2, 2, 70, 1, 17, 9),
+        (1, 1, 3, 3, 2, 1),
+    ] {
+        let p = n * h * w;
+        let input = rng.tensor(&[p, c, wi]);
+        let xs = Tensor::from_fn(&[p, k], |i| match i % 11 {
+            0 => -1.0,
+            1 => wi as f32,
+            2 => f32::NAN,
+            _ => rng.uniform() * (wi as f32 + 2.0) - 1.5,
+        });
+        let ch0 = 2;
+        let ct = ch0 + c * k + 3;
+        let mut out = nan_poisoned(&[n, ct, h, w]);
+        k::grid_sample_1d_to_nchw(&input, &xs, &mut out, ch0).unwrap();
+        let want = k::grid_sample_1d(&input, &xs)
+            .unwrap()
+            .reshape(&[n, h, w, c * k])
+            .unwrap();
+        let want = ops::permute(&want, &[0, 3, 1, 2]).unwrap();
+        let got = ops::narrow(&out, 1, ch0, c * k).unwrap();
+        for (i, (a, e)) in got.data().iter().zip(want.data()).enumerate() {
+            assert!(
+                a.to_bits() == e.to_bits(),
+                "{n}x{h}x{w} c{c} k{k} [{i}]: {a} vs {e}"
+            );
+        }
+        let rest = ops::cat(
+            &[
+                &ops::narrow(&out, 1, 0, ch0).unwrap(),
+                &ops::narrow(&out, 1, ch0 + c * k, 3).unwrap(),
+            ],
+            1,
+        )
+        .unwrap();
+        assert!(
+            rest.data().iter().all(|v| v.is_nan()),
+            "wrote outside its channels"
+        );
+    }
+    let input = rng.tensor(&[6, 2, 5]);
+    let xs = rng.tensor(&[6, 3]);
+    assert!(k::grid_sample_1d_to_nchw(&input, &xs, &mut Tensor::zeros(&[1, 6, 2, 3]), 1).is_err());
+    assert!(k::grid_sample_1d_to_nchw(&input, &xs, &mut Tensor::zeros(&[1, 6, 2, 2]), 0).is_err());
+}
+
 #[test]
 fn grid_sample_1d_fast_is_the_reference_bit_for_bit() {
     let mut rng = Rng::new(17);

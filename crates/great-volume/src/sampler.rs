@@ -1,4 +1,4 @@
-use great_kernels::{grid_sample_1d, matmul};
+use great_kernels::{grid_sample_1d_to_nchw, matmul};
 use great_tensor::{ops, Result, Tensor, TensorError};
 use rayon::prelude::*;
 
@@ -116,7 +116,7 @@ impl CombinedVolumeSampler {
         let r = self.radius as f32;
         let per_level = (self.channels + 1) * taps;
         let total = self.out_channels();
-        let mut pixel_major = vec![0f32; p * total];
+        let mut out = Tensor::zeros(&[b, total, h, w]);
         for (lvl, (g, l)) in self.global.iter().zip(&self.local).enumerate() {
             let s = (1u32 << lvl) as f32;
             let (mut gx, mut lx) = (vec![0f32; p * taps], vec![0f32; p * taps]);
@@ -132,21 +132,13 @@ impl CombinedVolumeSampler {
                         l[t] = x / s - dv / s + dx;
                     }
                 });
-            let gs = grid_sample_1d(g, &Tensor::new(&[p, taps], gx)?)?; // [P, C, taps]
-            let ls = grid_sample_1d(l, &Tensor::new(&[p, taps], lx)?)?; // [P, 1, taps]
-            let gc = self.channels * taps;
-            pixel_major
-                .par_chunks_mut(total)
-                .enumerate()
-                .for_each(|(pi, row)| {
-                    let base = lvl * per_level;
-                    row[base..base + gc].copy_from_slice(&gs.data()[pi * gc..(pi + 1) * gc]);
-                    row[base + gc..base + per_level]
-                        .copy_from_slice(&ls.data()[pi * taps..(pi + 1) * taps]);
-                });
+            // Straight into the output's channels: global C x taps, then local taps.
+            let base = lvl * per_level;
+            grid_sample_1d_to_nchw(g, &Tensor::new(&[p, taps], gx)?, &mut out, base)?;
+            let at = base + self.channels * taps;
+            grid_sample_1d_to_nchw(l, &Tensor::new(&[p, taps], lx)?, &mut out, at)?;
         }
-        let t = Tensor::new(&[b, h, w, total], pixel_major)?;
-        ops::permute(&t, &[0, 3, 1, 2])
+        Ok(out)
     }
 }
 
@@ -214,7 +206,7 @@ impl CorrPyramid {
         let taps = 2 * self.radius + 1;
         let r = self.radius as f32;
         let total = self.out_channels();
-        let mut pixel_major = vec![0f32; p * total];
+        let mut out = Tensor::zeros(&[b, total, h, w]);
         for (lvl, vol) in self.levels[..self.num_levels].iter().enumerate() {
             let s = (1u32 << lvl) as f32;
             let mut xs = vec![0f32; p * taps];
@@ -225,13 +217,8 @@ impl CorrPyramid {
                         *v = (t as f32 - r) + x / s;
                     }
                 });
-            let sampled = grid_sample_1d(vol, &Tensor::new(&[p, taps], xs)?)?; // [P, 1, taps]
-            pixel_major
-                .par_chunks_mut(total)
-                .zip(sampled.data().par_chunks(taps))
-                .for_each(|(row, s)| row[lvl * taps..(lvl + 1) * taps].copy_from_slice(s));
+            grid_sample_1d_to_nchw(vol, &Tensor::new(&[p, taps], xs)?, &mut out, lvl * taps)?;
         }
-        let t = Tensor::new(&[b, h, w, total], pixel_major)?;
-        ops::permute(&t, &[0, 3, 1, 2])
+        Ok(out)
     }
 }
