@@ -124,9 +124,9 @@ fn plane_body(p: &Plane<'_>, op: &mut [f32]) {
         for (xo, o) in orow.iter_mut().enumerate().skip(x0) {
             let mut a = 0.0f32;
             for b in 0..p.kh {
-                let row = &p.x[(y + b) * p.wid + xo..];
-                for e in 0..p.kw {
-                    a += row[e] * p.k[b * p.kw + e];
+                let row = &p.x[(y + b) * p.wid + xo..][..p.kw];
+                for (&v, &wv) in row.iter().zip(&p.k[b * p.kw..(b + 1) * p.kw]) {
+                    a += v * wv;
                 }
             }
             *o = match p.bias {
