@@ -238,6 +238,7 @@ fn main() {
     );
 
     conv2d_case("conv2d_3x3_128_gru", 128, 128, h4, w4, 3, 1, 3);
+    conv2d_case("conv2d_3x3_256_1_head", 256, 1, h4, w4, 3, 1, 5);
     conv2d_case("conv2d_3x3_384_128_gru", 384, 128, h4, w4, 3, 1, 2);
     conv2d_case("conv2d_7x7_3_64_stem", 3, 64, 384 / q, 1248 / q, 7, 1, 2);
     conv3d_case("conv3d_3x3x3_8_8", 8, 8, 48 / q, h4, w4, 1, 2, true);

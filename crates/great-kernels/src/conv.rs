@@ -19,6 +19,9 @@ pub enum ConvStrategy {
     /// groups == C == O on a 2-D input: a direct loop per channel plane (im2col would
     /// spend more time copying than the 1-row GEMMs spend computing).
     Depthwise,
+    /// One or two output channels, stride 1, 2-D: every output's taps summed in registers
+    /// (im2col's patch matrix would be nine times the input for a one-row GEMM).
+    FewOutputs,
     /// Patch matrix per output tile, then GEMM with the weights of the group.
     Im2colGemm,
     /// 3x3, stride 1, padding 1, one group, >= 16 channels each way: Winograd F(4x4, 3x3)
@@ -36,6 +39,8 @@ pub(crate) fn strategy(g: &ConvGeom) -> ConvStrategy {
         ConvStrategy::Pointwise
     } else if g.groups == g.c && g.groups == g.o && g.k[0] == 1 && g.i[0] == 1 {
         ConvStrategy::Depthwise
+    } else if crate::few_outputs::applies(g) {
+        ConvStrategy::FewOutputs
     } else if crate::winograd::applies(g) && winograd_enabled() {
         ConvStrategy::Winograd3x3
     } else {
@@ -55,6 +60,7 @@ pub(crate) fn conv_forward(
     match strategy(g) {
         ConvStrategy::Pointwise => pointwise(x, w, bias, g, out),
         ConvStrategy::Depthwise => crate::depthwise::depthwise(x, w, bias, g, out),
+        ConvStrategy::FewOutputs => crate::few_outputs::few_outputs(x, w, bias, g, out),
         ConvStrategy::Im2colGemm => im2col_gemm(x, w, bias, g, out),
         ConvStrategy::Winograd3x3 => {
             let u = crate::winograd::transform_weights(w, g.o, g.c);

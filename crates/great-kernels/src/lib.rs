@@ -25,6 +25,7 @@
 mod attention;
 mod conv;
 mod depthwise;
+mod few_outputs;
 mod gemm;
 mod geom;
 mod isa;

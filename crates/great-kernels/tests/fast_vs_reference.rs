@@ -86,6 +86,13 @@ fn conv2d_fast_matches_reference() {
         (3, 16, 5, 3, 17, 3, 3, (1, 1), (1, 1), 1, 1, false),
         (1, 33, 12, 17, 70, 3, 3, (1, 1), (1, 1), 1, 1, true),
         (1, 64, 40, 70, 64, 3, 3, (1, 1), (1, 1), 1, 1, true),
+        // One or two output channels (the disparity / flow heads): the few-outputs path,
+        // padded and unpadded, a 1-pixel-wide image; stride 2 and dilation 2 stay im2col.
+        (2, 40, 9, 70, 1, 3, 3, (1, 1), (1, 1), 1, 1, true),
+        (1, 17, 6, 33, 2, 5, 3, (1, 1), (2, 0), 1, 1, false),
+        (1, 5, 4, 1, 2, 3, 3, (1, 1), (1, 1), 1, 1, true),
+        (1, 6, 9, 12, 1, 3, 3, (2, 2), (1, 1), 1, 1, true),
+        (1, 6, 9, 12, 2, 3, 3, (1, 1), (2, 2), 2, 1, true),
     ];
     for (i, &(n, c, h, w, o, kh, kw, s, p, d, g, b)) in cases.iter().enumerate() {
         let x = rng.tensor(&[n, c, h, w]);
@@ -101,6 +108,8 @@ fn conv2d_fast_matches_reference() {
             k::ConvStrategy::Depthwise
         } else if (kh, kw, s, p, g) == (1, 1, (1, 1), (0, 0), 1) {
             k::ConvStrategy::Pointwise
+        } else if o <= 2 && s == (1, 1) && d == 1 && g == 1 {
+            k::ConvStrategy::FewOutputs
         } else if (kh, kw, s, p, d, g) == (3, 3, (1, 1), (1, 1), 1, 1) && c >= 16 && o >= 16 {
             k::ConvStrategy::Winograd3x3
         } else {

@@ -1,0 +1,235 @@
+//! 2-D convolutions with one or two output channels (the disparity / flow heads' last
+//! 3x3 conv, 256 -> 1 or 2, every GRU iteration): im2col built a [C * 9, pixels] patch
+//! matrix for a GEMM with one row. Here each output row accumulates every tap of every
+//! channel as a shifted, scaled input row, reading the input in place.
+//!
+//! Every output is the sum over its in-range taps in (channel, kernel row, kernel column)
+//! order from +0, then the bias: one fixed order whatever the thread count, no FMA, so
+//! every kernel level gives the same bits.
+
+use crate::gemm::SendPtr;
+use crate::geom::ConvGeom;
+use crate::isa::Isa;
+use rayon::prelude::*;
+
+/// Up to this many output channels take this path.
+pub(crate) const MAX_OUTPUTS: usize = 2;
+
+/// Whether [`few_outputs`] computes this convolution.
+pub(crate) fn applies(g: &ConvGeom) -> bool {
+    (1..=MAX_OUTPUTS).contains(&g.o)
+        && g.groups == 1
+        && g.i[0] == 1
+        && g.k[0] == 1
+        && g.stride == [1, 1, 1]
+        && g.dil == [1, 1, 1]
+        && g.pad[0] == 0
+}
+
+pub(crate) fn few_outputs(
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    g: &ConvGeom,
+    out: &mut [f32],
+) {
+    few_outputs_at(Isa::current(), x, w, bias, g, out)
+}
+
+pub(crate) fn few_outputs_at(
+    isa: Isa,
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    g: &ConvGeom,
+    out: &mut [f32],
+) {
+    debug_assert!(applies(g));
+    let rows = g.n * g.out[1];
+    let dst = SendPtr(out.as_mut_ptr());
+    (0..rows).into_par_iter().for_each(|item| {
+        let (n, y) = (item / g.out[1], item % g.out[1]);
+        let r = Row {
+            x,
+            w,
+            bias,
+            g,
+            n,
+            y,
+        };
+        // SAFETY: the level is one the CPU has; row y of image n of every output channel
+        // belongs to this item alone, inside `out` ([N, O, OH, OW]).
+        unsafe {
+            match (isa.min(Isa::detected()), g.o) {
+                #[cfg(target_arch = "x86_64")]
+                (Isa::Avx512, 1) => x86::avx512_1(&r, dst),
+                #[cfg(target_arch = "x86_64")]
+                (Isa::Avx512, _) => x86::avx512_2(&r, dst),
+                #[cfg(target_arch = "x86_64")]
+                (Isa::Avx2Fma, 1) => x86::avx2_1(&r, dst),
+                #[cfg(target_arch = "x86_64")]
+                (Isa::Avx2Fma, _) => x86::avx2_2(&r, dst),
+                (_, 1) => row_body::<1>(&r, dst),
+                _ => row_body::<2>(&r, dst),
+            }
+        }
+    });
+}
+
+/// One output row: image n, row y.
+pub(crate) struct Row<'a> {
+    x: &'a [f32],
+    w: &'a [f32],
+    bias: Option<&'a [f32]>,
+    g: &'a ConvGeom,
+    n: usize,
+    y: usize,
+}
+
+/// # Safety
+/// `dst` is the [N, O, OH, OW] output with O == `O`; row (n, ., y) is the caller's alone.
+#[inline(always)]
+unsafe fn row_body<const O: usize>(r: &Row<'_>, dst: SendPtr<f32>) {
+    let g = r.g;
+    let ([_, ih, iw], [_, kh, kw], [_, oh, ow]) = (g.i, g.k, g.out);
+    let (ph, pw) = (g.pad[1], g.pad[2]);
+    let (c, plane) = (g.c, ih * iw);
+    let xs = &r.x[r.n * c * plane..(r.n + 1) * c * plane];
+    // The output row's accumulators stay in L1 while the input rows stream through once
+    // per kernel row, in address order (reading a 32-output block's taps from all 256
+    // channel planes at once was bound by memory latency).
+    let mut acc = vec![0.0f32; O * ow];
+    for ci in 0..c {
+        let xc = &xs[ci * plane..(ci + 1) * plane];
+        for b in 0..kh {
+            let Some(yi) = (r.y + b).checked_sub(ph).filter(|&yi| yi < ih) else {
+                continue;
+            };
+            let row = &xc[yi * iw..(yi + 1) * iw];
+            for e in 0..kw {
+                // Outputs x with 0 <= x + e - pw < iw.
+                let lo = pw.saturating_sub(e).min(ow);
+                let hi = (iw + pw).saturating_sub(e).min(ow).max(lo);
+                if lo == hi {
+                    continue;
+                }
+                let src = &row[lo + e - pw..hi + e - pw];
+                for (oc, a) in acc.chunks_exact_mut(ow).enumerate() {
+                    let wv = r.w[((oc * c + ci) * kh + b) * kw + e];
+                    for (s, &v) in a[lo..hi].iter_mut().zip(src) {
+                        *s += v * wv;
+                    }
+                }
+            }
+        }
+    }
+    for (oc, a) in acc.chunks_exact(ow).enumerate() {
+        let bv = r.bias.map_or(0.0, |b| b[oc]);
+        // SAFETY: (n, oc, y, 0 .. ow) is inside the output and this row's.
+        let o = unsafe {
+            std::slice::from_raw_parts_mut(dst.get().add(((r.n * O + oc) * oh + r.y) * ow), ow)
+        };
+        o.iter_mut().zip(a).for_each(|(o, &v)| *o = v + bv);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::{row_body, Row};
+    use crate::gemm::SendPtr;
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn avx2_1(r: &Row<'_>, dst: SendPtr<f32>) {
+        row_body::<1>(r, dst)
+    }
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn avx2_2(r: &Row<'_>, dst: SendPtr<f32>) {
+        row_body::<2>(r, dst)
+    }
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn avx512_1(r: &Row<'_>, dst: SendPtr<f32>) {
+        row_body::<1>(r, dst)
+    }
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn avx512_2(r: &Row<'_>, dst: SendPtr<f32>) {
+        row_body::<2>(r, dst)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geom::conv2d_geom;
+    use crate::Conv2dParams;
+    use great_tensor::testing::Rng;
+
+    /// Each output against its sum in float64 (taps in range only), at every level; the
+    /// levels give the same bits (same order, no FMA), border and interior alike.
+    #[test]
+    fn few_outputs_match_float64_at_every_level() {
+        let mut rng = Rng::new(37);
+        // (n, c, h, w, o, kh, kw, ph, pw, bias)
+        for &(n, c, h, w, o, kh, kw, ph, pw, bias) in &[
+            (1, 37, 5, 80, 1, 3, 3, 1, 1, true),
+            (2, 16, 4, 45, 2, 3, 3, 1, 1, false),
+            (1, 3, 6, 100, 2, 5, 3, 2, 0, true),
+            (1, 5, 3, 7, 1, 3, 3, 1, 1, true),
+            (1, 4, 2, 40, 1, 1, 1, 0, 0, false),
+        ] {
+            let x = rng.tensor(&[n, c, h, w]);
+            let wt = rng.tensor(&[o, c, kh, kw]);
+            let b: Vec<f32> = (0..o).map(|_| rng.uniform()).collect();
+            let b = bias.then_some(&b[..]);
+            let p = Conv2dParams::hw((1, 1), (ph, pw));
+            let g = conv2d_geom(&x, &wt, b, &p).unwrap();
+            assert!(applies(&g));
+            let (oh, ow) = (g.out[1], g.out[2]);
+            let mut first: Option<Vec<f32>> = None;
+            for isa in Isa::available() {
+                let mut got = vec![f32::NAN; n * o * oh * ow];
+                few_outputs_at(isa, x.data(), wt.data(), b, &g, &mut got);
+                for (i, &v) in got.iter().enumerate() {
+                    let (xo, y, oc, nn) = (
+                        i % ow,
+                        (i / ow) % oh,
+                        (i / (ow * oh)) % o,
+                        i / (ow * oh * o),
+                    );
+                    let (mut want, mut mag) = (b.map_or(0.0, |b| b[oc] as f64), 0.0f64);
+                    for ci in 0..c {
+                        for bb in 0..kh {
+                            for e in 0..kw {
+                                let (yi, xi) = (
+                                    (y + bb) as isize - ph as isize,
+                                    (xo + e) as isize - pw as isize,
+                                );
+                                if yi < 0 || xi < 0 || yi >= h as isize || xi >= w as isize {
+                                    continue;
+                                }
+                                let t = x.data()
+                                    [((nn * c + ci) * h + yi as usize) * w + xi as usize]
+                                    as f64
+                                    * wt.data()[((oc * c + ci) * kh + bb) * kw + e] as f64;
+                                want += t;
+                                mag += t.abs();
+                            }
+                        }
+                    }
+                    // One rounding per term of the sequential sum, relative to the terms' size.
+                    let tol = (c * kh * kw + 1) as f64 * f32::EPSILON as f64 * (mag + 1.0);
+                    assert!(
+                        (v as f64 - want).abs() <= tol,
+                        "{isa:?} case c{c} o{o} [{i}]: {v} vs {want}"
+                    );
+                }
+                match &first {
+                    None => first = Some(got),
+                    Some(f) => assert!(
+                        f.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits()),
+                        "{isa:?}: bits differ from the portable level"
+                    ),
+                }
+            }
+        }
+    }
+}
