@@ -580,3 +580,104 @@ fn strided_layer_norm_is_the_contiguous_one() {
         }
     }
 }
+
+/// Bilinear (align_corners) resizing gives the bits of the per-output blend
+/// hy * (hx * a + lx * b) + ly * (hx * c + lx * d), up and down.
+#[test]
+fn bilinear_is_the_per_output_blend() {
+    let mut rng = great_tensor::testing::Rng::new(19);
+    for (h, w, oh, ow) in [(5, 7, 11, 13), (12, 40, 5, 9), (1, 6, 3, 6), (4, 1, 4, 3)] {
+        let x = rng.tensor(&[2, 3, h, w]);
+        let y = ops::interpolate_bilinear_ac(&x, oh, ow).unwrap();
+        let taps = |n: usize, m: usize, o: usize| {
+            let src = if m > 1 {
+                (n - 1) as f64 / (m - 1) as f64 * o as f64
+            } else {
+                0.0
+            };
+            let i0 = (src.floor() as usize).min(n - 1);
+            (
+                i0,
+                if i0 < n - 1 { i0 + 1 } else { i0 },
+                (src - i0 as f64) as f32,
+            )
+        };
+        for p in 0..6 {
+            let s = &x.data()[p * h * w..(p + 1) * h * w];
+            for oy in 0..oh {
+                let (y0, y1, ly) = taps(h, oh, oy);
+                for ox in 0..ow {
+                    let (x0, x1, lx) = taps(w, ow, ox);
+                    let (hy, hx) = (1.0 - ly, 1.0 - lx);
+                    let want = hy * (hx * s[y0 * w + x0] + lx * s[y0 * w + x1])
+                        + ly * (hx * s[y1 * w + x0] + lx * s[y1 * w + x1]);
+                    let got = y.data()[(p * oh + oy) * ow + ox];
+                    assert_eq!(
+                        got.to_bits(),
+                        want.to_bits(),
+                        "{h}x{w} -> {oh}x{ow} at {p},{oy},{ox}"
+                    );
+                }
+            }
+        }
+    }
+}
+
+/// avg_pool2d gives the bits of a loop per output summing its window row by row, left to
+/// right, over kernels, strides, paddings and both count_include_pad settings.
+#[test]
+fn avg_pool_is_the_per_output_window_sum() {
+    let mut rng = great_tensor::testing::Rng::new(41);
+    for (h, w, k, s, pad, incl) in [
+        (9, 13, 3, 2, 1, true),
+        (8, 12, 3, 2, 1, false),
+        (7, 10, 2, 1, 1, true),
+        (6, 5, 3, 1, 0, true),
+        (5, 9, 4, 3, 2, false),
+        (4, 2, 3, 2, 1, true),
+        (3, 1, 2, 2, 1, false),
+    ] {
+        let x = rng.tensor(&[1, 2, h, w]);
+        let p = Pool2d {
+            kernel: (k, k),
+            stride: (s, s),
+            padding: (pad, pad),
+            count_include_pad: incl,
+        };
+        let y = ops::avg_pool2d(&x, p).unwrap();
+        let (oh, ow) = (y.shape()[2], y.shape()[3]);
+        for pl in 0..2 {
+            let src = &x.data()[pl * h * w..(pl + 1) * h * w];
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let (y0, x0) = (
+                        (oy * s) as isize - pad as isize,
+                        (ox * s) as isize - pad as isize,
+                    );
+                    let y1 = (y0 + k as isize).min((h + pad) as isize);
+                    let x1 = (x0 + k as isize).min((w + pad) as isize);
+                    let (cy0, cy1) = (y0.max(0) as usize, (y1 as usize).min(h));
+                    let (cx0, cx1) = (x0.max(0) as usize, (x1 as usize).min(w));
+                    let mut sum = 0.0f32;
+                    for yy in cy0..cy1 {
+                        for xx in cx0..cx1 {
+                            sum += src[yy * w + xx];
+                        }
+                    }
+                    let div = if incl {
+                        (y1 - y0) * (x1 - x0)
+                    } else {
+                        ((cy1 - cy0) * (cx1 - cx0)) as isize
+                    };
+                    let want = sum / div as f32;
+                    let got = y.data()[(pl * oh + oy) * ow + ox];
+                    assert_eq!(
+                        got.to_bits(),
+                        want.to_bits(),
+                        "{h}x{w} k{k} s{s} p{pad} at {pl},{oy},{ox}"
+                    );
+                }
+            }
+        }
+    }
+}

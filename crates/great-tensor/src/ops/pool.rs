@@ -41,6 +41,19 @@ pub fn avg_pool2d(x: &Tensor, p: Pool2d) -> Result<Tensor> {
     let ow = Pool2d::out_len("avg_pool2d", w, p.kernel.1, p.stride.1, p.padding.1)?;
     let mut out = Tensor::zeros(&[n, c, oh, ow]);
     let src = x.data();
+    // Per output column: the padded window [x0, x1) and its clipped part [cx0, cx1).
+    let cols: Vec<(isize, isize, usize, usize)> = (0..ow)
+        .map(|ox| {
+            let x0 = (ox * p.stride.1) as isize - p.padding.1 as isize;
+            let x1 = (x0 + p.kernel.1 as isize).min((w + p.padding.1) as isize);
+            (x0, x1, x0.max(0) as usize, (x1.max(0) as usize).min(w))
+        })
+        .collect();
+    // Outputs whose whole window lies inside the row: x0 >= 0 and x0 + kernel <= w.
+    let inside =
+        |&(x0, _, _, _): &(isize, isize, usize, usize)| x0 >= 0 && x0 as usize + p.kernel.1 <= w;
+    let lo = cols.iter().position(inside).unwrap_or(ow);
+    let hi = lo + cols[lo..].iter().take_while(|c| inside(c)).count();
     out.data_mut()
         .par_chunks_mut(oh * ow)
         .enumerate()
@@ -49,24 +62,48 @@ pub fn avg_pool2d(x: &Tensor, p: Pool2d) -> Result<Tensor> {
             for oy in 0..oh {
                 let y0 = (oy * p.stride.0) as isize - p.padding.0 as isize;
                 let y1 = (y0 + p.kernel.0 as isize).min((h + p.padding.0) as isize);
-                for ox in 0..ow {
-                    let x0 = (ox * p.stride.1) as isize - p.padding.1 as isize;
-                    let x1 = (x0 + p.kernel.1 as isize).min((w + p.padding.1) as isize);
-                    let padded_count = ((y1 - y0) * (x1 - x0)) as f32;
-                    let (cy0, cy1) = (y0.max(0) as usize, (y1 as usize).min(h));
-                    let (cx0, cx1) = (x0.max(0) as usize, (x1 as usize).min(w));
-                    let mut sum = 0.0f32;
-                    for yy in cy0..cy1 {
-                        for xx in cx0..cx1 {
-                            sum += s[yy * w + xx];
+                let (cy0, cy1) = (y0.max(0) as usize, (y1.max(0) as usize).min(h));
+                let row = &mut dst[oy * ow..(oy + 1) * ow];
+                row.fill(0.0);
+                // Each output's window summed row by row, left to right (the order of a
+                // loop per output), with the loop over outputs innermost.
+                for yy in cy0..cy1 {
+                    let srow = &s[yy * w..(yy + 1) * w];
+                    for dx in 0..p.kernel.1 {
+                        // Inside [lo, hi) every window lies in the row (no checks; stride 2,
+                        // pool2x's, spelled out so the strided reads vectorise).
+                        let (head, rest) = row.split_at_mut(lo);
+                        let (mid, tail) = rest.split_at_mut(hi - lo);
+                        let off = lo * p.stride.1 + dx - p.padding.1;
+                        if p.stride.1 == 2 && !mid.is_empty() {
+                            let src = &srow[off..off + 2 * mid.len() - 1];
+                            for (i, sum) in mid.iter_mut().enumerate() {
+                                *sum += src[2 * i];
+                            }
+                        } else {
+                            for (i, sum) in mid.iter_mut().enumerate() {
+                                *sum += srow[off + i * p.stride.1];
+                            }
+                        }
+                        let edges = head
+                            .iter_mut()
+                            .zip(&cols)
+                            .chain(tail.iter_mut().zip(&cols[hi..]));
+                        for (sum, &(x0, _, cx0, cx1)) in edges {
+                            let xx = x0 + dx as isize;
+                            if xx >= cx0 as isize && xx < cx1 as isize {
+                                *sum += srow[xx as usize];
+                            }
                         }
                     }
+                }
+                for (v, &(x0, x1, cx0, cx1)) in row.iter_mut().zip(&cols) {
                     let div = if p.count_include_pad {
-                        padded_count
+                        ((y1 - y0) * (x1 - x0)) as f32
                     } else {
                         ((cy1 - cy0) * (cx1 - cx0)) as f32
                     };
-                    dst[oy * ow + ox] = sum / div;
+                    *v /= div;
                 }
             }
         });

@@ -86,18 +86,34 @@ pub fn interpolate_bilinear_ac(x: &Tensor, oh: usize, ow: usize) -> Result<Tenso
     let (h, w, _planes, shape) = plane_dims("interpolate_bilinear", x, oh, ow)?;
     let ty = ac_taps(h, oh);
     let tx = ac_taps(w, ow);
+    // Source rows some output row reads (all of them when upsampling).
+    let mut needed = vec![false; h];
+    for &(y0, y1, _) in &ty {
+        needed[y0] = true;
+        needed[y1] = true;
+    }
     let mut out = Tensor::zeros(&shape);
     out.data_mut()
         .par_chunks_mut(oh * ow)
         .enumerate()
-        .for_each(|(p, dst)| {
+        .for_each_init(Vec::new, |rows, (p, dst)| {
             let s = &x.data()[p * h * w..(p + 1) * h * w];
+            // Each source row's horizontal blend once (every output row reads two of
+            // them), then the vertical blend of two rows, which vectorises: the same
+            // operations as blending per output, so the same bits.
+            rows.clear();
+            rows.resize(h * ow, 0.0);
+            for y in (0..h).filter(|&y| needed[y]) {
+                let r = &s[y * w..(y + 1) * w];
+                for (d, &(x0, x1, lx)) in rows[y * ow..(y + 1) * ow].iter_mut().zip(&tx) {
+                    *d = (1.0 - lx) * r[x0] + lx * r[x1];
+                }
+            }
             for (oy, &(y0, y1, ly)) in ty.iter().enumerate() {
                 let hy = 1.0 - ly;
-                for (ox, &(x0, x1, lx)) in tx.iter().enumerate() {
-                    let hx = 1.0 - lx;
-                    dst[oy * ow + ox] = hy * (hx * s[y0 * w + x0] + lx * s[y0 * w + x1])
-                        + ly * (hx * s[y1 * w + x0] + lx * s[y1 * w + x1]);
+                let (a, b) = (&rows[y0 * ow..(y0 + 1) * ow], &rows[y1 * ow..(y1 + 1) * ow]);
+                for ((d, &u), &v) in dst[oy * ow..(oy + 1) * ow].iter_mut().zip(a).zip(b) {
+                    *d = hy * u + ly * v;
                 }
             }
         });
