@@ -101,8 +101,14 @@ pub(crate) struct Plane<'a> {
 fn plane_body(p: &Plane<'_>, op: &mut [f32]) {
     for y in 0..p.oh {
         let orow = &mut op[y * p.ow..(y + 1) * p.ow];
-        let mut x0 = 0;
-        while x0 + COLS <= p.ow {
+        // Blocks of COLS; the last one ends at the row's end, overlapping the one before
+        // (those outputs are recomputed in the same order: the same values). Only a row
+        // narrower than a block takes the scalar loop.
+        let blocks = p.ow / COLS;
+        let last = (blocks > 0 && p.ow % COLS != 0).then(|| p.ow - COLS);
+        let x0s = (0..blocks).map(|i| i * COLS).chain(last);
+        let scalar_from = if blocks > 0 { p.ow } else { 0 };
+        for x0 in x0s {
             let mut acc = [0.0f32; COLS];
             for b in 0..p.kh {
                 let row = &p.x[(y + b) * p.wid + x0..];
@@ -119,9 +125,8 @@ fn plane_body(p: &Plane<'_>, op: &mut [f32]) {
                 Some(bv) => dst.iter_mut().zip(&acc).for_each(|(d, &a)| *d = a + bv),
                 None => dst.copy_from_slice(&acc),
             }
-            x0 += COLS;
         }
-        for (xo, o) in orow.iter_mut().enumerate().skip(x0) {
+        for (xo, o) in orow.iter_mut().enumerate().skip(scalar_from) {
             let mut a = 0.0f32;
             for b in 0..p.kh {
                 let row = &p.x[(y + b) * p.wid + xo..][..p.kw];
