@@ -78,10 +78,9 @@ impl ConvGru {
         };
         let rh = gru_gates(&mut zr, czr, h)?;
         let rhx: Vec<&Tensor> = std::iter::once(&rh).chain(inputs.iter().copied()).collect();
-        let q = self.convq.forward_cat(&rhx)?;
-        let mut out = h.clone();
-        gru_combine(&mut out, &zr, &q, cq)?;
-        Ok(out)
+        let mut q = self.convq.forward_cat(&rhx)?;
+        gru_combine(&mut q, &zr, h, cq)?;
+        Ok(q)
     }
 }
 

@@ -70,38 +70,38 @@ pub fn gru_gates(zr: &mut Tensor, ctx: Option<(&Tensor, &Tensor)>, h: &Tensor) -
     Ok(rh)
 }
 
-/// ConvGRU output in place: `q = tanh(q_pre + cq)` (`tanh(q_pre)` without context),
-/// `h = (1 - z) * h + z * q` (evaluated in that order, as the reference does), z the first
-/// half of `zr`.
-pub fn gru_combine(h: &mut Tensor, zr: &Tensor, q_pre: &Tensor, cq: Option<&Tensor>) -> Result<()> {
+/// ConvGRU output, written over the convq output: `q = tanh(q + cq)` (`tanh(q)` without
+/// context), then `q = (1 - z) * h + z * q` (evaluated in that order, as the reference
+/// does), z the first half of `zr`. `q` becomes the new hidden state (no copy of `h`).
+pub fn gru_combine(q: &mut Tensor, zr: &Tensor, h: &Tensor, cq: Option<&Tensor>) -> Result<()> {
     let (_, block) = match cq {
-        Some(cq) => check("gru_combine", zr, &[h, q_pre, cq])?,
-        None => check("gru_combine", zr, &[h, q_pre])?,
+        Some(cq) => check("gru_combine", zr, &[h, &*q, cq])?,
+        None => check("gru_combine", zr, &[h, &*q])?,
     };
-    for (b, (h, g)) in h
+    for (b, (q, g)) in q
         .data_mut()
         .chunks_mut(block)
         .zip(zr.data().chunks(2 * block))
         .enumerate()
     {
         let z = &g[..block];
-        h.par_chunks_mut(PIECE)
+        q.par_chunks_mut(PIECE)
             .zip(z.par_chunks(PIECE))
             .enumerate()
-            .for_each(|(p, (h, z))| {
+            .for_each(|(p, (q, z))| {
                 let at = b * block + p * PIECE;
-                let span = at..at + h.len();
-                let q = &q_pre.data()[span.clone()];
+                let span = at..at + q.len();
+                let h = &h.data()[span.clone()];
                 let c = cq.map(|cq| &cq.data()[span]);
                 // tanh in pieces that stay in L1 between the two loops.
                 let mut qq = [0f32; 512];
-                for s in (0..h.len()).step_by(qq.len()) {
-                    let e = (s + qq.len()).min(h.len());
+                for s in (0..q.len()).step_by(qq.len()) {
+                    let e = (s + qq.len()).min(q.len());
                     let qq = &mut qq[..e - s];
                     vmath::tanh_add(qq, &q[s..e], c.map(|c| &c[s..e]));
-                    let (h, z) = (&mut h[s..e], &z[s..e]);
+                    let (out, h, z) = (&mut q[s..e], &h[s..e], &z[s..e]);
                     for i in 0..qq.len() {
-                        h[i] = (1.0 - z[i]) * h[i] + z[i] * qq[i];
+                        out[i] = (1.0 - z[i]) * h[i] + z[i] * qq[i];
                     }
                 }
             });
