@@ -105,7 +105,7 @@ fn plane_body(p: &Plane<'_>, op: &mut [f32]) {
         // (those outputs are recomputed in the same order: the same values). Only a row
         // narrower than a block takes the scalar loop.
         let blocks = p.ow / COLS;
-        let last = (blocks > 0 && p.ow % COLS != 0).then(|| p.ow - COLS);
+        let last = (blocks > 0 && !p.ow.is_multiple_of(COLS)).then(|| p.ow - COLS);
         let x0s = (0..blocks).map(|i| i * COLS).chain(last);
         let scalar_from = if blocks > 0 { p.ow } else { 0 };
         for x0 in x0s {
