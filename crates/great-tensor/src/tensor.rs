@@ -5,10 +5,58 @@ use ndarray::{ArrayViewD, ArrayViewMutD, IxDyn};
 ///
 /// The shape is owned by the tensor and always matches the buffer length; the only way
 /// to build one from outside data is [`Tensor::new`], which checks that.
-#[derive(Clone, PartialEq)]
+#[derive(PartialEq)]
 pub struct Tensor {
     shape: Vec<usize>,
     data: Vec<f32>,
+}
+
+impl Clone for Tensor {
+    /// Large tensors are copied by all threads (a clone was serial time, the pool idle).
+    fn clone(&self) -> Self {
+        Self {
+            shape: self.shape.clone(),
+            data: concat_segments(&[&self.data]),
+        }
+    }
+}
+
+/// From this many elements copies run on all threads.
+const PAR_COPY: usize = 1 << 18;
+/// Elements per parallel copy job.
+const COPY_PIECE: usize = 1 << 16;
+
+/// `segments` joined in order into one buffer; large totals are copied in parallel
+/// pieces (the result is the same bytes either way).
+pub(crate) fn concat_segments(segments: &[&[f32]]) -> Vec<f32> {
+    let total: usize = segments.iter().map(|s| s.len()).sum();
+    let mut v: Vec<f32> = Vec::with_capacity(total);
+    if total < PAR_COPY {
+        for s in segments {
+            v.extend_from_slice(s);
+        }
+        return v;
+    }
+    use rayon::prelude::*;
+    let mut jobs = Vec::with_capacity(total / COPY_PIECE + segments.len());
+    let mut rest = &mut v.spare_capacity_mut()[..total];
+    for s in segments {
+        for src in s.chunks(COPY_PIECE) {
+            let (dst, tail) = rest.split_at_mut(src.len());
+            jobs.push((dst, src));
+            rest = tail;
+        }
+    }
+    jobs.into_par_iter().for_each(|(dst, src)| {
+        // SAFETY: dst and src have the same length and do not overlap (dst is fresh
+        // capacity); MaybeUninit<f32> has f32's layout.
+        unsafe {
+            std::ptr::copy_nonoverlapping(src.as_ptr(), dst.as_mut_ptr().cast::<f32>(), src.len())
+        }
+    });
+    // SAFETY: the jobs wrote every element 0..total.
+    unsafe { v.set_len(total) };
+    v
 }
 
 impl std::fmt::Debug for Tensor {

@@ -681,3 +681,35 @@ fn avg_pool_is_the_per_output_window_sum() {
         }
     }
 }
+
+/// cat, narrow and clone of tensors large enough for the parallel copy put every element
+/// where the index arithmetic says (the small cases above take the serial copy).
+#[test]
+fn large_copies_are_exact() {
+    let a = Tensor::from_fn(&[2, 3, 200, 230], |i| i as f32);
+    let b = Tensor::from_fn(&[2, 1, 200, 230], |i| -(i as f32));
+    let c = ops::cat(&[&a, &b], 1).unwrap();
+    let plane = 200 * 230;
+    for (i, &v) in c.data().iter().enumerate() {
+        let (n, ch, p) = (i / (4 * plane), (i / plane) % 4, i % plane);
+        let want = if ch < 3 {
+            ((n * 3 + ch) * plane + p) as f32
+        } else {
+            -((n * plane + p) as f32)
+        };
+        assert_eq!(v, want, "cat element {i}");
+    }
+    let m = ops::narrow(&c, 1, 1, 3).unwrap();
+    let s = ops::split(&c, &[1, 3], 1).unwrap();
+    assert!(m == s[1]);
+    for (i, &v) in m.data().iter().enumerate() {
+        let (n, ch, p) = (i / (3 * plane), (i / plane) % 3, i % plane);
+        assert_eq!(
+            v.to_bits(),
+            c.data()[(n * 4 + ch + 1) * plane + p].to_bits(),
+            "narrow {i}"
+        );
+    }
+    let d = c.clone();
+    assert!(d == c && d.shape() == c.shape());
+}

@@ -119,9 +119,11 @@ impl CombinedVolumeSampler {
         let mut out = Tensor::zeros(&[b, total, h, w]);
         for (lvl, (g, l)) in self.global.iter().zip(&self.local).enumerate() {
             let s = (1u32 << lvl) as f32;
-            let (mut gx, mut lx) = (vec![0f32; p * taps], vec![0f32; p * taps]);
-            gx.par_chunks_mut(taps)
-                .zip(lx.par_chunks_mut(taps))
+            // Tensor::zeros fills on all threads (vec! would be calloc's serial memset).
+            let (mut gx, mut lx) = (Tensor::zeros(&[p, taps]), Tensor::zeros(&[p, taps]));
+            gx.data_mut()
+                .par_chunks_mut(taps)
+                .zip(lx.data_mut().par_chunks_mut(taps))
                 .zip(disp.data().par_iter())
                 .enumerate()
                 .for_each(|(i, ((g, l), &dv))| {
@@ -134,9 +136,9 @@ impl CombinedVolumeSampler {
                 });
             // Straight into the output's channels: global C x taps, then local taps.
             let base = lvl * per_level;
-            grid_sample_1d_to_nchw(g, &Tensor::new(&[p, taps], gx)?, &mut out, base)?;
+            grid_sample_1d_to_nchw(g, &gx, &mut out, base)?;
             let at = base + self.channels * taps;
-            grid_sample_1d_to_nchw(l, &Tensor::new(&[p, taps], lx)?, &mut out, at)?;
+            grid_sample_1d_to_nchw(l, &lx, &mut out, at)?;
         }
         Ok(out)
     }
@@ -209,15 +211,16 @@ impl CorrPyramid {
         let mut out = Tensor::zeros(&[b, total, h, w]);
         for (lvl, vol) in self.levels[..self.num_levels].iter().enumerate() {
             let s = (1u32 << lvl) as f32;
-            let mut xs = vec![0f32; p * taps];
-            xs.par_chunks_mut(taps)
+            let mut xs = Tensor::zeros(&[p, taps]);
+            xs.data_mut()
+                .par_chunks_mut(taps)
                 .zip(coords_x.data().par_iter())
                 .for_each(|(o, &x)| {
                     for (t, v) in o.iter_mut().enumerate() {
                         *v = (t as f32 - r) + x / s;
                     }
                 });
-            grid_sample_1d_to_nchw(vol, &Tensor::new(&[p, taps], xs)?, &mut out, lvl * taps)?;
+            grid_sample_1d_to_nchw(vol, &xs, &mut out, lvl * taps)?;
         }
         Ok(out)
     }

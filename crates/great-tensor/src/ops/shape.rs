@@ -158,14 +158,14 @@ pub fn cat(xs: &[&Tensor], axis: usize) -> Result<Tensor> {
     // Copy in blocks: outer = product of sizes before axis, inner block = axis*rest.
     let outer: usize = shape[..axis].iter().product();
     let rest: usize = shape[axis + 1..].iter().product();
-    let mut data = Vec::with_capacity(shape.iter().product());
+    let mut segments = Vec::with_capacity(outer * xs.len());
     for o in 0..outer {
         for x in xs {
             let blk = x.shape()[axis] * rest;
-            data.extend_from_slice(&x.data()[o * blk..(o + 1) * blk]);
+            segments.push(&x.data()[o * blk..(o + 1) * blk]);
         }
     }
-    Tensor::new(&shape, data)
+    Tensor::new(&shape, crate::tensor::concat_segments(&segments))
 }
 
 /// The slice `start..start+len` along `axis`, copied.
@@ -188,12 +188,13 @@ pub fn narrow(x: &Tensor, axis: usize, start: usize, len: usize) -> Result<Tenso
     let rest: usize = shape[axis + 1..].iter().product();
     let mut out_shape = shape.to_vec();
     out_shape[axis] = len;
-    let mut data = Vec::with_capacity(outer * len * rest);
-    for o in 0..outer {
-        let base = (o * size + start) * rest;
-        data.extend_from_slice(&x.data()[base..base + len * rest]);
-    }
-    Tensor::new(&out_shape, data)
+    let segments: Vec<&[f32]> = (0..outer)
+        .map(|o| {
+            let base = (o * size + start) * rest;
+            &x.data()[base..base + len * rest]
+        })
+        .collect();
+    Tensor::new(&out_shape, crate::tensor::concat_segments(&segments))
 }
 
 /// Splits along `axis` into pieces of the given sizes (`torch.split` with a list).
