@@ -192,19 +192,18 @@ pub(crate) fn transform_weights_for(
     o: usize,
     c: usize,
 ) -> WinogradWeights {
+    // On all threads: at load this was serial time (a GRU layer has ~10^5 kernels).
     let kk = tile.kk();
-    let mut u = vec![0f32; kk * o * c];
-    for oc in 0..o {
-        for ic in 0..c {
-            let t = transform_kernel(tile, &w[(oc * c + ic) * 9..(oc * c + ic + 1) * 9]);
-            for (k, &v) in t.iter().enumerate() {
-                u[(k * o + oc) * c + ic] = v;
-            }
-        }
-    }
-    let u = u
-        .chunks_exact(o * c)
-        .map(|uk| PackedMatrix::new(isa, uk, o, c))
+    let mut t = vec![0f32; o * c * kk];
+    t.par_chunks_mut(kk).enumerate().for_each(|(j, dst)| {
+        dst.copy_from_slice(&transform_kernel(tile, &w[j * 9..(j + 1) * 9]));
+    });
+    let u = (0..kk)
+        .into_par_iter()
+        .map(|k| {
+            let uk: Vec<f32> = (0..o * c).map(|j| t[j * kk + k]).collect();
+            PackedMatrix::new(isa, &uk, o, c)
+        })
         .collect();
     WinogradWeights { tile, u }
 }
