@@ -1,6 +1,7 @@
 //! `F.unfold` / `F.fold` for square kernels with zero padding.
 
 use crate::{Result, Tensor, TensorError};
+use rayon::prelude::*;
 
 fn out_len(op: &'static str, n: usize, k: usize, pad: usize, stride: usize) -> Result<usize> {
     if k == 0 || stride == 0 || n + 2 * pad < k {
@@ -21,14 +22,16 @@ pub fn unfold(x: &Tensor, k: usize, pad: usize, stride: usize) -> Result<Tensor>
     let l = oh * ow;
     let mut out = Tensor::zeros(&[n, c * k * k, l]);
     let src = x.data();
-    let dst = out.data_mut();
-    for b in 0..n {
-        for ch in 0..c {
-            let s = &src[(b * c + ch) * h * w..(b * c + ch + 1) * h * w];
+    // One (image, channel) plane per work item: its k*k rows of the output are its own.
+    out.data_mut()
+        .par_chunks_mut((k * k * l).max(1))
+        .enumerate()
+        .for_each(|(plane, rows)| {
+            let s = &src[plane * h * w..(plane + 1) * h * w];
             for ky in 0..k {
                 for kx in 0..k {
-                    let row = ((b * c + ch) * k + ky) * k + kx;
-                    let d = &mut dst[row * l..(row + 1) * l];
+                    let row = ky * k + kx;
+                    let d = &mut rows[row * l..(row + 1) * l];
                     for oy in 0..oh {
                         let iy = (oy * stride + ky) as isize - pad as isize;
                         if iy < 0 || iy >= h as isize {
@@ -43,8 +46,7 @@ pub fn unfold(x: &Tensor, k: usize, pad: usize, stride: usize) -> Result<Tensor>
                     }
                 }
             }
-        }
-    }
+        });
     Ok(out)
 }
 
@@ -80,13 +82,14 @@ pub fn fold(
     let c = ckk / (k * k);
     let mut out = Tensor::zeros(&[n, c, h, w]);
     let src = cols.data();
-    let dst = out.data_mut();
-    for b in 0..n {
-        for ch in 0..c {
-            let d = &mut dst[(b * c + ch) * h * w..(b * c + ch + 1) * h * w];
+    // One output plane per work item, summing its channel's k*k rows in the serial order.
+    out.data_mut()
+        .par_chunks_mut((h * w).max(1))
+        .enumerate()
+        .for_each(|(plane, d)| {
             for ky in 0..k {
                 for kx in 0..k {
-                    let row = ((b * c + ch) * k + ky) * k + kx;
+                    let row = (plane * k + ky) * k + kx;
                     let s = &src[row * l..(row + 1) * l];
                     for oy in 0..oh {
                         let iy = (oy * stride + ky) as isize - pad as isize;
@@ -102,7 +105,6 @@ pub fn fold(
                     }
                 }
             }
-        }
-    }
+        });
     Ok(out)
 }
