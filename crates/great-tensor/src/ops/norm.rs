@@ -74,19 +74,33 @@ pub fn instance_norm_(x: &mut Tensor, eps: f32) -> Result<()> {
     x.data_mut().par_chunks_mut(inner).for_each(|plane| {
         // Two-pass in f64 accumulators: planes are up to ~10^5 elements and a one-pass
         // f32 variance would lose digits the f64 reference keeps.
+        // The sums in 4 interleaved f64 lanes: a single running sum was bound by the add
+        // latency (one element per 4 cycles); f64 keeps the result the same to f32.
         let n = plane.len() as f64;
-        let mean = plane.iter().map(|&v| v as f64).sum::<f64>() / n;
-        let var = plane
-            .iter()
-            .map(|&v| (v as f64 - mean).powi(2))
-            .sum::<f64>()
-            / n;
+        let mean = lane_sum_f64(plane, |v| v) / n;
+        let var = lane_sum_f64(plane, |v| (v - mean) * (v - mean)) / n;
         let inv = 1.0 / (var + eps as f64).sqrt();
         plane
             .iter_mut()
             .for_each(|v| *v = ((*v as f64 - mean) * inv) as f32);
     });
     Ok(())
+}
+
+/// Sum of f(x) over `x` in f64, element i in lane i % 4, lanes added in a fixed tree.
+#[inline]
+fn lane_sum_f64(x: &[f32], f: impl Fn(f64) -> f64) -> f64 {
+    let mut acc = [0.0f64; 4];
+    let mut chunks = x.chunks_exact(4);
+    for c in &mut chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a += f(v as f64);
+        }
+    }
+    for (a, &v) in acc.iter_mut().zip(chunks.remainder()) {
+        *a += f(v as f64);
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3])
 }
 
 /// LayerNorm over axis `axis` only (the channel axis of NCHW in GREAT's `to_3d` pattern,
