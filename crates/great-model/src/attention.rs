@@ -47,27 +47,23 @@ fn split_kv(kv: &Tensor) -> Result<(Tensor, Tensor)> {
 }
 
 /// The parameters every pre-norm GREAT attention layer has: LayerNorms of query and
-/// context (eps 1e-6), q / kv / out projections and the 1/sqrt(c) scale. Works on
-/// channels-last tensors (`[..., C]`).
-struct Projections {
+/// context (eps 1e-6), q / kv / out projections `P` and the 1/sqrt(c) scale.
+struct Projections<P> {
     norm: LayerNorm,
     norm_context: LayerNorm,
-    to_q: Linear,
-    to_kv: Linear,
-    to_out: Linear,
+    to_q: P,
+    to_kv: P,
+    to_out: P,
     scale: f32,
 }
 
-impl Projections {
-    /// `linear`: projections are `nn.Linear` (volume attention) rather than 1x1 convs.
-    fn load(vb: &WeightPath<'_>, c: usize, linear: bool) -> Result<Self> {
-        let proj = |name: &str, cout: usize| {
-            if linear {
-                Linear::load(&vb.pp(name), c, cout, true)
-            } else {
-                pointwise(&vb.pp(name), c, cout)
-            }
-        };
+impl<P> Projections<P> {
+    /// `proj(name, cout)` loads one projection from `c` channels.
+    fn load_with(
+        vb: &WeightPath<'_>,
+        c: usize,
+        proj: impl Fn(&str, usize) -> Result<P>,
+    ) -> Result<Self> {
         Ok(Self {
             norm: LayerNorm::load(&vb.pp("norm"), c, ATTN_LN_EPS)?,
             norm_context: LayerNorm::load(&vb.pp("norm_context"), c, ATTN_LN_EPS)?,
@@ -75,6 +71,20 @@ impl Projections {
             to_kv: proj("to_kv", 2 * c)?,
             to_out: proj("to_out", c)?,
             scale: (c as f32).powf(-0.5),
+        })
+    }
+}
+
+/// Projections as Linear layers on channels-last tensors (`[..., C]`).
+impl Projections<Linear> {
+    /// `linear`: projections are `nn.Linear` (volume attention) rather than 1x1 convs.
+    fn load(vb: &WeightPath<'_>, c: usize, linear: bool) -> Result<Self> {
+        Self::load_with(vb, c, |name, cout| {
+            if linear {
+                Linear::load(&vb.pp(name), c, cout, true)
+            } else {
+                pointwise(&vb.pp(name), c, cout)
+            }
         })
     }
 
@@ -95,34 +105,26 @@ impl Projections {
 /// as 1x1 convolutions (weights packed at load), the attention reading each row's
 /// features a channel apart: no channels-last copies, no split of kv.
 pub struct AttentionLayer {
-    norm: LayerNorm,
-    norm_context: LayerNorm,
-    to_q: Conv2d,
-    to_kv: Conv2d,
-    to_out: Conv2d,
-    scale: f32,
+    p: Projections<Conv2d>,
 }
 
 impl AttentionLayer {
     pub fn load(vb: &WeightPath<'_>, c: usize) -> Result<Self> {
-        let proj = |name: &str, cout: usize| Conv2d::square(&vb.pp(name), c, cout, 1, 1, 0, true);
         Ok(Self {
-            norm: LayerNorm::load(&vb.pp("norm"), c, ATTN_LN_EPS)?,
-            norm_context: LayerNorm::load(&vb.pp("norm_context"), c, ATTN_LN_EPS)?,
-            to_q: proj("to_q", c)?,
-            to_kv: proj("to_kv", 2 * c)?,
-            to_out: proj("to_out", c)?,
-            scale: (c as f32).powf(-0.5),
+            p: Projections::load_with(vb, c, |name, cout| {
+                Conv2d::square(&vb.pp(name), c, cout, 1, 1, 0, true)
+            })?,
         })
     }
 
     /// # Shapes
     /// x, ctx `[N, C, H, W]` -> update `[N, C, H, W]`
     pub fn forward(&self, x: &Tensor, ctx: &Tensor) -> Result<Tensor> {
-        let q = self.to_q.forward(&self.norm.forward(x, 1)?)?;
-        let kv = self.to_kv.forward(&self.norm_context.forward(ctx, 1)?)?;
-        let o = great_kernels::row_attention_nchw(&q, &kv, self.scale, Some(SINK_EPS))?;
-        self.to_out.forward(&o)
+        let p = &self.p;
+        let q = p.to_q.forward(&p.norm.forward(x, 1)?)?;
+        let kv = p.to_kv.forward(&p.norm_context.forward(ctx, 1)?)?;
+        let o = great_kernels::row_attention_nchw(&q, &kv, p.scale, Some(SINK_EPS))?;
+        p.to_out.forward(&o)
     }
 }
 
@@ -332,7 +334,7 @@ pub fn shift_window_mask(
 
 /// `WindowAttentionLayer` in its 2-D form (swin_1d=False), self-attention.
 pub struct WindowAttentionLayer {
-    p: Projections,
+    p: Projections<Linear>,
 }
 
 impl WindowAttentionLayer {
@@ -388,7 +390,7 @@ impl WindowAttentionLayer {
 /// samples of the volume are queries and the pixel's context feature is the only key, so
 /// the softmax runs over the query (disparity) axis.
 pub struct VolumeAttentionLayer {
-    p: Projections,
+    p: Projections<Linear>,
 }
 
 impl VolumeAttentionLayer {
