@@ -19,8 +19,9 @@ pub enum ConvStrategy {
     /// groups == C == O on a 2-D input: a direct loop per channel plane (im2col would
     /// spend more time copying than the 1-row GEMMs spend computing).
     Depthwise,
-    /// One or two output channels, stride 1, 2-D: every output's taps summed in registers
-    /// (im2col's patch matrix would be nine times the input for a one-row GEMM).
+    /// One or two output channels, stride 1, 2-D: each output row accumulates shifted,
+    /// scaled input rows (im2col's patch matrix would be nine times the input for a
+    /// one-row GEMM).
     FewOutputs,
     /// Patch matrix per output tile, then GEMM with the weights of the group.
     Im2colGemm,
