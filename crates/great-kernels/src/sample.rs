@@ -24,6 +24,23 @@ fn decode(x: f32, w: usize) -> Tap {
     }
 }
 
+/// The sample of `row` at a decoded tap (zero outside the row): the reference's arithmetic.
+#[inline(always)]
+fn sample(row: &[f32], tap: Tap) -> f32 {
+    let at = |i: isize| {
+        if i >= 0 && (i as usize) < row.len() {
+            row[i as usize]
+        } else {
+            0.0
+        }
+    };
+    match tap {
+        Tap::At(i0, t) => (1.0 - t) * at(i0) + t * at(i0 + 1),
+        Tap::Zero => 0.0,
+        Tap::Nan => f32::NAN,
+    }
+}
+
 pub(crate) fn grid_sample_1d_forward(
     input: &[f32],
     xs: &[f32],
@@ -35,24 +52,12 @@ pub(crate) fn grid_sample_1d_forward(
         return;
     }
     let taps: Vec<Tap> = xs.par_iter().map(|&x| decode(x, w)).collect();
-    let wi = w as isize;
     out.par_chunks_mut(k).enumerate().for_each(|(rowi, o)| {
         let b = rowi / c;
         debug_assert!(b < n);
         let row = &input[rowi * w..(rowi + 1) * w];
-        let at = |i: isize| {
-            if i >= 0 && i < wi {
-                row[i as usize]
-            } else {
-                0.0
-            }
-        };
-        for (v, tap) in o.iter_mut().zip(&taps[b * k..(b + 1) * k]) {
-            *v = match *tap {
-                Tap::At(i0, t) => (1.0 - t) * at(i0) + t * at(i0 + 1),
-                Tap::Zero => 0.0,
-                Tap::Nan => f32::NAN,
-            };
+        for (v, &tap) in o.iter_mut().zip(&taps[b * k..(b + 1) * k]) {
+            *v = sample(row, tap);
         }
     });
 }
@@ -77,7 +82,6 @@ pub(crate) fn grid_sample_1d_to_nchw_forward(
     }
     let per_img = hw.div_ceil(PIXEL_BLOCK);
     let items = (p / hw) * per_img;
-    let wi = w as isize;
     let dst = crate::gemm::SendPtr(out.as_mut_ptr());
     (0..items)
         .into_par_iter()
@@ -94,20 +98,8 @@ pub(crate) fn grid_sample_1d_to_nchw_forward(
                 let rows = &input[(p0 + i) * c * w..(p0 + i + 1) * c * w];
                 let pix_taps = &taps[i * k..(i + 1) * k];
                 for (ci, row) in rows.chunks_exact(w).enumerate() {
-                    let at = |x: isize| {
-                        if x >= 0 && x < wi {
-                            row[x as usize]
-                        } else {
-                            0.0
-                        }
-                    };
-                    for (kk, tap) in pix_taps.iter().enumerate() {
-                        let v = match *tap {
-                            Tap::At(i0, t) => (1.0 - t) * at(i0) + t * at(i0 + 1),
-                            Tap::Zero => 0.0,
-                            Tap::Nan => f32::NAN,
-                        };
-                        unsafe { *o.add((ci * k + kk) * hw + i) = v };
+                    for (kk, &tap) in pix_taps.iter().enumerate() {
+                        unsafe { *o.add((ci * k + kk) * hw + i) = sample(row, tap) };
                     }
                 }
             }
