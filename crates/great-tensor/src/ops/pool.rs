@@ -70,20 +70,12 @@ pub fn avg_pool2d(x: &Tensor, p: Pool2d) -> Result<Tensor> {
                 for yy in cy0..cy1 {
                     let srow = &s[yy * w..(yy + 1) * w];
                     for dx in 0..p.kernel.1 {
-                        // Inside [lo, hi) every window lies in the row (no checks; stride 2,
-                        // pool2x's, spelled out so the strided reads vectorise).
+                        // Inside [lo, hi) every window lies in the row: no checks.
                         let (head, rest) = row.split_at_mut(lo);
                         let (mid, tail) = rest.split_at_mut(hi - lo);
                         let off = lo * p.stride.1 + dx - p.padding.1;
-                        if p.stride.1 == 2 && !mid.is_empty() {
-                            let src = &srow[off..off + 2 * mid.len() - 1];
-                            for (i, sum) in mid.iter_mut().enumerate() {
-                                *sum += src[2 * i];
-                            }
-                        } else {
-                            for (i, sum) in mid.iter_mut().enumerate() {
-                                *sum += srow[off + i * p.stride.1];
-                            }
+                        for (i, sum) in mid.iter_mut().enumerate() {
+                            *sum += srow[off + i * p.stride.1];
                         }
                         let edges = head
                             .iter_mut()
