@@ -81,7 +81,9 @@ impl StereoModel for GreatSelective {
 
         let ctx = self.context.forward(&x, trace)?;
         drop(x);
-        let (mut net, inp, attn) = (ctx.net, ctx.inp, ctx.attn);
+        let (mut net, attn) = (ctx.net, ctx.attn);
+        let mut inp = Some(ctx.inp);
+        let mut contexts = Vec::new();
         trace.lap("context network");
 
         front.iterate(
@@ -92,8 +94,13 @@ impl StereoModel for GreatSelective {
             &self.upsampler,
             |n| self.update_block.mask_features(n),
             |net, geo, disp, trace, name| {
+                // The context maps' share of the GRUs, once, at the first iteration: after
+                // the cost volume is freed, so that these maps do not add to its peak.
+                if let Some(inp) = inp.take() {
+                    contexts = self.update_block.contexts(&inp)?;
+                }
                 self.update_block
-                    .forward(net, &inp, &attn, geo, disp, trace, name)
+                    .forward(net, &contexts, &attn, geo, disp, trace, name)
             },
             trace,
         )

@@ -172,6 +172,31 @@ impl Conv2d {
         Self::with_tile(weight, bias, *a.conv.params(), a.tile())
     }
 
+    /// Splits the input channels `at .. at + len` off: returns (this conv on the other
+    /// channels, without bias; this conv on those channels only, with the bias), whose
+    /// outputs sum to this conv's. For an input that is the same on every call (a GRU's
+    /// context map), the second runs once and its output joins the first's as a bias map.
+    pub fn split_inputs(&self, at: usize, len: usize) -> Result<(Conv2d, Conv2d)> {
+        let w = self.weight();
+        let cin = w.shape()[1];
+        if self.conv.params().groups != 1 || at + len > cin || len == 0 || len == cin {
+            return Err(crate::ModelError::Input(format!(
+                "cannot split input channels {at}..{} off a convolution of {:?}",
+                at + len,
+                w.shape()
+            )));
+        }
+        let before = ops::narrow(w, 1, 0, at)?;
+        let after = ops::narrow(w, 1, at + len, cin - at - len)?;
+        let rest = ops::cat(&[&before, &after], 1)?;
+        let part = ops::narrow(w, 1, at, len)?;
+        let params = *self.conv.params();
+        Ok((
+            Self::with_tile(rest, None, params, self.tile())?,
+            Self::with_tile(part, self.bias().map(<[f32]>::to_vec), params, self.tile())?,
+        ))
+    }
+
     pub fn weight(&self) -> &Tensor {
         self.conv.weight()
     }

@@ -53,6 +53,36 @@ impl ConvGru {
         })
     }
 
+    /// Splits the input channels `at .. at + len` (counted in [h, inputs]) off both
+    /// gates' convolutions: (the GRU on the other inputs, the two convolutions on those
+    /// channels alone, with the biases). For an input that is the same every iteration,
+    /// the second's outputs are the GRU's context biases: see [`SelectiveGru::context`].
+    fn split_inputs(&self, at: usize, len: usize) -> Result<(ConvGru, ConvGru)> {
+        let (zr, zr_part) = self.convzr.split_inputs(at, len)?;
+        let (q, q_part) = self.convq.split_inputs(at, len)?;
+        Ok((
+            Self {
+                convzr: zr,
+                convq: q,
+            },
+            Self {
+                convzr: zr_part,
+                convq: q_part,
+            },
+        ))
+    }
+
+    /// The context biases [cz, cr, cq] of a GRU whose convolutions read only `x` (the
+    /// second half of [`ConvGru::split_inputs`]).
+    fn context_biases(&self, x: &Tensor) -> Result<[Tensor; 3]> {
+        let zr = self.convzr.forward(x)?;
+        let c = zr.dim(1)? / 2;
+        let [cz, cr]: [Tensor; 2] = ops::split(&zr, &[c, c], 1)?
+            .try_into()
+            .map_err(|_| crate::ModelError::Input("split of z and r".into()))?;
+        Ok([cz, cr, self.convq.forward(x)?])
+    }
+
     /// # Shapes
     /// h `[N, c, H, W]`, ctx = Some([cz, cr, cq]) each `[N, c, H, W]` (None: no context
     /// biases), inputs concatenated on channels to `cin` -> new h
@@ -87,23 +117,63 @@ impl ConvGru {
 /// `SelectiveGRU(c, cin)`: a 1x1 `SelectiveConvGRU` and a 3x3 one on the same input,
 /// blended per pixel by the context's spatial attention:
 /// `h = small(h, x) * attn + large(h, x) * (1 - attn)`.
+///
+/// x starts with the level's context map, which is the same in every iteration: its
+/// share of the six convolutions (a quarter to a third of their work) is computed once
+/// per pair by [`SelectiveGru::context`] and enters each iteration as the gates' context
+/// biases, which is what IGEV's ConvGRU does with its context (conv(cat(h, inp, y)) =
+/// conv_h,y(h, y) + conv_inp(inp); the same sums, in another order).
 pub struct SelectiveGru {
     small_gru: ConvGru,
     large_gru: ConvGru,
+    /// The two branches' convolutions on the context channels alone.
+    small_ctx: ConvGru,
+    large_ctx: ConvGru,
+}
+
+/// One level's context biases for both branches of a [`SelectiveGru`].
+pub struct SelectiveContext {
+    small: [Tensor; 3],
+    large: [Tensor; 3],
 }
 
 impl SelectiveGru {
-    pub fn load(vb: &WeightPath<'_>, c: usize, cin: usize) -> Result<Self> {
+    /// `ctx_channels`: the context map's channels, the first of the `cin` inputs.
+    pub fn load(vb: &WeightPath<'_>, c: usize, cin: usize, ctx_channels: usize) -> Result<Self> {
+        let small = ConvGru::load_k(&vb.pp("small_gru"), c, cin, 1)?;
+        let large = ConvGru::load_k(&vb.pp("large_gru"), c, cin, 3)?;
+        let (small_gru, small_ctx) = small.split_inputs(c, ctx_channels)?;
+        let (large_gru, large_ctx) = large.split_inputs(c, ctx_channels)?;
         Ok(Self {
-            small_gru: ConvGru::load_k(&vb.pp("small_gru"), c, cin, 1)?,
-            large_gru: ConvGru::load_k(&vb.pp("large_gru"), c, cin, 3)?,
+            small_gru,
+            large_gru,
+            small_ctx,
+            large_ctx,
+        })
+    }
+
+    /// The context map's share of both branches' gates.
+    ///
+    /// # Shapes
+    /// inp `[N, ctx_channels, H, W]` -> six `[N, c, H, W]` maps
+    pub fn context(&self, inp: &Tensor) -> Result<SelectiveContext> {
+        Ok(SelectiveContext {
+            small: self.small_ctx.context_biases(inp)?,
+            large: self.large_ctx.context_biases(inp)?,
         })
     }
 
     /// # Shapes
-    /// attn `[N, 1, H, W]`, h `[N, c, H, W]`, inputs concatenated to `cin` -> new h
-    pub fn forward(&self, attn: &Tensor, h: &Tensor, inputs: &[&Tensor]) -> Result<Tensor> {
-        self.forward_traced(attn, h, inputs, &mut Trace::off(), "")
+    /// attn `[N, 1, H, W]`, h `[N, c, H, W]`, `ctx` from [`SelectiveGru::context`], the
+    /// other inputs (after the context map) concatenated to `cin - ctx_channels` -> new h
+    pub fn forward(
+        &self,
+        attn: &Tensor,
+        h: &Tensor,
+        ctx: &SelectiveContext,
+        inputs: &[&Tensor],
+    ) -> Result<Tensor> {
+        self.forward_traced(attn, h, ctx, inputs, &mut Trace::off(), "")
     }
 
     /// [`SelectiveGru::forward`], recording both branches before the blend as
@@ -112,12 +182,13 @@ impl SelectiveGru {
         &self,
         attn: &Tensor,
         h: &Tensor,
+        ctx: &SelectiveContext,
         inputs: &[&Tensor],
         trace: &mut Trace,
         name: &str,
     ) -> Result<Tensor> {
-        let mut small = self.small_gru.forward(h, None, inputs)?;
-        let large = self.large_gru.forward(h, None, inputs)?;
+        let mut small = self.small_gru.forward(h, Some(&ctx.small), inputs)?;
+        let large = self.large_gru.forward(h, Some(&ctx.large), inputs)?;
         trace.put(format!("{name}.small_gru"), &small);
         trace.put(format!("{name}.large_gru"), &large);
         selective_mix(&mut small, &large, attn)?;
@@ -360,9 +431,9 @@ impl BasicSelectiveMultiUpdateBlock {
     pub fn load(vb: &WeightPath<'_>, c: usize, cv_channels: usize) -> Result<Self> {
         Ok(Self {
             encoder: BasicMotionEncoder::load(&vb.pp("encoder"), cv_channels)?,
-            gru04: SelectiveGru::load(&vb.pp("gru04"), c, 128 + 2 * c)?,
-            gru08: SelectiveGru::load(&vb.pp("gru08"), c, 3 * c)?,
-            gru16: SelectiveGru::load(&vb.pp("gru16"), c, 2 * c)?,
+            gru04: SelectiveGru::load(&vb.pp("gru04"), c, 128 + 2 * c, c)?,
+            gru08: SelectiveGru::load(&vb.pp("gru08"), c, 3 * c, c)?,
+            gru16: SelectiveGru::load(&vb.pp("gru16"), c, 2 * c, c)?,
             disp_head: DispHead::load(&vb.pp("disp_head"), c, 256, 1)?,
             mask_feat_4: Conv2d::square(&vb.pp("mask_feat_4").pp(0), c, 32, 3, 1, 1, true)?,
         })
@@ -375,13 +446,30 @@ impl BasicSelectiveMultiUpdateBlock {
         Ok(ops::mul_scalar(&m, 0.25))
     }
 
-    /// One iteration; returns the disparity update. `inp` are the channel-attended context
-    /// maps per level, `attn` their spatial attention `[N, 1, h, w]`.
+    /// The context biases of the three levels' GRUs from the channel-attended context
+    /// maps `inp` (1/4, 1/8, 1/16): computed once, used by every iteration.
+    pub fn contexts(&self, inp: &[Tensor]) -> Result<Vec<SelectiveContext>> {
+        let [i04, i08, i16] = inp else {
+            return Err(crate::ModelError::Input(format!(
+                "the selective update block needs 3 context maps, got {}",
+                inp.len()
+            )));
+        };
+        Ok(vec![
+            self.gru04.context(i04)?,
+            self.gru08.context(i08)?,
+            self.gru16.context(i16)?,
+        ])
+    }
+
+    /// One iteration; returns the disparity update. `ctx` are the levels' context biases
+    /// ([`BasicSelectiveMultiUpdateBlock::contexts`]), `attn` the context's spatial
+    /// attention `[N, 1, h, w]` per level.
     #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
         net: &mut [Tensor; 3],
-        inp: &[Tensor],
+        ctx: &[SelectiveContext],
         attn: &[Tensor],
         cv: &Tensor,
         disp: &Tensor,
@@ -391,14 +479,16 @@ impl BasicSelectiveMultiUpdateBlock {
         net[2] = self.gru16.forward_traced(
             &attn[2],
             &net[2],
-            &[&inp[2], &pool2x(&net[1])?],
+            &ctx[2],
+            &[&pool2x(&net[1])?],
             trace,
             &format!("{name}.update_block.gru16"),
         )?;
         net[1] = self.gru08.forward_traced(
             &attn[1],
             &net[1],
-            &[&inp[1], &pool2x(&net[0])?, &interp(&net[2], &net[1])?],
+            &ctx[1],
+            &[&pool2x(&net[0])?, &interp(&net[2], &net[1])?],
             trace,
             &format!("{name}.update_block.gru08"),
         )?;
@@ -406,11 +496,13 @@ impl BasicSelectiveMultiUpdateBlock {
         trace.put_with(format!("{name}.motion_features"), || {
             ops::cat(&[&motion, disp], 1).ok()
         });
-        // gru04 reads cat(inp04, motion features, interp(net08)), motion = cat(., disp).
+        // gru04 reads cat(inp04, motion features, interp(net08)), motion = cat(., disp);
+        // inp04 enters through ctx.
         net[0] = self.gru04.forward_traced(
             &attn[0],
             &net[0],
-            &[&inp[0], &motion, disp, &interp(&net[1], &net[0])?],
+            &ctx[0],
+            &[&motion, disp, &interp(&net[1], &net[0])?],
             trace,
             &format!("{name}.update_block.gru04"),
         )?;

@@ -393,6 +393,12 @@ fn selective_conv_gru_large_3x3() {
     selective_conv_gru("selective_conv_gru_large", "SelectiveConvGRU (3x3)", 3);
 }
 
+/// A SelectiveGRU whose first input (x0) is the context map, as in the model.
+fn selective_gru(c: &Case, h: &Tensor, xs: &[&Tensor]) -> SelectiveGru {
+    let cin = xs.iter().map(|x| channels(x)).sum();
+    SelectiveGru::load(&c.vb(), channels(h), cin, channels(xs[0])).unwrap()
+}
+
 #[test]
 fn selective_gru08_three_inputs() {
     let c = Case::new(
@@ -403,8 +409,9 @@ fn selective_gru08_three_inputs() {
     .with_fast_winograd();
     let h = c.input("h");
     let xs = [c.input("x0"), c.input("x1"), c.input("x2")];
-    let l = SelectiveGru::load(&c.vb(), channels(h), xs.iter().map(|x| channels(x)).sum()).unwrap();
-    c.check(&[l.forward(c.input("attn"), h, &xs).unwrap()]);
+    let l = selective_gru(&c, h, &xs);
+    let ctx = l.context(xs[0]).unwrap();
+    c.check(&[l.forward(c.input("attn"), h, &ctx, &xs[1..]).unwrap()]);
 }
 
 #[test]
@@ -413,8 +420,9 @@ fn selective_gru16_two_inputs() {
         Case::new(selective(), "selective_gru16", "SelectiveGRU (two inputs)").with_fast_winograd();
     let h = c.input("h");
     let xs = [c.input("x0"), c.input("x1")];
-    let l = SelectiveGru::load(&c.vb(), channels(h), xs.iter().map(|x| channels(x)).sum()).unwrap();
-    c.check(&[l.forward(c.input("attn"), h, &xs).unwrap()]);
+    let l = selective_gru(&c, h, &xs);
+    let ctx = l.context(xs[0]).unwrap();
+    c.check(&[l.forward(c.input("attn"), h, &ctx, &xs[1..]).unwrap()]);
 }
 
 #[test]
@@ -446,7 +454,7 @@ fn selective_update_block() {
     let delta = l
         .forward(
             &mut net,
-            &inp,
+            &l.contexts(&inp).unwrap(),
             &attn,
             cv,
             c.input("disp"),
