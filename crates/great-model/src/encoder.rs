@@ -32,6 +32,13 @@ impl NormedConv {
         })
     }
 
+    fn fast_winograd(self) -> Result<Self> {
+        Ok(Self {
+            conv: self.conv.fast_winograd()?,
+            ..self
+        })
+    }
+
     fn forward(&self, x: &Tensor, act: Act) -> Result<Tensor> {
         if !self.instance {
             return self.conv.forward_act(x, act);
@@ -92,6 +99,18 @@ impl ResidualBlock {
         })
     }
 
+    /// The block's 3x3 convolutions on Winograd F(4x4) where they run Winograd: for the
+    /// encoders' full-resolution layer1, the most expensive convolutions outside the
+    /// update block (64 channels at every pixel), whose F(4x4) error measured within the
+    /// rule with margin on every golden (docs/numerics.md).
+    pub fn fast_winograd(self) -> Result<Self> {
+        Ok(Self {
+            conv1: self.conv1.fast_winograd()?,
+            conv2: self.conv2.fast_winograd()?,
+            downsample: self.downsample,
+        })
+    }
+
     /// # Shapes
     /// `[N, Cin, H, W] -> [N, C, H/stride, W/stride]`
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -124,6 +143,12 @@ fn layer(
     ])
 }
 
+/// layer1 of both encoders: two 64-channel blocks at full resolution, on F(4x4).
+fn full_resolution_layer(vb: &WeightPath<'_>, norm: Norm) -> Result<[ResidualBlock; 2]> {
+    let [a, b] = layer(vb, 64, 64, 1, norm)?;
+    Ok([a.fast_winograd()?, b.fast_winograd()?])
+}
+
 fn run(blocks: &[ResidualBlock], x: &Tensor) -> Result<Tensor> {
     let mut h = blocks[0].forward(x)?;
     for b in &blocks[1..] {
@@ -149,7 +174,7 @@ impl MultiBasicEncoder {
             Conv2d::square(&vb.pp("conv1"), 3, 64, 7, 1, 3, true)?.fold_bn(&vb.pp("norm1"))?;
         let bn = Norm::Batch;
         let layers = vec![
-            layer(&vb.pp("layer1"), 64, 64, 1, bn)?,
+            full_resolution_layer(&vb.pp("layer1"), bn)?,
             layer(&vb.pp("layer2"), 64, 96, 2, bn)?,
             layer(&vb.pp("layer3"), 96, 128, 2, bn)?,
             layer(&vb.pp("layer4"), 128, 128, 2, bn)?,
@@ -228,7 +253,7 @@ impl BasicEncoder {
         Ok(Self {
             conv1,
             layers: [
-                layer(&vb.pp("layer1"), 64, 64, 1, norm)?,
+                full_resolution_layer(&vb.pp("layer1"), norm)?,
                 layer(&vb.pp("layer2"), 64, 96, 2, norm)?,
                 layer(&vb.pp("layer3"), 96, 128, 2, norm)?,
             ],

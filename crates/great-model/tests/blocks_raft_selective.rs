@@ -240,7 +240,8 @@ fn raft_corr_pyramid_and_lookup() {
 
 #[test]
 fn raft_fnet_instance_norm() {
-    let c = Case::new(raft(), "fnet", "BasicEncoder (instance norm)");
+    // layer1 (full resolution) runs Winograd F(4x4).
+    let c = Case::new(raft(), "fnet", "BasicEncoder (instance norm)").with_fast_winograd();
     let l = BasicEncoder::load(&c.vb(), 96, Norm::Instance).unwrap();
     c.check(&[
         l.forward(c.input("left")).unwrap(),
