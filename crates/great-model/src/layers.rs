@@ -304,11 +304,15 @@ impl Conv3d {
 /// A 3x3x3, stride-1, padding-1 convolution evaluated one output depth slice at a time:
 /// `out[d] = W1 * x[d] + W0 * x[d-1] + W2 * x[d+1]`, each term a 2-D 3x3 convolution with
 /// the kernel's depth tap (zero slices outside the volume). The 2-D parts run on the fast
-/// 2-D kernels (Winograd), and the input only has to exist three slices at a time, so a
+/// 2-D kernels (Winograd), and the input only has to exist one slice at a time, so a
 /// producer can hand slices over without the whole input volume ever being built.
 pub struct DepthSlicedConv3d {
-    /// Depth taps 0, 1, 2; the bias sits on tap 1.
-    taps: [Conv2d; 3],
+    /// Depth taps 0, 1, 2 stacked on the output channels (`out` each): one convolution
+    /// per input slice, whose input (Winograd) transform is then shared by the three
+    /// output slices it feeds. Tap 1 carries the bias, taps 0 and 2 a zero bias (the
+    /// Winograd path adds a bias of 0 to a bias-free conv too, so the sums are the same).
+    taps: Conv2d,
+    out: usize,
 }
 
 impl DepthSlicedConv3d {
@@ -325,30 +329,31 @@ impl DepthSlicedConv3d {
             )))
             }
         };
-        let tap = |kd: usize| -> Result<Conv2d> {
-            let mut t = vec![0f32; o * ci * 9];
-            for (i, chunk) in t.chunks_exact_mut(9).enumerate() {
-                let src = (i * 3 + kd) * 9;
-                chunk.copy_from_slice(&w.data()[src..src + 9]);
-            }
-            let bias = if kd == 1 {
-                c.bias().map(<[f32]>::to_vec)
-            } else {
-                None
-            };
-            Conv2d::new(
-                Tensor::new(&[o, ci, 3, 3], t)?,
+        // Output channel kd * o + oc of the stacked kernel is tap kd of output channel oc.
+        let mut t = vec![0f32; 3 * o * ci * 9];
+        for (j, chunk) in t.chunks_exact_mut(9).enumerate() {
+            let (kd, i) = (j / (o * ci), j % (o * ci));
+            let src = (i * 3 + kd) * 9;
+            chunk.copy_from_slice(&w.data()[src..src + 9]);
+        }
+        let bias = c.bias().map(|b| {
+            let mut v = vec![0f32; 3 * o];
+            v[o..2 * o].copy_from_slice(b);
+            v
+        });
+        Ok(Self {
+            taps: Conv2d::new(
+                Tensor::new(&[3 * o, ci, 3, 3], t)?,
                 bias,
                 Conv2dParams::new(1, 1),
-            )
-        };
-        Ok(Self {
-            taps: [tap(0)?, tap(1)?, tap(2)?],
+            )?,
+            out: o,
         })
     }
 
     /// Runs over `d` depth slices: `input(i)` is asked for slice i (`[N, C, H, W]`) once,
-    /// in order; `output(i, y)` receives output slice i (`[N, O, H, W]`) in order.
+    /// in order; `output(i, y)` receives output slice i (`[N, O, H, W]`) in order, as
+    /// tap1(slice i) + tap0(slice i - 1) + tap2(slice i + 1), added in that order.
     pub fn forward_slices(
         &self,
         d: usize,
@@ -358,16 +363,22 @@ impl DepthSlicedConv3d {
         if d == 0 {
             return Ok(());
         }
+        let o = self.out;
+        // All three taps of slices i - 1, i, i + 1.
         let mut prev: Option<Tensor> = None;
-        let mut cur = input(0)?;
+        let mut cur = self.taps.forward(&input(0)?)?;
         for i in 0..d {
-            let next = if i + 1 < d { Some(input(i + 1)?) } else { None };
-            let mut y = self.taps[1].forward(&cur)?;
+            let next = if i + 1 < d {
+                Some(self.taps.forward(&input(i + 1)?)?)
+            } else {
+                None
+            };
+            let mut y = ops::narrow(&cur, 1, o, o)?;
             if let Some(p) = &prev {
-                ops::add_(&mut y, &self.taps[0].forward(p)?)?;
+                add_channels_(&mut y, p, 0)?;
             }
             if let Some(n) = &next {
-                ops::add_(&mut y, &self.taps[2].forward(n)?)?;
+                add_channels_(&mut y, n, 2 * o)?;
             }
             output(i, y)?;
             match next {
@@ -377,6 +388,31 @@ impl DepthSlicedConv3d {
         }
         Ok(())
     }
+}
+
+/// y += x[:, c0 .. c0 + C] for y `[N, C, H, W]` (elementwise as `ops::add_`, without a
+/// copy of x's channel range).
+fn add_channels_(y: &mut Tensor, x: &Tensor, c0: usize) -> Result<()> {
+    use rayon::prelude::*;
+    let (n, c, h, w) = y.dims4("add_channels_")?;
+    let (xn, xc, xh, xw) = x.dims4("add_channels_")?;
+    if (xn, xh, xw) != (n, h, w) || c0 + c > xc {
+        return Err(crate::ModelError::Input(format!(
+            "add_channels_: channels {c0}..{} of {:?} onto {:?}",
+            c0 + c,
+            x.shape(),
+            y.shape()
+        )));
+    }
+    let block = c * h * w;
+    for (b, yb) in y.data_mut().chunks_mut(block.max(1)).enumerate() {
+        let at = (b * xc + c0) * h * w;
+        let xb = &x.data()[at..at + block];
+        yb.par_chunks_mut(1 << 14)
+            .zip(xb.par_chunks(1 << 14))
+            .for_each(|(o, s)| o.iter_mut().zip(s).for_each(|(a, v)| *a += *v));
+    }
+    Ok(())
 }
 
 /// `nn.ConvTranspose2d` / `nn.ConvTranspose3d` with kernel 4, stride 2, padding 1 (the only

@@ -52,3 +52,67 @@ fn depth_sliced_conv3d_is_conv3d() {
     .unwrap();
     assert!(DepthSlicedConv3d::from_conv3d(&strided).is_err());
 }
+
+/// The slices are the sum tap1(x[d]) + tap0(x[d-1]) + tap2(x[d+1]) of three separate 2-D
+/// convolutions, added in that order, to the bit (the stacked convolution that computes
+/// the three taps at once changes which kernels share an input transform, not a sum).
+#[test]
+fn depth_sliced_conv3d_is_three_2d_convolutions_bitwise() {
+    use great_kernels::{Conv2dParams, PreparedConv2d};
+    let mut rng = Rng::new(43);
+    for (c, o, d, h, w) in [(20, 18, 5, 7, 9), (3, 4, 1, 5, 6), (16, 16, 3, 10, 12)] {
+        let x = rng.tensor(&[1, c, d, h, w]);
+        let weight = rng.tensor(&[o, c, 3, 3, 3]);
+        let bias = rng.tensor(&[o]);
+        let mut m = HashMap::new();
+        m.insert("conv.weight".to_string(), weight.clone());
+        m.insert("conv.bias".to_string(), bias.clone());
+        let wts = Weights::from_tensors(m);
+        let conv =
+            Conv3d::load(&wts.pp("conv"), c, o, (3, 3, 3), (1, 1, 1), (1, 1, 1), true).unwrap();
+        let tap = |kd: usize| {
+            let t: Vec<f32> = (0..o * c)
+                .flat_map(|i| weight.data()[(i * 3 + kd) * 9..(i * 3 + kd + 1) * 9].to_vec())
+                .collect();
+            let b = (kd == 1).then(|| bias.data().to_vec());
+            PreparedConv2d::new(
+                Tensor::new(&[o, c, 3, 3], t).unwrap(),
+                b,
+                Conv2dParams::new(1, 1),
+            )
+            .unwrap()
+        };
+        let taps = [tap(0), tap(1), tap(2)];
+        let slice = |i: usize| {
+            great_tensor::ops::narrow(&x, 2, i, 1)
+                .unwrap()
+                .squeeze(2)
+                .unwrap()
+        };
+        let sliced = DepthSlicedConv3d::from_conv3d(&conv).unwrap();
+        let mut got = Vec::new();
+        sliced
+            .forward_slices(
+                d,
+                |i| Ok(slice(i)),
+                |_, y| {
+                    got.push(y);
+                    Ok(())
+                },
+            )
+            .unwrap();
+        for (i, y) in got.iter().enumerate() {
+            let mut want = taps[1].forward(&slice(i)).unwrap();
+            if i > 0 {
+                great_tensor::ops::add_(&mut want, &taps[0].forward(&slice(i - 1)).unwrap())
+                    .unwrap();
+            }
+            if i + 1 < d {
+                great_tensor::ops::add_(&mut want, &taps[2].forward(&slice(i + 1)).unwrap())
+                    .unwrap();
+            }
+            let bits = |t: &Tensor| t.data().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(y), bits(&want), "c{c} o{o} slice {i}");
+        }
+    }
+}
