@@ -24,7 +24,8 @@ pub fn interp(x: &Tensor, like: &Tensor) -> Result<Tensor> {
 }
 
 /// `ConvGRU(c, cin, kernel_size)` (IGEV, RAFT: with context biases cz, cr, cq) and
-/// `SelectiveConvGRU` (Selective: the same three convolutions, no context biases).
+/// `SelectiveConvGRU` (Selective: the same three convolutions, no context biases in the
+/// official code; here its context input's share becomes them, see [`SelectiveGru`]).
 pub struct ConvGru {
     /// convz and convr stacked: both read the same [h, x].
     convzr: Conv2d,
@@ -416,8 +417,9 @@ impl BasicRaftMultiUpdateBlock {
 }
 
 /// `BasicSelectiveMultiUpdateBlock` with n_gru_layers = 3 (non-RAFT form): Selective GRUs
-/// blended by the context's spatial attention, no context biases (the context map is an
-/// input of every GRU instead), and mask_feat_4 scaled by 0.25.
+/// blended by the context's spatial attention, no context biases in the official code (the
+/// context map is an input of every GRU instead: its share is computed once here, see
+/// [`BasicSelectiveMultiUpdateBlock::contexts`]), and mask_feat_4 scaled by 0.25.
 pub struct BasicSelectiveMultiUpdateBlock {
     encoder: BasicMotionEncoder,
     gru04: SelectiveGru,
