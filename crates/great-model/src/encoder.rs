@@ -99,10 +99,10 @@ impl ResidualBlock {
         })
     }
 
-    /// The block's 3x3 convolutions on Winograd F(4x4) where they run Winograd: for the
-    /// encoders' full-resolution layer1, the most expensive convolutions outside the
-    /// update block (64 channels at every pixel), whose F(4x4) error measured within the
-    /// rule with margin on every golden (docs/numerics.md).
+    /// The block's 3x3 convolutions on Winograd F(4x4) where they run Winograd (stride 1):
+    /// for the encoders' layer1 and layer2, the most expensive convolutions outside the
+    /// update block (64 channels at every pixel, 96 at every second), whose F(4x4) error
+    /// measured within the rule with margin on every golden (docs/numerics.md).
     pub fn fast_winograd(self) -> Result<Self> {
         Ok(Self {
             conv1: self.conv1.fast_winograd()?,
@@ -143,9 +143,17 @@ fn layer(
     ])
 }
 
-/// layer1 of both encoders: two 64-channel blocks at full resolution, on F(4x4).
-fn full_resolution_layer(vb: &WeightPath<'_>, norm: Norm) -> Result<[ResidualBlock; 2]> {
-    let [a, b] = layer(vb, 64, 64, 1, norm)?;
+/// [`layer`] on F(4x4): for layer1 and layer2 of both encoders (64 channels at full
+/// resolution, 96 at half), where most of the encoders' work is; layer3 and below
+/// (128 channels) keep F(2x2) (docs/numerics.md).
+fn fast_layer(
+    vb: &WeightPath<'_>,
+    cin: usize,
+    c: usize,
+    stride: usize,
+    norm: Norm,
+) -> Result<[ResidualBlock; 2]> {
+    let [a, b] = layer(vb, cin, c, stride, norm)?;
     Ok([a.fast_winograd()?, b.fast_winograd()?])
 }
 
@@ -174,8 +182,8 @@ impl MultiBasicEncoder {
             Conv2d::square(&vb.pp("conv1"), 3, 64, 7, 1, 3, true)?.fold_bn(&vb.pp("norm1"))?;
         let bn = Norm::Batch;
         let layers = vec![
-            full_resolution_layer(&vb.pp("layer1"), bn)?,
-            layer(&vb.pp("layer2"), 64, 96, 2, bn)?,
+            fast_layer(&vb.pp("layer1"), 64, 64, 1, bn)?,
+            fast_layer(&vb.pp("layer2"), 64, 96, 2, bn)?,
             layer(&vb.pp("layer3"), 96, 128, 2, bn)?,
             layer(&vb.pp("layer4"), 128, 128, 2, bn)?,
             layer(&vb.pp("layer5"), 128, 128, 2, bn)?,
@@ -253,8 +261,8 @@ impl BasicEncoder {
         Ok(Self {
             conv1,
             layers: [
-                full_resolution_layer(&vb.pp("layer1"), norm)?,
-                layer(&vb.pp("layer2"), 64, 96, 2, norm)?,
+                fast_layer(&vb.pp("layer1"), 64, 64, 1, norm)?,
+                fast_layer(&vb.pp("layer2"), 64, 96, 2, norm)?,
                 layer(&vb.pp("layer3"), 96, 128, 2, norm)?,
             ],
             conv2: Conv2d::square(&vb.pp("conv2"), 128, out, 1, 1, 0, true)?,
