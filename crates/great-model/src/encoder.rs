@@ -143,17 +143,10 @@ fn layer(
     ])
 }
 
-/// [`layer`] on F(4x4): for layer1 and layer2 of both encoders (64 channels at full
+/// A [`layer`] on F(4x4): for layer1 and layer2 of both encoders (64 channels at full
 /// resolution, 96 at half), where most of the encoders' work is; layer3 and below
 /// (128 channels) keep F(2x2) (docs/numerics.md).
-fn fast_layer(
-    vb: &WeightPath<'_>,
-    cin: usize,
-    c: usize,
-    stride: usize,
-    norm: Norm,
-) -> Result<[ResidualBlock; 2]> {
-    let [a, b] = layer(vb, cin, c, stride, norm)?;
+fn fast([a, b]: [ResidualBlock; 2]) -> Result<[ResidualBlock; 2]> {
     Ok([a.fast_winograd()?, b.fast_winograd()?])
 }
 
@@ -182,8 +175,8 @@ impl MultiBasicEncoder {
             Conv2d::square(&vb.pp("conv1"), 3, 64, 7, 1, 3, true)?.fold_bn(&vb.pp("norm1"))?;
         let bn = Norm::Batch;
         let layers = vec![
-            fast_layer(&vb.pp("layer1"), 64, 64, 1, bn)?,
-            fast_layer(&vb.pp("layer2"), 64, 96, 2, bn)?,
+            fast(layer(&vb.pp("layer1"), 64, 64, 1, bn)?)?,
+            fast(layer(&vb.pp("layer2"), 64, 96, 2, bn)?)?,
             layer(&vb.pp("layer3"), 96, 128, 2, bn)?,
             layer(&vb.pp("layer4"), 128, 128, 2, bn)?,
             layer(&vb.pp("layer5"), 128, 128, 2, bn)?,
@@ -261,8 +254,8 @@ impl BasicEncoder {
         Ok(Self {
             conv1,
             layers: [
-                fast_layer(&vb.pp("layer1"), 64, 64, 1, norm)?,
-                fast_layer(&vb.pp("layer2"), 64, 96, 2, norm)?,
+                fast(layer(&vb.pp("layer1"), 64, 64, 1, norm)?)?,
+                fast(layer(&vb.pp("layer2"), 64, 96, 2, norm)?)?,
                 layer(&vb.pp("layer3"), 96, 128, 2, norm)?,
             ],
             conv2: Conv2d::square(&vb.pp("conv2"), 128, out, 1, 1, 0, true)?,
