@@ -633,6 +633,30 @@ thread_local! {
     static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::new(Scratch::default());
 }
 
+/// Work blocks per image for `ty` rows of `tx` tiles in each of `n` images: blocks of
+/// at most about `max_tiles` tiles, at least one per thread where there are rows enough.
+/// Block b of an image covers tile rows b * ty / blocks .. (b + 1) * ty / blocks, so
+/// their row counts differ by one at most: a 1/16-resolution GRU layer (6 rows of 20
+/// tiles) had blocks of 5 + 1 rows that left one of two threads idle for most of the
+/// call; now 3 + 3. Only the split of the work changes: each output is computed the
+/// same way in any block.
+fn blocks_per_image(ty: usize, tx: usize, max_tiles: usize, n: usize, threads: usize) -> usize {
+    let ty = ty.max(1);
+    let rows_max = (max_tiles / tx.max(1)).clamp(1, ty);
+    let blocks = ty.div_ceil(rows_max);
+    if n * blocks < threads {
+        threads.div_ceil(n.max(1)).min(ty)
+    } else {
+        blocks
+    }
+}
+
+/// Tile rows `r0 .. r0 + nr` of block `b` of `blocks` over `ty` rows.
+fn block_span(b: usize, blocks: usize, ty: usize) -> (usize, usize) {
+    let r0 = b * ty / blocks;
+    (r0, (b + 1) * ty / blocks - r0)
+}
+
 /// What every work block of one call shares.
 struct Job<'a> {
     x: &'a Parts<'a>,
@@ -645,7 +669,6 @@ struct Job<'a> {
     wd: usize,
     ty: usize,
     tx: usize,
-    rows_per_block: usize,
     blocks_per_img: usize,
     /// Padded row length: one zero column left, and enough right for the last tile and
     /// the vector loads of the last group of tiles.
@@ -686,9 +709,15 @@ pub(crate) fn winograd_3x3_act(
     let (c, o) = (g.c, g.o);
     let (h, wd) = (g.i[1], g.i[2]);
     let (ty, tx) = (h.div_ceil(m), wd.div_ceil(m));
-    let rows_per_block = (tile.block_tiles() / tx).clamp(1, ty);
-    let blocks_per_img = ty.div_ceil(rows_per_block);
-    let cap = rows_per_block * tx;
+    let blocks_per_img = blocks_per_image(
+        ty,
+        tx,
+        tile.block_tiles(),
+        g.n,
+        rayon::current_num_threads(),
+    );
+    // The largest block's tiles.
+    let cap = ty.div_ceil(blocks_per_img) * tx;
     // Room for the last, partial column panel of every tile position's v[k].
     let cap_panels = w.u[0].panel_width().map_or(cap, |pn| cap.div_ceil(pn) * pn);
     let job = Job {
@@ -702,7 +731,6 @@ pub(crate) fn winograd_3x3_act(
         wd,
         ty,
         tx,
-        rows_per_block,
         blocks_per_img,
         // + 32: the AVX2 horizontal transforms read whole groups of 8 tiles (F4: 36
         // columns from a group's first), also past the last tile; the extra columns are
@@ -755,8 +783,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     let (m, t, kk) = (tile.m(), tile.t(), tile.kk());
     let (c, o, h, wd, tx, pw) = (job.c, job.o, job.h, job.wd, job.tx, job.pw);
     let img = blk / job.blocks_per_img;
-    let r0 = (blk % job.blocks_per_img) * job.rows_per_block;
-    let nr = job.rows_per_block.min(job.ty - r0);
+    let (r0, nr) = block_span(blk % job.blocks_per_img, job.blocks_per_img, job.ty);
     let tb = nr * tx;
     // B's panel width for the GEMMs (the whole row at the portable level) and the stride
     // of one tile position's C x tb matrix in v.
@@ -920,6 +947,40 @@ mod tests {
                 (s as f32 / u32::MAX as f32 - 0.5) * 7.3
             })
             .collect()
+    }
+
+    /// Blocks cover every row once, stay within the tile budget (or are one row), differ
+    /// by one row at most, and give each thread one where there are rows enough.
+    #[test]
+    fn blocks_are_even_and_bounded() {
+        // The 1/16-resolution GRU layer (F4, 24 x 78): two blocks of 3 rows, not 5 + 1.
+        assert_eq!(blocks_per_image(6, 20, 112, 1, 2), 2);
+        assert_eq!((block_span(0, 2, 6), block_span(1, 2, 6)), ((0, 3), (3, 3)));
+        // 1/4 resolution (F4, 96 x 312): one row of 78 tiles per block.
+        assert_eq!(blocks_per_image(24, 78, 112, 1, 2), 24);
+        // More threads than rows: one row per block.
+        assert_eq!(blocks_per_image(3, 10, 256, 1, 8), 3);
+        // A batch of images has a block per thread already.
+        assert_eq!(blocks_per_image(3, 10, 256, 4, 2), 1);
+        for ty in 1..40 {
+            for tx in [1, 7, 20, 39, 78, 312] {
+                for threads in [1, 2, 16] {
+                    let blocks = blocks_per_image(ty, tx, 112, 1, threads);
+                    assert!(blocks >= threads.min(ty) && blocks <= ty);
+                    let spans: Vec<_> = (0..blocks).map(|b| block_span(b, blocks, ty)).collect();
+                    let mut next = 0;
+                    for &(r0, nr) in &spans {
+                        assert_eq!(r0, next, "ty {ty} tx {tx}");
+                        assert!(nr >= 1 && (nr * tx <= 112 || nr == 1));
+                        next = r0 + nr;
+                    }
+                    assert_eq!(next, ty);
+                    let most = spans.iter().map(|s| s.1).max().unwrap();
+                    let least = spans.iter().map(|s| s.1).min().unwrap();
+                    assert!(most - least <= 1 && most <= ty.div_ceil(blocks));
+                }
+            }
+        }
     }
 
     /// The vector horizontal transforms give the scalar ones' bits, for runs that are
