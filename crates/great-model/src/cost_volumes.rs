@@ -139,8 +139,10 @@ pub struct ExcitiveAttentionVolume {
     cc_stem0: Conv3d,
     /// 3x3x3 96 -> 48 (BatchNorm folded, LeakyReLU applied by the caller), by depth slices.
     cc_stem1: DepthSlicedConv3d,
-    cc_stem1_channels: usize,
-    cc_stem2: BasicConv,
+    /// 3x3x3 48 -> 8 (BatchNorm folded, LeakyReLU applied by the caller), fed cc_stem.1's
+    /// slices as they come.
+    cc_stem2: DepthSlicedConv3d,
+    groups: usize,
     feat_stem0: BasicConv,
     feat_stem1: Conv2d,
     fuse_stem: BasicConv,
@@ -181,8 +183,19 @@ impl ExcitiveAttentionVolume {
                 )?
                 .fold_bn(&cc.pp(1).pp("bn"))?,
             )?,
-            cc_stem1_channels: c / 2,
-            cc_stem2: BasicConv::bn3d(&cc.pp(2), c / 2, groups, ConvSpec::cube(3, 1, 1))?,
+            cc_stem2: DepthSlicedConv3d::from_conv3d(
+                &Conv3d::load(
+                    &cc.pp(2).pp("conv"),
+                    c / 2,
+                    groups,
+                    (3, 3, 3),
+                    (1, 1, 1),
+                    (1, 1, 1),
+                    false,
+                )?
+                .fold_bn(&cc.pp(2).pp("bn"))?,
+            )?,
+            groups,
             feat_stem0: BasicConv::bn2d(&vb.pp("feat_stem").pp(0), groups, groups, 3, 1, 1)?,
             feat_stem1: Conv2d::square(&vb.pp("feat_stem").pp(1), groups, groups, 1, 1, 0, false)?,
             fuse_stem: BasicConv::load(
@@ -221,8 +234,8 @@ impl ExcitiveAttentionVolume {
         }
 
         // cc_stem.0 (factorised, one disparity slice at a time) feeds cc_stem.1 slice by
-        // slice: neither the 192-channel concat volume nor the 96-channel first stem
-        // output is ever built.
+        // slice, and cc_stem.1 feeds cc_stem.2 the same way: none of the 192-channel concat
+        // volume, the 96-channel first stem output or the 48-channel second is ever built.
         let d = self.disparities;
         let stem0 = ConcatVolumeConv::new(
             &match_left,
@@ -232,7 +245,12 @@ impl ExcitiveAttentionVolume {
             d,
         )?;
         let (_, _, h, w) = match_left.dims4("cc_stem")?;
-        let mut cc1 = Tensor::zeros(&[1, self.cc_stem1_channels, d, h, w]);
+        let mut cc = Tensor::zeros(&[1, self.groups, d, h, w]);
+        let mut stem2 = self.cc_stem2.stream();
+        let mut put = |(di, mut y): (usize, Tensor)| -> Result<()> {
+            Act::Leaky.apply_(&mut y);
+            Ok(put_depth_slice(&mut cc, di, &y)?)
+        };
         self.cc_stem1.forward_slices(
             d,
             |di| {
@@ -240,14 +258,18 @@ impl ExcitiveAttentionVolume {
                 Act::Leaky.apply_(&mut s);
                 Ok(s)
             },
-            |di, mut y| {
+            |_, mut y| {
                 Act::Leaky.apply_(&mut y);
-                Ok(put_depth_slice(&mut cc1, di, &y)?)
+                match stem2.push(&y)? {
+                    Some(out) => put(out),
+                    None => Ok(()),
+                }
             },
         )?;
+        if let Some(out) = stem2.finish()? {
+            put(out)?;
+        }
         drop(stem0);
-        let cc = self.cc_stem2.forward(&cc1)?;
-        drop(cc1);
         trace.put("eav.cc_stem", &cc);
         let fv = self
             .feat_stem1

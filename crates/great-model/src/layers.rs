@@ -360,33 +360,85 @@ impl DepthSlicedConv3d {
         mut input: impl FnMut(usize) -> Result<Tensor>,
         mut output: impl FnMut(usize, Tensor) -> Result<()>,
     ) -> Result<()> {
-        if d == 0 {
-            return Ok(());
-        }
-        let o = self.out;
-        // All three taps of slices i - 1, i, i + 1.
-        let mut prev: Option<Tensor> = None;
-        let mut cur = self.taps.forward(&input(0)?)?;
+        let mut stream = self.stream();
         for i in 0..d {
-            let next = if i + 1 < d {
-                Some(self.taps.forward(&input(i + 1)?)?)
-            } else {
-                None
-            };
-            let mut y = ops::narrow(&cur, 1, o, o)?;
-            if let Some(p) = &prev {
-                add_channels_(&mut y, p, 0)?;
-            }
-            if let Some(n) = &next {
-                add_channels_(&mut y, n, 2 * o)?;
-            }
-            output(i, y)?;
-            match next {
-                Some(n) => prev = Some(std::mem::replace(&mut cur, n)),
-                None => break,
+            if let Some((j, y)) = stream.push(&input(i)?)? {
+                output(j, y)?;
             }
         }
-        Ok(())
+        match stream.finish()? {
+            Some((j, y)) => output(j, y),
+            None => Ok(()),
+        }
+    }
+
+    /// The same convolution fed by a producer that pushes its slices (another depth-sliced
+    /// convolution's outputs, so that two of them chain without the volume between them).
+    pub fn stream(&self) -> DepthSliceStream<'_> {
+        DepthSliceStream {
+            conv: self,
+            prev: None,
+            cur: None,
+            emitted: 0,
+        }
+    }
+
+    /// Output slice i from the taps of input slices i - 1, i, i + 1 (the first and last
+    /// slices have only two).
+    fn combine(
+        &self,
+        cur: &Tensor,
+        prev: Option<&Tensor>,
+        next: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let o = self.out;
+        let mut y = ops::narrow(cur, 1, o, o)?;
+        if let Some(p) = prev {
+            add_channels_(&mut y, p, 0)?;
+        }
+        if let Some(n) = next {
+            add_channels_(&mut y, n, 2 * o)?;
+        }
+        Ok(y)
+    }
+}
+
+/// [`DepthSlicedConv3d::stream`]: input slices go in with [`DepthSliceStream::push`] in
+/// order; each output slice comes out as soon as the input slice after it is in, the last
+/// from [`DepthSliceStream::finish`]. Holds the taps of two input slices.
+pub struct DepthSliceStream<'a> {
+    conv: &'a DepthSlicedConv3d,
+    /// All three taps of input slices i - 1 and i.
+    prev: Option<Tensor>,
+    cur: Option<Tensor>,
+    emitted: usize,
+}
+
+impl DepthSliceStream<'_> {
+    /// Takes the next input slice `[N, C, H, W]`; returns (i, output slice i) for the
+    /// slice before it, once there is one.
+    pub fn push(&mut self, x: &Tensor) -> Result<Option<(usize, Tensor)>> {
+        let next = self.conv.taps.forward(x)?;
+        let Some(cur) = self.cur.take() else {
+            self.cur = Some(next);
+            return Ok(None);
+        };
+        let y = self.conv.combine(&cur, self.prev.as_ref(), Some(&next))?;
+        self.prev = Some(cur);
+        self.cur = Some(next);
+        self.emitted += 1;
+        Ok(Some((self.emitted - 1, y)))
+    }
+
+    /// The last output slice, if any slice was pushed.
+    pub fn finish(mut self) -> Result<Option<(usize, Tensor)>> {
+        match self.cur.take() {
+            Some(cur) => {
+                let y = self.conv.combine(&cur, self.prev.as_ref(), None)?;
+                Ok(Some((self.emitted, y)))
+            }
+            None => Ok(None),
+        }
     }
 }
 

@@ -53,6 +53,80 @@ fn depth_sliced_conv3d_is_conv3d() {
     assert!(DepthSlicedConv3d::from_conv3d(&strided).is_err());
 }
 
+/// Two sliced convolutions chained through `stream` (cc_stem.1 feeding cc_stem.2 slice by
+/// slice, the volume between them never built) give the two 3-D convolutions in a row,
+/// for volumes of 1, 2 and 5 slices; nothing comes out of a stream that got no input.
+#[test]
+fn chained_depth_sliced_convs_are_two_conv3d() {
+    let mut rng = Rng::new(43);
+    let conv = |rng: &mut Rng, c: usize, o: usize| {
+        let mut m = HashMap::new();
+        m.insert("conv.weight".to_string(), rng.tensor(&[o, c, 3, 3, 3]));
+        m.insert("conv.bias".to_string(), rng.tensor(&[o]));
+        let wts = Weights::from_tensors(m);
+        Conv3d::load(&wts.pp("conv"), c, o, (3, 3, 3), (1, 1, 1), (1, 1, 1), true).unwrap()
+    };
+    for (c, mid, o, d, h, w) in [
+        (20, 18, 6, 5, 7, 9),
+        (16, 17, 16, 1, 5, 6),
+        (3, 4, 2, 2, 3, 3),
+    ] {
+        let (first, second) = (conv(&mut rng, c, mid), conv(&mut rng, mid, o));
+        let x = rng.tensor(&[1, c, d, h, w]);
+        let whole = second.forward(&first.forward(&x).unwrap()).unwrap();
+        let (s1, s2) = (
+            DepthSlicedConv3d::from_conv3d(&first).unwrap(),
+            DepthSlicedConv3d::from_conv3d(&second).unwrap(),
+        );
+        let mut out = Tensor::full(&[1, o, d, h, w], f32::NAN);
+        let mut stream = s2.stream();
+        let mut seen = Vec::new();
+        let mut put = |(i, y): (usize, Tensor), seen: &mut Vec<usize>| {
+            seen.push(i);
+            great_volume::put_depth_slice(&mut out, i, &y).unwrap();
+        };
+        s1.forward_slices(
+            d,
+            |i| Ok(great_tensor::ops::narrow(&x, 2, i, 1)?.squeeze(2)?),
+            |_, y| {
+                if let Some(done) = stream.push(&y)? {
+                    put(done, &mut seen);
+                }
+                Ok(())
+            },
+        )
+        .unwrap();
+        put(stream.finish().unwrap().expect("a last slice"), &mut seen);
+        assert_eq!(
+            seen,
+            (0..d).collect::<Vec<_>>(),
+            "slices in order, once each"
+        );
+        assert_close(&format!("c{c} mid{mid} o{o} d{d}"), &out, &whole, DOT);
+    }
+    assert!(conv3d_stream_is_empty());
+}
+
+fn conv3d_stream_is_empty() -> bool {
+    let mut rng = Rng::new(44);
+    let mut m = HashMap::new();
+    m.insert("conv.weight".to_string(), rng.tensor(&[4, 3, 3, 3, 3]));
+    let wts = Weights::from_tensors(m);
+    let conv = Conv3d::load(
+        &wts.pp("conv"),
+        3,
+        4,
+        (3, 3, 3),
+        (1, 1, 1),
+        (1, 1, 1),
+        false,
+    )
+    .unwrap();
+    let sliced = DepthSlicedConv3d::from_conv3d(&conv).unwrap();
+    let finished = sliced.stream().finish().unwrap();
+    finished.is_none()
+}
+
 /// The slices are the sum tap1(x[d]) + tap0(x[d-1]) + tap2(x[d+1]) of three separate 2-D
 /// convolutions, added in that order, to the bit (the stacked convolution that computes
 /// the three taps at once changes which kernels share an input transform, not a sum).
