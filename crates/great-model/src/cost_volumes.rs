@@ -132,6 +132,14 @@ pub struct EavOut {
     pub init_disp: Tensor,
 }
 
+/// A `BasicConv(is_3d=True, kernel 3, stride 1, padding 1)` of the concat-volume stems
+/// (BatchNorm folded, its LeakyReLU applied by the caller), run by depth slices.
+fn sliced_stem(vb: &WeightPath<'_>, cin: usize, cout: usize) -> Result<DepthSlicedConv3d> {
+    let one = (1, 1, 1);
+    let conv = Conv3d::load(&vb.pp("conv"), cin, cout, (3, 3, 3), one, one, false)?;
+    DepthSlicedConv3d::from_conv3d(&conv.fold_bn(&vb.pp("bn"))?)
+}
+
 /// The excitive attention volume (`ExcitiveAttentionVolume(96, max_disp, 8)`).
 pub struct ExcitiveAttentionVolume {
     matching: MatchingAttention,
@@ -171,30 +179,8 @@ impl ExcitiveAttentionVolume {
                 groups,
             )?,
             cc_stem0,
-            cc_stem1: DepthSlicedConv3d::from_conv3d(
-                &Conv3d::load(
-                    &cc.pp(1).pp("conv"),
-                    c,
-                    c / 2,
-                    (3, 3, 3),
-                    (1, 1, 1),
-                    (1, 1, 1),
-                    false,
-                )?
-                .fold_bn(&cc.pp(1).pp("bn"))?,
-            )?,
-            cc_stem2: DepthSlicedConv3d::from_conv3d(
-                &Conv3d::load(
-                    &cc.pp(2).pp("conv"),
-                    c / 2,
-                    groups,
-                    (3, 3, 3),
-                    (1, 1, 1),
-                    (1, 1, 1),
-                    false,
-                )?
-                .fold_bn(&cc.pp(2).pp("bn"))?,
-            )?,
+            cc_stem1: sliced_stem(&cc.pp(1), c, c / 2)?,
+            cc_stem2: sliced_stem(&cc.pp(2), c / 2, groups)?,
             groups,
             feat_stem0: BasicConv::bn2d(&vb.pp("feat_stem").pp(0), groups, groups, 3, 1, 1)?,
             feat_stem1: Conv2d::square(&vb.pp("feat_stem").pp(1), groups, groups, 1, 1, 0, false)?,

@@ -104,27 +104,8 @@ fn chained_depth_sliced_convs_are_two_conv3d() {
         );
         assert_close(&format!("c{c} mid{mid} o{o} d{d}"), &out, &whole, DOT);
     }
-    assert!(conv3d_stream_is_empty());
-}
-
-fn conv3d_stream_is_empty() -> bool {
-    let mut rng = Rng::new(44);
-    let mut m = HashMap::new();
-    m.insert("conv.weight".to_string(), rng.tensor(&[4, 3, 3, 3, 3]));
-    let wts = Weights::from_tensors(m);
-    let conv = Conv3d::load(
-        &wts.pp("conv"),
-        3,
-        4,
-        (3, 3, 3),
-        (1, 1, 1),
-        (1, 1, 1),
-        false,
-    )
-    .unwrap();
-    let sliced = DepthSlicedConv3d::from_conv3d(&conv).unwrap();
-    let finished = sliced.stream().finish().unwrap();
-    finished.is_none()
+    let idle = DepthSlicedConv3d::from_conv3d(&conv(&mut rng, 3, 4)).unwrap();
+    assert!(idle.stream().finish().unwrap().is_none());
 }
 
 /// The slices are the sum tap1(x[d]) + tap0(x[d-1]) + tap2(x[d+1]) of three separate 2-D
