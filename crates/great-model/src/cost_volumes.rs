@@ -150,7 +150,6 @@ pub struct ExcitiveAttentionVolume {
     /// 3x3x3 48 -> 8 (BatchNorm folded, LeakyReLU applied by the caller), fed cc_stem.1's
     /// slices as they come.
     cc_stem2: DepthSlicedConv3d,
-    groups: usize,
     feat_stem0: BasicConv,
     feat_stem1: Conv2d,
     fuse_stem: BasicConv,
@@ -181,7 +180,6 @@ impl ExcitiveAttentionVolume {
             cc_stem0,
             cc_stem1: sliced_stem(&cc.pp(1), c, c / 2)?,
             cc_stem2: sliced_stem(&cc.pp(2), c / 2, groups)?,
-            groups,
             feat_stem0: BasicConv::bn2d(&vb.pp("feat_stem").pp(0), groups, groups, 3, 1, 1)?,
             feat_stem1: Conv2d::square(&vb.pp("feat_stem").pp(1), groups, groups, 1, 1, 0, false)?,
             fuse_stem: BasicConv::load(
@@ -231,7 +229,7 @@ impl ExcitiveAttentionVolume {
             d,
         )?;
         let (_, _, h, w) = match_left.dims4("cc_stem")?;
-        let mut cc = Tensor::zeros(&[1, self.groups, d, h, w]);
+        let mut cc = Tensor::zeros(&[1, self.cc_stem2.out_channels(), d, h, w]);
         let mut stem2 = self.cc_stem2.stream();
         let mut put = |(di, mut y): (usize, Tensor)| -> Result<()> {
             Act::Leaky.apply_(&mut y);

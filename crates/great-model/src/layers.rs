@@ -372,6 +372,11 @@ impl DepthSlicedConv3d {
         }
     }
 
+    /// Output channels (O of the 3-D kernel).
+    pub fn out_channels(&self) -> usize {
+        self.out
+    }
+
     /// The same convolution fed by a producer that pushes its slices (another depth-sliced
     /// convolution's outputs, so that two of them chain without the volume between them).
     pub fn stream(&self) -> DepthSliceStream<'_> {
