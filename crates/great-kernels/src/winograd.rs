@@ -54,11 +54,17 @@ impl Tile {
         self.t() * self.t()
     }
 
-    /// Output tiles per work block: the block's transformed input is kk * C * tiles floats
-    /// (6 MiB at C = 384 for both sizes).
-    fn block_tiles(self) -> usize {
+    /// Output tiles per work block for `c` inputs and `o` outputs: the block's
+    /// transformed input is kk * C * tiles floats (6 MiB at C = 384 for both sizes at the
+    /// base size). Where the kk transformed kernels are large (F(4x4) at C * O >= 48 Ki,
+    /// 6.75 MiB and more, e.g. the GRUs' 384 -> 256 and 384 -> 128), each block streams
+    /// all of them from L3, so more tiles per block (two or three rows instead of one at
+    /// 1/4 resolution) amortise that: 5-10% faster on those layers, 4-7% slower on
+    /// 128- and 192-channel ones (measured on the 2-core AMD EPYC, sixth round).
+    fn block_tiles(self, c: usize, o: usize) -> usize {
         match self {
             Tile::F2 => 256,
+            Tile::F4 if c * o >= 48 * 1024 => 240,
             Tile::F4 => 112,
         }
     }
@@ -634,21 +640,25 @@ thread_local! {
 }
 
 /// Work blocks per image for `ty` rows of `tx` tiles in each of `n` images: blocks of
-/// at most about `max_tiles` tiles, at least one per thread where there are rows enough.
-/// Block b of an image covers tile rows b * ty / blocks .. (b + 1) * ty / blocks, so
-/// their row counts differ by one at most: a 1/16-resolution GRU layer (6 rows of 20
-/// tiles) had blocks of 5 + 1 rows that left one of two threads idle for most of the
-/// call; now 3 + 3. Only the split of the work changes: each output is computed the
+/// at most about `max_tiles` tiles, and a total over the images that is a multiple of the
+/// thread count where there are rows enough (12 tile rows in blocks of at most 4 rows
+/// would be 3 blocks for 2 threads). Block b of an image covers tile rows
+/// b * ty / blocks .. (b + 1) * ty / blocks, so their row counts differ by one at most:
+/// a 1/16-resolution GRU layer (6 rows of 20 tiles) had blocks of 5 + 1 rows that left
+/// one of two threads idle for most of the call; now 3 + 3. Only the split of the work changes: each output is computed the
 /// same way in any block.
 fn blocks_per_image(ty: usize, tx: usize, max_tiles: usize, n: usize, threads: usize) -> usize {
     let ty = ty.max(1);
     let rows_max = (max_tiles / tx.max(1)).clamp(1, ty);
     let blocks = ty.div_ceil(rows_max);
-    if n * blocks < threads {
-        threads.div_ceil(n.max(1)).min(ty)
-    } else {
-        blocks
+    let n = n.max(1);
+    if (n * blocks) % threads == 0 {
+        return blocks;
     }
+    // Round the block count up until every thread gets the same number of blocks
+    // (bounded by one row per block).
+    let total = (n * blocks).next_multiple_of(threads);
+    total.div_ceil(n).min(ty)
 }
 
 /// Tile rows `r0 .. r0 + nr` of block `b` of `blocks` over `ty` rows.
@@ -712,7 +722,7 @@ pub(crate) fn winograd_3x3_act(
     let blocks_per_img = blocks_per_image(
         ty,
         tx,
-        tile.block_tiles(),
+        tile.block_tiles(c, o),
         g.n,
         rayon::current_num_threads(),
     );
@@ -962,11 +972,16 @@ mod tests {
         assert_eq!(blocks_per_image(3, 10, 256, 1, 8), 3);
         // A batch of images has a block per thread already.
         assert_eq!(blocks_per_image(3, 10, 256, 4, 2), 1);
+        // 12 rows of 39 tiles in blocks of at most 160 tiles: 4 blocks, not 3.
+        assert_eq!(blocks_per_image(12, 39, 160, 1, 2), 4);
+        // Three images of one block each on two threads: two blocks each.
+        assert_eq!(blocks_per_image(3, 10, 256, 3, 2), 2);
         for ty in 1..40 {
             for tx in [1, 7, 20, 39, 78, 312] {
                 for threads in [1, 2, 16] {
                     let blocks = blocks_per_image(ty, tx, 112, 1, threads);
                     assert!(blocks >= threads.min(ty) && blocks <= ty);
+                    assert!(blocks % threads == 0 || blocks == ty, "ty {ty} tx {tx}");
                     let spans: Vec<_> = (0..blocks).map(|b| block_span(b, blocks, ty)).collect();
                     let mut next = 0;
                     for &(r0, nr) in &spans {
