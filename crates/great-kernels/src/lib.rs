@@ -28,6 +28,7 @@ mod depthwise;
 mod few_outputs;
 mod gemm;
 mod geom;
+mod gru_convs;
 mod isa;
 mod packed;
 pub mod reference;
@@ -38,6 +39,7 @@ mod winograd;
 
 pub use conv::ConvStrategy;
 pub use gemm::{gemm, sgemm, sgemm_serial};
+pub use gru_convs::{GruConvs, GruProducts};
 pub use isa::Isa;
 pub use packed::PackedMatrix;
 pub use winograd::Tile as WinogradTile;

@@ -98,7 +98,7 @@ impl PackedMatrix {
     /// floats at stride `ldc`, and C must not overlap A or B.
     pub unsafe fn gemm(&self, n: usize, b: *const f32, ldb: usize, c: *mut f32, ldc: usize) {
         let Some(nr) = self.panel_width() else {
-            return self.portable(n, b, ldb, c, ldc);
+            return self.portable(n, b, ldb, c, ldc, false);
         };
         let k = self.k;
         let mut panels = vec![0f32; n.div_ceil(nr) * k * nr];
@@ -125,22 +125,70 @@ impl PackedMatrix {
     /// `b` must be valid for the panels (or the k x n matrix), `c` for m rows of n floats
     /// at stride `ldc`, and C must not overlap A or B.
     pub unsafe fn gemm_panels(&self, n: usize, b: *const f32, c: *mut f32, ldc: usize) {
+        self.gemm_panel_rows(n, b, self.k, 0, c, ldc, false)
+    }
+
+    /// [`PackedMatrix::gemm_panels`] on rows `row0 .. row0 + k` of a B with `b_rows`
+    /// rows (its panels hold all of them: NR * b_rows floats each; at the portable level
+    /// B is b_rows x n row-major), so one transformed input can feed layers that read
+    /// different channel ranges of it. With `accumulate`, C += A * B: C holds a partial
+    /// sum that the chunks of this one are added to in turn (as the chunks over k are).
+    ///
+    /// # Safety
+    /// As for [`PackedMatrix::gemm_panels`], with row0 + k <= b_rows; with `accumulate`,
+    /// C must be initialised.
+    #[allow(clippy::too_many_arguments)]
+    pub unsafe fn gemm_panel_rows(
+        &self,
+        n: usize,
+        b: *const f32,
+        b_rows: usize,
+        row0: usize,
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+    ) {
+        assert!(row0 + self.k <= b_rows, "gemm_panel_rows: rows out of B");
         if self.m == 0 || n == 0 {
             return;
         }
         match self.isa {
-            Isa::Portable => self.portable(n, b, n, c, ldc),
+            Isa::Portable => self.portable(n, b.add(row0 * n), n, c, ldc, accumulate),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => self.tiles::<8, 32>(n, b, c, ldc, x86::kernel_avx512),
+            Isa::Avx512 => self.tiles::<8, 32>(
+                n,
+                b.add(row0 * 32),
+                b_rows * 32,
+                c,
+                ldc,
+                accumulate,
+                x86::kernel_avx512,
+            ),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2Fma => self.tiles::<6, 16>(n, b, c, ldc, x86::kernel_avx2),
+            Isa::Avx2Fma => self.tiles::<6, 16>(
+                n,
+                b.add(row0 * 16),
+                b_rows * 16,
+                c,
+                ldc,
+                accumulate,
+                x86::kernel_avx2,
+            ),
             #[cfg(not(target_arch = "x86_64"))]
             _ => unreachable!("no SIMD level off x86-64"),
         }
     }
 
     /// matrixmultiply on the row-major A (sgemm_serial returns at once for empty C).
-    unsafe fn portable(&self, n: usize, b: *const f32, ldb: usize, c: *mut f32, ldc: usize) {
+    unsafe fn portable(
+        &self,
+        n: usize,
+        b: *const f32,
+        ldb: usize,
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+    ) {
         crate::gemm::sgemm_serial(
             self.m,
             self.k,
@@ -152,7 +200,7 @@ impl PackedMatrix {
             b,
             ldb as isize,
             1,
-            0.0,
+            if accumulate { 1.0 } else { 0.0 },
             c,
             ldc as isize,
             1,
@@ -160,15 +208,17 @@ impl PackedMatrix {
     }
 
     /// Walks C in MR x NR micro-tiles: A panels outside (one panel stays in L1), B's
-    /// panels inside (contiguous, so they stream from L2). Partial tiles (the last rows,
-    /// the last columns) go through a local C tile.
-    #[allow(dead_code)]
+    /// panels (`panel_stride` floats apart) inside, streaming from L2. Partial tiles (the
+    /// last rows, the last columns) go through a local C tile.
+    #[allow(dead_code, clippy::too_many_arguments)]
     unsafe fn tiles<const MR: usize, const NR: usize>(
         &self,
         n: usize,
         b: *const f32,
+        panel_stride: usize,
         c: *mut f32,
         ldc: usize,
+        accumulate: bool,
         kernel: Kernel,
     ) {
         let k = self.k;
@@ -178,12 +228,21 @@ impl PackedMatrix {
             let rows = MR.min(self.m - p * MR);
             let c_rows = c.add(p * MR * ldc);
             for q in 0..n.div_ceil(NR) {
-                let bp = b.add(q * k * NR);
+                let bp = b.add(q * panel_stride);
                 let (col, cols) = (q * NR, NR.min(n - q * NR));
                 if rows == MR && cols == NR {
-                    kernel(k, a, bp, c_rows.add(col), ldc);
+                    kernel(k, a, bp, c_rows.add(col), ldc, accumulate);
                 } else {
-                    kernel(k, a, bp, local.as_mut_ptr(), NR);
+                    if accumulate {
+                        for r in 0..rows {
+                            std::ptr::copy_nonoverlapping(
+                                c_rows.add(r * ldc + col),
+                                local.as_mut_ptr().add(r * NR),
+                                cols,
+                            );
+                        }
+                    }
+                    kernel(k, a, bp, local.as_mut_ptr(), NR, accumulate);
                     for r in 0..rows {
                         std::ptr::copy_nonoverlapping(
                             local.as_ptr().add(r * NR),
@@ -204,9 +263,9 @@ impl PackedMatrix {
 const K_CHUNK: usize = 64;
 
 /// A micro-kernel: C (MR x NR, row stride ldc) = packed A panel (k x MR) * B panel
-/// (k x NR, contiguous).
+/// (k x NR, contiguous), or C += that product when the last argument is true.
 #[allow(dead_code)]
-type Kernel = unsafe fn(usize, *const f32, *const f32, *mut f32, usize);
+type Kernel = unsafe fn(usize, *const f32, *const f32, *mut f32, usize, bool);
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
@@ -226,6 +285,7 @@ mod x86 {
         b: *const f32,
         c: *mut f32,
         ldc: usize,
+        accumulate: bool,
     ) {
         const MR: usize = 8;
         let mut k0 = 0;
@@ -246,7 +306,7 @@ mod x86 {
             for (i, row) in acc.iter().enumerate() {
                 let ci = c.add(i * ldc);
                 let (mut r0, mut r1) = (row[0], row[1]);
-                if k0 > 0 {
+                if k0 > 0 || accumulate {
                     r0 = _mm512_add_ps(_mm512_loadu_ps(ci), r0);
                     r1 = _mm512_add_ps(_mm512_loadu_ps(ci.add(16)), r1);
                 }
@@ -272,6 +332,7 @@ mod x86 {
         b: *const f32,
         c: *mut f32,
         ldc: usize,
+        accumulate: bool,
     ) {
         const MR: usize = 6;
         let mut k0 = 0;
@@ -292,7 +353,7 @@ mod x86 {
             for (i, row) in acc.iter().enumerate() {
                 let ci = c.add(i * ldc);
                 let (mut r0, mut r1) = (row[0], row[1]);
-                if k0 > 0 {
+                if k0 > 0 || accumulate {
                     r0 = _mm256_add_ps(_mm256_loadu_ps(ci), r0);
                     r1 = _mm256_add_ps(_mm256_loadu_ps(ci.add(8)), r1);
                 }

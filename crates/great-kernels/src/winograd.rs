@@ -178,6 +178,11 @@ impl WinogradWeights {
     pub(crate) fn isa(&self) -> Isa {
         self.u[0].isa()
     }
+
+    /// Output channels.
+    pub(crate) fn rows(&self) -> usize {
+        self.u[0].rows()
+    }
 }
 
 /// The transformed kernels of weights [O, C, 3, 3] for the tile in use; computed once per
@@ -652,7 +657,7 @@ fn blocks_per_image(ty: usize, tx: usize, max_tiles: usize, n: usize, threads: u
     let rows_max = (max_tiles / tx.max(1)).clamp(1, ty);
     let blocks = ty.div_ceil(rows_max);
     let n = n.max(1);
-    if (n * blocks) % threads == 0 {
+    if (n * blocks).is_multiple_of(threads) {
         return blocks;
     }
     // Round the block count up until every thread gets the same number of blocks
@@ -677,9 +682,12 @@ struct Job<'a> {
     o: usize,
     h: usize,
     wd: usize,
+    /// Images.
+    n: usize,
     ty: usize,
     tx: usize,
     blocks_per_img: usize,
+    products: Products<'a>,
     /// Padded row length: one zero column left, and enough right for the last tile and
     /// the vector loads of the last group of tiles.
     pw: usize,
@@ -714,6 +722,78 @@ pub(crate) fn winograd_3x3_act(
     g: &ConvGeom,
     out: &mut [f32],
 ) {
+    run(x, w, bias, relu, g, out, Products::None)
+}
+
+/// Floats of the transformed-domain products of `o` outputs over all tiles of the
+/// images of `g` (kk x o x tiles): the buffer [`winograd_3x3_products`] fills.
+pub(crate) fn products_len(tile: Tile, g: &ConvGeom, o: usize) -> usize {
+    let m = tile.m();
+    tile.kk() * o * g.n * g.i[1].div_ceil(m) * g.i[2].div_ceil(m)
+}
+
+/// [`winograd_3x3`], and with the same transformed input, a second layer `side` that
+/// reads input channels `row0 .. row0 + side's C` only: its products are not
+/// transformed back but stored in `products` ([k][o'][tile], tiles over all images in
+/// row-major order) for [`winograd_3x3_accumulate`] to finish.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn winograd_3x3_products(
+    x: &Parts<'_>,
+    w: &WinogradWeights,
+    bias: Option<&[f32]>,
+    g: &ConvGeom,
+    out: &mut [f32],
+    side: &WinogradWeights,
+    row0: usize,
+    products: &mut [f32],
+) {
+    assert_eq!(side.tile, w.tile, "side layer on another tile");
+    assert!(
+        row0 + side.u[0].depth() <= g.c,
+        "side layer reads past the input"
+    );
+    let o2 = side.u[0].rows();
+    assert!(products.len() >= products_len(w.tile, g, o2));
+    let ptr = SendPtr(products.as_mut_ptr());
+    run(x, w, bias, false, g, out, Products::Store(side, row0, ptr))
+}
+
+/// The convolution of `x` with `w`, plus the products `products` of
+/// [`winograd_3x3_products`] (same images, same tile, `w`'s O outputs) added in the
+/// transformed domain before the output transform; `products` is used up.
+pub(crate) fn winograd_3x3_accumulate(
+    x: &Parts<'_>,
+    w: &WinogradWeights,
+    bias: Option<&[f32]>,
+    g: &ConvGeom,
+    out: &mut [f32],
+    products: &mut [f32],
+) {
+    assert!(products.len() >= products_len(w.tile, g, g.o));
+    let ptr = SendPtr(products.as_mut_ptr());
+    run(x, w, bias, false, g, out, Products::Accumulate(ptr))
+}
+
+/// Where a call's GEMM products go besides the block's own buffer.
+#[derive(Clone, Copy)]
+enum Products<'a> {
+    None,
+    /// A second layer's products on input rows `.1 ..`, stored at `.2`.
+    Store(&'a WinogradWeights, usize, SendPtr<f32>),
+    /// This layer's products are added to those at `.0`, and transformed from there.
+    Accumulate(SendPtr<f32>),
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run(
+    x: &Parts<'_>,
+    w: &WinogradWeights,
+    bias: Option<&[f32]>,
+    relu: bool,
+    g: &ConvGeom,
+    out: &mut [f32],
+    products: Products<'_>,
+) {
     let tile = w.tile;
     let (m, t, kk) = (tile.m(), tile.t(), tile.kk());
     let (c, o) = (g.c, g.o);
@@ -739,9 +819,11 @@ pub(crate) fn winograd_3x3_act(
         o,
         h,
         wd,
+        n: g.n,
         ty,
         tx,
         blocks_per_img,
+        products,
         // + 32: the AVX2 horizontal transforms read whole groups of 8 tiles (F4: 36
         // columns from a group's first), also past the last tile; the extra columns are
         // zeros.
@@ -853,28 +935,59 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
             }
         }
     }
-    // kk GEMMs: m[k] (O x tb) = U[k] (O x C) * v[k] (C x tb, in column panels).
+    // kk GEMMs: m[k] (O x tb) = U[k] (O x C) * v[k] (C x tb, in column panels). Shared
+    // products ([k][o][tile] over all images) hold this block's tiles at columns
+    // t0 .. t0 + tb of each row.
+    let all_tiles = job.ty * job.tx * job.n;
+    let t0 = (img * job.ty + r0) * tx;
     for (k, uk) in job.w.u.iter().enumerate() {
-        // SAFETY: v[k] holds ceil(tb / pn) panels of C x pn (inside the kk * ks buffer),
-        // m[k] is O x tb row-major; no aliasing.
+        let vk = s.v.as_ptr().wrapping_add(k * ks);
+        // SAFETY: v[k] holds ceil(tb / pn) panels of C x pn (inside the kk * ks buffer);
+        // m[k] is O x tb row-major; a shared product buffer holds kk x O x all_tiles
+        // (checked by the callers) and this block alone touches its columns t0 .. t0 + tb.
         unsafe {
-            uk.gemm_panels(
-                tb,
-                s.v.as_ptr().add(k * ks),
-                s.m.as_mut_ptr().add(k * o * tb),
-                tb,
-            );
+            match job.products {
+                Products::Accumulate(p) => uk.gemm_panel_rows(
+                    tb,
+                    vk,
+                    c,
+                    0,
+                    p.get().add(k * o * all_tiles + t0),
+                    all_tiles,
+                    true,
+                ),
+                _ => uk.gemm_panels(tb, vk, s.m.as_mut_ptr().add(k * o * tb), tb),
+            }
+            if let Products::Store(side, row0, p) = job.products {
+                let o2 = side.u[k].rows();
+                side.u[k].gemm_panel_rows(
+                    tb,
+                    vk,
+                    c,
+                    row0,
+                    p.get().add(k * o2 * all_tiles + t0),
+                    all_tiles,
+                    false,
+                );
+            }
         }
     }
+    // Where the output transform reads m[k]: (base, row stride, first column).
+    let (mp, ld, m0) = match job.products {
+        Products::Accumulate(p) => (p.get() as *const f32, all_tiles, t0),
+        _ => (s.m.as_ptr(), tb, 0),
+    };
     // Output transform A^T m A, bias, then the m output rows of each tile row are
     // stored. First r = A^T m down the tile (contiguous rows), then Y = r A across
     // with a stride of m.
     for oc in 0..o {
         let bv = job.bias.map_or(0.0, |b| b[oc]);
         for tr in 0..nr {
-            let ms: [&[f32]; 36] = std::array::from_fn(|k| {
-                let at = ((k % kk) * o + oc) * tb + tr * tx;
-                &s.m[at..at + tx]
+            // SAFETY: tx products of tile row tr for (k, oc), inside m[k] as above; no
+            // other block reads or writes them.
+            let ms: [&[f32]; 36] = std::array::from_fn(|k| unsafe {
+                let at = ((k % kk) * o + oc) * ld + m0 + tr * tx;
+                std::slice::from_raw_parts(mp.add(at), tx)
             });
             let (rs, ys) = s.out.split_at_mut(m * t * tx);
             // rs[a * t + j][tc]: output row a of the tile, tile column j.
@@ -981,7 +1094,10 @@ mod tests {
                 for threads in [1, 2, 16] {
                     let blocks = blocks_per_image(ty, tx, 112, 1, threads);
                     assert!(blocks >= threads.min(ty) && blocks <= ty);
-                    assert!(blocks % threads == 0 || blocks == ty, "ty {ty} tx {tx}");
+                    assert!(
+                        blocks.is_multiple_of(threads) || blocks == ty,
+                        "ty {ty} tx {tx}"
+                    );
                     let spans: Vec<_> = (0..blocks).map(|b| block_span(b, blocks, ty)).collect();
                     let mut next = 0;
                     for &(r0, nr) in &spans {

@@ -611,6 +611,61 @@ fn winograd_tiles_match_reference() {
     }
 }
 
+/// The GRU pair's shared pass: zr has the bits of the stacked layer alone; q is conv_q of
+/// [rh, x] within the tile's bound of the plain reference, and the same bits again when
+/// its product buffer is reused (stale values from another size are overwritten), for
+/// both tiles at every kernel level, N = 2, clipped tiles and several work blocks.
+#[test]
+fn gru_convs_share_the_input_transform() {
+    use great_tensor::testing::WINOGRAD_F4;
+    let mut rng = Rng::new(44);
+    let (n, ch, cx) = (2, 24, 40);
+    let c = ch + cx;
+    let wzr = rng.tensor(&[2 * ch, c, 3, 3]);
+    let wq = rng.tensor(&[ch, c, 3, 3]);
+    let bzr: Vec<f32> = (0..2 * ch).map(|_| rng.uniform()).collect();
+    let bq: Vec<f32> = (0..ch).map(|_| rng.uniform()).collect();
+    let prm = Conv2dParams::new(1, 1);
+    for (h, w) in [(13, 29), (3, 70)] {
+        let hid = rng.tensor(&[n, ch, h, w]);
+        let x = rng.tensor(&[n, cx, h, w]);
+        let rh = rng.tensor(&[n, ch, h, w]);
+        let rhx = great_tensor::ops::cat(&[&rh, &x], 1).unwrap();
+        let q_ref = r::conv2d(&rhx, &wq, Some(&bq), &prm).unwrap();
+        for (tile, tol) in [
+            (k::WinogradTile::F2, FAST_VS_REFERENCE),
+            (k::WinogradTile::F4, WINOGRAD_F4),
+        ] {
+            for isa in k::Isa::available() {
+                let name = format!("{h}x{w} {tile:?} {}", isa.name());
+                let prep = |wt: &Tensor, b: &[f32]| {
+                    k::PreparedConv2d::with_kernels(wt.clone(), Some(b.to_vec()), prm, tile, isa)
+                        .unwrap()
+                };
+                let (zr, q) = (prep(&wzr, &bzr), prep(&wq, &bq));
+                let pair = k::GruConvs::new(&zr, &q, ch).unwrap().expect(&name);
+                let (zr_out, products) = pair.zr(&[&hid, &x]).unwrap();
+                assert!(
+                    same_bits(&zr_out, &zr.forward_cat(&[&hid, &x]).unwrap()),
+                    "{name}: zr"
+                );
+                let q_out = pair.q(&rh, products).unwrap();
+                no_nan(&name, &q_out);
+                assert_close(&name, &q_out, &q_ref, tol);
+                let (_, again) = pair.zr(&[&hid, &x]).unwrap();
+                assert!(
+                    same_bits(&pair.q(&rh, again).unwrap(), &q_out),
+                    "{name}: reused"
+                );
+                // Wrong shapes are errors.
+                assert!(pair.zr(&[&x, &hid]).is_err(), "{name}");
+                let (_, p) = pair.zr(&[&hid, &x]).unwrap();
+                assert!(pair.q(&x, p).is_err(), "{name}");
+            }
+        }
+    }
+}
+
 /// The pre-packed GEMM at every kernel level this CPU runs, against the plain matmul, on
 /// shapes that leave partial micro-tiles in both directions (rows not a multiple of 6 or
 /// 8, columns not a multiple of 16 or 32), strided B and C, into a NaN-poisoned C.

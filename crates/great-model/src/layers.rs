@@ -205,6 +205,11 @@ impl Conv2d {
         self.conv.bias()
     }
 
+    /// The layer as the kernels run it.
+    pub fn prepared(&self) -> &PreparedConv2d {
+        &self.conv
+    }
+
     /// # Shapes
     /// `[N, Cin, H, W] -> [N, Cout, H', W']`
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {

@@ -7,6 +7,7 @@
 use crate::layers::{Act, Conv2d};
 use crate::trace::Trace;
 use crate::Result;
+use great_kernels::GruConvs;
 use great_tensor::ops::{self, Pool2d};
 use great_tensor::Tensor;
 use great_volume::{gru_combine, gru_gates, selective_mix};
@@ -27,9 +28,15 @@ pub fn interp(x: &Tensor, like: &Tensor) -> Result<Tensor> {
 /// `SelectiveConvGRU` (Selective: the same three convolutions, no context biases in the
 /// official code; here its context input's share becomes them, see [`SelectiveGru`]).
 pub struct ConvGru {
-    /// convz and convr stacked: both read the same [h, x].
-    convzr: Conv2d,
-    convq: Conv2d,
+    gates: Gates,
+}
+
+enum Gates {
+    /// convz and convr stacked (both read the same [h, x]), and convq.
+    Separate { convzr: Conv2d, convq: Conv2d },
+    /// The same three on one transform of x for both passes, where they run on 3x3
+    /// Winograd (see [`GruConvs`]).
+    Shared(GruConvs),
 }
 
 impl ConvGru {
@@ -40,6 +47,12 @@ impl ConvGru {
 
     /// Gates with a `k`x`k` kernel, padding k / 2 (Selective's small branch: k = 1).
     pub fn load_k(vb: &WeightPath<'_>, c: usize, cin: usize, k: usize) -> Result<Self> {
+        let (convzr, convq) = Self::load_convs(vb, c, cin, k)?;
+        Self::new(convzr, convq)
+    }
+
+    /// (convz and convr stacked, convq).
+    fn load_convs(vb: &WeightPath<'_>, c: usize, cin: usize, k: usize) -> Result<(Conv2d, Conv2d)> {
         let conv = |n: &str| {
             let conv = Conv2d::square(&vb.pp(n), c + cin, c, k, 1, k / 2, true)?;
             if k == 3 {
@@ -48,40 +61,61 @@ impl ConvGru {
                 Ok(conv)
             }
         };
-        Ok(Self {
-            convzr: Conv2d::stacked(&conv("convz")?, &conv("convr")?)?,
-            convq: conv("convq")?,
-        })
-    }
-
-    /// Splits the input channels `at .. at + len` (counted in [h, inputs]) off both
-    /// gates' convolutions: (the GRU on the other inputs, the two convolutions on those
-    /// channels alone, with the biases). For an input that is the same every iteration,
-    /// the second's outputs are the GRU's context biases: see [`SelectiveGru::context`].
-    fn split_inputs(&self, at: usize, len: usize) -> Result<(ConvGru, ConvGru)> {
-        let (zr, zr_part) = self.convzr.split_inputs(at, len)?;
-        let (q, q_part) = self.convq.split_inputs(at, len)?;
         Ok((
-            Self {
-                convzr: zr,
-                convq: q,
-            },
-            Self {
-                convzr: zr_part,
-                convq: q_part,
-            },
+            Conv2d::stacked(&conv("convz")?, &conv("convr")?)?,
+            conv("convq")?,
         ))
     }
 
+    fn new(convzr: Conv2d, convq: Conv2d) -> Result<Self> {
+        // h is the first c inputs, c = convq's outputs.
+        let c = convq.out_channels();
+        let gates = match GruConvs::new(convzr.prepared(), convq.prepared(), c)? {
+            Some(shared) => Gates::Shared(shared),
+            None => Gates::Separate { convzr, convq },
+        };
+        Ok(Self { gates })
+    }
+
+    /// [`ConvGru::load_k`] with the input channels `at .. at + len` (counted in
+    /// [h, inputs]) split off both gates' convolutions: (the GRU on the other inputs, the
+    /// two convolutions on those channels alone, with the biases). For an input that is
+    /// the same every iteration, the second's outputs are the GRU's context biases: see
+    /// [`SelectiveGru::context`].
+    fn load_split(
+        vb: &WeightPath<'_>,
+        c: usize,
+        cin: usize,
+        k: usize,
+        (at, len): (usize, usize),
+    ) -> Result<(ConvGru, ConvGru)> {
+        let (convzr, convq) = Self::load_convs(vb, c, cin, k)?;
+        let (zr, zr_part) = convzr.split_inputs(at, len)?;
+        let (q, q_part) = convq.split_inputs(at, len)?;
+        // The second reads the split-off channels alone (no h): no shared pass.
+        let part = Self {
+            gates: Gates::Separate {
+                convzr: zr_part,
+                convq: q_part,
+            },
+        };
+        Ok((Self::new(zr, q)?, part))
+    }
+
     /// The context biases [cz, cr, cq] of a GRU whose convolutions read only `x` (the
-    /// second half of [`ConvGru::split_inputs`]).
+    /// second half of [`ConvGru::load_split`]).
     fn context_biases(&self, x: &Tensor) -> Result<[Tensor; 3]> {
-        let zr = self.convzr.forward(x)?;
+        let Gates::Separate { convzr, convq } = &self.gates else {
+            return Err(crate::ModelError::Input(
+                "context biases of a GRU with h among its inputs".into(),
+            ));
+        };
+        let zr = convzr.forward(x)?;
         let c = zr.dim(1)? / 2;
         let [cz, cr]: [Tensor; 2] = ops::split(&zr, &[c, c], 1)?
             .try_into()
             .map_err(|_| crate::ModelError::Input("split of z and r".into()))?;
-        Ok([cz, cr, self.convq.forward(x)?])
+        Ok([cz, cr, convq.forward(x)?])
     }
 
     /// # Shapes
@@ -96,7 +130,6 @@ impl ConvGru {
         // [h, x] and [r * h, x] are fed as channel blocks: the convolutions read them
         // in place instead of from concatenated copies.
         let hx: Vec<&Tensor> = std::iter::once(h).chain(inputs.iter().copied()).collect();
-        let mut zr = self.convzr.forward_cat(&hx)?;
         let (czr, cq) = match ctx {
             Some([cz, cr, cq, ..]) => (Some((cz, cr)), Some(cq)),
             Some(other) => {
@@ -107,9 +140,20 @@ impl ConvGru {
             }
             None => (None, None),
         };
-        let rh = gru_gates(&mut zr, czr, h)?;
-        let rhx: Vec<&Tensor> = std::iter::once(&rh).chain(inputs.iter().copied()).collect();
-        let mut q = self.convq.forward_cat(&rhx)?;
+        let (zr, mut q) = match &self.gates {
+            Gates::Separate { convzr, convq } => {
+                let mut zr = convzr.forward_cat(&hx)?;
+                let rh = gru_gates(&mut zr, czr, h)?;
+                let rhx: Vec<&Tensor> =
+                    std::iter::once(&rh).chain(inputs.iter().copied()).collect();
+                (zr, convq.forward_cat(&rhx)?)
+            }
+            Gates::Shared(shared) => {
+                let (mut zr, x_products) = shared.zr(&hx)?;
+                let rh = gru_gates(&mut zr, czr, h)?;
+                (zr, shared.q(&rh, x_products)?)
+            }
+        };
         gru_combine(&mut q, &zr, h, cq)?;
         Ok(q)
     }
@@ -141,10 +185,9 @@ pub struct SelectiveContext {
 impl SelectiveGru {
     /// `ctx_channels`: the context map's channels, the first of the `cin` inputs.
     pub fn load(vb: &WeightPath<'_>, c: usize, cin: usize, ctx_channels: usize) -> Result<Self> {
-        let small = ConvGru::load_k(&vb.pp("small_gru"), c, cin, 1)?;
-        let large = ConvGru::load_k(&vb.pp("large_gru"), c, cin, 3)?;
-        let (small_gru, small_ctx) = small.split_inputs(c, ctx_channels)?;
-        let (large_gru, large_ctx) = large.split_inputs(c, ctx_channels)?;
+        let ctx = (c, ctx_channels);
+        let (small_gru, small_ctx) = ConvGru::load_split(&vb.pp("small_gru"), c, cin, 1, ctx)?;
+        let (large_gru, large_ctx) = ConvGru::load_split(&vb.pp("large_gru"), c, cin, 3, ctx)?;
         Ok(Self {
             small_gru,
             large_gru,

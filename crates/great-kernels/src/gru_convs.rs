@@ -1,0 +1,182 @@
+//! A ConvGRU's two gate convolutions on 3x3 Winograd, sharing the transformed input.
+//!
+//! zr = conv_zr([h, x]) and q = conv_q([r * h, x]) read the same x. q's share of x is
+//! computed in the zr pass, from the transform zr's layer makes of [h, x] anyway, and
+//! kept in the transformed domain; the q pass then transforms only r * h (a third of
+//! q's input at the GRUs' 128 + 256 channels) and adds its products to those before
+//! the output transform. The sums are those of conv_q over the concatenation, in
+//! another order: x's channels first, then r * h's.
+
+use crate::geom::conv2d_geom_dims;
+use crate::winograd::{self, Parts, WinogradWeights};
+use crate::{PreparedConv2d, Result, Tensor, TensorError};
+use std::cell::RefCell;
+
+thread_local! {
+    /// Product buffers of finished q passes, for the next zr pass on this thread: a fresh
+    /// one per call would be ~35 MB of new pages at 1/4 resolution (KITTI size), that the
+    /// kernel clears first, 64 times per pair.
+    static SPARE: RefCell<Vec<Vec<f32>>> = const { RefCell::new(Vec::new()) };
+}
+
+/// The zr pass's products for q (see [`GruConvs::zr`]), used up by [`GruConvs::q`].
+pub struct GruProducts {
+    buf: Vec<f32>,
+    /// The [N, C, H, W] of the zr pass's input, for the check in the q pass.
+    shape: [usize; 4],
+}
+
+impl Drop for GruProducts {
+    fn drop(&mut self) {
+        let buf = std::mem::take(&mut self.buf);
+        SPARE.with(|s| {
+            let mut s = s.borrow_mut();
+            // Two per thread cover a zr pass of the next level while one is pending.
+            if s.len() < 2 {
+                s.push(buf);
+            }
+        });
+    }
+}
+
+/// A ConvGRU's gate convolutions prepared for the shared pass: zr (the stacked z and r
+/// layers) and q, both on 3x3 Winograd with the same tile, reading [h, x] with h first.
+#[derive(Debug, Clone)]
+pub struct GruConvs {
+    zr: PreparedConv2d,
+    /// q's kernels on x's channels.
+    q_x: WinogradWeights,
+    /// q on h's channels, with q's bias.
+    q_h: PreparedConv2d,
+    h_channels: usize,
+}
+
+impl GruConvs {
+    /// From the prepared zr and q layers and the channel count of h; `None` when either
+    /// does not run on the Winograd path (Winograd off, another kernel size) or their
+    /// tiles or kernel levels differ: then the two layers run as they are.
+    pub fn new(zr: &PreparedConv2d, q: &PreparedConv2d, h_channels: usize) -> Result<Option<Self>> {
+        let (Some(uzr), Some(uq)) = (zr.winograd_u.as_ref(), q.winograd_u.as_ref()) else {
+            return Ok(None);
+        };
+        if uzr.tile() != uq.tile() || uzr.isa() != uq.isa() || zr.params != q.params {
+            return Ok(None);
+        }
+        let (o, c, _, _) = q.weight.dims4("GruConvs")?;
+        if zr.weight.dims4("GruConvs")?.1 != c || h_channels == 0 || h_channels >= c {
+            return Err(TensorError::Invalid {
+                op: "GruConvs::new",
+                msg: format!(
+                    "zr {:?} and q {:?} with h of {h_channels} channels",
+                    zr.weight.shape(),
+                    q.weight.shape()
+                ),
+            });
+        }
+        let w_h = great_tensor::ops::narrow(&q.weight, 1, 0, h_channels)?;
+        let w_x = great_tensor::ops::narrow(&q.weight, 1, h_channels, c - h_channels)?;
+        let q_x =
+            winograd::transform_weights_for(uq.tile(), uq.isa(), w_x.data(), o, c - h_channels);
+        let q_h = PreparedConv2d::with_kernels(w_h, q.bias.clone(), q.params, uq.tile(), uq.isa())?;
+        Ok(Some(Self {
+            zr: zr.clone(),
+            q_x,
+            q_h,
+            h_channels,
+        }))
+    }
+
+    /// zr of [h, x] (`parts`: h, then x's blocks, each [N, C_i, H, W]), and q's share of
+    /// x for [`GruConvs::q`].
+    pub fn zr(&self, parts: &[&Tensor]) -> Result<(Tensor, GruProducts)> {
+        let shape = check_parts("GruConvs::zr", parts)?;
+        if parts[0].shape()[1] != self.h_channels {
+            return Err(TensorError::ShapeMismatch {
+                op: "GruConvs::zr",
+                expected: format!("h of {} channels first", self.h_channels),
+                found: parts[0].shape().to_vec(),
+            });
+        }
+        let g = conv2d_geom_dims(
+            &shape,
+            &self.zr.weight,
+            self.zr.bias.as_deref(),
+            &self.zr.params,
+        )?;
+        let u = self.zr.winograd_u.as_ref().expect("checked in new");
+        let len = winograd::products_len(u.tile(), &g, self.q_x.rows());
+        let mut buf = SPARE
+            .with(|s| {
+                let mut s = s.borrow_mut();
+                let i = s.iter().position(|b| b.len() >= len)?;
+                Some(s.swap_remove(i))
+            })
+            .unwrap_or_else(|| vec![0.0; len]);
+        let mut out = Tensor::zeros(&[g.n, g.o, g.out[1], g.out[2]]);
+        let x = Parts::new(parts.iter().map(|p| (p.data(), p.shape()[1])).collect());
+        winograd::winograd_3x3_products(
+            &x,
+            u,
+            self.zr.bias.as_deref(),
+            &g,
+            out.data_mut(),
+            &self.q_x,
+            self.h_channels,
+            &mut buf,
+        );
+        Ok((out, GruProducts { buf, shape }))
+    }
+
+    /// q of [rh, x] from rh ([N, h channels, H, W]) and the zr pass's products of x.
+    pub fn q(&self, rh: &Tensor, mut products: GruProducts) -> Result<Tensor> {
+        let [n, _, h, w] = products.shape;
+        let want = [n, self.h_channels, h, w];
+        if rh.shape() != want {
+            return Err(TensorError::ShapeMismatch {
+                op: "GruConvs::q",
+                expected: format!("{want:?}"),
+                found: rh.shape().to_vec(),
+            });
+        }
+        let g = conv2d_geom_dims(
+            &want,
+            &self.q_h.weight,
+            self.q_h.bias.as_deref(),
+            &self.q_h.params,
+        )?;
+        let u = self.q_h.winograd_u.as_ref().expect("same path as q");
+        let mut out = Tensor::zeros(&[g.n, g.o, g.out[1], g.out[2]]);
+        let x = Parts::new(vec![(rh.data(), self.h_channels)]);
+        winograd::winograd_3x3_accumulate(
+            &x,
+            u,
+            self.q_h.bias.as_deref(),
+            &g,
+            out.data_mut(),
+            &mut products.buf,
+        );
+        Ok(out)
+    }
+}
+
+/// The [N, C, H, W] of the channel concatenation of `parts` (same N, H, W each).
+fn check_parts(op: &'static str, parts: &[&Tensor]) -> Result<[usize; 4]> {
+    let first = parts.first().ok_or(TensorError::Invalid {
+        op,
+        msg: "no inputs".into(),
+    })?;
+    let (n, _, h, w) = first.dims4(op)?;
+    let mut channels = 0;
+    for p in parts {
+        let (pn, pc, ph, pw) = p.dims4(op)?;
+        if (pn, ph, pw) != (n, h, w) {
+            return Err(TensorError::ShapeMismatch {
+                op,
+                expected: format!("[{n}, C, {h}, {w}]"),
+                found: p.shape().to_vec(),
+            });
+        }
+        channels += pc;
+    }
+    Ok([n, channels, h, w])
+}
