@@ -14,8 +14,8 @@ use std::cell::RefCell;
 
 thread_local! {
     /// Product buffers of finished q passes, for the next zr pass on this thread: a fresh
-    /// one per call would be ~35 MB of new pages at 1/4 resolution (KITTI size), that the
-    /// kernel clears first, 64 times per pair.
+    /// one per level and iteration was ~35 MB of new pages at 1/4 resolution (KITTI
+    /// size) for the kernel to clear each time.
     static SPARE: RefCell<Vec<Vec<f32>>> = const { RefCell::new(Vec::new()) };
 }
 
@@ -31,8 +31,8 @@ impl Drop for GruProducts {
         let buf = std::mem::take(&mut self.buf);
         SPARE.with(|s| {
             let mut s = s.borrow_mut();
-            // Two per thread cover a zr pass of the next level while one is pending.
-            if s.len() < 2 {
+            // One per GRU level (three at most in these networks).
+            if s.len() < 4 {
                 s.push(buf);
             }
         });
@@ -108,7 +108,12 @@ impl GruConvs {
         let mut buf = SPARE
             .with(|s| {
                 let mut s = s.borrow_mut();
-                let i = s.iter().position(|b| b.len() >= len)?;
+                // The smallest that fits: the levels' sizes differ 4x each.
+                let (i, _) = s
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, b)| b.len() >= len)
+                    .min_by_key(|(_, b)| b.len())?;
                 Some(s.swap_remove(i))
             })
             .unwrap_or_else(|| vec![0.0; len]);

@@ -135,6 +135,8 @@ impl ExcitiveOut {
             }
         }
         drop(eav.volume);
+        // The iterations' tensors are smaller than the freed buffers kept for reuse.
+        great_tensor::release_spare_buffers();
         let mut disp = eav.init_disp.clone();
         for it in 0..iters {
             let name = format!("gru_iter{it}");

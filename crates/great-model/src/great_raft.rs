@@ -152,6 +152,8 @@ impl StereoModel for GreatRaft {
         // delta_flow[:, 1] is forced to 0, so the flow's y channel is exactly 0.
         let coords0 = Tensor::from_fn(&[1, 1, h, w], |i| (i % w) as f32);
         let mut coords1 = coords0.clone();
+        // The iterations' tensors are smaller than the freed buffers kept for reuse.
+        great_tensor::release_spare_buffers();
         for it in 0..iters {
             let name = format!("gru_iter{it}");
             let cv = corr.lookup(&coords1)?;

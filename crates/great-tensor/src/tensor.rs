@@ -21,6 +21,60 @@ impl Clone for Tensor {
     }
 }
 
+impl Drop for Tensor {
+    fn drop(&mut self) {
+        if self.data.capacity() >= POOL_MIN {
+            spare::put(std::mem::take(&mut self.data));
+        }
+    }
+}
+
+/// Buffers of at least this many floats (32 MiB, where glibc's malloc maps fresh pages
+/// for every allocation) are kept for reuse when freed: a conv output of the encoders
+/// (123 MB at 384x1248) is freed just before the next of the same size is made, and new
+/// pages cost the kernel a clear each (1.8-2.0 s of system time per pair on the 2-core
+/// AMD EPYC; 1.2-1.5 s with the reuse).
+const POOL_MIN: usize = 1 << 23;
+
+/// Freed large buffers, for the next tensor of the same size. A request of another size
+/// frees them all, so at most the last few freed buffers are held, only until the next
+/// large allocation: the peak did not grow (GREAT-IGEV, RAFT, Selective at 384x1248).
+mod spare {
+    use std::sync::Mutex;
+
+    static SPARE: Mutex<Vec<Vec<f32>>> = Mutex::new(Vec::new());
+    const KEEP: usize = 3;
+
+    pub(super) fn put(v: Vec<f32>) {
+        let mut s = SPARE.lock().unwrap_or_else(|e| e.into_inner());
+        s.push(v);
+        if s.len() > KEEP {
+            s.remove(0);
+        }
+    }
+
+    pub(super) fn release() {
+        SPARE.lock().unwrap_or_else(|e| e.into_inner()).clear();
+    }
+
+    /// A buffer of capacity exactly `n`, or None; on a miss every kept buffer is freed
+    /// (a different size is being made).
+    pub(super) fn take(n: usize) -> Option<Vec<f32>> {
+        let mut s = SPARE.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(i) = s.iter().position(|v| v.capacity() == n) {
+            return Some(s.swap_remove(i));
+        }
+        s.clear();
+        None
+    }
+}
+
+/// Frees the large buffers kept for reuse (see [`Tensor`]'s drop): for a caller about to
+/// work only on smaller tensors for a while, to whom they would be resident memory.
+pub fn release_spare_buffers() {
+    spare::release();
+}
+
 /// From this many elements copies run on all threads.
 const PAR_COPY: usize = 1 << 18;
 /// Elements per parallel copy job.
@@ -30,7 +84,11 @@ const COPY_PIECE: usize = 1 << 16;
 /// pieces (the result is the same bytes either way).
 pub(crate) fn concat_segments(segments: &[&[f32]]) -> Vec<f32> {
     let total: usize = segments.iter().map(|s| s.len()).sum();
-    let mut v: Vec<f32> = Vec::with_capacity(total);
+    let mut v: Vec<f32> = match total >= POOL_MIN {
+        true => spare::take(total).unwrap_or_else(|| Vec::with_capacity(total)),
+        false => Vec::with_capacity(total),
+    };
+    v.clear();
     if total < PAR_COPY {
         for s in segments {
             v.extend_from_slice(s);
@@ -93,7 +151,12 @@ impl Tensor {
         // one memset on the calling thread (0.4 s of a GREAT-IGEV run, the pool idle).
         let data = if n >= 1 << 18 {
             use rayon::prelude::*;
-            let mut v = Vec::new();
+            let mut v = if n >= POOL_MIN {
+                spare::take(n).unwrap_or_default()
+            } else {
+                Vec::new()
+            };
+            v.clear();
             (0..n)
                 .into_par_iter()
                 .map(|_| value)
@@ -148,8 +211,8 @@ impl Tensor {
         &mut self.data
     }
 
-    pub fn into_data(self) -> Vec<f32> {
-        self.data
+    pub fn into_data(mut self) -> Vec<f32> {
+        std::mem::take(&mut self.data)
     }
 
     /// Size of axis `axis`, checked.
@@ -207,53 +270,43 @@ impl Tensor {
     }
 
     /// Same data, new shape of equal element count.
-    pub fn reshape(self, shape: &[usize]) -> Result<Self> {
+    pub fn reshape(mut self, shape: &[usize]) -> Result<Self> {
         let n: usize = shape.iter().product();
         if n != self.data.len() {
             return Err(TensorError::ShapeMismatch {
                 op: "reshape",
                 expected: format!("{} elements for {:?}", n, shape),
-                found: self.shape,
+                found: std::mem::take(&mut self.shape),
             });
         }
-        Ok(Self {
-            shape: shape.to_vec(),
-            data: self.data,
-        })
+        self.shape = shape.to_vec();
+        Ok(self)
     }
 
     /// Adds a size-1 axis at `axis` (like `torch.unsqueeze`).
-    pub fn unsqueeze(self, axis: usize) -> Result<Self> {
+    pub fn unsqueeze(mut self, axis: usize) -> Result<Self> {
         if axis > self.shape.len() {
             return Err(TensorError::Axis {
                 op: "unsqueeze",
                 axis,
-                shape: self.shape,
+                shape: std::mem::take(&mut self.shape),
             });
         }
-        let mut shape = self.shape;
-        shape.insert(axis, 1);
-        Ok(Self {
-            shape,
-            data: self.data,
-        })
+        self.shape.insert(axis, 1);
+        Ok(self)
     }
 
     /// Removes a size-1 axis at `axis` (like `torch.squeeze(axis)` on a size-1 axis).
-    pub fn squeeze(self, axis: usize) -> Result<Self> {
+    pub fn squeeze(mut self, axis: usize) -> Result<Self> {
         if self.shape.get(axis) != Some(&1) {
             return Err(TensorError::Axis {
                 op: "squeeze",
                 axis,
-                shape: self.shape,
+                shape: std::mem::take(&mut self.shape),
             });
         }
-        let mut shape = self.shape;
-        shape.remove(axis);
-        Ok(Self {
-            shape,
-            data: self.data,
-        })
+        self.shape.remove(axis);
+        Ok(self)
     }
 
     /// An ndarray view of the data, for layout ops that ndarray already does well.
@@ -320,4 +373,30 @@ pub(crate) fn strides_of(shape: &[usize]) -> Vec<usize> {
         s[i] = s[i + 1] * shape[i + 1];
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Kept buffers come back fully rewritten: a zeros or a clone of the size of a
+    /// dropped tensor full of other values holds only its own values, as does one made
+    /// after a miss of another size (which frees the kept ones).
+    #[test]
+    fn reused_large_buffers_hold_only_new_values() {
+        let n = POOL_MIN;
+        drop(Tensor::full(&[n], 7.5));
+        let z = Tensor::zeros(&[n]);
+        assert!(z.data().iter().all(|&v| v == 0.0));
+        let src = Tensor::full(&[n], -2.0);
+        drop(Tensor::full(&[n], 9.0));
+        let c = src.clone();
+        assert_eq!(c, src);
+        drop((z, c));
+        let other = Tensor::full(&[n + 16], 1.0);
+        assert!(other.data().iter().all(|&v| v == 1.0));
+        let again = Tensor::full(&[n], 4.0);
+        assert!(again.data().iter().all(|&v| v == 4.0));
+        assert_eq!(again.into_data().len(), n);
+    }
 }
