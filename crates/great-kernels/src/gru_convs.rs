@@ -8,7 +8,7 @@
 //! another order: x's channels first, then r * h's.
 
 use crate::geom::conv2d_geom_dims;
-use crate::winograd::{self, Parts, WinogradWeights};
+use crate::winograd::{self, Parts, Products, WinogradWeights};
 use crate::{PreparedConv2d, Result, Tensor, TensorError};
 use std::cell::RefCell;
 
@@ -119,16 +119,13 @@ impl GruConvs {
             .unwrap_or_else(|| vec![0.0; len]);
         let mut out = Tensor::zeros(&[g.n, g.o, g.out[1], g.out[2]]);
         let x = Parts::new(parts.iter().map(|p| (p.data(), p.shape()[1])).collect());
-        winograd::winograd_3x3_products(
-            &x,
-            u,
-            self.zr.bias.as_deref(),
-            &g,
-            out.data_mut(),
-            &self.q_x,
-            self.h_channels,
-            &mut buf,
-        );
+        let products = Products::Store {
+            side: &self.q_x,
+            row0: self.h_channels,
+            buf: &mut buf,
+        };
+        let bias = self.zr.bias.as_deref();
+        winograd::winograd_3x3_with(&x, u, bias, &g, out.data_mut(), products);
         Ok((out, GruProducts { buf, shape }))
     }
 
@@ -152,14 +149,9 @@ impl GruConvs {
         let u = self.q_h.winograd_u.as_ref().expect("same path as q");
         let mut out = Tensor::zeros(&[g.n, g.o, g.out[1], g.out[2]]);
         let x = Parts::new(vec![(rh.data(), self.h_channels)]);
-        winograd::winograd_3x3_accumulate(
-            &x,
-            u,
-            self.q_h.bias.as_deref(),
-            &g,
-            out.data_mut(),
-            &mut products.buf,
-        );
+        let bias = self.q_h.bias.as_deref();
+        let products = Products::Accumulate(&mut products.buf);
+        winograd::winograd_3x3_with(&x, u, bias, &g, out.data_mut(), products);
         Ok(out)
     }
 }

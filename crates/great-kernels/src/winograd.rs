@@ -687,7 +687,7 @@ struct Job<'a> {
     ty: usize,
     tx: usize,
     blocks_per_img: usize,
-    products: Products<'a>,
+    products: SharedProducts<'a>,
     /// Padded row length: one zero column left, and enough right for the last tile and
     /// the vector loads of the last group of tiles.
     pw: usize,
@@ -722,66 +722,67 @@ pub(crate) fn winograd_3x3_act(
     g: &ConvGeom,
     out: &mut [f32],
 ) {
-    run(x, w, bias, relu, g, out, Products::None)
+    run(x, w, bias, relu, g, out, SharedProducts::None)
 }
 
 /// Floats of the transformed-domain products of `o` outputs over all tiles of the
-/// images of `g` (kk x o x tiles): the buffer [`winograd_3x3_products`] fills.
+/// images of `g` (kk x o x tiles): the buffer a [`Products::Store`] call fills.
 pub(crate) fn products_len(tile: Tile, g: &ConvGeom, o: usize) -> usize {
     let m = tile.m();
     tile.kk() * o * g.n * g.i[1].div_ceil(m) * g.i[2].div_ceil(m)
 }
 
-/// [`winograd_3x3`], and with the same transformed input, a second layer `side` that
-/// reads input channels `row0 .. row0 + side's C` only: its products are not
-/// transformed back but stored in `products` ([k][o'][tile], tiles over all images in
-/// row-major order) for [`winograd_3x3_accumulate`] to finish.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn winograd_3x3_products(
-    x: &Parts<'_>,
-    w: &WinogradWeights,
-    bias: Option<&[f32]>,
-    g: &ConvGeom,
-    out: &mut [f32],
-    side: &WinogradWeights,
-    row0: usize,
-    products: &mut [f32],
-) {
-    assert_eq!(side.tile, w.tile, "side layer on another tile");
-    assert!(
-        row0 + side.u[0].depth() <= g.c,
-        "side layer reads past the input"
-    );
-    let o2 = side.u[0].rows();
-    assert!(products.len() >= products_len(w.tile, g, o2));
-    let ptr = SendPtr(products.as_mut_ptr());
-    run(x, w, bias, false, g, out, Products::Store(side, row0, ptr))
-}
-
-/// The convolution of `x` with `w`, plus the products `products` of
-/// [`winograd_3x3_products`] (same images, same tile, `w`'s O outputs) added in the
-/// transformed domain before the output transform; `products` is used up.
-pub(crate) fn winograd_3x3_accumulate(
-    x: &Parts<'_>,
-    w: &WinogradWeights,
-    bias: Option<&[f32]>,
-    g: &ConvGeom,
-    out: &mut [f32],
-    products: &mut [f32],
-) {
-    assert!(products.len() >= products_len(w.tile, g, g.o));
-    let ptr = SendPtr(products.as_mut_ptr());
-    run(x, w, bias, false, g, out, Products::Accumulate(ptr))
-}
-
 /// Where a call's GEMM products go besides the block's own buffer.
+pub(crate) enum Products<'a> {
+    /// With the same transformed input, a second layer `side` that reads input channels
+    /// `row0 .. row0 + side's C` only: its products are not transformed back but stored
+    /// in `buf` ([k][o'][tile], tiles over all images in row-major order, at least
+    /// [`products_len`] floats) for an `Accumulate` call to finish.
+    Store {
+        side: &'a WinogradWeights,
+        row0: usize,
+        buf: &'a mut [f32],
+    },
+    /// The products of a `Store` call (same images, same tile, this layer's O outputs)
+    /// are added to this layer's in the transformed domain before the output transform;
+    /// `buf` is used up.
+    Accumulate(&'a mut [f32]),
+}
+
+/// [`Products`] as the work blocks share it (checked against the call's sizes).
 #[derive(Clone, Copy)]
-enum Products<'a> {
+enum SharedProducts<'a> {
     None,
-    /// A second layer's products on input rows `.1 ..`, stored at `.2`.
     Store(&'a WinogradWeights, usize, SendPtr<f32>),
-    /// This layer's products are added to those at `.0`, and transformed from there.
     Accumulate(SendPtr<f32>),
+}
+
+/// [`winograd_3x3`] with a second layer's products stored, or earlier products added
+/// (see [`Products`]).
+pub(crate) fn winograd_3x3_with(
+    x: &Parts<'_>,
+    w: &WinogradWeights,
+    bias: Option<&[f32]>,
+    g: &ConvGeom,
+    out: &mut [f32],
+    products: Products<'_>,
+) {
+    let shared = match products {
+        Products::Store { side, row0, buf } => {
+            assert_eq!(side.tile, w.tile, "side layer on another tile");
+            assert!(
+                row0 + side.u[0].depth() <= g.c,
+                "side layer reads past the input"
+            );
+            assert!(buf.len() >= products_len(w.tile, g, side.rows()));
+            SharedProducts::Store(side, row0, SendPtr(buf.as_mut_ptr()))
+        }
+        Products::Accumulate(buf) => {
+            assert!(buf.len() >= products_len(w.tile, g, g.o));
+            SharedProducts::Accumulate(SendPtr(buf.as_mut_ptr()))
+        }
+    };
+    run(x, w, bias, false, g, out, shared)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -792,7 +793,7 @@ fn run(
     relu: bool,
     g: &ConvGeom,
     out: &mut [f32],
-    products: Products<'_>,
+    products: SharedProducts<'_>,
 ) {
     let tile = w.tile;
     let (m, t, kk) = (tile.m(), tile.t(), tile.kk());
@@ -947,7 +948,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
         // (checked by the callers) and this block alone touches its columns t0 .. t0 + tb.
         unsafe {
             match job.products {
-                Products::Accumulate(p) => uk.gemm_panel_rows(
+                SharedProducts::Accumulate(p) => uk.gemm_panel_rows(
                     tb,
                     vk,
                     c,
@@ -958,7 +959,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                 ),
                 _ => uk.gemm_panels(tb, vk, s.m.as_mut_ptr().add(k * o * tb), tb),
             }
-            if let Products::Store(side, row0, p) = job.products {
+            if let SharedProducts::Store(side, row0, p) = job.products {
                 let o2 = side.u[k].rows();
                 side.u[k].gemm_panel_rows(
                     tb,
@@ -974,7 +975,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     }
     // Where the output transform reads m[k]: (base, row stride, first column).
     let (mp, ld, m0) = match job.products {
-        Products::Accumulate(p) => (p.get() as *const f32, all_tiles, t0),
+        SharedProducts::Accumulate(p) => (p.get() as *const f32, all_tiles, t0),
         _ => (s.m.as_ptr(), tb, 0),
     };
     // Output transform A^T m A, bias, then the m output rows of each tile row are
