@@ -89,7 +89,7 @@ impl GruConvs {
     /// zr of [h, x] (`parts`: h, then x's blocks, each [N, C_i, H, W]), and q's share of
     /// x for [`GruConvs::q`].
     pub fn zr(&self, parts: &[&Tensor]) -> Result<(Tensor, GruProducts)> {
-        let shape = check_parts("GruConvs::zr", parts)?;
+        let shape = crate::cat_shape("GruConvs::zr", parts)?;
         if parts[0].shape()[1] != self.h_channels {
             return Err(TensorError::ShapeMismatch {
                 op: "GruConvs::zr",
@@ -154,26 +154,4 @@ impl GruConvs {
         winograd::winograd_3x3_with(&x, u, bias, &g, out.data_mut(), products);
         Ok(out)
     }
-}
-
-/// The [N, C, H, W] of the channel concatenation of `parts` (same N, H, W each).
-fn check_parts(op: &'static str, parts: &[&Tensor]) -> Result<[usize; 4]> {
-    let first = parts.first().ok_or(TensorError::Invalid {
-        op,
-        msg: "no inputs".into(),
-    })?;
-    let (n, _, h, w) = first.dims4(op)?;
-    let mut channels = 0;
-    for p in parts {
-        let (pn, pc, ph, pw) = p.dims4(op)?;
-        if (pn, ph, pw) != (n, h, w) {
-            return Err(TensorError::ShapeMismatch {
-                op,
-                expected: format!("[{n}, C, {h}, {w}]"),
-                found: p.shape().to_vec(),
-            });
-        }
-        channels += pc;
-    }
-    Ok([n, channels, h, w])
 }

@@ -246,29 +246,8 @@ impl PreparedConv2d {
     }
 
     fn forward_cat_act(&self, parts: &[&Tensor], relu: bool) -> Result<Tensor> {
-        let first = parts.first().ok_or(TensorError::Invalid {
-            op: "PreparedConv2d::forward_cat",
-            msg: "no inputs".into(),
-        })?;
-        let (n, _, h, w) = first.dims4("PreparedConv2d::forward_cat")?;
-        let mut channels = 0;
-        for p in parts {
-            let (pn, pc, ph, pw) = p.dims4("PreparedConv2d::forward_cat")?;
-            if (pn, ph, pw) != (n, h, w) {
-                return Err(TensorError::ShapeMismatch {
-                    op: "PreparedConv2d::forward_cat",
-                    expected: format!("[{n}, C, {h}, {w}]"),
-                    found: p.shape().to_vec(),
-                });
-            }
-            channels += pc;
-        }
-        let g = geom::conv2d_geom_dims(
-            &[n, channels, h, w],
-            &self.weight,
-            self.bias.as_deref(),
-            &self.params,
-        )?;
+        let shape = cat_shape("PreparedConv2d::forward_cat", parts)?;
+        let g = geom::conv2d_geom_dims(&shape, &self.weight, self.bias.as_deref(), &self.params)?;
         match (conv::strategy(&g), self.winograd_u.as_ref()) {
             (ConvStrategy::Winograd3x3, Some(u)) => {
                 let mut out = Tensor::zeros(&[g.n, g.o, g.out[1], g.out[2]]);
@@ -314,6 +293,28 @@ impl PreparedConv2d {
             _ => self.forward_act(&great_tensor::ops::cat(parts, 1)?, relu),
         }
     }
+}
+
+/// The [N, C, H, W] of the channel concatenation of `parts` (the same N, H, W each).
+pub(crate) fn cat_shape(op: &'static str, parts: &[&Tensor]) -> Result<[usize; 4]> {
+    let first = parts.first().ok_or(TensorError::Invalid {
+        op,
+        msg: "no inputs".into(),
+    })?;
+    let (n, _, h, w) = first.dims4(op)?;
+    let mut channels = 0;
+    for p in parts {
+        let (pn, pc, ph, pw) = p.dims4(op)?;
+        if (pn, ph, pw) != (n, h, w) {
+            return Err(TensorError::ShapeMismatch {
+                op,
+                expected: format!("[{n}, C, {h}, {w}]"),
+                found: p.shape().to_vec(),
+            });
+        }
+        channels += pc;
+    }
+    Ok([n, channels, h, w])
 }
 
 /// The strategy [`conv2d`] uses for these operands (for profiles and tests).
