@@ -650,8 +650,8 @@ thread_local! {
 /// would be 3 blocks for 2 threads). Block b of an image covers tile rows
 /// b * ty / blocks .. (b + 1) * ty / blocks, so their row counts differ by one at most:
 /// a 1/16-resolution GRU layer (6 rows of 20 tiles) had blocks of 5 + 1 rows that left
-/// one of two threads idle for most of the call; now 3 + 3. Only the split of the work changes: each output is computed the
-/// same way in any block.
+/// one of two threads idle for most of the call; now 3 + 3. Only the split of the work
+/// changes: each output is computed the same way in any block.
 fn blocks_per_image(ty: usize, tx: usize, max_tiles: usize, n: usize, threads: usize) -> usize {
     let ty = ty.max(1);
     let rows_max = (max_tiles / tx.max(1)).clamp(1, ty);
@@ -1074,7 +1074,8 @@ mod tests {
     }
 
     /// Blocks cover every row once, stay within the tile budget (or are one row), differ
-    /// by one row at most, and give each thread one where there are rows enough.
+    /// by one row at most, and come in a multiple of the thread count where there are
+    /// rows enough.
     #[test]
     fn blocks_are_even_and_bounded() {
         // The 1/16-resolution GRU layer (F4, 24 x 78): two blocks of 3 rows, not 5 + 1.

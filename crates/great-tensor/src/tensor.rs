@@ -33,7 +33,7 @@ impl Drop for Tensor {
 /// for every allocation) are kept for reuse when freed: a conv output of the encoders
 /// (123 MB at 384x1248) is freed just before the next of the same size is made, and new
 /// pages cost the kernel a clear each (1.8-2.0 s of system time per pair on the 2-core
-/// AMD EPYC; 1.2-1.5 s with the reuse).
+/// AMD EPYC; 1.0-1.6 s with the reuse).
 const POOL_MIN: usize = 1 << 23;
 
 /// Freed large buffers, for the next tensor of the same size. A request of another size
@@ -57,15 +57,22 @@ mod spare {
         SPARE.lock().unwrap_or_else(|e| e.into_inner()).clear();
     }
 
-    /// A buffer of capacity exactly `n`, or None; on a miss every kept buffer is freed
-    /// (a different size is being made).
-    pub(super) fn take(n: usize) -> Option<Vec<f32>> {
+    /// An empty buffer with room for `n` floats: a kept one of capacity exactly `n` for a
+    /// large `n`, where there is one; on a miss every kept buffer is freed (a different
+    /// size is being made).
+    pub(super) fn buffer(n: usize) -> Vec<f32> {
+        if n < super::POOL_MIN {
+            return Vec::with_capacity(n);
+        }
         let mut s = SPARE.lock().unwrap_or_else(|e| e.into_inner());
         if let Some(i) = s.iter().position(|v| v.capacity() == n) {
-            return Some(s.swap_remove(i));
+            let mut v = s.swap_remove(i);
+            v.clear();
+            return v;
         }
         s.clear();
-        None
+        drop(s);
+        Vec::with_capacity(n)
     }
 }
 
@@ -84,11 +91,7 @@ const COPY_PIECE: usize = 1 << 16;
 /// pieces (the result is the same bytes either way).
 pub(crate) fn concat_segments(segments: &[&[f32]]) -> Vec<f32> {
     let total: usize = segments.iter().map(|s| s.len()).sum();
-    let mut v: Vec<f32> = match total >= POOL_MIN {
-        true => spare::take(total).unwrap_or_else(|| Vec::with_capacity(total)),
-        false => Vec::with_capacity(total),
-    };
-    v.clear();
+    let mut v = spare::buffer(total);
     if total < PAR_COPY {
         for s in segments {
             v.extend_from_slice(s);
@@ -151,12 +154,7 @@ impl Tensor {
         // one memset on the calling thread (0.4 s of a GREAT-IGEV run, the pool idle).
         let data = if n >= 1 << 18 {
             use rayon::prelude::*;
-            let mut v = if n >= POOL_MIN {
-                spare::take(n).unwrap_or_default()
-            } else {
-                Vec::new()
-            };
-            v.clear();
+            let mut v = spare::buffer(n);
             (0..n)
                 .into_par_iter()
                 .map(|_| value)
