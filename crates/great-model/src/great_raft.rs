@@ -165,11 +165,10 @@ impl StereoModel for GreatRaft {
                 trace.put(format!("{name}.geo_feat"), &cv);
                 trace.put(format!("{name}.flow_in"), &flow);
             }
-            let delta = self
+            let delta_x = self
                 .update_block
                 .forward(&mut net, &inp, &cv, &flow, trace, &name)?;
             // delta_flow[:, 1] = 0; coords1 = coords1 + delta_flow.
-            let delta_x = ops::narrow(&delta, 1, 0, 1)?;
             ops::add_(&mut coords1, &delta_x)?;
             if trace.enabled() {
                 for (i, n) in net.iter().enumerate() {
@@ -178,7 +177,11 @@ impl StereoModel for GreatRaft {
                 trace.put_with(format!("{name}.update_block.1"), || {
                     self.update_block.mask(&net[0]).ok()
                 });
-                trace.put(format!("{name}.update_block.2"), &delta);
+                let delta_y = self.update_block.delta_y(&net[0])?;
+                trace.put(
+                    format!("{name}.update_block.2"),
+                    &ops::cat(&[&delta_x, &delta_y], 1)?,
+                );
                 let fx = ops::sub(&coords1, &coords0)?;
                 let zeros = Tensor::zeros(&[1, 1, h, w]);
                 trace.put(

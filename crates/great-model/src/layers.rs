@@ -197,6 +197,24 @@ impl Conv2d {
         ))
     }
 
+    /// This conv's output channels `at .. at + len` alone (each is the same dot product
+    /// as in the whole layer, so the same bits where the kernel computes channels
+    /// independently, as the 2-D paths do).
+    pub fn output_channels(&self, at: usize, len: usize) -> Result<Conv2d> {
+        let w = self.weight();
+        let cout = w.shape()[0];
+        if self.conv.params().groups != 1 || at + len > cout || len == 0 {
+            return Err(crate::ModelError::Input(format!(
+                "cannot take output channels {at}..{} of a convolution of {:?}",
+                at + len,
+                w.shape()
+            )));
+        }
+        let weight = ops::narrow(w, 0, at, len)?;
+        let bias = self.bias().map(|b| b[at..at + len].to_vec());
+        Self::with_tile(weight, bias, *self.conv.params(), self.tile())
+    }
+
     pub fn weight(&self) -> &Tensor {
         self.conv.weight()
     }

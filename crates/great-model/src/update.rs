@@ -251,6 +251,8 @@ pub struct BasicMotionEncoder {
     /// `convd2` (`convf2` in RAFT's encoder).
     convd2: Conv2d,
     conv: Conv2d,
+    /// RAFT: `convd1` reads the flow's x channel alone (see [`BasicMotionEncoder::load_raft`]).
+    flow_x_only: bool,
 }
 
 impl BasicMotionEncoder {
@@ -260,8 +262,16 @@ impl BasicMotionEncoder {
     }
 
     /// RAFT: `cv_channels` lookup features, 2-channel flow (`convf1`, `convf2`).
+    ///
+    /// The flow's y channel is exactly 0 in stereo (delta_flow[:, 1] is zeroed every
+    /// iteration), so `convf1` keeps only its x-channel weights: the products it drops are
+    /// all zeros, which leave each sum's bits as they are, and the 7x7 layer does half
+    /// the work.
     pub fn load_raft(vb: &WeightPath<'_>, cv_channels: usize) -> Result<Self> {
-        Self::load_named(vb, cv_channels, ("convf1", "convf2"), 2)
+        let mut enc = Self::load_named(vb, cv_channels, ("convf1", "convf2"), 2)?;
+        enc.convd1 = enc.convd1.split_inputs(0, 1)?.1;
+        enc.flow_x_only = true;
+        Ok(enc)
     }
 
     fn load_named(
@@ -277,6 +287,7 @@ impl BasicMotionEncoder {
             convd2: Conv2d::square(&vb.pp(d2), 64, 64, 3, 1, 1, true)?.fast_winograd()?,
             conv: Conv2d::square(&vb.pp("conv"), 128, 128 - flow, 3, 1, 1, true)?
                 .fast_winograd()?,
+            flow_x_only: false,
         })
     }
 
@@ -288,11 +299,17 @@ impl BasicMotionEncoder {
     }
 
     /// The 128 - F channels before `disp` is appended: the caller passes (these, disp) as
-    /// channel blocks to the GRU instead of concatenating them.
+    /// channel blocks to the GRU instead of concatenating them. For RAFT, `disp` is the
+    /// 2-channel flow whose y channel is 0.
     pub fn features(&self, disp: &Tensor, cv: &Tensor) -> Result<Tensor> {
         let c = self.convc1.forward_act(cv, Act::Relu)?;
         let c = self.convc2.forward_act(&c, Act::Relu)?;
-        let d = self.convd1.forward_act(disp, Act::Relu)?;
+        let d = if self.flow_x_only {
+            self.convd1
+                .forward_act(&ops::narrow(disp, 1, 0, 1)?, Act::Relu)?
+        } else {
+            self.convd1.forward_act(disp, Act::Relu)?
+        };
         let d = self.convd2.forward_act(&d, Act::Relu)?;
         self.conv.forward_cat_act(&[&c, &d], Act::Relu)
     }
@@ -315,7 +332,25 @@ impl DispHead {
     /// # Shapes
     /// `[N, cin, H, W] -> [N, out, H, W]`
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.conv2.forward(&self.conv1.forward_act(x, Act::Relu)?)
+        self.conv2.forward(&self.hidden(x)?)
+    }
+
+    /// `relu(conv1(x))`, the input of conv2.
+    fn hidden(&self, x: &Tensor) -> Result<Tensor> {
+        self.conv1.forward_act(x, Act::Relu)
+    }
+
+    /// This head with conv2's output channel 0 alone, and conv2's channel 1 apart.
+    fn split_first_output(self) -> Result<(DispHead, Conv2d)> {
+        let first = self.conv2.output_channels(0, 1)?;
+        let second = self.conv2.output_channels(1, 1)?;
+        Ok((
+            DispHead {
+                conv1: self.conv1,
+                conv2: first,
+            },
+            second,
+        ))
     }
 }
 
@@ -411,7 +446,10 @@ impl BasicMultiUpdateBlock {
 pub struct BasicRaftMultiUpdateBlock {
     encoder: BasicMotionEncoder,
     grus: ContextGrus,
+    /// The flow head with conv2's x output alone: its y output is zeroed by the caller
+    /// (delta_flow[:, 1] = 0), so it is computed only on request ([`Self::delta_y`]).
     flow_head: DispHead,
+    flow_head_y: Conv2d,
     mask0: Conv2d,
     mask2: Conv2d,
 }
@@ -420,10 +458,13 @@ impl BasicRaftMultiUpdateBlock {
     /// `factor`: the upsampling factor 2^n_downsample (the mask has 9 * factor^2 channels).
     pub fn load(vb: &WeightPath<'_>, c: usize, cv_channels: usize, factor: usize) -> Result<Self> {
         let mask = vb.pp("mask");
+        let (flow_head, flow_head_y) =
+            DispHead::load(&vb.pp("flow_head"), c, 256, 2)?.split_first_output()?;
         Ok(Self {
             encoder: BasicMotionEncoder::load_raft(&vb.pp("encoder"), cv_channels)?,
             grus: ContextGrus::load(vb, c, 128)?,
-            flow_head: DispHead::load(&vb.pp("flow_head"), c, 256, 2)?,
+            flow_head,
+            flow_head_y,
             mask0: Conv2d::square(&mask.pp(0), c, 256, 3, 1, 1, true)?,
             mask2: Conv2d::square(&mask.pp(2), 256, 9 * factor * factor, 1, 1, 0, true)?,
         })
@@ -438,7 +479,14 @@ impl BasicRaftMultiUpdateBlock {
         Ok(ops::mul_scalar(&m, 0.25))
     }
 
-    /// One iteration; returns delta_flow `[N, 2, H, W]` (the caller zeroes its y half).
+    /// The flow head's y output for the hidden state `net04` (the second channel of the
+    /// official delta_flow, before it is zeroed): for traces and tests.
+    pub fn delta_y(&self, net04: &Tensor) -> Result<Tensor> {
+        self.flow_head_y.forward(&self.flow_head.hidden(net04)?)
+    }
+
+    /// One iteration on the flow `[N, 2, H, W]` (y channel 0); returns delta_flow's x
+    /// channel `[N, 1, H, W]`, the only one used (see [`Self::delta_y`] for the other).
     pub fn forward(
         &self,
         net: &mut [Tensor; 3],

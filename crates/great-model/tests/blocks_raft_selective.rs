@@ -328,9 +328,11 @@ fn raft_update_block() {
                 .collect()
         })
         .collect();
-    let delta = l
+    let delta_x = l
         .forward(&mut net, &inp, cv, c.input("flow"), &mut Trace::off(), "t")
         .unwrap();
+    let delta_y = l.delta_y(&net[0]).unwrap();
+    let delta = ops::cat(&[&delta_x, &delta_y], 1).unwrap();
     let mask = l.mask(&net[0]).unwrap();
     let [n0, n1, n2] = net;
     c.check(&[n0, n1, n2, mask, delta]);
