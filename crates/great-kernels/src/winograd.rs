@@ -437,17 +437,30 @@ mod simd {
         }
     }
 
+    /// ReLU with `relu_f`'s bits: max(0, x) returns x unless 0 > x, so NaN and -0 pass
+    /// as they are.
+    #[inline(always)]
+    unsafe fn relu_if(relu: bool, x: __m256) -> __m256 {
+        if relu {
+            _mm256_max_ps(_mm256_setzero_ps(), x)
+        } else {
+            x
+        }
+    }
+
     /// F(2x2)'s horizontal output transform on 8 tiles: y[2n] = ra + rb + rc + bv,
-    /// y[2n + 1] = rb - rc - rd + bv (in [`super::rows_at4`]'s order), interleaved.
+    /// y[2n + 1] = rb - rc - rd + bv (in [`super::rows_at4`]'s order), interleaved; then
+    /// ReLU when `relu`.
     ///
     /// # Safety
     /// AVX2; each r[j] valid for 8 reads, y for 16 writes.
     #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn at4_x8(r: [*const f32; 4], y: *mut f32, bv: f32) {
+    pub(super) unsafe fn at4_x8(r: [*const f32; 4], y: *mut f32, bv: f32, relu: bool) {
         let [a, b, c, d] = r.map(|p| _mm256_loadu_ps(p));
         let bias = _mm256_set1_ps(bv);
         let q0 = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(a, b), c), bias);
         let q1 = _mm256_add_ps(_mm256_sub_ps(_mm256_sub_ps(b, c), d), bias);
+        let (q0, q1) = (relu_if(relu, q0), relu_if(relu, q1));
         // lo = tiles 0, 1 | 4, 5 and hi = tiles 2, 3 | 6, 7, each as (q0, q1) pairs.
         let lo = _mm256_unpacklo_ps(q0, q1);
         let hi = _mm256_unpackhi_ps(q0, q1);
@@ -456,12 +469,13 @@ mod simd {
     }
 
     /// F(4x4)'s horizontal output transform on 8 tiles: y[4n + q] = at6(r[.][n])[q] + bv,
-    /// with the operations of [`super::at6`] in its order, then a 4 x 8 transpose.
+    /// with the operations of [`super::at6`] in its order (then ReLU when `relu`), then
+    /// a 4 x 8 transpose.
     ///
     /// # Safety
     /// AVX2; each r[j] valid for 8 reads, y for 32 writes.
     #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn at6_x8(r: [*const f32; 6], y: *mut f32, bv: f32) {
+    pub(super) unsafe fn at6_x8(r: [*const f32; 6], y: *mut f32, bv: f32, relu: bool) {
         let m = r.map(|p| _mm256_loadu_ps(p));
         let (add, sub, mul) = (_mm256_add_ps, _mm256_sub_ps, _mm256_mul_ps);
         let k = |v: f32| _mm256_set1_ps(v);
@@ -472,6 +486,7 @@ mod simd {
         let q1 = add(add(d12, mul(k(2.0), d34)), b);
         let q2 = add(add(s12, mul(k(4.0), s34)), b);
         let q3 = add(add(add(d12, mul(k(8.0), d34)), m[5]), b);
+        let [q0, q1, q2, q3] = [q0, q1, q2, q3].map(|q| relu_if(relu, q));
         // In-lane 4 x 4 transposes: x_n = [tile n | tile n + 4], 4 outputs each.
         let t0 = _mm256_unpacklo_ps(q0, q1);
         let t1 = _mm256_unpackhi_ps(q0, q1);
@@ -501,10 +516,11 @@ fn cols_at4(src: [&[f32]; 4], top: &mut [f32], bot: &mut [f32], tx: usize) {
 }
 
 /// The horizontal half of F(2x2)'s output transform for one output row: the tile
-/// columns' partial sums `r` -> 2 outputs per tile, interleaved into `y`, plus the bias;
-/// 8 tiles at a time in AVX2 registers where the level has them (same bits).
+/// columns' partial sums `r` -> 2 outputs per tile, interleaved into `y`, plus the bias,
+/// then ReLU when `relu`; 8 tiles at a time in AVX2 registers where the level has them
+/// (same bits).
 #[inline(always)]
-fn rows_at4(isa: Isa, r: [&[f32]; 4], y: &mut [f32], bv: f32, tx: usize) {
+fn rows_at4(isa: Isa, r: [&[f32]; 4], y: &mut [f32], bv: f32, tx: usize, relu: bool) {
     let [ra, rb, rc, rd] = r.map(|r| &r[..tx]);
     let y = &mut y[..2 * tx];
     let mut done = 0;
@@ -518,22 +534,30 @@ fn rows_at4(isa: Isa, r: [&[f32]; 4], y: &mut [f32], bv: f32, tx: usize) {
                     [ra, rb, rc, rd].map(|rj| rj.as_ptr().add(done)),
                     y.as_mut_ptr().add(2 * done),
                     bv,
+                    relu,
                 )
             };
             done += 8;
         }
     }
     let _ = isa;
+    let act = |v: f32| {
+        if relu {
+            great_tensor::ops::relu_f(v)
+        } else {
+            v
+        }
+    };
     for tc in done..tx {
-        y[2 * tc] = ra[tc] + rb[tc] + rc[tc] + bv;
-        y[2 * tc + 1] = rb[tc] - rc[tc] - rd[tc] + bv;
+        y[2 * tc] = act(ra[tc] + rb[tc] + rc[tc] + bv);
+        y[2 * tc + 1] = act(rb[tc] - rc[tc] - rd[tc] + bv);
     }
 }
 
 /// [`rows_at4`] for F(4x4): 4 outputs per tile; 8 tiles at a time in AVX2 registers
 /// where the level has them (same operations, same bits).
 #[inline(always)]
-fn rows_at6(isa: Isa, r: [&[f32]; 6], y: &mut [f32], bv: f32, tx: usize) {
+fn rows_at6(isa: Isa, r: [&[f32]; 6], y: &mut [f32], bv: f32, tx: usize, relu: bool) {
     let r = r.map(|r| &r[..tx]);
     let y = &mut y[..4 * tx];
     let mut done = 0;
@@ -547,6 +571,7 @@ fn rows_at6(isa: Isa, r: [&[f32]; 6], y: &mut [f32], bv: f32, tx: usize) {
                     r.map(|rj| rj.as_ptr().add(done)),
                     y.as_mut_ptr().add(4 * done),
                     bv,
+                    relu,
                 )
             };
             done += 8;
@@ -560,7 +585,14 @@ fn rows_at6(isa: Isa, r: [&[f32]; 6], y: &mut [f32], bv: f32, tx: usize) {
             }
             let mut out = [0f32; 32];
             // SAFETY: as above, on the local buffers (8 values each, 32 out).
-            unsafe { simd::at6_x8(src.each_ref().map(|sj| sj.as_ptr()), out.as_mut_ptr(), bv) };
+            unsafe {
+                simd::at6_x8(
+                    src.each_ref().map(|sj| sj.as_ptr()),
+                    out.as_mut_ptr(),
+                    bv,
+                    relu,
+                )
+            };
             y[4 * done..].copy_from_slice(&out[..4 * rem]);
             return;
         }
@@ -570,7 +602,12 @@ fn rows_at6(isa: Isa, r: [&[f32]; 6], y: &mut [f32], bv: f32, tx: usize) {
     for tc in done..tx {
         let v = at6([r0[tc], r1[tc], r2[tc], r3[tc], r4[tc], r5[tc]]);
         for (q, x) in v.into_iter().enumerate() {
-            y[4 * tc + q] = x + bv;
+            let x = x + bv;
+            y[4 * tc + q] = if relu {
+                great_tensor::ops::relu_f(x)
+            } else {
+                x
+            };
         }
     }
 }
@@ -1020,36 +1057,26 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                     }
                 }
             }
-            // ys[a][m * tc + b]
+            // Each output row of the tile row goes straight into the output when the row is
+            // whole tiles wide (ReLU fused); otherwise through `ys` and cut to width.
             let rw = m * tx;
-            for a in 0..m {
-                let yrow = &mut ys[a * rw..(a + 1) * rw];
-                let r = |j: usize| &rs[(a * t + j) * tx..(a * t + j + 1) * tx];
-                match tile {
-                    Tile::F2 => rows_at4(isa, [r(0), r(1), r(2), r(3)], yrow, bv, tx),
-                    Tile::F4 => rows_at6(isa, std::array::from_fn(r), yrow, bv, tx),
-                }
-            }
             let oy = m * (r0 + tr);
             let base = (img * o + oc) * h * wd;
-            for a in 0..m {
-                if oy + a < h {
-                    // SAFETY: output rows of (img, oc) in this block's tile rows are
-                    // written by this block only.
-                    unsafe {
-                        let dst = std::slice::from_raw_parts_mut(
-                            job.out.get().add(base + (oy + a) * wd),
-                            wd,
-                        );
-                        let src = &ys[a * rw..a * rw + wd];
-                        if job.relu {
-                            for (d, &v) in dst.iter_mut().zip(src) {
-                                *d = great_tensor::ops::relu_f(v);
-                            }
-                        } else {
-                            dst.copy_from_slice(src);
-                        }
-                    }
+            for a in 0..m.min(h - oy) {
+                let r = |j: usize| &rs[(a * t + j) * tx..(a * t + j + 1) * tx];
+                // SAFETY: output row oy + a < h of (img, oc) lies in this block's tile
+                // rows, which this block alone writes.
+                let dst = unsafe {
+                    std::slice::from_raw_parts_mut(job.out.get().add(base + (oy + a) * wd), wd)
+                };
+                let whole = wd == rw;
+                let yrow = if whole { &mut *dst } else { &mut ys[..rw] };
+                match tile {
+                    Tile::F2 => rows_at4(isa, [r(0), r(1), r(2), r(3)], yrow, bv, tx, job.relu),
+                    Tile::F4 => rows_at6(isa, std::array::from_fn(r), yrow, bv, tx, job.relu),
+                }
+                if !whole {
+                    dst.copy_from_slice(&ys[..wd]);
                 }
             }
         }
@@ -1158,24 +1185,30 @@ mod tests {
         }
     }
 
-    /// The same for the horizontal output transforms (bias added), for tile counts
-    /// below, at and past the 8-tile group.
+    /// The same for the horizontal output transforms (bias added, with and without the
+    /// fused ReLU: a NaN input passes as relu_f passes it), for tile counts below, at and
+    /// past the 8-tile group.
     #[test]
     fn output_transform_matches_scalar_bits() {
-        for isa in Isa::available() {
+        for (isa, relu) in Isa::available()
+            .into_iter()
+            .flat_map(|isa| [(isa, false), (isa, true)])
+        {
             for tx in [1, 7, 8, 9, 16, 23, 78] {
-                let r: Vec<Vec<f32>> = (0..6).map(|j| values(tx, (tx * 6 + j) as u32)).collect();
+                let mut r: Vec<Vec<f32>> =
+                    (0..6).map(|j| values(tx, (tx * 6 + j) as u32)).collect();
+                r[2][tx / 2] = f32::NAN;
                 let rs: [&[f32]; 6] = std::array::from_fn(|j| &r[j][..]);
                 let mut want = vec![f32::NAN; 4 * tx];
                 let mut got = vec![f32::NAN; 4 * tx];
-                rows_at6(Isa::Portable, rs, &mut want, 0.37, tx);
-                rows_at6(isa, rs, &mut got, 0.37, tx);
+                rows_at6(Isa::Portable, rs, &mut want, 0.37, tx, relu);
+                rows_at6(isa, rs, &mut got, 0.37, tx, relu);
                 let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
                 assert_eq!(bits(&got), bits(&want), "F4 {} tx {tx}", isa.name());
                 let rs: [&[f32]; 4] = std::array::from_fn(|j| &r[j][..]);
                 let (mut want, mut got) = (vec![f32::NAN; 2 * tx], vec![f32::NAN; 2 * tx]);
-                rows_at4(Isa::Portable, rs, &mut want, -0.61, tx);
-                rows_at4(isa, rs, &mut got, -0.61, tx);
+                rows_at4(Isa::Portable, rs, &mut want, -0.61, tx, relu);
+                rows_at4(isa, rs, &mut got, -0.61, tx, relu);
                 assert_eq!(bits(&got), bits(&want), "F2 {} tx {tx}", isa.name());
             }
         }
