@@ -98,15 +98,15 @@ pub(crate) fn applies(g: &ConvGeom) -> bool {
 }
 
 /// The rows of G (t x 3) for each tile, applied in f64.
-fn g_rows(tile: Tile) -> Vec<[f64; 3]> {
+fn g_rows(tile: Tile) -> &'static [[f64; 3]] {
     match tile {
-        Tile::F2 => vec![
+        Tile::F2 => &[
             [1.0, 0.0, 0.0],
             [0.5, 0.5, 0.5],
             [0.5, -0.5, 0.5],
             [0.0, 0.0, 1.0],
         ],
-        Tile::F4 => vec![
+        Tile::F4 => &[
             [0.25, 0.0, 0.0],
             [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
             [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
@@ -117,24 +117,24 @@ fn g_rows(tile: Tile) -> Vec<[f64; 3]> {
     }
 }
 
-/// U = G g G^T for one 3x3 kernel (t x t, row-major), computed in f64, rounded once.
-fn transform_kernel(tile: Tile, g: &[f32]) -> Vec<f32> {
+/// U = G g G^T for one 3x3 kernel into `u` (t x t, row-major), computed in f64, rounded
+/// once. No allocation: a GRU layer has ~10^5 kernels, and three small vectors per kernel
+/// were most of the load time's transform work.
+fn transform_kernel(tile: Tile, g: &[f32], u: &mut [f32]) {
     let rows = g_rows(tile);
     let t = rows.len();
     // s = G g: t x 3
-    let mut s = vec![[0f64; 3]; t];
+    let mut s = [[0f64; 3]; 6];
     for (i, r) in rows.iter().enumerate() {
         for j in 0..3 {
             s[i][j] = (0..3).map(|k| r[k] * g[k * 3 + j] as f64).sum();
         }
     }
-    let mut u = vec![0f32; t * t];
     for i in 0..t {
         for (j, r) in rows.iter().enumerate() {
             u[i * t + j] = (0..3).map(|k| s[i][k] * r[k]).sum::<f64>() as f32;
         }
     }
-    u
 }
 
 /// An input given as channel blocks (conceptually concatenated along channels), so a
@@ -204,17 +204,28 @@ pub(crate) fn transform_weights_for(
     c: usize,
 ) -> WinogradWeights {
     // On all threads: at load this was serial time (a GRU layer has ~10^5 kernels).
-    let kk = tile.kk();
-    let mut t = vec![0f32; o * c * kk];
-    t.par_chunks_mut(kk).enumerate().for_each(|(j, dst)| {
-        dst.copy_from_slice(&transform_kernel(tile, &w[j * 9..(j + 1) * 9]));
-    });
+    // The transformed kernels go straight to position-major order (U[k] for kernel j at
+    // k * n + j), in runs of KERNELS_PER_JOB kernels: gathering each position's values
+    // from kernel-major order afterwards read the whole buffer once per position.
+    const KERNELS_PER_JOB: usize = 512;
+    let (kk, n) = (tile.kk(), o * c);
+    let mut by_position = vec![0f32; kk * n];
+    let dst = crate::gemm::SendPtr(by_position.as_mut_ptr());
+    (0..n.div_ceil(KERNELS_PER_JOB))
+        .into_par_iter()
+        .for_each(|job| {
+            let mut u = [0f32; 36];
+            for j in job * KERNELS_PER_JOB..((job + 1) * KERNELS_PER_JOB).min(n) {
+                transform_kernel(tile, &w[j * 9..(j + 1) * 9], &mut u[..kk]);
+                for (k, &v) in u[..kk].iter().enumerate() {
+                    // SAFETY: k * n + j < kk * n, and kernel j is this job's alone.
+                    unsafe { *dst.get().add(k * n + j) = v };
+                }
+            }
+        });
     let u = (0..kk)
         .into_par_iter()
-        .map(|k| {
-            let uk: Vec<f32> = (0..o * c).map(|j| t[j * kk + k]).collect();
-            PackedMatrix::new(isa, &uk, o, c)
-        })
+        .map(|k| PackedMatrix::new(isa, &by_position[k * n..(k + 1) * n], o, c))
         .collect();
     WinogradWeights { tile, u }
 }
