@@ -359,7 +359,14 @@ fn fill_patches(
 fn im2col_gemm(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &ConvGeom, out: &mut [f32]) {
     let [od, oh, ow] = g.out;
     let kdim = g.cg() * g.ksize();
-    let rows = (TILE_FLOATS / (kdim * ow).max(1)).clamp(1, oh);
+    // Rows per tile: a patch matrix of about TILE_FLOATS, but at least 4 tiles per thread
+    // over all planes (a 1 -> 64 7x7 layer at 96x312 made 3 tiles for 2 threads). Each
+    // output's sum over k is the same however the rows are split.
+    let planes = (g.n * g.groups * od).max(1);
+    let min_blocks = (4 * rayon::current_num_threads()).div_ceil(planes);
+    let rows = (TILE_FLOATS / (kdim * ow).max(1))
+        .min(oh.div_ceil(min_blocks))
+        .clamp(1, oh.max(1));
     let row_blocks = oh.div_ceil(rows);
     let tiles = g.n * g.groups * od * row_blocks;
     let (og, plane) = (g.og(), g.out_plane());
