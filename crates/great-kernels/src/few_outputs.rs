@@ -46,20 +46,26 @@ pub(crate) fn few_outputs_at(
     out: &mut [f32],
 ) {
     debug_assert!(applies(g));
-    let rows = g.n * g.out[1];
+    let oh = g.out[1];
+    // Bands of up to BAND_ROWS output rows, at least 4 bands per thread over all images.
+    let band = BAND_ROWS
+        .min(oh.div_ceil((4 * rayon::current_num_threads()).div_ceil(g.n.max(1))))
+        .max(1);
+    let bands = oh.div_ceil(band);
     let dst = SendPtr(out.as_mut_ptr());
-    (0..rows).into_par_iter().for_each(|item| {
-        let (n, y) = (item / g.out[1], item % g.out[1]);
-        let r = Row {
+    (0..g.n * bands).into_par_iter().for_each(|item| {
+        let (n, b) = (item / bands, item % bands);
+        let r = Rows {
             x,
             w,
             bias,
             g,
             n,
-            y,
+            y0: b * band,
+            y1: ((b + 1) * band).min(oh),
         };
-        // SAFETY: the level is one the CPU has; row y of image n of every output channel
-        // belongs to this item alone, inside `out` ([N, O, OH, OW]).
+        // SAFETY: the level is one the CPU has; rows y0 .. y1 of image n of every output
+        // channel belong to this item alone, inside `out` ([N, O, OH, OW]).
         unsafe {
             match (isa.min(Isa::detected()), g.o) {
                 #[cfg(target_arch = "x86_64")]
@@ -77,85 +83,104 @@ pub(crate) fn few_outputs_at(
     });
 }
 
-/// One output row: image n, row y.
-pub(crate) struct Row<'a> {
+/// Output rows per work item: each input row is read once per band instead of once per
+/// kernel row (256 -> 1 at 96x312: 3 reads of a 31 MB input per call, memory-bound).
+const BAND_ROWS: usize = 8;
+
+/// A band of output rows: image n, rows y0 .. y1.
+pub(crate) struct Rows<'a> {
     x: &'a [f32],
     w: &'a [f32],
     bias: Option<&'a [f32]>,
     g: &'a ConvGeom,
     n: usize,
-    y: usize,
+    y0: usize,
+    y1: usize,
 }
 
 /// `O` is a constant so the loop over output channels unrolls (with a runtime count the
 /// 256 -> 1 head conv took 12% longer).
 ///
 /// # Safety
-/// `dst` is the [N, O, OH, OW] output with O == `O`; row (n, ., y) is the caller's alone.
+/// `dst` is the [N, O, OH, OW] output with O == `O`; rows (n, ., y0 .. y1) are the
+/// caller's alone.
 #[inline(always)]
-unsafe fn row_body<const O: usize>(r: &Row<'_>, dst: SendPtr<f32>) {
+unsafe fn row_body<const O: usize>(r: &Rows<'_>, dst: SendPtr<f32>) {
     let g = r.g;
     let ([_, ih, iw], [_, kh, kw], [_, oh, ow]) = (g.i, g.k, g.out);
     let (ph, pw) = (g.pad[1], g.pad[2]);
     let (c, plane) = (g.c, ih * iw);
     let xs = &r.x[r.n * c * plane..(r.n + 1) * c * plane];
-    // The output row's accumulators stay in L1 while the input rows stream through once
-    // per kernel row, in address order (reading a 32-output block's taps from all 256
-    // channel planes at once was bound by memory latency).
-    let mut acc = vec![0.0f32; O * ow];
+    // The band's accumulators ([row][oc][ow]) stay in L1 while each input row of a channel
+    // streams through once, in address order, into every output row it reaches (reading
+    // a 32-output block's taps from all 256 channel planes at once was bound by memory
+    // latency). Input rows ascend, so each output still takes its taps in (channel,
+    // kernel row, kernel column) order.
+    let (y0, y1) = (r.y0, r.y1);
+    let mut acc = vec![0.0f32; (y1 - y0) * O * ow];
+    // Input rows y + b - ph of the band's outputs, b in 0..kh, inside the image.
+    let yi_lo = y0.saturating_sub(ph).min(ih);
+    let yi_hi = (y1 + kh - 1).saturating_sub(ph).min(ih);
     for ci in 0..c {
         let xc = &xs[ci * plane..(ci + 1) * plane];
-        for b in 0..kh {
-            let Some(yi) = (r.y + b).checked_sub(ph).filter(|&yi| yi < ih) else {
-                continue;
-            };
+        for yi in yi_lo..yi_hi {
             let row = &xc[yi * iw..(yi + 1) * iw];
-            for e in 0..kw {
-                let off = e as isize - pw as isize;
-                let (lo, hi) = valid_range(off, 1, iw, ow);
-                if lo >= hi {
-                    continue;
-                }
-                let start = (lo as isize + off) as usize;
-                let src = &row[start..start + (hi - lo)];
-                for (oc, a) in acc.chunks_exact_mut(ow).enumerate() {
-                    let wv = r.w[((oc * c + ci) * kh + b) * kw + e];
-                    for (s, &v) in a[lo..hi].iter_mut().zip(src) {
-                        *s += v * wv;
+            // Outputs y with b = yi + ph - y in 0..kh.
+            let ya = (yi + ph + 1).saturating_sub(kh).max(y0);
+            let yb = (yi + ph + 1).min(y1);
+            for y in ya..yb {
+                let b = yi + ph - y;
+                let accs = &mut acc[(y - y0) * O * ow..(y - y0 + 1) * O * ow];
+                for e in 0..kw {
+                    let off = e as isize - pw as isize;
+                    let (lo, hi) = valid_range(off, 1, iw, ow);
+                    if lo >= hi {
+                        continue;
+                    }
+                    let start = (lo as isize + off) as usize;
+                    let src = &row[start..start + (hi - lo)];
+                    for (oc, a) in accs.chunks_exact_mut(ow).enumerate() {
+                        let wv = r.w[((oc * c + ci) * kh + b) * kw + e];
+                        for (s, &v) in a[lo..hi].iter_mut().zip(src) {
+                            *s += v * wv;
+                        }
                     }
                 }
             }
         }
     }
-    for (oc, a) in acc.chunks_exact(ow).enumerate() {
-        let bv = r.bias.map_or(0.0, |b| b[oc]);
-        // SAFETY: (n, oc, y, 0 .. ow) is inside the output and this row's.
-        let o = unsafe {
-            std::slice::from_raw_parts_mut(dst.get().add(((r.n * O + oc) * oh + r.y) * ow), ow)
-        };
-        o.iter_mut().zip(a).for_each(|(o, &v)| *o = v + bv);
+    for y in y0..y1 {
+        let accs = &acc[(y - y0) * O * ow..(y - y0 + 1) * O * ow];
+        for (oc, a) in accs.chunks_exact(ow).enumerate() {
+            let bv = r.bias.map_or(0.0, |b| b[oc]);
+            // SAFETY: (n, oc, y, 0 .. ow) is inside the output and this band's.
+            let o = unsafe {
+                std::slice::from_raw_parts_mut(dst.get().add(((r.n * O + oc) * oh + y) * ow), ow)
+            };
+            o.iter_mut().zip(a).for_each(|(o, &v)| *o = v + bv);
+        }
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{row_body, Row};
+    use super::{row_body, Rows};
     use crate::gemm::SendPtr;
 
     #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn avx2_1(r: &Row<'_>, dst: SendPtr<f32>) {
+    pub(super) unsafe fn avx2_1(r: &Rows<'_>, dst: SendPtr<f32>) {
         row_body::<1>(r, dst)
     }
     #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn avx2_2(r: &Row<'_>, dst: SendPtr<f32>) {
+    pub(super) unsafe fn avx2_2(r: &Rows<'_>, dst: SendPtr<f32>) {
         row_body::<2>(r, dst)
     }
     #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn avx512_1(r: &Row<'_>, dst: SendPtr<f32>) {
+    pub(super) unsafe fn avx512_1(r: &Rows<'_>, dst: SendPtr<f32>) {
         row_body::<1>(r, dst)
     }
     #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn avx512_2(r: &Row<'_>, dst: SendPtr<f32>) {
+    pub(super) unsafe fn avx512_2(r: &Rows<'_>, dst: SendPtr<f32>) {
         row_body::<2>(r, dst)
     }
 }
@@ -168,7 +193,8 @@ mod tests {
     use great_tensor::testing::Rng;
 
     /// Each output against its sum in float64 (taps in range only), at every level; the
-    /// levels give the same bits (same order, no FMA), border and interior alike.
+    /// levels give the same bits (same order, no FMA), border and interior alike, and so
+    /// does a run on one thread (bands of other sizes).
     #[test]
     fn few_outputs_match_float64_at_every_level() {
         let mut rng = Rng::new(37);
@@ -179,6 +205,9 @@ mod tests {
             (1, 3, 6, 100, 2, 5, 3, 2, 0, true),
             (1, 5, 3, 7, 1, 3, 3, 1, 1, true),
             (1, 4, 2, 40, 1, 1, 1, 0, 0, false),
+            // Tall enough for bands of several rows (and their edges) on any thread count.
+            (1, 6, 37, 20, 2, 5, 3, 2, 1, true),
+            (2, 8, 24, 33, 1, 3, 3, 1, 1, false),
         ] {
             let x = rng.tensor(&[n, c, h, w]);
             let wt = rng.tensor(&[o, c, kh, kw]);
@@ -234,6 +263,20 @@ mod tests {
                     ),
                 }
             }
+            let mut one = vec![f32::NAN; n * o * oh * ow];
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(1)
+                .build()
+                .unwrap();
+            pool.install(|| few_outputs_at(Isa::detected(), x.data(), wt.data(), b, &g, &mut one));
+            let first = first.unwrap();
+            assert!(
+                first
+                    .iter()
+                    .zip(&one)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "case c{c} h{h}: one thread gives other bits"
+            );
         }
     }
 }
