@@ -131,6 +131,10 @@ unsafe fn row_body<const O: usize>(r: &Rows<'_>, dst: SendPtr<f32>) {
             for y in ya..yb {
                 let b = yi + ph - y;
                 let accs = &mut acc[(y - y0) * O * ow..(y - y0 + 1) * O * ow];
+                let w_at = ((ci * kh + b) * 3, c * kh * 3);
+                if kw == 3 && taps3(accs, ow, row, r.w, w_at, pw, iw) {
+                    continue;
+                }
                 for e in 0..kw {
                     let off = e as isize - pw as isize;
                     let (lo, hi) = valid_range(off, 1, iw, ow);
@@ -160,6 +164,48 @@ unsafe fn row_body<const O: usize>(r: &Rows<'_>, dst: SendPtr<f32>) {
             o.iter_mut().zip(a).for_each(|(o, &v)| *o = v + bv);
         }
     }
+}
+
+/// The three taps of one kernel row for every output of the row (accumulators `accs`,
+/// `ow` per output channel, for input row `row` of width `iw`, padding `pw`): where all three are in range, one pass adds them in order,
+/// in registers (a third of the loads and stores of three passes); the edges take theirs
+/// one by one, in the same order. `w_at` = (offset of output channel 0's taps, stride
+/// between output channels). Returns false (nothing done) when no output has all three.
+#[inline(always)]
+fn taps3(
+    accs: &mut [f32],
+    ow: usize,
+    row: &[f32],
+    w: &[f32],
+    w_at: (usize, usize),
+    pw: usize,
+    iw: usize,
+) -> bool {
+    let offs = [-(pw as isize), 1 - pw as isize, 2 - pw as isize];
+    let ranges = offs.map(|off| valid_range(off, 1, iw, ow));
+    let xl = ranges.iter().map(|r| r.0).max().unwrap_or(0);
+    let xh = ranges.iter().map(|r| r.1).min().unwrap_or(0);
+    if xl >= xh {
+        return false;
+    }
+    let n = xh - xl;
+    for (oc, a) in accs.chunks_exact_mut(ow).enumerate() {
+        let wt = &w[w_at.0 + oc * w_at.1..][..3];
+        for x in (0..xl).chain(xh..ow) {
+            for (e, (&(lo, hi), off)) in ranges.iter().zip(offs).enumerate() {
+                if lo <= x && x < hi {
+                    a[x] += row[(x as isize + off) as usize] * wt[e];
+                }
+            }
+        }
+        let src = |e: usize| &row[(xl as isize + offs[e]) as usize..][..n];
+        let (s0, s1, s2) = (src(0), src(1), src(2));
+        let (w0, w1, w2) = (wt[0], wt[1], wt[2]);
+        for (i, v) in a[xl..xh].iter_mut().enumerate() {
+            *v = ((*v + s0[i] * w0) + s1[i] * w1) + s2[i] * w2;
+        }
+    }
+    true
 }
 
 #[cfg(target_arch = "x86_64")]
