@@ -122,10 +122,9 @@ impl ResidualBlock {
             self.conv2.forward(&y1, Act::Relu)?
         };
         match &self.downsample {
-            Some(d) => ops::add_(&mut y, &d.forward(x, Act::None)?)?,
-            None => ops::add_(&mut y, x)?,
+            Some(d) => ops::add_relu_(&mut y, &d.forward(x, Act::None)?)?,
+            None => ops::add_relu_(&mut y, x)?,
         }
-        ops::relu_(&mut y);
         Ok(y)
     }
 }

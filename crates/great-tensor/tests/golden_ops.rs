@@ -134,6 +134,17 @@ fn check_binary(g: &Goldens) {
             let mut s = a.clone();
             ops::add_(&mut s, b).unwrap();
             g.close(&format!("{p}.add"), &s, ELEMENTWISE);
+            // The fused residual end: the bits of add_ then relu_.
+            let mut r = a.clone();
+            ops::add_relu_(&mut r, b).unwrap();
+            ops::relu_(&mut s);
+            assert!(
+                r.data()
+                    .iter()
+                    .zip(s.data())
+                    .all(|(x, y)| x.to_bits() == y.to_bits()),
+                "{p}: add_relu_ differs from add_ then relu_"
+            );
             let mut m = a.clone();
             ops::mul_(&mut m, b).unwrap();
             g.close(&format!("{p}.mul"), &m, ELEMENTWISE);

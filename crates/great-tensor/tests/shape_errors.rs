@@ -121,6 +121,7 @@ fn bad_parameters_are_errors() {
         "b must broadcast into a"
     );
     assert!(ops::mul_(&mut y, &t(&[4])).is_err());
+    assert!(ops::add_relu_(&mut y, &t(&[2, 2, 5, 5])).is_err());
     // Pooling: stride 0, kernel larger than the padded input, padding over half the kernel.
     let pool = |k, s, p| Pool2d::square(k, s, p);
     assert!(ops::avg_pool2d(&x, pool(3, 0, 1)).is_err());

@@ -198,6 +198,11 @@ pub fn div(a: &Tensor, b: &Tensor) -> Result<Tensor> {
 pub fn add_(a: &mut Tensor, b: &Tensor) -> Result<()> {
     binary_("add_", a, b, |x, y| x + y)
 }
+/// `a = relu(a + b)` in one pass (a residual block's end: at full resolution each of the
+/// two separate passes was a 123 MB read and write); the bits of `add_` then `relu_`.
+pub fn add_relu_(a: &mut Tensor, b: &Tensor) -> Result<()> {
+    binary_("add_relu_", a, b, |x, y| relu_f(x + y))
+}
 pub fn mul_(a: &mut Tensor, b: &Tensor) -> Result<()> {
     binary_("mul_", a, b, |x, y| x * y)
 }
