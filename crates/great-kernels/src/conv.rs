@@ -356,17 +356,21 @@ fn fill_patches(
     }
 }
 
+/// Output rows per parallel work item for `planes` planes of `rows` rows: at most
+/// `max_rows`, but few enough for at least 4 items per thread over all planes where the
+/// rows allow, and at least 1.
+pub(crate) fn rows_per_item(rows: usize, planes: usize, max_rows: usize) -> usize {
+    let min_items = (4 * rayon::current_num_threads()).div_ceil(planes.max(1));
+    max_rows.min(rows.div_ceil(min_items)).clamp(1, rows.max(1))
+}
+
 fn im2col_gemm(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &ConvGeom, out: &mut [f32]) {
     let [od, oh, ow] = g.out;
     let kdim = g.cg() * g.ksize();
-    // Rows per tile: a patch matrix of about TILE_FLOATS, but at least 4 tiles per thread
-    // over all planes (a 1 -> 64 7x7 layer at 96x312 made 3 tiles for 2 threads). Each
+    // Rows per tile: a patch matrix of about TILE_FLOATS, split finer where that leaves
+    // too few tiles (a 1 -> 64 7x7 layer at 96x312 made 3 tiles for 2 threads). Each
     // output's sum over k is the same however the rows are split.
-    let planes = (g.n * g.groups * od).max(1);
-    let min_blocks = (4 * rayon::current_num_threads()).div_ceil(planes);
-    let rows = (TILE_FLOATS / (kdim * ow).max(1))
-        .min(oh.div_ceil(min_blocks))
-        .clamp(1, oh.max(1));
+    let rows = rows_per_item(oh, g.n * g.groups * od, TILE_FLOATS / (kdim * ow).max(1));
     let row_blocks = oh.div_ceil(rows);
     let tiles = g.n * g.groups * od * row_blocks;
     let (og, plane) = (g.og(), g.out_plane());

@@ -47,10 +47,7 @@ pub(crate) fn few_outputs_at(
 ) {
     debug_assert!(applies(g));
     let oh = g.out[1];
-    // Bands of up to BAND_ROWS output rows, at least 4 bands per thread over all images.
-    let band = BAND_ROWS
-        .min(oh.div_ceil((4 * rayon::current_num_threads()).div_ceil(g.n.max(1))))
-        .max(1);
+    let band = crate::conv::rows_per_item(oh, g.n, BAND_ROWS);
     let bands = oh.div_ceil(band);
     let dst = SendPtr(out.as_mut_ptr());
     (0..g.n * bands).into_par_iter().for_each(|item| {
@@ -121,6 +118,11 @@ unsafe fn row_body<const O: usize>(r: &Rows<'_>, dst: SendPtr<f32>) {
     // Input rows y + b - ph of the band's outputs, b in 0..kh, inside the image.
     let yi_lo = y0.saturating_sub(ph).min(ih);
     let yi_hi = (y1 + kh - 1).saturating_sub(ph).min(ih);
+    let taps3 = if kw == 3 {
+        Taps3::new(pw, iw, ow)
+    } else {
+        None
+    };
     for ci in 0..c {
         let xc = &xs[ci * plane..(ci + 1) * plane];
         for yi in yi_lo..yi_hi {
@@ -131,8 +133,8 @@ unsafe fn row_body<const O: usize>(r: &Rows<'_>, dst: SendPtr<f32>) {
             for y in ya..yb {
                 let b = yi + ph - y;
                 let accs = &mut acc[(y - y0) * O * ow..(y - y0 + 1) * O * ow];
-                let w_at = ((ci * kh + b) * 3, c * kh * 3);
-                if kw == 3 && taps3(accs, ow, row, r.w, w_at, pw, iw) {
+                if let Some(t3) = &taps3 {
+                    t3.add(accs, ow, row, r.w, ((ci * kh + b) * 3, c * kh * 3));
                     continue;
                 }
                 for e in 0..kw {
@@ -166,46 +168,56 @@ unsafe fn row_body<const O: usize>(r: &Rows<'_>, dst: SendPtr<f32>) {
     }
 }
 
-/// The three taps of one kernel row for every output of the row (accumulators `accs`,
-/// `ow` per output channel, for input row `row` of width `iw`, padding `pw`): where all three are in range, one pass adds them in order,
-/// in registers (a third of the loads and stores of three passes); the edges take theirs
-/// one by one, in the same order. `w_at` = (offset of output channel 0's taps, stride
-/// between output channels). Returns false (nothing done) when no output has all three.
-#[inline(always)]
-fn taps3(
-    accs: &mut [f32],
-    ow: usize,
-    row: &[f32],
-    w: &[f32],
-    w_at: (usize, usize),
-    pw: usize,
-    iw: usize,
-) -> bool {
-    let offs = [-(pw as isize), 1 - pw as isize, 2 - pw as isize];
-    let ranges = offs.map(|off| valid_range(off, 1, iw, ow));
-    let xl = ranges.iter().map(|r| r.0).max().unwrap_or(0);
-    let xh = ranges.iter().map(|r| r.1).min().unwrap_or(0);
-    if xl >= xh {
-        return false;
+/// A 3-wide kernel row's taps over an output row: where all three are in range (outputs
+/// xl .. xh), one pass adds them in order, in registers (a third of the loads and stores
+/// of three passes); the edges take theirs one by one, in the same order. The spans
+/// depend only on the geometry, so they are worked out once per band.
+struct Taps3 {
+    offs: [isize; 3],
+    ranges: [(usize, usize); 3],
+    xl: usize,
+    xh: usize,
+}
+
+impl Taps3 {
+    /// For input rows of width `iw`, padding `pw`, `ow` outputs; None when no output has
+    /// all three taps in range (the general loop then runs).
+    fn new(pw: usize, iw: usize, ow: usize) -> Option<Self> {
+        let offs = [-(pw as isize), 1 - pw as isize, 2 - pw as isize];
+        let ranges = offs.map(|off| valid_range(off, 1, iw, ow));
+        let xl = ranges.iter().map(|r| r.0).max().unwrap_or(0);
+        let xh = ranges.iter().map(|r| r.1).min().unwrap_or(0);
+        (xl < xh).then_some(Self {
+            offs,
+            ranges,
+            xl,
+            xh,
+        })
     }
-    let n = xh - xl;
-    for (oc, a) in accs.chunks_exact_mut(ow).enumerate() {
-        let wt = &w[w_at.0 + oc * w_at.1..][..3];
-        for x in (0..xl).chain(xh..ow) {
-            for (e, (&(lo, hi), off)) in ranges.iter().zip(offs).enumerate() {
-                if lo <= x && x < hi {
-                    a[x] += row[(x as isize + off) as usize] * wt[e];
+
+    /// Adds input row `row`'s taps into `accs` (`ow` accumulators per output channel);
+    /// `w_at` = (offset of output channel 0's three weights, stride between channels).
+    #[inline(always)]
+    fn add(&self, accs: &mut [f32], ow: usize, row: &[f32], w: &[f32], w_at: (usize, usize)) {
+        let (offs, xl, xh) = (self.offs, self.xl, self.xh);
+        let n = xh - xl;
+        for (oc, a) in accs.chunks_exact_mut(ow).enumerate() {
+            let wt = &w[w_at.0 + oc * w_at.1..][..3];
+            for x in (0..xl).chain(xh..ow) {
+                for (e, (&(lo, hi), off)) in self.ranges.iter().zip(offs).enumerate() {
+                    if lo <= x && x < hi {
+                        a[x] += row[(x as isize + off) as usize] * wt[e];
+                    }
                 }
             }
-        }
-        let src = |e: usize| &row[(xl as isize + offs[e]) as usize..][..n];
-        let (s0, s1, s2) = (src(0), src(1), src(2));
-        let (w0, w1, w2) = (wt[0], wt[1], wt[2]);
-        for (i, v) in a[xl..xh].iter_mut().enumerate() {
-            *v = ((*v + s0[i] * w0) + s1[i] * w1) + s2[i] * w2;
+            let src = |e: usize| &row[(xl as isize + offs[e]) as usize..][..n];
+            let (s0, s1, s2) = (src(0), src(1), src(2));
+            let (w0, w1, w2) = (wt[0], wt[1], wt[2]);
+            for (i, v) in a[xl..xh].iter_mut().enumerate() {
+                *v = ((*v + s0[i] * w0) + s1[i] * w1) + s2[i] * w2;
+            }
         }
     }
-    true
 }
 
 #[cfg(target_arch = "x86_64")]

@@ -526,6 +526,16 @@ fn cols_at4(src: [&[f32]; 4], top: &mut [f32], bot: &mut [f32], tx: usize) {
     }
 }
 
+/// `relu_f(x)` when `relu`, else x: the scalar tails' twin of the SIMD `relu_if`.
+#[inline(always)]
+fn relu_if(relu: bool, x: f32) -> f32 {
+    if relu {
+        great_tensor::ops::relu_f(x)
+    } else {
+        x
+    }
+}
+
 /// The horizontal half of F(2x2)'s output transform for one output row: the tile
 /// columns' partial sums `r` -> 2 outputs per tile, interleaved into `y`, plus the bias,
 /// then ReLU when `relu`; 8 tiles at a time in AVX2 registers where the level has them
@@ -552,16 +562,9 @@ fn rows_at4(isa: Isa, r: [&[f32]; 4], y: &mut [f32], bv: f32, tx: usize, relu: b
         }
     }
     let _ = isa;
-    let act = |v: f32| {
-        if relu {
-            great_tensor::ops::relu_f(v)
-        } else {
-            v
-        }
-    };
     for tc in done..tx {
-        y[2 * tc] = act(ra[tc] + rb[tc] + rc[tc] + bv);
-        y[2 * tc + 1] = act(rb[tc] - rc[tc] - rd[tc] + bv);
+        y[2 * tc] = relu_if(relu, ra[tc] + rb[tc] + rc[tc] + bv);
+        y[2 * tc + 1] = relu_if(relu, rb[tc] - rc[tc] - rd[tc] + bv);
     }
 }
 
@@ -613,12 +616,7 @@ fn rows_at6(isa: Isa, r: [&[f32]; 6], y: &mut [f32], bv: f32, tx: usize, relu: b
     for tc in done..tx {
         let v = at6([r0[tc], r1[tc], r2[tc], r3[tc], r4[tc], r5[tc]]);
         for (q, x) in v.into_iter().enumerate() {
-            let x = x + bv;
-            y[4 * tc + q] = if relu {
-                great_tensor::ops::relu_f(x)
-            } else {
-                x
-            };
+            y[4 * tc + q] = relu_if(relu, x + bv);
         }
     }
 }
@@ -1071,7 +1069,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
             // Each output row of the tile row goes straight into the output when the row is
             // whole tiles wide (ReLU fused); otherwise through `ys` and cut to width.
             let rw = m * tx;
-            let oy = m * (r0 + tr);
+            let (oy, whole) = (m * (r0 + tr), wd == rw);
             let base = (img * o + oc) * h * wd;
             for a in 0..m.min(h - oy) {
                 let r = |j: usize| &rs[(a * t + j) * tx..(a * t + j + 1) * tx];
@@ -1080,7 +1078,6 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                 let dst = unsafe {
                     std::slice::from_raw_parts_mut(job.out.get().add(base + (oy + a) * wd), wd)
                 };
-                let whole = wd == rw;
                 let yrow = if whole { &mut *dst } else { &mut ys[..rw] };
                 match tile {
                     Tile::F2 => rows_at4(isa, [r(0), r(1), r(2), r(3)], yrow, bv, tx, job.relu),
