@@ -117,7 +117,7 @@ impl GruConvs {
                 Some(s.swap_remove(i))
             })
             .unwrap_or_else(|| vec![0.0; len]);
-        let mut out = Tensor::zeros(&[g.n, g.o, g.out[1], g.out[2]]);
+        let mut out = Tensor::for_overwrite(&[g.n, g.o, g.out[1], g.out[2]]);
         let x = Parts::new(parts.iter().map(|p| (p.data(), p.shape()[1])).collect());
         let products = Products::Store {
             side: &self.q_x,
@@ -147,7 +147,7 @@ impl GruConvs {
             &self.q_h.params,
         )?;
         let u = self.q_h.winograd_u.as_ref().expect("same path as q");
-        let mut out = Tensor::zeros(&[g.n, g.o, g.out[1], g.out[2]]);
+        let mut out = Tensor::for_overwrite(&[g.n, g.o, g.out[1], g.out[2]]);
         let x = Parts::new(vec![(rh.data(), self.h_channels)]);
         let bias = self.q_h.bias.as_deref();
         let products = Products::Accumulate(&mut products.buf);

@@ -102,7 +102,7 @@ impl Conv3dParams {
 /// bias of length O. Output [N, O, OH, OW] with OH = (H + 2p - d(kh-1) - 1)/s + 1.
 pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&[f32]>, p: &Conv2dParams) -> Result<Tensor> {
     let g = geom::conv2d_geom(x, w, bias, p)?;
-    let mut out = Tensor::zeros(&[g.n, g.o, g.out[1], g.out[2]]);
+    let mut out = Tensor::for_overwrite(&[g.n, g.o, g.out[1], g.out[2]]);
     conv::conv_forward(x.data(), w.data(), bias, &g, out.data_mut());
     Ok(out)
 }
@@ -215,7 +215,7 @@ impl PreparedConv2d {
 
     fn forward_act(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
         let g = geom::conv2d_geom(x, &self.weight, self.bias.as_deref(), &self.params)?;
-        let mut out = Tensor::zeros(&[g.n, g.o, g.out[1], g.out[2]]);
+        let mut out = Tensor::for_overwrite(&[g.n, g.o, g.out[1], g.out[2]]);
         if let Some(a) = &self.pointwise {
             let parts = [(x.data(), g.c)];
             conv::pointwise_packed(&parts, a, self.bias.as_deref(), relu, &g, out.data_mut());
@@ -250,7 +250,7 @@ impl PreparedConv2d {
         let g = geom::conv2d_geom_dims(&shape, &self.weight, self.bias.as_deref(), &self.params)?;
         match (conv::strategy(&g), self.winograd_u.as_ref()) {
             (ConvStrategy::Winograd3x3, Some(u)) => {
-                let mut out = Tensor::zeros(&[g.n, g.o, g.out[1], g.out[2]]);
+                let mut out = Tensor::for_overwrite(&[g.n, g.o, g.out[1], g.out[2]]);
                 let parts =
                     winograd::Parts::new(parts.iter().map(|p| (p.data(), p.shape()[1])).collect());
                 winograd::winograd_3x3_act(
@@ -264,7 +264,7 @@ impl PreparedConv2d {
                 Ok(out)
             }
             (ConvStrategy::Pointwise, _) if self.pointwise.is_some() || parts.len() > 1 => {
-                let mut out = Tensor::zeros(&[g.n, g.o, g.out[1], g.out[2]]);
+                let mut out = Tensor::for_overwrite(&[g.n, g.o, g.out[1], g.out[2]]);
                 let parts: Vec<(&[f32], usize)> =
                     parts.iter().map(|p| (p.data(), p.shape()[1])).collect();
                 if let Some(a) = &self.pointwise {

@@ -804,3 +804,72 @@ fn fused_relu_is_relu_after_the_convolution() {
         }
     }
 }
+
+/// Outputs made by `Tensor::for_overwrite` are written whole. Inside a `BufferReuse`
+/// scope a NaN-filled tensor of the output's size is freed just before each call, so the
+/// call gets that buffer back as its output: the result must be the bits of the same
+/// call on fresh zeros (outputs of 1 MiB and more, where buffers are kept). Covers the
+/// Winograd F(2x2) / F(4x4) paths with and without fused ReLU, the packed 1x1 path,
+/// forward_cat on both, im2col and GruConvs' two passes.
+#[test]
+fn reused_output_buffers_are_fully_overwritten() {
+    let mut rng = Rng::new(77);
+    // 16 outputs of 130 x 127: 264,160 floats, just over the kept size.
+    let (h, w) = (130, 127);
+    let x = rng.tensor(&[1, 24, h, w]);
+    let y = rng.tensor(&[1, 8, h, w]);
+    let hh = rng.tensor(&[1, 16, h, w]);
+    let bias: Vec<f32> = (0..32).map(|_| rng.uniform()).collect();
+    let mut prepared = |o: usize, c: usize, kk: usize, tile| {
+        let wt = rng.tensor(&[o, c, kk, kk]);
+        k::PreparedConv2d::with_winograd_tile(
+            wt,
+            Some(bias[..o].to_vec()),
+            Conv2dParams::new(1, kk / 2),
+            tile,
+        )
+        .unwrap()
+    };
+    let layers = [
+        ("F2", prepared(16, 32, 3, k::WinogradTile::F2)),
+        ("F4", prepared(16, 32, 3, k::WinogradTile::F4)),
+        ("1x1", prepared(16, 32, 1, k::WinogradTile::F2)),
+        ("5x5 im2col", prepared(16, 32, 5, k::WinogradTile::F2)),
+    ];
+    let xy = great_tensor::ops::cat(&[&x, &y], 1).unwrap();
+    let poisoned = |shape: &[usize], f: &dyn Fn() -> Tensor| -> Tensor {
+        let _reuse = great_tensor::BufferReuse::start();
+        drop(Tensor::full(shape, f32::NAN));
+        f()
+    };
+    for (name, layer) in &layers {
+        let runs: [(&str, &dyn Fn() -> Tensor); 3] = [
+            ("forward", &|| layer.forward(&xy).unwrap()),
+            ("forward_relu", &|| layer.forward_relu(&xy).unwrap()),
+            ("forward_cat", &|| layer.forward_cat(&[&x, &y]).unwrap()),
+        ];
+        for (how, f) in runs {
+            let fresh = f();
+            let again = poisoned(fresh.shape(), f);
+            no_nan(&format!("{name} {how}"), &again);
+            assert!(same_bits(&fresh, &again), "{name} {how}");
+        }
+    }
+    // GruConvs: h of 16 channels, x of 24; zr 32 outputs, q 16 (both outputs kept sizes).
+    let zr = prepared(32, 40, 3, k::WinogradTile::F4);
+    let q = prepared(16, 40, 3, k::WinogradTile::F4);
+    let gru = k::GruConvs::new(&zr, &q, 16)
+        .unwrap()
+        .expect("both on Winograd");
+    let (zr_fresh, products) = gru.zr(&[&hh, &x]).unwrap();
+    let q_fresh = gru.q(&hh, products).unwrap();
+    let zr_again = poisoned(zr_fresh.shape(), &|| gru.zr(&[&hh, &x]).unwrap().0);
+    no_nan("GruConvs zr", &zr_again);
+    assert!(same_bits(&zr_fresh, &zr_again), "GruConvs zr");
+    let q_again = poisoned(q_fresh.shape(), &|| {
+        let (_, products) = gru.zr(&[&hh, &x]).unwrap();
+        gru.q(&hh, products).unwrap()
+    });
+    no_nan("GruConvs q", &q_again);
+    assert!(same_bits(&q_fresh, &q_again), "GruConvs q");
+}

@@ -137,6 +137,8 @@ impl ExcitiveOut {
         drop(eav.volume);
         // The iterations' tensors are smaller than the freed buffers kept for reuse.
         great_tensor::release_spare_buffers();
+        // Each iteration makes the same sizes: their freed buffers serve the next.
+        let reuse = great_tensor::BufferReuse::start();
         let mut disp = eav.init_disp.clone();
         for it in 0..iters {
             let name = format!("gru_iter{it}");
@@ -163,6 +165,7 @@ impl ExcitiveOut {
                 trace.put(format!("{name}.disp_out_lowres"), &disp);
             }
         }
+        drop(reuse);
         let mask_feat = mask_features(&net[0])?;
         trace.lap("GRU iterations");
         let up = upsampler.forward(&disp, &mask_feat, &self.stem_2x_left)?;

@@ -154,6 +154,8 @@ impl StereoModel for GreatRaft {
         let mut coords1 = coords0.clone();
         // The iterations' tensors are smaller than the freed buffers kept for reuse.
         great_tensor::release_spare_buffers();
+        // Each iteration makes the same sizes: their freed buffers serve the next.
+        let reuse = great_tensor::BufferReuse::start();
         for it in 0..iters {
             let name = format!("gru_iter{it}");
             let cv = corr.lookup(&coords1)?;
@@ -190,6 +192,7 @@ impl StereoModel for GreatRaft {
                 );
             }
         }
+        drop(reuse);
         let flow_x = ops::sub(&coords1, &coords0)?;
         let mask = self.update_block.mask(&net[0])?;
         trace.lap("GRU iterations");

@@ -23,7 +23,7 @@ impl Clone for Tensor {
 
 impl Drop for Tensor {
     fn drop(&mut self) {
-        if self.data.capacity() >= POOL_MIN {
+        if self.data.capacity() >= POOL_MIN || self.data.len() >= MID_MIN {
             spare::put(std::mem::take(&mut self.data));
         }
     }
@@ -36,47 +36,135 @@ impl Drop for Tensor {
 /// AMD EPYC; 1.0-1.6 s with the reuse).
 const POOL_MIN: usize = 1 << 23;
 
-/// Freed large buffers, for the next tensor of the same size. A request of another size
-/// frees them all, so at most the last few freed buffers are held, only until the next
+/// While a [`BufferReuse`] is alive, freed buffers from this many floats (1 MiB) up to
+/// [`POOL_MIN`] are kept too, up to [`MID_CAP`] floats in all, for
+/// [`Tensor::for_overwrite`]: a GRU iteration makes the same ~200 MB of conv outputs
+/// each time, and filling each before the kernel overwrote it was ~3% of a GREAT-IGEV
+/// run.
+const MID_MIN: usize = 1 << 18;
+/// 256 MiB of mid-size buffers at most (the oldest are freed first).
+const MID_CAP: usize = 1 << 26;
+
+/// Live [`BufferReuse`] guards.
+static MID_USERS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+/// Keeps freed mid-size buffers (1 to 32 MiB) for reuse while it lives, and frees them
+/// when the last one is dropped: for a loop that makes tensors of the same sizes over
+/// and over (the GRU iterations). Outside one they go back to the allocator at once, as
+/// the encoders' and volumes' many sizes would only raise the peak (GREAT-Selective
+/// 989 -> 1019 MiB with the buffers kept throughout).
+pub struct BufferReuse(());
+
+impl BufferReuse {
+    pub fn start() -> Self {
+        MID_USERS.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        BufferReuse(())
+    }
+}
+
+impl Drop for BufferReuse {
+    fn drop(&mut self) {
+        if MID_USERS.fetch_sub(1, std::sync::atomic::Ordering::SeqCst) == 1 {
+            spare::release_mid();
+        }
+    }
+}
+
+/// Freed large buffers, for the next tensor of the same size. A request of another large
+/// size frees the large ones, so at most the last few are held, only until the next
 /// large allocation: the peak did not grow (GREAT-IGEV, RAFT, Selective at 384x1248).
+/// Mid-size ones stay until [`MID_CAP`] pushes them out. Every buffer keeps its length:
+/// its elements are the floats its tensor last held, so handing it out whole is sound.
 mod spare {
+    use std::collections::VecDeque;
     use std::sync::Mutex;
 
-    static SPARE: Mutex<Vec<Vec<f32>>> = Mutex::new(Vec::new());
+    pub(super) struct Pools {
+        large: Vec<Vec<f32>>,
+        mid: VecDeque<Vec<f32>>,
+        pub(super) mid_floats: usize,
+    }
+
+    static SPARE: Mutex<Pools> = Mutex::new(Pools {
+        large: Vec::new(),
+        mid: VecDeque::new(),
+        mid_floats: 0,
+    });
     const KEEP: usize = 3;
 
+    pub(super) fn pools() -> std::sync::MutexGuard<'static, Pools> {
+        SPARE.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
     pub(super) fn put(v: Vec<f32>) {
-        let mut s = SPARE.lock().unwrap_or_else(|e| e.into_inner());
-        s.push(v);
-        if s.len() > KEEP {
-            s.remove(0);
+        let mut s = pools();
+        if v.capacity() >= super::POOL_MIN {
+            s.large.push(v);
+            if s.large.len() > KEEP {
+                s.large.remove(0);
+            }
+            return;
+        }
+        if super::MID_USERS.load(std::sync::atomic::Ordering::SeqCst) == 0 {
+            drop(s);
+            return;
+        }
+        s.mid_floats += v.len();
+        s.mid.push_back(v);
+        while s.mid_floats > super::MID_CAP {
+            match s.mid.pop_front() {
+                Some(old) => s.mid_floats -= old.len(),
+                None => break,
+            }
         }
     }
 
     pub(super) fn release() {
-        SPARE.lock().unwrap_or_else(|e| e.into_inner()).clear();
+        pools().large.clear();
+        release_mid();
     }
 
-    /// An empty buffer with room for `n` floats: a kept one of capacity exactly `n` for a
-    /// large `n`, where there is one; on a miss every kept buffer is freed (a different
-    /// size is being made).
+    pub(super) fn release_mid() {
+        let mut s = pools();
+        s.mid.clear();
+        s.mid_floats = 0;
+    }
+
+    /// A kept buffer of exactly `n` initialised floats (the newest of that size); for a
+    /// large `n` a miss frees the kept large ones (a different size is being made).
+    pub(super) fn take(n: usize) -> Option<Vec<f32>> {
+        let mut s = pools();
+        if n >= super::POOL_MIN {
+            match s.large.iter().position(|v| v.len() == n) {
+                Some(i) => return Some(s.large.swap_remove(i)),
+                None => {
+                    s.large.clear();
+                    return None;
+                }
+            }
+        }
+        if n < super::MID_MIN {
+            return None;
+        }
+        let i = s.mid.iter().rposition(|v| v.len() == n)?;
+        let v = s.mid.remove(i)?;
+        s.mid_floats -= v.len();
+        Some(v)
+    }
+
+    /// An empty buffer with room for `n` floats, a kept one where there is one.
     pub(super) fn buffer(n: usize) -> Vec<f32> {
-        if n < super::POOL_MIN {
-            return Vec::with_capacity(n);
+        match take(n) {
+            Some(mut v) => {
+                v.clear();
+                v
+            }
+            None => Vec::with_capacity(n),
         }
-        let mut s = SPARE.lock().unwrap_or_else(|e| e.into_inner());
-        if let Some(i) = s.iter().position(|v| v.capacity() == n) {
-            let mut v = s.swap_remove(i);
-            v.clear();
-            return v;
-        }
-        s.clear();
-        drop(s);
-        Vec::with_capacity(n)
     }
 }
 
-/// Frees the large buffers kept for reuse (see [`Tensor`]'s drop): for a caller about to
+/// Frees the buffers kept for reuse (see [`Tensor`]'s drop): for a caller about to
 /// work only on smaller tensors for a while, to whom they would be resident memory.
 pub fn release_spare_buffers() {
     spare::release();
@@ -146,6 +234,21 @@ impl Tensor {
 
     pub fn zeros(shape: &[usize]) -> Self {
         Self::full(shape, 0.0)
+    }
+
+    /// A tensor of `shape` for a caller that writes every element before it reads any
+    /// (a kernel's output): its values are unspecified. A kept buffer of the same size
+    /// is handed out as it is (the floats of an earlier tensor) instead of being filled;
+    /// otherwise it is zeros, as [`Tensor::zeros`].
+    pub fn for_overwrite(shape: &[usize]) -> Self {
+        let n: usize = shape.iter().product();
+        match spare::take(n) {
+            Some(data) => Self {
+                shape: shape.to_vec(),
+                data,
+            },
+            None => Self::zeros(shape),
+        }
     }
 
     pub fn full(shape: &[usize], value: f32) -> Self {
@@ -396,5 +499,46 @@ mod tests {
         let again = Tensor::full(&[n], 4.0);
         assert!(again.data().iter().all(|&v| v == 4.0));
         assert_eq!(again.into_data().len(), n);
+    }
+
+    /// While a BufferReuse lives, a freed mid-size buffer is handed to the next
+    /// for_overwrite of its size as it is (its old values: the caller overwrites them);
+    /// zeros of that size are still zeros; without a guard, or after the last guard is
+    /// dropped, nothing is kept and for_overwrite gives zeros.
+    #[test]
+    fn for_overwrite_reuses_mid_buffers_only_inside_a_reuse_scope() {
+        // Sizes no other test makes, so no other thread takes these buffers.
+        let n = MID_MIN + 12_345;
+        let m = MID_MIN + 54_321;
+        drop(Tensor::full(&[n], 3.0));
+        assert!(Tensor::for_overwrite(&[n]).data().iter().all(|&v| v == 0.0));
+
+        let reuse = BufferReuse::start();
+        let a = Tensor::full(&[1, n], 3.0);
+        let at = a.data().as_ptr();
+        drop(a);
+        let b = Tensor::for_overwrite(&[n, 1]);
+        assert_eq!(b.shape(), &[n, 1]);
+        assert_eq!(b.data().as_ptr(), at, "the freed buffer is reused");
+        assert!(b.data().iter().all(|&v| v == 3.0), "as it was: not filled");
+        drop(b);
+        assert!(Tensor::zeros(&[n]).data().iter().all(|&v| v == 0.0));
+        drop(Tensor::full(&[m], 5.0));
+        let other = Tensor::for_overwrite(&[m - 1]);
+        assert!(
+            other.data().iter().all(|&v| v == 0.0),
+            "another size is a miss"
+        );
+        assert_eq!(other.len(), m - 1);
+        drop(other);
+        // More than MID_CAP of freed buffers: the oldest go first, the total stays bounded.
+        let many = MID_CAP / n + 2;
+        let kept: Vec<Tensor> = (0..many).map(|_| Tensor::full(&[n], 1.0)).collect();
+        drop(kept);
+        assert!(spare::pools().mid_floats <= MID_CAP);
+        drop(reuse);
+        assert_eq!(spare::pools().mid_floats, 0, "freed with the last guard");
+        drop(Tensor::full(&[n], 3.0));
+        assert!(Tensor::for_overwrite(&[n]).data().iter().all(|&v| v == 0.0));
     }
 }

@@ -38,7 +38,7 @@ pub fn gru_gates(zr: &mut Tensor, ctx: Option<(&Tensor, &Tensor)>, h: &Tensor) -
         Some((cz, cr)) => check("gru_gates", zr, &[cz, cr, h])?,
         None => check("gru_gates", zr, &[h])?,
     };
-    let mut rh = Tensor::zeros(h.shape());
+    let mut rh = Tensor::for_overwrite(h.shape());
     // Pieces of every image in parallel (one chunk per image would run a batch of one
     // on a single thread).
     for (b, (g, rh)) in zr

@@ -116,7 +116,7 @@ impl CombinedVolumeSampler {
         let r = self.radius as f32;
         let per_level = (self.channels + 1) * taps;
         let total = self.out_channels();
-        let mut out = Tensor::zeros(&[b, total, h, w]);
+        let mut out = Tensor::for_overwrite(&[b, total, h, w]);
         for (lvl, (g, l)) in self.global.iter().zip(&self.local).enumerate() {
             let s = (1u32 << lvl) as f32;
             // Tensor::zeros fills on all threads (vec! would be calloc's serial memset).
@@ -208,7 +208,7 @@ impl CorrPyramid {
         let taps = 2 * self.radius + 1;
         let r = self.radius as f32;
         let total = self.out_channels();
-        let mut out = Tensor::zeros(&[b, total, h, w]);
+        let mut out = Tensor::for_overwrite(&[b, total, h, w]);
         for (lvl, vol) in self.levels[..self.num_levels].iter().enumerate() {
             let s = (1u32 << lvl) as f32;
             let mut xs = Tensor::zeros(&[p, taps]);
