@@ -501,12 +501,16 @@ mod tests {
         assert_eq!(again.into_data().len(), n);
     }
 
+    /// The reuse scope is global: the tests that open one run one at a time.
+    static REUSE_TESTS: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
     /// While a BufferReuse lives, a freed mid-size buffer is handed to the next
     /// for_overwrite of its size as it is (its old values: the caller overwrites them);
     /// zeros of that size are still zeros; without a guard, or after the last guard is
     /// dropped, nothing is kept and for_overwrite gives zeros.
     #[test]
     fn for_overwrite_reuses_mid_buffers_only_inside_a_reuse_scope() {
+        let _one = REUSE_TESTS.lock().unwrap_or_else(|e| e.into_inner());
         // Sizes no other test makes, so no other thread takes these buffers.
         let n = MID_MIN + 12_345;
         let m = MID_MIN + 54_321;
@@ -540,5 +544,39 @@ mod tests {
         assert_eq!(spare::pools().mid_floats, 0, "freed with the last guard");
         drop(Tensor::full(&[n], 3.0));
         assert!(Tensor::for_overwrite(&[n]).data().iter().all(|&v| v == 0.0));
+    }
+
+    /// The ops that make their outputs with for_overwrite write them whole: each result
+    /// on a reused NaN-filled buffer has the bits of the same op on fresh zeros.
+    #[test]
+    fn ops_overwrite_reused_buffers_whole() {
+        let _one = REUSE_TESTS.lock().unwrap_or_else(|e| e.into_inner());
+        use crate::ops;
+        let mut i = 0u32;
+        let x = Tensor::from_fn(&[1, 16, 257, 259], |_| {
+            i = i.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (i >> 8) as f32 / (1 << 24) as f32 - 0.5
+        });
+        let runs: [(&str, &dyn Fn() -> Tensor); 3] = [
+            ("avg_pool2d", &|| {
+                ops::avg_pool2d(&x, ops::Pool2d::square(3, 2, 1)).unwrap()
+            }),
+            ("bilinear", &|| {
+                ops::interpolate_bilinear_ac(&x, 130, 127).unwrap()
+            }),
+            ("nearest", &|| {
+                ops::interpolate_nearest(&x, 127, 130).unwrap()
+            }),
+        ];
+        for (name, f) in runs {
+            let fresh = f();
+            assert!(fresh.len() >= MID_MIN, "{name}: a kept size");
+            let reuse = BufferReuse::start();
+            drop(Tensor::full(fresh.shape(), f32::NAN));
+            let again = f();
+            drop(reuse);
+            let bits = |t: &Tensor| t.data().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&fresh), bits(&again), "{name}");
+        }
     }
 }

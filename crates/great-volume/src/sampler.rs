@@ -119,8 +119,11 @@ impl CombinedVolumeSampler {
         let mut out = Tensor::for_overwrite(&[b, total, h, w]);
         for (lvl, (g, l)) in self.global.iter().zip(&self.local).enumerate() {
             let s = (1u32 << lvl) as f32;
-            // Tensor::zeros fills on all threads (vec! would be calloc's serial memset).
-            let (mut gx, mut lx) = (Tensor::zeros(&[p, taps]), Tensor::zeros(&[p, taps]));
+            // Every tap is written below (Tensor::zeros would fill first).
+            let (mut gx, mut lx) = (
+                Tensor::for_overwrite(&[p, taps]),
+                Tensor::for_overwrite(&[p, taps]),
+            );
             gx.data_mut()
                 .par_chunks_mut(taps)
                 .zip(lx.data_mut().par_chunks_mut(taps))
@@ -211,7 +214,7 @@ impl CorrPyramid {
         let mut out = Tensor::for_overwrite(&[b, total, h, w]);
         for (lvl, vol) in self.levels[..self.num_levels].iter().enumerate() {
             let s = (1u32 << lvl) as f32;
-            let mut xs = Tensor::zeros(&[p, taps]);
+            let mut xs = Tensor::for_overwrite(&[p, taps]);
             xs.data_mut()
                 .par_chunks_mut(taps)
                 .zip(coords_x.data().par_iter())

@@ -39,7 +39,7 @@ pub fn avg_pool2d(x: &Tensor, p: Pool2d) -> Result<Tensor> {
     let (n, c, h, w) = x.dims4("avg_pool2d")?;
     let oh = Pool2d::out_len("avg_pool2d", h, p.kernel.0, p.stride.0, p.padding.0)?;
     let ow = Pool2d::out_len("avg_pool2d", w, p.kernel.1, p.stride.1, p.padding.1)?;
-    let mut out = Tensor::zeros(&[n, c, oh, ow]);
+    let mut out = Tensor::for_overwrite(&[n, c, oh, ow]);
     let src = x.data();
     // Per output column: the padded window [x0, x1) and its clipped part [cx0, cx1).
     let cols: Vec<(isize, isize, usize, usize)> = (0..ow)

@@ -41,7 +41,7 @@ pub fn interpolate_nearest(x: &Tensor, oh: usize, ow: usize) -> Result<Tensor> {
     let xs: Vec<usize> = (0..ow)
         .map(|o| ((o as f32 * sx).floor() as usize).min(w - 1))
         .collect();
-    let mut out = Tensor::zeros(&shape);
+    let mut out = Tensor::for_overwrite(&shape);
     out.data_mut()
         .par_chunks_mut(oh * ow)
         .enumerate()
@@ -92,7 +92,7 @@ pub fn interpolate_bilinear_ac(x: &Tensor, oh: usize, ow: usize) -> Result<Tenso
         needed[y0] = true;
         needed[y1] = true;
     }
-    let mut out = Tensor::zeros(&shape);
+    let mut out = Tensor::for_overwrite(&shape);
     out.data_mut()
         .par_chunks_mut(oh * ow)
         .enumerate()
