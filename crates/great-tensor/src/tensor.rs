@@ -97,16 +97,16 @@ mod spare {
     }
 
     pub(super) fn put(v: Vec<f32>) {
+        let large = v.capacity() >= super::POOL_MIN;
+        if !large && super::MID_USERS.load(std::sync::atomic::Ordering::SeqCst) == 0 {
+            return;
+        }
         let mut s = pools();
-        if v.capacity() >= super::POOL_MIN {
+        if large {
             s.large.push(v);
             if s.large.len() > KEEP {
                 s.large.remove(0);
             }
-            return;
-        }
-        if super::MID_USERS.load(std::sync::atomic::Ordering::SeqCst) == 0 {
-            drop(s);
             return;
         }
         s.mid_floats += v.len();
@@ -247,17 +247,24 @@ impl Tensor {
                 shape: shape.to_vec(),
                 data,
             },
-            None => Self::zeros(shape),
+            // Nothing kept of this size: no second look in the pools.
+            None => Self::filled(shape, 0.0, || Vec::with_capacity(n)),
         }
     }
 
     pub fn full(shape: &[usize], value: f32) -> Self {
         let n: usize = shape.iter().product();
+        Self::filled(shape, value, || spare::buffer(n))
+    }
+
+    /// `value` everywhere; a large buffer comes from `buffer` (empty, room for all).
+    fn filled(shape: &[usize], value: f32, buffer: impl FnOnce() -> Vec<f32>) -> Self {
+        let n: usize = shape.iter().product();
         // Large buffers are filled by all threads: calloc clears reused heap memory with
         // one memset on the calling thread (0.4 s of a GREAT-IGEV run, the pool idle).
         let data = if n >= 1 << 18 {
             use rayon::prelude::*;
-            let mut v = spare::buffer(n);
+            let mut v = buffer();
             (0..n)
                 .into_par_iter()
                 .map(|_| value)
