@@ -129,6 +129,9 @@ impl StereoModel for GreatRaft {
         let fr = self.fnet.forward(&normalize_image(right))?;
         let pair = ops::cat(&[&fl, &fr], 0)?;
         drop((fl, fr));
+        // The encoders' full-resolution buffers kept for reuse would only add to the
+        // matching attention's resident memory.
+        great_tensor::release_spare_buffers();
         trace.put_pair("fnet", &pair)?;
         trace.lap("features");
         let (match_left, match_right) = self.matching.forward(&pair, trace, "")?;

@@ -70,17 +70,18 @@ impl Drop for BufferReuse {
     }
 }
 
-/// Freed large buffers, for the next tensor of the same size. A request of another large
-/// size frees the large ones, so at most the last few are held, only until the next
-/// large allocation: the peak did not grow (GREAT-IGEV, RAFT, Selective at 384x1248).
-/// Mid-size ones stay until [`MID_CAP`] pushes them out. Every buffer keeps its length:
-/// its elements are the floats its tensor last held, so handing it out whole is sound.
+/// Freed large buffers, for the next large tensor that fits one (its size up to a third
+/// of the buffer's). A request that none fits frees the large ones, so at most the last
+/// few are held, only until the next large allocation: the peak did not grow (GREAT-IGEV,
+/// RAFT, Selective at 384x1248). Mid-size ones stay until [`MID_CAP`] pushes them out.
+/// Every buffer's elements are initialised floats (those its tensor last held, and zeros
+/// where it grew), so handing it out whole is sound.
 mod spare {
     use std::collections::VecDeque;
     use std::sync::Mutex;
 
     pub(super) struct Pools {
-        large: Vec<Vec<f32>>,
+        pub(super) large: Vec<Vec<f32>>,
         mid: VecDeque<Vec<f32>>,
         pub(super) mid_floats: usize,
     }
@@ -130,13 +131,36 @@ mod spare {
         s.mid_floats = 0;
     }
 
-    /// A kept buffer of exactly `n` initialised floats (the newest of that size); for a
-    /// large `n` a miss frees the kept large ones (a different size is being made).
+    /// A kept buffer of exactly `n` initialised floats: for a large `n` the smallest kept
+    /// one that fits (cut to `n`, or grown with zeros), and a miss frees the kept large
+    /// ones (a larger size is being made); for a mid-size `n` the newest of that length.
     pub(super) fn take(n: usize) -> Option<Vec<f32>> {
         let mut s = pools();
         if n >= super::POOL_MIN {
-            match s.large.iter().position(|v| v.len() == n) {
-                Some(i) => return Some(s.large.swap_remove(i)),
+            // The smallest kept buffer with room for n (one of exactly n first), at most
+            // three times n: the encoders' full-resolution buffers serve their
+            // half-resolution tensors and the next encoder's full-resolution ones, where
+            // fresh pages cost a fault and a clear each (about 0.2 M faults per RAFT pair).
+            let fit = s
+                .large
+                .iter()
+                .enumerate()
+                .filter(|(_, v)| v.capacity() >= n && v.capacity() <= 3 * n)
+                .min_by_key(|(_, v)| (v.capacity(), v.len() != n))
+                .map(|(i, _)| i);
+            match fit {
+                Some(i) => {
+                    let mut v = s.large.swap_remove(i);
+                    drop(s);
+                    if v.len() >= n {
+                        v.truncate(n);
+                    } else {
+                        // Initialised floats throughout; the grown tail by all threads.
+                        use rayon::prelude::*;
+                        v.par_extend(rayon::iter::repeat_n(0.0f32, n - v.len()));
+                    }
+                    return Some(v);
+                }
                 None => {
                     s.large.clear();
                     return None;
@@ -492,6 +516,7 @@ mod tests {
     /// after a miss of another size (which frees the kept ones).
     #[test]
     fn reused_large_buffers_hold_only_new_values() {
+        let _one = REUSE_TESTS.lock().unwrap_or_else(|e| e.into_inner());
         let n = POOL_MIN;
         drop(Tensor::full(&[n], 7.5));
         let z = Tensor::zeros(&[n]);
@@ -508,8 +533,49 @@ mod tests {
         assert_eq!(again.into_data().len(), n);
     }
 
-    /// The reuse scope is global: the tests that open one run one at a time.
+    /// The pools and the reuse scope are global: the tests that use them run one at a time.
     static REUSE_TESTS: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+    /// A freed large buffer serves a smaller large tensor (up to three times its size)
+    /// and, freed again, a larger one up to its capacity: the same memory each time, cut
+    /// to the new length or grown with zeros; a buffer more than three times the request
+    /// is not used (and a miss frees it).
+    #[test]
+    fn large_buffers_serve_smaller_and_regrown_sizes() {
+        let _one = REUSE_TESTS.lock().unwrap_or_else(|e| e.into_inner());
+        release_spare_buffers();
+        let (big, small) = (2 * POOL_MIN + 3, POOL_MIN + 5);
+        let a = Tensor::full(&[big], 7.5);
+        let at = a.data().as_ptr();
+        drop(a);
+        let b = Tensor::for_overwrite(&[1, small]);
+        assert_eq!(b.data().as_ptr(), at, "the big buffer is reused");
+        assert_eq!(b.len(), small);
+        assert!(b.data().iter().all(|&v| v == 7.5), "cut, not filled");
+        drop(b);
+        let c = Tensor::for_overwrite(&[big]);
+        assert_eq!(c.data().as_ptr(), at, "and grows back within its capacity");
+        assert!(c.data()[..small].iter().all(|&v| v == 7.5));
+        assert!(
+            c.data()[small..].iter().all(|&v| v == 0.0),
+            "the tail is zeros"
+        );
+        drop(c);
+        let z = Tensor::zeros(&[small]);
+        assert_eq!(z.data().as_ptr(), at);
+        assert!(z.data().iter().all(|&v| v == 0.0));
+        drop(z);
+        let huge = 3 * POOL_MIN + 100;
+        drop(Tensor::full(&[huge], 1.0));
+        let d = Tensor::for_overwrite(&[POOL_MIN]);
+        assert!(
+            d.data().iter().all(|&v| v == 0.0),
+            "over three times: a miss"
+        );
+        assert!(spare::pools().large.is_empty(), "which freed the kept ones");
+        drop(d);
+        release_spare_buffers();
+    }
 
     /// While a BufferReuse lives, a freed mid-size buffer is handed to the next
     /// for_overwrite of its size as it is (its old values: the caller overwrites them);
