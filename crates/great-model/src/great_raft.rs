@@ -134,8 +134,13 @@ impl StereoModel for GreatRaft {
         great_tensor::release_spare_buffers();
         trace.put_pair("fnet", &pair)?;
         trace.lap("features");
+        // The four attention blocks make the same sizes of tensors in turn: each one's
+        // freed buffers serve the next (0.13 M fewer fresh pages per pair at 384x1248).
+        // Not in IGEV / Selective: the heap's holes after the scope raised their peaks
+        // (912 -> 1000 and 985 -> 1037 MiB), which come after this stage.
+        let reuse = great_tensor::BufferReuse::start();
         let (match_left, match_right) = self.matching.forward(&pair, trace, "")?;
-        drop(pair);
+        drop((pair, reuse));
         trace.lap("matching attention");
 
         let corr = CorrPyramid::new(
