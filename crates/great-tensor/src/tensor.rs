@@ -70,8 +70,8 @@ impl Drop for BufferReuse {
     }
 }
 
-/// Freed large buffers, for the next large tensor that fits one (its size up to a third
-/// of the buffer's). A request that none fits frees the large ones, so at most the last
+/// Freed large buffers, for the next large tensor that fits one (and is at least a third
+/// of its size). A request that none fits frees the large ones, so at most the last
 /// few are held, only until the next large allocation: the peak did not grow (GREAT-IGEV,
 /// RAFT, Selective at 384x1248). Mid-size ones stay until [`MID_CAP`] pushes them out.
 /// Every buffer's elements are initialised floats (those its tensor last held, and zeros
@@ -133,7 +133,7 @@ mod spare {
 
     /// A kept buffer of exactly `n` initialised floats: for a large `n` the smallest kept
     /// one that fits (cut to `n`, or grown with zeros), and a miss frees the kept large
-    /// ones (a larger size is being made); for a mid-size `n` the newest of that length.
+    /// ones (another size is being made); for a mid-size `n` the newest of that length.
     pub(super) fn take(n: usize) -> Option<Vec<f32>> {
         let mut s = pools();
         if n >= super::POOL_MIN {
