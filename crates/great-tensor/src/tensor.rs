@@ -131,10 +131,11 @@ mod spare {
         s.mid_floats = 0;
     }
 
-    /// A kept buffer of exactly `n` initialised floats: for a large `n` the smallest kept
-    /// one that fits (cut to `n`, or grown with zeros), and a miss frees the kept large
-    /// ones (another size is being made); for a mid-size `n` the newest of that length.
-    pub(super) fn take(n: usize) -> Option<Vec<f32>> {
+    /// A kept buffer with room for `n` floats, as it was freed (its length its last
+    /// tensor's): for a large `n` the smallest kept one that fits, and a miss frees the
+    /// kept large ones (another size is being made); for a mid-size `n` the newest of
+    /// length `n`.
+    fn kept(n: usize) -> Option<Vec<f32>> {
         let mut s = pools();
         if n >= super::POOL_MIN {
             // The smallest kept buffer with room for n (one of exactly n first), at most
@@ -148,24 +149,13 @@ mod spare {
                 .filter(|(_, v)| v.capacity() >= n && v.capacity() <= 3 * n)
                 .min_by_key(|(_, v)| (v.capacity(), v.len() != n))
                 .map(|(i, _)| i);
-            match fit {
-                Some(i) => {
-                    let mut v = s.large.swap_remove(i);
-                    drop(s);
-                    if v.len() >= n {
-                        v.truncate(n);
-                    } else {
-                        // Initialised floats throughout; the grown tail by all threads.
-                        use rayon::prelude::*;
-                        v.par_extend(rayon::iter::repeat_n(0.0f32, n - v.len()));
-                    }
-                    return Some(v);
-                }
+            return match fit {
+                Some(i) => Some(s.large.swap_remove(i)),
                 None => {
                     s.large.clear();
-                    return None;
+                    None
                 }
-            }
+            };
         }
         if n < super::MID_MIN {
             return None;
@@ -176,9 +166,23 @@ mod spare {
         Some(v)
     }
 
+    /// A kept buffer of exactly `n` initialised floats ([`kept`], cut to `n` or grown
+    /// with zeros).
+    pub(super) fn take(n: usize) -> Option<Vec<f32>> {
+        let mut v = kept(n)?;
+        if v.len() >= n {
+            v.truncate(n);
+        } else {
+            // Initialised floats throughout; the grown tail by all threads.
+            use rayon::prelude::*;
+            v.par_extend(rayon::iter::repeat_n(0.0f32, n - v.len()));
+        }
+        Some(v)
+    }
+
     /// An empty buffer with room for `n` floats, a kept one where there is one.
     pub(super) fn buffer(n: usize) -> Vec<f32> {
-        match take(n) {
+        match kept(n) {
             Some(mut v) => {
                 v.clear();
                 v
@@ -261,9 +265,9 @@ impl Tensor {
     }
 
     /// A tensor of `shape` for a caller that writes every element before it reads any
-    /// (a kernel's output): its values are unspecified. A kept buffer of the same size
-    /// is handed out as it is (the floats of an earlier tensor) instead of being filled;
-    /// otherwise it is zeros, as [`Tensor::zeros`].
+    /// (a kernel's output): its values are unspecified. A kept buffer that fits is handed
+    /// out as it is (the floats of an earlier tensor, and zeros where a large one grew)
+    /// instead of being filled; otherwise it is zeros, as [`Tensor::zeros`].
     pub fn for_overwrite(shape: &[usize]) -> Self {
         let n: usize = shape.iter().product();
         match spare::take(n) {
