@@ -270,7 +270,12 @@ struct SynthArgs {
 /// The official evaluators' maximum disparity.
 const DEFAULT_MAX_DISP: usize = 192;
 
+/// Large blocks get transparent huge pages (see [`memory::HugePageHint`]).
+#[global_allocator]
+static ALLOC: memory::HugePageHint = memory::HugePageHint;
+
 fn main() {
+    memory::configure_huge_pages();
     install_signal_cleanup();
     if let Err(e) = run() {
         eprintln!("error: {}", error_message(&e));
