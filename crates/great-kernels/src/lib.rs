@@ -39,7 +39,7 @@ mod winograd;
 
 pub use conv::ConvStrategy;
 pub use gemm::{gemm, sgemm, sgemm_serial};
-pub use gru_convs::{GruConvs, GruProducts};
+pub use gru_convs::{release_spare_products, spare_product_bytes, GruConvs, GruProducts};
 pub use isa::Isa;
 pub use packed::PackedMatrix;
 pub use winograd::Tile as WinogradTile;

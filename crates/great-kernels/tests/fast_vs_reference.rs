@@ -661,6 +661,10 @@ fn gru_convs_share_the_input_transform() {
                 assert!(pair.zr(&[&x, &hid]).is_err(), "{name}");
                 let (_, p) = pair.zr(&[&hid, &x]).unwrap();
                 assert!(pair.q(&x, p).is_err(), "{name}");
+                // The used-up products are kept for the next zr pass until released.
+                assert!(k::spare_product_bytes() > 0, "{name}: kept");
+                k::release_spare_products();
+                assert_eq!(k::spare_product_bytes(), 0, "{name}: released");
             }
         }
     }
