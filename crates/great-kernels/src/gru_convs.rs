@@ -19,20 +19,14 @@ thread_local! {
     static SPARE: RefCell<Vec<Vec<f32>>> = const { RefCell::new(Vec::new()) };
 }
 
-/// Frees the product buffers every thread of the current pool (and this one) keeps for
-/// the next zr pass: for the end of a GRU loop. Held into the next pair of a batch they
-/// were ~80 MiB more at its earlier, larger peak (GREAT-IGEV at 384x1248: 955 -> 1040 MiB
-/// from the second pair on).
-pub fn release_spare_products() {
-    rayon::broadcast(|_| SPARE.with(|s| s.borrow_mut().clear()));
+/// This thread's kept product buffers are freed (see [`crate::release_thread_buffers`]).
+pub(crate) fn release_spare_products() {
     SPARE.with(|s| s.borrow_mut().clear());
 }
 
-/// Bytes of product buffers kept by the threads of the current pool and this one (for
-/// tests of [`release_spare_products`]).
-pub fn spare_product_bytes() -> usize {
-    let held = || SPARE.with(|s| s.borrow().iter().map(|b| b.capacity() * 4).sum::<usize>());
-    rayon::broadcast(|_| held()).into_iter().sum::<usize>() + held()
+/// Bytes of product buffers this thread keeps.
+pub(crate) fn spare_product_bytes() -> usize {
+    SPARE.with(|s| s.borrow().iter().map(|b| b.capacity() * 4).sum())
 }
 
 /// The zr pass's products for q (see [`GruConvs::zr`]), used up by [`GruConvs::q`].

@@ -39,7 +39,7 @@ mod winograd;
 
 pub use conv::ConvStrategy;
 pub use gemm::{gemm, sgemm, sgemm_serial};
-pub use gru_convs::{release_spare_products, spare_product_bytes, GruConvs, GruProducts};
+pub use gru_convs::{GruConvs, GruProducts};
 pub use isa::Isa;
 pub use packed::PackedMatrix;
 pub use winograd::Tile as WinogradTile;
@@ -614,4 +614,25 @@ pub fn grid_sample_1d(input: &Tensor, xs: &Tensor) -> Result<Tensor> {
     let mut out = Tensor::zeros(&[n, c, k]);
     sample::grid_sample_1d_forward(input.data(), xs.data(), (n, c, w, k), out.data_mut());
     Ok(out)
+}
+
+/// Frees the buffers the threads of the current pool (and this one) keep between calls:
+/// the Winograd blocks' (~25 MB a thread at 384x1248) and the GRU's q-pass products. For
+/// the end of a GRU loop: held into a batch's next pair they were ~90 MiB more at its
+/// earlier, larger peak (GREAT-IGEV at 384x1248: 954 -> 1040 MiB from the second pair on),
+/// and the next pair grows them again at little cost.
+pub fn release_thread_buffers() {
+    let release = || {
+        gru_convs::release_spare_products();
+        winograd::release_scratch();
+    };
+    rayon::broadcast(|_| release());
+    release();
+}
+
+/// Bytes of the buffers [`release_thread_buffers`] frees, summed over the threads of the
+/// current pool and this one.
+pub fn thread_buffer_bytes() -> usize {
+    let held = || gru_convs::spare_product_bytes() + winograd::scratch_bytes();
+    rayon::broadcast(|_| held()).into_iter().sum::<usize>() + held()
 }

@@ -650,6 +650,22 @@ fn at6(m: [f32; 6]) -> [f32; 4] {
 }
 
 /// Per-thread buffers of one work block.
+/// This thread's block buffers are freed (see [`crate::release_thread_buffers`]).
+pub(crate) fn release_scratch() {
+    SCRATCH.with(|s| *s.borrow_mut() = Scratch::default());
+}
+
+/// Bytes of block buffers this thread keeps.
+pub(crate) fn scratch_bytes() -> usize {
+    SCRATCH.with(|s| {
+        let s = s.borrow();
+        [&s.zero, &s.v, &s.m, &s.rows, &s.out]
+            .iter()
+            .map(|b| b.capacity() * 4)
+            .sum()
+    })
+}
+
 #[derive(Default)]
 struct Scratch {
     /// A row of zeros: the input rows above and below the image.

@@ -661,13 +661,42 @@ fn gru_convs_share_the_input_transform() {
                 assert!(pair.zr(&[&x, &hid]).is_err(), "{name}");
                 let (_, p) = pair.zr(&[&hid, &x]).unwrap();
                 assert!(pair.q(&x, p).is_err(), "{name}");
-                // The used-up products are kept for the next zr pass until released.
-                assert!(k::spare_product_bytes() > 0, "{name}: kept");
-                k::release_spare_products();
-                assert_eq!(k::spare_product_bytes(), 0, "{name}: released");
             }
         }
     }
+}
+
+/// The buffers threads keep between calls (the used-up GRU products, the Winograd blocks')
+/// are there after a zr / q pair and gone after `release_thread_buffers`. In a pool of its
+/// own, so other tests' convolutions cannot refill them in between.
+#[test]
+fn kept_thread_buffers_are_released() {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
+    let mut rng = Rng::new(45);
+    let (ch, cx) = (16, 24);
+    let prm = Conv2dParams::new(1, 1);
+    let prep = |wt: Tensor| {
+        k::PreparedConv2d::with_kernels(wt, None, prm, k::WinogradTile::F4, k::Isa::current())
+            .unwrap()
+    };
+    let zr = prep(rng.tensor(&[2 * ch, ch + cx, 3, 3]));
+    let q = prep(rng.tensor(&[ch, ch + cx, 3, 3]));
+    let (hid, x) = (rng.tensor(&[1, ch, 20, 40]), rng.tensor(&[1, cx, 20, 40]));
+    pool.install(|| {
+        let pair = k::GruConvs::new(&zr, &q, ch).unwrap().expect("a GRU pair");
+        let (_, products) = pair.zr(&[&hid, &x]).unwrap();
+        pair.q(&hid, products).unwrap();
+        assert!(k::thread_buffer_bytes() > 0, "kept after a zr / q pair");
+        k::release_thread_buffers();
+        assert_eq!(k::thread_buffer_bytes(), 0, "released");
+        // And they grow back on the next call.
+        let (_, products) = pair.zr(&[&hid, &x]).unwrap();
+        pair.q(&hid, products).unwrap();
+        assert!(k::thread_buffer_bytes() > 0, "grown again");
+    });
 }
 
 /// The pre-packed GEMM at every kernel level this CPU runs, against the plain matmul, on

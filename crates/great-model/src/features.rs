@@ -166,8 +166,8 @@ impl ExcitiveOut {
             }
         }
         drop(reuse);
-        // The threads' q-pass product buffers would otherwise stay into a batch's next pair.
-        great_kernels::release_spare_products();
+        // The threads' kept buffers would otherwise stay into a batch's next pair.
+        great_kernels::release_thread_buffers();
         let mask_feat = mask_features(&net[0])?;
         trace.lap("GRU iterations");
         let up = upsampler.forward(&disp, &mask_feat, &self.stem_2x_left)?;

@@ -201,8 +201,8 @@ impl StereoModel for GreatRaft {
             }
         }
         drop(reuse);
-        // The threads' q-pass product buffers would otherwise stay into a batch's next pair.
-        great_kernels::release_spare_products();
+        // The threads' kept buffers would otherwise stay into a batch's next pair.
+        great_kernels::release_thread_buffers();
         let flow_x = ops::sub(&coords1, &coords0)?;
         let mask = self.update_block.mask(&net[0])?;
         trace.lap("GRU iterations");
