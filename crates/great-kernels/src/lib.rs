@@ -622,17 +622,26 @@ pub fn grid_sample_1d(input: &Tensor, xs: &Tensor) -> Result<Tensor> {
 /// earlier, larger peak (GREAT-IGEV at 384x1248: 954 -> 1040 MiB from the second pair on),
 /// and the next pair grows them again at little cost.
 pub fn release_thread_buffers() {
-    let release = || {
+    on_every_thread(|| {
         gru_convs::release_spare_products();
         winograd::release_scratch();
-    };
-    rayon::broadcast(|_| release());
-    release();
+    });
 }
 
 /// Bytes of the buffers [`release_thread_buffers`] frees, summed over the threads of the
 /// current pool and this one.
 pub fn thread_buffer_bytes() -> usize {
-    let held = || gru_convs::spare_product_bytes() + winograd::scratch_bytes();
-    rayon::broadcast(|_| held()).into_iter().sum::<usize>() + held()
+    on_every_thread(|| gru_convs::spare_product_bytes() + winograd::scratch_bytes())
+        .into_iter()
+        .sum()
+}
+
+/// `f`'s results on every thread of the current pool, and on this thread when it is not
+/// one of them (then the pool is the global one), each thread once.
+fn on_every_thread<T: Send>(f: impl Fn() -> T + Sync) -> Vec<T> {
+    let mut all = rayon::broadcast(|_| f());
+    if rayon::current_thread_index().is_none() {
+        all.push(f());
+    }
+    all
 }

@@ -649,7 +649,6 @@ fn at6(m: [f32; 6]) -> [f32; 4] {
     ]
 }
 
-/// Per-thread buffers of one work block.
 /// This thread's block buffers are freed (see [`crate::release_thread_buffers`]).
 pub(crate) fn release_scratch() {
     SCRATCH.with(|s| *s.borrow_mut() = Scratch::default());
@@ -666,6 +665,7 @@ pub(crate) fn scratch_bytes() -> usize {
     })
 }
 
+/// Per-thread buffers of one work block.
 #[derive(Default)]
 struct Scratch {
     /// A row of zeros: the input rows above and below the image.

@@ -135,10 +135,7 @@ impl ExcitiveOut {
             }
         }
         drop(eav.volume);
-        // The iterations' tensors are smaller than the freed buffers kept for reuse.
-        great_tensor::release_spare_buffers();
-        // Each iteration makes the same sizes: their freed buffers serve the next.
-        let reuse = great_tensor::BufferReuse::start();
+        let gru_memory = crate::update::GruLoopMemory::start();
         let mut disp = eav.init_disp.clone();
         for it in 0..iters {
             let name = format!("gru_iter{it}");
@@ -165,9 +162,7 @@ impl ExcitiveOut {
                 trace.put(format!("{name}.disp_out_lowres"), &disp);
             }
         }
-        drop(reuse);
-        // The threads' kept buffers would otherwise stay into a batch's next pair.
-        great_kernels::release_thread_buffers();
+        drop(gru_memory);
         let mask_feat = mask_features(&net[0])?;
         trace.lap("GRU iterations");
         let up = upsampler.forward(&disp, &mask_feat, &self.stem_2x_left)?;

@@ -160,10 +160,7 @@ impl StereoModel for GreatRaft {
         // delta_flow[:, 1] is forced to 0, so the flow's y channel is exactly 0.
         let coords0 = Tensor::from_fn(&[1, 1, h, w], |i| (i % w) as f32);
         let mut coords1 = coords0.clone();
-        // The iterations' tensors are smaller than the freed buffers kept for reuse.
-        great_tensor::release_spare_buffers();
-        // Each iteration makes the same sizes: their freed buffers serve the next.
-        let reuse = great_tensor::BufferReuse::start();
+        let gru_memory = crate::update::GruLoopMemory::start();
         for it in 0..iters {
             let name = format!("gru_iter{it}");
             let cv = corr.lookup(&coords1)?;
@@ -200,9 +197,7 @@ impl StereoModel for GreatRaft {
                 );
             }
         }
-        drop(reuse);
-        // The threads' kept buffers would otherwise stay into a batch's next pair.
-        great_kernels::release_thread_buffers();
+        drop(gru_memory);
         let flow_x = ops::sub(&coords1, &coords0)?;
         let mask = self.update_block.mask(&net[0])?;
         trace.lap("GRU iterations");

@@ -13,6 +13,30 @@ use great_tensor::Tensor;
 use great_volume::{gru_combine, gru_gates, selective_mix};
 use great_weights::WeightPath;
 
+/// The memory rules of a GRU loop, for as long as it lives: on start the large buffers
+/// kept for reuse are freed (the iterations' tensors are smaller), and while it lives each
+/// iteration's freed buffers serve the next (they make the same sizes). On drop the
+/// worker threads' kept buffers are freed too, so they do not stay into a batch's next
+/// pair.
+pub struct GruLoopMemory {
+    _reuse: great_tensor::BufferReuse,
+}
+
+impl GruLoopMemory {
+    pub fn start() -> Self {
+        great_tensor::release_spare_buffers();
+        GruLoopMemory {
+            _reuse: great_tensor::BufferReuse::start(),
+        }
+    }
+}
+
+impl Drop for GruLoopMemory {
+    fn drop(&mut self) {
+        great_kernels::release_thread_buffers();
+    }
+}
+
 /// `pool2x`: avg_pool2d(3, stride 2, padding 1), count_include_pad.
 pub fn pool2x(x: &Tensor) -> Result<Tensor> {
     Ok(ops::avg_pool2d(x, Pool2d::square(3, 2, 1))?)
