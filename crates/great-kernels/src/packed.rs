@@ -68,8 +68,41 @@ impl PackedMatrix {
         Self { isa, m, k, data }
     }
 
+    /// Rows of A per panel at `isa`'s level once lowered as [`PackedMatrix::new`] lowers
+    /// it (1 at the portable level, whose row-major A is panels of one row): a caller that
+    /// produces A itself writes row i, column j at `(i / mr) * mr * k + j * mr + i % mr`
+    /// of a zeroed buffer of [`PackedMatrix::packed_len`] floats and hands it to
+    /// [`PackedMatrix::from_packed`], skipping the row-major copy and its repacking.
+    pub fn panel_rows(isa: Isa) -> usize {
+        tile(isa.min(Isa::detected())).0
+    }
+
+    /// Floats of the packed form of an m x k matrix at `isa`'s level.
+    pub fn packed_len(isa: Isa, m: usize, k: usize) -> usize {
+        let mr = Self::panel_rows(isa);
+        m.div_ceil(mr) * mr * k
+    }
+
+    /// A matrix already in the packed layout of [`PackedMatrix::panel_rows`] (the
+    /// padding rows of the last panel zero). Panics if `data` is not
+    /// [`PackedMatrix::packed_len`] long.
+    pub fn from_packed(isa: Isa, m: usize, k: usize, data: Vec<f32>) -> Self {
+        let isa = isa.min(Isa::detected());
+        assert_eq!(
+            data.len(),
+            Self::packed_len(isa, m, k),
+            "PackedMatrix::from_packed: {m} x {k} at {isa:?}"
+        );
+        Self { isa, m, k, data }
+    }
+
     pub fn isa(&self) -> Isa {
         self.isa
+    }
+
+    #[cfg(test)]
+    pub(crate) fn packed_data(&self) -> &[f32] {
+        &self.data
     }
 
     pub fn rows(&self) -> usize {

@@ -118,8 +118,8 @@ fn g_rows(tile: Tile) -> &'static [[f64; 3]] {
 }
 
 /// U = G g G^T for one 3x3 kernel into `u` (t x t, row-major), computed in f64, rounded
-/// once. No allocation: a GRU layer has ~10^5 kernels, and three small vectors per kernel
-/// were most of the load time's transform work.
+/// once: the plain statement of what [`transform_kernels`] computes, kept as its test.
+#[cfg(test)]
 fn transform_kernel(tile: Tile, g: &[f32], u: &mut [f32]) {
     let rows = g_rows(tile);
     let t = rows.len();
@@ -203,31 +203,100 @@ pub(crate) fn transform_weights_for(
     o: usize,
     c: usize,
 ) -> WinogradWeights {
-    // On all threads: at load this was serial time (a GRU layer has ~10^5 kernels).
-    // The transformed kernels go straight to position-major order (U[k] for kernel j at
-    // k * n + j), in runs of KERNELS_PER_JOB kernels: gathering each position's values
-    // from kernel-major order afterwards read the whole buffer once per position.
-    const KERNELS_PER_JOB: usize = 512;
-    let (kk, n) = (tile.kk(), o * c);
-    let mut by_position = vec![0f32; kk * n];
-    let dst = crate::gemm::SendPtr(by_position.as_mut_ptr());
-    (0..n.div_ceil(KERNELS_PER_JOB))
-        .into_par_iter()
-        .for_each(|job| {
-            let mut u = [0f32; 36];
-            for j in job * KERNELS_PER_JOB..((job + 1) * KERNELS_PER_JOB).min(n) {
-                transform_kernel(tile, &w[j * 9..(j + 1) * 9], &mut u[..kk]);
-                for (k, &v) in u[..kk].iter().enumerate() {
-                    // SAFETY: k * n + j < kk * n, and kernel j is this job's alone.
-                    unsafe { *dst.get().add(k * n + j) = v };
-                }
+    // Each U[k] is written straight into the GEMM's packed layout: a job is one panel of
+    // MR output channels, whose MR kernels for one input channel are transformed together
+    // (f64 lanes) and land as one contiguous run of MR floats in each of the kk matrices.
+    // Transforming kernel by kernel into position-major order and repacking that after
+    // was most of the load time (36 scattered stores per kernel, then a second pass).
+    assert_eq!(
+        w.len(),
+        o * c * 9,
+        "transform_weights_for: {o} x {c} x 3 x 3"
+    );
+    let kk = tile.kk();
+    let isa = isa.min(Isa::detected());
+    let mr = PackedMatrix::panel_rows(isa);
+    let len = PackedMatrix::packed_len(isa, o, c);
+    // Not zeroed first: the jobs write every element, the last panel's padding rows as
+    // zeros (zeroing ~100 MB of transformed kernels on the calling thread was a third of
+    // the load).
+    let mut packed: Vec<Vec<f32>> = (0..kk).map(|_| Vec::with_capacity(len)).collect();
+    let dst: Vec<SendPtr<f32>> = packed.iter_mut().map(|v| SendPtr(v.as_mut_ptr())).collect();
+    (0..o.div_ceil(mr)).into_par_iter().for_each(|p| {
+        let rows = mr.min(o - p * mr);
+        let mut lanes = [[0f32; 9]; MAX_PANEL_ROWS];
+        let mut u = [[0f32; MAX_PANEL_ROWS]; 36];
+        for ic in 0..c {
+            for (r, lane) in lanes.iter_mut().enumerate().take(rows) {
+                let j = (p * mr + r) * c + ic;
+                lane.copy_from_slice(&w[j * 9..(j + 1) * 9]);
             }
-        });
-    let u = (0..kk)
-        .into_par_iter()
-        .map(|k| PackedMatrix::new(isa, &by_position[k * n..(k + 1) * n], o, c))
+            transform_kernels(tile, &lanes, &mut u);
+            for (k, d) in dst.iter().enumerate() {
+                u[k][rows..mr].fill(0.0);
+                // SAFETY: panel p's region [p * mr * c, (p + 1) * mr * c) of each U[k] is
+                // this job's alone and within its capacity (ic * mr + mr <= mr * c).
+                unsafe {
+                    std::ptr::copy_nonoverlapping(
+                        u[k].as_ptr(),
+                        d.get().add(p * mr * c + ic * mr),
+                        mr,
+                    )
+                };
+            }
+        }
+    });
+    let u = packed
+        .into_iter()
+        .map(|mut data| {
+            // SAFETY: the jobs above wrote all `len` elements: every panel p, every input
+            // channel, all mr rows.
+            unsafe { data.set_len(len) };
+            PackedMatrix::from_packed(isa, o, c, data)
+        })
         .collect();
     WinogradWeights { tile, u }
+}
+
+/// The most rows a packed panel has at any level (8 for AVX-512).
+const MAX_PANEL_ROWS: usize = 8;
+
+/// [`transform_kernel`] for up to [`MAX_PANEL_ROWS`] kernels at once, lane by lane the same
+/// operations in the same order (so the same bits), laid out so the lanes vectorise:
+/// `u[k][lane]` is position k of kernel `lane`'s U. Lanes past the caller's count carry
+/// whatever `g` holds there and are not read.
+fn transform_kernels(
+    tile: Tile,
+    g: &[[f32; 9]; MAX_PANEL_ROWS],
+    u: &mut [[f32; MAX_PANEL_ROWS]; 36],
+) {
+    const L: usize = MAX_PANEL_ROWS;
+    let rows = g_rows(tile);
+    let t = rows.len();
+    let mut gl = [[0f64; L]; 9];
+    for (e, col) in gl.iter_mut().enumerate() {
+        for (l, v) in col.iter_mut().enumerate() {
+            *v = g[l][e] as f64;
+        }
+    }
+    // s = G g: t x 3 per lane; the sums start at -0.0 as `Iterator::sum` does, i.e.
+    // they are ((a + b) + c).
+    let mut s = [[[0f64; L]; 3]; 6];
+    for (i, r) in rows.iter().enumerate() {
+        for j in 0..3 {
+            for l in 0..L {
+                s[i][j][l] = r[0] * gl[j][l] + r[1] * gl[3 + j][l] + r[2] * gl[6 + j][l];
+            }
+        }
+    }
+    for i in 0..t {
+        for (j, r) in rows.iter().enumerate() {
+            for l in 0..L {
+                u[i * t + j][l] =
+                    (s[i][0][l] * r[0] + s[i][1][l] * r[1] + s[i][2][l] * r[2]) as f32;
+            }
+        }
+    }
 }
 
 /// B^T applied down the columns of the tile's input rows (a zero row outside the image),
@@ -1122,6 +1191,46 @@ mod tests {
                 (s as f32 / u32::MAX as f32 - 0.5) * 7.3
             })
             .collect()
+    }
+
+    /// The transformed kernels written straight into the packed layout are the bits of
+    /// the plain statement (kernel by kernel, then packed by `PackedMatrix::new`), at every
+    /// level this CPU runs and for both tiles, with a partial last panel (19 rows) and
+    /// zeros of both signs among the weights.
+    #[test]
+    fn packed_transform_matches_kernel_by_kernel() {
+        let (o, c) = (19, 17);
+        let mut w = values(o * c * 9, 11);
+        for (i, v) in w.iter_mut().enumerate() {
+            match i % 23 {
+                0 => *v = 0.0,
+                1 => *v = -0.0,
+                _ => {}
+            }
+        }
+        for isa in Isa::available() {
+            for tile in [Tile::F2, Tile::F4] {
+                let kk = tile.kk();
+                let mut by_position = vec![0f32; kk * o * c];
+                let mut u = [0f32; 36];
+                for j in 0..o * c {
+                    transform_kernel(tile, &w[j * 9..(j + 1) * 9], &mut u[..kk]);
+                    for k in 0..kk {
+                        by_position[k * o * c + j] = u[k];
+                    }
+                }
+                let got = transform_weights_for(tile, isa, &w, o, c);
+                assert_eq!(got.u.len(), kk);
+                for (k, m) in got.u.iter().enumerate() {
+                    let want = PackedMatrix::new(isa, &by_position[k * o * c..][..o * c], o, c);
+                    let (a, b) = (m.packed_data(), want.packed_data());
+                    assert_eq!(a.len(), b.len(), "{isa:?} {tile:?} k={k}");
+                    for (i, (x, y)) in a.iter().zip(b).enumerate() {
+                        assert_eq!(x.to_bits(), y.to_bits(), "{isa:?} {tile:?} k={k} at {i}");
+                    }
+                }
+            }
+        }
     }
 
     /// Blocks cover every row once, stay within the tile budget (or are one row), differ

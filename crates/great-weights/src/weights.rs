@@ -1,5 +1,6 @@
 //! [`Weights`]: tensors by full key, looked up shape-checked, with a record of every lookup.
 
+use rayon::prelude::*;
 use std::collections::{BTreeSet, HashMap};
 use std::fmt::Display;
 use std::path::Path;
@@ -142,16 +143,22 @@ impl Weights {
     /// synth-v1 weights (seed `seed`) for a key list whose keys carry no `module.` prefix;
     /// `num_batches_tracked` keys become known integer keys, like in a file.
     pub fn synth(keys: &[(String, Vec<usize>)], seed: u64) -> Self {
-        let mut tensors = HashMap::with_capacity(keys.len());
-        let mut int_keys = BTreeSet::new();
-        for (key, shape) in keys {
-            if is_num_batches_tracked(key) {
-                int_keys.insert(key.clone());
-            } else {
+        // Key by key on all threads: each tensor depends on its key alone, and this was
+        // the serial part of a synth load (~0.1 s for GREAT-IGEV).
+        let int_keys: BTreeSet<String> = keys
+            .iter()
+            .filter(|(key, _)| is_num_batches_tracked(key))
+            .map(|(key, _)| key.clone())
+            .collect();
+        let tensors: HashMap<String, Tensor> = keys
+            .par_iter()
+            .filter(|(key, _)| !is_num_batches_tracked(key))
+            .map(|(key, shape)| {
                 let v = synth_tensor(key, shape, seed);
-                tensors.insert(key.clone(), Tensor::from_fn(shape, |i| v[i]));
-            }
-        }
+                let t = Tensor::new(shape, v).expect("synth_tensor returns prod(shape) values");
+                (key.clone(), t)
+            })
+            .collect();
         Self::build(format!("synth-v1 seed {seed}"), tensors, int_keys, false)
     }
 
