@@ -35,6 +35,7 @@ pub mod reference;
 mod sample;
 mod transpose;
 pub mod vmath;
+mod volume_block;
 mod winograd;
 
 pub use conv::ConvStrategy;
@@ -42,6 +43,10 @@ pub use gemm::{gemm, sgemm, sgemm_serial};
 pub use gru_convs::{GruConvs, GruProducts};
 pub use isa::Isa;
 pub use packed::PackedMatrix;
+pub use volume_block::{
+    volume_transformer_block, volume_transformer_block_at, LinearParams, NormParams,
+    VolumeBlockParams,
+};
 pub use winograd::Tile as WinogradTile;
 
 pub use great_tensor::{Result, Tensor, TensorError};

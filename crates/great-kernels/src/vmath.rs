@@ -54,7 +54,7 @@ fn clamp_keep_nan(x: f32, lo: f32, hi: f32) -> f32 {
 /// e^x for x in [-87, 88] (outside it, the value at the nearer end: 1.6e-38 and 1.7e38;
 /// the gates only need 1 / (1 + e^x) and 2 / (e^x + 1) there, which it keeps exact).
 #[inline(always)]
-fn exp(x: f32) -> f32 {
+pub(crate) fn exp(x: f32) -> f32 {
     let x = clamp_keep_nan(x, -87.0, 88.0);
     let v = x * LOG2E + ROUND;
     let n = v - ROUND;

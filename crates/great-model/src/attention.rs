@@ -465,9 +465,44 @@ impl VolumeTransformerBlock {
         })
     }
 
+    /// One pass over the volume (great_kernels::volume_transformer_block), the same
+    /// function as [`VolumeTransformerBlock::forward_unfused`].
+    ///
     /// # Shapes
     /// volume `[N, C, D, H, W]`, feats `[N, C, H, W]` -> `[N, C, D, H, W]`
     pub fn forward(&self, volume: &Tensor, feats: &Tensor) -> Result<Tensor> {
+        let p = &self.volume_attn.p;
+        let linears = (
+            p.to_q.params(),
+            p.to_kv.params(),
+            p.to_out.params(),
+            self.ff1.params(),
+            self.ff2.params(),
+        );
+        let (Some(to_q), Some(to_kv), Some(to_out), Some(ff1), Some(ff2)) = linears else {
+            // Every projection of the official block has a bias; without one, op by op.
+            return self.forward_unfused(volume, feats);
+        };
+        let params = great_kernels::VolumeBlockParams {
+            norm: p.norm.params(),
+            norm_context: p.norm_context.params(),
+            to_q,
+            to_kv,
+            to_out,
+            scale: p.scale,
+            sink_eps: Some(SINK_EPS),
+            ff_norm: self.ff_norm.params(),
+            ff1,
+            ff2,
+        };
+        Ok(great_kernels::volume_transformer_block(
+            volume, feats, &params,
+        )?)
+    }
+
+    /// The block op by op on channels-last copies, as the official code writes it: the
+    /// statement [`VolumeTransformerBlock::forward`] is tested against.
+    pub fn forward_unfused(&self, volume: &Tensor, feats: &Tensor) -> Result<Tensor> {
         let (n, c, d, h, w) = volume.dims5("VolumeTransformerBlock")?;
         let mut v = ops::permute(volume, &[0, 3, 4, 2, 1])?.reshape(&[n * h * w, d, c])?;
         let ctx = ops::permute(feats, &[0, 2, 3, 1])?.reshape(&[n * h * w, c])?;

@@ -786,6 +786,15 @@ impl LayerNorm {
         })
     }
 
+    /// Weight, bias and eps for a fused kernel.
+    pub fn params(&self) -> great_kernels::NormParams<'_> {
+        great_kernels::NormParams {
+            weight: &self.weight,
+            bias: &self.bias,
+            eps: self.eps,
+        }
+    }
+
     pub fn forward(&self, x: &Tensor, axis: usize) -> Result<Tensor> {
         Ok(ops::layer_norm_axis(
             x,
@@ -813,6 +822,14 @@ impl Linear {
             None
         };
         Ok(Self { weight, bias })
+    }
+
+    /// Weight and bias for a fused kernel; `None` for a layer without bias.
+    pub fn params(&self) -> Option<great_kernels::LinearParams<'_>> {
+        Some(great_kernels::LinearParams {
+            weight: self.weight.data(),
+            bias: self.bias.as_deref()?,
+        })
     }
 
     /// From an already-shaped `[cout, cin]` weight (e.g. a 1x1 conv kernel reshaped).

@@ -402,28 +402,50 @@ impl ExcitiveAttentionHourglassEncoder {
 /// # Shapes
 /// vol `[N, C, D, H, W]`, ctx `[N, C, H, W]` -> `[N, D, H, W]`
 pub fn excitive_probability(vol: &Tensor, ctx: &Tensor) -> Result<Tensor> {
+    use rayon::prelude::*;
+    /// Pixels per work item: the sums over channels run across them (contiguous runs).
+    const PIXELS: usize = 16;
     let (n, c, d, h, w) = vol.dims5("excitive_probability")?;
     ctx.expect_shape("excitive_probability", &[n, c, h, w])?;
     let hw = h * w;
     let scale = 8f32.powf(-0.5);
-    let mut out = Tensor::zeros(&[n, d, h, w]);
     let (v, x) = (vol.data(), ctx.data());
-    let o = out.data_mut();
-    let mut col = vec![0f32; d];
-    for b in 0..n {
-        for p in 0..hw {
-            for (di, s) in col.iter_mut().enumerate() {
-                let mut acc = 0f32;
-                for ci in 0..c {
-                    acc += v[((b * c + ci) * d + di) * hw + p] * x[(b * c + ci) * hw + p];
+    // Pixel-major [N, H*W, D] first, each pixel's softmax contiguous; each pixel's
+    // operations are the serial loop's (sum over c in order, then the scale), so the
+    // same bits for any thread count.
+    let mut by_pixel = vec![0f32; n * hw * d];
+    by_pixel
+        .par_chunks_mut(PIXELS * d)
+        .enumerate()
+        .for_each(|(item, o)| {
+            let first = item * PIXELS;
+            let mut acc = [0f32; PIXELS];
+            let pixels = o.len() / d;
+            // A chunk may straddle two images: walk it pixel run by pixel run.
+            let mut done = 0;
+            while done < pixels {
+                let g = first + done;
+                let (b, p) = (g / hw, g % hw);
+                let run = (pixels - done).min(hw - p);
+                for di in 0..d {
+                    acc[..run].fill(0.0);
+                    for ci in 0..c {
+                        let vr = &v[((b * c + ci) * d + di) * hw + p..][..run];
+                        let xr = &x[(b * c + ci) * hw + p..][..run];
+                        for ((a, &vv), &xx) in acc.iter_mut().zip(vr).zip(xr) {
+                            *a += vv * xx;
+                        }
+                    }
+                    for (l, a) in acc[..run].iter().enumerate() {
+                        o[(done + l) * d + di] = a * scale;
+                    }
                 }
-                *s = acc * scale;
+                done += run;
             }
-            ops::softmax_slice(&mut col, Some(crate::attention::SINK_EPS));
-            for (di, s) in col.iter().enumerate() {
-                o[(b * d + di) * hw + p] = *s;
+            for col in o.chunks_exact_mut(d) {
+                ops::softmax_slice(col, Some(crate::attention::SINK_EPS));
             }
-        }
-    }
-    Ok(out)
+        });
+    let by_pixel = Tensor::new(&[n, h, w, d], by_pixel)?;
+    Ok(ops::permute(&by_pixel, &[0, 3, 1, 2])?)
 }

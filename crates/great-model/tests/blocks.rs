@@ -335,6 +335,16 @@ fn volume_block() {
     c.check(&[l.forward(vol, c.input("feats")).unwrap()]);
 }
 
+/// The op-by-op statement the fused block replaced (kept as the fallback for a block
+/// without projection biases) against the same golden.
+#[test]
+fn volume_block_op_by_op() {
+    let c = Case::new("volume_block", "VolumeTransformerBlock");
+    let vol = c.input("volume");
+    let l = VolumeTransformerBlock::load(&weights().pp(c.prefix()), channels(vol)).unwrap();
+    c.check(&[l.forward_unfused(vol, c.input("feats")).unwrap()]);
+}
+
 #[test]
 fn adaptive_global_refiner() {
     let c = Case::new("adaptive_global_refiner", "AdaptiveGlobalRefiner");
