@@ -411,15 +411,8 @@ mod tests {
     use super::*;
 
     fn values(n: usize, seed: u32, scale: f32) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(2654435761).wrapping_add(7);
-        (0..n)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 17;
-                s ^= s << 5;
-                (s as f32 / u32::MAX as f32 - 0.5) * 2.0 * scale
-            })
-            .collect()
+        let mut r = great_tensor::testing::Rng::new(u64::from(seed));
+        (0..n).map(|_| r.uniform() * scale).collect()
     }
 
     fn ln64(x: &[f64], n: NormParams<'_>) -> Vec<f64> {
