@@ -381,29 +381,24 @@ fn item_body(sh: &Shape, p: &VolumeBlockParams<'_>, it: &Item<'_>, s: &mut Scrat
 mod x86 {
     use super::{item_body, Item, Scratch, Shape, VolumeBlockParams};
 
-    /// # Safety
-    /// The CPU must have AVX2 and FMA.
-    #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn avx2(
-        sh: &Shape,
-        p: &VolumeBlockParams<'_>,
-        it: &Item<'_>,
-        s: &mut Scratch,
-    ) {
-        item_body(sh, p, it, s)
+    /// `item_body` compiled with the target features `$features`.
+    macro_rules! level {
+        ($name:ident, $features:literal) => {
+            /// # Safety
+            /// The CPU must have the features this copy is compiled with.
+            #[target_feature(enable = $features)]
+            pub(super) unsafe fn $name(
+                sh: &Shape,
+                p: &VolumeBlockParams<'_>,
+                it: &Item<'_>,
+                s: &mut Scratch,
+            ) {
+                item_body(sh, p, it, s)
+            }
+        };
     }
-
-    /// # Safety
-    /// The CPU must have AVX-512F.
-    #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn avx512(
-        sh: &Shape,
-        p: &VolumeBlockParams<'_>,
-        it: &Item<'_>,
-        s: &mut Scratch,
-    ) {
-        item_body(sh, p, it, s)
-    }
+    level!(avx2, "avx2,fma");
+    level!(avx512, "avx512f");
 }
 
 #[cfg(test)]
