@@ -71,8 +71,9 @@ impl PackedMatrix {
     /// Rows of A per panel at `isa`'s level once lowered as [`PackedMatrix::new`] lowers
     /// it (1 at the portable level, whose row-major A is panels of one row): a caller that
     /// produces A itself writes row i, column j at `(i / mr) * mr * k + j * mr + i % mr`
-    /// of a zeroed buffer of [`PackedMatrix::packed_len`] floats and hands it to
-    /// [`PackedMatrix::from_packed`], skipping the row-major copy and its repacking.
+    /// of a buffer of [`PackedMatrix::packed_len`] floats (every element, the last panel's
+    /// padding rows as zeros) and hands it to [`PackedMatrix::from_packed`], skipping the
+    /// row-major copy and its repacking.
     pub fn panel_rows(isa: Isa) -> usize {
         tile(isa.min(Isa::detected())).0
     }

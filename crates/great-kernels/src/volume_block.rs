@@ -247,6 +247,16 @@ fn matvec(w: &[f32], x: &[Lanes], y: &mut [Lanes]) {
     }
 }
 
+/// Rows `start + i * stride` (`lanes` floats each) of `src` into the lanes of `rows`, the
+/// lanes past the image's end zero.
+#[inline(always)]
+fn load_rows(rows: &mut [Lanes], src: &[f32], start: usize, stride: usize, lanes: usize) {
+    for (i, r) in rows.iter_mut().enumerate() {
+        r[..lanes].copy_from_slice(&src[start + i * stride..][..lanes]);
+        r[lanes..].fill(0.0);
+    }
+}
+
 #[inline(always)]
 fn add_bias(y: &mut [Lanes], b: &[f32]) {
     for (o, &bi) in y.iter_mut().zip(b) {
@@ -261,11 +271,7 @@ fn item_body(sh: &Shape, p: &VolumeBlockParams<'_>, it: &Item<'_>, s: &mut Scrat
     let [cn, kq, vo, xn, x1] = &mut s.t;
     // The context's keys and values. Lanes past the image's end hold zeros (a zero row
     // normalises to the LayerNorm's bias: finite, and never written out).
-    for (ci, r) in x1.iter_mut().enumerate() {
-        let src = &it.ctx[ci * hw + it.p0..][..lanes];
-        r[..lanes].copy_from_slice(src);
-        r[lanes..].fill(0.0);
-    }
+    load_rows(x1, it.ctx, it.p0, hw, lanes);
     layer_norm(x1, p.norm_context, cn);
     matvec(p.to_kv.weight, cn, &mut s.kv);
     add_bias(&mut s.kv, p.to_kv.bias);
@@ -288,11 +294,7 @@ fn item_body(sh: &Shape, p: &VolumeBlockParams<'_>, it: &Item<'_>, s: &mut Scrat
     // Scores over the disparities.
     for di in 0..d {
         let x = &mut s.x[di * c..(di + 1) * c];
-        for (ci, r) in x.iter_mut().enumerate() {
-            let src = &it.vol[(ci * d + di) * hw + it.p0..][..lanes];
-            r[..lanes].copy_from_slice(src);
-            r[lanes..].fill(0.0);
-        }
+        load_rows(x, it.vol, di * hw + it.p0, d * hw, lanes);
         layer_norm(x, p.norm, xn);
         let mut acc = [0f32; PIXELS];
         for (nr, kr) in xn.iter().zip(kq.iter()) {
@@ -357,21 +359,16 @@ fn item_body(sh: &Shape, p: &VolumeBlockParams<'_>, it: &Item<'_>, s: &mut Scrat
                 *v = z * crate::vmath::sigmoid(z);
             }
         }
-        for (co, (row, &b)) in p.ff2.weight.chunks_exact(2 * c).zip(p.ff2.bias).enumerate() {
-            let mut acc = [0f32; PIXELS];
-            for (hr, &wi) in hid.iter().zip(row) {
-                for l in 0..PIXELS {
-                    acc[l] += wi * hr[l];
-                }
-            }
-            let xr = &x1[co];
+        // ff_norm's output is used up: ff2's goes there.
+        matvec(p.ff2.weight, hid, xn);
+        for (co, ((xr, f), &b)) in x1.iter().zip(xn.iter()).zip(p.ff2.bias).enumerate() {
             // SAFETY: channel co, disparity di, pixels p0 .. p0 + lanes of this item's
             // image block (see volume_transformer_block_at).
             let dst = unsafe {
                 std::slice::from_raw_parts_mut(it.out.get().add((co * d + di) * hw + it.p0), lanes)
             };
             for (l, o) in dst.iter_mut().enumerate() {
-                *o = xr[l] + (acc[l] + b);
+                *o = xr[l] + (f[l] + b);
             }
         }
     }

@@ -263,8 +263,8 @@ const MAX_PANEL_ROWS: usize = 8;
 
 /// [`transform_kernel`] for up to [`MAX_PANEL_ROWS`] kernels at once, lane by lane the same
 /// operations in the same order (so the same bits), laid out so the lanes vectorise:
-/// `u[k][lane]` is position k of kernel `lane`'s U. Lanes past the caller's count carry
-/// whatever `g` holds there and are not read.
+/// `u[k][lane]` is position k of kernel `lane`'s U. Lanes past the caller's kernels are
+/// transformed too (from whatever `g` holds there); the caller zeroes them before storing.
 fn transform_kernels(
     tile: Tile,
     g: &[[f32; 9]; MAX_PANEL_ROWS],
