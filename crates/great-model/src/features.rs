@@ -116,7 +116,7 @@ impl ExcitiveOut {
         mask_features: impl Fn(&Tensor) -> Result<Tensor>,
         mut step: impl FnMut(&mut [Tensor; 3], &Tensor, &Tensor, &mut Trace, &str) -> Result<Tensor>,
         trace: &mut Trace,
-    ) -> Result<crate::registry::StereoOutput> {
+    ) -> Result<crate::network::StereoOutput> {
         let eav = self.eav;
         let sampler = great_volume::CombinedVolumeSampler::new(
             &eav.match_left,
@@ -168,7 +168,7 @@ impl ExcitiveOut {
         let up = upsampler.forward(&disp, &mask_feat, &self.stem_2x_left)?;
         trace.lap("upsampling");
         trace.put(format!("gru_iter{}.disp_up", iters - 1), &up);
-        Ok(crate::registry::StereoOutput {
+        Ok(crate::network::StereoOutput {
             disparity: up,
             low_res: eav.init_disp,
         })

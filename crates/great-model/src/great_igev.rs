@@ -5,7 +5,7 @@
 use crate::context::ZqrContext;
 use crate::features::ExcitiveFeatures;
 use crate::keys::{EXCITIVE_POLICY, IGEV_KEYS};
-use crate::registry::{
+use crate::network::{
     check_padded, normalize_image, Network, RunConfig, StereoModel, StereoOutput,
 };
 use crate::trace::Trace;
@@ -18,7 +18,11 @@ use great_weights::Weights;
 /// The registry entry.
 pub const NETWORK: Network = Network {
     name: "great-igev",
+    title: "GREAT-IGEV",
+    repo: "JarvisLee0423/GREAT-Stereo",
     official: "models/great_stereo/great_igev_stereo.py",
+    checkpoints: &[],
+    default_iters: 32,
     keys: IGEV_KEYS,
     memory: crate::memory::MemoryModel::IGEV_FIT,
     policy: EXCITIVE_POLICY,

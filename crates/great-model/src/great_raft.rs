@@ -8,7 +8,7 @@ use crate::cost_volumes::MatchingAttention;
 use crate::encoder::BasicEncoder;
 use crate::keys::{RAFT_KEYS, RAFT_POLICY};
 use crate::layers::Norm;
-use crate::registry::{
+use crate::network::{
     check_padded, normalize_image, Network, RunConfig, StereoModel, StereoOutput,
 };
 use crate::trace::Trace;
@@ -22,7 +22,11 @@ use great_weights::Weights;
 /// The registry entry.
 pub const NETWORK: Network = Network {
     name: "great-raft",
+    title: "GREAT-RAFT",
+    repo: "JarvisLee0423/GREAT-Stereo",
     official: "models/great_stereo/great_raft_stereo.py",
+    checkpoints: &[],
+    default_iters: 32,
     keys: RAFT_KEYS,
     memory: crate::memory::MemoryModel::RAFT_FIT,
     policy: RAFT_POLICY,

@@ -8,7 +8,7 @@ use crate::context::SelectiveContext;
 use crate::features::ExcitiveFeatures;
 use crate::great_igev::IgevConfig;
 use crate::keys::{EXCITIVE_POLICY, SELECTIVE_KEYS};
-use crate::registry::{check_padded, normalize_image, Network, StereoModel, StereoOutput};
+use crate::network::{check_padded, normalize_image, Network, StereoModel, StereoOutput};
 use crate::trace::Trace;
 use crate::update::BasicSelectiveMultiUpdateBlock;
 use crate::upsample::ContextUpsampler;
@@ -19,7 +19,11 @@ use great_weights::Weights;
 /// The registry entry.
 pub const NETWORK: Network = Network {
     name: "great-selective",
+    title: "GREAT-Selective",
+    repo: "JarvisLee0423/GREAT-Stereo",
     official: "models/great_stereo/great_selective_stereo.py",
+    checkpoints: &[],
+    default_iters: 32,
     keys: SELECTIVE_KEYS,
     memory: crate::memory::MemoryModel::IGEV_FIT,
     policy: EXCITIVE_POLICY,

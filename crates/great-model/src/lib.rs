@@ -5,9 +5,10 @@
 //! One file per network, named after the official module ([`great_igev`], [`great_raft`],
 //! [`great_selective`]); the blocks they share in files of their own (layers, attention,
 //! refiners, encoders, cost volumes, context, update blocks, upsampling); and one entry
-//! point, the [`registry`]: [`load_model`] turns a checkpoint into "the model in this
+//! point, the [`registry`], which only lists networks: [`load_model`] turns a checkpoint into "the model in this
 //! checkpoint" (detection from the keys, key checks, training-only keys, the load report),
-//! and [`StereoModel::infer`] runs it on a pair. The official key lists and the key policy
+//! and [`StereoModel::infer`] runs it on a pair. What a network is (the trait, the run
+//! configuration, the descriptor each model file defines) lives in [`network`]. The official key lists and the key policy
 //! of the checkpoints live in [`keys`].
 //!
 //! The graph runs in test mode only (no training branches). BatchNorm is folded into the
@@ -28,6 +29,7 @@ pub mod keys;
 pub mod layers;
 pub mod memory;
 pub mod mobilenet;
+pub mod network;
 pub mod padder;
 pub mod refiners;
 pub mod registry;
@@ -41,9 +43,7 @@ pub use great_raft::{GreatRaft, RaftConfig};
 pub use great_selective::GreatSelective;
 pub use keys::{IGEV_KEYS, RAFT_KEYS, SELECTIVE_KEYS};
 pub use memory::estimate_peak_bytes;
+pub use network::{Network, RunConfig, StereoModel, StereoOutput, MIN_INPUT_SIDE};
 pub use padder::InputPadder;
-pub use registry::{
-    load_model, load_synth, LoadOptions, LoadedModel, ModelKind, Network, RunConfig, StereoModel,
-    StereoOutput, MIN_INPUT_SIDE, NETWORKS,
-};
+pub use registry::{load_model, load_synth, LoadOptions, LoadedModel, ModelKind, NETWORKS};
 pub use trace::Trace;
