@@ -82,3 +82,16 @@ pub const RAFT_POLICY: KeyPolicy = KeyPolicy {
     alias: residual_norm3_alias,
     optional: raft_optional_key,
 };
+
+/// Every key of the official RAFT-Stereo state dict (337; princeton-vl/RAFT-Stereo,
+/// raftstereo-{sceneflow,middlebury,eth3d}.pth).
+pub const RAFT_STEREO_KEYS: &str = include_str!("../keys/raft_stereo.txt");
+/// RAFT-Stereo's realtime model (309; raftstereo-realtime.pth: shared backbone,
+/// n_downsample 3, 2 GRU levels).
+pub const RAFT_STEREO_REALTIME_KEYS: &str = include_str!("../keys/raft_stereo_realtime.txt");
+/// RAFT-Stereo with an InstanceNorm context network (152; iraftstereo_rvc.pth).
+pub const RAFT_STEREO_RVC_KEYS: &str = include_str!("../keys/raft_stereo_rvc.txt");
+/// Every key of the official IGEV-Stereo state dict (770; gangweiX/IGEV).
+pub const IGEV_STEREO_KEYS: &str = include_str!("../keys/igev_stereo.txt");
+/// Every key of the official Selective-IGEV state dict (785; Windsrain/Selective-Stereo).
+pub const SELECTIVE_IGEV_KEYS: &str = include_str!("../keys/selective_igev.txt");
