@@ -66,16 +66,17 @@ struct ConvertArgs {
 #[derive(Args, Clone)]
 struct ModelArgs {
     /// Network; inferred from the checkpoint's keys when left out.
-    #[arg(long, value_parser = ["great-igev", "great-raft", "great-selective"])]
+    #[arg(long, value_parser = model_names())]
     model: Option<String>,
     /// Weights: the authors' PyTorch .pth checkpoint (read directly, no code run), a
     /// safetensors file, or `synth:SEED` for synth-v1 synthetic weights (pipeline check
     /// only, not real depth).
     #[arg(long, short = 'w', alias = "restore_ckpt")]
     weights: Option<String>,
-    /// GRU iterations.
-    #[arg(long, alias = "valid_iters", default_value_t = 32, value_parser = limits::positive, allow_hyphen_values = true)]
-    iters: usize,
+    /// GRU iterations (default: the network's upstream evaluation setting, 32; 7 for
+    /// raft-stereo-realtime).
+    #[arg(long, visible_alias = "valid-iters", alias = "valid_iters", value_parser = limits::positive, allow_hyphen_values = true)]
+    iters: Option<usize>,
     /// Maximum disparity in pixels at full resolution (a multiple of 32, at most the image
     /// width).
     #[arg(long, alias = "max_disp", default_value_t = DEFAULT_MAX_DISP, value_parser = limits::max_disp, allow_hyphen_values = true)]
@@ -250,7 +251,7 @@ struct EvalArgs {
 #[derive(Args)]
 struct SynthArgs {
     /// Which official key list to fill.
-    #[arg(long, default_value = "great-igev", value_parser = ["great-igev", "great-raft", "great-selective"])]
+    #[arg(long, default_value = "great-igev", value_parser = model_names())]
     model: String,
     /// Any other key list instead (`key<TAB>[shape]<TAB>dtype` per line, like
     /// testdata/keys/*.txt).
@@ -265,6 +266,11 @@ struct SynthArgs {
     /// Output safetensors file.
     #[arg(long, short = 'o')]
     output: PathBuf,
+}
+
+/// `--model`'s choices: every network of the registry.
+fn model_names() -> clap::builder::PossibleValuesParser {
+    clap::builder::PossibleValuesParser::new(ModelKind::names())
 }
 
 /// The official evaluators' maximum disparity.
@@ -370,7 +376,9 @@ fn run() -> Result<()> {
 
 /// The flags that need no file: bounds on iterations and threads, checked first.
 fn check_model_args(m: &ModelArgs) -> Result<()> {
-    limits::check_iters(m.iters)?;
+    if let Some(n) = m.iters {
+        limits::check_iters(n)?;
+    }
     if let Some(n) = m.threads {
         limits::check_threads(n)?;
     }
@@ -522,6 +530,11 @@ fn load_engine(m: &ModelArgs) -> Result<Engine> {
         great_model::load_model(w, &opts)?
     };
     let kind = loaded.kind;
+    if let Some(why) = &loaded.detection {
+        if requested.is_none() {
+            eprintln!("note: the checkpoint's keys are those of {why}");
+        }
+    }
     let report = &loaded.report;
     if !report.unused.is_empty() {
         eprintln!(
@@ -535,7 +548,7 @@ fn load_engine(m: &ModelArgs) -> Result<Engine> {
     Ok(Engine {
         kind,
         model: loaded.model,
-        iters: m.iters,
+        iters: m.iters.unwrap_or(kind.network().default_iters),
         max_disp: m.max_disp,
         max_memory: m.max_memory,
         timings: m.timings,

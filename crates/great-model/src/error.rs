@@ -12,8 +12,16 @@ pub enum ModelError {
 
     // ---- which network a checkpoint holds ----
     /// The keys are far from every network's key list.
-    #[error("{source_name}: the keys match no GREAT-Stereo model (is this a GREAT-IGEV/-RAFT/-Selective checkpoint?); pass --model to see which keys are missing")]
-    UnknownModel { source_name: String },
+    #[error("{source_name}: the keys match no network great-infer runs ({known}); {closest} ({differences}); pass --model to check the file against one network key by key")]
+    UnknownModel {
+        source_name: String,
+        /// The closest network and how many of its keys are there.
+        closest: String,
+        /// A few of its missing keys and of the file's unexpected ones.
+        differences: String,
+        /// Every registered network.
+        known: String,
+    },
     /// A network was asked for, but the keys are another's.
     #[error("{source_name}: --model {requested} given, but the checkpoint's keys are those of {detected}")]
     WrongModel {

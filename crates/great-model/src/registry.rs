@@ -96,33 +96,124 @@ impl ModelKind {
     /// Jaccard index of the two sets; `None` when none shares at least half. A checkpoint
     /// with a few keys missing or renamed is still recognised, so its load can name them.
     pub fn detect<'a>(keys: impl IntoIterator<Item = &'a str>) -> Option<Self> {
-        let file: std::collections::BTreeSet<&str> = keys.into_iter().collect();
-        let mut best: Option<(f64, ModelKind)> = None;
-        for kind in Self::all() {
-            let own: std::collections::BTreeSet<&str> = kind
-                .key_list()
-                .lines()
-                .filter_map(|l| l.split('\t').next())
-                .filter(|k| !k.is_empty())
-                .collect();
-            let common = own.intersection(&file).count();
-            let union = own.len() + file.len() - common;
-            let score = if union == 0 {
-                0.0
-            } else {
-                common as f64 / union as f64
-            };
-            if best.is_none_or(|(s, _)| score > s) {
-                best = Some((score, kind));
-            }
-        }
-        best.filter(|(s, _)| *s >= DETECT_MIN_OVERLAP)
-            .map(|(_, k)| k)
+        Detection::of(keys)
+            .filter(|d| d.score >= DETECT_MIN_OVERLAP)
+            .map(|d| d.kind)
+    }
+
+    /// The official key names of this network.
+    fn key_names(self) -> std::collections::BTreeSet<&'static str> {
+        self.key_list()
+            .lines()
+            .filter_map(|l| l.split('\t').next())
+            .filter(|k| !k.is_empty())
+            .collect()
     }
 
     /// synth-v1 weights (seed `seed`) for this network's key list, under its key policy.
     pub fn synth_weights(self, seed: u64) -> Result<Weights> {
         Ok(Weights::synth(&key_shapes(self.key_list())?, seed).with_policy(self.policy()))
+    }
+}
+
+/// How a checkpoint's keys compare with the closest network's official list: why
+/// [`ModelKind::detect`] chose it (or, below the threshold, what is missing).
+#[derive(Debug, Clone)]
+pub struct Detection {
+    pub kind: ModelKind,
+    /// Jaccard index of the two key sets (1 = the same keys).
+    pub score: f64,
+    /// Keys of the network's list found in the checkpoint, and the list's length.
+    pub common: usize,
+    pub expected: usize,
+    /// Up to [`Detection::SHOWN`] keys of the list absent from the checkpoint (sorted) and
+    /// their total count.
+    pub missing: Vec<String>,
+    pub missing_count: usize,
+    /// Up to [`Detection::SHOWN`] checkpoint keys not in the list, and their total count.
+    pub unexpected: Vec<String>,
+    pub unexpected_count: usize,
+    /// The second closest network and its score.
+    pub runner_up: Option<(ModelKind, f64)>,
+}
+
+impl Detection {
+    /// Keys named per list in the messages.
+    pub const SHOWN: usize = 5;
+
+    /// The closest network to `keys` (keys without `module.`), whatever its score; `None`
+    /// only when the registry is empty.
+    pub fn of<'a>(keys: impl IntoIterator<Item = &'a str>) -> Option<Self> {
+        let file: std::collections::BTreeSet<&str> = keys.into_iter().collect();
+        let mut ranked: Vec<(f64, ModelKind, std::collections::BTreeSet<&'static str>)> =
+            ModelKind::all()
+                .map(|kind| {
+                    let own = kind.key_names();
+                    let common = own.intersection(&file).count();
+                    let union = own.len() + file.len() - common;
+                    let score = if union == 0 {
+                        0.0
+                    } else {
+                        common as f64 / union as f64
+                    };
+                    (score, kind, own)
+                })
+                .collect();
+        // Highest score first; on a tie the earlier registry entry (stable sort).
+        ranked.sort_by(|a, b| b.0.total_cmp(&a.0));
+        let mut it = ranked.into_iter();
+        let (score, kind, own) = it.next()?;
+        let runner_up = it.next().map(|(s, k, _)| (k, s));
+        let missing: Vec<&str> = own.difference(&file).copied().collect();
+        let unexpected: Vec<&str> = file.difference(&own).copied().collect();
+        let shown = |v: &[&str]| v.iter().take(Self::SHOWN).map(|k| k.to_string()).collect();
+        Some(Self {
+            kind,
+            score,
+            common: own.len() - missing.len(),
+            expected: own.len(),
+            missing: shown(&missing),
+            missing_count: missing.len(),
+            unexpected: shown(&unexpected),
+            unexpected_count: unexpected.len(),
+            runner_up,
+        })
+    }
+
+    /// One line for the load report: which network, and why.
+    pub fn explain(&self) -> String {
+        let mut s = format!(
+            "{} ({}): {} of its {} official keys present, {} other keys (key-set overlap {:.2}",
+            self.kind,
+            self.kind.network().title,
+            self.common,
+            self.expected,
+            self.unexpected_count,
+            self.score
+        );
+        if let Some((k, r)) = self.runner_up {
+            s.push_str(&format!("; next closest {k} {r:.2}"));
+        }
+        s.push(')');
+        s
+    }
+
+    /// The missing and unexpected keys, a few of each, for an error message.
+    pub fn differences(&self) -> String {
+        let list = |v: &[String], n: usize| {
+            if n == 0 {
+                "none".to_string()
+            } else if n > v.len() {
+                format!("{}, ... ({n} in all)", v.join(", "))
+            } else {
+                v.join(", ")
+            }
+        };
+        format!(
+            "missing: {}; unexpected: {}",
+            list(&self.missing, self.missing_count),
+            list(&self.unexpected, self.unexpected_count)
+        )
     }
 }
 
@@ -143,6 +234,9 @@ pub struct LoadedModel {
     pub model: Box<dyn StereoModel>,
     /// Applied, unused and training-only keys, alias warnings.
     pub report: LoadReport,
+    /// Why the keys were taken for this network ([`Detection::explain`]); `None` for
+    /// synth-v1 weights, which are made for the network asked for.
+    pub detection: Option<String>,
 }
 
 impl fmt::Debug for LoadedModel {
@@ -160,7 +254,11 @@ impl fmt::Debug for LoadedModel {
 /// after), and checks the load report (unused keys fail under `strict`).
 pub fn load_model(mut weights: Weights, opts: &LoadOptions) -> Result<LoadedModel> {
     let source = weights.source().to_string();
-    let detected = ModelKind::detect(weights.keys());
+    let found = Detection::of(weights.keys());
+    let detected = found
+        .as_ref()
+        .filter(|d| d.score >= DETECT_MIN_OVERLAP)
+        .map(|d| d.kind);
     let kind = match (opts.model, detected) {
         (Some(r), Some(d)) if r != d => {
             return Err(ModelError::WrongModel {
@@ -172,11 +270,25 @@ pub fn load_model(mut weights: Weights, opts: &LoadOptions) -> Result<LoadedMode
         (Some(r), _) => r,
         (None, Some(d)) => d,
         (None, None) => {
+            let (closest, differences) = match &found {
+                Some(d) => (
+                    format!(
+                        "the closest is {} with {} of its {} keys",
+                        d.kind, d.common, d.expected
+                    ),
+                    d.differences(),
+                ),
+                None => ("no network is registered".into(), String::new()),
+            };
             return Err(ModelError::UnknownModel {
                 source_name: source,
-            })
+                closest,
+                differences,
+                known: ModelKind::names().join(", "),
+            });
         }
     };
+    let detection = found.filter(|d| d.kind == kind).map(|d| d.explain());
     weights.set_policy(kind.policy());
     let expected = key_shapes(kind.key_list())?;
     let pre = weights.missing_keys_for(&expected);
@@ -194,6 +306,7 @@ pub fn load_model(mut weights: Weights, opts: &LoadOptions) -> Result<LoadedMode
         kind,
         model,
         report,
+        detection,
     })
 }
 
@@ -201,11 +314,13 @@ pub fn load_model(mut weights: Weights, opts: &LoadOptions) -> Result<LoadedMode
 /// seed `seed`.
 pub fn load_synth(seed: u64, opts: &LoadOptions) -> Result<LoadedModel> {
     let kind = opts.model.unwrap_or_default();
-    load_model(
+    let mut loaded = load_model(
         kind.synth_weights(seed)?,
         &LoadOptions {
             model: Some(kind),
             ..*opts
         },
-    )
+    )?;
+    loaded.detection = None;
+    Ok(loaded)
 }

@@ -279,7 +279,10 @@ fn unrelated_checkpoint_is_no_model() {
     map.insert("encoder.weight".to_string(), Tensor::zeros(&[2]));
     match load_model(Weights::from_tensors(map), &opts(None, false)) {
         Err(e @ ModelError::UnknownModel { .. }) => {
-            assert!(e.to_string().contains("match no GREAT-Stereo model"), "{e}")
+            let m = e.to_string();
+            assert!(m.contains("match no network"), "{m}");
+            assert!(m.contains("closest is"), "{m}");
+            assert!(m.contains("unexpected: encoder.weight"), "{m}");
         }
         other => panic!("expected UnknownModel, got {:?}", other.map(|l| l.kind)),
     }
@@ -315,4 +318,32 @@ fn raft_refuses_images_32_pixels_wide() {
             other.map(|o| o.disparity)
         ),
     }
+}
+
+/// The load report's line on detection names the network, the counts and the runner-up; a
+/// damaged checkpoint's differences name its missing and extra keys.
+#[test]
+fn detection_says_which_network_and_why() {
+    use great_model::registry::Detection;
+    for n in NETWORKS {
+        let list = parse_key_list(n.keys).unwrap();
+        let d = Detection::of(list.iter().map(|(k, _, _)| k.as_str())).unwrap();
+        assert_eq!(d.kind, kind(n.name));
+        assert_eq!((d.common, d.expected), (list.len(), list.len()));
+        assert_eq!((d.missing_count, d.unexpected_count), (0, 0));
+        let why = d.explain();
+        let counts = format!("{} of its {} official keys present", list.len(), list.len());
+        assert!(why.contains(&counts), "{why}");
+        assert!(why.starts_with(n.name) && why.contains(n.title), "{why}");
+        let (other, score) = d.runner_up.unwrap();
+        assert!(other != kind(n.name) && score < 1.0, "{why}");
+    }
+    let list = parse_key_list(NETWORKS[0].keys).unwrap();
+    let mut keys: Vec<&str> = list.iter().skip(3).map(|(k, _, _)| k.as_str()).collect();
+    keys.push("extra.weight");
+    let d = Detection::of(keys).unwrap();
+    assert_eq!((d.missing_count, d.unexpected_count), (3, 1));
+    let diff = d.differences();
+    assert!(diff.contains(list[0].0.as_str()), "{diff}");
+    assert!(diff.contains("unexpected: extra.weight"), "{diff}");
 }
