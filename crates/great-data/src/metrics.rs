@@ -186,8 +186,20 @@ pub fn score_files(
     max_gt: Option<f32>,
 ) -> Result<PairCounts, DataError> {
     let pred = great_io::read_disparity(pred_path)?;
+    score_prediction(&pred, pred_path, gt, max_gt)
+}
+
+/// [`score_files`] of a prediction already in memory (`[H, W]`; `pred_name` names it in
+/// errors): `great-infer eval --model` scores the networks' outputs without writing them.
+pub fn score_prediction(
+    pred: &Tensor,
+    pred_name: &Path,
+    gt: &GroundTruth,
+    max_gt: Option<f32>,
+) -> Result<PairCounts, DataError> {
+    let pred_path = pred_name;
     let truth = great_io::read_disparity(&gt.disparity)?;
-    same_size(pred_path, &pred, &gt.disparity, dims(&truth))?;
+    same_size(pred_path, pred, &gt.disparity, dims(&truth))?;
     let valid = Validity {
         zero_is_invalid: is_png(&gt.disparity),
         max_gt,
@@ -196,7 +208,7 @@ pub fn score_files(
         None => None,
         Some(NocSource::Disparity(p)) => {
             let d = great_io::read_disparity(p)?;
-            same_size(pred_path, &pred, p, dims(&d))?;
+            same_size(pred_path, pred, p, dims(&d))?;
             let v = Validity {
                 zero_is_invalid: is_png(p),
                 max_gt: None,
@@ -205,9 +217,9 @@ pub fn score_files(
         }
         Some(NocSource::Mask(p)) => {
             let (h, w, m) = great_io::read_mask(p)?;
-            same_size(pred_path, &pred, p, (h, w))?;
+            same_size(pred_path, pred, p, (h, w))?;
             Some(m.iter().map(|&x| x == 255).collect())
         }
     };
-    Ok(score(&pred, &truth, valid, noc.as_deref()))
+    Ok(score(pred, &truth, valid, noc.as_deref()))
 }

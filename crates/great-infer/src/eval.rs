@@ -18,6 +18,9 @@ struct Row {
 }
 
 pub fn run(a: EvalArgs) -> Result<()> {
+    if !a.model.is_empty() {
+        return crate::compare::run(&a);
+    }
     let rows = if a.dataset.is_some() {
         over_dataset(&a)?
     } else {
@@ -115,11 +118,11 @@ struct Report {
     pooled_noc: Option<Scores>,
 }
 
-const COLUMNS: [&str; 8] = [
+pub(crate) const COLUMNS: [&str; 8] = [
     "pixels", "epe", "d1", "bad0.5", "bad1", "bad2", "bad3", "bad4",
 ];
 
-fn values(s: &Scores) -> [f64; 7] {
+pub(crate) fn values(s: &Scores) -> [f64; 7] {
     [
         s.epe, s.d1, s.bad[0], s.bad[1], s.bad[2], s.bad[3], s.bad[4],
     ]

@@ -6,6 +6,7 @@
 //! only place that uses anyhow: everything below it returns typed errors.
 
 mod batch;
+mod compare;
 mod eval;
 mod limits;
 mod memory;
@@ -214,9 +215,30 @@ struct BatchArgs {
 
 #[derive(Args)]
 struct EvalArgs {
-    /// PRED GT for one map, or with --dataset the folder of predictions.
+    /// PRED GT for one map, or with --dataset the folder of predictions (none with
+    /// --model: the networks run on the data set).
     #[arg(value_name = "PRED [GT]")]
     paths: Vec<PathBuf>,
+    /// Run these networks (comma-separated, e.g. great-igev,igev-stereo,raft-stereo) on the
+    /// --dataset pairs and print one row per network: scores, time per pair, peak memory.
+    #[arg(long, requires = "dataset", value_delimiter = ',', value_parser = model_names())]
+    model: Vec<String>,
+    /// With --model: the weights of each network in the same order (comma-separated), or
+    /// one `synth:SEED` for all.
+    #[arg(long, short = 'w', requires = "model", value_delimiter = ',')]
+    weights: Vec<String>,
+    /// With --model: GRU iterations (default: each network's own).
+    #[arg(long, visible_alias = "valid-iters", alias = "valid_iters", requires = "model", value_parser = limits::positive, allow_hyphen_values = true)]
+    iters: Option<usize>,
+    /// With --model: maximum disparity at full resolution.
+    #[arg(long, alias = "max_disp", default_value_t = DEFAULT_MAX_DISP, value_parser = limits::max_disp, allow_hyphen_values = true)]
+    max_disp: usize,
+    /// With --model: worker threads (default: all cores).
+    #[arg(long, requires = "model", value_parser = limits::positive, allow_hyphen_values = true)]
+    threads: Option<usize>,
+    /// With --model: memory a pair may use (as for a run).
+    #[arg(long, requires = "model", value_parser = limits::memory_size)]
+    max_memory: Option<u64>,
     /// Non-occluded pixels of a single pair: an 8-bit mask (255 = non-occluded, as
     /// Middlebury's mask0nocc.png) or a KITTI disp_noc PNG.
     #[arg(long)]

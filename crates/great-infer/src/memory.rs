@@ -9,6 +9,13 @@ pub fn peak_rss_bytes() -> Option<u64> {
     Some(kb * 1024)
 }
 
+/// Resets the peak resident size to the current one (Linux: `5` to /proc/self/clear_refs),
+/// so that the next [`peak_rss_bytes`] is the peak since now; false where that is not
+/// possible (the peak then stays the process's).
+pub fn reset_peak_rss() -> bool {
+    std::fs::write("/proc/self/clear_refs", "5").is_ok()
+}
+
 /// Blocks of at least this many bytes are marked for transparent huge pages (the 2 MiB
 /// pages wholly inside them). Below it a block holds at most one huge page, and the small
 /// tensors and scratch buffers gain nothing.

@@ -556,3 +556,134 @@ fn eval_of_one_map() {
     let o = run(args(&["eval", s(&dir.join("pred.pfm"))]));
     assert_fails(&o, &["PRED GT"]);
 }
+
+/// `eval --model a,b --dataset`: one row per network, and each row's scores are those of
+/// `batch` + `eval PRED_DIR` with the same network (the same outputs, scored in memory).
+#[test]
+fn eval_runs_several_networks_over_a_dataset() {
+    let dir = scratch("ds-eval-models");
+    let root = dir.join("KITTI2015");
+    for n in ["000000", "000001"] {
+        copy_pair_to(
+            &root,
+            &format!("training/image_2/{n}_10.png"),
+            &format!("training/image_3/{n}_10.png"),
+        );
+        // Ground truth 1.5 px everywhere but the first row (0 = invalid).
+        kitti_png(
+            &root.join(format!("training/disp_occ_0/{n}_10.png")),
+            61,
+            27,
+            |i| if i < 61 { 0 } else { 384 },
+        );
+        kitti_png(
+            &root.join(format!("training/disp_noc_0/{n}_10.png")),
+            61,
+            27,
+            |i| if (61..61 * 13).contains(&i) { 384 } else { 0 },
+        );
+    }
+    let models = "great-raft,great-igev";
+    let o = run(args(&[
+        "eval",
+        "--dataset",
+        "kitti2015",
+        s(&root),
+        "--model",
+        models,
+        "-w",
+        "synth:0",
+        "--iters",
+        "1",
+        "--json",
+    ]));
+    assert_ok(&o);
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let nets = v["networks"].as_array().unwrap();
+    assert_eq!(nets.len(), 2);
+    for (net, model) in nets.iter().zip(["great-raft", "great-igev"]) {
+        assert_eq!(net["network"], model);
+        assert_eq!(net["scored"], 2, "{net}");
+        assert!(net["seconds_per_pair"].as_f64().unwrap() > 0.0, "{net}");
+        assert!(net["peak_mib"].as_f64().unwrap() > 1.0, "{net}");
+        // The same network through batch and eval of its files.
+        let sub = dir.join(format!("sub-{model}"));
+        assert_ok(&synth_batch(&[
+            "--model",
+            model,
+            "--dataset",
+            "kitti2015",
+            s(&root),
+            "-o",
+            s(&sub),
+        ]));
+        let o = run(args(&[
+            "eval",
+            "--dataset",
+            "kitti2015",
+            s(&root),
+            s(&sub),
+            "--json",
+        ]));
+        assert_ok(&o);
+        let files: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        // Both pairs' pixels (the mean counts every pixel scored).
+        for (region, pixels) in [("all", 2 * 26 * 61), ("noc", 2 * 12 * 61)] {
+            let (a, b) = (&net["mean"][region], &files["mean"][region]);
+            assert_eq!(a["pixels"], pixels, "{net}");
+            for k in ["epe", "d1", "bad1", "bad3"] {
+                let (x, y) = (a[k].as_f64().unwrap(), b[k].as_f64().unwrap());
+                // The PFM files hold the same float32 values: equal up to the mean's rounding.
+                assert!(
+                    (x - y).abs() <= 1e-9 * y.abs().max(1.0),
+                    "{model} {region} {k}: {x} vs {y}"
+                );
+            }
+        }
+    }
+    // The table has a row per network.
+    let o = run(args(&[
+        "eval",
+        "--dataset",
+        "kitti2015",
+        s(&root),
+        "--model",
+        models,
+        "-w",
+        "synth:0",
+        "--iters",
+        "1",
+    ]));
+    assert_ok(&o);
+    let out = String::from_utf8_lossy(&o.stdout).into_owned();
+    for model in ["great-raft", "great-igev"] {
+        let row = out
+            .lines()
+            .find(|l| l.starts_with(&format!("{model}  all")));
+        assert!(row.is_some_and(|l| l.contains(" 2/2 ")), "{out}");
+    }
+    // Weights that do not pair up with the networks, or a missing file: refused up front.
+    let o = run(args(&[
+        "eval",
+        "--dataset",
+        "kitti2015",
+        s(&root),
+        "--model",
+        models,
+        "-w",
+        "a.pth",
+    ]));
+    assert_fails(&o, &["--model names 2 networks but --weights gives 1"]);
+    let missing = dir.join("nope.safetensors");
+    let o = run(args(&[
+        "eval",
+        "--dataset",
+        "kitti2015",
+        s(&root),
+        "--model",
+        "great-raft",
+        "-w",
+        s(&missing),
+    ]));
+    assert_fails(&o, &["weights file", "does not exist"]);
+}
