@@ -1,7 +1,9 @@
 """`make bench`: great-infer against our torch reference (and ONNX Runtime, when installed) on the
-same pair, for each of GREAT-IGEV, GREAT-RAFT and GREAT-Selective.
+same pair, for every network of the registry: GREAT-IGEV, GREAT-RAFT, GREAT-Selective and the
+baselines RAFT-Stereo, RAFT-Stereo realtime, IGEV-Stereo, Selective-IGEV.
 
-Defaults: testdata/bench (384x1248), 32 iterations, 2 threads, --repeat 3. For each model the
+Defaults: testdata/bench (384x1248), each network's own default iterations (32; 7 for
+raft-stereo-realtime, which is also reported in frames per second), 2 threads, --repeat 3. For each model the
 sides alternate (ours, torch, [onnx], ours, torch, ...) so that a change in the load of a shared
 machine hits all of them alike, and the MEDIAN of the repeats is reported for each side: whole-
 process wall time, the side's own inference time (model build and image I/O excluded:
@@ -38,7 +40,9 @@ from pathlib import Path
 from PIL import Image
 
 ROOT = Path(__file__).resolve().parent.parent
-MODELS = "great-igev,great-raft,great-selective"
+MODELS = "great-igev,great-raft,great-selective,raft-stereo,raft-stereo-realtime,igev-stereo,selective-igev"
+# The upstream evaluation scripts' iterations (great-infer's per-network defaults).
+DEFAULT_ITERS = {"raft-stereo-realtime": 7}
 SCALING_SIZES = ((256, 512), (544, 960))  # besides the main size
 ONNX_INSTALL = f"{sys.executable} -m pip install onnxruntime onnx"
 
@@ -125,7 +129,7 @@ def main() -> None:
     ap.add_argument("--left", type=Path, default=Path("testdata/bench/left.png"))
     ap.add_argument("--right", type=Path, default=Path("testdata/bench/right.png"))
     ap.add_argument("--size", type=parse_size, help="HxW: resize the pair to it first (default: its own size)")
-    ap.add_argument("--iters", type=int, help="GRU iterations (default 32)")
+    ap.add_argument("--iters", type=int, help="GRU iterations for every model (default: each model's own, 32 or 7)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeat", type=int, help="processes per side and model; medians reported (default 3)")
     ap.add_argument("--torch-runs", type=int, default=1, help="timed runs inside each torch process")
@@ -137,7 +141,7 @@ def main() -> None:
     a = ap.parse_args()
     # --quick only changes what was not given explicitly.
     quick = {"repeat": 1, "size": (128, 256), "iters": 4, "scaling": False}
-    full = {"repeat": 3, "size": None, "iters": 32, "scaling": True}
+    full = {"repeat": 3, "size": None, "iters": None, "scaling": True}
     for k, v in (quick if a.quick else full).items():
         if getattr(a, k) is None:
             setattr(a, k, v)
@@ -153,9 +157,12 @@ def main() -> None:
     left, right = pair_at(a.left, a.right, size, tmp)
     h, w = size
 
+    def iters(model: str) -> int:
+        return a.iters or DEFAULT_ITERS.get(model, 32)
+
     def ours_cmd(model: str, l: Path, r: Path) -> list[str]:
         return [str(ROOT / "target/release/great-infer"), "--threads", str(a.threads), "--weights", "synth:0",
-                "--model", model, "--iters", str(a.iters), "--timings", str(l), str(r),
+                "--model", model, "--iters", str(iters(model)), "--timings", str(l), str(r),
                 "-o", str(tmp / "disp.pfm")]
 
     if not have_onnx:
@@ -166,7 +173,7 @@ def main() -> None:
         sides = results[model] = {"ours": Side(), "torch": Side(), "onnx": Side()}
         torch_cmd = [
             sys.executable, "tools/bench_torch.py", "--model", model.replace("-", "_"), "--left", str(left),
-            "--right", str(right), "--iters", str(a.iters), "--threads", str(a.threads), "--warmup", "0",
+            "--right", str(right), "--iters", str(iters(model)), "--threads", str(a.threads), "--warmup", "0",
             "--runs", str(a.torch_runs),
         ]
         onnx_cmd = None
@@ -174,7 +181,7 @@ def main() -> None:
             # Exported once per model, outside the timed rounds (its memory is not anyone's peak).
             path = tmp / f"{model}.onnx"
             wall, _, out, ok = run([sys.executable, "tools/bench_onnx.py", "export", "--model", model,
-                                    "--size", f"{h}x{w}", "--iters", str(a.iters), "--threads", str(a.threads),
+                                    "--size", f"{h}x{w}", "--iters", str(iters(model)), "--threads", str(a.threads),
                                     "--out", str(path)], env, check=False)
             if ok:
                 onnx_notes[model] = re.search(r"exporter=\S+ opset=\S+ max_rel_diff=\S+", out).group(0)
@@ -224,7 +231,8 @@ def main() -> None:
     cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), "?")
     load = open("/proc/loadavg").read().split()[:3]
     machine = (f"machine: {cpu}, {os.cpu_count()} cores, SIMD {simd_level()}, load average {' '.join(load_start)} "
-               f"at the start, {' '.join(load)} at the end; pair {a.left} {a.right} at {h}x{w}; {a.iters} iterations; "
+               f"at the start, {' '.join(load)} at the end; pair {a.left} {a.right} at {h}x{w}; iterations "
+               f"{a.iters or 'per model (' + ', '.join(f'{m} {iters(m)}' for m in models) + ')'}; "
                f"{a.threads} threads; median of {a.repeat} alternating runs per side")
     print(machine)
     print(f"{'':16}{'':14}{'inference s':>12}{'process s':>11}{'peak MiB':>10}")
@@ -248,26 +256,29 @@ def main() -> None:
 
     if a.scaling:
         # s / MP / iteration: flat across sizes when the cost is linear in pixels.
-        print(f"\ngreat-infer seconds per megapixel per iteration ({a.iters} iterations, inference time; "
+        print(f"\ngreat-infer seconds per megapixel per iteration (each model's iterations, inference time; "
               f"{h}x{w}: median above, other sizes one run each)\n")
         print("| model | " + " | ".join(f"{s[0]}x{s[1]}" for s in sizes) + " |")
         print("|---|" + "---:|" * len(sizes))
         for model in models:
-            cells = [fmt(scaling[model][s] / (s[0] * s[1] / 1e6) / a.iters, ".3f") for s in sizes]
+            cells = [fmt(scaling[model][s] / (s[0] * s[1] / 1e6) / iters(model), ".3f") for s in sizes]
             print(f"| {model} | " + " | ".join(cells) + " |")
 
     # Ready for docs/performance.md.
     print(f"\n{machine}\n")
-    head = ["model", "ours process s", "torch process s", "torch/ours", "ours inference s", "torch inference s",
-            "ours MiB", "torch MiB"]
+    head = ["model", "iters", "ours process s", "torch process s", "torch/ours", "ours inference s",
+            "torch inference s", "ours fps", "torch fps", "ours MiB", "torch MiB"]
     if use_onnx:
         head += ["onnx process s", "onnx/ours"]
     print("| " + " | ".join(head) + " |")
     print("|---|" + "---:|" * (len(head) - 1))
     for model in models:
         o, t, x = (results[model][k] for k in ("ours", "torch", "onnx"))
-        cells = [model, fmt(o.med("wall")), fmt(t.med("wall")), fmt(t.med("wall") / o.med("wall")) + "x",
-                 fmt(o.med("inf")), fmt(t.med("inf")), fmt(o.med("rss"), ".0f"), fmt(t.med("rss"), ".0f")]
+        # Frames per second of the inference alone (what a real-time user of raft-stereo-realtime sees
+        # once the model is loaded).
+        cells = [model, str(iters(model)), fmt(o.med("wall")), fmt(t.med("wall")),
+                 fmt(t.med("wall") / o.med("wall")) + "x", fmt(o.med("inf")), fmt(t.med("inf")),
+                 fmt(1 / o.med("inf")), fmt(1 / t.med("inf")), fmt(o.med("rss"), ".0f"), fmt(t.med("rss"), ".0f")]
         if use_onnx:
             cells += ([fmt(x.med("wall")), fmt(x.med("wall") / o.med("wall")) + "x"] if x.wall
                       else [f"skipped ({onnx_notes.get(model, '?')})", "n/a"])
