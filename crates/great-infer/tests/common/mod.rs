@@ -3,7 +3,8 @@
 #![allow(dead_code)] // each test file uses its own subset
 
 use great_tensor::testing::{load_golden_f64, testdata};
-use great_weights::synth::parse_key_list;
+use great_weights::pth_archive_bytes;
+use great_weights::synth::{parse_key_list, synth_tensor};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -226,4 +227,94 @@ pub fn synth_batch(extra: &[&str]) -> Output {
     let mut a = vec!["batch", "--weights", "synth:0", "--iters", "1"];
     a.extend_from_slice(extra);
     run(a)
+}
+
+/// The official key list of `model` (a testdata/keys file stem, e.g. `great_igev`).
+pub fn key_list(model: &str) -> Vec<(String, Vec<usize>, String)> {
+    let text = std::fs::read_to_string(great_tensor::testing::testdata(&format!(
+        "keys/{model}.txt"
+    )))
+    .unwrap();
+    parse_key_list(&text).unwrap()
+}
+
+fn binunicode(p: &mut Vec<u8>, s: &str) {
+    p.push(b'X');
+    p.extend_from_slice(&(s.len() as u32).to_le_bytes());
+    p.extend_from_slice(s.as_bytes());
+}
+
+fn binint(p: &mut Vec<u8>, v: usize) {
+    p.push(b'J');
+    p.extend_from_slice(&(v as i32).to_le_bytes());
+}
+
+/// torch.save(OrderedDict) of the whole key list, as nn.DataParallel saves it: `module.`
+/// keys, float32 parameters, int64 `num_batches_tracked`, each `norm3` tensor a view of its
+/// `downsample.1` twin's storage (synth-v1 values of the twin, seed 0).
+pub fn official_pth(keys: &[(String, Vec<usize>, String)]) -> Vec<u8> {
+    let names: std::collections::HashSet<&str> = keys.iter().map(|(k, _, _)| k.as_str()).collect();
+    let mut storages: Vec<(String, Vec<u8>)> = Vec::new();
+    let mut storage_of: std::collections::HashMap<String, usize> = Default::default();
+    let mut p = vec![0x80, 2];
+    p.extend_from_slice(b"ccollections\nOrderedDict\n)R(");
+    // twins first, so that norm3 can point at its downsample.1 storage
+    let mut order: Vec<&(String, Vec<usize>, String)> = keys.iter().collect();
+    order.sort_by_key(|(k, _, _)| k.contains(".norm3."));
+    for (key, shape, dtype) in order {
+        let numel: usize = shape.iter().product();
+        let long = dtype == "int64";
+        // upstream registers `X.norm3` again as `X.downsample.1`: one storage, two keys
+        let twin = Some(key.replace(".norm3.", ".downsample.1."))
+            .filter(|t| key.contains(".norm3.") && names.contains(t.as_str()));
+        let sid = match twin.and_then(|t| storage_of.get(&t).copied()) {
+            Some(s) => s,
+            None => {
+                let bytes = if long {
+                    vec![0u8; numel * 8]
+                } else {
+                    synth_tensor(key, shape, 0)
+                        .iter()
+                        .flat_map(|v| v.to_le_bytes())
+                        .collect()
+                };
+                storages.push((storages.len().to_string(), bytes));
+                storages.len() - 1
+            }
+        };
+        storage_of.insert(key.clone(), sid);
+        binunicode(&mut p, &format!("module.{key}"));
+        p.extend_from_slice(b"ctorch._utils\n_rebuild_tensor_v2\n((");
+        binunicode(&mut p, "storage");
+        p.extend_from_slice(if long {
+            b"ctorch\nLongStorage\n"
+        } else {
+            b"ctorch\nFloatStorage\n"
+        });
+        binunicode(&mut p, &sid.to_string());
+        binunicode(&mut p, "cpu");
+        binint(&mut p, numel);
+        p.extend_from_slice(b"tQ");
+        binint(&mut p, 0);
+        p.push(b'(');
+        for &d in shape {
+            binint(&mut p, d);
+        }
+        p.push(b't');
+        p.push(b'(');
+        let mut stride = vec![1usize; shape.len()];
+        for i in (0..shape.len().saturating_sub(1)).rev() {
+            stride[i] = stride[i + 1] * shape[i + 1];
+        }
+        for s in stride {
+            binint(&mut p, s);
+        }
+        p.extend_from_slice(b"t\x89ccollections\nOrderedDict\n)RtR");
+    }
+    p.extend_from_slice(b"u.");
+    let refs: Vec<(&str, &[u8])> = storages
+        .iter()
+        .map(|(k, v)| (k.as_str(), v.as_slice()))
+        .collect();
+    pth_archive_bytes("archive", &p, &refs)
 }
