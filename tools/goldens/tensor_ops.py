@@ -285,6 +285,17 @@ def resize() -> None:
             F.interpolate(x, size=size, mode="bilinear", align_corners=True))
 
 
+def resize_antialiased() -> None:
+    # `--scale`: shrinking by 1/2 (Middlebury F -> H), by 0.37 (a non-integer factor, odd
+    # sizes), enlarging back (disparity to the input size), and a single row.
+    for tag, shape, size in (("half", (1, 3, 12, 18), (6, 9)), ("frac", (1, 2, 13, 21), (5, 8)),
+                             ("up", (1, 1, 6, 9), (13, 19)), ("row", (1, 1, 1, 10), (1, 4))):
+        x = inp(f"resize_aa.{tag}.x", rand(*shape, scale=50.0))
+        params(f"resize_aa.{tag}.p", *size)
+        out(f"resize_aa.{tag}.out",
+            F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True))
+
+
 # ---------------------------------------------------------------- unfold / fold
 def unfold_fold() -> None:
     # p = k, padding, stride. Outlook attention uses k x k windows with padding k // 2.
@@ -342,6 +353,8 @@ def main() -> None:
     resize()
     unfold_fold()
     positions()
+    # Last, so that the cases above keep their generator state (and their bytes).
+    resize_antialiased()
     OUT.parent.mkdir(parents=True, exist_ok=True)
     save_file(tensors, str(OUT), metadata={"generator": "tools/goldens/tensor_ops.py"})
     size = OUT.stat().st_size

@@ -363,6 +363,18 @@ fn check_resize(g: &Goldens) {
     }
 }
 
+fn check_resize_antialiased(g: &Goldens) {
+    for tag in ["half", "frac", "up", "row"] {
+        let x = g.t(&format!("resize_aa.{tag}.x"));
+        let p = g.usizes(&format!("resize_aa.{tag}.p"));
+        g.close(
+            &format!("resize_aa.{tag}.out"),
+            &ops::resize_antialiased(x, p[0], p[1]).unwrap(),
+            ELEMENTWISE,
+        );
+    }
+}
+
 fn check_unfold_fold(g: &Goldens) {
     for tag in ["k3", "k5", "k7", "k1"] {
         let x = g.t(&format!("unfold.{tag}.x"));
@@ -389,7 +401,7 @@ fn check_position(g: &Goldens) {
     }
 }
 
-const ALL: [(&str, Check); 9] = [
+const ALL: [(&str, Check); 10] = [
     ("activations", check_activations),
     ("binary", check_binary),
     ("layout", check_layout),
@@ -397,6 +409,7 @@ const ALL: [(&str, Check); 9] = [
     ("norms", check_norms),
     ("pooling", check_pooling),
     ("resize", check_resize),
+    ("resize_antialiased", check_resize_antialiased),
     ("unfold_fold", check_unfold_fold),
     ("position", check_position),
 ];
@@ -428,6 +441,10 @@ fn pooling() {
 #[test]
 fn resize() {
     check_resize(&Goldens::load());
+}
+#[test]
+fn resize_antialiased() {
+    check_resize_antialiased(&Goldens::load());
 }
 #[test]
 fn unfold_fold() {
@@ -508,6 +525,10 @@ fn goldens_reject_near_misses() {
     let x = g.t("bilinear.up_frac.x");
     let y = ops::interpolate_nearest(x, 11, 17).unwrap();
     rejects("bilinear.up_frac.out", &y, ELEMENTWISE);
+    // Shrinking without antialiasing (plain bilinear reads 2 of every 2.6 source pixels).
+    let x = g.t("resize_aa.frac.x");
+    let y = ops::interpolate_bilinear_ac(x, 5, 8).unwrap();
+    rejects("resize_aa.frac.out", &y, ELEMENTWISE);
 }
 
 /// torch's activations keep NaN (and map +-inf as the formula says); a port that turns NaN

@@ -1,4 +1,5 @@
-//! Resizing of the last two axes: nearest and bilinear (align_corners=True), torch semantics.
+//! Resizing of the last two axes: nearest, bilinear (align_corners=True) and antialiased
+//! bilinear (align_corners=False, antialias=True), torch semantics.
 
 use crate::{Result, Tensor, TensorError};
 use rayon::prelude::*;
@@ -114,6 +115,88 @@ pub fn interpolate_bilinear_ac(x: &Tensor, oh: usize, ow: usize) -> Result<Tenso
                 let (a, b) = (&rows[y0 * ow..(y0 + 1) * ow], &rows[y1 * ow..(y1 + 1) * ow]);
                 for ((d, &u), &v) in dst[oy * ow..(oy + 1) * ow].iter_mut().zip(a).zip(b) {
                     *d = hy * u + ly * v;
+                }
+            }
+        });
+    Ok(out)
+}
+
+/// One output position's taps of an antialiased linear filter: the first source index and
+/// the normalised weights.
+struct AaTaps {
+    first: usize,
+    weights: Vec<f32>,
+}
+
+/// torch's `_compute_indices_weights_aa` for the triangle filter: output i is centred at
+/// `scale * (i + 0.5)` in the source (scale = in / out), the filter is stretched by `scale`
+/// when shrinking (so every source pixel contributes: antialiasing), and the weights of each
+/// output are normalised to sum to 1. Computed in f64, stored in f32.
+fn aa_taps(input: usize, output: usize) -> Vec<AaTaps> {
+    let scale = input as f64 / output as f64;
+    let (support, inv) = if scale >= 1.0 {
+        (scale, 1.0 / scale)
+    } else {
+        (1.0, 1.0)
+    };
+    (0..output)
+        .map(|i| {
+            let center = scale * (i as f64 + 0.5);
+            // torch truncates towards zero here (the values are positive).
+            let lo = ((center - support + 0.5) as isize).max(0) as usize;
+            let hi = ((center + support + 0.5) as usize).min(input);
+            let raw: Vec<f64> = (lo..hi)
+                .map(|j| {
+                    let x = (j as f64 - center + 0.5) * inv;
+                    (1.0 - x.abs()).max(0.0)
+                })
+                .collect();
+            let total: f64 = raw.iter().sum();
+            AaTaps {
+                first: lo,
+                weights: raw
+                    .iter()
+                    .map(|w| if total > 0.0 { (w / total) as f32 } else { 0.0 })
+                    .collect(),
+            }
+        })
+        .collect()
+}
+
+/// `F.interpolate(x, (oh, ow), mode="bilinear", align_corners=False, antialias=True)`:
+/// the resampling of `--scale` (images shrunk without aliasing, disparities resized back).
+/// Separable: each plane's rows are filtered along the width first, then the columns along
+/// the height, as torch's CPU kernel does.
+pub fn resize_antialiased(x: &Tensor, oh: usize, ow: usize) -> Result<Tensor> {
+    let (h, w, _planes, shape) = plane_dims("resize_antialiased", x, oh, ow)?;
+    let tx = aa_taps(w, ow);
+    let ty = aa_taps(h, oh);
+    let mut out = Tensor::for_overwrite(&shape);
+    out.data_mut()
+        .par_chunks_mut(oh * ow)
+        .enumerate()
+        .for_each(|(p, dst)| {
+            let s = &x.data()[p * h * w..(p + 1) * h * w];
+            let mut rows = vec![0f32; h * ow];
+            for y in 0..h {
+                let r = &s[y * w..(y + 1) * w];
+                for (d, t) in rows[y * ow..(y + 1) * ow].iter_mut().zip(&tx) {
+                    *d = t
+                        .weights
+                        .iter()
+                        .zip(&r[t.first..])
+                        .map(|(&wt, &v)| wt * v)
+                        .sum();
+                }
+            }
+            for (oy, t) in ty.iter().enumerate() {
+                let d = &mut dst[oy * ow..(oy + 1) * ow];
+                d.fill(0.0);
+                for (k, &wt) in t.weights.iter().enumerate() {
+                    let src = &rows[(t.first + k) * ow..(t.first + k + 1) * ow];
+                    for (o, &v) in d.iter_mut().zip(src) {
+                        *o += wt * v;
+                    }
                 }
             }
         });
