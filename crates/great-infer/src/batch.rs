@@ -239,7 +239,7 @@ fn run_one(
     calib: &CalibSource,
     opts: &Options,
 ) -> Result<Duration> {
-    let input = read_pair(&pair.left, &pair.right, engine.max_disp)?;
+    let input = read_pair(&pair.left, &pair.right, engine.max_disp, engine.scale)?;
     let (h, w) = input.size;
     let calib = match calib {
         CalibSource::None => None,

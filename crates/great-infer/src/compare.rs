@@ -151,6 +151,7 @@ fn evaluate(
         weights: Some(weights.to_string()),
         iters: a.iters,
         max_disp: a.max_disp,
+        scale: a.scale,
         strict: false,
         // The pool is started once, by the caller.
         threads: None,
@@ -172,7 +173,7 @@ fn evaluate(
     for p in pairs {
         let name = p.rel.display().to_string();
         let result = (|| -> Result<(PairCounts, f64)> {
-            let input = read_pair(&p.left, &p.right, a.max_disp)?;
+            let input = read_pair(&p.left, &p.right, a.max_disp, engine.scale)?;
             let t0 = Instant::now();
             let disp = engine.infer(&input, (&p.left, &p.right))?;
             let secs = t0.elapsed().as_secs_f64();

@@ -33,6 +33,30 @@ pub fn max_disp(s: &str) -> std::result::Result<usize, String> {
     Ok(v)
 }
 
+/// `--scale` beyond this enlarges the pair so much that it is a typo, not a choice.
+pub const SCALE_MAX: f64 = 4.0;
+
+/// clap value parser for `--scale`: a factor in (0, 4].
+pub fn scale(s: &str) -> std::result::Result<f64, String> {
+    let v: f64 = s
+        .trim()
+        .parse()
+        .map_err(|_| format!("expected a factor such as 0.5, got {s:?}"))?;
+    if !(v.is_finite() && v > 0.0 && v <= SCALE_MAX) {
+        return Err(format!("must be above 0 and at most {SCALE_MAX}, got {s}"));
+    }
+    Ok(v)
+}
+
+/// The size the network sees under `--scale s`: each side rounded to the nearest pixel.
+pub fn scaled_size((h, w): (usize, usize), s: f64) -> (usize, usize) {
+    if s == 1.0 {
+        return (h, w);
+    }
+    let side = |n: usize| ((n as f64 * s).round() as usize).max(1);
+    (side(h), side(w))
+}
+
 /// clap value parser for `--max-memory`: bytes with an optional K/M/G/T suffix (binary
 /// units; `8G` = 8 GiB), or `unlimited` to skip the memory check.
 pub fn memory_size(s: &str) -> std::result::Result<u64, String> {

@@ -82,6 +82,12 @@ struct ModelArgs {
     /// width).
     #[arg(long, alias = "max_disp", default_value_t = DEFAULT_MAX_DISP, value_parser = limits::max_disp, allow_hyphen_values = true)]
     max_disp: usize,
+    /// Run the network on the pair resized by this factor (antialiased bilinear; 0.5 is
+    /// Middlebury's half resolution) and resize the disparity back to the input size with
+    /// its values divided by the factor, so depth, point clouds and eval stay right.
+    /// --max-disp counts pixels of the resized pair.
+    #[arg(long, default_value_t = 1.0, value_parser = limits::scale)]
+    scale: f64,
     /// Fail on checkpoint keys the model does not use (warned about otherwise).
     #[arg(long)]
     strict: bool,
@@ -236,6 +242,9 @@ struct EvalArgs {
     /// With --model: worker threads (default: all cores).
     #[arg(long, requires = "model", value_parser = limits::positive, allow_hyphen_values = true)]
     threads: Option<usize>,
+    /// With --model: run the networks on the pairs resized by this (as for a run).
+    #[arg(long, default_value_t = 1.0, requires = "model", value_parser = limits::scale)]
+    scale: f64,
     /// With --model: memory a pair may use (as for a run).
     #[arg(long, requires = "model", value_parser = limits::memory_size)]
     max_memory: Option<u64>,
@@ -505,6 +514,8 @@ struct Engine {
     model: Box<dyn StereoModel>,
     iters: usize,
     max_disp: usize,
+    /// `--scale`: the network runs on the pair resized by this.
+    scale: f64,
     max_memory: Option<u64>,
     timings: bool,
 }
@@ -572,6 +583,7 @@ fn load_engine(m: &ModelArgs) -> Result<Engine> {
         model: loaded.model,
         iters: m.iters.unwrap_or(kind.network().default_iters),
         max_disp: m.max_disp,
+        scale: m.scale,
         max_memory: m.max_memory,
         timings: m.timings,
     })
@@ -586,8 +598,9 @@ struct InputPair {
 }
 
 /// Reads both images and checks what can be checked without the weights: equal sizes, the
-/// minimum size, and `--max-disp` against the width.
-fn read_pair(left: &Path, right: &Path, max_disp: usize) -> Result<InputPair> {
+/// minimum size (of the pair the network sees, after `--scale`), and `--max-disp` against
+/// that width.
+fn read_pair(left: &Path, right: &Path, max_disp: usize, scale: f64) -> Result<InputPair> {
     let l = great_io::read_image(left)?;
     let r = great_io::read_image(right)?;
     let (_, _, h, w) = l.dims4("left image")?;
@@ -606,7 +619,15 @@ fn read_pair(left: &Path, right: &Path, max_disp: usize) -> Result<InputPair> {
             right.display()
         );
     }
-    let (_, padded_w) = InputPadder::new(h, w, 32).padded();
+    let (sh, sw) = limits::scaled_size((h, w), scale);
+    if sh < MIN_INPUT_SIDE || sw < MIN_INPUT_SIDE {
+        bail!(
+            "{} / {}: --scale {scale} makes the {w}x{h} pair {sw}x{sh}, below the network's minimum of {MIN_INPUT_SIDE}x{MIN_INPUT_SIDE}; use a larger --scale",
+            left.display(),
+            right.display()
+        );
+    }
+    let (_, padded_w) = InputPadder::new(sh, sw, 32).padded();
     limits::check_max_disp(max_disp, padded_w, DEFAULT_MAX_DISP)
         .with_context(|| format!("{} / {}", left.display(), right.display()))?;
     Ok(InputPair {
@@ -619,12 +640,12 @@ fn read_pair(left: &Path, right: &Path, max_disp: usize) -> Result<InputPair> {
 impl Engine {
     /// Refuses a pair whose estimated peak memory exceeds what the run may use.
     fn estimate(&self, pair: &InputPair) -> u64 {
-        let (h, w) = pair.size;
+        let (h, w) = limits::scaled_size(pair.size, self.scale);
         great_model::estimate_peak_bytes(self.kind, h, w, self.max_disp)
     }
 
     fn check_memory(&self, pair: &InputPair) -> Result<()> {
-        let (h, w) = pair.size;
+        let (h, w) = limits::scaled_size(pair.size, self.scale);
         let need = self.estimate(pair);
         let (limit, whose) = match self.max_memory {
             Some(m) => (Some(m), "--max-memory"),
@@ -653,11 +674,30 @@ impl Engine {
             Trace::off()
         };
         let t0 = Instant::now();
+        let net_size = limits::scaled_size(pair.size, self.scale);
+        let resized;
+        let (left, right) = if net_size == pair.size {
+            (&pair.left, &pair.right)
+        } else {
+            let r = |t: &Tensor| great_tensor::ops::resize_antialiased(t, net_size.0, net_size.1);
+            resized = (r(&pair.left)?, r(&pair.right)?);
+            trace.lap("--scale input");
+            (&resized.0, &resized.1)
+        };
         let out = self
             .model
-            .infer(&pair.left, &pair.right, self.iters, &mut trace)
+            .infer(left, right, self.iters, &mut trace)
             .with_context(|| format!("running on {} / {}", names.0.display(), names.1.display()))?;
-        let disp = squeeze_map(out.disparity)?;
+        let mut disp = out.disparity;
+        if net_size != pair.size {
+            // Back to the input's pixels: resampled to its size, and the values (pixels of
+            // the resized pair) divided by the factor.
+            disp = great_tensor::ops::resize_antialiased(&disp, pair.size.0, pair.size.1)?;
+            let s = self.scale as f32;
+            disp = disp.map(|v| v / s);
+            trace.lap("--scale output");
+        }
+        let disp = squeeze_map(disp)?;
         if self.timings {
             for (stage, d) in trace.laps() {
                 eprintln!("  {stage:<18} {:8.3} s", d.as_secs_f64());
@@ -766,7 +806,7 @@ fn single(a: RunArgs) -> Result<()> {
         guard.output(flag, p)?;
         paths::check_writable_dir(&paths::parent_dir(p), flag)?;
     }
-    let pair = read_pair(left, right, a.model.max_disp)?;
+    let pair = read_pair(left, right, a.model.max_disp, a.model.scale)?;
     let calib = match &calib_path {
         Some(c) => Some(products::load_calibration(c, pair.size.1, pair.size.0)?),
         None => None,
