@@ -1,9 +1,10 @@
 """Checks tools/great_ref against the authors' own outputs (../shared/reference/golden or its
 copy testdata/official): end to end at 128x256 (4 and 32 iterations, float64 and float32) for
-GREAT-IGEV, GREAT-RAFT and GREAT-Selective, and every named intermediate of the 64x128
-1-iteration float64 GREAT-IGEV case.
+GREAT-IGEV, GREAT-RAFT and GREAT-Selective, the RAFT-Stereo baselines (raft_stereo 4 and 32,
+raft_stereo_realtime 4 and 7, raft_stereo_rvc 4 iterations; golden/baselines), and every named
+intermediate of the 64x128 1-iteration float64 GREAT-IGEV case.
 
-  /opt/torchenv/bin/python tools/check_official.py [--golden DIR] [--models great_igev,great_raft,great_selective]
+  /opt/torchenv/bin/python tools/check_official.py [--golden DIR] [--models great_igev,great_raft,great_selective,raft_stereo,...]
                                                    [--skip-e2e] [--skip-intermediates] [--skip-f32]
 
 The 4-iteration result of each dtype is a snapshot of the 32-iteration run (run_pair_multi:
@@ -29,7 +30,7 @@ import torch
 from safetensors.numpy import load_file
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from great_ref import MODELS, build_model, capture_intermediates, load_image, load_synth, run_pair_multi  # noqa: E402
+from great_ref import BASELINES, MODELS, build_model, capture_intermediates, load_image, load_synth, run_pair_multi  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -52,25 +53,35 @@ def acceptance(e: dict, t: dict) -> bool:
             and e["max"] <= max(8 * t["disp_maxabs"], 1e-3))
 
 
+# The baselines' goldens (golden/baselines): iterations per key list; they store no init.
+BASELINE_ITERS = {"raft_stereo": (4, 32), "raft_stereo_realtime": (4, 7), "raft_stereo_rvc": (4,)}
+
+
 def check_e2e(g: Path, rows: list, name: str = "great_igev", dtypes=(torch.float64, torch.float32)) -> bool:
-    """Official e2e case of model `name`. For GREAT-RAFT `init` is the low-resolution x flow
-    (coords1 - coords0 after the last iteration, minus the disparity), as in the official file."""
-    ref = load_file(str(g / "e2e" / f"{name}.safetensors"))
-    stats = json.loads((g / "e2e" / "error_stats.json").read_text())
-    left, right = load_image(g / "e2e" / "left.png"), load_image(g / "e2e" / "right.png")
+    """Official e2e case of model `name` (golden/e2e, 4 and 32 iterations), or of a baseline
+    (golden/baselines, BASELINE_ITERS, disparity only). For GREAT-RAFT `init` is the
+    low-resolution x flow (coords1 - coords0 after the last iteration, minus the disparity), as in
+    the official file."""
+    folder = g / ("baselines" if name in BASELINE_ITERS else "e2e")
+    iters_list = BASELINE_ITERS.get(name, (4, 32))
+    ref = load_file(str(folder / f"{name}.safetensors"))
+    stats = json.loads((folder / "error_stats.json").read_text())
+    left, right = load_image(folder / "left.png"), load_image(folder / "right.png")
     ok = True
     for dtype in dtypes:
         tag = "f64" if dtype == torch.float64 else "f32"
         model = load_synth(build_model(name, dtype=dtype), seed=0)
         t0 = time.time()
-        runs = run_pair_multi(model, left, right, (4, 32))
-        print(f"  ran {name} e2e {tag} it4+it32 in {time.time() - t0:.1f}s", flush=True)
-        for iters in (4, 32):
+        runs = run_pair_multi(model, left, right, iters_list)
+        print(f"  ran {name} e2e {tag} it{'+it'.join(map(str, iters_list))} in {time.time() - t0:.1f}s", flush=True)
+        for iters in iters_list:
             init, disp = runs[iters]
             disp = disp[0, 0].double().numpy()
             init = init.double().numpy()
             t_case = stats[f"{name}_it{iters}"]
             for what, ours, key in (("disp", disp, f"disp_it{iters}"), ("init", init, f"init_it{iters}")):
+                if f"{key}_f64" not in ref:
+                    continue
                 theirs64 = ref[f"{key}_f64"].reshape(ours.shape)
                 e = err_stats(ours, theirs64)
                 scale = float(np.abs(theirs64).max())
@@ -134,7 +145,8 @@ def main() -> int:
     ap.add_argument("--skip-e2e", action="store_true")
     ap.add_argument("--skip-intermediates", action="store_true")
     ap.add_argument("--skip-f32", action="store_true", help="float64 end-to-end runs only")
-    ap.add_argument("--models", default=",".join(MODELS), help="comma-separated subset of " + ",".join(MODELS))
+    ap.add_argument("--models", default=",".join(MODELS + BASELINES),
+                    help="comma-separated subset of " + ",".join(MODELS + BASELINES))
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -147,8 +159,9 @@ def main() -> int:
     if not a.skip_e2e:
         dtypes = (torch.float64,) if a.skip_f32 else (torch.float64, torch.float32)
         for name in a.models.split(","):
-            if not (g / "e2e" / f"{name}.safetensors").exists():
-                print(f"  {name}: no official e2e golden in {g / 'e2e'}; FAIL")
+            folder = g / ("baselines" if name in BASELINE_ITERS else "e2e")
+            if not (folder / f"{name}.safetensors").exists():
+                print(f"  {name}: no official e2e golden in {folder}; FAIL")
                 ok = False
                 continue
             ok &= check_e2e(g, rows, name, dtypes)

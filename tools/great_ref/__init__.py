@@ -9,8 +9,8 @@ an official or synth-v1 state dict. See docs/reference.md for the quirks reprodu
 Entry points: `build_model(name, ...)`, `load_synth`, `run_pair`, `capture_intermediates`.
 """
 from .great_igev import Config, GREATStereo, InputPadder
-from .run import (MODELS, build_model, capture_intermediates, load_image, load_synth, model_name, raft_names,
+from .run import (BASELINES, MODELS, build_model, capture_intermediates, load_image, load_synth, model_name, raft_names,
                   run_pair, run_pair_multi, selective_names)
 
-__all__ = ["Config", "GREATStereo", "InputPadder", "MODELS", "build_model", "load_synth", "run_pair", "run_pair_multi",
+__all__ = ["BASELINES", "Config", "GREATStereo", "InputPadder", "MODELS", "build_model", "load_synth", "run_pair", "run_pair_multi",
            "capture_intermediates", "load_image", "model_name", "raft_names", "selective_names"]

@@ -236,39 +236,60 @@ class ChannelAttentionEnhancement(nn.Module):
 
 class MultiBasicEncoder(nn.Module):
     """Context network: 7x7 + layer1 at full resolution (n_downsample 2), layer2 /2, layer3 /4,
-    layer4 /8, layer5 /16; two heads (hidden, context) at each of 1/4, 1/8, 1/16."""
+    layer4 /8, layer5 /16; two heads (hidden, context) at each of the three levels.
 
-    def __init__(self, out_channels: list[list[int]], norm_fn: str = "batch", downsample: int = 2):
+    GREAT-Stereo names the heads outputs04/08/16 (after their resolution with n_downsample 2);
+    RAFT-Stereo names the same heads outputs08/16/32 (`head_names`). `norm_fn` is "batch" or
+    "instance" (RAFT-Stereo's iraftstereo_rvc; its heads end with the plain conv, as the key list
+    shows: `outputs32.N.weight`). `dual_inp` (RAFT-Stereo's shared backbone): the input is
+    cat(left, right) on the batch axis; the heads read the left half, and the layer3 output of
+    both is returned last. `num_layers` heads are computed (RAFT-Stereo's n_gru_layers)."""
+
+    GREAT_HEADS = ("outputs04", "outputs08", "outputs16")
+    RAFT_STEREO_HEADS = ("outputs08", "outputs16", "outputs32")
+
+    def __init__(self, out_channels: list[list[int]], norm_fn: str = "batch", downsample: int = 2,
+                 head_names: tuple = GREAT_HEADS):
         super().__init__()
-        self.norm1 = nn.BatchNorm2d(64)
+        self.norm_fn, self.head_names = norm_fn, head_names
+        self.norm1 = nn.BatchNorm2d(64) if norm_fn == "batch" else nn.InstanceNorm2d(64)
         self.conv1 = nn.Conv2d(3, 64, 7, stride=1 + (downsample > 2), padding=3)
-        self.layer1 = self._layer(64, 64, 1)
-        self.layer2 = self._layer(64, 96, 1 + (downsample > 1))
-        self.layer3 = self._layer(96, 128, 1 + (downsample > 0))
-        self.layer4 = self._layer(128, 128, 2)
-        self.layer5 = self._layer(128, 128, 2)
-        self.outputs04 = nn.ModuleList([nn.Sequential(ResidualBlock(128, 128), nn.Conv2d(128, c[2], 3, padding=1))
-                                        for c in out_channels])
-        self.outputs08 = nn.ModuleList([nn.Sequential(ResidualBlock(128, 128), nn.Conv2d(128, c[1], 3, padding=1))
-                                        for c in out_channels])
-        self.outputs16 = nn.ModuleList([nn.Conv2d(128, c[0], 3, padding=1) for c in out_channels])
+        self.layer1 = self._layer(64, 64, 1, norm_fn)
+        self.layer2 = self._layer(64, 96, 1 + (downsample > 1), norm_fn)
+        self.layer3 = self._layer(96, 128, 1 + (downsample > 0), norm_fn)
+        self.layer4 = self._layer(128, 128, 2, norm_fn)
+        self.layer5 = self._layer(128, 128, 2, norm_fn)
+        h0, h1, h2 = head_names
+        setattr(self, h0, nn.ModuleList([nn.Sequential(ResidualBlock(128, 128, norm_fn),
+                                                       nn.Conv2d(128, c[2], 3, padding=1)) for c in out_channels]))
+        setattr(self, h1, nn.ModuleList([nn.Sequential(ResidualBlock(128, 128, norm_fn),
+                                                       nn.Conv2d(128, c[1], 3, padding=1)) for c in out_channels]))
+        setattr(self, h2, nn.ModuleList([nn.Conv2d(128, c[0], 3, padding=1) for c in out_channels]))
 
     @staticmethod
-    def _layer(in_ch: int, ch: int, stride: int) -> nn.Sequential:
-        return nn.Sequential(ResidualBlock(in_ch, ch, stride=stride), ResidualBlock(ch, ch, stride=1))
+    def _layer(in_ch: int, ch: int, stride: int, norm_fn: str = "batch") -> nn.Sequential:
+        return nn.Sequential(ResidualBlock(in_ch, ch, norm_fn, stride=stride), ResidualBlock(ch, ch, norm_fn, stride=1))
 
-    def forward(self, x: torch.Tensor):
+    def forward(self, x: torch.Tensor, dual_inp: bool = False, num_layers: int = 3):
         """# Shapes
         [B, 3, H, W] -> ([2 x [B, 128, H/4, W/4]], [2 x [B, 128, H/8, W/8]], [2 x [B, 128, H/16, W/16]])
+        (n_downsample 2; each level half as large with n_downsample 3), the first `num_layers`
+        levels; with dual_inp [2B, 3, H, W] -> the levels of the first B, then layer3's [2B, 128, ., .]
         """
         x = F.relu(self.norm1(self.conv1(x)))
         x = self.layer3(self.layer2(self.layer1(x)))
-        o4 = [head(x) for head in self.outputs04]
-        x = self.layer4(x)
-        o8 = [head(x) for head in self.outputs08]
-        x = self.layer5(x)
-        o16 = [head(x) for head in self.outputs16]
-        return (o4, o8, o16)
+        both = x
+        if dual_inp:
+            x = x[:x.shape[0] // 2]
+        heads = [getattr(self, n) for n in self.head_names]
+        out = [[head(x) for head in heads[0]]]
+        if num_layers >= 2:
+            x = self.layer4(x)
+            out.append([head(x) for head in heads[1]])
+        if num_layers >= 3:
+            x = self.layer5(x)
+            out.append([head(x) for head in heads[2]])
+        return (*out, both) if dual_inp else tuple(out)
 
 
 # ---------------------------------------------------------------- global attention context encoders

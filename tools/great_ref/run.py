@@ -12,7 +12,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from . import great_raft, great_selective
+from . import great_raft, great_selective, raft_stereo
 from .great_igev import Config, GREATStereo, InputPadder
 
 TOOLS = Path(__file__).resolve().parent.parent
@@ -24,6 +24,8 @@ import synth_v1  # noqa: E402  (tools/synth_v1.py)
 
 
 MODELS = ("great_igev", "great_raft", "great_selective")
+# The RAFT-Stereo baselines (princeton-vl/RAFT-Stereo), keyed like their official checkpoints.
+BASELINES = tuple(raft_stereo.PRESETS)
 
 
 def default_keys_path(name: str = "great_igev") -> Path:
@@ -39,10 +41,14 @@ def strip_module(sd: dict) -> dict:
 
 
 def build_model(name: str = "great_igev", max_disp: int = 192, dtype: torch.dtype = torch.float32) -> nn.Module:
-    """The reference of model `name` (one of MODELS; "-" and "_stereo" spellings accepted) with
-    the official evaluator's hyper-parameters, in eval mode and `dtype`. max_disp is a flag of
-    GREAT-IGEV and GREAT-Selective (GREAT-RAFT ignores it, as upstream)."""
-    key = name.lower().replace("-", "_").removesuffix("_stereo")
+    """The reference of model `name` (one of MODELS or BASELINES; "-" and "_stereo" spellings
+    accepted for MODELS) with the official evaluator's hyper-parameters, in eval mode and `dtype`.
+    max_disp is a flag of GREAT-IGEV and GREAT-Selective (GREAT-RAFT and RAFT-Stereo ignore it,
+    as upstream)."""
+    key = name.lower().replace("-", "_")
+    if key in BASELINES:
+        return raft_stereo.build(key).eval().to(dtype)
+    key = key.removesuffix("_stereo")
     if key == "great_igev":
         m = GREATStereo(Config(max_disp=max_disp))
     elif key == "great_raft":
@@ -50,7 +56,7 @@ def build_model(name: str = "great_igev", max_disp: int = 192, dtype: torch.dtyp
     elif key == "great_selective":
         m = great_selective.GREATStereo(great_selective.SelectiveConfig(max_disp=max_disp))
     else:
-        raise ValueError(f"unknown model {name!r} (expected one of {MODELS})")
+        raise ValueError(f"unknown model {name!r} (expected one of {MODELS + BASELINES})")
     return m.eval().to(dtype)
 
 

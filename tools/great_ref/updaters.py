@@ -183,32 +183,59 @@ class BasicMultiUpdateBlock(nn.Module):
 
 
 class BasicRAFTMultiUpdateBlock(nn.Module):
-    """GREAT-RAFT's update block: ConvGRUs with context biases (as IGEV), RAFTMotionEncoder,
-    FlowHead, and the convex-upsampling mask scaled by 0.25."""
+    """GREAT-RAFT's update block, which is RAFT-Stereo's BasicMultiUpdateBlock: ConvGRUs with
+    context biases (as IGEV), RAFTMotionEncoder, FlowHead, and the convex-upsampling mask scaled
+    by 0.25.
+
+    `gru_names` (finest first): GREAT-Stereo's gru04/08/16, RAFT-Stereo's gru08/16/32 (same
+    modules; RAFT-Stereo names them after 1/8 resolution). All three GRUs exist whatever
+    `n_gru_layers` (as upstream: a 2-level checkpoint holds an unused coarsest GRU); with 2
+    levels the middle GRU reads pool2x(net[0]) alone and the coarsest is never run. The
+    iter_* flags (RAFT-Stereo's iter08/16/32) run a subset of the GRUs, finest / middle /
+    coarsest; `update=False` returns the hidden states alone (slow_fast_gru)."""
+
+    GREAT_GRUS = ("gru04", "gru08", "gru16")
+    RAFT_STEREO_GRUS = ("gru08", "gru16", "gru32")
 
     def __init__(self, channels=(128, 128, 128), n_gru_layers: int = 3, cv_levels: int = 4, cv_radius: int = 4,
-                 n_downsample: int = 2):
+                 n_downsample: int = 2, gru_names: tuple = GREAT_GRUS):
         super().__init__()
-        assert n_gru_layers == 3, "the official evaluator uses three GRU levels"
+        assert n_gru_layers in (2, 3), "the official settings use two or three GRU levels"
+        self.n_gru_layers, self.gru_names = n_gru_layers, gru_names
         factor = 2 ** n_downsample
         self.encoder = RAFTMotionEncoder(cv_levels, cv_radius)
-        self.gru04 = ConvGRU(channels[2], 128 + channels[1])
-        self.gru08 = ConvGRU(channels[1], channels[0] + channels[2])
-        self.gru16 = ConvGRU(channels[0], channels[1])
+        fine, mid, coarse = gru_names
+        setattr(self, fine, ConvGRU(channels[2], 128 + channels[1]))
+        setattr(self, mid, ConvGRU(channels[1], channels[0] * (n_gru_layers == 3) + channels[2]))
+        setattr(self, coarse, ConvGRU(channels[0], channels[1]))
         self.flow_head = FlowHead(channels[2], 256, 2)
         self.mask = nn.Sequential(nn.Conv2d(channels[2], 256, 3, padding=1), nn.ReLU(inplace=True),
                                   nn.Conv2d(256, factor * factor * 9, 1, padding=0))
 
-    def forward(self, net: list[torch.Tensor], inp: list[list[torch.Tensor]], cv: torch.Tensor, flow: torch.Tensor):
+    def forward(self, net: list[torch.Tensor], inp: list[list[torch.Tensor]], cv: torch.Tensor | None = None,
+                flow: torch.Tensor | None = None, iter_fine: bool = True, iter_mid: bool = True,
+                iter_coarse: bool | None = None, update: bool = True):
         """# Shapes
-        net [[B,128,h,w], [B,128,h/2,w/2], [B,128,h/4,w/4]], inp: 3 x (cz, cr, cq) of those shapes,
-        cv [B,36,h,w], flow [B,2,h,w] -> (net, mask [B,144,h,w] (already * 0.25), delta_flow [B,2,h,w])
+        net [[B,128,h,w], [B,128,h/2,w/2](, [B,128,h/4,w/4])], inp: per level (cz, cr, cq) of those
+        shapes, cv [B,36,h,w], flow [B,2,h,w] -> (net, mask [B,9*f*f,h,w] (already * 0.25),
+        delta_flow [B,2,h,w]); with update=False -> net
         """
+        fine, mid, coarse = (getattr(self, n) for n in self.gru_names)
+        if iter_coarse is None:
+            iter_coarse = self.n_gru_layers == 3
         net = list(net)
-        net[2] = self.gru16(net[2], *inp[2], pool2x(net[1]))
-        net[1] = self.gru08(net[1], *inp[1], pool2x(net[0]), interp(net[2], net[1]))
-        motion = self.encoder(flow, cv)
-        net[0] = self.gru04(net[0], *inp[0], motion, interp(net[1], net[0]))
+        if iter_coarse:
+            net[2] = coarse(net[2], *inp[2], pool2x(net[1]))
+        if iter_mid:
+            if self.n_gru_layers == 3:
+                net[1] = mid(net[1], *inp[1], pool2x(net[0]), interp(net[2], net[1]))
+            else:
+                net[1] = mid(net[1], *inp[1], pool2x(net[0]))
+        if iter_fine:
+            motion = self.encoder(flow, cv)
+            net[0] = fine(net[0], *inp[0], motion, interp(net[1], net[0]))
+        if not update:
+            return net
         return net, 0.25 * self.mask(net[0]), self.flow_head(net[0])
 
 
