@@ -1,9 +1,10 @@
 //! The context network of the left image and what the update blocks make of it: the initial
 //! hidden states `tanh(cnet[i][0])` and per-level context, either through
-//! `context_zqr_convs` into the ConvGRU biases (cz, cr, cq; GREAT-IGEV, GREAT-RAFT) or
+//! `context_zqr_convs` into the ConvGRU biases (cz, cr, cq; GREAT-IGEV, GREAT-RAFT,
+//! RAFT-Stereo) or
 //! channel-attended with a spatial attention map (GREAT-Selective's `cam` and `sam`).
 
-use crate::encoder::MultiBasicEncoder;
+use crate::encoder::{MultiBasicEncoder, MultiEncoderSpec};
 use crate::layers::Conv2d;
 use crate::refiners::{ChannelAttention, SpatialAttention};
 use crate::trace::Trace;
@@ -11,7 +12,8 @@ use crate::{ModelError, Result};
 use great_tensor::{ops, Tensor};
 use great_weights::WeightPath;
 
-fn three(v: Vec<Tensor>) -> Result<[Tensor; 3]> {
+/// The three levels of a context network's output as an array (GREAT-Stereo has three).
+pub(crate) fn three(v: Vec<Tensor>) -> Result<[Tensor; 3]> {
     v.try_into()
         .map_err(|_| ModelError::Input("the context network has three levels".into()))
 }
@@ -22,19 +24,28 @@ pub struct ZqrContext {
     context_zqr_convs: Vec<Conv2d>,
 }
 
-/// Hidden states and ConvGRU context biases per level (1/4, 1/8, 1/16).
+/// Hidden states and ConvGRU context biases per level (finest first: 1/4, 1/8, 1/16 with
+/// n_downsample 2).
 pub struct ZqrContextOut {
-    pub net: [Tensor; 3],
+    pub net: Vec<Tensor>,
     /// Per level `[cz, cr, cq]`.
     pub inp: Vec<Vec<Tensor>>,
 }
 
 impl ZqrContext {
-    /// From the model root, `c` channels per level (hidden = context = 128).
+    /// From the model root, `c` channels per level (hidden = context = 128): GREAT-Stereo's
+    /// context network.
     pub fn load(root: &WeightPath<'_>, c: usize) -> Result<Self> {
+        Self::load_spec(root, &MultiEncoderSpec::great(c))
+    }
+
+    /// From the model root, `cnet` built as `spec` says, one `context_zqr_convs` conv per
+    /// level.
+    pub fn load_spec(root: &WeightPath<'_>, spec: &MultiEncoderSpec) -> Result<Self> {
+        let c = spec.channels;
         Ok(Self {
-            cnet: MultiBasicEncoder::load(&root.pp("cnet"), 2, c)?,
-            context_zqr_convs: (0..3)
+            cnet: MultiBasicEncoder::load_spec(&root.pp("cnet"), spec)?,
+            context_zqr_convs: (0..spec.levels)
                 .map(|i| {
                     Conv2d::square(&root.pp("context_zqr_convs").pp(i), c, 3 * c, 3, 1, 1, true)
                 })
@@ -42,12 +53,26 @@ impl ZqrContext {
         })
     }
 
+    /// The context network (for its trunk alone: RAFT-Stereo's shared backbone).
+    pub fn cnet(&self) -> &MultiBasicEncoder {
+        &self.cnet
+    }
+
     /// # Shapes
     /// the normalised left image `[1, 3, H, W]`
     pub fn forward(&self, left: &Tensor, trace: &mut Trace) -> Result<ZqrContextOut> {
-        let cnet = self.cnet.forward(left)?;
-        let mut net = Vec::with_capacity(3);
-        let mut inp = Vec::with_capacity(3);
+        self.from_trunk(&self.cnet.trunk(left)?, trace)
+    }
+
+    /// [`ZqrContext::forward`] from the output of the context network's trunk
+    /// ([`MultiBasicEncoder::trunk`]).
+    ///
+    /// # Shapes
+    /// `[1, 128, h, w]` (the left image's trunk output)
+    pub fn from_trunk(&self, trunk: &Tensor, trace: &mut Trace) -> Result<ZqrContextOut> {
+        let cnet = self.cnet.heads(trunk)?;
+        let mut net = Vec::with_capacity(cnet.len());
+        let mut inp = Vec::with_capacity(cnet.len());
         for (i, (level, conv)) in cnet.iter().zip(&self.context_zqr_convs).enumerate() {
             trace.put(format!("cnet.{i}.0"), &level[0]);
             trace.put(format!("cnet.{i}.1"), &level[1]);
@@ -56,10 +81,7 @@ impl ZqrContext {
             trace.put(format!("context_zqr_convs.{i}"), &z);
             inp.push(ops::chunk(&z, 3, 1)?);
         }
-        Ok(ZqrContextOut {
-            net: three(net)?,
-            inp,
-        })
+        Ok(ZqrContextOut { net, inp })
     }
 }
 

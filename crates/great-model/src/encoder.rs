@@ -1,6 +1,7 @@
 //! The RAFT-Stereo encoders: `ResidualBlock` (BatchNorm or InstanceNorm), `BasicEncoder`
-//! (GREAT-RAFT's feature network `fnet`, InstanceNorm) and `MultiBasicEncoder` (the context
-//! network `cnet` of all three networks, BatchNorm).
+//! (the feature network `fnet` of GREAT-RAFT and RAFT-Stereo, InstanceNorm) and
+//! `MultiBasicEncoder` (the context network `cnet` of every network: BatchNorm, or
+//! InstanceNorm in RAFT-Stereo's RVC model; RAFT-Stereo names its heads after 1/8).
 
 use crate::layers::{Act, Conv2d, Norm, IN_EPS};
 use crate::{ModelError, Result};
@@ -157,79 +158,172 @@ fn run(blocks: &[ResidualBlock], x: &Tensor) -> Result<Tensor> {
     Ok(h)
 }
 
-/// `MultiBasicEncoder(out_channels=[[128]*3, [128]*3], norm_fn="batch", downsample=2)`.
+/// The strides of the encoders' 7x7 conv, layer2 and layer3 for `n_downsample` (1, 2 or 3
+/// halvings before the first output): `1 + (n > 2)`, `1 + (n > 1)`, `1 + (n > 0)`.
+fn trunk_strides(n_downsample: usize) -> Result<[usize; 3]> {
+    if !(1..=3).contains(&n_downsample) {
+        return Err(ModelError::Input(format!(
+            "n_downsample {n_downsample}: the encoders support 1, 2 or 3"
+        )));
+    }
+    let s = |t: usize| 1 + usize::from(n_downsample > t);
+    Ok([s(2), s(1), s(0)])
+}
+
+/// What a `MultiBasicEncoder` is built with: the official constructor's arguments and the
+/// names its modules carry in the checkpoint.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MultiEncoderSpec {
+    /// Output heads per level (2: hidden state and context).
+    pub heads: usize,
+    /// Channels of every head.
+    pub channels: usize,
+    /// `norm_fn` of every block: [`Norm::Batch`] (folded) or [`Norm::Instance`].
+    pub norm: Norm,
+    pub n_downsample: usize,
+    /// The head lists, finest first: GREAT-Stereo's `outputs04/08/16`, RAFT-Stereo's
+    /// `outputs08/16/32` (the same modules, named after 1/8 resolution upstream).
+    pub head_names: [&'static str; 3],
+    /// Levels computed (`num_layers`, RAFT-Stereo's n_gru_layers): 2 or 3. The heads of a
+    /// level not computed are not loaded (their checkpoint keys are optional).
+    pub levels: usize,
+}
+
+impl MultiEncoderSpec {
+    /// `MultiBasicEncoder(out_channels=[[c]*3, [c]*3], norm_fn="batch", downsample=2)` of the
+    /// three GREAT-Stereo networks.
+    pub const fn great(c: usize) -> Self {
+        Self {
+            heads: 2,
+            channels: c,
+            norm: Norm::Batch,
+            n_downsample: 2,
+            head_names: ["outputs04", "outputs08", "outputs16"],
+            levels: 3,
+        }
+    }
+}
+
+/// `MultiBasicEncoder`: the 7x7 conv and layer1..layer3 (the trunk), then at each of three
+/// levels (each half the previous: layer4 and layer5 halve) `heads` output heads, a residual
+/// block and a 3x3 conv at the first two levels, a 3x3 conv at the coarsest.
 pub struct MultiBasicEncoder {
-    conv1: Conv2d,
+    conv1: NormedConv,
     layers: Vec<[ResidualBlock; 2]>,
-    outputs04: Vec<(ResidualBlock, Conv2d)>,
-    outputs08: Vec<(ResidualBlock, Conv2d)>,
-    outputs16: Vec<Conv2d>,
+    /// Per level, finest first: per head (residual block, None at the coarsest level; conv).
+    outputs: Vec<Vec<(Option<ResidualBlock>, Conv2d)>>,
 }
 
 impl MultiBasicEncoder {
-    /// `heads` output heads (2: hidden state and context) of `c` channels per level.
+    /// GREAT-Stereo's context network: `heads` output heads of `c` channels per level.
     pub fn load(vb: &WeightPath<'_>, heads: usize, c: usize) -> Result<Self> {
-        // downsample = 2: the 7x7 conv and layer1 stay at full resolution.
-        let conv1 =
-            Conv2d::square(&vb.pp("conv1"), 3, 64, 7, 1, 3, true)?.fold_bn(&vb.pp("norm1"))?;
-        let bn = Norm::Batch;
-        let layers = vec![
-            fast(layer(&vb.pp("layer1"), 64, 64, 1, bn)?)?,
-            fast(layer(&vb.pp("layer2"), 64, 96, 2, bn)?)?,
-            layer(&vb.pp("layer3"), 96, 128, 2, bn)?,
-            layer(&vb.pp("layer4"), 128, 128, 2, bn)?,
-            layer(&vb.pp("layer5"), 128, 128, 2, bn)?,
+        Self::load_spec(
+            vb,
+            &MultiEncoderSpec {
+                heads,
+                ..MultiEncoderSpec::great(c)
+            },
+        )
+    }
+
+    pub fn load_spec(vb: &WeightPath<'_>, spec: &MultiEncoderSpec) -> Result<Self> {
+        if !(2..=3).contains(&spec.levels) || spec.norm == Norm::None {
+            return Err(ModelError::Input(format!(
+                "MultiBasicEncoder: {} levels with {:?} are not an official setting",
+                spec.levels, spec.norm
+            )));
+        }
+        let [s1, s2, s3] = trunk_strides(spec.n_downsample)?;
+        let norm = spec.norm;
+        let conv1 = NormedConv::load(
+            Conv2d::square(&vb.pp("conv1"), 3, 64, 7, s1, 3, true)?,
+            norm,
+            &vb.pp("norm1"),
+        )?;
+        let mut layers = vec![
+            fast(layer(&vb.pp("layer1"), 64, 64, 1, norm)?)?,
+            fast(layer(&vb.pp("layer2"), 64, 96, s2, norm)?)?,
+            layer(&vb.pp("layer3"), 96, 128, s3, norm)?,
+            layer(&vb.pp("layer4"), 128, 128, 2, norm)?,
         ];
-        let head = |name: &str, i: usize| -> Result<(ResidualBlock, Conv2d)> {
-            let p = vb.pp(name).pp(i);
-            Ok((
-                ResidualBlock::load(&p.pp(0), 128, 128, 1, bn)?,
-                Conv2d::square(&p.pp(1), 128, c, 3, 1, 1, true)?,
-            ))
-        };
+        if spec.levels == 3 {
+            layers.push(layer(&vb.pp("layer5"), 128, 128, 2, norm)?);
+        }
+        let c = spec.channels;
+        let outputs = (0..spec.levels)
+            .map(|level| {
+                (0..spec.heads)
+                    .map(|i| {
+                        let p = vb.pp(spec.head_names[level]).pp(i);
+                        // the coarsest head is a bare conv, the others Sequential(block, conv)
+                        if level == 2 {
+                            return Ok((None, Conv2d::square(&p, 128, c, 3, 1, 1, true)?));
+                        }
+                        Ok((
+                            Some(ResidualBlock::load(&p.pp(0), 128, 128, 1, norm)?),
+                            Conv2d::square(&p.pp(1), 128, c, 3, 1, 1, true)?,
+                        ))
+                    })
+                    .collect::<Result<Vec<_>>>()
+            })
+            .collect::<Result<_>>()?;
         Ok(Self {
             conv1,
             layers,
-            outputs04: (0..heads)
-                .map(|i| head("outputs04", i))
-                .collect::<Result<_>>()?,
-            outputs08: (0..heads)
-                .map(|i| head("outputs08", i))
-                .collect::<Result<_>>()?,
-            outputs16: (0..heads)
-                .map(|i| Conv2d::square(&vb.pp("outputs16").pp(i), 128, c, 3, 1, 1, true))
-                .collect::<Result<_>>()?,
+            outputs,
         })
     }
 
+    /// The 7x7 conv and layer1..layer3: what RAFT-Stereo's shared backbone (`dual_inp`)
+    /// returns for both images. Every op is per sample.
+    ///
     /// # Shapes
-    /// `[N, 3, H, W]` -> per level (1/4, 1/8, 1/16) a list of `heads` `[N, c, h, w]` maps
-    pub fn forward(&self, x: &Tensor) -> Result<Vec<Vec<Tensor>>> {
-        let mut h = self.conv1.forward_act(x, Act::Relu)?;
+    /// `[N, 3, H, W] -> [N, 128, H/2^n, W/2^n]` (n = n_downsample)
+    pub fn trunk(&self, x: &Tensor) -> Result<Tensor> {
+        let mut h = self.conv1.forward(x, Act::Relu)?;
         for l in &self.layers[..3] {
             h = run(l, &h)?;
         }
-        let heads = |list: &[(ResidualBlock, Conv2d)], h: &Tensor| -> Result<Vec<Tensor>> {
-            list.iter()
-                .map(|(rb, conv)| conv.forward(&rb.forward(h)?))
-                .collect()
-        };
-        let o04 = heads(&self.outputs04, &h)?;
-        h = run(&self.layers[3], &h)?;
-        let o08 = heads(&self.outputs08, &h)?;
-        h = run(&self.layers[4], &h)?;
-        let o16 = self
-            .outputs16
-            .iter()
-            .map(|c| c.forward(&h))
-            .collect::<Result<_>>()?;
-        Ok(vec![o04, o08, o16])
+        Ok(h)
+    }
+
+    /// The heads of every level on the trunk's output.
+    ///
+    /// # Shapes
+    /// `[N, 128, h, w]` -> per level (h, h/2, h/4) a list of `heads` `[N, c, ., .]` maps
+    pub fn heads(&self, trunk: &Tensor) -> Result<Vec<Vec<Tensor>>> {
+        // layer4 / layer5 outputs (the trunk itself is the first level's input).
+        let mut deeper: Option<Tensor> = None;
+        let mut out = Vec::with_capacity(self.outputs.len());
+        for (level, list) in self.outputs.iter().enumerate() {
+            if level > 0 {
+                deeper = Some(run(&self.layers[2 + level], deeper.as_ref().unwrap_or(trunk))?);
+            }
+            let h = deeper.as_ref().unwrap_or(trunk);
+            out.push(
+                list.iter()
+                    .map(|(rb, conv)| match rb {
+                        Some(rb) => conv.forward(&rb.forward(h)?),
+                        None => conv.forward(h),
+                    })
+                    .collect::<Result<_>>()?,
+            );
+        }
+        Ok(out)
+    }
+
+    /// # Shapes
+    /// `[N, 3, H, W]` -> per level (1/4, 1/8, 1/16 with n_downsample 2) a list of `heads`
+    /// `[N, c, h, w]` maps
+    pub fn forward(&self, x: &Tensor) -> Result<Vec<Vec<Tensor>>> {
+        self.heads(&self.trunk(x)?)
     }
 }
 
-/// `BasicEncoder(out_channels, norm_fn="instance", downsample=2)`, GREAT-RAFT's feature
-/// network: a 7x7 conv and layer1 at full resolution, layer2 and layer3 each halving, and
-/// a 1x1 output conv (no norm keys anywhere: InstanceNorm has no parameters).
+/// `BasicEncoder(out_channels, norm_fn="instance", downsample)`, the feature network `fnet`
+/// of GREAT-RAFT (96 channels) and RAFT-Stereo (256): with downsample 2 a 7x7 conv and
+/// layer1 at full resolution, layer2 and layer3 each halving, and a 1x1 output conv (no
+/// norm keys anywhere: InstanceNorm has no parameters).
 pub struct BasicEncoder {
     conv1: NormedConv,
     layers: [[ResidualBlock; 2]; 3],
@@ -237,16 +331,27 @@ pub struct BasicEncoder {
 }
 
 impl BasicEncoder {
-    /// `norm` of every block (GREAT-RAFT: [`Norm::Instance`]), `out` output channels.
+    /// `norm` of every block (GREAT-RAFT, RAFT-Stereo: [`Norm::Instance`]), `out` output
+    /// channels, downsample 2.
     pub fn load(vb: &WeightPath<'_>, out: usize, norm: Norm) -> Result<Self> {
+        Self::load_downsample(vb, out, norm, 2)
+    }
+
+    /// [`BasicEncoder::load`] with `n_downsample` halvings (1..=3).
+    pub fn load_downsample(
+        vb: &WeightPath<'_>,
+        out: usize,
+        norm: Norm,
+        n_downsample: usize,
+    ) -> Result<Self> {
         if norm == Norm::None {
             return Err(ModelError::Input(
                 "BasicEncoder: norm_fn \"none\" is not used by GREAT-Stereo".into(),
             ));
         }
-        // downsample = 2: conv1 stride 1 + (2 > 2) = 1, layer2 1 + (2 > 1) = 2, layer3 2.
+        let [s1, s2, s3] = trunk_strides(n_downsample)?;
         let conv1 = NormedConv::load(
-            Conv2d::square(&vb.pp("conv1"), 3, 64, 7, 1, 3, true)?,
+            Conv2d::square(&vb.pp("conv1"), 3, 64, 7, s1, 3, true)?,
             norm,
             &vb.pp("norm1"),
         )?;
@@ -254,8 +359,8 @@ impl BasicEncoder {
             conv1,
             layers: [
                 fast(layer(&vb.pp("layer1"), 64, 64, 1, norm)?)?,
-                fast(layer(&vb.pp("layer2"), 64, 96, 2, norm)?)?,
-                layer(&vb.pp("layer3"), 96, 128, 2, norm)?,
+                fast(layer(&vb.pp("layer2"), 64, 96, s2, norm)?)?,
+                layer(&vb.pp("layer3"), 96, 128, s3, norm)?,
             ],
             conv2: Conv2d::square(&vb.pp("conv2"), 128, out, 1, 1, 0, true)?,
         })

@@ -25,6 +25,7 @@ pub const NETWORK: Network = Network {
     default_iters: 32,
     keys: IGEV_KEYS,
     memory: crate::memory::MemoryModel::IGEV_FIT,
+    variant_of: None,
     policy: EXCITIVE_POLICY,
     build: |w, cfg| Ok(Box::new(GreatIgev::load(w, IgevConfig::from_run(cfg))?)),
 };
@@ -118,7 +119,7 @@ impl StereoModel for GreatIgev {
 
         let ctx = self.context.forward(&x, trace)?;
         drop(x);
-        let (mut net, inp) = (ctx.net, ctx.inp);
+        let (mut net, inp) = (crate::context::three(ctx.net)?, ctx.inp);
         trace.lap("context network");
 
         front.iterate(

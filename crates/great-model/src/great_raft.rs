@@ -1,7 +1,9 @@
 //! GREAT-RAFT (`GREATStereo` of models/great_stereo/great_raft_stereo.py) in test mode:
-//! RAFT-Stereo with GREAT's Spatial and Matching Attention on its 1/4 matching features
-//! (`global_spatial_refiner`, `global_matching_refiner`), RAFT's 1-D all-pairs correlation
-//! pyramid, the 3-level ConvGRU update block with context biases, and convex upsampling.
+//! RAFT-Stereo ([`crate::raft_stereo`]) with GREAT's Spatial and Matching Attention on its 1/4
+//! matching features (`global_spatial_refiner`, `global_matching_refiner`) and 96-channel
+//! features; the rest is RAFT-Stereo's blocks: the context network, the 3-level ConvGRU update
+//! block with context biases, and the loop of [`RaftLoop`] (1-D all-pairs correlation
+//! pyramid, lookups, convex upsampling).
 
 use crate::context::ZqrContext;
 use crate::cost_volumes::MatchingAttention;
@@ -11,12 +13,11 @@ use crate::layers::Norm;
 use crate::network::{
     check_padded, normalize_image, Network, RunConfig, StereoModel, StereoOutput,
 };
+use crate::raft_loop::RaftLoop;
 use crate::trace::Trace;
 use crate::update::BasicRaftMultiUpdateBlock;
-use crate::upsample::convex_upsample;
-use crate::{ModelError, Result};
+use crate::Result;
 use great_tensor::{ops, Tensor};
-use great_volume::CorrPyramid;
 use great_weights::Weights;
 
 /// The registry entry.
@@ -29,6 +30,7 @@ pub const NETWORK: Network = Network {
     default_iters: 32,
     keys: RAFT_KEYS,
     memory: crate::memory::MemoryModel::RAFT_FIT,
+    variant_of: None,
     policy: RAFT_POLICY,
     build: |w, cfg| Ok(Box::new(GreatRaft::load(w, RaftConfig::from_run(cfg))?)),
 };
@@ -67,11 +69,6 @@ impl RaftConfig {
 /// Upsampling factor 2^n_downsample (n_downsample = 2).
 const FACTOR: usize = 4;
 
-/// Smallest padded width: at 32 the 1/4 volume has 8 columns, its fourth level 1 and the
-/// fifth (built, never read) none, which the official code refuses in `avg_pool2d` ("Output
-/// size is too small"; docs/reference.md, edge cases). So do we, before any compute.
-pub const MIN_PADDED_WIDTH: usize = 64;
-
 /// GREAT-RAFT with its weights loaded (BatchNorm of the context network folded).
 pub struct GreatRaft {
     cfg: RaftConfig,
@@ -103,6 +100,19 @@ impl GreatRaft {
     pub fn config(&self) -> RaftConfig {
         self.cfg
     }
+
+    /// RAFT-Stereo's iterations. Its smallest padded width is 64: at 32 the 1/4 volume has 8
+    /// columns, its fourth level 1 and the fifth (built, never read) none, which the official
+    /// code refuses in `avg_pool2d` (docs/reference.md, edge cases); so do we, before any
+    /// compute.
+    fn gru_loop(&self) -> RaftLoop {
+        RaftLoop {
+            cv_levels: self.cfg.cv_levels,
+            cv_radius: self.cfg.cv_radius,
+            factor: FACTOR,
+            slow_fast: false,
+        }
+    }
 }
 
 impl StereoModel for GreatRaft {
@@ -114,13 +124,7 @@ impl StereoModel for GreatRaft {
         trace: &mut Trace,
     ) -> Result<StereoOutput> {
         check_padded(left, right, iters)?;
-        let w_in = left.shape()[3];
-        if w_in < MIN_PADDED_WIDTH {
-            return Err(ModelError::Input(format!(
-                "GREAT-RAFT needs images wider than {} pixels (padded width at least {MIN_PADDED_WIDTH}): at padded width {w_in} its correlation pyramid runs out of columns",
-                MIN_PADDED_WIDTH / 2
-            )));
-        }
+        self.gru_loop().check_width(NETWORK.title, left.shape()[3])?;
         let x = normalize_image(left);
         let ctx = self.context.forward(&x, trace)?;
         let (mut net, inp) = (ctx.net, ctx.inp);
@@ -147,72 +151,14 @@ impl StereoModel for GreatRaft {
         drop((pair, reuse));
         trace.lap("matching attention");
 
-        let corr = CorrPyramid::new(
-            &match_left,
-            &match_right,
-            self.cfg.cv_levels,
-            self.cfg.cv_radius,
-        )?;
-        drop((match_left, match_right));
-        if trace.enabled() {
-            for (i, t) in corr.levels().iter().enumerate() {
-                trace.put(format!("cv.cost_volume_pyramid.{i}"), t);
-            }
-        }
-        let (_, _, h, w) = net[0].dims4("GreatRaft")?;
-        // coords0 / coords1 x (absolute columns); their y halves stay equal, since
-        // delta_flow[:, 1] is forced to 0, so the flow's y channel is exactly 0.
-        let coords0 = Tensor::from_fn(&[1, 1, h, w], |i| (i % w) as f32);
-        let mut coords1 = coords0.clone();
-        let gru_memory = crate::update::GruLoopMemory::start();
-        for it in 0..iters {
-            let name = format!("gru_iter{it}");
-            let cv = corr.lookup(&coords1)?;
-            let flow_x = ops::sub(&coords1, &coords0)?;
-            let flow = ops::cat(&[&flow_x, &Tensor::zeros(&[1, 1, h, w])], 1)?;
-            if trace.enabled() {
-                let y = Tensor::from_fn(&[1, 1, h, w], |i| (i / w) as f32);
-                trace.put(format!("{name}.coords1"), &ops::cat(&[&coords1, &y], 1)?);
-                trace.put(format!("{name}.geo_feat"), &cv);
-                trace.put(format!("{name}.flow_in"), &flow);
-            }
-            let delta_x = self
-                .update_block
-                .forward(&mut net, &inp, &cv, &flow, trace, &name)?;
-            // delta_flow[:, 1] = 0; coords1 = coords1 + delta_flow.
-            ops::add_(&mut coords1, &delta_x)?;
-            if trace.enabled() {
-                for (i, n) in net.iter().enumerate() {
-                    trace.put(format!("{name}.update_block.0.{i}"), n);
-                }
-                trace.put_with(format!("{name}.update_block.1"), || {
-                    self.update_block.mask(&net[0]).ok()
-                });
-                let delta_y = self.update_block.delta_y(&net[0])?;
-                trace.put(
-                    format!("{name}.update_block.2"),
-                    &ops::cat(&[&delta_x, &delta_y], 1)?,
-                );
-                let fx = ops::sub(&coords1, &coords0)?;
-                let zeros = Tensor::zeros(&[1, 1, h, w]);
-                trace.put(
-                    format!("{name}.flow_out_lowres"),
-                    &ops::cat(&[&fx, &zeros], 1)?,
-                );
-            }
-        }
-        drop(gru_memory);
-        let flow_x = ops::sub(&coords1, &coords0)?;
-        let mask = self.update_block.mask(&net[0])?;
-        trace.lap("GRU iterations");
-        // Convex upsampling is per channel: the x channel alone gives flow_up[:, :1].
-        let up = convex_upsample(&flow_x, &mask, FACTOR)?;
-        let disparity = up.map(|v| -v);
-        trace.lap("upsampling");
-        trace.put(format!("gru_iter{}.disp_up", iters - 1), &disparity);
-        Ok(StereoOutput {
-            disparity,
-            low_res: flow_x,
-        })
+        self.gru_loop().run(
+            &self.update_block,
+            match_left,
+            match_right,
+            &mut net,
+            &inp,
+            iters,
+            trace,
+        )
     }
 }

@@ -26,6 +26,7 @@ pub const NETWORK: Network = Network {
     default_iters: 32,
     keys: SELECTIVE_KEYS,
     memory: crate::memory::MemoryModel::IGEV_FIT,
+    variant_of: None,
     policy: EXCITIVE_POLICY,
     build: |w, cfg| {
         Ok(Box::new(GreatSelective::load(

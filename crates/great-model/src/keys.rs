@@ -95,3 +95,23 @@ pub const RAFT_STEREO_RVC_KEYS: &str = include_str!("../keys/raft_stereo_rvc.txt
 pub const IGEV_STEREO_KEYS: &str = include_str!("../keys/igev_stereo.txt");
 /// Every key of the official Selective-IGEV state dict (785; Windsrain/Selective-Stereo).
 pub const SELECTIVE_IGEV_KEYS: &str = include_str!("../keys/selective_igev.txt");
+
+/// The key policy of RAFT-Stereo checkpoints (raftstereo-*.pth, iraftstereo_rvc.pth): the
+/// `norm3` twins of the context network; its feature network uses InstanceNorm (no keys).
+pub const RAFT_STEREO_POLICY: KeyPolicy = RAFT_POLICY;
+
+/// raftstereo-realtime.pth keys the test-mode graph does not read: upstream builds the
+/// context network's `layer5` and `outputs32` heads and the update block's `gru32` whatever
+/// n_gru_layers is, and with 2 levels never runs them; and the `norm3` twins.
+pub fn raft_stereo_realtime_optional_key(key: &str) -> bool {
+    shared_optional(key)
+        || ["cnet.layer5.", "cnet.outputs32.", "update_block.gru32."]
+            .iter()
+            .any(|p| key.starts_with(p))
+}
+
+/// The key policy of raftstereo-realtime.pth.
+pub const RAFT_STEREO_REALTIME_POLICY: KeyPolicy = KeyPolicy {
+    alias: residual_norm3_alias,
+    optional: raft_stereo_realtime_optional_key,
+};

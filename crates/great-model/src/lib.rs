@@ -3,7 +3,8 @@
 //! like the Python it mirrors and every weight is looked up by its checkpoint key.
 //!
 //! One file per network, named after the official module ([`great_igev`], [`great_raft`],
-//! [`great_selective`]); the blocks they share in files of their own (layers, attention,
+//! [`great_selective`]; the RAFT-Stereo baselines [`raft_stereo`], [`raft_stereo_realtime`],
+//! [`raft_stereo_rvc`]); the blocks they share in files of their own (layers, attention,
 //! refiners, encoders, cost volumes, context, update blocks, upsampling); and one entry
 //! point, the [`registry`], which only lists networks: [`load_model`] turns a checkpoint into "the model in this
 //! checkpoint" (detection from the keys, key checks, training-only keys, the load report),
@@ -31,6 +32,10 @@ pub mod memory;
 pub mod mobilenet;
 pub mod network;
 pub mod padder;
+pub mod raft_loop;
+pub mod raft_stereo;
+pub mod raft_stereo_realtime;
+pub mod raft_stereo_rvc;
 pub mod refiners;
 pub mod registry;
 pub mod trace;
@@ -42,6 +47,7 @@ pub use great_igev::{GreatIgev, IgevConfig};
 pub use great_raft::{GreatRaft, RaftConfig};
 pub use great_selective::GreatSelective;
 pub use keys::{IGEV_KEYS, RAFT_KEYS, SELECTIVE_KEYS};
+pub use raft_stereo::{RaftStereo, RaftStereoConfig};
 pub use memory::estimate_peak_bytes;
 pub use network::{Network, RunConfig, StereoModel, StereoOutput, MIN_INPUT_SIDE};
 pub use padder::InputPadder;

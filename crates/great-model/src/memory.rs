@@ -47,6 +47,13 @@ impl MemoryModel {
     };
 }
 
+impl MemoryModel {
+    /// RAFT-Stereo (and its RVC model): placeholder until measured.
+    pub const RAFT_STEREO_FIT: MemoryModel = MemoryModel::RAFT_FIT;
+    /// RAFT-Stereo realtime: placeholder until measured.
+    pub const RAFT_STEREO_REALTIME_FIT: MemoryModel = MemoryModel::RAFT_FIT;
+}
+
 fn memory_model(kind: ModelKind) -> MemoryModel {
     kind.network().memory
 }

@@ -156,6 +156,10 @@ pub struct Network {
     pub policy: KeyPolicy,
     /// Its peak-memory estimate (see [`crate::estimate_peak_bytes`]).
     pub memory: crate::memory::MemoryModel,
+    /// `Some(other)`: a checkpoint of this entry is accepted when the network `other` is
+    /// requested (RAFT-Stereo's RVC model is one of RAFT-Stereo's released checkpoints, told
+    /// apart from the others by its keys).
+    pub variant_of: Option<&'static str>,
     /// Builds the network from weights read under `policy`.
     pub build: fn(&Weights, &RunConfig) -> Result<Box<dyn StereoModel>>,
 }

@@ -8,7 +8,10 @@
 
 use crate::keys::key_shapes;
 use crate::network::{Network, RunConfig, StereoModel};
-use crate::{great_igev, great_raft, great_selective, ModelError, Result};
+use crate::{
+    great_igev, great_raft, great_selective, raft_stereo, raft_stereo_realtime, raft_stereo_rvc,
+    ModelError, Result,
+};
 use great_weights::{KeyPolicy, LoadReport, Weights};
 use std::fmt;
 
@@ -18,6 +21,9 @@ pub static NETWORKS: &[Network] = &[
     great_igev::NETWORK,
     great_raft::NETWORK,
     great_selective::NETWORK,
+    raft_stereo::NETWORK,
+    raft_stereo_realtime::NETWORK,
+    raft_stereo_rvc::NETWORK,
 ];
 
 /// A network of the registry, by reference (cheap to copy, compared by name).
@@ -155,13 +161,16 @@ impl fmt::Debug for LoadedModel {
 }
 
 /// The model in this checkpoint: tells the network from the keys (or checks the one asked
-/// for against them), checks the whole key list up front so every missing or mis-shaped
+/// for against them; a checkpoint of a variant of the network asked for, see
+/// [`Network::variant_of`], loads as that variant), checks the whole key list up front so every missing or mis-shaped
 /// key is named at once, builds the network (BatchNorm folded; the weights are dropped
 /// after), and checks the load report (unused keys fail under `strict`).
 pub fn load_model(mut weights: Weights, opts: &LoadOptions) -> Result<LoadedModel> {
     let source = weights.source().to_string();
     let detected = ModelKind::detect(weights.keys());
     let kind = match (opts.model, detected) {
+        // A variant's checkpoint when its network is asked for: the variant it is.
+        (Some(r), Some(d)) if d.network().variant_of == Some(r.name()) => d,
         (Some(r), Some(d)) if r != d => {
             return Err(ModelError::WrongModel {
                 source_name: source,

@@ -1,8 +1,9 @@
 //! The update blocks of `updaters.py`: motion encoders, ConvGRUs, heads, and the three
 //! multi-level update blocks built from them (GREAT-IGEV's `BasicMultiUpdateBlock`,
-//! GREAT-RAFT's `BasicRAFTMultiUpdateBlock`, GREAT-Selective's
-//! `BasicSelectiveMultiUpdateBlock`). All run the same GRU order per iteration (reference
-//! README fact 10): gru16(pool2x(net08)), gru08(pool2x(net04), interp(net16)), gru04, head.
+//! GREAT-RAFT's `BasicRAFTMultiUpdateBlock`, which is RAFT-Stereo's `BasicMultiUpdateBlock`
+//! with other GRU names, GREAT-Selective's `BasicSelectiveMultiUpdateBlock`). All run the
+//! same GRU order per iteration (reference README fact 10): gru16(pool2x(net08)),
+//! gru08(pool2x(net04), interp(net16)), gru04, head (RAFT-Stereo: gru32, gru16, gru08).
 
 use crate::layers::{Act, Conv2d};
 use crate::trace::Trace;
@@ -378,41 +379,99 @@ impl DispHead {
     }
 }
 
-/// Three context-biased ConvGRUs at 1/4, 1/8, 1/16 (IGEV's and RAFT's update blocks).
+/// GREAT-Stereo's GRU names, finest first (after their resolution with n_downsample 2).
+pub const GREAT_GRUS: [&str; 3] = ["gru04", "gru08", "gru16"];
+/// RAFT-Stereo's names of the same GRUs (after 1/8, its resolution with n_downsample 3).
+pub const RAFT_STEREO_GRUS: [&str; 3] = ["gru08", "gru16", "gru32"];
+
+/// Context-biased ConvGRUs at two or three levels, finest first (IGEV's, GREAT-RAFT's and
+/// RAFT-Stereo's update blocks): the coarsest reads pool2x(net[1]); the middle one
+/// pool2x(net[0]) and, with three levels, interp(net[2]); the finest the motion features
+/// and interp(net[1]).
 struct ContextGrus {
-    gru04: ConvGru,
-    gru08: ConvGru,
-    gru16: ConvGru,
+    fine: ConvGru,
+    mid: ConvGru,
+    coarse: Option<ConvGru>,
 }
 
 impl ContextGrus {
-    fn load(vb: &WeightPath<'_>, c: usize, motion: usize) -> Result<Self> {
+    /// `names` finest first; `levels` 2 or 3 (with 2 the coarsest GRU is not loaded: its
+    /// checkpoint keys are optional); `motion` channels of the finest GRU's motion input.
+    fn load(
+        vb: &WeightPath<'_>,
+        names: [&str; 3],
+        levels: usize,
+        c: usize,
+        motion: usize,
+    ) -> Result<Self> {
+        if !(2..=3).contains(&levels) {
+            return Err(crate::ModelError::Input(format!(
+                "{levels} GRU levels: the update blocks have 2 or 3"
+            )));
+        }
+        let three = levels == 3;
         Ok(Self {
-            gru04: ConvGru::load(&vb.pp("gru04"), c, motion + c)?,
-            gru08: ConvGru::load(&vb.pp("gru08"), c, 2 * c)?,
-            gru16: ConvGru::load(&vb.pp("gru16"), c, c)?,
+            fine: ConvGru::load(&vb.pp(names[0]), c, motion + c)?,
+            mid: ConvGru::load(&vb.pp(names[1]), c, if three { 2 * c } else { c })?,
+            coarse: if three {
+                Some(ConvGru::load(&vb.pp(names[2]), c, c)?)
+            } else {
+                None
+            },
         })
     }
 
-    /// gru16, gru08, then `motion()` (its channel blocks) and gru04.
+    fn levels(&self) -> usize {
+        2 + usize::from(self.coarse.is_some())
+    }
+
+    fn check(&self, net: &[Tensor], inp: &[Vec<Tensor>]) -> Result<()> {
+        let n = self.levels();
+        if net.len() != n || inp.len() != n {
+            return Err(crate::ModelError::Input(format!(
+                "the update block has {n} GRU levels, got {} hidden states and {} contexts",
+                net.len(),
+                inp.len()
+            )));
+        }
+        Ok(())
+    }
+
+    /// The coarsest GRU (three levels; nothing with two).
+    fn coarse_step(&self, net: &mut [Tensor], inp: &[Vec<Tensor>]) -> Result<()> {
+        self.check(net, inp)?;
+        if let Some(gru) = &self.coarse {
+            net[2] = gru.forward(&net[2], Some(&inp[2]), &[&pool2x(&net[1])?])?;
+        }
+        Ok(())
+    }
+
+    /// The middle GRU.
+    fn mid_step(&self, net: &mut [Tensor], inp: &[Vec<Tensor>]) -> Result<()> {
+        self.check(net, inp)?;
+        let pooled = pool2x(&net[0])?;
+        net[1] = if net.len() == 3 {
+            let up = interp(&net[2], &net[1])?;
+            self.mid.forward(&net[1], Some(&inp[1]), &[&pooled, &up])?
+        } else {
+            self.mid.forward(&net[1], Some(&inp[1]), &[&pooled])?
+        };
+        Ok(())
+    }
+
+    /// The coarser GRUs, then `motion()` (its channel blocks) and the finest.
     fn step(
         &self,
-        net: &mut [Tensor; 3],
+        net: &mut [Tensor],
         inp: &[Vec<Tensor>],
         motion: impl FnOnce() -> Result<Vec<Tensor>>,
     ) -> Result<()> {
-        net[2] = self
-            .gru16
-            .forward(&net[2], Some(&inp[2]), &[&pool2x(&net[1])?])?;
-        net[1] = self.gru08.forward(
-            &net[1],
-            Some(&inp[1]),
-            &[&pool2x(&net[0])?, &interp(&net[2], &net[1])?],
-        )?;
+        self.coarse_step(net, inp)?;
+        self.mid_step(net, inp)?;
         let m = motion()?;
         let up = interp(&net[1], &net[0])?;
         let parts: Vec<&Tensor> = m.iter().chain(std::iter::once(&up)).collect();
-        net[0] = self.gru04.forward(&net[0], Some(&inp[0]), &parts)?;
+        net[0] = self.fine.forward(&net[0], Some(&inp[0]), &parts)?;
         Ok(())
     }
 }
@@ -429,7 +488,7 @@ impl BasicMultiUpdateBlock {
     pub fn load(vb: &WeightPath<'_>, c: usize, cv_channels: usize) -> Result<Self> {
         Ok(Self {
             encoder: BasicMotionEncoder::load(&vb.pp("encoder"), cv_channels)?,
-            grus: ContextGrus::load(vb, c, 128)?,
+            grus: ContextGrus::load(vb, GREAT_GRUS, 3, c, 128)?,
             disp_head: DispHead::load(&vb.pp("disp_head"), c, 256, 1)?,
             mask_feat_4: Conv2d::square(&vb.pp("mask_feat_4").pp(0), c, 32, 3, 1, 1, true)?,
         })
@@ -465,8 +524,9 @@ impl BasicMultiUpdateBlock {
     }
 }
 
-/// `BasicRAFTMultiUpdateBlock` with n_gru_layers = 3: RAFT's motion encoder on the 2-channel
-/// flow, a flow head, and the convex-upsampling mask head (scaled by 0.25).
+/// `BasicRAFTMultiUpdateBlock` (GREAT-RAFT), which is RAFT-Stereo's `BasicMultiUpdateBlock`:
+/// RAFT's motion encoder on the 2-channel flow, context-biased GRUs at 2 or 3 levels, a flow
+/// head, and the convex-upsampling mask head (scaled by 0.25).
 pub struct BasicRaftMultiUpdateBlock {
     encoder: BasicMotionEncoder,
     grus: ContextGrus,
@@ -479,19 +539,45 @@ pub struct BasicRaftMultiUpdateBlock {
 }
 
 impl BasicRaftMultiUpdateBlock {
-    /// `factor`: the upsampling factor 2^n_downsample (the mask has 9 * factor^2 channels).
+    /// GREAT-RAFT's: GRUs gru04/08/16, three levels. `factor`: the upsampling factor
+    /// 2^n_downsample (the mask has 9 * factor^2 channels).
     pub fn load(vb: &WeightPath<'_>, c: usize, cv_channels: usize, factor: usize) -> Result<Self> {
+        Self::load_named(vb, c, cv_channels, factor, GREAT_GRUS, 3)
+    }
+
+    /// With the GRUs named `gru_names` (finest first; [`GREAT_GRUS`] or [`RAFT_STEREO_GRUS`])
+    /// at `levels` (n_gru_layers: 2 or 3) levels.
+    pub fn load_named(
+        vb: &WeightPath<'_>,
+        c: usize,
+        cv_channels: usize,
+        factor: usize,
+        gru_names: [&str; 3],
+        levels: usize,
+    ) -> Result<Self> {
         let mask = vb.pp("mask");
         let (flow_head, flow_head_y) =
             DispHead::load(&vb.pp("flow_head"), c, 256, 2)?.split_first_output()?;
         Ok(Self {
             encoder: BasicMotionEncoder::load_raft(&vb.pp("encoder"), cv_channels)?,
-            grus: ContextGrus::load(vb, c, 128)?,
+            grus: ContextGrus::load(vb, gru_names, levels, c, 128)?,
             flow_head,
             flow_head_y,
             mask0: Conv2d::square(&mask.pp(0), c, 256, 3, 1, 1, true)?,
             mask2: Conv2d::square(&mask.pp(2), 256, 9 * factor * factor, 1, 1, 0, true)?,
         })
+    }
+
+    /// RAFT-Stereo's `slow_fast_gru` step before each iteration's update, the official
+    /// `update_block(..., iter08=False, update=False)` calls: with three levels the coarsest
+    /// GRU alone, then the coarsest and the middle one; with two levels the middle one.
+    /// `net` is updated in place.
+    pub fn slow_fast(&self, net: &mut [Tensor], inp: &[Vec<Tensor>]) -> Result<()> {
+        if self.grus.levels() == 3 {
+            self.grus.coarse_step(net, inp)?;
+            self.grus.coarse_step(net, inp)?;
+        }
+        self.grus.mid_step(net, inp)
     }
 
     /// `0.25 * mask(net04)`: the convex-upsampling weights (before their softmax). Only the
@@ -511,9 +597,10 @@ impl BasicRaftMultiUpdateBlock {
 
     /// One iteration on the flow `[N, 2, H, W]` (y channel 0); returns delta_flow's x
     /// channel `[N, 1, H, W]`, the only one used (see [`Self::delta_y`] for the other).
+    /// `net` (finest first, one per GRU level) is updated in place.
     pub fn forward(
         &self,
-        net: &mut [Tensor; 3],
+        net: &mut [Tensor],
         inp: &[Vec<Tensor>],
         cv: &Tensor,
         flow: &Tensor,
