@@ -1,8 +1,10 @@
 """Writes our own end-to-end goldens and intermediates with tools/great_ref (`make golden`):
 GREAT-IGEV into testdata/igev/, GREAT-RAFT into testdata/raft/, GREAT-Selective into
-testdata/selective/.
+testdata/selective/, the RAFT-Stereo baselines into testdata/raft_stereo{,_realtime,_rvc}/
+(end to end only).
 
-  /opt/torchenv/bin/python tools/gen_model_goldens.py [--model great_igev|great_raft|great_selective]
+  /opt/torchenv/bin/python tools/gen_model_goldens.py [--model great_igev|great_raft|great_selective|raft_stereo|
+                                                               raft_stereo_realtime|raft_stereo_rvc]
                                                      [--out DIR] [--remake-images]
 
 (a) End to end: for each small image pair (made once from testdata/official/e2e/{left,right}.png
@@ -57,6 +59,7 @@ PAIRS = {
     "resize50x90": ("resize", (90, 50)),            # bicubic; pads to 64x96 (7/7 rows, 3/3 cols)
     "crop47x101": ("crop", (77, 40, 178, 87)),      # pads to 64x128 (8/9 rows, 13/14 cols)
     "crop27x61": ("crop", (100, 50, 161, 77)),      # pads to 32x64 (2/3, 1/2): 1-pixel-high windows at 1/4, D > W/4
+    "crop37x133": ("crop", (60, 45, 193, 82)),      # pads to 64x160 (13/14, 13/14): RAFT-Stereo realtime's odd pyramid
 }
 # (pair, seed, iterations[, max_disp]); max_disp defaults to the evaluator's 192. Other values
 # are tagged _md<max_disp> in the tensor and error_stats names (384: D = 96; 768, used for
@@ -80,11 +83,38 @@ CASES_RAFT = [
 ]
 CASES_SELECTIVE = CASES_RAFT + [("crop27x61", 5, 2, 768)]
 
+# The RAFT-Stereo baselines (tools/great_ref/raft_stereo.py): seeds 0, 3, 5, 7, 1 to 32
+# iterations, end to end only (no intermediates: the twin equals the authors' float64 output
+# exactly, and the Rust port passes its goldens). raft_stereo and raft_stereo_rvc read padded
+# widths from 64 (1/4 pyramid widths 16, 8, 4, 2 at crop27x61; 24, 12, 6, 3 at resize50x90);
+# the realtime model works at 1/8 and needs 128 (resize50x90 and crop27x61 are refused), so it
+# gets crop37x133 (1/8 width 20: pyramid widths 20, 10, 5, 2).
+CASES_RAFT_STEREO = [
+    ("crop64x128", 0, 4), ("crop64x128", 7, 1), ("crop64x128", 7, 2),
+    ("resize50x90", 0, 2), ("resize50x90", 3, 4),
+    ("crop47x101", 0, 1), ("crop47x101", 0, 4), ("crop47x101", 0, 32), ("crop47x101", 7, 2),
+    ("crop27x61", 0, 1), ("crop27x61", 3, 4),
+]
+CASES_RAFT_STEREO_REALTIME = [
+    ("crop64x128", 0, 7), ("crop64x128", 7, 1), ("crop64x128", 7, 2),
+    ("crop47x101", 0, 4), ("crop47x101", 3, 7), ("crop47x101", 3, 32),
+    ("crop37x133", 0, 7), ("crop37x133", 5, 3),
+]
+CASES_RAFT_STEREO_RVC = [
+    ("crop64x128", 0, 4), ("crop64x128", 7, 2),
+    ("resize50x90", 0, 2),
+    ("crop47x101", 0, 1), ("crop47x101", 0, 32),
+    ("crop27x61", 3, 4),
+]
+
 MODEL_SETUP = {
-    # model: (default output folder, cases, intermediates iterations)
+    # model: (default output folder, cases, intermediates iterations; None: no intermediates)
     "great_igev": ("igev", CASES, 1),
     "great_raft": ("raft", CASES_RAFT, 2),
     "great_selective": ("selective", CASES_SELECTIVE, 2),
+    "raft_stereo": ("raft_stereo", CASES_RAFT_STEREO, None),
+    "raft_stereo_realtime": ("raft_stereo_realtime", CASES_RAFT_STEREO_REALTIME, None),
+    "raft_stereo_rvc": ("raft_stereo_rvc", CASES_RAFT_STEREO_RVC, None),
 }
 
 
@@ -236,7 +266,7 @@ def gen_intermediates(out: Path, remake: bool, model_name: str = "great_igev") -
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", default="great_igev", choices=sorted(MODEL_SETUP))
-    ap.add_argument("--out", type=Path, default=None, help="default testdata/<igev|raft|selective>")
+    ap.add_argument("--out", type=Path, default=None, help="default testdata/<igev|raft|selective|raft_stereo...>")
     ap.add_argument("--remake-images", action="store_true", help="re-create the PNG pairs from the official pair")
     ap.add_argument("--skip-e2e", action="store_true")
     ap.add_argument("--skip-intermediates", action="store_true")
@@ -244,7 +274,7 @@ def main() -> int:
     torch.set_num_threads(THREADS)
     a.out = a.out or REPO / "testdata" / MODEL_SETUP[a.model][0]
     a.out.mkdir(parents=True, exist_ok=True)
-    if not a.skip_intermediates:
+    if not a.skip_intermediates and MODEL_SETUP[a.model][2] is not None:
         gen_intermediates(a.out, a.remake_images, a.model)
     if not a.skip_e2e:
         gen_e2e(a.out, a.remake_images, a.model)

@@ -297,7 +297,10 @@ impl MultiBasicEncoder {
         let mut out = Vec::with_capacity(self.outputs.len());
         for (level, list) in self.outputs.iter().enumerate() {
             if level > 0 {
-                deeper = Some(run(&self.layers[2 + level], deeper.as_ref().unwrap_or(trunk))?);
+                deeper = Some(run(
+                    &self.layers[2 + level],
+                    deeper.as_ref().unwrap_or(trunk),
+                )?);
             }
             let h = deeper.as_ref().unwrap_or(trunk);
             out.push(

@@ -124,7 +124,8 @@ impl StereoModel for GreatRaft {
         trace: &mut Trace,
     ) -> Result<StereoOutput> {
         check_padded(left, right, iters)?;
-        self.gru_loop().check_width(NETWORK.title, left.shape()[3])?;
+        self.gru_loop()
+            .check_width(NETWORK.title, left.shape()[3])?;
         let x = normalize_image(left);
         let ctx = self.context.forward(&x, trace)?;
         let (mut net, inp) = (ctx.net, ctx.inp);

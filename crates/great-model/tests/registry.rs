@@ -55,14 +55,40 @@ fn opts(model: Option<&str>, strict: bool) -> LoadOptions {
 fn registry_lists_the_three_networks() {
     assert_eq!(
         ModelKind::names(),
-        ["great-igev", "great-raft", "great-selective"]
+        [
+            "great-igev",
+            "great-raft",
+            "great-selective",
+            "raft-stereo",
+            "raft-stereo-realtime",
+            "raft-stereo-rvc"
+        ]
     );
     for n in NETWORKS {
         let k = kind(n.name);
         assert_eq!(k.name(), n.name);
         assert_eq!(k.to_string(), n.name);
-        assert!(n.official.starts_with("models/great_stereo/great_"));
+        if n.repo == "JarvisLee0423/GREAT-Stereo" {
+            assert!(n.official.starts_with("models/great_stereo/great_"));
+        }
     }
+    for name in ["raft-stereo", "raft-stereo-realtime", "raft-stereo-rvc"] {
+        let n = kind(name).network();
+        assert_eq!(
+            (n.repo, n.official),
+            ("princeton-vl/RAFT-Stereo", "core/raft_stereo.py")
+        );
+    }
+    assert_eq!(kind("raft-stereo").network().default_iters, 32);
+    assert_eq!(kind("raft-stereo-realtime").network().default_iters, 7);
+    assert_eq!(
+        kind("raft-stereo-realtime").network().checkpoints,
+        ["raftstereo-realtime.pth"]
+    );
+    assert_eq!(
+        kind("raft-stereo-rvc").network().variant_of,
+        Some("raft-stereo")
+    );
     assert_eq!(ModelKind::from_name("GREAT_RAFT"), Some(kind("great-raft")));
     assert_eq!(ModelKind::from_name("raft"), None);
     assert_eq!(ModelKind::default(), kind("great-igev"));
@@ -76,6 +102,14 @@ fn embedded_key_lists_are_the_official_ones() {
         ("great-igev", "great_igev.txt", 1263, 14_436_744u64),
         ("great-raft", "great_raft.txt", 443, 12_397_970),
         ("great-selective", "great_selective.txt", 1278, 14_979_562),
+        ("raft-stereo", "raft_stereo.txt", 337, 11_116_176),
+        (
+            "raft-stereo-realtime",
+            "raft_stereo_realtime.txt",
+            309,
+            9_865_568,
+        ),
+        ("raft-stereo-rvc", "raft_stereo_rvc.txt", 152, 11_108_688),
     ] {
         let text = kind(name).key_list();
         let mirror = std::fs::read_to_string(testdata("keys").join(file)).unwrap();
@@ -133,11 +167,19 @@ fn norm3_alias_both_ways() {
 /// the `norm3` twins read through `downsample.1`, strict mode passes.
 #[test]
 fn module_prefixed_checkpoints_load_with_nothing_unused() {
-    for (name, training_only) in [
+    for (name, training_only, twins) in [
         // spx.0 (2), spx_2 (conv1, conv2), spx_4 (0.conv, 1), conv1_up.bn (4 floats)
-        ("great-igev", 10),
-        ("great-raft", 0),
-        ("great-selective", 10),
+        ("great-igev", 10, 16),
+        ("great-raft", 0, 16),
+        ("great-selective", 10, 16),
+        ("raft-stereo", 0, 16),
+        // never run with 2 GRU levels: cnet.layer5 (block 0: 3 convs, norm1, norm2, norm3 and
+        // its downsample.1 twin: 6 + 4 * 4 = 22 float keys; block 1: 2 convs, 2 norms: 12),
+        // cnet.outputs32 (2 convs: 4 keys), update_block.gru32 (3 convs: 6); so only the
+        // downsample blocks of layer2..layer4 have twins that are read (3 x 4)
+        ("raft-stereo-realtime", 22 + 12 + 4 + 6, 12),
+        // no norm keys in cnet, so no norm3 twins either
+        ("raft-stereo-rvc", 0, 0),
     ] {
         let f = TempFile::new(&format!("{name}.safetensors"));
         let list = parse_key_list(kind(name).key_list()).unwrap();
@@ -159,14 +201,19 @@ fn module_prefixed_checkpoints_load_with_nothing_unused() {
         assert!(!rep.applied.iter().any(|k| k.contains(".norm3.")), "{name}");
         // synth-v1 hashes each key, so the norm3 / downsample.1 twins differ (a real
         // checkpoint has them equal): warned about, downsample.1 is what was read.
-        assert_eq!(rep.alias_warnings.len(), 16, "{name}: {rep}");
-        assert!(rep.alias_warnings[0].contains("downsample.1"), "{name}");
+        assert_eq!(rep.alias_warnings.len(), twins, "{name}: {rep}");
+        assert!(
+            rep.alias_warnings
+                .iter()
+                .all(|w| w.contains("downsample.1")),
+            "{name}"
+        );
         let float_keys = list
             .iter()
             .filter(|(k, _, _)| !k.ends_with("num_batches_tracked"))
             .count();
         assert_eq!(
-            rep.applied.len() + rep.optional_unused.len() + 16,
+            rep.applied.len() + rep.optional_unused.len() + twins,
             float_keys,
             "{name}: every float key applied, training-only or an alias"
         );
@@ -180,6 +227,14 @@ fn another_networks_checkpoint_given_with_model_names_both() {
         ("great-raft", "great-igev"),
         ("great-igev", "great-selective"),
         ("great-selective", "great-igev"),
+        ("great-raft", "raft-stereo"),
+        ("raft-stereo", "great-raft"),
+        ("raft-stereo-realtime", "raft-stereo"),
+        ("raft-stereo", "raft-stereo-realtime"),
+        // the variant relation goes one way: an RVC checkpoint is a RAFT-Stereo one, not
+        // the other way round
+        ("raft-stereo", "raft-stereo-rvc"),
+        ("raft-stereo-rvc", "raft-stereo-realtime"),
     ] {
         let w = Weights::from_tensors(synth_map(file_model, 0));
         match load_model(w, &opts(Some(asked), false)) {
@@ -314,5 +369,72 @@ fn raft_refuses_images_32_pixels_wide() {
             "expected an input error, got {:?}",
             other.map(|o| o.disparity)
         ),
+    }
+}
+
+/// iraftstereo_rvc.pth is one of RAFT-Stereo's released checkpoints: asked for as
+/// `raft-stereo` (or told from its keys, or asked for by its own name) it loads as the RVC
+/// network (InstanceNorm context network; RAFT-Stereo's BatchNorm build would miss every
+/// cnet norm key), with nothing unused under strict, and gives the RVC network's output.
+#[test]
+fn rvc_checkpoint_loads_when_raft_stereo_is_asked_for() {
+    let f = TempFile::new("rvc.safetensors");
+    let list = parse_key_list(kind("raft-stereo-rvc").key_list()).unwrap();
+    write_synth_file(&list, 0, "module.", &f.0).unwrap();
+    let img = Tensor::from_fn(&[1, 3, 32, 64], |i| ((i * 37) % 251) as f32);
+    let mut outs = Vec::new();
+    for asked in [Some("raft-stereo"), None, Some("raft-stereo-rvc")] {
+        let w = Weights::from_file(&f.0).unwrap();
+        let loaded = load_model(w, &opts(asked, true)).unwrap_or_else(|e| panic!("{asked:?}: {e}"));
+        assert_eq!(loaded.kind, kind("raft-stereo-rvc"), "{asked:?}");
+        assert!(loaded.report.unused.is_empty(), "{asked:?}");
+        let out = loaded
+            .model
+            .infer(&img, &img, 1, &mut great_model::Trace::off())
+            .unwrap();
+        outs.push(out.disparity.data().to_vec());
+    }
+    assert!(outs.iter().all(|o| o == &outs[0]));
+    let direct = great_model::load_synth(0, &opts(Some("raft-stereo-rvc"), true))
+        .unwrap()
+        .model
+        .infer(&img, &img, 1, &mut great_model::Trace::off())
+        .unwrap();
+    assert_eq!(direct.disparity.data(), &outs[0][..]);
+}
+
+/// At 1/8 resolution the realtime model's pyramid needs a padded width of 128 (96 -> 12
+/// columns: 6, 3, 1 and then none); RAFT-Stereo at 1/4 needs 64, as GREAT-RAFT. Each refuses
+/// narrower pairs by name, before any compute, and runs the narrowest accepted one.
+#[test]
+fn raft_stereo_refuses_narrow_images() {
+    for (model, title, narrowest_bad, widest_refused) in [
+        ("raft-stereo", "RAFT-Stereo", 32, 32),
+        ("raft-stereo-rvc", "RAFT-Stereo RVC", 32, 32),
+        ("raft-stereo-realtime", "RAFT-Stereo realtime", 96, 96),
+    ] {
+        let net = great_model::load_synth(0, &opts(Some(model), false))
+            .unwrap()
+            .model;
+        let bad = Tensor::from_fn(&[1, 3, 40, narrowest_bad], |i| (i % 251) as f32);
+        match net.infer(&bad, &bad, 1, &mut great_model::Trace::off()) {
+            Err(ModelError::Input(m)) => assert!(
+                m.starts_with(title) && m.contains(&format!("wider than {widest_refused}")),
+                "{m}"
+            ),
+            other => panic!(
+                "{model}: expected an input error, got {:?}",
+                other.map(|o| o.disparity)
+            ),
+        }
+        let good = Tensor::from_fn(&[1, 3, 20, widest_refused + 1], |i| (i % 251) as f32);
+        let out = net
+            .infer(&good, &good, 1, &mut great_model::Trace::off())
+            .unwrap();
+        assert_eq!(out.disparity.shape(), &[1, 1, 20, widest_refused + 1]);
+        assert!(
+            out.disparity.data().iter().all(|v| v.is_finite()),
+            "{model}"
+        );
     }
 }

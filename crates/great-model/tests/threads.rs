@@ -1,6 +1,7 @@
 //! Reference README fact 13: the forward is bit-reproducible at any thread count. Each
-//! network runs the same padded pair (27x61 -> 32x64, 2 iterations) in rayon pools of 1, 2
-//! and 3 threads; disparity and low-resolution output must be bit-identical.
+//! network runs the same padded pair (27x61 -> 32x64, 2 iterations; RAFT-Stereo realtime,
+//! which needs a padded width of 128, 27x101 -> 32x128) in rayon pools of 1, 2 and 3
+//! threads; disparity and low-resolution output must be bit-identical.
 mod common;
 
 use great_model::Trace;
@@ -12,9 +13,13 @@ fn crop(t: &Tensor, h: usize, w: usize) -> Tensor {
 }
 
 fn run_threads(model: &str) {
+    run_threads_on(model, 27, 61)
+}
+
+fn run_threads_on(model: &str, h: usize, w: usize) {
     let dir = testdata("official/e2e");
-    let left = crop(&common::load_rgb(&dir.join("left.png")), 27, 61);
-    let right = crop(&common::load_rgb(&dir.join("right.png")), 27, 61);
+    let left = crop(&common::load_rgb(&dir.join("left.png")), h, w);
+    let right = crop(&common::load_rgb(&dir.join("right.png")), h, w);
     let net = common::synth_model(model, 0, 192);
     let outs: Vec<(Vec<u32>, Vec<u32>)> = [1, 2, 3]
         .iter()
@@ -30,7 +35,7 @@ fn run_threads(model: &str) {
             (bits(&out.disparity), bits(&out.low_res))
         })
         .collect();
-    assert_eq!(outs[0].0.len(), 27 * 61, "{model}: output size");
+    assert_eq!(outs[0].0.len(), h * w, "{model}: output size");
     for (i, o) in outs.iter().enumerate().skip(1) {
         assert!(
             o.0 == outs[0].0,
@@ -58,4 +63,14 @@ fn great_raft_is_bit_identical_for_1_2_3_threads() {
 #[test]
 fn great_selective_is_bit_identical_for_1_2_3_threads() {
     run_threads("great-selective");
+}
+
+#[test]
+fn raft_stereo_is_bit_identical_for_1_2_3_threads() {
+    run_threads("raft-stereo");
+}
+
+#[test]
+fn raft_stereo_realtime_is_bit_identical_for_1_2_3_threads() {
+    run_threads_on("raft-stereo-realtime", 27, 101);
 }
