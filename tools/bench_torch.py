@@ -1,7 +1,9 @@
-"""Times our torch reference (tools/great_ref) on a 384x1248 pair, 32 iterations (`make bench`).
+"""Times our torch reference (tools/great_ref) on a 384x1248 pair, 32 iterations (`make bench`;
+the RAFT-Stereo baselines: their own default, 32 or 7 for raft_stereo_realtime).
 
-  /opt/torchenv/bin/python tools/bench_torch.py [--model great_igev|great_raft|great_selective]
-                                                [--left L --right R] [--iters 32] [--threads 2]
+  /opt/torchenv/bin/python tools/bench_torch.py [--model great_igev|great_raft|great_selective|
+                                                         raft_stereo|raft_stereo_realtime|raft_stereo_rvc]
+                                                [--left L --right R] [--iters N] [--threads 2]
                                                 [--warmup 1] [--runs 2] [--seed 0]
 
 float32, torch.set_num_threads(threads), no grad (inference mode), synth-v1 weights. The pair
@@ -32,6 +34,7 @@ from PIL import Image
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from great_ref import build_model, load_image, load_synth, run_pair  # noqa: E402
+from great_ref.raft_stereo import DEFAULT_ITERS  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 BENCH = REPO / "testdata" / "bench"
@@ -61,13 +64,16 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--left", type=Path)
     ap.add_argument("--right", type=Path)
-    ap.add_argument("--iters", type=int, default=32)
+    ap.add_argument("--iters", type=int, default=None, help="default 32 (raft_stereo_realtime: 7)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--runs", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--model", default="great_igev", help="great_igev, great_raft or great_selective")
+    ap.add_argument("--model", default="great_igev",
+                    help="great_igev, great_raft, great_selective or a RAFT-Stereo baseline (raft_stereo, ...)")
     a = ap.parse_args()
+    if a.iters is None:
+        a.iters = DEFAULT_ITERS.get(a.model, 32)
     torch.set_num_threads(a.threads)
     if a.left is None or a.right is None:
         a.left, a.right = bench_pair()

@@ -109,8 +109,10 @@ class RAFTStereo(nn.Module):
             if cfg.n_gru_layers >= 2 and cfg.slow_fast_gru:  # coarsest (if 3 levels) and middle
                 net = self.update_block(net, inp, iter_coarse=cfg.n_gru_layers == 3, iter_mid=True, iter_fine=False,
                                         update=False)
+            # as upstream's test mode: the upsampling mask only where an output is upsampled
+            upsampled = it == iters - 1 or (taps is not None and it + 1 in taps.get("upsample_at", ()))
             net, mask, delta = self.update_block(net, inp, cv, flow, iter_coarse=cfg.n_gru_layers == 3,
-                                                 iter_mid=cfg.n_gru_layers >= 2)
+                                                 iter_mid=cfg.n_gru_layers >= 2, compute_mask=upsampled)
             delta = torch.cat([delta[:, :1], torch.zeros_like(delta[:, 1:])], dim=1)  # delta_flow[:, 1] = 0
             if taps is not None:
                 taps[f"gru_iter{it}.coords1"] = coords1

@@ -214,8 +214,11 @@ class BasicRAFTMultiUpdateBlock(nn.Module):
 
     def forward(self, net: list[torch.Tensor], inp: list[list[torch.Tensor]], cv: torch.Tensor | None = None,
                 flow: torch.Tensor | None = None, iter_fine: bool = True, iter_mid: bool = True,
-                iter_coarse: bool | None = None, update: bool = True):
-        """# Shapes
+                iter_coarse: bool | None = None, update: bool = True, compute_mask: bool = True):
+        """`compute_mask=False` returns None for the mask (RAFT-Stereo's test mode computes it
+        in the last iteration only).
+
+        # Shapes
         net [[B,128,h,w], [B,128,h/2,w/2](, [B,128,h/4,w/4])], inp: per level (cz, cr, cq) of those
         shapes, cv [B,36,h,w], flow [B,2,h,w] -> (net, mask [B,9*f*f,h,w] (already * 0.25),
         delta_flow [B,2,h,w]); with update=False -> net
@@ -236,7 +239,8 @@ class BasicRAFTMultiUpdateBlock(nn.Module):
             net[0] = fine(net[0], *inp[0], motion, interp(net[1], net[0]))
         if not update:
             return net
-        return net, 0.25 * self.mask(net[0]), self.flow_head(net[0])
+        delta = self.flow_head(net[0])
+        return net, (0.25 * self.mask(net[0]) if compute_mask else None), delta
 
 
 class SelectiveMotionEncoder(BasicMotionEncoder):

@@ -121,9 +121,9 @@ impl SharedBackboneHead {
 /// Where the matching features come from.
 enum MatchFeatures {
     /// `fnet = BasicEncoder(256, "instance", n_downsample)`.
-    Fnet(BasicEncoder),
+    Fnet(Box<BasicEncoder>),
     /// `conv2` on the context network's trunk (`shared_backbone`).
-    Shared(SharedBackboneHead),
+    Shared(Box<SharedBackboneHead>),
 }
 
 /// RAFT-Stereo with its weights loaded (BatchNorm of the context network folded).
@@ -147,14 +147,14 @@ impl RaftStereo {
             ..MultiEncoderSpec::great(c)
         };
         let features = if cfg.shared_backbone {
-            MatchFeatures::Shared(SharedBackboneHead::load(&vb)?)
+            MatchFeatures::Shared(Box::new(SharedBackboneHead::load(&vb)?))
         } else {
-            MatchFeatures::Fnet(BasicEncoder::load_downsample(
+            MatchFeatures::Fnet(Box::new(BasicEncoder::load_downsample(
                 &vb.pp("fnet"),
                 256,
                 Norm::Instance,
                 cfg.n_downsample,
-            )?)
+            )?))
         };
         Ok(Self {
             cfg,

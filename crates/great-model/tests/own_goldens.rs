@@ -1,5 +1,6 @@
 //! End to end on the goldens of our own torch reference (testdata/igev, testdata/raft,
-//! testdata/selective, written by tools/gen_model_goldens.py): sizes that need padding,
+//! testdata/selective, testdata/raft_stereo{,_realtime,_rvc}, written by
+//! tools/gen_model_goldens.py): sizes that need padding,
 //! several seeds, 1 / 2 / 4 / 32 iterations, other max_disp, each case under the same
 //! acceptance rule as the official ones.
 mod common;
@@ -14,6 +15,9 @@ fn case(model: &str, pair: &str, seed: u64, iters: usize, max_disp: usize) {
         "great-igev" => "igev",
         "great-raft" => "raft",
         "great-selective" => "selective",
+        "raft-stereo" => "raft_stereo",
+        "raft-stereo-realtime" => "raft_stereo_realtime",
+        "raft-stereo-rvc" => "raft_stereo_rvc",
         other => panic!("{other}: no goldens"),
     });
     let golden = load_golden(&dir.join(format!("{pair}.safetensors")));
@@ -36,7 +40,7 @@ fn case(model: &str, pair: &str, seed: u64, iters: usize, max_disp: usize) {
         common::err_stats(out.disparity.data(), truth.data()),
         common::torch_f32_error(&stats, &name),
     );
-    // IGEV / Selective: init_disp; RAFT: the final low-resolution x-flow.
+    // IGEV / Selective: init_disp; RAFT, RAFT-Stereo: the final low-resolution x-flow.
     let init = &golden[&format!("init_{tag}_f64")];
     assert_eq!(out.low_res.shape(), init.shape());
     let (_, _, init_max) = common::err_stats(out.low_res.data(), init.data());
@@ -162,7 +166,89 @@ fn selective_max_disp_768() {
     case("great-selective", "crop27x61", 5, 2, 768);
 }
 
-/// Every case of the three error_stats.json files is run by a test above.
+// ---- RAFT-Stereo ----
+
+#[test]
+fn raft_stereo_crop64x128_no_padding() {
+    case("raft-stereo", "crop64x128", 0, 4, 192);
+    case("raft-stereo", "crop64x128", 7, 1, 192);
+    case("raft-stereo", "crop64x128", 7, 2, 192);
+}
+
+#[test]
+fn raft_stereo_resize50x90_padded_odd_pyramid() {
+    // 1/4 width 24: pyramid widths 24, 12, 6, 3
+    case("raft-stereo", "resize50x90", 0, 2, 192);
+    case("raft-stereo", "resize50x90", 3, 4, 192);
+}
+
+#[test]
+fn raft_stereo_crop47x101_padded_odd() {
+    case("raft-stereo", "crop47x101", 0, 1, 192);
+    case("raft-stereo", "crop47x101", 0, 4, 192);
+    case("raft-stereo", "crop47x101", 7, 2, 192);
+}
+
+#[test]
+fn raft_stereo_32_iterations() {
+    case("raft-stereo", "crop47x101", 0, 32, 192);
+}
+
+#[test]
+fn raft_stereo_crop27x61_narrowest_pyramid() {
+    // 1/4 width 16: pyramid widths 16, 8, 4, 2
+    case("raft-stereo", "crop27x61", 0, 1, 192);
+    case("raft-stereo", "crop27x61", 3, 4, 192);
+}
+
+// ---- RAFT-Stereo realtime (1/8 resolution: padded widths of 128 and more) ----
+
+#[test]
+fn raft_stereo_realtime_crop64x128_no_padding() {
+    case("raft-stereo-realtime", "crop64x128", 0, 7, 192);
+    case("raft-stereo-realtime", "crop64x128", 7, 1, 192);
+    case("raft-stereo-realtime", "crop64x128", 7, 2, 192);
+}
+
+#[test]
+fn raft_stereo_realtime_crop47x101_padded() {
+    case("raft-stereo-realtime", "crop47x101", 0, 4, 192);
+    case("raft-stereo-realtime", "crop47x101", 3, 7, 192);
+}
+
+#[test]
+fn raft_stereo_realtime_32_iterations() {
+    case("raft-stereo-realtime", "crop47x101", 3, 32, 192);
+}
+
+#[test]
+fn raft_stereo_realtime_crop37x133_odd_pyramid() {
+    // 1/8 width 20: pyramid widths 20, 10, 5, 2
+    case("raft-stereo-realtime", "crop37x133", 0, 7, 192);
+    case("raft-stereo-realtime", "crop37x133", 5, 3, 192);
+}
+
+// ---- RAFT-Stereo RVC (InstanceNorm context network) ----
+
+#[test]
+fn raft_stereo_rvc_crop64x128_no_padding() {
+    case("raft-stereo-rvc", "crop64x128", 0, 4, 192);
+    case("raft-stereo-rvc", "crop64x128", 7, 2, 192);
+}
+
+#[test]
+fn raft_stereo_rvc_padded() {
+    case("raft-stereo-rvc", "resize50x90", 0, 2, 192);
+    case("raft-stereo-rvc", "crop47x101", 0, 1, 192);
+    case("raft-stereo-rvc", "crop27x61", 3, 4, 192);
+}
+
+#[test]
+fn raft_stereo_rvc_32_iterations() {
+    case("raft-stereo-rvc", "crop47x101", 0, 32, 192);
+}
+
+/// Every case of the error_stats.json files is run by a test above.
 #[test]
 fn every_golden_case_is_tested() {
     let src = include_str!("own_goldens.rs");
@@ -170,6 +256,9 @@ fn every_golden_case_is_tested() {
         ("great_igev", "igev"),
         ("great_raft", "raft"),
         ("great_selective", "selective"),
+        ("raft_stereo", "raft_stereo"),
+        ("raft_stereo_realtime", "raft_stereo_realtime"),
+        ("raft_stereo_rvc", "raft_stereo_rvc"),
     ] {
         let stats = common::read_json(&testdata(dir).join("error_stats.json"));
         for name in stats.as_object().unwrap().keys() {
