@@ -38,7 +38,7 @@ from pathlib import Path
 from PIL import Image
 
 ROOT = Path(__file__).resolve().parent.parent
-MODELS = "great-igev,great-raft,great-selective"
+MODELS = "great-igev,great-raft,great-selective"  # --models also takes raft-stereo, raft-stereo-realtime (--iters 7), ...
 SCALING_SIZES = ((256, 512), (544, 960))  # besides the main size
 ONNX_INSTALL = f"{sys.executable} -m pip install onnxruntime onnx"
 
@@ -227,7 +227,7 @@ def main() -> None:
                f"at the start, {' '.join(load)} at the end; pair {a.left} {a.right} at {h}x{w}; {a.iters} iterations; "
                f"{a.threads} threads; median of {a.repeat} alternating runs per side")
     print(machine)
-    print(f"{'':16}{'':14}{'inference s':>12}{'process s':>11}{'peak MiB':>10}")
+    print(f"{'':22}{'':14}{'inference s':>12}{'process s':>11}{'peak MiB':>10}")
     names = {"ours": "great-infer", "torch": "torch ref", "onnx": "onnxruntime"}
     for model in models:
         sides = results[model]
@@ -236,14 +236,14 @@ def main() -> None:
             s = sides[key]
             if key == "onnx" and not s.wall:
                 if use_onnx:
-                    print(f"{'':16}{names[key]:14}skipped ({onnx_notes.get(model, '?')})")
+                    print(f"{'':22}{names[key]:14}skipped ({onnx_notes.get(model, '?')})")
                 continue
-            print(f"{model if key == 'ours' else '':16}{names[key]:14}{fmt(s.med('inf')):>12}"
+            print(f"{model if key == 'ours' else '':22}{names[key]:14}{fmt(s.med('inf')):>12}"
                   f"{fmt(s.med('wall')):>11}{fmt(s.med('rss'), '.0f'):>10}")
         for key in ("torch", "onnx"):
             s = sides[key]
             if s.wall:
-                print(f"{'':16}ratio {key}/ours: inference {s.med('inf') / o.med('inf'):.2f}x, "
+                print(f"{'':22}ratio {key}/ours: inference {s.med('inf') / o.med('inf'):.2f}x, "
                       f"process {s.med('wall') / o.med('wall'):.2f}x, memory {s.med('rss') / o.med('rss'):.2f}x")
 
     if a.scaling:

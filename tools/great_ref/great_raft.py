@@ -14,11 +14,10 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
-from .cost_volumes import CostVolumeSampler
 from .feature_extractors import AdaptiveGlobalRefiner, BasicEncoder, MultiBasicEncoder
 from .positions import PositionalEmbeddingCosine2D
+from .raft_stereo import coords_grid, raft_iterations, upsample_flow  # noqa: F401  (re-exported)
 from .transformers import TransformerFeatureRefiner
 from .updaters import BasicRAFTMultiUpdateBlock
 
@@ -32,28 +31,6 @@ class RAFTConfig:
     channels: tuple = (128, 128, 128)
     cv_radius: int = 4
     cv_levels: int = 4
-
-
-def coords_grid(b: int, h: int, w: int, dtype, device) -> torch.Tensor:
-    """[B, 2, H, W] with channel 0 = x (column index), channel 1 = y (row index)."""
-    ys, xs = torch.meshgrid(torch.arange(h, dtype=dtype, device=device),
-                            torch.arange(w, dtype=dtype, device=device), indexing="ij")
-    return torch.stack([xs, ys], dim=0)[None].repeat(b, 1, 1, 1)
-
-
-def upsample_flow(flow: torch.Tensor, mask: torch.Tensor, factor: int = 4) -> torch.Tensor:
-    """RAFT convex upsampling: full-resolution pixel (f*y + i, f*x + j) is the softmax(over 9)-
-    weighted sum of the 3x3 (zero padded) neighbourhood of factor * flow at (y, x); mask channel
-    k * f * f + i * f + j holds the logit of tap k (row-major 3x3) for sub-pixel (i, j).
-
-    # Shapes
-    flow [B, D, h, w], mask [B, 9 * f * f, h, w] -> [B, D, f*h, f*w]
-    """
-    b, d, h, w = flow.shape
-    m = torch.softmax(mask.view(b, 1, 9, factor, factor, h, w), dim=2)
-    taps = F.unfold(factor * flow, [3, 3], padding=1).view(b, d, 9, 1, 1, h, w)
-    up = (m * taps).sum(dim=2)  # [B, D, f, f, h, w]
-    return up.permute(0, 1, 4, 2, 5, 3).reshape(b, d, factor * h, factor * w)
 
 
 class GREATStereo(nn.Module):
@@ -99,30 +76,6 @@ class GREATStereo(nn.Module):
         inp = [list(conv(torch.relu(x[1])).split(conv.out_channels // 3, dim=1))
                for x, conv in zip(cnet, self.context_zqr_convs)]
 
-        corr = CostVolumeSampler(ml, mr, num_levels=self.cfg.cv_levels, radius=self.cfg.cv_radius)
-        b, _, h, w = net[0].shape
-        coords0 = coords_grid(b, h, w, ml.dtype, ml.device)
-        coords1 = coords0.clone()
-        if taps is not None:
-            taps["cv.cost_volume_pyramid"] = list(corr.cost_volume_pyramid)
-        for it in range(iters):
-            cv = corr(coords1)
-            flow = coords1 - coords0
-            net, mask, delta = self.update_block(net, inp, cv, flow)
-            delta = torch.cat([delta[:, :1], torch.zeros_like(delta[:, 1:])], dim=1)  # delta_flow[:, 1] = 0
-            if taps is not None:
-                taps[f"gru_iter{it}.coords1"] = coords1
-                taps[f"gru_iter{it}.geo_feat"] = cv
-                taps[f"gru_iter{it}.flow_in"] = flow
-            coords1 = coords1 + delta
-            if taps is not None:
-                taps[f"gru_iter{it}.flow_out_lowres"] = coords1 - coords0
-            if taps is not None and it + 1 < iters and it + 1 in taps.get("upsample_at", ()):
-                # what a test-mode run with iters = it + 1 returns (same operations, same order)
-                up = upsample_flow(coords1 - coords0, mask, 2 ** self.cfg.n_downsample)
-                taps[f"snapshot_it{it + 1}"] = ((coords1 - coords0)[:, :1], -up[:, :1])
-        flow_up = upsample_flow(coords1 - coords0, mask, 2 ** self.cfg.n_downsample)
-        disp_up = -flow_up[:, :1]
-        if taps is not None:
-            taps[f"gru_iter{iters - 1}.disp_up"] = disp_up
-        return (coords1 - coords0)[:, :1], disp_up
+        # GREAT's update block computes the upsampling mask in every iteration (only the last is used)
+        return raft_iterations(self.update_block, ml, mr, net, inp, iters, self.cfg.cv_levels, self.cfg.cv_radius,
+                               2 ** self.cfg.n_downsample, mask_every_iteration=True, taps=taps)

@@ -11,8 +11,11 @@ baseline GREAT-RAFT extends; three official settings (PRESETS):
 
 Blocks are GREAT-RAFT's (tools/great_ref): the same encoders, ConvGRUs, motion encoder, lookup
 and convex upsampling, with RAFT-Stereo's module names (cnet heads outputs08/16/32, GRUs
-gru08/16/32). forward() follows the official forward step by step (same operations, same order);
-returns (coords1 - coords0)[:, :1] at 1/2^n_downsample and -flow_up[:, :1], as GREAT-RAFT's.
+gru08/16/32), and the loop (raft_iterations) is GREAT-RAFT's as well. forward() follows the
+official forward step by step (same operations, same order; the all-pairs volume by matmul where
+upstream has einsum, the convex upsampling's 3x3 taps by F.unfold where upstream stacks nine
+slices: the same values, timed alike); returns (coords1 - coords0)[:, :1] at 1/2^n_downsample
+and -flow_up[:, :1], as GREAT-RAFT's.
 """
 from __future__ import annotations
 
@@ -20,10 +23,10 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from .cost_volumes import CostVolumeSampler
 from .feature_extractors import BasicEncoder, MultiBasicEncoder, ResidualBlock
-from .great_raft import coords_grid, upsample_flow
 from .updaters import BasicRAFTMultiUpdateBlock
 
 
@@ -48,6 +51,78 @@ PRESETS = {
 }
 # Iterations of the upstream scripts (README / evaluate_stereo.py --valid_iters).
 DEFAULT_ITERS = {"raft_stereo": 32, "raft_stereo_realtime": 7, "raft_stereo_rvc": 32}
+
+
+def coords_grid(b: int, h: int, w: int, dtype, device) -> torch.Tensor:
+    """[B, 2, H, W] with channel 0 = x (column index), channel 1 = y (row index)."""
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=dtype, device=device),
+                            torch.arange(w, dtype=dtype, device=device), indexing="ij")
+    return torch.stack([xs, ys], dim=0)[None].repeat(b, 1, 1, 1)
+
+
+def upsample_flow(flow: torch.Tensor, mask: torch.Tensor, factor: int = 4) -> torch.Tensor:
+    """RAFT convex upsampling: full-resolution pixel (f*y + i, f*x + j) is the softmax(over 9)-
+    weighted sum of the 3x3 (zero padded) neighbourhood of factor * flow at (y, x); mask channel
+    k * f * f + i * f + j holds the logit of tap k (row-major 3x3) for sub-pixel (i, j).
+
+    # Shapes
+    flow [B, D, h, w], mask [B, 9 * f * f, h, w] -> [B, D, f*h, f*w]
+    """
+    b, d, h, w = flow.shape
+    m = torch.softmax(mask.view(b, 1, 9, factor, factor, h, w), dim=2)
+    taps = F.unfold(factor * flow, [3, 3], padding=1).view(b, d, 9, 1, 1, h, w)
+    up = (m * taps).sum(dim=2)  # [B, D, f, f, h, w]
+    return up.permute(0, 1, 4, 2, 5, 3).reshape(b, d, factor * h, factor * w)
+
+
+def raft_iterations(update_block: BasicRAFTMultiUpdateBlock, fmap1: torch.Tensor, fmap2: torch.Tensor, net: list,
+                    inp: list, iters: int, corr_levels: int, corr_radius: int, factor: int, slow_fast: bool = False,
+                    mask_every_iteration: bool = False, taps: dict | None = None):
+    """The iterations of RAFT-Stereo's forward, which GREAT-RAFT runs too: the all-pairs
+    correlation pyramid, coords0 / coords1, per iteration a lookup, the slow-fast GRU passes
+    (slow_fast_gru), the update, delta_flow[:, 1] = 0; the convex upsampling of the last flow.
+    The upsampling mask is computed where an output is upsampled (RAFT-Stereo's test mode) or in
+    every iteration (`mask_every_iteration`, GREAT-RAFT's update block). `taps` as in the
+    models' forward (gru_iter{k}.* and snapshot_it{n} for n in taps["upsample_at"]).
+
+    # Shapes
+    fmap1, fmap2 [B, C, h, w], net / inp per GRU level (finest first) ->
+    (flow_x [B, 1, h, w], disp_up [B, 1, factor*h, factor*w])
+    """
+    corr = CostVolumeSampler(fmap1, fmap2, num_levels=corr_levels, radius=corr_radius)
+    b, _, h, w = net[0].shape
+    coords0 = coords_grid(b, h, w, fmap1.dtype, fmap1.device)
+    coords1 = coords0.clone()
+    levels = update_block.n_gru_layers
+    if taps is not None:
+        taps["cv.cost_volume_pyramid"] = list(corr.cost_volume_pyramid)
+    for it in range(iters):
+        cv = corr(coords1)
+        flow = coords1 - coords0
+        if slow_fast and levels == 3:  # the coarsest GRU alone
+            net = update_block(net, inp, iter_coarse=True, iter_mid=False, iter_fine=False, update=False)
+        if slow_fast and levels >= 2:  # coarsest (if 3 levels) and middle
+            net = update_block(net, inp, iter_coarse=levels == 3, iter_mid=True, iter_fine=False, update=False)
+        upsampled = mask_every_iteration or it == iters - 1 or (taps is not None and it + 1 in taps.get("upsample_at", ()))
+        net, mask, delta = update_block(net, inp, cv, flow, iter_coarse=levels == 3, iter_mid=levels >= 2,
+                                        compute_mask=upsampled)
+        delta = torch.cat([delta[:, :1], torch.zeros_like(delta[:, 1:])], dim=1)  # delta_flow[:, 1] = 0
+        if taps is not None:
+            taps[f"gru_iter{it}.coords1"] = coords1
+            taps[f"gru_iter{it}.geo_feat"] = cv
+            taps[f"gru_iter{it}.flow_in"] = flow
+        coords1 = coords1 + delta
+        if taps is not None:
+            taps[f"gru_iter{it}.flow_out_lowres"] = coords1 - coords0
+        if taps is not None and it + 1 < iters and it + 1 in taps.get("upsample_at", ()):
+            # what a test-mode run with iters = it + 1 returns (same operations, same order)
+            up = upsample_flow(coords1 - coords0, mask, factor)
+            taps[f"snapshot_it{it + 1}"] = ((coords1 - coords0)[:, :1], -up[:, :1])
+    flow_up = upsample_flow(coords1 - coords0, mask, factor)
+    disp_up = -flow_up[:, :1]
+    if taps is not None:
+        taps[f"gru_iter{iters - 1}.disp_up"] = disp_up
+    return (coords1 - coords0)[:, :1], disp_up
 
 
 class RAFTStereo(nn.Module):
@@ -93,46 +168,13 @@ class RAFTStereo(nn.Module):
                for x, conv in zip(cnet_list, self.context_zqr_convs)]
         if taps is not None:
             taps["fmap1"], taps["fmap2"] = fmap1, fmap2
-
-        corr = CostVolumeSampler(fmap1, fmap2, num_levels=cfg.corr_levels, radius=cfg.corr_radius)
-        b, _, h, w = net[0].shape
-        coords0 = coords_grid(b, h, w, fmap1.dtype, fmap1.device)
-        coords1 = coords0.clone()
-        factor = 2 ** cfg.n_downsample
-        if taps is not None:
-            taps["cv.cost_volume_pyramid"] = list(corr.cost_volume_pyramid)
-        for it in range(iters):
-            cv = corr(coords1)
-            flow = coords1 - coords0
-            if cfg.n_gru_layers == 3 and cfg.slow_fast_gru:  # the coarsest GRU alone
-                net = self.update_block(net, inp, iter_coarse=True, iter_mid=False, iter_fine=False, update=False)
-            if cfg.n_gru_layers >= 2 and cfg.slow_fast_gru:  # coarsest (if 3 levels) and middle
-                net = self.update_block(net, inp, iter_coarse=cfg.n_gru_layers == 3, iter_mid=True, iter_fine=False,
-                                        update=False)
-            # as upstream's test mode: the upsampling mask only where an output is upsampled
-            upsampled = it == iters - 1 or (taps is not None and it + 1 in taps.get("upsample_at", ()))
-            net, mask, delta = self.update_block(net, inp, cv, flow, iter_coarse=cfg.n_gru_layers == 3,
-                                                 iter_mid=cfg.n_gru_layers >= 2, compute_mask=upsampled)
-            delta = torch.cat([delta[:, :1], torch.zeros_like(delta[:, 1:])], dim=1)  # delta_flow[:, 1] = 0
-            if taps is not None:
-                taps[f"gru_iter{it}.coords1"] = coords1
-                taps[f"gru_iter{it}.geo_feat"] = cv
-                taps[f"gru_iter{it}.flow_in"] = flow
-            coords1 = coords1 + delta
-            if taps is not None:
-                taps[f"gru_iter{it}.flow_out_lowres"] = coords1 - coords0
-            if taps is not None and it + 1 < iters and it + 1 in taps.get("upsample_at", ()):
-                up = upsample_flow(coords1 - coords0, mask, factor)
-                taps[f"snapshot_it{it + 1}"] = ((coords1 - coords0)[:, :1], -up[:, :1])
-        flow_up = upsample_flow(coords1 - coords0, mask, factor)
-        disp_up = -flow_up[:, :1]
-        if taps is not None:
-            taps[f"gru_iter{iters - 1}.disp_up"] = disp_up
-        return (coords1 - coords0)[:, :1], disp_up
+        return raft_iterations(self.update_block, fmap1, fmap2, net, inp, iters, cfg.corr_levels, cfg.corr_radius,
+                               2 ** cfg.n_downsample, slow_fast=cfg.slow_fast_gru, taps=taps)
 
 
 def build(name: str) -> RAFTStereo:
     return RAFTStereo(name, PRESETS[name])
 
 
-__all__ = ["DEFAULT_ITERS", "PRESETS", "RAFTStereo", "RAFTStereoConfig", "build"]
+__all__ = ["DEFAULT_ITERS", "PRESETS", "RAFTStereo", "RAFTStereoConfig", "build", "coords_grid", "raft_iterations",
+           "upsample_flow"]

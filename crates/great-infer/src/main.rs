@@ -63,10 +63,15 @@ struct ConvertArgs {
     strip_module: bool,
 }
 
+/// `--model` takes the registry's names (every network great-model lists).
+fn model_names() -> clap::builder::PossibleValuesParser {
+    clap::builder::PossibleValuesParser::new(ModelKind::names())
+}
+
 #[derive(Args, Clone)]
 struct ModelArgs {
     /// Network; inferred from the checkpoint's keys when left out.
-    #[arg(long, value_parser = ["great-igev", "great-raft", "great-selective"])]
+    #[arg(long, value_parser = model_names())]
     model: Option<String>,
     /// Weights: the authors' PyTorch .pth checkpoint (read directly, no code run), a
     /// safetensors file, or `synth:SEED` for synth-v1 synthetic weights (pipeline check
@@ -250,7 +255,7 @@ struct EvalArgs {
 #[derive(Args)]
 struct SynthArgs {
     /// Which official key list to fill.
-    #[arg(long, default_value = "great-igev", value_parser = ["great-igev", "great-raft", "great-selective"])]
+    #[arg(long, default_value = "great-igev", value_parser = model_names())]
     model: String,
     /// Any other key list instead (`key<TAB>[shape]<TAB>dtype` per line, like
     /// testdata/keys/*.txt).
