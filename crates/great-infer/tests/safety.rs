@@ -474,6 +474,19 @@ fn a_pair_larger_than_the_memory_allowed_is_refused_with_the_estimate() {
     );
 }
 
+/// (measured, estimated) MiB of `--timings`' "peak memory" line.
+fn peak_and_estimate(stderr: &str) -> (f64, f64) {
+    let line = stderr
+        .lines()
+        .find(|l| l.contains("peak memory"))
+        .unwrap_or_else(|| panic!("no peak memory line:\n{stderr}"));
+    let nums: Vec<f64> = line
+        .split(|c: char| !(c.is_ascii_digit() || c == '.'))
+        .filter_map(|t| t.parse().ok())
+        .collect();
+    (nums[0], nums[1])
+}
+
 /// The estimate against the measured peak (VmHWM) at a few sizes and maximum disparities,
 /// within 20%.
 #[test]
@@ -495,19 +508,39 @@ fn the_memory_estimate_is_within_20_percent_of_the_peak() {
             &dir.join("o.pfm"),
             &["--timings", "--max-disp", &md],
         ));
-        let line = err
-            .lines()
-            .find(|l| l.contains("peak memory"))
-            .unwrap_or_else(|| panic!("no peak memory line:\n{err}"));
-        let nums: Vec<f64> = line
-            .split(|c: char| !(c.is_ascii_digit() || c == '.'))
-            .filter_map(|t| t.parse().ok())
-            .collect();
-        let (peak, est) = (nums[0], nums[1]);
+        let (peak, est) = peak_and_estimate(&err);
         let ratio = est / peak;
         assert!(
             (0.8..=1.2).contains(&ratio),
             "{w}x{h} max_disp {max_disp}: estimated {est} MiB, measured {peak} MiB (ratio {ratio:.2})"
+        );
+    }
+}
+
+/// The same for the RAFT-Stereo baselines (their own fits), at sizes each accepts.
+#[test]
+fn the_baselines_memory_estimates_are_within_20_percent_of_the_peak() {
+    let dir = scratch("memory-estimate-baselines");
+    for (model, h, w) in [
+        ("raft-stereo", 64, 128),
+        ("raft-stereo", 160, 320),
+        ("raft-stereo-realtime", 64, 128),
+        ("raft-stereo-realtime", 160, 320),
+    ] {
+        let (l, r) = (dir.join("l.png"), dir.join("r.png"));
+        write_png(&l, w, h);
+        write_png(&r, w, h);
+        let err = assert_ok(&run_small(
+            &l,
+            &r,
+            &dir.join("o.pfm"),
+            &["--timings", "--model", model],
+        ));
+        let (peak, est) = peak_and_estimate(&err);
+        let ratio = est / peak;
+        assert!(
+            (0.8..=1.2).contains(&ratio),
+            "{model} {w}x{h}: estimated {est} MiB, measured {peak} MiB (ratio {ratio:.2})"
         );
     }
 }

@@ -48,10 +48,26 @@ impl MemoryModel {
 }
 
 impl MemoryModel {
-    /// RAFT-Stereo (and its RVC model): placeholder until measured.
-    pub const RAFT_STEREO_FIT: MemoryModel = MemoryModel::RAFT_FIT;
-    /// RAFT-Stereo realtime: placeholder until measured.
-    pub const RAFT_STEREO_REALTIME_FIT: MemoryModel = MemoryModel::RAFT_FIT;
+    /// RAFT-Stereo (and its RVC model: 862.5 against 860.2 MiB at 384x1248): least squares
+    /// (relative error) of its peak (`--timings`, 1 iteration, 2 threads, AMD EPYC) at 64x128
+    /// (217.2 MiB), 128x256 (241.9), 192x624 (371.3), 384x1248 (860.2), 512x1536 (1292.2) and
+    /// 768x1024 (1288.2): each estimate within -2% .. +2%; 32 iterations peak alike
+    /// (860.0-860.6 at 384x1248). The peak is in the full-resolution feature network, as
+    /// GREAT-RAFT's.
+    pub const RAFT_STEREO_FIT: MemoryModel = MemoryModel {
+        fixed: 212e6,
+        per_pixel: 1446.0,
+        per_pixel_disparity: 0.0,
+    };
+
+    /// RAFT-Stereo realtime (a 1/2-resolution trunk, the loop at 1/8): the same fit of
+    /// 167.2 / 167.9 / 200.0 / 343.3 / 519.7 / 524.6 MiB at the six sizes: estimates within
+    /// -5% .. +7% (the fixed part dominates below 128x256); 7 iterations peak alike.
+    pub const RAFT_STEREO_REALTIME_FIT: MemoryModel = MemoryModel {
+        fixed: 162e6,
+        per_pixel: 462.0,
+        per_pixel_disparity: 0.0,
+    };
 }
 
 fn memory_model(kind: ModelKind) -> MemoryModel {
