@@ -42,6 +42,12 @@ impl ZqrContext {
     /// From the model root, `cnet` built as `spec` says, one `context_zqr_convs` conv per
     /// level.
     pub fn load_spec(root: &WeightPath<'_>, spec: &MultiEncoderSpec) -> Result<Self> {
+        if spec.heads != 2 {
+            return Err(ModelError::Input(format!(
+                "the context network needs 2 heads per level (hidden, context), not {}",
+                spec.heads
+            )));
+        }
         let c = spec.channels;
         Ok(Self {
             cnet: MultiBasicEncoder::load_spec(&root.pp("cnet"), spec)?,

@@ -71,7 +71,10 @@ impl RaftLoop {
                 trace.put(format!("cv.cost_volume_pyramid.{i}"), t);
             }
         }
-        let (_, _, h, w) = net[0].dims4("RaftLoop")?;
+        let (_, _, h, w) = net
+            .first()
+            .ok_or_else(|| ModelError::Input("RaftLoop: no hidden states".into()))?
+            .dims4("RaftLoop")?;
         // coords0 / coords1 x (absolute columns); their y halves stay equal, since
         // delta_flow[:, 1] is forced to 0, so the flow's y channel is exactly 0.
         let coords0 = Tensor::from_fn(&[1, 1, h, w], |i| (i % w) as f32);
