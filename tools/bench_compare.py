@@ -235,7 +235,7 @@ def main() -> None:
                f"{a.iters or 'per model (' + ', '.join(f'{m} {iters(m)}' for m in models) + ')'}; "
                f"{a.threads} threads; median of {a.repeat} alternating runs per side")
     print(machine)
-    print(f"{'':16}{'':14}{'inference s':>12}{'process s':>11}{'peak MiB':>10}")
+    print(f"{'':22}{'':14}{'inference s':>12}{'process s':>11}{'peak MiB':>10}")
     names = {"ours": "great-infer", "torch": "torch ref", "onnx": "onnxruntime"}
     for model in models:
         sides = results[model]
@@ -244,14 +244,14 @@ def main() -> None:
             s = sides[key]
             if key == "onnx" and not s.wall:
                 if use_onnx:
-                    print(f"{'':16}{names[key]:14}skipped ({onnx_notes.get(model, '?')})")
+                    print(f"{'':22}{names[key]:14}skipped ({onnx_notes.get(model, '?')})")
                 continue
-            print(f"{model if key == 'ours' else '':16}{names[key]:14}{fmt(s.med('inf')):>12}"
+            print(f"{model if key == 'ours' else '':22}{names[key]:14}{fmt(s.med('inf')):>12}"
                   f"{fmt(s.med('wall')):>11}{fmt(s.med('rss'), '.0f'):>10}")
         for key in ("torch", "onnx"):
             s = sides[key]
             if s.wall:
-                print(f"{'':16}ratio {key}/ours: inference {s.med('inf') / o.med('inf'):.2f}x, "
+                print(f"{'':22}ratio {key}/ours: inference {s.med('inf') / o.med('inf'):.2f}x, "
                       f"process {s.med('wall') / o.med('wall'):.2f}x, memory {s.med('rss') / o.med('rss'):.2f}x")
 
     if a.scaling:

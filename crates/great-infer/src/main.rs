@@ -64,6 +64,11 @@ struct ConvertArgs {
     strip_module: bool,
 }
 
+/// `--model` takes the registry's names (every network great-model lists).
+fn model_names() -> clap::builder::PossibleValuesParser {
+    clap::builder::PossibleValuesParser::new(ModelKind::names())
+}
+
 #[derive(Args, Clone)]
 struct ModelArgs {
     /// Network; inferred from the checkpoint's keys when left out.
@@ -297,11 +302,6 @@ struct SynthArgs {
     /// Output safetensors file.
     #[arg(long, short = 'o')]
     output: PathBuf,
-}
-
-/// `--model`'s choices: every network of the registry.
-fn model_names() -> clap::builder::PossibleValuesParser {
-    clap::builder::PossibleValuesParser::new(ModelKind::names())
 }
 
 /// The official evaluators' maximum disparity.
