@@ -1,9 +1,10 @@
 """Checks tools/great_ref against the authors' own outputs (../shared/reference/golden or its
 copy testdata/official): end to end at 128x256 (4 and 32 iterations, float64 and float32) for
-GREAT-IGEV, GREAT-RAFT and GREAT-Selective, and every named intermediate of the 64x128
+GREAT-IGEV, GREAT-RAFT and GREAT-Selective (e2e/) and the baselines IGEV-Stereo and Selective-IGEV
+(baselines/, same pair and cases), and every named intermediate of the 64x128
 1-iteration float64 GREAT-IGEV case.
 
-  /opt/torchenv/bin/python tools/check_official.py [--golden DIR] [--models great_igev,great_raft,great_selective]
+  /opt/torchenv/bin/python tools/check_official.py [--golden DIR] [--models great_igev,...,selective_igev]
                                                    [--skip-e2e] [--skip-intermediates] [--skip-f32]
 
 The 4-iteration result of each dtype is a snapshot of the 32-iteration run (run_pair_multi:
@@ -52,12 +53,18 @@ def acceptance(e: dict, t: dict) -> bool:
             and e["max"] <= max(8 * t["disp_maxabs"], 1e-3))
 
 
+def case_dir(g: Path, name: str) -> Path:
+    """e2e/ for the GREAT networks, baselines/ for the baselines (the same 128x256 pair)."""
+    return g / ("e2e" if (g / "e2e" / f"{name}.safetensors").exists() else "baselines")
+
+
 def check_e2e(g: Path, rows: list, name: str = "great_igev", dtypes=(torch.float64, torch.float32)) -> bool:
     """Official e2e case of model `name`. For GREAT-RAFT `init` is the low-resolution x flow
     (coords1 - coords0 after the last iteration, minus the disparity), as in the official file."""
-    ref = load_file(str(g / "e2e" / f"{name}.safetensors"))
-    stats = json.loads((g / "e2e" / "error_stats.json").read_text())
-    left, right = load_image(g / "e2e" / "left.png"), load_image(g / "e2e" / "right.png")
+    d = case_dir(g, name)
+    ref = load_file(str(d / f"{name}.safetensors"))
+    stats = json.loads((d / "error_stats.json").read_text())
+    left, right = load_image(d / "left.png"), load_image(d / "right.png")
     ok = True
     for dtype in dtypes:
         tag = "f64" if dtype == torch.float64 else "f32"
@@ -147,8 +154,8 @@ def main() -> int:
     if not a.skip_e2e:
         dtypes = (torch.float64,) if a.skip_f32 else (torch.float64, torch.float32)
         for name in a.models.split(","):
-            if not (g / "e2e" / f"{name}.safetensors").exists():
-                print(f"  {name}: no official e2e golden in {g / 'e2e'}; FAIL")
+            if not (case_dir(g, name) / f"{name}.safetensors").exists():
+                print(f"  {name}: no official e2e golden in {g / 'e2e'} or {g / 'baselines'}; FAIL")
                 ok = False
                 continue
             ok &= check_e2e(g, rows, name, dtypes)

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from . import great_raft, great_selective
+from . import great_raft, great_selective, igev_stereo, selective_igev
 from .great_igev import Config, GREATStereo, InputPadder
 
 TOOLS = Path(__file__).resolve().parent.parent
@@ -23,7 +23,7 @@ if str(TOOLS) not in sys.path:
 import synth_v1  # noqa: E402  (tools/synth_v1.py)
 
 
-MODELS = ("great_igev", "great_raft", "great_selective")
+MODELS = ("great_igev", "great_raft", "great_selective", "igev_stereo", "selective_igev")
 
 
 def default_keys_path(name: str = "great_igev") -> Path:
@@ -41,9 +41,16 @@ def strip_module(sd: dict) -> dict:
 def build_model(name: str = "great_igev", max_disp: int = 192, dtype: torch.dtype = torch.float32) -> nn.Module:
     """The reference of model `name` (one of MODELS; "-" and "_stereo" spellings accepted) with
     the official evaluator's hyper-parameters, in eval mode and `dtype`. max_disp is a flag of
-    GREAT-IGEV and GREAT-Selective (GREAT-RAFT ignores it, as upstream)."""
-    key = name.lower().replace("-", "_").removesuffix("_stereo")
-    if key == "great_igev":
+    the IGEV family (GREAT-IGEV, GREAT-Selective and the baselines IGEV-Stereo, Selective-IGEV;
+    GREAT-RAFT ignores it, as upstream)."""
+    key = name.lower().replace("-", "_")
+    if key != "igev_stereo":  # "great_igev_stereo" -> "great_igev"; the baseline keeps its name
+        key = key.removesuffix("_stereo")
+    if key == "igev_stereo":
+        m = igev_stereo.IGEVStereo(igev_stereo.IGEVConfig(max_disp=max_disp))
+    elif key == "selective_igev":
+        m = selective_igev.SelectiveIGEV(igev_stereo.IGEVConfig(max_disp=max_disp))
+    elif key == "great_igev":
         m = GREATStereo(Config(max_disp=max_disp))
     elif key == "great_raft":
         m = great_raft.GREATStereo(great_raft.RAFTConfig(max_disp=max_disp))
