@@ -1,6 +1,7 @@
 """Writes our own end-to-end goldens and intermediates with tools/great_ref (`make golden`):
 GREAT-IGEV into testdata/igev/, GREAT-RAFT into testdata/raft/, GREAT-Selective into
-testdata/selective/.
+testdata/selective/, the baselines IGEV-Stereo and Selective-IGEV into testdata/igev_stereo/ and
+testdata/selective_igev/ (CASES_BASELINES).
 
   /opt/torchenv/bin/python tools/gen_model_goldens.py [--model great_igev|great_raft|great_selective]
                                                      [--out DIR] [--remake-images]
@@ -43,8 +44,8 @@ from PIL import Image
 from safetensors.numpy import save_file
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from great_ref import (build_model, capture_intermediates, load_image, load_synth, raft_names,  # noqa: E402
-                       run_pair_multi, selective_names)
+from great_ref import (build_model, capture_intermediates, igev_stereo_names, load_image, load_synth,  # noqa: E402
+                       raft_names, run_pair_multi, selective_igev_names, selective_names)
 from great_ref.great_igev import InputPadder  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
@@ -80,11 +81,23 @@ CASES_RAFT = [
 ]
 CASES_SELECTIVE = CASES_RAFT + [("crop27x61", 5, 2, 768)]
 
+# The baselines IGEV-Stereo and Selective-IGEV: seeds 0, 3, 5, 7, 1 / 2 / 4 / 32 iterations, every
+# pair, and max_disp 96 (D = 24: three halvings to 3) and 256 (D = 64, more than the 1/4 width).
+CASES_BASELINES = [
+    ("crop64x128", 7, 4),
+    ("resize50x90", 0, 2), ("resize50x90", 3, 4),
+    ("crop47x101", 0, 1), ("crop47x101", 0, 4), ("crop47x101", 0, 32), ("crop47x101", 7, 2),
+    ("crop27x61", 0, 1), ("crop27x61", 3, 4),
+    ("crop64x128", 3, 4, 96), ("crop47x101", 5, 2, 256),
+]
+
 MODEL_SETUP = {
     # model: (default output folder, cases, intermediates iterations)
     "great_igev": ("igev", CASES, 1),
     "great_raft": ("raft", CASES_RAFT, 2),
     "great_selective": ("selective", CASES_SELECTIVE, 2),
+    "igev_stereo": ("igev_stereo", CASES_BASELINES, 1),
+    "selective_igev": ("selective_igev", CASES_BASELINES, 1),
 }
 
 
@@ -174,6 +187,10 @@ def intermediate_names(model_name: str) -> list[str]:
         return raft_names(MODEL_SETUP[model_name][2])
     if model_name == "great_selective":
         return selective_names(MODEL_SETUP[model_name][2])
+    if model_name == "igev_stereo":
+        return igev_stereo_names(MODEL_SETUP[model_name][2])
+    if model_name == "selective_igev":
+        return selective_igev_names(MODEL_SETUP[model_name][2])
     return [ln.split("\t")[0] for ln in (OFFICIAL / "intermediates" / "INDEX.txt").read_text().splitlines()
             if ln.strip() and not ln.startswith("#")]
 
@@ -186,7 +203,8 @@ def gen_intermediates(out: Path, remake: bool, model_name: str = "great_igev") -
     model = load_synth(build_model(model_name, dtype=torch.float64), seed=0)
     got = capture_intermediates(model, load_image(lp), load_image(rp), names, iters=iters)
     stored: dict[str, np.ndarray] = {}
-    title = {"great_igev": "GREAT-IGEV", "great_raft": "GREAT-RAFT", "great_selective": "GREAT-Selective"}[model_name]
+    title = {"great_igev": "GREAT-IGEV", "great_raft": "GREAT-RAFT", "great_selective": "GREAT-Selective",
+             "igev_stereo": "IGEV-Stereo", "selective_igev": "Selective-IGEV"}[model_name]
     it_text = "1 iteration" if iters == 1 else f"{iters} iterations"
     lines = [
         f"# name<TAB>shape[<TAB>same-as NAME]. {title} intermediates of {pair}_{{left,right}}.png (padded to the",
@@ -236,7 +254,7 @@ def gen_intermediates(out: Path, remake: bool, model_name: str = "great_igev") -
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", default="great_igev", choices=sorted(MODEL_SETUP))
-    ap.add_argument("--out", type=Path, default=None, help="default testdata/<igev|raft|selective>")
+    ap.add_argument("--out", type=Path, default=None, help="default testdata/<folder of MODEL_SETUP>")
     ap.add_argument("--remake-images", action="store_true", help="re-create the PNG pairs from the official pair")
     ap.add_argument("--skip-e2e", action="store_true")
     ap.add_argument("--skip-intermediates", action="store_true")

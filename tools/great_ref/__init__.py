@@ -1,5 +1,5 @@
 """great_ref: our own PyTorch description of the three GREAT-Stereo networks (ICCV 2025):
-GREAT-IGEV, GREAT-RAFT and GREAT-Selective, keyed exactly like the official state dicts (`module.`
+GREAT-IGEV, GREAT-RAFT and GREAT-Selective, and of the baselines IGEV-Stereo and Selective-IGEV, keyed exactly like the official state dicts (`module.`
 prefix stripped), computing the official test-mode functions.
 
 Layout mirrors the official files (models/great_stereo/*.py): one class per official module,
@@ -9,8 +9,8 @@ an official or synth-v1 state dict. See docs/reference.md for the quirks reprodu
 Entry points: `build_model(name, ...)`, `load_synth`, `run_pair`, `capture_intermediates`.
 """
 from .great_igev import Config, GREATStereo, InputPadder
-from .run import (MODELS, build_model, capture_intermediates, load_image, load_synth, model_name, raft_names,
-                  run_pair, run_pair_multi, selective_names)
+from .run import (MODELS, build_model, capture_intermediates, igev_stereo_names, load_image, load_synth, model_name,
+                  raft_names, run_pair, run_pair_multi, selective_igev_names, selective_names)
 
 __all__ = ["Config", "GREATStereo", "InputPadder", "MODELS", "build_model", "load_synth", "run_pair", "run_pair_multi",
-           "capture_intermediates", "load_image", "model_name", "raft_names", "selective_names"]
+           "capture_intermediates", "igev_stereo_names", "selective_igev_names", "load_image", "model_name", "raft_names", "selective_names"]

@@ -180,6 +180,9 @@ class IGEVFront(nn.Module):
                                         num_levels=self.cfg.cv_levels, radius=self.cfg.cv_radius)
         b, _, h, w = match_left.shape
         coords = torch.arange(w, dtype=match_left.dtype, device=match_left.device).view(1, 1, w, 1).repeat(b, h, 1, 1)
+        if taps is not None:
+            taps["cv.global_volume_pyramid"] = list(sampler.global_volume_pyramid)
+            taps["cv.local_volume_pyramid"] = list(sampler.local_volume_pyramid)
         disp = init_disp
         for it in range(iters):
             geo_feat = sampler(disp, coords)

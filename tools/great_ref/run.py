@@ -248,6 +248,35 @@ def selective_names(iters: int = 2) -> list[str]:
     return n + [f"gru_iter{iters - 1}.disp_up"]
 
 
+def _igev_front_names() -> list[str]:
+    """IGEV-Stereo / Selective-IGEV up to the GRU loop, kept small (the goldens stay under
+    1.5 MB a network): the match features, the group-wise correlation volume and the init
+    probability (trunk, context network and GRUs are GREAT-IGEV's / GREAT-Selective's modules,
+    covered by their intermediates); `gwc_volume` and `prob` are taps (see IGEVFront.front)."""
+    return ["desc.left", "desc.right", "gwc_volume", "prob"]
+
+
+def _igev_loop_names(iters: int) -> list[str]:
+    n = []
+    for k in range(iters):
+        g = f"gru_iter{k}"
+        n += [f"{g}.disp_in", f"{g}.geo_feat", f"{g}.motion_features"]
+        n += [f"{g}.update_block.0.0", f"{g}.update_block.0.1", f"{g}.update_block.0.2",
+              f"{g}.update_block.1", f"{g}.update_block.2", f"{g}.disp_out_lowres"]
+    return n + [f"gru_iter{iters - 1}.disp_up"]
+
+
+def igev_stereo_names(iters: int = 2) -> list[str]:
+    """IGEV-Stereo's named intermediates (capture_generic)."""
+    return _igev_front_names() + _igev_loop_names(iters)
+
+
+def selective_igev_names(iters: int = 2) -> list[str]:
+    """Selective-IGEV's named intermediates (capture_generic)."""
+    n = _igev_front_names() + [f"cam.{i}" for i in range(3)] + [f"inp.{i}" for i in range(3)]
+    return n + [f"sam.{i}" for i in range(3)] + _igev_loop_names(iters)
+
+
 def _resolve_generic(name: str, modules: dict):
     """name -> (module path, call index, tuple index path), or None for a tap."""
     call = 0
@@ -287,7 +316,7 @@ def capture_generic(model: nn.Module, left, right, names, iters: int = 2) -> dic
     modules = dict(model.named_modules())
     plan = {}
     for n in names:
-        if n.startswith(("cv.", "inp.")) or re.match(r"gru_iter\d+\.(coords1?|flow_in|flow_out_lowres|geo_feat|"
+        if n.startswith(("cv.", "inp.")) or n in ("gwc_volume", "prob") or re.match(r"gru_iter\d+\.(coords1?|flow_in|flow_out_lowres|geo_feat|"
                                                       r"disp_in|disp_out_lowres|disp_up)$", n):
             continue
         r = _resolve_generic(n, modules)

@@ -43,6 +43,9 @@ class SelectiveIGEV(IGEVFront):
         inp = [torch.relu(x[1]) for x in cnet]
         inp = [self.cam(x) * x for x in inp]
         attn = [self.sam(x) for x in inp]
+        if taps is not None:
+            for i, x in enumerate(inp):
+                taps[f"inp.{i}"] = x
 
         def step(disp, geo_feat):
             nonlocal net

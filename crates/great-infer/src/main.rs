@@ -66,7 +66,7 @@ struct ConvertArgs {
 #[derive(Args, Clone)]
 struct ModelArgs {
     /// Network; inferred from the checkpoint's keys when left out.
-    #[arg(long, value_parser = ["great-igev", "great-raft", "great-selective"])]
+    #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(great_model::ModelKind::names()))]
     model: Option<String>,
     /// Weights: the authors' PyTorch .pth checkpoint (read directly, no code run), a
     /// safetensors file, or `synth:SEED` for synth-v1 synthetic weights (pipeline check
@@ -250,7 +250,7 @@ struct EvalArgs {
 #[derive(Args)]
 struct SynthArgs {
     /// Which official key list to fill.
-    #[arg(long, default_value = "great-igev", value_parser = ["great-igev", "great-raft", "great-selective"])]
+    #[arg(long, default_value = "great-igev", value_parser = clap::builder::PossibleValuesParser::new(great_model::ModelKind::names()))]
     model: String,
     /// Any other key list instead (`key<TAB>[shape]<TAB>dtype` per line, like
     /// testdata/keys/*.txt).

@@ -1,12 +1,16 @@
 //! The matching stage every GREAT network runs on its 1/4 features (Spatial Attention by
 //! `AdaptiveGlobalRefiner`, Matching Attention by the `TransformerFeatureRefiner`), and the
 //! excitive attention volume of GREAT-IGEV and GREAT-Selective (`ExcitiveAttentionVolume`
-//! of cost_volumes.py: concat volume, Volume Attention hourglass, initial disparity).
+//! of cost_volumes.py: concat volume, Volume Attention hourglass, initial disparity), and
+//! the geometry encoding volume of IGEV-Stereo and Selective-IGEV (their igev_stereo.py:
+//! group-wise correlation, FeatureAtt hourglass, initial disparity).
 
 use crate::attention::TransformerBlock;
+use crate::features::CostVolume;
 use crate::layers::{Act, BasicConv, Conv2d, Conv3d, ConvKind, ConvSpec, DepthSlicedConv3d, Norm};
 use crate::refiners::{
     AdaptiveGlobalRefiner, ExcitiveAttentionHourglassEncoder, GlobalAttentionFeatureRefiner,
+    Hourglass3d, HOURGLASS_STAGE_LEVELS,
 };
 use crate::trace::Trace;
 use crate::Result;
@@ -121,9 +125,9 @@ pub fn disparity_regression(prob: &Tensor) -> Result<Tensor> {
     Ok(out)
 }
 
-/// What the excitive attention volume hands on: the matching features (for the local
-/// all-pairs volume), the aggregated volume and the initial disparity, all at 1/4.
-pub struct EavOut {
+/// What a cost volume hands the lookup: the matching features (for the local all-pairs
+/// volume), the aggregated volume and the initial disparity, all at 1/4.
+pub struct LookupVolumes {
     pub match_left: Tensor,
     pub match_right: Tensor,
     /// `[1, 8, D, H, W]`
@@ -159,7 +163,12 @@ pub struct ExcitiveAttentionVolume {
 
 impl ExcitiveAttentionVolume {
     /// `c` matching channels (96), `max_disp` at full resolution, `groups` volume channels (8).
-    pub fn load(vb: &WeightPath<'_>, c: usize, max_disp: usize, groups: usize) -> Result<Self> {
+    pub fn load_module(
+        vb: &WeightPath<'_>,
+        c: usize,
+        max_disp: usize,
+        groups: usize,
+    ) -> Result<Self> {
         let cc = vb.pp("cc_stem");
         let cc_stem0 = Conv3d::load(
             &cc.pp(0).pp("conv"),
@@ -199,16 +208,25 @@ impl ExcitiveAttentionVolume {
             disparities: max_disp / 4,
         })
     }
+}
+
+impl CostVolume for ExcitiveAttentionVolume {
+    const STAGE: &'static str = "excitive hourglass";
+
+    /// `excitive_attention_volume(96, max_disp, 8)` under the model root.
+    fn load(root: &WeightPath<'_>, max_disp: usize) -> Result<Self> {
+        Self::load_module(&root.pp("excitive_attention_volume"), 96, max_disp, 8)
+    }
 
     /// # Shapes
     /// feat0_pair: the left/right 1/4 features on the batch axis `[2, 96, H/4, W/4]`;
     /// `left_feats` the left features at 1/4 .. 1/32.
-    pub fn forward(
+    fn forward(
         &self,
         feat0_pair: &Tensor,
         left_feats: &[Tensor],
         trace: &mut Trace,
-    ) -> Result<EavOut> {
+    ) -> Result<LookupVolumes> {
         let (match_left, match_right) = self.matching.forward(feat0_pair, trace, "eav")?;
         trace.lap("matching attention");
         let ctx = self.global_context_refiner.forward(left_feats, trace)?;
@@ -271,7 +289,170 @@ impl ExcitiveAttentionVolume {
         trace.put("eav.out.1", &match_right);
         trace.put("eav.out.2", &volume);
         trace.put("eav.out.3", &init_disp);
-        Ok(EavOut {
+        Ok(LookupVolumes {
+            match_left,
+            match_right,
+            volume,
+            init_disp,
+        })
+    }
+}
+
+/// `FeatureAtt(cv_chan, feat_chan)`: excites a cost volume with image features,
+/// `cv * sigmoid(feat_att(feat))` broadcast over disparity; `feat_att` = BasicConv 1x1
+/// (BatchNorm, LeakyReLU) to feat_chan / 2, then a 1x1 conv with bias to cv_chan.
+pub struct FeatureAtt {
+    proj: BasicConv,
+    out: Conv2d,
+}
+
+impl FeatureAtt {
+    pub fn load(vb: &WeightPath<'_>, cv_chan: usize, feat_chan: usize) -> Result<Self> {
+        let f = vb.pp("feat_att");
+        Ok(Self {
+            proj: BasicConv::bn2d(&f.pp(0), feat_chan, feat_chan / 2, 1, 1, 0)?,
+            out: Conv2d::square(&f.pp(1), feat_chan / 2, cv_chan, 1, 1, 0, true)?,
+        })
+    }
+
+    /// # Shapes
+    /// cv `[N, C, D, H, W]`, feat `[N, F, H, W]` -> `[N, C, D, H, W]` (in place)
+    pub fn forward(&self, mut cv: Tensor, feat: &Tensor) -> Result<Tensor> {
+        use rayon::prelude::*;
+        let (n, c, d, h, w) = cv.dims5("FeatureAtt")?;
+        let att = self
+            .out
+            .forward_act(&self.proj.forward(feat)?, Act::Sigmoid)?;
+        att.expect_shape("FeatureAtt", &[n, c, h, w])?;
+        let hw = h * w;
+        if hw == 0 {
+            return Ok(cv);
+        }
+        // One (n, c, d) slice per work item, each element one product: any thread count
+        // gives the same bits.
+        cv.data_mut()
+            .par_chunks_mut(hw)
+            .enumerate()
+            .for_each(|(i, s)| {
+                let a = &att.data()[(i / d) * hw..][..hw];
+                s.iter_mut().zip(a).for_each(|(v, &g)| *v *= g);
+            });
+        Ok(cv)
+    }
+}
+
+/// The excitation module names of IGEV's hourglass stages (`cost_agg.*`).
+const FEATURE_ATT: [&str; 5] = [
+    "feature_att_8",
+    "feature_att_16",
+    "feature_att_32",
+    "feature_att_up_16",
+    "feature_att_up_8",
+];
+
+/// IGEV-Stereo's geometry encoding volume, the modules `conv`, `desc`, `corr_stem`,
+/// `corr_feature_att`, `cost_agg`, `classifier` of the model root (shared by IGEV-Stereo
+/// and Selective-IGEV): match features `desc(conv(f))`, the group-wise correlation volume
+/// (8 groups, max_disp / 4 disparities), corr_stem, FeatureAtt with the 1/4 features, the
+/// hourglass with FeatureAtt at every stage, and the initial disparity as the expectation
+/// of a plain softmax over disparity of the classifier.
+pub struct GeometryEncodingVolume {
+    conv: BasicConv,
+    desc: Conv2d,
+    corr_stem: BasicConv,
+    corr_feature_att: FeatureAtt,
+    cost_agg: Hourglass3d,
+    /// feature_att_8, _16, _32, _up_16, _up_8 of `cost_agg`.
+    cost_agg_att: Vec<FeatureAtt>,
+    classifier: Conv3d,
+    disparities: usize,
+}
+
+/// Volume channels (the group count of the correlation) and match feature channels.
+const GWC_GROUPS: usize = 8;
+const MATCH_CHANNELS: usize = 96;
+
+impl CostVolume for GeometryEncodingVolume {
+    const STAGE: &'static str = "geometry volume";
+
+    fn load(root: &WeightPath<'_>, max_disp: usize) -> Result<Self> {
+        let (g, c) = (GWC_GROUPS, MATCH_CHANNELS);
+        let agg = root.pp("cost_agg");
+        // FeatureAtt (cv channels, feature channels) of each stage: 1/8, 1/16, 1/32, 1/16, 1/8.
+        let stage = [
+            (2 * g, 64),
+            (4 * g, 192),
+            (6 * g, 160),
+            (4 * g, 192),
+            (2 * g, 64),
+        ];
+        Ok(Self {
+            conv: BasicConv::in2d(&root.pp("conv"), c, c, 3, 1, 1)?,
+            desc: Conv2d::square(&root.pp("desc"), c, c, 1, 1, 0, true)?,
+            corr_stem: BasicConv::bn3d(&root.pp("corr_stem"), g, g, ConvSpec::cube(3, 1, 1))?,
+            corr_feature_att: FeatureAtt::load(&root.pp("corr_feature_att"), g, c)?,
+            cost_agg: Hourglass3d::load(&agg, g)?,
+            cost_agg_att: FEATURE_ATT
+                .iter()
+                .zip(stage)
+                .map(|(n, (cv, f))| FeatureAtt::load(&agg.pp(*n), cv, f))
+                .collect::<Result<_>>()?,
+            classifier: Conv3d::load(
+                &root.pp("classifier"),
+                g,
+                1,
+                (3, 3, 3),
+                (1, 1, 1),
+                (1, 1, 1),
+                false,
+            )?,
+            disparities: max_disp / 4,
+        })
+    }
+
+    /// # Shapes
+    /// feat0_pair: the left/right 1/4 features on the batch axis `[2, 96, H/4, W/4]`;
+    /// `left_feats` the left features at 1/4 .. 1/32.
+    fn forward(
+        &self,
+        feat0_pair: &Tensor,
+        left_feats: &[Tensor],
+        trace: &mut Trace,
+    ) -> Result<LookupVolumes> {
+        let m = self.desc.forward(&self.conv.forward(feat0_pair)?)?;
+        let mut halves = ops::split(&m, &[1, 1], 0)?.into_iter();
+        let (Some(match_left), Some(match_right)) = (halves.next(), halves.next()) else {
+            return Err(crate::ModelError::Input(
+                "the geometry volume needs a left/right pair".into(),
+            ));
+        };
+        drop(m);
+        trace.put("desc.left", &match_left);
+        trace.put("desc.right", &match_right);
+        let gwc = great_volume::build_gwc_volume(
+            &match_left,
+            &match_right,
+            self.disparities,
+            GWC_GROUPS,
+        )?;
+        trace.put("gwc_volume", &gwc);
+        let gwc = self.corr_stem.forward(&gwc)?;
+        let gwc = self.corr_feature_att.forward(gwc, &left_feats[0])?;
+        trace.put("corr_feature_att", &gwc);
+        let volume = self.cost_agg.forward(
+            &gwc,
+            |i, y| self.cost_agg_att[i].forward(y, &left_feats[HOURGLASS_STAGE_LEVELS[i]]),
+            trace,
+            "cost_agg",
+            &FEATURE_ATT,
+        )?;
+        drop(gwc);
+        trace.put("cost_agg", &volume);
+        let logits = self.classifier.forward(&volume)?.squeeze(1)?;
+        let prob = ops::softmax(&logits, 1)?;
+        trace.put("prob", &prob);
+        let init_disp = disparity_regression(&prob)?;
+        Ok(LookupVolumes {
             match_left,
             match_right,
             volume,

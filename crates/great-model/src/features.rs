@@ -1,9 +1,11 @@
-//! What GREAT-IGEV and GREAT-Selective compute before their GRU iterations, and the same
-//! top-level module names in both (`feature`, `stem_2`, `stem_4`,
-//! `excitive_attention_volume`): the MobileNetV2 feature pyramid with the image stems, then
-//! the excitive attention volume on it.
+//! What the IGEV family (IGEV-Stereo, Selective-IGEV, GREAT-IGEV, GREAT-Selective) computes
+//! before and around its GRU iterations, under the same top-level module names in all four:
+//! the trunk ([`IgevTrunk`]: `feature`, `stem_2`, `stem_4`, the MobileNetV2 feature pyramid
+//! with the image stems), then a [`CostVolume`] on it (IGEV's geometry encoding volume or
+//! GREAT's `excitive_attention_volume`), then the GRU loop over the combined lookup
+//! ([`IgevFrontOut::iterate`]).
 
-use crate::cost_volumes::{EavOut, ExcitiveAttentionVolume};
+use crate::cost_volumes::LookupVolumes;
 use crate::layers::{BasicConv, Conv2d, IN_EPS};
 use crate::mobilenet::Mobilenetv2Encoder;
 use crate::trace::Trace;
@@ -30,34 +32,38 @@ impl Stem {
     }
 }
 
-/// The excitive volume and what the update loop needs besides it.
-pub struct ExcitiveOut {
-    pub eav: EavOut,
+/// The volumes the IGEV-family lookup reads, and what the update loop needs besides them.
+pub struct IgevFrontOut {
+    pub volumes: LookupVolumes,
     /// The left image's `stem_2x` `[1, 32, H/2, W/2]`, for the context upsampling.
     pub stem_2x_left: Tensor,
 }
 
-/// `feature` + `stem_2` + `stem_4` + `excitive_attention_volume(96, max_disp, 8)`.
-pub struct ExcitiveFeatures {
+/// What the trunk hands the cost volume.
+pub struct TrunkOut {
+    /// The left and right 1/4 features with the `stem_4x` channels, `[2, 96, H/4, W/4]`.
+    pub feat0_pair: Tensor,
+    /// The left features at 1/4 (= `feat0_pair[0]`), 1/8, 1/16, 1/32.
+    pub left_feats: Vec<Tensor>,
+    /// The left image's `stem_2x`.
+    pub stem_2x_left: Tensor,
+}
+
+/// `feature` + `stem_2` + `stem_4`: IGEV-Stereo's trunk, the same modules in all four
+/// networks of the IGEV family (IGEV-Stereo, Selective-IGEV, GREAT-IGEV, GREAT-Selective).
+pub struct IgevTrunk {
     feature: Mobilenetv2Encoder,
     stem_2: Stem,
     stem_4: Stem,
-    excitive_attention_volume: ExcitiveAttentionVolume,
 }
 
-impl ExcitiveFeatures {
+impl IgevTrunk {
     /// From the model root.
-    pub fn load(root: &WeightPath<'_>, max_disp: usize) -> Result<Self> {
+    pub fn load(root: &WeightPath<'_>) -> Result<Self> {
         Ok(Self {
             feature: Mobilenetv2Encoder::load(&root.pp("feature"))?,
             stem_2: Stem::load(&root.pp("stem_2"), 3, 32)?,
             stem_4: Stem::load(&root.pp("stem_4"), 32, 48)?,
-            excitive_attention_volume: ExcitiveAttentionVolume::load(
-                &root.pp("excitive_attention_volume"),
-                96,
-                max_disp,
-                8,
-            )?,
         })
     }
 
@@ -66,7 +72,7 @@ impl ExcitiveFeatures {
     ///
     /// # Shapes
     /// pair: the normalised left and right images on the batch axis `[2, 3, H, W]`
-    pub fn forward(&self, pair: &Tensor, trace: &mut Trace) -> Result<ExcitiveOut> {
+    pub fn forward(&self, pair: &Tensor, trace: &mut Trace) -> Result<TrunkOut> {
         let feats = self.feature.forward(pair, trace)?;
         let stem_2x = self.stem_2.forward(pair)?;
         let stem_4x = self.stem_4.forward(&stem_2x)?;
@@ -90,18 +96,66 @@ impl ExcitiveFeatures {
         let stem_2x_left = ops::narrow(&stem_2x, 0, 0, 1)?;
         drop(feats);
         trace.lap("features");
-
-        let eav = self
-            .excitive_attention_volume
-            .forward(&feat0_pair, &left_feats, trace)?;
-        trace.lap("excitive hourglass");
-        Ok(ExcitiveOut { eav, stem_2x_left })
+        Ok(TrunkOut {
+            feat0_pair,
+            left_feats,
+            stem_2x_left,
+        })
     }
 }
 
-impl ExcitiveOut {
-    /// The disparity loop of the networks on IGEV's volumes (GREAT-IGEV, GREAT-Selective):
-    /// the combined geometry sampler over the excitive volumes, `iters` updates from the
+/// The cost volume of an IGEV-family network, built on the trunk's features: IGEV's
+/// geometry encoding volume or GREAT's excitive attention volume.
+pub trait CostVolume: Send + Sync + Sized {
+    /// The `--timings` stage name.
+    const STAGE: &'static str;
+
+    /// From the model root, for `max_disp` at full resolution.
+    fn load(root: &WeightPath<'_>, max_disp: usize) -> Result<Self>;
+
+    /// # Shapes
+    /// feat0_pair `[2, 96, H/4, W/4]`, left_feats the left features at 1/4 .. 1/32 ->
+    /// match features `[1, C, H/4, W/4]` each, volume `[1, 8, D, H/4, W/4]`, init disparity
+    /// `[1, 1, H/4, W/4]`
+    fn forward(
+        &self,
+        feat0_pair: &Tensor,
+        left_feats: &[Tensor],
+        trace: &mut Trace,
+    ) -> Result<LookupVolumes>;
+}
+
+/// The trunk and a cost volume: everything before the GRU loop but the context network.
+pub struct IgevFront<V> {
+    trunk: IgevTrunk,
+    volume: V,
+}
+
+impl<V: CostVolume> IgevFront<V> {
+    /// From the model root.
+    pub fn load(root: &WeightPath<'_>, max_disp: usize) -> Result<Self> {
+        Ok(Self {
+            trunk: IgevTrunk::load(root)?,
+            volume: V::load(root, max_disp)?,
+        })
+    }
+
+    /// # Shapes
+    /// pair: the normalised left and right images on the batch axis `[2, 3, H, W]`
+    pub fn forward(&self, pair: &Tensor, trace: &mut Trace) -> Result<IgevFrontOut> {
+        let t = self.trunk.forward(pair, trace)?;
+        let volumes = self.volume.forward(&t.feat0_pair, &t.left_feats, trace)?;
+        trace.lap(V::STAGE);
+        Ok(IgevFrontOut {
+            volumes,
+            stem_2x_left: t.stem_2x_left,
+        })
+    }
+}
+
+impl IgevFrontOut {
+    /// The disparity loop of the IGEV family (IGEV-Stereo, Selective-IGEV, GREAT-IGEV,
+    /// GREAT-Selective): the combined geometry sampler over the match features and the volume, `iters` updates from the
     /// initial disparity (`step(net, geo, disp, name)` returns the increment and updates
     /// `net`), and the context upsampling of the last one with the mask features of
     /// `net[0]`. Traces every tap the official code exposes.
@@ -117,7 +171,7 @@ impl ExcitiveOut {
         mut step: impl FnMut(&mut [Tensor; 3], &Tensor, &Tensor, &mut Trace, &str) -> Result<Tensor>,
         trace: &mut Trace,
     ) -> Result<crate::network::StereoOutput> {
-        let eav = self.eav;
+        let eav = self.volumes;
         let sampler = great_volume::CombinedVolumeSampler::new(
             &eav.match_left,
             &eav.match_right,

@@ -95,3 +95,9 @@ pub const RAFT_STEREO_RVC_KEYS: &str = include_str!("../keys/raft_stereo_rvc.txt
 pub const IGEV_STEREO_KEYS: &str = include_str!("../keys/igev_stereo.txt");
 /// Every key of the official Selective-IGEV state dict (785; Windsrain/Selective-Stereo).
 pub const SELECTIVE_IGEV_KEYS: &str = include_str!("../keys/selective_igev.txt");
+
+/// The key policy of IGEV-Stereo and Selective-IGEV checkpoints: GREAT-IGEV's, whose
+/// training-only keys are theirs (`spx`, `spx_2`, `spx_4`; the BatchNorm of the hourglass'
+/// `conv1_up`, here `cost_agg.conv1_up`, a `BasicConv(bn=False)`) and whose residual blocks
+/// register `norm3` twice in the same way.
+pub const IGEV_FAMILY_POLICY: KeyPolicy = EXCITIVE_POLICY;

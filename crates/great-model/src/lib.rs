@@ -3,7 +3,7 @@
 //! like the Python it mirrors and every weight is looked up by its checkpoint key.
 //!
 //! One file per network, named after the official module ([`great_igev`], [`great_raft`],
-//! [`great_selective`]); the blocks they share in files of their own (layers, attention,
+//! [`great_selective`], and the baselines [`igev_stereo`], [`selective_igev`]); the blocks they share in files of their own (layers, attention,
 //! refiners, encoders, cost volumes, context, update blocks, upsampling); and one entry
 //! point, the [`registry`], which only lists networks: [`load_model`] turns a checkpoint into "the model in this
 //! checkpoint" (detection from the keys, key checks, training-only keys, the load report),
@@ -25,6 +25,7 @@ pub mod features;
 pub mod great_igev;
 pub mod great_raft;
 pub mod great_selective;
+pub mod igev_stereo;
 pub mod keys;
 pub mod layers;
 pub mod memory;
@@ -33,6 +34,7 @@ pub mod network;
 pub mod padder;
 pub mod refiners;
 pub mod registry;
+pub mod selective_igev;
 pub mod trace;
 pub mod update;
 pub mod upsample;
@@ -41,9 +43,11 @@ pub use error::{ModelError, Result};
 pub use great_igev::{GreatIgev, IgevConfig};
 pub use great_raft::{GreatRaft, RaftConfig};
 pub use great_selective::GreatSelective;
+pub use igev_stereo::IgevStereo;
 pub use keys::{IGEV_KEYS, RAFT_KEYS, SELECTIVE_KEYS};
 pub use memory::estimate_peak_bytes;
 pub use network::{Network, RunConfig, StereoModel, StereoOutput, MIN_INPUT_SIDE};
 pub use padder::InputPadder;
 pub use registry::{load_model, load_synth, LoadOptions, LoadedModel, ModelKind, NETWORKS};
+pub use selective_igev::SelectiveIgev;
 pub use trace::Trace;

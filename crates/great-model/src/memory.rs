@@ -32,6 +32,13 @@ impl MemoryModel {
         per_pixel_disparity: 4.40,
     };
 
+    /// IGEV-Stereo and Selective-IGEV: placeholder until measured (see docs/performance.md).
+    pub const IGEV_STEREO_FIT: MemoryModel = MemoryModel {
+        fixed: 238e6,
+        per_pixel: 676.0,
+        per_pixel_disparity: 4.40,
+    };
+
     /// GREAT-RAFT: no disparity range, so no per-disparity term; the peak is in the
     /// full-resolution feature and context networks. Fit to its peak (`--timings`, 1
     /// iteration, 2 threads) at 192x624 (321 MiB), 384x1248 (790), 512x1536 (1205) and

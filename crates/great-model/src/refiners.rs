@@ -1,6 +1,7 @@
 //! Feature refiners of the excitive attention volume: `AdaptiveGlobalRefiner`,
 //! `GlobalAttentionFeatureEncoder` / `GlobalAttentionFeatureRefiner`, and the
-//! `ExcitiveAttentionHourglassEncoder` that aggregates the cost volume.
+//! `ExcitiveAttentionHourglassEncoder` that aggregates the cost volume, on the 3-D
+//! hourglass it shares with IGEV-Stereo ([`Hourglass3d`]).
 
 use crate::attention::{
     FeedForwardLayer, OutlookAttentionLayer, VolumeTransformerBlock, WindowAttentionLayer,
@@ -279,10 +280,14 @@ fn seq(convs: &[BasicConv], x: &Tensor) -> Result<Tensor> {
     Ok(h)
 }
 
-/// `ExcitiveAttentionHourglassEncoder(c)`: a 3-D hourglass whose every stage is excited by
-/// volume attention against the refined context features of the same resolution.
-pub struct ExcitiveAttentionHourglassEncoder {
-    conv0: BasicConv,
+/// The 3-D hourglass both IGEV-Stereo's `hourglass(c)` and GREAT's
+/// `ExcitiveAttentionHourglassEncoder(c)` are built on (the same modules under the same
+/// names): `conv1` / `conv2` / `conv3` (stride-2 3x3x3 then 3x3x3, to 2c, 4c, 6c channels),
+/// `conv3_up` / `conv2_up` (deconvolutions), `agg_0` / `agg_1` (1x1x1 then two 3x3x3 over
+/// the concat of the deconvolution and the skip), `conv1_up` (deconvolution to 8 channels,
+/// bn=False, relu=False). The two networks differ only in how each stage is excited by the
+/// image features of its resolution, which the caller supplies.
+pub struct Hourglass3d {
     conv1: Vec<BasicConv>,
     conv2: Vec<BasicConv>,
     conv3: Vec<BasicConv>,
@@ -291,15 +296,13 @@ pub struct ExcitiveAttentionHourglassEncoder {
     conv1_up: ConvTranspose,
     agg_0: Vec<BasicConv>,
     agg_1: Vec<BasicConv>,
-    feature_attn_4: VolumeTransformerBlock,
-    feature_attn_8: VolumeTransformerBlock,
-    feature_attn_16: VolumeTransformerBlock,
-    feature_attn_32: VolumeTransformerBlock,
-    feature_attn_up_16: VolumeTransformerBlock,
-    feature_attn_up_8: VolumeTransformerBlock,
 }
 
-impl ExcitiveAttentionHourglassEncoder {
+/// The feature level (0 = 1/4 ... 3 = 1/32) of each excited stage of [`Hourglass3d`], in
+/// order: after conv1, conv2, conv3, agg_0, agg_1.
+pub const HOURGLASS_STAGE_LEVELS: [usize; 5] = [1, 2, 3, 2, 1];
+
+impl Hourglass3d {
     pub fn load(vb: &WeightPath<'_>, c: usize) -> Result<Self> {
         let k3 = ConvSpec::cube(3, 1, 1);
         let k3s2 = ConvSpec::cube(3, 2, 1);
@@ -330,9 +333,7 @@ impl ExcitiveAttentionHourglassEncoder {
                 true,
             )
         };
-        let vt = |name: &str, ch: usize| VolumeTransformerBlock::load(&vb.pp(name), ch);
         Ok(Self {
-            conv0: BasicConv::bn3d(&vb.pp("conv0"), c, c, k3)?,
             conv1: pair("conv1", c, 2 * c)?,
             conv2: pair("conv2", 2 * c, 4 * c)?,
             conv3: pair("conv3", 4 * c, 6 * c)?,
@@ -342,12 +343,85 @@ impl ExcitiveAttentionHourglassEncoder {
             conv1_up: ConvTranspose::load(&vb.pp("conv1_up").pp("conv"), 2 * c, 8, true, false)?,
             agg_0: agg("agg_0", 8 * c, 4 * c)?,
             agg_1: agg("agg_1", 4 * c, 2 * c)?,
+        })
+    }
+
+    /// `excite(i, x)` is stage i's excitation (feature level [`HOURGLASS_STAGE_LEVELS`]`[i]`);
+    /// trace names are `{name}.conv1`, `{name}.{stages[0]}`, `{name}.conv2`, ... as the
+    /// official module paths.
+    ///
+    /// # Shapes
+    /// x `[N, c, D, H, W]` (D, H, W multiples of 8) -> `[N, 8, D, H, W]`
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        mut excite: impl FnMut(usize, Tensor) -> Result<Tensor>,
+        trace: &mut Trace,
+        name: &str,
+        stages: &[&str; 5],
+    ) -> Result<Tensor> {
+        let mut stage = |i: usize, y: Tensor, trace: &mut Trace| -> Result<Tensor> {
+            let y = excite(i, y)?;
+            trace.put(format!("{name}.{}", stages[i]), &y);
+            Ok(y)
+        };
+        let conv1 = seq(&self.conv1, x)?;
+        trace.put(format!("{name}.conv1"), &conv1);
+        let conv1 = stage(0, conv1, trace)?;
+        let conv2 = seq(&self.conv2, &conv1)?;
+        trace.put(format!("{name}.conv2"), &conv2);
+        let conv2 = stage(1, conv2, trace)?;
+        let conv3 = seq(&self.conv3, &conv2)?;
+        trace.put(format!("{name}.conv3"), &conv3);
+        let conv3 = stage(2, conv3, trace)?;
+
+        let conv3_up = self.conv3_up.forward(&conv3)?;
+        trace.put(format!("{name}.conv3_up"), &conv3_up);
+        let conv2 = seq(&self.agg_0, &ops::cat(&[&conv3_up, &conv2], 1)?)?;
+        trace.put(format!("{name}.agg_0"), &conv2);
+        let conv2 = stage(3, conv2, trace)?;
+        let conv2_up = self.conv2_up.forward(&conv2)?;
+        trace.put(format!("{name}.conv2_up"), &conv2_up);
+        let conv1 = seq(&self.agg_1, &ops::cat(&[&conv2_up, &conv1], 1)?)?;
+        trace.put(format!("{name}.agg_1"), &conv1);
+        let conv1 = stage(4, conv1, trace)?;
+        let conv = self.conv1_up.forward(&conv1)?;
+        trace.put(format!("{name}.conv1_up"), &conv);
+        Ok(conv)
+    }
+}
+
+/// `ExcitiveAttentionHourglassEncoder(c)`: a `conv0` stage, then the [`Hourglass3d`], every
+/// stage excited by volume attention against the refined context features of the same
+/// resolution.
+pub struct ExcitiveAttentionHourglassEncoder {
+    conv0: BasicConv,
+    hourglass: Hourglass3d,
+    feature_attn_4: VolumeTransformerBlock,
+    /// feature_attn_8, _16, _32, _up_16, _up_8 (the hourglass' stages, in order).
+    stage_attn: Vec<VolumeTransformerBlock>,
+}
+
+/// The excitation module names of GREAT's hourglass stages.
+const FEATURE_ATTN: [&str; 5] = [
+    "feature_attn_8",
+    "feature_attn_16",
+    "feature_attn_32",
+    "feature_attn_up_16",
+    "feature_attn_up_8",
+];
+
+impl ExcitiveAttentionHourglassEncoder {
+    pub fn load(vb: &WeightPath<'_>, c: usize) -> Result<Self> {
+        let vt = |name: &str, ch: usize| VolumeTransformerBlock::load(&vb.pp(name), ch);
+        let stage_channels = [2 * c, 4 * c, 6 * c, 4 * c, 2 * c];
+        Ok(Self {
+            conv0: BasicConv::bn3d(&vb.pp("conv0"), c, c, ConvSpec::cube(3, 1, 1))?,
+            hourglass: Hourglass3d::load(vb, c)?,
             feature_attn_4: vt("feature_attn_4", c)?,
-            feature_attn_8: vt("feature_attn_8", 2 * c)?,
-            feature_attn_16: vt("feature_attn_16", 4 * c)?,
-            feature_attn_32: vt("feature_attn_32", 6 * c)?,
-            feature_attn_up_16: vt("feature_attn_up_16", 4 * c)?,
-            feature_attn_up_8: vt("feature_attn_up_8", 2 * c)?,
+            stage_attn: (0..5)
+                .map(|i| vt(FEATURE_ATTN[i], stage_channels[i]))
+                .collect::<Result<_>>()?,
         })
     }
 
@@ -364,34 +438,13 @@ impl ExcitiveAttentionHourglassEncoder {
         trace.put("eav.agg.conv0", &conv0);
         let conv0 = self.feature_attn_4.forward(&conv0, &ctx[0])?;
         trace.put("eav.agg.feature_attn_4", &conv0);
-        let conv1 = seq(&self.conv1, &conv0)?;
-        trace.put("eav.agg.conv1", &conv1);
-        let conv1 = self.feature_attn_8.forward(&conv1, &ctx[1])?;
-        trace.put("eav.agg.feature_attn_8", &conv1);
-        let conv2 = seq(&self.conv2, &conv1)?;
-        trace.put("eav.agg.conv2", &conv2);
-        let conv2 = self.feature_attn_16.forward(&conv2, &ctx[2])?;
-        trace.put("eav.agg.feature_attn_16", &conv2);
-        let conv3 = seq(&self.conv3, &conv2)?;
-        trace.put("eav.agg.conv3", &conv3);
-        let conv3 = self.feature_attn_32.forward(&conv3, &ctx[3])?;
-        trace.put("eav.agg.feature_attn_32", &conv3);
-
-        let conv3_up = self.conv3_up.forward(&conv3)?;
-        trace.put("eav.agg.conv3_up", &conv3_up);
-        let conv2 = seq(&self.agg_0, &ops::cat(&[&conv3_up, &conv2], 1)?)?;
-        trace.put("eav.agg.agg_0", &conv2);
-        let conv2 = self.feature_attn_up_16.forward(&conv2, &ctx[2])?;
-        trace.put("eav.agg.feature_attn_up_16", &conv2);
-        let conv2_up = self.conv2_up.forward(&conv2)?;
-        trace.put("eav.agg.conv2_up", &conv2_up);
-        let conv1 = seq(&self.agg_1, &ops::cat(&[&conv2_up, &conv1], 1)?)?;
-        trace.put("eav.agg.agg_1", &conv1);
-        let conv1 = self.feature_attn_up_8.forward(&conv1, &ctx[1])?;
-        trace.put("eav.agg.feature_attn_up_8", &conv1);
-        let conv = self.conv1_up.forward(&conv1)?;
-        trace.put("eav.agg.conv1_up", &conv);
-
+        let conv = self.hourglass.forward(
+            &conv0,
+            |i, y| self.stage_attn[i].forward(&y, &ctx[HOURGLASS_STAGE_LEVELS[i]]),
+            trace,
+            "eav.agg",
+            &FEATURE_ATTN,
+        )?;
         let prob = excitive_probability(&conv, &ctx[0])?;
         Ok((conv, prob))
     }

@@ -8,7 +8,8 @@
 
 use crate::keys::key_shapes;
 use crate::network::{Network, RunConfig, StereoModel};
-use crate::{great_igev, great_raft, great_selective, ModelError, Result};
+use crate::{great_igev, great_raft, great_selective, igev_stereo, selective_igev};
+use crate::{ModelError, Result};
 use great_weights::{KeyPolicy, LoadReport, Weights};
 use std::fmt;
 
@@ -18,6 +19,8 @@ pub static NETWORKS: &[Network] = &[
     great_igev::NETWORK,
     great_raft::NETWORK,
     great_selective::NETWORK,
+    igev_stereo::NETWORK,
+    selective_igev::NETWORK,
 ];
 
 /// A network of the registry, by reference (cheap to copy, compared by name).

@@ -1,12 +1,20 @@
-//! End to end against the authors' outputs of all three networks (128x256 Middlebury pair,
-//! synth-v1 seed 0, 4 and 32 iterations) under the acceptance rule of the reference README.
+//! End to end against the authors' outputs of all three networks (testdata/official/e2e)
+//! and of the baselines IGEV-Stereo and Selective-IGEV (testdata/official/baselines): the
+//! 128x256 Middlebury pair, synth-v1 seed 0, 4 and 32 iterations, under the acceptance rule
+//! of the reference README.
 mod common;
 
 use great_model::Trace;
 use great_tensor::testing::{load_golden, testdata};
 
 fn run(model: &str, iters: usize) {
-    let dir = testdata("official/e2e");
+    run_in("official/e2e", model, iters);
+}
+
+/// A case of the goldens in `testdata/<sub>` (`<model>.safetensors`, error_stats.json and
+/// the pair).
+fn run_in(sub: &str, model: &str, iters: usize) {
+    let dir = testdata(sub);
     let file = model.replace('-', "_");
     let golden = load_golden(&dir.join(format!("{file}.safetensors")));
     let stats = common::read_json(&dir.join("error_stats.json"));
@@ -60,4 +68,24 @@ fn great_selective_4_iterations() {
 #[test]
 fn great_selective_32_iterations() {
     run("great-selective", 32);
+}
+
+#[test]
+fn igev_stereo_4_iterations() {
+    run_in("official/baselines", "igev-stereo", 4);
+}
+
+#[test]
+fn igev_stereo_32_iterations() {
+    run_in("official/baselines", "igev-stereo", 32);
+}
+
+#[test]
+fn selective_igev_4_iterations() {
+    run_in("official/baselines", "selective-igev", 4);
+}
+
+#[test]
+fn selective_igev_32_iterations() {
+    run_in("official/baselines", "selective-igev", 32);
 }

@@ -2,6 +2,7 @@
 //!
 //! * the concat volume and an exact factorisation of the first 3-D stem conv over it, so
 //!   the 2C-channel volume itself is never built;
+//! * IGEV-Stereo's group-wise correlation volume (`build_gwc_volume`);
 //! * the all-pairs (local) correlation volume and the `CombinedVolumeSampler` that looks
 //!   up 162 features per pixel from the global (excitive attention) and local pyramids
 //!   (GREAT-IGEV, GREAT-Selective);
@@ -12,8 +13,10 @@
 
 mod concat;
 mod gru;
+mod gwc;
 mod sampler;
 
 pub use concat::{build_concat_volume, concat_volume_conv, put_depth_slice, ConcatVolumeConv};
 pub use gru::{gru_combine, gru_gates, selective_mix};
+pub use gwc::build_gwc_volume;
 pub use sampler::{local_correlation, CombinedVolumeSampler, CorrPyramid};

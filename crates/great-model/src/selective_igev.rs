@@ -1,0 +1,117 @@
+//! Selective-IGEV (`IGEVStereo` of Windsrain/Selective-Stereo,
+//! Selective-IGEV/core/igev_stereo.py) in test mode, and the skeleton GREAT-Selective shares
+//! with it: IGEV-Stereo's trunk and a cost volume, with Selective-Stereo's update block
+//! (`BasicSelectiveMultiUpdateBlock`: a 1x1 and a 3x3 GRU per level blended by the context's
+//! spatial attention `sam`, channel attention `cam` on the context, no context_zqr_convs,
+//! mask features scaled by 0.25). [`SelectiveIgev`] is generic over the cost volume: IGEV's
+//! geometry encoding volume here, GREAT's excitive attention volume in
+//! [`crate::great_selective`].
+
+use crate::context::SelectiveContext;
+use crate::cost_volumes::GeometryEncodingVolume;
+use crate::features::{CostVolume, IgevFront};
+use crate::igev_stereo::IgevConfig;
+use crate::keys::{IGEV_FAMILY_POLICY, SELECTIVE_IGEV_KEYS};
+use crate::network::{check_padded, normalize_image, Network, StereoModel, StereoOutput};
+use crate::trace::Trace;
+use crate::update::BasicSelectiveMultiUpdateBlock;
+use crate::upsample::ContextUpsampler;
+use crate::Result;
+use great_tensor::{ops, Tensor};
+use great_weights::Weights;
+
+/// The registry entry.
+pub const NETWORK: Network = Network {
+    name: "selective-igev",
+    title: "Selective-IGEV",
+    repo: "Windsrain/Selective-Stereo",
+    official: "Selective-IGEV/core/igev_stereo.py",
+    // As its README names them (evaluation and the Middlebury demo).
+    checkpoints: &["sceneflow.pth", "middlebury_finetune.pth"],
+    default_iters: 32,
+    keys: SELECTIVE_IGEV_KEYS,
+    memory: crate::memory::MemoryModel::IGEV_STEREO_FIT,
+    policy: IGEV_FAMILY_POLICY,
+    build: |w, cfg| {
+        Ok(Box::new(SelectiveIgev::<GeometryEncodingVolume>::load(
+            w,
+            IgevConfig::from_run(cfg),
+        )?))
+    },
+};
+
+/// Selective-IGEV on the cost volume `V` (BatchNorm folded). Its hyper-parameters are
+/// IGEV-Stereo's.
+pub struct SelectiveIgev<V> {
+    cfg: IgevConfig,
+    front: IgevFront<V>,
+    context: SelectiveContext,
+    update_block: BasicSelectiveMultiUpdateBlock,
+    upsampler: ContextUpsampler,
+}
+
+impl<V: CostVolume> SelectiveIgev<V> {
+    /// Builds the network from `weights` (keys without `module.`).
+    pub fn load(weights: &Weights, cfg: IgevConfig) -> Result<Self> {
+        let cv_channels = cfg.check()?;
+        let vb = weights.pp("");
+        let c = cfg.channels;
+        Ok(Self {
+            cfg,
+            front: IgevFront::load(&vb, cfg.max_disp)?,
+            context: SelectiveContext::load(&vb, c)?,
+            update_block: BasicSelectiveMultiUpdateBlock::load(
+                &vb.pp("update_block"),
+                c,
+                cv_channels,
+            )?,
+            upsampler: ContextUpsampler::load(&vb)?,
+        })
+    }
+
+    pub fn config(&self) -> IgevConfig {
+        self.cfg
+    }
+}
+
+impl<V: CostVolume> StereoModel for SelectiveIgev<V> {
+    fn forward_padded(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        iters: usize,
+        trace: &mut Trace,
+    ) -> Result<StereoOutput> {
+        check_padded(left, right, iters)?;
+        let x = normalize_image(left);
+        let pair = ops::cat(&[&x, &normalize_image(right)], 0)?;
+        let front = self.front.forward(&pair, trace)?;
+        drop(pair);
+
+        let ctx = self.context.forward(&x, trace)?;
+        drop(x);
+        let (mut net, attn) = (ctx.net, ctx.attn);
+        let mut inp = Some(ctx.inp);
+        let mut contexts = Vec::new();
+        trace.lap("context network");
+
+        front.iterate(
+            &mut net,
+            self.cfg.cv_radius,
+            self.cfg.cv_levels,
+            iters,
+            &self.upsampler,
+            |n| self.update_block.mask_features(n),
+            |net, geo, disp, trace, name| {
+                // The context maps' share of the GRUs, once, at the first iteration: after
+                // the cost volume is freed, so that these maps do not add to its peak.
+                if let Some(inp) = inp.take() {
+                    contexts = self.update_block.contexts(&inp)?;
+                }
+                self.update_block
+                    .forward(net, &contexts, &attn, geo, disp, trace, name)
+            },
+            trace,
+        )
+    }
+}
