@@ -1,5 +1,6 @@
 //! End to end on the goldens of our own torch reference (testdata/igev, testdata/raft,
-//! testdata/selective, written by tools/gen_model_goldens.py): sizes that need padding,
+//! testdata/selective, testdata/igev_stereo, testdata/selective_igev, written by
+//! tools/gen_model_goldens.py): sizes that need padding,
 //! several seeds, 1 / 2 / 4 / 32 iterations, other max_disp, each case under the same
 //! acceptance rule as the official ones.
 mod common;
@@ -14,6 +15,8 @@ fn case(model: &str, pair: &str, seed: u64, iters: usize, max_disp: usize) {
         "great-igev" => "igev",
         "great-raft" => "raft",
         "great-selective" => "selective",
+        "igev-stereo" => "igev_stereo",
+        "selective-igev" => "selective_igev",
         other => panic!("{other}: no goldens"),
     });
     let golden = load_golden(&dir.join(format!("{pair}.safetensors")));
@@ -162,7 +165,75 @@ fn selective_max_disp_768() {
     case("great-selective", "crop27x61", 5, 2, 768);
 }
 
-/// Every case of the three error_stats.json files is run by a test above.
+// ---- IGEV-Stereo and Selective-IGEV (the same cases for both) ----
+
+fn baseline_no_padding_second_seed(model: &str) {
+    case(model, "crop64x128", 7, 4, 192);
+}
+
+fn baseline_padded(model: &str) {
+    case(model, "resize50x90", 0, 2, 192);
+    case(model, "resize50x90", 3, 4, 192);
+    case(model, "crop47x101", 0, 1, 192);
+    case(model, "crop47x101", 0, 4, 192);
+    case(model, "crop47x101", 7, 2, 192);
+    // 1/4 size 8x16: the hourglass' 1/32 level is 1x2, and D = 48 > 16 columns.
+    case(model, "crop27x61", 0, 1, 192);
+    case(model, "crop27x61", 3, 4, 192);
+}
+
+fn baseline_32_iterations(model: &str) {
+    case(model, "crop47x101", 0, 32, 192);
+}
+
+fn baseline_other_max_disp(model: &str) {
+    // D = 24 (halved to 12, 6, 3) and D = 64 over a 32-column volume.
+    case(model, "crop64x128", 3, 4, 96);
+    case(model, "crop47x101", 5, 2, 256);
+}
+
+#[test]
+fn igev_stereo_no_padding_second_seed() {
+    baseline_no_padding_second_seed("igev-stereo");
+}
+
+#[test]
+fn igev_stereo_padded() {
+    baseline_padded("igev-stereo");
+}
+
+#[test]
+fn igev_stereo_32_iterations() {
+    baseline_32_iterations("igev-stereo");
+}
+
+#[test]
+fn igev_stereo_max_disp_96_and_256() {
+    baseline_other_max_disp("igev-stereo");
+}
+
+#[test]
+fn selective_igev_no_padding_second_seed() {
+    baseline_no_padding_second_seed("selective-igev");
+}
+
+#[test]
+fn selective_igev_padded() {
+    baseline_padded("selective-igev");
+}
+
+#[test]
+fn selective_igev_32_iterations() {
+    baseline_32_iterations("selective-igev");
+}
+
+#[test]
+fn selective_igev_max_disp_96_and_256() {
+    baseline_other_max_disp("selective-igev");
+}
+
+/// Every case of the error_stats.json files is run by a test above (the baselines' through
+/// the `baseline_*` helpers, called for both networks).
 #[test]
 fn every_golden_case_is_tested() {
     let src = include_str!("own_goldens.rs");
@@ -170,6 +241,8 @@ fn every_golden_case_is_tested() {
         ("great_igev", "igev"),
         ("great_raft", "raft"),
         ("great_selective", "selective"),
+        ("igev_stereo", "igev_stereo"),
+        ("selective_igev", "selective_igev"),
     ] {
         let stats = common::read_json(&testdata(dir).join("error_stats.json"));
         for name in stats.as_object().unwrap().keys() {
@@ -183,7 +256,12 @@ fn every_golden_case_is_tested() {
                 "case(\"{}\", \"{pair}\", {seed}, {iters}, {md})",
                 model.replace('_', "-")
             );
-            assert!(src.contains(&call), "{name}: no test runs {call}");
+            let baseline = format!("case(model, \"{pair}\", {seed}, {iters}, {md})");
+            let is_baseline = matches!(model, "igev_stereo" | "selective_igev");
+            assert!(
+                src.contains(&call) || (is_baseline && src.contains(&baseline)),
+                "{name}: no test runs {call}"
+            );
         }
     }
 }

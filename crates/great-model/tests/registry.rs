@@ -55,13 +55,23 @@ fn opts(model: Option<&str>, strict: bool) -> LoadOptions {
 fn registry_lists_the_three_networks() {
     assert_eq!(
         ModelKind::names(),
-        ["great-igev", "great-raft", "great-selective"]
+        [
+            "great-igev",
+            "great-raft",
+            "great-selective",
+            "igev-stereo",
+            "selective-igev"
+        ]
     );
     for n in NETWORKS {
         let k = kind(n.name);
         assert_eq!(k.name(), n.name);
         assert_eq!(k.to_string(), n.name);
-        assert!(n.official.starts_with("models/great_stereo/great_"));
+        if n.repo == "JarvisLee0423/GREAT-Stereo" {
+            assert!(n.official.starts_with("models/great_stereo/great_"));
+        } else {
+            assert!(n.official.ends_with(".py"), "{}", n.name);
+        }
     }
     assert_eq!(ModelKind::from_name("GREAT_RAFT"), Some(kind("great-raft")));
     assert_eq!(ModelKind::from_name("raft"), None);
@@ -76,6 +86,8 @@ fn embedded_key_lists_are_the_official_ones() {
         ("great-igev", "great_igev.txt", 1263, 14_436_744u64),
         ("great-raft", "great_raft.txt", 443, 12_397_970),
         ("great-selective", "great_selective.txt", 1278, 14_979_562),
+        ("igev-stereo", "igev_stereo.txt", 770, 12_598_114),
+        ("selective-igev", "selective_igev.txt", 785, 13_140_932),
     ] {
         let text = kind(name).key_list();
         let mirror = std::fs::read_to_string(testdata("keys").join(file)).unwrap();
@@ -138,6 +150,9 @@ fn module_prefixed_checkpoints_load_with_nothing_unused() {
         ("great-igev", 10),
         ("great-raft", 0),
         ("great-selective", 10),
+        // the same heads, cost_agg.conv1_up.bn
+        ("igev-stereo", 10),
+        ("selective-igev", 10),
     ] {
         let f = TempFile::new(&format!("{name}.safetensors"));
         let list = parse_key_list(kind(name).key_list()).unwrap();
@@ -180,6 +195,10 @@ fn another_networks_checkpoint_given_with_model_names_both() {
         ("great-raft", "great-igev"),
         ("great-igev", "great-selective"),
         ("great-selective", "great-igev"),
+        ("igev-stereo", "great-igev"),
+        ("great-igev", "igev-stereo"),
+        ("selective-igev", "igev-stereo"),
+        ("selective-igev", "great-selective"),
     ] {
         let w = Weights::from_tensors(synth_map(file_model, 0));
         match load_model(w, &opts(Some(asked), false)) {

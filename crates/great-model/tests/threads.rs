@@ -59,3 +59,13 @@ fn great_raft_is_bit_identical_for_1_2_3_threads() {
 fn great_selective_is_bit_identical_for_1_2_3_threads() {
     run_threads("great-selective");
 }
+
+#[test]
+fn igev_stereo_is_bit_identical_for_1_2_3_threads() {
+    run_threads("igev-stereo");
+}
+
+#[test]
+fn selective_igev_is_bit_identical_for_1_2_3_threads() {
+    run_threads("selective-igev");
+}
