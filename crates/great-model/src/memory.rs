@@ -32,11 +32,23 @@ impl MemoryModel {
         per_pixel_disparity: 4.40,
     };
 
-    /// IGEV-Stereo and Selective-IGEV: placeholder until measured (see docs/performance.md).
+    /// IGEV-Stereo: fit (relative least squares) to its peaks (`--timings`, 1 iteration, 2
+    /// threads, AMD EPYC Zen 3) at 128x256, 256x512, 384x1248, 544x960 (max_disp 192) and
+    /// 384x1248 at max_disp 384: 232 / 399 / 911 / 973 / 933 MiB, each estimate within 4%.
+    /// Its group-wise volume has 8 channels (GREAT's concat stems 96), so the disparity
+    /// term is small and the full-resolution context network sets the peak.
     pub const IGEV_STEREO_FIT: MemoryModel = MemoryModel {
-        fixed: 238e6,
-        per_pixel: 676.0,
-        per_pixel_disparity: 4.40,
+        fixed: 195e6,
+        per_pixel: 1565.0,
+        per_pixel_disparity: 0.178,
+    };
+
+    /// Selective-IGEV, fit the same way: 268 / 427 / 861 / 916 / 937 MiB, each estimate
+    /// within 5%.
+    pub const SELECTIVE_IGEV_FIT: MemoryModel = MemoryModel {
+        fixed: 242e6,
+        per_pixel: 1250.0,
+        per_pixel_disparity: 0.770,
     };
 
     /// GREAT-RAFT: no disparity range, so no per-disparity term; the peak is in the

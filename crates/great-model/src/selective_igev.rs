@@ -30,7 +30,7 @@ pub const NETWORK: Network = Network {
     checkpoints: &["sceneflow.pth", "middlebury_finetune.pth"],
     default_iters: 32,
     keys: SELECTIVE_IGEV_KEYS,
-    memory: crate::memory::MemoryModel::IGEV_STEREO_FIT,
+    memory: crate::memory::MemoryModel::SELECTIVE_IGEV_FIT,
     policy: IGEV_FAMILY_POLICY,
     build: |w, cfg| {
         Ok(Box::new(SelectiveIgev::<GeometryEncodingVolume>::load(
