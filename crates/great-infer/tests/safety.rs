@@ -479,12 +479,18 @@ fn a_pair_larger_than_the_memory_allowed_is_refused_with_the_estimate() {
 #[test]
 fn the_memory_estimate_is_within_20_percent_of_the_peak() {
     let dir = scratch("memory-estimate");
-    for (h, w, max_disp) in [
-        (64, 128, 192),
-        (128, 256, 192),
-        (192, 448, 192),
-        (128, 256, 256),
-    ] {
+    // GREAT-IGEV at four sizes; the baselines (their own fits) at two.
+    let cases = [
+        ("great-igev", 64, 128, 192),
+        ("great-igev", 128, 256, 192),
+        ("great-igev", 192, 448, 192),
+        ("great-igev", 128, 256, 256),
+        ("igev-stereo", 128, 256, 192),
+        ("igev-stereo", 192, 448, 256),
+        ("selective-igev", 128, 256, 192),
+        ("selective-igev", 192, 448, 256),
+    ];
+    for (model, h, w, max_disp) in cases {
         let (l, r) = (dir.join("l.png"), dir.join("r.png"));
         write_png(&l, w, h);
         write_png(&r, w, h);
@@ -493,7 +499,7 @@ fn the_memory_estimate_is_within_20_percent_of_the_peak() {
             &l,
             &r,
             &dir.join("o.pfm"),
-            &["--timings", "--max-disp", &md],
+            &["--model", model, "--timings", "--max-disp", &md],
         ));
         let line = err
             .lines()
@@ -507,7 +513,7 @@ fn the_memory_estimate_is_within_20_percent_of_the_peak() {
         let ratio = est / peak;
         assert!(
             (0.8..=1.2).contains(&ratio),
-            "{w}x{h} max_disp {max_disp}: estimated {est} MiB, measured {peak} MiB (ratio {ratio:.2})"
+            "{model} {w}x{h} max_disp {max_disp}: estimated {est} MiB, measured {peak} MiB (ratio {ratio:.2})"
         );
     }
 }
