@@ -8,6 +8,7 @@
 use crate::cost_volumes::LookupVolumes;
 use crate::layers::{BasicConv, Conv2d, IN_EPS};
 use crate::mobilenet::Mobilenetv2Encoder;
+use crate::network::{check_padded, normalize_image};
 use crate::trace::Trace;
 use crate::Result;
 use great_tensor::{ops, Tensor};
@@ -138,6 +139,27 @@ impl<V: CostVolume> IgevFront<V> {
             trunk: IgevTrunk::load(root)?,
             volume: V::load(root, max_disp)?,
         })
+    }
+
+    /// The front of [`crate::StereoModel::forward_padded`]: checks the padded pair and the
+    /// iteration count, normalises both images and runs them as one batch; returns the
+    /// front's output and the normalised left image (the context network's input).
+    ///
+    /// # Shapes
+    /// left, right `[1, 3, H, W]`, values 0..255, H and W multiples of 32 ->
+    /// (volumes at H/4 x W/4, `[1, 3, H, W]`)
+    pub fn forward_images(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        iters: usize,
+        trace: &mut Trace,
+    ) -> Result<(IgevFrontOut, Tensor)> {
+        check_padded(left, right, iters)?;
+        let x = normalize_image(left);
+        let pair = ops::cat(&[&x, &normalize_image(right)], 0)?;
+        let front = self.forward(&pair, trace)?;
+        Ok((front, x))
     }
 
     /// # Shapes

@@ -8,14 +8,12 @@ use crate::context::ZqrContext;
 use crate::cost_volumes::GeometryEncodingVolume;
 use crate::features::{CostVolume, IgevFront};
 use crate::keys::{IGEV_FAMILY_POLICY, IGEV_STEREO_KEYS};
-use crate::network::{
-    check_padded, normalize_image, Network, RunConfig, StereoModel, StereoOutput,
-};
+use crate::network::{Network, RunConfig, StereoModel, StereoOutput};
 use crate::trace::Trace;
 use crate::update::BasicMultiUpdateBlock;
 use crate::upsample::ContextUpsampler;
 use crate::{ModelError, Result};
-use great_tensor::{ops, Tensor};
+use great_tensor::Tensor;
 use great_weights::Weights;
 
 /// The registry entry.
@@ -124,12 +122,7 @@ impl<V: CostVolume> StereoModel for IgevStereo<V> {
         iters: usize,
         trace: &mut Trace,
     ) -> Result<StereoOutput> {
-        check_padded(left, right, iters)?;
-        let x = normalize_image(left);
-        let pair = ops::cat(&[&x, &normalize_image(right)], 0)?;
-        let front = self.front.forward(&pair, trace)?;
-        drop(pair);
-
+        let (front, x) = self.front.forward_images(left, right, iters, trace)?;
         let ctx = self.context.forward(&x, trace)?;
         drop(x);
         let (mut net, inp) = (ctx.net, ctx.inp);

@@ -12,12 +12,12 @@ use crate::cost_volumes::GeometryEncodingVolume;
 use crate::features::{CostVolume, IgevFront};
 use crate::igev_stereo::IgevConfig;
 use crate::keys::{IGEV_FAMILY_POLICY, SELECTIVE_IGEV_KEYS};
-use crate::network::{check_padded, normalize_image, Network, StereoModel, StereoOutput};
+use crate::network::{Network, StereoModel, StereoOutput};
 use crate::trace::Trace;
 use crate::update::BasicSelectiveMultiUpdateBlock;
 use crate::upsample::ContextUpsampler;
 use crate::Result;
-use great_tensor::{ops, Tensor};
+use great_tensor::Tensor;
 use great_weights::Weights;
 
 /// The registry entry.
@@ -82,12 +82,7 @@ impl<V: CostVolume> StereoModel for SelectiveIgev<V> {
         iters: usize,
         trace: &mut Trace,
     ) -> Result<StereoOutput> {
-        check_padded(left, right, iters)?;
-        let x = normalize_image(left);
-        let pair = ops::cat(&[&x, &normalize_image(right)], 0)?;
-        let front = self.front.forward(&pair, trace)?;
-        drop(pair);
-
+        let (front, x) = self.front.forward_images(left, right, iters, trace)?;
         let ctx = self.context.forward(&x, trace)?;
         drop(x);
         let (mut net, attn) = (ctx.net, ctx.attn);

@@ -1,10 +1,12 @@
 //! Block-by-block comparison with float64 intermediates: the authors' own (official 64x128
 //! pair, GREAT-IGEV, 1 iteration) and our reference's at 27x61 (padded to 32x64: one-pixel
 //! windows at 1/4, more disparities than columns) for GREAT-IGEV (1 iteration), GREAT-RAFT
-//! and GREAT-Selective (2 iterations each, every tap of both). Each intermediate is held to
+//! and GREAT-Selective (2 iterations each, every tap of both), and IGEV-Stereo and
+//! Selective-IGEV (1 iteration: match features, group-wise correlation volume, init
+//! probability, context attention, the first iteration's taps). Each intermediate is held to
 //! the rule the reference README applies to the final disparity's max: at most 8x the error
 //! torch-f32 itself makes at that point (testdata/igev/intermediates_torch_f32_error.json,
-//! testdata/{raft,selective}/crop27x61_intermediates_torch_f32_error.json),
+//! testdata/{raft,selective,igev_stereo,selective_igev}/crop27x61_intermediates_torch_f32_error.json),
 //! with a floor of 1e-6 of the tensor's largest value (8 ulps) where torch happens to be
 //! nearly exact. Errors grow sharply after the cost-volume lookup (its samples move with the
 //! disparity), which a single blanket bound could not follow.
@@ -165,5 +167,37 @@ fn selective_crop27x61_intermediates_2_iterations() {
         left: "crop27x61_left.png",
         right: "crop27x61_right.png",
         at_least: 55,
+    });
+}
+
+#[test]
+fn igev_stereo_crop27x61_intermediates() {
+    check(Spec {
+        case: "crop27x61",
+        model: "igev-stereo",
+        iters: 1,
+        dir: &testdata("igev_stereo"),
+        golden: "crop27x61_intermediates_f32.safetensors",
+        index: "crop27x61_INDEX.txt",
+        errors: &testdata("igev_stereo/crop27x61_intermediates_torch_f32_error.json"),
+        left: "crop27x61_left.png",
+        right: "crop27x61_right.png",
+        at_least: 14,
+    });
+}
+
+#[test]
+fn selective_igev_crop27x61_intermediates() {
+    check(Spec {
+        case: "crop27x61",
+        model: "selective-igev",
+        iters: 1,
+        dir: &testdata("selective_igev"),
+        golden: "crop27x61_intermediates_f32.safetensors",
+        index: "crop27x61_INDEX.txt",
+        errors: &testdata("selective_igev/crop27x61_intermediates_torch_f32_error.json"),
+        left: "crop27x61_left.png",
+        right: "crop27x61_right.png",
+        at_least: 23,
     });
 }
