@@ -1,8 +1,8 @@
 """Checks tools/great_ref against the authors' own outputs (../shared/reference/golden or its
 copy testdata/official): end to end at 128x256 (4 and 32 iterations, float64 and float32) for
-GREAT-IGEV, GREAT-RAFT and GREAT-Selective, the RAFT-Stereo baselines (raft_stereo 4 and 32,
-raft_stereo_realtime 4 and 7, raft_stereo_rvc 4 iterations; golden/baselines), and every named
-intermediate of the 64x128 1-iteration float64 GREAT-IGEV case.
+GREAT-IGEV, GREAT-RAFT and GREAT-Selective (e2e/), the baselines (baselines/: raft_stereo,
+igev_stereo and selective_igev 4 and 32, raft_stereo_realtime 4 and 7, raft_stereo_rvc 4
+iterations), and every named intermediate of the 64x128 1-iteration float64 GREAT-IGEV case.
 
   /opt/torchenv/bin/python tools/check_official.py [--golden DIR] [--models great_igev,great_raft,great_selective,raft_stereo,...]
                                                    [--skip-e2e] [--skip-intermediates] [--skip-f32]
@@ -53,8 +53,10 @@ def acceptance(e: dict, t: dict) -> bool:
             and e["max"] <= max(8 * t["disp_maxabs"], 1e-3))
 
 
-# The baselines' goldens (golden/baselines): iterations per key list; they store no init.
-BASELINE_ITERS = {"raft_stereo": (4, 32), "raft_stereo_realtime": (4, 7), "raft_stereo_rvc": (4,)}
+# The baselines' goldens (golden/baselines): iterations per key list; the RAFT-Stereo ones store
+# no init (IGEV-Stereo's and Selective-IGEV's do).
+BASELINE_ITERS = {"raft_stereo": (4, 32), "raft_stereo_realtime": (4, 7), "raft_stereo_rvc": (4,),
+                  "igev_stereo": (4, 32), "selective_igev": (4, 32)}
 
 
 def check_e2e(g: Path, rows: list, name: str = "great_igev", dtypes=(torch.float64, torch.float32)) -> bool:

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from . import great_raft, great_selective, raft_stereo
+from . import great_raft, great_selective, igev_stereo, raft_stereo, selective_igev
 from .great_igev import Config, GREATStereo, InputPadder
 
 TOOLS = Path(__file__).resolve().parent.parent
@@ -23,7 +23,7 @@ if str(TOOLS) not in sys.path:
 import synth_v1  # noqa: E402  (tools/synth_v1.py)
 
 
-MODELS = ("great_igev", "great_raft", "great_selective")
+MODELS = ("great_igev", "great_raft", "great_selective", "igev_stereo", "selective_igev")
 # The RAFT-Stereo baselines (princeton-vl/RAFT-Stereo), keyed like their official checkpoints.
 BASELINES = tuple(raft_stereo.PRESETS)
 
@@ -42,14 +42,19 @@ def strip_module(sd: dict) -> dict:
 
 def build_model(name: str = "great_igev", max_disp: int = 192, dtype: torch.dtype = torch.float32) -> nn.Module:
     """The reference of model `name` (one of MODELS or BASELINES; "-" and "_stereo" spellings
-    accepted for MODELS) with the official evaluator's hyper-parameters, in eval mode and `dtype`.
-    max_disp is a flag of GREAT-IGEV and GREAT-Selective (GREAT-RAFT and RAFT-Stereo ignore it,
-    as upstream)."""
+    accepted for the GREAT networks) with the official evaluator's hyper-parameters, in eval mode
+    and `dtype`. max_disp is a flag of the IGEV family (GREAT-IGEV, GREAT-Selective and the
+    baselines IGEV-Stereo, Selective-IGEV; GREAT-RAFT and RAFT-Stereo ignore it, as upstream)."""
     key = name.lower().replace("-", "_")
     if key in BASELINES:
         return raft_stereo.build(key).eval().to(dtype)
-    key = key.removesuffix("_stereo")
-    if key == "great_igev":
+    if key != "igev_stereo":  # "great_igev_stereo" -> "great_igev"; the baseline keeps its name
+        key = key.removesuffix("_stereo")
+    if key == "igev_stereo":
+        m = igev_stereo.IGEVStereo(igev_stereo.IGEVConfig(max_disp=max_disp))
+    elif key == "selective_igev":
+        m = selective_igev.SelectiveIGEV(igev_stereo.IGEVConfig(max_disp=max_disp))
+    elif key == "great_igev":
         m = GREATStereo(Config(max_disp=max_disp))
     elif key == "great_raft":
         m = great_raft.GREATStereo(great_raft.RAFTConfig(max_disp=max_disp))
@@ -247,6 +252,35 @@ def selective_names(iters: int = 2) -> list[str]:
     return n + [f"gru_iter{iters - 1}.disp_up"]
 
 
+def _igev_front_names() -> list[str]:
+    """IGEV-Stereo / Selective-IGEV up to the GRU loop, kept small (the goldens stay under
+    1.5 MB a network): the match features, the group-wise correlation volume and the init
+    probability (trunk, context network and GRUs are GREAT-IGEV's / GREAT-Selective's modules,
+    covered by their intermediates); `gwc_volume` and `prob` are taps (see IGEVFront.front)."""
+    return ["desc.left", "desc.right", "gwc_volume", "prob"]
+
+
+def _igev_loop_names(iters: int) -> list[str]:
+    n = []
+    for k in range(iters):
+        g = f"gru_iter{k}"
+        n += [f"{g}.disp_in", f"{g}.geo_feat", f"{g}.motion_features"]
+        n += [f"{g}.update_block.0.0", f"{g}.update_block.0.1", f"{g}.update_block.0.2",
+              f"{g}.update_block.1", f"{g}.update_block.2", f"{g}.disp_out_lowres"]
+    return n + [f"gru_iter{iters - 1}.disp_up"]
+
+
+def igev_stereo_names(iters: int = 2) -> list[str]:
+    """IGEV-Stereo's named intermediates (capture_generic)."""
+    return _igev_front_names() + _igev_loop_names(iters)
+
+
+def selective_igev_names(iters: int = 2) -> list[str]:
+    """Selective-IGEV's named intermediates (capture_generic)."""
+    n = _igev_front_names() + [f"cam.{i}" for i in range(3)] + [f"inp.{i}" for i in range(3)]
+    return n + [f"sam.{i}" for i in range(3)] + _igev_loop_names(iters)
+
+
 def _resolve_generic(name: str, modules: dict):
     """name -> (module path, call index, tuple index path), or None for a tap."""
     call = 0
@@ -286,7 +320,7 @@ def capture_generic(model: nn.Module, left, right, names, iters: int = 2) -> dic
     modules = dict(model.named_modules())
     plan = {}
     for n in names:
-        if n.startswith(("cv.", "inp.")) or re.match(r"gru_iter\d+\.(coords1?|flow_in|flow_out_lowres|geo_feat|"
+        if n.startswith(("cv.", "inp.")) or n in ("gwc_volume", "prob") or re.match(r"gru_iter\d+\.(coords1?|flow_in|flow_out_lowres|geo_feat|"
                                                       r"disp_in|disp_out_lowres|disp_up)$", n):
             continue
         r = _resolve_generic(n, modules)

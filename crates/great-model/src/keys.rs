@@ -115,3 +115,9 @@ pub const RAFT_STEREO_REALTIME_POLICY: KeyPolicy = KeyPolicy {
     alias: residual_norm3_alias,
     optional: raft_stereo_realtime_optional_key,
 };
+
+/// The key policy of IGEV-Stereo and Selective-IGEV checkpoints: GREAT-IGEV's, whose
+/// training-only keys are theirs (`spx`, `spx_2`, `spx_4`; the BatchNorm of the hourglass'
+/// `conv1_up`, here `cost_agg.conv1_up`, a `BasicConv(bn=False)`) and whose residual blocks
+/// register `norm3` twice in the same way.
+pub const IGEV_FAMILY_POLICY: KeyPolicy = EXCITIVE_POLICY;

@@ -9,8 +9,8 @@
 use crate::keys::key_shapes;
 use crate::network::{Network, RunConfig, StereoModel};
 use crate::{
-    great_igev, great_raft, great_selective, raft_stereo, raft_stereo_realtime, raft_stereo_rvc,
-    ModelError, Result,
+    great_igev, great_raft, great_selective, igev_stereo, raft_stereo, raft_stereo_realtime,
+    raft_stereo_rvc, selective_igev, ModelError, Result,
 };
 use great_weights::{KeyPolicy, LoadReport, Weights};
 use std::fmt;
@@ -24,6 +24,8 @@ pub static NETWORKS: &[Network] = &[
     raft_stereo::NETWORK,
     raft_stereo_realtime::NETWORK,
     raft_stereo_rvc::NETWORK,
+    igev_stereo::NETWORK,
+    selective_igev::NETWORK,
 ];
 
 /// A network of the registry, by reference (cheap to copy, compared by name).

@@ -1,7 +1,7 @@
 //! End to end against the authors' outputs of all three networks (128x256 Middlebury pair,
-//! synth-v1 seed 0, 4 and 32 iterations) and of the RAFT-Stereo baselines (the same pair;
-//! RAFT-Stereo 4 and 32, realtime 4 and 7, RVC 4 iterations; golden/baselines) under the
-//! acceptance rule of the reference README.
+//! synth-v1 seed 0, 4 and 32 iterations) and of the baselines (testdata/official/baselines:
+//! the same pair; RAFT-Stereo, IGEV-Stereo and Selective-IGEV 4 and 32, realtime 4 and 7,
+//! RVC 4 iterations) under the acceptance rule of the reference README.
 mod common;
 
 use great_model::Trace;
@@ -101,4 +101,24 @@ fn raft_stereo_realtime_7_iterations() {
 #[test]
 fn raft_stereo_rvc_4_iterations() {
     baseline("raft-stereo-rvc", 4);
+}
+
+#[test]
+fn igev_stereo_4_iterations() {
+    run_in("official/baselines", "igev-stereo", 4);
+}
+
+#[test]
+fn igev_stereo_32_iterations() {
+    run_in("official/baselines", "igev-stereo", 32);
+}
+
+#[test]
+fn selective_igev_4_iterations() {
+    run_in("official/baselines", "selective-igev", 4);
+}
+
+#[test]
+fn selective_igev_32_iterations() {
+    run_in("official/baselines", "selective-igev", 32);
 }

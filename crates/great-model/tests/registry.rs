@@ -61,7 +61,9 @@ fn registry_lists_the_three_networks() {
             "great-selective",
             "raft-stereo",
             "raft-stereo-realtime",
-            "raft-stereo-rvc"
+            "raft-stereo-rvc",
+            "igev-stereo",
+            "selective-igev"
         ]
     );
     for n in NETWORKS {
@@ -70,6 +72,8 @@ fn registry_lists_the_three_networks() {
         assert_eq!(k.to_string(), n.name);
         if n.repo == "JarvisLee0423/GREAT-Stereo" {
             assert!(n.official.starts_with("models/great_stereo/great_"));
+        } else {
+            assert!(n.official.ends_with(".py"), "{}", n.name);
         }
     }
     for name in ["raft-stereo", "raft-stereo-realtime", "raft-stereo-rvc"] {
@@ -110,6 +114,8 @@ fn embedded_key_lists_are_the_official_ones() {
             9_865_568,
         ),
         ("raft-stereo-rvc", "raft_stereo_rvc.txt", 152, 11_108_688),
+        ("igev-stereo", "igev_stereo.txt", 770, 12_598_114),
+        ("selective-igev", "selective_igev.txt", 785, 13_140_932),
     ] {
         let text = kind(name).key_list();
         let mirror = std::fs::read_to_string(testdata("keys").join(file)).unwrap();
@@ -180,6 +186,9 @@ fn module_prefixed_checkpoints_load_with_nothing_unused() {
         ("raft-stereo-realtime", 22 + 12 + 4 + 6, 12),
         // no norm keys in cnet, so no norm3 twins either
         ("raft-stereo-rvc", 0, 0),
+        // the same heads, cost_agg.conv1_up.bn; the same context network's twins
+        ("igev-stereo", 10, 16),
+        ("selective-igev", 10, 16),
     ] {
         let f = TempFile::new(&format!("{name}.safetensors"));
         let list = parse_key_list(kind(name).key_list()).unwrap();
@@ -235,6 +244,10 @@ fn another_networks_checkpoint_given_with_model_names_both() {
         // the other way round
         ("raft-stereo", "raft-stereo-rvc"),
         ("raft-stereo-rvc", "raft-stereo-realtime"),
+        ("igev-stereo", "great-igev"),
+        ("great-igev", "igev-stereo"),
+        ("selective-igev", "igev-stereo"),
+        ("selective-igev", "great-selective"),
     ] {
         let w = Weights::from_tensors(synth_map(file_model, 0));
         match load_model(w, &opts(Some(asked), false)) {

@@ -74,3 +74,13 @@ fn raft_stereo_is_bit_identical_for_1_2_3_threads() {
 fn raft_stereo_realtime_is_bit_identical_for_1_2_3_threads() {
     run_threads_on("raft-stereo-realtime", 27, 101);
 }
+
+#[test]
+fn igev_stereo_is_bit_identical_for_1_2_3_threads() {
+    run_threads("igev-stereo");
+}
+
+#[test]
+fn selective_igev_is_bit_identical_for_1_2_3_threads() {
+    run_threads("selective-igev");
+}
