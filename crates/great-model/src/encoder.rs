@@ -170,6 +170,41 @@ fn trunk_strides(n_downsample: usize) -> Result<[usize; 3]> {
     Ok([s(2), s(1), s(0)])
 }
 
+/// What both encoders start with: the 7x7 conv (`conv1` + `norm1`, ReLU) and layer1..layer3
+/// (64, 96, 128 channels), `n_downsample` halvings in all.
+struct EncoderTrunk {
+    conv1: NormedConv,
+    layers: [[ResidualBlock; 2]; 3],
+}
+
+impl EncoderTrunk {
+    fn load(vb: &WeightPath<'_>, norm: Norm, n_downsample: usize) -> Result<Self> {
+        let [s1, s2, s3] = trunk_strides(n_downsample)?;
+        Ok(Self {
+            conv1: NormedConv::load(
+                Conv2d::square(&vb.pp("conv1"), 3, 64, 7, s1, 3, true)?,
+                norm,
+                &vb.pp("norm1"),
+            )?,
+            layers: [
+                fast(layer(&vb.pp("layer1"), 64, 64, 1, norm)?)?,
+                fast(layer(&vb.pp("layer2"), 64, 96, s2, norm)?)?,
+                layer(&vb.pp("layer3"), 96, 128, s3, norm)?,
+            ],
+        })
+    }
+
+    /// # Shapes
+    /// `[N, 3, H, W] -> [N, 128, H/2^n, W/2^n]` (n = n_downsample)
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut h = self.conv1.forward(x, Act::Relu)?;
+        for l in &self.layers {
+            h = run(l, &h)?;
+        }
+        Ok(h)
+    }
+}
+
 /// What a `MultiBasicEncoder` is built with: the official constructor's arguments and the
 /// names its modules carry in the checkpoint.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -208,8 +243,9 @@ impl MultiEncoderSpec {
 /// levels (each half the previous: layer4 and layer5 halve) `heads` output heads, a residual
 /// block and a 3x3 conv at the first two levels, a 3x3 conv at the coarsest.
 pub struct MultiBasicEncoder {
-    conv1: NormedConv,
-    layers: Vec<[ResidualBlock; 2]>,
+    trunk: EncoderTrunk,
+    /// layer4 (and layer5 with three levels), each halving.
+    deeper: Vec<[ResidualBlock; 2]>,
     /// Per level, finest first: per head (residual block, None at the coarsest level; conv).
     outputs: Vec<Vec<(Option<ResidualBlock>, Conv2d)>>,
 }
@@ -233,22 +269,11 @@ impl MultiBasicEncoder {
                 spec.levels, spec.norm
             )));
         }
-        let [s1, s2, s3] = trunk_strides(spec.n_downsample)?;
         let norm = spec.norm;
-        let conv1 = NormedConv::load(
-            Conv2d::square(&vb.pp("conv1"), 3, 64, 7, s1, 3, true)?,
-            norm,
-            &vb.pp("norm1"),
-        )?;
-        let mut layers = vec![
-            fast(layer(&vb.pp("layer1"), 64, 64, 1, norm)?)?,
-            fast(layer(&vb.pp("layer2"), 64, 96, s2, norm)?)?,
-            layer(&vb.pp("layer3"), 96, 128, s3, norm)?,
-            layer(&vb.pp("layer4"), 128, 128, 2, norm)?,
-        ];
-        if spec.levels == 3 {
-            layers.push(layer(&vb.pp("layer5"), 128, 128, 2, norm)?);
-        }
+        let trunk = EncoderTrunk::load(vb, norm, spec.n_downsample)?;
+        let deeper = (4..spec.levels + 3)
+            .map(|i| layer(&vb.pp(format!("layer{i}")), 128, 128, 2, norm))
+            .collect::<Result<_>>()?;
         let c = spec.channels;
         let outputs = (0..spec.levels)
             .map(|level| {
@@ -268,8 +293,8 @@ impl MultiBasicEncoder {
             })
             .collect::<Result<_>>()?;
         Ok(Self {
-            conv1,
-            layers,
+            trunk,
+            deeper,
             outputs,
         })
     }
@@ -280,11 +305,7 @@ impl MultiBasicEncoder {
     /// # Shapes
     /// `[N, 3, H, W] -> [N, 128, H/2^n, W/2^n]` (n = n_downsample)
     pub fn trunk(&self, x: &Tensor) -> Result<Tensor> {
-        let mut h = self.conv1.forward(x, Act::Relu)?;
-        for l in &self.layers[..3] {
-            h = run(l, &h)?;
-        }
-        Ok(h)
+        self.trunk.forward(x)
     }
 
     /// The heads of every level on the trunk's output.
@@ -298,7 +319,7 @@ impl MultiBasicEncoder {
         for (level, list) in self.outputs.iter().enumerate() {
             if level > 0 {
                 deeper = Some(run(
-                    &self.layers[2 + level],
+                    &self.deeper[level - 1],
                     deeper.as_ref().unwrap_or(trunk),
                 )?);
             }
@@ -328,8 +349,7 @@ impl MultiBasicEncoder {
 /// layer1 at full resolution, layer2 and layer3 each halving, and a 1x1 output conv (no
 /// norm keys anywhere: InstanceNorm has no parameters).
 pub struct BasicEncoder {
-    conv1: NormedConv,
-    layers: [[ResidualBlock; 2]; 3],
+    trunk: EncoderTrunk,
     conv2: Conv2d,
 }
 
@@ -352,19 +372,8 @@ impl BasicEncoder {
                 "BasicEncoder: norm_fn \"none\" is not used by GREAT-Stereo".into(),
             ));
         }
-        let [s1, s2, s3] = trunk_strides(n_downsample)?;
-        let conv1 = NormedConv::load(
-            Conv2d::square(&vb.pp("conv1"), 3, 64, 7, s1, 3, true)?,
-            norm,
-            &vb.pp("norm1"),
-        )?;
         Ok(Self {
-            conv1,
-            layers: [
-                fast(layer(&vb.pp("layer1"), 64, 64, 1, norm)?)?,
-                fast(layer(&vb.pp("layer2"), 64, 96, s2, norm)?)?,
-                layer(&vb.pp("layer3"), 96, 128, s3, norm)?,
-            ],
+            trunk: EncoderTrunk::load(vb, norm, n_downsample)?,
             conv2: Conv2d::square(&vb.pp("conv2"), 128, out, 1, 1, 0, true)?,
         })
     }
@@ -373,10 +382,6 @@ impl BasicEncoder {
     /// `[N, 3, H, W] -> [N, out, H/4, W/4]`. Every op is per sample (InstanceNorm included),
     /// so a caller may run images one at a time to bound memory.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mut h = self.conv1.forward(x, Act::Relu)?;
-        for l in &self.layers {
-            h = run(l, &h)?;
-        }
-        self.conv2.forward(&h)
+        self.conv2.forward(&self.trunk.forward(x)?)
     }
 }
