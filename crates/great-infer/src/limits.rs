@@ -3,6 +3,9 @@
 
 use anyhow::{bail, Result};
 
+/// The memory check reads the same figure as the Python package (great-host).
+pub use great_host::available_memory;
+
 /// The official evaluators run 32 iterations; far more only costs time (the GRU converges).
 pub const ITERS_WARN: usize = 128;
 /// Beyond this it is a typo, not a choice: 10,000 iterations are hours at KITTI size.
@@ -104,73 +107,6 @@ pub fn check_max_disp(max_disp: usize, padded_width: usize, default: usize) -> R
         );
     }
     Ok(())
-}
-
-/// Bytes of memory this process can still use: the least of the kernel's MemAvailable, the
-/// cgroup's limit minus its usage (v2 and v1), and the address-space limit (`ulimit -v`).
-/// `None` where none of them can be read (not Linux).
-pub fn available_memory() -> Option<u64> {
-    let mut best: Option<u64> = None;
-    let mut take = |v: Option<u64>| {
-        if let Some(v) = v {
-            best = Some(best.map_or(v, |b| b.min(v)));
-        }
-    };
-    take(meminfo_available());
-    take(cgroup_headroom());
-    take(address_space_headroom());
-    best
-}
-
-fn meminfo_available() -> Option<u64> {
-    let s = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let line = s.lines().find(|l| l.starts_with("MemAvailable:"))?;
-    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb * 1024)
-}
-
-fn read_u64(path: &str) -> Option<u64> {
-    std::fs::read_to_string(path).ok()?.trim().parse().ok()
-}
-
-fn cgroup_headroom() -> Option<u64> {
-    // v2: the process's own group from /proc/self/cgroup ("0::/path").
-    let own = std::fs::read_to_string("/proc/self/cgroup").ok();
-    let v2_path = own
-        .as_deref()
-        .and_then(|s| s.lines().find_map(|l| l.strip_prefix("0::")))
-        .map(|p| format!("/sys/fs/cgroup{}", p.trim_end_matches('/')));
-    if let Some(dir) = v2_path {
-        if let Some(limit) = read_u64(&format!("{dir}/memory.max")) {
-            let used = read_u64(&format!("{dir}/memory.current")).unwrap_or(0);
-            return Some(limit.saturating_sub(used));
-        }
-    }
-    let limit = read_u64("/sys/fs/cgroup/memory/memory.limit_in_bytes")?;
-    // v1 reports "no limit" as a huge number near 2^63.
-    if limit >= 1 << 60 {
-        return None;
-    }
-    let used = read_u64("/sys/fs/cgroup/memory/memory.usage_in_bytes").unwrap_or(0);
-    Some(limit.saturating_sub(used))
-}
-
-fn address_space_headroom() -> Option<u64> {
-    let limits = std::fs::read_to_string("/proc/self/limits").ok()?;
-    let line = limits
-        .lines()
-        .find(|l| l.starts_with("Max address space"))?;
-    let soft = line.split_whitespace().nth(3)?;
-    let limit: u64 = soft.parse().ok()?; // "unlimited" does not parse: no limit
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let vm_kb: u64 = status
-        .lines()
-        .find(|l| l.starts_with("VmSize:"))?
-        .split_whitespace()
-        .nth(1)?
-        .parse()
-        .ok()?;
-    Some(limit.saturating_sub(vm_kb * 1024))
 }
 
 /// MiB, for messages.

@@ -40,6 +40,10 @@ pub enum ModelError {
     /// Input images or options the network cannot take (sizes, iteration count, ...).
     #[error("{0}")]
     Input(String),
+
+    /// The caller asked the run to stop (see [`crate::Trace::with_cancel`]).
+    #[error("cancelled")]
+    Cancelled,
 }
 
 pub type Result<T> = std::result::Result<T, ModelError>;

@@ -1,8 +1,13 @@
 //! Optional capture of named intermediate tensors, for tests that compare a forward pass
-//! block by block with the torch reference (names follow the reference's INDEX.txt).
+//! block by block with the torch reference (names follow the reference's INDEX.txt); the
+//! stage timer of `--timings`; and the cancellation token a caller (the Python package on
+//! Ctrl-C) sets to stop a run at the next [`Trace::check_cancel`].
 
+use crate::{ModelError, Result};
 use great_tensor::Tensor;
 use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// Collects named intermediates when enabled, and per-stage wall times when asked;
@@ -12,6 +17,7 @@ pub struct Trace {
     enabled: bool,
     tensors: BTreeMap<String, Tensor>,
     laps: Option<(Instant, Vec<(&'static str, Duration)>)>,
+    cancel: Option<Arc<AtomicBool>>,
 }
 
 impl Trace {
@@ -40,6 +46,24 @@ impl Trace {
             let now = Instant::now();
             laps.push((name, now - *last));
             *last = now;
+        }
+    }
+
+    /// Adds a cancellation token: once `flag` is set (from any thread), the next
+    /// [`Trace::check_cancel`] of the run fails with [`ModelError::Cancelled`].
+    pub fn with_cancel(mut self, flag: Arc<AtomicBool>) -> Self {
+        self.cancel = Some(flag);
+        self
+    }
+
+    /// `Err(ModelError::Cancelled)` once the token of [`Trace::with_cancel`] is set; `Ok`
+    /// without a token. The networks call it once per GRU iteration (the long part of a
+    /// run), so a cancelled run ends within one iteration. Separate from [`Trace::lap`],
+    /// which returns nothing and is not called inside the loops.
+    pub fn check_cancel(&self) -> Result<()> {
+        match &self.cancel {
+            Some(flag) if flag.load(Ordering::Relaxed) => Err(ModelError::Cancelled),
+            _ => Ok(()),
         }
     }
 
@@ -87,5 +111,23 @@ impl Trace {
 
     pub fn into_map(self) -> BTreeMap<String, Tensor> {
         self.tensors
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn check_cancel_fails_once_the_token_is_set() {
+        assert!(
+            Trace::off().check_cancel().is_ok(),
+            "no token: never cancelled"
+        );
+        let flag = Arc::new(AtomicBool::new(false));
+        let trace = Trace::timed().with_cancel(flag.clone());
+        assert!(trace.check_cancel().is_ok());
+        flag.store(true, Ordering::Relaxed);
+        assert!(matches!(trace.check_cancel(), Err(ModelError::Cancelled)));
     }
 }

@@ -1,0 +1,252 @@
+//! great-host: what great-infer needs from the process it runs in, shared by the CLI and
+//! the Python package (great-py) so that both run the networks the same way: the global
+//! allocator that asks the kernel for transparent huge pages for large blocks (which
+//! matters for speed, see [`HugePageHint`]), the peak resident size (for timings and
+//! `eval`), and the memory still available (for the memory guard before a pair runs).
+
+/// Peak resident set size in bytes (Linux: VmHWM of /proc/self/status).
+pub fn peak_rss_bytes() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+/// Resets the peak resident size to the current one (Linux: `5` to /proc/self/clear_refs),
+/// so that the next [`peak_rss_bytes`] is the peak since now; false where that is not
+/// possible (the peak then stays the process's).
+pub fn reset_peak_rss() -> bool {
+    std::fs::write("/proc/self/clear_refs", "5").is_ok()
+}
+
+/// Blocks of at least this many bytes are marked for transparent huge pages (the 2 MiB
+/// pages wholly inside them). Below it a block holds at most one huge page, and the small
+/// tensors and scratch buffers gain nothing.
+const HUGE_PAGE_HINT_MIN: usize = 4 << 20;
+
+/// The transparent huge page size on x86-64 Linux.
+#[cfg(target_os = "linux")]
+const HUGE_PAGE: usize = 2 << 20;
+
+/// Whether large blocks are marked; [`configure_huge_pages`] sets it once at start-up.
+static HUGE_PAGES_ON: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// Reads `GREAT_HUGE_PAGES` (`0` or `off` turns the huge-page hint off, to compare or
+/// where the kernel's compaction stalls), before any large allocation.
+pub fn configure_huge_pages() {
+    let off = matches!(
+        std::env::var("GREAT_HUGE_PAGES").as_deref(),
+        Ok("0" | "off")
+    );
+    set_huge_pages(!off);
+}
+
+fn set_huge_pages(on: bool) {
+    HUGE_PAGES_ON.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// The system allocator, with every block of [`HUGE_PAGE_HINT_MIN`] or more marked
+/// `MADV_HUGEPAGE` as it is handed out.
+///
+/// Why: a fresh 4 KiB page costs the kernel a fault and a clear (about 3 us each on the
+/// 2-core AMD EPYC VM), and a GREAT-IGEV pair at 384x1248 touches 0.85 M of them (3.3 GB:
+/// the encoders' and attention's tensors come and go faster than any pool could keep
+/// them without raising the peak). A 2 MiB page costs one fault: 0.85 M -> 0.12 M faults,
+/// system time 2.7-3.3 -> 1.4 s. Only the huge pages wholly inside a block are marked, so
+/// no page outside a block is made resident and the peak stays where it was. Where THP
+/// is off (`never`) or not built into the kernel, the hint does nothing.
+pub struct HugePageHint;
+
+impl HugePageHint {
+    #[cfg(target_os = "linux")]
+    fn advise(p: *mut u8, size: usize) {
+        if p.is_null()
+            || size < HUGE_PAGE_HINT_MIN
+            || !HUGE_PAGES_ON.load(std::sync::atomic::Ordering::Relaxed)
+        {
+            return;
+        }
+        let start = (p as usize).next_multiple_of(HUGE_PAGE);
+        let end = (p as usize + size) / HUGE_PAGE * HUGE_PAGE;
+        if end > start {
+            // SAFETY: [start, end) lies inside the block just allocated; MADV_HUGEPAGE only
+            // changes how its future faults are served, never its contents. A failure
+            // (a kernel without THP) leaves the pages as they were, which is fine.
+            unsafe {
+                libc::madvise(start as *mut libc::c_void, end - start, libc::MADV_HUGEPAGE);
+            }
+        }
+    }
+
+    #[cfg(not(target_os = "linux"))]
+    fn advise(_p: *mut u8, _size: usize) {}
+}
+
+// SAFETY: every block comes from and goes back to `System` unchanged; the hint does not
+// touch the memory.
+unsafe impl std::alloc::GlobalAlloc for HugePageHint {
+    unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
+        // SAFETY: forwarded as received.
+        let p = unsafe { std::alloc::System.alloc(layout) };
+        Self::advise(p, layout.size());
+        p
+    }
+
+    unsafe fn alloc_zeroed(&self, layout: std::alloc::Layout) -> *mut u8 {
+        // SAFETY: forwarded as received.
+        let p = unsafe { std::alloc::System.alloc_zeroed(layout) };
+        Self::advise(p, layout.size());
+        p
+    }
+
+    unsafe fn dealloc(&self, p: *mut u8, layout: std::alloc::Layout) {
+        // SAFETY: forwarded as received.
+        unsafe { std::alloc::System.dealloc(p, layout) }
+    }
+
+    unsafe fn realloc(&self, p: *mut u8, layout: std::alloc::Layout, new_size: usize) -> *mut u8 {
+        // SAFETY: forwarded as received.
+        let q = unsafe { std::alloc::System.realloc(p, layout, new_size) };
+        Self::advise(q, new_size);
+        q
+    }
+}
+
+/// Bytes of memory this process can still use: the least of the kernel's MemAvailable, the
+/// cgroup's limit minus its usage (v2 and v1), and the address-space limit (`ulimit -v`).
+/// `None` where none of them can be read (not Linux).
+pub fn available_memory() -> Option<u64> {
+    let mut best: Option<u64> = None;
+    let mut take = |v: Option<u64>| {
+        if let Some(v) = v {
+            best = Some(best.map_or(v, |b| b.min(v)));
+        }
+    };
+    take(meminfo_available());
+    take(cgroup_headroom());
+    take(address_space_headroom());
+    best
+}
+
+fn meminfo_available() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = s.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+fn read_u64(path: &str) -> Option<u64> {
+    std::fs::read_to_string(path).ok()?.trim().parse().ok()
+}
+
+fn cgroup_headroom() -> Option<u64> {
+    // v2: the process's own group from /proc/self/cgroup ("0::/path").
+    let own = std::fs::read_to_string("/proc/self/cgroup").ok();
+    let v2_path = own
+        .as_deref()
+        .and_then(|s| s.lines().find_map(|l| l.strip_prefix("0::")))
+        .map(|p| format!("/sys/fs/cgroup{}", p.trim_end_matches('/')));
+    if let Some(dir) = v2_path {
+        if let Some(limit) = read_u64(&format!("{dir}/memory.max")) {
+            let used = read_u64(&format!("{dir}/memory.current")).unwrap_or(0);
+            return Some(limit.saturating_sub(used));
+        }
+    }
+    let limit = read_u64("/sys/fs/cgroup/memory/memory.limit_in_bytes")?;
+    // v1 reports "no limit" as a huge number near 2^63.
+    if limit >= 1 << 60 {
+        return None;
+    }
+    let used = read_u64("/sys/fs/cgroup/memory/memory.usage_in_bytes").unwrap_or(0);
+    Some(limit.saturating_sub(used))
+}
+
+fn address_space_headroom() -> Option<u64> {
+    let limits = std::fs::read_to_string("/proc/self/limits").ok()?;
+    let line = limits
+        .lines()
+        .find(|l| l.starts_with("Max address space"))?;
+    let soft = line.split_whitespace().nth(3)?;
+    let limit: u64 = soft.parse().ok()?; // "unlimited" does not parse: no limit
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let vm_kb: u64 = status
+        .lines()
+        .find(|l| l.starts_with("VmSize:"))?
+        .split_whitespace()
+        .nth(1)?
+        .parse()
+        .ok()?;
+    Some(limit.saturating_sub(vm_kb * 1024))
+}
+
+#[cfg(all(test, target_os = "linux"))]
+mod tests {
+    use super::*;
+    use std::alloc::{GlobalAlloc, Layout};
+
+    /// The VmFlags of the mapping holding `addr` (/proc/self/smaps).
+    fn vm_flags(addr: usize) -> String {
+        let smaps = std::fs::read_to_string("/proc/self/smaps").expect("smaps");
+        let mut inside = false;
+        for line in smaps.lines() {
+            let head = line.split_whitespace().next().unwrap_or("");
+            if let Some((a, b)) = head.split_once('-') {
+                if let (Ok(a), Ok(b)) = (usize::from_str_radix(a, 16), usize::from_str_radix(b, 16))
+                {
+                    inside = (a..b).contains(&addr);
+                    continue;
+                }
+            }
+            if inside {
+                if let Some(flags) = line.strip_prefix("VmFlags:") {
+                    return flags.trim().to_string();
+                }
+            }
+        }
+        panic!("no mapping holds {addr:#x}");
+    }
+
+    /// A large block is marked (`hg`) and usable; a small one and, with the hint off, a
+    /// large one are not. Skipped where the kernel has no THP at all.
+    #[test]
+    fn large_blocks_are_marked_for_huge_pages() {
+        if !std::path::Path::new("/sys/kernel/mm/transparent_hugepage").exists() {
+            eprintln!("this kernel has no transparent huge pages: nothing to check");
+            return;
+        }
+        // The one test that switches the flag (this binary's other tests would see it).
+        let big = Layout::from_size_align(64 << 20, 64).unwrap();
+        let small = Layout::from_size_align(1 << 20, 64).unwrap();
+        for on in [true, false] {
+            set_huge_pages(on);
+            // SAFETY: non-zero layouts; each block is written within its size and freed
+            // with its own layout.
+            unsafe {
+                let p = HugePageHint.alloc(big);
+                assert!(!p.is_null());
+                std::ptr::write_bytes(p, 7, big.size());
+                assert_eq!(*p.add(big.size() - 1), 7);
+                let mid = p as usize + big.size() / 2;
+                assert_eq!(
+                    vm_flags(mid).split(' ').any(|f| f == "hg"),
+                    on,
+                    "64 MiB block, hint {on}"
+                );
+                let q = HugePageHint.alloc_zeroed(small);
+                assert!(!q.is_null() && *q.add(small.size() - 1) == 0);
+                HugePageHint.dealloc(q, small);
+                let r = HugePageHint.realloc(p, big, 2 * big.size());
+                assert!(!r.is_null());
+                assert_eq!(*r.add(big.size() - 1), 7, "realloc keeps the contents");
+                let mid = r as usize + big.size() * 3 / 2;
+                assert_eq!(
+                    vm_flags(mid).split(' ').any(|f| f == "hg"),
+                    on,
+                    "grown block, hint {on}"
+                );
+                HugePageHint.dealloc(r, Layout::from_size_align(2 * big.size(), 64).unwrap());
+            }
+        }
+        set_huge_pages(true);
+    }
+}
