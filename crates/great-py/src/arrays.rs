@@ -6,7 +6,7 @@
 
 use crate::errors;
 use great_tensor::Tensor;
-use numpy::ndarray::{Array2, ArrayView3};
+use numpy::ndarray::{Array2, Array3, ArrayView3};
 use numpy::{
     IntoPyArray, PyArray2, PyArray3, PyArrayMethods, PyUntypedArray, PyUntypedArrayMethods,
 };
@@ -20,7 +20,13 @@ fn describe(a: &Bound<'_, PyUntypedArray>) -> String {
         .str()
         .map(|s| s.to_string())
         .unwrap_or_else(|_| "?".into());
-    format!("a {}-D {dtype} array of shape {:?}", a.ndim(), a.shape())
+    // The shape as Python prints it: (4, 5), (7,).
+    let dims: Vec<String> = a.shape().iter().map(|d| d.to_string()).collect();
+    let shape = match dims.len() {
+        1 => format!("({},)", dims[0]),
+        _ => format!("({})", dims.join(", ")),
+    };
+    format!("a {}-D {dtype} array of shape {shape}", a.ndim())
 }
 
 fn not_an_array(name: &str, obj: &Bound<'_, PyAny>) -> PyErr {
@@ -112,5 +118,17 @@ pub fn map_to_numpy(py: Python<'_>, t: Tensor) -> PyResult<Bound<'_, PyArray2<f3
     let (h, w) = (s[s.len() - 2], s[s.len() - 1]);
     let a = Array2::from_shape_vec((h, w), t.into_data())
         .map_err(|e| errors::internal(e.to_string()))?;
+    Ok(a.into_pyarray(py))
+}
+
+/// A `[1, 3, H, W]` image tensor of 0..255 integers (great_io::read_image) as HxWx3 uint8.
+pub fn image_to_numpy<'py>(py: Python<'py>, t: &Tensor) -> PyResult<Bound<'py, PyArray3<u8>>> {
+    let (_, c, h, w) = t
+        .dims4("image")
+        .map_err(|e| errors::internal(e.to_string()))?;
+    let d = t.data();
+    let hw = h * w;
+    // The reader's values are whole numbers 0..255, so the cast is exact.
+    let a = Array3::from_shape_fn((h, w, c), |(y, x, ch)| d[ch * hw + y * w + x] as u8);
     Ok(a.into_pyarray(py))
 }

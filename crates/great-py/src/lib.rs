@@ -30,6 +30,16 @@ fn networks() -> Vec<&'static str> {
     great_model::ModelKind::names()
 }
 
+/// An image as the CLI reads it (PNG, JPEG, PPM/PGM, TIFF; grayscale replicated, alpha
+/// dropped, 16-bit to its high byte): HxWx3 uint8, ready for a network.
+#[pyfunction]
+fn read_image<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, numpy::PyArray3<u8>>> {
+    let t = py
+        .allow_threads(|| great_io::read_image(&path))
+        .map_err(errors::io)?;
+    arrays::image_to_numpy(py, &t)
+}
+
 /// A disparity map as an HxW float32 array, by extension: .pfm, .png (KITTI uint16 / 256),
 /// .exr, .npy.
 #[pyfunction]
@@ -64,6 +74,7 @@ fn native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<network::Network>()?;
     m.add_function(wrap_pyfunction!(network::load, m)?)?;
     m.add_function(wrap_pyfunction!(networks, m)?)?;
+    m.add_function(wrap_pyfunction!(read_image, m)?)?;
     m.add_function(wrap_pyfunction!(read_disparity, m)?)?;
     m.add_function(wrap_pyfunction!(write_disparity, m)?)?;
     Ok(())

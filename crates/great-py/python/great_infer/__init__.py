@@ -5,13 +5,11 @@ onnxruntime, no GPU; any image size; the same bits as the ``great-infer`` comman
 
 Example::
 
-    import numpy as np
-    from PIL import Image  # or any other reader giving HxWx3 uint8
     import great_infer as gi
 
     net = gi.load("great_igev.pth")          # the network is told from the keys
-    left = np.asarray(Image.open("left.png").convert("RGB"))
-    right = np.asarray(Image.open("right.png").convert("RGB"))
+    left = gi.read_image("left.png")         # HxWx3 uint8, as the CLI reads it
+    right = gi.read_image("right.png")       # (or any HxWx3 uint8 array: PIL, cv2[..., ::-1])
     disp = net(left, right)                  # HxW float32, the network's default iterations
     gi.write_disparity("disp.pfm", disp)     # .pfm / .png (KITTI) / .exr / .npy
     print(net.info["title"], net.info["parameters"])
@@ -34,6 +32,7 @@ from ._native import (
     load,
     networks,
     read_disparity,
+    read_image,
     write_disparity,
 )
 
@@ -45,5 +44,6 @@ __all__ = [
     "load",
     "networks",
     "read_disparity",
+    "read_image",
     "write_disparity",
 ]

@@ -92,6 +92,10 @@ def load(
 def networks() -> List[str]:
     """Every network, by name, in registry order."""
 
+def read_image(path: StrPath) -> npt.NDArray[np.uint8]:
+    """An image as the CLI reads it (PNG, JPEG, PPM/PGM, TIFF; grayscale replicated, alpha
+    dropped, 16-bit to the high byte): HxWx3 uint8 RGB."""
+
 def read_disparity(path: StrPath) -> npt.NDArray[np.float32]:
     """An HxW float32 map from .pfm, .png (KITTI uint16 / 256), .exr or .npy."""
 
