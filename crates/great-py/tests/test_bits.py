@@ -56,6 +56,7 @@ def test_safetensors_file_detected_and_equal_to_cli(name, pair, tmp_path):
     assert info["parameters"] > 100_000
     out = tmp_path / "cli.pfm"
     cli = run_cli("--weights", weights, "--iters", ITERS, *PAIR, "-o", out)
+    # The CLI took the keys for the same network, for the same reason.
     assert f"note: the checkpoint's keys are those of {info['detection']}" in cli.stderr
     assert same_bits(net(*pair, iters=ITERS), read_pfm(out))
 
