@@ -518,6 +518,9 @@ struct Engine {
     scale: f64,
     max_memory: Option<u64>,
     timings: bool,
+    /// Show a progress bar of each pair's stages and iterations (single runs on a terminal;
+    /// a batch has its own bar over the pairs).
+    pair_progress: bool,
 }
 
 fn load_engine(m: &ModelArgs) -> Result<Engine> {
@@ -586,6 +589,7 @@ fn load_engine(m: &ModelArgs) -> Result<Engine> {
         scale: m.scale,
         max_memory: m.max_memory,
         timings: m.timings,
+        pair_progress: false,
     })
 }
 
@@ -673,6 +677,17 @@ impl Engine {
         } else {
             Trace::off()
         };
+        let bar = self.pair_progress.then(|| pair_bar(self.iters));
+        if let Some(bar) = &bar {
+            let bar = bar.clone();
+            trace = trace.with_progress(move |p| match p {
+                great_model::Progress::Stage(name) => bar.set_message(format!("{name} done")),
+                great_model::Progress::Iteration { done, of } => {
+                    bar.set_message(format!("GRU iteration {} of {of}", done + 1));
+                    bar.set_position(done as u64);
+                }
+            });
+        }
         let t0 = Instant::now();
         let net_size = limits::scaled_size(pair.size, self.scale);
         let resized;
@@ -697,6 +712,9 @@ impl Engine {
             disp = disp.map(|v| v / s);
             trace.lap("--scale output");
         }
+        if let Some(bar) = bar {
+            bar.finish_and_clear();
+        }
         let disp = squeeze_map(disp)?;
         if self.timings {
             for (stage, d) in trace.laps() {
@@ -714,6 +732,23 @@ impl Engine {
         }
         Ok(disp)
     }
+}
+
+/// The bar of one long pair: its GRU iterations as the length, the stage in the message.
+/// Drawn on stderr only when it is a terminal (hidden otherwise, so logs and tests see
+/// nothing of it).
+fn pair_bar(iters: usize) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(iters as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] [{bar:30}] {pos}/{len} iterations  {msg}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    bar.enable_steady_tick(std::time::Duration::from_millis(200));
+    bar.set_message("starting");
+    bar
 }
 
 /// Stages every file, then renames them into place together.
@@ -814,7 +849,8 @@ fn single(a: RunArgs) -> Result<()> {
     if calib.is_some() && !outs.needs_calibration() {
         eprintln!("note: --calib is only used by --depth, --depth-preview and --ply");
     }
-    let engine = load_engine(&a.model)?;
+    let mut engine = load_engine(&a.model)?;
+    engine.pair_progress = !a.model.timings;
     let produced = products::produce(&engine, &pair, (left, right), calib.as_ref(), &opts, &outs)?;
     commit_files(&produced.files)?;
     note_non_positive(out, &produced.disparity);

@@ -214,6 +214,8 @@ impl IgevFrontOut {
         let gru_memory = crate::update::GruLoopMemory::start();
         let mut disp = eav.init_disp.clone();
         for it in 0..iters {
+            // Progress, and the caller's cancellation (Ctrl-C in Python), once per iteration.
+            trace.iteration(it, iters)?;
             let name = format!("gru_iter{it}");
             let geo = sampler.lookup(&disp)?;
             if it == 0 && trace.enabled() {

@@ -56,4 +56,4 @@ pub use padder::InputPadder;
 pub use raft_stereo::{RaftStereo, RaftStereoConfig};
 pub use registry::{load_model, load_synth, LoadOptions, LoadedModel, ModelKind, NETWORKS};
 pub use selective_igev::SelectiveIgev;
-pub use trace::Trace;
+pub use trace::{Progress, Trace};

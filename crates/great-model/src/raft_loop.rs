@@ -81,6 +81,8 @@ impl RaftLoop {
         let mut coords1 = coords0.clone();
         let gru_memory = crate::update::GruLoopMemory::start();
         for it in 0..iters {
+            // Progress, and the caller's cancellation (Ctrl-C in Python), once per iteration.
+            trace.iteration(it, iters)?;
             let name = format!("gru_iter{it}");
             let cv = corr.lookup(&coords1)?;
             let flow_x = ops::sub(&coords1, &coords0)?;

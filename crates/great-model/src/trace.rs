@@ -1,7 +1,8 @@
 //! Optional capture of named intermediate tensors, for tests that compare a forward pass
 //! block by block with the torch reference (names follow the reference's INDEX.txt); the
 //! stage timer of `--timings`; and the cancellation token a caller (the Python package on
-//! Ctrl-C) sets to stop a run at the next [`Trace::check_cancel`].
+//! Ctrl-C) sets to stop a run at the next [`Trace::check_cancel`]; and the progress of a
+//! long run (stages and GRU iterations) for a progress bar.
 
 use crate::{ModelError, Result};
 use great_tensor::Tensor;
@@ -10,14 +11,39 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+/// What a run tells its progress display: a stage has ended, or a GRU iteration begins.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Progress {
+    /// The stage of this name (as in [`Trace::lap`]) is done.
+    Stage(&'static str),
+    /// Iteration `done + 1` of `of` begins (`done` are finished).
+    Iteration { done: usize, of: usize },
+}
+
+/// The progress callback of [`Trace::with_progress`].
+type ProgressFn = Box<dyn FnMut(Progress) + Send>;
+
 /// Collects named intermediates when enabled, and per-stage wall times when asked;
 /// costs nothing but a branch when off.
-#[derive(Debug, Default)]
+#[derive(Default)]
 pub struct Trace {
     enabled: bool,
     tensors: BTreeMap<String, Tensor>,
     laps: Option<(Instant, Vec<(&'static str, Duration)>)>,
     cancel: Option<Arc<AtomicBool>>,
+    progress: Option<ProgressFn>,
+}
+
+impl std::fmt::Debug for Trace {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Trace")
+            .field("enabled", &self.enabled)
+            .field("tensors", &self.tensors.len())
+            .field("laps", &self.laps)
+            .field("cancel", &self.cancel)
+            .field("progress", &self.progress.is_some())
+            .finish()
+    }
 }
 
 impl Trace {
@@ -47,6 +73,26 @@ impl Trace {
             laps.push((name, now - *last));
             *last = now;
         }
+        if let Some(p) = &mut self.progress {
+            p(Progress::Stage(name));
+        }
+    }
+
+    /// Adds a progress callback, told of every stage's end and every GRU iteration.
+    pub fn with_progress(mut self, f: impl FnMut(Progress) + Send + 'static) -> Self {
+        self.progress = Some(Box::new(f));
+        self
+    }
+
+    /// The start of GRU iteration `done + 1` of `of`: reports it to the progress callback
+    /// and fails with [`ModelError::Cancelled`] once the cancellation token is set (see
+    /// [`Trace::check_cancel`]). Every network's GRU loop calls it first in each iteration.
+    pub fn iteration(&mut self, done: usize, of: usize) -> Result<()> {
+        self.check_cancel()?;
+        if let Some(p) = &mut self.progress {
+            p(Progress::Iteration { done, of });
+        }
+        Ok(())
     }
 
     /// Adds a cancellation token: once `flag` is set (from any thread), the next

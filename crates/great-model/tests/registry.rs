@@ -482,3 +482,42 @@ fn raft_stereo_refuses_narrow_images() {
         );
     }
 }
+
+/// Every network reports its stages and each GRU iteration to a progress callback, and a
+/// set cancellation token stops it at the first iteration with `Cancelled`.
+#[test]
+fn progress_and_cancellation_in_every_loop() {
+    use great_model::{Progress, Trace};
+    use std::sync::atomic::AtomicBool;
+    use std::sync::{Arc, Mutex};
+    // One of each GRU loop: the IGEV family's and the RAFT family's.
+    for model in ["great-igev", "raft-stereo"] {
+        let net = great_model::load_synth(0, &opts(Some(model), false))
+            .unwrap()
+            .model;
+        let img = Tensor::from_fn(&[1, 3, 32, 64], |i| ((i * 37) % 251) as f32);
+        let events = Arc::new(Mutex::new(Vec::new()));
+        let sink = events.clone();
+        let mut trace = Trace::off().with_progress(move |p| sink.lock().unwrap().push(p));
+        net.infer(&img, &img, 3, &mut trace).unwrap();
+        let ev = events.lock().unwrap().clone();
+        let iterations: Vec<(usize, usize)> = ev
+            .iter()
+            .filter_map(|p| match p {
+                Progress::Iteration { done, of } => Some((*done, *of)),
+                Progress::Stage(_) => None,
+            })
+            .collect();
+        assert_eq!(iterations, [(0, 3), (1, 3), (2, 3)], "{model}: {ev:?}");
+        assert!(
+            ev.contains(&Progress::Stage("GRU iterations")),
+            "{model}: {ev:?}"
+        );
+        let flag = Arc::new(AtomicBool::new(true));
+        let mut trace = Trace::off().with_cancel(flag);
+        match net.infer(&img, &img, 3, &mut trace) {
+            Err(ModelError::Cancelled) => {}
+            other => panic!("{model}: expected Cancelled, got {:?}", other.err()),
+        }
+    }
+}

@@ -72,12 +72,8 @@ def test_ctrl_c_raises_keyboard_interrupt(synth_net, pair, timing):
     assert same_bits(net(*pair, iters=2), want)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the GRU loops do not call Trace::check_cancel yet; remove this mark when they do",
-)
 def test_ctrl_c_stops_the_run_within_an_iteration(synth_net, pair, timing):
-    """With Trace::check_cancel once per GRU iteration, a run stops within about one
+    """With the cancellation check once per GRU iteration (Trace::iteration), a run stops within about one
     iteration of the signal (plus the 20 ms signal slice), long before its end."""
     net = synth_net(NAME)
     fixed, per_iter = timing
