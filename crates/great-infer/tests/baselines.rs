@@ -174,7 +174,8 @@ fn batch_products_and_memory_guard() {
         ] {
             a.extend([flag.into(), dir.join(name).into()]);
         }
-        a.extend(["--calib".into(), calib.clone().into(), "--lr-check".into()]);
+        // --lr-check takes an optional threshold: a flag must follow it, not a path.
+        a.extend(["--lr-check".into(), "--calib".into(), calib.clone().into()]);
         a.extend([
             l.clone().into(),
             r.clone().into(),
