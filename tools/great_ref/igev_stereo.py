@@ -27,7 +27,6 @@ import torch.nn.functional as F
 from .basic_modules import BasicConv, BasicConvIN, Conv2x, Conv2xIN, context_upsample, disparity_regression
 from .cost_volumes import CombinedVolumeSampler
 from .feature_extractors import Mobilenetv2Encoder, MultiBasicEncoder
-from .great_igev import _in_stem
 from .updaters import BasicMultiUpdateBlock
 
 
@@ -115,13 +114,19 @@ class Hourglass(nn.Module):
         return self.conv1_up(conv1)
 
 
-class IGEVFront(nn.Module):
-    """What IGEV-Stereo and Selective-IGEV share before the GRUs: the trunk and stems, the
-    geometry encoding volume with its init disparity, the training-only spx heads and the
-    test-time upsampler (all at the model root, as upstream). Subclasses add cnet and the update."""
+def _in_stem(i: int, o: int) -> nn.Sequential:
+    return nn.Sequential(BasicConvIN(i, o, kernel_size=3, stride=2, padding=1),
+                         nn.Conv2d(o, o, 3, 1, 1, bias=False), nn.InstanceNorm2d(o), nn.ReLU())
 
-    def _build_front(self, cfg: IGEVConfig) -> None:
-        self.cfg = cfg
+
+class IGEVFamily(nn.Module):
+    """What the four IGEV-family networks (IGEV-Stereo, Selective-IGEV, GREAT-IGEV,
+    GREAT-Selective) share, at the model root as upstream: the trunk (`feature`, `stem_2`,
+    `stem_4`), the training-only spx heads, the test-time upsampler, and the GRU loop over the
+    combined lookup. Subclasses add the cost volume, cnet and the update. `self.cfg` needs
+    max_disp, cv_levels, cv_radius."""
+
+    def _build_family(self) -> None:
         self.feature = Mobilenetv2Encoder()
         self.stem_2 = _in_stem(3, 32)
         self.stem_4 = _in_stem(32, 48)
@@ -130,14 +135,9 @@ class IGEVFront(nn.Module):
         self.spx_2 = Conv2xIN(24, 32, True)
         self.spx_4 = nn.Sequential(BasicConvIN(96, 24, kernel_size=3, stride=1, padding=1),
                                    nn.Conv2d(24, 24, 3, 1, 1, bias=False), nn.InstanceNorm2d(24), nn.ReLU())
+        # test-time upsampler
         self.spx_2_gru = Conv2x(32, 32, True)
         self.spx_gru = nn.Sequential(nn.ConvTranspose2d(64, 9, kernel_size=4, stride=2, padding=1))
-        self.conv = BasicConvIN(96, 96, kernel_size=3, padding=1, stride=1)
-        self.desc = nn.Conv2d(96, 96, kernel_size=1, padding=0, stride=1)
-        self.corr_stem = _c3(8, 8, 3, 1, 1)
-        self.corr_feature_att = FeatureAtt(8, 96)
-        self.cost_agg = Hourglass(8)
-        self.classifier = nn.Conv3d(8, 1, 3, 1, 1, bias=False)
 
     def upsample_disp(self, disp: torch.Tensor, mask_feat_4: torch.Tensor, stem_2x: torch.Tensor) -> torch.Tensor:
         """# Shapes
@@ -146,12 +146,12 @@ class IGEVFront(nn.Module):
         weights = F.softmax(self.spx_gru(self.spx_2_gru(mask_feat_4, stem_2x)), dim=1)
         return context_upsample(disp * 4, weights).unsqueeze(1)
 
-    def front(self, left: torch.Tensor, right: torch.Tensor, taps: dict | None):
-        """Normalised images -> (match_left, match_right, geo_encoding_volume, init_disp, stem_2x).
+    def trunk(self, left: torch.Tensor, right: torch.Tensor):
+        """Normalised images -> (features_left, features_right, stem_2x), features[0] with the
+        stem_4 channels.
 
         # Shapes
-        left, right [B, 3, H, W] (normalised) -> ([B,96,h,w], [B,96,h,w], [B,8,D,h,w], [B,1,h,w],
-        [B,32,H/2,W/2]) with h = H/4, D = max_disp / 4
+        left, right [B, 3, H, W] -> 2 x [[B,96,H/4,W/4], [B,64,..], [B,192,..], [B,160,..]], [B,32,H/2,W/2]
         """
         fl = self.feature(left)
         fr = self.feature(right)
@@ -159,30 +159,23 @@ class IGEVFront(nn.Module):
         stem_4x = self.stem_4(stem_2x)
         stem_4y = self.stem_4(self.stem_2(right))
         fl = [torch.cat((fl[0], stem_4x), 1)] + fl[1:]
-        fr0 = torch.cat((fr[0], stem_4y), 1)
-        match_left = self.desc(self.conv(fl[0]))
-        match_right = self.desc(self.conv(fr0))
-        d = self.cfg.max_disp // 4
-        gwc = build_gwc_volume(match_left, match_right, d, 8)
-        gwc = self.corr_feature_att(self.corr_stem(gwc), fl[0])
-        geo = self.cost_agg(gwc, fl)
-        prob = F.softmax(self.classifier(geo).squeeze(1), dim=1)
-        init_disp = disparity_regression(prob, d)
-        if taps is not None:
-            taps["gwc_volume"] = build_gwc_volume(match_left, match_right, d, 8)
-            taps["prob"] = prob
-        return match_left, match_right, geo, init_disp, stem_2x
+        fr = [torch.cat((fr[0], stem_4y), 1)] + fr[1:]
+        return fl, fr, stem_2x
 
-    def iterate(self, match_left, match_right, geo, init_disp, stem_2x, iters: int, step, taps: dict | None):
-        """The GRU loop of the IGEV family: `step(disp, geo_feat) -> (mask_feat_4, delta)`; only
-        the last iteration is upsampled (test mode). Returns (init_disp, disp_up)."""
-        sampler = CombinedVolumeSampler(match_left, match_right, geo,
+    def iterate(self, match_left, match_right, volume, init_disp, stem_2x, iters: int, step, taps: dict | None):
+        """The GRU loop: `step(disp, geo_feat) -> (mask_feat_4, delta)`; only the last iteration
+        is upsampled (test mode). Returns (init_disp, disp_up). `taps`, if given, receives the
+        lookup pyramids, gru_iter0.coords and gru_iter{k}.{disp_in,geo_feat,disp_out_lowres}
+        of every iteration k, gru_iter{iters-1}.disp_up, and for each n in taps["upsample_at"]
+        (if set) the outputs a run with iters = n would give, as taps[f"snapshot_it{n}"]."""
+        sampler = CombinedVolumeSampler(match_left, match_right, volume,
                                         num_levels=self.cfg.cv_levels, radius=self.cfg.cv_radius)
         b, _, h, w = match_left.shape
         coords = torch.arange(w, dtype=match_left.dtype, device=match_left.device).view(1, 1, w, 1).repeat(b, h, 1, 1)
         if taps is not None:
             taps["cv.global_volume_pyramid"] = list(sampler.global_volume_pyramid)
             taps["cv.local_volume_pyramid"] = list(sampler.local_volume_pyramid)
+            taps["gru_iter0.coords"] = coords
         disp = init_disp
         for it in range(iters):
             geo_feat = sampler(disp, coords)
@@ -202,23 +195,57 @@ class IGEVFront(nn.Module):
         return init_disp, disp_up
 
 
-class IGEVStereo(IGEVFront):
+class GeometryVolume:
+    """IGEV-Stereo's cost volume, the geometry encoding volume (modules at the model root, as
+    upstream), for IGEV-Stereo and Selective-IGEV; GREAT's networks put their excitive attention
+    volume in its place (great_igev.ExcitiveVolume)."""
+
+    def _build_volume(self, cfg) -> None:
+        self.conv = BasicConvIN(96, 96, kernel_size=3, padding=1, stride=1)
+        self.desc = nn.Conv2d(96, 96, kernel_size=1, padding=0, stride=1)
+        self.corr_stem = _c3(8, 8, 3, 1, 1)
+        self.corr_feature_att = FeatureAtt(8, 96)
+        self.cost_agg = Hourglass(8)
+        self.classifier = nn.Conv3d(8, 1, 3, 1, 1, bias=False)
+
+    def volume(self, fl: list[torch.Tensor], fr: list[torch.Tensor], taps: dict | None):
+        """# Shapes
+        fl, fr [[B,96,h,w], [B,64,..], [B,192,..], [B,160,..]] -> (match_left [B,96,h,w],
+        match_right [B,96,h,w], geo_encoding_volume [B,8,D,h,w], init_disp [B,1,h,w]), D = max_disp / 4
+        """
+        match_left = self.desc(self.conv(fl[0]))
+        match_right = self.desc(self.conv(fr[0]))
+        d = self.cfg.max_disp // 4
+        gwc = build_gwc_volume(match_left, match_right, d, 8)
+        if taps is not None:
+            taps["gwc_volume"] = gwc
+        gwc = self.corr_feature_att(self.corr_stem(gwc), fl[0])
+        geo = self.cost_agg(gwc, fl)
+        prob = F.softmax(self.classifier(geo).squeeze(1), dim=1)
+        if taps is not None:
+            taps["prob"] = prob
+        return match_left, match_right, geo, disparity_regression(prob, d)
+
+
+class IGEVStereo(GeometryVolume, IGEVFamily):
     """IGEV-Stereo. forward() takes uint8-valued float images already padded to a multiple of 32."""
 
     NAME = "igev_stereo"
 
     def __init__(self, cfg: IGEVConfig | None = None):
         super().__init__()
-        cfg = cfg or IGEVConfig()
+        self.cfg = cfg = cfg or IGEVConfig()
         ch = list(cfg.channels)
         self.cnet = MultiBasicEncoder([ch, ch], norm_fn="batch", downsample=cfg.n_downsample)
         self.update_block = BasicMultiUpdateBlock(ch, cfg.n_gru_layers, cfg.cv_levels, cfg.cv_radius)
         self.context_zqr_convs = nn.ModuleList([nn.Conv2d(ch[i], ch[i] * 3, 3, padding=1)
                                                 for i in range(cfg.n_gru_layers)])
-        self._build_front(cfg)
+        self._build_family()
+        self._build_volume(cfg)
 
     def forward(self, left: torch.Tensor, right: torch.Tensor, iters: int = 32, taps: dict | None = None):
-        """Test mode: (init_disp [B,1,H/4,W/4], disp_up [B,1,H,W]).
+        """Test mode: (init_disp [B,1,H/4,W/4], disp_up [B,1,H,W]); only the last iteration is
+        upsampled; `taps`, if given, receives the non-module intermediates (IGEVFamily.iterate).
 
         # Shapes
         left, right [B, 3, H, W] (0..255, H and W multiples of 32)
@@ -226,7 +253,8 @@ class IGEVStereo(IGEVFront):
         assert iters >= 1
         left = 2 * (left / 255.0) - 1.0
         right = 2 * (right / 255.0) - 1.0
-        ml, mr, geo, init_disp, stem_2x = self.front(left, right, taps)
+        fl, fr, stem_2x = self.trunk(left, right)
+        ml, mr, vol, init_disp = self.volume(fl, fr, taps)
         cnet = self.cnet(left)
         net = [torch.tanh(x[0]) for x in cnet]
         inp = [list(conv(torch.relu(x[1])).split(conv.out_channels // 3, dim=1))
@@ -237,4 +265,4 @@ class IGEVStereo(IGEVFront):
             net, mask_feat_4, delta = self.update_block(net, inp, geo_feat, disp)
             return mask_feat_4, delta
 
-        return self.iterate(ml, mr, geo, init_disp, stem_2x, iters, step, taps)
+        return self.iterate(ml, mr, vol, init_disp, stem_2x, iters, step, taps)

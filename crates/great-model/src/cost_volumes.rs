@@ -6,7 +6,7 @@
 //! group-wise correlation, FeatureAtt hourglass, initial disparity).
 
 use crate::attention::TransformerBlock;
-use crate::features::CostVolume;
+use crate::features::{split_pair, CostVolume};
 use crate::layers::{Act, BasicConv, Conv2d, Conv3d, ConvKind, ConvSpec, DepthSlicedConv3d, Norm};
 use crate::refiners::{
     AdaptiveGlobalRefiner, ExcitiveAttentionHourglassEncoder, GlobalAttentionFeatureRefiner,
@@ -95,13 +95,7 @@ impl MatchingAttention {
                 &m,
             )?;
         }
-        let mut halves = ops::split(&m, &[1, 1], 0)?.into_iter();
-        match (halves.next(), halves.next()) {
-            (Some(l), Some(r)) => Ok((l, r)),
-            _ => Err(crate::ModelError::Input(
-                "matching attention needs a left/right pair".into(),
-            )),
-        }
+        split_pair(&m, "matching attention")
     }
 }
 
@@ -420,12 +414,7 @@ impl CostVolume for GeometryEncodingVolume {
         trace: &mut Trace,
     ) -> Result<LookupVolumes> {
         let m = self.desc.forward(&self.conv.forward(feat0_pair)?)?;
-        let mut halves = ops::split(&m, &[1, 1], 0)?.into_iter();
-        let (Some(match_left), Some(match_right)) = (halves.next(), halves.next()) else {
-            return Err(crate::ModelError::Input(
-                "the geometry volume needs a left/right pair".into(),
-            ));
-        };
+        let (match_left, match_right) = split_pair(&m, "the geometry volume")?;
         drop(m);
         trace.put("desc.left", &match_left);
         trace.put("desc.right", &match_right);

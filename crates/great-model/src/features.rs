@@ -82,12 +82,7 @@ impl IgevTrunk {
         let mut left_feats = Vec::with_capacity(4);
         for (i, f) in feats.iter().enumerate() {
             trace.put_pair(&format!("feature.{i}"), f)?;
-            let mut halves = ops::split(f, &[1, 1], 0)?.into_iter();
-            let (Some(l), Some(r)) = (halves.next(), halves.next()) else {
-                return Err(crate::ModelError::Input(
-                    "feature pyramid needs a left/right pair".into(),
-                ));
-            };
+            let (l, r) = split_pair(f, "feature pyramid")?;
             trace.put(format!("feature.left.{i}"), &l);
             trace.put(format!("feature.right.{i}"), &r);
             left_feats.push(l);
@@ -102,6 +97,17 @@ impl IgevTrunk {
             left_feats,
             stem_2x_left,
         })
+    }
+}
+
+/// The left and right halves of a pair batched on axis 0 (`[2, ...]` -> two `[1, ...]`).
+pub(crate) fn split_pair(x: &Tensor, what: &str) -> Result<(Tensor, Tensor)> {
+    let mut halves = ops::split(x, &[1, 1], 0)?.into_iter();
+    match (halves.next(), halves.next()) {
+        (Some(l), Some(r)) => Ok((l, r)),
+        _ => Err(crate::ModelError::Input(format!(
+            "{what} needs a left/right pair"
+        ))),
     }
 }
 
