@@ -13,7 +13,7 @@ help:
 	@echo "test           the whole test suite (no torch needed)"
 	@echo "lint           rustfmt --check and clippy -D warnings"
 	@echo "golden         regenerate every golden under testdata/ from torch (needs PYTHON with torch)"
-	@echo "check-official our torch reference (IGEV, RAFT, Selective) against the authors' golden outputs"
+	@echo "check-official our torch reference (IGEV, RAFT, Selective, the IGEV baselines) against the authors' golden outputs"
 	@echo "bench          great-infer vs the torch reference, 384x1248, 32 iterations, 2 threads"
 	@echo "bench-kernels  conv / GEMM GFLOP/s of ours and torch on GREAT-IGEV's real shapes"
 	@echo "test-tools     tests of the Python tools (needs torch)"
@@ -43,6 +43,8 @@ golden:
 	$(PYTHON) tools/gen_model_goldens.py
 	$(PYTHON) tools/gen_model_goldens.py --model great_raft
 	$(PYTHON) tools/gen_model_goldens.py --model great_selective
+	$(PYTHON) tools/gen_model_goldens.py --model igev_stereo
+	$(PYTHON) tools/gen_model_goldens.py --model selective_igev
 	$(PYTHON) tools/gen_intermediate_tolerances.py
 
 check-official:

@@ -1,5 +1,6 @@
 """`make bench`: great-infer against our torch reference (and ONNX Runtime, when installed) on the
-same pair, for each of GREAT-IGEV, GREAT-RAFT and GREAT-Selective.
+same pair, for each of GREAT-IGEV, GREAT-RAFT, GREAT-Selective and the baselines IGEV-Stereo and
+Selective-IGEV.
 
 Defaults: testdata/bench (384x1248), 32 iterations, 2 threads, --repeat 3. For each model the
 sides alternate (ours, torch, [onnx], ours, torch, ...) so that a change in the load of a shared
@@ -38,7 +39,7 @@ from pathlib import Path
 from PIL import Image
 
 ROOT = Path(__file__).resolve().parent.parent
-MODELS = "great-igev,great-raft,great-selective"
+MODELS = "great-igev,great-raft,great-selective,igev-stereo,selective-igev"
 SCALING_SIZES = ((256, 512), (544, 960))  # besides the main size
 ONNX_INSTALL = f"{sys.executable} -m pip install onnxruntime onnx"
 
