@@ -5,7 +5,7 @@
 //! row's peak is its own network's.
 
 use crate::batch::dataset_arg;
-use crate::eval::{values, COLUMNS};
+use crate::eval::{scores_json, values, COLUMNS};
 use crate::{error_message, init_threads, limits, load_engine, memory, read_pair};
 use crate::{EvalArgs, ModelArgs};
 use anyhow::{bail, Result};
@@ -262,19 +262,7 @@ fn csv(rows: &[NetworkRow]) -> String {
 
 fn json(rows: &[NetworkRow], total: usize) -> String {
     use serde_json::{json, Value};
-    let scores = |s: Option<Scores>| -> Value {
-        s.map_or(Value::Null, |s| {
-            let mut m = serde_json::Map::new();
-            m.insert("pixels".into(), json!(s.pixels));
-            for (k, v) in COLUMNS[1..].iter().zip(values(&s)) {
-                m.insert(
-                    (*k).into(),
-                    if v.is_finite() { json!(v) } else { Value::Null },
-                );
-            }
-            Value::Object(m)
-        })
-    };
+    let scores = scores_json;
     let nets: Vec<Value> = rows
         .iter()
         .map(|r| {

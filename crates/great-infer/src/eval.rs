@@ -238,23 +238,7 @@ impl Report {
 
     fn json(&self, rows: &[Row]) -> String {
         use serde_json::{json, Value};
-        let scores = |s: Option<Scores>| -> Value {
-            match s {
-                None => Value::Null,
-                Some(s) => {
-                    let mut m = serde_json::Map::new();
-                    m.insert("pixels".into(), json!(s.pixels));
-                    for (k, v) in COLUMNS[1..].iter().zip(values(&s)) {
-                        // JSON has no infinity: an infinite EPE (non-finite predictions) is null.
-                        m.insert(
-                            (*k).into(),
-                            if v.is_finite() { json!(v) } else { Value::Null },
-                        );
-                    }
-                    Value::Object(m)
-                }
-            }
-        };
+        let scores = scores_json;
         let pairs: Vec<Value> = rows
             .iter()
             .filter_map(|r| r.result.as_ref().ok().map(|c| (r, c)))
@@ -284,6 +268,24 @@ impl Report {
         });
         serde_json::to_string_pretty(&v).unwrap_or_default()
     }
+}
+
+/// One row's scores as a JSON object (`null` without any).
+pub(crate) fn scores_json(s: Option<Scores>) -> serde_json::Value {
+    use serde_json::{json, Value};
+    let Some(s) = s else {
+        return Value::Null;
+    };
+    let mut m = serde_json::Map::new();
+    m.insert("pixels".into(), json!(s.pixels));
+    for (k, v) in COLUMNS[1..].iter().zip(values(&s)) {
+        // JSON has no infinity: an infinite EPE (non-finite predictions) is null.
+        m.insert(
+            (*k).into(),
+            if v.is_finite() { json!(v) } else { Value::Null },
+        );
+    }
+    Value::Object(m)
 }
 
 fn csv_field(s: &str) -> String {

@@ -40,24 +40,9 @@ fn assert_matches_authors(out: &Path, stem: &str, iters: usize) {
         &testdata(&format!("official/baselines/{stem}.safetensors")),
         &format!("disp_it{iters}_f64"),
     );
-    let stats: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(testdata("official/baselines/error_stats.json")).unwrap(),
-    )
-    .unwrap();
     let case = format!("{stem}_it{iters}");
-    let t = |k: &str| stats[&case][k].as_f64().unwrap();
-    let l = limits((t("disp_meanabs"), t("disp_p99abs"), t("disp_maxabs")));
-    let e = err_stats(disp.data(), &truth);
-    assert!(
-        e.0 <= l.0 && e.1 <= l.1 && e.2 <= l.2,
-        "{case}: mean {:.3e} p99 {:.3e} max {:.3e} outside {:.3e} {:.3e} {:.3e}",
-        e.0,
-        e.1,
-        e.2,
-        l.0,
-        l.1,
-        l.2
-    );
+    let t = torch_error_in(&testdata("official/baselines/error_stats.json"), &case);
+    assert_within_rule(&case, disp.data(), &truth, t);
 }
 
 fn run_official(weights: &Path, out: &Path, extra: &[&str]) -> std::process::Output {

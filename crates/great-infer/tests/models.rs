@@ -31,24 +31,9 @@ fn assert_matches_golden(out: &Path, model: &str, dir: &str) {
         &testdata(&format!("{dir}/crop64x128.safetensors")),
         "disp_s7_it1_f64",
     );
-    let stats: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(testdata(&format!("{dir}/error_stats.json"))).unwrap(),
-    )
-    .unwrap();
     let case = format!("{}_crop64x128_s7_it1", model.replace('-', "_"));
-    let t = |k: &str| stats[&case][k].as_f64().unwrap();
-    let l = limits((t("disp_meanabs"), t("disp_p99abs"), t("disp_maxabs")));
-    let e = err_stats(disp.data(), &truth);
-    assert!(
-        e.0 <= l.0 && e.1 <= l.1 && e.2 <= l.2,
-        "{model}: mean {:.3e} p99 {:.3e} max {:.3e} outside {:.3e} {:.3e} {:.3e}",
-        e.0,
-        e.1,
-        e.2,
-        l.0,
-        l.1,
-        l.2
-    );
+    let t = torch_error_in(&testdata(&format!("{dir}/error_stats.json")), &case);
+    assert_within_rule(model, disp.data(), &truth, t);
 }
 
 #[test]

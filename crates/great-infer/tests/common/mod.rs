@@ -161,9 +161,13 @@ pub fn err_stats(ours: &[f32], truth: &[f64]) -> (f64, f64, f64) {
 
 /// torch-f32's (mean, p99, max) error against float64 for a case of error_stats.json.
 pub fn torch_error(case: &str) -> (f64, f64, f64) {
-    let path = testdata("igev/error_stats.json");
+    torch_error_in(&testdata("igev/error_stats.json"), case)
+}
+
+/// [`torch_error`] from another error_stats.json (the format of the official one).
+pub fn torch_error_in(path: &Path, case: &str) -> (f64, f64, f64) {
     let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
     let f = |k: &str| {
         v[case][k]
             .as_f64()
@@ -184,11 +188,17 @@ pub fn limits(t: (f64, f64, f64)) -> (f64, f64, f64) {
 /// The acceptance rule of the reference README against the `_f64` golden.
 #[track_caller]
 pub fn assert_accepted(what: &str, ours: &[f32], truth: &[f64], case: &str) {
+    assert_within_rule(&format!("{what} vs {case}"), ours, truth, torch_error(case));
+}
+
+/// The acceptance rule for torch-f32 error `t` = (mean, p99, max).
+#[track_caller]
+pub fn assert_within_rule(what: &str, ours: &[f32], truth: &[f64], t: (f64, f64, f64)) {
     let e = err_stats(ours, truth);
-    let l = limits(torch_error(case));
+    let l = limits(t);
     assert!(
         e.0 <= l.0 && e.1 <= l.1 && e.2 <= l.2,
-        "{what} vs {case}: mean {:.3e} p99 {:.3e} max {:.3e} outside the limits {:.3e} {:.3e} {:.3e}",
+        "{what}: mean {:.3e} p99 {:.3e} max {:.3e} outside the limits {:.3e} {:.3e} {:.3e}",
         e.0,
         e.1,
         e.2,
