@@ -325,7 +325,7 @@ impl Network {
     }
 
     /// `(disparity, init)`: the disparity and the official forward's first output, at 1/4
-    /// of the padded size (IGEV family: the initial disparity before any GRU iteration;
+    /// of the padded size (1/8 for raft-stereo-realtime; IGEV family: the initial disparity before any GRU iteration;
     /// RAFT family: the final low-resolution x-flow, i.e. minus the disparity).
     #[pyo3(signature = (left, right, iters=None, max_disp=None))]
     fn infer_with_init<'py>(

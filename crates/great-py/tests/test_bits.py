@@ -83,8 +83,9 @@ def test_infer_with_init(name, pair, synth_net):
     net = synth_net(name)
     disp, init = net.infer_with_init(*pair, iters=ITERS)
     assert same_bits(disp, net(*pair, iters=ITERS))
-    # 1/4 of the padded size (128x256 needs no padding).
-    assert init.dtype == np.float32 and init.shape == (32, 64)
+    # 1/4 of the padded size (128x256 needs no padding); the realtime model works at 1/8.
+    factor = 8 if name == "raft-stereo-realtime" else 4
+    assert init.dtype == np.float32 and init.shape == (128 // factor, 256 // factor)
     assert np.isfinite(init).all()
 
 

@@ -70,8 +70,9 @@ class Network:
         iters: Optional[int] = None,
         max_disp: Optional[int] = None,
     ) -> Tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-        """(disparity, init): init is the official forward's first output at 1/4 of the
-        padded size (inputs are padded to multiples of 32): for the IGEV family (great-igev,
+        """(disparity, init): init is the official forward's first output at the network's
+        working resolution, 1/4 of the padded size (1/8 for raft-stereo-realtime; inputs are
+        padded to multiples of 32): for the IGEV family (great-igev,
         great-selective, igev-stereo, selective-igev) the initial disparity before any GRU
         iteration; for the RAFT family (great-raft, raft-stereo*) the final low-resolution
         x-flow, i.e. minus the disparity."""
