@@ -118,6 +118,33 @@ impl ModelKind {
             .collect()
     }
 
+    /// Learnable parameters of the official state dict, as the papers count them (torch's
+    /// `model.parameters()`): BatchNorm statistics and step counters left out, and each
+    /// `norm3` twin counted once (it is the `downsample.1` module registered twice).
+    /// Training-only heads count: they are parameters of the checkpoint.
+    pub fn parameter_count(self) -> u64 {
+        self.key_list()
+            .lines()
+            .filter_map(|l| {
+                let mut f = l.split('\t');
+                Some((f.next()?, f.next()?))
+            })
+            .filter(|(k, _)| {
+                !(k.ends_with("running_mean")
+                    || k.ends_with("running_var")
+                    || k.ends_with("num_batches_tracked")
+                    || k.contains(".norm3."))
+            })
+            .map(|(_, shape)| {
+                shape
+                    .trim_matches(|c| c == '[' || c == ']')
+                    .split(',')
+                    .filter_map(|d| d.trim().parse::<u64>().ok())
+                    .product::<u64>()
+            })
+            .sum()
+    }
+
     /// synth-v1 weights (seed `seed`) for this network's key list, under its key policy.
     pub fn synth_weights(self, seed: u64) -> Result<Weights> {
         Ok(Weights::synth(&key_shapes(self.key_list())?, seed).with_policy(self.policy()))

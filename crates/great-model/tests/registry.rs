@@ -137,6 +137,11 @@ fn embedded_key_lists_are_the_official_ones() {
             .map(|(_, s, _)| s.iter().product::<usize>() as u64)
             .sum();
         assert_eq!(learnable, params, "{name}: learnable parameters");
+        assert_eq!(
+            kind(name).parameter_count(),
+            params,
+            "{name}: parameter_count"
+        );
     }
 }
 

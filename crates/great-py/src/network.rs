@@ -162,27 +162,6 @@ fn load_from(
     }
 }
 
-/// Learnable parameters of the load: the applied keys' sizes from the network's key list,
-/// BatchNorm statistics left out (as torch's `model.parameters()` counts).
-fn parameter_count(kind: ModelKind, applied: &[String]) -> u64 {
-    let Ok(shapes) = great_model::keys::key_shapes(kind.key_list()) else {
-        return 0;
-    };
-    let sizes: std::collections::HashMap<&str, u64> = shapes
-        .iter()
-        .map(|(k, s)| (k.as_str(), s.iter().product::<usize>() as u64))
-        .collect();
-    applied
-        .iter()
-        .filter(|k| {
-            !(k.ends_with(".running_mean")
-                || k.ends_with(".running_var")
-                || k.ends_with(".num_batches_tracked"))
-        })
-        .filter_map(|k| sizes.get(k.as_str()))
-        .sum()
-}
-
 /// What `Network.info` returns, computed once at load.
 struct Info {
     parameters: u64,
@@ -449,7 +428,7 @@ pub fn load(
     };
     let report = &loaded.report;
     let info = Info {
-        parameters: parameter_count(loaded.kind, &report.applied),
+        parameters: loaded.kind.parameter_count(),
         source: report.source.clone(),
         detection: loaded.detection.clone(),
         applied: report.applied.len(),

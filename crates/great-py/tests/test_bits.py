@@ -98,9 +98,12 @@ def test_info_and_defaults(synth_net):
         assert info["detection"] is None  # synth weights are made for the network
         assert info["parameters"] > 100_000
         assert "applied" in info["report"]["text"]
-    # Different networks, different sizes.
-    counts = {synth_net(n).info["parameters"] for n in NETWORKS}
-    assert len(counts) > 1
+    # The papers' counts (reference README): learnable parameters of the whole state dict.
+    paper = {"great-igev": 14_436_744, "great-raft": 12_397_970, "great-selective": 14_979_562,
+             "raft-stereo": 11_116_176, "raft-stereo-realtime": 9_865_568,
+             "raft-stereo-rvc": 11_108_688, "igev-stereo": 12_598_114, "selective-igev": 13_140_932}
+    for name in NETWORKS:
+        assert synth_net(name).info["parameters"] == paper[name], name
 
 
 def test_default_iters_equal_cli(pair, synth_net, tmp_path):

@@ -32,7 +32,7 @@ class NetworkInfo(TypedDict):
     name: str
     title: str
     repo: str
-    parameters: int
+    parameters: int  # learnable parameters of the state dict, as the papers count them
     default_iters: int
     max_disp: int
     threads: int
