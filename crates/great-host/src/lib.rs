@@ -128,6 +128,23 @@ pub fn available_memory() -> Option<u64> {
     best
 }
 
+/// The memory guard's decision, shared by the CLI and the Python package: the budget is
+/// `explicit` (the caller's --max-memory / max_memory) or else [`available_memory`];
+/// `Some((budget, explicit_given))` when `need` exceeds it, `None` when it fits or no
+/// budget can be known. The callers word the refusal in their own flag names.
+pub fn over_budget(need: u64, explicit: Option<u64>) -> Option<(u64, bool)> {
+    let (limit, given) = match explicit {
+        Some(m) => (m, true),
+        None => (available_memory()?, false),
+    };
+    (need > limit).then_some((limit, given))
+}
+
+/// MiB, for messages.
+pub fn mib(bytes: u64) -> String {
+    format!("{:.0} MiB", bytes as f64 / (1024.0 * 1024.0))
+}
+
 fn meminfo_available() -> Option<u64> {
     let s = std::fs::read_to_string("/proc/meminfo").ok()?;
     let line = s.lines().find(|l| l.starts_with("MemAvailable:"))?;

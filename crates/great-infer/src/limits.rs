@@ -4,7 +4,7 @@
 use anyhow::{bail, Result};
 
 /// The memory check reads the same figure as the Python package (great-host).
-pub use great_host::available_memory;
+pub use great_host::mib;
 
 /// The official evaluators run 32 iterations; far more only costs time (the GRU converges).
 pub const ITERS_WARN: usize = 128;
@@ -131,9 +131,4 @@ pub fn check_max_disp(max_disp: usize, padded_width: usize, default: usize) -> R
         );
     }
     Ok(())
-}
-
-/// MiB, for messages.
-pub fn mib(bytes: u64) -> String {
-    format!("{:.0} MiB", bytes as f64 / (1024.0 * 1024.0))
 }

@@ -651,20 +651,19 @@ impl Engine {
     fn check_memory(&self, pair: &InputPair) -> Result<()> {
         let (h, w) = limits::scaled_size(pair.size, self.scale);
         let need = self.estimate(pair);
-        let (limit, whose) = match self.max_memory {
-            Some(m) => (Some(m), "--max-memory"),
-            None => (limits::available_memory(), "available memory"),
-        };
-        if let Some(limit) = limit {
-            if need > limit {
-                bail!(
-                    "{w}x{h} with {} and --max-disp {} needs about {} at its peak, more than the {} {whose}; use smaller images, or --max-memory SIZE if you know more is available",
-                    self.kind,
-                    self.max_disp,
-                    limits::mib(need),
-                    limits::mib(limit)
-                );
-            }
+        if let Some((limit, given)) = great_host::over_budget(need, self.max_memory) {
+            let whose = if given {
+                "--max-memory"
+            } else {
+                "available memory"
+            };
+            bail!(
+                "{w}x{h} with {} and --max-disp {} needs about {} at its peak, more than the {} {whose}; use smaller images, or --max-memory SIZE if you know more is available",
+                self.kind,
+                self.max_disp,
+                limits::mib(need),
+                limits::mib(limit)
+            );
         }
         Ok(())
     }

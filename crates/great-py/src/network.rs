@@ -270,19 +270,21 @@ impl Network {
     /// (or `max_memory`) is refused before any compute.
     fn check_memory(&self, h: usize, w: usize, max_disp: usize) -> PyResult<()> {
         let need = great_model::estimate_peak_bytes(self.kind, h, w, max_disp);
-        let (limit, whose) = match self.max_memory {
-            Some(m) => (Some(m), "max_memory"),
-            None => (great_host::available_memory(), "available memory"),
-        };
-        let mib = |b: u64| format!("{:.0} MiB", b as f64 / (1024.0 * 1024.0));
-        match limit {
-            Some(limit) if need > limit => Err(PyMemoryError::new_err(format!(
-                "{w}x{h} with {} and max_disp {max_disp} needs about {} at its peak, more than the {} {whose}; use smaller images, or load(..., max_memory=BYTES) if you know more is available",
-                self.kind,
-                mib(need),
-                mib(limit)
-            ))),
-            _ => Ok(()),
+        match great_host::over_budget(need, self.max_memory) {
+            Some((limit, given)) => {
+                let whose = if given {
+                    "max_memory"
+                } else {
+                    "available memory"
+                };
+                Err(PyMemoryError::new_err(format!(
+                    "{w}x{h} with {} and max_disp {max_disp} needs about {} at its peak, more than the {} {whose}; use smaller images, or load(..., max_memory=BYTES) if you know more is available",
+                    self.kind,
+                    great_host::mib(need),
+                    great_host::mib(limit)
+                )))
+            }
+            None => Ok(()),
         }
     }
 }
