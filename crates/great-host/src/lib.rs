@@ -82,12 +82,39 @@ impl HugePageHint {
     fn advise(_p: *mut u8, _size: usize) {}
 }
 
+/// Bytes the program holds from the allocator now, and the most since the last
+/// [`stage_peak_heap`]: what the tensors need, beside the resident size (which also
+/// counts what the allocator keeps of freed blocks).
+static HEAP_NOW: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+static HEAP_PEAK: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+fn heap_grew(size: usize) {
+    use std::sync::atomic::Ordering::Relaxed;
+    let now = HEAP_NOW.fetch_add(size, Relaxed) + size;
+    HEAP_PEAK.fetch_max(now, Relaxed);
+}
+
+fn heap_shrank(size: usize) {
+    HEAP_NOW.fetch_sub(size, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// The most bytes held from the allocator (through [`HugePageHint`]) since the previous
+/// call, and that peak reset to now; `None` when the allocator is not [`HugePageHint`].
+pub fn stage_peak_heap() -> Option<u64> {
+    use std::sync::atomic::Ordering::Relaxed;
+    let peak = HEAP_PEAK.swap(HEAP_NOW.load(Relaxed), Relaxed);
+    (peak > 0).then_some(peak as u64)
+}
+
 // SAFETY: every block comes from and goes back to `System` unchanged; the hint does not
-// touch the memory.
+// touch the memory, and the byte counts are only counts.
 unsafe impl std::alloc::GlobalAlloc for HugePageHint {
     unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
         // SAFETY: forwarded as received.
         let p = unsafe { std::alloc::System.alloc(layout) };
+        if !p.is_null() {
+            heap_grew(layout.size());
+        }
         Self::advise(p, layout.size());
         p
     }
@@ -95,11 +122,15 @@ unsafe impl std::alloc::GlobalAlloc for HugePageHint {
     unsafe fn alloc_zeroed(&self, layout: std::alloc::Layout) -> *mut u8 {
         // SAFETY: forwarded as received.
         let p = unsafe { std::alloc::System.alloc_zeroed(layout) };
+        if !p.is_null() {
+            heap_grew(layout.size());
+        }
         Self::advise(p, layout.size());
         p
     }
 
     unsafe fn dealloc(&self, p: *mut u8, layout: std::alloc::Layout) {
+        heap_shrank(layout.size());
         // SAFETY: forwarded as received.
         unsafe { std::alloc::System.dealloc(p, layout) }
     }
@@ -107,9 +138,21 @@ unsafe impl std::alloc::GlobalAlloc for HugePageHint {
     unsafe fn realloc(&self, p: *mut u8, layout: std::alloc::Layout, new_size: usize) -> *mut u8 {
         // SAFETY: forwarded as received.
         let q = unsafe { std::alloc::System.realloc(p, layout, new_size) };
+        if !q.is_null() {
+            heap_shrank(layout.size());
+            heap_grew(new_size);
+        }
         Self::advise(q, new_size);
         q
     }
+}
+
+/// The peak resident bytes since the previous call (or the start), and the peak reset to
+/// now; the per-stage reading of `--timings`. `None` where the peak cannot be reset.
+pub fn stage_peak_rss() -> Option<u64> {
+    let peak = peak_rss_bytes();
+    reset_peak_rss().then_some(())?;
+    peak
 }
 
 /// Bytes of memory this process can still use: the least of the kernel's MemAvailable, the

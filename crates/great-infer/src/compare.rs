@@ -156,6 +156,7 @@ fn evaluate(
         // The pool is started once, by the caller.
         threads: None,
         max_memory: a.max_memory,
+        memory_plan: a.memory_plan,
         timings: false,
     };
     let engine = match load_engine(&args) {

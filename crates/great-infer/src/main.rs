@@ -16,7 +16,7 @@ mod products;
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use great_model::{
-    InputPadder, LoadOptions, ModelKind, RunConfig, StereoModel, Trace, MIN_INPUT_SIDE,
+    InputPadder, LoadOptions, MemoryPlan, ModelKind, RunConfig, StereoModel, Trace, MIN_INPUT_SIDE,
 };
 use great_tensor::Tensor;
 use great_weights::{synth::parse_key_list, Weights};
@@ -103,9 +103,22 @@ struct ModelArgs {
     /// available on this machine. A pair whose estimated peak is larger is refused up front.
     #[arg(long, value_parser = limits::memory_size)]
     max_memory: Option<u64>,
+    /// How a pair is computed: `auto` (whole maps where the estimate fits the memory,
+    /// else the lean plan), `whole`, or `lean` (the context network in row bands, no
+    /// buffers kept for reuse: the same output in less memory, a little slower).
+    #[arg(long, value_enum, default_value_t = PlanChoice::Auto)]
+    memory_plan: PlanChoice,
     /// Print the time of each stage and the peak memory.
     #[arg(long)]
     timings: bool,
+}
+
+/// `--memory-plan`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum PlanChoice {
+    Auto,
+    Whole,
+    Lean,
 }
 
 #[derive(Args)]
@@ -253,6 +266,9 @@ struct EvalArgs {
     /// With --model: memory a pair may use (as for a run).
     #[arg(long, requires = "model", value_parser = limits::memory_size)]
     max_memory: Option<u64>,
+    /// With --model: the memory plan of each pair (as for a run).
+    #[arg(long, value_enum, default_value_t = PlanChoice::Auto)]
+    memory_plan: PlanChoice,
     /// Non-occluded pixels of a single pair: an 8-bit mask (255 = non-occluded, as
     /// Middlebury's mask0nocc.png) or a KITTI disp_noc PNG.
     #[arg(long)]
@@ -517,6 +533,7 @@ struct Engine {
     /// `--scale`: the network runs on the pair resized by this.
     scale: f64,
     max_memory: Option<u64>,
+    memory_plan: PlanChoice,
     timings: bool,
     /// Show a progress bar of each pair's stages and iterations (single runs on a terminal;
     /// a batch has its own bar over the pairs).
@@ -588,6 +605,7 @@ fn load_engine(m: &ModelArgs) -> Result<Engine> {
         max_disp: m.max_disp,
         scale: m.scale,
         max_memory: m.max_memory,
+        memory_plan: m.memory_plan,
         timings: m.timings,
         pair_progress: false,
     })
@@ -642,40 +660,104 @@ fn read_pair(left: &Path, right: &Path, max_disp: usize, scale: f64) -> Result<I
 }
 
 impl Engine {
-    /// Refuses a pair whose estimated peak memory exceeds what the run may use.
-    fn estimate(&self, pair: &InputPair) -> u64 {
-        let (h, w) = limits::scaled_size(pair.size, self.scale);
-        great_model::estimate_peak_bytes(self.kind, h, w, self.max_disp)
+    /// The plans `--memory-plan` allows, cheapest in time first.
+    fn plans(&self) -> Vec<MemoryPlan> {
+        match self.memory_plan {
+            PlanChoice::Whole => vec![MemoryPlan::default()],
+            PlanChoice::Lean => vec![MemoryPlan::lean()],
+            PlanChoice::Auto => vec![MemoryPlan::default(), MemoryPlan::lean()],
+        }
     }
 
-    fn check_memory(&self, pair: &InputPair) -> Result<()> {
+    /// The estimated peak of a pair of `h x w` (network input) at `max_disp` under `plan`.
+    fn estimate_at(&self, h: usize, w: usize, max_disp: usize, plan: &MemoryPlan) -> u64 {
+        great_model::estimate_peak_bytes_for(self.kind, h, w, max_disp, plan)
+    }
+
+    /// The plan a pair runs under, and its estimated peak: the first allowed plan whose
+    /// estimate fits what the run may use. A pair that no plan fits is refused before any
+    /// work, with the estimate, the budget and what would fit.
+    fn plan(&self, pair: &InputPair) -> Result<(MemoryPlan, u64)> {
         let (h, w) = limits::scaled_size(pair.size, self.scale);
-        let need = self.estimate(pair);
-        if let Some((limit, given)) = great_host::over_budget(need, self.max_memory) {
-            let whose = if given {
-                "--max-memory"
-            } else {
-                "available memory"
-            };
-            bail!(
-                "{w}x{h} with {} and --max-disp {} needs about {} at its peak, more than the {} {whose}; use smaller images, or --max-memory SIZE if you know more is available",
-                self.kind,
-                self.max_disp,
-                limits::mib(need),
-                limits::mib(limit)
-            );
+        let plans = self.plans();
+        let mut refused = None;
+        for plan in &plans {
+            let need = self.estimate_at(h, w, self.max_disp, plan);
+            match great_host::over_budget(need, self.max_memory) {
+                None => return Ok((*plan, need)),
+                Some(over) => refused = Some((need, over)),
+            }
         }
-        Ok(())
+        let leanest = plans[plans.len() - 1];
+        let Some((need, (limit, given))) = refused else {
+            return Ok((leanest, self.estimate_at(h, w, self.max_disp, &leanest)));
+        };
+        let whose = if given {
+            "--max-memory"
+        } else {
+            "available memory"
+        };
+        let plan_name = if leanest.is_lean() {
+            "in the lean memory plan"
+        } else {
+            "(--memory-plan whole)"
+        };
+        bail!(
+            "{w}x{h} with {} and --max-disp {} needs about {} at its peak {plan_name}, more than the {} {whose}; {}",
+            self.kind,
+            self.max_disp,
+            limits::mib(need),
+            limits::mib(limit),
+            self.what_fits(pair, limit, &leanest)
+        );
+    }
+
+    /// What would fit `limit` under `plan`: the largest --max-disp (networks with a
+    /// disparity range) and the largest --scale, as advice for the refusal.
+    fn what_fits(&self, pair: &InputPair, limit: u64, plan: &MemoryPlan) -> String {
+        let (h, w) = limits::scaled_size(pair.size, self.scale);
+        let mut ways = Vec::new();
+        if self.kind.network().memory.per_pixel_disparity > 0.0 {
+            let fits = (1..self.max_disp / 32)
+                .rev()
+                .map(|k| 32 * k)
+                .find(|&d| self.estimate_at(h, w, d, plan) <= limit);
+            if let Some(d) = fits {
+                ways.push(format!("--max-disp {d}"));
+            }
+        }
+        // The largest scale in steps of 0.05 below the current one whose size fits.
+        let steps = (self.scale / 0.05).ceil() as usize;
+        let fits = (1..steps).rev().map(|k| k as f64 * 0.05).find(|&s| {
+            let (sh, sw) = limits::scaled_size(pair.size, s);
+            sh >= 32 && sw >= 32 && self.estimate_at(sh, sw, self.max_disp, plan) <= limit
+        });
+        if let Some(s) = fits {
+            ways.push(format!("--scale {s:.2}"));
+        }
+        if ways.is_empty() {
+            "use smaller images, or --max-memory SIZE if you know more is available".into()
+        } else {
+            format!(
+                "{} would fit (or --max-memory SIZE if you know more is available)",
+                ways.join(", or ")
+            )
+        }
     }
 
     /// Runs the network on a checked pair; returns the disparity map `[H, W]`.
     fn infer(&self, pair: &InputPair, names: (&Path, &Path)) -> Result<Tensor> {
-        self.check_memory(pair)?;
+        let (plan, estimate) = self.plan(pair)?;
         let mut trace = if self.timings {
             Trace::timed()
+                .with_memory_probe(|| (great_host::stage_peak_rss(), great_host::stage_peak_heap()))
         } else {
             Trace::off()
-        };
+        }
+        .with_plan(plan);
+        if self.timings && plan.is_lean() {
+            eprintln!("  lean memory plan (the whole-map estimate does not fit the memory)");
+        }
         let bar = self.pair_progress.then(|| pair_bar(self.iters));
         if let Some(bar) = &bar {
             let bar = bar.clone();
@@ -716,15 +798,27 @@ impl Engine {
         }
         let disp = squeeze_map(disp)?;
         if self.timings {
-            for (stage, d) in trace.laps() {
-                eprintln!("  {stage:<18} {:8.3} s", d.as_secs_f64());
+            let peaks = trace.stage_peaks();
+            let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
+            for (i, (stage, d)) in trace.laps().iter().enumerate() {
+                match peaks.get(i) {
+                    Some(&(Some(rss), heap)) => eprintln!(
+                        "  {stage:<18} {:8.3} s  peak {:7.1} MiB{}",
+                        d.as_secs_f64(),
+                        mib(rss),
+                        heap.map_or(String::new(), |h| format!(" (held {:7.1} MiB)", mib(h)))
+                    ),
+                    _ => eprintln!("  {stage:<18} {:8.3} s", d.as_secs_f64()),
+                }
             }
             eprintln!("  {:<18} {:8.3} s", "total", t0.elapsed().as_secs_f64());
-            match memory::peak_rss_bytes() {
+            // The stage probe resets the peak at each lap: the run's peak is the largest.
+            let run_peak = peaks.iter().filter_map(|p| p.0).max();
+            match memory::peak_rss_bytes().map(|b| b.max(run_peak.unwrap_or(0))) {
                 Some(b) => eprintln!(
                     "  peak memory        {:8.1} MiB (estimated {:.1} MiB)",
                     b as f64 / (1024.0 * 1024.0),
-                    self.estimate(pair) as f64 / (1024.0 * 1024.0)
+                    estimate as f64 / (1024.0 * 1024.0)
                 ),
                 None => eprintln!("  peak memory        unavailable on this platform"),
             }

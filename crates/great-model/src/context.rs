@@ -67,7 +67,8 @@ impl ZqrContext {
     /// # Shapes
     /// the normalised left image `[1, 3, H, W]`
     pub fn forward(&self, left: &Tensor, trace: &mut Trace) -> Result<ZqrContextOut> {
-        self.from_trunk(&self.cnet.trunk(left)?, trace)
+        let trunk = self.cnet.trunk_banded(left, trace.plan().context_trunk)?;
+        self.from_trunk(&trunk, trace)
     }
 
     /// [`ZqrContext::forward`] from the output of the context network's trunk
@@ -131,7 +132,9 @@ impl SelectiveContext {
     /// # Shapes
     /// the normalised left image `[1, 3, H, W]`
     pub fn forward(&self, left: &Tensor, trace: &mut Trace) -> Result<SelectiveContextOut> {
-        let cnet = self.cnet.forward(left)?;
+        let trunk = self.cnet.trunk_banded(left, trace.plan().context_trunk)?;
+        let cnet = self.cnet.heads(&trunk)?;
+        drop(trunk);
         let (mut net, mut inp, mut attn) = (Vec::new(), Vec::new(), Vec::new());
         for (i, level) in cnet.iter().enumerate() {
             trace.put(format!("cnet.{i}.0"), &level[0]);

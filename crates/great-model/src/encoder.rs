@@ -3,6 +3,7 @@
 //! `MultiBasicEncoder` (the context network `cnet` of every network: BatchNorm, or
 //! InstanceNorm in RAFT-Stereo's RVC model; RAFT-Stereo names its heads after 1/8).
 
+use crate::bands::{BandRows, Banding, RowConv};
 use crate::layers::{Act, Conv2d, Norm, IN_EPS};
 use crate::{ModelError, Result};
 use great_tensor::{ops, Tensor};
@@ -38,6 +39,15 @@ impl NormedConv {
             conv: self.conv.fast_winograd()?,
             ..self
         })
+    }
+
+    /// The band this conv makes of `r`; `None` for InstanceNorm (its statistics are the
+    /// whole map's, so no band of it is exact).
+    fn band(&self, r: &BandRows) -> Option<BandRows> {
+        if self.instance {
+            return None;
+        }
+        r.conv(RowConv::of(&self.conv))
     }
 
     fn forward(&self, x: &Tensor, act: Act) -> Result<Tensor> {
@@ -110,6 +120,16 @@ impl ResidualBlock {
             conv2: self.conv2.fast_winograd()?,
             downsample: self.downsample,
         })
+    }
+
+    /// The band [`ResidualBlock::forward`] makes of an input band `r`.
+    pub fn band(&self, r: &BandRows) -> Option<BandRows> {
+        let y = self.conv2.band(&self.conv1.band(r)?)?;
+        let skip = match &self.downsample {
+            Some(d) => d.band(r)?,
+            None => *r,
+        };
+        y.meet(&skip)
     }
 
     /// # Shapes
@@ -202,6 +222,112 @@ impl EncoderTrunk {
             h = run(l, &h)?;
         }
         Ok(h)
+    }
+
+    /// The band [`EncoderTrunk::forward`] makes of an input band.
+    fn band(&self, r: &BandRows) -> Option<BandRows> {
+        let mut b = self.conv1.band(r)?;
+        for block in self.layers.iter().flatten() {
+            b = block.band(&b)?;
+        }
+        Some(b)
+    }
+
+    /// The input rows that give output rows `[a, b)` exactly: the fewest halo rows (on
+    /// the grid that keeps every level's band start on its stride and Winograd tile)
+    /// around the rows `[a, b)` are computed from. `None` when no band is exact (an
+    /// InstanceNorm trunk).
+    fn band_input(&self, a: usize, b: usize, h: usize) -> Option<(usize, usize, BandRows)> {
+        let down = self.downsampling();
+        // A start on this grid is on every level's grid: a multiple of 4 (the largest
+        // Winograd tile) at the coarsest level.
+        let grid = 4 * down;
+        let mut halo = 0;
+        loop {
+            let r0 = (a * down).saturating_sub(halo) / grid * grid;
+            let r1 = (b * down + halo).min(h);
+            // A narrow band may have no exact row at all: widen it.
+            if let Some(out) = self.band(&BandRows::input(r0, r1 - r0, h)) {
+                if out.covers(a, b) {
+                    return Some((r0, r1, out));
+                }
+            }
+            if r0 == 0 && r1 == h {
+                return None;
+            }
+            halo += grid;
+        }
+    }
+
+    /// The product of the trunk's strides.
+    fn downsampling(&self) -> usize {
+        let conv1 = RowConv::of(&self.conv1.conv).s;
+        let layers: usize = self
+            .layers
+            .iter()
+            .map(|l| RowConv::of(&l[0].conv1.conv).s)
+            .product();
+        conv1 * layers
+    }
+
+    /// The input rows `[r0, r1)` of each band [`EncoderTrunk::forward_banded`] computes for
+    /// an input `h` rows high; empty where it runs whole.
+    fn band_inputs(&self, h: usize, banding: Banding) -> Vec<(usize, usize)> {
+        let Banding::Rows(rows) = banding else {
+            return Vec::new();
+        };
+        let rows = rows.max(4).next_multiple_of(4);
+        let Some(whole) = self.band(&BandRows::input(0, h, h)) else {
+            return Vec::new();
+        };
+        if rows >= whole.full_h {
+            return Vec::new();
+        }
+        (0..whole.full_h)
+            .step_by(rows)
+            .map_while(|a| {
+                let (r0, r1, _) = self.band_input(a, (a + rows).min(whole.full_h), h)?;
+                Some((r0, r1))
+            })
+            .collect()
+    }
+
+    /// [`EncoderTrunk::forward`] computed `rows` output rows at a time, each band from its
+    /// input rows and halo: the same bits (see [`crate::bands`]), with the full-resolution
+    /// maps held one band at a time. Whole maps when `banding` is [`Banding::Whole`], the
+    /// trunk has InstanceNorm, or one band would be the whole map anyway.
+    fn forward_banded(&self, x: &Tensor, banding: Banding) -> Result<Tensor> {
+        let rows = match banding {
+            Banding::Rows(r) => r.max(4).next_multiple_of(4),
+            Banding::Whole => return self.forward(x),
+        };
+        let (n, _, h, _) = x.dims4("encoder trunk")?;
+        let Some(whole) = self.band(&BandRows::input(0, h, h)) else {
+            return self.forward(x);
+        };
+        let ho = whole.full_h;
+        if rows >= ho {
+            return self.forward(x);
+        }
+        let mut out: Option<Tensor> = None;
+        for a in (0..ho).step_by(rows) {
+            let b = (a + rows).min(ho);
+            let Some((r0, r1, band)) = self.band_input(a, b, h) else {
+                return self.forward(x);
+            };
+            let y = self.forward(&ops::narrow(x, 2, r0, r1 - r0)?)?;
+            let (_, c, yh, w) = y.dims4("encoder trunk band")?;
+            let dst = out.get_or_insert_with(|| Tensor::for_overwrite(&[n, c, ho, w]));
+            let (skip, len) = (a - band.row0, b - a);
+            debug_assert_eq!(yh, band.h);
+            let (src, dst) = (y.data(), dst.data_mut());
+            for plane in 0..n * c {
+                let from = (plane * yh + skip) * w;
+                let to = (plane * ho + a) * w;
+                dst[to..to + len * w].copy_from_slice(&src[from..from + len * w]);
+            }
+        }
+        out.map_or_else(|| self.forward(x), Ok)
     }
 }
 
@@ -306,6 +432,19 @@ impl MultiBasicEncoder {
     /// `[N, 3, H, W] -> [N, 128, H/2^n, W/2^n]` (n = n_downsample)
     pub fn trunk(&self, x: &Tensor) -> Result<Tensor> {
         self.trunk.forward(x)
+    }
+
+    /// [`MultiBasicEncoder::trunk`] in row bands of its output as `banding` says: the same
+    /// bits with the full-resolution maps held a band at a time (BatchNorm trunks; an
+    /// InstanceNorm trunk runs whole).
+    pub fn trunk_banded(&self, x: &Tensor, banding: Banding) -> Result<Tensor> {
+        self.trunk.forward_banded(x, banding)
+    }
+
+    /// The input rows `[r0, r1)` of each band of [`MultiBasicEncoder::trunk_banded`] for an
+    /// input `h` rows high (empty: it runs whole).
+    pub fn trunk_band_inputs(&self, h: usize, banding: Banding) -> Vec<(usize, usize)> {
+        self.trunk.band_inputs(h, banding)
     }
 
     /// The heads of every level on the trunk's output.

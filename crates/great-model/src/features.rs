@@ -77,6 +77,50 @@ impl IgevTrunk {
         let feats = self.feature.forward(pair, trace)?;
         let stem_2x = self.stem_2.forward(pair)?;
         let stem_4x = self.stem_4.forward(&stem_2x)?;
+        self.assemble(feats, stem_2x, stem_4x, trace)
+    }
+
+    /// [`IgevTrunk::forward`] on the left and then the right image: every op is per
+    /// sample, so the same bits with half the full- and half-resolution maps at a time.
+    pub fn forward_one_by_one(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        trace: &mut Trace,
+    ) -> Result<TrunkOut> {
+        let one = |x: &Tensor, trace: &mut Trace| -> Result<(Vec<Tensor>, Tensor, Tensor)> {
+            let feats = self.feature.forward(x, trace)?;
+            let stem_2x = self.stem_2.forward(x)?;
+            let stem_4x = self.stem_4.forward(&stem_2x)?;
+            Ok((feats, stem_2x, stem_4x))
+        };
+        let (fl, s2l, s4l) = one(left, trace)?;
+        let (fr, s2r, s4r) = one(right, trace)?;
+        let feats = fl
+            .iter()
+            .zip(&fr)
+            .map(|(l, r)| ops::cat(&[l, r], 0))
+            .collect::<great_tensor::Result<Vec<_>>>()?;
+        drop((fl, fr));
+        // Only the left image's stem_2x is kept (the context upsampling's), so the pair of
+        // them is made only where a trace asks for it.
+        let stem_2x = if trace.enabled() {
+            ops::cat(&[&s2l, &s2r], 0)?
+        } else {
+            drop(s2r);
+            s2l
+        };
+        let stem_4x = ops::cat(&[&s4l, &s4r], 0)?;
+        self.assemble(feats, stem_2x, stem_4x, trace)
+    }
+
+    fn assemble(
+        &self,
+        feats: Vec<Tensor>,
+        stem_2x: Tensor,
+        stem_4x: Tensor,
+        trace: &mut Trace,
+    ) -> Result<TrunkOut> {
         trace.put_pair("stem_2x", &stem_2x)?;
         trace.put_pair("stem_4x", &stem_4x)?;
         let mut left_feats = Vec::with_capacity(4);
@@ -148,30 +192,50 @@ impl<V: CostVolume> IgevFront<V> {
     }
 
     /// The front of [`crate::StereoModel::forward_padded`]: checks the padded pair and the
-    /// iteration count, normalises both images and runs them as one batch; returns the
-    /// front's output and the normalised left image (the context network's input).
+    /// iteration count, normalises both images and runs them as one batch, and `context`
+    /// (the context network) on the normalised left image: after the volume, or before it
+    /// and with the trunk one image at a time under a plan with
+    /// [`crate::MemoryPlan::context_first`] (the same bits either way).
     ///
     /// # Shapes
     /// left, right `[1, 3, H, W]`, values 0..255, H and W multiples of 32 ->
-    /// (volumes at H/4 x W/4, `[1, 3, H, W]`)
-    pub fn forward_images(
+    /// (volumes at H/4 x W/4, the context's output)
+    pub fn forward_with_context<C>(
         &self,
         left: &Tensor,
         right: &Tensor,
         iters: usize,
         trace: &mut Trace,
-    ) -> Result<(IgevFrontOut, Tensor)> {
+        context: impl FnOnce(&Tensor, &mut Trace) -> Result<C>,
+    ) -> Result<(IgevFrontOut, C)> {
         check_padded(left, right, iters)?;
         let x = normalize_image(left);
+        if trace.plan().context_first {
+            let ctx = context(&x, trace)?;
+            trace.lap("context network");
+            let t = self
+                .trunk
+                .forward_one_by_one(&x, &normalize_image(right), trace)?;
+            drop(x);
+            let front = self.on_trunk(t, trace)?;
+            return Ok((front, ctx));
+        }
         let pair = ops::cat(&[&x, &normalize_image(right)], 0)?;
         let front = self.forward(&pair, trace)?;
-        Ok((front, x))
+        drop(pair);
+        let ctx = context(&x, trace)?;
+        trace.lap("context network");
+        Ok((front, ctx))
     }
 
     /// # Shapes
     /// pair: the normalised left and right images on the batch axis `[2, 3, H, W]`
     pub fn forward(&self, pair: &Tensor, trace: &mut Trace) -> Result<IgevFrontOut> {
         let t = self.trunk.forward(pair, trace)?;
+        self.on_trunk(t, trace)
+    }
+
+    fn on_trunk(&self, t: TrunkOut, trace: &mut Trace) -> Result<IgevFrontOut> {
         let volumes = self.volume.forward(&t.feat0_pair, &t.left_feats, trace)?;
         trace.lap(V::STAGE);
         Ok(IgevFrontOut {

@@ -20,6 +20,7 @@ pub const NETWORK: Network = Network {
     default_iters: 32,
     keys: IGEV_KEYS,
     memory: crate::memory::MemoryModel::IGEV_FIT,
+    lean_memory: crate::memory::MemoryModel::IGEV_FIT,
     variant_of: None,
     policy: EXCITIVE_POLICY,
     build: |w, cfg| Ok(Box::new(GreatIgev::load(w, IgevConfig::from_run(cfg))?)),

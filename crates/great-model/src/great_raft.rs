@@ -30,6 +30,7 @@ pub const NETWORK: Network = Network {
     default_iters: 32,
     keys: RAFT_KEYS,
     memory: crate::memory::MemoryModel::RAFT_FIT,
+    lean_memory: crate::memory::MemoryModel::RAFT_FIT,
     variant_of: None,
     policy: RAFT_POLICY,
     build: |w, cfg| Ok(Box::new(GreatRaft::load(w, RaftConfig::from_run(cfg))?)),

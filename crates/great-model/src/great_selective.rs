@@ -19,6 +19,7 @@ pub const NETWORK: Network = Network {
     default_iters: 32,
     keys: SELECTIVE_KEYS,
     memory: crate::memory::MemoryModel::IGEV_FIT,
+    lean_memory: crate::memory::MemoryModel::IGEV_FIT,
     variant_of: None,
     policy: EXCITIVE_POLICY,
     build: |w, cfg| {

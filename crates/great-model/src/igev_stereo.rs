@@ -33,6 +33,7 @@ pub const NETWORK: Network = Network {
     variant_of: None,
     keys: IGEV_STEREO_KEYS,
     memory: crate::memory::MemoryModel::IGEV_STEREO_FIT,
+    lean_memory: crate::memory::MemoryModel::IGEV_STEREO_FIT,
     policy: IGEV_FAMILY_POLICY,
     build: |w, cfg| {
         Ok(Box::new(IgevStereo::<GeometryEncodingVolume>::load(
@@ -123,11 +124,10 @@ impl<V: CostVolume> StereoModel for IgevStereo<V> {
         iters: usize,
         trace: &mut Trace,
     ) -> Result<StereoOutput> {
-        let (front, x) = self.front.forward_images(left, right, iters, trace)?;
-        let ctx = self.context.forward(&x, trace)?;
-        drop(x);
+        let (front, ctx) = self
+            .front
+            .forward_with_context(left, right, iters, trace, |x, t| self.context.forward(x, t))?;
         let (mut net, inp) = (crate::context::three(ctx.net)?, ctx.inp);
-        trace.lap("context network");
 
         front.iterate(
             &mut net,

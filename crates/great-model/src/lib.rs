@@ -18,6 +18,7 @@
 //! docs/architecture.md (e.g. the concat-volume stem conv).
 
 pub mod attention;
+pub mod bands;
 pub mod context;
 pub mod cost_volumes;
 pub mod encoder;
@@ -44,16 +45,17 @@ pub mod trace;
 pub mod update;
 pub mod upsample;
 
+pub use bands::Banding;
 pub use error::{ModelError, Result};
 pub use great_igev::{GreatIgev, IgevConfig};
 pub use great_raft::{GreatRaft, RaftConfig};
 pub use great_selective::GreatSelective;
 pub use igev_stereo::IgevStereo;
 pub use keys::{IGEV_KEYS, RAFT_KEYS, SELECTIVE_KEYS};
-pub use memory::estimate_peak_bytes;
+pub use memory::{estimate_peak_bytes, estimate_peak_bytes_for, MemoryPlan};
 pub use network::{Network, RunConfig, StereoModel, StereoOutput, MIN_INPUT_SIDE};
 pub use padder::InputPadder;
 pub use raft_stereo::{RaftStereo, RaftStereoConfig};
 pub use registry::{load_model, load_synth, LoadOptions, LoadedModel, ModelKind, NETWORKS};
 pub use selective_igev::SelectiveIgev;
-pub use trace::{Progress, Trace};
+pub use trace::{MemoryProbe, Progress, Trace};

@@ -7,7 +7,54 @@
 //! part proportional to pixels times disparity levels (the cost volumes). The coefficients
 //! and the measurements behind them are in docs/performance.md ("Memory estimate").
 
+use crate::bands::Banding;
 use crate::{InputPadder, ModelKind};
+
+/// How a run trades time for memory. The default computes every stage on whole maps;
+/// the lean plan ([`MemoryPlan::lean`]) is for a pair whose whole-map peak would not fit,
+/// and computes the same bits (tests/memory_plan.rs) in less memory.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MemoryPlan {
+    /// The context network's trunk (7x7 conv, layer1..layer3): whole, or in bands of
+    /// this many rows of its 1/4-resolution output (`crate::bands`).
+    pub context_trunk: Banding,
+    /// The context network before the cost volume, and the IGEV trunk one image at a
+    /// time: the context's outputs are then what waits while the volume is built, not
+    /// the volumes (several times larger) while the context network runs.
+    pub context_first: bool,
+    /// Freed large buffers kept for reuse (three at most): at full resolution they are
+    /// gigabytes of resident memory no tensor uses.
+    pub keep_spare_buffers: bool,
+}
+
+impl Default for MemoryPlan {
+    fn default() -> Self {
+        Self {
+            context_trunk: Banding::Whole,
+            context_first: false,
+            keep_spare_buffers: true,
+        }
+    }
+}
+
+impl MemoryPlan {
+    /// Rows of the context trunk's 1/4-resolution output per band in the lean plan: 64
+    /// (256 image rows, and a halo of about 64 image rows each side recomputed).
+    pub const LEAN_BAND_ROWS: usize = 64;
+
+    /// The lean plan.
+    pub fn lean() -> Self {
+        Self {
+            context_trunk: Banding::Rows(Self::LEAN_BAND_ROWS),
+            context_first: true,
+            keep_spare_buffers: false,
+        }
+    }
+
+    pub fn is_lean(&self) -> bool {
+        *self != Self::default()
+    }
+}
 
 /// Per-network coefficients of `bytes = fixed + per_pixel * P + per_pixel_disparity * P * D`
 /// with P the padded pixel count and D = max_disp (each registry entry holds its own).
@@ -100,5 +147,24 @@ pub fn estimate_peak_bytes(kind: ModelKind, h: usize, w: usize, max_disp: usize)
     let (ph, pw) = InputPadder::new(h, w, 32).padded();
     let p = (ph * pw) as f64;
     let m = memory_model(kind);
+    (m.fixed + m.per_pixel * p + m.per_pixel_disparity * p * max_disp as f64) as u64
+}
+
+/// [`estimate_peak_bytes`] of a run under `plan`.
+pub fn estimate_peak_bytes_for(
+    kind: ModelKind,
+    h: usize,
+    w: usize,
+    max_disp: usize,
+    plan: &MemoryPlan,
+) -> u64 {
+    let (ph, pw) = InputPadder::new(h, w, 32).padded();
+    let p = (ph * pw) as f64;
+    let network = kind.network();
+    let m = if plan.is_lean() {
+        network.lean_memory
+    } else {
+        network.memory
+    };
     (m.fixed + m.per_pixel * p + m.per_pixel_disparity * p * max_disp as f64) as u64
 }

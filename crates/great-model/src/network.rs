@@ -68,11 +68,29 @@ pub trait StereoModel: Send + Sync {
         let padder = check_pair(left, right, iters)?;
         let l = padder.pad(left)?;
         let r = padder.pad(right)?;
+        let _spare = SpareBuffers::for_plan(&trace.plan());
         let out = self.forward_padded(&l, &r, iters, trace)?;
         Ok(StereoOutput {
             disparity: padder.unpad(&out.disparity)?,
             low_res: out.low_res,
         })
+    }
+}
+
+/// The freed-buffer pool as a run's plan wants it, restored when the run ends.
+struct SpareBuffers(Option<Option<usize>>);
+
+impl SpareBuffers {
+    fn for_plan(plan: &crate::memory::MemoryPlan) -> Self {
+        Self((!plan.keep_spare_buffers).then(|| great_tensor::limit_spare_buffers(Some(0))))
+    }
+}
+
+impl Drop for SpareBuffers {
+    fn drop(&mut self) {
+        if let Some(previous) = self.0 {
+            great_tensor::limit_spare_buffers(previous);
+        }
     }
 }
 
@@ -156,6 +174,8 @@ pub struct Network {
     pub policy: KeyPolicy,
     /// Its peak-memory estimate (see [`crate::estimate_peak_bytes`]).
     pub memory: crate::memory::MemoryModel,
+    /// Its peak-memory estimate under the lean plan ([`crate::MemoryPlan::lean`]).
+    pub lean_memory: crate::memory::MemoryModel,
     /// `Some(other)`: a checkpoint of this entry is accepted when the network `other` is
     /// requested (RAFT-Stereo's RVC model is one of RAFT-Stereo's released checkpoints, told
     /// apart from the others by its keys).

@@ -37,6 +37,7 @@ pub const NETWORK: Network = Network {
     keys: RAFT_STEREO_KEYS,
     policy: RAFT_STEREO_POLICY,
     memory: crate::memory::MemoryModel::RAFT_STEREO_FIT,
+    lean_memory: crate::memory::MemoryModel::RAFT_STEREO_FIT,
     variant_of: None,
     build: |w, cfg| RaftStereoConfig::RAFT_STEREO.build(w, cfg),
 };
@@ -201,13 +202,15 @@ impl StereoModel for RaftStereo {
             }
             MatchFeatures::Shared(conv2) => {
                 let cnet = self.context.cnet();
-                let trunk = cnet.trunk(&x)?;
+                let trunk = cnet.trunk_banded(&x, trace.plan().context_trunk)?;
                 drop(x);
                 let ctx = self.context.from_trunk(&trunk, trace)?;
                 trace.lap("context network");
                 let fmap1 = conv2.forward(&trunk)?;
                 drop(trunk);
-                let fmap2 = conv2.forward(&cnet.trunk(&normalize_image(right))?)?;
+                let right = normalize_image(right);
+                let fmap2 =
+                    conv2.forward(&cnet.trunk_banded(&right, trace.plan().context_trunk)?)?;
                 (ctx, fmap1, fmap2)
             }
         };

@@ -31,6 +31,7 @@ pub const NETWORK: Network = Network {
     keys: RAFT_STEREO_REALTIME_KEYS,
     policy: RAFT_STEREO_REALTIME_POLICY,
     memory: crate::memory::MemoryModel::RAFT_STEREO_REALTIME_FIT,
+    lean_memory: crate::memory::MemoryModel::RAFT_STEREO_REALTIME_FIT,
     variant_of: None,
     build: |w, cfg| CONFIG.build(w, cfg),
 };

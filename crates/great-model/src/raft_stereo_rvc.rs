@@ -26,6 +26,7 @@ pub const NETWORK: Network = Network {
     keys: RAFT_STEREO_RVC_KEYS,
     policy: RAFT_STEREO_POLICY,
     memory: crate::memory::MemoryModel::RAFT_STEREO_FIT,
+    lean_memory: crate::memory::MemoryModel::RAFT_STEREO_FIT,
     variant_of: Some("raft-stereo"),
     build: |w, cfg| CONFIG.build(w, cfg),
 };

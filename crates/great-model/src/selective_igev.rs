@@ -32,6 +32,7 @@ pub const NETWORK: Network = Network {
     variant_of: None,
     keys: SELECTIVE_IGEV_KEYS,
     memory: crate::memory::MemoryModel::SELECTIVE_IGEV_FIT,
+    lean_memory: crate::memory::MemoryModel::SELECTIVE_IGEV_FIT,
     policy: IGEV_FAMILY_POLICY,
     build: |w, cfg| {
         Ok(Box::new(SelectiveIgev::<GeometryEncodingVolume>::load(
@@ -83,13 +84,12 @@ impl<V: CostVolume> StereoModel for SelectiveIgev<V> {
         iters: usize,
         trace: &mut Trace,
     ) -> Result<StereoOutput> {
-        let (front, x) = self.front.forward_images(left, right, iters, trace)?;
-        let ctx = self.context.forward(&x, trace)?;
-        drop(x);
+        let (front, ctx) = self
+            .front
+            .forward_with_context(left, right, iters, trace, |x, t| self.context.forward(x, t))?;
         let (mut net, attn) = (ctx.net, ctx.attn);
         let mut inp = Some(ctx.inp);
         let mut contexts = Vec::new();
-        trace.lap("context network");
 
         front.iterate(
             &mut net,

@@ -23,6 +23,11 @@ pub enum Progress {
 /// The progress callback of [`Trace::with_progress`].
 type ProgressFn = Box<dyn FnMut(Progress) + Send>;
 
+/// The memory probe of [`Trace::with_memory_probe`]: the peak resident bytes and the
+/// peak bytes held from the allocator since its previous call (it resets both as it reads
+/// them).
+pub type MemoryProbe = fn() -> (Option<u64>, Option<u64>);
+
 /// Collects named intermediates when enabled, and per-stage wall times when asked;
 /// costs nothing but a branch when off.
 #[derive(Default)]
@@ -30,6 +35,8 @@ pub struct Trace {
     enabled: bool,
     tensors: BTreeMap<String, Tensor>,
     laps: Option<(Instant, Vec<(&'static str, Duration)>)>,
+    memory: Option<(MemoryProbe, Vec<(Option<u64>, Option<u64>)>)>,
+    plan: crate::memory::MemoryPlan,
     cancel: Option<Arc<AtomicBool>>,
     progress: Option<ProgressFn>,
 }
@@ -40,7 +47,9 @@ impl std::fmt::Debug for Trace {
             .field("enabled", &self.enabled)
             .field("tensors", &self.tensors.len())
             .field("laps", &self.laps)
+            .field("memory", &self.memory.as_ref().map(|(_, p)| p))
             .field("cancel", &self.cancel)
+            .field("plan", &self.plan)
             .field("progress", &self.progress.is_some())
             .finish()
     }
@@ -73,9 +82,37 @@ impl Trace {
             laps.push((name, now - *last));
             *last = now;
         }
+        if let Some((probe, peaks)) = &mut self.memory {
+            peaks.push(probe());
+        }
         if let Some(p) = &mut self.progress {
             p(Progress::Stage(name));
         }
+    }
+
+    /// Runs under `plan` (how the stages trade time for memory; the default is whole maps).
+    pub fn with_plan(mut self, plan: crate::memory::MemoryPlan) -> Self {
+        self.plan = plan;
+        self
+    }
+
+    /// The memory plan of the run.
+    pub fn plan(&self) -> crate::memory::MemoryPlan {
+        self.plan
+    }
+
+    /// Adds a per-stage memory reading: at every [`Trace::lap`], `probe` gives the peak
+    /// resident bytes since the previous lap (see [`Trace::stage_peaks`]).
+    pub fn with_memory_probe(mut self, probe: MemoryProbe) -> Self {
+        probe();
+        self.memory = Some((probe, Vec::new()));
+        self
+    }
+
+    /// The peaks (resident, held) of each stage of [`Trace::laps`], in order, where a
+    /// probe was given.
+    pub fn stage_peaks(&self) -> &[(Option<u64>, Option<u64>)] {
+        self.memory.as_ref().map_or(&[], |(_, p)| p.as_slice())
     }
 
     /// Adds a progress callback, told of every stage's end and every GRU iteration.

@@ -45,6 +45,21 @@ const MID_MIN: usize = 1 << 18;
 /// 256 MiB of mid-size buffers at most (the oldest are freed first).
 const MID_CAP: usize = 1 << 26;
 
+/// Floats of freed large buffers the pool may hold at once (`usize::MAX`: as many as
+/// [`spare`] keeps, three); see [`limit_spare_buffers`].
+static LARGE_CAP: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(usize::MAX);
+
+/// Caps the freed large buffers kept for reuse at `bytes` in all (`None`: no cap beyond
+/// the usual three) and frees what is above it now; returns the previous cap. At full
+/// resolution three kept buffers are gigabytes of resident memory no tensor uses, so a
+/// run under a memory plan keeps none and pays the fresh pages instead.
+pub fn limit_spare_buffers(bytes: Option<usize>) -> Option<usize> {
+    let floats = bytes.map_or(usize::MAX, |b| b / std::mem::size_of::<f32>());
+    let old = LARGE_CAP.swap(floats, std::sync::atomic::Ordering::SeqCst);
+    spare::trim_large();
+    (old != usize::MAX).then(|| old * std::mem::size_of::<f32>())
+}
+
 /// Live [`BufferReuse`] guards.
 static MID_USERS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
 
@@ -108,6 +123,8 @@ mod spare {
             if s.large.len() > KEEP {
                 s.large.remove(0);
             }
+            drop(s);
+            trim_large();
             return;
         }
         s.mid_floats += v.len();
@@ -117,6 +134,15 @@ mod spare {
                 Some(old) => s.mid_floats -= old.len(),
                 None => break,
             }
+        }
+    }
+
+    /// Frees the oldest kept large buffers until they hold no more than the cap.
+    pub(super) fn trim_large() {
+        let cap = super::LARGE_CAP.load(std::sync::atomic::Ordering::SeqCst);
+        let mut s = pools();
+        while s.large.iter().map(Vec::capacity).sum::<usize>() > cap {
+            s.large.remove(0);
         }
     }
 

@@ -1,0 +1,197 @@
+//! Row bands: a stack of convolutions computed on a horizontal band of its input at a
+//! time, so that a full-resolution stage (the context network's 7x7 conv and layer1, 64
+//! channels at every pixel) holds one band of its maps instead of whole ones.
+//!
+//! A band is run through the very same layers as the whole map; what this module adds is
+//! the bookkeeping of which of the band's output rows are exactly the whole map's rows:
+//! an output row is exact when every input row it reads is exact or is the map's own zero
+//! padding. On the Winograd path a whole output tile is computed from its input tile, so
+//! a tile is exact only when all of its input rows are, and band starts are kept on the
+//! tile grid (the rounding inside a tile depends on where the tile lies). With that, the
+//! exact rows are bit for bit the whole map's, which the tests check.
+
+use crate::layers::Conv2d;
+use great_kernels::WinogradTile;
+
+/// Which rows of a map a band holds, and which of them are exact.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BandRows {
+    /// The first row of the map the band holds.
+    pub row0: usize,
+    /// Rows held.
+    pub h: usize,
+    /// Rows of the whole map.
+    pub full_h: usize,
+    /// Rows `[lo, hi)` of the map (not of the band) that equal the whole map's.
+    pub exact: (usize, usize),
+}
+
+/// A convolution along the rows: kernel, stride, padding, and the Winograd output tile
+/// when it runs on the Winograd path.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RowConv {
+    pub k: usize,
+    pub s: usize,
+    pub p: usize,
+    pub tile: Option<usize>,
+}
+
+impl RowConv {
+    /// The row geometry of `conv` as it runs.
+    pub fn of(conv: &Conv2d) -> Self {
+        let prepared = conv.prepared();
+        let params = prepared.params();
+        Self {
+            k: prepared.weight().shape()[2],
+            s: params.stride.0,
+            p: params.padding.0,
+            tile: prepared.winograd_tile().map(|t| match t {
+                WinogradTile::F2 => 2,
+                WinogradTile::F4 => 4,
+            }),
+        }
+    }
+}
+
+impl BandRows {
+    /// Rows `[row0, row0 + h)` of an input map `full_h` rows high, all exact.
+    pub fn input(row0: usize, h: usize, full_h: usize) -> Self {
+        Self {
+            row0,
+            h,
+            full_h,
+            exact: (row0, row0 + h),
+        }
+    }
+
+    /// Whether the band holds every exact row of `[lo, hi)`.
+    pub fn covers(&self, lo: usize, hi: usize) -> bool {
+        self.exact.0 <= lo && hi <= self.exact.1
+    }
+
+    /// Whether row `r` of the band's own padded frame (negative: above it) is what the
+    /// whole map's convolution reads there: an exact row, or the map's zero padding.
+    fn reads_exact(&self, r: isize) -> bool {
+        if r < 0 {
+            return self.row0 == 0;
+        }
+        let r = r as usize;
+        if r >= self.h {
+            return self.row0 + self.h == self.full_h;
+        }
+        let g = self.row0 + r;
+        self.exact.0 <= g && g < self.exact.1
+    }
+
+    /// The band a convolution makes of this one; `None` when its rows do not line up with
+    /// the whole map's (a start off the stride or the Winograd tile grid) or none is exact.
+    pub fn conv(&self, c: RowConv) -> Option<BandRows> {
+        if c.s == 0 || !self.row0.is_multiple_of(c.s) || self.h + 2 * c.p < c.k {
+            return None;
+        }
+        let out = |h: usize| (h + 2 * c.p - c.k) / c.s + 1;
+        let row0 = self.row0 / c.s;
+        if let Some(m) = c.tile {
+            if !row0.is_multiple_of(m) {
+                return None;
+            }
+        }
+        let h = out(self.h);
+        let rows_exact = |lo: isize, hi: isize| (lo..hi).all(|r| self.reads_exact(r));
+        let is_exact = |j: usize| -> bool {
+            let (s, p, k) = (c.s as isize, c.p as isize, c.k as isize);
+            match c.tile {
+                // The tile of j reads input rows [t0 - 1, t0 + m + 1).
+                Some(m) => {
+                    let t0 = (j / m * m) as isize;
+                    rows_exact(t0 - p, t0 + m as isize + p)
+                }
+                None => {
+                    let j = j as isize;
+                    rows_exact(j * s - p, j * s - p + k)
+                }
+            }
+        };
+        let first = (0..h).find(|&j| is_exact(j))?;
+        let end = (first..h).find(|&j| !is_exact(j)).unwrap_or(h);
+        Some(BandRows {
+            row0,
+            h,
+            full_h: out(self.full_h),
+            exact: (row0 + first, row0 + end),
+        })
+    }
+
+    /// The band of an elementwise op of two bands of the same rows (the residual sum).
+    pub fn meet(&self, other: &BandRows) -> Option<BandRows> {
+        if (self.row0, self.h, self.full_h) != (other.row0, other.h, other.full_h) {
+            return None;
+        }
+        let exact = (
+            self.exact.0.max(other.exact.0),
+            self.exact.1.min(other.exact.1),
+        );
+        (exact.0 < exact.1).then_some(BandRows { exact, ..*self })
+    }
+}
+
+/// How a stage is computed when memory is short: in row bands of about this many rows of
+/// its output (at the stage's output resolution), or whole.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Banding {
+    /// Whole maps: the default, fastest where memory allows.
+    #[default]
+    Whole,
+    /// Bands of this many output rows (a multiple of 4 is kept).
+    Rows(usize),
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn conv3(tile: Option<usize>) -> RowConv {
+        RowConv {
+            k: 3,
+            s: 1,
+            p: 1,
+            tile,
+        }
+    }
+
+    #[test]
+    fn a_direct_conv_loses_one_row_at_an_inner_edge_and_none_at_the_map_border() {
+        let b = BandRows::input(0, 10, 20).conv(conv3(None)).unwrap();
+        assert_eq!(b.exact, (0, 9));
+        let b = BandRows::input(10, 10, 20).conv(conv3(None)).unwrap();
+        assert_eq!(b.exact, (11, 20));
+        let b = BandRows::input(4, 10, 20).conv(conv3(None)).unwrap();
+        assert_eq!(b.exact, (5, 13));
+    }
+
+    #[test]
+    fn a_winograd_conv_loses_whole_tiles_and_needs_the_tile_grid() {
+        // Tiles of 4: rows 4..8 read 3..9, so an inner top edge at 4 loses the tile 4..8.
+        let b = BandRows::input(4, 12, 40).conv(conv3(Some(4))).unwrap();
+        assert_eq!(b.exact, (8, 12));
+        assert_eq!(BandRows::input(2, 12, 40).conv(conv3(Some(4))), None);
+        // At the map's top and bottom the zero padding is the map's own.
+        let b = BandRows::input(0, 40, 40).conv(conv3(Some(4))).unwrap();
+        assert_eq!(b.exact, (0, 40));
+    }
+
+    #[test]
+    fn a_strided_conv_halves_the_rows_and_needs_an_even_start() {
+        let c = RowConv {
+            k: 3,
+            s: 2,
+            p: 1,
+            tile: None,
+        };
+        let b = BandRows::input(8, 16, 64).conv(c).unwrap();
+        assert_eq!((b.row0, b.h, b.full_h), (4, 8, 32));
+        // Output row 4 reads input rows 7..10 (7 is outside the band), row 11 reads 21..24.
+        assert_eq!(b.exact, (5, 12));
+        assert_eq!(BandRows::input(7, 16, 64).conv(c), None);
+    }
+}
