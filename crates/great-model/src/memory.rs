@@ -38,9 +38,11 @@ impl Default for MemoryPlan {
 }
 
 impl MemoryPlan {
-    /// Rows of the context trunk's 1/4-resolution output per band in the lean plan: 64
-    /// (256 image rows, and a halo of about 64 image rows each side recomputed).
-    pub const LEAN_BAND_ROWS: usize = 64;
+    /// Rows of the context trunk's 1/4-resolution output per band in the lean plan: 128,
+    /// i.e. 512 image rows and a halo of 64 image rows on each inner side, recomputed
+    /// (the trunk's work grows by 1.19x at Middlebury-F's 2016 padded rows; its band's
+    /// maps, 0.5 GB each at 2976 columns, stay below the GRU loop's peak).
+    pub const LEAN_BAND_ROWS: usize = 128;
 
     /// The lean plan.
     pub fn lean() -> Self {

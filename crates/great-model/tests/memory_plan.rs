@@ -36,7 +36,6 @@ fn banded_context_trunk_equals_the_whole_one_bit_for_bit() {
         let whole = cnet.trunk(&x).unwrap();
         for rows in [4, 8, 20, 36] {
             let bands = cnet.trunk_band_inputs(h, Banding::Rows(rows));
-            eprintln!("{h}x{w} rows {rows}: {bands:?}");
             assert!(
                 bands.len() > 1,
                 "{h}x{w} in bands of {rows}: really in bands"
@@ -52,5 +51,53 @@ fn banded_context_trunk_equals_the_whole_one_bit_for_bit() {
                 "{h}x{w} in bands of {rows} rows"
             );
         }
+    }
+}
+
+/// Every network of the registry on a tall pair (so that its context trunk really runs in
+/// bands of 4 rows at 1/4 resolution), 2 iterations: the lean plan's disparity and
+/// low-resolution output are the default plan's, bit for bit.
+fn lean_equals_whole(model: &str, h: usize, w: usize) {
+    let net = common::synth_model(model, 1, 64);
+    let pattern = |seed: u32| {
+        Tensor::from_fn(&[1, 3, h, w], move |i| {
+            let (x, y) = ((i % w) as f32, (i / w % h) as f32);
+            let c = (i / (w * h)) as f32;
+            let n = (i as u32).wrapping_mul(2_246_822_519).wrapping_add(seed) >> 24;
+            (127.0 + 90.0 * ((x + 3.0 * c) * 0.21 + y * 0.13).sin() + n as f32 * 0.1)
+                .clamp(0.0, 255.0)
+        })
+    };
+    let (left, right) = (pattern(1), pattern(2));
+    let run = |plan: MemoryPlan| {
+        let mut trace = Trace::off().with_plan(plan);
+        net.infer(&left, &right, 2, &mut trace).unwrap()
+    };
+    let whole = run(MemoryPlan::default());
+    let lean = run(MemoryPlan {
+        context_trunk: Banding::Rows(4),
+        ..MemoryPlan::lean()
+    });
+    assert!(
+        bits(&lean.disparity) == bits(&whole.disparity),
+        "{model}: disparity"
+    );
+    assert!(
+        bits(&lean.low_res) == bits(&whole.low_res),
+        "{model}: low-res output"
+    );
+}
+
+#[test]
+fn lean_plan_equals_whole_maps_for_every_network() {
+    // 224 rows: the context trunk's 56 output rows run in 14 bands.
+    for kind in ModelKind::all() {
+        let name = kind.name();
+        let w = if name == "raft-stereo-realtime" {
+            128
+        } else {
+            64
+        };
+        lean_equals_whole(name, 224, w);
     }
 }

@@ -1,0 +1,148 @@
+"""`make bench` (second part): great-infer's peak memory against the image size, for every
+network of the registry, under both memory plans (`--memory-plan whole` and `lean`), next to
+its own estimate.
+
+Sizes: KITTI 384x1248 (0.48 MP), ETH3D two-view 490x940 (0.46 MP), Middlebury-H 994x1482
+(1.47 MP) and Middlebury-F 1988x2964 (5.89 MP): the bench pair (testdata/bench) resized with PIL
+bicubic. Each run is one child process with `--timings` (synth weights, 2 threads by default):
+peak RSS is ru_maxrss of the child, the estimate is the one great-infer prints. One GRU
+iteration unless --iters is given: the loop does not raise the peak (its tensors are freed
+every iteration; checked at 384x1248 against 32 iterations), and 32 iterations at 5.9 MP take
+minutes per network. Whole-map runs above --whole-limit (default: 90% of the memory available)
+by great-infer's own estimate are skipped, since they would not fit.
+
+Ends with a markdown table for docs/performance.md, headed by the machine line.
+--quick (two small sizes, two networks) is a smoke test of the script.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from PIL import Image
+
+ROOT = Path(__file__).resolve().parent.parent
+MODELS = "great-igev,great-raft,great-selective,raft-stereo,raft-stereo-realtime,igev-stereo,selective-igev"
+SIZES = ((384, 1248), (490, 940), (994, 1482), (1988, 2964))
+PLANS = ("whole", "lean")
+
+
+def machine() -> str:
+    name = "unknown CPU"
+    flags: set[str] = set()
+    family = model = "?"
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        key, _, value = line.partition(":")
+        key, value = key.strip(), value.strip()
+        if key == "model name" and name == "unknown CPU":
+            name = value
+        elif key == "cpu family" and family == "?":
+            family = value
+        elif key == "model" and model == "?":
+            model = value
+        elif key == "flags" and not flags:
+            flags = set(value.split())
+    name = f"{name} family {family} model {model}"
+    isa = "avx512f" if "avx512f" in flags else ("avx2+fma" if {"avx2", "fma"} <= flags else "baseline")
+    return f"{name} ({isa}, {os.cpu_count()} cores visible)"
+
+
+def available_mib() -> float:
+    for line in Path("/proc/meminfo").read_text().splitlines():
+        if line.startswith("MemAvailable:"):
+            return int(line.split()[1]) / 1024.0
+    return float("inf")
+
+
+def resized(src_dir: Path, tmp: Path, h: int, w: int) -> tuple[Path, Path]:
+    out = []
+    for side in ("left", "right"):
+        dst = tmp / f"{side}_{h}x{w}.png"
+        if not dst.exists():
+            Image.open(src_dir / f"{side}.png").convert("RGB").resize((w, h), Image.BICUBIC).save(dst)
+        out.append(dst)
+    return out[0], out[1]
+
+
+def run(cmd: list[str], env: dict[str, str]) -> tuple[float, float, str, bool]:
+    """Wall seconds, peak RSS (MiB), output and success of one child."""
+    t0 = time.perf_counter()
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
+    out = p.stdout.read().decode(errors="replace")
+    _, status, ru = os.wait4(p.pid, 0)
+    return time.perf_counter() - t0, ru.ru_maxrss / 1024.0, out, os.waitstatus_to_exitcode(status) == 0
+
+
+def estimate_of(out: str) -> float | None:
+    m = re.search(r"peak memory\s+[\d.]+ MiB \(estimated ([\d.]+) MiB\)", out)
+    return float(m.group(1)) if m else None
+
+
+def estimate_only(binary: Path, model: str, left: Path, right: Path, plan: str, max_disp: int, env) -> float | None:
+    """great-infer's estimate without running: a 1 MiB budget makes it refuse with the number."""
+    cmd = [str(binary), "--model", model, "--weights", "synth:0", "--iters", "1", "--max-disp", str(max_disp),
+           "--memory-plan", plan, "--max-memory", "1M", str(left), str(right), "-o", os.devnull]
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT).stderr
+    m = re.search(r"needs about (\d+) MiB", out)
+    return float(m.group(1)) if m else None
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--binary", type=Path, default=ROOT / "target/release/great-infer")
+    ap.add_argument("--models", default=MODELS)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--iters", type=int, default=1)
+    ap.add_argument("--max-disp", type=int, default=192)
+    ap.add_argument("--whole-limit", type=float, default=None, help="MiB; default 90%% of MemAvailable")
+    ap.add_argument("--quick", action="store_true")
+    a = ap.parse_args()
+    sizes = SIZES[:2] if not a.quick else ((128, 256), (256, 512))
+    models = a.models.split(",") if not a.quick else ["igev-stereo", "raft-stereo"]
+    limit = a.whole_limit or 0.9 * available_mib()
+    env = dict(os.environ, RAYON_NUM_THREADS=str(a.threads))
+    if not a.quick:
+        sizes = SIZES
+    rows = []
+    with tempfile.TemporaryDirectory() as td:
+        tmp = Path(td)
+        for model in models:
+            for h, w in sizes:
+                left, right = resized(ROOT / "testdata/bench", tmp, h, w)
+                for plan in PLANS:
+                    est = estimate_only(a.binary, model, left, right, plan, a.max_disp, env)
+                    if plan == "whole" and est is not None and est > limit:
+                        rows.append((model, h, w, plan, None, None, est, "skipped: estimate above the memory"))
+                        print(f"{model} {h}x{w} {plan}: skipped (estimate {est:.0f} MiB)", flush=True)
+                        continue
+                    cmd = [str(a.binary), "--model", model, "--weights", "synth:0", "--iters", str(a.iters),
+                           "--max-disp", str(a.max_disp), "--threads", str(a.threads), "--memory-plan", plan,
+                           "--max-memory", "unlimited", "--timings", str(left), str(right), "-o", str(tmp / "d.pfm")]
+                    wall, peak, out, ok = run(cmd, env)
+                    est = estimate_of(out) or est
+                    note = "" if ok else "failed: " + out.strip().splitlines()[-1]
+                    rows.append((model, h, w, plan, wall, peak, est, note))
+                    print(f"{model} {h}x{w} {plan}: {wall:.1f} s, peak {peak:.0f} MiB, estimate {est} MiB {note}",
+                          flush=True)
+    print()
+    print(f"Machine: {machine()}; {a.threads} threads, {a.iters} iteration(s), max_disp {a.max_disp}, synth weights")
+    print()
+    print("| network | size | MP | plan | wall s | peak MiB | estimate MiB | estimate / peak |")
+    print("|---|---|---|---|---|---|---|---|")
+    for model, h, w, plan, wall, peak, est, note in rows:
+        mp = h * w / 1e6
+        if peak is None:
+            print(f"| {model} | {w}x{h} | {mp:.2f} | {plan} | - | - | {est:.0f} | {note} |")
+            continue
+        ratio = f"{est / peak:.2f}" if est else "-"
+        print(f"| {model} | {w}x{h} | {mp:.2f} | {plan} | {wall:.1f} | {peak:.0f} | {est:.0f} | {ratio} {note} |")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
