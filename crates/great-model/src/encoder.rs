@@ -69,7 +69,14 @@ pub struct ResidualBlock {
     conv1: NormedConv,
     conv2: NormedConv,
     downsample: Option<NormedConv>,
+    /// conv2 in groups of output channels (InstanceNorm blocks with an identity skip):
+    /// for [`ResidualBlock::forward_in_place`].
+    conv2_groups: Vec<(usize, Conv2d)>,
 }
+
+/// Output channels per group of [`ResidualBlock::forward_in_place`]: 64-channel blocks
+/// in 4 groups (a quarter map of transient each).
+const IN_PLACE_GROUP: usize = 16;
 
 impl ResidualBlock {
     /// `norm` is [`Norm::Batch`] (keys `norm1`, `norm2`, `downsample.1`) or
@@ -103,10 +110,22 @@ impl ResidualBlock {
                 &ds.pp(1),
             )?)
         };
+        let conv2_groups = if conv2.instance && downsample.is_none() && c > IN_PLACE_GROUP {
+            (0..c)
+                .step_by(IN_PLACE_GROUP)
+                .map(|at| {
+                    let len = IN_PLACE_GROUP.min(c - at);
+                    Ok((at, conv2.conv.output_channels(at, len)?))
+                })
+                .collect::<Result<_>>()?
+        } else {
+            Vec::new()
+        };
         Ok(Self {
             conv1,
             conv2,
             downsample,
+            conv2_groups,
         })
     }
 
@@ -119,7 +138,44 @@ impl ResidualBlock {
             conv1: self.conv1.fast_winograd()?,
             conv2: self.conv2.fast_winograd()?,
             downsample: self.downsample,
+            conv2_groups: self
+                .conv2_groups
+                .into_iter()
+                .map(|(at, c)| Ok((at, c.fast_winograd()?)))
+                .collect::<Result<_>>()?,
         })
+    }
+
+    /// [`ResidualBlock::forward`], consuming its input: with an InstanceNorm conv2 and an
+    /// identity skip, conv2 runs a group of output channels at a time (each channel is the
+    /// same dot products as in the whole layer, and InstanceNorm is per channel), and
+    /// `relu(x + y)` of the group is written over the group's channels of x, which nothing
+    /// reads any more. Other blocks run [`ResidualBlock::forward`] and free x after it.
+    pub fn forward_in_place(&self, x: Tensor) -> Result<Tensor> {
+        if self.conv2_groups.is_empty() {
+            return self.forward(&x);
+        }
+        let y1 = self.conv1.forward(&x, Act::Relu)?;
+        let mut x = x;
+        let (n, c, h, w) = x.dims4("ResidualBlock")?;
+        let plane = h * w;
+        for (at, conv) in &self.conv2_groups {
+            let mut y = conv.forward(&y1)?;
+            ops::instance_norm_(&mut y, IN_EPS)?;
+            ops::relu_(&mut y);
+            let len = y.dim(1)?;
+            let dst = x.data_mut();
+            for (b, src) in y.data().chunks_exact(len * plane).enumerate() {
+                let to = (b * c + at) * plane;
+                // relu(y + x) as in forward (x + y == y + x).
+                dst[to..to + len * plane]
+                    .iter_mut()
+                    .zip(src)
+                    .for_each(|(d, &v)| *d = great_tensor::ops::relu_f(v + *d));
+            }
+            debug_assert!(n * len * plane == y.len());
+        }
+        Ok(x)
     }
 
     /// The band [`ResidualBlock::forward`] makes of an input band `r`.
@@ -217,9 +273,25 @@ impl EncoderTrunk {
     /// # Shapes
     /// `[N, 3, H, W] -> [N, 128, H/2^n, W/2^n]` (n = n_downsample)
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        // Block by block, each block's input freed once the next one has it: nested
+        // per-layer loops held the layer's input beside the block's three maps (4 maps of
+        // 64 x H x W at full resolution instead of 3; the same arithmetic).
         let mut h = self.conv1.forward(x, Act::Relu)?;
-        for l in &self.layers {
-            h = run(l, &h)?;
+        for block in self.layers.iter().flatten() {
+            h = block.forward(&h)?;
+        }
+        Ok(h)
+    }
+
+    /// [`EncoderTrunk::forward`] in less memory, the same bits: an InstanceNorm residual
+    /// block with an identity skip computes its second conv a few output channels at a
+    /// time into its input's storage ([`ResidualBlock::forward_in_place`]): two full maps
+    /// and a quarter instead of three. For the lean plan (RAFT-Stereo's and GREAT-RAFT's
+    /// full-resolution feature network, the RVC context network).
+    fn forward_lean(&self, x: &Tensor) -> Result<Tensor> {
+        let mut h = self.conv1.forward(x, Act::Relu)?;
+        for block in self.layers.iter().flatten() {
+            h = block.forward_in_place(h)?;
         }
         Ok(h)
     }
@@ -303,7 +375,8 @@ impl EncoderTrunk {
         };
         let (n, _, h, _) = x.dims4("encoder trunk")?;
         let Some(whole) = self.band(&BandRows::input(0, h, h)) else {
-            return self.forward(x);
+            // InstanceNorm: no band is exact, but its blocks can run in place.
+            return self.forward_lean(x);
         };
         let ho = whole.full_h;
         if rows >= ho {
@@ -522,5 +595,26 @@ impl BasicEncoder {
     /// so a caller may run images one at a time to bound memory.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.conv2.forward(&self.trunk.forward(x)?)
+    }
+
+    /// How many of the trunk's residual blocks run in place under the lean plan (for
+    /// tests: the InstanceNorm blocks with an identity skip).
+    pub fn in_place_blocks(&self) -> usize {
+        self.trunk
+            .layers
+            .iter()
+            .flatten()
+            .filter(|b| !b.conv2_groups.is_empty())
+            .count()
+    }
+
+    /// [`BasicEncoder::forward`] under `plan`: the lean plan's trunk runs its
+    /// InstanceNorm blocks in place (the same bits in two and a quarter full-resolution
+    /// maps instead of three).
+    pub fn forward_planned(&self, x: &Tensor, plan: &crate::MemoryPlan) -> Result<Tensor> {
+        if !plan.is_lean() {
+            return self.forward(x);
+        }
+        self.conv2.forward(&self.trunk.forward_lean(x)?)
     }
 }

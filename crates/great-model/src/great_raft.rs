@@ -128,17 +128,29 @@ impl StereoModel for GreatRaft {
         self.gru_loop()
             .check_width(NETWORK.title, left.shape()[3])?;
         let x = normalize_image(left);
+        let plan = trace.plan();
+        // fnet runs on [left, right] as one batch upstream; every op in it is per sample,
+        // so the images go one at a time (its full-resolution maps are 64 x H x W each).
+        let features = |x: &Tensor| -> Result<Tensor> {
+            let fl = self.fnet.forward_planned(x, &plan)?;
+            let fr = self.fnet.forward_planned(&normalize_image(right), &plan)?;
+            Ok(ops::cat(&[&fl, &fr], 0)?)
+        };
+        let early = if plan.features_first {
+            let f = features(&x)?;
+            trace.lap("features");
+            Some(f)
+        } else {
+            None
+        };
         let ctx = self.context.forward(&x, trace)?;
         let (mut net, inp) = (ctx.net, ctx.inp);
         trace.lap("context network");
-
-        // fnet runs on [left, right] as one batch upstream; every op in it is per sample,
-        // so the images go one at a time (its full-resolution maps are 64 x H x W each).
-        let fl = self.fnet.forward(&x)?;
+        let pair = match early {
+            Some(pair) => pair,
+            None => features(&x)?,
+        };
         drop(x);
-        let fr = self.fnet.forward(&normalize_image(right))?;
-        let pair = ops::cat(&[&fl, &fr], 0)?;
-        drop((fl, fr));
         // The encoders' full-resolution buffers kept for reuse would only add to the
         // matching attention's resident memory.
         great_tensor::release_spare_buffers();

@@ -22,6 +22,11 @@ pub struct MemoryPlan {
     /// time: the context's outputs are then what waits while the volume is built, not
     /// the volumes (several times larger) while the context network runs.
     pub context_first: bool,
+    /// The RAFT family's feature network before its context network, both images at a
+    /// time: the feature maps (1/4 resolution) are then what waits while the context
+    /// runs in bands, instead of the context's outputs while the feature network holds
+    /// its full-resolution maps.
+    pub features_first: bool,
     /// Freed large buffers kept for reuse (three at most): at full resolution they are
     /// gigabytes of resident memory no tensor uses.
     pub keep_spare_buffers: bool,
@@ -32,6 +37,7 @@ impl Default for MemoryPlan {
         Self {
             context_trunk: Banding::Whole,
             context_first: false,
+            features_first: false,
             keep_spare_buffers: true,
         }
     }
@@ -49,6 +55,7 @@ impl MemoryPlan {
         Self {
             context_trunk: Banding::Rows(Self::LEAN_BAND_ROWS),
             context_first: true,
+            features_first: true,
             keep_spare_buffers: false,
         }
     }

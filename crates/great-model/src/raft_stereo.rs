@@ -193,11 +193,25 @@ impl StereoModel for RaftStereo {
         // every op in it is per sample, as upstream's batch of two.
         let (ctx, fmap1, fmap2) = match &self.features {
             MatchFeatures::Fnet(fnet) => {
+                let plan = trace.plan();
+                let features = |x: &Tensor| -> Result<(Tensor, Tensor)> {
+                    let fmap1 = fnet.forward_planned(x, &plan)?;
+                    Ok((fmap1, fnet.forward_planned(&normalize_image(right), &plan)?))
+                };
+                let early = if plan.features_first {
+                    let f = features(&x)?;
+                    trace.lap("features");
+                    Some(f)
+                } else {
+                    None
+                };
                 let ctx = self.context.forward(&x, trace)?;
                 trace.lap("context network");
-                let fmap1 = fnet.forward(&x)?;
+                let (fmap1, fmap2) = match early {
+                    Some(f) => f,
+                    None => features(&x)?,
+                };
                 drop(x);
-                let fmap2 = fnet.forward(&normalize_image(right))?;
                 (ctx, fmap1, fmap2)
             }
             MatchFeatures::Shared(conv2) => {

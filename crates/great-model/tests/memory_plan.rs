@@ -101,3 +101,22 @@ fn lean_plan_equals_whole_maps_for_every_network() {
         lean_equals_whole(name, 224, w);
     }
 }
+
+#[test]
+fn feature_network_in_place_equals_the_whole_one_bit_for_bit() {
+    use great_model::encoder::BasicEncoder;
+    use great_model::layers::Norm;
+    let keys = great_weights::synth::parse_key_list(great_model::keys::RAFT_STEREO_KEYS)
+        .unwrap()
+        .into_iter()
+        .map(|(k, s, _)| (k, s))
+        .collect::<Vec<_>>();
+    let w = Weights::synth(&keys, 5);
+    let fnet = BasicEncoder::load(&w.pp("fnet"), 256, Norm::Instance).unwrap();
+    // layer1's two blocks and the second block of layer2 and layer3.
+    assert_eq!(fnet.in_place_blocks(), 4);
+    let x = image(96, 160, 7);
+    let whole = fnet.forward(&x).unwrap();
+    let lean = fnet.forward_planned(&x, &MemoryPlan::lean()).unwrap();
+    assert!(bits(&lean) == bits(&whole));
+}
