@@ -106,19 +106,29 @@ struct ModelArgs {
     /// How a pair is computed: `auto` (whole maps where the estimate fits the memory,
     /// else the lean plan), `whole`, or `lean` (the context network in row bands, no
     /// buffers kept for reuse: the same output in less memory, a little slower).
-    #[arg(long, value_enum, default_value_t = PlanChoice::Auto)]
-    memory_plan: PlanChoice,
+    #[arg(long, value_enum, default_value_t = PlanArg::Auto)]
+    memory_plan: PlanArg,
     /// Print the time of each stage and the peak memory.
     #[arg(long)]
     timings: bool,
 }
 
-/// `--memory-plan`.
+/// `--memory-plan` (great_model::PlanChoice).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-enum PlanChoice {
+enum PlanArg {
     Auto,
     Whole,
     Lean,
+}
+
+impl From<PlanArg> for great_model::PlanChoice {
+    fn from(a: PlanArg) -> Self {
+        match a {
+            PlanArg::Auto => Self::Auto,
+            PlanArg::Whole => Self::Whole,
+            PlanArg::Lean => Self::Lean,
+        }
+    }
 }
 
 #[derive(Args)]
@@ -267,8 +277,8 @@ struct EvalArgs {
     #[arg(long, requires = "model", value_parser = limits::memory_size)]
     max_memory: Option<u64>,
     /// With --model: the memory plan of each pair (as for a run).
-    #[arg(long, value_enum, default_value_t = PlanChoice::Auto)]
-    memory_plan: PlanChoice,
+    #[arg(long, value_enum, default_value_t = PlanArg::Auto)]
+    memory_plan: PlanArg,
     /// Non-occluded pixels of a single pair: an 8-bit mask (255 = non-occluded, as
     /// Middlebury's mask0nocc.png) or a KITTI disp_noc PNG.
     #[arg(long)]
@@ -533,7 +543,7 @@ struct Engine {
     /// `--scale`: the network runs on the pair resized by this.
     scale: f64,
     max_memory: Option<u64>,
-    memory_plan: PlanChoice,
+    memory_plan: great_model::PlanChoice,
     timings: bool,
     /// Show a progress bar of each pair's stages and iterations (single runs on a terminal;
     /// a batch has its own bar over the pairs).
@@ -605,7 +615,7 @@ fn load_engine(m: &ModelArgs) -> Result<Engine> {
         max_disp: m.max_disp,
         scale: m.scale,
         max_memory: m.max_memory,
-        memory_plan: m.memory_plan,
+        memory_plan: m.memory_plan.into(),
         timings: m.timings,
         pair_progress: false,
     })
@@ -660,15 +670,6 @@ fn read_pair(left: &Path, right: &Path, max_disp: usize, scale: f64) -> Result<I
 }
 
 impl Engine {
-    /// The plans `--memory-plan` allows, cheapest in time first.
-    fn plans(&self) -> Vec<MemoryPlan> {
-        match self.memory_plan {
-            PlanChoice::Whole => vec![MemoryPlan::default()],
-            PlanChoice::Lean => vec![MemoryPlan::lean()],
-            PlanChoice::Auto => vec![MemoryPlan::default(), MemoryPlan::lean()],
-        }
-    }
-
     /// The estimated peak of a pair of `h x w` (network input) at `max_disp` under `plan`.
     fn estimate_at(&self, h: usize, w: usize, max_disp: usize, plan: &MemoryPlan) -> u64 {
         great_model::estimate_peak_bytes_for(self.kind, h, w, max_disp, plan)
@@ -679,18 +680,19 @@ impl Engine {
     /// work, with the estimate, the budget and what would fit.
     fn plan(&self, pair: &InputPair) -> Result<(MemoryPlan, u64)> {
         let (h, w) = limits::scaled_size(pair.size, self.scale);
-        let plans = self.plans();
-        let mut refused = None;
-        for plan in &plans {
-            let need = self.estimate_at(h, w, self.max_disp, plan);
-            match great_host::over_budget(need, self.max_memory) {
-                None => return Ok((*plan, need)),
-                Some(over) => refused = Some((need, over)),
-            }
-        }
-        let leanest = plans[plans.len() - 1];
-        let Some((need, (limit, given))) = refused else {
-            return Ok((leanest, self.estimate_at(h, w, self.max_disp, &leanest)));
+        let fits = |need| great_host::over_budget(need, self.max_memory).is_none();
+        let (leanest, need) = match great_model::choose_plan(
+            self.kind,
+            (h, w),
+            self.max_disp,
+            self.memory_plan,
+            fits,
+        ) {
+            Ok(chosen) => return Ok(chosen),
+            Err(refused) => refused,
+        };
+        let Some((limit, given)) = great_host::over_budget(need, self.max_memory) else {
+            return Ok((leanest, need));
         };
         let whose = if given {
             "--max-memory"

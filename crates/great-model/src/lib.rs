@@ -52,7 +52,9 @@ pub use great_raft::{GreatRaft, RaftConfig};
 pub use great_selective::GreatSelective;
 pub use igev_stereo::IgevStereo;
 pub use keys::{IGEV_KEYS, RAFT_KEYS, SELECTIVE_KEYS};
-pub use memory::{estimate_peak_bytes, estimate_peak_bytes_for, MemoryPlan};
+pub use memory::{
+    choose_plan, estimate_peak_bytes, estimate_peak_bytes_for, MemoryPlan, PlanChoice,
+};
 pub use network::{Network, RunConfig, StereoModel, StereoOutput, MIN_INPUT_SIDE};
 pub use padder::InputPadder;
 pub use raft_stereo::{RaftStereo, RaftStereoConfig};

@@ -177,3 +177,58 @@ pub fn estimate_peak_bytes_for(
     };
     (m.fixed + m.per_pixel * p + m.per_pixel_disparity * p * max_disp as f64) as u64
 }
+
+/// Which plans a run may use (`--memory-plan`, `memory_plan=`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum PlanChoice {
+    /// Whole maps where their estimate fits, else the lean plan.
+    #[default]
+    Auto,
+    Whole,
+    Lean,
+}
+
+impl PlanChoice {
+    /// `auto`, `whole` or `lean`.
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "auto" => Some(Self::Auto),
+            "whole" => Some(Self::Whole),
+            "lean" => Some(Self::Lean),
+            _ => None,
+        }
+    }
+
+    /// The plans allowed, the fastest first.
+    pub fn plans(self) -> Vec<MemoryPlan> {
+        match self {
+            Self::Whole => vec![MemoryPlan::default()],
+            Self::Lean => vec![MemoryPlan::lean()],
+            Self::Auto => vec![MemoryPlan::default(), MemoryPlan::lean()],
+        }
+    }
+}
+
+/// The first plan `choice` allows whose estimated peak for an `h x w` pair at `max_disp`
+/// `fits`, with that estimate; `Err` with the leanest allowed plan and its estimate when
+/// none fits (the caller refuses the pair before any work).
+pub fn choose_plan(
+    kind: ModelKind,
+    (h, w): (usize, usize),
+    max_disp: usize,
+    choice: PlanChoice,
+    fits: impl Fn(u64) -> bool,
+) -> std::result::Result<(MemoryPlan, u64), (MemoryPlan, u64)> {
+    let mut last = None;
+    for plan in choice.plans() {
+        let need = estimate_peak_bytes_for(kind, h, w, max_disp, &plan);
+        if fits(need) {
+            return Ok((plan, need));
+        }
+        last = Some((plan, need));
+    }
+    Err(last.unwrap_or_else(|| {
+        let plan = MemoryPlan::lean();
+        (plan, estimate_peak_bytes_for(kind, h, w, max_disp, &plan))
+    }))
+}

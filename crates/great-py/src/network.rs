@@ -184,6 +184,8 @@ pub struct Network {
     strict: bool,
     max_disp: usize,
     max_memory: Option<u64>,
+    /// `memory_plan=`: the plans a pair may run under (the CLI's --memory-plan).
+    memory_plan: great_model::PlanChoice,
     threads: Option<usize>,
     /// Its own worker threads (`threads=N`); `None`: rayon's global pool (all cores), as
     /// the CLI without `--threads`.
@@ -252,13 +254,13 @@ impl Network {
                 "max_disp {max_disp} is larger than the image ({padded_w} px wide after padding): a disparity cannot exceed the width; use at most {limit}"
             )));
         }
-        self.check_memory(h, w, max_disp)?;
+        let plan = self.check_memory(h, w, max_disp)?;
         let cancel = Arc::new(AtomicBool::new(false));
         let token = cancel.clone();
         run_released(py, &cancel, move || {
             self.install(move || {
                 let model = self.model_for(max_disp)?;
-                let mut trace = Trace::off().with_cancel(token);
+                let mut trace = Trace::off().with_cancel(token).with_plan(plan);
                 model
                     .infer(&l, &r, iters, &mut trace)
                     .map_err(errors::model)
@@ -266,10 +268,21 @@ impl Network {
         })
     }
 
-    /// The CLI's memory guard: a pair whose estimated peak exceeds the memory available
-    /// (or `max_memory`) is refused before any compute.
-    fn check_memory(&self, h: usize, w: usize, max_disp: usize) -> PyResult<()> {
-        let need = great_model::estimate_peak_bytes(self.kind, h, w, max_disp);
+    /// The CLI's memory guard and plan: the first plan `memory_plan` allows whose
+    /// estimated peak fits the memory available (or `max_memory`); a pair that none fits
+    /// is refused before any compute.
+    fn check_memory(
+        &self,
+        h: usize,
+        w: usize,
+        max_disp: usize,
+    ) -> PyResult<great_model::MemoryPlan> {
+        let fits = |need| great_host::over_budget(need, self.max_memory).is_none();
+        let (plan, need) =
+            match great_model::choose_plan(self.kind, (h, w), max_disp, self.memory_plan, fits) {
+                Ok((plan, _)) => return Ok(plan),
+                Err(refused) => refused,
+            };
         match great_host::over_budget(need, self.max_memory) {
             Some((limit, given)) => {
                 let whose = if given {
@@ -277,14 +290,19 @@ impl Network {
                 } else {
                     "available memory"
                 };
+                let how = if plan.is_lean() {
+                    "in the lean memory plan"
+                } else {
+                    "(memory_plan=\"whole\")"
+                };
                 Err(PyMemoryError::new_err(format!(
-                    "{w}x{h} with {} and max_disp {max_disp} needs about {} at its peak, more than the {} {whose}; use smaller images, or load(..., max_memory=BYTES) if you know more is available",
+                    "{w}x{h} with {} and max_disp {max_disp} needs about {} at its peak {how}, more than the {} {whose}; use smaller images or a lower max_disp, or load(..., max_memory=BYTES) if you know more is available",
                     self.kind,
                     great_host::mib(need),
                     great_host::mib(limit)
                 )))
             }
-            None => Ok(()),
+            None => Ok(plan),
         }
     }
 }
@@ -378,7 +396,8 @@ impl Network {
 /// Loads a checkpoint (.pth, safetensors, or "synth:SEED") as the CLI does: the network is
 /// told from the keys unless `model` names one.
 #[pyfunction]
-#[pyo3(signature = (weights, model=None, threads=None, max_disp=192, strict=false, max_memory=None))]
+#[pyo3(signature = (weights, model=None, threads=None, max_disp=192, strict=false, max_memory=None, memory_plan="auto"))]
+#[allow(clippy::too_many_arguments)]
 pub fn load(
     py: Python<'_>,
     weights: PathBuf,
@@ -387,7 +406,13 @@ pub fn load(
     max_disp: i64,
     strict: bool,
     max_memory: Option<u64>,
+    memory_plan: &str,
 ) -> PyResult<Network> {
+    let memory_plan = great_model::PlanChoice::from_name(memory_plan).ok_or_else(|| {
+        errors::value(format!(
+            "memory_plan must be \"auto\", \"whole\" or \"lean\", got {memory_plan:?}"
+        ))
+    })?;
     let threads = threads.map(check_threads).transpose()?;
     let max_disp = check_max_disp(max_disp)?;
     let requested = match model {
@@ -457,6 +482,7 @@ pub fn load(
         strict,
         max_disp,
         max_memory,
+        memory_plan,
         threads,
         pool,
         models: Mutex::new(vec![(max_disp, model)]),

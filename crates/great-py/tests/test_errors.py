@@ -141,8 +141,19 @@ def test_bad_numbers(net, pair):
     for threads in (0, 100_000):
         with pytest.raises(ValueError, match="threads"):
             gi.load("synth:0", model=NAME, threads=threads)
-    with pytest.raises(MemoryError, match="needs about"):
+    with pytest.raises(MemoryError, match="needs about .* lean memory plan"):
         gi.load("synth:0", model=NAME, max_memory=1 << 20)(*pair, iters=ITERS)
+    with pytest.raises(MemoryError, match="memory_plan=.whole"):
+        gi.load("synth:0", model=NAME, max_memory=1 << 20, memory_plan="whole")(*pair, iters=ITERS)
+    with pytest.raises(ValueError, match="memory_plan must be"):
+        gi.load("synth:0", model=NAME, memory_plan="small")
+
+
+def test_lean_memory_plan_gives_the_same_disparity():
+    pair = (np.random.default_rng(3).integers(0, 255, (200, 64, 3), dtype=np.uint8),) * 2
+    whole = gi.load("synth:0", model=NAME, memory_plan="whole")(*pair, iters=1)
+    lean = gi.load("synth:0", model=NAME, memory_plan="lean")(*pair, iters=1)
+    assert np.array_equal(whole.view(np.uint32), lean.view(np.uint32))
 
 
 def test_disparity_file_errors(tmp_path):

@@ -84,11 +84,14 @@ def load(
     max_disp: int = 192,
     strict: bool = False,
     max_memory: Optional[int] = None,
+    memory_plan: str = "auto",
 ) -> Network:
     """Loads a .pth or safetensors checkpoint, or "synth:SEED" (synthetic weights). model:
     one of networks(); None tells it from the keys (synth: the first network). threads:
     the network's own worker pool; None: every core. strict: fail on unused keys.
-    max_memory: bytes a call may use (default: the memory available)."""
+    max_memory: bytes a call may use (default: the memory available). memory_plan: "auto"
+    (whole maps where their estimate fits, else the lean plan: the same output in less
+    memory, a little slower), "whole" or "lean"."""
 
 def networks() -> List[str]:
     """Every network, by name, in registry order."""
