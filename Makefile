@@ -14,7 +14,7 @@ help:
 	@echo "lint           rustfmt --check and clippy -D warnings"
 	@echo "golden         regenerate every golden under testdata/ from torch (needs PYTHON with torch)"
 	@echo "check-official our torch reference (the GREAT networks and the baselines) against the authors' golden outputs"
-	@echo "bench          great-infer vs the torch reference, 384x1248, 32 iterations, 2 threads"
+	@echo "bench          great-infer vs the torch reference, 384x1248, 32 iterations, 2 threads; then peak memory vs size (0.5, 1.5, 5.9 MP) under both memory plans"
 	@echo "bench-kernels  conv / GEMM GFLOP/s of ours and torch on GREAT-IGEV's real shapes"
 	@echo "test-tools     tests of the Python tools (needs torch)"
 	@echo "fuzz           long fuzz run of every file reader, FUZZ_SECONDS per target (default 600); figures in docs/fuzzing.md"
@@ -57,6 +57,7 @@ check-official:
 BENCH_ARGS ?=
 bench: build
 	$(PYTHON) tools/bench_compare.py $(BENCH_ARGS)
+	$(PYTHON) tools/bench_memory.py $(BENCH_MEMORY_ARGS)
 
 bench-kernels:
 	$(CARGO) run --release -p great-kernels --example bench_kernels

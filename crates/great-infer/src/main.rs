@@ -672,7 +672,13 @@ fn read_pair(left: &Path, right: &Path, max_disp: usize, scale: f64) -> Result<I
 impl Engine {
     /// The estimated peak of a pair of `h x w` (network input) at `max_disp` under `plan`.
     fn estimate_at(&self, h: usize, w: usize, max_disp: usize, plan: &MemoryPlan) -> u64 {
-        great_model::estimate_peak_bytes_for(self.kind, h, w, max_disp, plan)
+        great_model::estimate_peak_bytes_for(
+            self.kind,
+            (h, w),
+            max_disp,
+            plan,
+            rayon::current_num_threads(),
+        )
     }
 
     /// The plan a pair runs under, and its estimated peak: the first allowed plan whose
@@ -686,6 +692,7 @@ impl Engine {
             (h, w),
             self.max_disp,
             self.memory_plan,
+            rayon::current_num_threads(),
             fits,
         ) {
             Ok(chosen) => return Ok(chosen),

@@ -145,27 +145,34 @@ impl MemoryModel {
     };
 }
 
-fn memory_model(kind: ModelKind) -> MemoryModel {
-    kind.network().memory
-}
-
 /// Estimated peak resident memory in bytes of one pair of `h x w` images through `kind`
 /// with maximum disparity `max_disp`, any number of iterations (the GRU loop does not grow
-/// the peak).
+/// the peak), whole maps on two threads.
 pub fn estimate_peak_bytes(kind: ModelKind, h: usize, w: usize, max_disp: usize) -> u64 {
-    let (ph, pw) = InputPadder::new(h, w, 32).padded();
-    let p = (ph * pw) as f64;
-    let m = memory_model(kind);
-    (m.fixed + m.per_pixel * p + m.per_pixel_disparity * p * max_disp as f64) as u64
+    estimate_peak_bytes_for(
+        kind,
+        (h, w),
+        max_disp,
+        &MemoryPlan::default(),
+        FIT_THREADS,
+    )
 }
 
-/// [`estimate_peak_bytes`] of a run under `plan`.
+/// Scratch each worker thread keeps beyond the two of the fits (the Winograd blocks, the
+/// im2col tiles, the GRU's q-pass products): measured at 384x1248, 1 iteration, 2 and 8
+/// threads (AMD EPYC Zen 3): IGEV-Stereo 819 -> 931 MiB, RAFT-Stereo 784 -> 862 MiB, i.e.
+/// 13-19 MiB a thread.
+const PER_THREAD: f64 = 16.0 * 1024.0 * 1024.0;
+/// The thread count of the fits.
+const FIT_THREADS: usize = 2;
+
+/// [`estimate_peak_bytes`] of a run under `plan` on `threads` worker threads.
 pub fn estimate_peak_bytes_for(
     kind: ModelKind,
-    h: usize,
-    w: usize,
+    (h, w): (usize, usize),
     max_disp: usize,
     plan: &MemoryPlan,
+    threads: usize,
 ) -> u64 {
     let (ph, pw) = InputPadder::new(h, w, 32).padded();
     let p = (ph * pw) as f64;
@@ -175,7 +182,9 @@ pub fn estimate_peak_bytes_for(
     } else {
         network.memory
     };
-    (m.fixed + m.per_pixel * p + m.per_pixel_disparity * p * max_disp as f64) as u64
+    let threads = threads as f64 - FIT_THREADS as f64;
+    (m.fixed + PER_THREAD * threads + m.per_pixel * p + m.per_pixel_disparity * p * max_disp as f64)
+        .max(m.fixed) as u64
 }
 
 /// Which plans a run may use (`--memory-plan`, `memory_plan=`).
@@ -210,18 +219,19 @@ impl PlanChoice {
 }
 
 /// The first plan `choice` allows whose estimated peak for an `h x w` pair at `max_disp`
-/// `fits`, with that estimate; `Err` with the leanest allowed plan and its estimate when
+/// on `threads` worker threads `fits`, with that estimate; `Err` with the leanest allowed plan and its estimate when
 /// none fits (the caller refuses the pair before any work).
 pub fn choose_plan(
     kind: ModelKind,
-    (h, w): (usize, usize),
+    size: (usize, usize),
     max_disp: usize,
     choice: PlanChoice,
+    threads: usize,
     fits: impl Fn(u64) -> bool,
 ) -> std::result::Result<(MemoryPlan, u64), (MemoryPlan, u64)> {
     let mut last = None;
     for plan in choice.plans() {
-        let need = estimate_peak_bytes_for(kind, h, w, max_disp, &plan);
+        let need = estimate_peak_bytes_for(kind, size, max_disp, &plan, threads);
         if fits(need) {
             return Ok((plan, need));
         }
@@ -229,6 +239,9 @@ pub fn choose_plan(
     }
     Err(last.unwrap_or_else(|| {
         let plan = MemoryPlan::lean();
-        (plan, estimate_peak_bytes_for(kind, h, w, max_disp, &plan))
+        (
+            plan,
+            estimate_peak_bytes_for(kind, size, max_disp, &plan, threads),
+        )
     }))
 }

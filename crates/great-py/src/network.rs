@@ -278,11 +278,17 @@ impl Network {
         max_disp: usize,
     ) -> PyResult<great_model::MemoryPlan> {
         let fits = |need| great_host::over_budget(need, self.max_memory).is_none();
-        let (plan, need) =
-            match great_model::choose_plan(self.kind, (h, w), max_disp, self.memory_plan, fits) {
-                Ok((plan, _)) => return Ok(plan),
-                Err(refused) => refused,
-            };
+        let (plan, need) = match great_model::choose_plan(
+            self.kind,
+            (h, w),
+            max_disp,
+            self.memory_plan,
+            self.install(rayon::current_num_threads),
+            fits,
+        ) {
+            Ok((plan, _)) => return Ok(plan),
+            Err(refused) => refused,
+        };
         match great_host::over_budget(need, self.max_memory) {
             Some((limit, given)) => {
                 let whose = if given {
