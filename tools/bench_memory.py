@@ -11,6 +11,11 @@ every iteration; checked at 384x1248 against 32 iterations), and 32 iterations a
 minutes per network. Whole-map runs above --whole-limit (default: 90% of the memory available)
 by great-infer's own estimate are skipped, since they would not fit.
 
+The networks with a geometry volume also run at --max-disp 768 at the two middle sizes
+(the disparity term of the estimate). --fit prints, per network and plan, the least-squares
+fit (relative error) of `fixed + a * P + b * P * D` (P padded pixels, D max_disp) to the
+measured peaks: the coefficients of crates/great-model/src/memory.rs.
+
 Ends with a markdown table for docs/performance.md, headed by the machine line.
 --quick (two small sizes, two networks) is a smoke test of the script.
 """
@@ -31,6 +36,26 @@ ROOT = Path(__file__).resolve().parent.parent
 MODELS = "great-igev,great-raft,great-selective,raft-stereo,raft-stereo-realtime,igev-stereo,selective-igev"
 SIZES = ((384, 1248), (490, 940), (994, 1482), (1988, 2964))
 PLANS = ("whole", "lean")
+VOLUME_NETWORKS = {"great-igev", "great-selective", "igev-stereo", "selective-igev"}
+WIDE_DISP = 768
+
+
+def padded(h: int, w: int) -> int:
+    return ((h + 31) // 32 * 32) * ((w + 31) // 32 * 32)
+
+
+def fit(rows):
+    """Least squares of fixed + a P + b P D on relative error; b = 0 without a D spread."""
+    import numpy as np
+
+    pts = [(padded(h, w), d, peak) for (h, w, d, peak) in rows]
+    spread = len({d for _, d, _ in pts}) > 1
+    a = np.array([[1 / y, p / y] + ([p * d / y] if spread else []) for p, d, y in pts])
+    c, *_ = np.linalg.lstsq(a, np.ones(len(pts)), rcond=None)
+    fixed, per_px = c[0], c[1]
+    per_pd = c[2] if spread else 0.0
+    worst = max(abs((fixed + per_px * p + per_pd * p * d) / y - 1) for p, d, y in pts)
+    return fixed, per_px, per_pd, worst
 
 
 def machine() -> str:
@@ -102,6 +127,7 @@ def main() -> None:
     ap.add_argument("--max-disp", type=int, default=192)
     ap.add_argument("--whole-limit", type=float, default=None, help="MiB; default 90%% of MemAvailable")
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--fit", action="store_true", help="print the estimate's coefficients fitted to the peaks")
     a = ap.parse_args()
     sizes = SIZES[:2] if not a.quick else ((128, 256), (256, 512))
     models = a.models.split(",") if not a.quick else ["igev-stereo", "raft-stereo"]
@@ -113,35 +139,51 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
         for model in models:
-            for h, w in sizes:
+            cases = [(h, w, a.max_disp) for h, w in sizes]
+            if model in VOLUME_NETWORKS and not a.quick:
+                cases += [(h, w, WIDE_DISP) for h, w in sizes[1:3]]
+            for h, w, max_disp in cases:
                 left, right = resized(ROOT / "testdata/bench", tmp, h, w)
                 for plan in PLANS:
-                    est = estimate_only(a.binary, model, left, right, plan, a.max_disp, env)
+                    est = estimate_only(a.binary, model, left, right, plan, max_disp, env)
                     if plan == "whole" and est is not None and est > limit:
-                        rows.append((model, h, w, plan, None, None, est, "skipped: estimate above the memory"))
-                        print(f"{model} {h}x{w} {plan}: skipped (estimate {est:.0f} MiB)", flush=True)
+                        rows.append((model, h, w, max_disp, plan, None, None, est, "skipped: estimate above the memory"))
+                        print(f"{model} {h}x{w} D{max_disp} {plan}: skipped (estimate {est:.0f} MiB)", flush=True)
                         continue
                     cmd = [str(a.binary), "--model", model, "--weights", "synth:0", "--iters", str(a.iters),
-                           "--max-disp", str(a.max_disp), "--threads", str(a.threads), "--memory-plan", plan,
+                           "--max-disp", str(max_disp), "--threads", str(a.threads), "--memory-plan", plan,
                            "--max-memory", "unlimited", "--timings", str(left), str(right), "-o", str(tmp / "d.pfm")]
                     wall, peak, out, ok = run(cmd, env)
                     est = estimate_of(out) or est
                     note = "" if ok else "failed: " + out.strip().splitlines()[-1]
-                    rows.append((model, h, w, plan, wall, peak, est, note))
-                    print(f"{model} {h}x{w} {plan}: {wall:.1f} s, peak {peak:.0f} MiB, estimate {est} MiB {note}",
+                    rows.append((model, h, w, max_disp, plan, wall, peak, est, note))
+                    print(f"{model} {h}x{w} D{max_disp} {plan}: {wall:.1f} s, peak {peak:.0f} MiB, estimate {est} MiB {note}",
                           flush=True)
     print()
-    print(f"Machine: {machine()}; {a.threads} threads, {a.iters} iteration(s), max_disp {a.max_disp}, synth weights")
+    print(f"Machine: {machine()}; {a.threads} threads, {a.iters} iteration(s), synth weights")
     print()
-    print("| network | size | MP | plan | wall s | peak MiB | estimate MiB | estimate / peak |")
-    print("|---|---|---|---|---|---|---|---|")
-    for model, h, w, plan, wall, peak, est, note in rows:
+    print("| network | size | MP | max_disp | plan | wall s | peak MiB | estimate MiB | estimate / peak |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for model, h, w, max_disp, plan, wall, peak, est, note in rows:
         mp = h * w / 1e6
         if peak is None:
-            print(f"| {model} | {w}x{h} | {mp:.2f} | {plan} | - | - | {est:.0f} | {note} |")
+            print(f"| {model} | {w}x{h} | {mp:.2f} | {max_disp} | {plan} | - | - | {est or 0:.0f} | {note} |")
             continue
         ratio = f"{est / peak:.2f}" if est else "-"
-        print(f"| {model} | {w}x{h} | {mp:.2f} | {plan} | {wall:.1f} | {peak:.0f} | {est:.0f} | {ratio} {note} |")
+        shown = f"{est:.0f}" if est else "-"
+        print(f"| {model} | {w}x{h} | {mp:.2f} | {max_disp} | {plan} | {wall:.1f} | {peak:.0f} | {shown} | {ratio} {note} |")
+    if a.fit:
+        print()
+        print("| network | plan | fixed MB | a (B / px) | b (B / px / disparity) | worst |error| |")
+        print("|---|---|---|---|---|---|")
+        for model in models:
+            for plan in PLANS:
+                pts = [(h, w, d, peak * 1024 * 1024) for (m, h, w, d, p, _, peak, _, note) in rows
+                       if m == model and p == plan and peak is not None and not note]
+                if len(pts) < 3:
+                    continue
+                f, px, pd, worst = fit(pts)
+                print(f"| {model} | {plan} | {f / 1e6:.0f} | {px:.0f} | {pd:.3f} | {100 * worst:.1f}% |")
 
 
 if __name__ == "__main__":
