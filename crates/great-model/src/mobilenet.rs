@@ -142,15 +142,21 @@ impl Mobilenetv2Encoder {
     /// `[N, 3, H, W]` (normalised to [-1, 1]) -> `[[N,48,H/4,W/4], [N,64,H/8,W/8],
     /// [N,192,H/16,W/16], [N,160,H/32,W/32]]`
     pub fn forward(&self, x: &Tensor, _trace: &mut Trace) -> Result<Vec<Tensor>> {
-        let mut outs = Vec::with_capacity(5);
+        let mut outs = Vec::with_capacity(4);
         let mut h = self.conv_stem.forward_act(x, Act::Relu6)?;
-        for stage in &self.blocks {
+        for (i, stage) in self.blocks.iter().enumerate() {
             for b in stage {
                 h = b.forward(&h)?;
             }
-            outs.push(h.clone());
+            // The first stage's output (1/2 resolution) is not a pyramid level.
+            if i > 0 {
+                outs.push(h.clone());
+            }
         }
-        let [_o2, o4, o8, o16, o32]: [Tensor; 5] = outs.try_into().expect("five stages");
+        drop(h);
+        let [o4, o8, o16, o32]: [Tensor; 4] = outs
+            .try_into()
+            .map_err(|_| crate::ModelError::Input("MobileNetV2: five stages expected".into()))?;
         let o16 = self.deconv32_16.forward(&o32, &o16)?;
         let o8 = self.deconv16_8.forward(&o16, &o8)?;
         let o4 = self.deconv8_4.forward(&o8, &o4)?;
