@@ -97,7 +97,10 @@ pub(crate) fn grid_sample_1d_to_nchw_forward(
             for i in 0..n {
                 let rows = &input[(p0 + i) * c * w..(p0 + i + 1) * c * w];
                 let pix_taps = &taps[i * k..(i + 1) * k];
-                for (ci, row) in rows.chunks_exact(w).enumerate() {
+                // Not chunks_exact(w): a level of width 0 (a row narrower than 2^level)
+                // still has C rows, each sampled as zeros (or NaN for a NaN position).
+                for ci in 0..c {
+                    let row = &rows[ci * w..(ci + 1) * w];
                     for (kk, &tap) in pix_taps.iter().enumerate() {
                         unsafe { *o.add((ci * k + kk) * hw + i) = sample(row, tap) };
                     }

@@ -8,12 +8,16 @@
 //!   (GREAT-IGEV, GREAT-Selective);
 //! * RAFT-Stereo's scaled all-pairs correlation pyramid and its lookup at absolute
 //!   coordinates (`CorrPyramid`, GREAT-RAFT);
+//! * for both samplers, a lean way (`new_lean`) that stores no pyramid and computes each
+//!   lookup's taps from the match features (a GEMM over just the columns a block of
+//!   pixels reads), with the same output bits as the stored pyramids;
 //! * the ConvGRU gate arithmetic of the update blocks (with or without context biases) and
 //!   the Selective GRU's blend of its small and large branches.
 
 mod concat;
 mod gru;
 mod gwc;
+mod lean;
 mod sampler;
 
 pub use concat::{build_concat_volume, concat_volume_conv, put_depth_slice, ConcatVolumeConv};
