@@ -264,13 +264,29 @@ impl IgevFrontOut {
         trace: &mut Trace,
     ) -> Result<crate::network::StereoOutput> {
         let eav = self.volumes;
-        let sampler = great_volume::CombinedVolumeSampler::new(
-            &eav.match_left,
-            &eav.match_right,
-            &eav.volume,
-            cv_radius,
-            cv_levels,
-        )?;
+        let init_disp = eav.init_disp;
+        // The lean plan's sampler keeps the features and the volume as they are and
+        // computes each lookup's correlations on the fly (the same bits, no pyramids).
+        let sampler = if trace.plan().lean_lookups && !trace.enabled() {
+            great_volume::CombinedVolumeSampler::new_lean(
+                eav.match_left,
+                eav.match_right,
+                eav.volume,
+                cv_radius,
+                cv_levels,
+            )?
+        } else {
+            let sampler = great_volume::CombinedVolumeSampler::new(
+                &eav.match_left,
+                &eav.match_right,
+                &eav.volume,
+                cv_radius,
+                cv_levels,
+            )?;
+            // The pyramids hold the volume's copy.
+            drop(eav.volume);
+            sampler
+        };
         if trace.enabled() {
             let (g, l) = sampler.pyramids();
             for (i, t) in g.iter().enumerate() {
@@ -280,9 +296,8 @@ impl IgevFrontOut {
                 trace.put(format!("cv.local_volume_pyramid.{i}"), t);
             }
         }
-        drop(eav.volume);
         let gru_memory = crate::update::GruLoopMemory::start();
-        let mut disp = eav.init_disp.clone();
+        let mut disp = init_disp.clone();
         for it in 0..iters {
             // Progress, and the caller's cancellation (Ctrl-C in Python), once per iteration.
             trace.iteration(it, iters)?;
@@ -318,7 +333,7 @@ impl IgevFrontOut {
         trace.put(format!("gru_iter{}.disp_up", iters - 1), &up);
         Ok(crate::network::StereoOutput {
             disparity: up,
-            low_res: eav.init_disp,
+            low_res: init_disp,
         })
     }
 }

@@ -27,6 +27,10 @@ pub struct MemoryPlan {
     /// runs in bands, instead of the context's outputs while the feature network holds
     /// its full-resolution maps.
     pub features_first: bool,
+    /// The GRU loop's lookups computed from the features (and the volume) at every
+    /// iteration, only the correlation columns each block of pixels reads, instead of
+    /// stored all-pairs pyramids (great_volume's lean samplers: the same bits).
+    pub lean_lookups: bool,
     /// Freed large buffers kept for reuse (three at most): at full resolution they are
     /// gigabytes of resident memory no tensor uses.
     pub keep_spare_buffers: bool,
@@ -38,6 +42,7 @@ impl Default for MemoryPlan {
             context_trunk: Banding::Whole,
             context_first: false,
             features_first: false,
+            lean_lookups: false,
             keep_spare_buffers: true,
         }
     }
@@ -56,6 +61,7 @@ impl MemoryPlan {
             context_trunk: Banding::Rows(Self::LEAN_BAND_ROWS),
             context_first: true,
             features_first: true,
+            lean_lookups: true,
             keep_spare_buffers: false,
         }
     }

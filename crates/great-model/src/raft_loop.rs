@@ -64,8 +64,13 @@ impl RaftLoop {
         iters: usize,
         trace: &mut Trace,
     ) -> Result<StereoOutput> {
-        let corr = CorrPyramid::new(&match_left, &match_right, self.cv_levels, self.cv_radius)?;
-        drop((match_left, match_right));
+        // The lean plan's pyramid keeps the features and computes each lookup's
+        // correlations on the fly (the same bits, no stored levels).
+        let corr = if trace.plan().lean_lookups && !trace.enabled() {
+            CorrPyramid::new_lean(match_left, match_right, self.cv_levels, self.cv_radius)?
+        } else {
+            CorrPyramid::new(&match_left, &match_right, self.cv_levels, self.cv_radius)?
+        };
         if trace.enabled() {
             for (i, t) in corr.levels().iter().enumerate() {
                 trace.put(format!("cv.cost_volume_pyramid.{i}"), t);
