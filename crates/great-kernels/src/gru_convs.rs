@@ -96,6 +96,15 @@ impl GruConvs {
         }))
     }
 
+    /// The zr layer as it runs. q runs on the same path with the same parameters and
+    /// tile (checked in [`GruConvs::new`]), so this is both passes' row geometry: every
+    /// output tile is computed from its own input tile, wherever the tile lies on the
+    /// tile grid (the products of x are stored and added per tile), which lets a band of
+    /// rows on that grid give the whole map's bits.
+    pub fn zr_conv(&self) -> &PreparedConv2d {
+        &self.zr
+    }
+
     /// zr of [h, x] (`parts`: h, then x's blocks, each [N, C_i, H, W]), and q's share of
     /// x for [`GruConvs::q`].
     pub fn zr(&self, parts: &[&Tensor]) -> Result<(Tensor, GruProducts)> {

@@ -11,7 +11,8 @@
 //! exact rows are bit for bit the whole map's, which the tests check.
 
 use crate::layers::Conv2d;
-use great_kernels::WinogradTile;
+use great_kernels::{PreparedConv2d, WinogradTile};
+use great_tensor::Tensor;
 
 /// Which rows of a map a band holds, and which of them are exact.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -39,7 +40,11 @@ pub struct RowConv {
 impl RowConv {
     /// The row geometry of `conv` as it runs.
     pub fn of(conv: &Conv2d) -> Self {
-        let prepared = conv.prepared();
+        Self::of_prepared(conv.prepared())
+    }
+
+    /// The row geometry of a prepared convolution as it runs.
+    pub fn of_prepared(prepared: &PreparedConv2d) -> Self {
         let params = prepared.params();
         Self {
             k: prepared.weight().shape()[2],
@@ -135,6 +140,60 @@ impl BandRows {
     }
 }
 
+/// The fewest input rows `[r0, r1)` of a map `full_h` rows high, `r0` on `grid`, whose band
+/// `f` (the band a stack of layers makes of its input band) is exact on the rows
+/// `[lo, hi)`; `None` when no band is (then the stage runs whole).
+pub fn input_rows_for(
+    f: impl Fn(&BandRows) -> Option<BandRows>,
+    (lo, hi): (usize, usize),
+    full_h: usize,
+    grid: usize,
+) -> Option<(usize, usize)> {
+    if lo >= hi || hi > full_h || grid == 0 {
+        return None;
+    }
+    let out = |r0: usize, r1: usize| f(&BandRows::input(r0, r1 - r0, full_h));
+    // The top edge first, with the band open to the map's bottom: for layers of stride 1
+    // the exact rows' top depends on the band's top alone once the band is tall enough.
+    let mut r0 = lo / grid * grid;
+    while !out(r0, full_h).is_some_and(|b| b.exact.0 <= lo) {
+        if r0 == 0 {
+            return None;
+        }
+        r0 = r0.saturating_sub(grid);
+    }
+    (hi..=full_h)
+        .find(|&r1| out(r0, r1).is_some_and(|b| b.covers(lo, hi)))
+        .map(|r1| (r0, r1))
+}
+
+/// Copies rows `[a, b)` of a map from `src`, a band of it whose first row is `src_row0`,
+/// into the same rows of `dst`, the whole map (both `[N, C, h, W]`).
+pub fn copy_rows(
+    src: &Tensor,
+    src_row0: usize,
+    dst: &mut Tensor,
+    (a, b): (usize, usize),
+) -> crate::Result<()> {
+    use rayon::prelude::*;
+    let (n, c, sh, w) = src.dims4("copy_rows")?;
+    let (dn, dc, dh, dw) = dst.dims4("copy_rows")?;
+    if (dn, dc, dw) != (n, c, w) || a < src_row0 || b > src_row0 + sh || b > dh || a > b {
+        return Err(crate::ModelError::Input(format!(
+            "rows {a}..{b} of a band {:?} at row {src_row0} into {:?}",
+            src.shape(),
+            dst.shape()
+        )));
+    }
+    let len = (b - a) * w;
+    let skip = (a - src_row0) * w;
+    dst.data_mut()
+        .par_chunks_mut(dh * w)
+        .zip(src.data().par_chunks(sh * w))
+        .for_each(|(d, s)| d[a * w..a * w + len].copy_from_slice(&s[skip..skip + len]));
+    Ok(())
+}
+
 /// How a stage is computed when memory is short: in row bands of about this many rows of
 /// its output (at the stage's output resolution), or whole.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -178,6 +237,25 @@ mod tests {
         // At the map's top and bottom the zero padding is the map's own.
         let b = BandRows::input(0, 40, 40).conv(conv3(Some(4))).unwrap();
         assert_eq!(b.exact, (0, 40));
+    }
+
+    #[test]
+    fn the_input_rows_of_a_stack_are_the_fewest_on_the_grid() {
+        // Two direct 3x3 convs: rows 20..30 need input rows 18..32 (r0 on a grid of 4: 16).
+        let two = |r: &BandRows| r.conv(conv3(None))?.conv(conv3(None));
+        assert_eq!(input_rows_for(two, (20, 30), 64, 4), Some((16, 32)));
+        // At the map's edges its own padding is exact.
+        assert_eq!(input_rows_for(two, (0, 10), 64, 4), Some((0, 12)));
+        assert_eq!(input_rows_for(two, (50, 64), 64, 4), Some((48, 64)));
+        // Two F(4x4) convs: each loses a whole tile at an inner edge.
+        let f4 = |r: &BandRows| r.conv(conv3(Some(4)))?.conv(conv3(Some(4)));
+        let (r0, r1) = input_rows_for(f4, (20, 28), 64, 4).unwrap();
+        assert_eq!(r0, 12);
+        let b = f4(&BandRows::input(r0, r1 - r0, 64)).unwrap();
+        assert!(b.covers(20, 28));
+        assert!(!f4(&BandRows::input(r0, r1 - 1 - r0, 64))
+            .unwrap()
+            .covers(20, 28));
     }
 
     #[test]

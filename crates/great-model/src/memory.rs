@@ -25,6 +25,9 @@ pub struct MemoryPlan {
     /// Freed large buffers kept for reuse (three at most): at full resolution they are
     /// gigabytes of resident memory no tensor uses.
     pub keep_spare_buffers: bool,
+    /// The finest GRU level's update every iteration (motion encoder, ConvGRU, head):
+    /// whole, or in bands of at most this many rows of its map (`crate::update`).
+    pub gru_bands: Banding,
 }
 
 impl Default for MemoryPlan {
@@ -33,6 +36,7 @@ impl Default for MemoryPlan {
             context_trunk: Banding::Whole,
             context_first: false,
             keep_spare_buffers: true,
+            gru_bands: Banding::Whole,
         }
     }
 }
@@ -50,6 +54,7 @@ impl MemoryPlan {
             context_trunk: Banding::Rows(Self::LEAN_BAND_ROWS),
             context_first: true,
             keep_spare_buffers: false,
+            gru_bands: Banding::Rows(192),
         }
     }
 

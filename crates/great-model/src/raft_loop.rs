@@ -121,7 +121,7 @@ impl RaftLoop {
         }
         drop(gru_memory);
         let flow_x = ops::sub(&coords1, &coords0)?;
-        let mask = update_block.mask(&net[0])?;
+        let mask = update_block.mask_banded(&net[0], trace.plan().gru_bands)?;
         trace.lap("GRU iterations");
         // Convex upsampling is per channel: the x channel alone gives flow_up[:, :1].
         let up = convex_upsample(&flow_x, &mask, self.factor)?;

@@ -5,13 +5,14 @@
 //! same GRU order per iteration (reference README fact 10): gru16(pool2x(net08)),
 //! gru08(pool2x(net04), interp(net16)), gru04, head (RAFT-Stereo: gru32, gru16, gru08).
 
+use crate::bands::{self, BandRows, Banding, RowConv};
 use crate::layers::{Act, Conv2d};
 use crate::trace::Trace;
 use crate::Result;
-use great_kernels::GruConvs;
+use great_kernels::{GruConvs, GruProducts};
 use great_tensor::ops::{self, Pool2d};
 use great_tensor::Tensor;
-use great_volume::{gru_combine, gru_gates, selective_mix};
+use great_volume::{gru_combine, gru_combine_rows, gru_gates, gru_gates_rows, selective_mix};
 use great_weights::WeightPath;
 
 /// The memory rules of a GRU loop, for as long as it lives: on start the large buffers
@@ -152,9 +153,6 @@ impl ConvGru {
         ctx: Option<&[Tensor]>,
         inputs: &[&Tensor],
     ) -> Result<Tensor> {
-        // [h, x] and [r * h, x] are fed as channel blocks: the convolutions read them
-        // in place instead of from concatenated copies.
-        let hx: Vec<&Tensor> = std::iter::once(h).chain(inputs.iter().copied()).collect();
         let (czr, cq) = match ctx {
             Some([cz, cr, cq, ..]) => (Some((cz, cr)), Some(cq)),
             Some(other) => {
@@ -165,22 +163,104 @@ impl ConvGru {
             }
             None => (None, None),
         };
-        let (zr, mut q) = match &self.gates {
-            Gates::Separate { convzr, convq } => {
-                let mut zr = convzr.forward_cat(&hx)?;
-                let rh = gru_gates(&mut zr, czr, h)?;
-                let rhx: Vec<&Tensor> =
-                    std::iter::once(&rh).chain(inputs.iter().copied()).collect();
-                (zr, convq.forward_cat(&rhx)?)
-            }
-            Gates::Shared(shared) => {
-                let (mut zr, x_products) = shared.zr(&hx)?;
-                let rh = gru_gates(&mut zr, czr, h)?;
-                (zr, shared.q(&rh, x_products)?)
-            }
-        };
+        let (zr, rh, products) = self.zr_pass(h, czr, None, inputs)?;
+        let mut q = self.q_pass(&rh, products, inputs)?;
+        drop(rh);
         gru_combine(&mut q, &zr, h, cq)?;
         Ok(q)
+    }
+
+    /// [`ConvGru::forward`] on a band of rows `row0 ..` of the maps: `h` and `inputs` are
+    /// the band's rows, `ctx` = [cz, cr, cq] the whole maps (read in place, not copied).
+    /// The inputs are dropped as soon as no pass reads them (the shared q pass reads x's
+    /// products, not x). Each row whose inputs are all exact gets the whole map's bits:
+    /// see [`ConvGru::band`].
+    fn forward_rows(
+        &self,
+        h: &Tensor,
+        [cz, cr, cq]: [&Tensor; 3],
+        row0: usize,
+        inputs: Vec<Tensor>,
+    ) -> Result<Tensor> {
+        let parts: Vec<&Tensor> = inputs.iter().collect();
+        let (zr, rh, products) = self.zr_pass(h, Some((cz, cr)), Some(row0), &parts)?;
+        drop(parts);
+        let inputs = if products.is_some() {
+            drop(inputs);
+            Vec::new()
+        } else {
+            inputs
+        };
+        let mut q = {
+            let parts: Vec<&Tensor> = inputs.iter().collect();
+            self.q_pass(&rh, products, &parts)?
+        };
+        drop((rh, inputs));
+        gru_combine_rows(&mut q, &zr, h, Some(cq), row0)?;
+        Ok(q)
+    }
+
+    /// The zr pass: zr of [h, x] with the gates applied in place (context rows from `row0`
+    /// of whole context maps when `row0` is given, else of maps of h's size), r * h, and
+    /// the shared pass's products of x for [`ConvGru::q_pass`].
+    fn zr_pass(
+        &self,
+        h: &Tensor,
+        czr: Option<(&Tensor, &Tensor)>,
+        row0: Option<usize>,
+        inputs: &[&Tensor],
+    ) -> Result<(Tensor, Tensor, Option<GruProducts>)> {
+        // [h, x] and [r * h, x] are fed as channel blocks: the convolutions read them
+        // in place instead of from concatenated copies.
+        let hx: Vec<&Tensor> = std::iter::once(h).chain(inputs.iter().copied()).collect();
+        let (mut zr, products) = match &self.gates {
+            Gates::Separate { convzr, .. } => (convzr.forward_cat(&hx)?, None),
+            Gates::Shared(shared) => {
+                let (zr, products) = shared.zr(&hx)?;
+                (zr, Some(products))
+            }
+        };
+        let rh = match row0 {
+            None => gru_gates(&mut zr, czr, h)?,
+            Some(row0) => gru_gates_rows(&mut zr, czr, row0, h)?,
+        };
+        Ok((zr, rh, products))
+    }
+
+    /// q of [r * h, x] (before its tanh): from the zr pass's products of x on the shared
+    /// pass, else from `inputs` (x's blocks).
+    fn q_pass(
+        &self,
+        rh: &Tensor,
+        products: Option<GruProducts>,
+        inputs: &[&Tensor],
+    ) -> Result<Tensor> {
+        match (&self.gates, products) {
+            (Gates::Shared(shared), Some(products)) => Ok(shared.q(rh, products)?),
+            (Gates::Separate { convq, .. }, _) => {
+                let rhx: Vec<&Tensor> = std::iter::once(rh).chain(inputs.iter().copied()).collect();
+                convq.forward_cat(&rhx)
+            }
+            (Gates::Shared(_), None) => Err(crate::ModelError::Input(
+                "the shared q pass needs the zr pass's products".into(),
+            )),
+        }
+    }
+
+    /// The band of the new hidden state a band of its inputs (h, x and the context rows,
+    /// all on the rows of `r`) gives: zr, then q of [r * h, x] (r * h is exact where zr
+    /// is), then the elementwise update. On the shared pass both convolutions run on zr's
+    /// path and tile.
+    fn band(&self, r: &BandRows) -> Option<BandRows> {
+        let (zr_conv, q_conv) = match &self.gates {
+            Gates::Separate { convzr, convq } => (RowConv::of(convzr), RowConv::of(convq)),
+            Gates::Shared(shared) => {
+                let g = RowConv::of_prepared(shared.zr_conv());
+                (g, g)
+            }
+        };
+        let zr = r.conv(zr_conv)?;
+        zr.conv(q_conv)?.meet(&zr)
     }
 }
 
@@ -316,6 +396,15 @@ impl BasicMotionEncoder {
         })
     }
 
+    /// The band of [`BasicMotionEncoder::features`] that a band of its inputs (disp and cv
+    /// on the rows of `r`) gives.
+    fn band(&self, r: &BandRows) -> Option<BandRows> {
+        let of = RowConv::of;
+        let c = r.conv(of(&self.convc1))?.conv(of(&self.convc2))?;
+        let d = r.conv(of(&self.convd1))?.conv(of(&self.convd2))?;
+        c.meet(&d)?.conv(of(&self.conv))
+    }
+
     /// # Shapes
     /// disp `[N, F, H, W]` (F = 1 disparity, 2 flow), cv `[N, cv_channels, H, W]` ->
     /// `[N, 128, H, W]`
@@ -365,6 +454,12 @@ impl DispHead {
         self.conv1.forward_act(x, Act::Relu)
     }
 
+    /// The band of [`DispHead::forward`] a band of its input gives.
+    fn band(&self, r: &BandRows) -> Option<BandRows> {
+        r.conv(RowConv::of(&self.conv1))?
+            .conv(RowConv::of(&self.conv2))
+    }
+
     /// This head with conv2's output channel 0 alone, and conv2's channel 1 apart.
     fn split_first_output(self) -> Result<(DispHead, Conv2d)> {
         let first = self.conv2.output_channels(0, 1)?;
@@ -383,6 +478,83 @@ impl DispHead {
 pub const GREAT_GRUS: [&str; 3] = ["gru04", "gru08", "gru16"];
 /// RAFT-Stereo's names of the same GRUs (after 1/8, its resolution with n_downsample 3).
 pub const RAFT_STEREO_GRUS: [&str; 3] = ["gru08", "gru16", "gru32"];
+
+/// Band starts are kept on this grid: a multiple of both Winograd tiles (4 and 2 rows), so
+/// that a band's tiles are the whole map's (see [`crate::bands`]).
+const TILE_GRID: usize = 4;
+
+/// One band of the finest GRU level's update in row bands
+/// ([`crate::MemoryPlan::gru_bands`]): the rows of the new hidden state and of the head's
+/// output it gives, and the rows each part of the update is computed on, halos included
+/// (their rows are computed and dropped: the recompute that buys the smaller maps).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FineBand {
+    /// The output rows `[a, b)`; the bands' outputs tile the map in order.
+    pub out: (usize, usize),
+    /// The motion encoder's input rows (of the lookup features and the disparity).
+    pub motion: (usize, usize),
+    /// The ConvGRU's (of the hidden state, its context, the motion features and the
+    /// upsampled coarser hidden state).
+    pub gru: (usize, usize),
+    /// The head's (of the new hidden state).
+    pub head: (usize, usize),
+}
+
+/// Output rows of bands of at most `rows` rows over a map `h` rows high, evened out (the
+/// same band count, sizes rounded up to multiples of 4): whole with one band.
+fn band_outputs(h: usize, rows: usize) -> Vec<(usize, usize)> {
+    let count = h.div_ceil(rows.max(1)).max(1);
+    let step = h.div_ceil(count).next_multiple_of(TILE_GRID);
+    (0..h)
+        .step_by(step)
+        .map(|a| (a, (a + step).min(h)))
+        .collect()
+}
+
+/// The bands of the finest level's update (motion encoder, GRU, head) at a level `h` rows
+/// high under `banding`: each part's rows are the fewest whose exact output rows cover
+/// what the next part reads, from the head's output rows back. Empty where the update
+/// runs whole (whole banding, a single band, or rows that do not line up).
+fn fine_bands(
+    encoder: &BasicMotionEncoder,
+    gru: &ConvGru,
+    head: &DispHead,
+    h: usize,
+    banding: Banding,
+) -> Vec<FineBand> {
+    let Banding::Rows(rows) = banding else {
+        return Vec::new();
+    };
+    let outs = band_outputs(h, rows);
+    if outs.len() < 2 {
+        return Vec::new();
+    }
+    let plan = |out: (usize, usize)| -> Option<FineBand> {
+        let head_rows = bands::input_rows_for(|r| head.band(r), out, h, TILE_GRID)?;
+        let gru_rows = bands::input_rows_for(|r| gru.band(r), head_rows, h, TILE_GRID)?;
+        let motion = bands::input_rows_for(|r| encoder.band(r), gru_rows, h, TILE_GRID)?;
+        Some(FineBand {
+            out,
+            motion,
+            gru: gru_rows,
+            head: head_rows,
+        })
+    };
+    outs.into_iter()
+        .map(plan)
+        .collect::<Option<Vec<_>>>()
+        .unwrap_or_default()
+}
+
+/// Rows `[r0, r1)` of `t` `[N, C, H, W]`.
+fn rows_of(t: &Tensor, (r0, r1): (usize, usize)) -> Result<Tensor> {
+    Ok(ops::narrow(t, 2, r0, r1 - r0)?)
+}
+
+/// Rows `[r0, r1)` of a map from `band`, its rows from `band_row0` on.
+fn crop_rows(band: &Tensor, band_row0: usize, (r0, r1): (usize, usize)) -> Result<Tensor> {
+    rows_of(band, (r0 - band_row0, r1 - band_row0))
+}
 
 /// Context-biased ConvGRUs at two or three levels, finest first (IGEV's, GREAT-RAFT's and
 /// RAFT-Stereo's update blocks): the coarsest reads pool2x(net[1]); the middle one
@@ -474,6 +646,60 @@ impl ContextGrus {
         net[0] = self.fine.forward(&net[0], Some(&inp[0]), &parts)?;
         Ok(())
     }
+
+    /// [`ContextGrus::step`] and then `head` on the new finest hidden state, with the
+    /// finest level computed band by band as `bands` say ([`fine_bands`]): `encoder` on
+    /// rows of `flow` (the disparity, or RAFT's 2-channel flow) and `cv`, the finest GRU on
+    /// [motion features, flow, interp(net[1])], the head; returns the head's output. The
+    /// same bits as the whole-map step, with a band's maps at a time instead of whole
+    /// ones: the new hidden state goes into a fresh map (the bands around each one read
+    /// the old one), and per band only its exact rows are kept.
+    #[allow(clippy::too_many_arguments)]
+    fn step_banded(
+        &self,
+        net: &mut [Tensor],
+        inp: &[Vec<Tensor>],
+        encoder: &BasicMotionEncoder,
+        head: &DispHead,
+        flow: &Tensor,
+        cv: &Tensor,
+        bands: &[FineBand],
+    ) -> Result<Tensor> {
+        self.coarse_step(net, inp)?;
+        self.mid_step(net, inp)?;
+        let (n, c, h, w) = net[0].dims4("finest GRU level")?;
+        let [cz, cr, cq] = inp[0].as_slice() else {
+            return Err(crate::ModelError::Input(format!(
+                "ConvGRU needs 3 context maps (cz, cr, cq), got {}",
+                inp[0].len()
+            )));
+        };
+        let mut next = Tensor::for_overwrite(&[n, c, h, w]);
+        let mut out: Option<Tensor> = None;
+        for band in bands {
+            let motion = {
+                let m =
+                    encoder.features(&rows_of(flow, band.motion)?, &rows_of(cv, band.motion)?)?;
+                crop_rows(&m, band.motion.0, band.gru)?
+            };
+            let up = ops::interpolate_bilinear_ac_rows(&net[1], h, w, band.gru.0, band.gru.1)?;
+            let inputs = vec![motion, rows_of(flow, band.gru)?, up];
+            let hid = rows_of(&net[0], band.gru)?;
+            let new = self
+                .fine
+                .forward_rows(&hid, [cz, cr, cq], band.gru.0, inputs)?;
+            drop(hid);
+            bands::copy_rows(&new, band.gru.0, &mut next, band.out)?;
+            let x = crop_rows(&new, band.gru.0, band.head)?;
+            drop(new);
+            let y = head.forward(&x)?;
+            drop(x);
+            let dst = out.get_or_insert_with(|| Tensor::for_overwrite(&[n, y.shape()[1], h, w]));
+            bands::copy_rows(&y, band.head.0, dst, band.out)?;
+        }
+        net[0] = next;
+        out.ok_or_else(|| crate::ModelError::Input("no band of the finest GRU level".into()))
+    }
 }
 
 /// `BasicMultiUpdateBlock` with n_gru_layers = 3, IGEV variant (mask_feat_4 returned as is).
@@ -501,8 +727,17 @@ impl BasicMultiUpdateBlock {
         self.mask_feat_4.forward_act(net04, Act::Relu)
     }
 
+    /// The bands of the finest level's update (motion encoder, gru04, disparity head) at
+    /// a 1/4-resolution map `h` rows high under `banding`; empty where it runs whole.
+    pub fn fine_bands(&self, h: usize, banding: Banding) -> Vec<FineBand> {
+        fine_bands(&self.encoder, &self.grus.fine, &self.disp_head, h, banding)
+    }
+
     /// One iteration: gru16, gru08, motion encoder + gru04, disparity head; returns the
-    /// disparity update. `net` is updated in place.
+    /// disparity update. `net` is updated in place. Under a plan with
+    /// [`crate::MemoryPlan::gru_bands`] the finest level runs in row bands
+    /// ([`BasicMultiUpdateBlock::fine_bands`]; the same bits), except when tracing (the
+    /// motion features are traced whole).
     pub fn forward(
         &self,
         net: &mut [Tensor; 3],
@@ -512,6 +747,20 @@ impl BasicMultiUpdateBlock {
         trace: &mut Trace,
         name: &str,
     ) -> Result<Tensor> {
+        if !trace.enabled() {
+            let bands = self.fine_bands(net[0].dim(2)?, trace.plan().gru_bands);
+            if !bands.is_empty() {
+                return self.grus.step_banded(
+                    net,
+                    inp,
+                    &self.encoder,
+                    &self.disp_head,
+                    disp,
+                    cv,
+                    &bands,
+                );
+            }
+        }
         self.grus.step(net, inp, || {
             // motion features = cat(features, disp), fed to gru04 as two channel blocks.
             let motion = self.encoder.features(disp, cv)?;
@@ -589,6 +838,45 @@ impl BasicRaftMultiUpdateBlock {
         Ok(ops::mul_scalar(&m, 0.25))
     }
 
+    /// [`Self::mask`] in row bands of at most `rows` rows under `Banding::Rows(rows)` (the
+    /// plan's [`crate::MemoryPlan::gru_bands`]), whole otherwise: the same bits, with a
+    /// band of mask0's 256-channel map at a time instead of the whole one (at 1/4
+    /// resolution, larger than the GRU loop's banded maps).
+    pub fn mask_banded(&self, net04: &Tensor, banding: Banding) -> Result<Tensor> {
+        let (n, _, h, w) = net04.dims4("mask")?;
+        let Banding::Rows(rows) = banding else {
+            return self.mask(net04);
+        };
+        let outs = band_outputs(h, rows);
+        let stack = |r: &BandRows| {
+            r.conv(RowConv::of(&self.mask0))?
+                .conv(RowConv::of(&self.mask2))
+        };
+        let plan: Option<Vec<_>> = outs
+            .iter()
+            .map(|&out| Some((out, bands::input_rows_for(stack, out, h, TILE_GRID)?)))
+            .collect();
+        let Some(plan) = plan.filter(|p| p.len() > 1) else {
+            return self.mask(net04);
+        };
+        let mut mask = Tensor::for_overwrite(&[n, self.mask2.out_channels(), h, w]);
+        for (out, rows) in plan {
+            let hidden = self.mask0.forward_act(&rows_of(net04, rows)?, Act::Relu)?;
+            let mut m = self.mask2.forward(&hidden)?;
+            drop(hidden);
+            // The same product as mul_scalar's, in place.
+            m.map_inplace(|v| v * 0.25);
+            bands::copy_rows(&m, rows.0, &mut mask, out)?;
+        }
+        Ok(mask)
+    }
+
+    /// The bands of the finest level's update (motion encoder, finest GRU, flow head) at a
+    /// finest level `h` rows high under `banding`; empty where it runs whole.
+    pub fn fine_bands(&self, h: usize, banding: Banding) -> Vec<FineBand> {
+        fine_bands(&self.encoder, &self.grus.fine, &self.flow_head, h, banding)
+    }
+
     /// The flow head's y output for the hidden state `net04` (the second channel of the
     /// official delta_flow, before it is zeroed): for traces and tests.
     pub fn delta_y(&self, net04: &Tensor) -> Result<Tensor> {
@@ -597,7 +885,9 @@ impl BasicRaftMultiUpdateBlock {
 
     /// One iteration on the flow `[N, 2, H, W]` (y channel 0); returns delta_flow's x
     /// channel `[N, 1, H, W]`, the only one used (see [`Self::delta_y`] for the other).
-    /// `net` (finest first, one per GRU level) is updated in place.
+    /// `net` (finest first, one per GRU level) is updated in place. The finest level runs
+    /// in row bands under a plan with [`crate::MemoryPlan::gru_bands`], as
+    /// [`BasicMultiUpdateBlock::forward`]'s.
     pub fn forward(
         &self,
         net: &mut [Tensor],
@@ -607,6 +897,21 @@ impl BasicRaftMultiUpdateBlock {
         trace: &mut Trace,
         name: &str,
     ) -> Result<Tensor> {
+        if !trace.enabled() {
+            let h = net.first().map_or(Ok(0), |n| n.dim(2))?;
+            let bands = self.fine_bands(h, trace.plan().gru_bands);
+            if !bands.is_empty() {
+                return self.grus.step_banded(
+                    net,
+                    inp,
+                    &self.encoder,
+                    &self.flow_head,
+                    flow,
+                    cv,
+                    &bands,
+                );
+            }
+        }
         self.grus.step(net, inp, || {
             let motion = self.encoder.features(flow, cv)?;
             trace.put_with(format!("{name}.motion_features"), || {
@@ -622,6 +927,9 @@ impl BasicRaftMultiUpdateBlock {
 /// blended by the context's spatial attention, no context biases in the official code (the
 /// context map is an input of every GRU instead: its share is computed once here, see
 /// [`BasicSelectiveMultiUpdateBlock::contexts`]), and mask_feat_4 scaled by 0.25.
+///
+/// Its finest level runs on whole maps under every memory plan (not in row bands as
+/// [`BasicMultiUpdateBlock`]'s: its two GRU branches are not banded yet).
 pub struct BasicSelectiveMultiUpdateBlock {
     encoder: BasicMotionEncoder,
     gru04: SelectiveGru,

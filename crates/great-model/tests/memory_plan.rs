@@ -1,11 +1,14 @@
 //! The lean memory plan computes the same function as the default one, bit for bit: the
-//! context trunk in row bands (`great_model::bands`) against whole maps, block by block
-//! and through every network of the registry, at sizes where the bands really are bands.
+//! context trunk and the finest GRU level's update in row bands (`great_model::bands`)
+//! against whole maps, block by block and through every network of the registry, at sizes
+//! where the bands really are bands.
 mod common;
 
 use great_model::encoder::MultiBasicEncoder;
+use great_model::update::{BasicMultiUpdateBlock, BasicRaftMultiUpdateBlock, FineBand};
 use great_model::{Banding, MemoryPlan, ModelKind, Trace};
 use great_tensor::Tensor;
+use great_weights::synth::parse_key_list;
 use great_weights::Weights;
 
 fn bits(t: &Tensor) -> Vec<u32> {
@@ -76,6 +79,7 @@ fn lean_equals_whole(model: &str, h: usize, w: usize) {
     let whole = run(MemoryPlan::default());
     let lean = run(MemoryPlan {
         context_trunk: Banding::Rows(4),
+        gru_bands: Banding::Rows(8),
         ..MemoryPlan::lean()
     });
     assert!(
@@ -90,7 +94,10 @@ fn lean_equals_whole(model: &str, h: usize, w: usize) {
 
 #[test]
 fn lean_plan_equals_whole_maps_for_every_network() {
-    // 224 rows: the context trunk's 56 output rows run in 14 bands.
+    // 224 rows: the context trunk's 56 output rows run in 14 bands, the finest GRU level's
+    // 56 rows (28 for RAFT-Stereo realtime at 1/8) in 7 (4): see
+    // banded_gru_steps_equal_the_whole_ones_bit_for_bit for the band count of every
+    // update block but the Selective ones (whole-map steps under every plan).
     for kind in ModelKind::all() {
         let name = kind.name();
         let w = if name == "raft-stereo-realtime" {
@@ -100,4 +107,164 @@ fn lean_plan_equals_whole_maps_for_every_network() {
         };
         lean_equals_whole(name, 224, w);
     }
+}
+
+/// A map with values in -1..1 that differ at every element.
+fn noise(shape: &[usize], seed: u32) -> Tensor {
+    Tensor::from_fn(shape, |i| {
+        let x = (i as u32)
+            .wrapping_mul(2_654_435_761)
+            .wrapping_add(seed.wrapping_mul(97_531))
+            .rotate_left(13)
+            .wrapping_mul(40_503);
+        (x >> 8) as f32 / (1u32 << 23) as f32 - 1.0
+    })
+}
+
+fn synth_weights(keys: &str, seed: u64) -> Weights {
+    let keys: Vec<(String, Vec<usize>)> = parse_key_list(keys)
+        .unwrap()
+        .into_iter()
+        .map(|(k, s, _)| (k, s))
+        .collect();
+    Weights::synth(&keys, seed)
+}
+
+/// Hidden states and contexts of `levels` GRU levels (finest `h x w`, then halved), a
+/// lookup of `cv` channels and a flow of `flow` channels (RAFT's y channel 0).
+struct StepInputs {
+    net: Vec<Tensor>,
+    inp: Vec<Vec<Tensor>>,
+    cv: Tensor,
+    flow: Tensor,
+}
+
+fn step_inputs(levels: usize, h: usize, w: usize, cv: usize, flow: usize) -> StepInputs {
+    let size = |l: usize| (h.div_ceil(1 << l), w.div_ceil(1 << l));
+    let net = (0..levels)
+        .map(|l| noise(&[1, 128, size(l).0, size(l).1], 10 + l as u32))
+        .collect();
+    let inp = (0..levels)
+        .map(|l| {
+            (0..3)
+                .map(|k| {
+                    let t = noise(&[1, 128, size(l).0, size(l).1], 20 + 3 * l as u32 + k);
+                    t.map(|v| v * 0.5)
+                })
+                .collect()
+        })
+        .collect();
+    let x = noise(&[1, 1, h, w], 40).map(|v| v * 4.0);
+    let flow = if flow == 2 {
+        great_tensor::ops::cat(&[&x, &Tensor::zeros(&[1, 1, h, w])], 1).unwrap()
+    } else {
+        x
+    };
+    StepInputs {
+        net,
+        inp,
+        cv: noise(&[1, cv, h, w], 50),
+        flow,
+    }
+}
+
+fn assert_real_bands(bands: &[FineBand], h: usize, what: &str) {
+    assert!(bands.len() > 1, "{what}: {h} rows in {} bands", bands.len());
+    assert_eq!(bands[0].out.0, 0, "{what}");
+    assert_eq!(bands.last().unwrap().out.1, h, "{what}");
+    for (a, b) in bands.iter().zip(&bands[1..]) {
+        assert_eq!(a.out.1, b.out.0, "{what}: the outputs tile the map");
+    }
+    for b in bands {
+        let within = |(r0, r1): (usize, usize), (lo, hi): (usize, usize)| r0 <= lo && hi <= r1;
+        assert!(within(b.head, b.out) && within(b.gru, b.head) && within(b.motion, b.gru));
+        // (The motion encoder's and the GRU's halos may span a map this small.)
+        assert!(
+            b.head.1 - b.head.0 < h,
+            "{what}: every head band is less than the map"
+        );
+    }
+}
+
+#[test]
+fn banded_gru_steps_equal_the_whole_ones_bit_for_bit() {
+    let lean = |rows| {
+        Trace::off().with_plan(MemoryPlan {
+            gru_bands: Banding::Rows(rows),
+            ..MemoryPlan::default()
+        })
+    };
+    // IGEV-Stereo / GREAT-IGEV: BasicMultiUpdateBlock, 162 lookup channels, 3 levels.
+    let igev = BasicMultiUpdateBlock::load(
+        &synth_weights(great_model::IGEV_KEYS, 5).pp("update_block"),
+        128,
+        162,
+    )
+    .unwrap();
+    // GREAT-RAFT / RAFT-Stereo: BasicRaftMultiUpdateBlock, 36 lookup channels.
+    let raft = BasicRaftMultiUpdateBlock::load(
+        &synth_weights(great_model::RAFT_KEYS, 6).pp("update_block"),
+        128,
+        36,
+        4,
+    )
+    .unwrap();
+    for (h, w, rows) in [(56, 24, 8), (61, 20, 12), (96, 16, 40)] {
+        let x = step_inputs(3, h, w, 162, 1);
+        let whole_net: [Tensor; 3] = x.net.clone().try_into().unwrap();
+        let mut whole = whole_net.clone();
+        let d_whole = igev
+            .forward(&mut whole, &x.inp, &x.cv, &x.flow, &mut Trace::off(), "")
+            .unwrap();
+        assert_real_bands(&igev.fine_bands(h, Banding::Rows(rows)), h, "IGEV");
+        let mut banded = whole_net.clone();
+        let d_banded = igev
+            .forward(&mut banded, &x.inp, &x.cv, &x.flow, &mut lean(rows), "")
+            .unwrap();
+        assert!(
+            bits(&d_banded) == bits(&d_whole),
+            "IGEV {h}x{w} / {rows}: delta"
+        );
+        for l in 0..3 {
+            assert!(
+                bits(&banded[l]) == bits(&whole[l]),
+                "IGEV {h}x{w} / {rows}: net[{l}]"
+            );
+        }
+
+        let x = step_inputs(3, h, w, 36, 2);
+        let mut whole = x.net.clone();
+        let d_whole = raft
+            .forward(&mut whole, &x.inp, &x.cv, &x.flow, &mut Trace::off(), "")
+            .unwrap();
+        assert_real_bands(&raft.fine_bands(h, Banding::Rows(rows)), h, "RAFT");
+        let mut banded = x.net.clone();
+        let d_banded = raft
+            .forward(&mut banded, &x.inp, &x.cv, &x.flow, &mut lean(rows), "")
+            .unwrap();
+        assert!(
+            bits(&d_banded) == bits(&d_whole),
+            "RAFT {h}x{w} / {rows}: delta"
+        );
+        for l in 0..3 {
+            assert!(
+                bits(&banded[l]) == bits(&whole[l]),
+                "RAFT {h}x{w} / {rows}: net[{l}]"
+            );
+        }
+        let mask = raft.mask(&whole[0]).unwrap();
+        let mask_banded = raft.mask_banded(&whole[0], Banding::Rows(rows)).unwrap();
+        assert!(
+            bits(&mask_banded) == bits(&mask),
+            "RAFT {h}x{w} / {rows}: mask"
+        );
+    }
+    // The networks' tall test pair: 56 rows at 1/4, 28 at 1/8 (RAFT-Stereo realtime).
+    for h in [56, 28] {
+        assert_real_bands(&igev.fine_bands(h, Banding::Rows(8)), h, "IGEV");
+        assert_real_bands(&raft.fine_bands(h, Banding::Rows(8)), h, "RAFT");
+    }
+    // One band, or whole maps: no bands.
+    assert!(igev.fine_bands(56, Banding::Rows(56)).is_empty());
+    assert!(igev.fine_bands(56, Banding::Whole).is_empty());
 }

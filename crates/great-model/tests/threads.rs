@@ -1,10 +1,11 @@
 //! Reference README fact 13: the forward is bit-reproducible at any thread count. Each
 //! network runs the same padded pair (27x61 -> 32x64, 2 iterations; RAFT-Stereo realtime,
 //! which needs a padded width of 128, 27x101 -> 32x128) in rayon pools of 1, 2 and 3
-//! threads; disparity and low-resolution output must be bit-identical.
+//! threads; disparity and low-resolution output must be bit-identical. The lean memory plan
+//! too, on a taller pair (its GRU bands run on several threads each).
 mod common;
 
-use great_model::Trace;
+use great_model::{Banding, MemoryPlan, Trace};
 use great_tensor::testing::testdata;
 use great_tensor::Tensor;
 
@@ -17,6 +18,10 @@ fn run_threads(model: &str) {
 }
 
 fn run_threads_on(model: &str, h: usize, w: usize) {
+    run_threads_plan(model, h, w, MemoryPlan::default())
+}
+
+fn run_threads_plan(model: &str, h: usize, w: usize, plan: MemoryPlan) {
     let dir = testdata("official/e2e");
     let left = crop(&common::load_rgb(&dir.join("left.png")), h, w);
     let right = crop(&common::load_rgb(&dir.join("right.png")), h, w);
@@ -29,7 +34,7 @@ fn run_threads_on(model: &str, h: usize, w: usize) {
                 .build()
                 .unwrap();
             let out = pool
-                .install(|| net.infer(&left, &right, 2, &mut Trace::off()))
+                .install(|| net.infer(&left, &right, 2, &mut Trace::off().with_plan(plan)))
                 .unwrap();
             let bits = |t: &Tensor| t.data().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
             (bits(&out.disparity), bits(&out.low_res))
@@ -83,4 +88,24 @@ fn igev_stereo_is_bit_identical_for_1_2_3_threads() {
 #[test]
 fn selective_igev_is_bit_identical_for_1_2_3_threads() {
     run_threads("selective-igev");
+}
+
+/// 120x61 -> 128x64: 32 rows at 1/4 resolution, the finest GRU level in 4 bands of 8.
+fn run_threads_lean(model: &str) {
+    let plan = MemoryPlan {
+        context_trunk: Banding::Rows(8),
+        gru_bands: Banding::Rows(8),
+        ..MemoryPlan::lean()
+    };
+    run_threads_plan(model, 120, 61, plan)
+}
+
+#[test]
+fn igev_stereo_lean_plan_is_bit_identical_for_1_2_3_threads() {
+    run_threads_lean("igev-stereo");
+}
+
+#[test]
+fn raft_stereo_lean_plan_is_bit_identical_for_1_2_3_threads() {
+    run_threads_lean("raft-stereo");
 }

@@ -28,16 +28,83 @@ fn check(op: &'static str, zr: &Tensor, others: &[&Tensor]) -> Result<(usize, us
     Ok((n, c * h * w))
 }
 
+/// Checks context maps `[N, c, H, W]` that hold the gates' rows `row0 .. row0 + h` (h the
+/// gates' height); returns (c, H).
+fn check_rows(
+    op: &'static str,
+    zr: &Tensor,
+    row0: usize,
+    ctx: &[&Tensor],
+) -> Result<(usize, usize)> {
+    let (n, c2, h, w) = zr.dims4(op)?;
+    let c = c2 / 2;
+    let mut full_h = h;
+    for t in ctx {
+        let (tn, tc, th, tw) = t.dims4(op)?;
+        if (tn, tc, tw) != (n, c, w) || row0 + h > th {
+            return Err(TensorError::ShapeMismatch {
+                op,
+                expected: format!("[{n}, {c}, >= {}, {w}]", row0 + h),
+                found: t.shape().to_vec(),
+            });
+        }
+        full_h = th;
+    }
+    Ok((c, full_h))
+}
+
+/// Calls `f(at, len, ctx_at)` for the runs of the flat range `at .. at + len` of image `b`'s
+/// `[c, h, w]` block that lie in one channel plane, `ctx_at` the run's first index in
+/// context maps `[N, c, full_h, w]` that hold the block's rows at `row0 .. row0 + h`.
+#[allow(clippy::too_many_arguments)]
+fn plane_runs(
+    b: usize,
+    c: usize,
+    (h, w, full_h, row0): (usize, usize, usize, usize),
+    at: usize,
+    len: usize,
+    mut f: impl FnMut(usize, usize, usize),
+) {
+    let hw = h * w;
+    let mut i = at;
+    while i < at + len {
+        let plane = i / hw;
+        let end = ((plane + 1) * hw).min(at + len);
+        let ctx_at = ((b * c + plane) * full_h + row0) * w + (i - plane * hw);
+        f(i - at, end - i, ctx_at);
+        i = end;
+    }
+}
+
 /// In place on `zr`: `z = sigmoid(z_pre + cz)`, `r = sigmoid(r_pre + cr)` (without `+ cz`,
 /// `+ cr` when `ctx` is `None`); returns `r * h`, the hidden-state half of convq's input.
 ///
 /// # Shapes
 /// zr `[N, 2c, H, W]`, ctx = (cz, cr) and h `[N, c, H, W]` -> `[N, c, H, W]`
 pub fn gru_gates(zr: &mut Tensor, ctx: Option<(&Tensor, &Tensor)>, h: &Tensor) -> Result<Tensor> {
-    let (_, block) = match ctx {
+    match ctx {
         Some((cz, cr)) => check("gru_gates", zr, &[cz, cr, h])?,
         None => check("gru_gates", zr, &[h])?,
     };
+    gru_gates_rows(zr, ctx, 0, h)
+}
+
+/// [`gru_gates`] on a band of rows: `zr` and `h` are rows `row0 .. row0 + H` of maps whose
+/// context biases `ctx` are given whole (`[N, c, H', W]`, H' >= row0 + H), read in place.
+/// Every element is computed as in [`gru_gates`] on the whole maps (the same bits).
+pub fn gru_gates_rows(
+    zr: &mut Tensor,
+    ctx: Option<(&Tensor, &Tensor)>,
+    row0: usize,
+    h: &Tensor,
+) -> Result<Tensor> {
+    let op = "gru_gates";
+    let (_, block) = check(op, zr, &[h])?;
+    let (c, full_h) = match ctx {
+        Some((cz, cr)) => check_rows(op, zr, row0, &[cz, cr])?,
+        None => (zr.shape()[1] / 2, zr.shape()[2]),
+    };
+    let (hb, w) = (zr.shape()[2], zr.shape()[3]);
     let mut rh = Tensor::for_overwrite(h.shape());
     // Pieces of every image in parallel (one chunk per image would run a batch of one
     // on a single thread).
@@ -53,15 +120,22 @@ pub fn gru_gates(zr: &mut Tensor, ctx: Option<(&Tensor, &Tensor)>, h: &Tensor) -
             .zip(rh.par_chunks_mut(PIECE))
             .enumerate()
             .for_each(|(p, ((z, r), rh))| {
-                let at = b * block + p * PIECE;
-                let span = at..at + z.len();
-                let h = &h.data()[span.clone()];
-                let (cz, cr) = match ctx {
-                    Some((cz, cr)) => (Some(&cz.data()[span.clone()]), Some(&cr.data()[span])),
-                    None => (None, None),
-                };
-                vmath::sigmoid_add_(z, cz);
-                vmath::sigmoid_add_(r, cr);
+                let at = p * PIECE;
+                let h = &h.data()[b * block + at..][..z.len()];
+                match ctx {
+                    // Run by run of one plane: the context's rows lie apart per plane.
+                    Some((cz, cr)) => {
+                        plane_runs(b, c, (hb, w, full_h, row0), at, z.len(), |s, n, ci| {
+                            let span = ci..ci + n;
+                            vmath::sigmoid_add_(&mut z[s..s + n], Some(&cz.data()[span.clone()]));
+                            vmath::sigmoid_add_(&mut r[s..s + n], Some(&cr.data()[span]));
+                        })
+                    }
+                    None => {
+                        vmath::sigmoid_add_(z, None);
+                        vmath::sigmoid_add_(r, None);
+                    }
+                }
                 for i in 0..rh.len() {
                     rh[i] = r[i] * h[i];
                 }
@@ -74,10 +148,29 @@ pub fn gru_gates(zr: &mut Tensor, ctx: Option<(&Tensor, &Tensor)>, h: &Tensor) -
 /// context), then `q = (1 - z) * h + z * q` (evaluated in that order, as the reference
 /// does), z the first half of `zr`. `q` becomes the new hidden state (no copy of `h`).
 pub fn gru_combine(q: &mut Tensor, zr: &Tensor, h: &Tensor, cq: Option<&Tensor>) -> Result<()> {
-    let (_, block) = match cq {
+    match cq {
         Some(cq) => check("gru_combine", zr, &[h, &*q, cq])?,
         None => check("gru_combine", zr, &[h, &*q])?,
     };
+    gru_combine_rows(q, zr, h, cq, 0)
+}
+
+/// [`gru_combine`] on a band of rows `row0 ..` of maps whose context bias `cq` is given
+/// whole, read in place (as [`gru_gates_rows`]; the same bits as on the whole maps).
+pub fn gru_combine_rows(
+    q: &mut Tensor,
+    zr: &Tensor,
+    h: &Tensor,
+    cq: Option<&Tensor>,
+    row0: usize,
+) -> Result<()> {
+    let op = "gru_combine";
+    let (_, block) = check(op, zr, &[h, &*q])?;
+    let (c, full_h) = match cq {
+        Some(cq) => check_rows(op, zr, row0, &[cq])?,
+        None => (zr.shape()[1] / 2, zr.shape()[2]),
+    };
+    let (hb, w) = (zr.shape()[2], zr.shape()[3]);
     for (b, (q, g)) in q
         .data_mut()
         .chunks_mut(block)
@@ -89,20 +182,28 @@ pub fn gru_combine(q: &mut Tensor, zr: &Tensor, h: &Tensor, cq: Option<&Tensor>)
             .zip(z.par_chunks(PIECE))
             .enumerate()
             .for_each(|(p, (q, z))| {
-                let at = b * block + p * PIECE;
-                let span = at..at + q.len();
-                let h = &h.data()[span.clone()];
-                let c = cq.map(|cq| &cq.data()[span]);
-                // tanh in pieces that stay in L1 between the two loops.
-                let mut qq = [0f32; 512];
-                for s in (0..q.len()).step_by(qq.len()) {
-                    let e = (s + qq.len()).min(q.len());
-                    let qq = &mut qq[..e - s];
-                    vmath::tanh_add(qq, &q[s..e], c.map(|c| &c[s..e]));
-                    let (out, h, z) = (&mut q[s..e], &h[s..e], &z[s..e]);
-                    for i in 0..qq.len() {
-                        out[i] = (1.0 - z[i]) * h[i] + z[i] * qq[i];
+                let at = p * PIECE;
+                let h = &h.data()[b * block + at..][..q.len()];
+                let combine = |q: &mut [f32], h: &[f32], z: &[f32], c: Option<&[f32]>| {
+                    // tanh in pieces that stay in L1 between the two loops.
+                    let mut qq = [0f32; 512];
+                    for s in (0..q.len()).step_by(qq.len()) {
+                        let e = (s + qq.len()).min(q.len());
+                        let qq = &mut qq[..e - s];
+                        vmath::tanh_add(qq, &q[s..e], c.map(|c| &c[s..e]));
+                        let (out, h, z) = (&mut q[s..e], &h[s..e], &z[s..e]);
+                        for i in 0..qq.len() {
+                            out[i] = (1.0 - z[i]) * h[i] + z[i] * qq[i];
+                        }
                     }
+                };
+                match cq {
+                    Some(cq) => plane_runs(b, c, (hb, w, full_h, row0), at, q.len(), |s, n, ci| {
+                        let e = s + n;
+                        let c = &cq.data()[ci..ci + n];
+                        combine(&mut q[s..e], &h[s..e], &z[s..e], Some(c));
+                    }),
+                    None => combine(q, h, z, None),
                 }
             });
     }
@@ -134,4 +235,61 @@ pub fn selective_mix(small: &mut Tensor, large: &Tensor, attn: &Tensor) -> Resul
             }
         });
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn map(shape: &[usize], seed: usize) -> Tensor {
+        Tensor::from_fn(shape, |i| {
+            ((i * 7919 + seed * 104_729) % 2003) as f32 / 1000.0 - 1.0
+        })
+    }
+
+    fn rows(t: &Tensor, r0: usize, n: usize) -> Tensor {
+        great_tensor::ops::narrow(t, 2, r0, n).unwrap()
+    }
+
+    fn bits(t: &Tensor) -> Vec<u32> {
+        t.data().iter().map(|v| v.to_bits()).collect()
+    }
+
+    #[test]
+    fn gates_and_combine_on_a_band_of_rows_are_the_whole_maps_rows() {
+        // Planes of 11 x 13 = 143 elements: the parallel pieces cross plane boundaries.
+        let (n, c, h, w) = (2, 3, 11, 13);
+        let zr = map(&[n, 2 * c, h, w], 1);
+        let (cz, cr, cq) = (
+            map(&[n, c, h, w], 2),
+            map(&[n, c, h, w], 3),
+            map(&[n, c, h, w], 4),
+        );
+        let hid = map(&[n, c, h, w], 5);
+        let qpre = map(&[n, c, h, w], 6);
+        let mut zr_whole = zr.clone();
+        let rh_whole = gru_gates(&mut zr_whole, Some((&cz, &cr)), &hid).unwrap();
+        let mut q_whole = qpre.clone();
+        gru_combine(&mut q_whole, &zr_whole, &hid, Some(&cq)).unwrap();
+        for (r0, len) in [(0, 11), (3, 5), (6, 5), (10, 1)] {
+            let mut zr_band = rows(&zr, r0, len);
+            let h_band = rows(&hid, r0, len);
+            let rh = gru_gates_rows(&mut zr_band, Some((&cz, &cr)), r0, &h_band).unwrap();
+            assert!(
+                bits(&rh) == bits(&rows(&rh_whole, r0, len)),
+                "r * h at {r0}"
+            );
+            assert!(
+                bits(&zr_band) == bits(&rows(&zr_whole, r0, len)),
+                "gates at {r0}"
+            );
+            let mut q = rows(&qpre, r0, len);
+            gru_combine_rows(&mut q, &zr_band, &h_band, Some(&cq), r0).unwrap();
+            assert!(bits(&q) == bits(&rows(&q_whole, r0, len)), "new h at {r0}");
+        }
+        // Context maps without the band's rows are refused.
+        let mut zr_band = rows(&zr, 8, 3);
+        let h_band = rows(&hid, 8, 3);
+        assert!(gru_gates_rows(&mut zr_band, Some((&cz, &cr)), 9, &h_band).is_err());
+    }
 }

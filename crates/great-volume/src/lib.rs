@@ -17,6 +17,6 @@ mod gwc;
 mod sampler;
 
 pub use concat::{build_concat_volume, concat_volume_conv, put_depth_slice, ConcatVolumeConv};
-pub use gru::{gru_combine, gru_gates, selective_mix};
+pub use gru::{gru_combine, gru_combine_rows, gru_gates, gru_gates_rows, selective_mix};
 pub use gwc::build_gwc_volume;
 pub use sampler::{local_correlation, CombinedVolumeSampler, CorrPyramid};

@@ -84,18 +84,43 @@ fn ac_taps(n_in: usize, n_out: usize) -> Vec<(usize, usize, f32)> {
 
 /// `F.interpolate(x, (oh, ow), mode="bilinear", align_corners=True)`.
 pub fn interpolate_bilinear_ac(x: &Tensor, oh: usize, ow: usize) -> Result<Tensor> {
-    let (h, w, _planes, shape) = plane_dims("interpolate_bilinear", x, oh, ow)?;
-    let ty = ac_taps(h, oh);
+    interpolate_bilinear_ac_rows(x, oh, ow, 0, oh)
+}
+
+/// Rows `r0 .. r1` of [`interpolate_bilinear_ac`]`(x, oh, ow)`, each computed as there (the
+/// same bits): for a consumer that works on a band of rows of the output at a time.
+///
+/// # Shapes
+/// `[.., H, W] -> [.., r1 - r0, ow]`
+pub fn interpolate_bilinear_ac_rows(
+    x: &Tensor,
+    oh: usize,
+    ow: usize,
+    r0: usize,
+    r1: usize,
+) -> Result<Tensor> {
+    let op = "interpolate_bilinear";
+    let (h, w, _planes, mut shape) = plane_dims(op, x, oh, ow)?;
+    if r0 >= r1 || r1 > oh {
+        return Err(TensorError::Invalid {
+            op,
+            msg: format!("rows {r0}..{r1} of an output {oh} rows high"),
+        });
+    }
+    let ty = &ac_taps(h, oh)[r0..r1];
     let tx = ac_taps(w, ow);
+    let bh = r1 - r0;
+    let rank = shape.len();
+    shape[rank - 2] = bh;
     // Source rows some output row reads (all of them when upsampling).
     let mut needed = vec![false; h];
-    for &(y0, y1, _) in &ty {
+    for &(y0, y1, _) in ty {
         needed[y0] = true;
         needed[y1] = true;
     }
     let mut out = Tensor::for_overwrite(&shape);
     out.data_mut()
-        .par_chunks_mut(oh * ow)
+        .par_chunks_mut(bh * ow)
         .enumerate()
         .for_each_init(Vec::new, |rows, (p, dst)| {
             let s = &x.data()[p * h * w..(p + 1) * h * w];
@@ -201,4 +226,24 @@ pub fn resize_antialiased(x: &Tensor, oh: usize, ow: usize) -> Result<Tensor> {
             }
         });
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rows_of_the_bilinear_upsampling_are_the_whole_maps_rows_bit_for_bit() {
+        let x = Tensor::from_fn(&[1, 3, 7, 9], |i| ((i * 37) % 101) as f32 * 0.013 - 0.6);
+        let whole = interpolate_bilinear_ac(&x, 27, 35).unwrap();
+        for (r0, r1) in [(0, 27), (0, 5), (4, 16), (13, 27), (26, 27)] {
+            let band = interpolate_bilinear_ac_rows(&x, 27, 35, r0, r1).unwrap();
+            assert_eq!(band.shape(), &[1, 3, r1 - r0, 35]);
+            let want = crate::ops::narrow(&whole, 2, r0, r1 - r0).unwrap();
+            let bits = |t: &Tensor| t.data().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert!(bits(&band) == bits(&want), "rows {r0}..{r1}");
+        }
+        assert!(interpolate_bilinear_ac_rows(&x, 27, 35, 5, 5).is_err());
+        assert!(interpolate_bilinear_ac_rows(&x, 27, 35, 20, 28).is_err());
+    }
 }
