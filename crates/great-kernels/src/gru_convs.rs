@@ -124,18 +124,29 @@ impl GruConvs {
         )?;
         let u = self.zr.winograd_u.as_ref().expect("checked in new");
         let len = winograd::products_len(u.tile(), &g, self.q_x.rows());
-        let mut buf = SPARE
-            .with(|s| {
-                let mut s = s.borrow_mut();
-                // The smallest that fits: the levels' sizes differ 4x each.
-                let (i, _) = s
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, b)| b.len() >= len)
-                    .min_by_key(|(_, b)| b.len())?;
-                Some(s.swap_remove(i))
-            })
-            .unwrap_or_else(|| vec![0.0; len]);
+        let kept = SPARE.with(|s| {
+            let mut s = s.borrow_mut();
+            // The smallest that fits (the levels' sizes differ 4x each), else the largest,
+            // to be replaced by one that fits: the levels (and the bands of a banded
+            // level) run one after another, so one buffer of the largest size serves them
+            // all, where keeping one of each size would hold them all.
+            let fit = s
+                .iter()
+                .enumerate()
+                .filter(|(_, b)| b.len() >= len)
+                .min_by_key(|(_, b)| b.len());
+            let (i, _) = fit.or_else(|| s.iter().enumerate().max_by_key(|(_, b)| b.len()))?;
+            Some(s.swap_remove(i))
+        });
+        // Too small: freed before the new one is made. The zr pass stores every product
+        // it reads back, so a kept buffer's old values never matter.
+        let mut buf = match kept {
+            Some(b) if b.len() >= len => b,
+            small => {
+                drop(small);
+                vec![0.0; len]
+            }
+        };
         let mut out = Tensor::for_overwrite(&[g.n, g.o, g.out[1], g.out[2]]);
         let x = Parts::new(parts.iter().map(|p| (p.data(), p.shape()[1])).collect());
         let products = Products::Store {

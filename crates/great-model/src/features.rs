@@ -281,7 +281,7 @@ impl IgevFrontOut {
             }
         }
         drop(eav.volume);
-        let gru_memory = crate::update::GruLoopMemory::start();
+        let gru_memory = crate::update::GruLoopMemory::start(&trace.plan());
         let mut disp = eav.init_disp.clone();
         for it in 0..iters {
             // Progress, and the caller's cancellation (Ctrl-C in Python), once per iteration.

@@ -22,8 +22,9 @@ pub struct MemoryPlan {
     /// time: the context's outputs are then what waits while the volume is built, not
     /// the volumes (several times larger) while the context network runs.
     pub context_first: bool,
-    /// Freed large buffers kept for reuse (three at most): at full resolution they are
-    /// gigabytes of resident memory no tensor uses.
+    /// Freed large buffers kept for reuse (three at most), and the GRU loop's mid-size
+    /// ones (256 MiB at most): at full resolution they are gigabytes of resident memory
+    /// no tensor uses.
     pub keep_spare_buffers: bool,
     /// The finest GRU level's update every iteration (motion encoder, ConvGRU, head):
     /// whole, or in bands of at most this many rows of its map (`crate::update`).

@@ -79,7 +79,7 @@ impl RaftLoop {
         // delta_flow[:, 1] is forced to 0, so the flow's y channel is exactly 0.
         let coords0 = Tensor::from_fn(&[1, 1, h, w], |i| (i % w) as f32);
         let mut coords1 = coords0.clone();
-        let gru_memory = crate::update::GruLoopMemory::start();
+        let gru_memory = crate::update::GruLoopMemory::start(&trace.plan());
         for it in 0..iters {
             // Progress, and the caller's cancellation (Ctrl-C in Python), once per iteration.
             trace.iteration(it, iters)?;

@@ -17,18 +17,22 @@ use great_weights::WeightPath;
 
 /// The memory rules of a GRU loop, for as long as it lives: on start the large buffers
 /// kept for reuse are freed (the iterations' tensors are smaller), and while it lives each
-/// iteration's freed buffers serve the next (they make the same sizes). On drop the
+/// iteration's freed buffers serve the next (they make the same sizes), unless the plan
+/// keeps no spare buffers ([`crate::MemoryPlan::keep_spare_buffers`]: the lean plan's
+/// banded maps are mid-size buffers, up to 256 MiB of which would stay held). On drop the
 /// worker threads' kept buffers are freed too, so they do not stay into a batch's next
 /// pair.
 pub struct GruLoopMemory {
-    _reuse: great_tensor::BufferReuse,
+    _reuse: Option<great_tensor::BufferReuse>,
 }
 
 impl GruLoopMemory {
-    pub fn start() -> Self {
+    pub fn start(plan: &crate::MemoryPlan) -> Self {
         great_tensor::release_spare_buffers();
         GruLoopMemory {
-            _reuse: great_tensor::BufferReuse::start(),
+            _reuse: plan
+                .keep_spare_buffers
+                .then(great_tensor::BufferReuse::start),
         }
     }
 }
@@ -556,6 +560,29 @@ fn crop_rows(band: &Tensor, band_row0: usize, (r0, r1): (usize, usize)) -> Resul
     rows_of(band, (r0 - band_row0, r1 - band_row0))
 }
 
+/// Rows `[r0, r1)` of the old hidden state while the rows of `map` above `done` already hold
+/// the new one: those come from `saved`, the old rows from its first row up to `done`.
+fn old_rows(
+    map: &Tensor,
+    saved: Option<&(usize, Tensor)>,
+    done: usize,
+    (r0, r1): (usize, usize),
+) -> Result<Tensor> {
+    if r0 >= done {
+        return rows_of(map, (r0, r1));
+    }
+    let Some((s0, old)) = saved.filter(|(s0, _)| *s0 <= r0) else {
+        return Err(crate::ModelError::Input(format!(
+            "old rows {r0}..{done} of the hidden state were not kept"
+        )));
+    };
+    let above = crop_rows(old, *s0, (r0, done.min(r1)))?;
+    if r1 <= done {
+        return Ok(above);
+    }
+    Ok(ops::cat(&[&above, &rows_of(map, (done, r1))?], 2)?)
+}
+
 /// Context-biased ConvGRUs at two or three levels, finest first (IGEV's, GREAT-RAFT's and
 /// RAFT-Stereo's update blocks): the coarsest reads pool2x(net[1]); the middle one
 /// pool2x(net[0]) and, with three levels, interp(net[2]); the finest the motion features
@@ -652,8 +679,8 @@ impl ContextGrus {
     /// rows of `flow` (the disparity, or RAFT's 2-channel flow) and `cv`, the finest GRU on
     /// [motion features, flow, interp(net[1])], the head; returns the head's output. The
     /// same bits as the whole-map step, with a band's maps at a time instead of whole
-    /// ones: the new hidden state goes into a fresh map (the bands around each one read
-    /// the old one), and per band only its exact rows are kept.
+    /// ones: per band only its exact rows are kept, written over the old hidden state
+    /// once the old rows that the bands below read are saved.
     #[allow(clippy::too_many_arguments)]
     fn step_banded(
         &self,
@@ -667,16 +694,20 @@ impl ContextGrus {
     ) -> Result<Tensor> {
         self.coarse_step(net, inp)?;
         self.mid_step(net, inp)?;
-        let (n, c, h, w) = net[0].dims4("finest GRU level")?;
+        let (n, _, h, w) = net[0].dims4("finest GRU level")?;
         let [cz, cr, cq] = inp[0].as_slice() else {
             return Err(crate::ModelError::Input(format!(
                 "ConvGRU needs 3 context maps (cz, cr, cq), got {}",
                 inp[0].len()
             )));
         };
-        let mut next = Tensor::for_overwrite(&[n, c, h, w]);
+        // The new hidden state is written over the old one band by band (top down). The
+        // old rows that bands further down still read (their GRU halo above their output
+        // rows) are saved first: a few rows instead of a second whole map.
+        let mut saved: Option<(usize, Tensor)> = None;
+        let mut done = 0;
         let mut out: Option<Tensor> = None;
-        for band in bands {
+        for (i, band) in bands.iter().enumerate() {
             let motion = {
                 let m =
                     encoder.features(&rows_of(flow, band.motion)?, &rows_of(cv, band.motion)?)?;
@@ -684,12 +715,18 @@ impl ContextGrus {
             };
             let up = ops::interpolate_bilinear_ac_rows(&net[1], h, w, band.gru.0, band.gru.1)?;
             let inputs = vec![motion, rows_of(flow, band.gru)?, up];
-            let hid = rows_of(&net[0], band.gru)?;
+            let hid = old_rows(&net[0], saved.as_ref(), done, band.gru)?;
             let new = self
                 .fine
                 .forward_rows(&hid, [cz, cr, cq], band.gru.0, inputs)?;
             drop(hid);
-            bands::copy_rows(&new, band.gru.0, &mut next, band.out)?;
+            let keep = bands[i + 1..].iter().map(|b| b.gru.0).min();
+            saved = match keep.filter(|&k| k < band.out.1) {
+                Some(k) => Some((k, old_rows(&net[0], saved.as_ref(), done, (k, band.out.1))?)),
+                None => None,
+            };
+            bands::copy_rows(&new, band.gru.0, &mut net[0], band.out)?;
+            done = band.out.1;
             let x = crop_rows(&new, band.gru.0, band.head)?;
             drop(new);
             let y = head.forward(&x)?;
@@ -697,7 +734,11 @@ impl ContextGrus {
             let dst = out.get_or_insert_with(|| Tensor::for_overwrite(&[n, y.shape()[1], h, w]));
             bands::copy_rows(&y, band.head.0, dst, band.out)?;
         }
-        net[0] = next;
+        if done != h {
+            return Err(crate::ModelError::Input(format!(
+                "the finest GRU level's bands end at row {done} of {h}"
+            )));
+        }
         out.ok_or_else(|| crate::ModelError::Input("no band of the finest GRU level".into()))
     }
 }
