@@ -176,30 +176,31 @@ impl ConvGru {
 
     /// [`ConvGru::forward`] on a band of rows `row0 ..` of the maps: `h` and `inputs` are
     /// the band's rows, `ctx` = [cz, cr, cq] the whole maps (read in place, not copied).
-    /// The inputs are dropped as soon as no pass reads them (the shared q pass reads x's
-    /// products, not x). Each row whose inputs are all exact gets the whole map's bits:
-    /// see [`ConvGru::band`].
+    /// With `release`, the inputs are dropped (`inputs` left empty) as soon as no pass
+    /// reads them (the shared q pass reads x's products, not x). Each row whose inputs
+    /// are all exact gets the whole map's bits: see [`ConvGru::band`].
     fn forward_rows(
         &self,
         h: &Tensor,
         [cz, cr, cq]: [&Tensor; 3],
         row0: usize,
-        inputs: Vec<Tensor>,
+        inputs: &mut Vec<Tensor>,
+        release: bool,
     ) -> Result<Tensor> {
         let parts: Vec<&Tensor> = inputs.iter().collect();
         let (zr, rh, products) = self.zr_pass(h, Some((cz, cr)), Some(row0), &parts)?;
         drop(parts);
-        let inputs = if products.is_some() {
-            drop(inputs);
-            Vec::new()
-        } else {
-            inputs
-        };
+        if release && products.is_some() {
+            inputs.clear();
+        }
         let mut q = {
             let parts: Vec<&Tensor> = inputs.iter().collect();
             self.q_pass(&rh, products, &parts)?
         };
-        drop((rh, inputs));
+        drop(rh);
+        if release {
+            inputs.clear();
+        }
         gru_combine_rows(&mut q, &zr, h, Some(cq), row0)?;
         Ok(q)
     }
@@ -327,6 +328,34 @@ impl SelectiveGru {
         inputs: &[&Tensor],
     ) -> Result<Tensor> {
         self.forward_traced(attn, h, ctx, inputs, &mut Trace::off(), "")
+    }
+
+    /// The band of the new hidden state a band of its inputs gives: both branches' (the
+    /// 1x1 one keeps every row), blended per pixel.
+    fn band(&self, r: &BandRows) -> Option<BandRows> {
+        self.small_gru.band(r)?.meet(&self.large_gru.band(r)?)
+    }
+
+    /// [`SelectiveGru::forward`] on a band of rows `row0 ..` of the maps (see
+    /// [`ConvGru::forward_rows`]): `attn` and `ctx` whole, `h` and `inputs` the band's
+    /// rows; the inputs are dropped once the large branch no longer reads them.
+    fn forward_rows(
+        &self,
+        attn: &Tensor,
+        h: &Tensor,
+        ctx: &SelectiveContext,
+        row0: usize,
+        mut inputs: Vec<Tensor>,
+    ) -> Result<Tensor> {
+        let mut small =
+            self.small_gru
+                .forward_rows(h, ctx.small.each_ref(), row0, &mut inputs, false)?;
+        let large =
+            self.large_gru
+                .forward_rows(h, ctx.large.each_ref(), row0, &mut inputs, true)?;
+        let a = rows_of(attn, (row0, row0 + h.dim(2)?))?;
+        selective_mix(&mut small, &large, &a)?;
+        Ok(small)
     }
 
     /// [`SelectiveGru::forward`], recording both branches before the blend as
@@ -521,7 +550,7 @@ fn band_outputs(h: usize, rows: usize) -> Vec<(usize, usize)> {
 /// runs whole (whole banding, a single band, or rows that do not line up).
 fn fine_bands(
     encoder: &BasicMotionEncoder,
-    gru: &ConvGru,
+    gru: impl Fn(&BandRows) -> Option<BandRows>,
     head: &DispHead,
     h: usize,
     banding: Banding,
@@ -535,7 +564,7 @@ fn fine_bands(
     }
     let plan = |out: (usize, usize)| -> Option<FineBand> {
         let head_rows = bands::input_rows_for(|r| head.band(r), out, h, TILE_GRID)?;
-        let gru_rows = bands::input_rows_for(|r| gru.band(r), head_rows, h, TILE_GRID)?;
+        let gru_rows = bands::input_rows_for(&gru, head_rows, h, TILE_GRID)?;
         let motion = bands::input_rows_for(|r| encoder.band(r), gru_rows, h, TILE_GRID)?;
         Some(FineBand {
             out,
@@ -675,12 +704,8 @@ impl ContextGrus {
     }
 
     /// [`ContextGrus::step`] and then `head` on the new finest hidden state, with the
-    /// finest level computed band by band as `bands` say ([`fine_bands`]): `encoder` on
-    /// rows of `flow` (the disparity, or RAFT's 2-channel flow) and `cv`, the finest GRU on
-    /// [motion features, flow, interp(net[1])], the head; returns the head's output. The
-    /// same bits as the whole-map step, with a band's maps at a time instead of whole
-    /// ones: per band only its exact rows are kept, written over the old hidden state
-    /// once the old rows that the bands below read are saved.
+    /// finest level computed band by band as `bands` say ([`fine_step_banded`]); returns
+    /// the head's output.
     #[allow(clippy::too_many_arguments)]
     fn step_banded(
         &self,
@@ -694,53 +719,74 @@ impl ContextGrus {
     ) -> Result<Tensor> {
         self.coarse_step(net, inp)?;
         self.mid_step(net, inp)?;
-        let (n, _, h, w) = net[0].dims4("finest GRU level")?;
         let [cz, cr, cq] = inp[0].as_slice() else {
             return Err(crate::ModelError::Input(format!(
                 "ConvGRU needs 3 context maps (cz, cr, cq), got {}",
                 inp[0].len()
             )));
         };
-        // The new hidden state is written over the old one band by band (top down). The
-        // old rows that bands further down still read (their GRU halo above their output
-        // rows) are saved first: a few rows instead of a second whole map.
-        let mut saved: Option<(usize, Tensor)> = None;
-        let mut done = 0;
-        let mut out: Option<Tensor> = None;
-        for (i, band) in bands.iter().enumerate() {
-            let motion = {
-                let m =
-                    encoder.features(&rows_of(flow, band.motion)?, &rows_of(cv, band.motion)?)?;
-                crop_rows(&m, band.motion.0, band.gru)?
-            };
-            let up = ops::interpolate_bilinear_ac_rows(&net[1], h, w, band.gru.0, band.gru.1)?;
-            let inputs = vec![motion, rows_of(flow, band.gru)?, up];
-            let hid = old_rows(&net[0], saved.as_ref(), done, band.gru)?;
-            let new = self
-                .fine
-                .forward_rows(&hid, [cz, cr, cq], band.gru.0, inputs)?;
-            drop(hid);
-            let keep = bands[i + 1..].iter().map(|b| b.gru.0).min();
-            saved = match keep.filter(|&k| k < band.out.1) {
-                Some(k) => Some((k, old_rows(&net[0], saved.as_ref(), done, (k, band.out.1))?)),
-                None => None,
-            };
-            bands::copy_rows(&new, band.gru.0, &mut net[0], band.out)?;
-            done = band.out.1;
-            let x = crop_rows(&new, band.gru.0, band.head)?;
-            drop(new);
-            let y = head.forward(&x)?;
-            drop(x);
-            let dst = out.get_or_insert_with(|| Tensor::for_overwrite(&[n, y.shape()[1], h, w]));
-            bands::copy_rows(&y, band.head.0, dst, band.out)?;
-        }
-        if done != h {
-            return Err(crate::ModelError::Input(format!(
-                "the finest GRU level's bands end at row {done} of {h}"
-            )));
-        }
-        out.ok_or_else(|| crate::ModelError::Input("no band of the finest GRU level".into()))
+        let gru = |hid: &Tensor, row0: usize, mut inputs: Vec<Tensor>| {
+            self.fine
+                .forward_rows(hid, [cz, cr, cq], row0, &mut inputs, true)
+        };
+        fine_step_banded(net, encoder, head, flow, cv, bands, gru)
     }
+}
+
+/// The finest level's update band by band as `bands` say ([`fine_bands`]), after the
+/// coarser levels' (`net[1]` is the next level's new hidden state): `encoder` on rows of
+/// `flow` (the disparity, or RAFT's 2-channel flow) and `cv`, `gru(h, row0, inputs)` (the
+/// finest GRU on a band of rows from `row0` of its hidden state and of [motion features,
+/// flow, interp(net[1])]), then `head` on the new hidden state; returns the head's output.
+/// The same bits as the whole-map step, with a band's maps at a time instead of whole
+/// ones: per band only its exact rows are kept, written over the old hidden state once
+/// the old rows that the bands below read are saved.
+fn fine_step_banded(
+    net: &mut [Tensor],
+    encoder: &BasicMotionEncoder,
+    head: &DispHead,
+    flow: &Tensor,
+    cv: &Tensor,
+    bands: &[FineBand],
+    gru: impl Fn(&Tensor, usize, Vec<Tensor>) -> Result<Tensor>,
+) -> Result<Tensor> {
+    let (n, _, h, w) = net[0].dims4("finest GRU level")?;
+    // The new hidden state is written over the old one band by band (top down). The
+    // old rows that bands further down still read (their GRU halo above their output
+    // rows) are saved first: a few rows instead of a second whole map.
+    let mut saved: Option<(usize, Tensor)> = None;
+    let mut done = 0;
+    let mut out: Option<Tensor> = None;
+    for (i, band) in bands.iter().enumerate() {
+        let motion = {
+            let m = encoder.features(&rows_of(flow, band.motion)?, &rows_of(cv, band.motion)?)?;
+            crop_rows(&m, band.motion.0, band.gru)?
+        };
+        let up = ops::interpolate_bilinear_ac_rows(&net[1], h, w, band.gru.0, band.gru.1)?;
+        let inputs = vec![motion, rows_of(flow, band.gru)?, up];
+        let hid = old_rows(&net[0], saved.as_ref(), done, band.gru)?;
+        let new = gru(&hid, band.gru.0, inputs)?;
+        drop(hid);
+        let keep = bands[i + 1..].iter().map(|b| b.gru.0).min();
+        saved = match keep.filter(|&k| k < band.out.1) {
+            Some(k) => Some((k, old_rows(&net[0], saved.as_ref(), done, (k, band.out.1))?)),
+            None => None,
+        };
+        bands::copy_rows(&new, band.gru.0, &mut net[0], band.out)?;
+        done = band.out.1;
+        let x = crop_rows(&new, band.gru.0, band.head)?;
+        drop(new);
+        let y = head.forward(&x)?;
+        drop(x);
+        let dst = out.get_or_insert_with(|| Tensor::for_overwrite(&[n, y.shape()[1], h, w]));
+        bands::copy_rows(&y, band.head.0, dst, band.out)?;
+    }
+    if done != h {
+        return Err(crate::ModelError::Input(format!(
+            "the finest GRU level's bands end at row {done} of {h}"
+        )));
+    }
+    out.ok_or_else(|| crate::ModelError::Input("no band of the finest GRU level".into()))
 }
 
 /// `BasicMultiUpdateBlock` with n_gru_layers = 3, IGEV variant (mask_feat_4 returned as is).
@@ -771,7 +817,8 @@ impl BasicMultiUpdateBlock {
     /// The bands of the finest level's update (motion encoder, gru04, disparity head) at
     /// a 1/4-resolution map `h` rows high under `banding`; empty where it runs whole.
     pub fn fine_bands(&self, h: usize, banding: Banding) -> Vec<FineBand> {
-        fine_bands(&self.encoder, &self.grus.fine, &self.disp_head, h, banding)
+        let gru = |r: &BandRows| self.grus.fine.band(r);
+        fine_bands(&self.encoder, gru, &self.disp_head, h, banding)
     }
 
     /// One iteration: gru16, gru08, motion encoder + gru04, disparity head; returns the
@@ -915,7 +962,8 @@ impl BasicRaftMultiUpdateBlock {
     /// The bands of the finest level's update (motion encoder, finest GRU, flow head) at a
     /// finest level `h` rows high under `banding`; empty where it runs whole.
     pub fn fine_bands(&self, h: usize, banding: Banding) -> Vec<FineBand> {
-        fine_bands(&self.encoder, &self.grus.fine, &self.flow_head, h, banding)
+        let gru = |r: &BandRows| self.grus.fine.band(r);
+        fine_bands(&self.encoder, gru, &self.flow_head, h, banding)
     }
 
     /// The flow head's y output for the hidden state `net04` (the second channel of the
@@ -968,9 +1016,7 @@ impl BasicRaftMultiUpdateBlock {
 /// blended by the context's spatial attention, no context biases in the official code (the
 /// context map is an input of every GRU instead: its share is computed once here, see
 /// [`BasicSelectiveMultiUpdateBlock::contexts`]), and mask_feat_4 scaled by 0.25.
-///
-/// Its finest level runs on whole maps under every memory plan (not in row bands as
-/// [`BasicMultiUpdateBlock`]'s: its two GRU branches are not banded yet).
+
 pub struct BasicSelectiveMultiUpdateBlock {
     encoder: BasicMotionEncoder,
     gru04: SelectiveGru,
@@ -1015,9 +1061,18 @@ impl BasicSelectiveMultiUpdateBlock {
         ])
     }
 
+    /// The bands of the finest level's update (motion encoder, gru04's two branches and
+    /// their blend, disparity head) at a 1/4-resolution map `h` rows high under `banding`;
+    /// empty where it runs whole.
+    pub fn fine_bands(&self, h: usize, banding: Banding) -> Vec<FineBand> {
+        let gru = |r: &BandRows| self.gru04.band(r);
+        fine_bands(&self.encoder, gru, &self.disp_head, h, banding)
+    }
+
     /// One iteration; returns the disparity update. `ctx` are the levels' context biases
     /// ([`BasicSelectiveMultiUpdateBlock::contexts`]), `attn` the context's spatial
-    /// attention `[N, 1, h, w]` per level.
+    /// attention `[N, 1, h, w]` per level. The finest level runs in row bands under a plan
+    /// with [`crate::MemoryPlan::gru_bands`], as [`BasicMultiUpdateBlock::forward`]'s.
     #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
@@ -1029,6 +1084,11 @@ impl BasicSelectiveMultiUpdateBlock {
         trace: &mut Trace,
         name: &str,
     ) -> Result<Tensor> {
+        let bands = if trace.enabled() {
+            Vec::new()
+        } else {
+            self.fine_bands(net[0].dim(2)?, trace.plan().gru_bands)
+        };
         net[2] = self.gru16.forward_traced(
             &attn[2],
             &net[2],
@@ -1045,6 +1105,13 @@ impl BasicSelectiveMultiUpdateBlock {
             trace,
             &format!("{name}.update_block.gru08"),
         )?;
+        if !bands.is_empty() {
+            let gru = |hid: &Tensor, row0: usize, inputs: Vec<Tensor>| {
+                self.gru04
+                    .forward_rows(&attn[0], hid, &ctx[0], row0, inputs)
+            };
+            return fine_step_banded(net, &self.encoder, &self.disp_head, disp, cv, &bands, gru);
+        }
         let motion = self.encoder.features(disp, cv)?;
         trace.put_with(format!("{name}.motion_features"), || {
             ops::cat(&[&motion, disp], 1).ok()

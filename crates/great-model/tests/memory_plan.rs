@@ -5,7 +5,9 @@
 mod common;
 
 use great_model::encoder::MultiBasicEncoder;
-use great_model::update::{BasicMultiUpdateBlock, BasicRaftMultiUpdateBlock, FineBand};
+use great_model::update::{
+    BasicMultiUpdateBlock, BasicRaftMultiUpdateBlock, BasicSelectiveMultiUpdateBlock, FineBand,
+};
 use great_model::{Banding, MemoryPlan, ModelKind, Trace};
 use great_tensor::Tensor;
 use great_weights::synth::parse_key_list;
@@ -96,8 +98,8 @@ fn lean_equals_whole(model: &str, h: usize, w: usize) {
 fn lean_plan_equals_whole_maps_for_every_network() {
     // 224 rows: the context trunk's 56 output rows run in 14 bands, the finest GRU level's
     // 56 rows (28 for RAFT-Stereo realtime at 1/8) in 7 (4): see
-    // banded_gru_steps_equal_the_whole_ones_bit_for_bit for the band count of every
-    // update block but the Selective ones (whole-map steps under every plan).
+    // banded_gru_steps_equal_the_whole_ones_bit_for_bit for every update block's band
+    // count there.
     for kind in ModelKind::all() {
         let name = kind.name();
         let w = if name == "raft-stereo-realtime" {
@@ -209,6 +211,13 @@ fn banded_gru_steps_equal_the_whole_ones_bit_for_bit() {
         4,
     )
     .unwrap();
+    // GREAT-Selective / Selective-IGEV: two GRU branches per level blended by attention.
+    let selective = BasicSelectiveMultiUpdateBlock::load(
+        &synth_weights(great_model::SELECTIVE_KEYS, 7).pp("update_block"),
+        128,
+        162,
+    )
+    .unwrap();
     for (h, w, rows) in [(56, 24, 8), (61, 20, 12), (96, 16, 40)] {
         let x = step_inputs(3, h, w, 162, 1);
         let whole_net: [Tensor; 3] = x.net.clone().try_into().unwrap();
@@ -258,11 +267,65 @@ fn banded_gru_steps_equal_the_whole_ones_bit_for_bit() {
             bits(&mask_banded) == bits(&mask),
             "RAFT {h}x{w} / {rows}: mask"
         );
+
+        let x = step_inputs(3, h, w, 162, 1);
+        let maps: Vec<Tensor> = x.inp.iter().map(|l| l[0].clone()).collect();
+        let ctx = selective.contexts(&maps).unwrap();
+        // The spatial attention is a sigmoid: values in 0..1.
+        let attn: Vec<Tensor> = x
+            .net
+            .iter()
+            .map(|n| {
+                let (_, _, nh, nw) = n.dims4("attn").unwrap();
+                noise(&[1, 1, nh, nw], 60 + nh as u32).map(|v| 0.5 + 0.5 * v)
+            })
+            .collect();
+        let whole_net: [Tensor; 3] = x.net.clone().try_into().unwrap();
+        let mut whole = whole_net.clone();
+        let d_whole = selective
+            .forward(
+                &mut whole,
+                &ctx,
+                &attn,
+                &x.cv,
+                &x.flow,
+                &mut Trace::off(),
+                "",
+            )
+            .unwrap();
+        assert_real_bands(
+            &selective.fine_bands(h, Banding::Rows(rows)),
+            h,
+            "Selective",
+        );
+        let mut banded = whole_net;
+        let d_banded = selective
+            .forward(
+                &mut banded,
+                &ctx,
+                &attn,
+                &x.cv,
+                &x.flow,
+                &mut lean(rows),
+                "",
+            )
+            .unwrap();
+        assert!(
+            bits(&d_banded) == bits(&d_whole),
+            "Selective {h}x{w} / {rows}: delta"
+        );
+        for l in 0..3 {
+            assert!(
+                bits(&banded[l]) == bits(&whole[l]),
+                "Selective {h}x{w} / {rows}: net[{l}]"
+            );
+        }
     }
     // The networks' tall test pair: 56 rows at 1/4, 28 at 1/8 (RAFT-Stereo realtime).
     for h in [56, 28] {
         assert_real_bands(&igev.fine_bands(h, Banding::Rows(8)), h, "IGEV");
         assert_real_bands(&raft.fine_bands(h, Banding::Rows(8)), h, "RAFT");
+        assert_real_bands(&selective.fine_bands(h, Banding::Rows(8)), h, "Selective");
     }
     // One band, or whole maps: no bands.
     assert!(igev.fine_bands(56, Banding::Rows(56)).is_empty());

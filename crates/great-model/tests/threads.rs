@@ -109,3 +109,8 @@ fn igev_stereo_lean_plan_is_bit_identical_for_1_2_3_threads() {
 fn raft_stereo_lean_plan_is_bit_identical_for_1_2_3_threads() {
     run_threads_lean("raft-stereo");
 }
+
+#[test]
+fn great_selective_lean_plan_is_bit_identical_for_1_2_3_threads() {
+    run_threads_lean("great-selective");
+}
