@@ -296,7 +296,7 @@ impl IgevFrontOut {
                 trace.put(format!("cv.local_volume_pyramid.{i}"), t);
             }
         }
-        let gru_memory = crate::update::GruLoopMemory::start();
+        let gru_memory = crate::update::GruLoopMemory::start(&trace.plan());
         let mut disp = init_disp.clone();
         for it in 0..iters {
             // Progress, and the caller's cancellation (Ctrl-C in Python), once per iteration.

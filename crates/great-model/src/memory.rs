@@ -31,9 +31,13 @@ pub struct MemoryPlan {
     /// iteration, only the correlation columns each block of pixels reads, instead of
     /// stored all-pairs pyramids (great_volume's lean samplers: the same bits).
     pub lean_lookups: bool,
-    /// Freed large buffers kept for reuse (three at most): at full resolution they are
-    /// gigabytes of resident memory no tensor uses.
+    /// Freed large buffers kept for reuse (three at most), and the GRU loop's mid-size
+    /// ones (256 MiB at most): at full resolution they are gigabytes of resident memory
+    /// no tensor uses.
     pub keep_spare_buffers: bool,
+    /// The finest GRU level's update every iteration (motion encoder, ConvGRU, head):
+    /// whole, or in bands of at most this many rows of its map (`crate::update`).
+    pub gru_bands: Banding,
 }
 
 impl Default for MemoryPlan {
@@ -44,6 +48,7 @@ impl Default for MemoryPlan {
             features_first: false,
             lean_lookups: false,
             keep_spare_buffers: true,
+            gru_bands: Banding::Whole,
         }
     }
 }
@@ -63,6 +68,7 @@ impl MemoryPlan {
             features_first: true,
             lean_lookups: true,
             keep_spare_buffers: false,
+            gru_bands: Banding::Rows(192),
         }
     }
 
@@ -155,13 +161,7 @@ impl MemoryModel {
 /// with maximum disparity `max_disp`, any number of iterations (the GRU loop does not grow
 /// the peak), whole maps on two threads.
 pub fn estimate_peak_bytes(kind: ModelKind, h: usize, w: usize, max_disp: usize) -> u64 {
-    estimate_peak_bytes_for(
-        kind,
-        (h, w),
-        max_disp,
-        &MemoryPlan::default(),
-        FIT_THREADS,
-    )
+    estimate_peak_bytes_for(kind, (h, w), max_disp, &MemoryPlan::default(), FIT_THREADS)
 }
 
 /// Scratch each worker thread keeps beyond the two of the fits (the Winograd blocks, the

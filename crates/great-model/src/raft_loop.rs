@@ -84,7 +84,7 @@ impl RaftLoop {
         // delta_flow[:, 1] is forced to 0, so the flow's y channel is exactly 0.
         let coords0 = Tensor::from_fn(&[1, 1, h, w], |i| (i % w) as f32);
         let mut coords1 = coords0.clone();
-        let gru_memory = crate::update::GruLoopMemory::start();
+        let gru_memory = crate::update::GruLoopMemory::start(&trace.plan());
         for it in 0..iters {
             // Progress, and the caller's cancellation (Ctrl-C in Python), once per iteration.
             trace.iteration(it, iters)?;
@@ -126,7 +126,7 @@ impl RaftLoop {
         }
         drop(gru_memory);
         let flow_x = ops::sub(&coords1, &coords0)?;
-        let mask = update_block.mask(&net[0])?;
+        let mask = update_block.mask_banded(&net[0], trace.plan().gru_bands)?;
         trace.lap("GRU iterations");
         // Convex upsampling is per channel: the x channel alone gives flow_up[:, :1].
         let up = convex_upsample(&flow_x, &mask, self.factor)?;
