@@ -6,17 +6,20 @@
 //! group-wise correlation, FeatureAtt hourglass, initial disparity).
 
 use crate::attention::TransformerBlock;
+use crate::bands::{BandRows, Banding, RowConv};
 use crate::features::{split_pair, CostVolume};
 use crate::layers::{Act, BasicConv, Conv2d, Conv3d, ConvKind, ConvSpec, DepthSlicedConv3d, Norm};
 use crate::refiners::{
     AdaptiveGlobalRefiner, ExcitiveAttentionHourglassEncoder, GlobalAttentionFeatureRefiner,
-    Hourglass3d, HOURGLASS_STAGE_LEVELS,
+    Hourglass3d, HourglassNames, HOURGLASS_STAGE_LEVELS,
 };
+use crate::slabs;
 use crate::trace::Trace;
 use crate::Result;
 use great_tensor::{ops, Tensor};
 use great_volume::{put_depth_slice, ConcatVolumeConv};
 use great_weights::WeightPath;
+use std::ops::Range;
 
 /// `global_spatial_refiner` + `matching_pos` + `global_matching_refiner` (a
 /// `TransformerFeatureRefiner(c, 1, 4)`): both images are refined by the same
@@ -229,13 +232,53 @@ impl CostVolume for ExcitiveAttentionVolume {
             trace.put(format!("eav.context_left.{i}"), t);
         }
 
-        // cc_stem.0 (factorised, one disparity slice at a time) feeds cc_stem.1 slice by
-        // slice, and cc_stem.1 feeds cc_stem.2 the same way: none of the 192-channel concat
-        // volume, the 96-channel first stem output or the 48-channel second is ever built.
+        let fv = self
+            .feat_stem1
+            .forward(&self.feat_stem0.forward(&ctx[0])?)?;
+        trace.put("eav.feat_stem", &fv);
+        let (volume, init_disp) = match trace.plan().cost_volume {
+            Banding::Rows(rows) if !trace.enabled() => {
+                self.forward_slabs(&match_left, &match_right, &fv, &ctx, rows, trace)?
+            }
+            _ => {
+                let cc = self.stems(&match_left, &match_right)?;
+                trace.put("eav.cc_stem", &cc);
+                let cfc = self.fuse(cc, &fv)?;
+                trace.put("eav.fuse_stem", &cfc);
+                trace.lap("cost volume stems");
+                let (volume, prob) = self.eav_agg.forward(cfc, &ctx, trace)?;
+                trace.put("eav.agg.out.0", &volume);
+                trace.put("eav.agg.out.1", &prob);
+                (volume, disparity_regression(&prob)?)
+            }
+        };
+        trace.put("eav.out.0", &match_left);
+        trace.put("eav.out.1", &match_right);
+        trace.put("eav.out.2", &volume);
+        trace.put("eav.out.3", &init_disp);
+        Ok(LookupVolumes {
+            match_left,
+            match_right,
+            volume,
+            init_disp,
+        })
+    }
+}
+
+impl ExcitiveAttentionVolume {
+    /// cc_stem on the match features (whole maps or a slab of their rows).
+    ///
+    /// cc_stem.0 (factorised, one disparity slice at a time) feeds cc_stem.1 slice by
+    /// slice, and cc_stem.1 feeds cc_stem.2 the same way: none of the 192-channel concat
+    /// volume, the 96-channel first stem output or the 48-channel second is ever built.
+    ///
+    /// # Shapes
+    /// match features `[1, 96, h, W]` each -> `[1, 8, D, h, W]`
+    fn stems(&self, match_left: &Tensor, match_right: &Tensor) -> Result<Tensor> {
         let d = self.disparities;
         let stem0 = ConcatVolumeConv::new(
-            &match_left,
-            &match_right,
+            match_left,
+            match_right,
             self.cc_stem0.weight(),
             self.cc_stem0.bias(),
             d,
@@ -265,30 +308,75 @@ impl CostVolume for ExcitiveAttentionVolume {
         if let Some(out) = stem2.finish()? {
             put(out)?;
         }
-        drop(stem0);
-        trace.put("eav.cc_stem", &cc);
-        let fv = self
-            .feat_stem1
-            .forward(&self.feat_stem0.forward(&ctx[0])?)?;
-        trace.put("eav.feat_stem", &fv);
-        let fv = fv.unsqueeze(2)?;
-        let cfc = self.fuse_stem.forward(&ops::mul(&fv, &cc)?)?;
-        trace.put("eav.fuse_stem", &cfc);
+        Ok(cc)
+    }
+
+    /// The rows [`ExcitiveAttentionVolume::stems`] makes of a slab of the match features'
+    /// rows. cc_stem.0's 2-D convolutions (a (kh, kw) one of the left features, kh x 1 ones
+    /// of the right) are counted as one Winograd F(4x4) layer: whole 4-row tiles, which
+    /// loses at least the rows that F(2x2) or a direct convolution loses.
+    fn stems_band(&self, b: BandRows) -> Option<BandRows> {
+        let kh = self.cc_stem0.weight().shape()[3];
+        let b = b.conv(RowConv {
+            k: kh,
+            s: 1,
+            p: kh / 2,
+            tile: Some(4),
+        })?;
+        self.cc_stem2.band(self.cc_stem1.band(b)?)
+    }
+
+    /// fuse_stem of cc * feat_stem (broadcast over disparity), cc dropped once read.
+    fn fuse(&self, mut cc: Tensor, fv: &Tensor) -> Result<Tensor> {
+        excite_by_depth_(&mut cc, fv)?;
+        self.fuse_stem.forward(&cc)
+    }
+
+    /// The stems and the aggregation in slabs of `rows` rows of the 1/4 volume
+    /// ([`crate::slabs`]): cc in slabs of the match features (halo: the stems' rows),
+    /// conv1 of the hourglass in slabs of cc (halo: fuse_stem's, conv0's and conv1's rows),
+    /// then the rest of the hourglass ([`ExcitiveAttentionHourglassEncoder::forward_slabs`]).
+    /// The largest maps held are cc (one volume), then conv1, agg_1 (a quarter each) and
+    /// the output: 1.25 volumes where whole maps held three and more.
+    fn forward_slabs(
+        &self,
+        match_left: &Tensor,
+        match_right: &Tensor,
+        fv: &Tensor,
+        ctx: &[Tensor],
+        rows: usize,
+        trace: &mut Trace,
+    ) -> Result<(Tensor, Tensor)> {
+        let rows = slabs::slab_rows(rows, self.disparities);
+        let h = match_left.dims4("excitive attention volume")?.2;
+        let mut cc = None;
+        for target in slabs::chunks(h, rows) {
+            let band = slabs::input_band(target.clone(), h, (1, 1), 4, |b| self.stems_band(b))?;
+            let r = band.row0..band.row0 + band.h;
+            let slab = self.stems(
+                &*slabs::take_rows(match_left, r.clone())?,
+                &*slabs::take_rows(match_right, r.clone())?,
+            )?;
+            slabs::put_rows_into(&mut cc, h, &slab, r.start, target)?;
+        }
         trace.lap("cost volume stems");
-        let (volume, prob) = self.eav_agg.forward(&cfc, &ctx, trace)?;
-        trace.put("eav.agg.out.0", &volume);
-        trace.put("eav.agg.out.1", &prob);
-        let init_disp = disparity_regression(&prob)?;
-        trace.put("eav.out.0", &match_left);
-        trace.put("eav.out.1", &match_right);
-        trace.put("eav.out.2", &volume);
-        trace.put("eav.out.3", &init_disp);
-        Ok(LookupVolumes {
-            match_left,
-            match_right,
-            volume,
-            init_disp,
-        })
+        let cc = slabs::filled(cc)?;
+        let mut conv1 = None;
+        for target in slabs::chunks(h / 2, rows / 2) {
+            let band = slabs::input_band(target.clone(), h, (2, 1), 4, |b| {
+                self.eav_agg.to_conv1_band(self.fuse_stem.band(b)?)
+            })?;
+            let r = band.row0..band.row0 + band.h;
+            let x = self.fuse(
+                slabs::take_rows(&cc, r.clone())?.into_owned(),
+                &*slabs::take_rows(fv, r.clone())?,
+            )?;
+            let y = self.eav_agg.to_conv1(x, ctx, r.clone())?;
+            slabs::put_rows_into(&mut conv1, h / 2, &y, r.start / 2, target)?;
+        }
+        drop(cc);
+        self.eav_agg
+            .forward_slabs(slabs::filled(conv1)?, ctx, rows, trace)
     }
 }
 
@@ -309,30 +397,46 @@ impl FeatureAtt {
         })
     }
 
+    /// The gate `sigmoid(feat_att(feat))`.
+    ///
+    /// # Shapes
+    /// feat `[N, F, H, W]` -> `[N, C, H, W]`
+    pub fn gate(&self, feat: &Tensor) -> Result<Tensor> {
+        self.out
+            .forward_act(&self.proj.forward(feat)?, Act::Sigmoid)
+    }
+
     /// # Shapes
     /// cv `[N, C, D, H, W]`, feat `[N, F, H, W]` -> `[N, C, D, H, W]` (in place)
     pub fn forward(&self, mut cv: Tensor, feat: &Tensor) -> Result<Tensor> {
-        use rayon::prelude::*;
-        let (n, c, d, h, w) = cv.dims5("FeatureAtt")?;
-        let att = self
-            .out
-            .forward_act(&self.proj.forward(feat)?, Act::Sigmoid)?;
-        att.expect_shape("FeatureAtt", &[n, c, h, w])?;
-        let hw = h * w;
-        if hw == 0 {
-            return Ok(cv);
-        }
-        // One (n, c, d) slice per work item, each element one product: any thread count
-        // gives the same bits.
-        cv.data_mut()
-            .par_chunks_mut(hw)
-            .enumerate()
-            .for_each(|(i, s)| {
-                let a = &att.data()[(i / d) * hw..][..hw];
-                s.iter_mut().zip(a).for_each(|(v, &g)| *v *= g);
-            });
+        excite_by_depth_(&mut cv, &self.gate(feat)?)?;
         Ok(cv)
     }
+}
+
+/// cv *= att broadcast over disparity, in place (cv * att and att * cv are the same
+/// bits: IEEE multiplication commutes).
+///
+/// # Shapes
+/// cv `[N, C, D, H, W]`, att `[N, C, H, W]`
+fn excite_by_depth_(cv: &mut Tensor, att: &Tensor) -> Result<()> {
+    use rayon::prelude::*;
+    let (n, c, d, h, w) = cv.dims5("excite_by_depth_")?;
+    att.expect_shape("excite_by_depth_", &[n, c, h, w])?;
+    let hw = h * w;
+    if hw == 0 {
+        return Ok(());
+    }
+    // One (n, c, d) slice per work item, each element one product: any thread count
+    // gives the same bits.
+    cv.data_mut()
+        .par_chunks_mut(hw)
+        .enumerate()
+        .for_each(|(i, s)| {
+            let a = &att.data()[(i / d) * hw..][..hw];
+            s.iter_mut().zip(a).for_each(|(v, &g)| *v *= g);
+        });
+    Ok(())
 }
 
 /// The excitation module names of IGEV's hourglass stages (`cost_agg.*`).
@@ -413,39 +517,131 @@ impl CostVolume for GeometryEncodingVolume {
         left_feats: &[Tensor],
         trace: &mut Trace,
     ) -> Result<LookupVolumes> {
-        let m = self.desc.forward(&self.conv.forward(feat0_pair)?)?;
-        let (match_left, match_right) = split_pair(&m, "the geometry volume")?;
-        drop(m);
+        // One image at a time (every op is per sample: the same bits), so that the
+        // pair's 96-channel maps are not held three times over.
+        let one = |i: usize| -> Result<Tensor> {
+            let f = ops::narrow(feat0_pair, 0, i, 1)?;
+            let x = self.conv.forward(&f)?;
+            drop(f);
+            self.desc.forward(&x)
+        };
+        let match_left = one(0)?;
+        let match_right = one(1)?;
         trace.put("desc.left", &match_left);
         trace.put("desc.right", &match_right);
-        let gwc = great_volume::build_gwc_volume(
-            &match_left,
-            &match_right,
-            self.disparities,
-            GWC_GROUPS,
-        )?;
-        trace.put("gwc_volume", &gwc);
-        let gwc = self.corr_stem.forward(&gwc)?;
-        let gwc = self.corr_feature_att.forward(gwc, &left_feats[0])?;
-        trace.put("corr_feature_att", &gwc);
-        let volume = self.cost_agg.forward(
-            &gwc,
-            |i, y| self.cost_agg_att[i].forward(y, &left_feats[HOURGLASS_STAGE_LEVELS[i]]),
-            trace,
-            "cost_agg",
-            &FEATURE_ATT,
-        )?;
-        drop(gwc);
-        trace.put("cost_agg", &volume);
-        let logits = self.classifier.forward(&volume)?.squeeze(1)?;
-        let prob = ops::softmax(&logits, 1)?;
-        trace.put("prob", &prob);
-        let init_disp = disparity_regression(&prob)?;
+        let (volume, init_disp) = match trace.plan().cost_volume {
+            Banding::Rows(rows) if !trace.enabled() => {
+                self.forward_slabs(&match_left, &match_right, left_feats, rows, trace)?
+            }
+            _ => self.forward_whole(&match_left, &match_right, left_feats, trace)?,
+        };
         Ok(LookupVolumes {
             match_left,
             match_right,
             volume,
             init_disp,
         })
+    }
+}
+
+const COST_AGG: HourglassNames<'static> = HourglassNames {
+    name: "cost_agg",
+    stages: &FEATURE_ATT,
+};
+
+impl GeometryEncodingVolume {
+    /// The volume and the initial disparity on whole maps.
+    fn forward_whole(
+        &self,
+        match_left: &Tensor,
+        match_right: &Tensor,
+        left_feats: &[Tensor],
+        trace: &mut Trace,
+    ) -> Result<(Tensor, Tensor)> {
+        let gwc =
+            great_volume::build_gwc_volume(match_left, match_right, self.disparities, GWC_GROUPS)?;
+        trace.put("gwc_volume", &gwc);
+        let v = self.corr_stem.forward(&gwc)?;
+        drop(gwc);
+        let v = self.corr_feature_att.forward(v, &left_feats[0])?;
+        trace.put("corr_feature_att", &v);
+        let volume = self.cost_agg.forward(
+            v,
+            |i, y, _| self.cost_agg_att[i].forward(y, &left_feats[HOURGLASS_STAGE_LEVELS[i]]),
+            trace,
+            &COST_AGG,
+        )?;
+        trace.put("cost_agg", &volume);
+        let mut prob = self.classifier.forward(&volume)?.squeeze(1)?;
+        ops::softmax_with_(&mut prob, 1, None)?;
+        trace.put("prob", &prob);
+        let init_disp = disparity_regression(&prob)?;
+        Ok((volume, init_disp))
+    }
+
+    /// [`GeometryEncodingVolume::forward_whole`] in slabs of `rows` rows of the 1/4
+    /// volume ([`crate::slabs`]): the correlation, corr_stem, its excitation and the
+    /// hourglass's conv1 in slabs of the match features (halo: corr_stem's and conv1's
+    /// rows), then the rest of the hourglass with the classifier, softmax and regression
+    /// per slab ([`Hourglass3d::forward_slabs`]). The excitations' gates are 2-D and
+    /// computed once, on whole maps. The largest maps held are conv1, agg_1 (a quarter
+    /// of the volume each) and the output volume.
+    fn forward_slabs(
+        &self,
+        match_left: &Tensor,
+        match_right: &Tensor,
+        left_feats: &[Tensor],
+        rows: usize,
+        trace: &mut Trace,
+    ) -> Result<(Tensor, Tensor)> {
+        let d = self.disparities;
+        let rows = slabs::slab_rows(rows, d);
+        let (n, _, h, w) = match_left.dims4("geometry volume")?;
+        let gate0 = self.corr_feature_att.gate(&left_feats[0])?;
+        let gates = (0..FEATURE_ATT.len())
+            .map(|i| self.cost_agg_att[i].gate(&left_feats[HOURGLASS_STAGE_LEVELS[i]]))
+            .collect::<Result<Vec<_>>>()?;
+        let excite = |i: usize, mut y: Tensor, rows: Range<usize>| -> Result<Tensor> {
+            excite_by_depth_(&mut y, &*slabs::take_rows(&gates[i], rows)?)?;
+            Ok(y)
+        };
+        let mut conv1 = None;
+        for target in slabs::chunks(h / 2, rows / 2) {
+            let band = slabs::input_band(target.clone(), h, (2, 1), 4, |b| {
+                self.cost_agg.down_band(self.corr_stem.band(b)?)
+            })?;
+            let r = band.row0..band.row0 + band.h;
+            let gwc = great_volume::build_gwc_volume(
+                &*slabs::take_rows(match_left, r.clone())?,
+                &*slabs::take_rows(match_right, r.clone())?,
+                d,
+                GWC_GROUPS,
+            )?;
+            let mut v = self.corr_stem.forward(&gwc)?;
+            drop(gwc);
+            excite_by_depth_(&mut v, &*slabs::take_rows(&gate0, r.clone())?)?;
+            let half = r.start / 2..r.end / 2;
+            let y = excite(0, self.cost_agg.down(v)?, half.clone())?;
+            slabs::put_rows_into(&mut conv1, h / 2, &y, half.start, target)?;
+        }
+        let mut init_disp = Tensor::zeros(&[n, 1, h, w]);
+        let volume = self.cost_agg.forward_slabs(
+            slabs::filled(conv1)?,
+            excite,
+            rows,
+            |b| self.classifier.band(b),
+            |slab, row0, target| {
+                let logits = self.classifier.forward(slab)?.squeeze(1)?;
+                let local = target.start - row0..target.end - row0;
+                let mut prob = slabs::take_rows(&logits, local)?.into_owned();
+                drop(logits);
+                ops::softmax_with_(&mut prob, 1, None)?;
+                let disp = disparity_regression(&prob)?;
+                slabs::put_rows(&mut init_disp, &disp, target.start, target)
+            },
+            trace,
+            &COST_AGG,
+        )?;
+        Ok((volume, init_disp))
     }
 }

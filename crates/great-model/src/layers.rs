@@ -5,6 +5,7 @@
 //! (`vb.pp("conv")` ~ `<prefix>.conv.weight`), with a `forward`. BatchNorm (eval) is
 //! folded into the preceding convolution once, at load.
 
+use crate::bands::{BandRows, RowConv};
 use crate::Result;
 use great_kernels::{Conv2dParams, Conv3dParams, PreparedConv2d, WinogradTile};
 use great_tensor::ops;
@@ -312,6 +313,17 @@ impl Conv3d {
         self.bias.as_deref()
     }
 
+    /// The rows (along H) this layer makes of a slab of its input's rows
+    /// ([`crate::slabs`]); 3-D kernels never take the Winograd path.
+    pub fn band(&self, b: BandRows) -> Option<BandRows> {
+        crate::slabs::conv(
+            b,
+            self.weight.shape()[3],
+            self.params.stride.1,
+            self.params.padding.1,
+        )
+    }
+
     /// # Shapes
     /// `[N, Cin, D, H, W] -> [N, Cout, D', H', W']`
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -398,6 +410,12 @@ impl DepthSlicedConv3d {
     /// Output channels (O of the 3-D kernel).
     pub fn out_channels(&self) -> usize {
         self.out
+    }
+
+    /// The rows (along H) this layer makes of a slab of its input's rows: those of its
+    /// 2-D taps (on the Winograd path, whole tiles).
+    pub fn band(&self, b: BandRows) -> Option<BandRows> {
+        b.conv(RowConv::of(&self.taps))
     }
 
     /// The same convolution fed by a producer that pushes its slices (another depth-sliced
@@ -542,6 +560,15 @@ impl ConvTranspose {
         })
     }
 
+    /// The rows (along H) this layer makes of a slab of its input's rows.
+    pub fn band(&self, b: BandRows) -> Option<BandRows> {
+        crate::slabs::deconv(b)
+    }
+
+    pub fn out_channels(&self) -> usize {
+        self.weight.shape()[1]
+    }
+
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let b = self.bias.as_deref();
         Ok(if self.is_3d {
@@ -578,6 +605,14 @@ enum ConvAny {
 }
 
 impl ConvAny {
+    fn band(&self, b: BandRows) -> Option<BandRows> {
+        match self {
+            ConvAny::D2(c) => b.conv(RowConv::of(c)),
+            ConvAny::D3(c) => c.band(b),
+            ConvAny::T(c) => c.band(b),
+        }
+    }
+
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         match self {
             ConvAny::D2(c) => c.forward(x),
@@ -710,6 +745,15 @@ impl BasicConv {
     /// 3-D, BatchNorm + LeakyReLU.
     pub fn bn3d(vb: &WeightPath<'_>, cin: usize, cout: usize, spec: ConvSpec) -> Result<Self> {
         Self::load(vb, cin, cout, ConvKind::Conv3d, spec, Norm::Batch, true)
+    }
+
+    /// The rows (along H) this block makes of a slab of its input's rows (InstanceNorm
+    /// reads the whole map: no rows are exact through it).
+    pub fn band(&self, b: BandRows) -> Option<BandRows> {
+        match self.norm {
+            Norm::Instance => None,
+            _ => self.conv.band(b),
+        }
     }
 
     /// # Shapes

@@ -41,6 +41,7 @@ pub mod raft_stereo_rvc;
 pub mod refiners;
 pub mod registry;
 pub mod selective_igev;
+pub mod slabs;
 pub mod trace;
 pub mod update;
 pub mod upsample;

@@ -25,6 +25,10 @@ pub struct MemoryPlan {
     /// Freed large buffers kept for reuse (three at most): at full resolution they are
     /// gigabytes of resident memory no tensor uses.
     pub keep_spare_buffers: bool,
+    /// The IGEV family's cost volume and its 3-D aggregation: whole, or in slabs of about
+    /// this many rows of the 1/4-resolution volume (at max_disp 192, fewer for more
+    /// disparities; `crate::slabs`).
+    pub cost_volume: Banding,
 }
 
 impl Default for MemoryPlan {
@@ -33,6 +37,7 @@ impl Default for MemoryPlan {
             context_trunk: Banding::Whole,
             context_first: false,
             keep_spare_buffers: true,
+            cost_volume: Banding::Whole,
         }
     }
 }
@@ -44,12 +49,17 @@ impl MemoryPlan {
     /// maps, 0.5 GB each at 2976 columns, stay below the GRU loop's peak).
     pub const LEAN_BAND_ROWS: usize = 128;
 
+    /// Rows of the 1/4-resolution cost volume per slab in the lean plan (at max_disp 192):
+    /// 64, with halos of 4 to 12 rows recomputed at each inner edge.
+    pub const LEAN_VOLUME_ROWS: usize = 64;
+
     /// The lean plan.
     pub fn lean() -> Self {
         Self {
             context_trunk: Banding::Rows(Self::LEAN_BAND_ROWS),
             context_first: true,
             keep_spare_buffers: false,
+            cost_volume: Banding::Rows(Self::LEAN_VOLUME_ROWS),
         }
     }
 

@@ -6,11 +6,14 @@
 use crate::attention::{
     FeedForwardLayer, OutlookAttentionLayer, VolumeTransformerBlock, WindowAttentionLayer,
 };
+use crate::bands::BandRows;
 use crate::layers::{Act, BasicConv, Conv2d, ConvKind, ConvSpec, ConvTranspose, Norm};
+use crate::slabs;
 use crate::trace::Trace;
 use crate::Result;
 use great_tensor::{ops, Tensor};
 use great_weights::WeightPath;
+use std::ops::Range;
 
 /// Channel attention (`ChannelAttentionEnhancement`, and the `cam_*` part of
 /// `AdaptiveGlobalRefiner`): `sigmoid(fc(avg_pool(x)) + fc(max_pool(x)))` per channel, fc =
@@ -272,12 +275,31 @@ impl GlobalAttentionFeatureRefiner {
     }
 }
 
-fn seq(convs: &[BasicConv], x: &Tensor) -> Result<Tensor> {
-    let mut h = x.clone();
+/// `convs` in order on `x`, each input dropped once the next layer has read it.
+fn seq(convs: &[BasicConv], x: Tensor) -> Result<Tensor> {
+    let mut h = x;
     for c in convs {
         h = c.forward(&h)?;
     }
     Ok(h)
+}
+
+/// [`seq`] on an input the caller keeps.
+fn seq_from(convs: &[BasicConv], x: &Tensor) -> Result<Tensor> {
+    match convs.split_first() {
+        Some((first, rest)) => seq(rest, first.forward(x)?),
+        None => Ok(x.clone()),
+    }
+}
+
+/// The rows [`seq`] makes of a slab.
+fn seq_band(convs: &[BasicConv], b: BandRows) -> Option<BandRows> {
+    convs.iter().try_fold(b, |b, c| c.band(b))
+}
+
+/// All rows of a `[N, C, D, H, W]` volume.
+fn all_rows(x: &Tensor) -> Range<usize> {
+    0..x.shape().get(3).copied().unwrap_or(0)
 }
 
 /// The 3-D hourglass both IGEV-Stereo's `hourglass(c)` and GREAT's
@@ -286,7 +308,9 @@ fn seq(convs: &[BasicConv], x: &Tensor) -> Result<Tensor> {
 /// `conv3_up` / `conv2_up` (deconvolutions), `agg_0` / `agg_1` (1x1x1 then two 3x3x3 over
 /// the concat of the deconvolution and the skip), `conv1_up` (deconvolution to 8 channels,
 /// bn=False, relu=False). The two networks differ only in how each stage is excited by the
-/// image features of its resolution, which the caller supplies.
+/// image features of its resolution, which the caller supplies: `excite(i, y, rows)` is
+/// stage i's excitation (feature level [`HOURGLASS_STAGE_LEVELS`]`[i]`) of `y`, which holds
+/// the rows `rows` (along H) of the stage's resolution.
 pub struct Hourglass3d {
     conv1: Vec<BasicConv>,
     conv2: Vec<BasicConv>,
@@ -301,6 +325,29 @@ pub struct Hourglass3d {
 /// The feature level (0 = 1/4 ... 3 = 1/32) of each excited stage of [`Hourglass3d`], in
 /// order: after conv1, conv2, conv3, agg_0, agg_1.
 pub const HOURGLASS_STAGE_LEVELS: [usize; 5] = [1, 2, 3, 2, 1];
+
+/// Trace names of a hourglass: the module (`cost_agg`, `eav.agg`) and its stages'
+/// excitation modules.
+pub struct HourglassNames<'a> {
+    pub name: &'a str,
+    pub stages: &'a [&'a str; 5],
+}
+
+impl HourglassNames<'_> {
+    /// Stage i's excitation of `y` (rows `rows`), traced under its module name.
+    fn excite(
+        &self,
+        excite: &impl Fn(usize, Tensor, Range<usize>) -> Result<Tensor>,
+        i: usize,
+        y: Tensor,
+        rows: Range<usize>,
+        trace: &mut Trace,
+    ) -> Result<Tensor> {
+        let y = excite(i, y, rows)?;
+        trace.put(format!("{}.{}", self.name, self.stages[i]), &y);
+        Ok(y)
+    }
+}
 
 impl Hourglass3d {
     pub fn load(vb: &WeightPath<'_>, c: usize) -> Result<Self> {
@@ -346,48 +393,152 @@ impl Hourglass3d {
         })
     }
 
-    /// `excite(i, x)` is stage i's excitation (feature level [`HOURGLASS_STAGE_LEVELS`]`[i]`);
-    /// trace names are `{name}.conv1`, `{name}.{stages[0]}`, `{name}.conv2`, ... as the
-    /// official module paths.
+    /// `conv1` before its excitation.
+    ///
+    /// # Shapes
+    /// x `[N, c, D, H, W]` -> `[N, 2c, D/2, H/2, W/2]`
+    pub fn down(&self, x: Tensor) -> Result<Tensor> {
+        seq(&self.conv1, x)
+    }
+
+    /// The rows [`Hourglass3d::down`] makes of a slab.
+    pub fn down_band(&self, b: BandRows) -> Option<BandRows> {
+        seq_band(&self.conv1, b)
+    }
+
+    /// conv2, conv3, conv3_up and agg_0, with the excitations of stages 1, 2, 3, on whole
+    /// maps: the hourglass's coarse half (1/8 and 1/16 of the volume's size and less).
+    ///
+    /// # Shapes
+    /// conv1 (excited) `[N, 2c, D/2, H/2, W/2]` -> agg_0 (excited) `[N, 4c, D/4, H/4, W/4]`
+    fn middle(
+        &self,
+        conv1: &Tensor,
+        excite: &impl Fn(usize, Tensor, Range<usize>) -> Result<Tensor>,
+        trace: &mut Trace,
+        names: &HourglassNames<'_>,
+    ) -> Result<Tensor> {
+        let name = names.name;
+        let conv2 = seq_from(&self.conv2, conv1)?;
+        trace.put(format!("{name}.conv2"), &conv2);
+        let rows = all_rows(&conv2);
+        let conv2 = names.excite(excite, 1, conv2, rows, trace)?;
+        let conv3 = seq_from(&self.conv3, &conv2)?;
+        trace.put(format!("{name}.conv3"), &conv3);
+        let rows = all_rows(&conv3);
+        let conv3 = names.excite(excite, 2, conv3, rows, trace)?;
+        let conv3_up = self.conv3_up.forward(&conv3)?;
+        drop(conv3);
+        trace.put(format!("{name}.conv3_up"), &conv3_up);
+        let cat = ops::cat(&[&conv3_up, &conv2], 1)?;
+        drop((conv3_up, conv2));
+        let agg0 = seq(&self.agg_0, cat)?;
+        trace.put(format!("{name}.agg_0"), &agg0);
+        let rows = all_rows(&agg0);
+        names.excite(excite, 3, agg0, rows, trace)
+    }
+
+    /// agg_1 of the concat of conv2_up (`up`) and the same rows of conv1, before its
+    /// excitation.
+    fn agg1(&self, up: Tensor, conv1: &Tensor) -> Result<Tensor> {
+        let cat = ops::cat(&[&up, conv1], 1)?;
+        drop(up);
+        seq(&self.agg_1, cat)
+    }
+
+    /// The rows of [`Hourglass3d::agg1`] of a slab of agg_0's rows (conv1 has them all).
+    fn agg1_band(&self, agg0: BandRows) -> Option<BandRows> {
+        let up = self.conv2_up.band(agg0)?;
+        let skip = BandRows::input(up.row0, up.h, up.full_h);
+        seq_band(&self.agg_1, up.meet(&skip)?)
+    }
+
+    /// The whole hourglass on whole maps; `x` is dropped once read.
     ///
     /// # Shapes
     /// x `[N, c, D, H, W]` (D, H, W multiples of 8) -> `[N, 8, D, H, W]`
     pub fn forward(
         &self,
-        x: &Tensor,
-        mut excite: impl FnMut(usize, Tensor) -> Result<Tensor>,
+        x: Tensor,
+        excite: impl Fn(usize, Tensor, Range<usize>) -> Result<Tensor>,
         trace: &mut Trace,
-        name: &str,
-        stages: &[&str; 5],
+        names: &HourglassNames<'_>,
     ) -> Result<Tensor> {
-        let mut stage = |i: usize, y: Tensor, trace: &mut Trace| -> Result<Tensor> {
-            let y = excite(i, y)?;
-            trace.put(format!("{name}.{}", stages[i]), &y);
-            Ok(y)
-        };
-        let conv1 = seq(&self.conv1, x)?;
+        let name = names.name;
+        let conv1 = self.down(x)?;
         trace.put(format!("{name}.conv1"), &conv1);
-        let conv1 = stage(0, conv1, trace)?;
-        let conv2 = seq(&self.conv2, &conv1)?;
-        trace.put(format!("{name}.conv2"), &conv2);
-        let conv2 = stage(1, conv2, trace)?;
-        let conv3 = seq(&self.conv3, &conv2)?;
-        trace.put(format!("{name}.conv3"), &conv3);
-        let conv3 = stage(2, conv3, trace)?;
-
-        let conv3_up = self.conv3_up.forward(&conv3)?;
-        trace.put(format!("{name}.conv3_up"), &conv3_up);
-        let conv2 = seq(&self.agg_0, &ops::cat(&[&conv3_up, &conv2], 1)?)?;
-        trace.put(format!("{name}.agg_0"), &conv2);
-        let conv2 = stage(3, conv2, trace)?;
-        let conv2_up = self.conv2_up.forward(&conv2)?;
+        let rows = all_rows(&conv1);
+        let conv1 = names.excite(&excite, 0, conv1, rows, trace)?;
+        let agg0 = self.middle(&conv1, &excite, trace, names)?;
+        let conv2_up = self.conv2_up.forward(&agg0)?;
+        drop(agg0);
         trace.put(format!("{name}.conv2_up"), &conv2_up);
-        let conv1 = seq(&self.agg_1, &ops::cat(&[&conv2_up, &conv1], 1)?)?;
-        trace.put(format!("{name}.agg_1"), &conv1);
-        let conv1 = stage(4, conv1, trace)?;
-        let conv = self.conv1_up.forward(&conv1)?;
+        let agg1 = self.agg1(conv2_up, &conv1)?;
+        drop(conv1);
+        trace.put(format!("{name}.agg_1"), &agg1);
+        let rows = all_rows(&agg1);
+        let agg1 = names.excite(&excite, 4, agg1, rows, trace)?;
+        let conv = self.conv1_up.forward(&agg1)?;
         trace.put(format!("{name}.conv1_up"), &conv);
         Ok(conv)
+    }
+
+    /// [`Hourglass3d::forward`] after its first stage, with the layers at the volume's
+    /// and half its resolution in slabs of `rows` rows of the output (a multiple of 8):
+    /// agg_1 in slabs of agg_0 (its halo: conv2_up's and agg_1's rows), then conv1_up in
+    /// slabs of agg_1. So conv1 and agg_1 (a quarter of the volume each) and the output
+    /// are the only large maps held, never two volume-sized temporaries. `head(slab,
+    /// row0, rows)` is given each slab of the output (whose first row is `row0` of the
+    /// volume) for the rows `rows`, which `head_band` says it computes exactly; the same
+    /// bits as on whole maps (tests/memory_plan.rs).
+    ///
+    /// # Shapes
+    /// conv1 (excited) `[N, 2c, D/2, H/2, W/2]` -> `[N, 8, D, H, W]`
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_slabs(
+        &self,
+        conv1: Tensor,
+        excite: impl Fn(usize, Tensor, Range<usize>) -> Result<Tensor>,
+        rows: usize,
+        head_band: impl Fn(BandRows) -> Option<BandRows>,
+        mut head: impl FnMut(&Tensor, usize, Range<usize>) -> Result<()>,
+        trace: &mut Trace,
+        names: &HourglassNames<'_>,
+    ) -> Result<Tensor> {
+        let (n, c1, d1, h1, w1) = conv1.dims5("Hourglass3d::forward_slabs")?;
+        let agg0 = self.middle(&conv1, &excite, trace, names)?;
+        let h2 = agg0.dims5("Hourglass3d::forward_slabs")?.3;
+        let mut agg1 = Tensor::zeros(&[n, c1, d1, h1, w1]);
+        for target in slabs::chunks(h1, rows / 2) {
+            let band = slabs::input_band(target.clone(), h2, (1, 2), 1, |b| self.agg1_band(b))?;
+            let r2 = band.row0..band.row0 + band.h;
+            let up = self
+                .conv2_up
+                .forward(&*slabs::take_rows(&agg0, r2.clone())?)?;
+            let r1 = 2 * r2.start..2 * r2.end;
+            let y = self.agg1(up, &*slabs::take_rows(&conv1, r1.clone())?)?;
+            let y = excite(4, y, r1.clone())?;
+            slabs::put_rows(&mut agg1, &y, r1.start, target)?;
+        }
+        drop((agg0, conv1));
+        let cout = self.conv1_up.out_channels();
+        let mut out = Tensor::zeros(&[n, cout, 2 * d1, 2 * h1, 2 * w1]);
+        for target in slabs::chunks(2 * h1, rows) {
+            let band = slabs::input_band(target.clone(), h1, (1, 2), 1, |b| {
+                let up = self.conv1_up.band(b)?;
+                if !up.covers(target.start, target.end) {
+                    return None;
+                }
+                head_band(up)
+            })?;
+            let r1 = band.row0..band.row0 + band.h;
+            let slab = self
+                .conv1_up
+                .forward(&*slabs::take_rows(&agg1, r1.clone())?)?;
+            slabs::put_rows(&mut out, &slab, 2 * r1.start, target.clone())?;
+            head(&slab, 2 * r1.start, target)?;
+        }
+        Ok(out)
     }
 }
 
@@ -411,6 +562,11 @@ const FEATURE_ATTN: [&str; 5] = [
     "feature_attn_up_8",
 ];
 
+const EAV_AGG: HourglassNames<'static> = HourglassNames {
+    name: "eav.agg",
+    stages: &FEATURE_ATTN,
+};
+
 impl ExcitiveAttentionHourglassEncoder {
     pub fn load(vb: &WeightPath<'_>, c: usize) -> Result<Self> {
         let vt = |name: &str, ch: usize| VolumeTransformerBlock::load(&vb.pp(name), ch);
@@ -425,28 +581,93 @@ impl ExcitiveAttentionHourglassEncoder {
         })
     }
 
+    /// The hourglass stages' volume attention, on the rows `rows` of the context features.
+    fn excite<'a>(
+        &'a self,
+        ctx: &'a [Tensor],
+    ) -> impl Fn(usize, Tensor, Range<usize>) -> Result<Tensor> + 'a {
+        move |i, y, rows| {
+            let feats = slabs::take_rows(&ctx[HOURGLASS_STAGE_LEVELS[i]], rows)?;
+            self.stage_attn[i].forward(&y, &feats)
+        }
+    }
+
+    /// conv0, feature_attn_4, the hourglass's conv1 and its excitation, on the rows `rows`
+    /// of the volume (all of it, or a slab).
+    ///
     /// # Shapes
-    /// x `[N, c, D, H, W]`, ctx = refined context features at 1/4..1/32 ->
-    /// (volume `[N, 8, D, H, W]`, probability `[N, D, H, W]`)
+    /// x `[N, c, D, h, W]` -> `[N, 2c, D/2, h/2, W/2]`
+    pub fn to_conv1(&self, x: Tensor, ctx: &[Tensor], rows: Range<usize>) -> Result<Tensor> {
+        let conv0 = self.conv0.forward(&x)?;
+        drop(x);
+        let excited = self
+            .feature_attn_4
+            .forward(&conv0, &*slabs::take_rows(&ctx[0], rows.clone())?)?;
+        drop(conv0);
+        let conv1 = self.hourglass.down(excited)?;
+        let half = rows.start / 2..rows.end / 2;
+        self.excite(ctx)(0, conv1, half)
+    }
+
+    /// The rows [`ExcitiveAttentionHourglassEncoder::to_conv1`] makes of a slab.
+    pub fn to_conv1_band(&self, b: BandRows) -> Option<BandRows> {
+        self.hourglass.down_band(self.conv0.band(b)?)
+    }
+
+    /// # Shapes
+    /// x `[N, c, D, H, W]` (dropped once read), ctx = refined context features at
+    /// 1/4..1/32 -> (volume `[N, 8, D, H, W]`, probability `[N, D, H, W]`)
     pub fn forward(
         &self,
-        x: &Tensor,
+        x: Tensor,
         ctx: &[Tensor],
         trace: &mut Trace,
     ) -> Result<(Tensor, Tensor)> {
-        let conv0 = self.conv0.forward(x)?;
+        let conv0 = self.conv0.forward(&x)?;
+        drop(x);
         trace.put("eav.agg.conv0", &conv0);
-        let conv0 = self.feature_attn_4.forward(&conv0, &ctx[0])?;
-        trace.put("eav.agg.feature_attn_4", &conv0);
-        let conv = self.hourglass.forward(
-            &conv0,
-            |i, y| self.stage_attn[i].forward(&y, &ctx[HOURGLASS_STAGE_LEVELS[i]]),
-            trace,
-            "eav.agg",
-            &FEATURE_ATTN,
-        )?;
+        let excited = self.feature_attn_4.forward(&conv0, &ctx[0])?;
+        drop(conv0);
+        trace.put("eav.agg.feature_attn_4", &excited);
+        let conv = self
+            .hourglass
+            .forward(excited, self.excite(ctx), trace, &EAV_AGG)?;
         let prob = excitive_probability(&conv, &ctx[0])?;
         Ok((conv, prob))
+    }
+
+    /// The hourglass from conv1 (of [`ExcitiveAttentionHourglassEncoder::to_conv1`]) in
+    /// slabs of `rows` rows ([`Hourglass3d::forward_slabs`]), and the initial disparity
+    /// (the regression of [`excitive_probability`], per pixel) slab by slab.
+    ///
+    /// # Shapes
+    /// conv1 `[N, 2c, D/2, H/2, W/2]` -> (volume `[N, 8, D, H, W]`, disparity `[N, 1, H, W]`)
+    pub fn forward_slabs(
+        &self,
+        conv1: Tensor,
+        ctx: &[Tensor],
+        rows: usize,
+        trace: &mut Trace,
+    ) -> Result<(Tensor, Tensor)> {
+        let (n, _, _, h, w) = conv1.dims5("ExcitiveAttentionHourglassEncoder")?;
+        let mut disp = Tensor::zeros(&[n, 1, 2 * h, 2 * w]);
+        let volume = self.hourglass.forward_slabs(
+            conv1,
+            self.excite(ctx),
+            rows,
+            Some,
+            |slab, row0, target| {
+                let local = target.start - row0..target.end - row0;
+                let vol = slabs::take_rows(slab, local)?;
+                let feats = slabs::take_rows(&ctx[0], target.clone())?;
+                let prob = excitive_probability(&vol, &feats)?;
+                let d = crate::cost_volumes::disparity_regression(&prob)?;
+                slabs::put_rows(&mut disp, &d, target.start, target)
+            },
+            trace,
+            &EAV_AGG,
+        )?;
+        Ok((volume, disp))
     }
 }
 

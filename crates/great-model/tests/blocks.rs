@@ -384,7 +384,7 @@ fn hourglass() {
         .collect();
     let l =
         ExcitiveAttentionHourglassEncoder::load(&weights().pp(c.prefix()), channels(vol)).unwrap();
-    let (v, p) = l.forward(vol, &ctx, &mut Trace::off()).unwrap();
+    let (v, p) = l.forward(vol.clone(), &ctx, &mut Trace::off()).unwrap();
     c.check(&[v, p]);
 }
 

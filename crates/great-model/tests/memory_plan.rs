@@ -1,11 +1,16 @@
 //! The lean memory plan computes the same function as the default one, bit for bit: the
-//! context trunk in row bands (`great_model::bands`) against whole maps, block by block
-//! and through every network of the registry, at sizes where the bands really are bands.
+//! context trunk in row bands (`great_model::bands`) and the IGEV family's cost volume in
+//! slabs (`great_model::slabs`) against whole maps, block by block and through every
+//! network of the registry, at sizes where the bands and slabs really are several.
 mod common;
 
+use great_model::cost_volumes::{ExcitiveAttentionVolume, GeometryEncodingVolume};
 use great_model::encoder::MultiBasicEncoder;
+use great_model::features::CostVolume;
+use great_model::keys::{EXCITIVE_POLICY, IGEV_FAMILY_POLICY, IGEV_KEYS, IGEV_STEREO_KEYS};
 use great_model::{Banding, MemoryPlan, ModelKind, Trace};
 use great_tensor::Tensor;
+use great_weights::synth::parse_key_list;
 use great_weights::Weights;
 
 fn bits(t: &Tensor) -> Vec<u32> {
@@ -76,6 +81,7 @@ fn lean_equals_whole(model: &str, h: usize, w: usize) {
     let whole = run(MemoryPlan::default());
     let lean = run(MemoryPlan {
         context_trunk: Banding::Rows(4),
+        cost_volume: Banding::Rows(8),
         ..MemoryPlan::lean()
     });
     assert!(
@@ -90,7 +96,8 @@ fn lean_equals_whole(model: &str, h: usize, w: usize) {
 
 #[test]
 fn lean_plan_equals_whole_maps_for_every_network() {
-    // 224 rows: the context trunk's 56 output rows run in 14 bands.
+    // 224 rows: the context trunk's 56 output rows run in 14 bands, the IGEV family's
+    // 56-row volume in 7 slabs.
     for kind in ModelKind::all() {
         let name = kind.name();
         let w = if name == "raft-stereo-realtime" {
@@ -100,4 +107,89 @@ fn lean_plan_equals_whole_maps_for_every_network() {
         };
         lean_equals_whole(name, 224, w);
     }
+}
+
+/// Features of the shapes the IGEV trunk hands a cost volume (values about -1..1, a
+/// different pattern per map): the pair's 1/4 features `[2, 96, h, w]` and the left
+/// features at 1/4 .. 1/32.
+fn trunk_features(h: usize, w: usize) -> (Tensor, Vec<Tensor>) {
+    let map = |shape: &[usize], seed: u32| {
+        Tensor::from_fn(shape, |i| {
+            let x = (i as u32)
+                .wrapping_mul(2_654_435_761)
+                .wrapping_add(seed.wrapping_mul(40_503));
+            ((i % 7) as f32 * 0.3 + (i % 13) as f32 * 0.11).sin() * 0.5
+                + (x >> 8) as f32 / (1u32 << 24) as f32
+                - 0.5
+        })
+    };
+    let pair = map(&[2, 96, h, w], 1);
+    let left = great_tensor::ops::narrow(&pair, 0, 0, 1).unwrap();
+    let coarser = [(64, 2), (192, 4), (160, 8)]
+        .iter()
+        .enumerate()
+        .map(|(i, &(c, s))| map(&[1, c, h / s, w / s], 2 + i as u32));
+    (pair, std::iter::once(left).chain(coarser).collect())
+}
+
+/// The volume `V` on whole maps and in slabs of several heights: the same volume and
+/// initial disparity, bit for bit.
+fn slabs_equal_whole<V: CostVolume>(weights: &Weights, what: &str) {
+    // 72 rows at 1/4 (and 9 at 1/32, where the hourglass ends); 24 columns.
+    let (h, w) = (72, 24);
+    let (pair, left_feats) = trunk_features(h, w);
+    for max_disp in [64, 96] {
+        let volume = V::load(&weights.pp(""), max_disp).unwrap();
+        let run = |plan: MemoryPlan| {
+            let mut trace = Trace::off().with_plan(plan);
+            volume.forward(&pair, &left_feats, &mut trace).unwrap()
+        };
+        let whole = run(MemoryPlan::default());
+        for rows in [8, 16, 24, 40] {
+            let slabbed = run(MemoryPlan {
+                cost_volume: Banding::Rows(rows),
+                ..MemoryPlan::default()
+            });
+            let case = format!("{what}, max_disp {max_disp}, slabs of {rows} of {h} rows");
+            assert_eq!(slabbed.volume.shape(), whole.volume.shape(), "{case}");
+            assert!(
+                bits(&slabbed.volume) == bits(&whole.volume),
+                "{case}: volume"
+            );
+            assert!(
+                bits(&slabbed.init_disp) == bits(&whole.init_disp),
+                "{case}: initial disparity"
+            );
+            assert!(
+                bits(&slabbed.match_left) == bits(&whole.match_left)
+                    && bits(&slabbed.match_right) == bits(&whole.match_right),
+                "{case}: match features"
+            );
+        }
+        assert!(
+            whole.volume.data().iter().any(|&v| v != 0.0),
+            "{what}: a volume with something in it"
+        );
+    }
+}
+
+fn synth(keys: &str, policy: great_weights::KeyPolicy) -> Weights {
+    let keys: Vec<_> = parse_key_list(keys)
+        .unwrap()
+        .into_iter()
+        .map(|(k, s, _)| (k, s))
+        .collect();
+    Weights::synth(&keys, 5).with_policy(policy)
+}
+
+#[test]
+fn geometry_volume_in_slabs_equals_whole_maps_bit_for_bit() {
+    let w = synth(IGEV_STEREO_KEYS, IGEV_FAMILY_POLICY);
+    slabs_equal_whole::<GeometryEncodingVolume>(&w, "geometry encoding volume");
+}
+
+#[test]
+fn excitive_attention_volume_in_slabs_equals_whole_maps_bit_for_bit() {
+    let w = synth(IGEV_KEYS, EXCITIVE_POLICY);
+    slabs_equal_whole::<ExcitiveAttentionVolume>(&w, "excitive attention volume");
 }
