@@ -38,6 +38,10 @@ pub struct MemoryPlan {
     /// The finest GRU level's update every iteration (motion encoder, ConvGRU, head):
     /// whole, or in bands of at most this many rows of its map (`crate::update`).
     pub gru_bands: Banding,
+    /// The IGEV family's cost volume and its 3-D aggregation: whole, or in slabs of about
+    /// this many rows of the 1/4-resolution volume (at max_disp 192, fewer for more
+    /// disparities; `crate::slabs`).
+    pub cost_volume: Banding,
 }
 
 impl Default for MemoryPlan {
@@ -49,6 +53,7 @@ impl Default for MemoryPlan {
             lean_lookups: false,
             keep_spare_buffers: true,
             gru_bands: Banding::Whole,
+            cost_volume: Banding::Whole,
         }
     }
 }
@@ -60,6 +65,10 @@ impl MemoryPlan {
     /// maps, 0.5 GB each at 2976 columns, stay below the GRU loop's peak).
     pub const LEAN_BAND_ROWS: usize = 128;
 
+    /// Rows of the 1/4-resolution cost volume per slab in the lean plan (at max_disp 192):
+    /// 64, with halos of 4 to 12 rows recomputed at each inner edge.
+    pub const LEAN_VOLUME_ROWS: usize = 64;
+
     /// The lean plan.
     pub fn lean() -> Self {
         Self {
@@ -69,6 +78,7 @@ impl MemoryPlan {
             lean_lookups: true,
             keep_spare_buffers: false,
             gru_bands: Banding::Rows(192),
+            cost_volume: Banding::Rows(Self::LEAN_VOLUME_ROWS),
         }
     }
 
