@@ -250,11 +250,12 @@ impl IgevFrontOut {
     /// GREAT-Selective): the combined geometry sampler over the match features and the volume, `iters` updates from the
     /// initial disparity (`step(net, geo, disp, name)` returns the increment and updates
     /// `net`), and the context upsampling of the last one with the mask features of
-    /// `net[0]`. Traces every tap the official code exposes.
+    /// `net[0]`. Traces every tap the official code exposes. The hidden states and `step`
+    /// (with what it captured: the context) are dropped before the upsampling.
     #[allow(clippy::too_many_arguments)]
     pub fn iterate(
         self,
-        net: &mut [Tensor; 3],
+        mut net: [Tensor; 3],
         cv_radius: usize,
         cv_levels: usize,
         iters: usize,
@@ -312,7 +313,7 @@ impl IgevFrontOut {
             }
             trace.put(format!("{name}.disp_in"), &disp);
             trace.put(format!("{name}.geo_feat"), &geo);
-            let upd = step(net, &geo, &disp, trace, &name)?;
+            let upd = step(&mut net, &geo, &disp, trace, &name)?;
             great_tensor::ops::add_(&mut disp, &upd)?;
             if trace.enabled() {
                 for (i, n) in net.iter().enumerate() {
@@ -327,6 +328,9 @@ impl IgevFrontOut {
         }
         drop(gru_memory);
         let mask_feat = mask_features(&net[0])?;
+        // The upsampling needs none of the loop's state: the lookups' features and volume,
+        // the hidden states and (moved into `step` by the callers) the context go first.
+        drop((sampler, net, step));
         trace.lap("GRU iterations");
         let up = upsampler.forward(&disp, &mask_feat, &self.stem_2x_left)?;
         trace.lap("upsampling");

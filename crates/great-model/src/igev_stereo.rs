@@ -127,17 +127,19 @@ impl<V: CostVolume> StereoModel for IgevStereo<V> {
         let (front, ctx) = self
             .front
             .forward_with_context(left, right, iters, trace, |x, t| self.context.forward(x, t))?;
-        let (mut net, inp) = (crate::context::three(ctx.net)?, ctx.inp);
+        let (net, inp) = (crate::context::three(ctx.net)?, ctx.inp);
 
+        let update_block = &self.update_block;
         front.iterate(
-            &mut net,
+            net,
             self.cfg.cv_radius,
             self.cfg.cv_levels,
             iters,
             &self.upsampler,
-            |n| self.update_block.mask_features(n),
-            |net, geo, disp, trace, name| {
-                self.update_block.forward(net, &inp, geo, disp, trace, name)
+            |n| update_block.mask_features(n),
+            // The context moves into the step, which the loop drops before the upsampling.
+            move |net, geo, disp, trace, name| {
+                update_block.forward(net, &inp, geo, disp, trace, name)
             },
             trace,
         )

@@ -87,25 +87,26 @@ impl<V: CostVolume> StereoModel for SelectiveIgev<V> {
         let (front, ctx) = self
             .front
             .forward_with_context(left, right, iters, trace, |x, t| self.context.forward(x, t))?;
-        let (mut net, attn) = (ctx.net, ctx.attn);
+        let (net, attn) = (ctx.net, ctx.attn);
         let mut inp = Some(ctx.inp);
         let mut contexts = Vec::new();
+        let update_block = &self.update_block;
 
         front.iterate(
-            &mut net,
+            net,
             self.cfg.cv_radius,
             self.cfg.cv_levels,
             iters,
             &self.upsampler,
-            |n| self.update_block.mask_features(n),
-            |net, geo, disp, trace, name| {
+            |n| update_block.mask_features(n),
+            // The context moves into the step, which the loop drops before the upsampling.
+            move |net, geo, disp, trace, name| {
                 // The context maps' share of the GRUs, once, at the first iteration: after
                 // the cost volume is freed, so that these maps do not add to its peak.
                 if let Some(inp) = inp.take() {
-                    contexts = self.update_block.contexts(&inp)?;
+                    contexts = update_block.contexts(&inp)?;
                 }
-                self.update_block
-                    .forward(net, &contexts, &attn, geo, disp, trace, name)
+                update_block.forward(net, &contexts, &attn, geo, disp, trace, name)
             },
             trace,
         )
