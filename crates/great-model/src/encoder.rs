@@ -246,6 +246,10 @@ fn trunk_strides(n_downsample: usize) -> Result<[usize; 3]> {
     Ok([s(2), s(1), s(0)])
 }
 
+/// The most bytes one full-resolution 64-channel map of a trunk band may take: 256 MiB
+/// (Middlebury-F's 2976 columns: bands of 352 image rows, 56 output rows).
+const BAND_MAP_BYTES: usize = 256 << 20;
+
 /// What both encoders start with: the 7x7 conv (`conv1` + `norm1`, ReLU) and layer1..layer3
 /// (64, 96, 128 channels), `n_downsample` halvings in all.
 struct EncoderTrunk {
@@ -331,6 +335,18 @@ impl EncoderTrunk {
         }
     }
 
+    /// Output rows per band for at most `rows` and an input `w` columns wide: a multiple
+    /// of 4, and few enough that a band's input-resolution map (64 channels) stays within
+    /// [`BAND_MAP_BYTES`] (a band holds three), halo included.
+    fn band_rows(&self, rows: usize, w: usize) -> usize {
+        let down = self.downsampling();
+        let per_input_row = 64 * 4 * w.max(1);
+        let input_rows = BAND_MAP_BYTES / per_input_row;
+        // About 64 halo rows each side at the input resolution (tests/memory_plan.rs).
+        let by_bytes = input_rows.saturating_sub(128) / down;
+        rows.min(by_bytes).max(4).next_multiple_of(4)
+    }
+
     /// The product of the trunk's strides.
     fn downsampling(&self) -> usize {
         let conv1 = RowConv::of(&self.conv1.conv).s;
@@ -344,11 +360,11 @@ impl EncoderTrunk {
 
     /// The input rows `[r0, r1)` of each band [`EncoderTrunk::forward_banded`] computes for
     /// an input `h` rows high; empty where it runs whole.
-    fn band_inputs(&self, h: usize, banding: Banding) -> Vec<(usize, usize)> {
+    fn band_inputs(&self, h: usize, w: usize, banding: Banding) -> Vec<(usize, usize)> {
         let Banding::Rows(rows) = banding else {
             return Vec::new();
         };
-        let rows = rows.max(4).next_multiple_of(4);
+        let rows = self.band_rows(rows, w);
         let Some(whole) = self.band(&BandRows::input(0, h, h)) else {
             return Vec::new();
         };
@@ -369,11 +385,11 @@ impl EncoderTrunk {
     /// maps held one band at a time. Whole maps when `banding` is [`Banding::Whole`], the
     /// trunk has InstanceNorm, or one band would be the whole map anyway.
     fn forward_banded(&self, x: &Tensor, banding: Banding) -> Result<Tensor> {
+        let (n, _, h, w) = x.dims4("encoder trunk")?;
         let rows = match banding {
-            Banding::Rows(r) => r.max(4).next_multiple_of(4),
+            Banding::Rows(r) => self.band_rows(r, w),
             Banding::Whole => return self.forward(x),
         };
-        let (n, _, h, _) = x.dims4("encoder trunk")?;
         let Some(whole) = self.band(&BandRows::input(0, h, h)) else {
             // InstanceNorm: no band is exact, but its blocks can run in place.
             return self.forward_lean(x);
@@ -515,9 +531,9 @@ impl MultiBasicEncoder {
     }
 
     /// The input rows `[r0, r1)` of each band of [`MultiBasicEncoder::trunk_banded`] for an
-    /// input `h` rows high (empty: it runs whole).
-    pub fn trunk_band_inputs(&self, h: usize, banding: Banding) -> Vec<(usize, usize)> {
-        self.trunk.band_inputs(h, banding)
+    /// input `h` rows high and `w` wide (empty: it runs whole).
+    pub fn trunk_band_inputs(&self, h: usize, w: usize, banding: Banding) -> Vec<(usize, usize)> {
+        self.trunk.band_inputs(h, w, banding)
     }
 
     /// The heads of every level on the trunk's output.

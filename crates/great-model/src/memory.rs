@@ -59,10 +59,10 @@ impl Default for MemoryPlan {
 }
 
 impl MemoryPlan {
-    /// Rows of the context trunk's 1/4-resolution output per band in the lean plan: 128,
-    /// i.e. 512 image rows and a halo of 64 image rows on each inner side, recomputed
-    /// (the trunk's work grows by 1.19x at Middlebury-F's 2016 padded rows; its band's
-    /// maps, 0.5 GB each at 2976 columns, stay below the GRU loop's peak).
+    /// Rows of the context trunk's 1/4-resolution output per band in the lean plan: at most
+    /// 128, i.e. 512 image rows and a halo of 64 image rows on each inner side, recomputed;
+    /// fewer on wide images, where a band's map is held to 256 MiB (`crate::encoder`: 56
+    /// rows at Middlebury-F's 2976 columns).
     pub const LEAN_BAND_ROWS: usize = 128;
 
     /// Rows of the 1/4-resolution cost volume per slab in the lean plan (at max_disp 192):

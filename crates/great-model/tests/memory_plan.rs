@@ -44,7 +44,7 @@ fn banded_context_trunk_equals_the_whole_one_bit_for_bit() {
         let x = image(h, w, h as u32);
         let whole = cnet.trunk(&x).unwrap();
         for rows in [4, 8, 20, 36] {
-            let bands = cnet.trunk_band_inputs(h, Banding::Rows(rows));
+            let bands = cnet.trunk_band_inputs(h, w, Banding::Rows(rows));
             assert!(
                 bands.len() > 1,
                 "{h}x{w} in bands of {rows}: really in bands"
