@@ -75,13 +75,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         _ => return Err(format!("mode {mode}").into()),
     };
     let disp = disparity(h, w);
-    let (build, first, second, cpu, bytes) = match net.as_str() {
+    let (build, first, cpu_first, second, cpu, bytes) = match net.as_str() {
         "igev" => {
             let (c, cg, d) = (96, 8, 48);
             let left = features(&[1, c, h, w], 1);
             let right = features(&[1, c, h, w], 2);
             let volume = features(&[1, cg, d, h, w], 3);
-            let t = Instant::now();
+            let (t, cpu0) = (Instant::now(), cpu_s());
             let s = if lean {
                 CombinedVolumeSampler::new_lean(left, right, volume, 4, 2)?
             } else {
@@ -93,6 +93,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let t = Instant::now();
             let out = s.lookup(&disp)?;
             let first = t.elapsed().as_secs_f64();
+            let cpu_first = cpu_s() - cpu0;
             drop(out);
             let (t, c0) = (Instant::now(), cpu_s());
             for _ in 0..repeat {
@@ -100,14 +101,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             }
             let cpu = (cpu_s() - c0) / repeat as f64;
             let second = t.elapsed().as_secs_f64() / repeat as f64;
-            (build, first, second, cpu, s.stored_bytes())
+            (build, first, cpu_first, second, cpu, s.stored_bytes())
         }
         "raft" => {
             let c = 256;
             let left = features(&[1, c, h, w], 1);
             let right = features(&[1, c, h, w], 2);
             let coords = Tensor::from_fn(&[1, 1, h, w], |i| (i % w) as f32 - disp.data()[i]);
-            let t = Instant::now();
+            let (t, cpu0) = (Instant::now(), cpu_s());
             let p = if lean {
                 CorrPyramid::new_lean(left, right, 4, 4)?
             } else {
@@ -119,6 +120,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let t = Instant::now();
             let out = p.lookup(&coords)?;
             let first = t.elapsed().as_secs_f64();
+            let cpu_first = cpu_s() - cpu0;
             drop(out);
             let (t, c0) = (Instant::now(), cpu_s());
             for _ in 0..repeat {
@@ -126,12 +128,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             }
             let cpu = (cpu_s() - c0) / repeat as f64;
             let second = t.elapsed().as_secs_f64() / repeat as f64;
-            (build, first, second, cpu, p.stored_bytes())
+            (build, first, cpu_first, second, cpu, p.stored_bytes())
         }
         _ => return Err(format!("net {net}").into()),
     };
     println!(
-        "{net} {size} {mode}: new {build:.3} s, new + lookup {:.3} s, next lookup {second:.3} s ({cpu:.3} CPU s; mean of {repeat}), \
+        "{net} {size} {mode}: new {build:.3} s, new + lookup {:.3} s ({cpu_first:.2} CPU s), next lookup {second:.3} s ({cpu:.3} CPU s; mean of {repeat}), \
          stores {:.1} MiB, peak resident {:.0} MiB, {} threads",
         build + first,
         bytes as f64 / (1 << 20) as f64,
