@@ -27,7 +27,7 @@ pub struct MemoryPlan {
     /// no tensor uses.
     pub keep_spare_buffers: bool,
     /// The finest GRU level's update every iteration (motion encoder, ConvGRU, head):
-    /// whole, or in bands of at most this many rows of its map (`crate::update`).
+    /// whole, or in `ceil(rows / n)` bands of its `rows` for `Rows(n)` (`crate::update`).
     pub gru_bands: Banding,
 }
 
@@ -55,6 +55,8 @@ impl MemoryPlan {
             context_trunk: Banding::Rows(Self::LEAN_BAND_ROWS),
             context_first: true,
             keep_spare_buffers: false,
+            // 3 bands at Middlebury-F's 504 rows (1/4 resolution): 0.41x the whole step's
+            // transient for 1.10x the fine level's conv work (docs/performance.md).
             gru_bands: Banding::Rows(192),
         }
     }

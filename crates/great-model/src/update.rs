@@ -533,15 +533,24 @@ pub struct FineBand {
     pub head: (usize, usize),
 }
 
-/// Output rows of bands of at most `rows` rows over a map `h` rows high, evened out (the
-/// same band count, sizes rounded up to multiples of 4): whole with one band.
+/// Output rows of `ceil(h / rows)` bands of about equal height over a map `h` rows high
+/// (whole with one band). The inner edges lie one row past the tile grid: the halo of a
+/// band's top edge on the grid is a whole Winograd tile deeper (the first exact F(4x4)
+/// output tile starts a tile below it), and its bottom edge does no better there. On the
+/// update blocks' stacks (head, GRU, motion encoder) an edge costs halos of 5 + 13 + 21
+/// rows below it and 4 + 12 + 23 above it instead of 8 + 16 + 24 and 5 + 13 + 24: 25
+/// instead of 29 rows of recompute per inner edge, weighted by the parts' conv work.
 fn band_outputs(h: usize, rows: usize) -> Vec<(usize, usize)> {
     let count = h.div_ceil(rows.max(1)).max(1);
-    let step = h.div_ceil(count).next_multiple_of(TILE_GRID);
-    (0..h)
-        .step_by(step)
-        .map(|a| (a, (a + step).min(h)))
-        .collect()
+    let mut edges = vec![0];
+    for i in 1..count {
+        let x = i * h / count / TILE_GRID * TILE_GRID + 1;
+        if x > edges[edges.len() - 1] && x < h {
+            edges.push(x);
+        }
+    }
+    edges.push(h);
+    edges.windows(2).map(|e| (e[0], e[1])).collect()
 }
 
 /// The bands of the finest level's update (motion encoder, GRU, head) at a level `h` rows
