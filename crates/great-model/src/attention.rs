@@ -6,11 +6,14 @@
 //! 1x1 convolutions on NCHW are the same map as a Linear on NHWC, so the q/k/v/out
 //! projections run as Linear on a channels-last copy: one permute in, one out.
 
+use crate::bands::{BandRows, RowConv};
 use crate::layers::{Act, Conv2d, LayerNorm, Linear};
+use crate::slabs;
 use crate::Result;
 use great_kernels::{attention, matmul, Conv2dParams};
 use great_tensor::{ops, Tensor};
 use great_weights::WeightPath;
+use std::ops::Range;
 
 /// Sink-competition epsilon of every GREAT attention (softmax, +eps, renormalise).
 pub const SINK_EPS: f32 = 1e-6;
@@ -167,6 +170,18 @@ impl FeedForwardLayer {
         })
     }
 
+    /// The rows this layer makes of a band of its input's rows (those of its largest
+    /// depthwise convolution; the rest is per pixel).
+    pub fn band(&self, b: BandRows) -> Option<BandRows> {
+        let inner = b.conv(RowConv::of(&self.in_conv))?;
+        let mut out = inner;
+        for c in &self.dw {
+            out = out.meet(&inner.conv(RowConv::of(c))?)?;
+        }
+        out.conv(RowConv::of(&self.pointwise_conv))?
+            .conv(RowConv::of(&self.out_conv))
+    }
+
     /// # Shapes
     /// `[N, C, H, W] -> [N, C, H, W]` (the update; the caller adds the residual)
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -199,6 +214,12 @@ impl TransformerBlock {
             cross_attn: AttentionLayer::load(&vb.pp("cross_attn"), c)?,
             feedforward: FeedForwardLayer::load(&vb.pp("feedforward"), c)?,
         })
+    }
+
+    /// The rows this block makes of a band of its input's rows: the cross attention reads
+    /// each row alone, so those of the feed-forward.
+    pub fn band(&self, b: BandRows) -> Option<BandRows> {
+        self.feedforward.band(b)
     }
 
     /// # Shapes
@@ -268,6 +289,88 @@ impl OutlookAttentionLayer {
     }
 }
 
+impl OutlookAttentionLayer {
+    /// [`OutlookAttentionLayer::forward`] image by image, in bands of `rows` output rows:
+    /// the k^4-channel attention logits (2401 channels for k = 7: 3.6 GB at 1/4 of
+    /// Middlebury's full size) are then computed for one band's positions at a time.
+    ///
+    /// A band of output rows is folded from the positions within `pad` rows of it, whose
+    /// value windows come from the rows within `pad` of those, so every output row of the
+    /// band sums the whole map's terms in the whole map's order. The logits of position p
+    /// are the raw logit buffer's floats p * k^4 .. (p + 1) * k^4 (the quirk of
+    /// [`OutlookAttentionLayer`]): a band's positions read whole channels of `to_attn`
+    /// (rounded out to whole maps), computed alone ([`Conv2d::output_channels`]: the same
+    /// dot products). The same bits as the whole map (tests/memory_plan.rs).
+    ///
+    /// # Shapes
+    /// `[N, C, H, W] -> [N, C, H, W]` (the update)
+    pub fn forward_banded(&self, x: &Tensor, rows: usize) -> Result<Tensor> {
+        let (n, c, h, w) = x.dims4("OutlookAttentionLayer")?;
+        let (k, pad) = (self.k, self.pad);
+        if 2 * pad + 1 != k || h == 0 || w == 0 {
+            // Not a map-sized output (GREAT's layers all are): no rows to band.
+            return self.forward(x);
+        }
+        let (kk, hw) = (k * k, h * w);
+        let k4 = kk * kk;
+        let feats = self.norm.forward(x, 1)?;
+        let values = self.to_v.forward(&feats)?;
+        let mut folded = Tensor::zeros(&[n, c, h, w]);
+        for b in 0..n {
+            let feats = ops::narrow(&feats, 0, b, 1)?;
+            let values = ops::narrow(&values, 0, b, 1)?;
+            let mut out = Tensor::zeros(&[1, c, h, w]);
+            for target in slabs::chunks(h, rows) {
+                let y = self.band(&feats, &values, target.clone(), (kk, k4, hw))?;
+                let p0 = target.start.saturating_sub(pad);
+                slabs::put_rows(&mut out, &y, p0, target)?;
+            }
+            let len = out.len();
+            folded.data_mut()[b * len..(b + 1) * len].copy_from_slice(out.data());
+        }
+        drop((feats, values));
+        self.to_out.forward(&folded)
+    }
+
+    /// The fold of the positions within `pad` rows of `target` (rows p0 .. p1 of the
+    /// map, p0 = target.start - pad clamped): `[1, C, p1 - p0, W]`, exact on `target`.
+    fn band(
+        &self,
+        feats: &Tensor,
+        values: &Tensor,
+        target: Range<usize>,
+        (kk, k4, hw): (usize, usize, usize),
+    ) -> Result<Tensor> {
+        let (_, c, h, w) = values.dims4("OutlookAttentionLayer")?;
+        let (k, pad) = (self.k, self.pad);
+        let (p0, p1) = (target.start.saturating_sub(pad), (target.end + pad).min(h));
+        let positions = (p1 - p0) * w;
+        // Value windows of positions p0 .. p1: the unfold of rows v0 .. v1, positions
+        // p0 - v0 .. of it.
+        let (v0, v1) = (p0.saturating_sub(pad), (p1 + pad).min(h));
+        let cols = ops::unfold(&ops::narrow(values, 2, v0, v1 - v0)?, k, pad, 1)?
+            .reshape(&[c * kk, (v1 - v0) * w])?;
+        let cols = ops::narrow(&cols, 1, (p0 - v0) * w, positions)?;
+        let v = ops::permute(&cols.reshape(&[1, c, kk, positions])?, &[0, 3, 2, 1])?
+            .reshape(&[positions, kk, c])?;
+        // Logits: floats p0*W*k^4 .. p1*W*k^4 of the image's [k^4, H, W] buffer.
+        let (f0, f1) = (p0 * w * k4, p1 * w * k4);
+        let (c0, c1) = (f0 / hw, f1.div_ceil(hw));
+        let logits = self.to_attn.output_channels(c0, c1 - c0)?.forward(feats)?;
+        let mut data = logits.into_data();
+        data.truncate(f1 - c0 * hw);
+        data.drain(..f0 - c0 * hw);
+        let mut a = Tensor::new(&[positions, kk, kk], data)?;
+        let s = self.scale;
+        a.map_inplace(move |v| v * s);
+        ops::softmax_with_(&mut a, 2, self.sink.then_some(SINK_EPS))?;
+        let o = matmul(&a, &v, false)?.reshape(&[1, positions, kk, c])?;
+        drop((a, v));
+        let o = ops::permute(&o, &[0, 3, 2, 1])?.reshape(&[1, c * kk, positions])?;
+        Ok(ops::fold(&o, p1 - p0, w, k, pad, 1)?)
+    }
+}
+
 /// Python slice `[start:stop]` (None = open) on a length-`len` axis, as a range.
 fn py_slice(start: Option<isize>, stop: Option<isize>, len: usize) -> std::ops::Range<usize> {
     let l = len as isize;
@@ -275,6 +378,78 @@ fn py_slice(start: Option<isize>, stop: Option<isize>, len: usize) -> std::ops::
     let a = start.map_or(0, norm);
     let b = stop.map_or(l, norm);
     (a as usize)..(b.max(a) as usize)
+}
+
+/// The region labels of the shifted windows' masks: the three regions per axis follow
+/// the Swin slices, including their Python-slice behaviour when a window is a single
+/// pixel (shift 0).
+struct ShiftRegions {
+    /// One label per pixel of the map, row-major.
+    label: Vec<f32>,
+    w: usize,
+    wh: usize,
+    ww: usize,
+    /// Windows per row.
+    kw: usize,
+}
+
+impl ShiftRegions {
+    fn new(h: usize, w: usize, wh: usize, ww: usize, sh: usize, sw: usize) -> Self {
+        let (wh_i, ww_i, sh_i, sw_i) = (wh as isize, ww as isize, sh as isize, sw as isize);
+        let hs = [
+            py_slice(Some(0), Some(-wh_i), h),
+            py_slice(Some(-wh_i), Some(-sh_i), h),
+            py_slice(Some(-sh_i), None, h),
+        ];
+        let ws = [
+            py_slice(Some(0), Some(-ww_i), w),
+            py_slice(Some(-ww_i), Some(-sw_i), w),
+            py_slice(Some(-sw_i), None, w),
+        ];
+        let mut label = vec![0f32; h * w];
+        let mut cnt = 0.0;
+        for hr in &hs {
+            for wr in &ws {
+                for y in hr.clone() {
+                    for x in wr.clone() {
+                        label[y * w + x] = cnt;
+                    }
+                }
+                cnt += 1.0;
+            }
+        }
+        Self {
+            label,
+            w,
+            wh,
+            ww,
+            kw: w / ww,
+        }
+    }
+
+    /// The labels of window `win`'s pixels, in window order.
+    fn window(&self, win: usize) -> Vec<f32> {
+        let (wy, wx) = (win / self.kw, win % self.kw);
+        (0..self.wh * self.ww)
+            .map(|i| self.label[(wy * self.wh + i / self.ww) * self.w + wx * self.ww + i % self.ww])
+            .collect()
+    }
+
+    /// Window `win`'s mask [L, L] (0 inside a region, -100 across regions) into `mask`;
+    /// false (and `mask` untouched) when the window lies in one region: an all-zero mask.
+    fn mask_into(&self, win: usize, mask: &mut [f32]) -> bool {
+        let lab = self.window(win);
+        if lab.iter().all(|&v| v == lab[0]) {
+            return false;
+        }
+        let l = lab.len();
+        for i in 0..l {
+            for j in 0..l {
+                mask[i * l + j] = if lab[j] != lab[i] { -100.0 } else { 0.0 };
+            }
+        }
+        true
+    }
 }
 
 /// `generate_shift_window_attn_mask` (2-D): [K*K, L, L] with 0 inside a region and -100
@@ -288,48 +463,66 @@ pub fn shift_window_mask(
     sh: usize,
     sw: usize,
 ) -> Result<Tensor> {
-    let (wh_i, ww_i, sh_i, sw_i) = (wh as isize, ww as isize, sh as isize, sw as isize);
-    let hs = [
-        py_slice(Some(0), Some(-wh_i), h),
-        py_slice(Some(-wh_i), Some(-sh_i), h),
-        py_slice(Some(-sh_i), None, h),
-    ];
-    let ws = [
-        py_slice(Some(0), Some(-ww_i), w),
-        py_slice(Some(-ww_i), Some(-sw_i), w),
-        py_slice(Some(-sw_i), None, w),
-    ];
-    let mut label = vec![0f32; h * w];
-    let mut cnt = 0.0;
-    for hr in &hs {
-        for wr in &ws {
-            for y in hr.clone() {
-                for x in wr.clone() {
-                    label[y * w + x] = cnt;
-                }
-            }
-            cnt += 1.0;
-        }
-    }
+    let regions = ShiftRegions::new(h, w, wh, ww, sh, sw);
     let (kh, kw) = (h / wh, w / ww);
     let l = wh * ww;
     let mut mask = vec![0f32; kh * kw * l * l];
-    for wy in 0..kh {
-        for wx in 0..kw {
-            let win = wy * kw + wx;
-            let lab: Vec<f32> = (0..l)
-                .map(|i| label[(wy * wh + i / ww) * w + wx * ww + i % ww])
-                .collect();
-            for i in 0..l {
-                for j in 0..l {
-                    if lab[j] != lab[i] {
-                        mask[(win * l + i) * l + j] = -100.0;
-                    }
-                }
-            }
-        }
+    for (win, m) in mask
+        .chunks_exact_mut((l * l).max(1))
+        .enumerate()
+        .take(kh * kw)
+    {
+        regions.mask_into(win, m);
     }
     Ok(Tensor::new(&[kh * kw, l, l], mask)?)
+}
+
+/// The shifted windows' attention one window at a time, each with its own mask of
+/// [`shift_window_mask`] (the windows inside one region share an all-zero one): the
+/// masks of all windows at once are [K*K, L, L], 8.8 GB at 1/4 of Middlebury's full size
+/// (64 windows of 63 x 93 pixels), where one is 137 MB. Every score gets the same mask
+/// value added in the same kernel, and a window's rows do not depend on the others, so
+/// the same bits.
+///
+/// # Shapes
+/// q, k, v `[N * K*K, L, C]` (windows of image n at n * K*K ..) -> `[N * K*K, L, C]`
+fn shifted_window_attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    scale: f32,
+    regions: &ShiftRegions,
+    windows: usize,
+) -> Result<Tensor> {
+    let (b, l, c) = match q.shape() {
+        &[b, l, c] => (b, l, c),
+        s => {
+            return Err(great_tensor::TensorError::Rank {
+                op: "shifted_window_attention",
+                expected: 3,
+                found: s.to_vec(),
+            }
+            .into())
+        }
+    };
+    let mut out = Tensor::zeros(&[b, l, c]);
+    let mut zero: Option<Tensor> = None;
+    let mut mask = Tensor::zeros(&[0]);
+    for bi in 0..b {
+        if mask.len() != l * l {
+            mask = Tensor::zeros(&[1, l, l]);
+        }
+        let own = regions.mask_into(bi % windows.max(1), mask.data_mut());
+        let m = if own {
+            &mask
+        } else {
+            &*zero.get_or_insert_with(|| Tensor::zeros(&[1, l, l]))
+        };
+        let one = |t: &Tensor| ops::narrow(t, 0, bi, 1);
+        let o = attention(&one(q)?, &one(k)?, &one(v)?, scale, Some(m), Some(SINK_EPS))?;
+        out.data_mut()[bi * l * c..(bi + 1) * l * c].copy_from_slice(o.data());
+    }
+    Ok(out)
 }
 
 /// `WindowAttentionLayer` in its 2-D form (swin_1d=False), self-attention.
@@ -371,12 +564,12 @@ impl WindowAttentionLayer {
             ])?)
         };
         let (q, k, v) = (windows(q)?, windows(k)?, windows(v)?);
-        let mask = if shift {
-            Some(shift_window_mask(h, w, wh, ww, sh, sw)?)
+        let o = if shift {
+            let regions = ShiftRegions::new(h, w, wh, ww, sh, sw);
+            shifted_window_attention(&q, &k, &v, self.p.scale, &regions, splits * splits)?
         } else {
-            None
+            attention(&q, &k, &v, self.p.scale, None, Some(SINK_EPS))?
         };
-        let o = attention(&q, &k, &v, self.p.scale, mask.as_ref(), Some(SINK_EPS))?;
         let o = o.reshape(&[n, splits, splits, wh, ww, c])?;
         let mut o = ops::permute(&o, &[0, 1, 3, 2, 4, 5])?.reshape(&[n, h, w, c])?;
         if shift {
@@ -516,5 +709,41 @@ impl VolumeTransformerBlock {
             &v.reshape(&[n, h, w, d, c])?,
             &[0, 4, 3, 1, 2],
         )?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Window by window with each window's own mask: the bits of one call with the masks
+    /// of all windows (two images, windows inside one region and across regions).
+    #[test]
+    fn shifted_windows_one_at_a_time_equal_all_masks_at_once() {
+        let (n, splits, h, w, c) = (2, 3, 12, 9, 4);
+        let (wh, ww) = (h / splits, w / splits);
+        let (sh, sw) = (wh / 2, ww / 2);
+        let (b, l) = (n * splits * splits, wh * ww);
+        let t = |seed: usize| {
+            Tensor::from_fn(&[b, l, c], move |i| {
+                (((i * 37 + seed * 11) % 23) as f32 - 11.0) / 7.0
+            })
+        };
+        let (q, k, v) = (t(1), t(2), t(3));
+        let mask = shift_window_mask(h, w, wh, ww, sh, sw).unwrap();
+        let all = attention(&q, &k, &v, 0.5, Some(&mask), Some(SINK_EPS)).unwrap();
+        let regions = ShiftRegions::new(h, w, wh, ww, sh, sw);
+        let one = shifted_window_attention(&q, &k, &v, 0.5, &regions, splits * splits).unwrap();
+        let bits = |t: &Tensor| t.data().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        assert!(bits(&one) == bits(&all));
+        // Both kinds of window occur.
+        let mut scratch = vec![0f32; l * l];
+        let own = (0..splits * splits)
+            .filter(|&win| regions.mask_into(win, &mut scratch))
+            .count();
+        assert!(
+            own > 0 && own < splits * splits,
+            "{own} windows with a mask"
+        );
     }
 }

@@ -91,8 +91,15 @@ impl MatchingAttention {
         trace.put(n("matching_pos.left"), &pos);
         trace.put(n("matching_pos.right"), &pos);
         ops::add_(&mut m, &pos)?;
+        let bands = match trace.plan().cost_volume {
+            Banding::Rows(rows) if !trace.enabled() => Some(rows),
+            _ => None,
+        };
         for (i, blk) in self.refinements.iter().enumerate() {
-            m = blk.forward(&m)?;
+            m = match bands {
+                Some(rows) => banded_block(blk, &m, rows)?,
+                None => blk.forward(&m)?,
+            };
             trace.put_pair(
                 &n(&format!("global_matching_refiner.refinement_{}", i + 1)),
                 &m,
@@ -100,6 +107,25 @@ impl MatchingAttention {
         }
         split_pair(&m, "matching attention")
     }
+}
+
+/// `blk` on a pair in bands of `rows` rows, each with the halo its feed-forward's
+/// depthwise convolutions read (the cross attention reads each row alone): the block's
+/// feed-forward holds five 192-channel maps of the pair, 2.9 GB at 1/4 of Middlebury's
+/// full size, where a band of 64 rows holds a tenth of that. The same bits
+/// (tests/memory_plan.rs).
+///
+/// # Shapes
+/// pair `[2, C, H, W]` -> `[2, C, H, W]`
+fn banded_block(blk: &TransformerBlock, pair: &Tensor, rows: usize) -> Result<Tensor> {
+    let h = pair.dim(2)?;
+    let mut out = None;
+    for target in slabs::chunks(h, rows) {
+        let band = slabs::input_band(target.clone(), h, (1, 1), 1, |b| blk.band(b))?;
+        let y = blk.forward(&*slabs::take_rows(pair, band.row0..band.row0 + band.h)?)?;
+        slabs::put_rows_into(&mut out, h, &y, band.row0, target)?;
+    }
+    slabs::filled(out)
 }
 
 /// sum over d of d * prob[d].
@@ -241,7 +267,10 @@ impl CostVolume for ExcitiveAttentionVolume {
                 self.forward_slabs(&match_left, &match_right, &fv, &ctx, rows, trace)?
             }
             _ => {
-                let cc = self.stems(&match_left, &match_right)?;
+                let mut cc = self.cc_volume(&match_left)?;
+                self.stems(&match_left, &match_right, |di, y| {
+                    Ok(put_depth_slice(&mut cc, di, &y)?)
+                })?;
                 trace.put("eav.cc_stem", &cc);
                 let cfc = self.fuse(cc, &fv)?;
                 trace.put("eav.fuse_stem", &cfc);
@@ -266,15 +295,21 @@ impl CostVolume for ExcitiveAttentionVolume {
 }
 
 impl ExcitiveAttentionVolume {
-    /// cc_stem on the match features (whole maps or a slab of their rows).
+    /// cc_stem on the match features (whole maps or a slab of their rows): `put(di, y)` is
+    /// given each disparity slice `[1, 8, h, W]` of its output in order.
     ///
     /// cc_stem.0 (factorised, one disparity slice at a time) feeds cc_stem.1 slice by
     /// slice, and cc_stem.1 feeds cc_stem.2 the same way: none of the 192-channel concat
     /// volume, the 96-channel first stem output or the 48-channel second is ever built.
     ///
     /// # Shapes
-    /// match features `[1, 96, h, W]` each -> `[1, 8, D, h, W]`
-    fn stems(&self, match_left: &Tensor, match_right: &Tensor) -> Result<Tensor> {
+    /// match features `[1, 96, h, W]` each
+    fn stems(
+        &self,
+        match_left: &Tensor,
+        match_right: &Tensor,
+        mut put: impl FnMut(usize, Tensor) -> Result<()>,
+    ) -> Result<()> {
         let d = self.disparities;
         let stem0 = ConcatVolumeConv::new(
             match_left,
@@ -283,12 +318,10 @@ impl ExcitiveAttentionVolume {
             self.cc_stem0.bias(),
             d,
         )?;
-        let (_, _, h, w) = match_left.dims4("cc_stem")?;
-        let mut cc = Tensor::zeros(&[1, self.cc_stem2.out_channels(), d, h, w]);
         let mut stem2 = self.cc_stem2.stream();
         let mut put = |(di, mut y): (usize, Tensor)| -> Result<()> {
             Act::Leaky.apply_(&mut y);
-            Ok(put_depth_slice(&mut cc, di, &y)?)
+            put(di, y)
         };
         self.cc_stem1.forward_slices(
             d,
@@ -308,7 +341,14 @@ impl ExcitiveAttentionVolume {
         if let Some(out) = stem2.finish()? {
             put(out)?;
         }
-        Ok(cc)
+        Ok(())
+    }
+
+    /// The empty cc volume for match features `[1, C, H, W]`.
+    fn cc_volume(&self, match_left: &Tensor) -> Result<Tensor> {
+        let (_, _, h, w) = match_left.dims4("cc_stem")?;
+        let c = self.cc_stem2.out_channels();
+        Ok(Tensor::zeros(&[1, c, self.disparities, h, w]))
     }
 
     /// The rows [`ExcitiveAttentionVolume::stems`] makes of a slab of the match features'
@@ -347,20 +387,30 @@ impl ExcitiveAttentionVolume {
         rows: usize,
         trace: &mut Trace,
     ) -> Result<(Tensor, Tensor)> {
-        let rows = slabs::slab_rows(rows, self.disparities);
         let h = match_left.dims4("excitive attention volume")?.2;
-        let mut cc = None;
-        for target in slabs::chunks(h, rows) {
+        // The stems' slabs hold 2-D maps and one disparity slice at a time (their rows go
+        // straight into cc): as many rows at any disparity count, and fewer halos (the
+        // stems are the stage's costliest layers).
+        let mut cc = self.cc_volume(match_left)?;
+        for target in slabs::chunks(h, slabs::slab_rows(rows, 0)) {
             let band = slabs::input_band(target.clone(), h, (1, 1), 4, |b| self.stems_band(b))?;
             let r = band.row0..band.row0 + band.h;
-            let slab = self.stems(
+            self.stems(
                 &*slabs::take_rows(match_left, r.clone())?,
                 &*slabs::take_rows(match_right, r.clone())?,
+                |di, y| {
+                    Ok(great_volume::put_depth_slice_rows(
+                        &mut cc,
+                        di,
+                        &y,
+                        r.start,
+                        target.clone(),
+                    )?)
+                },
             )?;
-            slabs::put_rows_into(&mut cc, h, &slab, r.start, target)?;
         }
         trace.lap("cost volume stems");
-        let cc = slabs::filled(cc)?;
+        let rows = slabs::slab_rows(rows, self.disparities);
         let mut conv1 = None;
         for target in slabs::chunks(h / 2, rows / 2) {
             let band = slabs::input_band(target.clone(), h, (2, 1), 4, |b| {

@@ -25,9 +25,10 @@ pub struct MemoryPlan {
     /// Freed large buffers kept for reuse (three at most): at full resolution they are
     /// gigabytes of resident memory no tensor uses.
     pub keep_spare_buffers: bool,
-    /// The IGEV family's cost volume and its 3-D aggregation: whole, or in slabs of about
-    /// this many rows of the 1/4-resolution volume (at max_disp 192, fewer for more
-    /// disparities; `crate::slabs`).
+    /// The cost-volume stage: whole, or in slabs of about this many rows at 1/4
+    /// resolution: the IGEV family's volume and its 3-D aggregation (this many at
+    /// max_disp 192, fewer for more disparities; `crate::slabs`), GREAT's matching
+    /// attention blocks (this many) and context outlook attention (a quarter).
     pub cost_volume: Banding,
 }
 

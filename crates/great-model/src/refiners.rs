@@ -6,7 +6,7 @@
 use crate::attention::{
     FeedForwardLayer, OutlookAttentionLayer, VolumeTransformerBlock, WindowAttentionLayer,
 };
-use crate::bands::BandRows;
+use crate::bands::{BandRows, Banding};
 use crate::layers::{Act, BasicConv, Conv2d, ConvKind, ConvSpec, ConvTranspose, Norm};
 use crate::slabs;
 use crate::trace::Trace;
@@ -105,9 +105,37 @@ impl AdaptiveGlobalRefiner {
         })
     }
 
+    /// One image at a time (every op is per sample, InstanceNorm and the channel
+    /// attention's pooling included: the same bits), so that a pair's maps are held for
+    /// one image.
+    ///
     /// # Shapes
     /// `[N, C, H, W] -> [N, C, H, W]`
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let n = x.dim(0)?;
+        if n == 1 {
+            return self.forward_one(x);
+        }
+        let mut out: Option<Tensor> = None;
+        for i in 0..n {
+            let y = self.forward_one(&ops::narrow(x, 0, i, 1)?)?;
+            let o = match &mut out {
+                Some(o) => o,
+                None => {
+                    let mut shape = y.shape().to_vec();
+                    shape[0] = n;
+                    out.insert(Tensor::zeros(&shape))
+                }
+            };
+            let len = y.len();
+            o.data_mut()[i * len..(i + 1) * len].copy_from_slice(y.data());
+        }
+        out.ok_or_else(|| crate::ModelError::Input("AdaptiveGlobalRefiner: no images".into()))
+    }
+
+    /// # Shapes
+    /// `[1, C, H, W] -> [1, C, H, W]`
+    fn forward_one(&self, x: &Tensor) -> Result<Tensor> {
         let mut f = self.pre_channel_agg.forward(x)?;
         ops::instance_norm_(&mut f, crate::layers::IN_EPS)?;
         ops::relu_(&mut f);
@@ -116,12 +144,15 @@ impl AdaptiveGlobalRefiner {
         let mask = self.sam.forward(&f)?;
         let small = self.small_reception_conv.forward(&f)?;
         let large = self.large_repcetion_conv.forward(&f)?;
-        // refined = small * m + large * (1 - m), then + residual
+        drop(f);
+        // refined = small * m + large * (1 - m), then + residual (mixed + x: the bits of
+        // x + mixed)
         let mut mixed = small;
         great_volume::selective_mix(&mut mixed, &large, &mask)?;
-        let mut fused_in = x.clone();
-        ops::add_(&mut fused_in, &mixed)?;
-        let y = self.final_fusion0.forward(&fused_in)?;
+        drop(large);
+        ops::add_(&mut mixed, x)?;
+        let y = self.final_fusion0.forward(&mixed)?;
+        drop(mixed);
         self.final_fusion1.forward(&y)
     }
 }
@@ -180,7 +211,14 @@ impl GlobalAttentionFeatureEncoder {
             .channels_agg1
             .forward(&self.channels_agg0.forward(x)?)?;
         trace.put(format!("{name}.channels_agg"), &f);
-        let u = self.outlook_self_attn.forward(&f)?;
+        let u = match trace.plan().cost_volume {
+            // A quarter of the plan's rows: a band's outlook logits are k^4 floats per
+            // pixel (2401 at the 1/4 level's k = 7).
+            Banding::Rows(rows) if !trace.enabled() => self
+                .outlook_self_attn
+                .forward_banded(&f, (rows / 4).max(1))?,
+            _ => self.outlook_self_attn.forward(&f)?,
+        };
         trace.put(format!("{name}.outlook_self_attn"), &u);
         ops::add_(&mut f, &u)?;
         let u = self.outlook_self_ffn.forward(&f)?;

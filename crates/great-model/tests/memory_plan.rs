@@ -132,8 +132,9 @@ fn trunk_features(h: usize, w: usize) -> (Tensor, Vec<Tensor>) {
     (pair, std::iter::once(left).chain(coarser).collect())
 }
 
-/// The volume `V` on whole maps and in slabs of several heights: the same volume and
-/// initial disparity, bit for bit.
+/// The volume `V` on whole maps and in slabs of several heights: the same match features
+/// (GREAT's matching attention runs in bands under the same plan), volume and initial
+/// disparity, bit for bit.
 fn slabs_equal_whole<V: CostVolume>(weights: &Weights, what: &str) {
     // 72 rows at 1/4 (and 9 at 1/32, where the hourglass ends); 24 columns.
     let (h, w) = (72, 24);
@@ -151,6 +152,11 @@ fn slabs_equal_whole<V: CostVolume>(weights: &Weights, what: &str) {
                 ..MemoryPlan::default()
             });
             let case = format!("{what}, max_disp {max_disp}, slabs of {rows} of {h} rows");
+            assert!(
+                bits(&slabbed.match_left) == bits(&whole.match_left)
+                    && bits(&slabbed.match_right) == bits(&whole.match_right),
+                "{case}: match features"
+            );
             assert_eq!(slabbed.volume.shape(), whole.volume.shape(), "{case}");
             assert!(
                 bits(&slabbed.volume) == bits(&whole.volume),
@@ -159,11 +165,6 @@ fn slabs_equal_whole<V: CostVolume>(weights: &Weights, what: &str) {
             assert!(
                 bits(&slabbed.init_disp) == bits(&whole.init_disp),
                 "{case}: initial disparity"
-            );
-            assert!(
-                bits(&slabbed.match_left) == bits(&whole.match_left)
-                    && bits(&slabbed.match_right) == bits(&whole.match_right),
-                "{case}: match features"
             );
         }
         assert!(

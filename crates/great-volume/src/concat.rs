@@ -194,3 +194,74 @@ pub fn put_depth_slice(volume: &mut Tensor, di: usize, slice: &Tensor) -> Result
         .for_each(|(dst, src)| dst[di * hw..(di + 1) * hw].copy_from_slice(src));
     Ok(())
 }
+
+/// Rows `rows` of the volume from `slice` [N, O, h, W], a slab whose first row is row
+/// `row0` of the volume, into depth `di` of `volume` [N, O, D, H, W].
+pub fn put_depth_slice_rows(
+    volume: &mut Tensor,
+    di: usize,
+    slice: &Tensor,
+    row0: usize,
+    rows: std::ops::Range<usize>,
+) -> Result<()> {
+    let (n, o, d, h, w) = volume.dims5("put_depth_slice_rows")?;
+    let (sn, so, sh, sw) = slice.dims4("put_depth_slice_rows")?;
+    if (sn, so, sw) != (n, o, w)
+        || di >= d
+        || rows.start < row0
+        || rows.start > rows.end
+        || rows.end > (row0 + sh).min(h)
+    {
+        return Err(TensorError::Invalid {
+            op: "put_depth_slice_rows",
+            msg: format!(
+                "rows {rows:?} of a slice {:?} from row {row0} into depth {di} of {:?}",
+                slice.shape(),
+                volume.shape()
+            ),
+        });
+    }
+    let (hw, len) = (h * w, rows.len() * w);
+    if hw == 0 || len == 0 {
+        return Ok(());
+    }
+    let (at, from) = (di * hw + rows.start * w, (rows.start - row0) * w);
+    volume
+        .data_mut()
+        .par_chunks_mut(d * hw)
+        .zip(slice.data().par_chunks(sh * w))
+        .for_each(|(dst, src)| dst[at..at + len].copy_from_slice(&src[from..from + len]));
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn slice_rows_land_at_their_depth_and_rows_only() {
+        let (n, o, d, h, w) = (2, 3, 4, 6, 5);
+        let mut vol = Tensor::zeros(&[n, o, d, h, w]);
+        // A slab of rows 1..5 of depth 2; rows 2..4 of the volume are taken from it.
+        let slab = Tensor::from_fn(&[n, o, 4, w], |i| 1.0 + i as f32);
+        put_depth_slice_rows(&mut vol, 2, &slab, 1, 2..4).unwrap();
+        for (i, &v) in vol.data().iter().enumerate() {
+            let (x, y, z, c, b) = (
+                i % w,
+                i / w % h,
+                i / (w * h) % d,
+                i / (w * h * d) % o,
+                i / (w * h * d * o),
+            );
+            let want = if z == 2 && (2..4).contains(&y) {
+                slab.data()[((b * o + c) * 4 + y - 1) * w + x]
+            } else {
+                0.0
+            };
+            assert_eq!(v, want, "at {i}");
+        }
+        assert!(put_depth_slice_rows(&mut vol, 4, &slab, 1, 2..4).is_err());
+        assert!(put_depth_slice_rows(&mut vol, 0, &slab, 1, 0..3).is_err());
+        assert!(put_depth_slice_rows(&mut vol, 0, &slab, 1, 3..6).is_err());
+    }
+}

@@ -16,7 +16,10 @@ mod gru;
 mod gwc;
 mod sampler;
 
-pub use concat::{build_concat_volume, concat_volume_conv, put_depth_slice, ConcatVolumeConv};
+pub use concat::{
+    build_concat_volume, concat_volume_conv, put_depth_slice, put_depth_slice_rows,
+    ConcatVolumeConv,
+};
 pub use gru::{gru_combine, gru_gates, selective_mix};
 pub use gwc::build_gwc_volume;
 pub use sampler::{local_correlation, CombinedVolumeSampler, CorrPyramid};
