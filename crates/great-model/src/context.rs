@@ -68,7 +68,9 @@ impl ZqrContext {
     /// the normalised left image `[1, 3, H, W]`
     pub fn forward(&self, left: &Tensor, trace: &mut Trace) -> Result<ZqrContextOut> {
         let trunk = self.cnet.trunk_banded(left, trace.plan().context_trunk)?;
-        self.from_trunk(&trunk, trace)
+        let heads = self.cnet.heads(&trunk)?;
+        drop(trunk);
+        self.from_heads(heads, trace)
     }
 
     /// [`ZqrContext::forward`] from the output of the context network's trunk
@@ -77,14 +79,38 @@ impl ZqrContext {
     /// # Shapes
     /// `[1, 128, h, w]` (the left image's trunk output)
     pub fn from_trunk(&self, trunk: &Tensor, trace: &mut Trace) -> Result<ZqrContextOut> {
-        let cnet = self.cnet.heads(trunk)?;
-        let mut net = Vec::with_capacity(cnet.len());
-        let mut inp = Vec::with_capacity(cnet.len());
-        for (i, (level, conv)) in cnet.iter().zip(&self.context_zqr_convs).enumerate() {
-            trace.put(format!("cnet.{i}.0"), &level[0]);
-            trace.put(format!("cnet.{i}.1"), &level[1]);
-            net.push(ops::tanh(&level[0]));
-            let z = conv.forward(&ops::relu(&level[1]))?;
+        self.from_heads(self.cnet.heads(trunk)?, trace)
+    }
+
+    /// The hidden states and context biases from the heads' maps, which it consumes: tanh
+    /// and ReLU in place. Under the lean plan each `context_zqr_convs` conv is run as its
+    /// three output blocks (z, r, q: each channel the same dot products, so the same
+    /// bits) instead of once and split, which held the 3c-channel map and its three
+    /// copies at once.
+    fn from_heads(&self, heads: Vec<Vec<Tensor>>, trace: &mut Trace) -> Result<ZqrContextOut> {
+        let lean = trace.plan().is_lean() && !trace.enabled();
+        let mut net = Vec::with_capacity(heads.len());
+        let mut inp = Vec::with_capacity(heads.len());
+        for (i, (level, conv)) in heads.into_iter().zip(&self.context_zqr_convs).enumerate() {
+            let [mut h, mut c]: [Tensor; 2] = level.try_into().map_err(|_| {
+                ModelError::Input("the context network needs 2 heads per level".into())
+            })?;
+            trace.put(format!("cnet.{i}.0"), &h);
+            trace.put(format!("cnet.{i}.1"), &c);
+            ops::tanh_(&mut h);
+            net.push(h);
+            ops::relu_(&mut c);
+            if lean {
+                let part = conv.out_channels() / 3;
+                inp.push(
+                    (0..3)
+                        .map(|k| conv.output_channels(k * part, part)?.forward(&c))
+                        .collect::<Result<Vec<_>>>()?,
+                );
+                continue;
+            }
+            let z = conv.forward(&c)?;
+            drop(c);
             trace.put(format!("context_zqr_convs.{i}"), &z);
             inp.push(ops::chunk(&z, 3, 1)?);
         }
