@@ -127,6 +127,8 @@ def main() -> None:
     ap.add_argument("--max-disp", type=int, default=192)
     ap.add_argument("--whole-limit", type=float, default=None, help="MiB; default 90%% of MemAvailable")
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--sizes", help="HxW,HxW,...: these sizes instead of the four above")
+    ap.add_argument("--wide-sizes", type=int, default=2, help="how many of the middle sizes also run at max_disp 768")
     ap.add_argument("--fit", action="store_true", help="print the estimate's coefficients fitted to the peaks")
     a = ap.parse_args()
     sizes = SIZES[:2] if not a.quick else ((128, 256), (256, 512))
@@ -135,13 +137,15 @@ def main() -> None:
     env = dict(os.environ, RAYON_NUM_THREADS=str(a.threads))
     if not a.quick:
         sizes = SIZES
+    if a.sizes:
+        sizes = tuple(tuple(int(v) for v in s.split("x")) for s in a.sizes.split(","))
     rows = []
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
         for model in models:
             cases = [(h, w, a.max_disp) for h, w in sizes]
             if model in VOLUME_NETWORKS and not a.quick:
-                cases += [(h, w, WIDE_DISP) for h, w in sizes[1:3]]
+                cases += [(h, w, WIDE_DISP) for h, w in sizes[1:1 + a.wide_sizes] if w >= WIDE_DISP]
             for h, w, max_disp in cases:
                 left, right = resized(ROOT / "testdata/bench", tmp, h, w)
                 for plan in PLANS:

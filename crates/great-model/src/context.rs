@@ -70,7 +70,7 @@ impl ZqrContext {
         let trunk = self.cnet.trunk_banded(left, trace.plan().context_trunk)?;
         let heads = self.cnet.heads(&trunk)?;
         drop(trunk);
-        self.from_heads(heads, trace)
+        self.outputs_of_heads(heads, trace)
     }
 
     /// [`ZqrContext::forward`] from the output of the context network's trunk
@@ -79,7 +79,7 @@ impl ZqrContext {
     /// # Shapes
     /// `[1, 128, h, w]` (the left image's trunk output)
     pub fn from_trunk(&self, trunk: &Tensor, trace: &mut Trace) -> Result<ZqrContextOut> {
-        self.from_heads(self.cnet.heads(trunk)?, trace)
+        self.outputs_of_heads(self.cnet.heads(trunk)?, trace)
     }
 
     /// The hidden states and context biases from the heads' maps, which it consumes: tanh
@@ -87,7 +87,11 @@ impl ZqrContext {
     /// three output blocks (z, r, q: each channel the same dot products, so the same
     /// bits) instead of once and split, which held the 3c-channel map and its three
     /// copies at once.
-    fn from_heads(&self, heads: Vec<Vec<Tensor>>, trace: &mut Trace) -> Result<ZqrContextOut> {
+    fn outputs_of_heads(
+        &self,
+        heads: Vec<Vec<Tensor>>,
+        trace: &mut Trace,
+    ) -> Result<ZqrContextOut> {
         let lean = trace.plan().is_lean() && !trace.enabled();
         let mut net = Vec::with_capacity(heads.len());
         let mut inp = Vec::with_capacity(heads.len());
