@@ -158,6 +158,10 @@ def main() -> None:
                            "--max-disp", str(max_disp), "--threads", str(a.threads), "--memory-plan", plan,
                            "--max-memory", "unlimited", "--timings", str(left), str(right), "-o", str(tmp / "d.pfm")]
                     wall, peak, out, ok = run(cmd, env)
+                    # great-infer's own reading (VmHWM) of the same peak, where it printed one.
+                    m = re.search(r"peak memory\s+([\d.]+) MiB", out)
+                    if m:
+                        peak = max(peak, float(m.group(1)))
                     est = estimate_of(out) or est
                     note = "" if ok else "failed: " + out.strip().splitlines()[-1]
                     rows.append((model, h, w, max_disp, plan, wall, peak, est, note))

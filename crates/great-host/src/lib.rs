@@ -100,6 +100,9 @@ fn heap_shrank(size: usize) {
 
 /// The most bytes held from the allocator (through [`HugePageHint`]) since the previous
 /// call, and that peak reset to now; `None` when the allocator is not [`HugePageHint`].
+/// `--timings`' per-stage reading: unlike a reset of the kernel's resident peak (VmHWM,
+/// also what a parent's wait4 reports as the process's peak), it changes nothing outside
+/// the process.
 pub fn stage_peak_heap() -> Option<u64> {
     use std::sync::atomic::Ordering::Relaxed;
     let peak = HEAP_PEAK.swap(HEAP_NOW.load(Relaxed), Relaxed);
@@ -145,14 +148,6 @@ unsafe impl std::alloc::GlobalAlloc for HugePageHint {
         Self::advise(q, new_size);
         q
     }
-}
-
-/// The peak resident bytes since the previous call (or the start), and the peak reset to
-/// now; the per-stage reading of `--timings`. `None` where the peak cannot be reset.
-pub fn stage_peak_rss() -> Option<u64> {
-    let peak = peak_rss_bytes();
-    reset_peak_rss().then_some(())?;
-    peak
 }
 
 /// Bytes of memory this process can still use: the least of the kernel's MemAvailable, the

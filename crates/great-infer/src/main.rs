@@ -758,8 +758,9 @@ impl Engine {
     fn infer(&self, pair: &InputPair, names: (&Path, &Path)) -> Result<Tensor> {
         let (plan, estimate) = self.plan(pair)?;
         let mut trace = if self.timings {
-            Trace::timed()
-                .with_memory_probe(|| (great_host::stage_peak_rss(), great_host::stage_peak_heap()))
+            // Held bytes per stage (the allocator's count): resetting the kernel's resident
+            // peak per stage would also reset what a parent's wait4 reports.
+            Trace::timed().with_memory_probe(|| (None, great_host::stage_peak_heap()))
         } else {
             Trace::off()
         }
@@ -811,19 +812,16 @@ impl Engine {
             let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
             for (i, (stage, d)) in trace.laps().iter().enumerate() {
                 match peaks.get(i) {
-                    Some(&(Some(rss), heap)) => eprintln!(
-                        "  {stage:<18} {:8.3} s  peak {:7.1} MiB{}",
+                    Some(&(_, Some(held))) => eprintln!(
+                        "  {stage:<18} {:8.3} s  held {:7.1} MiB",
                         d.as_secs_f64(),
-                        mib(rss),
-                        heap.map_or(String::new(), |h| format!(" (held {:7.1} MiB)", mib(h)))
+                        mib(held)
                     ),
                     _ => eprintln!("  {stage:<18} {:8.3} s", d.as_secs_f64()),
                 }
             }
             eprintln!("  {:<18} {:8.3} s", "total", t0.elapsed().as_secs_f64());
-            // The stage probe resets the peak at each lap: the run's peak is the largest.
-            let run_peak = peaks.iter().filter_map(|p| p.0).max();
-            match memory::peak_rss_bytes().map(|b| b.max(run_peak.unwrap_or(0))) {
+            match memory::peak_rss_bytes() {
                 Some(b) => eprintln!(
                     "  peak memory        {:8.1} MiB (estimated {:.1} MiB)",
                     b as f64 / (1024.0 * 1024.0),
