@@ -18,8 +18,8 @@ pub const NETWORK: Network = Network {
     checkpoints: &[],
     default_iters: 32,
     keys: SELECTIVE_KEYS,
-    memory: crate::memory::MemoryModel::IGEV_FIT,
-    lean_memory: crate::memory::MemoryModel::IGEV_FIT,
+    memory: crate::memory::MemoryModel::GREAT_SELECTIVE,
+    lean_memory: crate::memory::MemoryModel::GREAT_SELECTIVE_LEAN,
     variant_of: None,
     policy: EXCITIVE_POLICY,
     build: |w, cfg| {

@@ -32,8 +32,8 @@ pub const NETWORK: Network = Network {
     default_iters: 32,
     variant_of: None,
     keys: IGEV_STEREO_KEYS,
-    memory: crate::memory::MemoryModel::IGEV_STEREO_FIT,
-    lean_memory: crate::memory::MemoryModel::IGEV_STEREO_FIT,
+    memory: crate::memory::MemoryModel::IGEV_STEREO,
+    lean_memory: crate::memory::MemoryModel::IGEV_STEREO_LEAN,
     policy: IGEV_FAMILY_POLICY,
     build: |w, cfg| {
         Ok(Box::new(IgevStereo::<GeometryEncodingVolume>::load(

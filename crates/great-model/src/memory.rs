@@ -100,73 +100,109 @@ pub struct MemoryModel {
 }
 
 impl MemoryModel {
-    /// Least-squares fit (relative error) of 9 GREAT-IGEV runs from 64x128 to 768x1024 and
-    /// max_disp 192..768 on the 2-core Xeon: every run within 8% of its VmHWM; the fixed part
-    /// then grew by 54 MB with the update block on Winograd F(4x4) (36 instead of 16
-    /// transformed kernels per layer, larger per-thread tiles), re-measured at three sizes.
-    /// Also used for
-    /// GREAT-Selective (the same volumes; at 384x1248 it gives 871 MiB against a measured
-    /// 886-898 MiB).
-    pub const IGEV_FIT: MemoryModel = MemoryModel {
-        fixed: 238e6,
-        per_pixel: 676.0,
-        per_pixel_disparity: 4.40,
+    // Least squares (relative error) of each network's peak RSS (VmHWM, 1 iteration: the
+    // GRU loop does not raise the peak; 2 threads; synth-v1 weights; AMD EPYC Zen 3) at
+    // 256x512, 384x1248 and 992x1472 (max_disp 192), the geometry-volume networks also at
+    // 384x1248 with max_disp 768, and the lean plan's Middlebury-F runs (2964x1988) of
+    // IGEV-Stereo, GREAT-IGEV and RAFT-Stereo: every point within -18% .. +8%
+    // (tools/bench_memory.py --fit; the points and errors in docs/performance.md, "Memory
+    // plan"). RAFT-Stereo's RVC model uses RAFT-Stereo's.
+    /// great-igev, whole maps.
+    pub const GREAT_IGEV: MemoryModel = MemoryModel {
+        fixed: 296e6,
+        per_pixel: 1095.8,
+        per_pixel_disparity: 0.931,
     };
 
-    /// IGEV-Stereo: fit (relative least squares) to its peaks (`--timings`, 1 iteration, 2
-    /// threads, AMD EPYC Zen 3) at 128x256, 256x512, 384x1248, 544x960 (max_disp 192) and
-    /// 384x1248 at max_disp 384: 232 / 399 / 911 / 973 / 933 MiB, each estimate within 4%.
-    /// Its group-wise volume has 8 channels (GREAT's concat stems 96), so the disparity
-    /// term is small and the full-resolution context network sets the peak.
-    pub const IGEV_STEREO_FIT: MemoryModel = MemoryModel {
-        fixed: 195e6,
-        per_pixel: 1565.0,
-        per_pixel_disparity: 0.178,
+    /// great-igev, the lean plan.
+    pub const GREAT_IGEV_LEAN: MemoryModel = MemoryModel {
+        fixed: 326e6,
+        per_pixel: 421.9,
+        per_pixel_disparity: 0.849,
     };
 
-    /// Selective-IGEV, fit the same way: 268 / 427 / 861 / 916 / 937 MiB, each estimate
-    /// within 5%.
-    pub const SELECTIVE_IGEV_FIT: MemoryModel = MemoryModel {
-        fixed: 242e6,
-        per_pixel: 1250.0,
-        per_pixel_disparity: 0.770,
+    /// great-raft, whole maps.
+    pub const GREAT_RAFT: MemoryModel = MemoryModel {
+        fixed: 262e6,
+        per_pixel: 1057.8,
+        per_pixel_disparity: 0.000,
     };
 
-    /// GREAT-RAFT: no disparity range, so no per-disparity term; the peak is in the
-    /// full-resolution feature and context networks. Fit to its peak (`--timings`, 1
-    /// iteration, 2 threads) at 192x624 (321 MiB), 384x1248 (790), 512x1536 (1205) and
-    /// 768x1024 (1205): each estimate within +1% of the measurement. The correlation
-    /// pyramid (P * W / 16 floats per level) stays below the full-resolution maps at these
-    /// sizes, as the equal peaks of 512x1536 and 768x1024 show. The fixed part was then
-    /// raised by 54 MB, as GREAT-IGEV's, for the update block on Winograd F(4x4): 851 MiB
-    /// estimated against 854 measured at 384x1248 (make bench, 32 iterations).
-    pub const RAFT_FIT: MemoryModel = MemoryModel {
-        fixed: 226e6,
-        per_pixel: 1390.0,
-        per_pixel_disparity: 0.0,
-    };
-}
-
-impl MemoryModel {
-    /// RAFT-Stereo (and its RVC model: 862.5 against 860.2 MiB at 384x1248): least squares
-    /// (relative error) of its peak (`--timings`, 1 iteration, 2 threads, AMD EPYC) at 64x128
-    /// (217.2 MiB), 128x256 (241.9), 192x624 (371.3), 384x1248 (860.2), 512x1536 (1292.2) and
-    /// 768x1024 (1288.2): each estimate within -2% .. +2%; 32 iterations peak alike
-    /// (860.0-860.6 at 384x1248). The peak is in the full-resolution feature network, as
-    /// GREAT-RAFT's.
-    pub const RAFT_STEREO_FIT: MemoryModel = MemoryModel {
-        fixed: 212e6,
-        per_pixel: 1446.0,
-        per_pixel_disparity: 0.0,
+    /// great-raft, the lean plan.
+    pub const GREAT_RAFT_LEAN: MemoryModel = MemoryModel {
+        fixed: 274e6,
+        per_pixel: 867.6,
+        per_pixel_disparity: 0.000,
     };
 
-    /// RAFT-Stereo realtime (a 1/2-resolution trunk, the loop at 1/8): the same fit of
-    /// 167.2 / 167.9 / 200.0 / 343.3 / 519.7 / 524.6 MiB at the six sizes: estimates within
-    /// -5% .. +7% (the fixed part dominates below 128x256); 7 iterations peak alike.
-    pub const RAFT_STEREO_REALTIME_FIT: MemoryModel = MemoryModel {
-        fixed: 162e6,
-        per_pixel: 462.0,
-        per_pixel_disparity: 0.0,
+    /// great-selective, whole maps.
+    pub const GREAT_SELECTIVE: MemoryModel = MemoryModel {
+        fixed: 322e6,
+        per_pixel: 1093.2,
+        per_pixel_disparity: 0.933,
+    };
+
+    /// great-selective, the lean plan.
+    pub const GREAT_SELECTIVE_LEAN: MemoryModel = MemoryModel {
+        fixed: 295e6,
+        per_pixel: 679.9,
+        per_pixel_disparity: 0.753,
+    };
+
+    /// igev-stereo, whole maps.
+    pub const IGEV_STEREO: MemoryModel = MemoryModel {
+        fixed: 256e6,
+        per_pixel: 884.9,
+        per_pixel_disparity: 1.214,
+    };
+
+    /// igev-stereo, the lean plan.
+    pub const IGEV_STEREO_LEAN: MemoryModel = MemoryModel {
+        fixed: 270e6,
+        per_pixel: 470.6,
+        per_pixel_disparity: 0.682,
+    };
+
+    /// raft-stereo, whole maps.
+    pub const RAFT_STEREO: MemoryModel = MemoryModel {
+        fixed: 263e6,
+        per_pixel: 1065.9,
+        per_pixel_disparity: 0.000,
+    };
+
+    /// raft-stereo, the lean plan.
+    pub const RAFT_STEREO_LEAN: MemoryModel = MemoryModel {
+        fixed: 283e6,
+        per_pixel: 721.5,
+        per_pixel_disparity: 0.000,
+    };
+
+    /// raft-stereo-realtime, whole maps.
+    pub const RAFT_STEREO_REALTIME: MemoryModel = MemoryModel {
+        fixed: 169e6,
+        per_pixel: 358.7,
+        per_pixel_disparity: 0.000,
+    };
+
+    /// raft-stereo-realtime, the lean plan.
+    pub const RAFT_STEREO_REALTIME_LEAN: MemoryModel = MemoryModel {
+        fixed: 169e6,
+        per_pixel: 337.9,
+        per_pixel_disparity: 0.000,
+    };
+
+    /// selective-igev, whole maps.
+    pub const SELECTIVE_IGEV: MemoryModel = MemoryModel {
+        fixed: 258e6,
+        per_pixel: 1031.8,
+        per_pixel_disparity: 1.170,
+    };
+
+    /// selective-igev, the lean plan.
+    pub const SELECTIVE_IGEV_LEAN: MemoryModel = MemoryModel {
+        fixed: 282e6,
+        per_pixel: 644.4,
+        per_pixel_disparity: 0.789,
     };
 }
 

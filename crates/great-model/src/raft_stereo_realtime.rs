@@ -30,8 +30,8 @@ pub const NETWORK: Network = Network {
     default_iters: 7,
     keys: RAFT_STEREO_REALTIME_KEYS,
     policy: RAFT_STEREO_REALTIME_POLICY,
-    memory: crate::memory::MemoryModel::RAFT_STEREO_REALTIME_FIT,
-    lean_memory: crate::memory::MemoryModel::RAFT_STEREO_REALTIME_FIT,
+    memory: crate::memory::MemoryModel::RAFT_STEREO_REALTIME,
+    lean_memory: crate::memory::MemoryModel::RAFT_STEREO_REALTIME_LEAN,
     variant_of: None,
     build: |w, cfg| CONFIG.build(w, cfg),
 };

@@ -25,8 +25,8 @@ pub const NETWORK: Network = Network {
     default_iters: 32,
     keys: RAFT_STEREO_RVC_KEYS,
     policy: RAFT_STEREO_POLICY,
-    memory: crate::memory::MemoryModel::RAFT_STEREO_FIT,
-    lean_memory: crate::memory::MemoryModel::RAFT_STEREO_FIT,
+    memory: crate::memory::MemoryModel::RAFT_STEREO,
+    lean_memory: crate::memory::MemoryModel::RAFT_STEREO_LEAN,
     variant_of: Some("raft-stereo"),
     build: |w, cfg| CONFIG.build(w, cfg),
 };

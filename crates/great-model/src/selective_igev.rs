@@ -31,8 +31,8 @@ pub const NETWORK: Network = Network {
     default_iters: 32,
     variant_of: None,
     keys: SELECTIVE_IGEV_KEYS,
-    memory: crate::memory::MemoryModel::SELECTIVE_IGEV_FIT,
-    lean_memory: crate::memory::MemoryModel::SELECTIVE_IGEV_FIT,
+    memory: crate::memory::MemoryModel::SELECTIVE_IGEV,
+    lean_memory: crate::memory::MemoryModel::SELECTIVE_IGEV_LEAN,
     policy: IGEV_FAMILY_POLICY,
     build: |w, cfg| {
         Ok(Box::new(SelectiveIgev::<GeometryEncodingVolume>::load(
