@@ -7,9 +7,10 @@ mod common;
 use common::*;
 use std::path::{Path, PathBuf};
 
-/// A tall pair (256 x 64): the context trunk's 64 output rows run in bands.
+/// A tall pair (512 x 128): the context trunk's 128 output rows run in bands, and the
+/// lean plan's estimate is below the whole maps' (above ~31 k pixels for IGEV-Stereo).
 fn tall_pair(dir: &Path) -> (PathBuf, PathBuf) {
-    let (h, w) = (256u32, 64u32);
+    let (h, w) = (512u32, 128u32);
     let mut out = Vec::new();
     for (side, shift) in [("left", 0.0f32), ("right", 3.0)] {
         let img = image::RgbImage::from_fn(w, h, |x, y| {
@@ -120,14 +121,14 @@ fn auto_takes_the_lean_plan_only_where_whole_maps_do_not_fit() {
 fn a_budget_below_the_lean_plan_is_refused_with_what_would_fit() {
     let dir = scratch("plan-refuse");
     let (l, r) = tall_pair(&dir);
-    let lean_need = estimate(&l, &r, &dir, "lean");
-    // Just below the lean plan's need: a lower --max-disp or a --scale fits.
-    let budget = (lean_need - (1 << 20)).to_string();
+    let need = estimate(&l, &r, &dir, "lean").min(estimate(&l, &r, &dir, "whole"));
+    // Just below both plans' needs: a lower --max-disp or a --scale fits.
+    let budget = (need - (1 << 20)).to_string();
     let out = dir.join("o.pfm");
     let err = assert_fails(
         &run(args(&l, &r, &out, &["--max-memory", &budget])),
         &[
-            "64x256",
+            "128x512",
             "needs about",
             "lean memory plan",
             "--max-memory",

@@ -102,107 +102,109 @@ pub struct MemoryModel {
 impl MemoryModel {
     // Least squares (relative error) of each network's peak RSS (VmHWM, 1 iteration: the
     // GRU loop does not raise the peak; 2 threads; synth-v1 weights; AMD EPYC Zen 3) at
-    // 256x512, 384x1248 and 992x1472 (max_disp 192), the geometry-volume networks also at
-    // 384x1248 with max_disp 768, and the lean plan's Middlebury-F runs (2964x1988) of
-    // IGEV-Stereo, GREAT-IGEV and RAFT-Stereo: every point within -18% .. +8%
+    // 128x256, 192x448, 256x512, 384x1248 and 992x1472 (max_disp 192), the geometry-volume
+    // networks also at 384x1248 with max_disp 768, and the lean plan's Middlebury-F runs
+    // (2964x1988) of IGEV-Stereo, GREAT-IGEV and RAFT-Stereo: whole maps within 12% at
+    // every point, the lean plan within 19% (its bands cap transients by width, which a
+    // linear model in pixels does not follow)
     // (tools/bench_memory.py --fit; the points and errors in docs/performance.md, "Memory
     // plan"). RAFT-Stereo's RVC model uses RAFT-Stereo's.
     /// great-igev, whole maps.
     pub const GREAT_IGEV: MemoryModel = MemoryModel {
-        fixed: 296e6,
-        per_pixel: 1095.8,
-        per_pixel_disparity: 0.931,
+        fixed: 246e6,
+        per_pixel: 1185.1,
+        per_pixel_disparity: 0.951,
     };
 
     /// great-igev, the lean plan.
     pub const GREAT_IGEV_LEAN: MemoryModel = MemoryModel {
-        fixed: 326e6,
-        per_pixel: 421.9,
-        per_pixel_disparity: 0.849,
+        fixed: 270e6,
+        per_pixel: 431.1,
+        per_pixel_disparity: 0.990,
     };
 
     /// great-raft, whole maps.
     pub const GREAT_RAFT: MemoryModel = MemoryModel {
-        fixed: 262e6,
-        per_pixel: 1057.8,
+        fixed: 232e6,
+        per_pixel: 1104.2,
         per_pixel_disparity: 0.000,
     };
 
     /// great-raft, the lean plan.
     pub const GREAT_RAFT_LEAN: MemoryModel = MemoryModel {
-        fixed: 274e6,
-        per_pixel: 867.6,
+        fixed: 235e6,
+        per_pixel: 924.9,
         per_pixel_disparity: 0.000,
     };
 
     /// great-selective, whole maps.
     pub const GREAT_SELECTIVE: MemoryModel = MemoryModel {
-        fixed: 322e6,
-        per_pixel: 1093.2,
-        per_pixel_disparity: 0.933,
+        fixed: 277e6,
+        per_pixel: 1165.1,
+        per_pixel_disparity: 0.960,
     };
 
     /// great-selective, the lean plan.
     pub const GREAT_SELECTIVE_LEAN: MemoryModel = MemoryModel {
-        fixed: 295e6,
-        per_pixel: 679.9,
-        per_pixel_disparity: 0.753,
+        fixed: 280e6,
+        per_pixel: 697.1,
+        per_pixel_disparity: 0.770,
     };
 
     /// igev-stereo, whole maps.
     pub const IGEV_STEREO: MemoryModel = MemoryModel {
-        fixed: 256e6,
-        per_pixel: 884.9,
-        per_pixel_disparity: 1.214,
+        fixed: 216e6,
+        per_pixel: 965.6,
+        per_pixel_disparity: 1.219,
     };
 
     /// igev-stereo, the lean plan.
     pub const IGEV_STEREO_LEAN: MemoryModel = MemoryModel {
-        fixed: 270e6,
-        per_pixel: 470.6,
-        per_pixel_disparity: 0.682,
+        fixed: 243e6,
+        per_pixel: 488.3,
+        per_pixel_disparity: 0.733,
     };
 
     /// raft-stereo, whole maps.
     pub const RAFT_STEREO: MemoryModel = MemoryModel {
-        fixed: 263e6,
-        per_pixel: 1065.9,
+        fixed: 221e6,
+        per_pixel: 1131.0,
         per_pixel_disparity: 0.000,
     };
 
     /// raft-stereo, the lean plan.
     pub const RAFT_STEREO_LEAN: MemoryModel = MemoryModel {
-        fixed: 283e6,
-        per_pixel: 721.5,
+        fixed: 236e6,
+        per_pixel: 757.0,
         per_pixel_disparity: 0.000,
     };
 
     /// raft-stereo-realtime, whole maps.
     pub const RAFT_STEREO_REALTIME: MemoryModel = MemoryModel {
-        fixed: 169e6,
-        per_pixel: 358.7,
+        fixed: 162e6,
+        per_pixel: 365.7,
         per_pixel_disparity: 0.000,
     };
 
     /// raft-stereo-realtime, the lean plan.
     pub const RAFT_STEREO_REALTIME_LEAN: MemoryModel = MemoryModel {
-        fixed: 169e6,
-        per_pixel: 337.9,
+        fixed: 164e6,
+        per_pixel: 343.7,
         per_pixel_disparity: 0.000,
     };
 
     /// selective-igev, whole maps.
     pub const SELECTIVE_IGEV: MemoryModel = MemoryModel {
-        fixed: 258e6,
-        per_pixel: 1031.8,
-        per_pixel_disparity: 1.170,
+        fixed: 240e6,
+        per_pixel: 1055.0,
+        per_pixel_disparity: 1.188,
     };
 
     /// selective-igev, the lean plan.
     pub const SELECTIVE_IGEV_LEAN: MemoryModel = MemoryModel {
-        fixed: 282e6,
-        per_pixel: 644.4,
-        per_pixel_disparity: 0.789,
+        fixed: 266e6,
+        per_pixel: 666.3,
+        per_pixel_disparity: 0.804,
     };
 }
 
