@@ -372,12 +372,14 @@ impl ExcitiveAttentionVolume {
         self.fuse_stem.forward(&cc)
     }
 
-    /// The stems and the aggregation in slabs of `rows` rows of the 1/4 volume
-    /// ([`crate::slabs`]): cc in slabs of the match features (halo: the stems' rows),
-    /// conv1 of the hourglass in slabs of cc (halo: fuse_stem's, conv0's and conv1's rows),
-    /// then the rest of the hourglass ([`ExcitiveAttentionHourglassEncoder::forward_slabs`]).
-    /// The largest maps held are cc (one volume), then conv1, agg_1 (a quarter each) and
-    /// the output: 1.25 volumes where whole maps held three and more.
+    /// The stems and the aggregation's first stage in slabs of `rows` rows of the 1/4
+    /// volume ([`crate::slabs`]): cc in slabs of the match features (halo: the stems'
+    /// rows), fuse_stem, conv0, feature_attn_4 and the hourglass's conv1 in slabs of cc
+    /// (halo: their rows; slabs of fewer rows for more disparities, as they are held
+    /// beside cc and conv1), then the rest of the hourglass on whole maps
+    /// ([`ExcitiveAttentionHourglassEncoder::forward_from_conv1`]). The most held is 1.25
+    /// volumes (cc and conv1, then the output and agg_1) where whole maps held three and
+    /// more.
     fn forward_slabs(
         &self,
         match_left: &Tensor,
@@ -425,8 +427,10 @@ impl ExcitiveAttentionVolume {
             slabs::put_rows_into(&mut conv1, h / 2, &y, r.start / 2, target)?;
         }
         drop(cc);
-        self.eav_agg
-            .forward_slabs(slabs::filled(conv1)?, ctx, rows, trace)
+        let (volume, prob) = self
+            .eav_agg
+            .forward_from_conv1(slabs::filled(conv1)?, ctx, trace)?;
+        Ok((volume, disparity_regression(&prob)?))
     }
 }
 
@@ -622,20 +626,18 @@ impl GeometryEncodingVolume {
             &COST_AGG,
         )?;
         trace.put("cost_agg", &volume);
-        let mut prob = self.classifier.forward(&volume)?.squeeze(1)?;
-        ops::softmax_with_(&mut prob, 1, None)?;
-        trace.put("prob", &prob);
-        let init_disp = disparity_regression(&prob)?;
+        let init_disp = self.initial_disparity(&volume, trace)?;
         Ok((volume, init_disp))
     }
 
-    /// [`GeometryEncodingVolume::forward_whole`] in slabs of `rows` rows of the 1/4
-    /// volume ([`crate::slabs`]): the correlation, corr_stem, its excitation and the
-    /// hourglass's conv1 in slabs of the match features (halo: corr_stem's and conv1's
-    /// rows), then the rest of the hourglass with the classifier, softmax and regression
-    /// per slab ([`Hourglass3d::forward_slabs`]). The excitations' gates are 2-D and
-    /// computed once, on whole maps. The largest maps held are conv1, agg_1 (a quarter
-    /// of the volume each) and the output volume.
+    /// [`GeometryEncodingVolume::forward_whole`] with its first part in slabs of `rows`
+    /// rows of the 1/4 volume ([`crate::slabs`]): the correlation, corr_stem, its
+    /// excitation and the hourglass's conv1 in slabs of the match features (halo:
+    /// corr_stem's and conv1's rows), then the rest of the hourglass and the head on whole
+    /// maps ([`Hourglass3d::forward_from_conv1`]). The excitations' gates are 2-D and
+    /// computed once, on whole maps. The most held is 1.25 volumes (the output and agg_1)
+    /// where whole maps held three; the slabs hold nothing else but conv1, so their rows
+    /// need not shrink with more disparities.
     fn forward_slabs(
         &self,
         match_left: &Tensor,
@@ -645,8 +647,8 @@ impl GeometryEncodingVolume {
         trace: &mut Trace,
     ) -> Result<(Tensor, Tensor)> {
         let d = self.disparities;
-        let rows = slabs::slab_rows(rows, d);
-        let (n, _, h, w) = match_left.dims4("geometry volume")?;
+        let rows = slabs::slab_rows(rows, 0);
+        let h = match_left.dims4("geometry volume")?.2;
         let gate0 = self.corr_feature_att.gate(&left_feats[0])?;
         let gates = (0..FEATURE_ATT.len())
             .map(|i| self.cost_agg_att[i].gate(&left_feats[HOURGLASS_STAGE_LEVELS[i]]))
@@ -674,24 +676,21 @@ impl GeometryEncodingVolume {
             let y = excite(0, self.cost_agg.down(v)?, half.clone())?;
             slabs::put_rows_into(&mut conv1, h / 2, &y, half.start, target)?;
         }
-        let mut init_disp = Tensor::zeros(&[n, 1, h, w]);
-        let volume = self.cost_agg.forward_slabs(
-            slabs::filled(conv1)?,
-            excite,
-            rows,
-            |b| self.classifier.band(b),
-            |slab, row0, target| {
-                let logits = self.classifier.forward(slab)?.squeeze(1)?;
-                let local = target.start - row0..target.end - row0;
-                let mut prob = slabs::take_rows(&logits, local)?.into_owned();
-                drop(logits);
-                ops::softmax_with_(&mut prob, 1, None)?;
-                let disp = disparity_regression(&prob)?;
-                slabs::put_rows(&mut init_disp, &disp, target.start, target)
-            },
-            trace,
-            &COST_AGG,
-        )?;
+        let volume =
+            self.cost_agg
+                .forward_from_conv1(slabs::filled(conv1)?, excite, trace, &COST_AGG)?;
+        let init_disp = self.initial_disparity(&volume, trace)?;
         Ok((volume, init_disp))
+    }
+
+    /// The classifier, a plain softmax over disparity (in place) and the regression.
+    ///
+    /// # Shapes
+    /// volume `[N, 8, D, H, W]` -> `[N, 1, H, W]`
+    fn initial_disparity(&self, volume: &Tensor, trace: &mut Trace) -> Result<Tensor> {
+        let mut prob = self.classifier.forward(volume)?.squeeze(1)?;
+        ops::softmax_with_(&mut prob, 1, None)?;
+        trace.put("prob", &prob);
+        disparity_regression(&prob)
     }
 }

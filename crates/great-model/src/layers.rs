@@ -565,10 +565,6 @@ impl ConvTranspose {
         crate::slabs::deconv(b)
     }
 
-    pub fn out_channels(&self) -> usize {
-        self.weight.shape()[1]
-    }
-
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let b = self.bias.as_deref();
         Ok(if self.is_3d {

@@ -476,19 +476,12 @@ impl Hourglass3d {
         names.excite(excite, 3, agg0, rows, trace)
     }
 
-    /// agg_1 of the concat of conv2_up (`up`) and the same rows of conv1, before its
-    /// excitation.
-    fn agg1(&self, up: Tensor, conv1: &Tensor) -> Result<Tensor> {
-        let cat = ops::cat(&[&up, conv1], 1)?;
-        drop(up);
+    /// agg_1 of the concat of conv2_up (`up`) and conv1, before its excitation; both
+    /// dropped once concatenated.
+    fn agg1(&self, up: Tensor, conv1: Tensor) -> Result<Tensor> {
+        let cat = ops::cat(&[&up, &conv1], 1)?;
+        drop((up, conv1));
         seq(&self.agg_1, cat)
-    }
-
-    /// The rows of [`Hourglass3d::agg1`] of a slab of agg_0's rows (conv1 has them all).
-    fn agg1_band(&self, agg0: BandRows) -> Option<BandRows> {
-        let up = self.conv2_up.band(agg0)?;
-        let skip = BandRows::input(up.row0, up.h, up.full_h);
-        seq_band(&self.agg_1, up.meet(&skip)?)
     }
 
     /// The whole hourglass on whole maps; `x` is dropped once read.
@@ -502,81 +495,39 @@ impl Hourglass3d {
         trace: &mut Trace,
         names: &HourglassNames<'_>,
     ) -> Result<Tensor> {
-        let name = names.name;
         let conv1 = self.down(x)?;
-        trace.put(format!("{name}.conv1"), &conv1);
+        trace.put(format!("{}.conv1", names.name), &conv1);
         let rows = all_rows(&conv1);
         let conv1 = names.excite(&excite, 0, conv1, rows, trace)?;
+        self.forward_from_conv1(conv1, excite, trace, names)
+    }
+
+    /// The hourglass after its first stage, on whole maps, each map dropped once read:
+    /// what it holds at most is the output and agg_1 (a quarter of its size), or conv1,
+    /// conv2_up and their concat (one output's size), so computing the rest in slabs
+    /// would save no memory (the lean plan computes conv1 in slabs).
+    ///
+    /// # Shapes
+    /// conv1 (excited) `[N, 2c, D/2, H/2, W/2]` -> `[N, 8, D, H, W]`
+    pub fn forward_from_conv1(
+        &self,
+        conv1: Tensor,
+        excite: impl Fn(usize, Tensor, Range<usize>) -> Result<Tensor>,
+        trace: &mut Trace,
+        names: &HourglassNames<'_>,
+    ) -> Result<Tensor> {
+        let name = names.name;
         let agg0 = self.middle(&conv1, &excite, trace, names)?;
         let conv2_up = self.conv2_up.forward(&agg0)?;
         drop(agg0);
         trace.put(format!("{name}.conv2_up"), &conv2_up);
-        let agg1 = self.agg1(conv2_up, &conv1)?;
-        drop(conv1);
+        let agg1 = self.agg1(conv2_up, conv1)?;
         trace.put(format!("{name}.agg_1"), &agg1);
         let rows = all_rows(&agg1);
         let agg1 = names.excite(&excite, 4, agg1, rows, trace)?;
         let conv = self.conv1_up.forward(&agg1)?;
         trace.put(format!("{name}.conv1_up"), &conv);
         Ok(conv)
-    }
-
-    /// [`Hourglass3d::forward`] after its first stage, with the layers at the volume's
-    /// and half its resolution in slabs of `rows` rows of the output (a multiple of 8):
-    /// agg_1 in slabs of agg_0 (its halo: conv2_up's and agg_1's rows), then conv1_up in
-    /// slabs of agg_1. So conv1 and agg_1 (a quarter of the volume each) and the output
-    /// are the only large maps held, never two volume-sized temporaries. `head(slab,
-    /// row0, rows)` is given each slab of the output (whose first row is `row0` of the
-    /// volume) for the rows `rows`, which `head_band` says it computes exactly; the same
-    /// bits as on whole maps (tests/memory_plan.rs).
-    ///
-    /// # Shapes
-    /// conv1 (excited) `[N, 2c, D/2, H/2, W/2]` -> `[N, 8, D, H, W]`
-    #[allow(clippy::too_many_arguments)]
-    pub fn forward_slabs(
-        &self,
-        conv1: Tensor,
-        excite: impl Fn(usize, Tensor, Range<usize>) -> Result<Tensor>,
-        rows: usize,
-        head_band: impl Fn(BandRows) -> Option<BandRows>,
-        mut head: impl FnMut(&Tensor, usize, Range<usize>) -> Result<()>,
-        trace: &mut Trace,
-        names: &HourglassNames<'_>,
-    ) -> Result<Tensor> {
-        let (n, c1, d1, h1, w1) = conv1.dims5("Hourglass3d::forward_slabs")?;
-        let agg0 = self.middle(&conv1, &excite, trace, names)?;
-        let h2 = agg0.dims5("Hourglass3d::forward_slabs")?.3;
-        let mut agg1 = Tensor::zeros(&[n, c1, d1, h1, w1]);
-        for target in slabs::chunks(h1, rows / 2) {
-            let band = slabs::input_band(target.clone(), h2, (1, 2), 1, |b| self.agg1_band(b))?;
-            let r2 = band.row0..band.row0 + band.h;
-            let up = self
-                .conv2_up
-                .forward(&*slabs::take_rows(&agg0, r2.clone())?)?;
-            let r1 = 2 * r2.start..2 * r2.end;
-            let y = self.agg1(up, &*slabs::take_rows(&conv1, r1.clone())?)?;
-            let y = excite(4, y, r1.clone())?;
-            slabs::put_rows(&mut agg1, &y, r1.start, target)?;
-        }
-        drop((agg0, conv1));
-        let cout = self.conv1_up.out_channels();
-        let mut out = Tensor::zeros(&[n, cout, 2 * d1, 2 * h1, 2 * w1]);
-        for target in slabs::chunks(2 * h1, rows) {
-            let band = slabs::input_band(target.clone(), h1, (1, 2), 1, |b| {
-                let up = self.conv1_up.band(b)?;
-                if !up.covers(target.start, target.end) {
-                    return None;
-                }
-                head_band(up)
-            })?;
-            let r1 = band.row0..band.row0 + band.h;
-            let slab = self
-                .conv1_up
-                .forward(&*slabs::take_rows(&agg1, r1.clone())?)?;
-            slabs::put_rows(&mut out, &slab, 2 * r1.start, target.clone())?;
-            head(&slab, 2 * r1.start, target)?;
-        }
-        Ok(out)
     }
 }
 
@@ -674,38 +625,22 @@ impl ExcitiveAttentionHourglassEncoder {
         Ok((conv, prob))
     }
 
-    /// The hourglass from conv1 (of [`ExcitiveAttentionHourglassEncoder::to_conv1`]) in
-    /// slabs of `rows` rows ([`Hourglass3d::forward_slabs`]), and the initial disparity
-    /// (the regression of [`excitive_probability`], per pixel) slab by slab.
+    /// The hourglass from conv1 (of [`ExcitiveAttentionHourglassEncoder::to_conv1`]) on
+    /// whole maps ([`Hourglass3d::forward_from_conv1`]) and the probability.
     ///
     /// # Shapes
-    /// conv1 `[N, 2c, D/2, H/2, W/2]` -> (volume `[N, 8, D, H, W]`, disparity `[N, 1, H, W]`)
-    pub fn forward_slabs(
+    /// conv1 `[N, 2c, D/2, H/2, W/2]` -> (volume `[N, 8, D, H, W]`, probability `[N, D, H, W]`)
+    pub fn forward_from_conv1(
         &self,
         conv1: Tensor,
         ctx: &[Tensor],
-        rows: usize,
         trace: &mut Trace,
     ) -> Result<(Tensor, Tensor)> {
-        let (n, _, _, h, w) = conv1.dims5("ExcitiveAttentionHourglassEncoder")?;
-        let mut disp = Tensor::zeros(&[n, 1, 2 * h, 2 * w]);
-        let volume = self.hourglass.forward_slabs(
-            conv1,
-            self.excite(ctx),
-            rows,
-            Some,
-            |slab, row0, target| {
-                let local = target.start - row0..target.end - row0;
-                let vol = slabs::take_rows(slab, local)?;
-                let feats = slabs::take_rows(&ctx[0], target.clone())?;
-                let prob = excitive_probability(&vol, &feats)?;
-                let d = crate::cost_volumes::disparity_regression(&prob)?;
-                slabs::put_rows(&mut disp, &d, target.start, target)
-            },
-            trace,
-            &EAV_AGG,
-        )?;
-        Ok((volume, disp))
+        let conv = self
+            .hourglass
+            .forward_from_conv1(conv1, self.excite(ctx), trace, &EAV_AGG)?;
+        let prob = excitive_probability(&conv, &ctx[0])?;
+        Ok((conv, prob))
     }
 }
 
