@@ -26,9 +26,10 @@ pub struct MemoryPlan {
     /// gigabytes of resident memory no tensor uses.
     pub keep_spare_buffers: bool,
     /// The cost-volume stage: whole, or in slabs of about this many rows at 1/4
-    /// resolution: the IGEV family's volume and its 3-D aggregation (this many at
-    /// max_disp 192, fewer for more disparities; `crate::slabs`), GREAT's matching
-    /// attention blocks (this many) and context outlook attention (a quarter).
+    /// resolution: the IGEV family's volume up to the hourglass's first stage
+    /// (`crate::slabs`; GREAT's fuse_stem .. conv1 in fewer rows above max_disp 192),
+    /// GREAT's matching attention blocks (this many) and context outlook attention (a
+    /// quarter).
     pub cost_volume: Banding,
 }
 
@@ -50,8 +51,8 @@ impl MemoryPlan {
     /// maps, 0.5 GB each at 2976 columns, stay below the GRU loop's peak).
     pub const LEAN_BAND_ROWS: usize = 128;
 
-    /// Rows of the 1/4-resolution cost volume per slab in the lean plan (at max_disp 192):
-    /// 64, with halos of 4 to 12 rows recomputed at each inner edge.
+    /// Rows of the 1/4-resolution cost volume per slab in the lean plan: 64, with halos of
+    /// 4 (IGEV) or 8 rows (GREAT) recomputed at each inner edge.
     pub const LEAN_VOLUME_ROWS: usize = 64;
 
     /// The lean plan.

@@ -1,6 +1,8 @@
 //! Slabs: the cost-volume stage of the IGEV family computed on horizontal slabs of its
-//! rows, so that the volume-sized tensors between its 3-D convolutions exist one slab at a
-//! time (`MemoryPlan::cost_volume`).
+//! rows, so that the volume-sized tensors between its first 3-D convolutions (the
+//! correlation or the concat stems up to the hourglass's first stride-2 stage) exist one
+//! slab at a time (`MemoryPlan::cost_volume`); GREAT's 2-D attention stages use the same
+//! helpers for their row bands.
 //!
 //! A slab runs through the very same layers as the whole volume; this module keeps the
 //! row bookkeeping of [`crate::bands`] for the 3-D case: which of a slab's output rows
@@ -21,9 +23,10 @@ use std::ops::Range;
 /// max_disp 192, the evaluation scripts' default.
 const BASE_DISPARITIES: usize = 48;
 
-/// Rows (a multiple of 8) per slab at the 1/4 resolution for a plan asking for `rows`
-/// at 48 disparity levels: fewer for more levels (at least 8), so that a slab's tensors
-/// stay about the same size at max_disp 768.
+/// Rows (a multiple of 8) per slab at the 1/4 resolution for a plan asking for `rows`,
+/// for slabs whose tensors grow with the `disparities` levels and are held beside
+/// volume-sized maps: fewer above 48 levels (max_disp 192; at least 8), so that they stay
+/// about the same size at max_disp 768. `disparities` 0: as asked.
 pub fn slab_rows(rows: usize, disparities: usize) -> usize {
     let scaled = if disparities > BASE_DISPARITIES {
         rows * BASE_DISPARITIES / disparities
