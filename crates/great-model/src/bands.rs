@@ -156,7 +156,7 @@ pub fn input_rows_for(
     // The top edge first, with the band open to the map's bottom: for layers of stride 1
     // the exact rows' top depends on the band's top alone once the band is tall enough.
     let mut r0 = lo / grid * grid;
-    while !out(r0, full_h).is_some_and(|b| b.exact.0 <= lo) {
+    while out(r0, full_h).is_none_or(|b| b.exact.0 > lo) {
         if r0 == 0 {
             return None;
         }

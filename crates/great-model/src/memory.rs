@@ -55,7 +55,7 @@ impl MemoryPlan {
             context_trunk: Banding::Rows(Self::LEAN_BAND_ROWS),
             context_first: true,
             keep_spare_buffers: false,
-            // 3 bands at Middlebury-F's 504 rows (1/4 resolution): 0.41x the whole step's
+            // 3 bands at Middlebury-F's 504 rows (1/4 resolution): 0.40x the whole step's
             // transient for 1.10x the fine level's conv work (docs/performance.md).
             gru_bands: Banding::Rows(192),
         }

@@ -28,6 +28,9 @@ type ProgressFn = Box<dyn FnMut(Progress) + Send>;
 /// them).
 pub type MemoryProbe = fn() -> (Option<u64>, Option<u64>);
 
+/// One stage's (peak resident, peak held) bytes, where the probe reads them.
+type StagePeak = (Option<u64>, Option<u64>);
+
 /// Collects named intermediates when enabled, and per-stage wall times when asked;
 /// costs nothing but a branch when off.
 #[derive(Default)]
@@ -35,7 +38,7 @@ pub struct Trace {
     enabled: bool,
     tensors: BTreeMap<String, Tensor>,
     laps: Option<(Instant, Vec<(&'static str, Duration)>)>,
-    memory: Option<(MemoryProbe, Vec<(Option<u64>, Option<u64>)>)>,
+    memory: Option<(MemoryProbe, Vec<StagePeak>)>,
     plan: crate::memory::MemoryPlan,
     cancel: Option<Arc<AtomicBool>>,
     progress: Option<ProgressFn>,

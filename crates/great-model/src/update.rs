@@ -1025,7 +1025,6 @@ impl BasicRaftMultiUpdateBlock {
 /// blended by the context's spatial attention, no context biases in the official code (the
 /// context map is an input of every GRU instead: its share is computed once here, see
 /// [`BasicSelectiveMultiUpdateBlock::contexts`]), and mask_feat_4 scaled by 0.25.
-
 pub struct BasicSelectiveMultiUpdateBlock {
     encoder: BasicMotionEncoder,
     gru04: SelectiveGru,
