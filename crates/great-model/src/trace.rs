@@ -26,10 +26,10 @@ type ProgressFn = Box<dyn FnMut(Progress) + Send>;
 /// The memory probe of [`Trace::with_memory_probe`]: the peak resident bytes and the
 /// peak bytes held from the allocator since its previous call (it resets both as it reads
 /// them).
-pub type MemoryProbe = fn() -> (Option<u64>, Option<u64>);
+pub type MemoryProbe = fn() -> StagePeaks;
 
-/// One stage's (peak resident, peak held) bytes, where the probe reads them.
-type StagePeak = (Option<u64>, Option<u64>);
+/// One stage's (peak resident, peak held) bytes, where known.
+pub type StagePeaks = (Option<u64>, Option<u64>);
 
 /// Collects named intermediates when enabled, and per-stage wall times when asked;
 /// costs nothing but a branch when off.
@@ -38,7 +38,7 @@ pub struct Trace {
     enabled: bool,
     tensors: BTreeMap<String, Tensor>,
     laps: Option<(Instant, Vec<(&'static str, Duration)>)>,
-    memory: Option<(MemoryProbe, Vec<StagePeak>)>,
+    memory: Option<(MemoryProbe, Vec<StagePeaks>)>,
     plan: crate::memory::MemoryPlan,
     cancel: Option<Arc<AtomicBool>>,
     progress: Option<ProgressFn>,
@@ -114,7 +114,7 @@ impl Trace {
 
     /// The peaks (resident, held) of each stage of [`Trace::laps`], in order, where a
     /// probe was given.
-    pub fn stage_peaks(&self) -> &[(Option<u64>, Option<u64>)] {
+    pub fn stage_peaks(&self) -> &[StagePeaks] {
         self.memory.as_ref().map_or(&[], |(_, p)| p.as_slice())
     }
 
