@@ -79,7 +79,7 @@ impl MemoryPlan {
             features_first: true,
             lean_lookups: true,
             keep_spare_buffers: false,
-            // 3 bands at Middlebury-F's 504 rows (1/4 resolution): 0.41x the whole step's
+            // 3 bands at Middlebury-F's 504 rows (1/4 resolution): 0.40x the whole step's
             // transient for 1.10x the fine level's conv work (docs/performance.md).
             gru_bands: Banding::Rows(192),
             cost_volume: Banding::Rows(Self::LEAN_VOLUME_ROWS),
