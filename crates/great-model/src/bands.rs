@@ -153,16 +153,19 @@ pub fn input_rows_for(
         return None;
     }
     let out = |r0: usize, r1: usize| f(&BandRows::input(r0, r1 - r0, full_h));
-    // The top edge first, with the band open to the map's bottom: for layers of stride 1
-    // the exact rows' top depends on the band's top alone once the band is tall enough.
-    let mut r0 = lo / grid * grid;
+    // Input rows per output row (a strided stack's output row lo reads from about
+    // lo * ratio on; starting at lo would take every row in between).
+    let ratio = out(0, full_h).map_or(1, |b| (full_h / b.full_h.max(1)).max(1));
+    // The top edge first, with the band open to the map's bottom: the exact rows' top
+    // depends on the band's top alone once the band is tall enough.
+    let mut r0 = (lo * ratio).min(full_h - 1) / grid * grid;
     while out(r0, full_h).is_none_or(|b| b.exact.0 > lo) {
         if r0 == 0 {
             return None;
         }
         r0 = r0.saturating_sub(grid);
     }
-    (hi..=full_h)
+    ((hi * ratio).clamp(r0 + 1, full_h)..=full_h)
         .find(|&r1| out(r0, r1).is_some_and(|b| b.covers(lo, hi)))
         .map(|r1| (r0, r1))
 }

@@ -67,7 +67,7 @@ impl ZqrContext {
     /// # Shapes
     /// the normalised left image `[1, 3, H, W]`
     pub fn forward(&self, left: &Tensor, trace: &mut Trace) -> Result<ZqrContextOut> {
-        let trunk = self.cnet.trunk_banded(left, trace.plan().context_trunk)?;
+        let trunk = self.cnet.trunk_planned(left, &trace.plan())?;
         let heads = self.cnet.heads(&trunk)?;
         drop(trunk);
         self.outputs_of_heads(heads, trace)
@@ -162,7 +162,7 @@ impl SelectiveContext {
     /// # Shapes
     /// the normalised left image `[1, 3, H, W]`
     pub fn forward(&self, left: &Tensor, trace: &mut Trace) -> Result<SelectiveContextOut> {
-        let trunk = self.cnet.trunk_banded(left, trace.plan().context_trunk)?;
+        let trunk = self.cnet.trunk_planned(left, &trace.plan())?;
         let cnet = self.cnet.heads(&trunk)?;
         drop(trunk);
         let (mut net, mut inp, mut attn) = (Vec::new(), Vec::new(), Vec::new());

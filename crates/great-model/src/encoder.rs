@@ -9,6 +9,8 @@ use crate::{ModelError, Result};
 use great_tensor::{ops, Tensor};
 use great_weights::WeightPath;
 
+mod stream;
+
 /// A conv followed by the residual block's norm: BatchNorm at `norm` folded into the conv,
 /// or InstanceNorm applied after it (no parameters, so no keys).
 struct NormedConv {
@@ -287,12 +289,25 @@ impl EncoderTrunk {
         Ok(h)
     }
 
-    /// [`EncoderTrunk::forward`] in less memory, the same bits: an InstanceNorm residual
-    /// block with an identity skip computes its second conv a few output channels at a
-    /// time into its input's storage ([`ResidualBlock::forward_in_place`]): two full maps
-    /// and a quarter instead of three. For the lean plan (RAFT-Stereo's and GREAT-RAFT's
-    /// full-resolution feature network, the RVC context network).
-    fn forward_lean(&self, x: &Tensor) -> Result<Tensor> {
+    /// [`EncoderTrunk::forward`] in less memory, the same bits, for an InstanceNorm trunk
+    /// (RAFT-Stereo's and GREAT-RAFT's full-resolution feature network, the RVC context
+    /// network). With `banding` in rows, one image at a time, the stem's resolution (the
+    /// 7x7 conv and layer1) streams in row bands, its maps held as one ([`stream`]);
+    /// otherwise, and for the blocks after it, an InstanceNorm residual block with an
+    /// identity skip computes its second conv a few output channels at a time into its
+    /// input's storage ([`ResidualBlock::forward_in_place`]): two full maps and a quarter
+    /// instead of three.
+    fn forward_lean(&self, x: &Tensor, banding: Banding) -> Result<Tensor> {
+        if let (Banding::Rows(rows), true) = (banding, self.streams()) {
+            let n = x.dim(0)?;
+            let out = (0..n)
+                .map(|i| self.forward_streamed(&ops::narrow(x, 0, i, 1)?, rows))
+                .collect::<Result<Vec<_>>>()?;
+            if n == 1 {
+                return Ok(out.into_iter().next().expect("one image"));
+            }
+            return Ok(ops::cat(&out.iter().collect::<Vec<_>>(), 0)?);
+        }
         let mut h = self.conv1.forward(x, Act::Relu)?;
         for block in self.layers.iter().flatten() {
             h = block.forward_in_place(h)?;
@@ -384,15 +399,15 @@ impl EncoderTrunk {
     /// input rows and halo: the same bits (see [`crate::bands`]), with the full-resolution
     /// maps held one band at a time. Whole maps when `banding` is [`Banding::Whole`], the
     /// trunk has InstanceNorm, or one band would be the whole map anyway.
-    fn forward_banded(&self, x: &Tensor, banding: Banding) -> Result<Tensor> {
+    fn forward_banded(&self, x: &Tensor, banding: Banding, instance: Banding) -> Result<Tensor> {
         let (n, _, h, w) = x.dims4("encoder trunk")?;
         let rows = match banding {
             Banding::Rows(r) => self.band_rows(r, w),
             Banding::Whole => return self.forward(x),
         };
         let Some(whole) = self.band(&BandRows::input(0, h, h)) else {
-            // InstanceNorm: no band is exact, but its blocks can run in place.
-            return self.forward_lean(x);
+            // InstanceNorm: no band of the whole trunk is exact; its own lean schedule.
+            return self.forward_lean(x, instance);
         };
         let ho = whole.full_h;
         if rows >= ho {
@@ -525,9 +540,17 @@ impl MultiBasicEncoder {
 
     /// [`MultiBasicEncoder::trunk`] in row bands of its output as `banding` says: the same
     /// bits with the full-resolution maps held a band at a time (BatchNorm trunks; an
-    /// InstanceNorm trunk runs whole).
+    /// InstanceNorm trunk runs its blocks in place).
     pub fn trunk_banded(&self, x: &Tensor, banding: Banding) -> Result<Tensor> {
-        self.trunk.forward_banded(x, banding)
+        self.trunk.forward_banded(x, banding, Banding::Whole)
+    }
+
+    /// [`MultiBasicEncoder::trunk`] under `plan`: a BatchNorm trunk in the bands of
+    /// `plan.context_trunk`, an InstanceNorm one (RVC) streamed as `plan.instance_trunk`
+    /// says. The same bits as the whole trunk.
+    pub fn trunk_planned(&self, x: &Tensor, plan: &crate::MemoryPlan) -> Result<Tensor> {
+        self.trunk
+            .forward_banded(x, plan.context_trunk, plan.instance_trunk)
     }
 
     /// The input rows `[r0, r1)` of each band of [`MultiBasicEncoder::trunk_banded`] for an
@@ -624,13 +647,20 @@ impl BasicEncoder {
             .count()
     }
 
-    /// [`BasicEncoder::forward`] under `plan`: the lean plan's trunk runs its
-    /// InstanceNorm blocks in place (the same bits in two and a quarter full-resolution
-    /// maps instead of three).
+    /// Whether the lean plan streams this network's stem resolution in row bands (an
+    /// InstanceNorm trunk with layer1's identity blocks), for tests.
+    pub fn streams_in_bands(&self) -> bool {
+        self.trunk.streams()
+    }
+
+    /// [`BasicEncoder::forward`] under `plan`: the lean plan's trunk streams its
+    /// full-resolution stage in row bands (`plan.instance_trunk`: one full-resolution map
+    /// instead of three) and runs its later InstanceNorm blocks in place; the same bits.
     pub fn forward_planned(&self, x: &Tensor, plan: &crate::MemoryPlan) -> Result<Tensor> {
         if !plan.is_lean() {
             return self.forward(x);
         }
-        self.conv2.forward(&self.trunk.forward_lean(x)?)
+        self.conv2
+            .forward(&self.trunk.forward_lean(x, plan.instance_trunk)?)
     }
 }

@@ -44,6 +44,11 @@ pub struct MemoryPlan {
     /// GREAT's matching attention blocks (this many) and context outlook attention (a
     /// quarter).
     pub cost_volume: Banding,
+    /// InstanceNorm trunks (the RAFT family's feature network, RVC's context network):
+    /// whole maps, or the stage at the 7x7 conv's resolution streamed in bands of about
+    /// this many rows, each norm's statistics from a pass over the bands
+    /// (`crate::encoder`'s stream: one full-resolution map held instead of three).
+    pub instance_trunk: Banding,
 }
 
 impl Default for MemoryPlan {
@@ -56,6 +61,7 @@ impl Default for MemoryPlan {
             keep_spare_buffers: true,
             gru_bands: Banding::Whole,
             cost_volume: Banding::Whole,
+            instance_trunk: Banding::Whole,
         }
     }
 }
@@ -71,6 +77,11 @@ impl MemoryPlan {
     /// 4 (IGEV) or 8 rows (GREAT) recomputed at each inner edge.
     pub const LEAN_VOLUME_ROWS: usize = 64;
 
+    /// Rows per band of a streamed InstanceNorm trunk at its stem's resolution in the lean
+    /// plan: at most 256, fewer on wide images (a band's 64-channel map held to 128 MiB:
+    /// 176 rows at Middlebury-F), with about 8 rows of halo recomputed at each inner edge.
+    pub const LEAN_INSTANCE_ROWS: usize = 256;
+
     /// The lean plan.
     pub fn lean() -> Self {
         Self {
@@ -83,6 +94,7 @@ impl MemoryPlan {
             // transient for 1.10x the fine level's conv work (docs/performance.md).
             gru_bands: Banding::Rows(192),
             cost_volume: Banding::Rows(Self::LEAN_VOLUME_ROWS),
+            instance_trunk: Banding::Rows(Self::LEAN_INSTANCE_ROWS),
         }
     }
 

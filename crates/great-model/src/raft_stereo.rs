@@ -216,15 +216,14 @@ impl StereoModel for RaftStereo {
             }
             MatchFeatures::Shared(conv2) => {
                 let cnet = self.context.cnet();
-                let trunk = cnet.trunk_banded(&x, trace.plan().context_trunk)?;
+                let trunk = cnet.trunk_planned(&x, &trace.plan())?;
                 drop(x);
                 let ctx = self.context.from_trunk(&trunk, trace)?;
                 trace.lap("context network");
                 let fmap1 = conv2.forward(&trunk)?;
                 drop(trunk);
                 let right = normalize_image(right);
-                let fmap2 =
-                    conv2.forward(&cnet.trunk_banded(&right, trace.plan().context_trunk)?)?;
+                let fmap2 = conv2.forward(&cnet.trunk_planned(&right, &trace.plan())?)?;
                 (ctx, fmap1, fmap2)
             }
         };

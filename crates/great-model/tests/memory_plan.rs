@@ -13,7 +13,7 @@ use great_model::update::{
     BasicMultiUpdateBlock, BasicRaftMultiUpdateBlock, BasicSelectiveMultiUpdateBlock, FineBand,
 };
 use great_model::{Banding, MemoryPlan, ModelKind, Trace};
-use great_tensor::Tensor;
+use great_tensor::{ops, Tensor};
 use great_weights::synth::parse_key_list;
 use great_weights::Weights;
 
@@ -129,10 +129,24 @@ fn feature_network_in_place_equals_the_whole_one_bit_for_bit() {
     let fnet = BasicEncoder::load(&w.pp("fnet"), 256, Norm::Instance).unwrap();
     // layer1's two blocks and the second block of layer2 and layer3.
     assert_eq!(fnet.in_place_blocks(), 4);
+    assert!(fnet.streams_in_bands());
     let x = image(96, 160, 7);
     let whole = fnet.forward(&x).unwrap();
     let lean = fnet.forward_planned(&x, &MemoryPlan::lean()).unwrap();
     assert!(bits(&lean) == bits(&whole));
+    // The stem's resolution streamed in bands of 4 .. 64 rows (96 rows: 24 .. 2 bands, the
+    // last one short for 20, 36 and 64), each norm's statistics from a pass over the
+    // bands; two images at once are streamed one at a time.
+    let two = ops::cat(&[&x, &image(96, 160, 8)], 0).unwrap();
+    let whole_two = fnet.forward(&two).unwrap();
+    for rows in [4, 8, 20, 36, 64] {
+        let plan = MemoryPlan {
+            instance_trunk: Banding::Rows(rows),
+            ..MemoryPlan::lean()
+        };
+        let lean = fnet.forward_planned(&two, &plan).unwrap();
+        assert!(bits(&lean) == bits(&whole_two), "bands of {rows} rows");
+    }
 }
 
 /// A map with values in -1..1 that differ at every element.

@@ -71,20 +71,66 @@ pub fn instance_norm_(x: &mut Tensor, eps: f32) -> Result<()> {
     if inner == 0 {
         return Ok(());
     }
+    let row = x.shape()[x.rank() - 1].max(1);
     x.data_mut().par_chunks_mut(inner).for_each(|plane| {
-        // Two-pass in f64 accumulators: planes are up to ~10^5 elements and a one-pass
-        // f32 variance would lose digits the f64 reference keeps.
-        // The sums in 4 interleaved f64 lanes: a single running sum was bound by the add
-        // latency (one element per 4 cycles); f64 keeps the result the same to f32.
-        let n = plane.len() as f64;
-        let mean = lane_sum_f64(plane, |v| v) / n;
-        let var = lane_sum_f64(plane, |v| (v - mean) * (v - mean)) / n;
-        let inv = 1.0 / (var + eps as f64).sqrt();
-        plane
-            .iter_mut()
-            .for_each(|v| *v = ((*v as f64 - mean) * inv) as f32);
+        let mut stats = PlaneStats::default();
+        plane.chunks(row).for_each(|r| stats.push_row(r));
+        let (mean, inv) = stats.mean_inv(eps);
+        normalize_plane(plane, mean, inv);
     });
     Ok(())
+}
+
+/// InstanceNorm statistics of one plane, fed its rows in order: a plane computed a band of
+/// rows at a time (crate users' lean plans) gets the same bits as the whole plane, since
+/// [`instance_norm_`] itself feeds the rows one by one.
+///
+/// Each row's mean and squared deviations are summed two-pass in f64 (a one-pass f32
+/// variance would lose digits the f64 reference keeps), and rows are merged with Chan's
+/// update, which stays exact to f64 rounding however far the row means are apart.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PlaneStats {
+    n: f64,
+    mean: f64,
+    m2: f64,
+}
+
+impl PlaneStats {
+    /// Adds the next row of the plane.
+    pub fn push_row(&mut self, row: &[f32]) {
+        if row.is_empty() {
+            return;
+        }
+        let nb = row.len() as f64;
+        let mean_b = lane_sum_f64(row, |v| v) / nb;
+        let m2_b = lane_sum_f64(row, |v| (v - mean_b) * (v - mean_b));
+        if self.n == 0.0 {
+            *self = Self {
+                n: nb,
+                mean: mean_b,
+                m2: m2_b,
+            };
+            return;
+        }
+        let n = self.n + nb;
+        let delta = mean_b - self.mean;
+        self.mean += delta * (nb / n);
+        self.m2 += m2_b + delta * delta * (self.n * nb / n);
+        self.n = n;
+    }
+
+    /// The mean and `1 / sqrt(var + eps)` (biased variance) of the rows pushed.
+    pub fn mean_inv(&self, eps: f32) -> (f64, f64) {
+        let var = if self.n > 0.0 { self.m2 / self.n } else { 0.0 };
+        (self.mean, 1.0 / (var + eps as f64).sqrt())
+    }
+}
+
+/// `(v - mean) * inv` over a plane (or a band of its rows), as [`instance_norm_`] does.
+pub fn normalize_plane(plane: &mut [f32], mean: f64, inv: f64) {
+    plane
+        .iter_mut()
+        .for_each(|v| *v = ((*v as f64 - mean) * inv) as f32);
 }
 
 /// Sum of f(x) over `x` in f64, element i in lane i % 4, lanes added in a fixed tree.

@@ -1,0 +1,367 @@
+//! The lean plan's InstanceNorm trunk (RAFT-Stereo's and GREAT-RAFT's feature network,
+//! RVC's context network): the stage at the 7x7 conv's resolution (the conv and layer1,
+//! 64 channels at every pixel: 1.5 GB a map at Middlebury-F) held as one map in row bands
+//! instead of two whole maps and a quarter.
+//!
+//! An InstanceNorm needs its whole map's statistics before any row of its output, so a
+//! band schedule computes each convolution's statistics in a pass over the bands and
+//! recomputes the convolution in the next pass: per layer1 block conv1 three times and
+//! conv2 twice (a pass for each norm's statistics, one for the output). The statistics
+//! are [`PlaneStats`] fed row by row in order, which is how `instance_norm_` computes
+//! them on a whole map, and every band's rows are exact (`crate::bands`), so the output
+//! is the whole trunk's, bit for bit (tests/memory_plan.rs).
+
+use super::{EncoderTrunk, NormedConv, ResidualBlock};
+use crate::bands::{copy_rows, input_rows_for, BandRows, RowConv};
+use crate::layers::{Act, IN_EPS};
+use crate::{ModelError, Result};
+use great_tensor::ops::{self, PlaneStats};
+use great_tensor::Tensor;
+use rayon::prelude::*;
+
+/// Band starts stay on this grid: the largest Winograd tile (F(4x4)).
+const GRID: usize = 4;
+
+/// The most bytes one band of a 64-channel map at the stem's resolution may take: 64 MiB
+/// (88 rows at Middlebury-F's 2976 columns; a pass holds about four such maps).
+const STREAM_BAND_BYTES: usize = 64 << 20;
+
+/// A `[1, C, H, W]` map held as row bands `[a, b)` in order; bands every later band is
+/// past are dropped, so that a map consumed band by band frees as it goes.
+struct RowBands {
+    c: usize,
+    h: usize,
+    w: usize,
+    bands: Vec<(usize, usize, Option<Tensor>)>,
+}
+
+impl RowBands {
+    fn new(c: usize, h: usize, w: usize) -> Self {
+        Self {
+            c,
+            h,
+            w,
+            bands: Vec::new(),
+        }
+    }
+
+    /// Appends rows `[a, a + rows of t)`.
+    fn push(&mut self, a: usize, t: Tensor) -> Result<()> {
+        let (_, c, rows, w) = t.dims4("row band")?;
+        let next = self.bands.last().map_or(0, |b| b.1);
+        if (c, w) != (self.c, self.w) || a != next || a + rows > self.h {
+            return Err(ModelError::Input(format!(
+                "row band {:?} at row {a} of a {}x{}x{} map (next row {next})",
+                t.shape(),
+                self.c,
+                self.h,
+                self.w
+            )));
+        }
+        self.bands.push((a, a + rows, Some(t)));
+        Ok(())
+    }
+
+    /// Rows `[r0, r1)` as one `[1, C, r1 - r0, W]` tensor.
+    fn gather(&self, r0: usize, r1: usize) -> Result<Tensor> {
+        let (c, w, len) = (self.c, self.w, r1 - r0);
+        let mut out = Tensor::for_overwrite(&[1, c, len, w]);
+        let mut filled = 0;
+        for (a, b, t) in &self.bands {
+            let (lo, hi) = ((*a).max(r0), (*b).min(r1));
+            if lo >= hi {
+                continue;
+            }
+            let t = t.as_ref().ok_or_else(|| {
+                ModelError::Input(format!("row band {a}..{b} read after it was dropped"))
+            })?;
+            let (src, rows) = (t.data(), b - a);
+            out.data_mut()
+                .par_chunks_mut(len * w)
+                .zip(src.par_chunks(rows * w))
+                .for_each(|(d, s)| {
+                    d[(lo - r0) * w..(hi - r0) * w].copy_from_slice(&s[(lo - a) * w..(hi - a) * w])
+                });
+            filled += hi - lo;
+        }
+        if filled != len {
+            return Err(ModelError::Input(format!(
+                "rows {r0}..{r1} of a map whose bands hold {filled} of them"
+            )));
+        }
+        Ok(out)
+    }
+
+    /// Drops the bands that end at or before `row`.
+    fn release_before(&mut self, row: usize) {
+        for (_, b, t) in &mut self.bands {
+            if *b <= row {
+                *t = None;
+            }
+        }
+    }
+}
+
+/// Output bands `[a, b)` of `rows` rows covering `h`.
+fn out_bands(h: usize, rows: usize) -> Vec<(usize, usize)> {
+    (0..h)
+        .step_by(rows.max(1))
+        .map(|a| (a, (a + rows).min(h)))
+        .collect()
+}
+
+/// Adds rows `[skip, skip + len)` of every channel of `y` (`[1, C, h, W]`) to `stats`.
+fn push_stats(stats: &mut [PlaneStats], y: &Tensor, skip: usize, len: usize) -> Result<()> {
+    let (_, c, h, w) = y.dims4("instance statistics")?;
+    if c != stats.len() || skip + len > h {
+        return Err(ModelError::Input(format!(
+            "rows {skip}..{} of {:?} for {} channels' statistics",
+            skip + len,
+            y.shape(),
+            stats.len()
+        )));
+    }
+    stats
+        .par_iter_mut()
+        .zip(y.data().par_chunks(h * w))
+        .for_each(|(s, plane)| {
+            plane[skip * w..(skip + len) * w]
+                .chunks(w)
+                .for_each(|row| s.push_row(row))
+        });
+    Ok(())
+}
+
+fn finish(stats: &[PlaneStats]) -> Vec<(f64, f64)> {
+    stats.iter().map(|s| s.mean_inv(IN_EPS)).collect()
+}
+
+/// InstanceNorm with the given statistics, then `act`, as `NormedConv::forward` does it.
+fn normalize(y: &mut Tensor, norm: &[(f64, f64)], act: Act) -> Result<()> {
+    let (_, c, h, w) = y.dims4("instance norm band")?;
+    if c != norm.len() {
+        return Err(ModelError::Input(format!(
+            "{c} channels normalised with {} channels' statistics",
+            norm.len()
+        )));
+    }
+    y.data_mut()
+        .par_chunks_mut(h * w)
+        .zip(norm)
+        .for_each(|(plane, &(mean, inv))| ops::normalize_plane(plane, mean, inv));
+    act.apply_(y);
+    Ok(())
+}
+
+/// The input rows for output rows `[a, b)` of the stack `f` over a map `h` rows high, and
+/// where row `a` lies in the stack's output band.
+fn rows_for(
+    f: impl Fn(&BandRows) -> Option<BandRows> + Copy,
+    (a, b): (usize, usize),
+    h: usize,
+    grid: usize,
+) -> Result<(usize, usize, usize)> {
+    let (r0, r1) = input_rows_for(f, (a, b), h, grid)
+        .ok_or_else(|| ModelError::Input(format!("no exact band for rows {a}..{b} of {h}")))?;
+    let band = f(&BandRows::input(r0, r1 - r0, h))
+        .ok_or_else(|| ModelError::Input(format!("rows {r0}..{r1} make no exact band")))?;
+    Ok((r0, r1, a - band.row0))
+}
+
+impl EncoderTrunk {
+    /// Whether [`EncoderTrunk::forward_streamed`] applies: InstanceNorm, layer1's blocks
+    /// with identity skips, and layer2 starting with a strided block.
+    pub(super) fn streams(&self) -> bool {
+        let [l1, l2, _] = &self.layers;
+        self.conv1.instance
+            && l1
+                .iter()
+                .all(|b| b.conv1.instance && b.downsample.is_none())
+            && l2[0].downsample.as_ref().is_some_and(|d| d.instance)
+    }
+
+    /// [`EncoderTrunk::forward`] of one image (`[1, 3, H, W]`) with the stem's resolution
+    /// in bands of at most `rows` rows (fewer on wide maps: [`STREAM_BAND_BYTES`]).
+    pub(super) fn forward_streamed(&self, x: &Tensor, rows: usize) -> Result<Tensor> {
+        let w = x.dims4("encoder trunk")?.3;
+        let stem_w = w.div_ceil(RowConv::of(&self.conv1.conv).s);
+        let by_bytes = STREAM_BAND_BYTES / (64 * 4 * stem_w.max(1));
+        let rows = rows.min(by_bytes).max(GRID) / GRID * GRID;
+        let [l1, l2, l3] = &self.layers;
+        let mut h = stream_stem(&self.conv1, x, rows)?;
+        for block in l1 {
+            h = stream_identity_block(block, h, rows)?;
+        }
+        let mut t = consume_strided_block(&l2[0], h, (rows / 2).max(GRID))?;
+        for block in l2[1..].iter().chain(l3) {
+            t = block.forward_in_place(t)?;
+        }
+        Ok(t)
+    }
+}
+
+/// The 7x7 conv, its InstanceNorm and ReLU as row bands: the raw conv held band by band
+/// (one map) while its statistics accumulate, then normalised in place.
+fn stream_stem(conv: &NormedConv, x: &Tensor, rows: usize) -> Result<RowBands> {
+    let (_, _, h, _) = x.dims4("encoder stem")?;
+    let rc = RowConv::of(&conv.conv);
+    let f = move |r: &BandRows| r.conv(rc);
+    let whole = f(&BandRows::input(0, h, h))
+        .ok_or_else(|| ModelError::Input(format!("the stem makes no rows of {h}")))?;
+    let mut out: Option<RowBands> = None;
+    let cout = conv.conv.weight().shape()[0];
+    let mut stats = vec![PlaneStats::default(); cout];
+    for (a, b) in out_bands(whole.full_h, rows) {
+        let (r0, r1, skip) = rows_for(f, (a, b), h, GRID * rc.s)?;
+        let y = conv.conv.forward(&ops::narrow(x, 2, r0, r1 - r0)?)?;
+        push_stats(&mut stats, &y, skip, b - a)?;
+        let y = ops::narrow(&y, 2, skip, b - a)?;
+        out.get_or_insert_with(|| RowBands::new(cout, whole.full_h, y.shape()[3]))
+            .push(a, y)?;
+    }
+    let mut out = out.ok_or_else(|| ModelError::Input("an empty image".into()))?;
+    let norm = finish(&stats);
+    for (_, _, t) in &mut out.bands {
+        if let Some(t) = t {
+            normalize(t, &norm, Act::Relu)?;
+        }
+    }
+    Ok(out)
+}
+
+/// An InstanceNorm residual block with an identity skip, `x` in row bands in, row bands
+/// out: a pass for conv1's statistics, one for conv2's, one for the output; `x`'s bands
+/// are dropped as the output passes them.
+fn stream_identity_block(block: &ResidualBlock, mut x: RowBands, rows: usize) -> Result<RowBands> {
+    let h = x.h;
+    let (c1, c2) = (
+        RowConv::of(&block.conv1.conv),
+        RowConv::of(&block.conv2.conv),
+    );
+    let first = move |r: &BandRows| r.conv(c1);
+    let both = move |r: &BandRows| r.conv(c1)?.conv(c2);
+    let bands = out_bands(h, rows);
+    let cout = block.conv1.conv.weight().shape()[0];
+
+    let mut s1 = vec![PlaneStats::default(); cout];
+    for &(a, b) in &bands {
+        let (r0, r1, skip) = rows_for(first, (a, b), h, GRID)?;
+        let y = block.conv1.conv.forward(&x.gather(r0, r1)?)?;
+        push_stats(&mut s1, &y, skip, b - a)?;
+    }
+    let n1 = finish(&s1);
+
+    // conv2 of rows [a, b) from conv1's normalised output, and the input band it read.
+    let second = |x: &RowBands, a: usize, b: usize| -> Result<(Tensor, usize, Tensor, usize)> {
+        let (r0, r1, skip) = rows_for(both, (a, b), h, GRID)?;
+        let xin = x.gather(r0, r1)?;
+        let mut y1 = block.conv1.conv.forward(&xin)?;
+        normalize(&mut y1, &n1, Act::Relu)?;
+        let y2 = block.conv2.conv.forward(&y1)?;
+        Ok((y2, skip, xin, a - r0))
+    };
+    let mut s2 = vec![PlaneStats::default(); cout];
+    for &(a, b) in &bands {
+        let (y2, skip, _, _) = second(&x, a, b)?;
+        push_stats(&mut s2, &y2, skip, b - a)?;
+    }
+    let n2 = finish(&s2);
+
+    let mut out = RowBands::new(cout, h, x.w);
+    for (i, &(a, b)) in bands.iter().enumerate() {
+        let (y2, skip, xin, xskip) = second(&x, a, b)?;
+        let mut y = ops::narrow(&y2, 2, skip, b - a)?;
+        drop(y2);
+        normalize(&mut y, &n2, Act::Relu)?;
+        ops::add_relu_(&mut y, &ops::narrow(&xin, 2, xskip, b - a)?)?;
+        out.push(a, y)?;
+        if let Some(&(na, nb)) = bands.get(i + 1) {
+            x.release_before(rows_for(both, (na, nb), h, GRID)?.0);
+        }
+    }
+    Ok(out)
+}
+
+/// layer2's first block (stride 2 with a 1x1 downsample) reading its input's row bands:
+/// both convolutions' raw outputs (half resolution) made in bands while the input's are
+/// dropped, normalised from their statistics, conv2 in bands of those, and the block's
+/// output assembled as its last bands are finished; the same operations as
+/// `ResidualBlock::forward`.
+fn consume_strided_block(block: &ResidualBlock, mut x: RowBands, rows: usize) -> Result<Tensor> {
+    let down = block
+        .downsample
+        .as_ref()
+        .ok_or_else(|| ModelError::Input("a strided block without a downsample".into()))?;
+    let h = x.h;
+    let (c1, cd) = (RowConv::of(&block.conv1.conv), RowConv::of(&down.conv));
+    let f = move |r: &BandRows| r.conv(c1)?.meet(&r.conv(cd)?);
+    let whole = f(&BandRows::input(0, h, h))
+        .ok_or_else(|| ModelError::Input(format!("layer2 makes no rows of {h}")))?;
+    let ho = whole.full_h;
+    let bands = out_bands(ho, rows);
+    let cout = block.conv1.conv.weight().shape()[0];
+    let (mut s1, mut sd) = (
+        vec![PlaneStats::default(); cout],
+        vec![PlaneStats::default(); cout],
+    );
+    let (mut y1, mut d): (Option<RowBands>, Option<RowBands>) = (None, None);
+    for (i, &(a, b)) in bands.iter().enumerate() {
+        let (r0, r1, skip) = rows_for(f, (a, b), h, GRID)?;
+        let xin = x.gather(r0, r1)?;
+        for (conv, dst, stats) in [
+            (&block.conv1.conv, &mut y1, &mut s1),
+            (&down.conv, &mut d, &mut sd),
+        ] {
+            let y = conv.forward(&xin)?;
+            push_stats(stats, &y, skip, b - a)?;
+            let y = ops::narrow(&y, 2, skip, b - a)?;
+            dst.get_or_insert_with(|| RowBands::new(cout, ho, y.shape()[3]))
+                .push(a, y)?;
+        }
+        if let Some(&(na, nb)) = bands.get(i + 1) {
+            x.release_before(rows_for(f, (na, nb), h, GRID)?.0);
+        }
+    }
+    drop(x);
+    let (Some(mut y1), Some(mut d)) = (y1, d) else {
+        return Err(ModelError::Input("layer2 on an empty map".into()));
+    };
+    let (n1, nd) = (finish(&s1), finish(&sd));
+    for (_, _, t) in &mut y1.bands {
+        if let Some(t) = t {
+            normalize(t, &n1, Act::Relu)?;
+        }
+    }
+    for (_, _, t) in &mut d.bands {
+        if let Some(t) = t {
+            normalize(t, &nd, Act::None)?;
+        }
+    }
+
+    // conv2 in bands of y1 (dropped as passed), its statistics, then the output.
+    let c2 = RowConv::of(&block.conv2.conv);
+    let g = move |r: &BandRows| r.conv(c2);
+    let mut s2 = vec![PlaneStats::default(); cout];
+    let mut y2 = RowBands::new(cout, ho, y1.w);
+    for (i, &(a, b)) in bands.iter().enumerate() {
+        let (r0, r1, skip) = rows_for(g, (a, b), ho, GRID)?;
+        let y = block.conv2.conv.forward(&y1.gather(r0, r1)?)?;
+        push_stats(&mut s2, &y, skip, b - a)?;
+        y2.push(a, ops::narrow(&y, 2, skip, b - a)?)?;
+        if let Some(&(na, nb)) = bands.get(i + 1) {
+            y1.release_before(rows_for(g, (na, nb), ho, GRID)?.0);
+        }
+    }
+    drop(y1);
+    let n2 = finish(&s2);
+    let mut out = Tensor::for_overwrite(&[1, cout, ho, y2.w]);
+    for ((a, b, y), (_, _, dd)) in y2.bands.iter_mut().zip(d.bands.iter_mut()) {
+        let (Some(mut y), Some(dd)) = (y.take(), dd.take()) else {
+            return Err(ModelError::Input("layer2 band dropped early".into()));
+        };
+        normalize(&mut y, &n2, Act::Relu)?;
+        ops::add_relu_(&mut y, &dd)?;
+        copy_rows(&y, *a, &mut out, (*a, *b))?;
+    }
+    Ok(out)
+}
