@@ -76,6 +76,29 @@ impl MatchingAttention {
         trace: &mut Trace,
         name: &str,
     ) -> Result<(Tensor, Tensor)> {
+        let m = self.global_spatial_refiner.forward(pair)?;
+        self.after_spatial(m, trace, name)
+    }
+
+    /// [`MatchingAttention::forward`], dropping `pair` once the spatial refiner has read
+    /// it (the refinements then hold one pair of maps less: 288 MB at Middlebury-F).
+    pub fn forward_owned(
+        &self,
+        pair: Tensor,
+        trace: &mut Trace,
+        name: &str,
+    ) -> Result<(Tensor, Tensor)> {
+        let m = self.global_spatial_refiner.forward(&pair)?;
+        drop(pair);
+        self.after_spatial(m, trace, name)
+    }
+
+    fn after_spatial(
+        &self,
+        mut m: Tensor,
+        trace: &mut Trace,
+        name: &str,
+    ) -> Result<(Tensor, Tensor)> {
         let n = |s: &str| {
             if name.is_empty() {
                 s.to_string()
@@ -83,8 +106,8 @@ impl MatchingAttention {
                 format!("{name}.{s}")
             }
         };
-        let mut m = self.global_spatial_refiner.forward(pair)?;
         trace.put_pair(&n("global_spatial_refiner"), &m)?;
+        trace.lap("spatial refiner");
         let (_, c, h, w) = m.dims4("MatchingAttention")?;
         let pos = ops::sine_position_embedding(c, h, w)?;
         trace.put(n("matching_pos"), &pos);
@@ -246,11 +269,11 @@ impl CostVolume for ExcitiveAttentionVolume {
     /// `left_feats` the left features at 1/4 .. 1/32.
     fn forward(
         &self,
-        feat0_pair: &Tensor,
+        feat0_pair: Tensor,
         left_feats: &[Tensor],
         trace: &mut Trace,
     ) -> Result<LookupVolumes> {
-        let (match_left, match_right) = self.matching.forward(feat0_pair, trace, "eav")?;
+        let (match_left, match_right) = self.matching.forward_owned(feat0_pair, trace, "eav")?;
         trace.lap("matching attention");
         let ctx = self.global_context_refiner.forward(left_feats, trace)?;
         trace.lap("context attention");
@@ -567,20 +590,21 @@ impl CostVolume for GeometryEncodingVolume {
     /// `left_feats` the left features at 1/4 .. 1/32.
     fn forward(
         &self,
-        feat0_pair: &Tensor,
+        feat0_pair: Tensor,
         left_feats: &[Tensor],
         trace: &mut Trace,
     ) -> Result<LookupVolumes> {
         // One image at a time (every op is per sample: the same bits), so that the
         // pair's 96-channel maps are not held three times over.
         let one = |i: usize| -> Result<Tensor> {
-            let f = ops::narrow(feat0_pair, 0, i, 1)?;
+            let f = ops::narrow(&feat0_pair, 0, i, 1)?;
             let x = self.conv.forward(&f)?;
             drop(f);
             self.desc.forward(&x)
         };
         let match_left = one(0)?;
         let match_right = one(1)?;
+        drop(feat0_pair);
         trace.put("desc.left", &match_left);
         trace.put("desc.right", &match_right);
         let (volume, init_disp) = match trace.plan().cost_volume {

@@ -8,7 +8,7 @@
 use crate::cost_volumes::LookupVolumes;
 use crate::layers::{BasicConv, Conv2d, IN_EPS};
 use crate::mobilenet::Mobilenetv2Encoder;
-use crate::network::{check_padded, normalize_image};
+use crate::network::{check_padded, normalize_image_owned};
 use crate::trace::Trace;
 use crate::Result;
 use great_tensor::{ops, Tensor};
@@ -168,9 +168,11 @@ pub trait CostVolume: Send + Sync + Sized {
     /// feat0_pair `[2, 96, H/4, W/4]`, left_feats the left features at 1/4 .. 1/32 ->
     /// match features `[1, C, H/4, W/4]` each, volume `[1, 8, D, H/4, W/4]`, init disparity
     /// `[1, 1, H/4, W/4]`
+    /// `feat0_pair` is consumed: each volume drops it once its match features are made
+    /// (at Middlebury-F it is 288 MB the volume stages need not hold).
     fn forward(
         &self,
-        feat0_pair: &Tensor,
+        feat0_pair: Tensor,
         left_feats: &[Tensor],
         trace: &mut Trace,
     ) -> Result<LookupVolumes>;
@@ -202,25 +204,25 @@ impl<V: CostVolume> IgevFront<V> {
     /// (volumes at H/4 x W/4, the context's output)
     pub fn forward_with_context<C>(
         &self,
-        left: &Tensor,
-        right: &Tensor,
+        left: Tensor,
+        right: Tensor,
         iters: usize,
         trace: &mut Trace,
         context: impl FnOnce(&Tensor, &mut Trace) -> Result<C>,
     ) -> Result<(IgevFrontOut, C)> {
-        check_padded(left, right, iters)?;
-        let x = normalize_image(left);
+        check_padded(&left, &right, iters)?;
+        let x = normalize_image_owned(left);
         if trace.plan().context_first {
             let ctx = context(&x, trace)?;
             trace.lap("context network");
             let t = self
                 .trunk
-                .forward_one_by_one(&x, &normalize_image(right), trace)?;
+                .forward_one_by_one(&x, &normalize_image_owned(right), trace)?;
             drop(x);
             let front = self.on_trunk(t, trace)?;
             return Ok((front, ctx));
         }
-        let pair = ops::cat(&[&x, &normalize_image(right)], 0)?;
+        let pair = ops::cat(&[&x, &normalize_image_owned(right)], 0)?;
         let front = self.forward(&pair, trace)?;
         drop(pair);
         let ctx = context(&x, trace)?;
@@ -236,7 +238,7 @@ impl<V: CostVolume> IgevFront<V> {
     }
 
     fn on_trunk(&self, t: TrunkOut, trace: &mut Trace) -> Result<IgevFrontOut> {
-        let volumes = self.volume.forward(&t.feat0_pair, &t.left_feats, trace)?;
+        let volumes = self.volume.forward(t.feat0_pair, &t.left_feats, trace)?;
         trace.lap(V::STAGE);
         Ok(IgevFrontOut {
             volumes,

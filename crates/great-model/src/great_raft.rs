@@ -11,7 +11,7 @@ use crate::encoder::BasicEncoder;
 use crate::keys::{RAFT_KEYS, RAFT_POLICY};
 use crate::layers::Norm;
 use crate::network::{
-    check_padded, normalize_image, Network, RunConfig, StereoModel, StereoOutput,
+    check_padded, normalize_image_owned, Network, RunConfig, StereoModel, StereoOutput,
 };
 use crate::raft_loop::RaftLoop;
 use crate::trace::Trace;
@@ -119,21 +119,27 @@ impl GreatRaft {
 impl StereoModel for GreatRaft {
     fn forward_padded(
         &self,
-        left: &Tensor,
-        right: &Tensor,
+        left: Tensor,
+        right: Tensor,
         iters: usize,
         trace: &mut Trace,
     ) -> Result<StereoOutput> {
-        check_padded(left, right, iters)?;
+        check_padded(&left, &right, iters)?;
         self.gru_loop()
             .check_width(NETWORK.title, left.shape()[3])?;
-        let x = normalize_image(left);
+        let x = normalize_image_owned(left);
         let plan = trace.plan();
         // fnet runs on [left, right] as one batch upstream; every op in it is per sample,
         // so the images go one at a time (its full-resolution maps are 64 x H x W each).
-        let features = |x: &Tensor| -> Result<Tensor> {
+        let mut right = Some(right);
+        let mut features = |x: &Tensor| -> Result<Tensor> {
             let fl = self.fnet.forward_planned(x, &plan)?;
-            let fr = self.fnet.forward_planned(&normalize_image(right), &plan)?;
+            let right = right
+                .take()
+                .ok_or_else(|| crate::ModelError::Input("the right image ran twice".into()))?;
+            let fr = self
+                .fnet
+                .forward_planned(&normalize_image_owned(right), &plan)?;
             Ok(ops::cat(&[&fl, &fr], 0)?)
         };
         let early = if plan.features_first {
@@ -161,8 +167,8 @@ impl StereoModel for GreatRaft {
         // Not in IGEV / Selective: the heap's holes after the scope raised their peaks
         // (912 -> 1000 and 985 -> 1037 MiB), which come after this stage.
         let reuse = great_tensor::BufferReuse::start();
-        let (match_left, match_right) = self.matching.forward(&pair, trace, "")?;
-        drop((pair, reuse));
+        let (match_left, match_right) = self.matching.forward_owned(pair, trace, "")?;
+        drop(reuse);
         trace.lap("matching attention");
 
         self.gru_loop().run(

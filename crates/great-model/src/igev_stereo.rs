@@ -119,8 +119,8 @@ impl<V: CostVolume> IgevStereo<V> {
 impl<V: CostVolume> StereoModel for IgevStereo<V> {
     fn forward_padded(
         &self,
-        left: &Tensor,
-        right: &Tensor,
+        left: Tensor,
+        right: Tensor,
         iters: usize,
         trace: &mut Trace,
     ) -> Result<StereoOutput> {

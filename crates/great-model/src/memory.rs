@@ -90,9 +90,9 @@ impl MemoryPlan {
             features_first: true,
             lean_lookups: true,
             keep_spare_buffers: false,
-            // 3 bands at Middlebury-F's 504 rows (1/4 resolution): 0.40x the whole step's
-            // transient for 1.10x the fine level's conv work (docs/performance.md).
-            gru_bands: Banding::Rows(192),
+            // 6 bands at Middlebury-F's 504 rows (1/4 resolution): the GRU stage of
+            // IGEV-Stereo there held 3284 MiB with 3 bands, 3075 with 6 (docs/performance.md).
+            gru_bands: Banding::Rows(96),
             cost_volume: Banding::Rows(Self::LEAN_VOLUME_ROWS),
             instance_trunk: Banding::Rows(Self::LEAN_INSTANCE_ROWS),
         }
@@ -247,14 +247,22 @@ pub fn estimate_peak_bytes_for(
     let (ph, pw) = InputPadder::new(h, w, 32).padded();
     let p = (ph * pw) as f64;
     let network = kind.network();
-    let m = if plan.is_lean() {
-        network.lean_memory
-    } else {
-        network.memory
-    };
     let threads = threads as f64 - FIT_THREADS as f64;
-    (m.fixed + PER_THREAD * threads + m.per_pixel * p + m.per_pixel_disparity * p * max_disp as f64)
-        .max(m.fixed) as u64
+    let line = |m: &MemoryModel| {
+        (m.fixed
+            + PER_THREAD * threads
+            + m.per_pixel * p
+            + m.per_pixel_disparity * p * max_disp as f64)
+            .max(m.fixed)
+    };
+    let whole = line(&network.memory);
+    if !plan.is_lean() {
+        return whole as u64;
+    }
+    // The lean plan's bands are capped by bytes, so its peak is a line of its own at the
+    // sizes it is for (>= 1.5 MP); on small pairs a band is the whole map and the lean
+    // plan holds what whole maps hold.
+    whole.min(line(&network.lean_memory)) as u64
 }
 
 /// Which plans a run may use (`--memory-plan`, `memory_plan=`).

@@ -46,11 +46,13 @@ pub struct StereoOutput {
 /// A loaded GREAT-Stereo network.
 pub trait StereoModel: Send + Sync {
     /// The network on inputs already padded to multiples of [`PAD_MULTIPLE`], values
-    /// 0..255 `[1, 3, H, W]`, `iters` >= 1 GRU iterations.
+    /// 0..255 `[1, 3, H, W]`, `iters` >= 1 GRU iterations. The images are consumed: each
+    /// is normalised in place and dropped once the network is past it (at Middlebury-F
+    /// a padded copy of each is 72 MB the later stages need not hold).
     fn forward_padded(
         &self,
-        left: &Tensor,
-        right: &Tensor,
+        left: Tensor,
+        right: Tensor,
         iters: usize,
         trace: &mut Trace,
     ) -> Result<StereoOutput>;
@@ -69,7 +71,7 @@ pub trait StereoModel: Send + Sync {
         let l = padder.pad(left)?;
         let r = padder.pad(right)?;
         let _spare = SpareBuffers::for_plan(&trace.plan());
-        let out = self.forward_padded(&l, &r, iters, trace)?;
+        let out = self.forward_padded(l, r, iters, trace)?;
         Ok(StereoOutput {
             disparity: padder.unpad(&out.disparity)?,
             low_res: out.low_res,
@@ -150,7 +152,17 @@ pub fn check_padded(left: &Tensor, right: &Tensor, iters: usize) -> Result<()> {
 
 /// `2 * (x / 255) - 1`, the input normalisation of every GREAT network.
 pub fn normalize_image(x: &Tensor) -> Tensor {
-    x.map(|v| 2.0 * (v / 255.0) - 1.0)
+    x.map(normalize_value)
+}
+
+/// [`normalize_image`] in the image's own storage.
+pub fn normalize_image_owned(mut x: Tensor) -> Tensor {
+    x.map_inplace(normalize_value);
+    x
+}
+
+fn normalize_value(v: f32) -> f32 {
+    2.0 * (v / 255.0) - 1.0
 }
 
 /// One network of the registry.

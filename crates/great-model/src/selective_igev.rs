@@ -79,8 +79,8 @@ impl<V: CostVolume> SelectiveIgev<V> {
 impl<V: CostVolume> StereoModel for SelectiveIgev<V> {
     fn forward_padded(
         &self,
-        left: &Tensor,
-        right: &Tensor,
+        left: Tensor,
+        right: Tensor,
         iters: usize,
         trace: &mut Trace,
     ) -> Result<StereoOutput> {

@@ -71,7 +71,7 @@ fn check(spec: Spec<'_>) {
     let (lp, rp) = (padder.pad(&l).unwrap(), padder.pad(&r).unwrap());
     let mut trace = Trace::on();
     common::synth_model(model, 0, 192)
-        .forward_padded(&lp, &rp, iters, &mut trace)
+        .forward_padded(lp, rp, iters, &mut trace)
         .unwrap();
     let ours: HashMap<String, _> = trace.into_map().into_iter().collect();
     let mut failures = Vec::new();

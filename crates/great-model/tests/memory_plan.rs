@@ -404,7 +404,9 @@ fn slabs_equal_whole<V: CostVolume>(weights: &Weights, what: &str) {
         let volume = V::load(&weights.pp(""), max_disp).unwrap();
         let run = |plan: MemoryPlan| {
             let mut trace = Trace::off().with_plan(plan);
-            volume.forward(&pair, &left_feats, &mut trace).unwrap()
+            volume
+                .forward(pair.clone(), &left_feats, &mut trace)
+                .unwrap()
         };
         let whole = run(MemoryPlan::default());
         for rows in [8, 16, 24, 40] {
