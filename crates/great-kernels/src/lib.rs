@@ -32,7 +32,7 @@ mod gru_convs;
 mod isa;
 mod packed;
 pub mod reference;
-mod sample;
+pub mod sample;
 mod transpose;
 pub mod vmath;
 mod volume_block;

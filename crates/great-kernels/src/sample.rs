@@ -4,16 +4,19 @@
 
 use rayon::prelude::*;
 
-/// Decoded tap: left index (may be -1 or W-1..) and the fractional weight; `None` far
-/// outside or NaN.
-#[derive(Clone, Copy)]
-enum Tap {
+/// A decoded bilinear tap: left index (may be -2 ..= W + 1) and the fractional weight,
+/// zero far outside, NaN for a NaN position. Public for great-volume's lean lookups, which
+/// must sample with the very same arithmetic.
+#[derive(Clone, Copy, Debug)]
+pub enum Tap {
     At(isize, f32),
     Zero,
     Nan,
 }
 
-fn decode(x: f32, w: usize) -> Tap {
+/// The tap of position `x` in a row of width `w`.
+#[inline(always)]
+pub fn decode(x: f32, w: usize) -> Tap {
     let x0 = x.floor();
     if x.is_nan() {
         Tap::Nan
@@ -24,12 +27,13 @@ fn decode(x: f32, w: usize) -> Tap {
     }
 }
 
-/// The sample of `row` at a decoded tap (zero outside the row): the reference's arithmetic.
+/// The sample at `tap` of the row of width `w` whose element j is `get(j)` (called for j
+/// in `0..w` only; an index outside reads 0): the reference's arithmetic.
 #[inline(always)]
-fn sample(row: &[f32], tap: Tap) -> f32 {
+pub fn sample_with(w: usize, tap: Tap, get: impl Fn(usize) -> f32) -> f32 {
     let at = |i: isize| {
-        if i >= 0 && (i as usize) < row.len() {
-            row[i as usize]
+        if i >= 0 && (i as usize) < w {
+            get(i as usize)
         } else {
             0.0
         }
@@ -39,6 +43,12 @@ fn sample(row: &[f32], tap: Tap) -> f32 {
         Tap::Zero => 0.0,
         Tap::Nan => f32::NAN,
     }
+}
+
+/// [`sample_with`] on a whole row.
+#[inline(always)]
+fn sample(row: &[f32], tap: Tap) -> f32 {
+    sample_with(row.len(), tap, |i| row[i])
 }
 
 pub(crate) fn grid_sample_1d_forward(

@@ -25,45 +25,7 @@ pub(crate) const BLOCK: usize = 32;
 /// `1 << l` must not overflow.
 pub(crate) const MAX_LEVELS: usize = 16;
 
-/// A decoded bilinear tap, as great_kernels::sample: left index (may be -2 ..= W + 1) and
-/// the fractional weight, zero far outside, NaN for a NaN position.
-#[derive(Clone, Copy)]
-pub(crate) enum Tap {
-    At(isize, f32),
-    Zero,
-    Nan,
-}
-
-/// great_kernels::sample's `decode`, the same comparisons in the same order.
-#[inline(always)]
-pub(crate) fn decode(x: f32, w: usize) -> Tap {
-    let x0 = x.floor();
-    if x.is_nan() {
-        Tap::Nan
-    } else if !(x0 >= -2.0 && x0 <= w as f32 + 1.0) {
-        Tap::Zero
-    } else {
-        Tap::At(x0 as isize, x - x0)
-    }
-}
-
-/// great_kernels::sample's `sample` of the row of width `w` whose element j is `get(j)`
-/// (called for j in `0..w` only; an index outside reads 0, as there).
-#[inline(always)]
-pub(crate) fn sample_with(w: usize, tap: Tap, get: impl Fn(usize) -> f32) -> f32 {
-    let at = |i: isize| {
-        if i >= 0 && (i as usize) < w {
-            get(i as usize)
-        } else {
-            0.0
-        }
-    };
-    match tap {
-        Tap::At(i0, t) => (1.0 - t) * at(i0) + t * at(i0 + 1),
-        Tap::Zero => 0.0,
-        Tap::Nan => f32::NAN,
-    }
-}
+pub(crate) use great_kernels::sample::{decode, sample_with, Tap};
 
 /// [`sample_with`] on a row of width `w` of which only the elements `start .. start +
 /// chunk.len()` are held. The caller made the chunk cover every index its taps read inside
