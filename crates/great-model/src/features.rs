@@ -34,10 +34,28 @@ impl Stem {
 }
 
 /// The volumes the IGEV-family lookup reads, and what the update loop needs besides them.
-pub struct IgevFrontOut {
+pub struct IgevFrontOut<'a> {
     pub volumes: LookupVolumes,
     /// The left image's `stem_2x` `[1, 32, H/2, W/2]`, for the context upsampling.
-    pub stem_2x_left: Tensor,
+    stem_2x_left: LeftStem<'a>,
+}
+
+/// The left image's `stem_2x` for the upsampling: held, or (the lean plan) recomputed
+/// at the end from the normalised left image, which is 3 channels at full resolution
+/// where the stem is 32 at half (72 against 192 MB at Middlebury-F).
+enum LeftStem<'a> {
+    Held(Tensor),
+    Later { image: Tensor, stem: &'a Stem },
+}
+
+impl LeftStem<'_> {
+    fn get(self) -> Result<Tensor> {
+        match self {
+            Self::Held(t) => Ok(t),
+            // The op the trunk ran on this image alone (forward_one_by_one): the same bits.
+            Self::Later { image, stem } => stem.forward(&image),
+        }
+    }
 }
 
 /// What the trunk hands the cost volume.
@@ -209,7 +227,7 @@ impl<V: CostVolume> IgevFront<V> {
         iters: usize,
         trace: &mut Trace,
         context: impl FnOnce(&Tensor, &mut Trace) -> Result<C>,
-    ) -> Result<(IgevFrontOut, C)> {
+    ) -> Result<(IgevFrontOut<'_>, C)> {
         check_padded(&left, &right, iters)?;
         let x = normalize_image_owned(left);
         if trace.plan().context_first {
@@ -218,8 +236,7 @@ impl<V: CostVolume> IgevFront<V> {
             let t = self
                 .trunk
                 .forward_one_by_one(&x, &normalize_image_owned(right), trace)?;
-            drop(x);
-            let front = self.on_trunk(t, trace)?;
+            let front = self.on_trunk(t, (!trace.enabled()).then_some(x), trace)?;
             return Ok((front, ctx));
         }
         let pair = ops::cat(&[&x, &normalize_image_owned(right)], 0)?;
@@ -232,22 +249,39 @@ impl<V: CostVolume> IgevFront<V> {
 
     /// # Shapes
     /// pair: the normalised left and right images on the batch axis `[2, 3, H, W]`
-    pub fn forward(&self, pair: &Tensor, trace: &mut Trace) -> Result<IgevFrontOut> {
+    pub fn forward(&self, pair: &Tensor, trace: &mut Trace) -> Result<IgevFrontOut<'_>> {
         let t = self.trunk.forward(pair, trace)?;
-        self.on_trunk(t, trace)
+        self.on_trunk(t, None, trace)
     }
 
-    fn on_trunk(&self, t: TrunkOut, trace: &mut Trace) -> Result<IgevFrontOut> {
+    /// The volume on the trunk's output; with `left_image` (the normalised left image)
+    /// the left `stem_2x` is dropped now and recomputed from it for the upsampling.
+    fn on_trunk(
+        &self,
+        t: TrunkOut,
+        left_image: Option<Tensor>,
+        trace: &mut Trace,
+    ) -> Result<IgevFrontOut<'_>> {
+        let stem_2x_left = match left_image {
+            Some(image) => {
+                drop(t.stem_2x_left);
+                LeftStem::Later {
+                    image,
+                    stem: &self.trunk.stem_2,
+                }
+            }
+            None => LeftStem::Held(t.stem_2x_left),
+        };
         let volumes = self.volume.forward(t.feat0_pair, &t.left_feats, trace)?;
         trace.lap(V::STAGE);
         Ok(IgevFrontOut {
             volumes,
-            stem_2x_left: t.stem_2x_left,
+            stem_2x_left,
         })
     }
 }
 
-impl IgevFrontOut {
+impl IgevFrontOut<'_> {
     /// The disparity loop of the IGEV family (IGEV-Stereo, Selective-IGEV, GREAT-IGEV,
     /// GREAT-Selective): the combined geometry sampler over the match features and the volume, `iters` updates from the
     /// initial disparity (`step(net, geo, disp, name)` returns the increment and updates
@@ -334,7 +368,7 @@ impl IgevFrontOut {
         // the hidden states and (moved into `step` by the callers) the context go first.
         drop((sampler, net, step));
         trace.lap("GRU iterations");
-        let up = upsampler.forward(&disp, &mask_feat, &self.stem_2x_left)?;
+        let up = upsampler.forward(&disp, &mask_feat, &self.stem_2x_left.get()?)?;
         trace.lap("upsampling");
         trace.put(format!("gru_iter{}.disp_up", iters - 1), &up);
         Ok(crate::network::StereoOutput {
