@@ -239,3 +239,66 @@ fn norm_row(row: &mut [f32], weight: &[f32], bias: &[f32], eps: f32) {
         *v = (*v - mean) * inv * weight[i] + bias[i];
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A plane of `rows x w` values around `offset`, different at every element.
+    fn plane(rows: usize, w: usize, offset: f32) -> Vec<f32> {
+        (0..rows * w)
+            .map(|i| offset + ((i * 7919 % 1013) as f32 / 1013.0 - 0.5) * (1.0 + (i / w) as f32))
+            .collect()
+    }
+
+    fn f64_mean_var(x: &[f32]) -> (f64, f64) {
+        let n = x.len() as f64;
+        let mean = x.iter().map(|&v| v as f64).sum::<f64>() / n;
+        let var = x.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
+        (mean, var)
+    }
+
+    #[test]
+    fn plane_stats_merge_rows_as_exactly_as_a_float64_two_pass() {
+        // Row means far apart (the spread grows by row) on a large offset: a one-pass
+        // sum of squares would cancel; Chan's merge must not.
+        for offset in [0.0, 1e3, 1e5] {
+            let (rows, w) = (37, 61);
+            let x = plane(rows, w, offset);
+            let mut s = PlaneStats::default();
+            x.chunks(w).for_each(|r| s.push_row(r));
+            let (mean, var) = f64_mean_var(&x);
+            let (m, inv) = s.mean_inv(0.0);
+            assert!((m - mean).abs() <= 1e-12 * mean.abs().max(1.0), "{offset}");
+            let v = 1.0 / (inv * inv);
+            assert!(
+                (v - var).abs() <= 1e-10 * var,
+                "offset {offset}: {v} vs {var}"
+            );
+        }
+    }
+
+    #[test]
+    fn instance_norm_is_the_rows_fed_in_order() {
+        let (rows, w) = (23, 17);
+        let x = plane(rows, w, 3.0);
+        let mut t = Tensor::new(&[1, 1, rows, w], x.clone()).unwrap();
+        instance_norm_(&mut t, 1e-5).unwrap();
+        // The same rows pushed in bands of any size, then normalised band by band.
+        for band in [1, 4, 9, rows] {
+            let mut s = PlaneStats::default();
+            for chunk in x.chunks(band * w) {
+                chunk.chunks(w).for_each(|r| s.push_row(r));
+            }
+            let (mean, inv) = s.mean_inv(1e-5);
+            let mut y = x.clone();
+            for chunk in y.chunks_mut(band * w) {
+                normalize_plane(chunk, mean, inv);
+            }
+            assert!(y
+                .iter()
+                .zip(t.data())
+                .all(|(a, b)| a.to_bits() == b.to_bits()));
+        }
+    }
+}
