@@ -14,7 +14,8 @@ by great-infer's own estimate are skipped, since they would not fit.
 The networks with a geometry volume also run at --max-disp 768 at the two middle sizes
 (the disparity term of the estimate). --fit prints, per network and plan, the least-squares
 fit (relative error) of `fixed + a * P + b * P * D` (P padded pixels, D max_disp) to the
-measured peaks: the coefficients of crates/great-model/src/memory.rs.
+measured peaks: the coefficients of crates/great-model/src/memory.rs (the lean plan's from
+its points at 1.4 MP and above: great-infer's lean estimate is the lesser of the two lines).
 
 Ends with a markdown table for docs/performance.md, headed by the machine line.
 --quick (two small sizes, two networks) is a smoke test of the script.
@@ -38,6 +39,8 @@ SIZES = ((384, 1248), (490, 940), (994, 1482), (1988, 2964))
 PLANS = ("whole", "lean")
 VOLUME_NETWORKS = {"great-igev", "great-selective", "igev-stereo", "selective-igev"}
 WIDE_DISP = 768
+# The lean plan's line is fitted at Middlebury-H size and above.
+LEAN_FIT_MIN_PIXELS = 1_400_000
 
 
 def padded(h: int, w: int) -> int:
@@ -49,7 +52,7 @@ def fit(rows):
     import numpy as np
 
     pts = [(padded(h, w), d, peak) for (h, w, d, peak) in rows]
-    spread = len({d for _, d, _ in pts}) > 1
+    spread = len({d for _, d, _ in pts}) > 1 and len(pts) > 2
     a = np.array([[1 / y, p / y] + ([p * d / y] if spread else []) for p, d, y in pts])
     c, *_ = np.linalg.lstsq(a, np.ones(len(pts)), rcond=None)
     fixed, per_px = c[0], c[1]
@@ -188,7 +191,11 @@ def main() -> None:
             for plan in PLANS:
                 pts = [(h, w, d, peak * 1024 * 1024) for (m, h, w, d, p, _, peak, _, note) in rows
                        if m == model and p == plan and peak is not None and not note]
-                if len(pts) < 3:
+                if plan == "lean":
+                    # The lean line is for the sizes the lean plan is for (its bands are
+                    # capped by bytes); below them great-infer takes the lesser of the two.
+                    pts = [pt for pt in pts if padded(pt[0], pt[1]) >= LEAN_FIT_MIN_PIXELS]
+                if len(pts) < 2:
                     continue
                 f, px, pd, worst = fit(pts)
                 print(f"| {model} | {plan} | {f / 1e6:.0f} | {px:.0f} | {pd:.3f} | {100 * worst:.1f}% |")

@@ -104,8 +104,9 @@ struct ModelArgs {
     #[arg(long, value_parser = limits::memory_size)]
     max_memory: Option<u64>,
     /// How a pair is computed: `auto` (whole maps where the estimate fits the memory,
-    /// else the lean plan), `whole`, or `lean` (the context network in row bands, no
-    /// buffers kept for reuse: the same output in less memory, a little slower).
+    /// else the lean plan), `whole`, or `lean` (encoders, cost volume and the GRU's finest
+    /// level in row bands, correlations looked up on the fly: the same output in less
+    /// than half the memory at Middlebury-F size, somewhat slower).
     #[arg(long, value_enum, default_value_t = PlanArg::Auto)]
     memory_plan: PlanArg,
     /// Print the time of each stage and the peak memory.

@@ -7,10 +7,19 @@ mod common;
 use common::*;
 use std::path::{Path, PathBuf};
 
-/// A tall pair (512 x 128): the context trunk's 128 output rows run in bands, and the
-/// lean plan's estimate is below the whole maps' (above ~31 k pixels for IGEV-Stereo).
+/// A tall pair (512 x 128): the context trunk's 128 output rows run in bands.
 fn tall_pair(dir: &Path) -> (PathBuf, PathBuf) {
-    let (h, w) = (512u32, 128u32);
+    pair(dir, 512, 128)
+}
+
+/// A pair where the lean plan's estimate is below the whole maps' at max_disp 768 (above
+/// ~0.21 MP for IGEV-Stereo: below that a band is about the whole map, and the estimate
+/// takes the whole maps' line for both plans).
+fn wide_pair(dir: &Path) -> (PathBuf, PathBuf) {
+    pair(dir, 320, 832)
+}
+
+fn pair(dir: &Path, h: u32, w: u32) -> (PathBuf, PathBuf) {
     let mut out = Vec::new();
     for (side, shift) in [("left", 0.0f32), ("right", 3.0)] {
         let img = image::RgbImage::from_fn(w, h, |x, y| {
@@ -28,6 +37,16 @@ fn tall_pair(dir: &Path) -> (PathBuf, PathBuf) {
 }
 
 fn args(l: &Path, r: &Path, out: &Path, extra: &[&str]) -> Vec<std::ffi::OsString> {
+    args_disp(l, r, out, "64", extra)
+}
+
+fn args_disp(
+    l: &Path,
+    r: &Path,
+    out: &Path,
+    max_disp: &str,
+    extra: &[&str],
+) -> Vec<std::ffi::OsString> {
     let mut a: Vec<std::ffi::OsString> = ["--weights", "synth:0", "--model", "igev-stereo"]
         .iter()
         .map(Into::into)
@@ -36,7 +55,7 @@ fn args(l: &Path, r: &Path, out: &Path, extra: &[&str]) -> Vec<std::ffi::OsStrin
         "--iters".into(),
         "1".into(),
         "--max-disp".into(),
-        "64".into(),
+        max_disp.into(),
     ]);
     a.extend(extra.iter().map(Into::into));
     a.extend([l.into(), r.into(), "-o".into(), out.into()]);
@@ -45,12 +64,17 @@ fn args(l: &Path, r: &Path, out: &Path, extra: &[&str]) -> Vec<std::ffi::OsStrin
 
 /// The estimate (bytes, to the MiB) a plan prints when it is refused for a 1 MiB budget.
 fn estimate(l: &Path, r: &Path, dir: &Path, plan: &str) -> u64 {
+    estimate_disp(l, r, dir, "64", plan)
+}
+
+fn estimate_disp(l: &Path, r: &Path, dir: &Path, max_disp: &str, plan: &str) -> u64 {
     let out = dir.join("refused.pfm");
     let err = assert_fails(
-        &run(args(
+        &run(args_disp(
             l,
             r,
             &out,
+            max_disp,
             &["--memory-plan", plan, "--max-memory", "1M"],
         )),
         &["needs about", "MiB", "1 MiB", "--max-memory"],
@@ -87,10 +111,11 @@ fn the_lean_plan_writes_the_same_disparity_as_whole_maps() {
 #[test]
 fn auto_takes_the_lean_plan_only_where_whole_maps_do_not_fit() {
     let dir = scratch("plan-auto");
-    let (l, r) = tall_pair(&dir);
+    let (l, r) = wide_pair(&dir);
+    let d = "768";
     let (whole_need, lean_need) = (
-        estimate(&l, &r, &dir, "whole"),
-        estimate(&l, &r, &dir, "lean"),
+        estimate_disp(&l, &r, &dir, d, "whole"),
+        estimate_disp(&l, &r, &dir, d, "lean"),
     );
     assert!(
         lean_need + (4 << 20) < whole_need,
@@ -98,19 +123,21 @@ fn auto_takes_the_lean_plan_only_where_whole_maps_do_not_fit() {
     );
     let between = ((lean_need + whole_need) / 2).to_string();
     let out = dir.join("auto.pfm");
-    let err = assert_ok(&run(args(
+    let err = assert_ok(&run(args_disp(
         &l,
         &r,
         &out,
+        d,
         &["--max-memory", &between, "--timings"],
     )));
     assert!(err.contains("lean memory plan"), "{err}");
     let plenty = (whole_need + (64 << 20)).to_string();
     let out2 = dir.join("auto_whole.pfm");
-    let err = assert_ok(&run(args(
+    let err = assert_ok(&run(args_disp(
         &l,
         &r,
         &out2,
+        d,
         &["--max-memory", &plenty, "--timings"],
     )));
     assert!(!err.contains("lean memory plan"), "{err}");

@@ -82,7 +82,26 @@ impl MemoryPlan {
     /// 176 rows at Middlebury-F), with about 8 rows of halo recomputed at each inner edge.
     pub const LEAN_INSTANCE_ROWS: usize = 256;
 
-    /// The lean plan.
+    /// Rows per band of the finest GRU level in the lean plan of the IGEV family: 6 bands
+    /// at Middlebury-F's 504 rows (1/4 resolution), where its GRU loop is the peak (the
+    /// GRU stage of IGEV-Stereo held 3284 MiB with 3 bands there, 3075 with 6).
+    pub const LEAN_GRU_ROWS_VOLUME: usize = 96;
+
+    /// The same for the RAFT family, whose peak is its feature network: 3 bands at
+    /// Middlebury-F (6 bands made its 32 iterations 27% slower than whole maps there,
+    /// docs/performance.md).
+    pub const LEAN_GRU_ROWS_RAFT: usize = 192;
+
+    /// The lean plan for `kind`: [`MemoryPlan::lean`] with the network's GRU bands.
+    pub fn lean_for(kind: ModelKind) -> Self {
+        Self {
+            gru_bands: Banding::Rows(kind.network().lean_gru_rows),
+            ..Self::lean()
+        }
+    }
+
+    /// The lean plan (the IGEV family's GRU bands; [`MemoryPlan::lean_for`] takes each
+    /// network's own).
     pub fn lean() -> Self {
         Self {
             context_trunk: Banding::Rows(Self::LEAN_BAND_ROWS),
@@ -90,9 +109,7 @@ impl MemoryPlan {
             features_first: true,
             lean_lookups: true,
             keep_spare_buffers: false,
-            // 6 bands at Middlebury-F's 504 rows (1/4 resolution): the GRU stage of
-            // IGEV-Stereo there held 3284 MiB with 3 bands, 3075 with 6 (docs/performance.md).
-            gru_bands: Banding::Rows(96),
+            gru_bands: Banding::Rows(Self::LEAN_GRU_ROWS_VOLUME),
             cost_volume: Banding::Rows(Self::LEAN_VOLUME_ROWS),
             instance_trunk: Banding::Rows(Self::LEAN_INSTANCE_ROWS),
         }
@@ -113,15 +130,16 @@ pub struct MemoryModel {
 }
 
 impl MemoryModel {
-    // Least squares (relative error) of each network's peak RSS (VmHWM, 1 iteration: the
-    // GRU loop does not raise the peak; 2 threads; synth-v1 weights; AMD EPYC Zen 3) at
-    // 128x256, 192x448, 256x512, 384x1248 and 992x1472 (max_disp 192), the geometry-volume
-    // networks also at 384x1248 with max_disp 768, and the lean plan's Middlebury-F runs
-    // (2964x1988) of IGEV-Stereo, GREAT-IGEV and RAFT-Stereo: whole maps within 12% at
-    // every point, the lean plan within 19% (its bands cap transients by width, which a
-    // linear model in pixels does not follow)
-    // (tools/bench_memory.py --fit; the points and errors in docs/performance.md, "Memory
-    // plan"). RAFT-Stereo's RVC model uses RAFT-Stereo's.
+    // Whole maps: least squares (relative error) of each network's peak RSS (VmHWM, 1
+    // iteration: the GRU loop does not raise the peak; 2 threads; synth-v1 weights; AMD
+    // EPYC Zen 3) at 128x256, 192x448, 256x512, 384x1248 and 992x1472 (max_disp 192), the
+    // geometry-volume networks also at 384x1248 with max_disp 768: within 12% at every
+    // point. The lean plan (the sizes it is for: its bands are capped by bytes, so its peak
+    // follows a line of its own there) through its peaks at 992x1472 and 2016x2976
+    // (Middlebury-F, padded), max_disp 192, and at 2016x2976 with max_disp 768 for the
+    // volume networks; on a pair smaller than that the estimate is the lesser of the two
+    // lines (a band is then the whole map). tools/bench_memory.py --fit; the points and
+    // errors in docs/performance.md ("Memory plan").
     /// great-igev, whole maps.
     pub const GREAT_IGEV: MemoryModel = MemoryModel {
         fixed: 246e6,
@@ -131,9 +149,9 @@ impl MemoryModel {
 
     /// great-igev, the lean plan.
     pub const GREAT_IGEV_LEAN: MemoryModel = MemoryModel {
-        fixed: 270e6,
-        per_pixel: 431.1,
-        per_pixel_disparity: 0.990,
+        fixed: 512e6,
+        per_pixel: 304.9,
+        per_pixel_disparity: 0.633,
     };
 
     /// great-raft, whole maps.
@@ -145,8 +163,8 @@ impl MemoryModel {
 
     /// great-raft, the lean plan.
     pub const GREAT_RAFT_LEAN: MemoryModel = MemoryModel {
-        fixed: 235e6,
-        per_pixel: 924.9,
+        fixed: 829e6,
+        per_pixel: 338.7,
         per_pixel_disparity: 0.000,
     };
 
@@ -159,9 +177,9 @@ impl MemoryModel {
 
     /// great-selective, the lean plan.
     pub const GREAT_SELECTIVE_LEAN: MemoryModel = MemoryModel {
-        fixed: 280e6,
-        per_pixel: 697.1,
-        per_pixel_disparity: 0.770,
+        fixed: 508e6,
+        per_pixel: 481.1,
+        per_pixel_disparity: 0.504,
     };
 
     /// igev-stereo, whole maps.
@@ -173,9 +191,9 @@ impl MemoryModel {
 
     /// igev-stereo, the lean plan.
     pub const IGEV_STEREO_LEAN: MemoryModel = MemoryModel {
-        fixed: 243e6,
-        per_pixel: 488.3,
-        per_pixel_disparity: 0.733,
+        fixed: 454e6,
+        per_pixel: 330.2,
+        per_pixel_disparity: 0.541,
     };
 
     /// raft-stereo, whole maps.
@@ -187,8 +205,17 @@ impl MemoryModel {
 
     /// raft-stereo, the lean plan.
     pub const RAFT_STEREO_LEAN: MemoryModel = MemoryModel {
-        fixed: 236e6,
-        per_pixel: 757.0,
+        fixed: 597e6,
+        per_pixel: 396.1,
+        per_pixel_disparity: 0.000,
+    };
+
+    /// raft-stereo-rvc, the lean plan (its InstanceNorm context network streams like the
+    /// feature network: one more full-resolution map at a time than RAFT-Stereo's banded
+    /// BatchNorm one). Whole maps: [`MemoryModel::RAFT_STEREO`].
+    pub const RAFT_STEREO_RVC_LEAN: MemoryModel = MemoryModel {
+        fixed: 540e6,
+        per_pixel: 440.7,
         per_pixel_disparity: 0.000,
     };
 
@@ -201,8 +228,8 @@ impl MemoryModel {
 
     /// raft-stereo-realtime, the lean plan.
     pub const RAFT_STEREO_REALTIME_LEAN: MemoryModel = MemoryModel {
-        fixed: 164e6,
-        per_pixel: 343.7,
+        fixed: 306e6,
+        per_pixel: 201.2,
         per_pixel_disparity: 0.000,
     };
 
@@ -215,9 +242,9 @@ impl MemoryModel {
 
     /// selective-igev, the lean plan.
     pub const SELECTIVE_IGEV_LEAN: MemoryModel = MemoryModel {
-        fixed: 266e6,
-        per_pixel: 666.3,
-        per_pixel_disparity: 0.804,
+        fixed: 462e6,
+        per_pixel: 487.5,
+        per_pixel_disparity: 0.501,
     };
 }
 
@@ -286,12 +313,13 @@ impl PlanChoice {
         }
     }
 
-    /// The plans allowed, the fastest first.
-    pub fn plans(self) -> Vec<MemoryPlan> {
+    /// The plans allowed for `kind`, the fastest first.
+    pub fn plans(self, kind: ModelKind) -> Vec<MemoryPlan> {
+        let lean = MemoryPlan::lean_for(kind);
         match self {
             Self::Whole => vec![MemoryPlan::default()],
-            Self::Lean => vec![MemoryPlan::lean()],
-            Self::Auto => vec![MemoryPlan::default(), MemoryPlan::lean()],
+            Self::Lean => vec![lean],
+            Self::Auto => vec![MemoryPlan::default(), lean],
         }
     }
 }
@@ -308,7 +336,7 @@ pub fn choose_plan(
     fits: impl Fn(u64) -> bool,
 ) -> std::result::Result<(MemoryPlan, u64), (MemoryPlan, u64)> {
     let mut last = None;
-    for plan in choice.plans() {
+    for plan in choice.plans(kind) {
         let need = estimate_peak_bytes_for(kind, size, max_disp, &plan, threads);
         if fits(need) {
             return Ok((plan, need));
@@ -316,7 +344,7 @@ pub fn choose_plan(
         last = Some((plan, need));
     }
     Err(last.unwrap_or_else(|| {
-        let plan = MemoryPlan::lean();
+        let plan = MemoryPlan::lean_for(kind);
         (
             plan,
             estimate_peak_bytes_for(kind, size, max_disp, &plan, threads),

@@ -32,6 +32,7 @@ pub const NETWORK: Network = Network {
     policy: RAFT_STEREO_REALTIME_POLICY,
     memory: crate::memory::MemoryModel::RAFT_STEREO_REALTIME,
     lean_memory: crate::memory::MemoryModel::RAFT_STEREO_REALTIME_LEAN,
+    lean_gru_rows: crate::memory::MemoryPlan::LEAN_GRU_ROWS_RAFT,
     variant_of: None,
     build: |w, cfg| CONFIG.build(w, cfg),
 };

@@ -26,7 +26,8 @@ pub const NETWORK: Network = Network {
     keys: RAFT_STEREO_RVC_KEYS,
     policy: RAFT_STEREO_POLICY,
     memory: crate::memory::MemoryModel::RAFT_STEREO,
-    lean_memory: crate::memory::MemoryModel::RAFT_STEREO_LEAN,
+    lean_memory: crate::memory::MemoryModel::RAFT_STEREO_RVC_LEAN,
+    lean_gru_rows: crate::memory::MemoryPlan::LEAN_GRU_ROWS_RAFT,
     variant_of: Some("raft-stereo"),
     build: |w, cfg| CONFIG.build(w, cfg),
 };

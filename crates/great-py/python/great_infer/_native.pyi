@@ -91,7 +91,7 @@ def load(
     the network's own worker pool; None: every core. strict: fail on unused keys.
     max_memory: bytes a call may use (default: the memory available). memory_plan: "auto"
     (whole maps where their estimate fits, else the lean plan: the same output in less
-    memory, a little slower), "whole" or "lean"."""
+    memory, somewhat slower), "whole" or "lean"."""
 
 def networks() -> List[str]:
     """Every network, by name, in registry order."""
