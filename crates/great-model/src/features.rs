@@ -8,7 +8,7 @@
 use crate::cost_volumes::LookupVolumes;
 use crate::layers::{BasicConv, Conv2d, IN_EPS};
 use crate::mobilenet::Mobilenetv2Encoder;
-use crate::network::{check_padded, normalize_image_owned};
+use crate::network::{check_padded, normalize_image};
 use crate::trace::Trace;
 use crate::Result;
 use great_tensor::{ops, Tensor};
@@ -229,17 +229,17 @@ impl<V: CostVolume> IgevFront<V> {
         context: impl FnOnce(&Tensor, &mut Trace) -> Result<C>,
     ) -> Result<(IgevFrontOut<'_>, C)> {
         check_padded(&left, &right, iters)?;
-        let x = normalize_image_owned(left);
+        let x = normalize_image(left);
         if trace.plan().context_first {
             let ctx = context(&x, trace)?;
             trace.lap("context network");
             let t = self
                 .trunk
-                .forward_one_by_one(&x, &normalize_image_owned(right), trace)?;
+                .forward_one_by_one(&x, &normalize_image(right), trace)?;
             let front = self.on_trunk(t, (!trace.enabled()).then_some(x), trace)?;
             return Ok((front, ctx));
         }
-        let pair = ops::cat(&[&x, &normalize_image_owned(right)], 0)?;
+        let pair = ops::cat(&[&x, &normalize_image(right)], 0)?;
         let front = self.forward(&pair, trace)?;
         drop(pair);
         let ctx = context(&x, trace)?;

@@ -11,7 +11,7 @@ use crate::encoder::BasicEncoder;
 use crate::keys::{RAFT_KEYS, RAFT_POLICY};
 use crate::layers::Norm;
 use crate::network::{
-    check_padded, normalize_image_owned, Network, RunConfig, StereoModel, StereoOutput,
+    check_padded, normalize_image, Network, RunConfig, StereoModel, StereoOutput,
 };
 use crate::raft_loop::RaftLoop;
 use crate::trace::Trace;
@@ -128,35 +128,21 @@ impl StereoModel for GreatRaft {
         check_padded(&left, &right, iters)?;
         self.gru_loop()
             .check_width(NETWORK.title, left.shape()[3])?;
-        let x = normalize_image_owned(left);
+        let x = normalize_image(left);
         let plan = trace.plan();
         // fnet runs on [left, right] as one batch upstream; every op in it is per sample,
         // so the images go one at a time (its full-resolution maps are 64 x H x W each).
-        let mut right = Some(right);
-        let mut features = |x: &Tensor| -> Result<Tensor> {
-            let fl = self.fnet.forward_planned(x, &plan)?;
-            let right = right
-                .take()
-                .ok_or_else(|| crate::ModelError::Input("the right image ran twice".into()))?;
-            let fr = self
-                .fnet
-                .forward_planned(&normalize_image_owned(right), &plan)?;
-            Ok(ops::cat(&[&fl, &fr], 0)?)
-        };
-        let early = if plan.features_first {
-            let f = features(&x)?;
-            trace.lap("features");
-            Some(f)
-        } else {
-            None
-        };
-        let ctx = self.context.forward(&x, trace)?;
+        let (pair, ctx) = crate::raft_loop::encoders_in_order(
+            plan.features_first,
+            trace,
+            || {
+                let fl = self.fnet.forward_planned(&x, &plan)?;
+                let fr = self.fnet.forward_planned(&normalize_image(right), &plan)?;
+                Ok(ops::cat(&[&fl, &fr], 0)?)
+            },
+            |trace| self.context.forward(&x, trace),
+        )?;
         let (mut net, inp) = (ctx.net, ctx.inp);
-        trace.lap("context network");
-        let pair = match early {
-            Some(pair) => pair,
-            None => features(&x)?,
-        };
         drop(x);
         // The encoders' full-resolution buffers kept for reuse would only add to the
         // matching attention's resident memory.

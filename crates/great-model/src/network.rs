@@ -150,19 +150,11 @@ pub fn check_padded(left: &Tensor, right: &Tensor, iters: usize) -> Result<()> {
     check_iters(iters)
 }
 
-/// `2 * (x / 255) - 1`, the input normalisation of every GREAT network.
-pub fn normalize_image(x: &Tensor) -> Tensor {
-    x.map(normalize_value)
-}
-
-/// [`normalize_image`] in the image's own storage.
-pub fn normalize_image_owned(mut x: Tensor) -> Tensor {
-    x.map_inplace(normalize_value);
+/// `2 * (x / 255) - 1`, the input normalisation of every GREAT network, in the image's own
+/// storage.
+pub fn normalize_image(mut x: Tensor) -> Tensor {
+    x.map_inplace(|v| 2.0 * (v / 255.0) - 1.0);
     x
-}
-
-fn normalize_value(v: f32) -> f32 {
-    2.0 * (v / 255.0) - 1.0
 }
 
 /// One network of the registry.

@@ -13,6 +13,27 @@ use crate::{ModelError, Result};
 use great_tensor::{ops, Tensor};
 use great_volume::CorrPyramid;
 
+/// The RAFT family's two encoders in the plan's order (`features_first`: the feature
+/// network's 1/4 maps then wait while the context network runs, instead of the context's
+/// outputs while the feature network holds its full-resolution maps), each stage lapped.
+pub(crate) fn encoders_in_order<F, C>(
+    features_first: bool,
+    trace: &mut Trace,
+    features: impl FnOnce() -> Result<F>,
+    context: impl FnOnce(&mut Trace) -> Result<C>,
+) -> Result<(F, C)> {
+    if features_first {
+        let f = features()?;
+        trace.lap("features");
+        let c = context(trace)?;
+        trace.lap("context network");
+        return Ok((f, c));
+    }
+    let c = context(trace)?;
+    trace.lap("context network");
+    Ok((features()?, c))
+}
+
 /// The loop's settings: correlation levels and radius, the upsampling factor
 /// 2^n_downsample, and RAFT-Stereo's `slow_fast_gru`.
 #[derive(Debug, Clone, Copy, PartialEq)]

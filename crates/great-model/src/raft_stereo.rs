@@ -13,7 +13,7 @@ use crate::encoder::{BasicEncoder, MultiEncoderSpec, ResidualBlock};
 use crate::keys::{RAFT_STEREO_KEYS, RAFT_STEREO_POLICY};
 use crate::layers::{Conv2d, Norm};
 use crate::network::{
-    check_padded, normalize_image_owned, Network, RunConfig, StereoModel, StereoOutput,
+    check_padded, normalize_image, Network, RunConfig, StereoModel, StereoOutput,
 };
 use crate::raft_loop::RaftLoop;
 use crate::trace::Trace;
@@ -189,34 +189,21 @@ impl StereoModel for RaftStereo {
         check_padded(&left, &right, iters)?;
         let gru_loop = self.cfg.gru_loop();
         gru_loop.check_width(self.cfg.title, left.shape()[3])?;
-        let x = normalize_image_owned(left);
+        let x = normalize_image(left);
         // Both images go through the feature network (or the shared trunk) one at a time:
         // every op in it is per sample, as upstream's batch of two.
         let (ctx, fmap1, fmap2) = match &self.features {
             MatchFeatures::Fnet(fnet) => {
                 let plan = trace.plan();
-                let mut right = Some(right);
-                let mut features = |x: &Tensor| -> Result<(Tensor, Tensor)> {
-                    let fmap1 = fnet.forward_planned(x, &plan)?;
-                    let right = right.take().ok_or_else(|| {
-                        crate::ModelError::Input("the right image ran twice".into())
-                    })?;
-                    let right = normalize_image_owned(right);
-                    Ok((fmap1, fnet.forward_planned(&right, &plan)?))
-                };
-                let early = if plan.features_first {
-                    let f = features(&x)?;
-                    trace.lap("features");
-                    Some(f)
-                } else {
-                    None
-                };
-                let ctx = self.context.forward(&x, trace)?;
-                trace.lap("context network");
-                let (fmap1, fmap2) = match early {
-                    Some(f) => f,
-                    None => features(&x)?,
-                };
+                let ((fmap1, fmap2), ctx) = crate::raft_loop::encoders_in_order(
+                    plan.features_first,
+                    trace,
+                    || {
+                        let fmap1 = fnet.forward_planned(&x, &plan)?;
+                        Ok((fmap1, fnet.forward_planned(&normalize_image(right), &plan)?))
+                    },
+                    |trace| self.context.forward(&x, trace),
+                )?;
                 drop(x);
                 (ctx, fmap1, fmap2)
             }
@@ -228,7 +215,7 @@ impl StereoModel for RaftStereo {
                 trace.lap("context network");
                 let fmap1 = conv2.forward(&trunk)?;
                 drop(trunk);
-                let right = normalize_image_owned(right);
+                let right = normalize_image(right);
                 let fmap2 = conv2.forward(&cnet.trunk_planned(&right, &trace.plan())?)?;
                 (ctx, fmap1, fmap2)
             }

@@ -92,6 +92,14 @@ impl RowBands {
         Ok(out)
     }
 
+    /// InstanceNorm with `norm`'s statistics, then `act`, on every band held.
+    fn normalize(&mut self, norm: &[(f64, f64)], act: Act) -> Result<()> {
+        for t in self.bands.iter_mut().filter_map(|b| b.2.as_mut()) {
+            normalize(t, norm, act)?;
+        }
+        Ok(())
+    }
+
     /// Drops the bands that end at or before `row`.
     fn release_before(&mut self, row: usize) {
         for (_, b, t) in &mut self.bands {
@@ -220,12 +228,7 @@ fn stream_stem(conv: &NormedConv, x: &Tensor, rows: usize) -> Result<RowBands> {
             .push(a, y)?;
     }
     let mut out = out.ok_or_else(|| ModelError::Input("an empty image".into()))?;
-    let norm = finish(&stats);
-    for (_, _, t) in &mut out.bands {
-        if let Some(t) = t {
-            normalize(t, &norm, Act::Relu)?;
-        }
-    }
+    out.normalize(&finish(&stats), Act::Relu)?;
     Ok(out)
 }
 
@@ -251,32 +254,34 @@ fn stream_identity_block(block: &ResidualBlock, mut x: RowBands, rows: usize) ->
     }
     let n1 = finish(&s1);
 
-    // conv2 of rows [a, b) from conv1's normalised output, and the input band it read.
-    let second = |x: &RowBands, a: usize, b: usize| -> Result<(Tensor, usize, Tensor, usize)> {
-        let (r0, r1, skip) = rows_for(both, (a, b), h, GRID)?;
+    // The input rows of both convs for each band, for the two passes that follow.
+    let inputs = bands
+        .iter()
+        .map(|&ab| rows_for(both, ab, h, GRID))
+        .collect::<Result<Vec<_>>>()?;
+    // conv2 of a band's rows from conv1's normalised output, and the input band it read.
+    let second = |x: &RowBands, (r0, r1, _): (usize, usize, usize)| -> Result<(Tensor, Tensor)> {
         let xin = x.gather(r0, r1)?;
         let mut y1 = block.conv1.conv.forward(&xin)?;
         normalize(&mut y1, &n1, Act::Relu)?;
-        let y2 = block.conv2.conv.forward(&y1)?;
-        Ok((y2, skip, xin, a - r0))
+        Ok((block.conv2.conv.forward(&y1)?, xin))
     };
     let mut s2 = vec![PlaneStats::default(); cout];
-    for &(a, b) in &bands {
-        let (y2, skip, _, _) = second(&x, a, b)?;
-        push_stats(&mut s2, &y2, skip, b - a)?;
+    for (&(a, b), &rows) in bands.iter().zip(&inputs) {
+        push_stats(&mut s2, &second(&x, rows)?.0, rows.2, b - a)?;
     }
     let n2 = finish(&s2);
 
     let mut out = RowBands::new(cout, h, x.w);
-    for (i, &(a, b)) in bands.iter().enumerate() {
-        let (y2, skip, xin, xskip) = second(&x, a, b)?;
-        let mut y = ops::narrow(&y2, 2, skip, b - a)?;
+    for (i, (&(a, b), &rows)) in bands.iter().zip(&inputs).enumerate() {
+        let (y2, xin) = second(&x, rows)?;
+        let mut y = ops::narrow(&y2, 2, rows.2, b - a)?;
         drop(y2);
         normalize(&mut y, &n2, Act::Relu)?;
-        ops::add_relu_(&mut y, &ops::narrow(&xin, 2, xskip, b - a)?)?;
+        ops::add_relu_(&mut y, &ops::narrow(&xin, 2, a - rows.0, b - a)?)?;
         out.push(a, y)?;
-        if let Some(&(na, nb)) = bands.get(i + 1) {
-            x.release_before(rows_for(both, (na, nb), h, GRID)?.0);
+        if let Some(next) = inputs.get(i + 1) {
+            x.release_before(next.0);
         }
     }
     Ok(out)
@@ -326,17 +331,8 @@ fn consume_strided_block(block: &ResidualBlock, mut x: RowBands, rows: usize) ->
     let (Some(mut y1), Some(mut d)) = (y1, d) else {
         return Err(ModelError::Input("layer2 on an empty map".into()));
     };
-    let (n1, nd) = (finish(&s1), finish(&sd));
-    for (_, _, t) in &mut y1.bands {
-        if let Some(t) = t {
-            normalize(t, &n1, Act::Relu)?;
-        }
-    }
-    for (_, _, t) in &mut d.bands {
-        if let Some(t) = t {
-            normalize(t, &nd, Act::None)?;
-        }
-    }
+    y1.normalize(&finish(&s1), Act::Relu)?;
+    d.normalize(&finish(&sd), Act::None)?;
 
     // conv2 in bands of y1 (dropped as passed), its statistics, then the output.
     let c2 = RowConv::of(&block.conv2.conv);
