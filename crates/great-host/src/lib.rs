@@ -19,6 +19,31 @@ pub fn reset_peak_rss() -> bool {
     std::fs::write("/proc/self/clear_refs", "5").is_ok()
 }
 
+/// Freed blocks of at least this many bytes go back to the kernel at once after
+/// [`return_freed_blocks`].
+const RETURN_FREED_MIN: usize = 1 << 20;
+
+/// Makes the C allocator (glibc) give every block of 1 MiB or more its own mapping, which
+/// goes back to the kernel when the block is freed. By default glibc raises that
+/// threshold (up to 32 MiB) each time a large block is freed, and the blocks below it
+/// then come from its heap, where freed ones stay resident: at Middlebury-F under the
+/// lean plan, whose bands are 1-100 MiB blocks that come and go, 105 MiB of
+/// Selective-IGEV's peak resident memory was such freed blocks (3062 against 2957 MiB).
+/// For the lean plan: each new large block then costs its page faults (its huge pages,
+/// see [`HugePageHint`]): about 3% more time over a 3-iteration run there. Once set it
+/// stays for the process. Returns whether the allocator took it.
+pub fn return_freed_blocks() -> bool {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        // SAFETY: mallopt only sets an allocator parameter.
+        unsafe { libc::mallopt(libc::M_MMAP_THRESHOLD, RETURN_FREED_MIN as libc::c_int) == 1 }
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        false
+    }
+}
+
 /// Blocks of at least this many bytes are marked for transparent huge pages (the 2 MiB
 /// pages wholly inside them). Below it a block holds at most one huge page, and the small
 /// tensors and scratch buffers gain nothing.

@@ -624,10 +624,44 @@ fn load_engine(m: &ModelArgs) -> Result<Engine> {
 
 /// A decoded stereo pair, checked for the network before any compute.
 struct InputPair {
-    left: Tensor,
-    right: Tensor,
+    left: Pixels,
+    right: Pixels,
     /// (height, width)
     size: (usize, usize),
+}
+
+/// A decoded image `[1, 3, H, W]` (values 0..255) held as compactly as its values allow
+/// while the network runs: bytes where every value is an integer 0..=255 (8-bit files: a
+/// quarter of the f32 map, 35 instead of 135 MiB for a Middlebury-F pair), else f32
+/// (16-bit files). [`Pixels::tensor`] gives the decoded map back, bit for bit.
+enum Pixels {
+    Bytes { shape: Vec<usize>, data: Vec<u8> },
+    Floats(Tensor),
+}
+
+impl Pixels {
+    fn new(t: Tensor) -> Self {
+        let exact = t
+            .data()
+            .iter()
+            .all(|&v| ((v as u8) as f32).to_bits() == v.to_bits());
+        if !exact {
+            return Self::Floats(t);
+        }
+        Self::Bytes {
+            shape: t.shape().to_vec(),
+            data: t.data().iter().map(|&v| v as u8).collect(),
+        }
+    }
+
+    fn tensor(&self) -> Result<Tensor> {
+        Ok(match self {
+            Self::Bytes { shape, data } => {
+                Tensor::new(shape, data.iter().map(|&b| f32::from(b)).collect())?
+            }
+            Self::Floats(t) => t.clone(),
+        })
+    }
 }
 
 /// Reads both images and checks what can be checked without the weights: equal sizes, the
@@ -664,8 +698,8 @@ fn read_pair(left: &Path, right: &Path, max_disp: usize, scale: f64) -> Result<I
     limits::check_max_disp(max_disp, padded_w, DEFAULT_MAX_DISP)
         .with_context(|| format!("{} / {}", left.display(), right.display()))?;
     Ok(InputPair {
-        left: l,
-        right: r,
+        left: Pixels::new(l),
+        right: Pixels::new(r),
         size: (h, w),
     })
 }
@@ -766,8 +800,12 @@ impl Engine {
             Trace::off()
         }
         .with_plan(plan);
-        if self.timings && plan.is_lean() {
-            eprintln!("  lean memory plan (the whole-map estimate does not fit the memory)");
+        if plan.is_lean() {
+            // The lean plan is about the peak: freed bands go back to the kernel.
+            great_host::return_freed_blocks();
+            if self.timings {
+                eprintln!("  lean memory plan (the whole-map estimate does not fit the memory)");
+            }
         }
         let bar = self.pair_progress.then(|| pair_bar(self.iters));
         if let Some(bar) = &bar {
@@ -782,18 +820,17 @@ impl Engine {
         }
         let t0 = Instant::now();
         let net_size = limits::scaled_size(pair.size, self.scale);
-        let resized;
-        let (left, right) = if net_size == pair.size {
-            (&pair.left, &pair.right)
-        } else {
-            let r = |t: &Tensor| great_tensor::ops::resize_antialiased(t, net_size.0, net_size.1);
-            resized = (r(&pair.left)?, r(&pair.right)?);
+        // The network's own f32 copies, dropped as soon as they are padded (or resized).
+        let (mut left, mut right) = (pair.left.tensor()?, pair.right.tensor()?);
+        if net_size != pair.size {
+            let r = |t: Tensor| great_tensor::ops::resize_antialiased(&t, net_size.0, net_size.1);
+            left = r(left)?;
+            right = r(right)?;
             trace.lap("--scale input");
-            (&resized.0, &resized.1)
-        };
+        }
         let out = self
             .model
-            .infer(left, right, self.iters, &mut trace)
+            .infer_owned(left, right, self.iters, &mut trace)
             .with_context(|| format!("running on {} / {}", names.0.display(), names.1.display()))?;
         let mut disp = out.disparity;
         if net_size != pair.size {

@@ -3,7 +3,7 @@
 //! confidence and mask images, and the benchmark time files. Each product is encoded in
 //! memory; the caller commits them all together.
 
-use crate::{Engine, InputPair};
+use crate::{Engine, InputPair, Pixels};
 use anyhow::{bail, Context, Result};
 use great_data::TimeFile;
 use great_depth::Calibration;
@@ -209,8 +209,8 @@ pub fn produce(
         // (the right image mirrored becomes the left one), and its result mirrored back is
         // the disparity of every right-image pixel.
         let mirrored = InputPair {
-            left: great_depth::flip_horizontal(&input.right),
-            right: great_depth::flip_horizontal(&input.left),
+            left: Pixels::new(great_depth::flip_horizontal(&input.right.tensor()?)),
+            right: Pixels::new(great_depth::flip_horizontal(&input.left.tensor()?)),
             size: input.size,
         };
         let right_disp =
@@ -261,7 +261,12 @@ pub fn produce(
             ));
         }
         if let Some(p) = &outs.ply {
-            let pts = great_depth::point_cloud(&disp, &input.left, calib, Some(opts.max_depth))?;
+            let pts = great_depth::point_cloud(
+                &disp,
+                &input.left.tensor()?,
+                calib,
+                Some(opts.max_depth),
+            )?;
             files.push((p.clone(), great_depth::encode_ply(&pts)));
         }
     }

@@ -81,7 +81,7 @@ fn main() {
                 .collect()
         })
         .collect();
-    let cv = noise(&[1, 162, h, w], 30, 1.0);
+    let cv = great_model::update::Lookup::Whole(noise(&[1, 162, h, w], 30, 1.0));
     let disp = noise(&[1, 1, h, w], 31, 4.0);
     println!(
         "IGEV-Stereo GRU step at 1/4 resolution {h} x {w}, {} threads, {reps} reps",

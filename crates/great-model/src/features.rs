@@ -297,7 +297,13 @@ impl IgevFrontOut<'_> {
         iters: usize,
         upsampler: &crate::upsample::ContextUpsampler,
         mask_features: impl Fn(&Tensor) -> Result<Tensor>,
-        mut step: impl FnMut(&mut [Tensor; 3], &Tensor, &Tensor, &mut Trace, &str) -> Result<Tensor>,
+        mut step: impl FnMut(
+            &mut [Tensor; 3],
+            &crate::update::Lookup<'_>,
+            &Tensor,
+            &mut Trace,
+            &str,
+        ) -> Result<Tensor>,
         trace: &mut Trace,
     ) -> Result<crate::network::StereoOutput> {
         let eav = self.volumes;
@@ -334,12 +340,23 @@ impl IgevFrontOut<'_> {
             }
         }
         let gru_memory = crate::update::GruLoopMemory::start(&trace.plan());
+        let banded_lookups = sampler.is_lean() && !trace.enabled();
         let mut disp = init_disp.clone();
         for it in 0..iters {
             // Progress, and the caller's cancellation (Ctrl-C in Python), once per iteration.
             trace.iteration(it, iters)?;
             let name = format!("gru_iter{it}");
-            let geo = sampler.lookup(&disp)?;
+            // A banded finest level looks up its own rows (the lean plan: the lookup's
+            // map is never whole); otherwise the whole lookup, once.
+            let band_lookup = |r0: usize, r1: usize| Ok(sampler.lookup_rows(&disp, (r0, r1))?);
+            let geo = if banded_lookups {
+                crate::update::Lookup::Rows {
+                    h: disp.dim(2)?,
+                    rows: &band_lookup,
+                }
+            } else {
+                crate::update::Lookup::Whole(sampler.lookup(&disp)?)
+            };
             if it == 0 && trace.enabled() {
                 let (b, _, h, w) = disp.dims4("coords")?;
                 trace.put(
@@ -348,8 +365,11 @@ impl IgevFrontOut<'_> {
                 );
             }
             trace.put(format!("{name}.disp_in"), &disp);
-            trace.put(format!("{name}.geo_feat"), &geo);
+            if let crate::update::Lookup::Whole(geo) = &geo {
+                trace.put(format!("{name}.geo_feat"), geo);
+            }
             let upd = step(&mut net, &geo, &disp, trace, &name)?;
+            drop(geo);
             great_tensor::ops::add_(&mut disp, &upd)?;
             if trace.enabled() {
                 for (i, n) in net.iter().enumerate() {

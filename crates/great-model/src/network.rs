@@ -77,6 +77,29 @@ pub trait StereoModel: Send + Sync {
             low_res: out.low_res,
         })
     }
+
+    /// [`StereoModel::infer`] on images the caller no longer needs: each is dropped once
+    /// its padded copy is made, so that the run does not hold both (at Middlebury-F the
+    /// two images are 135 MiB of f32).
+    fn infer_owned(
+        &self,
+        left: Tensor,
+        right: Tensor,
+        iters: usize,
+        trace: &mut Trace,
+    ) -> Result<StereoOutput> {
+        let padder = check_pair(&left, &right, iters)?;
+        let l = padder.pad(&left)?;
+        drop(left);
+        let r = padder.pad(&right)?;
+        drop(right);
+        let _spare = SpareBuffers::for_plan(&trace.plan());
+        let out = self.forward_padded(l, r, iters, trace)?;
+        Ok(StereoOutput {
+            disparity: padder.unpad(&out.disparity)?,
+            low_res: out.low_res,
+        })
+    }
 }
 
 /// The freed-buffer pool as a run's plan wants it, restored when the run ends.

@@ -122,6 +122,7 @@ impl RaftLoop {
             if self.slow_fast {
                 update_block.slow_fast(net, inp)?;
             }
+            let cv = crate::update::Lookup::Whole(cv);
             let delta_x = update_block.forward(net, inp, &cv, &flow, trace, &name)?;
             // delta_flow[:, 1] = 0; coords1 = coords1 + delta_flow.
             ops::add_(&mut coords1, &delta_x)?;

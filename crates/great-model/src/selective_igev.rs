@@ -105,7 +105,11 @@ impl<V: CostVolume> StereoModel for SelectiveIgev<V> {
                 // The context maps' share of the GRUs, once, at the first iteration: after
                 // the cost volume is freed, so that these maps do not add to its peak.
                 if let Some(inp) = inp.take() {
-                    contexts = update_block.contexts(&inp)?;
+                    let banded = !trace.enabled()
+                        && !update_block
+                            .fine_bands(net[0].dim(2)?, trace.plan().gru_bands)
+                            .is_empty();
+                    contexts = update_block.contexts(inp, banded)?;
                 }
                 update_block.forward(net, &contexts, &attn, geo, disp, trace, name)
             },

@@ -288,8 +288,17 @@ pub struct SelectiveGru {
 
 /// One level's context biases for both branches of a [`SelectiveGru`].
 pub struct SelectiveContext {
-    small: [Tensor; 3],
+    small: SmallBiases,
     large: [Tensor; 3],
+}
+
+/// The 1x1 branch's context biases: held, or computed at each use from the context map
+/// (the lean plan: three maps of c channels become one, for a 1x1 conv of the context
+/// per iteration, about 2% of the iteration's work; the same per-pixel dot products, so
+/// the same bits).
+enum SmallBiases {
+    Held([Tensor; 3]),
+    FromContext(Tensor),
 }
 
 impl SelectiveGru {
@@ -310,11 +319,36 @@ impl SelectiveGru {
     ///
     /// # Shapes
     /// inp `[N, ctx_channels, H, W]` -> six `[N, c, H, W]` maps
-    pub fn context(&self, inp: &Tensor) -> Result<SelectiveContext> {
-        Ok(SelectiveContext {
-            small: self.small_ctx.context_biases(inp)?,
-            large: self.large_ctx.context_biases(inp)?,
-        })
+    ///
+    /// With `small_per_use`, the 1x1 branch's biases are not stored: the context map is
+    /// kept instead and they are computed where they are used (a band's rows at a time on
+    /// a banded finest level).
+    pub fn context(&self, inp: Tensor, small_per_use: bool) -> Result<SelectiveContext> {
+        let large = self.large_ctx.context_biases(&inp)?;
+        let small = if small_per_use {
+            SmallBiases::FromContext(inp)
+        } else {
+            SmallBiases::Held(self.small_ctx.context_biases(&inp)?)
+        };
+        Ok(SelectiveContext { small, large })
+    }
+
+    /// `f` on the 1x1 branch's three bias maps and the row of those maps where row r0
+    /// of `rows` (all rows: `None`) lies: the held maps, or the ones computed now from the
+    /// context map (those rows alone).
+    fn with_small_biases<T>(
+        &self,
+        ctx: &SelectiveContext,
+        rows: Option<(usize, usize)>,
+        f: impl FnOnce(&[Tensor], usize) -> Result<T>,
+    ) -> Result<T> {
+        match (&ctx.small, rows) {
+            (SmallBiases::Held(b), rows) => f(b, rows.map_or(0, |r| r.0)),
+            (SmallBiases::FromContext(inp), None) => f(&self.small_ctx.context_biases(inp)?, 0),
+            (SmallBiases::FromContext(inp), Some(r)) => {
+                f(&self.small_ctx.context_biases(&rows_of(inp, r)?)?, 0)
+            }
+        }
     }
 
     /// # Shapes
@@ -347,9 +381,14 @@ impl SelectiveGru {
         row0: usize,
         mut inputs: Vec<Tensor>,
     ) -> Result<Tensor> {
-        let mut small =
+        let rows = (row0, row0 + h.dim(2)?);
+        let mut small = self.with_small_biases(ctx, Some(rows), |b, at| {
+            let [cz, cr, cq] = b else {
+                return Err(crate::ModelError::Input("three small-branch biases".into()));
+            };
             self.small_gru
-                .forward_rows(h, ctx.small.each_ref(), row0, &mut inputs, false)?;
+                .forward_rows(h, [cz, cr, cq], at, &mut inputs, false)
+        })?;
         let large =
             self.large_gru
                 .forward_rows(h, ctx.large.each_ref(), row0, &mut inputs, true)?;
@@ -369,7 +408,8 @@ impl SelectiveGru {
         trace: &mut Trace,
         name: &str,
     ) -> Result<Tensor> {
-        let mut small = self.small_gru.forward(h, Some(&ctx.small), inputs)?;
+        let mut small =
+            self.with_small_biases(ctx, None, |b, _| self.small_gru.forward(h, Some(b), inputs))?;
         let large = self.large_gru.forward(h, Some(&ctx.large), inputs)?;
         trace.put(format!("{name}.small_gru"), &small);
         trace.put(format!("{name}.large_gru"), &large);
@@ -593,6 +633,38 @@ fn rows_of(t: &Tensor, (r0, r1): (usize, usize)) -> Result<Tensor> {
     Ok(ops::narrow(t, 2, r0, r1 - r0)?)
 }
 
+/// An iteration's correlation lookup for the update block: the whole map's, or computed
+/// band by band for the rows a banded finest level reads (the lean plan: the lookup's
+/// map, 162 channels at 1/4 resolution for the IGEV family, 232 MiB at Middlebury-F,
+/// is then never whole). Each pixel's lookup reads that pixel's disparity alone, so a
+/// band's rows are the whole lookup's bits.
+pub enum Lookup<'a> {
+    Whole(Tensor),
+    /// `rows(r0, r1)`: rows `[r0, r1)` of the lookup of a map `h` rows high.
+    Rows {
+        h: usize,
+        rows: &'a (dyn Fn(usize, usize) -> Result<Tensor> + Sync),
+    },
+}
+
+impl Lookup<'_> {
+    /// Rows `[r0, r1)` of the lookup.
+    pub fn rows(&self, (r0, r1): (usize, usize)) -> Result<Tensor> {
+        match self {
+            Self::Whole(t) => rows_of(t, (r0, r1)),
+            Self::Rows { rows, .. } => rows(r0, r1),
+        }
+    }
+
+    /// The whole lookup (computed now for [`Lookup::Rows`]).
+    pub fn whole(&self) -> Result<std::borrow::Cow<'_, Tensor>> {
+        match self {
+            Self::Whole(t) => Ok(std::borrow::Cow::Borrowed(t)),
+            Self::Rows { h, rows } => Ok(std::borrow::Cow::Owned(rows(0, *h)?)),
+        }
+    }
+}
+
 /// Rows `[r0, r1)` of a map from `band`, its rows from `band_row0` on.
 fn crop_rows(band: &Tensor, band_row0: usize, (r0, r1): (usize, usize)) -> Result<Tensor> {
     rows_of(band, (r0 - band_row0, r1 - band_row0))
@@ -723,7 +795,7 @@ impl ContextGrus {
         encoder: &BasicMotionEncoder,
         head: &DispHead,
         flow: &Tensor,
-        cv: &Tensor,
+        cv: &Lookup<'_>,
         bands: &[FineBand],
     ) -> Result<Tensor> {
         self.coarse_step(net, inp)?;
@@ -755,7 +827,7 @@ fn fine_step_banded(
     encoder: &BasicMotionEncoder,
     head: &DispHead,
     flow: &Tensor,
-    cv: &Tensor,
+    cv: &Lookup<'_>,
     bands: &[FineBand],
     gru: impl Fn(&Tensor, usize, Vec<Tensor>) -> Result<Tensor>,
 ) -> Result<Tensor> {
@@ -768,7 +840,7 @@ fn fine_step_banded(
     let mut out: Option<Tensor> = None;
     for (i, band) in bands.iter().enumerate() {
         let motion = {
-            let m = encoder.features(&rows_of(flow, band.motion)?, &rows_of(cv, band.motion)?)?;
+            let m = encoder.features(&rows_of(flow, band.motion)?, &cv.rows(band.motion)?)?;
             crop_rows(&m, band.motion.0, band.gru)?
         };
         let up = ops::interpolate_bilinear_ac_rows(&net[1], h, w, band.gru.0, band.gru.1)?;
@@ -839,7 +911,7 @@ impl BasicMultiUpdateBlock {
         &self,
         net: &mut [Tensor; 3],
         inp: &[Vec<Tensor>],
-        cv: &Tensor,
+        cv: &Lookup<'_>,
         disp: &Tensor,
         trace: &mut Trace,
         name: &str,
@@ -860,7 +932,7 @@ impl BasicMultiUpdateBlock {
         }
         self.grus.step(net, inp, || {
             // motion features = cat(features, disp), fed to gru04 as two channel blocks.
-            let motion = self.encoder.features(disp, cv)?;
+            let motion = self.encoder.features(disp, &*cv.whole()?)?;
             trace.put_with(format!("{name}.motion_features"), || {
                 ops::cat(&[&motion, disp], 1).ok()
             });
@@ -990,7 +1062,7 @@ impl BasicRaftMultiUpdateBlock {
         &self,
         net: &mut [Tensor],
         inp: &[Vec<Tensor>],
-        cv: &Tensor,
+        cv: &Lookup<'_>,
         flow: &Tensor,
         trace: &mut Trace,
         name: &str,
@@ -1011,7 +1083,7 @@ impl BasicRaftMultiUpdateBlock {
             }
         }
         self.grus.step(net, inp, || {
-            let motion = self.encoder.features(flow, cv)?;
+            let motion = self.encoder.features(flow, &*cv.whole()?)?;
             trace.put_with(format!("{name}.motion_features"), || {
                 ops::cat(&[&motion, flow], 1).ok()
             });
@@ -1055,17 +1127,16 @@ impl BasicSelectiveMultiUpdateBlock {
 
     /// The context biases of the three levels' GRUs from the channel-attended context
     /// maps `inp` (1/4, 1/8, 1/16): computed once, used by every iteration.
-    pub fn contexts(&self, inp: &[Tensor]) -> Result<Vec<SelectiveContext>> {
-        let [i04, i08, i16] = inp else {
-            return Err(crate::ModelError::Input(format!(
-                "the selective update block needs 3 context maps, got {}",
-                inp.len()
-            )));
-        };
+    /// With `small_per_use` (the lean plan, where the finest level runs in bands) the
+    /// 1x1 branches' biases are computed at each iteration from the context maps, which
+    /// are kept instead ([`SelectiveGru::context`]): two thirds less held for them, 504 MB
+    /// at Middlebury-F.
+    pub fn contexts(&self, inp: [Tensor; 3], small_per_use: bool) -> Result<Vec<SelectiveContext>> {
+        let [i04, i08, i16] = inp;
         Ok(vec![
-            self.gru04.context(i04)?,
-            self.gru08.context(i08)?,
-            self.gru16.context(i16)?,
+            self.gru04.context(i04, small_per_use)?,
+            self.gru08.context(i08, small_per_use)?,
+            self.gru16.context(i16, small_per_use)?,
         ])
     }
 
@@ -1087,7 +1158,7 @@ impl BasicSelectiveMultiUpdateBlock {
         net: &mut [Tensor; 3],
         ctx: &[SelectiveContext],
         attn: &[Tensor],
-        cv: &Tensor,
+        cv: &Lookup<'_>,
         disp: &Tensor,
         trace: &mut Trace,
         name: &str,
@@ -1120,7 +1191,7 @@ impl BasicSelectiveMultiUpdateBlock {
             };
             return fine_step_banded(net, &self.encoder, &self.disp_head, disp, cv, &bands, gru);
         }
-        let motion = self.encoder.features(disp, cv)?;
+        let motion = self.encoder.features(disp, &*cv.whole()?)?;
         trace.put_with(format!("{name}.motion_features"), || {
             ops::cat(&[&motion, disp], 1).ok()
         });

@@ -17,7 +17,7 @@ use great_model::keys::{self, key_shapes};
 use great_model::layers::Norm;
 use great_model::refiners::{AdaptiveGlobalRefiner, ChannelAttention, SpatialAttention};
 use great_model::update::{
-    BasicMotionEncoder, BasicRaftMultiUpdateBlock, BasicSelectiveMultiUpdateBlock, ConvGru,
+    BasicMotionEncoder, BasicRaftMultiUpdateBlock, BasicSelectiveMultiUpdateBlock, ConvGru, Lookup,
     SelectiveGru,
 };
 use great_model::upsample::convex_upsample;
@@ -329,7 +329,14 @@ fn raft_update_block() {
         })
         .collect();
     let delta_x = l
-        .forward(&mut net, &inp, cv, c.input("flow"), &mut Trace::off(), "t")
+        .forward(
+            &mut net,
+            &inp,
+            &Lookup::Whole(cv.clone()),
+            c.input("flow"),
+            &mut Trace::off(),
+            "t",
+        )
         .unwrap();
     let delta_y = l.delta_y(&net[0]).unwrap();
     let delta = ops::cat(&[&delta_x, &delta_y], 1).unwrap();
@@ -413,8 +420,11 @@ fn selective_gru08_three_inputs() {
     let h = c.input("h");
     let xs = [c.input("x0"), c.input("x1"), c.input("x2")];
     let l = selective_gru(&c, h, &xs);
-    let ctx = l.context(xs[0]).unwrap();
-    c.check(&[l.forward(c.input("attn"), h, &ctx, &xs[1..]).unwrap()]);
+    // Both ways of holding the 1x1 branch's biases (the lean plan computes them per use).
+    for per_use in [false, true] {
+        let ctx = l.context(xs[0].clone(), per_use).unwrap();
+        c.check(&[l.forward(c.input("attn"), h, &ctx, &xs[1..]).unwrap()]);
+    }
 }
 
 #[test]
@@ -424,8 +434,11 @@ fn selective_gru16_two_inputs() {
     let h = c.input("h");
     let xs = [c.input("x0"), c.input("x1")];
     let l = selective_gru(&c, h, &xs);
-    let ctx = l.context(xs[0]).unwrap();
-    c.check(&[l.forward(c.input("attn"), h, &ctx, &xs[1..]).unwrap()]);
+    // Both ways of holding the 1x1 branch's biases (the lean plan computes them per use).
+    for per_use in [false, true] {
+        let ctx = l.context(xs[0].clone(), per_use).unwrap();
+        c.check(&[l.forward(c.input("attn"), h, &ctx, &xs[1..]).unwrap()]);
+    }
 }
 
 #[test]
@@ -457,9 +470,9 @@ fn selective_update_block() {
     let delta = l
         .forward(
             &mut net,
-            &l.contexts(&inp).unwrap(),
+            &l.contexts(inp, false).unwrap(),
             &attn,
-            cv,
+            &Lookup::Whole(cv.clone()),
             c.input("disp"),
             &mut Trace::off(),
             "t",

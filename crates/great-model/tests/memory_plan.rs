@@ -11,6 +11,7 @@ use great_model::features::CostVolume;
 use great_model::keys::{EXCITIVE_POLICY, IGEV_FAMILY_POLICY, IGEV_KEYS, IGEV_STEREO_KEYS};
 use great_model::update::{
     BasicMultiUpdateBlock, BasicRaftMultiUpdateBlock, BasicSelectiveMultiUpdateBlock, FineBand,
+    Lookup,
 };
 use great_model::{Banding, MemoryPlan, ModelKind, Trace};
 use great_tensor::{ops, Tensor};
@@ -261,12 +262,25 @@ fn banded_gru_steps_equal_the_whole_ones_bit_for_bit() {
         let whole_net: [Tensor; 3] = x.net.clone().try_into().unwrap();
         let mut whole = whole_net.clone();
         let d_whole = igev
-            .forward(&mut whole, &x.inp, &x.cv, &x.flow, &mut Trace::off(), "")
+            .forward(
+                &mut whole,
+                &x.inp,
+                &Lookup::Whole(x.cv.clone()),
+                &x.flow,
+                &mut Trace::off(),
+                "",
+            )
             .unwrap();
         assert_real_bands(&igev.fine_bands(h, Banding::Rows(rows)), h, "IGEV");
+        // The banded step looks up its bands' rows alone (as the lean IGEV loop does).
+        let band_rows = |r0: usize, r1: usize| Ok(ops::narrow(&x.cv, 2, r0, r1 - r0)?);
+        let by_rows = Lookup::Rows {
+            h,
+            rows: &band_rows,
+        };
         let mut banded = whole_net.clone();
         let d_banded = igev
-            .forward(&mut banded, &x.inp, &x.cv, &x.flow, &mut lean(rows), "")
+            .forward(&mut banded, &x.inp, &by_rows, &x.flow, &mut lean(rows), "")
             .unwrap();
         assert!(
             bits(&d_banded) == bits(&d_whole),
@@ -282,12 +296,26 @@ fn banded_gru_steps_equal_the_whole_ones_bit_for_bit() {
         let x = step_inputs(3, h, w, 36, 2);
         let mut whole = x.net.clone();
         let d_whole = raft
-            .forward(&mut whole, &x.inp, &x.cv, &x.flow, &mut Trace::off(), "")
+            .forward(
+                &mut whole,
+                &x.inp,
+                &Lookup::Whole(x.cv.clone()),
+                &x.flow,
+                &mut Trace::off(),
+                "",
+            )
             .unwrap();
         assert_real_bands(&raft.fine_bands(h, Banding::Rows(rows)), h, "RAFT");
         let mut banded = x.net.clone();
         let d_banded = raft
-            .forward(&mut banded, &x.inp, &x.cv, &x.flow, &mut lean(rows), "")
+            .forward(
+                &mut banded,
+                &x.inp,
+                &Lookup::Whole(x.cv.clone()),
+                &x.flow,
+                &mut lean(rows),
+                "",
+            )
             .unwrap();
         assert!(
             bits(&d_banded) == bits(&d_whole),
@@ -307,8 +335,15 @@ fn banded_gru_steps_equal_the_whole_ones_bit_for_bit() {
         );
 
         let x = step_inputs(3, h, w, 162, 1);
-        let maps: Vec<Tensor> = x.inp.iter().map(|l| l[0].clone()).collect();
-        let ctx = selective.contexts(&maps).unwrap();
+        let maps = || -> [Tensor; 3] {
+            x.inp
+                .iter()
+                .map(|l| l[0].clone())
+                .collect::<Vec<_>>()
+                .try_into()
+                .unwrap()
+        };
+        let held = selective.contexts(maps(), false).unwrap();
         // The spatial attention is a sigmoid: values in 0..1.
         let attn: Vec<Tensor> = x
             .net
@@ -323,9 +358,9 @@ fn banded_gru_steps_equal_the_whole_ones_bit_for_bit() {
         let d_whole = selective
             .forward(
                 &mut whole,
-                &ctx,
+                &held,
                 &attn,
-                &x.cv,
+                &Lookup::Whole(x.cv.clone()),
                 &x.flow,
                 &mut Trace::off(),
                 "",
@@ -336,27 +371,33 @@ fn banded_gru_steps_equal_the_whole_ones_bit_for_bit() {
             h,
             "Selective",
         );
-        let mut banded = whole_net;
-        let d_banded = selective
-            .forward(
-                &mut banded,
-                &ctx,
-                &attn,
-                &x.cv,
-                &x.flow,
-                &mut lean(rows),
-                "",
-            )
-            .unwrap();
-        assert!(
-            bits(&d_banded) == bits(&d_whole),
-            "Selective {h}x{w} / {rows}: delta"
-        );
-        for l in 0..3 {
+        let band_rows = |r0: usize, r1: usize| Ok(ops::narrow(&x.cv, 2, r0, r1 - r0)?);
+        let by_rows = Lookup::Rows {
+            h,
+            rows: &band_rows,
+        };
+        // The lean plan's: the 1x1 branches' biases computed per band (finest level) or
+        // per step (coarser levels) from the context maps; and both ways on whole maps.
+        let per_use = selective.contexts(maps(), true).unwrap();
+        for (ctx, mut trace, what) in [
+            (&held, lean(rows), "banded, held biases"),
+            (&per_use, lean(rows), "banded, biases per band"),
+            (&per_use, Trace::off(), "whole, biases per step"),
+        ] {
+            let mut banded = whole_net.clone();
+            let d_banded = selective
+                .forward(&mut banded, ctx, &attn, &by_rows, &x.flow, &mut trace, "")
+                .unwrap();
             assert!(
-                bits(&banded[l]) == bits(&whole[l]),
-                "Selective {h}x{w} / {rows}: net[{l}]"
+                bits(&d_banded) == bits(&d_whole),
+                "Selective {h}x{w} / {rows} ({what}): delta"
             );
+            for l in 0..3 {
+                assert!(
+                    bits(&banded[l]) == bits(&whole[l]),
+                    "Selective {h}x{w} / {rows} ({what}): net[{l}]"
+                );
+            }
         }
     }
     // The networks' tall test pair: 56 rows at 1/4, 28 at 1/8 (RAFT-Stereo realtime).

@@ -255,6 +255,10 @@ impl Network {
             )));
         }
         let plan = self.check_memory(h, w, max_disp)?;
+        if plan.is_lean() {
+            // As the CLI: under the lean plan freed bands go back to the kernel.
+            great_host::return_freed_blocks();
+        }
         let cancel = Arc::new(AtomicBool::new(false));
         let token = cancel.clone();
         run_released(py, &cancel, move || {
@@ -262,7 +266,7 @@ impl Network {
                 let model = self.model_for(max_disp)?;
                 let mut trace = Trace::off().with_cancel(token).with_plan(plan);
                 model
-                    .infer(&l, &r, iters, &mut trace)
+                    .infer_owned(l, r, iters, &mut trace)
                     .map_err(errors::model)
             })
         })

@@ -232,7 +232,31 @@ impl CombinedVolumeSampler {
                 left,
                 right,
                 volume,
-            } => Ok(self.lookup_lean(left, right, volume, disp)),
+            } => Ok(self.lookup_lean(left, right, volume, disp, (0, h))),
+        }
+    }
+
+    /// Rows `[r0, r1)` of [`lookup`](Self::lookup)'s output, `[B, channels, r1 - r0, W]`:
+    /// the same bits (a pixel's taps read its own disparity alone). A lean sampler
+    /// computes those rows alone; a stored one computes the whole lookup and crops it.
+    pub fn lookup_rows(&self, disp: &Tensor, (r0, r1): (usize, usize)) -> Result<Tensor> {
+        let (b, h, w) = self.dims;
+        disp.expect_shape("CombinedVolumeSampler::lookup_rows", &[b, 1, h, w])?;
+        if r0 >= r1 || r1 > h {
+            return Err(TensorError::Invalid {
+                op: "CombinedVolumeSampler::lookup_rows",
+                msg: format!("rows {r0}..{r1} of a map {h} rows high"),
+            });
+        }
+        match &self.store {
+            CombinedStore::Pyramids { global, local } => {
+                ops::narrow(&self.lookup_stored(global, local, disp)?, 2, r0, r1 - r0)
+            }
+            CombinedStore::Lean {
+                left,
+                right,
+                volume,
+            } => Ok(self.lookup_lean(left, right, volume, disp, (r0, r1))),
         }
     }
 
@@ -276,8 +300,17 @@ impl CombinedVolumeSampler {
     /// The lean lookup, block by block of [`lean::BLOCK`] pixels of a row: the positions
     /// and bilinear arithmetic of [`lookup_stored`](Self::lookup_stored), on a block
     /// pyramid of the columns those taps read and on the block's global rows halved here.
-    fn lookup_lean(&self, left: &Tensor, right: &Tensor, volume: &Tensor, disp: &Tensor) -> Tensor {
+    /// Rows `[r0, r1)` of the output alone.
+    fn lookup_lean(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        volume: &Tensor,
+        disp: &Tensor,
+        (r0, r1): (usize, usize),
+    ) -> Tensor {
         let (b, h, w) = self.dims;
+        let out_h = r1 - r0;
         let (c, w2) = (left.shape()[1], right.shape()[3]);
         let (cg, d) = (self.channels, volume.shape()[2]);
         let levels = self.levels;
@@ -286,7 +319,7 @@ impl CombinedVolumeSampler {
         let per_level = (cg + 1) * taps;
         let total = self.out_channels();
         let hw = h * w;
-        let mut out = Tensor::for_overwrite(&[b, total, h, w]);
+        let mut out = Tensor::for_overwrite(&[b, total, out_h, w]);
         let dst = OutPtr::new(out.data_mut());
         let corr = RowCorrelation {
             left: left.data(),
@@ -298,18 +331,22 @@ impl CombinedVolumeSampler {
         };
         let (vol, dv_all) = (volume.data(), disp.data());
         let blocks = w.div_ceil(lean::BLOCK);
-        (0..b * h * blocks)
-            .into_par_iter()
-            .for_each_init(CombinedScratch::default, |s, item| {
-                let (row, x0) = (item / blocks, (item % blocks) * lean::BLOCK);
+        let out_hw = out_h * w;
+        (0..b * out_h * blocks).into_par_iter().for_each_init(
+            CombinedScratch::default,
+            |s, item| {
+                let (out_row, x0) = (item / blocks, (item % blocks) * lean::BLOCK);
                 let n = lean::BLOCK.min(w - x0);
-                let (bi, y) = (row / h, row % h);
+                let (bi, y) = (out_row / out_h, r0 + out_row % out_h);
+                let row = bi * h + y;
                 let pix0 = bi * hw + y * w + x0;
                 let dv = &dv_all[pix0..pix0 + n];
                 // Channel ch's run of the block's n pixels in the output.
                 // SAFETY: (bi, ch, y, x0 .. x0 + n) belongs to this block alone, and `out`
                 // is borrowed mutably until every block is done.
-                let run = |ch: usize| unsafe { dst.run((bi * total + ch) * hw + y * w + x0, n) };
+                let run = |ch: usize| unsafe {
+                    dst.run((bi * total + ch) * out_hw + (y - r0) * w + x0, n)
+                };
 
                 // Local taps as [level][tap][pixel], and the columns they read.
                 s.taps.clear();
@@ -395,7 +432,8 @@ impl CombinedVolumeSampler {
                     }
                     (dl, prows) = (dl / 2, rows);
                 }
-            });
+            },
+        );
         out
     }
 }

@@ -4,7 +4,7 @@
 //! clipped at both ends of the row, and disparities / coordinates far outside the row,
 //! negative, fractional, exactly integer, infinite and NaN.
 
-use great_tensor::Tensor;
+use great_tensor::{ops, Tensor};
 use great_volume::{CombinedVolumeSampler, CorrPyramid};
 
 /// splitmix64: fixed seeds, reproducible everywhere.
@@ -154,6 +154,17 @@ fn combined_case(
         let out = pool(threads).install(|| lean.lookup(&disp).unwrap());
         assert_same(&format!("{case} threads {threads}"), &stored, &out, w < 8);
     }
+    // Row bands of the lookup (a banded GRU level's): the stored lookup's rows.
+    for (r0, r1) in [(0, h), (0, 1), (h - 1, h), (h / 2, h)] {
+        if r0 >= r1 {
+            continue;
+        }
+        let want = ops::narrow(&stored, 2, r0, r1 - r0).unwrap();
+        let rows = pool(2).install(|| lean.lookup_rows(&disp, (r0, r1)).unwrap());
+        assert_same(&format!("{case} rows {r0}..{r1}"), &want, &rows, true);
+    }
+    assert!(lean.lookup_rows(&disp, (0, h + 1)).is_err());
+    assert!(lean.lookup_rows(&disp, (1, 1)).is_err());
 }
 
 fn corr_case(

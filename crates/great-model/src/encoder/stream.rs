@@ -5,8 +5,9 @@
 //!
 //! An InstanceNorm needs its whole map's statistics before any row of its output, so a
 //! band schedule computes each convolution's statistics in a pass over the bands and
-//! recomputes the convolution in the next pass: per layer1 block conv1 three times and
-//! conv2 twice (a pass for each norm's statistics, one for the output). The statistics
+//! recomputes the convolution in the next pass. The first layer1 block recomputes the
+//! stem instead (a quarter of a conv's work): each of its convs runs once; the second
+//! must hold its input for the skip, and runs conv1 three times and conv2 twice. The statistics
 //! are [`PlaneStats`] fed row by row in order, which is how `instance_norm_` computes
 //! them on a whole map, and every band's rows are exact (`crate::bands`), so the output
 //! is the whole trunk's, bit for bit (tests/memory_plan.rs).
@@ -196,8 +197,13 @@ impl EncoderTrunk {
         let by_bytes = STREAM_BAND_BYTES / (64 * 4 * stem_w.max(1));
         let rows = rows.min(by_bytes).max(GRID) / GRID * GRID;
         let [l1, l2, l3] = &self.layers;
-        let mut h = stream_stem(&self.conv1, x, rows)?;
-        for block in l1 {
+        let Some((first, rest)) = l1.split_first() else {
+            return Err(ModelError::Input("an encoder without layer1 blocks".into()));
+        };
+        let stem = Stem::new(&self.conv1, x, rows)?;
+        let mut h = stream_first_block(first, &stem, rows)?;
+        drop(stem);
+        for block in rest {
             h = stream_identity_block(block, h, rows)?;
         }
         let mut t = consume_strided_block(&l2[0], h, (rows / 2).max(GRID))?;
@@ -208,27 +214,116 @@ impl EncoderTrunk {
     }
 }
 
-/// The 7x7 conv, its InstanceNorm and ReLU as row bands: the raw conv held band by band
-/// (one map) while its statistics accumulate, then normalised in place.
-fn stream_stem(conv: &NormedConv, x: &Tensor, rows: usize) -> Result<RowBands> {
-    let (_, _, h, _) = x.dims4("encoder stem")?;
-    let rc = RowConv::of(&conv.conv);
-    let f = move |r: &BandRows| r.conv(rc);
-    let whole = f(&BandRows::input(0, h, h))
-        .ok_or_else(|| ModelError::Input(format!("the stem makes no rows of {h}")))?;
-    let mut out: Option<RowBands> = None;
-    let cout = conv.conv.weight().shape()[0];
-    let mut stats = vec![PlaneStats::default(); cout];
-    for (a, b) in out_bands(whole.full_h, rows) {
-        let (r0, r1, skip) = rows_for(f, (a, b), h, GRID * rc.s)?;
-        let y = conv.conv.forward(&ops::narrow(x, 2, r0, r1 - r0)?)?;
-        push_stats(&mut stats, &y, skip, b - a)?;
-        let y = ops::narrow(&y, 2, skip, b - a)?;
-        out.get_or_insert_with(|| RowBands::new(cout, whole.full_h, y.shape()[3]))
-            .push(a, y)?;
+/// The 7x7 conv, its InstanceNorm and ReLU, any rows of it on request: the statistics
+/// from a pass over the image in bands (the raw conv dropped band by band), then each
+/// request recomputes its rows from the image. The stem is a quarter of a layer1 conv's
+/// work (3 input channels, 7x7, against 64 channels, 3x3), so recomputing it is cheaper
+/// than holding its map where that would mean recomputing a layer1 conv instead.
+struct Stem<'a> {
+    conv: &'a NormedConv,
+    image: &'a Tensor,
+    /// Rows of the image and of the stem's output.
+    h: usize,
+    out_h: usize,
+    out_w: usize,
+    norm: Vec<(f64, f64)>,
+}
+
+impl<'a> Stem<'a> {
+    fn new(conv: &'a NormedConv, image: &'a Tensor, rows: usize) -> Result<Self> {
+        let (_, _, h, _) = image.dims4("encoder stem")?;
+        let rc = RowConv::of(&conv.conv);
+        let f = move |r: &BandRows| r.conv(rc);
+        let whole = f(&BandRows::input(0, h, h))
+            .ok_or_else(|| ModelError::Input(format!("the stem makes no rows of {h}")))?;
+        let cout = conv.conv.weight().shape()[0];
+        let mut stats = vec![PlaneStats::default(); cout];
+        let mut out_w = 0;
+        for (a, b) in out_bands(whole.full_h, rows) {
+            let (r0, r1, skip) = rows_for(f, (a, b), h, GRID * rc.s)?;
+            let y = conv.conv.forward(&ops::narrow(image, 2, r0, r1 - r0)?)?;
+            push_stats(&mut stats, &y, skip, b - a)?;
+            out_w = y.shape()[3];
+        }
+        Ok(Self {
+            conv,
+            image,
+            h,
+            out_h: whole.full_h,
+            out_w,
+            norm: finish(&stats),
+        })
     }
-    let mut out = out.ok_or_else(|| ModelError::Input("an empty image".into()))?;
-    out.normalize(&finish(&stats), Act::Relu)?;
+
+    /// Output rows `[a, b)`, normalised and activated: the whole stem's bits (the rows are
+    /// exact, `crate::bands`, and normalised with the whole map's statistics).
+    fn rows(&self, (a, b): (usize, usize)) -> Result<Tensor> {
+        let rc = RowConv::of(&self.conv.conv);
+        let (r0, r1, skip) = rows_for(move |r: &BandRows| r.conv(rc), (a, b), self.h, GRID * rc.s)?;
+        let y = self
+            .conv
+            .conv
+            .forward(&ops::narrow(self.image, 2, r0, r1 - r0)?)?;
+        let mut y = ops::narrow(&y, 2, skip, b - a)?;
+        normalize(&mut y, &self.norm, Act::Relu)?;
+        Ok(y)
+    }
+}
+
+/// layer1's first block (InstanceNorm, identity skip) on the stem, in row bands, holding
+/// one map: conv1's raw output while its statistics accumulate (its input, the stem's
+/// rows, recomputed per band), then conv2's raw output in its place band by band, then
+/// the block's output in conv2's (the skip's stem rows recomputed once more). Each conv
+/// runs once; [`stream_identity_block`], which must hold its input for the skip, runs
+/// conv1 three times and conv2 twice.
+fn stream_first_block(block: &ResidualBlock, stem: &Stem<'_>, rows: usize) -> Result<RowBands> {
+    let (h, w) = (stem.out_h, stem.out_w);
+    let (c1, c2) = (
+        RowConv::of(&block.conv1.conv),
+        RowConv::of(&block.conv2.conv),
+    );
+    let bands = out_bands(h, rows);
+    let cout = block.conv1.conv.weight().shape()[0];
+
+    let mut s1 = vec![PlaneStats::default(); cout];
+    let mut y1 = RowBands::new(cout, h, w);
+    for &(a, b) in &bands {
+        let (r0, r1, skip) = rows_for(move |r: &BandRows| r.conv(c1), (a, b), h, GRID)?;
+        let y = block.conv1.conv.forward(&stem.rows((r0, r1))?)?;
+        push_stats(&mut s1, &y, skip, b - a)?;
+        y1.push(a, ops::narrow(&y, 2, skip, b - a)?)?;
+    }
+    let n1 = finish(&s1);
+
+    let conv2_rows = |ab| rows_for(move |r: &BandRows| r.conv(c2), ab, h, GRID);
+    let mut s2 = vec![PlaneStats::default(); cout];
+    let mut y2 = RowBands::new(cout, h, w);
+    for (i, &(a, b)) in bands.iter().enumerate() {
+        let (r0, r1, skip) = conv2_rows((a, b))?;
+        let mut x = y1.gather(r0, r1)?;
+        normalize(&mut x, &n1, Act::Relu)?;
+        let y = block.conv2.conv.forward(&x)?;
+        drop(x);
+        push_stats(&mut s2, &y, skip, b - a)?;
+        y2.push(a, ops::narrow(&y, 2, skip, b - a)?)?;
+        if let Some(&next) = bands.get(i + 1) {
+            y1.release_before(conv2_rows(next)?.0);
+        }
+    }
+    drop(y1);
+    let n2 = finish(&s2);
+
+    let mut out = RowBands::new(cout, h, w);
+    for band in &mut y2.bands {
+        let (a, b) = (band.0, band.1);
+        let mut y = band
+            .2
+            .take()
+            .ok_or_else(|| ModelError::Input(format!("row band {a}..{b} dropped early")))?;
+        normalize(&mut y, &n2, Act::Relu)?;
+        ops::add_relu_(&mut y, &stem.rows((a, b))?)?;
+        out.push(a, y)?;
+    }
     Ok(out)
 }
 
