@@ -34,7 +34,7 @@ from pathlib import Path
 from PIL import Image
 
 ROOT = Path(__file__).resolve().parent.parent
-MODELS = "great-igev,great-raft,great-selective,raft-stereo,raft-stereo-realtime,igev-stereo,selective-igev"
+MODELS = "great-igev,great-raft,great-selective,raft-stereo,raft-stereo-realtime,raft-stereo-rvc,igev-stereo,selective-igev"
 SIZES = ((384, 1248), (490, 940), (994, 1482), (1988, 2964))
 PLANS = ("whole", "lean")
 VOLUME_NETWORKS = {"great-igev", "great-selective", "igev-stereo", "selective-igev"}
@@ -133,6 +133,7 @@ def main() -> None:
     ap.add_argument("--sizes", help="HxW,HxW,...: these sizes instead of the four above")
     ap.add_argument("--wide-sizes", type=int, default=2, help="how many of the middle sizes also run at max_disp 768")
     ap.add_argument("--fit", action="store_true", help="print the estimate's coefficients fitted to the peaks")
+    ap.add_argument("--plans", default=",".join(PLANS), help="which memory plans to run (whole,lean)")
     a = ap.parse_args()
     sizes = SIZES[:2] if not a.quick else ((128, 256), (256, 512))
     models = a.models.split(",") if not a.quick else ["igev-stereo", "raft-stereo"]
@@ -142,6 +143,7 @@ def main() -> None:
         sizes = SIZES
     if a.sizes:
         sizes = tuple(tuple(int(v) for v in s.split("x")) for s in a.sizes.split(","))
+    plans = [p for p in a.plans.split(",") if p in PLANS]
     rows = []
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
@@ -151,7 +153,7 @@ def main() -> None:
                 cases += [(h, w, WIDE_DISP) for h, w in sizes[1:1 + a.wide_sizes] if w >= WIDE_DISP]
             for h, w, max_disp in cases:
                 left, right = resized(ROOT / "testdata/bench", tmp, h, w)
-                for plan in PLANS:
+                for plan in plans:
                     est = estimate_only(a.binary, model, left, right, plan, max_disp, env)
                     if plan == "whole" and est is not None and est > limit:
                         rows.append((model, h, w, max_disp, plan, None, None, est, "skipped: estimate above the memory"))
@@ -188,7 +190,7 @@ def main() -> None:
         print("| network | plan | fixed MB | a (B / px) | b (B / px / disparity) | worst |error| |")
         print("|---|---|---|---|---|---|")
         for model in models:
-            for plan in PLANS:
+            for plan in plans:
                 pts = [(h, w, d, peak * 1024 * 1024) for (m, h, w, d, p, _, peak, _, note) in rows
                        if m == model and p == plan and peak is not None and not note]
                 if plan == "lean":
@@ -198,7 +200,7 @@ def main() -> None:
                 if len(pts) < 2:
                     continue
                 f, px, pd, worst = fit(pts)
-                print(f"| {model} | {plan} | {f / 1e6:.0f} | {px:.0f} | {pd:.3f} | {100 * worst:.1f}% |")
+                print(f"| {model} | {plan} | {f / 1e6:.0f} | {px:.1f} | {pd:.3f} | {100 * worst:.1f}% |")
 
 
 if __name__ == "__main__":

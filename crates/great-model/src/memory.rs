@@ -149,9 +149,9 @@ impl MemoryModel {
 
     /// great-igev, the lean plan.
     pub const GREAT_IGEV_LEAN: MemoryModel = MemoryModel {
-        fixed: 512e6,
-        per_pixel: 304.9,
-        per_pixel_disparity: 0.633,
+        fixed: 468e6,
+        per_pixel: 292.6,
+        per_pixel_disparity: 0.619,
     };
 
     /// great-raft, whole maps.
@@ -163,8 +163,8 @@ impl MemoryModel {
 
     /// great-raft, the lean plan.
     pub const GREAT_RAFT_LEAN: MemoryModel = MemoryModel {
-        fixed: 829e6,
-        per_pixel: 338.7,
+        fixed: 639e6,
+        per_pixel: 349.9,
         per_pixel_disparity: 0.000,
     };
 
@@ -177,9 +177,9 @@ impl MemoryModel {
 
     /// great-selective, the lean plan.
     pub const GREAT_SELECTIVE_LEAN: MemoryModel = MemoryModel {
-        fixed: 508e6,
-        per_pixel: 481.1,
-        per_pixel_disparity: 0.504,
+        fixed: 480e6,
+        per_pixel: 345.9,
+        per_pixel_disparity: 0.503,
     };
 
     /// igev-stereo, whole maps.
@@ -191,9 +191,9 @@ impl MemoryModel {
 
     /// igev-stereo, the lean plan.
     pub const IGEV_STEREO_LEAN: MemoryModel = MemoryModel {
-        fixed: 454e6,
-        per_pixel: 330.2,
-        per_pixel_disparity: 0.541,
+        fixed: 376e6,
+        per_pixel: 301.5,
+        per_pixel_disparity: 0.560,
     };
 
     /// raft-stereo, whole maps.
@@ -205,8 +205,8 @@ impl MemoryModel {
 
     /// raft-stereo, the lean plan.
     pub const RAFT_STEREO_LEAN: MemoryModel = MemoryModel {
-        fixed: 597e6,
-        per_pixel: 396.1,
+        fixed: 646e6,
+        per_pixel: 350.8,
         per_pixel_disparity: 0.000,
     };
 
@@ -214,8 +214,8 @@ impl MemoryModel {
     /// feature network: one more full-resolution map at a time than RAFT-Stereo's banded
     /// BatchNorm one). Whole maps: [`MemoryModel::RAFT_STEREO`].
     pub const RAFT_STEREO_RVC_LEAN: MemoryModel = MemoryModel {
-        fixed: 540e6,
-        per_pixel: 440.7,
+        fixed: 517e6,
+        per_pixel: 421.1,
         per_pixel_disparity: 0.000,
     };
 
@@ -228,8 +228,8 @@ impl MemoryModel {
 
     /// raft-stereo-realtime, the lean plan.
     pub const RAFT_STEREO_REALTIME_LEAN: MemoryModel = MemoryModel {
-        fixed: 306e6,
-        per_pixel: 201.2,
+        fixed: 228e6,
+        per_pixel: 177.5,
         per_pixel_disparity: 0.000,
     };
 
@@ -242,9 +242,9 @@ impl MemoryModel {
 
     /// selective-igev, the lean plan.
     pub const SELECTIVE_IGEV_LEAN: MemoryModel = MemoryModel {
-        fixed: 462e6,
-        per_pixel: 487.5,
-        per_pixel_disparity: 0.501,
+        fixed: 475e6,
+        per_pixel: 343.0,
+        per_pixel_disparity: 0.504,
     };
 }
 
