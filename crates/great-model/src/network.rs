@@ -68,14 +68,8 @@ pub trait StereoModel: Send + Sync {
         trace: &mut Trace,
     ) -> Result<StereoOutput> {
         let padder = check_pair(left, right, iters)?;
-        let l = padder.pad(left)?;
-        let r = padder.pad(right)?;
-        let _spare = SpareBuffers::for_plan(&trace.plan());
-        let out = self.forward_padded(l, r, iters, trace)?;
-        Ok(StereoOutput {
-            disparity: padder.unpad(&out.disparity)?,
-            low_res: out.low_res,
-        })
+        let (l, r) = (padder.pad(left)?, padder.pad(right)?);
+        run_padded(self, &padder, (l, r), iters, trace)
     }
 
     /// [`StereoModel::infer`] on images the caller no longer needs: each is dropped once
@@ -93,13 +87,24 @@ pub trait StereoModel: Send + Sync {
         drop(left);
         let r = padder.pad(&right)?;
         drop(right);
-        let _spare = SpareBuffers::for_plan(&trace.plan());
-        let out = self.forward_padded(l, r, iters, trace)?;
-        Ok(StereoOutput {
-            disparity: padder.unpad(&out.disparity)?,
-            low_res: out.low_res,
-        })
+        run_padded(self, &padder, (l, r), iters, trace)
     }
+}
+
+/// The network on a padded pair, its outputs cropped back by `padder`.
+fn run_padded<M: StereoModel + ?Sized>(
+    model: &M,
+    padder: &InputPadder,
+    (left, right): (Tensor, Tensor),
+    iters: usize,
+    trace: &mut Trace,
+) -> Result<StereoOutput> {
+    let _spare = SpareBuffers::for_plan(&trace.plan());
+    let out = model.forward_padded(left, right, iters, trace)?;
+    Ok(StereoOutput {
+        disparity: padder.unpad(&out.disparity)?,
+        low_res: out.low_res,
+    })
 }
 
 /// The freed-buffer pool as a run's plan wants it, restored when the run ends.
