@@ -70,35 +70,12 @@ impl MatchingAttention {
     /// # Shapes
     /// pair = cat([left, right], batch) `[2, C, H, W]` -> (match_left, match_right), each
     /// `[1, C, H, W]`
-    pub fn forward(
-        &self,
-        pair: &Tensor,
-        trace: &mut Trace,
-        name: &str,
-    ) -> Result<(Tensor, Tensor)> {
-        let m = self.global_spatial_refiner.forward(pair)?;
-        self.after_spatial(m, trace, name)
-    }
-
-    /// [`MatchingAttention::forward`], dropping `pair` once the spatial refiner has read
-    /// it (the refinements then hold one pair of maps less: 288 MB at Middlebury-F).
-    pub fn forward_owned(
-        &self,
-        pair: Tensor,
-        trace: &mut Trace,
-        name: &str,
-    ) -> Result<(Tensor, Tensor)> {
-        let m = self.global_spatial_refiner.forward(&pair)?;
+    ///
+    /// `pair` is dropped once the spatial refiner has read it (the refinements then hold
+    /// one pair of maps less: 288 MB at Middlebury-F).
+    pub fn forward(&self, pair: Tensor, trace: &mut Trace, name: &str) -> Result<(Tensor, Tensor)> {
+        let mut m = self.global_spatial_refiner.forward(&pair)?;
         drop(pair);
-        self.after_spatial(m, trace, name)
-    }
-
-    fn after_spatial(
-        &self,
-        mut m: Tensor,
-        trace: &mut Trace,
-        name: &str,
-    ) -> Result<(Tensor, Tensor)> {
         let n = |s: &str| {
             if name.is_empty() {
                 s.to_string()
@@ -273,7 +250,7 @@ impl CostVolume for ExcitiveAttentionVolume {
         left_feats: &[Tensor],
         trace: &mut Trace,
     ) -> Result<LookupVolumes> {
-        let (match_left, match_right) = self.matching.forward_owned(feat0_pair, trace, "eav")?;
+        let (match_left, match_right) = self.matching.forward(feat0_pair, trace, "eav")?;
         trace.lap("matching attention");
         let ctx = self.global_context_refiner.forward(left_feats, trace)?;
         trace.lap("context attention");

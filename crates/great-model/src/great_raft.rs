@@ -154,7 +154,7 @@ impl StereoModel for GreatRaft {
         // Not in IGEV / Selective: the heap's holes after the scope raised their peaks
         // (912 -> 1000 and 985 -> 1037 MiB), which come after this stage.
         let reuse = great_tensor::BufferReuse::start();
-        let (match_left, match_right) = self.matching.forward_owned(pair, trace, "")?;
+        let (match_left, match_right) = self.matching.forward(pair, trace, "")?;
         drop(reuse);
         trace.lap("matching attention");
 

@@ -318,7 +318,8 @@ impl SelectiveGru {
     /// The context map's share of both branches' gates.
     ///
     /// # Shapes
-    /// inp `[N, ctx_channels, H, W]` -> six `[N, c, H, W]` maps
+    /// inp `[N, ctx_channels, H, W]` -> three `[N, c, H, W]` maps per branch (the 1x1
+    /// branch's: the context map itself with `small_per_use`)
     ///
     /// With `small_per_use`, the 1x1 branch's biases are not stored: the context map is
     /// kept instead and they are computed where they are used (a band's rows at a time on

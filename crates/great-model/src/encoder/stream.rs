@@ -14,7 +14,7 @@
 
 use super::{EncoderTrunk, NormedConv, ResidualBlock};
 use crate::bands::{copy_rows, input_rows_for, BandRows, RowConv};
-use crate::layers::{Act, IN_EPS};
+use crate::layers::{Act, Conv2d, IN_EPS};
 use crate::{ModelError, Result};
 use great_tensor::ops::{self, PlaneStats};
 use great_tensor::Tensor;
@@ -278,10 +278,7 @@ impl<'a> Stem<'a> {
 /// conv1 three times and conv2 twice.
 fn stream_first_block(block: &ResidualBlock, stem: &Stem<'_>, rows: usize) -> Result<RowBands> {
     let (h, w) = (stem.out_h, stem.out_w);
-    let (c1, c2) = (
-        RowConv::of(&block.conv1.conv),
-        RowConv::of(&block.conv2.conv),
-    );
+    let c1 = RowConv::of(&block.conv1.conv);
     let bands = out_bands(h, rows);
     let cout = block.conv1.conv.weight().shape()[0];
 
@@ -293,25 +290,8 @@ fn stream_first_block(block: &ResidualBlock, stem: &Stem<'_>, rows: usize) -> Re
         push_stats(&mut s1, &y, skip, b - a)?;
         y1.push(a, ops::narrow(&y, 2, skip, b - a)?)?;
     }
-    let n1 = finish(&s1);
-
-    let conv2_rows = |ab| rows_for(move |r: &BandRows| r.conv(c2), ab, h, GRID);
-    let mut s2 = vec![PlaneStats::default(); cout];
-    let mut y2 = RowBands::new(cout, h, w);
-    for (i, &(a, b)) in bands.iter().enumerate() {
-        let (r0, r1, skip) = conv2_rows((a, b))?;
-        let mut x = y1.gather(r0, r1)?;
-        normalize(&mut x, &n1, Act::Relu)?;
-        let y = block.conv2.conv.forward(&x)?;
-        drop(x);
-        push_stats(&mut s2, &y, skip, b - a)?;
-        y2.push(a, ops::narrow(&y, 2, skip, b - a)?)?;
-        if let Some(&next) = bands.get(i + 1) {
-            y1.release_before(conv2_rows(next)?.0);
-        }
-    }
-    drop(y1);
-    let n2 = finish(&s2);
+    y1.normalize(&finish(&s1), Act::Relu)?;
+    let (mut y2, n2) = stream_conv(&block.conv2.conv, y1, rows)?;
 
     let mut out = RowBands::new(cout, h, w);
     for band in &mut y2.bands {
@@ -382,6 +362,31 @@ fn stream_identity_block(block: &ResidualBlock, mut x: RowBands, rows: usize) ->
     Ok(out)
 }
 
+/// A stride-1, same-size conv over a map in row bands: its raw output in the bands
+/// `out_bands(h, rows)` and the InstanceNorm statistics of that output; `x`'s bands are
+/// dropped as the pass goes past them.
+fn stream_conv(conv: &Conv2d, mut x: RowBands, rows: usize) -> Result<(RowBands, Vec<(f64, f64)>)> {
+    let h = x.h;
+    let rc = RowConv::of(conv);
+    let bands = out_bands(h, rows);
+    let inputs = bands
+        .iter()
+        .map(|&ab| rows_for(move |r: &BandRows| r.conv(rc), ab, h, GRID))
+        .collect::<Result<Vec<_>>>()?;
+    let cout = conv.weight().shape()[0];
+    let mut stats = vec![PlaneStats::default(); cout];
+    let mut y = RowBands::new(cout, h, x.w);
+    for (i, (&(a, b), &(r0, r1, skip))) in bands.iter().zip(&inputs).enumerate() {
+        let t = conv.forward(&x.gather(r0, r1)?)?;
+        push_stats(&mut stats, &t, skip, b - a)?;
+        y.push(a, ops::narrow(&t, 2, skip, b - a)?)?;
+        if let Some(next) = inputs.get(i + 1) {
+            x.release_before(next.0);
+        }
+    }
+    Ok((y, finish(&stats)))
+}
+
 /// layer2's first block (stride 2 with a 1x1 downsample) reading its input's row bands:
 /// both convolutions' raw outputs (half resolution) made in bands while the input's are
 /// dropped, normalised from their statistics, conv2 in bands of those, and the block's
@@ -430,21 +435,7 @@ fn consume_strided_block(block: &ResidualBlock, mut x: RowBands, rows: usize) ->
     d.normalize(&finish(&sd), Act::None)?;
 
     // conv2 in bands of y1 (dropped as passed), its statistics, then the output.
-    let c2 = RowConv::of(&block.conv2.conv);
-    let g = move |r: &BandRows| r.conv(c2);
-    let mut s2 = vec![PlaneStats::default(); cout];
-    let mut y2 = RowBands::new(cout, ho, y1.w);
-    for (i, &(a, b)) in bands.iter().enumerate() {
-        let (r0, r1, skip) = rows_for(g, (a, b), ho, GRID)?;
-        let y = block.conv2.conv.forward(&y1.gather(r0, r1)?)?;
-        push_stats(&mut s2, &y, skip, b - a)?;
-        y2.push(a, ops::narrow(&y, 2, skip, b - a)?)?;
-        if let Some(&(na, nb)) = bands.get(i + 1) {
-            y1.release_before(rows_for(g, (na, nb), ho, GRID)?.0);
-        }
-    }
-    drop(y1);
-    let n2 = finish(&s2);
+    let (mut y2, n2) = stream_conv(&block.conv2.conv, y1, rows)?;
     let mut out = Tensor::for_overwrite(&[1, cout, ho, y2.w]);
     for ((a, b, y), (_, _, dd)) in y2.bands.iter_mut().zip(d.bands.iter_mut()) {
         let (Some(mut y), Some(dd)) = (y.take(), dd.take()) else {
