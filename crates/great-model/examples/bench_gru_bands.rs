@@ -146,5 +146,9 @@ fn main() {
             least(&mut cpu),
             peak as f64 / (1 << 20) as f64
         );
+        // An inner band's rows, to read the halos off.
+        if let Some(b) = bands.get(1) {
+            println!("{:>20}  second band: {b:?}", "");
+        }
     }
 }

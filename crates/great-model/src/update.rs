@@ -561,26 +561,36 @@ const TILE_GRID: usize = 4;
 /// ([`crate::MemoryPlan::gru_bands`]): the rows of the new hidden state and of the head's
 /// output it gives, and the rows each part of the update is computed on, halos included
 /// (their rows are computed and dropped: the recompute that buys the smaller maps).
+/// Bands run top down and hand the next band the rows it shares with them (new hidden
+/// state below their output, motion features below their GRU's input top), so each part
+/// computes only the rows the band above did not: the halo recompute is each part's own,
+/// not the sum of the parts' downstream of it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct FineBand {
     /// The output rows `[a, b)`; the bands' outputs tile the map in order.
     pub out: (usize, usize),
-    /// The motion encoder's input rows (of the lookup features and the disparity).
-    pub motion: (usize, usize),
-    /// The ConvGRU's (of the hidden state, its context, the motion features and the
-    /// upsampled coarser hidden state).
-    pub gru: (usize, usize),
-    /// The head's (of the new hidden state).
+    /// The head's input rows (of the new hidden state).
     pub head: (usize, usize),
+    /// The rows of the new hidden state this band's GRU computes: the head's rows the
+    /// band above did not (empty where it did them all).
+    pub new_h: (usize, usize),
+    /// The ConvGRU's input rows for `new_h` (of the hidden state, its context, the motion
+    /// features and the upsampled coarser hidden state).
+    pub gru: (usize, usize),
+    /// The motion features this band's encoder computes: the GRU's input rows the band
+    /// above did not.
+    pub features: (usize, usize),
+    /// The motion encoder's input rows for `features` (of the lookup and the disparity).
+    pub motion: (usize, usize),
 }
 
 /// Output rows of `ceil(h / rows)` bands of about equal height over a map `h` rows high
 /// (whole with one band). The inner edges lie one row past the tile grid: the halo of a
 /// band's top edge on the grid is a whole Winograd tile deeper (the first exact F(4x4)
-/// output tile starts a tile below it), and its bottom edge does no better there. On the
-/// update blocks' stacks (head, GRU, motion encoder) an edge costs halos of 5 + 13 + 21
-/// rows below it and 4 + 12 + 23 above it instead of 8 + 16 + 24 and 5 + 13 + 24: 25
-/// instead of 29 rows of recompute per inner edge, weighted by the parts' conv work.
+/// output tile starts a tile below it), and its bottom edge does no better there: the
+/// head's halo is 5 + 4 rows per inner edge instead of 8 + 5 (IGEV-Stereo's update block;
+/// the GRU's and the motion encoder's, 17 and 20 rows of the rows the band above hands
+/// down, do not depend on the offset).
 fn band_outputs(h: usize, rows: usize) -> Vec<(usize, usize)> {
     let count = h.div_ceil(rows.max(1)).max(1);
     let mut edges = vec![0];
@@ -612,21 +622,53 @@ fn fine_bands(
     if outs.len() < 2 {
         return Vec::new();
     }
-    let plan = |out: (usize, usize)| -> Option<FineBand> {
-        let head_rows = bands::input_rows_for(|r| head.band(r), out, h, TILE_GRID)?;
-        let gru_rows = bands::input_rows_for(&gru, head_rows, h, TILE_GRID)?;
-        let motion = bands::input_rows_for(|r| encoder.band(r), gru_rows, h, TILE_GRID)?;
-        Some(FineBand {
-            out,
-            motion,
-            gru: gru_rows,
-            head: head_rows,
-        })
+    // Each band's part starts where the band above's ended (`after`): the rows above
+    // come from that band, which must not start below this band's first row (bands
+    // move down the map; else the update runs whole).
+    let after = |(lo, hi): (usize, usize), above: Option<(usize, usize)>| match above {
+        Some((a0, _)) if a0 > lo => None,
+        Some((_, a1)) => Some((a1.clamp(lo, hi), hi)),
+        None => Some((lo, hi)),
     };
-    outs.into_iter()
-        .map(plan)
-        .collect::<Option<Vec<_>>>()
-        .unwrap_or_default()
+    let mut planned: Vec<FineBand> = Vec::with_capacity(outs.len());
+    for out in outs {
+        let above = planned.last();
+        let Some(head_rows) = bands::input_rows_for(|r| head.band(r), out, h, TILE_GRID) else {
+            return Vec::new();
+        };
+        let Some(new_h) = after(head_rows, above.map(|b| b.head)) else {
+            return Vec::new();
+        };
+        let (gru_rows, features, motion) = if new_h.0 == new_h.1 {
+            (new_h, new_h, new_h)
+        } else {
+            let Some(gru_rows) = bands::input_rows_for(&gru, new_h, h, TILE_GRID) else {
+                return Vec::new();
+            };
+            let above_gru = planned.iter().rev().map(|b| b.gru).find(|g| g.0 < g.1);
+            let Some(features) = after(gru_rows, above_gru) else {
+                return Vec::new();
+            };
+            let motion = if features.0 == features.1 {
+                features
+            } else {
+                match bands::input_rows_for(|r| encoder.band(r), features, h, TILE_GRID) {
+                    Some(m) => m,
+                    None => return Vec::new(),
+                }
+            };
+            (gru_rows, features, motion)
+        };
+        planned.push(FineBand {
+            out,
+            head: head_rows,
+            new_h,
+            gru: gru_rows,
+            features,
+            motion,
+        });
+    }
+    planned
 }
 
 /// Rows `[r0, r1)` of `t` `[N, C, H, W]`.
@@ -839,25 +881,94 @@ fn fine_step_banded(
     let mut saved: Option<(usize, Tensor)> = None;
     let mut done = 0;
     let mut out: Option<Tensor> = None;
-    for (i, band) in bands.iter().enumerate() {
-        let motion = {
-            let m = encoder.features(&rows_of(flow, band.motion)?, &cv.rows(band.motion)?)?;
-            crop_rows(&m, band.motion.0, band.gru)?
+    // Rows the band above computed that this one reads: the new hidden state's below its
+    // output (from its first row), and motion features below the GRU input's top.
+    let mut new_below: Option<(usize, Tensor)> = None;
+    let mut features_below: Option<(usize, Tensor)> = None;
+    let join = |mut parts: Vec<Tensor>| -> Result<Tensor> {
+        match (parts.len(), parts.pop()) {
+            (1, Some(only)) => Ok(only),
+            (_, last) => {
+                parts.extend(last);
+                Ok(ops::cat(&parts.iter().collect::<Vec<_>>(), 2)?)
+            }
+        }
+    };
+    // Rows `(r0, r1)` of a handed-down band (from its first row), none where empty.
+    let handed =
+        |below: &Option<(usize, Tensor)>, (r0, r1): (usize, usize)| -> Result<Option<Tensor>> {
+            if r0 >= r1 {
+                return Ok(None);
+            }
+            match below {
+                Some((b0, t)) if *b0 <= r0 && r1 <= b0 + t.dim(2)? => {
+                    Ok(Some(crop_rows(t, *b0, (r0, r1))?))
+                }
+                _ => Err(crate::ModelError::Input(format!(
+                    "rows {r0}..{r1} of the finest GRU level were not handed down"
+                ))),
+            }
         };
-        let up = ops::interpolate_bilinear_ac_rows(&net[1], h, w, band.gru.0, band.gru.1)?;
-        let inputs = vec![motion, rows_of(flow, band.gru)?, up];
-        let hid = old_rows(&net[0], saved.as_ref(), done, band.gru)?;
-        let new = gru(&hid, band.gru.0, inputs)?;
-        drop(hid);
-        let keep = bands[i + 1..].iter().map(|b| b.gru.0).min();
+    for (i, band) in bands.iter().enumerate() {
+        let later = &bands[i + 1..];
+        let fresh = if band.new_h.0 < band.new_h.1 {
+            // Motion features for the GRU's rows: those the band above made, then this
+            // band's.
+            let mut parts: Vec<Tensor> = handed(&features_below, (band.gru.0, band.features.0))?
+                .into_iter()
+                .collect();
+            if band.features.0 < band.features.1 {
+                let m = encoder.features(&rows_of(flow, band.motion)?, &cv.rows(band.motion)?)?;
+                parts.push(crop_rows(&m, band.motion.0, band.features)?);
+            }
+            let motion = join(parts)?;
+            // What the next band that runs its GRU reads of these.
+            features_below = match later.iter().find(|b| b.gru.0 < b.gru.1) {
+                Some(next) if next.gru.0 < band.gru.1 => Some((
+                    next.gru.0,
+                    crop_rows(&motion, band.gru.0, (next.gru.0, band.gru.1))?,
+                )),
+                _ => None,
+            };
+            let up = ops::interpolate_bilinear_ac_rows(&net[1], h, w, band.gru.0, band.gru.1)?;
+            let inputs = vec![motion, rows_of(flow, band.gru)?, up];
+            let hid = old_rows(&net[0], saved.as_ref(), done, band.gru)?;
+            let new = gru(&hid, band.gru.0, inputs)?;
+            drop(hid);
+            Some(crop_rows(&new, band.gru.0, band.new_h)?)
+        } else {
+            None
+        };
+        let keep = later
+            .iter()
+            .filter(|b| b.gru.0 < b.gru.1)
+            .map(|b| b.gru.0)
+            .min();
         saved = match keep.filter(|&k| k < band.out.1) {
             Some(k) => Some((k, old_rows(&net[0], saved.as_ref(), done, (k, band.out.1))?)),
             None => None,
         };
-        bands::copy_rows(&new, band.gru.0, &mut net[0], band.out)?;
+        // The head's rows of the new hidden state: above the output from the map (the
+        // bands above wrote them), then the band above's, then this band's.
+        let mut parts = Vec::with_capacity(3);
+        if band.head.0 < band.out.0 {
+            parts.push(rows_of(&net[0], (band.head.0, band.out.0))?);
+        }
+        parts.extend(handed(
+            &new_below,
+            (band.out.0.max(band.head.0), band.new_h.0),
+        )?);
+        parts.extend(fresh);
+        let x = join(parts)?;
+        bands::copy_rows(&x, band.head.0, &mut net[0], band.out)?;
         done = band.out.1;
-        let x = crop_rows(&new, band.gru.0, band.head)?;
-        drop(new);
+        new_below = match band.out.1 < band.head.1 {
+            true => Some((
+                band.out.1,
+                crop_rows(&x, band.head.0, (band.out.1, band.head.1))?,
+            )),
+            false => None,
+        };
         let y = head.forward(&x)?;
         drop(x);
         let dst = out.get_or_insert_with(|| Tensor::for_overwrite(&[n, y.shape()[1], h, w]));

@@ -216,9 +216,38 @@ fn assert_real_bands(bands: &[FineBand], h: usize, what: &str) {
     for (a, b) in bands.iter().zip(&bands[1..]) {
         assert_eq!(a.out.1, b.out.0, "{what}: the outputs tile the map");
     }
+    // Each part computes a row once: the bands' new hidden-state rows and motion feature
+    // rows follow one another down the map, each band's starting where the last ended.
+    let (mut h_end, mut f_end) = (0, 0);
+    for b in bands {
+        if b.new_h.0 < b.new_h.1 {
+            assert_eq!(b.new_h.0, h_end.max(b.head.0), "{what}: {b:?}");
+            h_end = b.new_h.1;
+        }
+        if b.features.0 < b.features.1 {
+            assert_eq!(b.features.0, f_end.max(b.gru.0), "{what}: {b:?}");
+            f_end = b.features.1;
+        }
+    }
+    assert_eq!(
+        h_end, h,
+        "{what}: the new hidden state's rows reach the bottom"
+    );
     for b in bands {
         let within = |(r0, r1): (usize, usize), (lo, hi): (usize, usize)| r0 <= lo && hi <= r1;
-        assert!(within(b.head, b.out) && within(b.gru, b.head) && within(b.motion, b.gru));
+        assert!(
+            within(b.head, b.out) && within(b.head, b.new_h),
+            "{what}: {b:?}"
+        );
+        assert!(
+            b.new_h.0 == b.new_h.1 || within(b.gru, b.new_h),
+            "{what}: {b:?}"
+        );
+        assert!(within(b.gru, b.features), "{what}: {b:?}");
+        assert!(
+            b.features.0 == b.features.1 || within(b.motion, b.features),
+            "{what}: {b:?}"
+        );
         // (The motion encoder's and the GRU's halos may span a map this small.)
         assert!(
             b.head.1 - b.head.0 < h,
