@@ -804,7 +804,11 @@ impl Engine {
             // The lean plan is about the peak: freed bands go back to the kernel.
             great_host::return_freed_blocks();
             if self.timings {
-                eprintln!("  lean memory plan (the whole-map estimate does not fit the memory)");
+                let why = match self.memory_plan {
+                    great_model::PlanChoice::Lean => "asked for with --memory-plan lean",
+                    _ => "the whole-map estimate does not fit the memory",
+                };
+                eprintln!("  lean memory plan ({why})");
             }
         }
         let bar = self.pair_progress.then(|| pair_bar(self.iters));

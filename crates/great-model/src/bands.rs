@@ -170,6 +170,21 @@ pub fn input_rows_for(
         .map(|r1| (r0, r1))
 }
 
+/// Rows `[r0, r1)` of a map from `band`, a band of it whose first row is `band_row0`.
+pub fn rows_of_band(
+    band: &Tensor,
+    band_row0: usize,
+    (r0, r1): (usize, usize),
+) -> crate::Result<Tensor> {
+    let h = band.dims4("rows_of_band")?.2;
+    if r0 < band_row0 || r1 > band_row0 + h || r0 > r1 {
+        return Err(crate::ModelError::Input(format!(
+            "rows {r0}..{r1} of a band of {h} rows from row {band_row0}"
+        )));
+    }
+    Ok(great_tensor::ops::narrow(band, 2, r0 - band_row0, r1 - r0)?)
+}
+
 /// Copies rows `[a, b)` of a map from `src`, a band of it whose first row is `src_row0`,
 /// into the same rows of `dst`, the whole map (both `[N, C, h, W]`).
 pub fn copy_rows(

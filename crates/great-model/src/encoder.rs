@@ -324,32 +324,6 @@ impl EncoderTrunk {
         Some(b)
     }
 
-    /// The input rows that give output rows `[a, b)` exactly: the fewest halo rows (on
-    /// the grid that keeps every level's band start on its stride and Winograd tile)
-    /// around the rows `[a, b)` are computed from. `None` when no band is exact (an
-    /// InstanceNorm trunk).
-    fn band_input(&self, a: usize, b: usize, h: usize) -> Option<(usize, usize, BandRows)> {
-        let down = self.downsampling();
-        // A start on this grid is on every level's grid: a multiple of 4 (the largest
-        // Winograd tile) at the coarsest level.
-        let grid = 4 * down;
-        let mut halo = 0;
-        loop {
-            let r0 = (a * down).saturating_sub(halo) / grid * grid;
-            let r1 = (b * down + halo).min(h);
-            // A narrow band may have no exact row at all: widen it.
-            if let Some(out) = self.band(&BandRows::input(r0, r1 - r0, h)) {
-                if out.covers(a, b) {
-                    return Some((r0, r1, out));
-                }
-            }
-            if r0 == 0 && r1 == h {
-                return None;
-            }
-            halo += grid;
-        }
-    }
-
     /// Output rows per band for at most `rows` and an input `w` columns wide: a multiple
     /// of 4, and few enough that a band's input-resolution map (64 channels) stays within
     /// [`BAND_MAP_BYTES`] (a band holds three), halo included.
@@ -357,7 +331,10 @@ impl EncoderTrunk {
         let down = self.downsampling();
         let per_input_row = 64 * 4 * w.max(1);
         let input_rows = BAND_MAP_BYTES / per_input_row;
-        // About 64 halo rows each side at the input resolution (tests/memory_plan.rs).
+        // Room for 64 halo rows each side at the input resolution: what a band read when
+        // every band recomputed the whole stack's halo; now that each stage hands its rows
+        // down, a band reads about 8 (bench_trunk: 1.03 image rows per row at
+        // Middlebury-F), so the bands hold less than the cap.
         let by_bytes = input_rows.saturating_sub(128) / down;
         rows.min(by_bytes).max(4).next_multiple_of(4)
     }
@@ -373,65 +350,202 @@ impl EncoderTrunk {
         conv1 * layers
     }
 
-    /// The input rows `[r0, r1)` of each band [`EncoderTrunk::forward_banded`] computes for
-    /// an input `h` rows high; empty where it runs whole.
-    fn band_inputs(&self, h: usize, w: usize, banding: Banding) -> Vec<(usize, usize)> {
-        let Banding::Rows(rows) = banding else {
-            return Vec::new();
-        };
-        let rows = self.band_rows(rows, w);
-        let Some(whole) = self.band(&BandRows::input(0, h, h)) else {
-            return Vec::new();
-        };
-        if rows >= whole.full_h {
-            return Vec::new();
-        }
-        (0..whole.full_h)
-            .step_by(rows)
-            .map_while(|a| {
-                let (r0, r1, _) = self.band_input(a, (a + rows).min(whole.full_h), h)?;
-                Some((r0, r1))
-            })
+    /// The trunk's stages in order: the 7x7 conv, then every residual block.
+    fn stages(&self) -> Vec<TrunkStage<'_>> {
+        std::iter::once(TrunkStage::Stem(&self.conv1))
+            .chain(self.layers.iter().flatten().map(TrunkStage::Block))
             .collect()
     }
 
-    /// [`EncoderTrunk::forward`] computed `rows` output rows at a time, each band from its
-    /// input rows and halo: the same bits (see [`crate::bands`]), with the full-resolution
-    /// maps held one band at a time. Whole maps when `banding` is [`Banding::Whole`], the
-    /// trunk has InstanceNorm, or one band would be the whole map anyway.
+    /// The schedule of [`EncoderTrunk::forward_banded`] for an input `h` rows high and `w`
+    /// wide: per band, what each stage computes; `None` where it runs whole.
+    fn band_schedule(
+        &self,
+        h: usize,
+        w: usize,
+        banding: Banding,
+    ) -> Option<Vec<Vec<Option<StageStep>>>> {
+        let Banding::Rows(rows) = banding else {
+            return None;
+        };
+        let rows = self.band_rows(rows, w);
+        let stages = self.stages();
+        // Rows of each stage's input map (the image's, then each stage's output).
+        let mut heights = vec![h];
+        for stage in &stages {
+            let last = *heights.last()?;
+            heights.push(stage.band(&BandRows::input(0, last, last))?.full_h);
+        }
+        let ho = *heights.last()?;
+        if rows >= ho {
+            return None;
+        }
+        // Rows each stage has computed so far (they follow one another down its map).
+        let mut end = vec![0; stages.len()];
+        let mut schedule = Vec::new();
+        for a in (0..ho).step_by(rows) {
+            let mut need = (a + rows).min(ho);
+            let mut steps = vec![None; stages.len()];
+            for (i, stage) in stages.iter().enumerate().rev() {
+                if need <= end[i] {
+                    break;
+                }
+                let grid = 4 * stage.stride();
+                let (r0, r1) = crate::bands::input_rows_for(
+                    |r| stage.band(r),
+                    (end[i], need),
+                    heights[i],
+                    grid,
+                )?;
+                let row0 = stage.band(&BandRows::input(r0, r1 - r0, heights[i]))?.row0;
+                steps[i] = Some(StageStep {
+                    input: (r0, r1),
+                    out_row0: row0,
+                    keep: (end[i], need),
+                });
+                end[i] = need;
+                need = r1;
+            }
+            schedule.push(steps);
+        }
+        // A stage reads its input from the rows its last step left held: the steps'
+        // inputs must move down the map.
+        for i in 0..stages.len() {
+            let starts: Vec<usize> = schedule
+                .iter()
+                .filter_map(|s| s[i].map(|t| t.input.0))
+                .collect();
+            if starts.windows(2).any(|p| p[1] < p[0]) {
+                return None;
+            }
+        }
+        Some(schedule)
+    }
+
+    /// The image rows `[r0, r1)` each band of [`EncoderTrunk::forward_banded`] reads for
+    /// an input `h` rows high; empty where it runs whole.
+    fn band_inputs(&self, h: usize, w: usize, banding: Banding) -> Vec<(usize, usize)> {
+        self.band_schedule(h, w, banding)
+            .map(|s| {
+                s.iter()
+                    .filter_map(|steps| steps[0].map(|t| t.input))
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+
+    /// [`EncoderTrunk::forward`] computed `rows` output rows at a time, top down: each
+    /// stage (the 7x7 conv, each residual block) computes the rows of its map that the
+    /// band needs and the bands above did not, from its input's rows with the halo its
+    /// own layers need, and keeps the rows the next band will read again; so each stage
+    /// computes about each row once, and its halo is its own, not the sum of the stages
+    /// above it. The same bits (see [`crate::bands`]), with the full-resolution maps held
+    /// one band at a time. Whole maps when `banding` is [`Banding::Whole`], the trunk has
+    /// InstanceNorm, or one band would be the whole map anyway.
     fn forward_banded(&self, x: &Tensor, banding: Banding, instance: Banding) -> Result<Tensor> {
         let (n, _, h, w) = x.dims4("encoder trunk")?;
-        let rows = match banding {
-            Banding::Rows(r) => self.band_rows(r, w),
-            Banding::Whole => return self.forward(x),
-        };
-        let Some(whole) = self.band(&BandRows::input(0, h, h)) else {
-            // InstanceNorm: no band of the whole trunk is exact; its own lean schedule.
-            return self.forward_lean(x, instance);
-        };
-        let ho = whole.full_h;
-        if rows >= ho {
+        if banding == Banding::Whole {
             return self.forward(x);
         }
+        if self.band(&BandRows::input(0, h, h)).is_none() {
+            // InstanceNorm: no band of the whole trunk is exact; its own lean schedule.
+            return self.forward_lean(x, instance);
+        }
+        let Some(schedule) = self.band_schedule(h, w, banding) else {
+            return self.forward(x);
+        };
+        let stages = self.stages();
+        let last = stages.len() - 1;
+        let ho = schedule
+            .iter()
+            .filter_map(|s| s[last].map(|t| t.keep.1))
+            .max()
+            .unwrap_or(0);
+        // Per stage, the rows of its output held (from row `.0`) for the next stage.
+        let mut held: Vec<Option<(usize, Tensor)>> = vec![None; stages.len()];
         let mut out: Option<Tensor> = None;
-        for a in (0..ho).step_by(rows) {
-            let b = (a + rows).min(ho);
-            let Some((r0, r1, band)) = self.band_input(a, b, h) else {
-                return self.forward(x);
-            };
-            let y = self.forward(&ops::narrow(x, 2, r0, r1 - r0)?)?;
-            let (_, c, yh, w) = y.dims4("encoder trunk band")?;
-            let dst = out.get_or_insert_with(|| Tensor::for_overwrite(&[n, c, ho, w]));
-            let (skip, len) = (a - band.row0, b - a);
-            debug_assert_eq!(yh, band.h);
-            let (src, dst) = (y.data(), dst.data_mut());
-            for plane in 0..n * c {
-                let from = (plane * yh + skip) * w;
-                let to = (plane * ho + a) * w;
-                dst[to..to + len * w].copy_from_slice(&src[from..from + len * w]);
+        for (k, steps) in schedule.iter().enumerate() {
+            for (i, stage) in stages.iter().enumerate() {
+                let Some(step) = steps[i] else { continue };
+                let (r0, r1) = step.input;
+                let input = match i {
+                    0 => ops::narrow(x, 2, r0, r1 - r0)?,
+                    _ => {
+                        let (at, t) = held[i - 1].as_ref().ok_or_else(|| {
+                            ModelError::Input(format!("trunk stage {i}: no input rows held"))
+                        })?;
+                        crate::bands::rows_of_band(t, *at, (r0, r1))?
+                    }
+                };
+                // The rows of the input the next step of this stage reads from on.
+                let next = schedule[k + 1..]
+                    .iter()
+                    .find_map(|s| s[i].map(|t| t.input.0));
+                if i > 0 {
+                    held[i - 1] = match (next, held[i - 1].take()) {
+                        (Some(from), Some((at, t))) if from < at + t.dim(2)? => Some((
+                            from,
+                            crate::bands::rows_of_band(&t, at, (from, at + t.dim(2)?))?,
+                        )),
+                        _ => None,
+                    };
+                }
+                let y = stage.forward(&input)?;
+                drop(input);
+                let new = crate::bands::rows_of_band(&y, step.out_row0, step.keep)?;
+                drop(y);
+                if i == last {
+                    let (_, c, _, wo) = new.dims4("encoder trunk band")?;
+                    let dst = out.get_or_insert_with(|| Tensor::for_overwrite(&[n, c, ho, wo]));
+                    crate::bands::copy_rows(&new, step.keep.0, dst, step.keep)?;
+                    continue;
+                }
+                held[i] = Some(match held[i].take() {
+                    Some((at, t)) => (at, ops::cat(&[&t, &new], 2)?),
+                    None => (step.keep.0, new),
+                });
             }
         }
         out.map_or_else(|| self.forward(x), Ok)
+    }
+}
+
+/// What one stage of [`EncoderTrunk::forward_banded`] computes in one band: its output
+/// rows `keep` (the rows the bands above did not compute), from its input's rows `input`,
+/// whose output band starts at row `out_row0`.
+#[derive(Debug, Clone, Copy)]
+struct StageStep {
+    input: (usize, usize),
+    out_row0: usize,
+    keep: (usize, usize),
+}
+
+/// A stage of the encoder trunk: the 7x7 conv (with its norm and ReLU) or a residual block.
+enum TrunkStage<'a> {
+    Stem(&'a NormedConv),
+    Block(&'a ResidualBlock),
+}
+
+impl TrunkStage<'_> {
+    fn band(&self, r: &BandRows) -> Option<BandRows> {
+        match self {
+            Self::Stem(c) => c.band(r),
+            Self::Block(b) => b.band(r),
+        }
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Self::Stem(c) => c.forward(x, Act::Relu),
+            Self::Block(b) => b.forward(x),
+        }
+    }
+
+    fn stride(&self) -> usize {
+        match self {
+            Self::Stem(c) => RowConv::of(&c.conv).s,
+            Self::Block(b) => RowConv::of(&b.conv1.conv).s,
+        }
     }
 }
 
