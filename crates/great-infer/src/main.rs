@@ -850,17 +850,27 @@ impl Engine {
         }
         let disp = squeeze_map(disp)?;
         if self.timings {
-            let peaks = trace.stage_peaks();
+            let (peaks, macs) = (trace.stage_peaks(), trace.stage_macs());
             let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
             for (i, (stage, d)) in trace.laps().iter().enumerate() {
-                match peaks.get(i) {
-                    Some(&(_, Some(held))) => eprintln!(
-                        "  {stage:<18} {:8.3} s  held {:7.1} MiB",
-                        d.as_secs_f64(),
-                        mib(held)
+                let secs = d.as_secs_f64();
+                let held = match peaks.get(i) {
+                    Some(&(_, Some(held))) => format!("  held {:7.1} MiB", mib(held)),
+                    _ => String::new(),
+                };
+                // Multiply-adds of the kernels' GEMMs (a Winograd conv's own, then at the
+                // direct definition's count) and what they make per second: 2 flops each.
+                let work = match macs.get(i) {
+                    Some(m) if m.executed > 0 && secs > 0.0 => format!(
+                        "  {:8.1} GMAC ({:.1} direct)  {:6.1} GFLOP/s ({:.1} direct)",
+                        m.executed as f64 * 1e-9,
+                        m.direct as f64 * 1e-9,
+                        2.0 * m.executed as f64 * 1e-9 / secs,
+                        2.0 * m.direct as f64 * 1e-9 / secs
                     ),
-                    _ => eprintln!("  {stage:<18} {:8.3} s", d.as_secs_f64()),
-                }
+                    _ => String::new(),
+                };
+                eprintln!("  {stage:<18} {secs:8.3} s{held}{work}");
             }
             eprintln!("  {:<18} {:8.3} s", "total", t0.elapsed().as_secs_f64());
             match memory::peak_rss_bytes() {

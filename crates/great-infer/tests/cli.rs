@@ -51,6 +51,23 @@ fn pfm_matches_golden_with_preview_and_timings() {
     ] {
         assert!(err.contains(stage), "--timings lacks {stage:?}:\n{err}");
     }
+    // The GRU loop is convolutions: its line reports their multiply-adds and rate, the
+    // direct definition's count above the executed one (Winograd does fewer).
+    let gru = err
+        .lines()
+        .find(|l| l.contains("GRU iterations"))
+        .unwrap_or_default();
+    let gmac: Vec<f64> = gru
+        .split_whitespace()
+        .zip(gru.split_whitespace().skip(1))
+        .filter(|(_, unit)| unit.starts_with("GMAC") || unit.starts_with("direct)"))
+        .filter_map(|(v, _)| v.trim_start_matches('(').parse().ok())
+        .take(2)
+        .collect();
+    assert!(
+        gmac.len() == 2 && gmac[0] > 0.0 && gmac[1] > gmac[0] && gru.contains("GFLOP/s"),
+        "GRU line without its work: {gru:?}"
+    );
     let mib = err
         .lines()
         .find(|l| l.contains("peak memory"))

@@ -35,6 +35,40 @@ fn time(reps: usize, warm: bool, mut f: impl FnMut()) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
+/// The f32 FMA peak of our own GEMM microkernel (the packed kernel the Winograd convs and
+/// the GRU run on, at the level this CPU dispatches): every thread multiplies an A of 128
+/// x 256 by B panels of 256 x 240 (about what a Winograd block's GEMM is, all of it in
+/// L2) into its own C, many times over. What the kernel can reach on this machine, the
+/// denominator of every "fraction of peak" in docs/performance.md.
+fn packed_peak() {
+    use rayon::prelude::*;
+    let (m, kd, n) = (128, 256, 240);
+    let isa = k::Isa::current();
+    let a = rand(&[m, kd], 21);
+    let packed = k::PackedMatrix::new(isa, a.data(), m, kd);
+    let nr = packed.panel_width().unwrap_or(n);
+    let b = rand(&[n.div_ceil(nr) * kd * nr], 22);
+    let threads = rayon::current_num_threads();
+    let reps = 400;
+    let t = time(3, true, || {
+        (0..threads).into_par_iter().for_each(|_| {
+            let mut c = vec![0f32; m * n];
+            for _ in 0..reps {
+                // SAFETY: B holds ceil(n / NR) panels of kd x NR (or kd x n at the portable
+                // level), C m x n at stride n, distinct from both.
+                unsafe { packed.gemm_panels(n, b.data().as_ptr(), c.as_mut_ptr(), n) };
+            }
+            std::hint::black_box(&c);
+        })
+    });
+    row(
+        "packed_peak",
+        &format!("{threads} x {reps} x {m}x{kd}x{n} ({isa:?})"),
+        t,
+        2.0 * (threads * reps * m * kd * n) as f64,
+    );
+}
+
 fn row(name: &str, shape: &str, secs: f64, flops: f64) {
     println!(
         "{name:<28} {shape:<36} {:>10.1} {:>10.1}",
@@ -236,6 +270,8 @@ fn main() {
         t,
         2.0 * (n * n * n) as f64,
     );
+
+    packed_peak();
 
     conv2d_case("conv2d_3x3_128_gru", 128, 128, h4, w4, 3, 1, 3);
     conv2d_case("conv2d_3x3_256_1_head", 256, 1, h4, w4, 3, 1, 5);

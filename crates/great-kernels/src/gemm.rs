@@ -50,6 +50,7 @@ pub unsafe fn sgemm_serial(
     rsc: isize,
     csc: isize,
 ) {
+    crate::counters::gemm(m, k, n);
     if m == 0 || n == 0 {
         return;
     }

@@ -24,6 +24,7 @@
 
 mod attention;
 mod conv;
+pub mod counters;
 mod depthwise;
 mod few_outputs;
 mod gemm;

@@ -186,6 +186,7 @@ impl PackedMatrix {
         if self.m == 0 || n == 0 {
             return;
         }
+        crate::counters::gemm(self.m, self.k, n);
         match self.isa {
             Isa::Portable => self.portable(n, b.add(row0 * n), n, c, ldc, accumulate),
             #[cfg(target_arch = "x86_64")]

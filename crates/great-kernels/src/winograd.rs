@@ -1104,6 +1104,14 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
             }
         }
     }
+    // The multiply-adds of the kk GEMMs, and the direct definition's 9 per output of them.
+    let rows_depth = job.w.u[0].rows() * job.w.u[0].depth()
+        + match job.products {
+            SharedProducts::Store(side, _, _) => side.u[0].rows() * side.u[0].depth(),
+            _ => 0,
+        };
+    let executed = (kk * rows_depth * tb) as u64;
+    crate::counters::winograd(executed, (9 * m * m * rows_depth * tb) as u64);
     // Where the output transform reads m[k]: (base, row stride, first column).
     let (mp, ld, m0) = match job.products {
         SharedProducts::Accumulate(p) => (p.get() as *const f32, all_tiles, t0),

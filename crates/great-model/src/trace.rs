@@ -5,6 +5,7 @@
 //! long run (stages and GRU iterations) for a progress bar.
 
 use crate::{ModelError, Result};
+use great_kernels::counters::MacCount;
 use great_tensor::Tensor;
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -38,6 +39,8 @@ pub struct Trace {
     enabled: bool,
     tensors: BTreeMap<String, Tensor>,
     laps: Option<(Instant, Vec<(&'static str, Duration)>)>,
+    /// With the laps: the kernels' multiply-adds at the last lap, and each stage's.
+    macs: Option<(MacCount, Vec<MacCount>)>,
     memory: Option<(MemoryProbe, Vec<StagePeaks>)>,
     plan: crate::memory::MemoryPlan,
     cancel: Option<Arc<AtomicBool>>,
@@ -50,6 +53,7 @@ impl std::fmt::Debug for Trace {
             .field("enabled", &self.enabled)
             .field("tensors", &self.tensors.len())
             .field("laps", &self.laps)
+            .field("macs", &self.macs)
             .field("memory", &self.memory.as_ref().map(|(_, p)| p))
             .field("cancel", &self.cancel)
             .field("plan", &self.plan)
@@ -74,6 +78,7 @@ impl Trace {
     pub fn timed() -> Self {
         Self {
             laps: Some((Instant::now(), Vec::new())),
+            macs: Some((great_kernels::counters::mac_count(), Vec::new())),
             ..Self::default()
         }
     }
@@ -83,6 +88,11 @@ impl Trace {
         if let Some((last, laps)) = &mut self.laps {
             let now = Instant::now();
             laps.push((name, now - *last));
+            *last = now;
+        }
+        if let Some((last, macs)) = &mut self.macs {
+            let now = great_kernels::counters::mac_count();
+            macs.push(now.since(*last));
             *last = now;
         }
         if let Some((probe, peaks)) = &mut self.memory {
@@ -151,6 +161,13 @@ impl Trace {
             Some(flag) if flag.load(Ordering::Relaxed) => Err(ModelError::Cancelled),
             _ => Ok(()),
         }
+    }
+
+    /// The multiply-adds the kernels executed in each stage of [`Trace::laps`], in order
+    /// (a timed trace's; see [`great_kernels::counters`] for what is counted). The count is
+    /// process-wide: another run on other threads at the same time adds to it.
+    pub fn stage_macs(&self) -> &[MacCount] {
+        self.macs.as_ref().map_or(&[], |(_, m)| m.as_slice())
     }
 
     /// Stage times recorded by [`Trace::lap`], in order.
