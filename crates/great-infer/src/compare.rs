@@ -157,6 +157,7 @@ fn evaluate(
         threads: None,
         max_memory: a.max_memory,
         memory_plan: a.memory_plan,
+        precision: a.precision,
         timings: false,
     };
     let engine = match load_engine(&args) {

@@ -109,9 +109,31 @@ struct ModelArgs {
     /// than half the memory at Middlebury-F size, somewhat slower).
     #[arg(long, value_enum, default_value_t = PlanArg::Auto)]
     memory_plan: PlanArg,
+    /// Precision of the convolutions' products: `f32` (the default: the output the
+    /// goldens check), or `bf16` (products of bf16-rounded operands summed in f32, on
+    /// CPUs with AVX512_BF16 only; faster, and about 1e-2 off in disparity, see
+    /// docs/numerics.md).
+    #[arg(long, value_enum, default_value_t = PrecisionArg::F32)]
+    precision: PrecisionArg,
     /// Print the time of each stage and the peak memory.
     #[arg(long)]
     timings: bool,
+}
+
+/// `--precision` (great_model::Precision).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum PrecisionArg {
+    F32,
+    Bf16,
+}
+
+impl From<PrecisionArg> for great_model::Precision {
+    fn from(a: PrecisionArg) -> Self {
+        match a {
+            PrecisionArg::F32 => Self::F32,
+            PrecisionArg::Bf16 => Self::Bf16,
+        }
+    }
 }
 
 /// `--memory-plan` (great_model::PlanChoice).
@@ -280,6 +302,9 @@ struct EvalArgs {
     /// With --model: the memory plan of each pair (as for a run).
     #[arg(long, value_enum, default_value_t = PlanArg::Auto)]
     memory_plan: PlanArg,
+    /// With --model: the precision of the convolutions' products (as for a run).
+    #[arg(long, value_enum, default_value_t = PrecisionArg::F32, requires = "model")]
+    precision: PrecisionArg,
     /// Non-occluded pixels of a single pair: an 8-bit mask (255 = non-occluded, as
     /// Middlebury's mask0nocc.png) or a KITTI disp_noc PNG.
     #[arg(long)]
@@ -553,6 +578,8 @@ struct Engine {
 
 fn load_engine(m: &ModelArgs) -> Result<Engine> {
     init_threads(m.threads)?;
+    // Weights are packed in the chosen precision as the network is built.
+    set_precision(m.precision)?;
     let spec = m
         .weights
         .as_deref()
@@ -607,7 +634,14 @@ fn load_engine(m: &ModelArgs) -> Result<Engine> {
         );
     }
     if m.timings {
-        eprintln!("loaded {kind} in {:.2} s", t0.elapsed().as_secs_f64());
+        let precision = match m.precision {
+            PrecisionArg::F32 => "",
+            PrecisionArg::Bf16 => " (bf16 products, f32 sums)",
+        };
+        eprintln!(
+            "loaded {kind} in {:.2} s{precision}",
+            t0.elapsed().as_secs_f64()
+        );
     }
     Ok(Engine {
         kind,
@@ -620,6 +654,12 @@ fn load_engine(m: &ModelArgs) -> Result<Engine> {
         timings: m.timings,
         pair_progress: false,
     })
+}
+
+/// Sets the precision the network's weights are packed in (refused, before any work,
+/// where the CPU cannot run it).
+fn set_precision(p: PrecisionArg) -> Result<()> {
+    great_model::precision::set_weight_precision(p.into()).map_err(|e| anyhow::anyhow!("{e}"))
 }
 
 /// A decoded stereo pair, checked for the network before any compute.

@@ -9,6 +9,7 @@
 mod common;
 use common::*;
 use std::path::Path;
+use std::process::Command;
 
 // ---------------------------------------------------------------------------------------
 // 1. happy path
@@ -701,4 +702,62 @@ fn output_does_not_depend_on_the_thread_count() {
         outs.push(std::fs::read(&out).unwrap());
     }
     assert_eq!(outs[0], outs[1], "1 and 3 threads differ");
+}
+
+/// `--precision bf16`: refused before any work (no output file) where the kernels cannot
+/// run it (always checked, with the kernels capped at AVX2); where the CPU has
+/// AVX512_BF16, a run that writes a finite disparity of the input's size, not f32's bits,
+/// and says so under --timings.
+#[test]
+fn bf16_precision_is_refused_without_the_isa_and_runs_with_it() {
+    let dir = scratch("bf16");
+    let out = dir.join("disp.pfm");
+    let (l, r) = pair("crop64x128");
+    let o = Command::new(BIN)
+        .env("GREAT_KERNELS_ISA", "avx2")
+        .args([
+            "--weights",
+            "synth:0",
+            "--iters",
+            "1",
+            "--precision",
+            "bf16",
+        ])
+        .args([&l, &r])
+        .arg("-o")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_fails(&o, &["--precision bf16", "AVX512_BF16"]);
+    assert!(!out.exists(), "a refused run wrote {}", out.display());
+
+    let has_bf16 = std::is_x86_feature_detected!("avx512f")
+        && std::is_x86_feature_detected!("avx512bw")
+        && std::is_x86_feature_detected!("avx512bf16");
+    if !has_bf16 {
+        eprintln!("no AVX512_BF16 on this CPU: the bf16 run is not checked here");
+        return;
+    }
+    let f32_out = dir.join("f32.pfm");
+    assert_ok(&run_crop64(&f32_out, &[]));
+    let err = assert_ok(&run_crop64(&out, &["--precision", "bf16", "--timings"]));
+    assert!(
+        err.contains("bf16 products"),
+        "--timings does not say bf16:\n{err}"
+    );
+    let (a, b) = (
+        great_io::read_pfm(&out).unwrap(),
+        great_io::read_pfm(&f32_out).unwrap(),
+    );
+    assert_eq!(a.shape(), b.shape());
+    assert!(a.data().iter().all(|v| v.is_finite()));
+    // Accuracy is tests/bf16.rs' (great-model, against float64 under the rule): here, that
+    // the flag reached the kernels (not f32's bits) and the output is whole.
+    assert!(
+        a.data()
+            .iter()
+            .zip(b.data())
+            .any(|(x, y)| x.to_bits() != y.to_bits()),
+        "--precision bf16 gave f32's bits"
+    );
 }

@@ -32,6 +32,7 @@ mod geom;
 mod gru_convs;
 mod isa;
 mod packed;
+pub mod precision;
 pub mod reference;
 pub mod sample;
 mod transpose;
@@ -44,6 +45,7 @@ pub use gemm::{gemm, sgemm, sgemm_serial};
 pub use gru_convs::{GruConvs, GruProducts};
 pub use isa::Isa;
 pub use packed::PackedMatrix;
+pub use precision::Precision;
 pub use volume_block::{
     volume_transformer_block, volume_transformer_block_at, LinearParams, NormParams,
     VolumeBlockParams,
@@ -631,15 +633,18 @@ pub fn release_thread_buffers() {
     on_every_thread(|| {
         gru_convs::release_spare_products();
         winograd::release_scratch();
+        packed::release_bf16_buffer();
     });
 }
 
 /// Bytes of the buffers [`release_thread_buffers`] frees, summed over the threads of the
 /// current pool and this one.
 pub fn thread_buffer_bytes() -> usize {
-    on_every_thread(|| gru_convs::spare_product_bytes() + winograd::scratch_bytes())
-        .into_iter()
-        .sum()
+    on_every_thread(|| {
+        gru_convs::spare_product_bytes() + winograd::scratch_bytes() + packed::bf16_buffer_bytes()
+    })
+    .into_iter()
+    .sum()
 }
 
 /// `f`'s results on every thread of the current pool, and on this thread when it is not

@@ -9,8 +9,15 @@
 //! register-tiled MR x NR micro-kernel per ISA streams both contiguously. Each element
 //! of C is one sequential fused multiply-add chain over k, so results do not depend on
 //! how C is split.
+//!
+//! With [`crate::precision::Precision::Bf16`] chosen before packing, A is also rounded to
+//! bf16 and laid out in pairs of k for `vdpbf16ps`, and each call converts its B panels
+//! to bf16 pairs once (a thread-local buffer) before the bf16 micro-kernel runs; sums
+//! stay f32 and are chunked over k as in f32.
 
 use crate::isa::Isa;
+use crate::precision::{weight_precision, Precision};
+use std::cell::RefCell;
 
 /// Rows of A per panel and columns of C per micro-tile, by ISA (16 or 12 accumulator
 /// registers, leaving room for the B vectors and the broadcast).
@@ -30,14 +37,25 @@ pub struct PackedMatrix {
     m: usize,
     k: usize,
     /// Panels of MR rows (the last zero-padded): panel p holds, for each column j of A,
-    /// rows p*MR .. p*MR + MR of column j.
+    /// rows p*MR .. p*MR + MR of column j. Empty when `bf16` holds A.
     data: Vec<f32>,
+    /// A in bf16 for the bf16 micro-kernel: panels of MR rows, for each pair of columns
+    /// (2i, 2i + 1) of A the MR pairs (row r's two values adjacent; a missing last
+    /// column zero).
+    bf16: Option<Vec<u16>>,
 }
 
 impl PackedMatrix {
     /// Packs the row-major `a` (m x k) for `isa` (which must be one this CPU runs, see
     /// [`Isa::available`]; a higher one is lowered to [`Isa::detected`]).
     pub fn new(isa: Isa, a: &[f32], m: usize, k: usize) -> Self {
+        Self::new_in(isa, weight_precision(), a, m, k)
+    }
+
+    /// [`PackedMatrix::new`] in the given precision instead of the process's weight
+    /// precision (bf16 only where the level is AVX-512 and the CPU has AVX512_BF16; f32
+    /// elsewhere).
+    pub fn new_in(isa: Isa, precision: Precision, a: &[f32], m: usize, k: usize) -> Self {
         assert_eq!(
             a.len(),
             m * k,
@@ -51,6 +69,7 @@ impl PackedMatrix {
                 m,
                 k,
                 data: a.to_vec(),
+                bf16: None,
             };
         }
         let (mr, _) = tile(isa);
@@ -65,7 +84,28 @@ impl PackedMatrix {
                 }
             }
         }
-        Self { isa, m, k, data }
+        Self::with_precision(isa, precision, m, k, data)
+    }
+
+    /// The packed f32 `data`, converted to bf16 pairs for [`Precision::Bf16`] where this
+    /// level runs it.
+    fn with_precision(isa: Isa, precision: Precision, m: usize, k: usize, data: Vec<f32>) -> Self {
+        let bf16 =
+            (precision == Precision::Bf16 && isa == Isa::Avx512 && crate::precision::bf16_cpu())
+                .then(|| bf16_pairs(&data, tile(isa).0, k));
+        let data = if bf16.is_some() { Vec::new() } else { data };
+        Self {
+            isa,
+            m,
+            k,
+            data,
+            bf16,
+        }
+    }
+
+    /// Whether this matrix multiplies in bf16.
+    pub fn is_bf16(&self) -> bool {
+        self.bf16.is_some()
     }
 
     /// Rows of A per panel at `isa`'s level once lowered as [`PackedMatrix::new`] lowers
@@ -94,7 +134,16 @@ impl PackedMatrix {
             Self::packed_len(isa, m, k),
             "PackedMatrix::from_packed: {m} x {k} at {isa:?}"
         );
-        Self { isa, m, k, data }
+        if isa == Isa::Portable {
+            return Self {
+                isa,
+                m,
+                k,
+                data,
+                bf16: None,
+            };
+        }
+        Self::with_precision(isa, weight_precision(), m, k, data)
     }
 
     pub fn isa(&self) -> Isa {
@@ -187,6 +236,10 @@ impl PackedMatrix {
             return;
         }
         crate::counters::gemm(self.m, self.k, n);
+        #[cfg(target_arch = "x86_64")]
+        if let Some(a) = &self.bf16 {
+            return self.bf16_tiles(a, n, b, b_rows, row0, c, ldc, accumulate);
+        }
         match self.isa {
             Isa::Portable => self.portable(n, b.add(row0 * n), n, c, ldc, accumulate),
             #[cfg(target_arch = "x86_64")]
@@ -242,6 +295,73 @@ impl PackedMatrix {
         )
     }
 
+    /// The bf16 GEMM: B's rows `row0 .. row0 + k` converted to bf16 pairs (panels of
+    /// ceil(k / 2) x 32 pairs) in this thread's buffer, then the 8 x 32 bf16 micro-kernel
+    /// over them, partial tiles through a local C tile as in [`PackedMatrix::tiles`].
+    #[cfg(target_arch = "x86_64")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn bf16_tiles(
+        &self,
+        a: &[u16],
+        n: usize,
+        b: *const f32,
+        b_rows: usize,
+        row0: usize,
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+    ) {
+        const MR: usize = 8;
+        const NR: usize = 32;
+        let (k, kp) = (self.k, self.k.div_ceil(2));
+        let panels = n.div_ceil(NR);
+        BF16_B.with(|buf| {
+            let mut buf = buf.borrow_mut();
+            let need = panels * kp * 2 * NR;
+            if buf.len() < need {
+                buf.resize(need, 0);
+            }
+            for q in 0..panels {
+                x86::b_to_bf16_pairs(
+                    b.add(q * b_rows * NR + row0 * NR),
+                    k,
+                    buf.as_mut_ptr().add(q * kp * 2 * NR),
+                );
+            }
+            let mut local = [0f32; MR * NR];
+            for p in 0..self.m.div_ceil(MR) {
+                let ap = a.as_ptr().add(p * MR * kp * 2);
+                let rows = MR.min(self.m - p * MR);
+                let c_rows = c.add(p * MR * ldc);
+                for q in 0..panels {
+                    let bp = buf.as_ptr().add(q * kp * 2 * NR);
+                    let (col, cols) = (q * NR, NR.min(n - q * NR));
+                    if rows == MR && cols == NR {
+                        x86::kernel_bf16(kp, ap, bp, c_rows.add(col), ldc, accumulate);
+                    } else {
+                        if accumulate {
+                            for r in 0..rows {
+                                std::ptr::copy_nonoverlapping(
+                                    c_rows.add(r * ldc + col),
+                                    local.as_mut_ptr().add(r * NR),
+                                    cols,
+                                );
+                            }
+                        }
+                        x86::kernel_bf16(kp, ap, bp, local.as_mut_ptr(), NR, accumulate);
+                        for r in 0..rows {
+                            std::ptr::copy_nonoverlapping(
+                                local.as_ptr().add(r * NR),
+                                c_rows.add(r * ldc + col),
+                                cols,
+                            );
+                        }
+                    }
+                }
+            }
+        })
+    }
+
     /// Walks C in MR x NR micro-tiles: A panels outside (one panel stays in L1), B's
     /// panels (`panel_stride` floats apart) inside, streaming from L2. Partial tiles (the
     /// last rows, the last columns) go through a local C tile.
@@ -289,6 +409,40 @@ impl PackedMatrix {
             }
         }
     }
+}
+
+thread_local! {
+    /// B converted to bf16 pairs for the bf16 micro-kernel (grown to the largest call).
+    static BF16_B: RefCell<Vec<u16>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Bytes of this thread's bf16 B buffer.
+pub(crate) fn bf16_buffer_bytes() -> usize {
+    BF16_B.with(|b| b.borrow().capacity() * 2)
+}
+
+/// Frees this thread's bf16 B buffer.
+pub(crate) fn release_bf16_buffer() {
+    BF16_B.with(|b| *b.borrow_mut() = Vec::new());
+}
+
+/// f32 panels of `mr` rows ([`PackedMatrix`]'s layout, k columns) as bf16 pairs: for
+/// each pair of columns (2i, 2i + 1), the `mr` rows' two values side by side.
+fn bf16_pairs(data: &[f32], mr: usize, k: usize) -> Vec<u16> {
+    use crate::precision::f32_to_bf16;
+    let kp = k.div_ceil(2);
+    let panels = data.len() / (mr * k).max(1);
+    let mut out = vec![0u16; panels * kp * 2 * mr];
+    for p in 0..panels {
+        let src = &data[p * mr * k..(p + 1) * mr * k];
+        let dst = &mut out[p * kp * 2 * mr..(p + 1) * kp * 2 * mr];
+        for j in 0..k {
+            for r in 0..mr {
+                dst[(j / 2) * 2 * mr + 2 * r + j % 2] = f32_to_bf16(src[j * mr + r]);
+            }
+        }
+    }
+    out
 }
 
 /// Length of the chunks of the sum over k in the micro-kernels: each chunk is summed in
@@ -399,6 +553,88 @@ mod x86 {
                 break;
             }
             k0 = k1;
+        }
+    }
+
+    /// 8 x 32 in bf16: 16 zmm f32 accumulators, each `vdpbf16ps` adding two products
+    /// (k = 2i, 2i + 1) per lane; `kp` pairs of k, summed in chunks of
+    /// [`super::K_CHUNK`] / 2 pairs whose partial sums are added into C as in f32.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F/BW and AVX512_BF16; `a` holds kp x 8 pairs, `b` kp x 32
+    /// pairs, `c` one full micro-tile.
+    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+    pub(super) unsafe fn kernel_bf16(
+        kp: usize,
+        a: *const u16,
+        b: *const u16,
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+    ) {
+        const MR: usize = 8;
+        let chunk = super::K_CHUNK / 2;
+        let mut p0 = 0;
+        while p0 < kp || p0 == 0 {
+            let p1 = (p0 + chunk).min(kp);
+            let mut acc = [[_mm512_setzero_ps(); 2]; MR];
+            for j in p0..p1 {
+                let br = b.add(j * 64);
+                let b0: __m512bh = std::mem::transmute(_mm512_loadu_si512(br as *const _));
+                let b1: __m512bh = std::mem::transmute(_mm512_loadu_si512(br.add(32) as *const _));
+                let ar = a.add(j * 2 * MR) as *const i32;
+                for (i, row) in acc.iter_mut().enumerate() {
+                    let ai: __m512bh =
+                        std::mem::transmute(_mm512_set1_epi32(ar.add(i).read_unaligned()));
+                    row[0] = _mm512_dpbf16_ps(row[0], ai, b0);
+                    row[1] = _mm512_dpbf16_ps(row[1], ai, b1);
+                }
+            }
+            for (i, row) in acc.iter().enumerate() {
+                let ci = c.add(i * ldc);
+                let (mut r0, mut r1) = (row[0], row[1]);
+                if p0 > 0 || accumulate {
+                    r0 = _mm512_add_ps(_mm512_loadu_ps(ci), r0);
+                    r1 = _mm512_add_ps(_mm512_loadu_ps(ci.add(16)), r1);
+                }
+                _mm512_storeu_ps(ci, r0);
+                _mm512_storeu_ps(ci.add(16), r1);
+            }
+            if p1 == kp {
+                break;
+            }
+            p0 = p1;
+        }
+    }
+
+    /// One B panel (k rows of 32 f32, contiguous) as ceil(k / 2) rows of 32 bf16 pairs
+    /// (rows 2i and 2i + 1 of a column side by side; a missing last row zero), rounded to
+    /// nearest even.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F/BW and AVX512_BF16; `b` holds k x 32 floats, `out`
+    /// room for ceil(k / 2) x 64 values.
+    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+    pub(super) unsafe fn b_to_bf16_pairs(b: *const f32, k: usize, out: *mut u16) {
+        // cvtne2ps gives [row 2i's 16 columns, row 2i+1's 16 columns]: interleave them.
+        let idx = _mm512_set_epi16(
+            31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20,
+            4, 19, 3, 18, 2, 17, 1, 16, 0,
+        );
+        for i in 0..k.div_ceil(2) {
+            let r0 = b.add(2 * i * 32);
+            let (lo1, hi1) = if 2 * i + 1 < k {
+                let r1 = r0.add(32);
+                (_mm512_loadu_ps(r1), _mm512_loadu_ps(r1.add(16)))
+            } else {
+                (_mm512_setzero_ps(), _mm512_setzero_ps())
+            };
+            let lo: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(lo1, _mm512_loadu_ps(r0)));
+            let hi: __m512i =
+                std::mem::transmute(_mm512_cvtne2ps_pbh(hi1, _mm512_loadu_ps(r0.add(16))));
+            let o = out.add(i * 64);
+            _mm512_storeu_si512(o as *mut _, _mm512_permutexvar_epi16(idx, lo));
+            _mm512_storeu_si512(o.add(32) as *mut _, _mm512_permutexvar_epi16(idx, hi));
         }
     }
 }

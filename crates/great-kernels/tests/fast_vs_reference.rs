@@ -740,6 +740,70 @@ fn packed_gemm_matches_reference_at_every_level() {
     }
 }
 
+/// The bf16 packed GEMM (where the CPU has AVX512_BF16; elsewhere the same request
+/// must stay f32, which is checked instead): against the float64 product of the operands
+/// rounded to bf16 (each bf16 x bf16 product is exact in f32, so what is left is the f32
+/// summation: within 64 * 2^-24 of the sum of |products| for chunks of 64), on shapes with
+/// odd k, partial tiles and strided B and C; and against the unrounded f32 product
+/// within bf16's own rounding (2 * 2^-9 of the sum of |products|).
+#[test]
+fn bf16_packed_gemm_matches_rounded_operands() {
+    use k::precision::{bf16_available, bf16_to_f32, f32_to_bf16};
+    let mut rng = Rng::new(61);
+    let isa = k::Isa::detected();
+    for &(m, kk, n) in &[
+        (1, 1, 1),
+        (8, 5, 32),
+        (17, 3, 33),
+        (13, 71, 47),
+        (130, 200, 113),
+        (64, 385, 70),
+    ] {
+        let name = format!("bf16 packed gemm {m}x{kk}x{n}");
+        let a = rng.tensor(&[m, kk]);
+        let b = rng.tensor(&[kk, n]);
+        let packed = k::PackedMatrix::new_in(isa, k::Precision::Bf16, a.data(), m, kk);
+        if !bf16_available() {
+            assert!(!packed.is_bf16(), "{name}: bf16 packed on a CPU without it");
+            continue;
+        }
+        assert!(packed.is_bf16(), "{name}: not packed in bf16");
+        let (ldb, ldc) = (n + 3, n + 5);
+        let mut bw = vec![f32::NAN; kk * ldb];
+        for j in 0..kk {
+            bw[j * ldb..j * ldb + n].copy_from_slice(&b.data()[j * n..(j + 1) * n]);
+        }
+        let mut cw = vec![f32::NAN; m * ldc];
+        // SAFETY: bw is kk rows of ldb >= n, cw is m rows of ldc >= n; no overlap.
+        unsafe { packed.gemm(n, bw.as_ptr(), ldb, cw.as_mut_ptr(), ldc) };
+        let round = |v: f32| bf16_to_f32(f32_to_bf16(v)) as f64;
+        for i in 0..m {
+            for j in 0..n {
+                let (mut exact, mut rounded, mut mag) = (0f64, 0f64, 0f64);
+                for l in 0..kk {
+                    let (x, y) = (a.data()[i * kk + l], b.data()[l * n + j]);
+                    exact += x as f64 * y as f64;
+                    rounded += round(x) * round(y);
+                    mag += (x as f64 * y as f64).abs();
+                }
+                let got = cw[i * ldc + j] as f64;
+                assert!(
+                    (got - rounded).abs() <= 64.0 * f32::EPSILON as f64 / 2.0 * mag + 1e-30,
+                    "{name} [{i},{j}]: {got} vs {rounded} (operands rounded)"
+                );
+                assert!(
+                    (got - exact).abs() <= 2.0 * 2f64.powi(-9) * mag + 1e-30,
+                    "{name} [{i},{j}]: {got} vs {exact}"
+                );
+            }
+            assert!(
+                cw[i * ldc + n..(i + 1) * ldc].iter().all(|v| v.is_nan()),
+                "{name}: wrote past row {i}'s n columns"
+            );
+        }
+    }
+}
+
 /// 1x1 convolutions of prepared layers at every kernel level this CPU runs (above the
 /// portable level the weights are packed at load for the micro-kernel): output planes
 /// that are not multiples of the 128-column work item or of a panel, output channels that

@@ -49,6 +49,7 @@ pub mod upsample;
 pub use bands::Banding;
 pub use error::{ModelError, Result};
 pub use great_igev::{GreatIgev, IgevConfig};
+pub use great_kernels::precision::{self, bf16_available, Precision, PrecisionError};
 pub use great_raft::{GreatRaft, RaftConfig};
 pub use great_selective::GreatSelective;
 pub use igev_stereo::IgevStereo;
