@@ -16,6 +16,10 @@ way), with the ratios to ours.
 iteration at those sizes and the main one, so that a regression that only shows at some sizes
 is seen.
 
+bf16 (where the CPU has AVX512_BF16; --no-bf16 skips it): great-infer --precision bf16 is a side
+of its own, and so is OpenVINO at bf16. OpenVINO (if `openvino` imports; --no-openvino skips it)
+times the same exported file as ONNX Runtime (bench_onnx.py run --runtime openvino-f32 / -bf16).
+
 ONNX: if onnxruntime and onnx import, each model is exported once (tools/bench_onnx.py export:
 fixed shape, GRU loop unrolled, output checked against torch) and timed in a child process that
 holds ONNX Runtime only (bench_onnx.py run). A model that does not export is reported as
@@ -44,7 +48,9 @@ MODELS = "great-igev,great-raft,great-selective,raft-stereo,raft-stereo-realtime
 # The upstream evaluation scripts' iterations (great-infer's per-network defaults).
 DEFAULT_ITERS = {"raft-stereo-realtime": 7}
 SCALING_SIZES = ((256, 512), (544, 960))  # besides the main size
-ONNX_INSTALL = f"{sys.executable} -m pip install onnxruntime onnx"
+ONNX_INSTALL = f"{sys.executable} -m pip install onnxruntime onnx openvino"
+NAMES = {"ours": "great-infer", "bf16": "ours bf16", "torch": "torch ref", "onnx": "onnxruntime",
+         "ov": "openvino f32", "ovbf16": "openvino bf16"}
 
 
 def run(cmd: list[str], env: dict[str, str], check: bool = True) -> tuple[float, float, str, bool]:
@@ -70,13 +76,18 @@ def parse_size(s: str) -> tuple[int, int]:
     return int(h), int(w)
 
 
-def simd_level() -> str:
-    """What the CPU offers (great-infer's kernels dispatch on the same flags)."""
-    flags: set[str] = set()
+def cpu_flags() -> set[str]:
     for line in open("/proc/cpuinfo"):
         if line.startswith("flags"):
-            flags = set(line.split(":", 1)[1].split())
-            break
+            return set(line.split(":", 1)[1].split())
+    return set()
+
+
+def simd_level() -> str:
+    """What the CPU offers (great-infer's kernels dispatch on the same flags)."""
+    flags = cpu_flags()
+    if {"avx512f", "avx512bw", "avx512_bf16"} <= flags:
+        return "avx512f+bf16"
     if "avx512f" in flags:
         return "avx512f"
     if {"avx2", "fma"} <= flags:
@@ -137,6 +148,9 @@ def main() -> None:
     ap.add_argument("--scaling", action=argparse.BooleanOptionalAction, default=None,
                     help="great-infer alone at 256x512 and 544x960 too (default on, off with --quick)")
     ap.add_argument("--no-onnx", action="store_true", help="skip ONNX Runtime even if it is installed")
+    ap.add_argument("--no-openvino", action="store_true", help="skip OpenVINO even if it is installed")
+    ap.add_argument("--no-bf16", action="store_true",
+                    help="skip the bf16 sides (ours --precision bf16, OpenVINO bf16) even where the CPU has AVX512_BF16")
     ap.add_argument("--quick", action="store_true", help="smoke test: 1 repeat, 128x256, 4 iterations, no scaling")
     a = ap.parse_args()
     # --quick only changes what was not given explicitly.
@@ -150,6 +164,12 @@ def main() -> None:
     models = a.models.split(",")
     have_onnx = all(importlib.util.find_spec(m) is not None for m in ("onnxruntime", "onnx"))
     use_onnx = have_onnx and not a.no_onnx
+    # OpenVINO reads the same exported file (the export's check needs onnxruntime too).
+    use_ov = have_onnx and importlib.util.find_spec("openvino") is not None and not a.no_openvino
+    use_bf16 = {"avx512f", "avx512bw", "avx512_bf16"} <= cpu_flags() and not a.no_bf16
+    # The exported-model sides: key -> bench_onnx.py --runtime.
+    runtimes = {k: v for k, v, on in (("onnx", "ort", use_onnx), ("ov", "openvino-f32", use_ov),
+                                      ("ovbf16", "openvino-bf16", use_ov and use_bf16)) if on}
     load_start = open("/proc/loadavg").read().split()[:3]
     tmp_dir = tempfile.TemporaryDirectory(prefix="great-bench-")
     tmp = Path(tmp_dir.name)
@@ -160,24 +180,24 @@ def main() -> None:
     def iters(model: str) -> int:
         return a.iters or DEFAULT_ITERS.get(model, 32)
 
-    def ours_cmd(model: str, l: Path, r: Path) -> list[str]:
+    def ours_cmd(model: str, l: Path, r: Path, precision: str = "f32") -> list[str]:
         return [str(ROOT / "target/release/great-infer"), "--threads", str(a.threads), "--weights", "synth:0",
-                "--model", model, "--iters", str(iters(model)), "--timings", str(l), str(r),
-                "-o", str(tmp / "disp.pfm")]
+                "--model", model, "--iters", str(iters(model)), "--timings", "--precision", precision, str(l),
+                str(r), "-o", str(tmp / "disp.pfm")]
 
     if not have_onnx:
         print(f"ONNX Runtime: skipped (onnxruntime / onnx not importable here); install with: {ONNX_INSTALL}")
     results: dict[str, dict[str, Side]] = {}
     onnx_notes: dict[str, str] = {}
     for model in models:
-        sides = results[model] = {"ours": Side(), "torch": Side(), "onnx": Side()}
+        sides = results[model] = {k: Side() for k in ("ours", "bf16", "torch", "onnx", "ov", "ovbf16")}
         torch_cmd = [
             sys.executable, "tools/bench_torch.py", "--model", model.replace("-", "_"), "--left", str(left),
             "--right", str(right), "--iters", str(iters(model)), "--threads", str(a.threads), "--warmup", "0",
             "--runs", str(a.torch_runs),
         ]
-        onnx_cmd = None
-        if use_onnx:
+        onnx_cmds: dict[str, list[str]] = {}
+        if runtimes:
             # Exported once per model, outside the timed rounds (its memory is not anyone's peak).
             path = tmp / f"{model}.onnx"
             wall, _, out, ok = run([sys.executable, "tools/bench_onnx.py", "export", "--model", model,
@@ -186,8 +206,10 @@ def main() -> None:
             if ok:
                 onnx_notes[model] = re.search(r"exporter=\S+ opset=\S+ max_rel_diff=\S+", out).group(0)
                 print(f"{model}: ONNX export {wall:.0f} s ({onnx_notes[model]})", flush=True)
-                onnx_cmd = [sys.executable, "tools/bench_onnx.py", "run", "--onnx", str(path), "--left", str(left),
-                            "--right", str(right), "--threads", str(a.threads), "--runs", "1"]
+                for key, runtime in runtimes.items():
+                    onnx_cmds[key] = [sys.executable, "tools/bench_onnx.py", "run", "--onnx", str(path), "--left",
+                                      str(left), "--right", str(right), "--threads", str(a.threads), "--runs", "1",
+                                      "--runtime", runtime]
             else:
                 # The exception line of the traceback (some messages go on with a graph dump).
                 lines = out.strip().splitlines() or ["no output"]
@@ -201,15 +223,19 @@ def main() -> None:
             wall, rss, out, _ = run(torch_cmd, env)
             sides["torch"].add(wall, rss, grab(r"torch_ref seconds=([0-9.]+)", out))
             line = f"{model} round {i + 1}/{a.repeat}: ours {sides['ours'].wall[-1]:.1f} s, torch {wall:.1f} s"
-            if onnx_cmd:
-                wall, rss, out, ok = run(onnx_cmd, env, check=False)
+            if use_bf16:
+                wall, rss, out, _ = run(ours_cmd(model, left, right, "bf16"), env)
+                sides["bf16"].add(wall, rss, grab(r"total\s+([0-9.]+) s", out))
+                line += f", ours bf16 {wall:.1f} s"
+            for key in list(onnx_cmds):
+                wall, rss, out, ok = run(onnx_cmds[key], env, check=False)
                 if ok:
-                    sides["onnx"].add(wall, rss, grab(r"onnx_ref seconds=([0-9.]+)", out))
-                    line += f", onnx {wall:.1f} s"
-                else:  # e.g. out of memory: report and stop timing this model's ONNX side
-                    print(f"{model}: ONNX Runtime run failed, skipped:\n{out.strip()[-800:]}", flush=True)
-                    onnx_notes[model] = "run failed"
-                    onnx_cmd = None
+                    sides[key].add(wall, rss, grab(r"onnx_ref seconds=([0-9.]+)", out))
+                    line += f", {NAMES[key]} {wall:.1f} s"
+                else:  # e.g. out of memory: report and stop timing this side of the model
+                    print(f"{model}: {NAMES[key]} run failed, skipped:\n{out.strip()[-800:]}", flush=True)
+                    onnx_notes[(model, key)] = "run failed"
+                    del onnx_cmds[key]
             print(line + " (process wall)", flush=True)
         print(f"== {model}\n{last_ours.strip()}", flush=True)
 
@@ -236,19 +262,22 @@ def main() -> None:
                f"{a.threads} threads; median of {a.repeat} alternating runs per side")
     print(machine)
     print(f"{'':22}{'':14}{'inference s':>12}{'process s':>11}{'peak MiB':>10}")
-    names = {"ours": "great-infer", "torch": "torch ref", "onnx": "onnxruntime"}
+    shown = ["ours"] + (["bf16"] if use_bf16 else []) + ["torch"] + list(runtimes)
+
+    def note(model: str, key: str) -> str:
+        return onnx_notes.get((model, key), onnx_notes.get(model, "?"))
+
     for model in models:
         sides = results[model]
         o = sides["ours"]
-        for key in ("ours", "torch", "onnx"):
+        for key in shown:
             s = sides[key]
-            if key == "onnx" and not s.wall:
-                if use_onnx:
-                    print(f"{'':22}{names[key]:14}skipped ({onnx_notes.get(model, '?')})")
+            if key in runtimes and not s.wall:
+                print(f"{'':22}{NAMES[key]:14}skipped ({note(model, key)})")
                 continue
-            print(f"{model if key == 'ours' else '':22}{names[key]:14}{fmt(s.med('inf')):>12}"
+            print(f"{model if key == 'ours' else '':22}{NAMES[key]:14}{fmt(s.med('inf')):>12}"
                   f"{fmt(s.med('wall')):>11}{fmt(s.med('rss'), '.0f'):>10}")
-        for key in ("torch", "onnx"):
+        for key in shown[1:]:
             s = sides[key]
             if s.wall:
                 print(f"{'':22}ratio {key}/ours: inference {s.med('inf') / o.med('inf'):.2f}x, "
@@ -268,20 +297,26 @@ def main() -> None:
     print(f"\n{machine}\n")
     head = ["model", "iters", "ours process s", "torch process s", "torch/ours", "ours inference s",
             "torch inference s", "ours fps", "torch fps", "ours MiB", "torch MiB"]
-    if use_onnx:
-        head += ["onnx process s", "onnx/ours"]
+    if use_bf16:
+        head += ["ours bf16 process s", "f32/bf16"]
+    for key in runtimes:
+        head += [f"{NAMES[key]} process s", f"{key}/ours"]
     print("| " + " | ".join(head) + " |")
     print("|---|" + "---:|" * (len(head) - 1))
     for model in models:
-        o, t, x = (results[model][k] for k in ("ours", "torch", "onnx"))
+        o, t = results[model]["ours"], results[model]["torch"]
         # Frames per second of the inference alone (what a real-time user of raft-stereo-realtime sees
         # once the model is loaded).
         cells = [model, str(iters(model)), fmt(o.med("wall")), fmt(t.med("wall")),
                  fmt(t.med("wall") / o.med("wall")) + "x", fmt(o.med("inf")), fmt(t.med("inf")),
                  fmt(1 / o.med("inf")), fmt(1 / t.med("inf")), fmt(o.med("rss"), ".0f"), fmt(t.med("rss"), ".0f")]
-        if use_onnx:
+        if use_bf16:
+            b = results[model]["bf16"]
+            cells += [fmt(b.med("wall")), fmt(o.med("wall") / b.med("wall")) + "x"]
+        for key in runtimes:
+            x = results[model][key]
             cells += ([fmt(x.med("wall")), fmt(x.med("wall") / o.med("wall")) + "x"] if x.wall
-                      else [f"skipped ({onnx_notes.get(model, '?')})", "n/a"])
+                      else [f"skipped ({note(model, key)})", "n/a"])
         print("| " + " | ".join(cells) + " |")
 
 

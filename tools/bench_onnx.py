@@ -4,6 +4,7 @@ Runtime only and its peak RSS compares with great-infer's and bench_torch.py's:
 
   bench_onnx.py export --model great_raft --size 384x1248 --iters 32 --out M.onnx [--opset 17]
   bench_onnx.py run --onnx M.onnx [--left L --right R] [--threads 2] [--warmup 0] [--runs 1]
+                    [--runtime ort|openvino-f32|openvino-bf16]
   bench_onnx.py both --model great_raft [--size HxW] [--iters N] [--threads T] ...
 
 `export` builds the float32 reference with synth-v1 weights (seed 0), wraps it with the
@@ -25,6 +26,10 @@ torchscript at opset 17; GREAT-IGEV and GREAT-Selective do not (F.fold -> Col2Im
 18, and the tracer records the shift sizes the window attention derives from x.shape as tensors,
 which the export of torch.roll refuses), so bench_compare.py reports them as skipped. See
 tools/README.md.
+
+--runtime openvino-f32 / openvino-bf16 time the same file under OpenVINO's CPU plugin instead
+(compile_model with INFERENCE_NUM_THREADS = --threads, one stream, latency hint, and
+INFERENCE_PRECISION_HINT f32 or bf16; bf16 is refused where OpenVINO does not run it).
 
 Requirements: torch for `export`; onnx, onnxruntime, numpy, pillow for `run`
 (`/opt/torchenv/bin/pip install onnxruntime onnx`).
@@ -118,21 +123,60 @@ def export(model_name: str, size: tuple[int, int], iters: int, out: Path, opset:
     return f"exporter={exporter} opset={opset} max_rel_diff={rel:.1e}"
 
 
-def run(onnx_path: Path, left: Path, right: Path, threads: int, warmup: int, runs: int) -> str:
-    import onnxruntime as ort
+def openvino_model(onnx_path: Path, threads: int, precision: str):
+    """The ONNX file compiled by OpenVINO for the CPU: `threads` inference threads, latency mode
+    (one stream), and INFERENCE_PRECISION_HINT f32 or bf16 (bf16 only where the CPU has
+    AVX512_BF16 or AMX; OpenVINO keeps f32 elsewhere, so the caller checks). Returns
+    (run(feeds) -> disp, metadata dict, the precision OpenVINO reports)."""
+    import onnx
+    import openvino as ov
 
+    meta = {p.key: p.value for p in onnx.load(str(onnx_path), load_external_data=False).metadata_props}
+    core = ov.Core()
+    compiled = core.compile_model(str(onnx_path), "CPU", {
+        "INFERENCE_NUM_THREADS": threads, "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY",
+        "INFERENCE_PRECISION_HINT": precision,
+    })
+    got = str(compiled.get_property("INFERENCE_PRECISION_HINT"))
+    request = compiled.create_infer_request()
+
+    def infer(feeds):
+        return request.infer(feeds)[compiled.output(0)]
+
+    return infer, meta, got
+
+
+def run(onnx_path: Path, left: Path, right: Path, threads: int, warmup: int, runs: int,
+        runtime: str = "ort") -> str:
     t0 = time.perf_counter()
-    sess = session(onnx_path, threads)
-    session_s = time.perf_counter() - t0
-    meta = sess.get_modelmeta().custom_metadata_map
     feeds = {"left": load_rgb(left), "right": load_rgb(right)}
-    want = [i.shape for i in sess.get_inputs()]
-    if any(list(f.shape) != list(s) for f, s in zip(feeds.values(), want)):
-        sys.exit(f"the ONNX model has fixed input shapes {want}; the pair is {list(feeds['left'].shape)}")
+    if runtime == "ort":
+        import onnxruntime as ort
+
+        sess = session(onnx_path, threads)
+        meta = sess.get_modelmeta().custom_metadata_map
+        want = [i.shape for i in sess.get_inputs()]
+        if any(list(f.shape) != list(s) for f, s in zip(feeds.values(), want)):
+            sys.exit(f"the ONNX model has fixed input shapes {want}; the pair is {list(feeds['left'].shape)}")
+
+        def infer(f):
+            return sess.run(["disp"], f)[0]
+
+        tag = f"ort={ort.__version__}"
+    else:
+        import openvino as ov
+
+        precision = runtime.removeprefix("openvino-")
+        infer, meta, got = openvino_model(onnx_path, threads, precision)
+        # OpenVINO reports the type it settled on (e.g. <Type: 'bfloat16'>).
+        if {"f32": "float32", "bf16": "bfloat16"}[precision] not in got:
+            sys.exit(f"OpenVINO runs {got}, not {precision}, on this CPU")
+        tag = f"openvino={ov.__version__} precision={precision}"
+    session_s = time.perf_counter() - t0
     times = []
     for i in range(warmup + runs):
         t0 = time.perf_counter()
-        (disp,) = sess.run(["disp"], feeds)
+        disp = infer(feeds)
         dt = time.perf_counter() - t0
         kind = "warm-up" if i < warmup else "run"
         print(f"{kind} {i + 1}: {dt:.2f} s (disp mean {float(disp.mean()):.3f})", flush=True)
@@ -143,7 +187,7 @@ def run(onnx_path: Path, left: Path, right: Path, threads: int, warmup: int, run
     return (f"onnx_ref seconds={statistics.median(times):.2f} min_seconds={min(times):.2f} "
             f"session_seconds={session_s:.2f} peak_rss_mib={rss_mib:.0f} iters={meta.get('iters', '?')} "
             f"threads={threads} size={h}x{w} model={meta.get('model', '?')} opset={meta.get('opset', '?')} "
-            f"ort={ort.__version__}")
+            f"{tag}")
 
 
 def main() -> int:
@@ -161,6 +205,8 @@ def main() -> int:
     pe.add_argument("--out", type=Path, required=True)
     pe.add_argument("--threads", type=int, default=2)
     pr.add_argument("--onnx", type=Path, required=True)
+    pr.add_argument("--runtime", choices=("ort", "openvino-f32", "openvino-bf16"), default="ort",
+                    help="ONNX Runtime (CPU provider) or OpenVINO's CPU plugin at an inference precision")
     for p in (pr, pb):
         p.add_argument("--left", type=Path, default=REPO / "testdata/bench/left.png")
         p.add_argument("--right", type=Path, default=REPO / "testdata/bench/right.png")
@@ -178,7 +224,7 @@ def main() -> int:
         print(f"onnx_export seconds={time.perf_counter() - t0:.1f} {summary} bytes={a.out.stat().st_size} "
               f"model={a.model} size={a.size[0]}x{a.size[1]} iters={a.iters}")
     elif a.cmd == "run":
-        print(run(a.onnx, a.left, a.right, a.threads, a.warmup, a.runs))
+        print(run(a.onnx, a.left, a.right, a.threads, a.warmup, a.runs, a.runtime))
     else:
         with tempfile.TemporaryDirectory(prefix="great-onnx-") as d:
             tmp = Path(d)
