@@ -40,12 +40,15 @@ fn time(reps: usize, warm: bool, mut f: impl FnMut()) -> f64 {
 /// x 256 by B panels of 256 x 240 (about what a Winograd block's GEMM is, all of it in
 /// L2) into its own C, many times over. What the kernel can reach on this machine, the
 /// denominator of every "fraction of peak" in docs/performance.md.
-fn packed_peak() {
+fn packed_peak(precision: k::Precision) {
     use rayon::prelude::*;
     let (m, kd, n) = (128, 256, 240);
     let isa = k::Isa::current();
     let a = rand(&[m, kd], 21);
-    let packed = k::PackedMatrix::new(isa, a.data(), m, kd);
+    let packed = k::PackedMatrix::new_in(isa, precision, a.data(), m, kd);
+    if precision == k::Precision::Bf16 && !packed.is_bf16() {
+        return; // no AVX512_BF16 here
+    }
     let nr = packed.panel_width().unwrap_or(n);
     let b = rand(&[n.div_ceil(nr) * kd * nr], 22);
     let threads = rayon::current_num_threads();
@@ -61,8 +64,13 @@ fn packed_peak() {
             std::hint::black_box(&c);
         })
     });
+    // bf16: the B panels' conversion per call is in the time, as in the network.
     row(
-        "packed_peak",
+        if packed.is_bf16() {
+            "packed_peak_bf16"
+        } else {
+            "packed_peak"
+        },
         &format!("{threads} x {reps} x {m}x{kd}x{n} ({isa:?})"),
         t,
         2.0 * (threads * reps * m * kd * n) as f64,
@@ -271,7 +279,8 @@ fn main() {
         2.0 * (n * n * n) as f64,
     );
 
-    packed_peak();
+    packed_peak(k::Precision::F32);
+    packed_peak(k::Precision::Bf16);
 
     conv2d_case("conv2d_3x3_128_gru", 128, 128, h4, w4, 3, 1, 3);
     conv2d_case("conv2d_3x3_256_1_head", 256, 1, h4, w4, 3, 1, 5);

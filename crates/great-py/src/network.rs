@@ -5,7 +5,7 @@ use crate::arrays::{image_from_numpy, map_to_numpy};
 use crate::errors;
 use great_model::network::check_pair;
 use great_model::{
-    LoadOptions, LoadedModel, ModelKind, RunConfig, StereoModel, StereoOutput, Trace,
+    LoadOptions, LoadedModel, ModelKind, Precision, RunConfig, StereoModel, StereoOutput, Trace,
 };
 use great_weights::Weights;
 use numpy::PyArray2;
@@ -141,13 +141,23 @@ fn run_released<T: Send>(
     })
 }
 
-/// The load the CLI does in `load_engine`, minus its printing.
+/// Serialises the builds of this process: the precision weights are packed in is a
+/// process-wide setting read while a network is built, so each build sets its own under
+/// this lock.
+static BUILD: Mutex<()> = Mutex::new(());
+
+/// The load the CLI does in `load_engine`, minus its printing, with the weights packed in
+/// `precision`.
 fn load_from(
     source: &Source,
     kind: Option<ModelKind>,
     max_disp: usize,
     strict: bool,
+    precision: Precision,
 ) -> PyResult<LoadedModel> {
+    let _build = BUILD.lock().unwrap_or_else(|e| e.into_inner());
+    great_model::precision::set_weight_precision(precision)
+        .map_err(|e| errors::value(e.to_string()))?;
     let opts = LoadOptions {
         model: kind,
         config: RunConfig { max_disp },
@@ -186,6 +196,8 @@ pub struct Network {
     max_memory: Option<u64>,
     /// `memory_plan=`: the plans a pair may run under (the CLI's --memory-plan).
     memory_plan: great_model::PlanChoice,
+    /// `precision=`: the CLI's --precision, for every build of this network.
+    precision: Precision,
     threads: Option<usize>,
     /// Its own worker threads (`threads=N`); `None`: rayon's global pool (all cores), as
     /// the CLI without `--threads`.
@@ -213,7 +225,13 @@ impl Network {
         if let Some((_, m)) = models.iter().find(|(d, _)| *d == max_disp) {
             return Ok(m.clone());
         }
-        let loaded = load_from(&self.source, Some(self.kind), max_disp, self.strict)?;
+        let loaded = load_from(
+            &self.source,
+            Some(self.kind),
+            max_disp,
+            self.strict,
+            self.precision,
+        )?;
         let m: Arc<dyn StereoModel> = Arc::from(loaded.model);
         models.push((max_disp, m.clone()));
         Ok(m)
@@ -406,7 +424,7 @@ impl Network {
 /// Loads a checkpoint (.pth, safetensors, or "synth:SEED") as the CLI does: the network is
 /// told from the keys unless `model` names one.
 #[pyfunction]
-#[pyo3(signature = (weights, model=None, threads=None, max_disp=192, strict=false, max_memory=None, memory_plan="auto"))]
+#[pyo3(signature = (weights, model=None, threads=None, max_disp=192, strict=false, max_memory=None, memory_plan="auto", precision="f32"))]
 #[allow(clippy::too_many_arguments)]
 pub fn load(
     py: Python<'_>,
@@ -417,7 +435,9 @@ pub fn load(
     strict: bool,
     max_memory: Option<u64>,
     memory_plan: &str,
+    precision: &str,
 ) -> PyResult<Network> {
+    let precision: Precision = precision.parse().map_err(errors::value)?;
     let memory_plan = great_model::PlanChoice::from_name(memory_plan).ok_or_else(|| {
         errors::value(format!(
             "memory_plan must be \"auto\", \"whole\" or \"lean\", got {memory_plan:?}"
@@ -456,7 +476,7 @@ pub fn load(
         let source = &source;
         let pool = &pool;
         run_released(py, &never, move || {
-            let job = move || load_from(source, requested, max_disp, strict);
+            let job = move || load_from(source, requested, max_disp, strict, precision);
             match pool {
                 Some(p) => p.install(job),
                 None => job(),
@@ -493,6 +513,7 @@ pub fn load(
         max_disp,
         max_memory,
         memory_plan,
+        precision,
         threads,
         pool,
         models: Mutex::new(vec![(max_disp, model)]),

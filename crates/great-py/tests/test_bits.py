@@ -126,3 +126,31 @@ def test_only_numpy_at_runtime_and_typed():
     for name in gi.__all__:
         assert name in stub, f"{name} missing from the stubs"
 
+
+
+def _has_bf16() -> bool:
+    flags = next((l.split(":", 1)[1].split() for l in open("/proc/cpuinfo") if l.startswith("flags")), [])
+    return {"avx512f", "avx512bw", "avx512_bf16"} <= set(flags)
+
+
+def test_bf16_precision_equals_cli_or_is_refused(pair, tmp_path):
+    """precision="bf16": the CLI's --precision bf16 bits where the CPU has AVX512_BF16 (and
+    not f32's), a ValueError naming the missing ISA elsewhere; an f32 network loaded after
+    it is f32 again (the setting is per load)."""
+    name = gi.networks()[0]
+    with pytest.raises(ValueError, match="expected f32 or bf16"):
+        gi.load("synth:0", model=name, precision="fp16")
+    if not _has_bf16():
+        with pytest.raises(ValueError, match="AVX512_BF16"):
+            gi.load("synth:0", model=name, precision="bf16")
+        return
+    bf16 = gi.load("synth:0", model=name, precision="bf16")(*pair, iters=ITERS)
+    f32 = gi.load("synth:0", model=name)(*pair, iters=ITERS)
+    out = tmp_path / "bf16.pfm"
+    run_cli("--weights", "synth:0", "--model", name, "--iters", ITERS, "--precision", "bf16",
+            PAIR[0], PAIR[1], "-o", out)
+    assert same_bits(bf16, read_pfm(out))
+    assert not same_bits(bf16, f32)
+    f32_cli = tmp_path / "f32.pfm"
+    run_cli("--weights", "synth:0", "--model", name, "--iters", ITERS, PAIR[0], PAIR[1], "-o", f32_cli)
+    assert same_bits(f32, read_pfm(f32_cli))

@@ -85,13 +85,16 @@ def load(
     strict: bool = False,
     max_memory: Optional[int] = None,
     memory_plan: str = "auto",
+    precision: str = "f32",
 ) -> Network:
     """Loads a .pth or safetensors checkpoint, or "synth:SEED" (synthetic weights). model:
     one of networks(); None tells it from the keys (synth: the first network). threads:
     the network's own worker pool; None: every core. strict: fail on unused keys.
     max_memory: bytes a call may use (default: the memory available). memory_plan: "auto"
     (whole maps where their estimate fits, else the lean plan: the same output in less
-    memory, somewhat slower), "whole" or "lean"."""
+    memory, somewhat slower), "whole" or "lean". precision: "f32" (default) or "bf16" (the
+    CLI's --precision: bf16 products with f32 sums, only on CPUs with AVX512_BF16, else
+    ValueError)."""
 
 def networks() -> List[str]:
     """Every network, by name, in registry order."""
