@@ -33,8 +33,12 @@ const CASES: &[(&str, &str, usize)] = &[
     ("official/baselines", "selective-igev", 32),
 ];
 
+/// The weight precision is process-wide: the tests of this file take turns.
+static PRECISION: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn bf16_within_torch_bf16_error_on_every_official_case() {
+    let _turn = PRECISION.lock().unwrap_or_else(|e| e.into_inner());
     if !precision::bf16_available() {
         let err = precision::set_weight_precision(Precision::Bf16).unwrap_err();
         assert!(err.to_string().contains("AVX512_BF16"), "{err}");
@@ -73,6 +77,48 @@ fn bf16_within_torch_bf16_error_on_every_official_case() {
         assert!(
             ours.0 <= 4.0 * torch.0 && ours.1 <= 4.0 * torch.1 && ours.2 <= 8.0 * torch.2,
             "{case}: bf16 error outside the rule with torch's bf16 error as t"
+        );
+    }
+    precision::set_weight_precision(Precision::F32).unwrap();
+}
+
+/// bf16 keeps the f32 path's bit-reproducibility at any thread count (each output of the
+/// bf16 micro-kernel is one fixed sequence of operations whatever the split): every network
+/// on a padded 27x61 pair (27x101 for the realtime one), 2 iterations, 1, 2 and 3 threads.
+#[test]
+fn bf16_is_bit_identical_for_1_2_3_threads() {
+    let _turn = PRECISION.lock().unwrap_or_else(|e| e.into_inner());
+    if !precision::bf16_available() {
+        return; // refusal checked by the other test
+    }
+    precision::set_weight_precision(Precision::Bf16).unwrap();
+    let dir = testdata("official/e2e");
+    for model in great_model::ModelKind::names() {
+        let w = if model == "raft-stereo-realtime" {
+            101
+        } else {
+            61
+        };
+        let crop = |t: &great_tensor::Tensor| great_tensor::ops::crop2d(t, 0, 0, 27, w).unwrap();
+        let left = crop(&common::load_rgb(&dir.join("left.png")));
+        let right = crop(&common::load_rgb(&dir.join("right.png")));
+        let net = common::synth_model(model, 0, 192);
+        let bits: Vec<Vec<u32>> = [1, 2, 3]
+            .iter()
+            .map(|&n| {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(n)
+                    .build()
+                    .unwrap();
+                let out = pool
+                    .install(|| net.infer(&left, &right, 2, &mut Trace::off()))
+                    .unwrap();
+                out.disparity.data().iter().map(|v| v.to_bits()).collect()
+            })
+            .collect();
+        assert!(
+            bits[1] == bits[0] && bits[2] == bits[0],
+            "{model}: bf16 differs across threads"
         );
     }
     precision::set_weight_precision(Precision::F32).unwrap();
