@@ -328,37 +328,17 @@ impl PackedMatrix {
                     buf.as_mut_ptr().add(q * kp * 2 * NR),
                 );
             }
-            let mut local = [0f32; MR * NR];
-            for p in 0..self.m.div_ceil(MR) {
-                let ap = a.as_ptr().add(p * MR * kp * 2);
-                let rows = MR.min(self.m - p * MR);
-                let c_rows = c.add(p * MR * ldc);
-                for q in 0..panels {
-                    let bp = buf.as_ptr().add(q * kp * 2 * NR);
-                    let (col, cols) = (q * NR, NR.min(n - q * NR));
-                    if rows == MR && cols == NR {
-                        x86::kernel_bf16(kp, ap, bp, c_rows.add(col), ldc, accumulate);
-                    } else {
-                        if accumulate {
-                            for r in 0..rows {
-                                std::ptr::copy_nonoverlapping(
-                                    c_rows.add(r * ldc + col),
-                                    local.as_mut_ptr().add(r * NR),
-                                    cols,
-                                );
-                            }
-                        }
-                        x86::kernel_bf16(kp, ap, bp, local.as_mut_ptr(), NR, accumulate);
-                        for r in 0..rows {
-                            std::ptr::copy_nonoverlapping(
-                                local.as_ptr().add(r * NR),
-                                c_rows.add(r * ldc + col),
-                                cols,
-                            );
-                        }
-                    }
-                }
-            }
+            let buf = &*buf;
+            walk_tiles::<MR, NR>(self.m, n, c, ldc, accumulate, |p, q, ct, ldt| {
+                x86::kernel_bf16(
+                    kp,
+                    a.as_ptr().add(p * MR * kp * 2),
+                    buf.as_ptr().add(q * kp * 2 * NR),
+                    ct,
+                    ldt,
+                    accumulate,
+                )
+            })
         })
     }
 
@@ -377,35 +357,61 @@ impl PackedMatrix {
         kernel: Kernel,
     ) {
         let k = self.k;
-        let mut local = [0f32; 8 * 32];
-        for p in 0..self.m.div_ceil(MR) {
-            let a = self.data.as_ptr().add(p * MR * k);
-            let rows = MR.min(self.m - p * MR);
-            let c_rows = c.add(p * MR * ldc);
-            for q in 0..n.div_ceil(NR) {
-                let bp = b.add(q * panel_stride);
-                let (col, cols) = (q * NR, NR.min(n - q * NR));
-                if rows == MR && cols == NR {
-                    kernel(k, a, bp, c_rows.add(col), ldc, accumulate);
-                } else {
-                    if accumulate {
-                        for r in 0..rows {
-                            std::ptr::copy_nonoverlapping(
-                                c_rows.add(r * ldc + col),
-                                local.as_mut_ptr().add(r * NR),
-                                cols,
-                            );
-                        }
-                    }
-                    kernel(k, a, bp, local.as_mut_ptr(), NR, accumulate);
-                    for r in 0..rows {
-                        std::ptr::copy_nonoverlapping(
-                            local.as_ptr().add(r * NR),
-                            c_rows.add(r * ldc + col),
-                            cols,
-                        );
-                    }
+        walk_tiles::<MR, NR>(self.m, n, c, ldc, accumulate, |p, q, ct, ldt| {
+            kernel(
+                k,
+                self.data.as_ptr().add(p * MR * k),
+                b.add(q * panel_stride),
+                ct,
+                ldt,
+                accumulate,
+            )
+        })
+    }
+}
+
+/// Calls `tile(p, q, c, ldc)` for each MR x NR micro-tile of the m x n C (A panel p, B
+/// panel q): full tiles in place, partial ones (the last rows, the last columns) on a
+/// local tile (loaded from C first when `accumulate`) whose stored part is copied back.
+///
+/// # Safety
+/// `c` valid for m rows of n floats at stride `ldc`; `tile` writes MR x NR floats at its
+/// pointer and stride.
+unsafe fn walk_tiles<const MR: usize, const NR: usize>(
+    m: usize,
+    n: usize,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+    mut tile: impl FnMut(usize, usize, *mut f32, usize),
+) {
+    let mut local = [0f32; 8 * 32];
+    assert!(MR * NR <= local.len());
+    for p in 0..m.div_ceil(MR) {
+        let rows = MR.min(m - p * MR);
+        let c_rows = c.add(p * MR * ldc);
+        for q in 0..n.div_ceil(NR) {
+            let (col, cols) = (q * NR, NR.min(n - q * NR));
+            if rows == MR && cols == NR {
+                tile(p, q, c_rows.add(col), ldc);
+                continue;
+            }
+            if accumulate {
+                for r in 0..rows {
+                    std::ptr::copy_nonoverlapping(
+                        c_rows.add(r * ldc + col),
+                        local.as_mut_ptr().add(r * NR),
+                        cols,
+                    );
                 }
+            }
+            tile(p, q, local.as_mut_ptr(), NR);
+            for r in 0..rows {
+                std::ptr::copy_nonoverlapping(
+                    local.as_ptr().add(r * NR),
+                    c_rows.add(r * ldc + col),
+                    cols,
+                );
             }
         }
     }
@@ -460,6 +466,24 @@ type Kernel = unsafe fn(usize, *const f32, *const f32, *mut f32, usize, bool);
 mod x86 {
     use std::arch::x86_64::*;
 
+    /// The 8 x 32 accumulators into C (row stride ldc), added to what C holds when `add`.
+    ///
+    /// # Safety
+    /// AVX-512F; `c` valid for 8 rows of 32 floats at stride `ldc`.
+    #[inline(always)]
+    unsafe fn store_8x32(acc: &[[__m512; 2]; 8], c: *mut f32, ldc: usize, add: bool) {
+        for (i, row) in acc.iter().enumerate() {
+            let ci = c.add(i * ldc);
+            let (mut r0, mut r1) = (row[0], row[1]);
+            if add {
+                r0 = _mm512_add_ps(_mm512_loadu_ps(ci), r0);
+                r1 = _mm512_add_ps(_mm512_loadu_ps(ci.add(16)), r1);
+            }
+            _mm512_storeu_ps(ci, r0);
+            _mm512_storeu_ps(ci.add(16), r1);
+        }
+    }
+
     /// 8 x 32: 16 zmm accumulators, two B vectors, one broadcast per row. The sum over k
     /// runs in chunks of [`super::K_CHUNK`] whose partial sums are added into C, which keeps
     /// the rounding of long sums (k = 256..640 here) at the level of a blocked GEMM's.
@@ -492,16 +516,7 @@ mod x86 {
                     row[1] = _mm512_fmadd_ps(ai, b1, row[1]);
                 }
             }
-            for (i, row) in acc.iter().enumerate() {
-                let ci = c.add(i * ldc);
-                let (mut r0, mut r1) = (row[0], row[1]);
-                if k0 > 0 || accumulate {
-                    r0 = _mm512_add_ps(_mm512_loadu_ps(ci), r0);
-                    r1 = _mm512_add_ps(_mm512_loadu_ps(ci.add(16)), r1);
-                }
-                _mm512_storeu_ps(ci, r0);
-                _mm512_storeu_ps(ci.add(16), r1);
-            }
+            store_8x32(&acc, c, ldc, k0 > 0 || accumulate);
             if k1 == k {
                 break;
             }
@@ -590,16 +605,7 @@ mod x86 {
                     row[1] = _mm512_dpbf16_ps(row[1], ai, b1);
                 }
             }
-            for (i, row) in acc.iter().enumerate() {
-                let ci = c.add(i * ldc);
-                let (mut r0, mut r1) = (row[0], row[1]);
-                if p0 > 0 || accumulate {
-                    r0 = _mm512_add_ps(_mm512_loadu_ps(ci), r0);
-                    r1 = _mm512_add_ps(_mm512_loadu_ps(ci.add(16)), r1);
-                }
-                _mm512_storeu_ps(ci, r0);
-                _mm512_storeu_ps(ci.add(16), r1);
-            }
+            store_8x32(&acc, c, ldc, p0 > 0 || accumulate);
             if p1 == kp {
                 break;
             }

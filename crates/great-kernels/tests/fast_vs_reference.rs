@@ -699,6 +699,21 @@ fn kept_thread_buffers_are_released() {
     });
 }
 
+/// C = packed A * `b` ([k, n]) with B and C inside wider, NaN-poisoned rows (strides
+/// n + 3 and n + 5): C's rows and their stride.
+fn strided_gemm(packed: &k::PackedMatrix, b: &Tensor) -> (Vec<f32>, usize) {
+    let (kk, n, m) = (b.shape()[0], b.shape()[1], packed.rows());
+    let (ldb, ldc) = (n + 3, n + 5);
+    let mut bw = vec![f32::NAN; kk * ldb];
+    for j in 0..kk {
+        bw[j * ldb..j * ldb + n].copy_from_slice(&b.data()[j * n..(j + 1) * n]);
+    }
+    let mut cw = vec![f32::NAN; m * ldc];
+    // SAFETY: bw is kk rows of ldb >= n, cw is m rows of ldc >= n; no overlap.
+    unsafe { packed.gemm(n, bw.as_ptr(), ldb, cw.as_mut_ptr(), ldc) };
+    (cw, ldc)
+}
+
 /// The pre-packed GEMM at every kernel level this CPU runs, against the plain matmul, on
 /// shapes that leave partial micro-tiles in both directions (rows not a multiple of 6 or
 /// 8, columns not a multiple of 16 or 32), strided B and C, into a NaN-poisoned C.
@@ -721,15 +736,7 @@ fn packed_gemm_matches_reference_at_every_level() {
             let expect = r::matmul(&a, &b, false).unwrap();
             let packed = k::PackedMatrix::new(isa, a.data(), m, kk);
             assert_eq!(packed.isa(), isa, "{name}: level");
-            // B and C inside wider rows (strides n + 3 and n + 5).
-            let (ldb, ldc) = (n + 3, n + 5);
-            let mut bw = vec![f32::NAN; kk * ldb];
-            for j in 0..kk {
-                bw[j * ldb..j * ldb + n].copy_from_slice(&b.data()[j * n..(j + 1) * n]);
-            }
-            let mut cw = vec![f32::NAN; m * ldc];
-            // SAFETY: bw is kk rows of ldb >= n, cw is m rows of ldc >= n; no overlap.
-            unsafe { packed.gemm(n, bw.as_ptr(), ldb, cw.as_mut_ptr(), ldc) };
+            let (cw, ldc) = strided_gemm(&packed, &b);
             let c = Tensor::from_fn(&[m, n], |i| cw[i / n * ldc + i % n]);
             check(&name, &c, &expect);
             assert!(
@@ -768,14 +775,7 @@ fn bf16_packed_gemm_matches_rounded_operands() {
             continue;
         }
         assert!(packed.is_bf16(), "{name}: not packed in bf16");
-        let (ldb, ldc) = (n + 3, n + 5);
-        let mut bw = vec![f32::NAN; kk * ldb];
-        for j in 0..kk {
-            bw[j * ldb..j * ldb + n].copy_from_slice(&b.data()[j * n..(j + 1) * n]);
-        }
-        let mut cw = vec![f32::NAN; m * ldc];
-        // SAFETY: bw is kk rows of ldb >= n, cw is m rows of ldc >= n; no overlap.
-        unsafe { packed.gemm(n, bw.as_ptr(), ldb, cw.as_mut_ptr(), ldc) };
+        let (cw, ldc) = strided_gemm(&packed, &b);
         let round = |v: f32| bf16_to_f32(f32_to_bf16(v)) as f64;
         for i in 0..m {
             for j in 0..n {

@@ -4,54 +4,29 @@
 //!
 //!     cargo run --release -p great-model --example bench_fnet -- [H W [REPS]]
 
+mod common;
+
 use great_model::encoder::BasicEncoder;
 use great_model::layers::Norm;
 use great_model::MemoryPlan;
 use great_tensor::Tensor;
-use great_weights::synth::parse_key_list;
-use great_weights::Weights;
-use std::time::Instant;
 
 #[global_allocator]
 static ALLOC: great_host::HugePageHint = great_host::HugePageHint;
 
 fn main() {
-    let args: Vec<usize> = std::env::args()
-        .skip(1)
-        .filter_map(|a| a.parse().ok())
-        .collect();
-    let (h, w) = (
-        *args.first().unwrap_or(&1024),
-        *args.get(1).unwrap_or(&1472),
-    );
-    let reps = *args.get(2).unwrap_or(&2);
-    let keys = parse_key_list(great_model::keys::RAFT_STEREO_KEYS)
-        .unwrap()
-        .into_iter()
-        .map(|(k, s, _)| (k, s))
-        .collect::<Vec<_>>();
-    let weights = Weights::synth(&keys, 0);
+    let args = common::numeric_args();
+    let (h, w) = (common::arg(&args, 0, 1024), common::arg(&args, 1, 1472));
+    let reps = common::arg(&args, 2, 2);
+    let weights = common::synth_weights(great_model::keys::RAFT_STEREO_KEYS);
     let fnet = BasicEncoder::load(&weights.pp("fnet"), 256, Norm::Instance).unwrap();
     let x = Tensor::from_fn(&[1, 3, h, w], |i| ((i * 7919) % 511) as f32 / 255.0 - 1.0);
     for (name, plan) in [
         ("whole", MemoryPlan::default()),
         ("lean", MemoryPlan::lean()),
     ] {
-        let mut best = f64::INFINITY;
-        let mut peak = 0;
-        for _ in 0..reps {
-            great_host::stage_peak_heap();
-            let held = great_host::stage_peak_heap().unwrap_or(0);
-            let t = Instant::now();
-            let out = fnet.forward_planned(&x, &plan).unwrap();
-            best = best.min(t.elapsed().as_secs_f64());
-            drop(out);
-            peak = peak.max(
-                great_host::stage_peak_heap()
-                    .unwrap_or(0)
-                    .saturating_sub(held),
-            );
-        }
+        let (best, peak) =
+            common::best_and_peak(reps, || fnet.forward_planned(&x, &plan).unwrap(), drop);
         println!(
             "{h}x{w} {name}: {best:.3} s, peak held {:.0} MiB",
             peak as f64 / 1048576.0

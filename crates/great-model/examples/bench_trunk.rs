@@ -6,35 +6,22 @@
 //!
 //!     cargo run --release -p great-model --example bench_trunk -- [H W [REPS [ROWS]]]
 
+mod common;
+
 use great_model::encoder::MultiBasicEncoder;
 use great_model::Banding;
 use great_tensor::Tensor;
-use great_weights::synth::parse_key_list;
-use great_weights::Weights;
-use std::time::Instant;
 
 #[global_allocator]
 static ALLOC: great_host::HugePageHint = great_host::HugePageHint;
 
 fn main() {
-    let args: Vec<usize> = std::env::args()
-        .skip(1)
-        .filter_map(|a| a.parse().ok())
-        .collect();
-    let (h, w) = (
-        *args.first().unwrap_or(&2016),
-        *args.get(1).unwrap_or(&2976),
-    );
-    let reps = *args.get(2).unwrap_or(&2);
-    let rows = *args
-        .get(3)
-        .unwrap_or(&great_model::MemoryPlan::LEAN_BAND_ROWS);
-    let keys = parse_key_list(great_model::keys::IGEV_KEYS)
-        .unwrap()
-        .into_iter()
-        .map(|(k, s, _)| (k, s))
-        .collect::<Vec<_>>();
-    let weights = Weights::synth(&keys, 0).with_policy(great_model::keys::EXCITIVE_POLICY);
+    let args = common::numeric_args();
+    let (h, w) = (common::arg(&args, 0, 2016), common::arg(&args, 1, 2976));
+    let reps = common::arg(&args, 2, 2);
+    let rows = common::arg(&args, 3, great_model::MemoryPlan::LEAN_BAND_ROWS);
+    let weights = common::synth_weights(great_model::keys::IGEV_KEYS)
+        .with_policy(great_model::keys::EXCITIVE_POLICY);
     let cnet = MultiBasicEncoder::load(&weights.pp("cnet"), 2, 128).unwrap();
     let x = Tensor::from_fn(&[1, 3, h, w], |i| ((i * 7919) % 511) as f32 / 255.0 - 1.0);
     // As under a memory plan: no freed large buffers kept.
@@ -43,25 +30,17 @@ fn main() {
     for banding in [Banding::Whole, Banding::Rows(rows)] {
         let bands = cnet.trunk_band_inputs(h, w, banding);
         let read: usize = bands.iter().map(|(a, b)| b - a).sum();
-        let mut best = f64::INFINITY;
-        let mut peak = 0;
-        for _ in 0..reps {
-            great_host::stage_peak_heap();
-            let held = great_host::stage_peak_heap().unwrap_or(0);
-            let t = Instant::now();
-            let out = cnet.trunk_banded(&x, banding).unwrap();
-            best = best.min(t.elapsed().as_secs_f64());
-            peak = peak.max(
-                great_host::stage_peak_heap()
-                    .unwrap_or(0)
-                    .saturating_sub(held),
-            );
-            let bits: Vec<u32> = out.data().iter().map(|v| v.to_bits()).collect();
-            match &reference {
-                None => reference = Some(bits),
-                Some(r) => assert!(*r == bits, "{banding:?}: not the whole trunk's bits"),
-            }
-        }
+        let (best, peak) = common::best_and_peak(
+            reps,
+            || cnet.trunk_banded(&x, banding).unwrap(),
+            |out| {
+                let bits: Vec<u32> = out.data().iter().map(|v| v.to_bits()).collect();
+                match &reference {
+                    None => reference = Some(bits),
+                    Some(r) => assert!(*r == bits, "{banding:?}: not the whole trunk's bits"),
+                }
+            },
+        );
         println!(
             "{h}x{w} {banding:?}: {best:.3} s, peak held {:.0} MiB, {} bands reading {:.3} image rows per row",
             peak as f64 / 1048576.0,

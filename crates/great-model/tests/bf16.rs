@@ -103,19 +103,13 @@ fn bf16_is_bit_identical_for_1_2_3_threads() {
         let left = crop(&common::load_rgb(&dir.join("left.png")));
         let right = crop(&common::load_rgb(&dir.join("right.png")));
         let net = common::synth_model(model, 0, 192);
-        let bits: Vec<Vec<u32>> = [1, 2, 3]
-            .iter()
-            .map(|&n| {
-                let pool = rayon::ThreadPoolBuilder::new()
-                    .num_threads(n)
-                    .build()
-                    .unwrap();
-                let out = pool
-                    .install(|| net.infer(&left, &right, 2, &mut Trace::off()))
-                    .unwrap();
-                out.disparity.data().iter().map(|v| v.to_bits()).collect()
-            })
-            .collect();
+        let bits = common::bits_at_1_2_3_threads(|| {
+            vec![
+                net.infer(&left, &right, 2, &mut Trace::off())
+                    .unwrap()
+                    .disparity,
+            ]
+        });
         assert!(
             bits[1] == bits[0] && bits[2] == bits[0],
             "{model}: bf16 differs across threads"

@@ -26,20 +26,18 @@ fn run_threads_plan(model: &str, h: usize, w: usize, plan: MemoryPlan) {
     let left = crop(&common::load_rgb(&dir.join("left.png")), h, w);
     let right = crop(&common::load_rgb(&dir.join("right.png")), h, w);
     let net = common::synth_model(model, 0, 192);
-    let outs: Vec<(Vec<u32>, Vec<u32>)> = [1, 2, 3]
-        .iter()
-        .map(|&n| {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(n)
-                .build()
-                .unwrap();
-            let out = pool
-                .install(|| net.infer(&left, &right, 2, &mut Trace::off().with_plan(plan)))
-                .unwrap();
-            let bits = |t: &Tensor| t.data().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
-            (bits(&out.disparity), bits(&out.low_res))
-        })
-        .collect();
+    let outs: Vec<(Vec<u32>, Vec<u32>)> = common::bits_at_1_2_3_threads(|| {
+        let out = net
+            .infer(&left, &right, 2, &mut Trace::off().with_plan(plan))
+            .unwrap();
+        vec![out.disparity, out.low_res]
+    })
+    .into_iter()
+    .map(|mut o| {
+        let low = o.pop().unwrap();
+        (o.pop().unwrap(), low)
+    })
+    .collect();
     assert_eq!(outs[0].0.len(), h * w, "{model}: output size");
     for (i, o) in outs.iter().enumerate().skip(1) {
         assert!(

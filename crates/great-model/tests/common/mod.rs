@@ -118,3 +118,22 @@ pub fn read_json(path: &Path) -> serde_json::Value {
     )
     .unwrap()
 }
+
+/// `f`'s output bits in rayon pools of 1, 2 and 3 threads.
+pub fn bits_at_1_2_3_threads(
+    f: impl Fn() -> Vec<great_tensor::Tensor> + Sync,
+) -> Vec<Vec<Vec<u32>>> {
+    [1, 2, 3]
+        .iter()
+        .map(|&n| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(n)
+                .build()
+                .unwrap();
+            pool.install(&f)
+                .iter()
+                .map(|t| t.data().iter().map(|v| v.to_bits()).collect())
+                .collect()
+        })
+        .collect()
+}
