@@ -140,11 +140,13 @@ impl MemoryModel {
     // volume networks; on a pair smaller than that the estimate is the lesser of the two
     // lines (a band is then the whole map). tools/bench_memory.py --fit; the points and
     // errors in docs/performance.md ("Memory plan").
-    /// great-igev, whole maps.
+    /// great-igev, whole maps: refitted with Middlebury-F among the points (128x256,
+    /// 192x448, 256x512, 384x1248 also at max_disp 768, 992x1472, 1988x2964; AMD EPYC Zen 5,
+    /// within 11.5% at every point): the first fit, to 1.5 MP, was 15% high at 5.9 MP.
     pub const GREAT_IGEV: MemoryModel = MemoryModel {
-        fixed: 246e6,
-        per_pixel: 1185.1,
-        per_pixel_disparity: 0.951,
+        fixed: 257e6,
+        per_pixel: 1007.1,
+        per_pixel_disparity: 1.144,
     };
 
     /// great-igev, the lean plan.
