@@ -14,7 +14,7 @@ help:
 	@echo "lint           rustfmt --check and clippy -D warnings"
 	@echo "golden         regenerate every golden under testdata/ from torch (needs PYTHON with torch)"
 	@echo "check-official our torch reference (the GREAT networks and the baselines) against the authors' golden outputs"
-	@echo "bench          great-infer vs the torch reference, 384x1248, 32 iterations, 2 threads; then peak memory vs size (0.5, 1.5, 5.9 MP) under both memory plans"
+	@echo "bench          great-infer vs the torch reference (and ONNX Runtime / OpenVINO f32 and bf16 / --precision bf16 where installed and the CPU has them), 384x1248, default iterations, 2 threads; then peak memory vs size (0.5, 1.5, 5.9 MP) under both memory plans"
 	@echo "bench-kernels  conv / GEMM GFLOP/s of ours and torch on GREAT-IGEV's real shapes"
 	@echo "test-tools     tests of the Python tools (needs torch)"
 	@echo "fuzz           long fuzz run of every file reader, FUZZ_SECONDS per target (default 600); figures in docs/fuzzing.md"
