@@ -221,10 +221,12 @@ impl MemoryModel {
         per_pixel_disparity: 0.000,
     };
 
-    /// raft-stereo-realtime, whole maps.
+    /// raft-stereo-realtime, whole maps: refitted with Middlebury-F among the points
+    /// (128x256 to 1988x2964, AMD EPYC Zen 5, within 10.3% at every point): the first fit,
+    /// to 1.5 MP, was 32% high at 5.9 MP.
     pub const RAFT_STEREO_REALTIME: MemoryModel = MemoryModel {
-        fixed: 162e6,
-        per_pixel: 365.7,
+        fixed: 172e6,
+        per_pixel: 292.4,
         per_pixel_disparity: 0.000,
     };
 
