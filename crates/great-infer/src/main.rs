@@ -111,8 +111,8 @@ struct ModelArgs {
     memory_plan: PlanArg,
     /// Precision of the convolutions' products: `f32` (the default: the output the
     /// goldens check), or `bf16` (products of bf16-rounded operands summed in f32, on
-    /// CPUs with AVX512_BF16 only; faster, and about 1e-2 off in disparity, see
-    /// docs/numerics.md).
+    /// CPUs with AVX512_BF16 only; faster, and far less close to the float64 result
+    /// than f32: docs/numerics.md).
     #[arg(long, value_enum, default_value_t = PrecisionArg::F32)]
     precision: PrecisionArg,
     /// Print the time of each stage and the peak memory.
@@ -578,8 +578,9 @@ struct Engine {
 
 fn load_engine(m: &ModelArgs) -> Result<Engine> {
     init_threads(m.threads)?;
-    // Weights are packed in the chosen precision as the network is built.
-    set_precision(m.precision)?;
+    // Weights are packed in the chosen precision as the network is built (refused, before
+    // any work, where the CPU cannot run it).
+    great_model::precision::set_weight_precision(m.precision.into())?;
     let spec = m
         .weights
         .as_deref()
@@ -654,12 +655,6 @@ fn load_engine(m: &ModelArgs) -> Result<Engine> {
         timings: m.timings,
         pair_progress: false,
     })
-}
-
-/// Sets the precision the network's weights are packed in (refused, before any work,
-/// where the CPU cannot run it).
-fn set_precision(p: PrecisionArg) -> Result<()> {
-    great_model::precision::set_weight_precision(p.into()).map_err(|e| anyhow::anyhow!("{e}"))
 }
 
 /// A decoded stereo pair, checked for the network before any compute.

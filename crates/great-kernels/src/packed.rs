@@ -64,13 +64,8 @@ impl PackedMatrix {
         );
         let isa = isa.min(Isa::detected());
         if isa == Isa::Portable {
-            return Self {
-                isa,
-                m,
-                k,
-                data: a.to_vec(),
-                bf16: None,
-            };
+            // Row-major, for matrixmultiply (never bf16: see with_precision).
+            return Self::with_precision(isa, precision, m, k, a.to_vec());
         }
         let (mr, _) = tile(isa);
         let panels = m.div_ceil(mr);
@@ -134,15 +129,6 @@ impl PackedMatrix {
             Self::packed_len(isa, m, k),
             "PackedMatrix::from_packed: {m} x {k} at {isa:?}"
         );
-        if isa == Isa::Portable {
-            return Self {
-                isa,
-                m,
-                k,
-                data,
-                bf16: None,
-            };
-        }
         Self::with_precision(isa, weight_precision(), m, k, data)
     }
 
@@ -235,7 +221,10 @@ impl PackedMatrix {
         if self.m == 0 || n == 0 {
             return;
         }
-        crate::counters::gemm(self.m, self.k, n);
+        // The portable path is counted by sgemm_serial, which it calls.
+        if self.isa != Isa::Portable {
+            crate::counters::gemm(self.m, self.k, n);
+        }
         #[cfg(target_arch = "x86_64")]
         if let Some(a) = &self.bf16 {
             return self.bf16_tiles(a, n, b, b_rows, row0, c, ldc, accumulate);
