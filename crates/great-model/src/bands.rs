@@ -14,6 +14,11 @@ use crate::layers::Conv2d;
 use great_kernels::{PreparedConv2d, WinogradTile};
 use great_tensor::Tensor;
 
+/// The freed buffers a loop over row bands keeps for its next bands
+/// ([`great_tensor::BandReuse`]): a few bands' worth (a band of a 64-channel stem-resolution
+/// map is 64-73 MiB at Middlebury-F).
+pub const BAND_REUSE_BYTES: usize = 128 << 20;
+
 /// Which rows of a map a band holds, and which of them are exact.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct BandRows {

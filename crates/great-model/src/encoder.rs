@@ -454,6 +454,7 @@ impl EncoderTrunk {
         let Some(schedule) = self.band_schedule(h, w, banding) else {
             return self.forward(x);
         };
+        let _reuse = great_tensor::BandReuse::start(crate::bands::BAND_REUSE_BYTES);
         let stages = self.stages();
         let last = stages.len() - 1;
         let ho = schedule

@@ -184,11 +184,13 @@ impl MemoryModel {
         per_pixel_disparity: 0.503,
     };
 
-    /// igev-stereo, whole maps.
+    /// igev-stereo, whole maps: refitted with Middlebury-F among the points (128x256 to
+    /// 1988x2964 and 384x1248 at max_disp 768, AMD EPYC Zen 5, within 11.2% at every
+    /// point): the first fit was 16% high at 1.46 MP and 14% at 5.9 MP.
     pub const IGEV_STEREO: MemoryModel = MemoryModel {
-        fixed: 216e6,
-        per_pixel: 965.6,
-        per_pixel_disparity: 1.219,
+        fixed: 227e6,
+        per_pixel: 807.3,
+        per_pixel_disparity: 1.422,
     };
 
     /// igev-stereo, the lean plan.

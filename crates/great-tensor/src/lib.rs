@@ -16,7 +16,7 @@ mod tensor;
 pub mod ops;
 
 pub use error::{Result, TensorError};
-pub use tensor::{limit_spare_buffers, release_spare_buffers, BufferReuse, Tensor};
+pub use tensor::{limit_spare_buffers, release_spare_buffers, BandReuse, BufferReuse, Tensor};
 
 #[cfg(feature = "testing")]
 pub mod testing;

@@ -23,7 +23,8 @@ impl Clone for Tensor {
 
 impl Drop for Tensor {
     fn drop(&mut self) {
-        if self.data.capacity() >= POOL_MIN || self.data.len() >= MID_MIN {
+        let cap = self.data.capacity();
+        if cap >= POOL_MIN || self.data.len() >= MID_MIN || (cap >= MID_MIN && in_band_scope()) {
             spare::put(std::mem::take(&mut self.data));
         }
     }
@@ -85,6 +86,62 @@ impl Drop for BufferReuse {
     }
 }
 
+/// A [`BandReuse`] buffer not asked for in this many requests (of 1 MiB or more) since it
+/// was freed is freed: a band loop asks again for its sizes within a few requests, and
+/// whatever stays longer is resident memory no tensor uses (RAFT-Stereo's feature network
+/// at Middlebury-F, Zen 5: 4 -> 8 -> 16 requests, 2228 / 2271 / 2389 MB peak resident,
+/// 2003 without the reuse; the time the same).
+const BAND_AGE: usize = 8;
+
+/// Live [`BandReuse`] scopes, and the floats of freed buffers they may keep in all.
+static BAND_USERS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+static BAND_CAP: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+/// While it lives, freed buffers of 1 MiB and more are kept (up to `bytes` in all, the
+/// oldest freed first, none longer than [`BAND_AGE`] requests) for tensors of about their
+/// size: for loops over row bands, whose buffers come and go per band and differ by a few
+/// rows of halo between bands, where the other pools keep nothing (a memory plan's,
+/// [`limit_spare_buffers`]) or only buffers of exactly one size. A fresh buffer gets its
+/// size class's capacity (at most 1/8 more, not touched, so not resident, until a larger
+/// band uses it) and serves any request from 4/5 of its capacity up to it. Without it
+/// every band's buffers are fresh pages, a fault and a clear each: 12-17% of the lean
+/// plan's streamed feature network and banded context trunk at Middlebury-F (Zen 5). The
+/// kept buffers are freed when the last scope ends.
+pub struct BandReuse(());
+
+impl BandReuse {
+    pub fn start(bytes: usize) -> Self {
+        use std::sync::atomic::Ordering::SeqCst;
+        BAND_CAP.fetch_max(bytes / std::mem::size_of::<f32>(), SeqCst);
+        BAND_USERS.fetch_add(1, SeqCst);
+        BandReuse(())
+    }
+}
+
+impl Drop for BandReuse {
+    fn drop(&mut self) {
+        use std::sync::atomic::Ordering::SeqCst;
+        if BAND_USERS.fetch_sub(1, SeqCst) == 1 {
+            BAND_CAP.store(0, SeqCst);
+            spare::release_band();
+        }
+    }
+}
+
+fn in_band_scope() -> bool {
+    BAND_USERS.load(std::sync::atomic::Ordering::SeqCst) > 0
+}
+
+/// The capacity a fresh buffer of `n` floats gets: `n`, or in a [`BandReuse`] scope for
+/// `n` of at least [`MID_MIN`] its size class, the least `m * 2^e >= n` with `m` in 8..16.
+fn fresh_capacity(n: usize) -> usize {
+    if n < MID_MIN || !in_band_scope() {
+        return n;
+    }
+    let e = (usize::BITS - n.leading_zeros()).saturating_sub(4);
+    n.div_ceil(1 << e) << e
+}
+
 /// Freed large buffers, for the next large tensor that fits one (and is at least a third
 /// of its size). A request that none fits frees the large ones, so at most the last
 /// few are held, only until the next large allocation: the peak did not grow (GREAT-IGEV,
@@ -99,12 +156,20 @@ mod spare {
         pub(super) large: Vec<Vec<f32>>,
         mid: VecDeque<Vec<f32>>,
         pub(super) mid_floats: usize,
+        /// A [`super::BandReuse`] scope's buffers, oldest first, each with the count of
+        /// requests when it was freed; their capacity; the requests so far.
+        pub(super) band: VecDeque<(Vec<f32>, usize)>,
+        band_floats: usize,
+        band_requests: usize,
     }
 
     static SPARE: Mutex<Pools> = Mutex::new(Pools {
         large: Vec::new(),
         mid: VecDeque::new(),
         mid_floats: 0,
+        band: VecDeque::new(),
+        band_floats: 0,
+        band_requests: 0,
     });
     const KEEP: usize = 3;
 
@@ -113,6 +178,20 @@ mod spare {
     }
 
     pub(super) fn put(v: Vec<f32>) {
+        if v.capacity() >= super::MID_MIN && super::in_band_scope() {
+            let cap = super::BAND_CAP.load(std::sync::atomic::Ordering::SeqCst);
+            let mut s = pools();
+            s.band_floats += v.capacity();
+            let at = s.band_requests;
+            s.band.push_back((v, at));
+            while s.band_floats > cap {
+                match s.band.pop_front() {
+                    Some(old) => s.band_floats -= old.0.capacity(),
+                    None => break,
+                }
+            }
+            return;
+        }
         let large = v.capacity() >= super::POOL_MIN;
         if !large && super::MID_USERS.load(std::sync::atomic::Ordering::SeqCst) == 0 {
             return;
@@ -148,7 +227,14 @@ mod spare {
 
     pub(super) fn release() {
         pools().large.clear();
+        release_band();
         release_mid();
+    }
+
+    pub(super) fn release_band() {
+        let mut s = pools();
+        s.band.clear();
+        s.band_floats = 0;
     }
 
     pub(super) fn release_mid() {
@@ -163,6 +249,31 @@ mod spare {
     /// length `n`.
     fn kept(n: usize) -> Option<Vec<f32>> {
         let mut s = pools();
+        if n >= super::MID_MIN && super::in_band_scope() {
+            // The smallest of about n (see BandReuse); a miss keeps the others, unless
+            // none asked for them in the last BAND_AGE requests.
+            s.band_requests += 1;
+            let now = s.band_requests;
+            while s
+                .band
+                .front()
+                .is_some_and(|(_, at)| at + super::BAND_AGE < now)
+            {
+                if let Some((old, _)) = s.band.pop_front() {
+                    s.band_floats -= old.capacity();
+                }
+            }
+            let i = s
+                .band
+                .iter()
+                .enumerate()
+                .filter(|(_, (v, _))| v.capacity() >= n && v.capacity() * 4 <= n * 5)
+                .min_by_key(|(_, (v, _))| v.capacity())
+                .map(|(i, _)| i)?;
+            let (v, _) = s.band.remove(i)?;
+            s.band_floats -= v.capacity();
+            return Some(v);
+        }
         if n >= super::POOL_MIN {
             // The smallest kept buffer with room for n (one of exactly n first), at most
             // three times n: the encoders' full-resolution buffers serve their
@@ -213,7 +324,7 @@ mod spare {
                 v.clear();
                 v
             }
-            None => Vec::with_capacity(n),
+            None => Vec::with_capacity(super::fresh_capacity(n)),
         }
     }
 }
@@ -302,7 +413,7 @@ impl Tensor {
                 data,
             },
             // Nothing kept of this size: no second look in the pools.
-            None => Self::filled(shape, 0.0, || Vec::with_capacity(n)),
+            None => Self::filled(shape, 0.0, || Vec::with_capacity(fresh_capacity(n))),
         }
     }
 
@@ -371,6 +482,15 @@ impl Tensor {
 
     pub fn data_mut(&mut self) -> &mut [f32] {
         &mut self.data
+    }
+
+    /// Gives the buffer's room beyond the tensor's elements back to the allocator: for a
+    /// tensor that lives long in a buffer reused from a larger one (see [`BandReuse`]),
+    /// whose tail pages would stay resident.
+    pub fn shrink_to_fit(&mut self) {
+        if self.data.capacity() > self.data.len() {
+            self.data.shrink_to_fit();
+        }
     }
 
     pub fn into_data(mut self) -> Vec<f32> {
@@ -647,6 +767,63 @@ mod tests {
         assert_eq!(spare::pools().mid_floats, 0, "freed with the last guard");
         drop(Tensor::full(&[n], 3.0));
         assert!(Tensor::for_overwrite(&[n]).data().iter().all(|&v| v == 0.0));
+    }
+
+    /// In a BandReuse scope a fresh buffer gets its size class's room; freed, it serves a
+    /// request a few rows smaller or larger (up to its room, from 4/5 of it) with its old
+    /// values (for_overwrite) or fully rewritten (zeros), not one far smaller; a buffer
+    /// nobody asks for in BAND_AGE requests is freed, and so is the rest when the scope
+    /// ends; outside a scope nothing of these sizes is kept.
+    #[test]
+    fn band_reuse_serves_nearby_sizes_for_a_few_requests() {
+        let _one = REUSE_TESTS.lock().unwrap_or_else(|e| e.into_inner());
+        release_spare_buffers();
+        // Sizes no other test makes.
+        let n = 3 * MID_MIN + 4321;
+        let scope = BandReuse::start(64 << 20);
+        let a = Tensor::full(&[n], 2.5);
+        let room = a.data.capacity();
+        assert!(room >= n && room * 8 <= n * 9, "{room} for {n}");
+        assert_eq!(room, fresh_capacity(n));
+        let at = a.data().as_ptr();
+        drop(a);
+        let b = Tensor::for_overwrite(&[room]);
+        assert_eq!(b.data().as_ptr(), at, "grown up to its room");
+        assert!(b.data()[..n].iter().all(|&v| v == 2.5));
+        assert!(b.data()[n..].iter().all(|&v| v == 0.0), "the tail is zeros");
+        drop(b);
+        let c = Tensor::zeros(&[room * 4 / 5 + 1]);
+        assert_eq!(c.data().as_ptr(), at, "and cut to a smaller band");
+        assert!(c.data().iter().all(|&v| v == 0.0));
+        drop(c);
+        let d = Tensor::for_overwrite(&[room / 2]);
+        assert_ne!(d.data().as_ptr(), at, "half its room: not this buffer");
+        assert!(d.data().iter().all(|&v| v == 0.0));
+        assert_eq!(spare::pools().band.len(), 1, "a miss keeps it");
+        drop(d);
+        let other = 5 * MID_MIN + 777;
+        for _ in 0..BAND_AGE {
+            drop(Tensor::for_overwrite(&[other]));
+        }
+        assert!(
+            spare::pools()
+                .band
+                .iter()
+                .all(|(v, _)| v.capacity() != room),
+            "unasked for BAND_AGE requests: freed"
+        );
+        assert!(!spare::pools().band.is_empty());
+        drop(scope);
+        assert!(spare::pools().band.is_empty(), "freed with the scope");
+        let e = Tensor::full(&[n], 1.0);
+        assert_eq!(e.data.capacity(), n, "no room added outside a scope");
+        drop(e);
+        assert!(spare::pools().band.is_empty());
+        let mut f = Tensor::full(&[n], 1.0);
+        f.data.reserve_exact(MID_MIN);
+        f.shrink_to_fit();
+        assert_eq!(f.data.capacity(), n);
+        assert!(f.data().iter().all(|&v| v == 1.0));
     }
 
     /// The ops that make their outputs with for_overwrite write them whole: each result

@@ -47,7 +47,9 @@ impl RowBands {
     }
 
     /// Appends rows `[a, a + rows of t)`.
-    fn push(&mut self, a: usize, t: Tensor) -> Result<()> {
+    fn push(&mut self, a: usize, mut t: Tensor) -> Result<()> {
+        // A band lives for a pass or more, perhaps in a larger band's reused buffer.
+        t.shrink_to_fit();
         let (_, c, rows, w) = t.dims4("row band")?;
         let next = self.bands.last().map_or(0, |b| b.1);
         if (c, w) != (self.c, self.w) || a != next || a + rows > self.h {
@@ -196,6 +198,7 @@ impl EncoderTrunk {
         let stem_w = w.div_ceil(RowConv::of(&self.conv1.conv).s);
         let by_bytes = STREAM_BAND_BYTES / (64 * 4 * stem_w.max(1));
         let rows = rows.min(by_bytes).max(GRID) / GRID * GRID;
+        let _reuse = great_tensor::BandReuse::start(crate::bands::BAND_REUSE_BYTES);
         let [l1, l2, l3] = &self.layers;
         let Some((first, rest)) = l1.split_first() else {
             return Err(ModelError::Input("an encoder without layer1 blocks".into()));
@@ -350,14 +353,17 @@ fn stream_identity_block(block: &ResidualBlock, mut x: RowBands, rows: usize) ->
     let mut out = RowBands::new(cout, h, x.w);
     for (i, (&(a, b), &rows)) in bands.iter().zip(&inputs).enumerate() {
         let (y2, xin) = second(&x, rows)?;
+        // The input rows no later band reads go before this band's outputs are made:
+        // one band less held at the pass's peak (this band has its copy in xin).
+        if let Some(next) = inputs.get(i + 1) {
+            x.release_before(next.0);
+        }
         let mut y = ops::narrow(&y2, 2, rows.2, b - a)?;
         drop(y2);
         normalize(&mut y, &n2, Act::Relu)?;
         ops::add_relu_(&mut y, &ops::narrow(&xin, 2, a - rows.0, b - a)?)?;
+        drop(xin);
         out.push(a, y)?;
-        if let Some(next) = inputs.get(i + 1) {
-            x.release_before(next.0);
-        }
     }
     Ok(out)
 }
@@ -377,12 +383,15 @@ fn stream_conv(conv: &Conv2d, mut x: RowBands, rows: usize) -> Result<(RowBands,
     let mut stats = vec![PlaneStats::default(); cout];
     let mut y = RowBands::new(cout, h, x.w);
     for (i, (&(a, b), &(r0, r1, skip))) in bands.iter().zip(&inputs).enumerate() {
-        let t = conv.forward(&x.gather(r0, r1)?)?;
-        push_stats(&mut stats, &t, skip, b - a)?;
-        y.push(a, ops::narrow(&t, 2, skip, b - a)?)?;
+        let xin = x.gather(r0, r1)?;
+        // As in stream_identity_block: what no later band reads goes first.
         if let Some(next) = inputs.get(i + 1) {
             x.release_before(next.0);
         }
+        let t = conv.forward(&xin)?;
+        drop(xin);
+        push_stats(&mut stats, &t, skip, b - a)?;
+        y.push(a, ops::narrow(&t, 2, skip, b - a)?)?;
     }
     Ok((y, finish(&stats)))
 }
@@ -413,6 +422,9 @@ fn consume_strided_block(block: &ResidualBlock, mut x: RowBands, rows: usize) ->
     for (i, &(a, b)) in bands.iter().enumerate() {
         let (r0, r1, skip) = rows_for(f, (a, b), h, GRID)?;
         let xin = x.gather(r0, r1)?;
+        if let Some(&(na, nb)) = bands.get(i + 1) {
+            x.release_before(rows_for(f, (na, nb), h, GRID)?.0);
+        }
         for (conv, dst, stats) in [
             (&block.conv1.conv, &mut y1, &mut s1),
             (&down.conv, &mut d, &mut sd),
@@ -422,9 +434,6 @@ fn consume_strided_block(block: &ResidualBlock, mut x: RowBands, rows: usize) ->
             let y = ops::narrow(&y, 2, skip, b - a)?;
             dst.get_or_insert_with(|| RowBands::new(cout, ho, y.shape()[3]))
                 .push(a, y)?;
-        }
-        if let Some(&(na, nb)) = bands.get(i + 1) {
-            x.release_before(rows_for(f, (na, nb), h, GRID)?.0);
         }
     }
     drop(x);
