@@ -21,7 +21,7 @@ pub const NETWORK: Network = Network {
     keys: IGEV_KEYS,
     memory: crate::memory::MemoryModel::GREAT_IGEV,
     lean_memory: crate::memory::MemoryModel::GREAT_IGEV_LEAN,
-    lean_gru_rows: crate::memory::MemoryPlan::LEAN_GRU_ROWS_VOLUME,
+    lean_gru: crate::bands::Banding::Rows(crate::memory::MemoryPlan::LEAN_GRU_ROWS_VOLUME),
     variant_of: None,
     policy: EXCITIVE_POLICY,
     build: |w, cfg| Ok(Box::new(GreatIgev::load(w, IgevConfig::from_run(cfg))?)),

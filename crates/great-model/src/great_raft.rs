@@ -31,7 +31,7 @@ pub const NETWORK: Network = Network {
     keys: RAFT_KEYS,
     memory: crate::memory::MemoryModel::GREAT_RAFT,
     lean_memory: crate::memory::MemoryModel::GREAT_RAFT_LEAN,
-    lean_gru_rows: crate::memory::MemoryPlan::LEAN_GRU_ROWS_RAFT,
+    lean_gru: crate::bands::Banding::Rows(crate::memory::MemoryPlan::LEAN_GRU_ROWS_RAFT),
     variant_of: None,
     policy: RAFT_POLICY,
     build: |w, cfg| Ok(Box::new(GreatRaft::load(w, RaftConfig::from_run(cfg))?)),

@@ -20,7 +20,7 @@ pub const NETWORK: Network = Network {
     keys: SELECTIVE_KEYS,
     memory: crate::memory::MemoryModel::GREAT_SELECTIVE,
     lean_memory: crate::memory::MemoryModel::GREAT_SELECTIVE_LEAN,
-    lean_gru_rows: crate::memory::MemoryPlan::LEAN_GRU_ROWS_VOLUME,
+    lean_gru: crate::bands::Banding::Rows(crate::memory::MemoryPlan::LEAN_GRU_ROWS_VOLUME),
     variant_of: None,
     policy: EXCITIVE_POLICY,
     build: |w, cfg| {

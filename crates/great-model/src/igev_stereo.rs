@@ -34,7 +34,7 @@ pub const NETWORK: Network = Network {
     keys: IGEV_STEREO_KEYS,
     memory: crate::memory::MemoryModel::IGEV_STEREO,
     lean_memory: crate::memory::MemoryModel::IGEV_STEREO_LEAN,
-    lean_gru_rows: crate::memory::MemoryPlan::LEAN_GRU_ROWS_VOLUME,
+    lean_gru: crate::bands::Banding::Rows(crate::memory::MemoryPlan::LEAN_GRU_ROWS_VOLUME),
     policy: IGEV_FAMILY_POLICY,
     build: |w, cfg| {
         Ok(Box::new(IgevStereo::<GeometryEncodingVolume>::load(

@@ -92,10 +92,11 @@ impl MemoryPlan {
     /// docs/performance.md).
     pub const LEAN_GRU_ROWS_RAFT: usize = 192;
 
-    /// The lean plan for `kind`: [`MemoryPlan::lean`] with the network's GRU bands.
+    /// The lean plan for `kind`: [`MemoryPlan::lean`] with the network's GRU bands (or its
+    /// GRU whole).
     pub fn lean_for(kind: ModelKind) -> Self {
         Self {
-            gru_bands: Banding::Rows(kind.network().lean_gru_rows),
+            gru_bands: kind.network().lean_gru,
             ..Self::lean()
         }
     }

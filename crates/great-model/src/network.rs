@@ -208,9 +208,9 @@ pub struct Network {
     pub memory: crate::memory::MemoryModel,
     /// Its peak-memory estimate under the lean plan ([`crate::MemoryPlan::lean`]).
     pub lean_memory: crate::memory::MemoryModel,
-    /// Rows per band of the finest GRU level under the lean plan
-    /// ([`crate::MemoryPlan::lean_for`]).
-    pub lean_gru_rows: usize,
+    /// The finest GRU level under the lean plan ([`crate::MemoryPlan::lean_for`]): in
+    /// bands of this many rows, or whole where the GRU loop is not the lean plan's peak.
+    pub lean_gru: crate::bands::Banding,
     /// `Some(other)`: a checkpoint of this entry is accepted when the network `other` is
     /// requested (RAFT-Stereo's RVC model is one of RAFT-Stereo's released checkpoints, told
     /// apart from the others by its keys).

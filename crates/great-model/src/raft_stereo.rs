@@ -38,7 +38,7 @@ pub const NETWORK: Network = Network {
     policy: RAFT_STEREO_POLICY,
     memory: crate::memory::MemoryModel::RAFT_STEREO,
     lean_memory: crate::memory::MemoryModel::RAFT_STEREO_LEAN,
-    lean_gru_rows: crate::memory::MemoryPlan::LEAN_GRU_ROWS_RAFT,
+    lean_gru: crate::bands::Banding::Rows(crate::memory::MemoryPlan::LEAN_GRU_ROWS_RAFT),
     variant_of: None,
     build: |w, cfg| RaftStereoConfig::RAFT_STEREO.build(w, cfg),
 };

@@ -32,7 +32,10 @@ pub const NETWORK: Network = Network {
     policy: RAFT_STEREO_REALTIME_POLICY,
     memory: crate::memory::MemoryModel::RAFT_STEREO_REALTIME,
     lean_memory: crate::memory::MemoryModel::RAFT_STEREO_REALTIME_LEAN,
-    lean_gru_rows: crate::memory::MemoryPlan::LEAN_GRU_ROWS_RAFT,
+    // Its GRU loop at 1/8 resolution holds less than its feature network and upsampling
+    // (Middlebury-F, 32 iterations, Zen 5: peak 1231 MiB either way), and in bands it ran
+    // 19-20 s against 17 whole (the lookups of every band's halo, smaller GEMMs).
+    lean_gru: crate::bands::Banding::Whole,
     variant_of: None,
     build: |w, cfg| CONFIG.build(w, cfg),
 };

@@ -27,7 +27,7 @@ pub const NETWORK: Network = Network {
     policy: RAFT_STEREO_POLICY,
     memory: crate::memory::MemoryModel::RAFT_STEREO,
     lean_memory: crate::memory::MemoryModel::RAFT_STEREO_RVC_LEAN,
-    lean_gru_rows: crate::memory::MemoryPlan::LEAN_GRU_ROWS_RAFT,
+    lean_gru: crate::bands::Banding::Rows(crate::memory::MemoryPlan::LEAN_GRU_ROWS_RAFT),
     variant_of: Some("raft-stereo"),
     build: |w, cfg| CONFIG.build(w, cfg),
 };

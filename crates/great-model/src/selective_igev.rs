@@ -33,7 +33,7 @@ pub const NETWORK: Network = Network {
     keys: SELECTIVE_IGEV_KEYS,
     memory: crate::memory::MemoryModel::SELECTIVE_IGEV,
     lean_memory: crate::memory::MemoryModel::SELECTIVE_IGEV_LEAN,
-    lean_gru_rows: crate::memory::MemoryPlan::LEAN_GRU_ROWS_VOLUME,
+    lean_gru: crate::bands::Banding::Rows(crate::memory::MemoryPlan::LEAN_GRU_ROWS_VOLUME),
     policy: IGEV_FAMILY_POLICY,
     build: |w, cfg| {
         Ok(Box::new(SelectiveIgev::<GeometryEncodingVolume>::load(

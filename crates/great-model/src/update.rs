@@ -18,8 +18,9 @@ use great_weights::WeightPath;
 /// The memory rules of a GRU loop, for as long as it lives: on start the large buffers
 /// kept for reuse are freed (the iterations' tensors are smaller), and while it lives each
 /// iteration's freed buffers serve the next (they make the same sizes), unless the plan
-/// keeps no spare buffers ([`crate::MemoryPlan::keep_spare_buffers`]: the lean plan's
-/// banded maps are mid-size buffers, up to 256 MiB of which would stay held). On drop the
+/// keeps no spare buffers ([`crate::MemoryPlan::keep_spare_buffers`]) and runs the GRU in
+/// bands (the lean plan's banded maps are mid-size buffers, up to 256 MiB of which would
+/// stay held). On drop the
 /// worker threads' kept buffers are freed too, so they do not stay into a batch's next
 /// pair.
 pub struct GruLoopMemory {
@@ -30,8 +31,10 @@ impl GruLoopMemory {
     pub fn start(plan: &crate::MemoryPlan) -> Self {
         great_tensor::release_spare_buffers();
         GruLoopMemory {
-            _reuse: plan
-                .keep_spare_buffers
+            // A GRU loop on whole maps reuses them as under the default plan, also in a
+            // lean plan that keeps it whole (raft-stereo-realtime: 17.6 -> 16.9 s at
+            // Middlebury-F, the peak unchanged).
+            _reuse: (plan.keep_spare_buffers || plan.gru_bands == crate::Banding::Whole)
                 .then(great_tensor::BufferReuse::start),
         }
     }
