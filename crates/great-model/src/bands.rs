@@ -15,8 +15,9 @@ use great_kernels::{PreparedConv2d, WinogradTile};
 use great_tensor::Tensor;
 
 /// The freed buffers a loop over row bands keeps for its next bands
-/// ([`great_tensor::BandReuse`]): a few bands' worth (a band of a 64-channel stem-resolution
-/// map is 64-73 MiB at Middlebury-F).
+/// ([`great_tensor::BandReuse`]): about two bands' worth (a band of a 64-channel
+/// stem-resolution map is 64-73 MiB at Middlebury-F); 256 MiB took RAFT-Stereo-RVC's lean
+/// peak there over 3 GiB.
 pub const BAND_REUSE_BYTES: usize = 128 << 20;
 
 /// Which rows of a map a band holds, and which of them are exact.

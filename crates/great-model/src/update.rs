@@ -20,9 +20,8 @@ use great_weights::WeightPath;
 /// iteration's freed buffers serve the next (they make the same sizes), unless the plan
 /// keeps no spare buffers ([`crate::MemoryPlan::keep_spare_buffers`]) and runs the GRU in
 /// bands (the lean plan's banded maps are mid-size buffers, up to 256 MiB of which would
-/// stay held). On drop the
-/// worker threads' kept buffers are freed too, so they do not stay into a batch's next
-/// pair.
+/// stay held). On drop the worker threads' kept buffers are freed too, so they do not stay
+/// into a batch's next pair.
 pub struct GruLoopMemory {
     _reuse: Option<great_tensor::BufferReuse>,
 }

@@ -133,7 +133,7 @@ fn in_band_scope() -> bool {
 }
 
 /// The capacity a fresh buffer of `n` floats gets: `n`, or in a [`BandReuse`] scope for
-/// `n` of at least [`MID_MIN`] its size class, the least `m * 2^e >= n` with `m` in 8..16.
+/// `n` of at least [`MID_MIN`] its size class, the least `m * 2^e >= n` with `m` in 8..=16.
 fn fresh_capacity(n: usize) -> usize {
     if n < MID_MIN || !in_band_scope() {
         return n;

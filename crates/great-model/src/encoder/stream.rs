@@ -353,8 +353,9 @@ fn stream_identity_block(block: &ResidualBlock, mut x: RowBands, rows: usize) ->
     let mut out = RowBands::new(cout, h, x.w);
     for (i, (&(a, b), &rows)) in bands.iter().zip(&inputs).enumerate() {
         let (y2, xin) = second(&x, rows)?;
-        // The input rows no later band reads go before this band's outputs are made:
-        // one band less held at the pass's peak (this band has its copy in xin).
+        // The input rows no later band reads go before this band's outputs are made (this
+        // band has its copy in xin), so their buffers can serve those outputs; it cannot
+        // raise a peak (at Middlebury-F it did not lower RAFT-Stereo's, which lies elsewhere).
         if let Some(next) = inputs.get(i + 1) {
             x.release_before(next.0);
         }
