@@ -1,15 +1,16 @@
-//! IGEV-Stereo's GRU update step (`BasicMultiUpdateBlock`, synth weights, random inputs) on
+//! IGEV-Stereo's GRU update step (`BasicMultiUpdateBlock`; with `selective` first,
+//! Selective-IGEV's `BasicSelectiveMultiUpdateBlock`; synth weights, random inputs) on
 //! whole maps and in row bands of the finest level (`MemoryPlan::gru_bands`), at the
 //! Middlebury-F 1/4-resolution size by default: wall and CPU time per step (the least of the repetitions), the band rows
 //! each part is computed on (the halo recompute), and the peak bytes held while it runs
 //! beyond what was held before (the step's transient).
 //!
-//!     cargo run --release -p great-model --example bench_gru_bands -- [H W [REPS [ROWS..]]]
+//!     cargo run --release -p great-model --example bench_gru_bands -- [selective] [H W [REPS [ROWS..]]]
 //!
 //! H x W is the 1/4-resolution map (default 504 x 744, Middlebury-F padded to 2016 x 2976);
 //! ROWS the band rows to try (default 256 192 128).
 
-use great_model::update::BasicMultiUpdateBlock;
+use great_model::update::{BasicMultiUpdateBlock, BasicSelectiveMultiUpdateBlock, Lookup};
 use great_model::{Banding, MemoryPlan, Trace};
 use great_tensor::Tensor;
 use great_weights::synth::parse_key_list;
@@ -50,6 +51,7 @@ fn noise(shape: &[usize], seed: u32, scale: f32) -> Tensor {
 }
 
 fn main() {
+    let selective = std::env::args().nth(1).as_deref() == Some("selective");
     let args: Vec<usize> = std::env::args()
         .skip(1)
         .filter_map(|a| a.parse().ok())
@@ -61,7 +63,12 @@ fn main() {
     } else {
         vec![256, 192, 128]
     };
-    let keys: Vec<(String, Vec<usize>)> = parse_key_list(great_model::IGEV_KEYS)
+    let key_list = if selective {
+        great_model::SELECTIVE_KEYS
+    } else {
+        great_model::IGEV_KEYS
+    };
+    let keys: Vec<(String, Vec<usize>)> = parse_key_list(key_list)
         .unwrap()
         .into_iter()
         .map(|(k, s, _)| (k, s))
@@ -69,7 +76,7 @@ fn main() {
     // No freed buffers kept between steps: each step's transient is its own.
     great_tensor::limit_spare_buffers(Some(0));
     let weights = Weights::synth(&keys, 0);
-    let block = BasicMultiUpdateBlock::load(&weights.pp("update_block"), 128, 162).unwrap();
+    let vb = weights.pp("update_block");
     let size = |l: usize| (h.div_ceil(1 << l), w.div_ceil(1 << l));
     let net0: Vec<Tensor> = (0..3)
         .map(|l| noise(&[1, 128, size(l).0, size(l).1], l as u32, 1.0))
@@ -81,17 +88,65 @@ fn main() {
                 .collect()
         })
         .collect();
-    let cv = great_model::update::Lookup::Whole(noise(&[1, 162, h, w], 30, 1.0));
+    let cv = Lookup::Whole(noise(&[1, 162, h, w], 30, 1.0));
     let disp = noise(&[1, 1, h, w], 31, 4.0);
+    // The block's step and its finest level's bands, either network.
+    type Step<'a> = Box<dyn Fn(&mut [Tensor; 3], &mut Trace) -> Tensor + 'a>;
+    let (step, fine_bands): (Step<'_>, Box<dyn Fn(Banding) -> Vec<_>>) = if selective {
+        let block = BasicSelectiveMultiUpdateBlock::load(&vb, 128, 162).unwrap();
+        let attn: Vec<Tensor> = (0..3)
+            .map(|l| noise(&[1, 1, size(l).0, size(l).1], 40 + l as u32, 0.5).map(|v| v + 0.5))
+            .collect();
+        let ctx_maps = |small_per_use| {
+            let maps: [Tensor; 3] = inp
+                .iter()
+                .map(|i| i[0].clone())
+                .collect::<Vec<_>>()
+                .try_into()
+                .unwrap();
+            block.contexts(maps, small_per_use).unwrap()
+        };
+        let (held, per_use) = (ctx_maps(false), ctx_maps(true));
+        let block = std::rc::Rc::new(block);
+        let b2 = block.clone();
+        (
+            Box::new(move |net: &mut [Tensor; 3], trace: &mut Trace| {
+                let banded = trace.plan().gru_bands != Banding::Whole;
+                let ctx = if banded { &per_use } else { &held };
+                block
+                    .forward(net, ctx, &attn, &cv, &disp, trace, "")
+                    .unwrap()
+            }),
+            Box::new(move |banding| b2.fine_bands(h, banding)),
+        )
+    } else {
+        let block = std::rc::Rc::new(BasicMultiUpdateBlock::load(&vb, 128, 162).unwrap());
+        let b2 = block.clone();
+        (
+            Box::new(move |net: &mut [Tensor; 3], trace: &mut Trace| {
+                block.forward(net, &inp, &cv, &disp, trace, "").unwrap()
+            }),
+            Box::new(move |banding| b2.fine_bands(h, banding)),
+        )
+    };
     println!(
-        "IGEV-Stereo GRU step at 1/4 resolution {h} x {w}, {} threads, {reps} reps",
+        "{} GRU step at 1/4 resolution {h} x {w}, {} threads, {reps} reps",
+        if selective {
+            "Selective-IGEV"
+        } else {
+            "IGEV-Stereo"
+        },
         rayon::current_num_threads()
     );
-    let mut configs = vec![Banding::Whole];
+    // GRU_SKIP_WHOLE=1: the bands alone (for a profile; no bit check then).
+    let mut configs = match std::env::var("GRU_SKIP_WHOLE").as_deref() {
+        Ok("1") => vec![],
+        _ => vec![Banding::Whole],
+    };
     configs.extend(rows.iter().map(|&r| Banding::Rows(r)));
     let mut reference: Option<Vec<u32>> = None;
     for banding in configs {
-        let bands = block.fine_bands(h, banding);
+        let bands = fine_bands(banding);
         let sum = |f: fn(&great_model::update::FineBand) -> (usize, usize)| {
             bands.iter().map(|b| f(b).1 - f(b).0).sum::<usize>() as f64 / h as f64
         };
@@ -103,6 +158,18 @@ fn main() {
             gru_bands: banding,
             ..MemoryPlan::lean()
         });
+        // As the CLI runs it: whole maps reuse the loop's buffers (GruLoopMemory), the lean
+        // plan returns freed blocks to the kernel; GRU_BAND_REUSE_MIB tries a band pool.
+        if banding != Banding::Whole {
+            great_host::return_freed_blocks();
+        }
+        let _reuse = (banding == Banding::Whole).then(great_tensor::BufferReuse::start);
+        let band_mib: usize = std::env::var("GRU_BAND_REUSE_MIB")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0);
+        let _band = (banding != Banding::Whole && band_mib > 0)
+            .then(|| great_tensor::BandReuse::start(band_mib << 20));
         let (mut wall, mut cpu) = (Vec::new(), Vec::new());
         let mut peak = 0;
         for _ in 0..reps {
@@ -110,9 +177,7 @@ fn main() {
             great_kernels::release_thread_buffers();
             let held = held_now();
             let (t, c) = (Instant::now(), cpu_seconds());
-            let delta = block
-                .forward(&mut net, &inp, &cv, &disp, &mut trace, "")
-                .unwrap();
+            let delta = step(&mut net, &mut trace);
             wall.push(t.elapsed().as_secs_f64());
             cpu.push(cpu_seconds() - c);
             let step_peak = great_host::stage_peak_heap().unwrap_or(0) as usize;

@@ -390,11 +390,14 @@ impl ExcitiveAttentionVolume {
         trace: &mut Trace,
     ) -> Result<(Tensor, Tensor)> {
         let h = match_left.dims4("excitive attention volume")?.2;
-        // The stems' slabs hold 2-D maps and one disparity slice at a time (their rows go
-        // straight into cc): as many rows at any disparity count, and fewer halos (the
-        // stems are the stage's costliest layers).
+        // The stems' slabs hold 2-D maps and a few disparity slices at a time (their rows
+        // go straight into cc), about 3.3 MB a row at Middlebury-F's 744 columns and 48
+        // levels: twice the rows up to 48 levels (4 slabs at Middlebury-F instead of 8:
+        // 1373 -> 1230 GMAC for GREAT-IGEV, the stems being the stage's costliest layers;
+        // 4 times the rows took GREAT-IGEV's peak over 3 GiB), as many as asked above.
         let mut cc = self.cc_volume(match_left)?;
-        for target in slabs::chunks(h, slabs::slab_rows(rows, 0)) {
+        let stem_rows = slabs::slab_rows(2 * rows, self.disparities).max(rows);
+        for target in slabs::chunks(h, slabs::slab_rows(stem_rows, 0)) {
             let band = slabs::input_band(target.clone(), h, (1, 1), 4, |b| self.stems_band(b))?;
             let r = band.row0..band.row0 + band.h;
             self.stems(

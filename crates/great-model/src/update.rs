@@ -12,7 +12,9 @@ use crate::Result;
 use great_kernels::{GruConvs, GruProducts};
 use great_tensor::ops::{self, Pool2d};
 use great_tensor::Tensor;
-use great_volume::{gru_combine, gru_combine_rows, gru_gates, gru_gates_rows, selective_mix};
+use great_volume::{
+    gru_combine, gru_combine_rows, gru_gates, gru_gates_rows, gru_gates_stacked, selective_mix,
+};
 use great_weights::WeightPath;
 
 /// The memory rules of a GRU loop, for as long as it lives: on start the large buffers
@@ -20,10 +22,12 @@ use great_weights::WeightPath;
 /// iteration's freed buffers serve the next (they make the same sizes), unless the plan
 /// keeps no spare buffers ([`crate::MemoryPlan::keep_spare_buffers`]) and runs the GRU in
 /// bands (the lean plan's banded maps are mid-size buffers, up to 256 MiB of which would
-/// stay held). On drop the worker threads' kept buffers are freed too, so they do not stay
-/// into a batch's next pair.
+/// stay held): then a band's freed buffers serve the next bands' in a
+/// [`great_tensor::BandReuse`] scope (128 MiB at most). On drop the worker threads' kept
+/// buffers are freed too, so they do not stay into a batch's next pair.
 pub struct GruLoopMemory {
     _reuse: Option<great_tensor::BufferReuse>,
+    _bands: Option<great_tensor::BandReuse>,
 }
 
 impl GruLoopMemory {
@@ -35,6 +39,11 @@ impl GruLoopMemory {
             // Middlebury-F, the peak unchanged).
             _reuse: (plan.keep_spare_buffers || plan.gru_bands == crate::Banding::Whole)
                 .then(great_tensor::BufferReuse::start),
+            // A banded GRU loop keeps its bands' buffers for the next bands (they make
+            // about the same sizes): without, each band's were fresh pages, 10% of the
+            // stage in page clears (Selective-IGEV, Middlebury-F, Zen 5).
+            _bands: (!plan.keep_spare_buffers && plan.gru_bands != crate::Banding::Whole)
+                .then(|| great_tensor::BandReuse::start(crate::bands::BAND_REUSE_BYTES)),
         }
     }
 }
@@ -69,6 +78,16 @@ enum Gates {
     /// The same three on one transform of x for both passes, where they run on 3x3
     /// Winograd (see [`GruConvs`]).
     Shared(GruConvs),
+}
+
+/// The z and r gates' context biases as a GRU step reads them.
+enum ZrBiases<'a> {
+    None,
+    /// cz and cr of whole maps (a band's rows read in place, from the step's `row0`).
+    Split(&'a Tensor, &'a Tensor),
+    /// [cz; cr] of the step's rows alone, stacked on channels as zr is (a 1x1 branch's
+    /// biases computed for a band): added in place, and freed once the gates are made.
+    Stacked(Tensor),
 }
 
 impl ConvGru {
@@ -137,17 +156,23 @@ impl ConvGru {
     /// The context biases [cz, cr, cq] of a GRU whose convolutions read only `x` (the
     /// second half of [`ConvGru::load_split`]).
     fn context_biases(&self, x: &Tensor) -> Result<[Tensor; 3]> {
+        let (zr, cq) = self.stacked_context_biases(x)?;
+        let c = zr.dim(1)? / 2;
+        let [cz, cr]: [Tensor; 2] = ops::split(&zr, &[c, c], 1)?
+            .try_into()
+            .map_err(|_| crate::ModelError::Input("split of z and r".into()))?;
+        Ok([cz, cr, cq])
+    }
+
+    /// [`ConvGru::context_biases`] with cz and cr left stacked ([cz; cr], cq): no copy
+    /// out of the convolution's output.
+    fn stacked_context_biases(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         let Gates::Separate { convzr, convq } = &self.gates else {
             return Err(crate::ModelError::Input(
                 "context biases of a GRU with h among its inputs".into(),
             ));
         };
-        let zr = convzr.forward(x)?;
-        let c = zr.dim(1)? / 2;
-        let [cz, cr]: [Tensor; 2] = ops::split(&zr, &[c, c], 1)?
-            .try_into()
-            .map_err(|_| crate::ModelError::Input("split of z and r".into()))?;
-        Ok([cz, cr, convq.forward(x)?])
+        Ok((convzr.forward(x)?, convq.forward(x)?))
     }
 
     /// # Shapes
@@ -160,15 +185,26 @@ impl ConvGru {
         inputs: &[&Tensor],
     ) -> Result<Tensor> {
         let (czr, cq) = match ctx {
-            Some([cz, cr, cq, ..]) => (Some((cz, cr)), Some(cq)),
+            Some([cz, cr, cq, ..]) => (ZrBiases::Split(cz, cr), Some(cq)),
             Some(other) => {
                 return Err(crate::ModelError::Input(format!(
                     "ConvGRU needs 3 context maps (cz, cr, cq), got {}",
                     other.len()
                 )))
             }
-            None => (None, None),
+            None => (ZrBiases::None, None),
         };
+        self.forward_with(h, czr, cq, inputs)
+    }
+
+    /// [`ConvGru::forward`] with the gate biases as given.
+    fn forward_with(
+        &self,
+        h: &Tensor,
+        czr: ZrBiases<'_>,
+        cq: Option<&Tensor>,
+        inputs: &[&Tensor],
+    ) -> Result<Tensor> {
         let (zr, rh, products) = self.zr_pass(h, czr, None, inputs)?;
         let mut q = self.q_pass(&rh, products, inputs)?;
         drop(rh);
@@ -177,20 +213,21 @@ impl ConvGru {
     }
 
     /// [`ConvGru::forward`] on a band of rows `row0 ..` of the maps: `h` and `inputs` are
-    /// the band's rows, `ctx` = [cz, cr, cq] the whole maps (read in place, not copied).
+    /// the band's rows, cz, cr and cq the whole maps (read in place, not copied; or
+    /// `czr` stacked for the band's rows alone, and then `cq` too with `row0` = 0).
     /// With `release`, the inputs are dropped (`inputs` left empty) as soon as no pass
     /// reads them (the shared q pass reads x's products, not x). Each row whose inputs
     /// are all exact gets the whole map's bits: see [`ConvGru::band`].
     fn forward_rows(
         &self,
         h: &Tensor,
-        [cz, cr, cq]: [&Tensor; 3],
+        (czr, cq): (ZrBiases<'_>, &Tensor),
         row0: usize,
         inputs: &mut Vec<Tensor>,
         release: bool,
     ) -> Result<Tensor> {
         let parts: Vec<&Tensor> = inputs.iter().collect();
-        let (zr, rh, products) = self.zr_pass(h, Some((cz, cr)), Some(row0), &parts)?;
+        let (zr, rh, products) = self.zr_pass(h, czr, Some(row0), &parts)?;
         drop(parts);
         if release && products.is_some() {
             inputs.clear();
@@ -213,7 +250,7 @@ impl ConvGru {
     fn zr_pass(
         &self,
         h: &Tensor,
-        czr: Option<(&Tensor, &Tensor)>,
+        czr: ZrBiases<'_>,
         row0: Option<usize>,
         inputs: &[&Tensor],
     ) -> Result<(Tensor, Tensor, Option<GruProducts>)> {
@@ -227,9 +264,14 @@ impl ConvGru {
                 (zr, Some(products))
             }
         };
-        let rh = match row0 {
-            None => gru_gates(&mut zr, czr, h)?,
-            Some(row0) => gru_gates_rows(&mut zr, czr, row0, h)?,
+        let rh = match (czr, row0) {
+            (ZrBiases::Stacked(czr), _) => gru_gates_stacked(&mut zr, &czr, h)?,
+            (ZrBiases::Split(cz, cr), None) => gru_gates(&mut zr, Some((cz, cr)), h)?,
+            (ZrBiases::Split(cz, cr), Some(row0)) => {
+                gru_gates_rows(&mut zr, Some((cz, cr)), row0, h)?
+            }
+            (ZrBiases::None, None) => gru_gates(&mut zr, None, h)?,
+            (ZrBiases::None, Some(row0)) => gru_gates_rows(&mut zr, None, row0, h)?,
         };
         Ok((zr, rh, products))
     }
@@ -336,20 +378,45 @@ impl SelectiveGru {
         Ok(SelectiveContext { small, large })
     }
 
-    /// `f` on the 1x1 branch's three bias maps and the row of those maps where row r0
-    /// of `rows` (all rows: `None`) lies: the held maps, or the ones computed now from the
-    /// context map (those rows alone).
-    fn with_small_biases<T>(
+    /// The 1x1 branch on the whole maps `h` and `inputs`: on the held biases, or on the
+    /// ones computed now from the context map ([`SelectiveGru::small_rows`]).
+    fn small_whole(
         &self,
         ctx: &SelectiveContext,
-        rows: Option<(usize, usize)>,
-        f: impl FnOnce(&[Tensor], usize) -> Result<T>,
-    ) -> Result<T> {
-        match (&ctx.small, rows) {
-            (SmallBiases::Held(b), rows) => f(b, rows.map_or(0, |r| r.0)),
-            (SmallBiases::FromContext(inp), None) => f(&self.small_ctx.context_biases(inp)?, 0),
-            (SmallBiases::FromContext(inp), Some(r)) => {
-                f(&self.small_ctx.context_biases(&rows_of(inp, r)?)?, 0)
+        h: &Tensor,
+        inputs: &[&Tensor],
+    ) -> Result<Tensor> {
+        match &ctx.small {
+            SmallBiases::Held(b) => self.small_gru.forward(h, Some(b), inputs),
+            SmallBiases::FromContext(inp) => {
+                let (czr, cq) = self.small_ctx.stacked_context_biases(inp)?;
+                self.small_gru
+                    .forward_with(h, ZrBiases::Stacked(czr), Some(&cq), inputs)
+            }
+        }
+    }
+
+    /// The 1x1 branch on a band of rows `rows` of the maps (`h` and `inputs` those rows):
+    /// on the held biases (read in place), or on the ones computed now from the context
+    /// map's rows, left stacked as the gates are (no copies out of the convolution's
+    /// output) and freed once the gates are made.
+    fn small_rows(
+        &self,
+        ctx: &SelectiveContext,
+        h: &Tensor,
+        rows: (usize, usize),
+        inputs: &mut Vec<Tensor>,
+    ) -> Result<Tensor> {
+        let gru = &self.small_gru;
+        match &ctx.small {
+            SmallBiases::Held([cz, cr, cq]) => {
+                gru.forward_rows(h, (ZrBiases::Split(cz, cr), cq), rows.0, inputs, false)
+            }
+            SmallBiases::FromContext(inp) => {
+                let (czr, cq) = self
+                    .small_ctx
+                    .stacked_context_biases(&rows_of(inp, rows)?)?;
+                gru.forward_rows(h, (ZrBiases::Stacked(czr), &cq), 0, inputs, false)
             }
         }
     }
@@ -385,16 +452,15 @@ impl SelectiveGru {
         mut inputs: Vec<Tensor>,
     ) -> Result<Tensor> {
         let rows = (row0, row0 + h.dim(2)?);
-        let mut small = self.with_small_biases(ctx, Some(rows), |b, at| {
-            let [cz, cr, cq] = b else {
-                return Err(crate::ModelError::Input("three small-branch biases".into()));
-            };
-            self.small_gru
-                .forward_rows(h, [cz, cr, cq], at, &mut inputs, false)
-        })?;
-        let large =
-            self.large_gru
-                .forward_rows(h, ctx.large.each_ref(), row0, &mut inputs, true)?;
+        let mut small = self.small_rows(ctx, h, rows, &mut inputs)?;
+        let [cz, cr, cq] = &ctx.large;
+        let large = self.large_gru.forward_rows(
+            h,
+            (ZrBiases::Split(cz, cr), cq),
+            row0,
+            &mut inputs,
+            true,
+        )?;
         let a = rows_of(attn, (row0, row0 + h.dim(2)?))?;
         selective_mix(&mut small, &large, &a)?;
         Ok(small)
@@ -411,8 +477,7 @@ impl SelectiveGru {
         trace: &mut Trace,
         name: &str,
     ) -> Result<Tensor> {
-        let mut small =
-            self.with_small_biases(ctx, None, |b, _| self.small_gru.forward(h, Some(b), inputs))?;
+        let mut small = self.small_whole(ctx, h, inputs)?;
         let large = self.large_gru.forward(h, Some(&ctx.large), inputs)?;
         trace.put(format!("{name}.small_gru"), &small);
         trace.put(format!("{name}.large_gru"), &large);
@@ -710,6 +775,47 @@ impl Lookup<'_> {
     }
 }
 
+/// Rows `(r0, r1)` of a map held in a tensor from the given row on.
+type RowsPart<'a> = (&'a Tensor, usize, (usize, usize));
+
+/// The rows of `parts` stacked in order into one `[N, C, rows, W]` tensor: one copy, where
+/// cropping each part and then concatenating them made two (the same values).
+fn gather_rows(parts: &[RowsPart<'_>]) -> Result<Tensor> {
+    let Some(&(first, _, _)) = parts.first() else {
+        return Err(crate::ModelError::Input("no rows to gather".into()));
+    };
+    let (n, c, _, w) = first.dims4("gather_rows")?;
+    let mut rows = 0;
+    for &(t, row0, (r0, r1)) in parts {
+        let (tn, tc, th, tw) = t.dims4("gather_rows")?;
+        if (tn, tc, tw) != (n, c, w) || r0 < row0 || r1 > row0 + th || r0 > r1 {
+            return Err(crate::ModelError::Input(format!(
+                "rows {r0}..{r1} of a map held from row {row0} in {:?}, gathered with [{n}, {c}, _, {w}]",
+                t.shape()
+            )));
+        }
+        rows += r1 - r0;
+    }
+    let mut out = Tensor::for_overwrite(&[n, c, rows, w]);
+    {
+        use rayon::prelude::*;
+        let plane = rows * w;
+        out.data_mut()
+            .par_chunks_mut(plane.max(1))
+            .enumerate()
+            .for_each(|(p, dst)| {
+                let mut at = 0;
+                for &(t, row0, (r0, r1)) in parts {
+                    let th = t.shape()[2];
+                    let src = &t.data()[(p * th + r0 - row0) * w..(p * th + r1 - row0) * w];
+                    dst[at..at + src.len()].copy_from_slice(src);
+                    at += src.len();
+                }
+            });
+    }
+    Ok(out)
+}
+
 /// Rows `[r0, r1)` of a map from `band`, its rows from `band_row0` on.
 fn crop_rows(band: &Tensor, band_row0: usize, (r0, r1): (usize, usize)) -> Result<Tensor> {
     rows_of(band, (r0 - band_row0, r1 - band_row0))
@@ -853,7 +959,7 @@ impl ContextGrus {
         };
         let gru = |hid: &Tensor, row0: usize, mut inputs: Vec<Tensor>| {
             self.fine
-                .forward_rows(hid, [cz, cr, cq], row0, &mut inputs, true)
+                .forward_rows(hid, (ZrBiases::Split(cz, cr), cq), row0, &mut inputs, true)
         };
         fine_step_banded(net, encoder, head, flow, cv, bands, gru)
     }
@@ -887,43 +993,40 @@ fn fine_step_banded(
     // output (from its first row), and motion features below the GRU input's top.
     let mut new_below: Option<(usize, Tensor)> = None;
     let mut features_below: Option<(usize, Tensor)> = None;
-    let join = |mut parts: Vec<Tensor>| -> Result<Tensor> {
-        match (parts.len(), parts.pop()) {
-            (1, Some(only)) => Ok(only),
-            (_, last) => {
-                parts.extend(last);
-                Ok(ops::cat(&parts.iter().collect::<Vec<_>>(), 2)?)
-            }
+    // Rows `(r0, r1)` of a handed-down band (from its first row) as a part for
+    // `gather_rows`, none where empty.
+    fn handed(
+        below: &Option<(usize, Tensor)>,
+        (r0, r1): (usize, usize),
+    ) -> Result<Option<RowsPart<'_>>> {
+        if r0 >= r1 {
+            return Ok(None);
         }
-    };
-    // Rows `(r0, r1)` of a handed-down band (from its first row), none where empty.
-    let handed =
-        |below: &Option<(usize, Tensor)>, (r0, r1): (usize, usize)| -> Result<Option<Tensor>> {
-            if r0 >= r1 {
-                return Ok(None);
-            }
-            match below {
-                Some((b0, t)) if *b0 <= r0 && r1 <= b0 + t.dim(2)? => {
-                    Ok(Some(crop_rows(t, *b0, (r0, r1))?))
-                }
-                _ => Err(crate::ModelError::Input(format!(
-                    "rows {r0}..{r1} of the finest GRU level were not handed down"
-                ))),
-            }
-        };
+        match below {
+            Some((b0, t)) if *b0 <= r0 && r1 <= b0 + t.dim(2)? => Ok(Some((t, *b0, (r0, r1)))),
+            _ => Err(crate::ModelError::Input(format!(
+                "rows {r0}..{r1} of the finest GRU level were not handed down"
+            ))),
+        }
+    }
     for (i, band) in bands.iter().enumerate() {
         let later = &bands[i + 1..];
         let fresh = if band.new_h.0 < band.new_h.1 {
             // Motion features for the GRU's rows: those the band above made, then this
             // band's.
-            let mut parts: Vec<Tensor> = handed(&features_below, (band.gru.0, band.features.0))?
-                .into_iter()
-                .collect();
-            if band.features.0 < band.features.1 {
-                let m = encoder.features(&rows_of(flow, band.motion)?, &cv.rows(band.motion)?)?;
-                parts.push(crop_rows(&m, band.motion.0, band.features)?);
-            }
-            let motion = join(parts)?;
+            let m = if band.features.0 < band.features.1 {
+                Some(encoder.features(&rows_of(flow, band.motion)?, &cv.rows(band.motion)?)?)
+            } else {
+                None
+            };
+            let mut parts: Vec<RowsPart<'_>> =
+                handed(&features_below, (band.gru.0, band.features.0))?
+                    .into_iter()
+                    .collect();
+            parts.extend(m.as_ref().map(|m| (m, band.motion.0, band.features)));
+            let motion = gather_rows(&parts)?;
+            drop(parts);
+            drop(m);
             // What the next band that runs its GRU reads of these.
             features_below = match later.iter().find(|b| b.gru.0 < b.gru.1) {
                 Some(next) if next.gru.0 < band.gru.1 => Some((
@@ -937,7 +1040,7 @@ fn fine_step_banded(
             let hid = old_rows(&net[0], saved.as_ref(), done, band.gru)?;
             let new = gru(&hid, band.gru.0, inputs)?;
             drop(hid);
-            Some(crop_rows(&new, band.gru.0, band.new_h)?)
+            Some(new)
         } else {
             None
         };
@@ -952,16 +1055,18 @@ fn fine_step_banded(
         };
         // The head's rows of the new hidden state: above the output from the map (the
         // bands above wrote them), then the band above's, then this band's.
-        let mut parts = Vec::with_capacity(3);
+        let mut parts: Vec<RowsPart<'_>> = Vec::with_capacity(3);
         if band.head.0 < band.out.0 {
-            parts.push(rows_of(&net[0], (band.head.0, band.out.0))?);
+            parts.push((&net[0], 0, (band.head.0, band.out.0)));
         }
         parts.extend(handed(
             &new_below,
             (band.out.0.max(band.head.0), band.new_h.0),
         )?);
-        parts.extend(fresh);
-        let x = join(parts)?;
+        parts.extend(fresh.as_ref().map(|new| (new, band.gru.0, band.new_h)));
+        let x = gather_rows(&parts)?;
+        drop(parts);
+        drop(fresh);
         bands::copy_rows(&x, band.head.0, &mut net[0], band.out)?;
         done = band.out.1;
         new_below = match band.out.1 < band.head.1 {

@@ -438,6 +438,70 @@ fn banded_gru_steps_equal_the_whole_ones_bit_for_bit() {
     // One band, or whole maps: no bands.
     assert!(igev.fine_bands(56, Banding::Rows(56)).is_empty());
     assert!(igev.fine_bands(56, Banding::Whole).is_empty());
+
+    // The lean plan's GRU loop keeps its bands' freed buffers for the next bands
+    // (great_tensor::BandReuse, buffers of 1 MiB and more): maps wide enough for that,
+    // two banded steps in one scope (the second on reused buffers throughout, their
+    // old values still in them) give the whole step's bits each time.
+    let (h, w, rows) = (64, 192, 24);
+    let x = step_inputs(3, h, w, 162, 1);
+    let maps = || -> [Tensor; 3] {
+        x.inp
+            .iter()
+            .map(|l| l[0].clone())
+            .collect::<Vec<_>>()
+            .try_into()
+            .unwrap()
+    };
+    let attn: Vec<Tensor> = x
+        .net
+        .iter()
+        .map(|n| {
+            let (_, _, nh, nw) = n.dims4("attn").unwrap();
+            noise(&[1, 1, nh, nw], 70 + nh as u32).map(|v| 0.5 + 0.5 * v)
+        })
+        .collect();
+    let whole_net: [Tensor; 3] = x.net.clone().try_into().unwrap();
+    let mut whole = whole_net.clone();
+    let held = selective.contexts(maps(), false).unwrap();
+    let cv = Lookup::Whole(x.cv.clone());
+    let d_whole = selective
+        .forward(
+            &mut whole,
+            &held,
+            &attn,
+            &cv,
+            &x.flow,
+            &mut Trace::off(),
+            "",
+        )
+        .unwrap();
+    let per_use = selective.contexts(maps(), true).unwrap();
+    let _pool = great_tensor::BandReuse::start(128 << 20);
+    for pass in 0..2 {
+        let mut banded = whole_net.clone();
+        let d_banded = selective
+            .forward(
+                &mut banded,
+                &per_use,
+                &attn,
+                &cv,
+                &x.flow,
+                &mut lean(rows),
+                "",
+            )
+            .unwrap();
+        assert!(
+            bits(&d_banded) == bits(&d_whole),
+            "pooled pass {pass}: delta"
+        );
+        for l in 0..3 {
+            assert!(
+                bits(&banded[l]) == bits(&whole[l]),
+                "pooled pass {pass}: net[{l}]"
+            );
+        }
+    }
 }
 
 /// Features of the shapes the IGEV trunk hands a cost volume (values about -1..1, a

@@ -144,6 +144,44 @@ pub fn gru_gates_rows(
     Ok(rh)
 }
 
+/// [`gru_gates`] with the context biases stacked as the gates are: `czr` = [cz, cr] on
+/// channels, of `zr`'s shape (a 1x1 branch's biases computed for these rows alone, with
+/// no copy out of the stacked convolution output). The same bits as [`gru_gates`] on cz
+/// and cr apart: every element is `sigmoid(pre + bias)` on its own.
+///
+/// # Shapes
+/// zr and czr `[N, 2c, H, W]`, h `[N, c, H, W]` -> `[N, c, H, W]`
+pub fn gru_gates_stacked(zr: &mut Tensor, czr: &Tensor, h: &Tensor) -> Result<Tensor> {
+    let op = "gru_gates";
+    let (_, block) = check(op, zr, &[h])?;
+    czr.expect_shape(op, zr.shape())?;
+    let mut rh = Tensor::for_overwrite(h.shape());
+    for (b, ((g, rh), bias)) in zr
+        .data_mut()
+        .chunks_mut(2 * block)
+        .zip(rh.data_mut().chunks_mut(block))
+        .zip(czr.data().chunks(2 * block))
+        .enumerate()
+    {
+        let (z, r) = g.split_at_mut(block);
+        let (cz, cr) = bias.split_at(block);
+        z.par_chunks_mut(PIECE)
+            .zip(r.par_chunks_mut(PIECE))
+            .zip(rh.par_chunks_mut(PIECE))
+            .zip(cz.par_chunks(PIECE).zip(cr.par_chunks(PIECE)))
+            .enumerate()
+            .for_each(|(p, (((z, r), rh), (cz, cr)))| {
+                let h = &h.data()[b * block + p * PIECE..][..z.len()];
+                vmath::sigmoid_add_(z, Some(cz));
+                vmath::sigmoid_add_(r, Some(cr));
+                for i in 0..rh.len() {
+                    rh[i] = r[i] * h[i];
+                }
+            });
+    }
+    Ok(rh)
+}
+
 /// ConvGRU output, written over the convq output: `q = tanh(q + cq)` (`tanh(q)` without
 /// context), then `q = (1 - z) * h + z * q` (evaluated in that order, as the reference
 /// does), z the first half of `zr`. `q` becomes the new hidden state (no copy of `h`).
@@ -291,5 +329,25 @@ mod tests {
         let mut zr_band = rows(&zr, 8, 3);
         let h_band = rows(&hid, 8, 3);
         assert!(gru_gates_rows(&mut zr_band, Some((&cz, &cr)), 9, &h_band).is_err());
+    }
+
+    #[test]
+    fn stacked_biases_give_the_split_biases_bits() {
+        // A plane of 40000 elements: more than one parallel piece per plane.
+        let (n, c, h, w) = (2, 3, 200, 200);
+        let zr = map(&[n, 2 * c, h, w], 7);
+        let czr = map(&[n, 2 * c, h, w], 8);
+        let hid = map(&[n, c, h, w], 9);
+        let cz = great_tensor::ops::narrow(&czr, 1, 0, c).unwrap();
+        let cr = great_tensor::ops::narrow(&czr, 1, c, c).unwrap();
+        let mut split = zr.clone();
+        let rh_split = gru_gates(&mut split, Some((&cz, &cr)), &hid).unwrap();
+        let mut stacked = zr.clone();
+        let rh_stacked = gru_gates_stacked(&mut stacked, &czr, &hid).unwrap();
+        assert!(bits(&rh_split) == bits(&rh_stacked), "r * h");
+        assert!(bits(&split) == bits(&stacked), "gates");
+        // Biases of another shape are refused.
+        let short = map(&[n, 2 * c, h - 1, w], 8);
+        assert!(gru_gates_stacked(&mut zr.clone(), &short, &hid).is_err());
     }
 }

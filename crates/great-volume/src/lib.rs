@@ -24,6 +24,8 @@ pub use concat::{
     build_concat_volume, concat_volume_conv, put_depth_slice, put_depth_slice_rows,
     ConcatVolumeConv,
 };
-pub use gru::{gru_combine, gru_combine_rows, gru_gates, gru_gates_rows, selective_mix};
+pub use gru::{
+    gru_combine, gru_combine_rows, gru_gates, gru_gates_rows, gru_gates_stacked, selective_mix,
+};
 pub use gwc::build_gwc_volume;
 pub use sampler::{local_correlation, CombinedVolumeSampler, CorrPyramid};
