@@ -209,6 +209,37 @@ fn step_inputs(levels: usize, h: usize, w: usize, cv: usize, flow: usize) -> Ste
     }
 }
 
+/// The levels' context maps (the first of each level's inputs), as the Selective blocks'
+/// contexts take them.
+fn context_maps(x: &StepInputs) -> [Tensor; 3] {
+    x.inp
+        .iter()
+        .map(|l| l[0].clone())
+        .collect::<Vec<_>>()
+        .try_into()
+        .unwrap()
+}
+
+/// A spatial attention map per level: a sigmoid's, values in 0..1.
+fn spatial_attention(x: &StepInputs, seed: u32) -> Vec<Tensor> {
+    x.net
+        .iter()
+        .map(|n| {
+            let (_, _, nh, nw) = n.dims4("attn").unwrap();
+            noise(&[1, 1, nh, nw], seed + nh as u32).map(|v| 0.5 + 0.5 * v)
+        })
+        .collect()
+}
+
+/// A banded step's disparity update and hidden states are the whole step's, bit for bit.
+fn assert_same_step(what: &str, banded: (&Tensor, &[Tensor]), whole: (&Tensor, &[Tensor])) {
+    assert!(bits(banded.0) == bits(whole.0), "{what}: delta");
+    for (l, (b, w)) in banded.1.iter().zip(whole.1).enumerate() {
+        assert!(bits(b) == bits(w), "{what}: net[{l}]");
+    }
+    assert_eq!(banded.1.len(), whole.1.len(), "{what}: levels");
+}
+
 fn assert_real_bands(bands: &[FineBand], h: usize, what: &str) {
     assert!(bands.len() > 1, "{what}: {h} rows in {} bands", bands.len());
     assert_eq!(bands[0].out.0, 0, "{what}");
@@ -311,16 +342,11 @@ fn banded_gru_steps_equal_the_whole_ones_bit_for_bit() {
         let d_banded = igev
             .forward(&mut banded, &x.inp, &by_rows, &x.flow, &mut lean(rows), "")
             .unwrap();
-        assert!(
-            bits(&d_banded) == bits(&d_whole),
-            "IGEV {h}x{w} / {rows}: delta"
+        assert_same_step(
+            &format!("IGEV {h}x{w} / {rows}"),
+            (&d_banded, &banded),
+            (&d_whole, &whole),
         );
-        for l in 0..3 {
-            assert!(
-                bits(&banded[l]) == bits(&whole[l]),
-                "IGEV {h}x{w} / {rows}: net[{l}]"
-            );
-        }
 
         let x = step_inputs(3, h, w, 36, 2);
         let mut whole = x.net.clone();
@@ -346,16 +372,11 @@ fn banded_gru_steps_equal_the_whole_ones_bit_for_bit() {
                 "",
             )
             .unwrap();
-        assert!(
-            bits(&d_banded) == bits(&d_whole),
-            "RAFT {h}x{w} / {rows}: delta"
+        assert_same_step(
+            &format!("RAFT {h}x{w} / {rows}"),
+            (&d_banded, &banded),
+            (&d_whole, &whole),
         );
-        for l in 0..3 {
-            assert!(
-                bits(&banded[l]) == bits(&whole[l]),
-                "RAFT {h}x{w} / {rows}: net[{l}]"
-            );
-        }
         let mask = raft.mask(&whole[0]).unwrap();
         let mask_banded = raft.mask_banded(&whole[0], Banding::Rows(rows)).unwrap();
         assert!(
@@ -364,24 +385,8 @@ fn banded_gru_steps_equal_the_whole_ones_bit_for_bit() {
         );
 
         let x = step_inputs(3, h, w, 162, 1);
-        let maps = || -> [Tensor; 3] {
-            x.inp
-                .iter()
-                .map(|l| l[0].clone())
-                .collect::<Vec<_>>()
-                .try_into()
-                .unwrap()
-        };
-        let held = selective.contexts(maps(), false).unwrap();
-        // The spatial attention is a sigmoid: values in 0..1.
-        let attn: Vec<Tensor> = x
-            .net
-            .iter()
-            .map(|n| {
-                let (_, _, nh, nw) = n.dims4("attn").unwrap();
-                noise(&[1, 1, nh, nw], 60 + nh as u32).map(|v| 0.5 + 0.5 * v)
-            })
-            .collect();
+        let held = selective.contexts(context_maps(&x), false).unwrap();
+        let attn = spatial_attention(&x, 60);
         let whole_net: [Tensor; 3] = x.net.clone().try_into().unwrap();
         let mut whole = whole_net.clone();
         let d_whole = selective
@@ -407,7 +412,7 @@ fn banded_gru_steps_equal_the_whole_ones_bit_for_bit() {
         };
         // The lean plan's: the 1x1 branches' biases computed per band (finest level) or
         // per step (coarser levels) from the context maps; and both ways on whole maps.
-        let per_use = selective.contexts(maps(), true).unwrap();
+        let per_use = selective.contexts(context_maps(&x), true).unwrap();
         for (ctx, mut trace, what) in [
             (&held, lean(rows), "banded, held biases"),
             (&per_use, lean(rows), "banded, biases per band"),
@@ -417,16 +422,11 @@ fn banded_gru_steps_equal_the_whole_ones_bit_for_bit() {
             let d_banded = selective
                 .forward(&mut banded, ctx, &attn, &by_rows, &x.flow, &mut trace, "")
                 .unwrap();
-            assert!(
-                bits(&d_banded) == bits(&d_whole),
-                "Selective {h}x{w} / {rows} ({what}): delta"
+            assert_same_step(
+                &format!("Selective {h}x{w} / {rows} ({what})"),
+                (&d_banded, &banded),
+                (&d_whole, &whole),
             );
-            for l in 0..3 {
-                assert!(
-                    bits(&banded[l]) == bits(&whole[l]),
-                    "Selective {h}x{w} / {rows} ({what}): net[{l}]"
-                );
-            }
         }
     }
     // The networks' tall test pair: 56 rows at 1/4, 28 at 1/8 (RAFT-Stereo realtime).
@@ -445,25 +445,10 @@ fn banded_gru_steps_equal_the_whole_ones_bit_for_bit() {
     // old values still in them) give the whole step's bits each time.
     let (h, w, rows) = (64, 192, 24);
     let x = step_inputs(3, h, w, 162, 1);
-    let maps = || -> [Tensor; 3] {
-        x.inp
-            .iter()
-            .map(|l| l[0].clone())
-            .collect::<Vec<_>>()
-            .try_into()
-            .unwrap()
-    };
-    let attn: Vec<Tensor> = x
-        .net
-        .iter()
-        .map(|n| {
-            let (_, _, nh, nw) = n.dims4("attn").unwrap();
-            noise(&[1, 1, nh, nw], 70 + nh as u32).map(|v| 0.5 + 0.5 * v)
-        })
-        .collect();
+    let attn = spatial_attention(&x, 70);
     let whole_net: [Tensor; 3] = x.net.clone().try_into().unwrap();
     let mut whole = whole_net.clone();
-    let held = selective.contexts(maps(), false).unwrap();
+    let held = selective.contexts(context_maps(&x), false).unwrap();
     let cv = Lookup::Whole(x.cv.clone());
     let d_whole = selective
         .forward(
@@ -476,7 +461,7 @@ fn banded_gru_steps_equal_the_whole_ones_bit_for_bit() {
             "",
         )
         .unwrap();
-    let per_use = selective.contexts(maps(), true).unwrap();
+    let per_use = selective.contexts(context_maps(&x), true).unwrap();
     let _pool = great_tensor::BandReuse::start(128 << 20);
     for pass in 0..2 {
         let mut banded = whole_net.clone();
@@ -491,16 +476,11 @@ fn banded_gru_steps_equal_the_whole_ones_bit_for_bit() {
                 "",
             )
             .unwrap();
-        assert!(
-            bits(&d_banded) == bits(&d_whole),
-            "pooled pass {pass}: delta"
+        assert_same_step(
+            &format!("pooled pass {pass}"),
+            (&d_banded, &banded),
+            (&d_whole, &whole),
         );
-        for l in 0..3 {
-            assert!(
-                bits(&banded[l]) == bits(&whole[l]),
-                "pooled pass {pass}: net[{l}]"
-            );
-        }
     }
 }
 
