@@ -197,24 +197,41 @@ pub fn copy_rows(
     src: &Tensor,
     src_row0: usize,
     dst: &mut Tensor,
+    rows: (usize, usize),
+) -> crate::Result<()> {
+    copy_rows_at(src, src_row0, dst, 0, rows)
+}
+
+/// [`copy_rows`] into a band of the map as well: `dst` holds its rows from `dst_row0`.
+pub fn copy_rows_at(
+    src: &Tensor,
+    src_row0: usize,
+    dst: &mut Tensor,
+    dst_row0: usize,
     (a, b): (usize, usize),
 ) -> crate::Result<()> {
     use rayon::prelude::*;
     let (n, c, sh, w) = src.dims4("copy_rows")?;
     let (dn, dc, dh, dw) = dst.dims4("copy_rows")?;
-    if (dn, dc, dw) != (n, c, w) || a < src_row0 || b > src_row0 + sh || b > dh || a > b {
+    if (dn, dc, dw) != (n, c, w)
+        || a < src_row0
+        || b > src_row0 + sh
+        || a < dst_row0
+        || b > dst_row0 + dh
+        || a > b
+    {
         return Err(crate::ModelError::Input(format!(
-            "rows {a}..{b} of a band {:?} at row {src_row0} into {:?}",
+            "rows {a}..{b} of a band {:?} at row {src_row0} into {:?} at row {dst_row0}",
             src.shape(),
             dst.shape()
         )));
     }
     let len = (b - a) * w;
-    let skip = (a - src_row0) * w;
+    let (skip, at) = ((a - src_row0) * w, (a - dst_row0) * w);
     dst.data_mut()
         .par_chunks_mut(dh * w)
         .zip(src.data().par_chunks(sh * w))
-        .for_each(|(d, s)| d[a * w..a * w + len].copy_from_slice(&s[skip..skip + len]));
+        .for_each(|(d, s)| d[at..at + len].copy_from_slice(&s[skip..skip + len]));
     Ok(())
 }
 

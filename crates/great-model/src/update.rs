@@ -778,40 +778,23 @@ impl Lookup<'_> {
 /// Rows `(r0, r1)` of a map held in a tensor from the given row on.
 type RowsPart<'a> = (&'a Tensor, usize, (usize, usize));
 
-/// The rows of `parts` stacked in order into one `[N, C, rows, W]` tensor: one copy, where
-/// cropping each part and then concatenating them made two (the same values).
+/// The band of a map that `parts` hold one after another (each part's rows start where the
+/// one before ended) as one `[N, C, rows, W]` tensor: one copy, where cropping each part
+/// and then concatenating them made two (the same values).
 fn gather_rows(parts: &[RowsPart<'_>]) -> Result<Tensor> {
-    let Some(&(first, _, _)) = parts.first() else {
+    let (Some(&(first, _, (lo, _))), Some(&(_, _, (_, hi)))) = (parts.first(), parts.last()) else {
         return Err(crate::ModelError::Input("no rows to gather".into()));
     };
-    let (n, c, _, w) = first.dims4("gather_rows")?;
-    let mut rows = 0;
-    for &(t, row0, (r0, r1)) in parts {
-        let (tn, tc, th, tw) = t.dims4("gather_rows")?;
-        if (tn, tc, tw) != (n, c, w) || r0 < row0 || r1 > row0 + th || r0 > r1 {
-            return Err(crate::ModelError::Input(format!(
-                "rows {r0}..{r1} of a map held from row {row0} in {:?}, gathered with [{n}, {c}, _, {w}]",
-                t.shape()
-            )));
-        }
-        rows += r1 - r0;
+    if parts.windows(2).any(|p| p[0].2 .1 != p[1].2 .0) || lo > hi {
+        return Err(crate::ModelError::Input(format!(
+            "rows to gather that do not follow one another: {:?}",
+            parts.iter().map(|p| p.2).collect::<Vec<_>>()
+        )));
     }
-    let mut out = Tensor::for_overwrite(&[n, c, rows, w]);
-    {
-        use rayon::prelude::*;
-        let plane = rows * w;
-        out.data_mut()
-            .par_chunks_mut(plane.max(1))
-            .enumerate()
-            .for_each(|(p, dst)| {
-                let mut at = 0;
-                for &(t, row0, (r0, r1)) in parts {
-                    let th = t.shape()[2];
-                    let src = &t.data()[(p * th + r0 - row0) * w..(p * th + r1 - row0) * w];
-                    dst[at..at + src.len()].copy_from_slice(src);
-                    at += src.len();
-                }
-            });
+    let (n, c, _, w) = first.dims4("gather_rows")?;
+    let mut out = Tensor::for_overwrite(&[n, c, hi - lo, w]);
+    for &(t, row0, rows) in parts {
+        bands::copy_rows_at(t, row0, &mut out, lo, rows)?;
     }
     Ok(out)
 }

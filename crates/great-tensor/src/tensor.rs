@@ -184,12 +184,10 @@ mod spare {
             s.band_floats += v.capacity();
             let at = s.band_requests;
             s.band.push_back((v, at));
-            while s.band_floats > cap {
-                match s.band.pop_front() {
-                    Some(old) => s.band_floats -= old.0.capacity(),
-                    None => break,
-                }
-            }
+            let Pools {
+                band, band_floats, ..
+            } = &mut *s;
+            free_oldest(band, band_floats, |(old, _)| old.capacity(), |f| f > cap);
             return;
         }
         let large = v.capacity() >= super::POOL_MIN;
@@ -208,9 +206,22 @@ mod spare {
         }
         s.mid_floats += v.len();
         s.mid.push_back(v);
-        while s.mid_floats > super::MID_CAP {
-            match s.mid.pop_front() {
-                Some(old) => s.mid_floats -= old.len(),
+        let Pools {
+            mid, mid_floats, ..
+        } = &mut *s;
+        free_oldest(mid, mid_floats, Vec::len, |f| f > super::MID_CAP);
+    }
+
+    /// Frees the oldest of `kept` (counted in `floats`, `size` each) while `over(floats)`.
+    fn free_oldest<T>(
+        kept: &mut VecDeque<T>,
+        floats: &mut usize,
+        size: impl Fn(&T) -> usize,
+        over: impl Fn(usize) -> bool,
+    ) {
+        while over(*floats) {
+            match kept.pop_front() {
+                Some(old) => *floats -= size(&old),
                 None => break,
             }
         }

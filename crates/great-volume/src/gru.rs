@@ -99,11 +99,60 @@ pub fn gru_gates_rows(
     h: &Tensor,
 ) -> Result<Tensor> {
     let op = "gru_gates";
-    let (_, block) = check(op, zr, &[h])?;
-    let (c, full_h) = match ctx {
-        Some((cz, cr)) => check_rows(op, zr, row0, &[cz, cr])?,
-        None => (zr.shape()[1] / 2, zr.shape()[2]),
+    check(op, zr, &[h])?;
+    let bias = match ctx {
+        Some((cz, cr)) => {
+            let (c, full_h) = check_rows(op, zr, row0, &[cz, cr])?;
+            Some(GateBias {
+                cz: cz.data(),
+                cr: cr.data(),
+                planes: c,
+                full_h,
+                row0,
+            })
+        }
+        None => None,
     };
+    gates(zr, bias, h)
+}
+
+/// [`gru_gates`] with the context biases stacked as the gates are: `czr` = [cz, cr] on
+/// channels, of `zr`'s shape (a 1x1 branch's biases computed for these rows alone, with
+/// no copy out of the stacked convolution output). The same bits as [`gru_gates`] on cz
+/// and cr apart: every element is `sigmoid(pre + bias)` on its own.
+///
+/// # Shapes
+/// zr and czr `[N, 2c, H, W]`, h `[N, c, H, W]` -> `[N, c, H, W]`
+pub fn gru_gates_stacked(zr: &mut Tensor, czr: &Tensor, h: &Tensor) -> Result<Tensor> {
+    let op = "gru_gates";
+    let (_, block) = check(op, zr, &[h])?;
+    czr.expect_shape(op, zr.shape())?;
+    let (c2, full_h) = (zr.shape()[1], zr.shape()[2]);
+    // Image b's r plane p is its stacked plane c + p: the z planes' index, c planes on.
+    let bias = GateBias {
+        cz: czr.data(),
+        cr: &czr.data()[block..],
+        planes: c2,
+        full_h,
+        row0: 0,
+    };
+    gates(zr, Some(bias), h)
+}
+
+/// The z and r biases of [`gates`]: per image `planes` planes of `full_h` rows, the gates'
+/// rows from `row0`; image b's z plane p at plane `b * planes + p` of `cz`, its r plane at
+/// the same index of `cr`.
+struct GateBias<'a> {
+    cz: &'a [f32],
+    cr: &'a [f32],
+    planes: usize,
+    full_h: usize,
+    row0: usize,
+}
+
+/// In place on the checked `zr`: the gates with `bias` (or none), returning `r * h`.
+fn gates(zr: &mut Tensor, bias: Option<GateBias<'_>>, h: &Tensor) -> Result<Tensor> {
+    let block = h.len() / zr.shape()[0].max(1);
     let (hb, w) = (zr.shape()[2], zr.shape()[3]);
     let mut rh = Tensor::for_overwrite(h.shape());
     // Pieces of every image in parallel (one chunk per image would run a batch of one
@@ -122,13 +171,14 @@ pub fn gru_gates_rows(
             .for_each(|(p, ((z, r), rh))| {
                 let at = p * PIECE;
                 let h = &h.data()[b * block + at..][..z.len()];
-                match ctx {
+                match &bias {
                     // Run by run of one plane: the context's rows lie apart per plane.
-                    Some((cz, cr)) => {
-                        plane_runs(b, c, (hb, w, full_h, row0), at, z.len(), |s, n, ci| {
+                    Some(c) => {
+                        let dims = (hb, w, c.full_h, c.row0);
+                        plane_runs(b, c.planes, dims, at, z.len(), |s, n, ci| {
                             let span = ci..ci + n;
-                            vmath::sigmoid_add_(&mut z[s..s + n], Some(&cz.data()[span.clone()]));
-                            vmath::sigmoid_add_(&mut r[s..s + n], Some(&cr.data()[span]));
+                            vmath::sigmoid_add_(&mut z[s..s + n], Some(&c.cz[span.clone()]));
+                            vmath::sigmoid_add_(&mut r[s..s + n], Some(&c.cr[span]));
                         })
                     }
                     None => {
@@ -136,44 +186,6 @@ pub fn gru_gates_rows(
                         vmath::sigmoid_add_(r, None);
                     }
                 }
-                for i in 0..rh.len() {
-                    rh[i] = r[i] * h[i];
-                }
-            });
-    }
-    Ok(rh)
-}
-
-/// [`gru_gates`] with the context biases stacked as the gates are: `czr` = [cz, cr] on
-/// channels, of `zr`'s shape (a 1x1 branch's biases computed for these rows alone, with
-/// no copy out of the stacked convolution output). The same bits as [`gru_gates`] on cz
-/// and cr apart: every element is `sigmoid(pre + bias)` on its own.
-///
-/// # Shapes
-/// zr and czr `[N, 2c, H, W]`, h `[N, c, H, W]` -> `[N, c, H, W]`
-pub fn gru_gates_stacked(zr: &mut Tensor, czr: &Tensor, h: &Tensor) -> Result<Tensor> {
-    let op = "gru_gates";
-    let (_, block) = check(op, zr, &[h])?;
-    czr.expect_shape(op, zr.shape())?;
-    let mut rh = Tensor::for_overwrite(h.shape());
-    for (b, ((g, rh), bias)) in zr
-        .data_mut()
-        .chunks_mut(2 * block)
-        .zip(rh.data_mut().chunks_mut(block))
-        .zip(czr.data().chunks(2 * block))
-        .enumerate()
-    {
-        let (z, r) = g.split_at_mut(block);
-        let (cz, cr) = bias.split_at(block);
-        z.par_chunks_mut(PIECE)
-            .zip(r.par_chunks_mut(PIECE))
-            .zip(rh.par_chunks_mut(PIECE))
-            .zip(cz.par_chunks(PIECE).zip(cr.par_chunks(PIECE)))
-            .enumerate()
-            .for_each(|(p, (((z, r), rh), (cz, cr)))| {
-                let h = &h.data()[b * block + p * PIECE..][..z.len()];
-                vmath::sigmoid_add_(z, Some(cz));
-                vmath::sigmoid_add_(r, Some(cr));
                 for i in 0..rh.len() {
                     rh[i] = r[i] * h[i];
                 }

@@ -78,13 +78,7 @@ impl RowBands {
             let t = t.as_ref().ok_or_else(|| {
                 ModelError::Input(format!("row band {a}..{b} read after it was dropped"))
             })?;
-            let (src, rows) = (t.data(), b - a);
-            out.data_mut()
-                .par_chunks_mut(len * w)
-                .zip(src.par_chunks(rows * w))
-                .for_each(|(d, s)| {
-                    d[(lo - r0) * w..(hi - r0) * w].copy_from_slice(&s[(lo - a) * w..(hi - a) * w])
-                });
+            crate::bands::copy_rows_at(t, *a, &mut out, r0, (lo, hi))?;
             filled += hi - lo;
         }
         if filled != len {
