@@ -8,7 +8,7 @@
 //! another order: x's channels first, then r * h's.
 
 use crate::geom::conv2d_geom_dims;
-use crate::winograd::{self, Parts, Products, WinogradWeights};
+use crate::winograd::{self, Parts, Products, RowWindow, WinogradWeights};
 use crate::{PreparedConv2d, Result, Tensor, TensorError};
 use std::cell::RefCell;
 
@@ -34,6 +34,8 @@ pub struct GruProducts {
     buf: Vec<f32>,
     /// The [N, C, H, W] of the zr pass's input, for the check in the q pass.
     shape: [usize; 4],
+    /// The zr pass's tile rows when it ran on a band of rows ([`GruConvs::zr_rows`]).
+    window: Option<RowWindow>,
 }
 
 impl Drop for GruProducts {
@@ -108,6 +110,31 @@ impl GruConvs {
     /// zr of [h, x] (`parts`: h, then x's blocks, each [N, C_i, H, W]), and q's share of
     /// x for [`GruConvs::q`].
     pub fn zr(&self, parts: &[&Tensor]) -> Result<(Tensor, GruProducts)> {
+        self.zr_pass(parts, None)
+    }
+
+    /// [`GruConvs::zr`] on a band: `parts` hold rows `row0 ..` of maps `full_h` rows high;
+    /// zr is computed on the tile rows that read only those rows (or the map's padding),
+    /// the whole map's bits, and returned with its first row.
+    pub fn zr_rows(
+        &self,
+        parts: &[&Tensor],
+        row0: usize,
+        full_h: usize,
+    ) -> Result<(Tensor, usize, GruProducts)> {
+        let shape = crate::cat_shape("GruConvs::zr_rows", parts)?;
+        let tile = self.zr.winograd_u.as_ref().expect("checked in new").tile();
+        let window =
+            crate::band_window("GruConvs::zr_rows", tile, full_h, (row0, row0 + shape[2]))?;
+        let (zr, products) = self.zr_pass(parts, Some((window, row0)))?;
+        Ok((zr, tile.m() * window.tile0, products))
+    }
+
+    fn zr_pass(
+        &self,
+        parts: &[&Tensor],
+        window: Option<(RowWindow, usize)>,
+    ) -> Result<(Tensor, GruProducts)> {
         let shape = crate::cat_shape("GruConvs::zr", parts)?;
         if parts[0].shape()[1] != self.h_channels {
             return Err(TensorError::ShapeMismatch {
@@ -123,7 +150,12 @@ impl GruConvs {
             &self.zr.params,
         )?;
         let u = self.zr.winograd_u.as_ref().expect("checked in new");
-        let len = winograd::products_len(u.tile(), &g, self.q_x.rows());
+        let len = match window {
+            Some((w, _)) => {
+                u.tile().kk() * self.q_x.rows() * g.n * w.tiles * g.i[2].div_ceil(u.tile().m())
+            }
+            None => winograd::products_len(u.tile(), &g, self.q_x.rows()),
+        };
         let kept = SPARE.with(|s| {
             let mut s = s.borrow_mut();
             // The smallest that fits (the levels' sizes differ 4x each), else the largest,
@@ -147,21 +179,42 @@ impl GruConvs {
                 vec![0.0; len]
             }
         };
-        let mut out = Tensor::for_overwrite(&[g.n, g.o, g.out[1], g.out[2]]);
-        let x = Parts::new(parts.iter().map(|p| (p.data(), p.shape()[1])).collect());
+        let rows = window.map_or(g.out[1], |(w, _)| w.out_rows(u.tile()));
+        let mut out = Tensor::for_overwrite(&[g.n, g.o, rows, g.out[2]]);
+        let row0 = window.map_or(0, |(_, r)| r);
+        let x = Parts::rows(
+            parts
+                .iter()
+                .map(|p| (p.data(), p.shape()[1], row0, shape[2]))
+                .collect(),
+        );
         let products = Products::Store {
             side: &self.q_x,
             row0: self.h_channels,
             buf: &mut buf,
         };
         let bias = self.zr.bias.as_deref();
-        winograd::winograd_3x3_with(&x, u, bias, &g, out.data_mut(), products);
-        Ok((out, GruProducts { buf, shape }))
+        let w = window.map(|(w, _)| w);
+        winograd::winograd_3x3_rows(&x, u, bias, false, &g, w, out.data_mut(), products);
+        Ok((
+            out,
+            GruProducts {
+                buf,
+                shape,
+                window: w,
+            },
+        ))
     }
 
     /// q of [rh, x] from rh ([N, h channels, H, W]) and the zr pass's products of x.
     pub fn q(&self, rh: &Tensor, mut products: GruProducts) -> Result<Tensor> {
         let [n, _, h, w] = products.shape;
+        if products.window.is_some() {
+            return Err(TensorError::Invalid {
+                op: "GruConvs::q",
+                msg: "products of a band's zr pass (q_rows finishes them)".into(),
+            });
+        }
         let want = [n, self.h_channels, h, w];
         if rh.shape() != want {
             return Err(TensorError::ShapeMismatch {
@@ -180,8 +233,87 @@ impl GruConvs {
         let mut out = Tensor::for_overwrite(&[g.n, g.o, g.out[1], g.out[2]]);
         let x = Parts::new(vec![(rh.data(), self.h_channels)]);
         let bias = self.q_h.bias.as_deref();
-        let products = Products::Accumulate(&mut products.buf);
+        let products = Products::Accumulate {
+            buf: &mut products.buf,
+            store_ty: h.div_ceil(u.tile().m()),
+            rows_before: 0,
+        };
         winograd::winograd_3x3_with(&x, u, bias, &g, out.data_mut(), products);
         Ok(out)
+    }
+
+    /// q of [rh, x] on a band, after [`GruConvs::zr_rows`]: rh ([N, h channels, H', W])
+    /// holds rows `rh_row0 ..` of the map (r * h on zr's rows, or fewer); q is computed on
+    /// the tile rows that read only those rows and whose products of x the zr pass made,
+    /// the whole map's bits, and returned with its first row.
+    pub fn q_rows(
+        &self,
+        rh: &Tensor,
+        rh_row0: usize,
+        mut products: GruProducts,
+    ) -> Result<(Tensor, usize)> {
+        let op = "GruConvs::q_rows";
+        let [n, _, _, w] = products.shape;
+        let Some(zr_window) = products.window else {
+            return Err(TensorError::Invalid {
+                op,
+                msg: "products of a whole-map zr pass (q finishes them)".into(),
+            });
+        };
+        let (rn, rc, rows, rw) = rh.dims4(op)?;
+        if (rn, rc, rw) != (n, self.h_channels, w) {
+            return Err(TensorError::ShapeMismatch {
+                op,
+                expected: format!("[{n}, {}, H, {w}]", self.h_channels),
+                found: rh.shape().to_vec(),
+            });
+        }
+        let u = self.q_h.winograd_u.as_ref().expect("same path as q");
+        let tile = u.tile();
+        let full_h = zr_window.full_h;
+        let inside = crate::band_window(op, tile, full_h, (rh_row0, rh_row0 + rows))?;
+        let tile0 = inside.tile0.max(zr_window.tile0);
+        let end = (inside.tile0 + inside.tiles).min(zr_window.tile0 + zr_window.tiles);
+        if tile0 >= end {
+            return Err(TensorError::Invalid {
+                op,
+                msg: format!(
+                    "rows {rh_row0}..{} of r * h and zr's tile rows {}..{} share no tile",
+                    rh_row0 + rows,
+                    zr_window.tile0,
+                    zr_window.tile0 + zr_window.tiles
+                ),
+            });
+        }
+        let window = RowWindow {
+            full_h,
+            tile0,
+            tiles: end - tile0,
+        };
+        let g = conv2d_geom_dims(
+            rh.shape(),
+            &self.q_h.weight,
+            self.q_h.bias.as_deref(),
+            &self.q_h.params,
+        )?;
+        let mut out = Tensor::for_overwrite(&[n, g.o, window.out_rows(tile), w]);
+        let x = Parts::rows(vec![(rh.data(), self.h_channels, rh_row0, rows)]);
+        let bias = self.q_h.bias.as_deref();
+        let products = Products::Accumulate {
+            buf: &mut products.buf,
+            store_ty: zr_window.tiles,
+            rows_before: tile0 - zr_window.tile0,
+        };
+        winograd::winograd_3x3_rows(
+            &x,
+            u,
+            bias,
+            false,
+            &g,
+            Some(window),
+            out.data_mut(),
+            products,
+        );
+        Ok((out, tile.m() * tile0))
     }
 }

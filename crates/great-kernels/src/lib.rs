@@ -253,6 +253,66 @@ impl PreparedConv2d {
         self.forward_cat_act(parts, true)
     }
 
+    /// This 3x3 Winograd layer on a band of rows: `parts` (channel blocks, each
+    /// [N, C_i, H_i, W] with its first map row) hold rows of a map `full_h` rows high, of
+    /// which only those in `usable` are read. The output is computed on the tile rows
+    /// that read only rows every part holds inside `usable` (or the map's padding), the
+    /// whole map's bits, and returned with its first row. With `relu`, fused as in
+    /// [`PreparedConv2d::forward_relu`].
+    pub fn forward_rows(
+        &self,
+        parts: &[(&Tensor, usize)],
+        usable: (usize, usize),
+        full_h: usize,
+        relu: bool,
+    ) -> Result<(Tensor, usize)> {
+        let op = "PreparedConv2d::forward_rows";
+        let Some(u) = self.winograd_u.as_ref() else {
+            return Err(TensorError::Invalid {
+                op,
+                msg: "a layer off the Winograd path".into(),
+            });
+        };
+        let Some(&(first, _)) = parts.first() else {
+            return Err(TensorError::Invalid {
+                op,
+                msg: "no inputs".into(),
+            });
+        };
+        let (n, _, _, w) = first.dims4(op)?;
+        let (mut lo, mut hi, mut c) = (usable.0, usable.1.min(full_h), 0);
+        let mut blocks = Vec::with_capacity(parts.len());
+        for &(t, row0) in parts {
+            let (pn, pc, ph, pw) = t.dims4(op)?;
+            if (pn, pw) != (n, w) || row0 + ph > full_h {
+                return Err(TensorError::ShapeMismatch {
+                    op,
+                    expected: format!("[{n}, C, <= {} rows, {w}]", full_h.saturating_sub(row0)),
+                    found: t.shape().to_vec(),
+                });
+            }
+            lo = lo.max(row0);
+            hi = hi.min(row0 + ph);
+            c += pc;
+            blocks.push((t.data(), pc, row0, ph));
+        }
+        let tile = u.tile();
+        let window = band_window(op, tile, full_h, (lo, hi))?;
+        let rows = window.out_rows(tile);
+        let g = geom::conv2d_geom_dims(
+            &[n, c, rows, w],
+            &self.weight,
+            self.bias.as_deref(),
+            &self.params,
+        )?;
+        let mut out = Tensor::for_overwrite(&[n, g.o, rows, w]);
+        let x = winograd::Parts::rows(blocks);
+        let bias = self.bias.as_deref();
+        let none = winograd::Products::None;
+        winograd::winograd_3x3_rows(&x, u, bias, relu, &g, Some(window), out.data_mut(), none);
+        Ok((out, tile.m() * window.tile0))
+    }
+
     fn forward_cat_act(&self, parts: &[&Tensor], relu: bool) -> Result<Tensor> {
         let shape = cat_shape("PreparedConv2d::forward_cat", parts)?;
         let g = geom::conv2d_geom_dims(&shape, &self.weight, self.bias.as_deref(), &self.params)?;
@@ -301,6 +361,30 @@ impl PreparedConv2d {
             _ => self.forward_act(&great_tensor::ops::cat(parts, 1)?, relu),
         }
     }
+}
+
+/// The output tile rows a Winograd layer computes from a band holding map rows
+/// `rows` of a map `full_h` rows high: those that read only the band's rows or the map's
+/// padding (an error where none does).
+pub(crate) fn band_window(
+    op: &'static str,
+    tile: WinogradTile,
+    full_h: usize,
+    rows: (usize, usize),
+) -> Result<winograd::RowWindow> {
+    if rows.0 >= rows.1 || rows.1 > full_h {
+        return Err(TensorError::Invalid {
+            op,
+            msg: format!("rows {}..{} of a map {full_h} rows high", rows.0, rows.1),
+        });
+    }
+    winograd::RowWindow::inside(tile, full_h, rows).ok_or_else(|| TensorError::Invalid {
+        op,
+        msg: format!(
+            "rows {}..{} of a map {full_h} rows high hold no whole input tile",
+            rows.0, rows.1
+        ),
+    })
 }
 
 /// The [N, C, H, W] of the channel concatenation of `parts` (the same N, H, W each).

@@ -37,7 +37,7 @@ pub enum Tile {
 
 impl Tile {
     /// Outputs per tile side.
-    fn m(self) -> usize {
+    pub(crate) fn m(self) -> usize {
         match self {
             Tile::F2 => 2,
             Tile::F4 => 4,
@@ -50,7 +50,7 @@ impl Tile {
     }
 
     /// Tile positions (GEMMs per block).
-    fn kk(self) -> usize {
+    pub(crate) fn kk(self) -> usize {
         self.t() * self.t()
     }
 
@@ -138,27 +138,92 @@ fn transform_kernel(tile: Tile, g: &[f32], u: &mut [f32]) {
 }
 
 /// An input given as channel blocks (conceptually concatenated along channels), so a
-/// caller can feed `cat([h, x])` without building it. Each part is [N, C_i, H, W].
+/// caller can feed `cat([h, x])` without building it. Each part is [N, C_i, H, W], or
+/// for a call on a band of rows ([`RowWindow`]) [N, C_i, H_i, W] holding rows
+/// `row0_i .. row0_i + H_i` of the map.
 pub(crate) struct Parts<'a> {
-    parts: Vec<(&'a [f32], usize)>,
+    /// (data, channels, first map row, rows) of each part.
+    parts: Vec<(&'a [f32], usize, usize, usize)>,
     /// For each input channel: (part, channel within the part).
     map: Vec<(usize, usize)>,
 }
 
 impl<'a> Parts<'a> {
+    /// Parts of `h` rows each (the whole map), their planes `data.len() / (N * C_i)` long.
     pub(crate) fn new(parts: Vec<(&'a [f32], usize)>) -> Self {
+        Self::rows(
+            parts
+                .into_iter()
+                .map(|(data, ch)| (data, ch, 0, usize::MAX))
+                .collect(),
+        )
+    }
+
+    /// Parts holding map rows `row0 .. row0 + rows` each ((data, channels, row0, rows)).
+    pub(crate) fn rows(parts: Vec<(&'a [f32], usize, usize, usize)>) -> Self {
         let map = parts
             .iter()
             .enumerate()
-            .flat_map(|(p, &(_, ch))| (0..ch).map(move |c| (p, c)))
+            .flat_map(|(p, &(_, ch, _, _))| (0..ch).map(move |c| (p, c)))
             .collect();
         Self { parts, map }
     }
 
-    fn plane(&self, img: usize, ic: usize, hw: usize) -> &'a [f32] {
+    /// Channel `ic`'s plane of image `img` (`rows` x `wd`, `rows` the part's or `h`) and
+    /// the map row of its first row.
+    fn plane(&self, img: usize, ic: usize, h: usize, wd: usize) -> (&'a [f32], usize) {
         let (p, c) = self.map[ic];
-        let (data, ch) = self.parts[p];
-        &data[(img * ch + c) * hw..(img * ch + c + 1) * hw]
+        let (data, ch, row0, rows) = self.parts[p];
+        let hw = rows.min(h) * wd;
+        (&data[(img * ch + c) * hw..(img * ch + c + 1) * hw], row0)
+    }
+}
+
+/// The output tile rows a call computes of a map `full_h` rows high: `tiles` rows of
+/// tiles from tile row `tile0` (map rows `m * tile0 ..`), read from parts that hold at
+/// least the rows those tiles read (`m * tile0 - 1 .. m * (tile0 + tiles) + 1` inside
+/// the map). Each tile is computed from its own input tile as on the whole map, so the
+/// rows are the whole map's bits; the output holds just these rows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct RowWindow {
+    pub(crate) full_h: usize,
+    pub(crate) tile0: usize,
+    pub(crate) tiles: usize,
+}
+
+impl RowWindow {
+    /// The whole map of `h` rows.
+    fn whole(tile: Tile, h: usize) -> Self {
+        Self {
+            full_h: h,
+            tile0: 0,
+            tiles: h.div_ceil(tile.m()),
+        }
+    }
+
+    /// Rows of the output: the window's tile rows, cut at the map's bottom.
+    pub(crate) fn out_rows(&self, tile: Tile) -> usize {
+        let m = tile.m();
+        (m * (self.tile0 + self.tiles)).min(self.full_h) - (m * self.tile0).min(self.full_h)
+    }
+
+    /// The tile rows whose input rows lie in `[lo, hi)` or outside the map: the window a
+    /// band holding those rows of its input gives (`None` when no tile does).
+    pub(crate) fn inside(tile: Tile, full_h: usize, (lo, hi): (usize, usize)) -> Option<Self> {
+        let m = tile.m();
+        let reads = |t: usize| {
+            let a = (m * t).saturating_sub(1);
+            let b = (m * t + m + 1).min(full_h);
+            lo <= a && b <= hi
+        };
+        let all = full_h.div_ceil(m);
+        let first = (0..all).find(|&t| reads(t))?;
+        let end = (first..all).find(|&t| !reads(t)).unwrap_or(all);
+        Some(Self {
+            full_h,
+            tile0: first,
+            tiles: end - first,
+        })
     }
 }
 
@@ -811,7 +876,12 @@ struct Job<'a> {
     relu: bool,
     c: usize,
     o: usize,
+    /// Rows of the output (from map row m * tile0).
     h: usize,
+    /// Rows of the map (zero padding above row 0 and from this row on).
+    full_h: usize,
+    /// The first output tile row, of the map.
+    tile0: usize,
     wd: usize,
     /// Images.
     n: usize,
@@ -853,7 +923,8 @@ pub(crate) fn winograd_3x3_act(
     g: &ConvGeom,
     out: &mut [f32],
 ) {
-    run(x, w, bias, relu, g, out, SharedProducts::None)
+    let window = RowWindow::whole(w.tile, g.i[1]);
+    run(x, w, bias, relu, g, window, out, SharedProducts::None)
 }
 
 /// Floats of the transformed-domain products of `o` outputs over all tiles of the
@@ -865,6 +936,8 @@ pub(crate) fn products_len(tile: Tile, g: &ConvGeom, o: usize) -> usize {
 
 /// Where a call's GEMM products go besides the block's own buffer.
 pub(crate) enum Products<'a> {
+    /// Nowhere else.
+    None,
     /// With the same transformed input, a second layer `side` that reads input channels
     /// `row0 .. row0 + side's C` only: its products are not transformed back but stored
     /// in `buf` ([k][o'][tile], tiles over all images in row-major order, at least
@@ -876,8 +949,14 @@ pub(crate) enum Products<'a> {
     },
     /// The products of a `Store` call (same images, same tile, this layer's O outputs)
     /// are added to this layer's in the transformed domain before the output transform;
-    /// `buf` is used up.
-    Accumulate(&'a mut [f32]),
+    /// `buf` is used up. The Store call made `store_ty` rows of tiles per image from
+    /// `rows_before` tile rows above this call's first (0 and this call's rows when both
+    /// calls cover the same tiles).
+    Accumulate {
+        buf: &'a mut [f32],
+        store_ty: usize,
+        rows_before: usize,
+    },
 }
 
 /// [`Products`] as the work blocks share it (checked against the call's sizes).
@@ -885,7 +964,8 @@ pub(crate) enum Products<'a> {
 enum SharedProducts<'a> {
     None,
     Store(&'a WinogradWeights, usize, SendPtr<f32>),
-    Accumulate(SendPtr<f32>),
+    /// (buffer, the Store call's tile rows per image, its tile rows above this call's).
+    Accumulate(SendPtr<f32>, usize, usize),
 }
 
 /// [`winograd_3x3`] with a second layer's products stored, or earlier products added
@@ -898,6 +978,25 @@ pub(crate) fn winograd_3x3_with(
     out: &mut [f32],
     products: Products<'_>,
 ) {
+    winograd_3x3_rows(x, w, bias, false, g, None, out, products)
+}
+
+/// [`winograd_3x3_with`] on the tile rows of `window` (the whole map when `None`): `g`
+/// gives the channels and the width (its rows are ignored with a window), `out` is
+/// [N, O, window's rows, W], and the parts hold the rows the window reads.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn winograd_3x3_rows(
+    x: &Parts<'_>,
+    w: &WinogradWeights,
+    bias: Option<&[f32]>,
+    relu: bool,
+    g: &ConvGeom,
+    window: Option<RowWindow>,
+    out: &mut [f32],
+    products: Products<'_>,
+) {
+    let window = window.unwrap_or_else(|| RowWindow::whole(w.tile, g.i[1]));
+    let tiles = g.n * window.tiles * g.i[2].div_ceil(w.tile.m());
     let shared = match products {
         Products::Store { side, row0, buf } => {
             assert_eq!(side.tile, w.tile, "side layer on another tile");
@@ -905,15 +1004,25 @@ pub(crate) fn winograd_3x3_with(
                 row0 + side.u[0].depth() <= g.c,
                 "side layer reads past the input"
             );
-            assert!(buf.len() >= products_len(w.tile, g, side.rows()));
+            assert!(buf.len() >= w.tile.kk() * side.rows() * tiles);
             SharedProducts::Store(side, row0, SendPtr(buf.as_mut_ptr()))
         }
-        Products::Accumulate(buf) => {
-            assert!(buf.len() >= products_len(w.tile, g, g.o));
-            SharedProducts::Accumulate(SendPtr(buf.as_mut_ptr()))
+        Products::Accumulate {
+            buf,
+            store_ty,
+            rows_before,
+        } => {
+            assert!(
+                rows_before + window.tiles <= store_ty,
+                "products of other tiles"
+            );
+            let stored = g.n * store_ty * g.i[2].div_ceil(w.tile.m());
+            assert!(buf.len() >= w.tile.kk() * g.o * stored);
+            SharedProducts::Accumulate(SendPtr(buf.as_mut_ptr()), store_ty, rows_before)
         }
+        Products::None => SharedProducts::None,
     };
-    run(x, w, bias, false, g, out, shared)
+    run(x, w, bias, relu, g, window, out, shared)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -923,14 +1032,16 @@ fn run(
     bias: Option<&[f32]>,
     relu: bool,
     g: &ConvGeom,
+    window: RowWindow,
     out: &mut [f32],
     products: SharedProducts<'_>,
 ) {
     let tile = w.tile;
     let (m, t, kk) = (tile.m(), tile.t(), tile.kk());
     let (c, o) = (g.c, g.o);
-    let (h, wd) = (g.i[1], g.i[2]);
-    let (ty, tx) = (h.div_ceil(m), wd.div_ceil(m));
+    let (h, wd) = (window.out_rows(tile), g.i[2]);
+    let (ty, tx) = (window.tiles, wd.div_ceil(m));
+    assert!(out.len() >= g.n * o * h * wd, "output of the window's rows");
     let blocks_per_img = blocks_per_image(
         ty,
         tx,
@@ -950,6 +1061,8 @@ fn run(
         c,
         o,
         h,
+        full_h: window.full_h,
+        tile0: window.tile0,
         wd,
         n: g.n,
         ty,
@@ -1006,6 +1119,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     let isa = job.w.isa();
     let (m, t, kk) = (tile.m(), tile.t(), tile.kk());
     let (c, o, h, wd, tx, pw) = (job.c, job.o, job.h, job.wd, job.tx, job.pw);
+    let full_h = job.full_h;
     let img = blk / job.blocks_per_img;
     let (r0, nr) = block_span(blk % job.blocks_per_img, job.blocks_per_img, job.ty);
     let tb = nr * tx;
@@ -1016,13 +1130,16 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     // Input transform: v[k] (C x tb) in column panels, tile = (tile row - r0) * tx + tile
     // column.
     for ic in 0..c {
-        let plane = job.x.plane(img, ic, h * wd);
+        let (plane, prow0) = job.x.plane(img, ic, full_h, wd);
         for tr in 0..nr {
-            let y0 = (m * (r0 + tr)) as isize - 1;
+            let y0 = (m * (job.tile0 + r0 + tr)) as isize - 1;
             let input: [&[f32]; 6] = std::array::from_fn(|dy| {
                 let yy = y0 + dy as isize;
-                if dy < t && yy >= 0 && yy < h as isize {
-                    &plane[yy as usize * wd..(yy as usize + 1) * wd]
+                if dy < t && yy >= 0 && yy < full_h as isize {
+                    // A row of the part (the callers check that it holds the rows the
+                    // window reads).
+                    let y = yy as usize - prow0;
+                    &plane[y * wd..(y + 1) * wd]
                 } else {
                     &s.zero[..wd]
                 }
@@ -1072,6 +1189,13 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     // t0 .. t0 + tb of each row.
     let all_tiles = job.ty * job.tx * job.n;
     let t0 = (img * job.ty + r0) * tx;
+    // Where this block's tiles lie among the stored products of an Accumulate call.
+    let (acc_ld, acc_t0) = match job.products {
+        SharedProducts::Accumulate(_, sty, before) => {
+            (sty * tx * job.n, (img * sty + before + r0) * tx)
+        }
+        _ => (all_tiles, t0),
+    };
     for (k, uk) in job.w.u.iter().enumerate() {
         let vk = s.v.as_ptr().wrapping_add(k * ks);
         // SAFETY: v[k] holds ceil(tb / pn) panels of C x pn (inside the kk * ks buffer);
@@ -1079,13 +1203,13 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
         // (checked by the callers) and this block alone touches its columns t0 .. t0 + tb.
         unsafe {
             match job.products {
-                SharedProducts::Accumulate(p) => uk.gemm_panel_rows(
+                SharedProducts::Accumulate(p, _, _) => uk.gemm_panel_rows(
                     tb,
                     vk,
                     c,
                     0,
-                    p.get().add(k * o * all_tiles + t0),
-                    all_tiles,
+                    p.get().add(k * o * acc_ld + acc_t0),
+                    acc_ld,
                     true,
                 ),
                 _ => uk.gemm_panels(tb, vk, s.m.as_mut_ptr().add(k * o * tb), tb),
@@ -1114,7 +1238,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     crate::counters::winograd(executed, (9 * m * m * rows_depth * tb) as u64);
     // Where the output transform reads m[k]: (base, row stride, first column).
     let (mp, ld, m0) = match job.products {
-        SharedProducts::Accumulate(p) => (p.get() as *const f32, all_tiles, t0),
+        SharedProducts::Accumulate(p, _, _) => (p.get() as *const f32, acc_ld, acc_t0),
         _ => (s.m.as_ptr(), tb, 0),
     };
     // Output transform A^T m A, bias, then the m output rows of each tile row are

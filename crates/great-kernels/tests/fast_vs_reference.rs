@@ -970,3 +970,102 @@ fn reused_output_buffers_are_fully_overwritten() {
     no_nan("GruConvs q", &q_again);
     assert!(same_bits(&q_fresh, &q_again), "GruConvs q");
 }
+
+/// Rows `[r0, r1)` of `t` [N, C, H, W].
+fn rows(t: &Tensor, (r0, r1): (usize, usize)) -> Tensor {
+    great_tensor::ops::narrow(t, 2, r0, r1 - r0).unwrap()
+}
+
+/// A Winograd layer and a GRU pair on bands of rows (`forward_rows`, `zr_rows` /
+/// `q_rows`) give the whole map's bits on the rows they return, at every kernel level and
+/// both tiles: bands at the map's top and bottom, inner bands off the tile grid, parts of
+/// different rows and a usable range narrower than the parts; the rows returned are those
+/// whose input tiles the band holds. Bands that hold no whole input tile are errors.
+#[test]
+fn band_rows_are_the_whole_maps_rows() {
+    let mut rng = Rng::new(91);
+    let (ch, cx, h, w) = (16, 24, 37, 21);
+    let prm = Conv2dParams::new(1, 1);
+    let hid = rng.tensor(&[1, ch, h, w]);
+    let x = rng.tensor(&[1, cx, h, w]);
+    let rh = rng.tensor(&[1, ch, h, w]);
+    for isa in k::Isa::available() {
+        for tile in [k::WinogradTile::F2, k::WinogradTile::F4] {
+            let m = if tile == k::WinogradTile::F2 { 2 } else { 4 };
+            let name = format!("{} {tile:?}", isa.name());
+            let prep = |wt: Tensor, b: Vec<f32>| {
+                k::PreparedConv2d::with_kernels(wt, Some(b), prm, tile, isa).unwrap()
+            };
+            let mut layer = |o: usize| {
+                let wt = rng.tensor(&[o, ch + cx, 3, 3]);
+                prep(wt, (0..o).map(|_| rng.uniform()).collect())
+            };
+            let conv = layer(20);
+            let whole = conv.forward_cat_relu(&[&hid, &x]).unwrap();
+            let (zr, q) = (layer(2 * ch), layer(ch));
+            let pair = k::GruConvs::new(&zr, &q, ch).unwrap().expect(&name);
+            let (zr_whole, products) = pair.zr(&[&hid, &x]).unwrap();
+            let q_whole = pair.q(&rh, products).unwrap();
+            for band in [(0usize, h), (0, 14), (5, 30), (8, 29), (19, h), (3, 20)] {
+                let expect_first = |lo: usize| if lo == 0 { 0 } else { (lo + 1).div_ceil(m) * m };
+                // One part of the band's rows, one of more rows; usable narrower.
+                let (xa, xb) = (band.0.saturating_sub(2), (band.1 + 3).min(h));
+                let parts = [(&rows(&hid, band), band.0), (&rows(&x, (xa, xb)), xa)];
+                let (out, r0) = conv.forward_rows(&parts, band, h, true).unwrap();
+                assert_eq!(r0, expect_first(band.0), "{name} {band:?}: first row");
+                let n = out.shape()[2];
+                assert!(n > 0 && r0 + n <= band.1, "{name} {band:?}: {n} rows");
+                if band.1 == h {
+                    assert_eq!(r0 + n, h, "{name} {band:?}: to the bottom");
+                }
+                assert!(
+                    same_bits(&out, &rows(&whole, (r0, r0 + n))),
+                    "{name} {band:?}"
+                );
+                // The GRU pair: zr on the band, q on r * h of zr's rows.
+                let (zb, z0, products) = pair
+                    .zr_rows(&[&rows(&hid, band), &rows(&x, band)], band.0, h)
+                    .unwrap();
+                assert_eq!(z0, expect_first(band.0), "{name} {band:?}: zr's first row");
+                let zn = zb.shape()[2];
+                assert!(
+                    same_bits(&zb, &rows(&zr_whole, (z0, z0 + zn))),
+                    "{name} {band:?}: zr"
+                );
+                let (qb, q0) = pair
+                    .q_rows(&rows(&rh, (z0, z0 + zn)), z0, products)
+                    .unwrap();
+                let qn = qb.shape()[2];
+                assert!(
+                    q0 >= z0 && q0 + qn <= z0 + zn,
+                    "{name} {band:?}: q inside zr"
+                );
+                assert!(
+                    same_bits(&qb, &rows(&q_whole, (q0, q0 + qn))),
+                    "{name} {band:?}: q"
+                );
+            }
+            // No whole input tile in the band, rows past the map, a whole-map pass's
+            // products for a band's q: errors.
+            assert!(
+                conv.forward_rows(
+                    &[(&rows(&hid, (8, 12)), 8), (&rows(&x, (8, 12)), 8)],
+                    (8, 12),
+                    h,
+                    false
+                )
+                .is_err(),
+                "{name}"
+            );
+            assert!(
+                conv.forward_rows(&[(&hid, 5), (&x, 0)], (0, h), h, false)
+                    .is_err(),
+                "{name}"
+            );
+            let (_, p) = pair.zr(&[&hid, &x]).unwrap();
+            assert!(pair.q_rows(&rh, 0, p).is_err(), "{name}");
+            let (_, _, p) = pair.zr_rows(&[&hid, &x], 0, h).unwrap();
+            assert!(pair.q(&rh, p).is_err(), "{name}");
+        }
+    }
+}
