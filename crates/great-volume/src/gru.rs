@@ -65,15 +65,67 @@ fn plane_runs(
     len: usize,
     mut f: impl FnMut(usize, usize, usize),
 ) {
-    let hw = h * w;
+    let view = RowView {
+        rows: full_h,
+        off: row0,
+    };
+    runs(h * w, at, len, |s, n, plane, inplane| {
+        f(s, n, view.at(b, c, w, plane, inplane))
+    });
+}
+
+/// Calls `f(s, n, plane, inplane)` for the runs of the flat range `at .. at + len` of a
+/// block of planes `hw` long that lie in one plane: `s` the run's offset from `at`, `n`
+/// its length, `inplane` its first element's offset in its plane.
+fn runs(hw: usize, at: usize, len: usize, mut f: impl FnMut(usize, usize, usize, usize)) {
     let mut i = at;
     while i < at + len {
         let plane = i / hw;
         let end = ((plane + 1) * hw).min(at + len);
-        let ctx_at = ((b * c + plane) * full_h + row0) * w + (i - plane * hw);
-        f(i - at, end - i, ctx_at);
+        f(i - at, end - i, plane, i - plane * hw);
         i = end;
     }
+}
+
+/// Where an op on a band of rows finds its rows in a map `[N, c, rows, W]` that holds
+/// them from its row `off` on.
+#[derive(Debug, Clone, Copy)]
+struct RowView {
+    rows: usize,
+    off: usize,
+}
+
+impl RowView {
+    /// The index of image `b`'s element `inplane` of plane `plane` (of the op's rows).
+    fn at(&self, b: usize, c: usize, w: usize, plane: usize, inplane: usize) -> usize {
+        ((b * c + plane) * self.rows + self.off) * w + inplane
+    }
+}
+
+/// Checks a map `t` `[N, c, rows, W]` holding rows from `t_row0` that an op on rows
+/// `row0 .. row0 + h` of the same maps reads, and where it finds them.
+fn view_of(
+    op: &'static str,
+    t: &Tensor,
+    t_row0: usize,
+    (n, c, w): (usize, usize, usize),
+    (row0, h): (usize, usize),
+) -> Result<RowView> {
+    let (tn, tc, rows, tw) = t.dims4(op)?;
+    if (tn, tc, tw) != (n, c, w) || t_row0 > row0 || row0 + h > t_row0 + rows {
+        return Err(TensorError::ShapeMismatch {
+            op,
+            expected: format!(
+                "[{n}, {c}, rows {row0}..{} from row {t_row0}, {w}]",
+                row0 + h
+            ),
+            found: t.shape().to_vec(),
+        });
+    }
+    Ok(RowView {
+        rows,
+        off: row0 - t_row0,
+    })
 }
 
 /// In place on `zr`: `z = sigmoid(z_pre + cz)`, `r = sigmoid(r_pre + cr)` (without `+ cz`,
@@ -113,7 +165,35 @@ pub fn gru_gates_rows(
         }
         None => None,
     };
-    gates(zr, bias, h)
+    gates(zr, bias, h, None)
+}
+
+/// [`gru_gates_rows`] with `h` a map that holds the gates' rows from its row `h_row0`
+/// (`zr` holds rows `row0 ..`): the rows of a band's hidden state that a 3x3 zr pass
+/// computed on (fewer than it read), without a copy. The same bits.
+pub fn gru_gates_band(
+    zr: &mut Tensor,
+    ctx: Option<(&Tensor, &Tensor)>,
+    row0: usize,
+    (h, h_row0): (&Tensor, usize),
+) -> Result<Tensor> {
+    let op = "gru_gates";
+    let (n, c2, rows, w) = zr.dims4(op)?;
+    let view = view_of(op, h, h_row0, (n, c2 / 2, w), (row0, rows))?;
+    let bias = match ctx {
+        Some((cz, cr)) => {
+            let (c, full_h) = check_rows(op, zr, row0, &[cz, cr])?;
+            Some(GateBias {
+                cz: cz.data(),
+                cr: cr.data(),
+                planes: c,
+                full_h,
+                row0,
+            })
+        }
+        None => None,
+    };
+    gates(zr, bias, h, Some(view))
 }
 
 /// [`gru_gates`] with the context biases stacked as the gates are: `czr` = [cz, cr] on
@@ -136,7 +216,7 @@ pub fn gru_gates_stacked(zr: &mut Tensor, czr: &Tensor, h: &Tensor) -> Result<Te
         full_h,
         row0: 0,
     };
-    gates(zr, Some(bias), h)
+    gates(zr, Some(bias), h, None)
 }
 
 /// The z and r biases of [`gates`]: per image `planes` planes of `full_h` rows, the gates'
@@ -150,11 +230,18 @@ struct GateBias<'a> {
     row0: usize,
 }
 
-/// In place on the checked `zr`: the gates with `bias` (or none), returning `r * h`.
-fn gates(zr: &mut Tensor, bias: Option<GateBias<'_>>, h: &Tensor) -> Result<Tensor> {
-    let block = h.len() / zr.shape()[0].max(1);
-    let (hb, w) = (zr.shape()[2], zr.shape()[3]);
-    let mut rh = Tensor::for_overwrite(h.shape());
+/// In place on the checked `zr`: the gates with `bias` (or none), returning `r * h`; `h` of
+/// zr's rows, or read through `view` (see [`gru_gates_band`]).
+fn gates(
+    zr: &mut Tensor,
+    bias: Option<GateBias<'_>>,
+    h: &Tensor,
+    view: Option<RowView>,
+) -> Result<Tensor> {
+    let (n, c2, hb, w) = zr.dims4("gru_gates")?;
+    let c = c2 / 2;
+    let block = c * hb * w;
+    let mut rh = Tensor::for_overwrite(&[n, c, hb, w]);
     // Pieces of every image in parallel (one chunk per image would run a batch of one
     // on a single thread).
     for (b, (g, rh)) in zr
@@ -170,6 +257,29 @@ fn gates(zr: &mut Tensor, bias: Option<GateBias<'_>>, h: &Tensor) -> Result<Tens
             .enumerate()
             .for_each(|(p, ((z, r), rh))| {
                 let at = p * PIECE;
+                if let Some(v) = view {
+                    // r * h run by run of one plane: h's rows lie apart per plane.
+                    runs(hb * w, at, z.len(), |s, n, plane, inplane| {
+                        let i = v.at(b, c, w, plane, inplane);
+                        let hv = &h.data()[i..i + n];
+                        if let Some(cb) = &bias {
+                            let ci = RowView {
+                                rows: cb.full_h,
+                                off: cb.row0,
+                            }
+                            .at(b, cb.planes, w, plane, inplane);
+                            vmath::sigmoid_add_(&mut z[s..s + n], Some(&cb.cz[ci..ci + n]));
+                            vmath::sigmoid_add_(&mut r[s..s + n], Some(&cb.cr[ci..ci + n]));
+                        } else {
+                            vmath::sigmoid_add_(&mut z[s..s + n], None);
+                            vmath::sigmoid_add_(&mut r[s..s + n], None);
+                        }
+                        for k in 0..n {
+                            rh[s + k] = r[s + k] * hv[k];
+                        }
+                    });
+                    return;
+                }
                 let h = &h.data()[b * block + at..][..z.len()];
                 match &bias {
                     // Run by run of one plane: the context's rows lie apart per plane.
@@ -260,6 +370,88 @@ pub fn gru_combine_rows(
     Ok(())
 }
 
+/// [`gru_combine_rows`] with `zr` and `h` maps that hold q's rows `row0 ..` from their
+/// rows `zr.1` and `h.1` (a band's zr pass and hidden state cover more rows than its q
+/// pass), read in place; `cq` whole. The same bits.
+pub fn gru_combine_band(
+    q: &mut Tensor,
+    row0: usize,
+    (zr, zr_row0): (&Tensor, usize),
+    (h, h_row0): (&Tensor, usize),
+    cq: Option<&Tensor>,
+) -> Result<()> {
+    let op = "gru_combine";
+    let (n, c, qh, w) = q.dims4(op)?;
+    let zv = view_of(op, zr, zr_row0, (n, 2 * c, w), (row0, qh))?;
+    let hv = view_of(op, h, h_row0, (n, c, w), (row0, qh))?;
+    let cv = match cq {
+        Some(cq) => Some(view_of(op, cq, 0, (n, c, w), (row0, qh))?),
+        None => None,
+    };
+    let block = c * qh * w;
+    for (b, q) in q.data_mut().chunks_mut(block.max(1)).enumerate() {
+        q.par_chunks_mut(PIECE).enumerate().for_each(|(p, q)| {
+            let mut qq = [0f32; 512];
+            runs(qh * w, p * PIECE, q.len(), |s, n, plane, inplane| {
+                let zi = zv.at(b, 2 * c, w, plane, inplane);
+                let hi = hv.at(b, c, w, plane, inplane);
+                let (z, hh) = (&zr.data()[zi..zi + n], &h.data()[hi..hi + n]);
+                let ci = cv.map(|v| v.at(b, c, w, plane, inplane));
+                let cq = match (cq, ci) {
+                    (Some(t), Some(i)) => Some(&t.data()[i..i + n]),
+                    _ => None,
+                };
+                let q = &mut q[s..s + n];
+                // As gru_combine_rows: tanh in pieces that stay in L1.
+                for a in (0..n).step_by(qq.len()) {
+                    let e = (a + qq.len()).min(n);
+                    let qq = &mut qq[..e - a];
+                    vmath::tanh_add(qq, &q[a..e], cq.map(|c| &c[a..e]));
+                    let (out, hh, z) = (&mut q[a..e], &hh[a..e], &z[a..e]);
+                    for i in 0..qq.len() {
+                        out[i] = (1.0 - z[i]) * hh[i] + z[i] * qq[i];
+                    }
+                }
+            });
+        });
+    }
+    Ok(())
+}
+
+/// [`selective_mix`] into `large` (rows `row0 ..` of the maps): `small * attn + large *
+/// (1 - attn)`, `small` a map that holds those rows from its row `small.1` (a band's 1x1
+/// branch, computed on all the rows the 3x3 branch read), `attn` `[N, 1, H, W]` whole.
+/// The same bits as [`selective_mix`].
+pub fn selective_mix_band(
+    (small, small_row0): (&Tensor, usize),
+    large: &mut Tensor,
+    row0: usize,
+    attn: &Tensor,
+) -> Result<()> {
+    let op = "selective_mix";
+    let (n, c, lh, w) = large.dims4(op)?;
+    let sv = view_of(op, small, small_row0, (n, c, w), (row0, lh))?;
+    let av = view_of(op, attn, 0, (n, 1, w), (row0, lh))?;
+    let hw = lh * w;
+    if hw == 0 {
+        return Ok(());
+    }
+    large
+        .data_mut()
+        .par_chunks_mut(hw)
+        .enumerate()
+        .for_each(|(plane, l)| {
+            let (b, p) = (plane / c.max(1), plane % c.max(1));
+            let si = sv.at(b, c, w, p, 0);
+            let ai = av.at(b, 1, w, 0, 0);
+            let (s, a) = (&small.data()[si..si + hw], &attn.data()[ai..ai + hw]);
+            for i in 0..hw {
+                l[i] = s[i] * a[i] + l[i] * (1.0 - a[i]);
+            }
+        });
+    Ok(())
+}
+
 /// `SelectiveGRU`'s blend, in place on `small`: `small * attn + large * (1 - attn)`, with
 /// one attention value per pixel shared by all channels.
 ///
@@ -341,6 +533,47 @@ mod tests {
         let mut zr_band = rows(&zr, 8, 3);
         let h_band = rows(&hid, 8, 3);
         assert!(gru_gates_rows(&mut zr_band, Some((&cz, &cr)), 9, &h_band).is_err());
+    }
+
+    /// The band forms read h, zr and the 1x1 branch from maps of more rows, at an
+    /// offset, and give the whole maps' bits; maps without the rows are refused.
+    #[test]
+    fn band_forms_read_wider_maps_in_place() {
+        let (n, c, h, w) = (2, 3, 23, 13);
+        let zr = map(&[n, 2 * c, h, w], 11);
+        let (cz, cr, cq) = (
+            map(&[n, c, h, w], 12),
+            map(&[n, c, h, w], 13),
+            map(&[n, c, h, w], 14),
+        );
+        let hid = map(&[n, c, h, w], 15);
+        let qpre = map(&[n, c, h, w], 16);
+        let (small, attn) = (map(&[n, c, h, w], 17), map(&[n, 1, h, w], 18));
+        let mut zr_whole = zr.clone();
+        let rh_whole = gru_gates(&mut zr_whole, Some((&cz, &cr)), &hid).unwrap();
+        let mut q_whole = qpre.clone();
+        gru_combine(&mut q_whole, &zr_whole, &hid, Some(&cq)).unwrap();
+        let mut mixed = small.clone();
+        selective_mix(&mut mixed, &q_whole, &attn).unwrap();
+        // zr on rows 6..17 from h's rows 4..20; q on 9..15.
+        let (h0, z0, q0) = (4, 6, 9);
+        let h_band = rows(&hid, h0, 16);
+        let mut zr_band = rows(&zr, z0, 11);
+        let rh = gru_gates_band(&mut zr_band, Some((&cz, &cr)), z0, (&h_band, h0)).unwrap();
+        assert!(bits(&rh) == bits(&rows(&rh_whole, z0, 11)), "r * h");
+        assert!(bits(&zr_band) == bits(&rows(&zr_whole, z0, 11)), "gates");
+        let mut q = rows(&qpre, q0, 6);
+        gru_combine_band(&mut q, q0, (&zr_band, z0), (&h_band, h0), Some(&cq)).unwrap();
+        assert!(bits(&q) == bits(&rows(&q_whole, q0, 6)), "new h");
+        let small_band = rows(&small, z0, 11);
+        selective_mix_band((&small_band, z0), &mut q, q0, &attn).unwrap();
+        assert!(bits(&q) == bits(&rows(&mixed, q0, 6)), "blend");
+        // Without the rows: refused.
+        let mut zr_low = rows(&zr, 2, 11);
+        assert!(gru_gates_band(&mut zr_low, None, 2, (&h_band, h0)).is_err());
+        let mut q_low = rows(&qpre, 5, 6);
+        assert!(gru_combine_band(&mut q_low, 5, (&zr_band, z0), (&h_band, h0), None).is_err());
+        assert!(selective_mix_band((&small_band, z0), &mut q_low, 5, &attn).is_err());
     }
 
     #[test]

@@ -25,7 +25,8 @@ pub use concat::{
     ConcatVolumeConv,
 };
 pub use gru::{
-    gru_combine, gru_combine_rows, gru_gates, gru_gates_rows, gru_gates_stacked, selective_mix,
+    gru_combine, gru_combine_band, gru_combine_rows, gru_gates, gru_gates_band, gru_gates_rows,
+    gru_gates_stacked, selective_mix, selective_mix_band,
 };
 pub use gwc::build_gwc_volume;
 pub use sampler::{local_correlation, CombinedVolumeSampler, CorrPyramid};
