@@ -10,7 +10,7 @@
 //! tile grid (the rounding inside a tile depends on where the tile lies). With that, the
 //! exact rows are bit for bit the whole map's, which the tests check.
 
-use crate::layers::Conv2d;
+use crate::layers::{Act, Conv2d};
 use great_kernels::{PreparedConv2d, WinogradTile};
 use great_tensor::Tensor;
 
@@ -34,13 +34,16 @@ pub struct BandRows {
 }
 
 /// A convolution along the rows: kernel, stride, padding, and the Winograd output tile
-/// when it runs on the Winograd path.
+/// when it runs on the Winograd path; `window` when that layer runs on a band's window
+/// ([`conv_band`]: only the tiles whose input rows the band holds exactly) instead of on
+/// the band with zero padding at its edges.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RowConv {
     pub k: usize,
     pub s: usize,
     pub p: usize,
     pub tile: Option<usize>,
+    pub window: bool,
 }
 
 impl RowConv {
@@ -60,6 +63,22 @@ impl RowConv {
                 WinogradTile::F2 => 2,
                 WinogradTile::F4 => 4,
             }),
+            window: false,
+        }
+    }
+
+    /// The row geometry of `conv` as [`conv_band`] runs it: a Winograd layer on the band's
+    /// window, any other on the band as it is.
+    pub fn windowed(conv: &Conv2d) -> Self {
+        Self::windowed_prepared(conv.prepared())
+    }
+
+    /// [`RowConv::windowed`] of a prepared convolution.
+    pub fn windowed_prepared(prepared: &PreparedConv2d) -> Self {
+        let c = Self::of_prepared(prepared);
+        Self {
+            window: c.tile.is_some(),
+            ..c
         }
     }
 }
@@ -97,6 +116,9 @@ impl BandRows {
     /// The band a convolution makes of this one; `None` when its rows do not line up with
     /// the whole map's (a start off the stride or the Winograd tile grid) or none is exact.
     pub fn conv(&self, c: RowConv) -> Option<BandRows> {
+        if c.window {
+            return self.window_conv(c);
+        }
         if c.s == 0 || !self.row0.is_multiple_of(c.s) || self.h + 2 * c.p < c.k {
             return None;
         }
@@ -133,16 +155,57 @@ impl BandRows {
         })
     }
 
-    /// The band of an elementwise op of two bands of the same rows (the residual sum).
+    /// The band a Winograd layer makes of this one on its window: the tiles whose input
+    /// rows (`m t - 1 .. m t + m + 1` inside the map) are all exact, the output holding
+    /// just their rows (see `great_kernels::PreparedConv2d::forward_rows`).
+    fn window_conv(&self, c: RowConv) -> Option<BandRows> {
+        let m = c.tile?;
+        if (c.k, c.s, c.p) != (3, 1, 1) {
+            return None;
+        }
+        let (lo, hi) = self.exact;
+        let reads_exact = |t: usize| {
+            let a = (m * t).saturating_sub(1);
+            let b = (m * t + m + 1).min(self.full_h);
+            lo <= a && b <= hi
+        };
+        let tiles = self.full_h.div_ceil(m);
+        let first = (lo.saturating_sub(1) / m..tiles).find(|&t| reads_exact(t))?;
+        let end = (first..tiles).find(|&t| !reads_exact(t)).unwrap_or(tiles);
+        let row0 = m * first;
+        let h = (m * end).min(self.full_h) - row0;
+        Some(BandRows {
+            row0,
+            h,
+            full_h: self.full_h,
+            exact: (row0, row0 + h),
+        })
+    }
+
+    /// The band of an elementwise op of two bands (the residual sum, a blend): the same
+    /// rows with the exact rows both have; of bands of other rows (a windowed layer's
+    /// output beside another band), just the rows exact in both, as a band that holds
+    /// only them (what the op's caller reads of each).
     pub fn meet(&self, other: &BandRows) -> Option<BandRows> {
-        if (self.row0, self.h, self.full_h) != (other.row0, other.h, other.full_h) {
+        if self.full_h != other.full_h {
             return None;
         }
         let exact = (
             self.exact.0.max(other.exact.0),
             self.exact.1.min(other.exact.1),
         );
-        (exact.0 < exact.1).then_some(BandRows { exact, ..*self })
+        if exact.0 >= exact.1 {
+            return None;
+        }
+        if (self.row0, self.h) == (other.row0, other.h) {
+            return Some(BandRows { exact, ..*self });
+        }
+        Some(BandRows {
+            row0: exact.0,
+            h: exact.1 - exact.0,
+            full_h: self.full_h,
+            exact,
+        })
     }
 }
 
@@ -174,6 +237,85 @@ pub fn input_rows_for(
     ((hi * ratio).clamp(r0 + 1, full_h)..=full_h)
         .find(|&r1| out(r0, r1).is_some_and(|b| b.covers(lo, hi)))
         .map(|r1| (r0, r1))
+}
+
+/// A band of a map computed by [`conv_band`]: rows from `row0`, of which `exact` (map
+/// rows) are the whole map's.
+#[derive(Debug)]
+pub struct Band {
+    pub t: Tensor,
+    pub row0: usize,
+    pub exact: (usize, usize),
+}
+
+impl Band {
+    /// A band whose rows are all exact.
+    pub fn exact(t: Tensor, row0: usize) -> crate::Result<Self> {
+        let h = t.dims4("band")?.2;
+        Ok(Self {
+            t,
+            row0,
+            exact: (row0, row0 + h),
+        })
+    }
+
+    /// This band as a part of a windowed layer's input.
+    pub fn part(&self) -> (&Tensor, usize) {
+        (&self.t, self.row0)
+    }
+}
+
+/// `act(conv(cat(parts)))` on a band of a map `full_h` rows high, as
+/// [`RowConv::windowed`] says it runs: a Winograd layer on the tile rows that read only
+/// rows inside `usable` (map rows) that every part (a tensor and its first map row)
+/// holds, all exact; any other layer on the parts as they are (then they hold the same
+/// rows), its exact rows those [`BandRows::conv`] gives from `usable`. The exact rows are
+/// the whole map's bits.
+pub fn conv_band(
+    conv: &Conv2d,
+    parts: &[(&Tensor, usize)],
+    usable: (usize, usize),
+    full_h: usize,
+    act: Act,
+) -> crate::Result<Band> {
+    let prepared = conv.prepared();
+    if prepared.winograd_tile().is_some() && matches!(act, Act::Relu | Act::None) {
+        let (t, row0) = prepared.forward_rows(parts, usable, full_h, act == Act::Relu)?;
+        return Band::exact(t, row0);
+    }
+    let Some(&(first, row0)) = parts.first() else {
+        return Err(crate::ModelError::Input("a band conv of no inputs".into()));
+    };
+    let h = first.dims4("conv_band")?.2;
+    for (t, r0) in parts {
+        if (*r0, t.dims4("conv_band")?.2) != (row0, h) {
+            return Err(crate::ModelError::Input(format!(
+                "a band conv off the Winograd path on parts of other rows: {:?} from {r0} beside {h} from {row0}",
+                t.shape()
+            )));
+        }
+    }
+    let input = BandRows {
+        row0,
+        h,
+        full_h,
+        exact: (usable.0.max(row0), usable.1.min(row0 + h)),
+    };
+    let out = (input.exact.0 < input.exact.1)
+        .then(|| input.conv(RowConv::of(conv)))
+        .flatten()
+        .ok_or_else(|| {
+            crate::ModelError::Input(format!(
+                "no exact row of a band conv from rows {}..{} of {full_h}",
+                input.exact.0, input.exact.1
+            ))
+        })?;
+    let t = conv.forward_cat_act(&parts.iter().map(|p| p.0).collect::<Vec<_>>(), act)?;
+    Ok(Band {
+        t,
+        row0: out.row0,
+        exact: out.exact,
+    })
 }
 
 /// Rows `[r0, r1)` of a map from `band`, a band of it whose first row is `band_row0`.
@@ -256,7 +398,39 @@ mod tests {
             s: 1,
             p: 1,
             tile,
+            window: false,
         }
+    }
+
+    #[test]
+    fn a_windowed_winograd_conv_keeps_the_tiles_whose_input_rows_are_exact() {
+        let win = RowConv {
+            window: true,
+            ..conv3(Some(4))
+        };
+        // Rows 5..30 held: tile 8..12 reads 7..13, the first whose rows are all there
+        // (4..8 reads 3..9); the last, 24..28, reads 23..29.
+        let b = BandRows::input(5, 25, 40).conv(win).unwrap();
+        assert_eq!((b.row0, b.h, b.exact), (8, 20, (8, 28)));
+        // Only the exact rows are read: a band exact on 9..30 starts a tile lower.
+        let inexact = BandRows {
+            exact: (9, 30),
+            ..BandRows::input(5, 25, 40)
+        };
+        assert_eq!(inexact.conv(win).unwrap().row0, 12);
+        // The map's padding is its own: the whole map gives every row.
+        let b = BandRows::input(0, 38, 38).conv(win).unwrap();
+        assert_eq!((b.row0, b.h), (0, 38));
+        // Two windowed convs lose a tile and a row at an inner edge, where on the band
+        // with zero padding they lose two tiles.
+        let two = |c: RowConv| move |r: &BandRows| r.conv(c)?.conv(c);
+        let (w0, _) = input_rows_for(two(win), (20, 28), 64, 1).unwrap();
+        let (p0, _) = input_rows_for(two(conv3(Some(4))), (20, 28), 64, 4).unwrap();
+        assert_eq!((w0, p0), (15, 12));
+        // Bands of other rows meet on the rows exact in both.
+        let a = BandRows::input(8, 20, 40);
+        let m = a.meet(&BandRows::input(4, 18, 40)).unwrap();
+        assert_eq!((m.row0, m.h, m.exact), (8, 14, (8, 22)));
     }
 
     #[test]
@@ -306,6 +480,7 @@ mod tests {
             s: 2,
             p: 1,
             tile: None,
+            window: false,
         };
         let b = BandRows::input(8, 16, 64).conv(c).unwrap();
         assert_eq!((b.row0, b.h, b.full_h), (4, 8, 32));

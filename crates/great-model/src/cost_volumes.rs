@@ -362,6 +362,7 @@ impl ExcitiveAttentionVolume {
             s: 1,
             p: kh / 2,
             tile: Some(4),
+            window: false,
         })?;
         self.cc_stem2.band(self.cc_stem1.band(b)?)
     }

@@ -43,6 +43,7 @@ pub fn conv(b: BandRows, k: usize, s: usize, p: usize) -> Option<BandRows> {
         s,
         p,
         tile: None,
+        window: false,
     })
 }
 

@@ -5,7 +5,7 @@
 //! same GRU order per iteration (reference README fact 10): gru16(pool2x(net08)),
 //! gru08(pool2x(net04), interp(net16)), gru04, head (RAFT-Stereo: gru32, gru16, gru08).
 
-use crate::bands::{self, BandRows, Banding, RowConv};
+use crate::bands::{self, conv_band, Band, BandRows, Banding, RowConv};
 use crate::layers::{Act, Conv2d};
 use crate::trace::Trace;
 use crate::Result;
@@ -13,7 +13,8 @@ use great_kernels::{GruConvs, GruProducts};
 use great_tensor::ops::{self, Pool2d};
 use great_tensor::Tensor;
 use great_volume::{
-    gru_combine, gru_combine_rows, gru_gates, gru_gates_rows, gru_gates_stacked, selective_mix,
+    gru_combine, gru_combine_band, gru_combine_rows, gru_gates, gru_gates_band, gru_gates_rows,
+    gru_gates_stacked, selective_mix, selective_mix_band,
 };
 use great_weights::WeightPath;
 
@@ -212,20 +213,42 @@ impl ConvGru {
         Ok(q)
     }
 
-    /// [`ConvGru::forward`] on a band of rows `row0 ..` of the maps: `h` and `inputs` are
-    /// the band's rows, cz, cr and cq the whole maps (read in place, not copied; or
-    /// `czr` stacked for the band's rows alone, and then `cq` too with `row0` = 0).
-    /// With `release`, the inputs are dropped (`inputs` left empty) as soon as no pass
-    /// reads them (the shared q pass reads x's products, not x). Each row whose inputs
-    /// are all exact gets the whole map's bits: see [`ConvGru::band`].
+    /// [`ConvGru::forward`] on a band of rows `row0 ..` of maps `full_h` rows high: `h`
+    /// and `inputs` are the band's rows, cz, cr and cq the whole maps (read in place, not
+    /// copied; or `czr` stacked for the band's rows alone, and then `cq` too with `row0`
+    /// = 0). With `release`, the inputs are dropped (`inputs` left empty) as soon as no
+    /// pass reads them (the shared q pass reads x's products, not x). The rows
+    /// [`ConvGru::band`] says are exact get the whole map's bits: on the shared pass both
+    /// convolutions run on the band's windows (the returned band holds just q's rows),
+    /// otherwise on the band's rows with zero padding at its edges.
     fn forward_rows(
         &self,
         h: &Tensor,
         (czr, cq): (ZrBiases<'_>, &Tensor),
-        row0: usize,
+        (row0, full_h): (usize, usize),
         inputs: &mut Vec<Tensor>,
         release: bool,
-    ) -> Result<Tensor> {
+    ) -> Result<Band> {
+        if let (Gates::Shared(shared), ZrBiases::Split(cz, cr)) = (&self.gates, &czr) {
+            let hx: Vec<&Tensor> = std::iter::once(h).chain(inputs.iter()).collect();
+            let (mut zr, z0, products) = shared.zr_rows(&hx, row0, full_h)?;
+            drop(hx);
+            if release {
+                inputs.clear();
+            }
+            let rh = gru_gates_band(&mut zr, Some((cz, cr)), z0, (h, row0))?;
+            let (mut q, q0) = shared.q_rows(&rh, z0, products)?;
+            drop(rh);
+            gru_combine_band(&mut q, q0, (&zr, z0), (h, row0), Some(cq))?;
+            return Band::exact(q, q0);
+        }
+        let band = BandRows::input(row0, h.dim(2)?, full_h);
+        let exact = self
+            .band(&band)
+            .ok_or_else(|| {
+                crate::ModelError::Input(format!("no exact row of a GRU band from row {row0}"))
+            })?
+            .exact;
         let parts: Vec<&Tensor> = inputs.iter().collect();
         let (zr, rh, products) = self.zr_pass(h, czr, Some(row0), &parts)?;
         drop(parts);
@@ -241,7 +264,7 @@ impl ConvGru {
             inputs.clear();
         }
         gru_combine_rows(&mut q, &zr, h, Some(cq), row0)?;
-        Ok(q)
+        Ok(Band { t: q, row0, exact })
     }
 
     /// The zr pass: zr of [h, x] with the gates applied in place (context rows from `row0`
@@ -304,7 +327,7 @@ impl ConvGru {
         let (zr_conv, q_conv) = match &self.gates {
             Gates::Separate { convzr, convq } => (RowConv::of(convzr), RowConv::of(convq)),
             Gates::Shared(shared) => {
-                let g = RowConv::of_prepared(shared.zr_conv());
+                let g = RowConv::windowed_prepared(shared.zr_conv());
                 (g, g)
             }
         };
@@ -404,19 +427,35 @@ impl SelectiveGru {
         &self,
         ctx: &SelectiveContext,
         h: &Tensor,
-        rows: (usize, usize),
+        (rows, full_h): ((usize, usize), usize),
         inputs: &mut Vec<Tensor>,
-    ) -> Result<Tensor> {
+    ) -> Result<Band> {
         let gru = &self.small_gru;
         match &ctx.small {
-            SmallBiases::Held([cz, cr, cq]) => {
-                gru.forward_rows(h, (ZrBiases::Split(cz, cr), cq), rows.0, inputs, false)
-            }
+            SmallBiases::Held([cz, cr, cq]) => gru.forward_rows(
+                h,
+                (ZrBiases::Split(cz, cr), cq),
+                (rows.0, full_h),
+                inputs,
+                false,
+            ),
             SmallBiases::FromContext(inp) => {
                 let (czr, cq) = self
                     .small_ctx
                     .stacked_context_biases(&rows_of(inp, rows)?)?;
-                gru.forward_rows(h, (ZrBiases::Stacked(czr), &cq), 0, inputs, false)
+                // The biases are the band's rows: the 1x1 gates read them from row 0.
+                let band = gru.forward_rows(
+                    h,
+                    (ZrBiases::Stacked(czr), &cq),
+                    (0, rows.1 - rows.0),
+                    inputs,
+                    false,
+                )?;
+                Ok(Band {
+                    t: band.t,
+                    row0: rows.0,
+                    exact: rows,
+                })
             }
         }
     }
@@ -450,20 +489,27 @@ impl SelectiveGru {
         ctx: &SelectiveContext,
         row0: usize,
         mut inputs: Vec<Tensor>,
-    ) -> Result<Tensor> {
+    ) -> Result<Band> {
+        let full_h = attn.dim(2)?;
         let rows = (row0, row0 + h.dim(2)?);
-        let mut small = self.small_rows(ctx, h, rows, &mut inputs)?;
+        let small = self.small_rows(ctx, h, (rows, full_h), &mut inputs)?;
         let [cz, cr, cq] = &ctx.large;
-        let large = self.large_gru.forward_rows(
+        let mut large = self.large_gru.forward_rows(
             h,
             (ZrBiases::Split(cz, cr), cq),
-            row0,
+            (row0, full_h),
             &mut inputs,
             true,
         )?;
-        let a = rows_of(attn, (row0, row0 + h.dim(2)?))?;
-        selective_mix(&mut small, &large, &a)?;
-        Ok(small)
+        // The 1x1 branch holds the band's rows; the 3x3 one's (fewer on its windows) take
+        // the blend, reading the other in place.
+        let exact = (
+            large.exact.0.max(small.exact.0),
+            large.exact.1.min(small.exact.1),
+        );
+        selective_mix_band(small.part(), &mut large.t, large.row0, attn)?;
+        large.exact = exact;
+        Ok(large)
     }
 
     /// [`SelectiveGru::forward`], recording both branches before the blend as
@@ -540,10 +586,44 @@ impl BasicMotionEncoder {
     /// The band of [`BasicMotionEncoder::features`] that a band of its inputs (disp and cv
     /// on the rows of `r`) gives.
     fn band(&self, r: &BandRows) -> Option<BandRows> {
-        let of = RowConv::of;
+        let of = RowConv::windowed;
         let c = r.conv(of(&self.convc1))?.conv(of(&self.convc2))?;
         let d = r.conv(of(&self.convd1))?.conv(of(&self.convd2))?;
         c.meet(&d)?.conv(of(&self.conv))
+    }
+
+    /// [`BasicMotionEncoder::features`] on a band: `disp` and `cv` hold rows `row0 ..` of
+    /// maps `full_h` rows high; the rows [`BasicMotionEncoder::band`] gives are exact,
+    /// the Winograd layers computed on their windows (`bands::conv_band`).
+    fn features_band(
+        &self,
+        disp: &Tensor,
+        cv: &Tensor,
+        row0: usize,
+        full_h: usize,
+    ) -> Result<Band> {
+        let rows = (row0, row0 + cv.dim(2)?);
+        let c1 = Band::exact(self.convc1.forward_act(cv, Act::Relu)?, row0)?;
+        let c2 = conv_band(&self.convc2, &[c1.part()], c1.exact, full_h, Act::Relu)?;
+        drop(c1);
+        let flow_x;
+        let d_in = if self.flow_x_only {
+            flow_x = ops::narrow(disp, 1, 0, 1)?;
+            &flow_x
+        } else {
+            disp
+        };
+        let d1 = conv_band(&self.convd1, &[(d_in, row0)], rows, full_h, Act::Relu)?;
+        let d2 = conv_band(&self.convd2, &[d1.part()], d1.exact, full_h, Act::Relu)?;
+        drop(d1);
+        let usable = (c2.exact.0.max(d2.exact.0), c2.exact.1.min(d2.exact.1));
+        conv_band(
+            &self.conv,
+            &[c2.part(), d2.part()],
+            usable,
+            full_h,
+            Act::Relu,
+        )
     }
 
     /// # Shapes
@@ -597,8 +677,22 @@ impl DispHead {
 
     /// The band of [`DispHead::forward`] a band of its input gives.
     fn band(&self, r: &BandRows) -> Option<BandRows> {
-        r.conv(RowConv::of(&self.conv1))?
-            .conv(RowConv::of(&self.conv2))
+        r.conv(RowConv::windowed(&self.conv1))?
+            .conv(RowConv::windowed(&self.conv2))
+    }
+
+    /// [`DispHead::forward`] on a band: `x` holds rows `row0 ..` of a map `full_h` rows
+    /// high; the rows [`DispHead::band`] gives are exact.
+    fn forward_band(&self, x: &Tensor, row0: usize, full_h: usize) -> Result<Band> {
+        let all = (row0, row0 + x.dim(2)?);
+        let hidden = conv_band(&self.conv1, &[(x, row0)], all, full_h, Act::Relu)?;
+        conv_band(
+            &self.conv2,
+            &[hidden.part()],
+            hidden.exact,
+            full_h,
+            Act::None,
+        )
     }
 
     /// This head with conv2's output channel 0 alone, and conv2's channel 1 apart.
@@ -623,6 +717,11 @@ pub const RAFT_STEREO_GRUS: [&str; 3] = ["gru08", "gru16", "gru32"];
 /// Band starts are kept on this grid: a multiple of both Winograd tiles (4 and 2 rows), so
 /// that a band's tiles are the whole map's (see [`crate::bands`]).
 const TILE_GRID: usize = 4;
+
+/// The finest level's parts run their Winograd layers on the bands' windows
+/// ([`bands::conv_band`]), which start anywhere: their input rows are searched row by
+/// row (a layer off that path still needs the tile grid, which the search finds).
+const WINDOW_GRID: usize = 1;
 
 /// One band of the finest GRU level's update in row bands
 /// ([`crate::MemoryPlan::gru_bands`]): the rows of the new hidden state and of the head's
@@ -700,7 +799,7 @@ fn fine_bands(
     let mut planned: Vec<FineBand> = Vec::with_capacity(outs.len());
     for out in outs {
         let above = planned.last();
-        let Some(head_rows) = bands::input_rows_for(|r| head.band(r), out, h, TILE_GRID) else {
+        let Some(head_rows) = bands::input_rows_for(|r| head.band(r), out, h, WINDOW_GRID) else {
             return Vec::new();
         };
         let Some(new_h) = after(head_rows, above.map(|b| b.head)) else {
@@ -709,7 +808,7 @@ fn fine_bands(
         let (gru_rows, features, motion) = if new_h.0 == new_h.1 {
             (new_h, new_h, new_h)
         } else {
-            let Some(gru_rows) = bands::input_rows_for(&gru, new_h, h, TILE_GRID) else {
+            let Some(gru_rows) = bands::input_rows_for(&gru, new_h, h, WINDOW_GRID) else {
                 return Vec::new();
             };
             let above_gru = planned.iter().rev().map(|b| b.gru).find(|g| g.0 < g.1);
@@ -719,7 +818,7 @@ fn fine_bands(
             let motion = if features.0 == features.1 {
                 features
             } else {
-                match bands::input_rows_for(|r| encoder.band(r), features, h, TILE_GRID) {
+                match bands::input_rows_for(|r| encoder.band(r), features, h, WINDOW_GRID) {
                     Some(m) => m,
                     None => return Vec::new(),
                 }
@@ -797,6 +896,18 @@ fn gather_rows(parts: &[RowsPart<'_>]) -> Result<Tensor> {
         bands::copy_rows_at(t, row0, &mut out, lo, rows)?;
     }
     Ok(out)
+}
+
+/// Rows `rows` of `band` as a part for [`gather_rows`]; an error where they are not all
+/// exact (the plan and the band's computation disagree).
+fn exact_rows(band: &Band, rows: (usize, usize)) -> Result<RowsPart<'_>> {
+    if rows.0 < band.exact.0 || rows.1 > band.exact.1 {
+        return Err(crate::ModelError::Input(format!(
+            "rows {}..{} of a band exact on {}..{} only",
+            rows.0, rows.1, band.exact.0, band.exact.1
+        )));
+    }
+    Ok((&band.t, band.row0, rows))
 }
 
 /// Rows `[r0, r1)` of a map from `band`, its rows from `band_row0` on.
@@ -940,9 +1051,15 @@ impl ContextGrus {
                 inp[0].len()
             )));
         };
+        let full_h = net[0].dim(2)?;
         let gru = |hid: &Tensor, row0: usize, mut inputs: Vec<Tensor>| {
-            self.fine
-                .forward_rows(hid, (ZrBiases::Split(cz, cr), cq), row0, &mut inputs, true)
+            self.fine.forward_rows(
+                hid,
+                (ZrBiases::Split(cz, cr), cq),
+                (row0, full_h),
+                &mut inputs,
+                true,
+            )
         };
         fine_step_banded(net, encoder, head, flow, cv, bands, gru)
     }
@@ -963,7 +1080,7 @@ fn fine_step_banded(
     flow: &Tensor,
     cv: &Lookup<'_>,
     bands: &[FineBand],
-    gru: impl Fn(&Tensor, usize, Vec<Tensor>) -> Result<Tensor>,
+    gru: impl Fn(&Tensor, usize, Vec<Tensor>) -> Result<Band>,
 ) -> Result<Tensor> {
     let (n, _, h, w) = net[0].dims4("finest GRU level")?;
     // The new hidden state is written over the old one band by band (top down). The
@@ -998,7 +1115,8 @@ fn fine_step_banded(
             // Motion features for the GRU's rows: those the band above made, then this
             // band's.
             let m = if band.features.0 < band.features.1 {
-                Some(encoder.features(&rows_of(flow, band.motion)?, &cv.rows(band.motion)?)?)
+                let (disp, cv) = (rows_of(flow, band.motion)?, cv.rows(band.motion)?);
+                Some(encoder.features_band(&disp, &cv, band.motion.0, h)?)
             } else {
                 None
             };
@@ -1006,7 +1124,9 @@ fn fine_step_banded(
                 handed(&features_below, (band.gru.0, band.features.0))?
                     .into_iter()
                     .collect();
-            parts.extend(m.as_ref().map(|m| (m, band.motion.0, band.features)));
+            if let Some(m) = &m {
+                parts.push(exact_rows(m, band.features)?);
+            }
             let motion = gather_rows(&parts)?;
             drop(parts);
             drop(m);
@@ -1046,7 +1166,9 @@ fn fine_step_banded(
             &new_below,
             (band.out.0.max(band.head.0), band.new_h.0),
         )?);
-        parts.extend(fresh.as_ref().map(|new| (new, band.gru.0, band.new_h)));
+        if let Some(new) = &fresh {
+            parts.push(exact_rows(new, band.new_h)?);
+        }
         let x = gather_rows(&parts)?;
         drop(parts);
         drop(fresh);
@@ -1059,10 +1181,11 @@ fn fine_step_banded(
             )),
             false => None,
         };
-        let y = head.forward(&x)?;
+        let y = head.forward_band(&x, band.head.0, h)?;
         drop(x);
+        let (y, y0) = exact_rows(&y, band.out).map(|(t, r0, _)| (t, r0))?;
         let dst = out.get_or_insert_with(|| Tensor::for_overwrite(&[n, y.shape()[1], h, w]));
-        bands::copy_rows(&y, band.head.0, dst, band.out)?;
+        bands::copy_rows(y, y0, dst, band.out)?;
     }
     if done != h {
         return Err(crate::ModelError::Input(format!(
