@@ -34,8 +34,57 @@ pub struct GruProducts {
     buf: Vec<f32>,
     /// The [N, C, H, W] of the zr pass's input, for the check in the q pass.
     shape: [usize; 4],
-    /// The zr pass's tile rows when it ran on a band of rows ([`GruConvs::zr_rows`]).
+    /// The tile rows the products are of when the pass ran on a band of rows
+    /// ([`GruConvs::zr_rows`]; the lead rows included).
     window: Option<RowWindow>,
+    /// Tile positions, tile columns, and q's outputs (the products' rows per position).
+    kk: usize,
+    tx: usize,
+    o: usize,
+}
+
+impl GruProducts {
+    /// A copy of the products of the last `rows` tile rows of a band's pass (of every
+    /// image), for the next band's pass to put in front of its own
+    /// ([`GruConvs::zr_rows`]): the rows whose q this band leaves to the next.
+    pub fn last_rows(&self, rows: usize) -> Result<LeadProducts> {
+        let Some(w) = self.window.filter(|w| w.tiles >= rows) else {
+            return Err(TensorError::Invalid {
+                op: "GruProducts::last_rows",
+                msg: format!("{rows} tile rows of products of {:?}", self.window),
+            });
+        };
+        let (n, kk) = (self.shape[0], self.kk);
+        let (run, sty) = (rows * self.tx, w.tiles * self.tx);
+        let mut buf = Vec::with_capacity(kk * self.o * n * run);
+        for k in 0..kk {
+            for oc in 0..self.o {
+                for img in 0..n {
+                    let at = (k * self.o + oc) * n * sty + img * sty + sty - run;
+                    buf.extend_from_slice(&self.buf[at..at + run]);
+                }
+            }
+        }
+        Ok(LeadProducts {
+            buf,
+            tile0: w.tile0 + w.tiles - rows,
+            rows,
+            tx: self.tx,
+            n,
+            o: self.o,
+        })
+    }
+}
+
+/// Products of x kept from one band's zr pass for the next band's ([`GruProducts::last_rows`]):
+/// `rows` tile rows from tile row `tile0`, [k][o][image][tile row][tile column].
+pub struct LeadProducts {
+    buf: Vec<f32>,
+    tile0: usize,
+    rows: usize,
+    tx: usize,
+    n: usize,
+    o: usize,
 }
 
 impl Drop for GruProducts {
@@ -110,52 +159,103 @@ impl GruConvs {
     /// zr of [h, x] (`parts`: h, then x's blocks, each [N, C_i, H, W]), and q's share of
     /// x for [`GruConvs::q`].
     pub fn zr(&self, parts: &[&Tensor]) -> Result<(Tensor, GruProducts)> {
-        self.zr_pass(parts, None)
+        let shape = crate::cat_shape("GruConvs::zr", parts)?;
+        let blocks = parts
+            .iter()
+            .map(|p| (p.data(), p.shape()[1], 0, shape[2]))
+            .collect();
+        self.zr_pass(&shape, blocks, None, None)
     }
 
-    /// [`GruConvs::zr`] on a band: `parts` hold rows `row0 ..` of maps `full_h` rows high;
-    /// zr is computed on the tile rows that read only those rows (or the map's padding),
-    /// the whole map's bits, and returned with its first row.
+    /// [`GruConvs::zr`] on a band: `parts` (h, then x's blocks; each a tensor and its
+    /// first map row) hold rows of maps `full_h` rows high, of which those in `usable`
+    /// are read; zr is computed on the tile rows that read only such rows (or the map's
+    /// padding), the whole map's bits, and returned with its first row. `lead`, the
+    /// products the band above's pass kept of the tile rows just above
+    /// ([`GruProducts::last_rows`]), goes in front of this pass's, so that
+    /// [`GruConvs::q_rows`] finishes those rows too.
     pub fn zr_rows(
         &self,
-        parts: &[&Tensor],
-        row0: usize,
+        parts: &[(&Tensor, usize)],
+        usable: (usize, usize),
         full_h: usize,
+        lead: Option<&LeadProducts>,
     ) -> Result<(Tensor, usize, GruProducts)> {
-        let shape = crate::cat_shape("GruConvs::zr_rows", parts)?;
+        let op = "GruConvs::zr_rows";
+        let Some(&(first, _)) = parts.first() else {
+            return Err(TensorError::Invalid {
+                op,
+                msg: "no inputs".into(),
+            });
+        };
+        let (n, _, _, w) = first.dims4(op)?;
+        let (mut lo, mut hi, mut c) = (usable.0, usable.1.min(full_h), 0);
+        let mut blocks = Vec::with_capacity(parts.len());
+        for &(t, row0) in parts {
+            let (pn, pc, ph, pw) = t.dims4(op)?;
+            if (pn, pw) != (n, w) || row0 + ph > full_h {
+                return Err(TensorError::ShapeMismatch {
+                    op,
+                    expected: format!("[{n}, C, <= {} rows, {w}]", full_h.saturating_sub(row0)),
+                    found: t.shape().to_vec(),
+                });
+            }
+            lo = lo.max(row0);
+            hi = hi.min(row0 + ph);
+            c += pc;
+            blocks.push((t.data(), pc, row0, ph));
+        }
         let tile = self.zr.winograd_u.as_ref().expect("checked in new").tile();
-        let window =
-            crate::band_window("GruConvs::zr_rows", tile, full_h, (row0, row0 + shape[2]))?;
-        let (zr, products) = self.zr_pass(parts, Some((window, row0)))?;
+        let window = crate::band_window(op, tile, full_h, (lo, hi))?;
+        if let Some(l) = lead {
+            let tx = w.div_ceil(tile.m());
+            if (l.n, l.tx, l.tile0 + l.rows, l.o) != (n, tx, window.tile0, self.q_x.rows()) {
+                return Err(TensorError::Invalid {
+                    op,
+                    msg: format!(
+                        "products of tile rows {}..{} before a pass from tile row {}",
+                        l.tile0,
+                        l.tile0 + l.rows,
+                        window.tile0
+                    ),
+                });
+            }
+        }
+        let shape = [n, c, window.out_rows(tile), w];
+        let (zr, products) = self.zr_pass(&shape, blocks, Some(window), lead)?;
         Ok((zr, tile.m() * window.tile0, products))
     }
 
+    /// The zr pass on `blocks` ((data, channels, first map row, rows) each, `shape` their
+    /// concatenation's with the window's rows) over `window` (the whole map when `None`),
+    /// with `lead`'s products in front of its own.
     fn zr_pass(
         &self,
-        parts: &[&Tensor],
-        window: Option<(RowWindow, usize)>,
+        shape: &[usize; 4],
+        blocks: Vec<(&[f32], usize, usize, usize)>,
+        window: Option<RowWindow>,
+        lead: Option<&LeadProducts>,
     ) -> Result<(Tensor, GruProducts)> {
-        let shape = crate::cat_shape("GruConvs::zr", parts)?;
-        if parts[0].shape()[1] != self.h_channels {
+        if blocks.first().map(|b| b.1) != Some(self.h_channels) {
             return Err(TensorError::ShapeMismatch {
                 op: "GruConvs::zr",
                 expected: format!("h of {} channels first", self.h_channels),
-                found: parts[0].shape().to_vec(),
+                found: shape.to_vec(),
             });
         }
         let g = conv2d_geom_dims(
-            &shape,
+            shape,
             &self.zr.weight,
             self.zr.bias.as_deref(),
             &self.zr.params,
         )?;
         let u = self.zr.winograd_u.as_ref().expect("checked in new");
-        let len = match window {
-            Some((w, _)) => {
-                u.tile().kk() * self.q_x.rows() * g.n * w.tiles * g.i[2].div_ceil(u.tile().m())
-            }
-            None => winograd::products_len(u.tile(), &g, self.q_x.rows()),
-        };
+        let tile = u.tile();
+        let tx = g.i[2].div_ceil(tile.m());
+        let lead_rows = lead.map_or(0, |l| l.rows);
+        let ty = window.map_or(g.i[1].div_ceil(tile.m()), |w| w.tiles);
+        let o = self.q_x.rows();
+        let len = tile.kk() * o * g.n * (lead_rows + ty) * tx;
         let kept = SPARE.with(|s| {
             let mut s = s.borrow_mut();
             // The smallest that fits (the levels' sizes differ 4x each), else the largest,
@@ -179,29 +279,44 @@ impl GruConvs {
                 vec![0.0; len]
             }
         };
-        let rows = window.map_or(g.out[1], |(w, _)| w.out_rows(u.tile()));
+        // The lead rows first: [k][o][image][tile row][tile column].
+        if let Some(l) = lead {
+            let (sty, run) = (lead_rows + ty, lead_rows * tx);
+            for k in 0..tile.kk() {
+                for oc in 0..o {
+                    for img in 0..g.n {
+                        let src = ((k * o + oc) * g.n + img) * run;
+                        let dst = (k * o + oc) * g.n * sty * tx + img * sty * tx;
+                        buf[dst..dst + run].copy_from_slice(&l.buf[src..src + run]);
+                    }
+                }
+            }
+        }
+        let rows = window.map_or(g.out[1], |w| w.out_rows(tile));
         let mut out = Tensor::for_overwrite(&[g.n, g.o, rows, g.out[2]]);
-        let row0 = window.map_or(0, |(_, r)| r);
-        let x = Parts::rows(
-            parts
-                .iter()
-                .map(|p| (p.data(), p.shape()[1], row0, shape[2]))
-                .collect(),
-        );
+        let x = Parts::rows(blocks);
         let products = Products::Store {
             side: &self.q_x,
             row0: self.h_channels,
             buf: &mut buf,
+            lead: lead_rows,
         };
         let bias = self.zr.bias.as_deref();
-        let w = window.map(|(w, _)| w);
-        winograd::winograd_3x3_rows(&x, u, bias, false, &g, w, out.data_mut(), products);
+        winograd::winograd_3x3_rows(&x, u, bias, false, &g, window, out.data_mut(), products);
+        let window = window.map(|w| RowWindow {
+            tile0: w.tile0 - lead_rows,
+            tiles: w.tiles + lead_rows,
+            ..w
+        });
         Ok((
             out,
             GruProducts {
                 buf,
-                shape,
-                window: w,
+                shape: *shape,
+                window,
+                kk: tile.kk(),
+                tx,
+                o,
             },
         ))
     }
@@ -242,14 +357,14 @@ impl GruConvs {
         Ok(out)
     }
 
-    /// q of [rh, x] on a band, after [`GruConvs::zr_rows`]: rh ([N, h channels, H', W])
-    /// holds rows `rh_row0 ..` of the map (r * h on zr's rows, or fewer); q is computed on
-    /// the tile rows that read only those rows and whose products of x the zr pass made,
-    /// the whole map's bits, and returned with its first row.
+    /// q of [rh, x] on a band, after [`GruConvs::zr_rows`]: rh ([N, h channels, H', W]
+    /// each) in pieces of rows one after the other (each with its first map row: r * h
+    /// of the rows the band above left, then of zr's rows); q is computed on the tile
+    /// rows that read only those rows and whose products of x the pass holds, the whole
+    /// map's bits, and returned with its first row.
     pub fn q_rows(
         &self,
-        rh: &Tensor,
-        rh_row0: usize,
+        rh: &[(&Tensor, usize)],
         mut products: GruProducts,
     ) -> Result<(Tensor, usize)> {
         let op = "GruConvs::q_rows";
@@ -260,14 +375,27 @@ impl GruConvs {
                 msg: "products of a whole-map zr pass (q finishes them)".into(),
             });
         };
-        let (rn, rc, rows, rw) = rh.dims4(op)?;
-        if (rn, rc, rw) != (n, self.h_channels, w) {
-            return Err(TensorError::ShapeMismatch {
+        if rh.is_empty() || rh.len() > winograd::MAX_SEGMENTS {
+            return Err(TensorError::Invalid {
                 op,
-                expected: format!("[{n}, {}, H, {w}]", self.h_channels),
-                found: rh.shape().to_vec(),
+                msg: format!("r * h in {} pieces", rh.len()),
             });
         }
+        let (rh_row0, mut end) = (rh[0].1, rh[0].1);
+        let mut pieces = Vec::with_capacity(rh.len());
+        for &(t, row0) in rh {
+            let (rn, rc, rows, rw) = t.dims4(op)?;
+            if (rn, rc, rw) != (n, self.h_channels, w) || row0 != end {
+                return Err(TensorError::ShapeMismatch {
+                    op,
+                    expected: format!("[{n}, {}, H, {w}] from row {end}", self.h_channels),
+                    found: t.shape().to_vec(),
+                });
+            }
+            pieces.push((t.data(), row0, rows));
+            end += rows;
+        }
+        let rows = end - rh_row0;
         let u = self.q_h.winograd_u.as_ref().expect("same path as q");
         let tile = u.tile();
         let full_h = zr_window.full_h;
@@ -291,13 +419,13 @@ impl GruConvs {
             tiles: end - tile0,
         };
         let g = conv2d_geom_dims(
-            rh.shape(),
+            &[n, self.h_channels, rows, w],
             &self.q_h.weight,
             self.q_h.bias.as_deref(),
             &self.q_h.params,
         )?;
         let mut out = Tensor::for_overwrite(&[n, g.o, window.out_rows(tile), w]);
-        let x = Parts::rows(vec![(rh.data(), self.h_channels, rh_row0, rows)]);
+        let x = Parts::segments(vec![(self.h_channels, pieces)]);
         let bias = self.q_h.bias.as_deref();
         let products = Products::Accumulate {
             buf: &mut products.buf,

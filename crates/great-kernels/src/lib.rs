@@ -42,7 +42,7 @@ mod winograd;
 
 pub use conv::ConvStrategy;
 pub use gemm::{gemm, sgemm, sgemm_serial};
-pub use gru_convs::{GruConvs, GruProducts};
+pub use gru_convs::{GruConvs, GruProducts, LeadProducts};
 pub use isa::Isa;
 pub use packed::PackedMatrix;
 pub use precision::Precision;

@@ -140,12 +140,48 @@ fn transform_kernel(tile: Tile, g: &[f32], u: &mut [f32]) {
 /// An input given as channel blocks (conceptually concatenated along channels), so a
 /// caller can feed `cat([h, x])` without building it. Each part is [N, C_i, H, W], or
 /// for a call on a band of rows ([`RowWindow`]) [N, C_i, H_i, W] holding rows
-/// `row0_i .. row0_i + H_i` of the map.
+/// `row0_i .. row0_i + H_i` of the map, possibly in two pieces of rows one after the
+/// other (a band's rows handed down from the band above, then its own).
 pub(crate) struct Parts<'a> {
-    /// (data, channels, first map row, rows) of each part.
-    parts: Vec<(&'a [f32], usize, usize, usize)>,
+    parts: Vec<Part<'a>>,
     /// For each input channel: (part, channel within the part).
     map: Vec<(usize, usize)>,
+}
+
+/// One channel block: its channels and its pieces of rows (data, first map row, rows;
+/// `usize::MAX` rows: the whole map's).
+struct Part<'a> {
+    ch: usize,
+    segs: [(&'a [f32], usize, usize); MAX_SEGMENTS],
+    n: usize,
+}
+
+/// Pieces of rows a part may come in.
+pub(crate) const MAX_SEGMENTS: usize = 2;
+
+/// A piece of a part's rows: its data, its first map row, its rows.
+pub(crate) type RowPiece<'a> = (&'a [f32], usize, usize);
+
+/// A channel plane of one image, as the pieces of rows its part holds.
+#[derive(Clone, Copy)]
+struct Plane<'a> {
+    segs: [(&'a [f32], usize, usize); MAX_SEGMENTS],
+    n: usize,
+}
+
+impl<'a> Plane<'a> {
+    /// Map row `y` (one the part holds: the callers check that it holds the rows the
+    /// window reads).
+    #[inline(always)]
+    fn row(&self, y: usize, wd: usize) -> &'a [f32] {
+        for &(data, row0, rows) in &self.segs[..self.n] {
+            if y >= row0 && y - row0 < rows {
+                let r = y - row0;
+                return &data[r * wd..(r + 1) * wd];
+            }
+        }
+        panic!("row {y} outside the part's rows")
+    }
 }
 
 impl<'a> Parts<'a> {
@@ -161,21 +197,55 @@ impl<'a> Parts<'a> {
 
     /// Parts holding map rows `row0 .. row0 + rows` each ((data, channels, row0, rows)).
     pub(crate) fn rows(parts: Vec<(&'a [f32], usize, usize, usize)>) -> Self {
+        Self::segments(
+            parts
+                .into_iter()
+                .map(|(data, ch, row0, rows)| (ch, vec![(data, row0, rows)]))
+                .collect(),
+        )
+    }
+
+    /// Parts of channels `ch` each in pieces of rows (data, first map row, rows), at most
+    /// [`MAX_SEGMENTS`] (checked by the callers).
+    pub(crate) fn segments(parts: Vec<(usize, Vec<RowPiece<'a>>)>) -> Self {
+        let parts: Vec<Part<'a>> = parts
+            .into_iter()
+            .map(|(ch, pieces)| {
+                assert!(
+                    (1..=MAX_SEGMENTS).contains(&pieces.len()),
+                    "a part in {} pieces of rows",
+                    pieces.len()
+                );
+                let mut segs = [(&[][..], 0, 0); MAX_SEGMENTS];
+                segs[..pieces.len()].copy_from_slice(&pieces);
+                Part {
+                    ch,
+                    segs,
+                    n: pieces.len(),
+                }
+            })
+            .collect();
         let map = parts
             .iter()
             .enumerate()
-            .flat_map(|(p, &(_, ch, _, _))| (0..ch).map(move |c| (p, c)))
+            .flat_map(|(p, part)| (0..part.ch).map(move |c| (p, c)))
             .collect();
         Self { parts, map }
     }
 
-    /// Channel `ic`'s plane of image `img` (`rows` x `wd`, `rows` the part's or `h`) and
-    /// the map row of its first row.
-    fn plane(&self, img: usize, ic: usize, h: usize, wd: usize) -> (&'a [f32], usize) {
+    /// Channel `ic`'s plane of image `img` (each piece `rows` x `wd`, `rows` the piece's
+    /// or `h`).
+    fn plane(&self, img: usize, ic: usize, h: usize, wd: usize) -> Plane<'a> {
         let (p, c) = self.map[ic];
-        let (data, ch, row0, rows) = self.parts[p];
-        let hw = rows.min(h) * wd;
-        (&data[(img * ch + c) * hw..(img * ch + c + 1) * hw], row0)
+        let part = &self.parts[p];
+        let mut segs = [(&[][..], 0, 0); MAX_SEGMENTS];
+        for (dst, &(data, row0, rows)) in segs.iter_mut().zip(&part.segs[..part.n]) {
+            let rows = rows.min(h);
+            let hw = rows * wd;
+            let at = (img * part.ch + c) * hw;
+            *dst = (&data[at..at + hw], row0, rows);
+        }
+        Plane { segs, n: part.n }
     }
 }
 
@@ -927,25 +997,21 @@ pub(crate) fn winograd_3x3_act(
     run(x, w, bias, relu, g, window, out, SharedProducts::None)
 }
 
-/// Floats of the transformed-domain products of `o` outputs over all tiles of the
-/// images of `g` (kk x o x tiles): the buffer a [`Products::Store`] call fills.
-pub(crate) fn products_len(tile: Tile, g: &ConvGeom, o: usize) -> usize {
-    let m = tile.m();
-    tile.kk() * o * g.n * g.i[1].div_ceil(m) * g.i[2].div_ceil(m)
-}
-
 /// Where a call's GEMM products go besides the block's own buffer.
 pub(crate) enum Products<'a> {
     /// Nowhere else.
     None,
     /// With the same transformed input, a second layer `side` that reads input channels
     /// `row0 .. row0 + side's C` only: its products are not transformed back but stored
-    /// in `buf` ([k][o'][tile], tiles over all images in row-major order, at least
-    /// [`products_len`] floats) for an `Accumulate` call to finish.
+    /// in `buf` ([k][o'][tile], tiles over all images in row-major order: at least kk x
+    /// o' x tiles floats) for an `Accumulate` call to finish. With `lead` > 0 the
+    /// buffer holds `lead` more tile rows per image above this call's (products of the
+    /// rows above, put there by the caller: a band's zr pass after the band above's).
     Store {
         side: &'a WinogradWeights,
         row0: usize,
         buf: &'a mut [f32],
+        lead: usize,
     },
     /// The products of a `Store` call (same images, same tile, this layer's O outputs)
     /// are added to this layer's in the transformed domain before the output transform;
@@ -963,7 +1029,8 @@ pub(crate) enum Products<'a> {
 #[derive(Clone, Copy)]
 enum SharedProducts<'a> {
     None,
-    Store(&'a WinogradWeights, usize, SendPtr<f32>),
+    /// (side layer, its first input channel, buffer, tile rows above this call's).
+    Store(&'a WinogradWeights, usize, SendPtr<f32>, usize),
     /// (buffer, the Store call's tile rows per image, its tile rows above this call's).
     Accumulate(SendPtr<f32>, usize, usize),
 }
@@ -996,16 +1063,21 @@ pub(crate) fn winograd_3x3_rows(
     products: Products<'_>,
 ) {
     let window = window.unwrap_or_else(|| RowWindow::whole(w.tile, g.i[1]));
-    let tiles = g.n * window.tiles * g.i[2].div_ceil(w.tile.m());
     let shared = match products {
-        Products::Store { side, row0, buf } => {
+        Products::Store {
+            side,
+            row0,
+            buf,
+            lead,
+        } => {
             assert_eq!(side.tile, w.tile, "side layer on another tile");
             assert!(
                 row0 + side.u[0].depth() <= g.c,
                 "side layer reads past the input"
             );
-            assert!(buf.len() >= w.tile.kk() * side.rows() * tiles);
-            SharedProducts::Store(side, row0, SendPtr(buf.as_mut_ptr()))
+            let stored = g.n * (lead + window.tiles) * g.i[2].div_ceil(w.tile.m());
+            assert!(buf.len() >= w.tile.kk() * side.rows() * stored);
+            SharedProducts::Store(side, row0, SendPtr(buf.as_mut_ptr()), lead)
         }
         Products::Accumulate {
             buf,
@@ -1130,16 +1202,13 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     // Input transform: v[k] (C x tb) in column panels, tile = (tile row - r0) * tx + tile
     // column.
     for ic in 0..c {
-        let (plane, prow0) = job.x.plane(img, ic, full_h, wd);
+        let plane = job.x.plane(img, ic, full_h, wd);
         for tr in 0..nr {
             let y0 = (m * (job.tile0 + r0 + tr)) as isize - 1;
             let input: [&[f32]; 6] = std::array::from_fn(|dy| {
                 let yy = y0 + dy as isize;
                 if dy < t && yy >= 0 && yy < full_h as isize {
-                    // A row of the part (the callers check that it holds the rows the
-                    // window reads).
-                    let y = yy as usize - prow0;
-                    &plane[y * wd..(y + 1) * wd]
+                    plane.row(yy as usize, wd)
                 } else {
                     &s.zero[..wd]
                 }
@@ -1196,6 +1265,14 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
         }
         _ => (all_tiles, t0),
     };
+    // And where a Store call puts them.
+    let (st_ld, st_t0) = match job.products {
+        SharedProducts::Store(_, _, _, lead) => {
+            let sty = lead + job.ty;
+            (sty * tx * job.n, (img * sty + lead + r0) * tx)
+        }
+        _ => (all_tiles, t0),
+    };
     for (k, uk) in job.w.u.iter().enumerate() {
         let vk = s.v.as_ptr().wrapping_add(k * ks);
         // SAFETY: v[k] holds ceil(tb / pn) panels of C x pn (inside the kk * ks buffer);
@@ -1214,15 +1291,15 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                 ),
                 _ => uk.gemm_panels(tb, vk, s.m.as_mut_ptr().add(k * o * tb), tb),
             }
-            if let SharedProducts::Store(side, row0, p) = job.products {
+            if let SharedProducts::Store(side, row0, p, _) = job.products {
                 let o2 = side.u[k].rows();
                 side.u[k].gemm_panel_rows(
                     tb,
                     vk,
                     c,
                     row0,
-                    p.get().add(k * o2 * all_tiles + t0),
-                    all_tiles,
+                    p.get().add(k * o2 * st_ld + st_t0),
+                    st_ld,
                     false,
                 );
             }
@@ -1231,7 +1308,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     // The multiply-adds of the kk GEMMs, and the direct definition's 9 per output of them.
     let rows_depth = job.w.u[0].rows() * job.w.u[0].depth()
         + match job.products {
-            SharedProducts::Store(side, _, _) => side.u[0].rows() * side.u[0].depth(),
+            SharedProducts::Store(side, _, _, _) => side.u[0].rows() * side.u[0].depth(),
             _ => 0,
         };
     let executed = (kk * rows_depth * tb) as u64;

@@ -1023,18 +1023,17 @@ fn band_rows_are_the_whole_maps_rows() {
                     "{name} {band:?}"
                 );
                 // The GRU pair: zr on the band, q on r * h of zr's rows.
-                let (zb, z0, products) = pair
-                    .zr_rows(&[&rows(&hid, band), &rows(&x, band)], band.0, h)
-                    .unwrap();
+                let (hb, xb) = (rows(&hid, band), rows(&x, band));
+                let parts = [(&hb, band.0), (&xb, band.0)];
+                let (zb, z0, products) = pair.zr_rows(&parts, band, h, None).unwrap();
                 assert_eq!(z0, expect_first(band.0), "{name} {band:?}: zr's first row");
                 let zn = zb.shape()[2];
                 assert!(
                     same_bits(&zb, &rows(&zr_whole, (z0, z0 + zn))),
                     "{name} {band:?}: zr"
                 );
-                let (qb, q0) = pair
-                    .q_rows(&rows(&rh, (z0, z0 + zn)), z0, products)
-                    .unwrap();
+                let rh_band = rows(&rh, (z0, z0 + zn));
+                let (qb, q0) = pair.q_rows(&[(&rh_band, z0)], products).unwrap();
                 let qn = qb.shape()[2];
                 assert!(
                     q0 >= z0 && q0 + qn <= z0 + zn,
@@ -1063,9 +1062,47 @@ fn band_rows_are_the_whole_maps_rows() {
                 "{name}"
             );
             let (_, p) = pair.zr(&[&hid, &x]).unwrap();
-            assert!(pair.q_rows(&rh, 0, p).is_err(), "{name}");
-            let (_, _, p) = pair.zr_rows(&[&hid, &x], 0, h).unwrap();
+            assert!(pair.q_rows(&[(&rh, 0)], p).is_err(), "{name}");
+            let whole_parts = [(&hid, 0), (&x, 0)];
+            let (_, _, p) = pair.zr_rows(&whole_parts, (0, h), h, None).unwrap();
             assert!(pair.q(&rh, p).is_err(), "{name}");
+            // A stream of two bands: the second's zr pass takes the products of the
+            // first's last tile row in front of its own, and its q pass runs on r * h in
+            // two pieces (the rows the first kept, then its own): the whole map's bits.
+            let split = 3 * m;
+            let first = (0, split + 1);
+            let (zr_a, za, pa) = pair.zr_rows(&whole_parts, first, h, None).unwrap();
+            assert_eq!((za, zr_a.shape()[2]), (0, split), "{name}: first band's zr");
+            let lead = pa.last_rows(1).unwrap();
+            drop(pa);
+            let usable = (split - 1, h);
+            let (zr_b, zb0, pb) = pair.zr_rows(&whole_parts, usable, h, Some(&lead)).unwrap();
+            assert_eq!(zb0, split, "{name}: second band's zr");
+            assert!(
+                same_bits(&zr_b, &rows(&zr_whole, (split, h))),
+                "{name}: second zr"
+            );
+            let (top, rest) = (rows(&rh, (split - m - 1, split)), rows(&rh, (split, h)));
+            let pieces = [(&top, split - m - 1), (&rest, split)];
+            let (qb, q0) = pair.q_rows(&pieces, pb).unwrap();
+            assert_eq!(
+                (q0, qb.shape()[2]),
+                (split - m, h - split + m),
+                "{name}: q rows"
+            );
+            assert!(
+                same_bits(&qb, &rows(&q_whole, (split - m, h))),
+                "{name}: streamed q"
+            );
+            // Products of other tile rows in front: refused.
+            let (_, _, pa) = pair
+                .zr_rows(&whole_parts, (0, split + m + 1), h, None)
+                .unwrap();
+            let late = pa.last_rows(1).unwrap();
+            assert!(
+                pair.zr_rows(&whole_parts, usable, h, Some(&late)).is_err(),
+                "{name}"
+            );
         }
     }
 }

@@ -9,7 +9,7 @@ use crate::bands::{self, conv_band, Band, BandRows, Banding, RowConv};
 use crate::layers::{Act, Conv2d};
 use crate::trace::Trace;
 use crate::Result;
-use great_kernels::{GruConvs, GruProducts};
+use great_kernels::{GruConvs, GruProducts, LeadProducts};
 use great_tensor::ops::{self, Pool2d};
 use great_tensor::Tensor;
 use great_volume::{
@@ -229,19 +229,6 @@ impl ConvGru {
         inputs: &mut Vec<Tensor>,
         release: bool,
     ) -> Result<Band> {
-        if let (Gates::Shared(shared), ZrBiases::Split(cz, cr)) = (&self.gates, &czr) {
-            let hx: Vec<&Tensor> = std::iter::once(h).chain(inputs.iter()).collect();
-            let (mut zr, z0, products) = shared.zr_rows(&hx, row0, full_h)?;
-            drop(hx);
-            if release {
-                inputs.clear();
-            }
-            let rh = gru_gates_band(&mut zr, Some((cz, cr)), z0, (h, row0))?;
-            let (mut q, q0) = shared.q_rows(&rh, z0, products)?;
-            drop(rh);
-            gru_combine_band(&mut q, q0, (&zr, z0), (h, row0), Some(cq))?;
-            return Band::exact(q, q0);
-        }
         let band = BandRows::input(row0, h.dim(2)?, full_h);
         let exact = self
             .band(&band)
@@ -265,6 +252,132 @@ impl ConvGru {
         }
         gru_combine_rows(&mut q, &zr, h, Some(cq), row0)?;
         Ok(Band { t: q, row0, exact })
+    }
+
+    /// The tile of the shared pass, where the gates run on it: a banded finest level then
+    /// streams this GRU's bands ([`ConvGru::forward_stream`]).
+    fn stream_tile(&self) -> Option<usize> {
+        match &self.gates {
+            Gates::Shared(shared) => Some(RowConv::of_prepared(shared.zr_conv()).tile?),
+            Gates::Separate { .. } => None,
+        }
+    }
+
+    /// One band of a stream of bands down the map (`state` carries what the band above
+    /// left): the new hidden state from the first row the band above did not give up to
+    /// `q_end` (a multiple of the tile, or the map's bottom), each 3x3 pass on tile rows no
+    /// band computed before. `h` and `inputs` hold rows `row0 ..` of maps `full_h` rows
+    /// high: from the first new row (the combine reads h there) to one row past the zr
+    /// tiles this band adds (one tile row past q's, whose r * h q's last tile reads);
+    /// zr reads them from one row above its first tile. The products of x of zr's last
+    /// tile row, its rows and r * h's rows that the next band's q reads are handed on.
+    /// The whole map's bits (tests/memory_plan.rs).
+    #[allow(clippy::too_many_arguments)]
+    fn forward_stream(
+        &self,
+        h: &Tensor,
+        (cz, cr, cq): (&Tensor, &Tensor, &Tensor),
+        (row0, full_h): (usize, usize),
+        inputs: &mut Vec<Tensor>,
+        q_end: usize,
+        state: &mut GruStream,
+    ) -> Result<Band> {
+        let Gates::Shared(shared) = &self.gates else {
+            return Err(crate::ModelError::Input(
+                "a streamed GRU off the shared pass".into(),
+            ));
+        };
+        let m = self.stream_tile().unwrap_or(4);
+        let tiles = full_h.div_ceil(m);
+        let (q0, z0) = (state.q_next, state.zr_next);
+        let q1 = q_end.div_ceil(m).min(tiles);
+        let z1 = (q1 + 1).min(tiles);
+        if row0 != m * q0 || q1 <= q0 || z1 <= z0 {
+            return Err(crate::ModelError::Input(format!(
+                "a GRU band from row {row0} to {q_end} after tile rows {q0} / {z0} of {tiles}"
+            )));
+        }
+        // zr's new tile rows [z0, z1), read from one row above them.
+        let (mut zr, zr_row0, products) = {
+            let parts: Vec<(&Tensor, usize)> = std::iter::once(h)
+                .chain(inputs.iter())
+                .map(|t| (t, row0))
+                .collect();
+            let usable = ((m * z0).saturating_sub(1), full_h);
+            shared.zr_rows(&parts, usable, full_h, state.lead.as_ref())?
+        };
+        inputs.clear();
+        let zr_rows = (zr_row0, zr_row0 + zr.dim(2)?);
+        if zr_rows != (m * z0, (m * z1).min(full_h)) {
+            return Err(crate::ModelError::Input(format!(
+                "a streamed zr pass on rows {zr_rows:?}, not tile rows {z0}..{z1}"
+            )));
+        }
+        let rh = gru_gates_band(&mut zr, Some((cz, cr)), zr_row0, (h, row0))?;
+        // What the next band's passes read of this one's rows (none at the bottom).
+        let lead = (z1 > q1).then(|| products.last_rows(z1 - q1)).transpose()?;
+        let rh_pieces: Vec<(&Tensor, usize)> = state
+            .rh_tail
+            .iter()
+            .map(|(t, r)| (t, *r))
+            .chain(std::iter::once((&rh, zr_row0)))
+            .collect();
+        let (mut q, q_row0) = shared.q_rows(&rh_pieces, products)?;
+        let q_rows = (q_row0, q_row0 + q.dim(2)?);
+        if q_rows != (m * q0, (m * q1).min(full_h)) {
+            return Err(crate::ModelError::Input(format!(
+                "a streamed q pass on rows {q_rows:?}, not tile rows {q0}..{q1}"
+            )));
+        }
+        // z of q's first rows is the band above's (its zr rows past its q), then this
+        // band's.
+        let split = zr_row0.clamp(q_rows.0, q_rows.1);
+        if let Some((zt, zt0)) = &state.zr_tail {
+            gru_combine_band(
+                &mut q,
+                q_row0,
+                (q_rows.0, split),
+                (zt, *zt0),
+                (h, row0),
+                Some(cq),
+            )?;
+        } else if split > q_rows.0 {
+            return Err(crate::ModelError::Input(
+                "z of a band's first rows was not kept".into(),
+            ));
+        }
+        gru_combine_band(
+            &mut q,
+            q_row0,
+            (split, q_rows.1),
+            (&zr, zr_row0),
+            (h, row0),
+            Some(cq),
+        )?;
+        // Hand on zr's rows past q (z for the next combine) and r * h from one row above.
+        let zr_end = zr_rows.1;
+        let zr_pieces: Vec<(&Tensor, usize)> = state
+            .zr_tail
+            .iter()
+            .map(|(t, r)| (t, *r))
+            .chain(std::iter::once((&zr, zr_row0)))
+            .collect();
+        let zr_tail = (z1 > q1)
+            .then(|| gather_pieces(&zr_pieces, (q_rows.1, zr_end)))
+            .transpose()?;
+        let rh_tail = (z1 > q1)
+            .then(|| gather_pieces(&rh_pieces, (q_rows.1 - 1, zr_end)))
+            .transpose()?;
+        drop(zr_pieces);
+        drop(rh_pieces);
+        *state = GruStream {
+            q_next: q1,
+            zr_next: z1,
+            lead,
+            zr_tail: zr_tail.map(|t| (t, q_rows.1)),
+            rh_tail: rh_tail.map(|t| (t, q_rows.1 - 1)),
+        };
+        Band::exact(q, q_row0)
     }
 
     /// The zr pass: zr of [h, x] with the gates applied in place (context rows from `row0`
@@ -509,6 +622,33 @@ impl SelectiveGru {
         );
         selective_mix_band(small.part(), &mut large.t, large.row0, attn)?;
         large.exact = exact;
+        Ok(large)
+    }
+
+    /// One band of a stream down the map ([`ConvGru::forward_stream`]): the 1x1 branch on
+    /// the band's rows, the 3x3 one streamed, the blend on the 3x3 one's rows.
+    fn forward_stream(
+        &self,
+        attn: &Tensor,
+        h: &Tensor,
+        ctx: &SelectiveContext,
+        band: &FineBand,
+        mut inputs: Vec<Tensor>,
+        state: &mut GruStream,
+    ) -> Result<Band> {
+        let full_h = attn.dim(2)?;
+        let rows = (band.gru.0, band.gru.0 + h.dim(2)?);
+        let small = self.small_rows(ctx, h, (rows, full_h), &mut inputs)?;
+        let [cz, cr, cq] = &ctx.large;
+        let mut large = self.large_gru.forward_stream(
+            h,
+            (cz, cr, cq),
+            (rows.0, full_h),
+            &mut inputs,
+            band.new_h.1,
+            state,
+        )?;
+        selective_mix_band(small.part(), &mut large.t, large.row0, attn)?;
         Ok(large)
     }
 
@@ -774,12 +914,19 @@ fn band_outputs(h: usize, rows: usize) -> Vec<(usize, usize)> {
 /// high under `banding`: each part's rows are the fewest whose exact output rows cover
 /// what the next part reads, from the head's output rows back. Empty where the update
 /// runs whole (whole banding, a single band, or rows that do not line up).
+///
+/// With `stream` (the GRU's shared-pass tile, [`ConvGru::forward_stream`]) the GRU's
+/// bands are a stream: each gives the new hidden state from where the band above's ended
+/// to the head's last row rounded up to the tile (all of the bottom rows once fewer than a
+/// tile would be left), on inputs from that first row to one row past the next tile row,
+/// which its zr pass adds for the band below's first q tiles.
 fn fine_bands(
     encoder: &BasicMotionEncoder,
     gru: impl Fn(&BandRows) -> Option<BandRows>,
     head: &DispHead,
     h: usize,
     banding: Banding,
+    stream: Option<usize>,
 ) -> Vec<FineBand> {
     let Banding::Rows(rows) = banding else {
         return Vec::new();
@@ -797,20 +944,39 @@ fn fine_bands(
         None => Some((lo, hi)),
     };
     let mut planned: Vec<FineBand> = Vec::with_capacity(outs.len());
+    // The stream's new hidden state so far.
+    let mut streamed = 0;
     for out in outs {
         let above = planned.last();
         let Some(head_rows) = bands::input_rows_for(|r| head.band(r), out, h, WINDOW_GRID) else {
             return Vec::new();
         };
-        let Some(new_h) = after(head_rows, above.map(|b| b.head)) else {
-            return Vec::new();
+        let new_h = match stream {
+            Some(m) if head_rows.1 > streamed => {
+                let end = head_rows.1.div_ceil(m) * m;
+                // Where the next tile row's zr inputs would reach the bottom, the stream
+                // ends here (zr's tiles there read the map's own padding).
+                let end = if end + m + 1 >= h { h } else { end };
+                (streamed, end)
+            }
+            Some(_) => (streamed, streamed),
+            None => match after(head_rows, above.map(|b| b.head)) {
+                Some(new_h) => new_h,
+                None => return Vec::new(),
+            },
         };
         let (gru_rows, features, motion) = if new_h.0 == new_h.1 {
             (new_h, new_h, new_h)
         } else {
-            let Some(gru_rows) = bands::input_rows_for(&gru, new_h, h, WINDOW_GRID) else {
+            let gru_rows = match stream {
+                Some(m) if new_h.1 < h => Some((new_h.0, (new_h.1 + m + 1).min(h))),
+                Some(_) => Some(new_h),
+                None => bands::input_rows_for(&gru, new_h, h, WINDOW_GRID),
+            };
+            let Some(gru_rows) = gru_rows else {
                 return Vec::new();
             };
+            streamed = new_h.1;
             let above_gru = planned.iter().rev().map(|b| b.gru).find(|g| g.0 < g.1);
             let Some(features) = after(gru_rows, above_gru) else {
                 return Vec::new();
@@ -872,6 +1038,31 @@ impl Lookup<'_> {
             Self::Rows { h, rows } => Ok(std::borrow::Cow::Owned(rows(0, *h)?)),
         }
     }
+}
+
+/// What a streamed GRU band hands the next one ([`ConvGru::forward_stream`]): the tile
+/// rows q and zr have done, the products of x of zr's tile rows past q's, zr's rows past
+/// q's (their z) and r * h's rows from one row above them (each with its first row).
+#[derive(Default)]
+pub struct GruStream {
+    q_next: usize,
+    zr_next: usize,
+    lead: Option<LeadProducts>,
+    zr_tail: Option<(Tensor, usize)>,
+    rh_tail: Option<(Tensor, usize)>,
+}
+
+/// Rows `rows` of a map held in pieces (each a tensor and its first row, one after the
+/// other) as one tensor.
+fn gather_pieces(pieces: &[(&Tensor, usize)], (r0, r1): (usize, usize)) -> Result<Tensor> {
+    let mut parts: Vec<RowsPart<'_>> = Vec::with_capacity(pieces.len());
+    for &(t, p0) in pieces {
+        let (a, b) = (p0.max(r0), (p0 + t.dim(2)?).min(r1));
+        if a < b {
+            parts.push((t, p0, (a, b)));
+        }
+    }
+    gather_rows(&parts)
 }
 
 /// Rows `(r0, r1)` of a map held in a tensor from the given row on.
@@ -1052,11 +1243,24 @@ impl ContextGrus {
             )));
         };
         let full_h = net[0].dim(2)?;
-        let gru = |hid: &Tensor, row0: usize, mut inputs: Vec<Tensor>| {
+        let mut stream = GruStream::default();
+        let streamed = self.fine.stream_tile().is_some();
+        let gru = |hid: &Tensor, band: &FineBand, mut inputs: Vec<Tensor>| {
+            if streamed {
+                let (rows, ctx) = ((band.gru.0, full_h), (cz, cr, cq));
+                return self.fine.forward_stream(
+                    hid,
+                    ctx,
+                    rows,
+                    &mut inputs,
+                    band.new_h.1,
+                    &mut stream,
+                );
+            }
             self.fine.forward_rows(
                 hid,
                 (ZrBiases::Split(cz, cr), cq),
-                (row0, full_h),
+                (band.gru.0, full_h),
                 &mut inputs,
                 true,
             )
@@ -1080,7 +1284,7 @@ fn fine_step_banded(
     flow: &Tensor,
     cv: &Lookup<'_>,
     bands: &[FineBand],
-    gru: impl Fn(&Tensor, usize, Vec<Tensor>) -> Result<Band>,
+    mut gru: impl FnMut(&Tensor, &FineBand, Vec<Tensor>) -> Result<Band>,
 ) -> Result<Tensor> {
     let (n, _, h, w) = net[0].dims4("finest GRU level")?;
     // The new hidden state is written over the old one band by band (top down). The
@@ -1141,7 +1345,7 @@ fn fine_step_banded(
             let up = ops::interpolate_bilinear_ac_rows(&net[1], h, w, band.gru.0, band.gru.1)?;
             let inputs = vec![motion, rows_of(flow, band.gru)?, up];
             let hid = old_rows(&net[0], saved.as_ref(), done, band.gru)?;
-            let new = gru(&hid, band.gru.0, inputs)?;
+            let new = gru(&hid, band, inputs)?;
             drop(hid);
             Some(new)
         } else {
@@ -1164,23 +1368,35 @@ fn fine_step_banded(
         }
         parts.extend(handed(
             &new_below,
-            (band.out.0.max(band.head.0), band.new_h.0),
+            (band.out.0.max(band.head.0), band.new_h.0.min(band.head.1)),
         )?);
         if let Some(new) = &fresh {
-            parts.push(exact_rows(new, band.new_h)?);
+            if band.new_h.0 < band.head.1 {
+                parts.push(exact_rows(new, (band.new_h.0, band.head.1))?);
+            }
         }
         let x = gather_rows(&parts)?;
         drop(parts);
-        drop(fresh);
         bands::copy_rows(&x, band.head.0, &mut net[0], band.out)?;
         done = band.out.1;
-        new_below = match band.out.1 < band.head.1 {
-            true => Some((
-                band.out.1,
-                crop_rows(&x, band.head.0, (band.out.1, band.head.1))?,
-            )),
-            false => None,
+        // What the bands below read of the new hidden state past this band's output: of
+        // the rows handed down, then of this band's (a stream's run to the tile's end).
+        let mut below: Vec<RowsPart<'_>> = handed(&new_below, (band.out.1, band.new_h.0))?
+            .into_iter()
+            .collect();
+        if let Some(new) = &fresh {
+            let from = band.out.1.max(band.new_h.0);
+            if from < band.new_h.1 {
+                below.push(exact_rows(new, (from, band.new_h.1))?);
+            }
+        }
+        let next_below = match below.is_empty() {
+            true => None,
+            false => Some((band.out.1, gather_rows(&below)?)),
         };
+        drop(below);
+        drop(fresh);
+        new_below = next_below;
         let y = head.forward_band(&x, band.head.0, h)?;
         drop(x);
         let (y, y0) = exact_rows(&y, band.out).map(|(t, r0, _)| (t, r0))?;
@@ -1224,7 +1440,8 @@ impl BasicMultiUpdateBlock {
     /// a 1/4-resolution map `h` rows high under `banding`; empty where it runs whole.
     pub fn fine_bands(&self, h: usize, banding: Banding) -> Vec<FineBand> {
         let gru = |r: &BandRows| self.grus.fine.band(r);
-        fine_bands(&self.encoder, gru, &self.disp_head, h, banding)
+        let stream = self.grus.fine.stream_tile();
+        fine_bands(&self.encoder, gru, &self.disp_head, h, banding, stream)
     }
 
     /// One iteration: gru16, gru08, motion encoder + gru04, disparity head; returns the
@@ -1369,7 +1586,8 @@ impl BasicRaftMultiUpdateBlock {
     /// finest level `h` rows high under `banding`; empty where it runs whole.
     pub fn fine_bands(&self, h: usize, banding: Banding) -> Vec<FineBand> {
         let gru = |r: &BandRows| self.grus.fine.band(r);
-        fine_bands(&self.encoder, gru, &self.flow_head, h, banding)
+        let stream = self.grus.fine.stream_tile();
+        fine_bands(&self.encoder, gru, &self.flow_head, h, banding, stream)
     }
 
     /// The flow head's y output for the hidden state `net04` (the second channel of the
@@ -1470,7 +1688,8 @@ impl BasicSelectiveMultiUpdateBlock {
     /// empty where it runs whole.
     pub fn fine_bands(&self, h: usize, banding: Banding) -> Vec<FineBand> {
         let gru = |r: &BandRows| self.gru04.band(r);
-        fine_bands(&self.encoder, gru, &self.disp_head, h, banding)
+        let stream = self.gru04.large_gru.stream_tile();
+        fine_bands(&self.encoder, gru, &self.disp_head, h, banding, stream)
     }
 
     /// One iteration; returns the disparity update. `ctx` are the levels' context biases
@@ -1510,9 +1729,14 @@ impl BasicSelectiveMultiUpdateBlock {
             &format!("{name}.update_block.gru08"),
         )?;
         if !bands.is_empty() {
-            let gru = |hid: &Tensor, row0: usize, inputs: Vec<Tensor>| {
-                self.gru04
-                    .forward_rows(&attn[0], hid, &ctx[0], row0, inputs)
+            let mut stream = GruStream::default();
+            let streamed = self.gru04.large_gru.stream_tile().is_some();
+            let gru = |hid: &Tensor, band: &FineBand, inputs: Vec<Tensor>| {
+                let g = &self.gru04;
+                match streamed {
+                    true => g.forward_stream(&attn[0], hid, &ctx[0], band, inputs, &mut stream),
+                    false => g.forward_rows(&attn[0], hid, &ctx[0], band.gru.0, inputs),
+                }
             };
             return fine_step_banded(net, &self.encoder, &self.disp_head, disp, cv, &bands, gru);
         }

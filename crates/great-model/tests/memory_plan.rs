@@ -248,11 +248,15 @@ fn assert_real_bands(bands: &[FineBand], h: usize, what: &str) {
         assert_eq!(a.out.1, b.out.0, "{what}: the outputs tile the map");
     }
     // Each part computes a row once: the bands' new hidden-state rows and motion feature
-    // rows follow one another down the map, each band's starting where the last ended.
+    // rows follow one another down the map, each band's starting where the last ended
+    // (a streamed GRU's runs on to the tile's end, past its head's rows).
     let (mut h_end, mut f_end) = (0, 0);
     for b in bands {
         if b.new_h.0 < b.new_h.1 {
-            assert_eq!(b.new_h.0, h_end.max(b.head.0), "{what}: {b:?}");
+            assert!(
+                b.new_h.0 == h_end || b.new_h.0 == h_end.max(b.head.0),
+                "{what}: {b:?}"
+            );
             h_end = b.new_h.1;
         }
         if b.features.0 < b.features.1 {
@@ -266,8 +270,10 @@ fn assert_real_bands(bands: &[FineBand], h: usize, what: &str) {
     );
     for b in bands {
         let within = |(r0, r1): (usize, usize), (lo, hi): (usize, usize)| r0 <= lo && hi <= r1;
+        assert!(within(b.head, b.out), "{what}: {b:?}");
+        // The head's rows are the map's (written above), handed down, or this band's.
         assert!(
-            within(b.head, b.out) && within(b.head, b.new_h),
+            b.new_h.0 == b.new_h.1 || (b.head.1 <= b.new_h.1 && b.new_h.0 < b.head.1),
             "{what}: {b:?}"
         );
         assert!(

@@ -370,51 +370,66 @@ pub fn gru_combine_rows(
     Ok(())
 }
 
-/// [`gru_combine_rows`] with `zr` and `h` maps that hold q's rows `row0 ..` from their
-/// rows `zr.1` and `h.1` (a band's zr pass and hidden state cover more rows than its q
-/// pass), read in place; `cq` whole. The same bits.
+/// [`gru_combine_rows`] on q's rows `rows` (map rows; q holds rows `row0 ..`) with `zr`
+/// and `h` maps that hold them from their rows `zr.1` and `h.1` (a band's zr pass and
+/// hidden state cover more rows than its q pass; or, for q's first rows, the rows the
+/// band above's pass kept), read in place; `cq` whole. The same bits.
 pub fn gru_combine_band(
     q: &mut Tensor,
     row0: usize,
+    rows: (usize, usize),
     (zr, zr_row0): (&Tensor, usize),
     (h, h_row0): (&Tensor, usize),
     cq: Option<&Tensor>,
 ) -> Result<()> {
     let op = "gru_combine";
     let (n, c, qh, w) = q.dims4(op)?;
-    let zv = view_of(op, zr, zr_row0, (n, 2 * c, w), (row0, qh))?;
-    let hv = view_of(op, h, h_row0, (n, c, w), (row0, qh))?;
-    let cv = match cq {
-        Some(cq) => Some(view_of(op, cq, 0, (n, c, w), (row0, qh))?),
-        None => None,
-    };
-    let block = c * qh * w;
-    for (b, q) in q.data_mut().chunks_mut(block.max(1)).enumerate() {
-        q.par_chunks_mut(PIECE).enumerate().for_each(|(p, q)| {
-            let mut qq = [0f32; 512];
-            runs(qh * w, p * PIECE, q.len(), |s, n, plane, inplane| {
-                let zi = zv.at(b, 2 * c, w, plane, inplane);
-                let hi = hv.at(b, c, w, plane, inplane);
-                let (z, hh) = (&zr.data()[zi..zi + n], &h.data()[hi..hi + n]);
-                let ci = cv.map(|v| v.at(b, c, w, plane, inplane));
-                let cq = match (cq, ci) {
-                    (Some(t), Some(i)) => Some(&t.data()[i..i + n]),
-                    _ => None,
-                };
-                let q = &mut q[s..s + n];
-                // As gru_combine_rows: tanh in pieces that stay in L1.
-                for a in (0..n).step_by(qq.len()) {
-                    let e = (a + qq.len()).min(n);
-                    let qq = &mut qq[..e - a];
-                    vmath::tanh_add(qq, &q[a..e], cq.map(|c| &c[a..e]));
-                    let (out, hh, z) = (&mut q[a..e], &hh[a..e], &z[a..e]);
-                    for i in 0..qq.len() {
-                        out[i] = (1.0 - z[i]) * hh[i] + z[i] * qq[i];
-                    }
-                }
-            });
+    let (a, b) = rows;
+    if a < row0 || b > row0 + qh || a > b {
+        return Err(TensorError::ShapeMismatch {
+            op,
+            expected: format!("rows {a}..{b} inside {row0}..{}", row0 + qh),
+            found: q.shape().to_vec(),
         });
     }
+    let zv = view_of(op, zr, zr_row0, (n, 2 * c, w), (a, b - a))?;
+    let hv = view_of(op, h, h_row0, (n, c, w), (a, b - a))?;
+    let cv = match cq {
+        Some(cq) => Some(view_of(op, cq, 0, (n, c, w), (a, b - a))?),
+        None => None,
+    };
+    let (len, skip) = ((b - a) * w, (a - row0) * w);
+    if len == 0 {
+        return Ok(());
+    }
+    q.data_mut()
+        .par_chunks_mut(qh * w)
+        .enumerate()
+        .for_each(|(plane, qp)| {
+            let (img, p) = (plane / c, plane % c);
+            let q = &mut qp[skip..skip + len];
+            let zi = zv.at(img, 2 * c, w, p, 0);
+            let hi = hv.at(img, c, w, p, 0);
+            let (z, hh) = (&zr.data()[zi..zi + len], &h.data()[hi..hi + len]);
+            let cq = match (cq, cv) {
+                (Some(t), Some(v)) => {
+                    let i = v.at(img, c, w, p, 0);
+                    Some(&t.data()[i..i + len])
+                }
+                _ => None,
+            };
+            // As gru_combine_rows: tanh in pieces that stay in L1.
+            let mut qq = [0f32; 512];
+            for s in (0..len).step_by(qq.len()) {
+                let e = (s + qq.len()).min(len);
+                let qq = &mut qq[..e - s];
+                vmath::tanh_add(qq, &q[s..e], cq.map(|c| &c[s..e]));
+                let (out, hh, z) = (&mut q[s..e], &hh[s..e], &z[s..e]);
+                for i in 0..qq.len() {
+                    out[i] = (1.0 - z[i]) * hh[i] + z[i] * qq[i];
+                }
+            }
+        });
     Ok(())
 }
 
@@ -563,7 +578,18 @@ mod tests {
         assert!(bits(&rh) == bits(&rows(&rh_whole, z0, 11)), "r * h");
         assert!(bits(&zr_band) == bits(&rows(&zr_whole, z0, 11)), "gates");
         let mut q = rows(&qpre, q0, 6);
-        gru_combine_band(&mut q, q0, (&zr_band, z0), (&h_band, h0), Some(&cq)).unwrap();
+        // In two calls, as a band whose first rows' z the band above kept.
+        let (zr_top, zr_rest) = (rows(&zr_band, 3, 2), rows(&zr_band, 5, 6));
+        gru_combine_band(&mut q, q0, (9, 11), (&zr_top, 9), (&h_band, h0), Some(&cq)).unwrap();
+        gru_combine_band(
+            &mut q,
+            q0,
+            (11, 15),
+            (&zr_rest, 11),
+            (&h_band, h0),
+            Some(&cq),
+        )
+        .unwrap();
         assert!(bits(&q) == bits(&rows(&q_whole, q0, 6)), "new h");
         let small_band = rows(&small, z0, 11);
         selective_mix_band((&small_band, z0), &mut q, q0, &attn).unwrap();
@@ -572,7 +598,9 @@ mod tests {
         let mut zr_low = rows(&zr, 2, 11);
         assert!(gru_gates_band(&mut zr_low, None, 2, (&h_band, h0)).is_err());
         let mut q_low = rows(&qpre, 5, 6);
-        assert!(gru_combine_band(&mut q_low, 5, (&zr_band, z0), (&h_band, h0), None).is_err());
+        assert!(
+            gru_combine_band(&mut q_low, 5, (5, 11), (&zr_band, z0), (&h_band, h0), None).is_err()
+        );
         assert!(selective_mix_band((&small_band, z0), &mut q_low, 5, &attn).is_err());
     }
 
