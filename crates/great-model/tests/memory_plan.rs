@@ -323,7 +323,15 @@ fn banded_gru_steps_equal_the_whole_ones_bit_for_bit() {
         162,
     )
     .unwrap();
-    for (h, w, rows) in [(56, 24, 8), (61, 20, 12), (96, 16, 40)] {
+    // Heights of each residue mod the tile; bands of a few tile rows (some with no new
+    // hidden-state rows of their own) up to several.
+    for (h, w, rows) in [
+        (56, 24, 8),
+        (61, 20, 12),
+        (96, 16, 40),
+        (75, 12, 16),
+        (90, 12, 20),
+    ] {
         let x = step_inputs(3, h, w, 162, 1);
         let whole_net: [Tensor; 3] = x.net.clone().try_into().unwrap();
         let mut whole = whole_net.clone();
