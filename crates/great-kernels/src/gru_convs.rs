@@ -182,29 +182,13 @@ impl GruConvs {
         lead: Option<&LeadProducts>,
     ) -> Result<(Tensor, usize, GruProducts)> {
         let op = "GruConvs::zr_rows";
-        let Some(&(first, _)) = parts.first() else {
-            return Err(TensorError::Invalid {
-                op,
-                msg: "no inputs".into(),
-            });
-        };
-        let (n, _, _, w) = first.dims4(op)?;
-        let (mut lo, mut hi, mut c) = (usable.0, usable.1.min(full_h), 0);
-        let mut blocks = Vec::with_capacity(parts.len());
-        for &(t, row0) in parts {
-            let (pn, pc, ph, pw) = t.dims4(op)?;
-            if (pn, pw) != (n, w) || row0 + ph > full_h {
-                return Err(TensorError::ShapeMismatch {
-                    op,
-                    expected: format!("[{n}, C, <= {} rows, {w}]", full_h.saturating_sub(row0)),
-                    found: t.shape().to_vec(),
-                });
-            }
-            lo = lo.max(row0);
-            hi = hi.min(row0 + ph);
-            c += pc;
-            blocks.push((t.data(), pc, row0, ph));
-        }
+        let crate::BandParts {
+            n,
+            c,
+            w,
+            rows: (lo, hi),
+            blocks,
+        } = crate::BandParts::of(op, parts, usable, full_h)?;
         let tile = self.zr.winograd_u.as_ref().expect("checked in new").tile();
         let window = crate::band_window(op, tile, full_h, (lo, hi))?;
         if let Some(l) = lead {

@@ -273,29 +273,13 @@ impl PreparedConv2d {
                 msg: "a layer off the Winograd path".into(),
             });
         };
-        let Some(&(first, _)) = parts.first() else {
-            return Err(TensorError::Invalid {
-                op,
-                msg: "no inputs".into(),
-            });
-        };
-        let (n, _, _, w) = first.dims4(op)?;
-        let (mut lo, mut hi, mut c) = (usable.0, usable.1.min(full_h), 0);
-        let mut blocks = Vec::with_capacity(parts.len());
-        for &(t, row0) in parts {
-            let (pn, pc, ph, pw) = t.dims4(op)?;
-            if (pn, pw) != (n, w) || row0 + ph > full_h {
-                return Err(TensorError::ShapeMismatch {
-                    op,
-                    expected: format!("[{n}, C, <= {} rows, {w}]", full_h.saturating_sub(row0)),
-                    found: t.shape().to_vec(),
-                });
-            }
-            lo = lo.max(row0);
-            hi = hi.min(row0 + ph);
-            c += pc;
-            blocks.push((t.data(), pc, row0, ph));
-        }
+        let BandParts {
+            n,
+            c,
+            w,
+            rows: (lo, hi),
+            blocks,
+        } = BandParts::of(op, parts, usable, full_h)?;
         let tile = u.tile();
         let window = band_window(op, tile, full_h, (lo, hi))?;
         let rows = window.out_rows(tile);
@@ -360,6 +344,59 @@ impl PreparedConv2d {
             }
             _ => self.forward_act(&great_tensor::ops::cat(parts, 1)?, relu),
         }
+    }
+}
+
+/// A band's input parts as a windowed Winograd call reads them: images, channels, width,
+/// the map rows every part holds inside the usable rows, and the parts' blocks (data,
+/// channels, first map row, rows).
+pub(crate) struct BandParts<'a> {
+    pub(crate) n: usize,
+    pub(crate) c: usize,
+    pub(crate) w: usize,
+    pub(crate) rows: (usize, usize),
+    pub(crate) blocks: Vec<(&'a [f32], usize, usize, usize)>,
+}
+
+impl<'a> BandParts<'a> {
+    /// Checks `parts` (each a tensor and its first map row, of a map `full_h` rows high):
+    /// the same images and width, rows inside the map.
+    pub(crate) fn of(
+        op: &'static str,
+        parts: &[(&'a Tensor, usize)],
+        usable: (usize, usize),
+        full_h: usize,
+    ) -> Result<Self> {
+        let Some(&(first, _)) = parts.first() else {
+            return Err(TensorError::Invalid {
+                op,
+                msg: "no inputs".into(),
+            });
+        };
+        let (n, _, _, w) = first.dims4(op)?;
+        let (mut lo, mut hi, mut c) = (usable.0, usable.1.min(full_h), 0);
+        let mut blocks = Vec::with_capacity(parts.len());
+        for &(t, row0) in parts {
+            let (pn, pc, ph, pw) = t.dims4(op)?;
+            if (pn, pw) != (n, w) || row0 + ph > full_h {
+                return Err(TensorError::ShapeMismatch {
+                    op,
+                    expected: format!("[{n}, C, <= {} rows, {w}]", full_h.saturating_sub(row0)),
+                    found: t.shape().to_vec(),
+                });
+            }
+            lo = lo.max(row0);
+            hi = hi.min(row0 + ph);
+            c += pc;
+            blocks.push((t.data(), pc, row0, ph));
+        }
+        Ok(Self {
+            n,
+            c,
+            w,
+            rows: (lo, hi),
+            blocks,
+        })
     }
 }
 

@@ -152,19 +152,7 @@ pub fn gru_gates_rows(
 ) -> Result<Tensor> {
     let op = "gru_gates";
     check(op, zr, &[h])?;
-    let bias = match ctx {
-        Some((cz, cr)) => {
-            let (c, full_h) = check_rows(op, zr, row0, &[cz, cr])?;
-            Some(GateBias {
-                cz: cz.data(),
-                cr: cr.data(),
-                planes: c,
-                full_h,
-                row0,
-            })
-        }
-        None => None,
-    };
+    let bias = split_bias(op, zr, ctx, row0)?;
     gates(zr, bias, h, None)
 }
 
@@ -180,19 +168,7 @@ pub fn gru_gates_band(
     let op = "gru_gates";
     let (n, c2, rows, w) = zr.dims4(op)?;
     let view = view_of(op, h, h_row0, (n, c2 / 2, w), (row0, rows))?;
-    let bias = match ctx {
-        Some((cz, cr)) => {
-            let (c, full_h) = check_rows(op, zr, row0, &[cz, cr])?;
-            Some(GateBias {
-                cz: cz.data(),
-                cr: cr.data(),
-                planes: c,
-                full_h,
-                row0,
-            })
-        }
-        None => None,
-    };
+    let bias = split_bias(op, zr, ctx, row0)?;
     gates(zr, bias, h, Some(view))
 }
 
@@ -217,6 +193,27 @@ pub fn gru_gates_stacked(zr: &mut Tensor, czr: &Tensor, h: &Tensor) -> Result<Te
         row0: 0,
     };
     gates(zr, Some(bias), h, None)
+}
+
+/// The gates' biases from whole context maps cz and cr (checked against `zr`, rows from
+/// `row0`), or none.
+fn split_bias<'a>(
+    op: &'static str,
+    zr: &Tensor,
+    ctx: Option<(&'a Tensor, &'a Tensor)>,
+    row0: usize,
+) -> Result<Option<GateBias<'a>>> {
+    let Some((cz, cr)) = ctx else {
+        return Ok(None);
+    };
+    let (c, full_h) = check_rows(op, zr, row0, &[cz, cr])?;
+    Ok(Some(GateBias {
+        cz: cz.data(),
+        cr: cr.data(),
+        planes: c,
+        full_h,
+        row0,
+    }))
 }
 
 /// The z and r biases of [`gates`]: per image `planes` planes of `full_h` rows, the gates'
