@@ -980,15 +980,17 @@ fn rows(t: &Tensor, (r0, r1): (usize, usize)) -> Tensor {
 /// `q_rows`) give the whole map's bits on the rows they return, at every kernel level and
 /// both tiles: bands at the map's top and bottom, inner bands off the tile grid, parts of
 /// different rows and a usable range narrower than the parts; the rows returned are those
-/// whose input tiles the band holds. Bands that hold no whole input tile are errors.
+/// whose input tiles the band holds (two images). Bands that hold no whole input tile are
+/// errors.
 #[test]
 fn band_rows_are_the_whole_maps_rows() {
     let mut rng = Rng::new(91);
     let (ch, cx, h, w) = (16, 24, 37, 21);
     let prm = Conv2dParams::new(1, 1);
-    let hid = rng.tensor(&[1, ch, h, w]);
-    let x = rng.tensor(&[1, cx, h, w]);
-    let rh = rng.tensor(&[1, ch, h, w]);
+    // Two images: the products' layout holds each image's tile rows apart.
+    let hid = rng.tensor(&[2, ch, h, w]);
+    let x = rng.tensor(&[2, cx, h, w]);
+    let rh = rng.tensor(&[2, ch, h, w]);
     for isa in k::Isa::available() {
         for tile in [k::WinogradTile::F2, k::WinogradTile::F4] {
             let m = if tile == k::WinogradTile::F2 { 2 } else { 4 };
