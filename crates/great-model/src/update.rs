@@ -217,10 +217,10 @@ impl ConvGru {
     /// and `inputs` are the band's rows, cz, cr and cq the whole maps (read in place, not
     /// copied; or `czr` stacked for the band's rows alone, and then `cq` too with `row0`
     /// = 0). With `release`, the inputs are dropped (`inputs` left empty) as soon as no
-    /// pass reads them (the shared q pass reads x's products, not x). The rows
-    /// [`ConvGru::band`] says are exact get the whole map's bits: on the shared pass both
-    /// convolutions run on the band's windows (the returned band holds just q's rows),
-    /// otherwise on the band's rows with zero padding at its edges.
+    /// pass reads them (the shared q pass reads x's products, not x). Both convolutions
+    /// run on the band's rows with zero padding at its edges; the rows [`ConvGru::band`]
+    /// says are exact get the whole map's bits. (A banded finest level streams a GRU on
+    /// the shared pass instead: [`ConvGru::forward_stream`].)
     fn forward_rows(
         &self,
         h: &Tensor,
@@ -440,7 +440,7 @@ impl ConvGru {
         let (zr_conv, q_conv) = match &self.gates {
             Gates::Separate { convzr, convq } => (RowConv::of(convzr), RowConv::of(convq)),
             Gates::Shared(shared) => {
-                let g = RowConv::windowed_prepared(shared.zr_conv());
+                let g = RowConv::of_prepared(shared.zr_conv());
                 (g, g)
             }
         };
@@ -614,8 +614,8 @@ impl SelectiveGru {
             &mut inputs,
             true,
         )?;
-        // The 1x1 branch holds the band's rows; the 3x3 one's (fewer on its windows) take
-        // the blend, reading the other in place.
+        // The blend into the 3x3 branch's band, reading the 1x1 one's in place, on the
+        // rows exact in both.
         let exact = (
             large.exact.0.max(small.exact.0),
             large.exact.1.min(small.exact.1),
