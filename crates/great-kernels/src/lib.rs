@@ -50,7 +50,7 @@ pub use volume_block::{
     volume_transformer_block, volume_transformer_block_at, LinearParams, NormParams,
     VolumeBlockParams,
 };
-pub use winograd::Tile as WinogradTile;
+pub use winograd::{tile_rows_inside, Tile as WinogradTile};
 
 pub use great_tensor::{Result, Tensor, TensorError};
 use rayon::prelude::*;

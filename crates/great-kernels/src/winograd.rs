@@ -152,7 +152,7 @@ pub(crate) struct Parts<'a> {
 /// `usize::MAX` rows: the whole map's).
 struct Part<'a> {
     ch: usize,
-    segs: [(&'a [f32], usize, usize); MAX_SEGMENTS],
+    segs: [RowPiece<'a>; MAX_SEGMENTS],
     n: usize,
 }
 
@@ -165,7 +165,7 @@ pub(crate) type RowPiece<'a> = (&'a [f32], usize, usize);
 /// A channel plane of one image, as the pieces of rows its part holds.
 #[derive(Clone, Copy)]
 struct Plane<'a> {
-    segs: [(&'a [f32], usize, usize); MAX_SEGMENTS],
+    segs: [RowPiece<'a>; MAX_SEGMENTS],
     n: usize,
 }
 
@@ -279,22 +279,35 @@ impl RowWindow {
 
     /// The tile rows whose input rows lie in `[lo, hi)` or outside the map: the window a
     /// band holding those rows of its input gives (`None` when no tile does).
-    pub(crate) fn inside(tile: Tile, full_h: usize, (lo, hi): (usize, usize)) -> Option<Self> {
-        let m = tile.m();
-        let reads = |t: usize| {
-            let a = (m * t).saturating_sub(1);
-            let b = (m * t + m + 1).min(full_h);
-            lo <= a && b <= hi
-        };
-        let all = full_h.div_ceil(m);
-        let first = (0..all).find(|&t| reads(t))?;
-        let end = (first..all).find(|&t| !reads(t)).unwrap_or(all);
+    pub(crate) fn inside(tile: Tile, full_h: usize, rows: (usize, usize)) -> Option<Self> {
+        let (tile0, end) = tile_rows_inside(tile.m(), full_h, rows)?;
         Some(Self {
             full_h,
-            tile0: first,
-            tiles: end - first,
+            tile0,
+            tiles: end - tile0,
         })
     }
+}
+
+/// The output tile rows `[first, end)` (tiles of `m` rows) of a 3x3 layer over a map
+/// `full_h` rows high whose input rows (`m t - 1 .. m t + m + 1` inside the map) all lie in
+/// `[lo, hi)`: what a band holding those rows computes on its window, and what a plan of
+/// bands counts on (`None` when no tile does).
+pub fn tile_rows_inside(
+    m: usize,
+    full_h: usize,
+    (lo, hi): (usize, usize),
+) -> Option<(usize, usize)> {
+    let reads = |t: usize| {
+        let a = (m * t).saturating_sub(1);
+        let b = (m * t + m + 1).min(full_h);
+        lo <= a && b <= hi
+    };
+    let all = full_h.div_ceil(m.max(1));
+    // Tiles above lo.saturating_sub(1) / m read a row above lo.
+    let first = (lo.saturating_sub(1) / m.max(1)..all).find(|&t| reads(t))?;
+    let end = (first..all).find(|&t| !reads(t)).unwrap_or(all);
+    Some((first, end))
 }
 
 /// The transformed kernels of a layer: for each of the kk positions k of the tile, U[k]
@@ -1254,41 +1267,25 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
         }
     }
     // kk GEMMs: m[k] (O x tb) = U[k] (O x C) * v[k] (C x tb, in column panels). Shared
-    // products ([k][o][tile] over all images) hold this block's tiles at columns
-    // t0 .. t0 + tb of each row.
-    let all_tiles = job.ty * job.tx * job.n;
-    let t0 = (img * job.ty + r0) * tx;
-    // Where this block's tiles lie among the stored products of an Accumulate call.
-    let (acc_ld, acc_t0) = match job.products {
-        SharedProducts::Accumulate(_, sty, before) => {
-            (sty * tx * job.n, (img * sty + before + r0) * tx)
-        }
-        _ => (all_tiles, t0),
+    // products ([k][o][tile] over all images, `sty` tile rows per image of which
+    // `before` lie above this call's first) hold this block's tiles at columns
+    // p_t0 .. p_t0 + tb of each row of p_ld.
+    let (sty, before) = match job.products {
+        SharedProducts::Accumulate(_, sty, before) => (sty, before),
+        SharedProducts::Store(_, _, _, lead) => (lead + job.ty, lead),
+        SharedProducts::None => (job.ty, 0),
     };
-    // And where a Store call puts them.
-    let (st_ld, st_t0) = match job.products {
-        SharedProducts::Store(_, _, _, lead) => {
-            let sty = lead + job.ty;
-            (sty * tx * job.n, (img * sty + lead + r0) * tx)
-        }
-        _ => (all_tiles, t0),
-    };
+    let (p_ld, p_t0) = (sty * tx * job.n, (img * sty + before + r0) * tx);
     for (k, uk) in job.w.u.iter().enumerate() {
         let vk = s.v.as_ptr().wrapping_add(k * ks);
         // SAFETY: v[k] holds ceil(tb / pn) panels of C x pn (inside the kk * ks buffer);
-        // m[k] is O x tb row-major; a shared product buffer holds kk x O x all_tiles
-        // (checked by the callers) and this block alone touches its columns t0 .. t0 + tb.
+        // m[k] is O x tb row-major; a shared product buffer holds kk x O x p_ld (checked
+        // by the callers) and this block alone touches its columns p_t0 .. p_t0 + tb.
         unsafe {
             match job.products {
-                SharedProducts::Accumulate(p, _, _) => uk.gemm_panel_rows(
-                    tb,
-                    vk,
-                    c,
-                    0,
-                    p.get().add(k * o * acc_ld + acc_t0),
-                    acc_ld,
-                    true,
-                ),
+                SharedProducts::Accumulate(p, _, _) => {
+                    uk.gemm_panel_rows(tb, vk, c, 0, p.get().add(k * o * p_ld + p_t0), p_ld, true)
+                }
                 _ => uk.gemm_panels(tb, vk, s.m.as_mut_ptr().add(k * o * tb), tb),
             }
             if let SharedProducts::Store(side, row0, p, _) = job.products {
@@ -1298,8 +1295,8 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                     vk,
                     c,
                     row0,
-                    p.get().add(k * o2 * st_ld + st_t0),
-                    st_ld,
+                    p.get().add(k * o2 * p_ld + p_t0),
+                    p_ld,
                     false,
                 );
             }
@@ -1315,7 +1312,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     crate::counters::winograd(executed, (9 * m * m * rows_depth * tb) as u64);
     // Where the output transform reads m[k]: (base, row stride, first column).
     let (mp, ld, m0) = match job.products {
-        SharedProducts::Accumulate(p, _, _) => (p.get() as *const f32, acc_ld, acc_t0),
+        SharedProducts::Accumulate(p, _, _) => (p.get() as *const f32, p_ld, p_t0),
         _ => (s.m.as_ptr(), tb, 0),
     };
     // Output transform A^T m A, bias, then the m output rows of each tile row are

@@ -163,15 +163,7 @@ impl BandRows {
         if (c.k, c.s, c.p) != (3, 1, 1) {
             return None;
         }
-        let (lo, hi) = self.exact;
-        let reads_exact = |t: usize| {
-            let a = (m * t).saturating_sub(1);
-            let b = (m * t + m + 1).min(self.full_h);
-            lo <= a && b <= hi
-        };
-        let tiles = self.full_h.div_ceil(m);
-        let first = (lo.saturating_sub(1) / m..tiles).find(|&t| reads_exact(t))?;
-        let end = (first..tiles).find(|&t| !reads_exact(t)).unwrap_or(tiles);
+        let (first, end) = great_kernels::tile_rows_inside(m, self.full_h, self.exact)?;
         let row0 = m * first;
         let h = (m * end).min(self.full_h) - row0;
         Some(BandRows {

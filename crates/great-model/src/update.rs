@@ -282,12 +282,11 @@ impl ConvGru {
         q_end: usize,
         state: &mut GruStream,
     ) -> Result<Band> {
-        let Gates::Shared(shared) = &self.gates else {
+        let (Gates::Shared(shared), Some(m)) = (&self.gates, self.stream_tile()) else {
             return Err(crate::ModelError::Input(
                 "a streamed GRU off the shared pass".into(),
             ));
         };
-        let m = self.stream_tile().unwrap_or(4);
         let tiles = full_h.div_ceil(m);
         let (q0, z0) = (state.q_next, state.zr_next);
         let q1 = q_end.div_ceil(m).min(tiles);

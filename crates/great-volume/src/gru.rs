@@ -53,27 +53,6 @@ fn check_rows(
     Ok((c, full_h))
 }
 
-/// Calls `f(at, len, ctx_at)` for the runs of the flat range `at .. at + len` of image `b`'s
-/// `[c, h, w]` block that lie in one channel plane, `ctx_at` the run's first index in
-/// context maps `[N, c, full_h, w]` that hold the block's rows at `row0 .. row0 + h`.
-#[allow(clippy::too_many_arguments)]
-fn plane_runs(
-    b: usize,
-    c: usize,
-    (h, w, full_h, row0): (usize, usize, usize, usize),
-    at: usize,
-    len: usize,
-    mut f: impl FnMut(usize, usize, usize),
-) {
-    let view = RowView {
-        rows: full_h,
-        off: row0,
-    };
-    runs(h * w, at, len, |s, n, plane, inplane| {
-        f(s, n, view.at(b, c, w, plane, inplane))
-    });
-}
-
 /// Calls `f(s, n, plane, inplane)` for the runs of the flat range `at .. at + len` of a
 /// block of planes `hw` long that lie in one plane: `s` the run's offset from `at`, `n`
 /// its length, `inplane` its first element's offset in its plane.
@@ -99,6 +78,14 @@ impl RowView {
     /// The index of image `b`'s element `inplane` of plane `plane` (of the op's rows).
     fn at(&self, b: usize, c: usize, w: usize, plane: usize, inplane: usize) -> usize {
         ((b * c + plane) * self.rows + self.off) * w + inplane
+    }
+}
+
+/// A map of `t`'s rows read by an op on those rows.
+fn own_rows(t: &Tensor) -> RowView {
+    RowView {
+        rows: t.shape()[2],
+        off: 0,
     }
 }
 
@@ -153,7 +140,7 @@ pub fn gru_gates_rows(
     let op = "gru_gates";
     check(op, zr, &[h])?;
     let bias = split_bias(op, zr, ctx, row0)?;
-    gates(zr, bias, h, None)
+    gates(zr, bias, h, own_rows(zr))
 }
 
 /// [`gru_gates_rows`] with `h` a map that holds the gates' rows from its row `h_row0`
@@ -169,7 +156,7 @@ pub fn gru_gates_band(
     let (n, c2, rows, w) = zr.dims4(op)?;
     let view = view_of(op, h, h_row0, (n, c2 / 2, w), (row0, rows))?;
     let bias = split_bias(op, zr, ctx, row0)?;
-    gates(zr, bias, h, Some(view))
+    gates(zr, bias, h, view)
 }
 
 /// [`gru_gates`] with the context biases stacked as the gates are: `czr` = [cz, cr] on
@@ -192,7 +179,7 @@ pub fn gru_gates_stacked(zr: &mut Tensor, czr: &Tensor, h: &Tensor) -> Result<Te
         full_h,
         row0: 0,
     };
-    gates(zr, Some(bias), h, None)
+    gates(zr, Some(bias), h, own_rows(zr))
 }
 
 /// The gates' biases from whole context maps cz and cr (checked against `zr`, rows from
@@ -227,20 +214,16 @@ struct GateBias<'a> {
     row0: usize,
 }
 
-/// In place on the checked `zr`: the gates with `bias` (or none), returning `r * h`; `h` of
-/// zr's rows, or read through `view` (see [`gru_gates_band`]).
-fn gates(
-    zr: &mut Tensor,
-    bias: Option<GateBias<'_>>,
-    h: &Tensor,
-    view: Option<RowView>,
-) -> Result<Tensor> {
+/// In place on the checked `zr`: the gates with `bias` (or none), returning `r * h`, `h`'s
+/// rows read through `view` (its own rows, or a wider map's: see [`gru_gates_band`]).
+fn gates(zr: &mut Tensor, bias: Option<GateBias<'_>>, h: &Tensor, view: RowView) -> Result<Tensor> {
     let (n, c2, hb, w) = zr.dims4("gru_gates")?;
     let c = c2 / 2;
     let block = c * hb * w;
     let mut rh = Tensor::for_overwrite(&[n, c, hb, w]);
     // Pieces of every image in parallel (one chunk per image would run a batch of one
-    // on a single thread).
+    // on a single thread), run by run of one plane: h's and the context's rows lie
+    // apart per plane.
     for (b, (g, rh)) in zr
         .data_mut()
         .chunks_mut(2 * block)
@@ -253,49 +236,29 @@ fn gates(
             .zip(rh.par_chunks_mut(PIECE))
             .enumerate()
             .for_each(|(p, ((z, r), rh))| {
-                let at = p * PIECE;
-                if let Some(v) = view {
-                    // r * h run by run of one plane: h's rows lie apart per plane.
-                    runs(hb * w, at, z.len(), |s, n, plane, inplane| {
-                        let i = v.at(b, c, w, plane, inplane);
-                        let hv = &h.data()[i..i + n];
-                        if let Some(cb) = &bias {
-                            let ci = RowView {
+                runs(hb * w, p * PIECE, z.len(), |s, n, plane, inplane| {
+                    let (z, r, rh) = (&mut z[s..s + n], &mut r[s..s + n], &mut rh[s..s + n]);
+                    let i = view.at(b, c, w, plane, inplane);
+                    let hv = &h.data()[i..i + n];
+                    match &bias {
+                        Some(cb) => {
+                            let rows = RowView {
                                 rows: cb.full_h,
                                 off: cb.row0,
-                            }
-                            .at(b, cb.planes, w, plane, inplane);
-                            vmath::sigmoid_add_(&mut z[s..s + n], Some(&cb.cz[ci..ci + n]));
-                            vmath::sigmoid_add_(&mut r[s..s + n], Some(&cb.cr[ci..ci + n]));
-                        } else {
-                            vmath::sigmoid_add_(&mut z[s..s + n], None);
-                            vmath::sigmoid_add_(&mut r[s..s + n], None);
+                            };
+                            let ci = rows.at(b, cb.planes, w, plane, inplane);
+                            vmath::sigmoid_add_(z, Some(&cb.cz[ci..ci + n]));
+                            vmath::sigmoid_add_(r, Some(&cb.cr[ci..ci + n]));
                         }
-                        for k in 0..n {
-                            rh[s + k] = r[s + k] * hv[k];
+                        None => {
+                            vmath::sigmoid_add_(z, None);
+                            vmath::sigmoid_add_(r, None);
                         }
-                    });
-                    return;
-                }
-                let h = &h.data()[b * block + at..][..z.len()];
-                match &bias {
-                    // Run by run of one plane: the context's rows lie apart per plane.
-                    Some(c) => {
-                        let dims = (hb, w, c.full_h, c.row0);
-                        plane_runs(b, c.planes, dims, at, z.len(), |s, n, ci| {
-                            let span = ci..ci + n;
-                            vmath::sigmoid_add_(&mut z[s..s + n], Some(&c.cz[span.clone()]));
-                            vmath::sigmoid_add_(&mut r[s..s + n], Some(&c.cr[span]));
-                        })
                     }
-                    None => {
-                        vmath::sigmoid_add_(z, None);
-                        vmath::sigmoid_add_(r, None);
+                    for k in 0..n {
+                        rh[k] = r[k] * hv[k];
                     }
-                }
-                for i in 0..rh.len() {
-                    rh[i] = r[i] * h[i];
-                }
+                });
             });
     }
     Ok(rh)
@@ -321,50 +284,8 @@ pub fn gru_combine_rows(
     cq: Option<&Tensor>,
     row0: usize,
 ) -> Result<()> {
-    let op = "gru_combine";
-    let (_, block) = check(op, zr, &[h, &*q])?;
-    let (c, full_h) = match cq {
-        Some(cq) => check_rows(op, zr, row0, &[cq])?,
-        None => (zr.shape()[1] / 2, zr.shape()[2]),
-    };
-    let (hb, w) = (zr.shape()[2], zr.shape()[3]);
-    for (b, (q, g)) in q
-        .data_mut()
-        .chunks_mut(block)
-        .zip(zr.data().chunks(2 * block))
-        .enumerate()
-    {
-        let z = &g[..block];
-        q.par_chunks_mut(PIECE)
-            .zip(z.par_chunks(PIECE))
-            .enumerate()
-            .for_each(|(p, (q, z))| {
-                let at = p * PIECE;
-                let h = &h.data()[b * block + at..][..q.len()];
-                let combine = |q: &mut [f32], h: &[f32], z: &[f32], c: Option<&[f32]>| {
-                    // tanh in pieces that stay in L1 between the two loops.
-                    let mut qq = [0f32; 512];
-                    for s in (0..q.len()).step_by(qq.len()) {
-                        let e = (s + qq.len()).min(q.len());
-                        let qq = &mut qq[..e - s];
-                        vmath::tanh_add(qq, &q[s..e], c.map(|c| &c[s..e]));
-                        let (out, h, z) = (&mut q[s..e], &h[s..e], &z[s..e]);
-                        for i in 0..qq.len() {
-                            out[i] = (1.0 - z[i]) * h[i] + z[i] * qq[i];
-                        }
-                    }
-                };
-                match cq {
-                    Some(cq) => plane_runs(b, c, (hb, w, full_h, row0), at, q.len(), |s, n, ci| {
-                        let e = s + n;
-                        let c = &cq.data()[ci..ci + n];
-                        combine(&mut q[s..e], &h[s..e], &z[s..e], Some(c));
-                    }),
-                    None => combine(q, h, z, None),
-                }
-            });
-    }
-    Ok(())
+    let rows = (row0, row0 + q.dims4("gru_combine")?.2);
+    gru_combine_band(q, row0, rows, (zr, row0), (h, row0), cq)
 }
 
 /// [`gru_combine_rows`] on q's rows `rows` (map rows; q holds rows `row0 ..`) with `zr`
@@ -415,7 +336,7 @@ pub fn gru_combine_band(
                 }
                 _ => None,
             };
-            // As gru_combine_rows: tanh in pieces that stay in L1.
+            // tanh in pieces that stay in L1 between the two loops.
             let mut qq = [0f32; 512];
             for s in (0..len).step_by(qq.len()) {
                 let e = (s + qq.len()).min(len);
@@ -458,10 +379,16 @@ pub fn selective_mix_band(
             let ai = av.at(b, 1, w, 0, 0);
             let (s, a) = (&small.data()[si..si + hw], &attn.data()[ai..ai + hw]);
             for i in 0..hw {
-                l[i] = s[i] * a[i] + l[i] * (1.0 - a[i]);
+                l[i] = blend(s[i], l[i], a[i]);
             }
         });
     Ok(())
+}
+
+/// One pixel's blend of the two branches, `small * attn + large * (1 - attn)`.
+#[inline(always)]
+fn blend(small: f32, large: f32, attn: f32) -> f32 {
+    small * attn + large * (1.0 - attn)
 }
 
 /// `SelectiveGRU`'s blend, in place on `small`: `small * attn + large * (1 - attn)`, with
@@ -485,7 +412,7 @@ pub fn selective_mix(small: &mut Tensor, large: &Tensor, attn: &Tensor) -> Resul
         .for_each(|(plane, (s, l))| {
             let a = &attn.data()[(plane / c.max(1)) * hw..][..hw];
             for i in 0..hw {
-                s[i] = s[i] * a[i] + l[i] * (1.0 - a[i]);
+                s[i] = blend(s[i], l[i], a[i]);
             }
         });
     Ok(())
