@@ -315,12 +315,7 @@ impl ConvGru {
         let rh = gru_gates_band(&mut zr, Some((cz, cr)), zr_row0, (h, row0))?;
         // What the next band's passes read of this one's rows (none at the bottom).
         let lead = (z1 > q1).then(|| products.last_rows(z1 - q1)).transpose()?;
-        let rh_pieces: Vec<(&Tensor, usize)> = state
-            .rh_tail
-            .iter()
-            .map(|(t, r)| (t, *r))
-            .chain(std::iter::once((&rh, zr_row0)))
-            .collect();
+        let rh_pieces = tail_then(&state.rh_tail, (&rh, zr_row0));
         let (mut q, q_row0) = shared.q_rows(&rh_pieces, products)?;
         let q_rows = (q_row0, q_row0 + q.dim(2)?);
         if q_rows != (m * q0, (m * q1).min(full_h)) {
@@ -355,12 +350,7 @@ impl ConvGru {
         )?;
         // Hand on zr's rows past q (z for the next combine) and r * h from one row above.
         let zr_end = zr_rows.1;
-        let zr_pieces: Vec<(&Tensor, usize)> = state
-            .zr_tail
-            .iter()
-            .map(|(t, r)| (t, *r))
-            .chain(std::iter::once((&zr, zr_row0)))
-            .collect();
+        let zr_pieces = tail_then(&state.zr_tail, (&zr, zr_row0));
         let zr_tail = (z1 > q1)
             .then(|| gather_pieces(&zr_pieces, (q_rows.1, zr_end)))
             .transpose()?;
@@ -1049,6 +1039,18 @@ pub struct GruStream {
     lead: Option<LeadProducts>,
     zr_tail: Option<(Tensor, usize)>,
     rh_tail: Option<(Tensor, usize)>,
+}
+
+/// The pieces of a map's rows a streamed band reads: the rows the band above handed on
+/// (if any), then `own` (each a tensor and its first row).
+fn tail_then<'a>(
+    tail: &'a Option<(Tensor, usize)>,
+    own: (&'a Tensor, usize),
+) -> Vec<(&'a Tensor, usize)> {
+    tail.iter()
+        .map(|(t, r)| (t, *r))
+        .chain(std::iter::once(own))
+        .collect()
 }
 
 /// Rows `rows` of a map held in pieces (each a tensor and its first row, one after the
