@@ -239,7 +239,7 @@ impl PackedMatrix {
                 c,
                 ldc,
                 accumulate,
-                x86::kernel_avx512,
+                (x86::kernel_avx512, x86::kernel_avx512_half),
             ),
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2Fma => self.tiles::<6, 16>(
@@ -249,7 +249,7 @@ impl PackedMatrix {
                 c,
                 ldc,
                 accumulate,
-                x86::kernel_avx2,
+                (x86::kernel_avx2, x86::kernel_avx2_half),
             ),
             #[cfg(not(target_arch = "x86_64"))]
             _ => unreachable!("no SIMD level off x86-64"),
@@ -318,7 +318,7 @@ impl PackedMatrix {
                 );
             }
             let buf = &*buf;
-            walk_tiles::<MR, NR>(self.m, n, c, ldc, accumulate, |p, q, ct, ldt| {
+            walk_tiles::<MR, NR>(self.m, n, c, ldc, accumulate, |p, q, ct, ldt, _| {
                 x86::kernel_bf16(
                     kp,
                     a.as_ptr().add(p * MR * kp * 2),
@@ -333,7 +333,8 @@ impl PackedMatrix {
 
     /// Walks C in MR x NR micro-tiles: A panels outside (one panel stays in L1), B's
     /// panels (`panel_stride` floats apart) inside, streaming from L2. Partial tiles (the
-    /// last rows, the last columns) go through a local C tile.
+    /// last rows, the last columns) go through a local C tile; a last panel of at most
+    /// NR / 2 columns runs the `half` kernel (its first NR / 2 columns only).
     #[allow(dead_code, clippy::too_many_arguments)]
     unsafe fn tiles<const MR: usize, const NR: usize>(
         &self,
@@ -343,10 +344,11 @@ impl PackedMatrix {
         c: *mut f32,
         ldc: usize,
         accumulate: bool,
-        kernel: Kernel,
+        (kernel, half): (Kernel, Kernel),
     ) {
         let k = self.k;
-        walk_tiles::<MR, NR>(self.m, n, c, ldc, accumulate, |p, q, ct, ldt| {
+        walk_tiles::<MR, NR>(self.m, n, c, ldc, accumulate, |p, q, ct, ldt, cols| {
+            let kernel = if cols <= NR / 2 { half } else { kernel };
             kernel(
                 k,
                 self.data.as_ptr().add(p * MR * k),
@@ -359,9 +361,10 @@ impl PackedMatrix {
     }
 }
 
-/// Calls `tile(p, q, c, ldc)` for each MR x NR micro-tile of the m x n C (A panel p, B
-/// panel q): full tiles in place, partial ones (the last rows, the last columns) on a
-/// local tile (loaded from C first when `accumulate`) whose stored part is copied back.
+/// Calls `tile(p, q, c, ldc, cols)` for each MR x NR micro-tile of the m x n C (A panel
+/// p, B panel q, its `cols` real columns): full tiles in place, partial ones (the last
+/// rows, the last columns) on a local tile (loaded from C first when `accumulate`) whose
+/// stored part is copied back.
 ///
 /// # Safety
 /// `c` valid for m rows of n floats at stride `ldc`; `tile` writes MR x NR floats at its
@@ -372,7 +375,7 @@ unsafe fn walk_tiles<const MR: usize, const NR: usize>(
     c: *mut f32,
     ldc: usize,
     accumulate: bool,
-    mut tile: impl FnMut(usize, usize, *mut f32, usize),
+    mut tile: impl FnMut(usize, usize, *mut f32, usize, usize),
 ) {
     let mut local = [0f32; 8 * 32];
     assert!(MR * NR <= local.len());
@@ -382,7 +385,7 @@ unsafe fn walk_tiles<const MR: usize, const NR: usize>(
         for q in 0..n.div_ceil(NR) {
             let (col, cols) = (q * NR, NR.min(n - q * NR));
             if rows == MR && cols == NR {
-                tile(p, q, c_rows.add(col), ldc);
+                tile(p, q, c_rows.add(col), ldc, cols);
                 continue;
             }
             if accumulate {
@@ -394,7 +397,7 @@ unsafe fn walk_tiles<const MR: usize, const NR: usize>(
                     );
                 }
             }
-            tile(p, q, local.as_mut_ptr(), NR);
+            tile(p, q, local.as_mut_ptr(), NR, cols);
             for r in 0..rows {
                 std::ptr::copy_nonoverlapping(
                     local.as_ptr().add(r * NR),
@@ -513,6 +516,50 @@ mod x86 {
         }
     }
 
+    /// [`kernel_avx512`] on the first 16 columns of the B panel only (8 x 16, 8 zmm
+    /// accumulators): for a last panel with at most 16 real columns, which the full kernel
+    /// would compute at 32 (a 1/4-resolution row of 78 Winograd tiles is panels of 32, 32
+    /// and 14). Each column gets the same products in the same order, so the same bits.
+    ///
+    /// # Safety
+    /// As [`kernel_avx512`]; `c` valid for 8 rows of 16 floats at stride `ldc`.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn kernel_avx512_half(
+        k: usize,
+        a: *const f32,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+    ) {
+        const MR: usize = 8;
+        let mut k0 = 0;
+        while k0 < k || k0 == 0 {
+            let k1 = (k0 + super::K_CHUNK).min(k);
+            let mut acc = [_mm512_setzero_ps(); MR];
+            for j in k0..k1 {
+                let b0 = _mm512_loadu_ps(b.add(j * 32));
+                let ar = a.add(j * MR);
+                for (i, row) in acc.iter_mut().enumerate() {
+                    *row = _mm512_fmadd_ps(_mm512_set1_ps(*ar.add(i)), b0, *row);
+                }
+            }
+            for (i, row) in acc.iter().enumerate() {
+                let ci = c.add(i * ldc);
+                let r = if k0 > 0 || accumulate {
+                    _mm512_add_ps(_mm512_loadu_ps(ci), *row)
+                } else {
+                    *row
+                };
+                _mm512_storeu_ps(ci, r);
+            }
+            if k1 == k {
+                break;
+            }
+            k0 = k1;
+        }
+    }
+
     /// 6 x 16: 12 ymm accumulators, two B vectors, one broadcast per row; k in chunks as
     /// for [`kernel_avx512`].
     ///
@@ -552,6 +599,48 @@ mod x86 {
                 }
                 _mm256_storeu_ps(ci, r0);
                 _mm256_storeu_ps(ci.add(8), r1);
+            }
+            if k1 == k {
+                break;
+            }
+            k0 = k1;
+        }
+    }
+
+    /// [`kernel_avx2`] on the first 8 columns of the B panel only (6 x 8), for a last
+    /// panel with at most 8 real columns, as [`kernel_avx512_half`] (same bits).
+    ///
+    /// # Safety
+    /// As [`kernel_avx2`]; `c` valid for 6 rows of 8 floats at stride `ldc`.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn kernel_avx2_half(
+        k: usize,
+        a: *const f32,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+    ) {
+        const MR: usize = 6;
+        let mut k0 = 0;
+        while k0 < k || k0 == 0 {
+            let k1 = (k0 + super::K_CHUNK).min(k);
+            let mut acc = [_mm256_setzero_ps(); MR];
+            for j in k0..k1 {
+                let b0 = _mm256_loadu_ps(b.add(j * 16));
+                let ar = a.add(j * MR);
+                for (i, row) in acc.iter_mut().enumerate() {
+                    *row = _mm256_fmadd_ps(_mm256_broadcast_ss(&*ar.add(i)), b0, *row);
+                }
+            }
+            for (i, row) in acc.iter().enumerate() {
+                let ci = c.add(i * ldc);
+                let r = if k0 > 0 || accumulate {
+                    _mm256_add_ps(_mm256_loadu_ps(ci), *row)
+                } else {
+                    *row
+                };
+                _mm256_storeu_ps(ci, r);
             }
             if k1 == k {
                 break;

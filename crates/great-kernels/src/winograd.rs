@@ -534,6 +534,16 @@ fn rows_bt6(ti: &[f32], d: [&mut [f32]; 6], run: usize) {
 #[inline(always)]
 fn hz_bt4(isa: Isa, ti: &[f32], mut d: [&mut [f32]; 4], run: usize) {
     #[cfg(target_arch = "x86_64")]
+    if isa >= Isa::Avx512 {
+        // Group g reads ti[2 * 16g .. 2 * 16g + 49].
+        assert!(ti.len() >= 2 * run.next_multiple_of(16) + 17);
+        // SAFETY: the level was detected on this CPU; reads are in bounds (asserted).
+        let group = |at: usize, out: [*mut f32; 4], count: usize| unsafe {
+            simd512::bt4_x16(ti.as_ptr().add(2 * at), out, count)
+        };
+        return groups_of_16(&mut d, run, group);
+    }
+    #[cfg(target_arch = "x86_64")]
     if isa >= Isa::Avx2Fma {
         // Group g reads ti[2 * 8g .. 2 * 8g + 18].
         assert!(ti.len() >= 2 * run.next_multiple_of(8) + 2);
@@ -551,6 +561,16 @@ fn hz_bt4(isa: Isa, ti: &[f32], mut d: [&mut [f32]; 4], run: usize) {
 #[inline(always)]
 fn hz_bt6(isa: Isa, ti: &[f32], mut d: [&mut [f32]; 6], run: usize) {
     #[cfg(target_arch = "x86_64")]
+    if isa >= Isa::Avx512 {
+        // Group g reads ti[4 * 16g .. 4 * 16g + 81].
+        assert!(ti.len() >= 4 * run.next_multiple_of(16) + 17);
+        // SAFETY: as above.
+        let group = |at: usize, out: [*mut f32; 6], count: usize| unsafe {
+            simd512::bt6_x16(ti.as_ptr().add(4 * at), out, count)
+        };
+        return groups_of_16(&mut d, run, group);
+    }
+    #[cfg(target_arch = "x86_64")]
     if isa >= Isa::Avx2Fma {
         assert!(ti.len() >= 4 * run.next_multiple_of(8) + 4);
         // SAFETY: as in hz_bt4.
@@ -561,6 +581,26 @@ fn hz_bt6(isa: Isa, ti: &[f32], mut d: [&mut [f32]; 6], run: usize) {
     let _ = isa;
     let [d0, d1, d2, d3, d4, d5] = d;
     rows_bt6(ti, [d0, d1, d2, d3, d4, d5], run);
+}
+
+/// Calls `group(tile, outputs, count)` for tiles 0, 16, 32, .. of `run`, each writing
+/// `count` (16, or what is left for the last group) values to each output row.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn groups_of_16<const R: usize>(
+    d: &mut [&mut [f32]; R],
+    run: usize,
+    group: impl Fn(usize, [*mut f32; R], usize),
+) {
+    assert!(d.iter().all(|r| r.len() >= run));
+    for at in (0..run).step_by(16) {
+        // Each row has room for `run - at` values from `at` (asserted above).
+        group(
+            at,
+            std::array::from_fn(|j| d[j][at..].as_mut_ptr()),
+            (run - at).min(16),
+        );
+    }
 }
 
 /// Calls `group(tile, outputs)` for tiles 0, 8, 16, .. of `run`, each writing 8 values
@@ -584,6 +624,214 @@ fn groups_of_8<const R: usize>(
         group(done, tmp.each_mut().map(|r| r.as_mut_ptr()));
         for (dj, tj) in d.iter_mut().zip(&tmp) {
             dj[done..run].copy_from_slice(&tj[..run - done]);
+        }
+    }
+}
+
+/// The transforms' horizontal halves on 16 tiles in zmm registers, for the AVX-512 level:
+/// the same operations in the same order as the scalar and AVX2 versions (so the same
+/// bits), with the tile columns gathered by two-source permutes instead of the AVX2
+/// path's 4-wide loads, and a last, partial group through masked stores (and loads)
+/// instead of local buffers: the copies in and out of those buffers were the hottest
+/// instructions of the Winograd block (a store-forwarding stall), and a 1/4-resolution
+/// row of 78 tiles split into panels of 32 ends in a partial group at every panel edge.
+#[cfg(target_arch = "x86_64")]
+mod simd512 {
+    use std::arch::x86_64::*;
+
+    /// The first `n` (at most 16) lanes.
+    #[inline(always)]
+    pub(super) fn lanes(n: usize) -> __mmask16 {
+        if n >= 16 {
+            0xFFFF
+        } else {
+            ((1u32 << n) - 1) as __mmask16
+        }
+    }
+
+    /// Lane i of the result is lane i + 1 of `v`, lane 15 is `next`'s lane 0: the column
+    /// one tile to the right.
+    #[inline(always)]
+    unsafe fn next_tile(next: __m512, v: __m512) -> __m512 {
+        _mm512_castsi512_ps(_mm512_alignr_epi32::<1>(
+            _mm512_castps_si512(next),
+            _mm512_castps_si512(v),
+        ))
+    }
+
+    /// The indices 0, step, 2 step, .. (16 of them) from `first`.
+    #[inline(always)]
+    unsafe fn strided(first: i32, step: i32) -> __m512i {
+        let i: [i32; 16] = std::array::from_fn(|n| first + step * n as i32);
+        _mm512_loadu_si512(i.as_ptr() as *const _)
+    }
+
+    /// Index vector: lanes 0..8 from `lo`, 8..16 from `hi`, each a stride-4 run.
+    #[inline(always)]
+    unsafe fn two_runs(lo: i32, hi: i32) -> __m512i {
+        let i: [i32; 16] = std::array::from_fn(|n| {
+            if n < 8 {
+                lo + 4 * n as i32
+            } else {
+                hi + 4 * (n as i32 - 8)
+            }
+        });
+        _mm512_loadu_si512(i.as_ptr() as *const _)
+    }
+
+    /// F(2x2): tile n of 16 reads ti[2n .. 2n + 4]; writes d[j][0..count] (count <= 16).
+    ///
+    /// # Safety
+    /// AVX-512F; ti valid for 49 reads, each d[j] for `count` writes.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn bt4_x16(ti: *const f32, d: [*mut f32; 4], count: usize) {
+        let (a0, a1) = (_mm512_loadu_ps(ti), _mm512_loadu_ps(ti.add(16)));
+        let e0 = _mm512_permutex2var_ps(a0, strided(0, 2), a1);
+        let e1 = _mm512_permutex2var_ps(a0, strided(1, 2), a1);
+        let e2 = next_tile(_mm512_loadu_ps(ti.add(32)), e0);
+        let e3 = next_tile(_mm512_loadu_ps(ti.add(33)), e1);
+        let k = lanes(count);
+        _mm512_mask_storeu_ps(d[0], k, _mm512_sub_ps(e0, e2));
+        _mm512_mask_storeu_ps(d[1], k, _mm512_add_ps(e1, e2));
+        _mm512_mask_storeu_ps(d[2], k, _mm512_sub_ps(e2, e1));
+        _mm512_mask_storeu_ps(d[3], k, _mm512_sub_ps(e1, e3));
+    }
+
+    /// F(4x4): tile n of 16 reads ti[4n .. 4n + 6]; writes d[j][0..count] = bt6 row j,
+    /// with the operations of [`super::bt6`] in its order.
+    ///
+    /// # Safety
+    /// AVX-512F; ti valid for 81 reads, each d[j] for `count` writes.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn bt6_x16(ti: *const f32, d: [*mut f32; 6], count: usize) {
+        let a: [__m512; 4] = std::array::from_fn(|i| _mm512_loadu_ps(ti.add(16 * i)));
+        // Columns (0 | 1) and (2 | 3) of tiles 0..8, then of tiles 8..16.
+        let (p01, p23) = (two_runs(0, 1), two_runs(2, 3));
+        let lo01 = _mm512_permutex2var_ps(a[0], p01, a[1]);
+        let lo23 = _mm512_permutex2var_ps(a[0], p23, a[1]);
+        let hi01 = _mm512_permutex2var_ps(a[2], p01, a[3]);
+        let hi23 = _mm512_permutex2var_ps(a[2], p23, a[3]);
+        let c0 = _mm512_shuffle_f32x4::<0b01_00_01_00>(lo01, hi01);
+        let c1 = _mm512_shuffle_f32x4::<0b11_10_11_10>(lo01, hi01);
+        let c2 = _mm512_shuffle_f32x4::<0b01_00_01_00>(lo23, hi23);
+        let c3 = _mm512_shuffle_f32x4::<0b11_10_11_10>(lo23, hi23);
+        let c4 = next_tile(_mm512_loadu_ps(ti.add(64)), c0);
+        let c5 = next_tile(_mm512_loadu_ps(ti.add(65)), c1);
+        let k = |v: f32| _mm512_set1_ps(v);
+        let (mul, add, sub) = (_mm512_mul_ps, _mm512_add_ps, _mm512_sub_ps);
+        let o = [
+            add(sub(mul(k(4.0), c0), mul(k(5.0), c2)), c4),
+            add(add(sub(mul(k(-4.0), c1), mul(k(4.0), c2)), c3), c4),
+            add(sub(sub(mul(k(4.0), c1), mul(k(4.0), c2)), c3), c4),
+            add(add(sub(mul(k(-2.0), c1), c2), mul(k(2.0), c3)), c4),
+            add(sub(sub(mul(k(2.0), c1), c2), mul(k(2.0), c3)), c4),
+            add(sub(mul(k(4.0), c1), mul(k(5.0), c3)), c5),
+        ];
+        let m = lanes(count);
+        for (dj, oj) in d.into_iter().zip(o) {
+            _mm512_mask_storeu_ps(dj, m, oj);
+        }
+    }
+
+    /// ReLU with `relu_f`'s bits, as the AVX2 version.
+    #[inline(always)]
+    unsafe fn relu_if(relu: bool, x: __m512) -> __m512 {
+        if relu {
+            _mm512_max_ps(_mm512_setzero_ps(), x)
+        } else {
+            x
+        }
+    }
+
+    /// F(2x2)'s horizontal output transform on `count` (<= 16) tiles, in
+    /// [`super::rows_at4`]'s order; reads r[j][0..count], writes y[0..2 count].
+    ///
+    /// # Safety
+    /// AVX-512F; each r[j] valid for `count` reads, y for 2 `count` writes.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn at4_x16(
+        r: [*const f32; 4],
+        y: *mut f32,
+        bv: f32,
+        relu: bool,
+        count: usize,
+    ) {
+        let m = lanes(count);
+        let [a, b, c, d] = r.map(|p| _mm512_maskz_loadu_ps(m, p));
+        let bias = _mm512_set1_ps(bv);
+        let q0 = _mm512_add_ps(_mm512_add_ps(_mm512_add_ps(a, b), c), bias);
+        let q1 = _mm512_add_ps(_mm512_sub_ps(_mm512_sub_ps(b, c), d), bias);
+        let (q0, q1) = (relu_if(relu, q0), relu_if(relu, q1));
+        // 128-bit lane l of lo: tiles 4l, 4l + 1 as (q0, q1) pairs; of hi: 4l + 2, 4l + 3.
+        let lo = _mm512_unpacklo_ps(q0, q1);
+        let hi = _mm512_unpackhi_ps(q0, q1);
+        let y0 = _mm512_permutex2var_ps(lo, lane_pairs(0), hi);
+        let y1 = _mm512_permutex2var_ps(lo, lane_pairs(2), hi);
+        _mm512_mask_storeu_ps(y, lanes(2 * count), y0);
+        _mm512_mask_storeu_ps(y.add(16), lanes((2 * count).saturating_sub(16)), y1);
+    }
+
+    /// Index vector: 128-bit lane `l` of the first source, then of the second, then lane
+    /// l + 1 of each.
+    #[inline(always)]
+    unsafe fn lane_pairs(l: i32) -> __m512i {
+        let i: [i32; 16] = std::array::from_fn(|n| {
+            let n = n as i32;
+            let lane = l + n / 8;
+            let src = (n / 4) % 2;
+            16 * src + 4 * lane + n % 4
+        });
+        _mm512_loadu_si512(i.as_ptr() as *const _)
+    }
+
+    /// F(4x4)'s horizontal output transform on `count` (<= 16) tiles: y[4n + q] =
+    /// at6(r[.][n])[q] + bv with the operations of [`super::at6`] in its order (then ReLU
+    /// when `relu`); reads r[j][0..count], writes y[0..4 count].
+    ///
+    /// # Safety
+    /// AVX-512F; each r[j] valid for `count` reads, y for 4 `count` writes.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn at6_x16(
+        r: [*const f32; 6],
+        y: *mut f32,
+        bv: f32,
+        relu: bool,
+        count: usize,
+    ) {
+        let mk = lanes(count);
+        let m = r.map(|p| _mm512_maskz_loadu_ps(mk, p));
+        let (add, sub, mul) = (_mm512_add_ps, _mm512_sub_ps, _mm512_mul_ps);
+        let k = |v: f32| _mm512_set1_ps(v);
+        let (s12, d12) = (add(m[1], m[2]), sub(m[1], m[2]));
+        let (s34, d34) = (add(m[3], m[4]), sub(m[3], m[4]));
+        let b = k(bv);
+        let q0 = add(add(add(m[0], s12), s34), b);
+        let q1 = add(add(d12, mul(k(2.0), d34)), b);
+        let q2 = add(add(s12, mul(k(4.0), s34)), b);
+        let q3 = add(add(add(d12, mul(k(8.0), d34)), m[5]), b);
+        let [q0, q1, q2, q3] = [q0, q1, q2, q3].map(|q| relu_if(relu, q));
+        // In-lane 4 x 4 transposes: 128-bit lane l of x_n holds tile 4l + n's 4 outputs.
+        let t0 = _mm512_unpacklo_ps(q0, q1);
+        let t1 = _mm512_unpackhi_ps(q0, q1);
+        let t2 = _mm512_unpacklo_ps(q2, q3);
+        let t3 = _mm512_unpackhi_ps(q2, q3);
+        let x0 = _mm512_shuffle_ps::<0x44>(t0, t2);
+        let x1 = _mm512_shuffle_ps::<0xEE>(t0, t2);
+        let x2 = _mm512_shuffle_ps::<0x44>(t1, t3);
+        let x3 = _mm512_shuffle_ps::<0xEE>(t1, t3);
+        // Lanes (0, 1) and (2, 3) of x0 and x1, of x2 and x3; then tiles in order.
+        let s0 = _mm512_shuffle_f32x4::<0b01_00_01_00>(x0, x1);
+        let s1 = _mm512_shuffle_f32x4::<0b01_00_01_00>(x2, x3);
+        let s2 = _mm512_shuffle_f32x4::<0b11_10_11_10>(x0, x1);
+        let s3 = _mm512_shuffle_f32x4::<0b11_10_11_10>(x2, x3);
+        let out = [
+            _mm512_shuffle_f32x4::<0b10_00_10_00>(s0, s1),
+            _mm512_shuffle_f32x4::<0b11_01_11_01>(s0, s1),
+            _mm512_shuffle_f32x4::<0b10_00_10_00>(s2, s3),
+            _mm512_shuffle_f32x4::<0b11_01_11_01>(s2, s3),
+        ];
+        for (i, v) in out.into_iter().enumerate() {
+            _mm512_mask_storeu_ps(y.add(16 * i), lanes((4 * count).saturating_sub(16 * i)), v);
         }
     }
 }
@@ -763,6 +1011,23 @@ fn rows_at4(isa: Isa, r: [&[f32]; 4], y: &mut [f32], bv: f32, tx: usize, relu: b
     let y = &mut y[..2 * tx];
     let mut done = 0;
     #[cfg(target_arch = "x86_64")]
+    if isa >= Isa::Avx512 {
+        for at in (0..tx).step_by(16) {
+            // SAFETY: the level was detected on this CPU; `count` values read from each
+            // row and 2 `count` written to y from tile `at` on, all inside.
+            unsafe {
+                simd512::at4_x16(
+                    [ra, rb, rc, rd].map(|rj| rj.as_ptr().add(at)),
+                    y.as_mut_ptr().add(2 * at),
+                    bv,
+                    relu,
+                    (tx - at).min(16),
+                )
+            };
+        }
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
     if isa >= Isa::Avx2Fma {
         while done + 8 <= tx {
             // SAFETY: the level was detected on this CPU; 8 values read from each row
@@ -792,6 +1057,22 @@ fn rows_at6(isa: Isa, r: [&[f32]; 6], y: &mut [f32], bv: f32, tx: usize, relu: b
     let r = r.map(|r| &r[..tx]);
     let y = &mut y[..4 * tx];
     let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if isa >= Isa::Avx512 {
+        for at in (0..tx).step_by(16) {
+            // SAFETY: as in rows_at4, 4 `count` values written.
+            unsafe {
+                simd512::at6_x16(
+                    r.map(|rj| rj.as_ptr().add(at)),
+                    y.as_mut_ptr().add(4 * at),
+                    bv,
+                    relu,
+                    (tx - at).min(16),
+                )
+            };
+        }
+        return;
+    }
     #[cfg(target_arch = "x86_64")]
     if isa >= Isa::Avx2Fma {
         while done + 8 <= tx {
@@ -1154,10 +1435,10 @@ fn run(
         tx,
         blocks_per_img,
         products,
-        // + 32: the AVX2 horizontal transforms read whole groups of 8 tiles (F4: 36
-        // columns from a group's first), also past the last tile; the extra columns are
-        // zeros.
-        pw: m * tx + 32,
+        // + 96: the vector horizontal transforms read whole groups of tiles (AVX-512: 16
+        // tiles, F4 81 columns from a group's first), also past the last tile; the extra
+        // columns are zeros.
+        pw: m * tx + 96,
         out: SendPtr(out.as_mut_ptr()),
     };
     let isa = w.isa();
@@ -1487,8 +1768,8 @@ mod tests {
     #[test]
     fn horizontal_transforms_match_scalar_bits() {
         for isa in Isa::available() {
-            for run in [0usize, 1, 7, 8, 9, 16, 23, 32] {
-                let ti = values(4 * run.next_multiple_of(8) + 4, run as u32 + 1);
+            for run in [0usize, 1, 7, 8, 9, 15, 16, 17, 23, 32, 33, 47] {
+                let ti = values(4 * run.next_multiple_of(16) + 17, run as u32 + 1);
                 let mut want = vec![vec![f32::NAN; run]; 6];
                 let mut got = vec![vec![f32::NAN; run]; 6];
                 {
@@ -1506,7 +1787,7 @@ mod tests {
                 };
                 assert_eq!(bits(&got), bits(&want), "F4 {} run {run}", isa.name());
 
-                let ti = values(2 * run.next_multiple_of(8) + 2, run as u32 + 9);
+                let ti = values(2 * run.next_multiple_of(16) + 17, run as u32 + 9);
                 let mut want = vec![vec![f32::NAN; run]; 4];
                 let mut got = vec![vec![f32::NAN; run]; 4];
                 {
@@ -1533,7 +1814,7 @@ mod tests {
             .into_iter()
             .flat_map(|isa| [(isa, false), (isa, true)])
         {
-            for tx in [1, 7, 8, 9, 16, 23, 78] {
+            for tx in [1, 7, 8, 9, 15, 16, 17, 23, 31, 32, 78] {
                 let mut r: Vec<Vec<f32>> =
                     (0..6).map(|j| values(tx, (tx * 6 + j) as u32)).collect();
                 r[2][tx / 2] = f32::NAN;

@@ -747,6 +747,48 @@ fn packed_gemm_matches_reference_at_every_level() {
     }
 }
 
+/// A last panel of at most half the panel width runs a narrower micro-kernel: its columns
+/// must have the bits the full-width kernel gives them (the same B with more columns).
+#[test]
+fn narrow_last_panels_have_the_full_kernels_bits() {
+    let mut rng = Rng::new(23);
+    for isa in k::Isa::available() {
+        for &(m, kk, n) in &[
+            (8, 70, 14),
+            (13, 384, 78),
+            (6, 65, 40),
+            (17, 3, 33),
+            (9, 129, 8),
+        ] {
+            let a = rng.tensor(&[m, kk]);
+            let b = rng.tensor(&[kk, n]);
+            let wide = n + 32;
+            let bw = Tensor::from_fn(&[kk, wide], |i| {
+                let (j, c) = (i / wide, i % wide);
+                if c < n {
+                    b.data()[j * n + c]
+                } else {
+                    0.5
+                }
+            });
+            let packed = k::PackedMatrix::new(isa, a.data(), m, kk);
+            let (narrow, ld) = strided_gemm(&packed, &b);
+            let (full, ldw) = strided_gemm(&packed, &bw);
+            for r in 0..m {
+                let got: Vec<u32> = narrow[r * ld..r * ld + n]
+                    .iter()
+                    .map(|v| v.to_bits())
+                    .collect();
+                let want: Vec<u32> = full[r * ldw..r * ldw + n]
+                    .iter()
+                    .map(|v| v.to_bits())
+                    .collect();
+                assert_eq!(got, want, "{} {m}x{kk}x{n}, row {r}", isa.name());
+            }
+        }
+    }
+}
+
 /// The bf16 packed GEMM (where the CPU has AVX512_BF16; elsewhere the same request
 /// must stay f32, which is checked instead): against the float64 product of the operands
 /// rounded to bf16 (each bf16 x bf16 product is exact in f32, so what is left is the f32
