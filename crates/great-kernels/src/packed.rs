@@ -502,6 +502,13 @@ mod x86 {
                 let b0 = _mm512_loadu_ps(br);
                 let b1 = _mm512_loadu_ps(br.add(16));
                 let ar = a.add(j * MR);
+                // The next A panel (the same row of it), so that it is in L1 when the
+                // walk moves on to it: A comes from L3 (each of a Winograd layer's 36
+                // transformed kernels is used for one block's tiles, then the next), and
+                // waiting for it cost the micro-kernel 5-25% in a block's GEMMs with
+                // distinct kernels (AMD EPYC Zen 5). A prefetch never faults, also past
+                // the last panel.
+                _mm_prefetch::<_MM_HINT_T0>(ar.wrapping_add(MR * k) as *const i8);
                 for (i, row) in acc.iter_mut().enumerate() {
                     let ai = _mm512_set1_ps(*ar.add(i));
                     row[0] = _mm512_fmadd_ps(ai, b0, row[0]);
@@ -540,6 +547,8 @@ mod x86 {
             for j in k0..k1 {
                 let b0 = _mm512_loadu_ps(b.add(j * 32));
                 let ar = a.add(j * MR);
+                // The next A panel, as in kernel_avx512 (this is a row's last tile).
+                _mm_prefetch::<_MM_HINT_T0>(ar.wrapping_add(MR * k) as *const i8);
                 for (i, row) in acc.iter_mut().enumerate() {
                     *row = _mm512_fmadd_ps(_mm512_set1_ps(*ar.add(i)), b0, *row);
                 }
