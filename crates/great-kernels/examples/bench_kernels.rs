@@ -77,6 +77,47 @@ fn packed_peak(precision: k::Precision) {
     );
 }
 
+/// A Winograd block's 36 GEMMs as the block runs them: 36 distinct packed kernels (O x C)
+/// on 36 distinct transformed inputs (C x n in panels), each thread its own inputs: the
+/// kernels stream from L3 as in the network, unlike [`packed_gemm_case`]'s one hot pair.
+fn packed_block_case(o: usize, c: usize, n: usize) {
+    use rayon::prelude::*;
+    let isa = k::Isa::current();
+    let us: Vec<k::PackedMatrix> = (0..36)
+        .map(|i| k::PackedMatrix::new(isa, rand(&[o, c], 40 + i).data(), o, c))
+        .collect();
+    let Some(nr) = us[0].panel_width() else {
+        return;
+    };
+    let ks = c * n.div_ceil(nr) * nr;
+    let threads = rayon::current_num_threads();
+    let mut bufs: Vec<(Tensor, Vec<f32>)> = (0..threads)
+        .map(|t| (rand(&[36 * ks], 90 + t as u64), vec![0f32; 36 * o * n]))
+        .collect();
+    let t = time(3, true, || {
+        bufs.par_iter_mut().for_each(|(v, m)| {
+            for (i, u) in us.iter().enumerate() {
+                // SAFETY: v holds 36 inputs of ceil(n / NR) panels of C x NR, m 36 outputs
+                // of O x n; distinct buffers.
+                unsafe {
+                    u.gemm_panels(
+                        n,
+                        v.data().as_ptr().add(i * ks),
+                        m.as_mut_ptr().add(i * o * n),
+                        n,
+                    )
+                }
+            }
+        })
+    });
+    row(
+        "packed_block_36",
+        &format!("{threads} x 36 x {o}x{c}x{n} ({isa:?})"),
+        t,
+        2.0 * (threads * 36 * o * c * n) as f64,
+    );
+}
+
 fn row(name: &str, shape: &str, secs: f64, flops: f64) {
     println!(
         "{name:<28} {shape:<36} {:>10.1} {:>10.1}",
@@ -256,10 +297,31 @@ fn main() {
             3,
         );
     }
+    // The encoders' layer1 / layer2 (64 channels at 1/2 resolution, 96 at 1/4) on F(4x4).
+    prepared_case(
+        "prep_f4_3x3_64_64_enc",
+        64,
+        64,
+        2 * h4,
+        2 * w4,
+        k::WinogradTile::F4,
+        3,
+    );
+    prepared_case(
+        "prep_f2_3x3_128_128_cnet",
+        128,
+        128,
+        h4,
+        w4,
+        k::WinogradTile::F2,
+        3,
+    );
     prepared_pointwise_case("prep_1x1_512_256_gru", 512, 256, h4, w4);
     prepared_pointwise_case("prep_1x1_162_64_motion", 162, 64, h4, w4);
     packed_gemm_case(128, 384, 112);
     packed_gemm_case(256, 384, 112);
+    packed_block_case(256, 384, 78);
+    packed_block_case(256, 384, 234);
     // `--prepared`: only the prepared (load-time packed) GRU layers above.
     if std::env::args().any(|a| a == "--prepared") {
         return;
@@ -302,6 +364,29 @@ fn main() {
         t,
         flops,
     );
+
+    // IGEV's geometry lookup at level 0 (8 channels of 48 disparities, 9 consecutive taps
+    // a pixel) and the 1-channel correlation beside it, at every level the CPU has.
+    for &(c, wi) in &[(8usize, 48 / q), (1, w4)] {
+        let p = h4 * w4;
+        let input = rand(&[p, c, wi], 31);
+        let xs = T::from_fn(&[p, 9], |i| {
+            (i % 9) as f32 - 4.0 + ((i / 9 * 7919) % 1000) as f32 / 1000.0 * wi as f32
+        });
+        let mut out = T::zeros(&[1, c * 9, h4, w4]);
+        for isa in k::Isa::available() {
+            let t = time(5, true, || {
+                k::grid_sample_1d_to_nchw_at(isa, &input, &xs, &mut out, 0).unwrap();
+            });
+            println!(
+                "{:<28} {:<36} {:>10.2} {:>10}",
+                "lookup_geometry",
+                format!("{p} px x {c} x 9 taps, w {wi} {}", isa.name()),
+                t * 1e3,
+                "-"
+            );
+        }
+    }
 
     // Matching attention: one row of W = 312 pixels per image row, 2 images x 96 rows.
     let (bq, l, dd) = (192 / q, w4, 128);

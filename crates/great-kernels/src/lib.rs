@@ -715,6 +715,18 @@ pub fn grid_sample_1d_to_nchw(
     out: &mut Tensor,
     ch0: usize,
 ) -> Result<()> {
+    grid_sample_1d_to_nchw_at(Isa::current(), input, xs, out, ch0)
+}
+
+/// [`grid_sample_1d_to_nchw`] at kernel level `isa` (lowered to what the CPU has); every
+/// level gives the same bits.
+pub fn grid_sample_1d_to_nchw_at(
+    isa: Isa,
+    input: &Tensor,
+    xs: &Tensor,
+    out: &mut Tensor,
+    ch0: usize,
+) -> Result<()> {
     let (p, c, w, k) = geom::sample_geom(input, xs)?;
     let (n, ct, h, wo) = out.dims4("grid_sample_1d_to_nchw")?;
     if n * h * wo != p || ch0 + c * k > ct {
@@ -725,6 +737,7 @@ pub fn grid_sample_1d_to_nchw(
         });
     }
     sample::grid_sample_1d_to_nchw_forward(
+        isa.min(Isa::detected()),
         input.data(),
         xs.data(),
         (p, c, w, k),

@@ -2,6 +2,7 @@
 //! weight) and reused for every channel, and channels run in parallel. The arithmetic per
 //! output is the reference's, so the two agree bit for bit.
 
+use crate::isa::Isa;
 use rayon::prelude::*;
 
 /// A decoded bilinear tap: left index (may be -2 ..= W + 1) and the fractional weight,
@@ -14,16 +15,34 @@ pub enum Tap {
     Nan,
 }
 
-/// The tap of position `x` in a row of width `w`.
+/// The tap of position `x` in a row of width `w`: floor(x) in -2 ..= w + 1 (else zero),
+/// and x - floor(x).
 #[inline(always)]
 pub fn decode(x: f32, w: usize) -> Tap {
-    let x0 = x.floor();
     if x.is_nan() {
         Tap::Nan
-    } else if !(x0 >= -2.0 && x0 <= w as f32 + 1.0) {
+    } else if !(x >= -2.0 && x < w as f32 + 2.0) {
+        // floor(x) < -2 or > w + 1 (also +-inf).
         Tap::Zero
     } else {
+        let x0 = floor_small(x);
         Tap::At(x0 as isize, x - x0)
+    }
+}
+
+/// floor(x) for a finite x of magnitude below 2^31, bit for bit `f32::floor`'s (also
+/// -0.0 for -0.0), without its libm call: the shipped binary is built for plain x86-64,
+/// which has no rounding instruction, and a lookup decodes 0.3 M taps per call.
+#[inline(always)]
+fn floor_small(x: f32) -> f32 {
+    let t = x as i32 as f32;
+    if t > x {
+        t - 1.0
+    } else if t == 0.0 && x == 0.0 {
+        // floor(-0.0) is -0.0.
+        x
+    } else {
+        t
     }
 }
 
@@ -78,8 +97,11 @@ const PIXEL_BLOCK: usize = 64;
 
 /// [`grid_sample_1d_forward`] with the output written channels-first into an NCHW map:
 /// pixel p = b * hw + j (input row block p of [P, C, W], taps xs[p]) gives element
-/// (b, ch0 + c * K + k, j) of out [B, CT, hw]. The same arithmetic, so the same bits.
+/// (b, ch0 + c * K + k, j) of out [B, CT, hw]. The same arithmetic, so the same bits, at
+/// every level: at AVX-512 a pixel's taps at once where they are consecutive (see
+/// `x86::block_avx512`).
 pub(crate) fn grid_sample_1d_to_nchw_forward(
+    isa: Isa,
     input: &[f32],
     xs: &[f32],
     dims: (usize, usize, usize, usize),
@@ -93,19 +115,37 @@ pub(crate) fn grid_sample_1d_to_nchw_forward(
     let per_img = hw.div_ceil(PIXEL_BLOCK);
     let items = (p / hw) * per_img;
     let dst = crate::gemm::SendPtr(out.as_mut_ptr());
-    (0..items)
-        .into_par_iter()
-        .for_each_init(Vec::new, |taps, item| {
+    // The vector path indexes a block's rows with i32 offsets.
+    #[cfg(target_arch = "x86_64")]
+    let wide = isa >= Isa::Avx512 && k <= 16;
+    #[cfg(not(target_arch = "x86_64"))]
+    let wide = {
+        let _ = isa;
+        false
+    };
+    (0..items).into_par_iter().for_each_init(
+        || (Vec::new(), Vec::new()),
+        |(taps, buf), item| {
             let (b, j0) = (item / per_img, (item % per_img) * PIXEL_BLOCK);
             let n = PIXEL_BLOCK.min(hw - j0);
             let p0 = b * hw + j0;
             taps.clear();
             taps.extend(xs[p0 * k..(p0 + n) * k].iter().map(|&x| decode(x, w)));
+            let rows = &input[p0 * c * w..(p0 + n) * c * w];
             // SAFETY: (b, ch0 .. ch0 + c * k, j0 .. j0 + n) lies inside out (the caller checked
             // the shapes) and belongs to this item alone.
             let o = unsafe { dst.get().add((b * ct + ch0) * hw + j0) };
+            #[cfg(target_arch = "x86_64")]
+            if wide {
+                buf.resize(n * c * k, 0.0);
+                // SAFETY: the level was detected on this CPU; k <= 16; rows holds the
+                // block's n pixels' C x W rows, buf n x C x K, o the block's outputs.
+                unsafe { x86::block_avx512(rows, taps, buf, (n, c, w, k), hw, o) };
+                return;
+            }
+            let _ = wide;
             for i in 0..n {
-                let rows = &input[(p0 + i) * c * w..(p0 + i + 1) * c * w];
+                let rows = &rows[i * c * w..(i + 1) * c * w];
                 let pix_taps = &taps[i * k..(i + 1) * k];
                 // Not chunks_exact(w): a level of width 0 (a row narrower than 2^level)
                 // still has C rows, each sampled as zeros (or NaN for a NaN position).
@@ -116,5 +156,155 @@ pub(crate) fn grid_sample_1d_to_nchw_forward(
                     }
                 }
             }
-        });
+        },
+    );
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::{sample, Tap};
+    use std::arch::x86_64::*;
+
+    /// The lanes `lo .. hi` (empty when hi <= lo; at most 16).
+    #[inline(always)]
+    fn span(lo: isize, hi: isize) -> __mmask16 {
+        let (lo, hi) = (lo.clamp(0, 16) as u32, hi.clamp(0, 16) as u32);
+        if hi <= lo {
+            0
+        } else {
+            (((1u32 << (hi - lo)) - 1) << lo) as __mmask16
+        }
+    }
+
+    /// One block of `n` pixels (<= [`super::PIXEL_BLOCK`]) into `buf` (pixel-major: n x c
+    /// x k), then `buf` transposed into the planes of `o`. A pixel whose k (<= 16) taps
+    /// sit at consecutive left indices x0, x0 + 1, .. (a stereo lookup's taps, d + j - r)
+    /// reads each channel's window row[x0 .. x0 + k + 1] with two masked loads (zero
+    /// outside the row, as `sample_with` reads it) and blends all taps at once as
+    /// `(1 - t) * a + t * b`; any other pixel (a `Zero` or `Nan` tap, or taps apart) runs
+    /// [`super::sample`] tap by tap. The same operations per output, so the same bits.
+    ///
+    /// # Safety
+    /// AVX-512F; k <= 16; `rows` holds n x c x w floats, `taps` n x k, `buf` n x c x k,
+    /// and `o` is valid for writes at (ci * k + kk) * hw + i for ci < c, kk < k, i < n.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn block_avx512(
+        rows: &[f32],
+        taps: &[Tap],
+        buf: &mut [f32],
+        (n, c, w, k): (usize, usize, usize, usize),
+        hw: usize,
+        o: *mut f32,
+    ) {
+        let ck = c * k;
+        let wi = w as isize;
+        let taps_mask = span(0, k as isize);
+        for i in 0..n {
+            let pix = &taps[i * k..(i + 1) * k];
+            let rows = &rows[i * c * w..(i + 1) * c * w];
+            let out = &mut buf[i * ck..(i + 1) * ck];
+            let mut t = [0f32; 16];
+            let x0 = match pix[0] {
+                Tap::At(x0, _) => x0,
+                _ => isize::MIN,
+            };
+            let consecutive = x0 != isize::MIN
+                && pix.iter().enumerate().all(|(kk, tap)| match *tap {
+                    Tap::At(x, tk) => {
+                        t[kk] = tk;
+                        x == x0 + kk as isize
+                    }
+                    _ => false,
+                });
+            if !consecutive {
+                for ci in 0..c {
+                    let row = &rows[ci * w..(ci + 1) * w];
+                    for (kk, &tap) in pix.iter().enumerate() {
+                        out[ci * k + kk] = sample(row, tap);
+                    }
+                }
+                continue;
+            }
+            let tv = _mm512_loadu_ps(t.as_ptr());
+            let one_t = _mm512_sub_ps(_mm512_set1_ps(1.0), tv);
+            // Lane kk reads row[x0 + kk] (a) and row[x0 + kk + 1] (b) where inside.
+            let in_a = taps_mask & span(-x0, wi - x0);
+            let in_b = taps_mask & span(-x0 - 1, wi - x0 - 1);
+            for ci in 0..c {
+                let row = rows.as_ptr().add(ci * w);
+                // Masked lanes are not read, so the window may start before the row.
+                let a = _mm512_maskz_loadu_ps(in_a, row.wrapping_offset(x0));
+                let b = _mm512_maskz_loadu_ps(in_b, row.wrapping_offset(x0 + 1));
+                let v = _mm512_add_ps(_mm512_mul_ps(one_t, a), _mm512_mul_ps(tv, b));
+                _mm512_mask_storeu_ps(out.as_mut_ptr().add(ci * k), taps_mask, v);
+            }
+        }
+        for j in 0..ck {
+            let plane = o.add(j * hw);
+            for i in 0..n {
+                *plane.add(i) = *buf.get_unchecked(i * ck + j);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The definition `decode` computes without libm's floor.
+    fn decode_by_floor(x: f32, w: usize) -> Tap {
+        let x0 = x.floor();
+        if x.is_nan() {
+            Tap::Nan
+        } else if !(x0 >= -2.0 && x0 <= w as f32 + 1.0) {
+            Tap::Zero
+        } else {
+            Tap::At(x0 as isize, x - x0)
+        }
+    }
+
+    fn bits(t: Tap) -> (u8, isize, u32) {
+        match t {
+            Tap::At(i, f) => (0, i, f.to_bits()),
+            Tap::Zero => (1, 0, 0),
+            Tap::Nan => (2, 0, 0),
+        }
+    }
+
+    /// Bit for bit the floor-based decode, on zeros of both signs, integers, values just
+    /// off them, the row's ends and far outside it, infinities and NaN.
+    #[test]
+    fn decode_is_the_floor_definition() {
+        let mut xs = vec![
+            0.0f32,
+            -0.0,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+            f32::MIN_POSITIVE,
+            -f32::MIN_POSITIVE,
+            1e-30,
+            -1e-30,
+            3e9,
+            -3e9,
+            16777216.0,
+        ];
+        for i in -40..=40 {
+            let v = i as f32 * 0.25;
+            xs.extend([v, v.next_up(), v.next_down()]);
+        }
+        for w in [0usize, 1, 5, 7, 48, 312] {
+            for &x in xs
+                .iter()
+                .chain(&[w as f32 + 1.0, w as f32 + 2.0, w as f32 + 1.999])
+            {
+                assert_eq!(
+                    bits(decode(x, w)),
+                    bits(decode_by_floor(x, w)),
+                    "x {x:e} w {w}"
+                );
+            }
+        }
+    }
 }

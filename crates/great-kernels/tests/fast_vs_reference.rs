@@ -343,29 +343,40 @@ fn row_attention_nchw_is_attention_over_rows() {
 }
 
 /// The lookup written into an NCHW map's channel range is grid_sample_1d permuted to
-/// channels-first, bit for bit; the channels outside the range are left as they were.
+/// channels-first, bit for bit, at every kernel level; the channels outside the range are
+/// left as they were.
 #[test]
 fn grid_sample_1d_to_nchw_is_the_permuted_lookup() {
     use great_tensor::ops;
     let mut rng = Rng::new(29);
-    // (n, h, w, c, wi, k): blocks of pixels that do not divide the image, taps off the ends.
-    for &(n, h, w, c, wi, k) in &[
-        (1, 3, 50, 4, 9, 5),
-        (2, 2, 70, 1, 17, 9),
-        (1, 1, 3, 3, 2, 1),
-    ] {
+    // (n, h, w, c, wi, k): blocks of pixels that do not divide the image (nor the vector
+    // path's 16 pixels), taps off the ends, far outside (zero) and NaN.
+    for (isa, &(n, h, w, c, wi, k)) in k::Isa::available().into_iter().flat_map(|isa| {
+        [
+            (1, 3, 50, 4, 9, 5),
+            (2, 2, 70, 1, 17, 9),
+            (1, 1, 3, 3, 2, 1),
+            (1, 2, 37, 8, 48, 9),
+        ]
+        .iter()
+        .map(move |case| (isa, case))
+    }) {
         let p = n * h * w;
         let input = rng.tensor(&[p, c, wi]);
-        let xs = Tensor::from_fn(&[p, k], |i| match i % 11 {
+        let xs = Tensor::from_fn(&[p, k], |i| match i % 13 {
             0 => -1.0,
             1 => wi as f32,
             2 => f32::NAN,
+            3 => f32::INFINITY,
+            4 => -3.5,
+            5 => wi as f32 + 1.5,
+            6 => -0.25,
             _ => rng.uniform() * (wi as f32 + 2.0) - 1.5,
         });
         let ch0 = 2;
         let ct = ch0 + c * k + 3;
         let mut out = nan_poisoned(&[n, ct, h, w]);
-        k::grid_sample_1d_to_nchw(&input, &xs, &mut out, ch0).unwrap();
+        k::grid_sample_1d_to_nchw_at(isa, &input, &xs, &mut out, ch0).unwrap();
         let want = k::grid_sample_1d(&input, &xs)
             .unwrap()
             .reshape(&[n, h, w, c * k])
@@ -375,7 +386,8 @@ fn grid_sample_1d_to_nchw_is_the_permuted_lookup() {
         for (i, (a, e)) in got.data().iter().zip(want.data()).enumerate() {
             assert!(
                 a.to_bits() == e.to_bits(),
-                "{n}x{h}x{w} c{c} k{k} [{i}]: {a} vs {e}"
+                "{} {n}x{h}x{w} c{c} k{k} [{i}]: {a} vs {e}",
+                isa.name()
             );
         }
         let rest = ops::cat(
