@@ -269,22 +269,20 @@ impl OutlookAttentionLayer {
     /// # Shapes
     /// `[N, C, H, W] -> [N, C, H, W]` (the update)
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (n, c, h, w) = x.dims4("OutlookAttentionLayer")?;
+        let (n, _, h, w) = x.dims4("OutlookAttentionLayer")?;
         let (kk, hw) = (self.k * self.k, h * w);
         let feats = self.norm.forward(x, 1)?;
-        // value windows: [N, C*kk, HW] -> [N*HW, kk, C]
-        let v = ops::unfold(&self.to_v.forward(&feats)?, self.k, self.pad, 1)?
-            .reshape(&[n, c, kk, hw])?;
-        let v = ops::permute(&v, &[0, 3, 2, 1])?.reshape(&[n * hw, kk, c])?;
+        // value windows: [N*HW, kk, C] (unfold's windows, position-major; a padding that
+        // changes the map's size fails in the matmul below)
+        let v = ops::unfold_windows(&self.to_v.forward(&feats)?, self.k, self.pad)?;
         // logits: the raw NCHW buffer [N, kk*kk, H, W] read as [N*HW, kk, kk] (the quirk).
         let mut a = self.to_attn.forward(&feats)?.reshape(&[n * hw, kk, kk])?;
         let s = self.scale;
         a.map_inplace(move |v| v * s);
         ops::softmax_with_(&mut a, 2, self.sink.then_some(SINK_EPS))?;
-        let o = matmul(&a, &v, false)?.reshape(&[n, hw, kk, c])?;
-        drop(a);
-        let o = ops::permute(&o, &[0, 3, 2, 1])?.reshape(&[n, c * kk, hw])?;
-        let folded = ops::fold(&o, h, w, self.k, self.pad, 1)?;
+        let o = matmul(&a, &v, false)?;
+        drop((a, v));
+        let folded = ops::fold_windows(&o, n, h, w, self.k, self.pad)?;
         self.to_out.forward(&folded)
     }
 }
@@ -341,18 +339,16 @@ impl OutlookAttentionLayer {
         target: Range<usize>,
         (kk, k4, hw): (usize, usize, usize),
     ) -> Result<Tensor> {
-        let (_, c, h, w) = values.dims4("OutlookAttentionLayer")?;
+        let (_, _, h, w) = values.dims4("OutlookAttentionLayer")?;
         let (k, pad) = (self.k, self.pad);
         let (p0, p1) = (target.start.saturating_sub(pad), (target.end + pad).min(h));
         let positions = (p1 - p0) * w;
         // Value windows of positions p0 .. p1: the unfold of rows v0 .. v1, positions
         // p0 - v0 .. of it.
         let (v0, v1) = (p0.saturating_sub(pad), (p1 + pad).min(h));
-        let cols = ops::unfold(&ops::narrow(values, 2, v0, v1 - v0)?, k, pad, 1)?
-            .reshape(&[c * kk, (v1 - v0) * w])?;
-        let cols = ops::narrow(&cols, 1, (p0 - v0) * w, positions)?;
-        let v = ops::permute(&cols.reshape(&[1, c, kk, positions])?, &[0, 3, 2, 1])?
-            .reshape(&[positions, kk, c])?;
+        let windows = ops::unfold_windows(&ops::narrow(values, 2, v0, v1 - v0)?, k, pad)?;
+        let v = ops::narrow(&windows, 0, (p0 - v0) * w, positions)?;
+        drop(windows);
         // Logits: floats p0*W*k^4 .. p1*W*k^4 of the image's [k^4, H, W] buffer.
         let (f0, f1) = (p0 * w * k4, p1 * w * k4);
         let (c0, c1) = (f0 / hw, f1.div_ceil(hw));
@@ -364,10 +360,9 @@ impl OutlookAttentionLayer {
         let s = self.scale;
         a.map_inplace(move |v| v * s);
         ops::softmax_with_(&mut a, 2, self.sink.then_some(SINK_EPS))?;
-        let o = matmul(&a, &v, false)?.reshape(&[1, positions, kk, c])?;
+        let o = matmul(&a, &v, false)?;
         drop((a, v));
-        let o = ops::permute(&o, &[0, 3, 2, 1])?.reshape(&[1, c * kk, positions])?;
-        Ok(ops::fold(&o, p1 - p0, w, k, pad, 1)?)
+        Ok(ops::fold_windows(&o, 1, p1 - p0, w, k, pad)?)
     }
 }
 
