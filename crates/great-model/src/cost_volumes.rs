@@ -253,6 +253,10 @@ impl CostVolume for ExcitiveAttentionVolume {
         let (match_left, match_right) = self.matching.forward(feat0_pair, trace, "eav")?;
         trace.lap("matching attention");
         let ctx = self.global_context_refiner.forward(left_feats, trace)?;
+        // The outlook attention's window buffers, kept for reuse as it freed them, would
+        // stay resident through the volume stages (230 MiB at 384x1248) where nothing of
+        // their size is made.
+        great_tensor::release_spare_buffers();
         trace.lap("context attention");
         for (i, t) in ctx.iter().enumerate() {
             trace.put(format!("eav.context_left.{i}"), t);
