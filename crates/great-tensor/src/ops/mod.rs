@@ -18,3 +18,16 @@ pub use reduce::*;
 pub use resize::*;
 pub use shape::*;
 pub use unfold::*;
+
+/// A raw output pointer shared by work items that write disjoint elements of one live
+/// buffer (the ops' parallel writers).
+#[derive(Clone, Copy)]
+pub(crate) struct SendPtr(pub(crate) *mut f32);
+// SAFETY: only used by work items that write disjoint elements of one live buffer.
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+impl SendPtr {
+    pub(crate) fn get(self) -> *mut f32 {
+        self.0
+    }
+}

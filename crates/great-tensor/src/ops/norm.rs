@@ -217,17 +217,7 @@ pub fn layer_norm_axis(
 /// Columns per work item of the strided LayerNorm (two 1 KiB accumulators on the stack).
 const NORM_COLS: usize = 256;
 
-/// A raw output pointer shared by work items that write disjoint elements.
-#[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
-// SAFETY: only used by work items that write disjoint elements of one live buffer.
-unsafe impl Send for SendPtr {}
-unsafe impl Sync for SendPtr {}
-impl SendPtr {
-    fn get(self) -> *mut f32 {
-        self.0
-    }
-}
+use super::SendPtr;
 
 #[inline]
 fn norm_row(row: &mut [f32], weight: &[f32], bias: &[f32], eps: f32) {

@@ -1,5 +1,6 @@
 //! `F.unfold` / `F.fold` for square kernels with zero padding.
 
+use super::SendPtr;
 use crate::{Result, Tensor, TensorError};
 use rayon::prelude::*;
 
@@ -233,19 +234,6 @@ fn channels_last(x: &Tensor) -> Vec<f32> {
             }
         });
     out
-}
-
-/// A raw pointer shared by work items that write disjoint parts of one buffer.
-#[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
-// SAFETY: the work items write disjoint elements only (see the callers).
-unsafe impl Send for SendPtr {}
-unsafe impl Sync for SendPtr {}
-
-impl SendPtr {
-    fn get(self) -> *mut f32 {
-        self.0
-    }
 }
 
 #[cfg(test)]
