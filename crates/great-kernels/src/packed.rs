@@ -458,27 +458,80 @@ type Kernel = unsafe fn(usize, *const f32, *const f32, *mut f32, usize, bool);
 mod x86 {
     use std::arch::x86_64::*;
 
-    /// The 8 x 32 accumulators into C (row stride ldc), added to what C holds when `add`.
+    /// The 8 x 16V accumulators into C (row stride ldc), added to what C holds when `add`.
     ///
     /// # Safety
-    /// AVX-512F; `c` valid for 8 rows of 32 floats at stride `ldc`.
+    /// AVX-512F; `c` valid for 8 rows of 16V floats at stride `ldc`.
     #[inline(always)]
-    unsafe fn store_8x32(acc: &[[__m512; 2]; 8], c: *mut f32, ldc: usize, add: bool) {
+    unsafe fn store_8xv<const V: usize>(
+        acc: &[[__m512; V]; 8],
+        c: *mut f32,
+        ldc: usize,
+        add: bool,
+    ) {
         for (i, row) in acc.iter().enumerate() {
             let ci = c.add(i * ldc);
-            let (mut r0, mut r1) = (row[0], row[1]);
-            if add {
-                r0 = _mm512_add_ps(_mm512_loadu_ps(ci), r0);
-                r1 = _mm512_add_ps(_mm512_loadu_ps(ci.add(16)), r1);
+            for (v, &r) in row.iter().enumerate() {
+                let r = if add {
+                    _mm512_add_ps(_mm512_loadu_ps(ci.add(16 * v)), r)
+                } else {
+                    r
+                };
+                _mm512_storeu_ps(ci.add(16 * v), r);
             }
-            _mm512_storeu_ps(ci, r0);
-            _mm512_storeu_ps(ci.add(16), r1);
         }
     }
 
-    /// 8 x 32: 16 zmm accumulators, two B vectors, one broadcast per row. The sum over k
-    /// runs in chunks of [`super::K_CHUNK`] whose partial sums are added into C, which keeps
-    /// the rounding of long sums (k = 256..640 here) at the level of a blocked GEMM's.
+    /// 8 x 16V on the first 16V columns of a B panel of 32 (V zmm accumulators a row, V B
+    /// vectors, one broadcast per row). The sum over k runs in chunks of
+    /// [`super::K_CHUNK`] whose partial sums are added into C, which keeps the rounding of
+    /// long sums (k = 256..640 here) at the level of a blocked GEMM's. Each column gets the
+    /// same products in the same order for either V, so the same bits.
+    ///
+    /// # Safety
+    /// AVX-512F (inlined into a caller that enables it); pointers as in
+    /// [`super::PackedMatrix::gemm_panels`] for one micro-tile of 8 x 16V.
+    #[inline(always)]
+    unsafe fn tile_avx512<const V: usize>(
+        k: usize,
+        a: *const f32,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+    ) {
+        const MR: usize = 8;
+        let mut k0 = 0;
+        while k0 < k || k0 == 0 {
+            let k1 = (k0 + super::K_CHUNK).min(k);
+            let mut acc = [[_mm512_setzero_ps(); V]; MR];
+            for j in k0..k1 {
+                let br = b.add(j * 32);
+                let bv: [__m512; V] = std::array::from_fn(|v| _mm512_loadu_ps(br.add(16 * v)));
+                let ar = a.add(j * MR);
+                // The next A panel (the same row of it), so that it is in L1 when the
+                // walk moves on to it: A comes from L3 (each of a Winograd layer's 36
+                // transformed kernels is used for one block's tiles, then the next), and
+                // waiting for it cost the micro-kernel 5-25% in a block's GEMMs with
+                // distinct kernels (AMD EPYC Zen 5). A prefetch never faults, also past
+                // the last panel.
+                _mm_prefetch::<_MM_HINT_T0>(ar.wrapping_add(MR * k) as *const i8);
+                for (i, row) in acc.iter_mut().enumerate() {
+                    let ai = _mm512_set1_ps(*ar.add(i));
+                    for (r, &bj) in row.iter_mut().zip(&bv) {
+                        *r = _mm512_fmadd_ps(ai, bj, *r);
+                    }
+                }
+            }
+            store_8xv(&acc, c, ldc, k0 > 0 || accumulate);
+            if k1 == k {
+                break;
+            }
+            k0 = k1;
+        }
+    }
+
+    /// 8 x 32: 16 zmm accumulators ([`tile_avx512`] with two vectors a row).
     ///
     /// # Safety
     /// The CPU must have AVX-512F; pointers as in [`super::PackedMatrix::gemm_panels`] for
@@ -492,41 +545,13 @@ mod x86 {
         ldc: usize,
         accumulate: bool,
     ) {
-        const MR: usize = 8;
-        let mut k0 = 0;
-        while k0 < k || k0 == 0 {
-            let k1 = (k0 + super::K_CHUNK).min(k);
-            let mut acc = [[_mm512_setzero_ps(); 2]; MR];
-            for j in k0..k1 {
-                let br = b.add(j * 32);
-                let b0 = _mm512_loadu_ps(br);
-                let b1 = _mm512_loadu_ps(br.add(16));
-                let ar = a.add(j * MR);
-                // The next A panel (the same row of it), so that it is in L1 when the
-                // walk moves on to it: A comes from L3 (each of a Winograd layer's 36
-                // transformed kernels is used for one block's tiles, then the next), and
-                // waiting for it cost the micro-kernel 5-25% in a block's GEMMs with
-                // distinct kernels (AMD EPYC Zen 5). A prefetch never faults, also past
-                // the last panel.
-                _mm_prefetch::<_MM_HINT_T0>(ar.wrapping_add(MR * k) as *const i8);
-                for (i, row) in acc.iter_mut().enumerate() {
-                    let ai = _mm512_set1_ps(*ar.add(i));
-                    row[0] = _mm512_fmadd_ps(ai, b0, row[0]);
-                    row[1] = _mm512_fmadd_ps(ai, b1, row[1]);
-                }
-            }
-            store_8x32(&acc, c, ldc, k0 > 0 || accumulate);
-            if k1 == k {
-                break;
-            }
-            k0 = k1;
-        }
+        tile_avx512::<2>(k, a, b, c, ldc, accumulate)
     }
 
     /// [`kernel_avx512`] on the first 16 columns of the B panel only (8 x 16, 8 zmm
     /// accumulators): for a last panel with at most 16 real columns, which the full kernel
     /// would compute at 32 (a 1/4-resolution row of 78 Winograd tiles is panels of 32, 32
-    /// and 14). Each column gets the same products in the same order, so the same bits.
+    /// and 14). The same bits.
     ///
     /// # Safety
     /// As [`kernel_avx512`]; `c` valid for 8 rows of 16 floats at stride `ldc`.
@@ -539,28 +564,50 @@ mod x86 {
         ldc: usize,
         accumulate: bool,
     ) {
-        const MR: usize = 8;
+        tile_avx512::<1>(k, a, b, c, ldc, accumulate)
+    }
+
+    /// 6 x 8V on the first 8V columns of a B panel of 16 (V ymm accumulators a row), k in
+    /// chunks as in [`tile_avx512`]; the same bits for either V.
+    ///
+    /// # Safety
+    /// AVX2 and FMA (inlined into a caller that enables them); pointers as for
+    /// [`tile_avx512`], one micro-tile of 6 x 8V.
+    #[inline(always)]
+    unsafe fn tile_avx2<const V: usize>(
+        k: usize,
+        a: *const f32,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+    ) {
+        const MR: usize = 6;
         let mut k0 = 0;
         while k0 < k || k0 == 0 {
             let k1 = (k0 + super::K_CHUNK).min(k);
-            let mut acc = [_mm512_setzero_ps(); MR];
+            let mut acc = [[_mm256_setzero_ps(); V]; MR];
             for j in k0..k1 {
-                let b0 = _mm512_loadu_ps(b.add(j * 32));
+                let br = b.add(j * 16);
+                let bv: [__m256; V] = std::array::from_fn(|v| _mm256_loadu_ps(br.add(8 * v)));
                 let ar = a.add(j * MR);
-                // The next A panel, as in kernel_avx512 (this is a row's last tile).
-                _mm_prefetch::<_MM_HINT_T0>(ar.wrapping_add(MR * k) as *const i8);
                 for (i, row) in acc.iter_mut().enumerate() {
-                    *row = _mm512_fmadd_ps(_mm512_set1_ps(*ar.add(i)), b0, *row);
+                    let ai = _mm256_broadcast_ss(&*ar.add(i));
+                    for (r, &bj) in row.iter_mut().zip(&bv) {
+                        *r = _mm256_fmadd_ps(ai, bj, *r);
+                    }
                 }
             }
             for (i, row) in acc.iter().enumerate() {
                 let ci = c.add(i * ldc);
-                let r = if k0 > 0 || accumulate {
-                    _mm512_add_ps(_mm512_loadu_ps(ci), *row)
-                } else {
-                    *row
-                };
-                _mm512_storeu_ps(ci, r);
+                for (v, &r) in row.iter().enumerate() {
+                    let r = if k0 > 0 || accumulate {
+                        _mm256_add_ps(_mm256_loadu_ps(ci.add(8 * v)), r)
+                    } else {
+                        r
+                    };
+                    _mm256_storeu_ps(ci.add(8 * v), r);
+                }
             }
             if k1 == k {
                 break;
@@ -569,8 +616,7 @@ mod x86 {
         }
     }
 
-    /// 6 x 16: 12 ymm accumulators, two B vectors, one broadcast per row; k in chunks as
-    /// for [`kernel_avx512`].
+    /// 6 x 16: 12 ymm accumulators ([`tile_avx2`] with two vectors a row).
     ///
     /// # Safety
     /// The CPU must have AVX2 and FMA; pointers as for [`kernel_avx512`].
@@ -583,37 +629,7 @@ mod x86 {
         ldc: usize,
         accumulate: bool,
     ) {
-        const MR: usize = 6;
-        let mut k0 = 0;
-        while k0 < k || k0 == 0 {
-            let k1 = (k0 + super::K_CHUNK).min(k);
-            let mut acc = [[_mm256_setzero_ps(); 2]; MR];
-            for j in k0..k1 {
-                let br = b.add(j * 16);
-                let b0 = _mm256_loadu_ps(br);
-                let b1 = _mm256_loadu_ps(br.add(8));
-                let ar = a.add(j * MR);
-                for (i, row) in acc.iter_mut().enumerate() {
-                    let ai = _mm256_broadcast_ss(&*ar.add(i));
-                    row[0] = _mm256_fmadd_ps(ai, b0, row[0]);
-                    row[1] = _mm256_fmadd_ps(ai, b1, row[1]);
-                }
-            }
-            for (i, row) in acc.iter().enumerate() {
-                let ci = c.add(i * ldc);
-                let (mut r0, mut r1) = (row[0], row[1]);
-                if k0 > 0 || accumulate {
-                    r0 = _mm256_add_ps(_mm256_loadu_ps(ci), r0);
-                    r1 = _mm256_add_ps(_mm256_loadu_ps(ci.add(8)), r1);
-                }
-                _mm256_storeu_ps(ci, r0);
-                _mm256_storeu_ps(ci.add(8), r1);
-            }
-            if k1 == k {
-                break;
-            }
-            k0 = k1;
-        }
+        tile_avx2::<2>(k, a, b, c, ldc, accumulate)
     }
 
     /// [`kernel_avx2`] on the first 8 columns of the B panel only (6 x 8), for a last
@@ -630,32 +646,7 @@ mod x86 {
         ldc: usize,
         accumulate: bool,
     ) {
-        const MR: usize = 6;
-        let mut k0 = 0;
-        while k0 < k || k0 == 0 {
-            let k1 = (k0 + super::K_CHUNK).min(k);
-            let mut acc = [_mm256_setzero_ps(); MR];
-            for j in k0..k1 {
-                let b0 = _mm256_loadu_ps(b.add(j * 16));
-                let ar = a.add(j * MR);
-                for (i, row) in acc.iter_mut().enumerate() {
-                    *row = _mm256_fmadd_ps(_mm256_broadcast_ss(&*ar.add(i)), b0, *row);
-                }
-            }
-            for (i, row) in acc.iter().enumerate() {
-                let ci = c.add(i * ldc);
-                let r = if k0 > 0 || accumulate {
-                    _mm256_add_ps(_mm256_loadu_ps(ci), *row)
-                } else {
-                    *row
-                };
-                _mm256_storeu_ps(ci, r);
-            }
-            if k1 == k {
-                break;
-            }
-            k0 = k1;
-        }
+        tile_avx2::<1>(k, a, b, c, ldc, accumulate)
     }
 
     /// 8 x 32 in bf16: 16 zmm f32 accumulators, each `vdpbf16ps` adding two products
@@ -692,7 +683,7 @@ mod x86 {
                     row[1] = _mm512_dpbf16_ps(row[1], ai, b1);
                 }
             }
-            store_8x32(&acc, c, ldc, p0 > 0 || accumulate);
+            store_8xv(&acc, c, ldc, p0 > 0 || accumulate);
             if p1 == kp {
                 break;
             }

@@ -115,16 +115,10 @@ pub(crate) fn grid_sample_1d_to_nchw_forward(
     let per_img = hw.div_ceil(PIXEL_BLOCK);
     let items = (p / hw) * per_img;
     let dst = crate::gemm::SendPtr(out.as_mut_ptr());
-    // The vector path indexes a block's rows with i32 offsets.
-    #[cfg(target_arch = "x86_64")]
-    let wide = isa >= Isa::Avx512 && k <= 16;
-    #[cfg(not(target_arch = "x86_64"))]
-    let wide = {
-        let _ = isa;
-        false
-    };
+    // The vector path holds a pixel's taps in one zmm.
+    let wide = cfg!(target_arch = "x86_64") && isa >= Isa::Avx512 && k <= 16;
     (0..items).into_par_iter().for_each_init(
-        || (Vec::new(), Vec::new()),
+        || (Vec::new(), Vec::<f32>::new()),
         |(taps, buf), item| {
             let (b, j0) = (item / per_img, (item % per_img) * PIXEL_BLOCK);
             let n = PIXEL_BLOCK.min(hw - j0);
@@ -146,23 +140,38 @@ pub(crate) fn grid_sample_1d_to_nchw_forward(
             let _ = wide;
             for i in 0..n {
                 let rows = &rows[i * c * w..(i + 1) * c * w];
-                let pix_taps = &taps[i * k..(i + 1) * k];
-                // Not chunks_exact(w): a level of width 0 (a row narrower than 2^level)
-                // still has C rows, each sampled as zeros (or NaN for a NaN position).
-                for ci in 0..c {
-                    let row = &rows[ci * w..(ci + 1) * w];
-                    for (kk, &tap) in pix_taps.iter().enumerate() {
-                        unsafe { *o.add((ci * k + kk) * hw + i) = sample(row, tap) };
-                    }
-                }
+                sample_pixel(rows, &taps[i * k..(i + 1) * k], (c, w), |j, v| {
+                    // SAFETY: j < c * k: a plane of this item's block (above).
+                    unsafe { *o.add(j * hw + i) = v }
+                });
             }
         },
     );
 }
 
+/// One pixel's samples: `put(ci * K + kk, v)` for each channel ci of its C rows of width
+/// `w` and each of its K taps.
+#[inline(always)]
+fn sample_pixel(
+    rows: &[f32],
+    taps: &[Tap],
+    (c, w): (usize, usize),
+    mut put: impl FnMut(usize, f32),
+) {
+    let k = taps.len();
+    // C is given, not rows.len() / w: a level of width 0 (a row narrower than 2^level)
+    // still has C rows, each sampled as zeros (or NaN for a NaN position).
+    for ci in 0..c {
+        let row = &rows[ci * w..(ci + 1) * w];
+        for (kk, &tap) in taps.iter().enumerate() {
+            put(ci * k + kk, sample(row, tap));
+        }
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{sample, Tap};
+    use super::{sample_pixel, Tap};
     use std::arch::x86_64::*;
 
     /// The lanes `lo .. hi` (empty when hi <= lo; at most 16).
@@ -217,12 +226,7 @@ mod x86 {
                     _ => false,
                 });
             if !consecutive {
-                for ci in 0..c {
-                    let row = &rows[ci * w..(ci + 1) * w];
-                    for (kk, &tap) in pix.iter().enumerate() {
-                        out[ci * k + kk] = sample(row, tap);
-                    }
-                }
+                sample_pixel(rows, pix, (c, w), |j, v| out[j] = v);
                 continue;
             }
             let tv = _mm512_loadu_ps(t.as_ptr());

@@ -121,7 +121,7 @@ pub fn unfold_windows(x: &Tensor, k: usize, pad: usize) -> Result<Tensor> {
     let ow = out_len("unfold_windows", w, k, pad, 1)?;
     let kk = k * k;
     // The map channels-last, so each window tap is a contiguous run of C.
-    let hwc = channels_last(x);
+    let hwc = channels_last(x, (n, c, h, w));
     let mut out = Tensor::for_overwrite(&[n * oh * ow, kk, c]);
     out.data_mut()
         .par_chunks_mut((ow * kk * c).max(1))
@@ -217,9 +217,8 @@ pub fn fold_windows(
     Ok(out)
 }
 
-/// [N, C, H, W] -> its floats as [N, H, W, C].
-fn channels_last(x: &Tensor) -> Vec<f32> {
-    let (n, c, h, w) = x.dims4("channels_last").expect("4-D");
+/// `x` of `[N, C, H, W]` -> its floats as [N, H, W, C].
+fn channels_last(x: &Tensor, (n, c, h, w): (usize, usize, usize, usize)) -> Vec<f32> {
     let src = x.data();
     let mut out = vec![0f32; n * h * w * c];
     out.par_chunks_mut((w * c).max(1))
