@@ -5,7 +5,10 @@
 //! Prints one row per kernel: name, shape, best time and GFLOP/s, in the same format as
 //! tools/bench_kernels_torch.py so the two tables line up. The big square sgemm row is the
 //! machine's measured f32 peak through matrixmultiply. `--quick` shrinks every spatial
-//! size 4x for a smoke run.
+//! size 4x for a smoke run. `--prepared` stops after the prepared GRU layers and the
+//! packed GEMMs; `--only NAME --reps N` runs only the prepared layers whose name holds
+//! NAME, N times each (the best is printed): on a noisy VM, many runs of one layer are
+//! what tells two builds apart.
 
 use great_kernels::{self as k, Conv2dParams, Conv3dParams, Tensor};
 use great_tensor::Tensor as T;
@@ -19,6 +22,18 @@ fn rand(shape: &[usize], seed: u64) -> Tensor {
         s ^= s << 17;
         ((s >> 40) as f32 / (1u64 << 23) as f32) - 1.0
     })
+}
+
+/// `--only NAME` and `--reps N` from the command line (`reps` when not given).
+fn only_filter(reps: usize) -> (Option<String>, usize) {
+    let args: Vec<String> = std::env::args().collect();
+    let value = |flag: &str| {
+        args.iter()
+            .position(|a| a == flag)
+            .and_then(|i| args.get(i + 1).cloned())
+    };
+    let reps = value("--reps").and_then(|r| r.parse().ok()).unwrap_or(reps);
+    (value("--only"), reps)
 }
 
 /// Best wall time of `reps` runs (after one warm-up run when `warm`).
@@ -168,6 +183,10 @@ fn prepared_case(
     tile: k::WinogradTile,
     reps: usize,
 ) {
+    let (only, reps) = only_filter(reps);
+    if only.is_some_and(|o| !name.contains(&o)) {
+        return;
+    }
     let x = rand(&[1, c, h, w], 1);
     let wt = rand(&[o, c, 3, 3], 2);
     let conv = k::PreparedConv2d::with_winograd_tile(
@@ -192,10 +211,14 @@ fn prepared_case(
 /// A prepared 1x1 layer (GREAT-Selective's small ConvGRU: packed weights above the
 /// portable level, matrixmultiply at it).
 fn prepared_pointwise_case(name: &str, c: usize, o: usize, h: usize, w: usize) {
+    let (only, reps) = only_filter(3);
+    if only.is_some_and(|o| !name.contains(&o)) {
+        return;
+    }
     let x = rand(&[1, c, h, w], 1);
     let wt = rand(&[o, c, 1, 1], 2);
     let conv = k::PreparedConv2d::new(wt, Some(vec![0.1f32; o]), Conv2dParams::new(1, 0)).unwrap();
-    let t = time(3, true, || {
+    let t = time(reps, true, || {
         std::hint::black_box(conv.forward(&x).unwrap());
     });
     row(
@@ -318,6 +341,9 @@ fn main() {
     );
     prepared_pointwise_case("prep_1x1_512_256_gru", 512, 256, h4, w4);
     prepared_pointwise_case("prep_1x1_162_64_motion", 162, 64, h4, w4);
+    if only_filter(0).0.is_some() {
+        return;
+    }
     packed_gemm_case(128, 384, 112);
     packed_gemm_case(256, 384, 112);
     packed_block_case(256, 384, 78);

@@ -535,8 +535,8 @@ fn rows_bt6(ti: &[f32], d: [&mut [f32]; 6], run: usize) {
 fn hz_bt4(isa: Isa, ti: &[f32], mut d: [&mut [f32]; 4], run: usize) {
     #[cfg(target_arch = "x86_64")]
     if isa >= Isa::Avx512 {
-        // Group g reads ti[2 * 16g .. 2 * 16g + 49].
-        assert!(ti.len() >= 2 * run.next_multiple_of(16) + 17);
+        // A group from tile `at` reads ti[2 * at .. 2 * at + 49], `at` < run.
+        assert!(ti.len() >= 2 * run + 47);
         // SAFETY: the level was detected on this CPU; reads are in bounds (asserted).
         let group = |at: usize, out: [*mut f32; 4], count: usize| unsafe {
             simd512::bt4_x16(ti.as_ptr().add(2 * at), out, count)
@@ -562,8 +562,8 @@ fn hz_bt4(isa: Isa, ti: &[f32], mut d: [&mut [f32]; 4], run: usize) {
 fn hz_bt6(isa: Isa, ti: &[f32], mut d: [&mut [f32]; 6], run: usize) {
     #[cfg(target_arch = "x86_64")]
     if isa >= Isa::Avx512 {
-        // Group g reads ti[4 * 16g .. 4 * 16g + 81].
-        assert!(ti.len() >= 4 * run.next_multiple_of(16) + 17);
+        // A group from tile `at` reads ti[4 * at .. 4 * at + 81], `at` < run.
+        assert!(ti.len() >= 4 * run + 77);
         // SAFETY: as above.
         let group = |at: usize, out: [*mut f32; 6], count: usize| unsafe {
             simd512::bt6_x16(ti.as_ptr().add(4 * at), out, count)
@@ -583,8 +583,12 @@ fn hz_bt6(isa: Isa, ti: &[f32], mut d: [&mut [f32]; 6], run: usize) {
     rows_bt6(ti, [d0, d1, d2, d3, d4, d5], run);
 }
 
-/// Calls `group(tile, outputs, count)` for tiles 0, 16, 32, .. of `run`, each writing
-/// `count` (16, or what is left for the last group) values to each output row.
+/// Calls `group(tile, outputs, count)` for groups of up to 16 tiles of `run`, each
+/// writing `count` values to each output row: a first, partial group up to the first
+/// cache line of the outputs, then whole lines (every row's outputs share their offset
+/// in a line: the rows are whole panels apart), the last group what is left. A group
+/// that straddled two lines cost two stores per row; the values are the same in any
+/// grouping (each tile's lane is computed on its own).
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 fn groups_of_16<const R: usize>(
@@ -593,13 +597,13 @@ fn groups_of_16<const R: usize>(
     group: impl Fn(usize, [*mut f32; R], usize),
 ) {
     assert!(d.iter().all(|r| r.len() >= run));
-    for at in (0..run).step_by(16) {
+    let lead = (d[0].as_ptr() as usize).wrapping_neg() % 64 / 4;
+    let mut at = 0;
+    while at < run {
+        let count = if at == 0 && lead > 0 { lead } else { 16 }.min(run - at);
         // Each row has room for `run - at` values from `at` (asserted above).
-        group(
-            at,
-            std::array::from_fn(|j| d[j][at..].as_mut_ptr()),
-            (run - at).min(16),
-        );
+        group(at, std::array::from_fn(|j| d[j][at..].as_mut_ptr()), count);
+        at += count;
     }
 }
 
@@ -1442,10 +1446,11 @@ fn run(
         out: SendPtr(out.as_mut_ptr()),
     };
     let isa = w.isa();
+    // v and m start at a cache line (see `line_offset`): + LINE floats of room.
     let sizes = [
         wd,
-        kk * c * cap_panels,
-        kk * o * cap,
+        kk * c * cap_panels + LINE,
+        kk * o * cap.next_multiple_of(LINE) + LINE,
         t * job.pw,
         (m * t + m * m) * tx,
     ];
@@ -1478,6 +1483,17 @@ unsafe fn block_avx2(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     block(job, s, blk)
 }
 
+/// Floats in a cache line.
+const LINE: usize = 16;
+
+/// Floats from `buf`'s start to its first cache-line boundary. The block buffers are
+/// used from there: a large Vec's memory starts 16 bytes into a page (glibc), so without
+/// it every 64-byte load of the GEMMs' B panels and every store of the transforms' whole
+/// groups of 16 tiles straddled two lines.
+fn line_offset(buf: &[f32]) -> usize {
+    (buf.as_ptr() as usize).wrapping_neg() % 64 / 4
+}
+
 /// One work block: input transform, kk GEMMs, output transform and store.
 #[inline(always)]
 fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
@@ -1493,6 +1509,10 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     // of one tile position's C x tb matrix in v.
     let pn = job.w.u[0].panel_width().unwrap_or(tb);
     let ks = c * tb.div_ceil(pn) * pn;
+    let (v0, m0_at) = (line_offset(&s.v), line_offset(&s.m));
+    // The block's own products' row length: whole lines, so the GEMMs' C tiles (whole
+    // panels of columns) are stored on line boundaries.
+    let ldt = tb.next_multiple_of(LINE);
     // Input transform: v[k] (C x tb) in column panels, tile = (tile row - r0) * tx + tile
     // column.
     for ic in 0..c {
@@ -1517,8 +1537,8 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
             // Horizontal B over each tile's t columns (m*tc .. m*tc + t, padded), written
             // in the GEMM's column panels: tile j of position k at
             // k * ks + (j / pn) * c * pn + ic * pn + j % pn, one run per panel.
-            let vp = s.v.as_mut_ptr();
-            let vlen = s.v.len();
+            let vp = s.v[v0..].as_mut_ptr();
+            let vlen = s.v.len() - v0;
             let mut tc0 = 0;
             while tc0 < tx {
                 let j0 = tr * tx + tc0;
@@ -1558,16 +1578,18 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     };
     let (p_ld, p_t0) = (sty * tx * job.n, (img * sty + before + r0) * tx);
     for (k, uk) in job.w.u.iter().enumerate() {
-        let vk = s.v.as_ptr().wrapping_add(k * ks);
+        let vk = s.v[v0..].as_ptr().wrapping_add(k * ks);
         // SAFETY: v[k] holds ceil(tb / pn) panels of C x pn (inside the kk * ks buffer);
-        // m[k] is O x tb row-major; a shared product buffer holds kk x O x p_ld (checked
+        // m[k] is O x tb with rows kk * ldt apart; a shared product buffer holds kk x O x p_ld (checked
         // by the callers) and this block alone touches its columns p_t0 .. p_t0 + tb.
         unsafe {
             match job.products {
                 SharedProducts::Accumulate(p, _, _) => {
                     uk.gemm_panel_rows(tb, vk, c, 0, p.get().add(k * o * p_ld + p_t0), p_ld, true)
                 }
-                _ => uk.gemm_panels(tb, vk, s.m.as_mut_ptr().add(k * o * tb), tb),
+                // The block's own products as [o][k][tile]: the output transform of one
+                // channel then reads one contiguous run of kk * tb floats.
+                _ => uk.gemm_panels(tb, vk, s.m[m0_at..].as_mut_ptr().add(k * ldt), kk * ldt),
             }
             if let SharedProducts::Store(side, row0, p, _) = job.products {
                 let o2 = side.u[k].rows();
@@ -1591,10 +1613,11 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
         };
     let executed = (kk * rows_depth * tb) as u64;
     crate::counters::winograd(executed, (9 * m * m * rows_depth * tb) as u64);
-    // Where the output transform reads m[k]: (base, row stride, first column).
-    let (mp, ld, m0) = match job.products {
-        SharedProducts::Accumulate(p, _, _) => (p.get() as *const f32, p_ld, p_t0),
-        _ => (s.m.as_ptr(), tb, 0),
+    // Where the output transform reads m[k]: (base, stride of k, stride of a channel,
+    // first column).
+    let (mp, k_ld, o_ld, m0) = match job.products {
+        SharedProducts::Accumulate(p, _, _) => (p.get() as *const f32, o * p_ld, p_ld, p_t0),
+        _ => (s.m[m0_at..].as_ptr(), ldt, kk * ldt, 0),
     };
     // Output transform A^T m A, bias, then the m output rows of each tile row are
     // stored. First r = A^T m down the tile (contiguous rows), then Y = r A across
@@ -1605,7 +1628,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
             // SAFETY: tx products of tile row tr for (k, oc), inside m[k] as above; no
             // other block reads or writes them.
             let ms: [&[f32]; 36] = std::array::from_fn(|k| unsafe {
-                let at = ((k % kk) * o + oc) * ld + m0 + tr * tx;
+                let at = (k % kk) * k_ld + oc * o_ld + m0 + tr * tx;
                 std::slice::from_raw_parts(mp.add(at), tx)
             });
             let (rs, ys) = s.out.split_at_mut(m * t * tx);
@@ -1767,40 +1790,55 @@ mod tests {
     /// shorter than, equal to and not multiples of the 8-tile group.
     #[test]
     fn horizontal_transforms_match_scalar_bits() {
+        // Destinations at every offset in a cache line: the AVX-512 level groups its
+        // tiles by where the lines start.
+        let rows_at = |n: usize, run: usize, skip: usize| -> Vec<Vec<f32>> {
+            (0..n).map(|_| vec![f32::NAN; skip + run]).collect()
+        };
+        let bits = |v: &[Vec<f32>], skip: usize| -> Vec<u32> {
+            v.iter()
+                .flat_map(|r| r[skip..].iter().map(|x| x.to_bits()))
+                .collect()
+        };
         for isa in Isa::available() {
             for run in [0usize, 1, 7, 8, 9, 15, 16, 17, 23, 32, 33, 47] {
-                let ti = values(4 * run.next_multiple_of(16) + 17, run as u32 + 1);
-                let mut want = vec![vec![f32::NAN; run]; 6];
-                let mut got = vec![vec![f32::NAN; run]; 6];
-                {
-                    let [a, b, c, d, e, f] = &mut want[..] else {
-                        unreachable!()
-                    };
-                    rows_bt6(&ti, [a, b, c, d, e, f], run);
-                    let [a, b, c, d, e, f] = &mut got[..] else {
-                        unreachable!()
-                    };
-                    hz_bt6(isa, &ti, [a, b, c, d, e, f], run);
-                }
-                let bits = |v: &[Vec<f32>]| -> Vec<u32> {
-                    v.iter().flatten().map(|x| x.to_bits()).collect()
-                };
-                assert_eq!(bits(&got), bits(&want), "F4 {} run {run}", isa.name());
+                for skip in 0..16 {
+                    // The least input the transforms are documented to read.
+                    let ti = values(4 * run + 77, run as u32 + 1);
+                    let mut want = rows_at(6, run, skip);
+                    let mut got = rows_at(6, run, skip);
+                    {
+                        let [a, b, c, d, e, f] = &mut want[..] else {
+                            unreachable!()
+                        };
+                        let [a, b, c, d, e, f] = [a, b, c, d, e, f].map(|r| &mut r[skip..]);
+                        rows_bt6(&ti, [a, b, c, d, e, f], run);
+                        let [a, b, c, d, e, f] = &mut got[..] else {
+                            unreachable!()
+                        };
+                        let [a, b, c, d, e, f] = [a, b, c, d, e, f].map(|r| &mut r[skip..]);
+                        hz_bt6(isa, &ti, [a, b, c, d, e, f], run);
+                    }
+                    let at = format!("{} run {run} skip {skip}", isa.name());
+                    assert_eq!(bits(&got, skip), bits(&want, skip), "F4 {at}");
 
-                let ti = values(2 * run.next_multiple_of(16) + 17, run as u32 + 9);
-                let mut want = vec![vec![f32::NAN; run]; 4];
-                let mut got = vec![vec![f32::NAN; run]; 4];
-                {
-                    let [a, b, c, d] = &mut want[..] else {
-                        unreachable!()
-                    };
-                    rows_bt4(&ti, [a, b, c, d], run);
-                    let [a, b, c, d] = &mut got[..] else {
-                        unreachable!()
-                    };
-                    hz_bt4(isa, &ti, [a, b, c, d], run);
+                    let ti = values(2 * run + 47, run as u32 + 9);
+                    let mut want = rows_at(4, run, skip);
+                    let mut got = rows_at(4, run, skip);
+                    {
+                        let [a, b, c, d] = &mut want[..] else {
+                            unreachable!()
+                        };
+                        let [a, b, c, d] = [a, b, c, d].map(|r| &mut r[skip..]);
+                        rows_bt4(&ti, [a, b, c, d], run);
+                        let [a, b, c, d] = &mut got[..] else {
+                            unreachable!()
+                        };
+                        let [a, b, c, d] = [a, b, c, d].map(|r| &mut r[skip..]);
+                        hz_bt4(isa, &ti, [a, b, c, d], run);
+                    }
+                    assert_eq!(bits(&got, skip), bits(&want, skip), "F2 {at}");
                 }
-                assert_eq!(bits(&got), bits(&want), "F2 {} run {run}", isa.name());
             }
         }
     }
