@@ -320,6 +320,26 @@ fn main() {
             3,
         );
     }
+    // Transform-bound shapes: the input transform of a GRU layer (few outputs), its
+    // output transform (few inputs).
+    prepared_case(
+        "prep_f4_3x3_384_16_xin",
+        384,
+        16,
+        h4,
+        w4,
+        k::WinogradTile::F4,
+        3,
+    );
+    prepared_case(
+        "prep_f4_3x3_16_128_xout",
+        16,
+        128,
+        h4,
+        w4,
+        k::WinogradTile::F4,
+        3,
+    );
     // The encoders' layer1 / layer2 (64 channels at 1/2 resolution, 96 at 1/4) on F(4x4).
     prepared_case(
         "prep_f4_3x3_64_64_enc",

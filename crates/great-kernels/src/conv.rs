@@ -8,7 +8,7 @@
 
 use crate::gemm::{sgemm, sgemm_serial, SendPtr};
 use crate::geom::ConvGeom;
-use crate::packed::PackedMatrix;
+use crate::packed::{line_offset, PackedMatrix, LINE};
 use rayon::prelude::*;
 
 /// How a convolution is computed (named so a profile reads).
@@ -241,9 +241,12 @@ pub(crate) fn pointwise_packed(
         let panels = cols.div_ceil(pn);
         POINTWISE_PANELS.with(|cell| {
             let mut buf = cell.borrow_mut();
-            if buf.len() < panels * pn * c {
-                buf.resize(panels * pn * c, 0.0);
+            // Used from its first cache line on (line_offset).
+            if buf.len() < panels * pn * c + LINE {
+                buf.resize(panels * pn * c + LINE, 0.0);
             }
+            let at0 = line_offset(&buf);
+            let buf = &mut buf[at0..];
             // Panel q holds, for each channel k, columns col0 + q*pn .. + pn.
             let mut k = 0;
             for &(x, ci) in parts {

@@ -29,6 +29,17 @@ const fn tile(isa: Isa) -> (usize, usize) {
     }
 }
 
+/// Floats in a cache line.
+pub(crate) const LINE: usize = 16;
+
+/// Floats from `buf`'s start to its first cache-line boundary, where scratch buffers of B
+/// panels (and other vectors the kernels stream) are used from: a large Vec's memory
+/// starts 16 bytes into a page (glibc), so without it every 64-byte load of a panel row
+/// straddled two lines (a Winograd GRU layer 3-17% slower, AMD EPYC Zen 5).
+pub(crate) fn line_offset(buf: &[f32]) -> usize {
+    (buf.as_ptr() as usize).wrapping_neg() % 64 / 4
+}
+
 /// A (m x k) packed for [`Isa`]'s micro-kernel; for [`Isa::Portable`] it is kept
 /// row-major and multiplied by matrixmultiply.
 #[derive(Debug, Clone)]

@@ -20,7 +20,7 @@
 use crate::gemm::SendPtr;
 use crate::geom::ConvGeom;
 use crate::isa::Isa;
-use crate::packed::PackedMatrix;
+use crate::packed::{line_offset, PackedMatrix, LINE};
 use rayon::prelude::*;
 
 /// The output tile of a Winograd convolution. F(4x4) does 1.78x fewer multiplies than
@@ -1446,7 +1446,7 @@ fn run(
         out: SendPtr(out.as_mut_ptr()),
     };
     let isa = w.isa();
-    // v and m start at a cache line (see `line_offset`): + LINE floats of room.
+    // v and m are used from a cache line on (see `line_offset`): + LINE floats of room.
     let sizes = [
         wd,
         kk * c * cap_panels + LINE,
@@ -1481,17 +1481,6 @@ unsafe fn block_avx512(job: &Job<'_>, s: &mut Scratch, blk: usize) {
 #[target_feature(enable = "avx2,fma")]
 unsafe fn block_avx2(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     block(job, s, blk)
-}
-
-/// Floats in a cache line.
-const LINE: usize = 16;
-
-/// Floats from `buf`'s start to its first cache-line boundary. The block buffers are
-/// used from there: a large Vec's memory starts 16 bytes into a page (glibc), so without
-/// it every 64-byte load of the GEMMs' B panels and every store of the transforms' whole
-/// groups of 16 tiles straddled two lines.
-fn line_offset(buf: &[f32]) -> usize {
-    (buf.as_ptr() as usize).wrapping_neg() % 64 / 4
 }
 
 /// One work block: input transform, kk GEMMs, output transform and store.
