@@ -322,8 +322,24 @@ fn main() {
     }
     // A GRU's zr pass is about 384 -> 384 (z and r, and q's part from x, share the
     // transformed input).
-    prepared_case("prep_f4_3x3_384_384_zr", 384, 384, h4, w4, k::WinogradTile::F4, 3);
-    prepared_case("prep_f4_3x3_384_256_zr", 384, 256, h4, w4, k::WinogradTile::F4, 3);
+    prepared_case(
+        "prep_f4_3x3_384_384_zr",
+        384,
+        384,
+        h4,
+        w4,
+        k::WinogradTile::F4,
+        3,
+    );
+    prepared_case(
+        "prep_f4_3x3_384_256_zr",
+        384,
+        256,
+        h4,
+        w4,
+        k::WinogradTile::F4,
+        3,
+    );
     // Transform-bound shapes: the input transform of a GRU layer (few outputs), its
     // output transform (few inputs).
     prepared_case(
