@@ -597,7 +597,7 @@ fn groups_of_16<const R: usize>(
     group: impl Fn(usize, [*mut f32; R], usize),
 ) {
     assert!(d.iter().all(|r| r.len() >= run));
-    let lead = (d[0].as_ptr() as usize).wrapping_neg() % 64 / 4;
+    let lead = line_offset(d[0]);
     let mut at = 0;
     while at < run {
         let count = if at == 0 && lead > 0 { lead } else { 16 }.min(run - at);
