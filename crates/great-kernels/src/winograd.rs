@@ -1498,7 +1498,8 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     // of one tile position's C x tb matrix in v.
     let pn = job.w.u[0].panel_width().unwrap_or(tb);
     let ks = c * tb.div_ceil(pn) * pn;
-    let (v0, m0_at) = (line_offset(&s.v), line_offset(&s.m));
+    // Where v and m are used from: their first cache lines.
+    let (v_at, m_at) = (line_offset(&s.v), line_offset(&s.m));
     // The block's own products' row length: whole lines, so the GEMMs' C tiles (whole
     // panels of columns) are stored on line boundaries.
     let ldt = tb.next_multiple_of(LINE);
@@ -1526,8 +1527,8 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
             // Horizontal B over each tile's t columns (m*tc .. m*tc + t, padded), written
             // in the GEMM's column panels: tile j of position k at
             // k * ks + (j / pn) * c * pn + ic * pn + j % pn, one run per panel.
-            let vp = s.v[v0..].as_mut_ptr();
-            let vlen = s.v.len() - v0;
+            let vp = s.v[v_at..].as_mut_ptr();
+            let vlen = s.v.len() - v_at;
             let mut tc0 = 0;
             while tc0 < tx {
                 let j0 = tr * tx + tc0;
@@ -1567,7 +1568,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     };
     let (p_ld, p_t0) = (sty * tx * job.n, (img * sty + before + r0) * tx);
     for (k, uk) in job.w.u.iter().enumerate() {
-        let vk = s.v[v0..].as_ptr().wrapping_add(k * ks);
+        let vk = s.v[v_at..].as_ptr().wrapping_add(k * ks);
         // SAFETY: v[k] holds ceil(tb / pn) panels of C x pn (inside the kk * ks buffer);
         // m[k] is O x tb with rows kk * ldt apart; a shared product buffer holds kk x O x p_ld (checked
         // by the callers) and this block alone touches its columns p_t0 .. p_t0 + tb.
@@ -1578,7 +1579,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                 }
                 // The block's own products as [o][k][tile]: the output transform of one
                 // channel then reads one contiguous run of kk * tb floats.
-                _ => uk.gemm_panels(tb, vk, s.m[m0_at..].as_mut_ptr().add(k * ldt), kk * ldt),
+                _ => uk.gemm_panels(tb, vk, s.m[m_at..].as_mut_ptr().add(k * ldt), kk * ldt),
             }
             if let SharedProducts::Store(side, row0, p, _) = job.products {
                 let o2 = side.u[k].rows();
@@ -1606,7 +1607,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     // first column).
     let (mp, k_ld, o_ld, m0) = match job.products {
         SharedProducts::Accumulate(p, _, _) => (p.get() as *const f32, o * p_ld, p_ld, p_t0),
-        _ => (s.m[m0_at..].as_ptr(), ldt, kk * ldt, 0),
+        _ => (s.m[m_at..].as_ptr(), ldt, kk * ldt, 0),
     };
     // Output transform A^T m A, bias, then the m output rows of each tile row are
     // stored. First r = A^T m down the tile (contiguous rows), then Y = r A across
