@@ -351,6 +351,17 @@ fn main() {
         k::WinogradTile::F4,
         3,
     );
+    for c in [16, 32, 64, 128] {
+        prepared_case(
+            &format!("prep_f4_3x3_{c}_16_xin"),
+            c,
+            16,
+            h4,
+            w4,
+            k::WinogradTile::F4,
+            3,
+        );
+    }
     prepared_case(
         "prep_f4_3x3_16_128_xout",
         16,

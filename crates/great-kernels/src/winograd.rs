@@ -532,25 +532,15 @@ fn rows_bt6(ti: &[f32], d: [&mut [f32]; 6], run: usize) {
 /// must hold the columns of whole groups of 8 tiles (the row padding of [`Job::pw`]): a
 /// last, partial group is computed whole into a local buffer.
 #[inline(always)]
-fn hz_bt4(isa: Isa, ti: &[f32], mut d: [&mut [f32]; 4], run: usize) {
+fn hz_bt4(isa: Isa, ti: &[f32], d: [&mut [f32]; 4], run: usize) {
+    // SAFETY (both branches): the level was detected on this CPU.
     #[cfg(target_arch = "x86_64")]
     if isa >= Isa::Avx512 {
-        // A group from tile `at` reads ti[2 * at .. 2 * at + 49], `at` < run.
-        assert!(ti.len() >= 2 * run + 47);
-        // SAFETY: the level was detected on this CPU; reads are in bounds (asserted).
-        let group = |at: usize, out: [*mut f32; 4], count: usize| unsafe {
-            simd512::bt4_x16(ti.as_ptr().add(2 * at), out, count)
-        };
-        return groups_of_16(&mut d, run, group);
+        return unsafe { outlined::hz_bt4_avx512(ti, d, run) };
     }
     #[cfg(target_arch = "x86_64")]
     if isa >= Isa::Avx2Fma {
-        // Group g reads ti[2 * 8g .. 2 * 8g + 18].
-        assert!(ti.len() >= 2 * run.next_multiple_of(8) + 2);
-        // SAFETY: the level was detected on this CPU; reads are in bounds (asserted).
-        let group =
-            |at: usize, out: [*mut f32; 4]| unsafe { simd::bt4_x8(ti.as_ptr().add(2 * at), out) };
-        return groups_of_8(&mut d, run, group);
+        return unsafe { outlined::hz_bt4_avx2(ti, d, run) };
     }
     let _ = isa;
     let [d0, d1, d2, d3] = d;
@@ -559,24 +549,15 @@ fn hz_bt4(isa: Isa, ti: &[f32], mut d: [&mut [f32]; 4], run: usize) {
 
 /// [`rows_bt6`] as [`hz_bt4`] does [`rows_bt4`] (group g reads ti[32g .. 32g + 36]).
 #[inline(always)]
-fn hz_bt6(isa: Isa, ti: &[f32], mut d: [&mut [f32]; 6], run: usize) {
+fn hz_bt6(isa: Isa, ti: &[f32], d: [&mut [f32]; 6], run: usize) {
+    // SAFETY (both branches): the level was detected on this CPU.
     #[cfg(target_arch = "x86_64")]
     if isa >= Isa::Avx512 {
-        // A group from tile `at` reads ti[4 * at .. 4 * at + 81], `at` < run.
-        assert!(ti.len() >= 4 * run + 77);
-        // SAFETY: as above.
-        let group = |at: usize, out: [*mut f32; 6], count: usize| unsafe {
-            simd512::bt6_x16(ti.as_ptr().add(4 * at), out, count)
-        };
-        return groups_of_16(&mut d, run, group);
+        return unsafe { outlined::hz_bt6_avx512(ti, d, run) };
     }
     #[cfg(target_arch = "x86_64")]
     if isa >= Isa::Avx2Fma {
-        assert!(ti.len() >= 4 * run.next_multiple_of(8) + 4);
-        // SAFETY: as in hz_bt4.
-        let group =
-            |at: usize, out: [*mut f32; 6]| unsafe { simd::bt6_x8(ti.as_ptr().add(4 * at), out) };
-        return groups_of_8(&mut d, run, group);
+        return unsafe { outlined::hz_bt6_avx2(ti, d, run) };
     }
     let _ = isa;
     let [d0, d1, d2, d3, d4, d5] = d;
@@ -686,8 +667,9 @@ mod simd512 {
     /// F(2x2): tile n of 16 reads ti[2n .. 2n + 4]; writes d[j][0..count] (count <= 16).
     ///
     /// # Safety
-    /// AVX-512F; ti valid for 49 reads, each d[j] for `count` writes.
-    #[target_feature(enable = "avx512f")]
+    /// AVX-512F enabled in the caller this is inlined into;
+    /// ti valid for 49 reads, each d[j] for `count` writes.
+    #[inline(always)]
     pub(super) unsafe fn bt4_x16(ti: *const f32, d: [*mut f32; 4], count: usize) {
         let (a0, a1) = (_mm512_loadu_ps(ti), _mm512_loadu_ps(ti.add(16)));
         let e0 = _mm512_permutex2var_ps(a0, strided(0, 2), a1);
@@ -705,8 +687,9 @@ mod simd512 {
     /// with the operations of [`super::bt6`] in its order.
     ///
     /// # Safety
-    /// AVX-512F; ti valid for 81 reads, each d[j] for `count` writes.
-    #[target_feature(enable = "avx512f")]
+    /// AVX-512F enabled in the caller this is inlined into;
+    /// ti valid for 81 reads, each d[j] for `count` writes.
+    #[inline(always)]
     pub(super) unsafe fn bt6_x16(ti: *const f32, d: [*mut f32; 6], count: usize) {
         let a: [__m512; 4] = std::array::from_fn(|i| _mm512_loadu_ps(ti.add(16 * i)));
         // Columns (0 | 1) and (2 | 3) of tiles 0..8, then of tiles 8..16.
@@ -751,8 +734,9 @@ mod simd512 {
     /// [`super::rows_at4`]'s order; reads r[j][0..count], writes y[0..2 count].
     ///
     /// # Safety
-    /// AVX-512F; each r[j] valid for `count` reads, y for 2 `count` writes.
-    #[target_feature(enable = "avx512f")]
+    /// AVX-512F enabled in the caller this is inlined into;
+    /// each r[j] valid for `count` reads, y for 2 `count` writes.
+    #[inline(always)]
     pub(super) unsafe fn at4_x16(
         r: [*const f32; 4],
         y: *mut f32,
@@ -793,8 +777,9 @@ mod simd512 {
     /// when `relu`); reads r[j][0..count], writes y[0..4 count].
     ///
     /// # Safety
-    /// AVX-512F; each r[j] valid for `count` reads, y for 4 `count` writes.
-    #[target_feature(enable = "avx512f")]
+    /// AVX-512F enabled in the caller this is inlined into;
+    /// each r[j] valid for `count` reads, y for 4 `count` writes.
+    #[inline(always)]
     pub(super) unsafe fn at6_x16(
         r: [*const f32; 6],
         y: *mut f32,
@@ -861,8 +846,9 @@ mod simd {
     /// F(2x2): tile n of 8 reads ti[2n .. 2n + 4]; writes d[j][0..8].
     ///
     /// # Safety
-    /// AVX2; ti valid for 18 reads, each d[j] for 8 writes.
-    #[target_feature(enable = "avx2,fma")]
+    /// AVX2 enabled in the caller this is inlined into;
+    /// ti valid for 18 reads, each d[j] for 8 writes.
+    #[inline(always)]
     pub(super) unsafe fn bt4_x8(ti: *const f32, d: [*mut f32; 4]) {
         // Lane 0 holds tiles 0..4 (ti[0..8]), lane 1 tiles 4..8 (ti[8..16]).
         let (x, y) = (pair(ti, 0, 8), pair(ti, 4, 12));
@@ -881,8 +867,9 @@ mod simd {
     /// the operations of [`super::bt6`] in its order.
     ///
     /// # Safety
-    /// AVX2; ti valid for 36 reads, each d[j] for 8 writes.
-    #[target_feature(enable = "avx2,fma")]
+    /// AVX2 enabled in the caller this is inlined into;
+    /// ti valid for 36 reads, each d[j] for 8 writes.
+    #[inline(always)]
     pub(super) unsafe fn bt6_x8(ti: *const f32, d: [*mut f32; 6]) {
         // a_n = [tile n | tile n + 4], 4 columns each; a4's tiles give columns 4, 5.
         let a0 = pair(ti, 0, 16);
@@ -933,8 +920,9 @@ mod simd {
     /// ReLU when `relu`.
     ///
     /// # Safety
-    /// AVX2; each r[j] valid for 8 reads, y for 16 writes.
-    #[target_feature(enable = "avx2,fma")]
+    /// AVX2 enabled in the caller this is inlined into;
+    /// each r[j] valid for 8 reads, y for 16 writes.
+    #[inline(always)]
     pub(super) unsafe fn at4_x8(r: [*const f32; 4], y: *mut f32, bv: f32, relu: bool) {
         let [a, b, c, d] = r.map(|p| _mm256_loadu_ps(p));
         let bias = _mm256_set1_ps(bv);
@@ -953,8 +941,9 @@ mod simd {
     /// a 4 x 8 transpose.
     ///
     /// # Safety
-    /// AVX2; each r[j] valid for 8 reads, y for 32 writes.
-    #[target_feature(enable = "avx2,fma")]
+    /// AVX2 enabled in the caller this is inlined into;
+    /// each r[j] valid for 8 reads, y for 32 writes.
+    #[inline(always)]
     pub(super) unsafe fn at6_x8(r: [*const f32; 6], y: *mut f32, bv: f32, relu: bool) {
         let m = r.map(|p| _mm256_loadu_ps(p));
         let (add, sub, mul) = (_mm256_add_ps, _mm256_sub_ps, _mm256_mul_ps);
@@ -1011,43 +1000,25 @@ fn relu_if(relu: bool, x: f32) -> f32 {
 /// (same bits).
 #[inline(always)]
 fn rows_at4(isa: Isa, r: [&[f32]; 4], y: &mut [f32], bv: f32, tx: usize, relu: bool) {
-    let [ra, rb, rc, rd] = r.map(|r| &r[..tx]);
-    let y = &mut y[..2 * tx];
-    let mut done = 0;
+    // SAFETY (both branches): the level was detected on this CPU.
     #[cfg(target_arch = "x86_64")]
     if isa >= Isa::Avx512 {
-        for at in (0..tx).step_by(16) {
-            // SAFETY: the level was detected on this CPU; `count` values read from each
-            // row and 2 `count` written to y from tile `at` on, all inside.
-            unsafe {
-                simd512::at4_x16(
-                    [ra, rb, rc, rd].map(|rj| rj.as_ptr().add(at)),
-                    y.as_mut_ptr().add(2 * at),
-                    bv,
-                    relu,
-                    (tx - at).min(16),
-                )
-            };
-        }
-        return;
+        return unsafe { outlined::rows_at4_avx512(r, y, bv, tx, relu) };
     }
     #[cfg(target_arch = "x86_64")]
     if isa >= Isa::Avx2Fma {
-        while done + 8 <= tx {
-            // SAFETY: the level was detected on this CPU; 8 values read from each row
-            // and 16 written to y from tile `done` on, all inside (done + 8 <= tx).
-            unsafe {
-                simd::at4_x8(
-                    [ra, rb, rc, rd].map(|rj| rj.as_ptr().add(done)),
-                    y.as_mut_ptr().add(2 * done),
-                    bv,
-                    relu,
-                )
-            };
-            done += 8;
-        }
+        return unsafe { outlined::rows_at4_avx2(r, y, bv, tx, relu) };
     }
     let _ = isa;
+    rows_at4_from(r, y, bv, tx, relu, 0)
+}
+
+/// [`rows_at4`]'s tiles from `done` on, one by one (the portable level, and the SIMD
+/// levels' last tiles).
+#[inline(always)]
+fn rows_at4_from(r: [&[f32]; 4], y: &mut [f32], bv: f32, tx: usize, relu: bool, done: usize) {
+    let [ra, rb, rc, rd] = r.map(|r| &r[..tx]);
+    let y = &mut y[..2 * tx];
     for tc in done..tx {
         y[2 * tc] = relu_if(relu, ra[tc] + rb[tc] + rc[tc] + bv);
         y[2 * tc + 1] = relu_if(relu, rb[tc] - rc[tc] - rd[tc] + bv);
@@ -1058,13 +1029,182 @@ fn rows_at4(isa: Isa, r: [&[f32]; 4], y: &mut [f32], bv: f32, tx: usize, relu: b
 /// where the level has them (same operations, same bits).
 #[inline(always)]
 fn rows_at6(isa: Isa, r: [&[f32]; 6], y: &mut [f32], bv: f32, tx: usize, relu: bool) {
-    let r = r.map(|r| &r[..tx]);
-    let y = &mut y[..4 * tx];
-    let mut done = 0;
+    // SAFETY (both branches): the level was detected on this CPU.
     #[cfg(target_arch = "x86_64")]
     if isa >= Isa::Avx512 {
+        return unsafe { outlined::rows_at6_avx512(r, y, bv, tx, relu) };
+    }
+    #[cfg(target_arch = "x86_64")]
+    if isa >= Isa::Avx2Fma {
+        return unsafe { outlined::rows_at6_avx2(r, y, bv, tx, relu) };
+    }
+    let _ = isa;
+    rows_at6_portable(r, y, bv, tx, relu)
+}
+
+/// [`rows_at6`] at the portable level, tile by tile.
+#[inline(always)]
+fn rows_at6_portable(r: [&[f32]; 6], y: &mut [f32], bv: f32, tx: usize, relu: bool) {
+    let r = r.map(|r| &r[..tx]);
+    let y = &mut y[..4 * tx];
+    let [r0, r1, r2, r3, r4, r5] = r;
+    for tc in 0..tx {
+        let v = at6([r0[tc], r1[tc], r2[tc], r3[tc], r4[tc], r5[tc]]);
+        for (q, x) in v.into_iter().enumerate() {
+            y[4 * tc + q] = relu_if(relu, x + bv);
+        }
+    }
+}
+
+/// The SIMD levels' row loops of the horizontal transforms, each compiled as a function of
+/// its own for its level (the group bodies of `simd512` / `simd` inlined into it).
+/// Inlined into the Winograd block with the vertical pass and the row bookkeeping, the
+/// F(4x4) input transform ran 15-20% slower on one thread of AMD Zen 5 (perf put the
+/// time on stack reloads in its loop); on their own they keep their state in registers.
+#[cfg(target_arch = "x86_64")]
+mod outlined {
+    use super::*;
+
+    /// [`hz_bt4`] at the AVX-512 level.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    #[inline(never)]
+    pub(super) unsafe fn hz_bt4_avx512(ti: &[f32], mut d: [&mut [f32]; 4], run: usize) {
+        // A group from tile `at` reads ti[2 * at .. 2 * at + 49], `at` < run.
+        assert!(ti.len() >= 2 * run + 47);
+        // SAFETY: AVX-512F is enabled here; reads are in bounds (asserted).
+        let group = |at: usize, out: [*mut f32; 4], count: usize| unsafe {
+            simd512::bt4_x16(ti.as_ptr().add(2 * at), out, count)
+        };
+        groups_of_16(&mut d, run, group)
+    }
+
+    /// [`hz_bt4`] at the AVX2 level.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline(never)]
+    pub(super) unsafe fn hz_bt4_avx2(ti: &[f32], mut d: [&mut [f32]; 4], run: usize) {
+        // Group g reads ti[2 * 8g .. 2 * 8g + 18].
+        assert!(ti.len() >= 2 * run.next_multiple_of(8) + 2);
+        // SAFETY: AVX2 is enabled here; reads are in bounds (asserted).
+        let group =
+            |at: usize, out: [*mut f32; 4]| unsafe { simd::bt4_x8(ti.as_ptr().add(2 * at), out) };
+        groups_of_8(&mut d, run, group)
+    }
+
+    /// [`hz_bt6`] at the AVX-512 level.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    #[inline(never)]
+    pub(super) unsafe fn hz_bt6_avx512(ti: &[f32], mut d: [&mut [f32]; 6], run: usize) {
+        // A group from tile `at` reads ti[4 * at .. 4 * at + 81], `at` < run.
+        assert!(ti.len() >= 4 * run + 77);
+        // SAFETY: as in hz_bt4_avx512.
+        let group = |at: usize, out: [*mut f32; 6], count: usize| unsafe {
+            simd512::bt6_x16(ti.as_ptr().add(4 * at), out, count)
+        };
+        groups_of_16(&mut d, run, group)
+    }
+
+    /// [`hz_bt6`] at the AVX2 level.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline(never)]
+    pub(super) unsafe fn hz_bt6_avx2(ti: &[f32], mut d: [&mut [f32]; 6], run: usize) {
+        assert!(ti.len() >= 4 * run.next_multiple_of(8) + 4);
+        // SAFETY: as in hz_bt4_avx2.
+        let group =
+            |at: usize, out: [*mut f32; 6]| unsafe { simd::bt6_x8(ti.as_ptr().add(4 * at), out) };
+        groups_of_8(&mut d, run, group)
+    }
+
+    /// [`rows_at4`] at the AVX-512 level.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    #[inline(never)]
+    pub(super) unsafe fn rows_at4_avx512(
+        r: [&[f32]; 4],
+        y: &mut [f32],
+        bv: f32,
+        tx: usize,
+        relu: bool,
+    ) {
+        let [ra, rb, rc, rd] = r.map(|r| &r[..tx]);
+        let y = &mut y[..2 * tx];
         for at in (0..tx).step_by(16) {
-            // SAFETY: as in rows_at4, 4 `count` values written.
+            // SAFETY: AVX-512F is enabled here; `count` values read from each row and 2
+            // `count` written to y from tile `at` on, all inside.
+            unsafe {
+                simd512::at4_x16(
+                    [ra, rb, rc, rd].map(|rj| rj.as_ptr().add(at)),
+                    y.as_mut_ptr().add(2 * at),
+                    bv,
+                    relu,
+                    (tx - at).min(16),
+                )
+            };
+        }
+    }
+
+    /// [`rows_at4`] at the AVX2 level.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline(never)]
+    pub(super) unsafe fn rows_at4_avx2(
+        r: [&[f32]; 4],
+        y: &mut [f32],
+        bv: f32,
+        tx: usize,
+        relu: bool,
+    ) {
+        let [ra, rb, rc, rd] = r.map(|r| &r[..tx]);
+        let y = &mut y[..2 * tx];
+        let mut done = 0;
+        while done + 8 <= tx {
+            // SAFETY: AVX2 is enabled here; 8 values read from each row and 16 written
+            // to y from tile `done` on, all inside (done + 8 <= tx).
+            unsafe {
+                simd::at4_x8(
+                    [ra, rb, rc, rd].map(|rj| rj.as_ptr().add(done)),
+                    y.as_mut_ptr().add(2 * done),
+                    bv,
+                    relu,
+                )
+            };
+            done += 8;
+        }
+        rows_at4_from(r, y, bv, tx, relu, done)
+    }
+
+    /// [`rows_at6`] at the AVX-512 level.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    #[inline(never)]
+    pub(super) unsafe fn rows_at6_avx512(
+        r: [&[f32]; 6],
+        y: &mut [f32],
+        bv: f32,
+        tx: usize,
+        relu: bool,
+    ) {
+        let r = r.map(|r| &r[..tx]);
+        let y = &mut y[..4 * tx];
+        for at in (0..tx).step_by(16) {
+            // SAFETY: as in rows_at4_avx512, 4 `count` values written.
             unsafe {
                 simd512::at6_x16(
                     r.map(|rj| rj.as_ptr().add(at)),
@@ -1075,10 +1215,24 @@ fn rows_at6(isa: Isa, r: [&[f32]; 6], y: &mut [f32], bv: f32, tx: usize, relu: b
                 )
             };
         }
-        return;
     }
-    #[cfg(target_arch = "x86_64")]
-    if isa >= Isa::Avx2Fma {
+
+    /// [`rows_at6`] at the AVX2 level.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline(never)]
+    pub(super) unsafe fn rows_at6_avx2(
+        r: [&[f32]; 6],
+        y: &mut [f32],
+        bv: f32,
+        tx: usize,
+        relu: bool,
+    ) {
+        let r = r.map(|r| &r[..tx]);
+        let y = &mut y[..4 * tx];
+        let mut done = 0;
         while done + 8 <= tx {
             // SAFETY: the level was detected on this CPU; 8 values read from each r[j]
             // and 32 written to y from tile `done` on, all inside (done + 8 <= tx).
@@ -1110,15 +1264,6 @@ fn rows_at6(isa: Isa, r: [&[f32]; 6], y: &mut [f32], bv: f32, tx: usize, relu: b
                 )
             };
             y[4 * done..].copy_from_slice(&out[..4 * rem]);
-            return;
-        }
-    }
-    let _ = isa;
-    let [r0, r1, r2, r3, r4, r5] = r;
-    for tc in done..tx {
-        let v = at6([r0[tc], r1[tc], r2[tc], r3[tc], r4[tc], r5[tc]]);
-        for (q, x) in v.into_iter().enumerate() {
-            y[4 * tc + q] = relu_if(relu, x + bv);
         }
     }
 }
@@ -1570,8 +1715,9 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     for (k, uk) in job.w.u.iter().enumerate() {
         let vk = s.v[v_at..].as_ptr().wrapping_add(k * ks);
         // SAFETY: v[k] holds ceil(tb / pn) panels of C x pn (inside the kk * ks buffer);
-        // m[k] is O x tb with rows kk * ldt apart; a shared product buffer holds kk x O x p_ld (checked
-        // by the callers) and this block alone touches its columns p_t0 .. p_t0 + tb.
+        // m[k] is O x tb with rows kk * ldt apart; a shared product buffer holds kk x O x
+        // p_ld (checked by the callers) and this block alone touches its columns p_t0 ..
+        // p_t0 + tb.
         unsafe {
             match job.products {
                 SharedProducts::Accumulate(p, _, _) => {
