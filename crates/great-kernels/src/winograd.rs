@@ -1648,6 +1648,12 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     // The block's own products' row length: whole lines, so the GEMMs' C tiles (whole
     // panels of columns) are stored on line boundaries.
     let ldt = tb.next_multiple_of(LINE);
+    // The rows' padding (column 0 and the columns past the image) is zero for every
+    // channel: the vertical pass writes columns 1 ..= wd only.
+    for buf in s.rows[..t * pw].chunks_exact_mut(pw) {
+        buf[0] = 0.0;
+        buf[wd + 1..].fill(0.0);
+    }
     // Input transform: v[k] (C x tb) in column panels, tile = (tile row - r0) * tx + tile
     // column.
     for ic in 0..c {
@@ -1663,10 +1669,6 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                 }
             });
             let rows = &mut s.rows[..t * pw];
-            for buf in rows.chunks_exact_mut(pw) {
-                buf[0] = 0.0;
-                buf[wd + 1..].iter_mut().for_each(|v| *v = 0.0);
-            }
             input_rows(tile, &input, rows, pw, wd);
             let rows = &*rows;
             // Horizontal B over each tile's t columns (m*tc .. m*tc + t, padded), written
