@@ -1056,11 +1056,14 @@ fn rows_at6_portable(r: [&[f32]; 6], y: &mut [f32], bv: f32, tx: usize, relu: bo
     }
 }
 
-/// The SIMD levels' row loops of the horizontal transforms, each compiled as a function of
-/// its own for its level (the group bodies of `simd512` / `simd` inlined into it).
-/// Inlined into the Winograd block with the vertical pass and the row bookkeeping, the
-/// F(4x4) input transform ran 15-20% slower on one thread of AMD Zen 5 (perf put the
-/// time on stack reloads in its loop); on their own they keep their state in registers.
+/// The SIMD levels' row loops of the horizontal transforms, one function per level with
+/// the group bodies of `simd512` / `simd` inlined into it (`inline(never)` asks for them
+/// to stay apart from the Winograd block; the compiler still merges some of the AVX-512
+/// ones into it). Measured against the earlier form, where each group body was a
+/// `target_feature` function of its own and the loops lived in the block: the F(4x4)
+/// input transform 10-20% faster on AMD Zen 5 (perf had put its time on stack reloads in
+/// the block), the same bits. Calling them through a pointer to force them apart was no
+/// better on the GRU's large layers.
 #[cfg(target_arch = "x86_64")]
 mod outlined {
     use super::*;
