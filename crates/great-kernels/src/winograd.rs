@@ -691,7 +691,15 @@ mod simd512 {
     /// ti valid for 81 reads, each d[j] for `count` writes.
     #[inline(always)]
     pub(super) unsafe fn bt6_x16(ti: *const f32, d: [*mut f32; 6], count: usize) {
-        let a: [__m512; 4] = std::array::from_fn(|i| _mm512_loadu_ps(ti.add(16 * i)));
+        // Arrays written out, not built by `from_fn` / `map`: those take the closure into a
+        // function without this caller's target features, where the intrinsics do not
+        // inline (`array::map` showed as 3.5% of a GRU loop).
+        let a = [
+            _mm512_loadu_ps(ti),
+            _mm512_loadu_ps(ti.add(16)),
+            _mm512_loadu_ps(ti.add(32)),
+            _mm512_loadu_ps(ti.add(48)),
+        ];
         // Columns (0 | 1) and (2 | 3) of tiles 0..8, then of tiles 8..16.
         let (p01, p23) = (two_runs(0, 1), two_runs(2, 3));
         let lo01 = _mm512_permutex2var_ps(a[0], p01, a[1]);
@@ -745,7 +753,8 @@ mod simd512 {
         count: usize,
     ) {
         let m = lanes(count);
-        let [a, b, c, d] = r.map(|p| _mm512_maskz_loadu_ps(m, p));
+        let ld = |j: usize| _mm512_maskz_loadu_ps(m, r[j]);
+        let (a, b, c, d) = (ld(0), ld(1), ld(2), ld(3));
         let bias = _mm512_set1_ps(bv);
         let q0 = _mm512_add_ps(_mm512_add_ps(_mm512_add_ps(a, b), c), bias);
         let q1 = _mm512_add_ps(_mm512_sub_ps(_mm512_sub_ps(b, c), d), bias);
@@ -788,7 +797,8 @@ mod simd512 {
         count: usize,
     ) {
         let mk = lanes(count);
-        let m = r.map(|p| _mm512_maskz_loadu_ps(mk, p));
+        let ld = |j: usize| _mm512_maskz_loadu_ps(mk, r[j]);
+        let m = [ld(0), ld(1), ld(2), ld(3), ld(4), ld(5)];
         let (add, sub, mul) = (_mm512_add_ps, _mm512_sub_ps, _mm512_mul_ps);
         let k = |v: f32| _mm512_set1_ps(v);
         let (s12, d12) = (add(m[1], m[2]), sub(m[1], m[2]));
@@ -798,7 +808,8 @@ mod simd512 {
         let q1 = add(add(d12, mul(k(2.0), d34)), b);
         let q2 = add(add(s12, mul(k(4.0), s34)), b);
         let q3 = add(add(add(d12, mul(k(8.0), d34)), m[5]), b);
-        let [q0, q1, q2, q3] = [q0, q1, q2, q3].map(|q| relu_if(relu, q));
+        let (q0, q1) = (relu_if(relu, q0), relu_if(relu, q1));
+        let (q2, q3) = (relu_if(relu, q2), relu_if(relu, q3));
         // In-lane 4 x 4 transposes: 128-bit lane l of x_n holds tile 4l + n's 4 outputs.
         let t0 = _mm512_unpacklo_ps(q0, q1);
         let t1 = _mm512_unpackhi_ps(q0, q1);
@@ -924,7 +935,12 @@ mod simd {
     /// each r[j] valid for 8 reads, y for 16 writes.
     #[inline(always)]
     pub(super) unsafe fn at4_x8(r: [*const f32; 4], y: *mut f32, bv: f32, relu: bool) {
-        let [a, b, c, d] = r.map(|p| _mm256_loadu_ps(p));
+        let (a, b, c, d) = (
+            _mm256_loadu_ps(r[0]),
+            _mm256_loadu_ps(r[1]),
+            _mm256_loadu_ps(r[2]),
+            _mm256_loadu_ps(r[3]),
+        );
         let bias = _mm256_set1_ps(bv);
         let q0 = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(a, b), c), bias);
         let q1 = _mm256_add_ps(_mm256_sub_ps(_mm256_sub_ps(b, c), d), bias);
@@ -945,7 +961,8 @@ mod simd {
     /// each r[j] valid for 8 reads, y for 32 writes.
     #[inline(always)]
     pub(super) unsafe fn at6_x8(r: [*const f32; 6], y: *mut f32, bv: f32, relu: bool) {
-        let m = r.map(|p| _mm256_loadu_ps(p));
+        let ld = |j: usize| _mm256_loadu_ps(r[j]);
+        let m = [ld(0), ld(1), ld(2), ld(3), ld(4), ld(5)];
         let (add, sub, mul) = (_mm256_add_ps, _mm256_sub_ps, _mm256_mul_ps);
         let k = |v: f32| _mm256_set1_ps(v);
         let (s12, d12) = (add(m[1], m[2]), sub(m[1], m[2]));
@@ -955,7 +972,8 @@ mod simd {
         let q1 = add(add(d12, mul(k(2.0), d34)), b);
         let q2 = add(add(s12, mul(k(4.0), s34)), b);
         let q3 = add(add(add(d12, mul(k(8.0), d34)), m[5]), b);
-        let [q0, q1, q2, q3] = [q0, q1, q2, q3].map(|q| relu_if(relu, q));
+        let (q0, q1) = (relu_if(relu, q0), relu_if(relu, q1));
+        let (q2, q3) = (relu_if(relu, q2), relu_if(relu, q3));
         // In-lane 4 x 4 transposes: x_n = [tile n | tile n + 4], 4 outputs each.
         let t0 = _mm256_unpacklo_ps(q0, q1);
         let t1 = _mm256_unpackhi_ps(q0, q1);
@@ -1068,6 +1086,18 @@ fn rows_at6_portable(r: [&[f32]; 6], y: &mut [f32], bv: f32, tx: usize, relu: bo
 mod outlined {
     use super::*;
 
+    /// Pointers to value `at` of each row (each at least `at + 1` long, or `at` = its
+    /// length), by a plain loop: `array::map` with a closure was not inlined here (3.5% of
+    /// a GRU loop in calls to it).
+    #[inline(always)]
+    fn at_each<const N: usize>(r: &[&[f32]; N], at: usize) -> [*const f32; N] {
+        let mut p = [std::ptr::null(); N];
+        for j in 0..N {
+            p[j] = r[j][at..].as_ptr();
+        }
+        p
+    }
+
     /// [`hz_bt4`] at the AVX-512 level.
     ///
     /// # Safety
@@ -1142,14 +1172,14 @@ mod outlined {
         tx: usize,
         relu: bool,
     ) {
-        let [ra, rb, rc, rd] = r.map(|r| &r[..tx]);
+        assert!(r.iter().all(|rj| rj.len() >= tx));
         let y = &mut y[..2 * tx];
         for at in (0..tx).step_by(16) {
             // SAFETY: AVX-512F is enabled here; `count` values read from each row and 2
             // `count` written to y from tile `at` on, all inside.
             unsafe {
                 simd512::at4_x16(
-                    [ra, rb, rc, rd].map(|rj| rj.as_ptr().add(at)),
+                    at_each(&r, at),
                     y.as_mut_ptr().add(2 * at),
                     bv,
                     relu,
@@ -1172,20 +1202,13 @@ mod outlined {
         tx: usize,
         relu: bool,
     ) {
-        let [ra, rb, rc, rd] = r.map(|r| &r[..tx]);
+        assert!(r.iter().all(|rj| rj.len() >= tx));
         let y = &mut y[..2 * tx];
         let mut done = 0;
         while done + 8 <= tx {
             // SAFETY: AVX2 is enabled here; 8 values read from each row and 16 written
             // to y from tile `done` on, all inside (done + 8 <= tx).
-            unsafe {
-                simd::at4_x8(
-                    [ra, rb, rc, rd].map(|rj| rj.as_ptr().add(done)),
-                    y.as_mut_ptr().add(2 * done),
-                    bv,
-                    relu,
-                )
-            };
+            unsafe { simd::at4_x8(at_each(&r, done), y.as_mut_ptr().add(2 * done), bv, relu) };
             done += 8;
         }
         rows_at4_from(r, y, bv, tx, relu, done)
@@ -1204,13 +1227,13 @@ mod outlined {
         tx: usize,
         relu: bool,
     ) {
-        let r = r.map(|r| &r[..tx]);
+        assert!(r.iter().all(|rj| rj.len() >= tx));
         let y = &mut y[..4 * tx];
         for at in (0..tx).step_by(16) {
             // SAFETY: as in rows_at4_avx512, 4 `count` values written.
             unsafe {
                 simd512::at6_x16(
-                    r.map(|rj| rj.as_ptr().add(at)),
+                    at_each(&r, at),
                     y.as_mut_ptr().add(4 * at),
                     bv,
                     relu,
@@ -1233,20 +1256,13 @@ mod outlined {
         tx: usize,
         relu: bool,
     ) {
-        let r = r.map(|r| &r[..tx]);
+        assert!(r.iter().all(|rj| rj.len() >= tx));
         let y = &mut y[..4 * tx];
         let mut done = 0;
         while done + 8 <= tx {
-            // SAFETY: the level was detected on this CPU; 8 values read from each r[j]
-            // and 32 written to y from tile `done` on, all inside (done + 8 <= tx).
-            unsafe {
-                simd::at6_x8(
-                    r.map(|rj| rj.as_ptr().add(done)),
-                    y.as_mut_ptr().add(4 * done),
-                    bv,
-                    relu,
-                )
-            };
+            // SAFETY: AVX2 is enabled here; 8 values read from each r[j] and 32 written
+            // to y from tile `done` on, all inside (done + 8 <= tx).
+            unsafe { simd::at6_x8(at_each(&r, done), y.as_mut_ptr().add(4 * done), bv, relu) };
             done += 8;
         }
         if done < tx {
@@ -1254,13 +1270,13 @@ mod outlined {
             let rem = tx - done;
             let mut src = [[0f32; 8]; 6];
             for (sj, rj) in src.iter_mut().zip(&r) {
-                sj[..rem].copy_from_slice(&rj[done..]);
+                sj[..rem].copy_from_slice(&rj[done..tx]);
             }
             let mut out = [0f32; 32];
             // SAFETY: as above, on the local buffers (8 values each, 32 out).
             unsafe {
                 simd::at6_x8(
-                    src.each_ref().map(|sj| sj.as_ptr()),
+                    at_each(&src.each_ref().map(|sj| &sj[..]), 0),
                     out.as_mut_ptr(),
                     bv,
                     relu,
