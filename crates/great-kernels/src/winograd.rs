@@ -54,17 +54,22 @@ impl Tile {
         self.t() * self.t()
     }
 
-    /// Output tiles per work block for `c` inputs and `o` outputs: the block's
-    /// transformed input is kk * C * tiles floats (6 MiB at C = 384 for both sizes at the
-    /// base size). Where the kk transformed kernels are large (F(4x4) at C * O >= 48 Ki,
-    /// 6.75 MiB and more, e.g. the GRUs' 384 -> 256 and 384 -> 128), each block streams
-    /// all of them from L3, so more tiles per block (two or three rows instead of one at
-    /// 1/4 resolution) amortise that: 5-10% faster on those layers, 4-7% slower on
-    /// 128- and 192-channel ones (measured on the 2-core AMD EPYC, sixth round).
-    fn block_tiles(self, c: usize, o: usize) -> usize {
+    /// Output tiles per work block for `c` inputs and `o` outputs at kernel level `isa`:
+    /// the block's transformed input is kk * C * tiles floats (6 MiB at C = 384 for both
+    /// sizes at the base size). Where the kk transformed kernels are large (F(4x4) at C *
+    /// O >= 48 Ki, 6.75 MiB and more, e.g. the GRUs' 384 -> 256 and 384 -> 128), each
+    /// block streams all of them from L3, so at the AVX2 level more tiles per block (two
+    /// or three rows instead of one at 1/4 resolution) amortise that: 5-10% faster on
+    /// those layers, 4-7% slower on 128- and 192-channel ones (AMD EPYC Zen 2, sixth
+    /// round; on Zen 5 at that level IGEV-Stereo's GRU step 0.211 s against 0.220-0.247 s
+    /// with one row). At the AVX-512 level the transforms' traffic weighs more than the
+    /// kernels': one row per block made the step 0.128-0.132 s against 0.141-0.142 s
+    /// (the block's transformed input and products at 240 tiles, 13 + 9 MB a thread, did
+    /// not stay in L3; AMD Zen 5).
+    fn block_tiles(self, c: usize, o: usize, isa: Isa) -> usize {
         match self {
             Tile::F2 => 256,
-            Tile::F4 if c * o >= 48 * 1024 => 240,
+            Tile::F4 if c * o >= 48 * 1024 && isa < Isa::Avx512 => 240,
             Tile::F4 => 112,
         }
     }
@@ -1579,7 +1584,7 @@ fn run(
     let blocks_per_img = blocks_per_image(
         ty,
         tx,
-        tile.block_tiles(c, o),
+        tile.block_tiles(c, o, w.isa()),
         g.n,
         rayon::current_num_threads(),
     );
