@@ -243,15 +243,7 @@ impl PackedMatrix {
         match self.isa {
             Isa::Portable => self.portable(n, b.add(row0 * n), n, c, ldc, accumulate),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => self.tiles::<8, 32>(
-                n,
-                b.add(row0 * 32),
-                b_rows * 32,
-                c,
-                ldc,
-                accumulate,
-                (x86::kernel_avx512, x86::kernel_avx512_half),
-            ),
+            Isa::Avx512 => self.tiles_avx512(n, b.add(row0 * 32), b_rows * 32, c, ldc, accumulate),
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2Fma => self.tiles::<6, 16>(
                 n,
@@ -342,6 +334,65 @@ impl PackedMatrix {
         })
     }
 
+    /// [`PackedMatrix::tiles`] at the AVX-512 level, where a last panel of at most 16
+    /// columns after a full one is computed with it by the 8 x 48 kernel
+    /// ([`x86::kernel_avx512_wide`]); partial tiles through a local C tile.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn tiles_avx512(
+        &self,
+        n: usize,
+        b: *const f32,
+        panel_stride: usize,
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+    ) {
+        const MR: usize = 8;
+        const NR: usize = 32;
+        let panels = n.div_ceil(NR);
+        let tail = n - (panels - 1) * NR;
+        if panels < 2 || tail > NR / 2 {
+            return self.tiles::<MR, NR>(
+                n,
+                b,
+                panel_stride,
+                c,
+                ldc,
+                accumulate,
+                (x86::kernel_avx512, x86::kernel_avx512_half),
+            );
+        }
+        // Panels 0 .. panels - 2 as usual, the last two together (32 + tail columns).
+        let (head, k) = ((panels - 2) * NR, self.k);
+        let wide = NR + tail;
+        let mut local = [0f32; MR * 48];
+        for p in 0..self.m.div_ceil(MR) {
+            let rows = MR.min(self.m - p * MR);
+            let a = self.data.as_ptr().add(p * MR * k);
+            let c_rows = c.add(p * MR * ldc);
+            for q in 0..panels - 2 {
+                let bq = b.add(q * panel_stride);
+                let cq = c_rows.add(q * NR);
+                if rows == MR {
+                    x86::kernel_avx512(k, a, bq, cq, ldc, accumulate);
+                } else {
+                    through_local(&mut local, NR, rows, NR, cq, ldc, accumulate, |t, ld| {
+                        x86::kernel_avx512(k, a, bq, t, ld, accumulate)
+                    });
+                }
+            }
+            let bq = b.add((panels - 2) * panel_stride);
+            let (bn, ch) = (bq.add(panel_stride), c_rows.add(head));
+            if rows == MR && wide == 48 {
+                x86::kernel_avx512_wide(k, a, (bq, bn), ch, ldc, accumulate);
+            } else {
+                through_local(&mut local, 48, rows, wide, ch, ldc, accumulate, |t, ld| {
+                    x86::kernel_avx512_wide(k, a, (bq, bn), t, ld, accumulate)
+                });
+            }
+        }
+    }
+
     /// Walks C in MR x NR micro-tiles: A panels outside (one panel stays in L1), B's
     /// panels (`panel_stride` floats apart) inside, streaming from L2. Partial tiles (the
     /// last rows, the last columns) go through a local C tile; a last panel of at most
@@ -417,6 +468,37 @@ unsafe fn walk_tiles<const MR: usize, const NR: usize>(
                 );
             }
         }
+    }
+}
+
+/// Runs `tile(ptr, ld)` for a micro-tile of `rows` x `cols` of C (at `c`, stride `ldc`)
+/// on `local` (row stride `ld`; loaded from C first when `accumulate`), whose stored
+/// part is copied back.
+///
+/// # Safety
+/// `c` valid for `rows` rows of `cols` floats at stride `ldc`; `local` holds `rows` x `ld`
+/// with `cols` <= `ld`, and `tile` writes its tile's rows of `ld` floats there.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+unsafe fn through_local(
+    local: &mut [f32],
+    ld: usize,
+    rows: usize,
+    cols: usize,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+    tile: impl FnOnce(*mut f32, usize),
+) {
+    if accumulate {
+        for r in 0..rows {
+            std::ptr::copy_nonoverlapping(c.add(r * ldc), local.as_mut_ptr().add(r * ld), cols);
+        }
+    }
+    tile(local.as_mut_ptr(), ld);
+    for r in 0..rows {
+        std::ptr::copy_nonoverlapping(local.as_ptr().add(r * ld), c.add(r * ldc), cols);
     }
 }
 
@@ -506,7 +588,7 @@ mod x86 {
     unsafe fn tile_avx512<const V: usize>(
         k: usize,
         a: *const f32,
-        b: *const f32,
+        (b, b_next): (*const f32, *const f32),
         c: *mut f32,
         ldc: usize,
         accumulate: bool,
@@ -518,7 +600,11 @@ mod x86 {
             let mut acc = [[_mm512_setzero_ps(); V]; MR];
             for j in k0..k1 {
                 let br = b.add(j * 32);
-                let bv: [__m512; V] = std::array::from_fn(|v| _mm512_loadu_ps(br.add(16 * v)));
+                // A third vector (V = 3) is the first 16 columns of the next panel.
+                let bn = b_next.wrapping_add(j * 32);
+                let bv: [__m512; V] = std::array::from_fn(|v| {
+                    _mm512_loadu_ps(if v < 2 { br.add(16 * v) } else { bn })
+                });
                 let ar = a.add(j * MR);
                 // The next A panel (the same row of it), so that it is in L1 when the
                 // walk moves on to it: A comes from L3 (each of a Winograd layer's 36
@@ -556,7 +642,28 @@ mod x86 {
         ldc: usize,
         accumulate: bool,
     ) {
-        tile_avx512::<2>(k, a, b, c, ldc, accumulate)
+        tile_avx512::<2>(k, a, (b, b), c, ldc, accumulate)
+    }
+
+    /// 8 x 48: a full panel `b` and the first 16 columns of the next one, `b_next` (24
+    /// zmm accumulators). For a last panel of at most 16 columns after a full one: the
+    /// 8 x 16 kernel that would run on it alone does 9 loads per 8 FMAs and was 41% slower
+    /// a column than this one (one tile row of 78 Winograd tiles is panels of 32, 32 and
+    /// 14). The same bits (each column's sum in the same order).
+    ///
+    /// # Safety
+    /// As [`kernel_avx512`], with `b_next` the next panel and `c` valid for 8 rows of 48
+    /// floats at stride `ldc`.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn kernel_avx512_wide(
+        k: usize,
+        a: *const f32,
+        (b, b_next): (*const f32, *const f32),
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+    ) {
+        tile_avx512::<3>(k, a, (b, b_next), c, ldc, accumulate)
     }
 
     /// [`kernel_avx512`] on the first 16 columns of the B panel only (8 x 16, 8 zmm
@@ -575,7 +682,7 @@ mod x86 {
         ldc: usize,
         accumulate: bool,
     ) {
-        tile_avx512::<1>(k, a, b, c, ldc, accumulate)
+        tile_avx512::<1>(k, a, (b, b), c, ldc, accumulate)
     }
 
     /// 6 x 8V on the first 8V columns of a B panel of 16 (V ymm accumulators a row), k in
