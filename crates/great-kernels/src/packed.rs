@@ -383,11 +383,11 @@ impl PackedMatrix {
             }
             let bq = b.add((panels - 2) * panel_stride);
             let (bn, ch) = (bq.add(panel_stride), c_rows.add(head));
-            if rows == MR && wide == 48 {
-                x86::kernel_avx512_wide(k, a, (bq, bn), ch, ldc, accumulate);
+            if rows == MR {
+                x86::kernel_avx512_wide(k, a, (bq, bn), (ch, wide), ldc, accumulate);
             } else {
                 through_local(&mut local, 48, rows, wide, ch, ldc, accumulate, |t, ld| {
-                    x86::kernel_avx512_wide(k, a, (bq, bn), t, ld, accumulate)
+                    x86::kernel_avx512_wide(k, a, (bq, bn), (t, 48), ld, accumulate)
                 });
             }
         }
@@ -551,26 +551,39 @@ type Kernel = unsafe fn(usize, *const f32, *const f32, *mut f32, usize, bool);
 mod x86 {
     use std::arch::x86_64::*;
 
-    /// The 8 x 16V accumulators into C (row stride ldc), added to what C holds when `add`.
+    /// The 8 x 16V accumulators into C (row stride ldc), added to what C holds when `add`;
+    /// of the last vector of each row only the lanes in `last` (all for a whole tile).
     ///
     /// # Safety
-    /// AVX-512F; `c` valid for 8 rows of 16V floats at stride `ldc`.
+    /// AVX-512F; `c` valid for 8 rows of 16(V - 1) floats and the lanes of `last` at
+    /// stride `ldc`.
     #[inline(always)]
     unsafe fn store_8xv<const V: usize>(
         acc: &[[__m512; V]; 8],
         c: *mut f32,
         ldc: usize,
         add: bool,
+        last: __mmask16,
     ) {
         for (i, row) in acc.iter().enumerate() {
             let ci = c.add(i * ldc);
             for (v, &r) in row.iter().enumerate() {
-                let r = if add {
-                    _mm512_add_ps(_mm512_loadu_ps(ci.add(16 * v)), r)
+                let at = ci.add(16 * v);
+                if v + 1 < V || last == 0xFFFF {
+                    let r = if add {
+                        _mm512_add_ps(_mm512_loadu_ps(at), r)
+                    } else {
+                        r
+                    };
+                    _mm512_storeu_ps(at, r);
                 } else {
-                    r
-                };
-                _mm512_storeu_ps(ci.add(16 * v), r);
+                    let r = if add {
+                        _mm512_add_ps(_mm512_maskz_loadu_ps(last, at), r)
+                    } else {
+                        r
+                    };
+                    _mm512_mask_storeu_ps(at, last, r);
+                }
             }
         }
     }
@@ -589,7 +602,7 @@ mod x86 {
         k: usize,
         a: *const f32,
         (b, b_next): (*const f32, *const f32),
-        c: *mut f32,
+        (c, last): (*mut f32, __mmask16),
         ldc: usize,
         accumulate: bool,
     ) {
@@ -620,7 +633,7 @@ mod x86 {
                     }
                 }
             }
-            store_8xv(&acc, c, ldc, k0 > 0 || accumulate);
+            store_8xv(&acc, c, ldc, k0 > 0 || accumulate, last);
             if k1 == k {
                 break;
             }
@@ -642,7 +655,7 @@ mod x86 {
         ldc: usize,
         accumulate: bool,
     ) {
-        tile_avx512::<2>(k, a, (b, b), c, ldc, accumulate)
+        tile_avx512::<2>(k, a, (b, b), (c, 0xFFFF), ldc, accumulate)
     }
 
     /// 8 x 48: a full panel `b` and the first 16 columns of the next one, `b_next` (24
@@ -651,19 +664,23 @@ mod x86 {
     /// a column than this one (one tile row of 78 Winograd tiles is panels of 32, 32 and
     /// 14). The same bits (each column's sum in the same order).
     ///
+    /// C's columns 32 .. `cols` of the tile are stored through a lane mask: the copies of
+    /// a local tile for them (`memcpy` calls) had cost 4% of a GRU loop.
+    ///
     /// # Safety
-    /// As [`kernel_avx512`], with `b_next` the next panel and `c` valid for 8 rows of 48
-    /// floats at stride `ldc`.
+    /// As [`kernel_avx512`], with `b_next` the next panel, 32 < `cols` <= 48, and `c`
+    /// valid for 8 rows of `cols` floats at stride `ldc`.
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn kernel_avx512_wide(
         k: usize,
         a: *const f32,
         (b, b_next): (*const f32, *const f32),
-        c: *mut f32,
+        (c, cols): (*mut f32, usize),
         ldc: usize,
         accumulate: bool,
     ) {
-        tile_avx512::<3>(k, a, (b, b_next), c, ldc, accumulate)
+        let last = ((1u32 << (cols - 32)) - 1) as __mmask16;
+        tile_avx512::<3>(k, a, (b, b_next), (c, last), ldc, accumulate)
     }
 
     /// [`kernel_avx512`] on the first 16 columns of the B panel only (8 x 16, 8 zmm
@@ -682,7 +699,7 @@ mod x86 {
         ldc: usize,
         accumulate: bool,
     ) {
-        tile_avx512::<1>(k, a, (b, b), c, ldc, accumulate)
+        tile_avx512::<1>(k, a, (b, b), (c, 0xFFFF), ldc, accumulate)
     }
 
     /// 6 x 8V on the first 8V columns of a B panel of 16 (V ymm accumulators a row), k in
@@ -801,7 +818,7 @@ mod x86 {
                     row[1] = _mm512_dpbf16_ps(row[1], ai, b1);
                 }
             }
-            store_8xv(&acc, c, ldc, p0 > 0 || accumulate);
+            store_8xv(&acc, c, ldc, p0 > 0 || accumulate, 0xFFFF);
             if p1 == kp {
                 break;
             }
