@@ -452,10 +452,34 @@ fn transform_kernels(
     }
 }
 
+/// Runs `$body` over spans `$lo .. $lo + $len` that cover 0 .. `$n`: whole spans of 16
+/// where n >= 16, the last one moved back to end at n (its overlap with the one before is
+/// computed twice, to the same values, so only for bodies that write each element from
+/// inputs they do not write), else one span of n. The compiler's remainder loops ran
+/// scalar: a row of 78 Winograd tiles left 14 of them, 18% of its elements, to it.
+macro_rules! in_spans_of_16 {
+    ($n:expr, |$lo:ident, $len:ident| $body:block) => {{
+        let n: usize = $n;
+        if n >= 16 {
+            let mut at = 0;
+            while at < n {
+                let $lo = at.min(n - 16);
+                let $len = 16;
+                $body
+                at = $lo + 16;
+            }
+        } else {
+            let ($lo, $len) = (0, n);
+            $body
+        }
+    }};
+}
+
 /// B^T applied down the columns of the tile's input rows (a zero row outside the image),
 /// element by element, into rows 0..t of `out` (row stride `pw`, each row written at
 /// offset 1: column 0 and the columns past the image stay zero). Every slice is cut to
-/// `wd` first so the loops carry no bounds checks and vectorise.
+/// `wd` first so the loops carry no bounds checks and vectorise. (Spans of 16 as in the
+/// output transform measured slower here: the compiler's own loop over a whole row is kept.)
 #[inline(always)]
 fn input_rows(tile: Tile, rows: &[&[f32]; 6], out: &mut [f32], pw: usize, wd: usize) {
     let mut outs = out.chunks_exact_mut(pw).map(|r| &mut r[1..wd + 1]);
@@ -999,12 +1023,16 @@ mod simd {
 /// rows 0 and 1 of A^T m from the four products m[j], m[4 + j], m[8 + j], m[12 + j].
 #[inline(always)]
 fn cols_at4(src: [&[f32]; 4], top: &mut [f32], bot: &mut [f32], tx: usize) {
-    let [m0, m1, m2, m3] = src.map(|r| &r[..tx]);
-    let (top, bot) = (&mut top[..tx], &mut bot[..tx]);
-    for tc in 0..tx {
-        top[tc] = m0[tc] + m1[tc] + m2[tc];
-        bot[tc] = m1[tc] - m2[tc] - m3[tc];
-    }
+    let [m0, m1, m2, m3] = src;
+    in_spans_of_16!(tx, |lo, len| {
+        let (m0, m1) = (&m0[lo..lo + len], &m1[lo..lo + len]);
+        let (m2, m3) = (&m2[lo..lo + len], &m3[lo..lo + len]);
+        let (top, bot) = (&mut top[lo..lo + len], &mut bot[lo..lo + len]);
+        for tc in 0..len {
+            top[tc] = m0[tc] + m1[tc] + m2[tc];
+            bot[tc] = m1[tc] - m2[tc] - m3[tc];
+        }
+    });
 }
 
 /// `relu_f(x)` when `relu`, else x: the scalar tails' twin of the SIMD `relu_if`.
@@ -1684,14 +1712,14 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
         let plane = job.x.plane(img, ic, full_h, wd);
         for tr in 0..nr {
             let y0 = (m * (job.tile0 + r0 + tr)) as isize - 1;
-            let input: [&[f32]; 6] = std::array::from_fn(|dy| {
+            // A loop, not `from_fn` (its closure ran as a call).
+            let mut input: [&[f32]; 6] = [&s.zero[..wd]; 6];
+            for (dy, row) in input.iter_mut().enumerate().take(t) {
                 let yy = y0 + dy as isize;
-                if dy < t && yy >= 0 && yy < full_h as isize {
-                    plane.row(yy as usize, wd)
-                } else {
-                    &s.zero[..wd]
+                if yy >= 0 && yy < full_h as isize {
+                    *row = plane.row(yy as usize, wd);
                 }
-            });
+            }
             let rows = &mut s.rows[..t * pw];
             input_rows(tile, &input, rows, pw, wd);
             let rows = &*rows;
@@ -1789,10 +1817,13 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
         for tr in 0..nr {
             // SAFETY: tx products of tile row tr for (k, oc), inside m[k] as above; no
             // other block reads or writes them.
-            let ms: [&[f32]; 36] = std::array::from_fn(|k| unsafe {
-                let at = (k % kk) * k_ld + oc * o_ld + m0 + tr * tx;
-                std::slice::from_raw_parts(mp.add(at), tx)
-            });
+            // Filled in a loop, not by `from_fn`, whose closure ran as a call (1.2% of a
+            // GRU loop).
+            let mut ms: [&[f32]; 36] = [&[]; 36];
+            for (k, mk) in ms.iter_mut().enumerate().take(kk) {
+                let at = k * k_ld + oc * o_ld + m0 + tr * tx;
+                *mk = unsafe { std::slice::from_raw_parts(mp.add(at), tx) };
+            }
             let (rs, ys) = s.out.split_at_mut(m * t * tx);
             // rs[a * t + j][tc]: output row a of the tile, tile column j.
             match tile {
@@ -1813,13 +1844,20 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                         let mut dst = rs.chunks_exact_mut(tx).skip(j).step_by(6);
                         let mut next = || &mut dst.next().unwrap()[..tx];
                         let (r0, r1, r2, r3) = (next(), next(), next(), next());
-                        for tc in 0..tx {
-                            let r = at6([m0[tc], m1[tc], m2[tc], m3[tc], m4[tc], m5[tc]]);
-                            r0[tc] = r[0];
-                            r1[tc] = r[1];
-                            r2[tc] = r[2];
-                            r3[tc] = r[3];
-                        }
+                        in_spans_of_16!(tx, |lo, len| {
+                            let s = lo..lo + len;
+                            let (m0, m1, m2) = (&m0[s.clone()], &m1[s.clone()], &m2[s.clone()]);
+                            let (m3, m4, m5) = (&m3[s.clone()], &m4[s.clone()], &m5[s.clone()]);
+                            let (r0, r1) = (&mut r0[s.clone()], &mut r1[s.clone()]);
+                            let (r2, r3) = (&mut r2[s.clone()], &mut r3[s]);
+                            for tc in 0..len {
+                                let r = at6([m0[tc], m1[tc], m2[tc], m3[tc], m4[tc], m5[tc]]);
+                                r0[tc] = r[0];
+                                r1[tc] = r[1];
+                                r2[tc] = r[2];
+                                r3[tc] = r[3];
+                            }
+                        });
                     }
                 }
             }
