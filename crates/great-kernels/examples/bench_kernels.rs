@@ -340,6 +340,18 @@ fn main() {
         k::WinogradTile::F4,
         3,
     );
+    // The coarser GRU levels' passes (1/8: 384 -> 384 zr with q's share, 384 -> 128 q;
+    // 1/16: 256 -> 384, 256 -> 128) and the disparity head's 128 -> 256 at 1/4: small
+    // maps, where a block's fixed costs and the threads' balance weigh more.
+    for (name, c, o, hh, ww) in [
+        ("prep_f4_3x3_384_384_zr8", 384, 384, h4 / 2, w4 / 2),
+        ("prep_f4_3x3_384_128_q8", 384, 128, h4 / 2, w4 / 2),
+        ("prep_f4_3x3_256_384_zr16", 256, 384, h4 / 4, w4 / 4),
+        ("prep_f4_3x3_256_128_q16", 256, 128, h4 / 4, w4 / 4),
+        ("prep_f4_3x3_128_256_head", 128, 256, h4, w4),
+    ] {
+        prepared_case(name, c, o, hh, ww, k::WinogradTile::F4, 3);
+    }
     // Transform-bound shapes: the input transform of a GRU layer (few outputs), its
     // output transform (few inputs).
     prepared_case(
