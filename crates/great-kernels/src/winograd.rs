@@ -1131,96 +1131,137 @@ mod outlined {
         p
     }
 
-    /// [`hz_bt4`] at the AVX-512 level.
-    ///
-    /// # Safety
-    /// The CPU must have AVX-512F.
-    #[target_feature(enable = "avx512f")]
-    #[inline(never)]
-    pub(super) unsafe fn hz_bt4_avx512(ti: &[f32], mut d: [&mut [f32]; 4], run: usize) {
-        // A group from tile `at` reads ti[2 * at .. 2 * at + 49], `at` < run.
-        assert!(ti.len() >= 2 * run + 47);
-        // SAFETY: AVX-512F is enabled here; reads are in bounds (asserted).
-        let group = |at: usize, out: [*mut f32; 4], count: usize| unsafe {
-            simd512::bt4_x16(ti.as_ptr().add(2 * at), out, count)
+    /// The horizontal input transform's row loop at one level: `$name(ti, d, run)` runs
+    /// `$group` (`$simd::$body`, `$t` destinations, `$lanes` tiles a group) over the run's
+    /// groups, reading ti from `$m` columns a tile on.
+    macro_rules! hz_row_loop {
+        ($doc:literal, $name:ident, $feature:literal, $t:literal, $m:literal, 16, $body:path, $reads:literal) => {
+            #[doc = $doc]
+            ///
+            /// # Safety
+            /// The CPU must have the level's features.
+            #[target_feature(enable = $feature)]
+            #[inline(never)]
+            pub(super) unsafe fn $name(ti: &[f32], mut d: [&mut [f32]; $t], run: usize) {
+                // A group from tile `at` reads ti[m * at .. m * at + $reads], `at` < run.
+                assert!(ti.len() >= $m * run + $reads - $m);
+                // SAFETY: the level's features are enabled here; reads are in bounds
+                // (asserted).
+                let group = |at: usize, out: [*mut f32; $t], count: usize| unsafe {
+                    $body(ti.as_ptr().add($m * at), out, count)
+                };
+                groups_of_16(&mut d, run, group)
+            }
         };
-        groups_of_16(&mut d, run, group)
-    }
-
-    /// [`hz_bt4`] at the AVX2 level.
-    ///
-    /// # Safety
-    /// The CPU must have AVX2 and FMA.
-    #[target_feature(enable = "avx2,fma")]
-    #[inline(never)]
-    pub(super) unsafe fn hz_bt4_avx2(ti: &[f32], mut d: [&mut [f32]; 4], run: usize) {
-        // Group g reads ti[2 * 8g .. 2 * 8g + 18].
-        assert!(ti.len() >= 2 * run.next_multiple_of(8) + 2);
-        // SAFETY: AVX2 is enabled here; reads are in bounds (asserted).
-        let group =
-            |at: usize, out: [*mut f32; 4]| unsafe { simd::bt4_x8(ti.as_ptr().add(2 * at), out) };
-        groups_of_8(&mut d, run, group)
-    }
-
-    /// [`hz_bt6`] at the AVX-512 level.
-    ///
-    /// # Safety
-    /// The CPU must have AVX-512F.
-    #[target_feature(enable = "avx512f")]
-    #[inline(never)]
-    pub(super) unsafe fn hz_bt6_avx512(ti: &[f32], mut d: [&mut [f32]; 6], run: usize) {
-        // A group from tile `at` reads ti[4 * at .. 4 * at + 81], `at` < run.
-        assert!(ti.len() >= 4 * run + 77);
-        // SAFETY: as in hz_bt4_avx512.
-        let group = |at: usize, out: [*mut f32; 6], count: usize| unsafe {
-            simd512::bt6_x16(ti.as_ptr().add(4 * at), out, count)
+        ($doc:literal, $name:ident, $feature:literal, $t:literal, $m:literal, 8, $body:path, $reads:literal) => {
+            #[doc = $doc]
+            ///
+            /// # Safety
+            /// The CPU must have the level's features.
+            #[target_feature(enable = $feature)]
+            #[inline(never)]
+            pub(super) unsafe fn $name(ti: &[f32], mut d: [&mut [f32]; $t], run: usize) {
+                // Group g reads ti[m * 8g .. m * 8g + $reads].
+                assert!(ti.len() >= $m * run.next_multiple_of(8) + $reads - 8 * $m);
+                // SAFETY: the level's features are enabled here; reads are in bounds
+                // (asserted).
+                let group = |at: usize, out: [*mut f32; $t]| unsafe {
+                    $body(ti.as_ptr().add($m * at), out)
+                };
+                groups_of_8(&mut d, run, group)
+            }
         };
-        groups_of_16(&mut d, run, group)
     }
+    hz_row_loop!(
+        "[`hz_bt4`] at the AVX-512 level.",
+        hz_bt4_avx512,
+        "avx512f",
+        4,
+        2,
+        16,
+        simd512::bt4_x16,
+        49
+    );
+    hz_row_loop!(
+        "[`hz_bt4`] at the AVX2 level.",
+        hz_bt4_avx2,
+        "avx2,fma",
+        4,
+        2,
+        8,
+        simd::bt4_x8,
+        18
+    );
+    hz_row_loop!(
+        "[`hz_bt6`] at the AVX-512 level.",
+        hz_bt6_avx512,
+        "avx512f",
+        6,
+        4,
+        16,
+        simd512::bt6_x16,
+        81
+    );
+    hz_row_loop!(
+        "[`hz_bt6`] at the AVX2 level.",
+        hz_bt6_avx2,
+        "avx2,fma",
+        6,
+        4,
+        8,
+        simd::bt6_x8,
+        36
+    );
 
-    /// [`hz_bt6`] at the AVX2 level.
-    ///
-    /// # Safety
-    /// The CPU must have AVX2 and FMA.
-    #[target_feature(enable = "avx2,fma")]
-    #[inline(never)]
-    pub(super) unsafe fn hz_bt6_avx2(ti: &[f32], mut d: [&mut [f32]; 6], run: usize) {
-        assert!(ti.len() >= 4 * run.next_multiple_of(8) + 4);
-        // SAFETY: as in hz_bt4_avx2.
-        let group =
-            |at: usize, out: [*mut f32; 6]| unsafe { simd::bt6_x8(ti.as_ptr().add(4 * at), out) };
-        groups_of_8(&mut d, run, group)
+    /// The horizontal output transform's row loop at the AVX-512 level: `$name(r, y, bv,
+    /// tx, relu)` runs `$body` on groups of 16 tiles, `$n` rows in, `$per` outputs a tile.
+    macro_rules! rows_at_avx512 {
+        ($doc:literal, $name:ident, $n:literal, $per:literal, $body:path) => {
+            #[doc = $doc]
+            ///
+            /// # Safety
+            /// The CPU must have AVX-512F.
+            #[target_feature(enable = "avx512f")]
+            #[inline(never)]
+            pub(super) unsafe fn $name(
+                r: [&[f32]; $n],
+                y: &mut [f32],
+                bv: f32,
+                tx: usize,
+                relu: bool,
+            ) {
+                assert!(r.iter().all(|rj| rj.len() >= tx));
+                let y = &mut y[..$per * tx];
+                for at in (0..tx).step_by(16) {
+                    // SAFETY: AVX-512F is enabled here; `count` values read from each row
+                    // and $per `count` written to y from tile `at` on, all inside.
+                    unsafe {
+                        $body(
+                            at_each(&r, at),
+                            y.as_mut_ptr().add($per * at),
+                            bv,
+                            relu,
+                            (tx - at).min(16),
+                        )
+                    };
+                }
+            }
+        };
     }
-
-    /// [`rows_at4`] at the AVX-512 level.
-    ///
-    /// # Safety
-    /// The CPU must have AVX-512F.
-    #[target_feature(enable = "avx512f")]
-    #[inline(never)]
-    pub(super) unsafe fn rows_at4_avx512(
-        r: [&[f32]; 4],
-        y: &mut [f32],
-        bv: f32,
-        tx: usize,
-        relu: bool,
-    ) {
-        assert!(r.iter().all(|rj| rj.len() >= tx));
-        let y = &mut y[..2 * tx];
-        for at in (0..tx).step_by(16) {
-            // SAFETY: AVX-512F is enabled here; `count` values read from each row and 2
-            // `count` written to y from tile `at` on, all inside.
-            unsafe {
-                simd512::at4_x16(
-                    at_each(&r, at),
-                    y.as_mut_ptr().add(2 * at),
-                    bv,
-                    relu,
-                    (tx - at).min(16),
-                )
-            };
-        }
-    }
+    rows_at_avx512!(
+        "[`rows_at4`] at the AVX-512 level.",
+        rows_at4_avx512,
+        4,
+        2,
+        simd512::at4_x16
+    );
+    rows_at_avx512!(
+        "[`rows_at6`] at the AVX-512 level.",
+        rows_at6_avx512,
+        6,
+        4,
+        simd512::at6_x16
+    );
 
     /// [`rows_at4`] at the AVX2 level.
     ///
@@ -1245,35 +1286,6 @@ mod outlined {
             done += 8;
         }
         rows_at4_from(r, y, bv, tx, relu, done)
-    }
-
-    /// [`rows_at6`] at the AVX-512 level.
-    ///
-    /// # Safety
-    /// The CPU must have AVX-512F.
-    #[target_feature(enable = "avx512f")]
-    #[inline(never)]
-    pub(super) unsafe fn rows_at6_avx512(
-        r: [&[f32]; 6],
-        y: &mut [f32],
-        bv: f32,
-        tx: usize,
-        relu: bool,
-    ) {
-        assert!(r.iter().all(|rj| rj.len() >= tx));
-        let y = &mut y[..4 * tx];
-        for at in (0..tx).step_by(16) {
-            // SAFETY: as in rows_at4_avx512, 4 `count` values written.
-            unsafe {
-                simd512::at6_x16(
-                    at_each(&r, at),
-                    y.as_mut_ptr().add(4 * at),
-                    bv,
-                    relu,
-                    (tx - at).min(16),
-                )
-            };
-        }
     }
 
     /// [`rows_at6`] at the AVX2 level.
