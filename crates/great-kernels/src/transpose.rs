@@ -144,11 +144,13 @@ pub(crate) fn conv_transpose_forward(
                                     let xr = &xc[(zi as usize * ih + yi as usize) * iw..][..iw];
                                     let d = &mut dst[yy * it.pw.q..(yy + 1) * it.pw.q];
                                     let off = it.pw.delta as isize - e as isize;
-                                    for (qw, v) in d.iter_mut().enumerate() {
-                                        let xi = qw as isize + off;
-                                        if xi >= 0 && xi < iw as isize {
-                                            *v = xr[xi as usize];
-                                        }
+                                    // The columns whose input lies in the row, as one copy
+                                    // (a test per element was 2-4% of IGEV-Stereo's stages
+                                    // before the GRU); the rest stay zero.
+                                    let (lo, hi) = crate::conv::valid_range(off, 1, iw, it.pw.q);
+                                    if lo < hi {
+                                        let s = (lo as isize + off) as usize;
+                                        d[lo..hi].copy_from_slice(&xr[s..s + hi - lo]);
                                     }
                                 }
                             }
