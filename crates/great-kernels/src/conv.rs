@@ -348,11 +348,8 @@ fn fill_patches(
                             let s = (lo as isize + off) as usize;
                             d[lo..hi].copy_from_slice(&xr[s..s + hi - lo]);
                         } else {
-                            // Every sw-th input from the first valid one, by an iterator
-                            // (no index arithmetic or bounds test per element).
-                            let s = ((lo * sw) as isize + off) as usize;
-                            for (v, &xv) in d[lo..hi].iter_mut().zip(xr[s..].iter().step_by(sw)) {
-                                *v = xv;
+                            for (ox, v) in d[lo..hi].iter_mut().enumerate() {
+                                *v = xr[(((ox + lo) * sw) as isize + off) as usize];
                             }
                         }
                     }
