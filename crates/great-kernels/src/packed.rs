@@ -450,23 +450,16 @@ unsafe fn walk_tiles<const MR: usize, const NR: usize>(
                 tile(p, q, c_rows.add(col), ldc, cols);
                 continue;
             }
-            if accumulate {
-                for r in 0..rows {
-                    std::ptr::copy_nonoverlapping(
-                        c_rows.add(r * ldc + col),
-                        local.as_mut_ptr().add(r * NR),
-                        cols,
-                    );
-                }
-            }
-            tile(p, q, local.as_mut_ptr(), NR, cols);
-            for r in 0..rows {
-                std::ptr::copy_nonoverlapping(
-                    local.as_ptr().add(r * NR),
-                    c_rows.add(r * ldc + col),
-                    cols,
-                );
-            }
+            through_local(
+                &mut local,
+                NR,
+                rows,
+                cols,
+                c_rows.add(col),
+                ldc,
+                accumulate,
+                |t, ld| tile(p, q, t, ld, cols),
+            );
         }
     }
 }
@@ -478,7 +471,6 @@ unsafe fn walk_tiles<const MR: usize, const NR: usize>(
 /// # Safety
 /// `c` valid for `rows` rows of `cols` floats at stride `ldc`; `local` holds `rows` x `ld`
 /// with `cols` <= `ld`, and `tile` writes its tile's rows of `ld` floats there.
-#[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 unsafe fn through_local(

@@ -1321,7 +1321,7 @@ mod outlined {
             // SAFETY: as above, on the local buffers (8 values each, 32 out).
             unsafe {
                 simd::at6_x8(
-                    at_each(&src.each_ref().map(|sj| &sj[..]), 0),
+                    src.each_ref().map(|sj| sj.as_ptr()),
                     out.as_mut_ptr(),
                     bv,
                     relu,
@@ -1857,11 +1857,11 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                         let mut next = || &mut dst.next().unwrap()[..tx];
                         let (r0, r1, r2, r3) = (next(), next(), next(), next());
                         in_spans_of_16!(tx, |lo, len| {
-                            let s = lo..lo + len;
-                            let (m0, m1, m2) = (&m0[s.clone()], &m1[s.clone()], &m2[s.clone()]);
-                            let (m3, m4, m5) = (&m3[s.clone()], &m4[s.clone()], &m5[s.clone()]);
-                            let (r0, r1) = (&mut r0[s.clone()], &mut r1[s.clone()]);
-                            let (r2, r3) = (&mut r2[s.clone()], &mut r3[s]);
+                            let sp = lo..lo + len;
+                            let (m0, m1, m2) = (&m0[sp.clone()], &m1[sp.clone()], &m2[sp.clone()]);
+                            let (m3, m4, m5) = (&m3[sp.clone()], &m4[sp.clone()], &m5[sp.clone()]);
+                            let (r0, r1) = (&mut r0[sp.clone()], &mut r1[sp.clone()]);
+                            let (r2, r3) = (&mut r2[sp.clone()], &mut r3[sp]);
                             for tc in 0..len {
                                 let r = at6([m0[tc], m1[tc], m2[tc], m3[tc], m4[tc], m5[tc]]);
                                 r0[tc] = r[0];
