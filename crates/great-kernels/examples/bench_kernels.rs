@@ -96,10 +96,18 @@ fn packed_peak(precision: k::Precision) {
 /// on 36 distinct transformed inputs (C x n in panels), each thread its own inputs: the
 /// kernels stream from L3 as in the network, unlike [`packed_gemm_case`]'s one hot pair.
 fn packed_block_case(o: usize, c: usize, n: usize) {
+    packed_block_tiles(6, o, c, n);
+}
+
+/// [`packed_block_case`] for input tiles of side `t` (t * t GEMMs, tiles of (t - 2)^2
+/// outputs): t = 8 is what F(6x6, 3x3) would run. The last column is the GEMMs' time per
+/// output of the layer (ns per output pixel and thread), the measure to compare tiles by.
+fn packed_block_tiles(t: usize, o: usize, c: usize, n: usize) {
     use rayon::prelude::*;
     let isa = k::Isa::current();
-    let us: Vec<k::PackedMatrix> = (0..36)
-        .map(|i| k::PackedMatrix::new(isa, rand(&[o, c], 40 + i).data(), o, c))
+    let kk = t * t;
+    let us: Vec<k::PackedMatrix> = (0..kk)
+        .map(|i| k::PackedMatrix::new(isa, rand(&[o, c], 40 + i as u64).data(), o, c))
         .collect();
     let Some(nr) = us[0].panel_width() else {
         return;
@@ -107,7 +115,7 @@ fn packed_block_case(o: usize, c: usize, n: usize) {
     let ks = c * n.div_ceil(nr) * nr;
     let threads = rayon::current_num_threads();
     let mut bufs: Vec<(Tensor, Vec<f32>)> = (0..threads)
-        .map(|t| (rand(&[36 * ks], 90 + t as u64), vec![0f32; 36 * o * n]))
+        .map(|t| (rand(&[kk * ks], 90 + t as u64), vec![0f32; kk * o * n]))
         .collect();
     let t = time(3, true, || {
         bufs.par_iter_mut().for_each(|(v, m)| {
@@ -125,11 +133,13 @@ fn packed_block_case(o: usize, c: usize, n: usize) {
             }
         })
     });
-    row(
-        "packed_block_36",
-        &format!("{threads} x 36 x {o}x{c}x{n} ({isa:?})"),
-        t,
-        2.0 * (threads * 36 * o * c * n) as f64,
+    let per_output = t * 1e9 / (threads * n * (kk.isqrt() - 2).pow(2)) as f64;
+    println!(
+        "{:<28} {:<36} {:>10.1} {:>10.1} {per_output:>8.2} ns/px",
+        format!("packed_block_{kk}"),
+        format!("{threads} x {kk} x {o}x{c}x{n} ({isa:?})"),
+        t * 1e3,
+        2.0 * (threads * kk * o * c * n) as f64 / t / 1e9,
     );
 }
 
@@ -411,6 +421,13 @@ fn main() {
     packed_gemm_case(256, 384, 112);
     packed_block_case(256, 384, 78);
     packed_block_case(256, 384, 234);
+    // F(4x4) at AVX-512 (blocks of 112 tiles) against what F(6x6) would run on the same
+    // 1/4-resolution rows (two rows of 52 tiles), per output (docs/performance.md, issue
+    // 28, fifth round).
+    for &(o, c) in &[(384, 384), (128, 384)] {
+        packed_block_tiles(6, o, c, 112);
+        packed_block_tiles(8, o, c, 104);
+    }
     // `--prepared`: only the prepared (load-time packed) GRU layers above.
     if std::env::args().any(|a| a == "--prepared") {
         return;

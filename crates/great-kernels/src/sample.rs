@@ -95,6 +95,53 @@ pub(crate) fn grid_sample_1d_forward(
 /// each) stay in L2 while every (channel, tap) plane gets a contiguous run of outputs.
 const PIXEL_BLOCK: usize = 64;
 
+/// How many pixels ahead [`prefetch_pixel`] asks for the rows' windows.
+const PREFETCH_AHEAD: usize = 4;
+/// The fewest rows a pixel has for [`prefetch_pixel`] to run.
+const PREFETCH_MIN_ROWS: usize = 2;
+
+/// Asks the cache for the lines of the window each of a pixel's `c` rows (of width `w`,
+/// from `rows`) will be read at: from its first inside tap's left index to its last
+/// one's right one, when the pixel has [`PREFETCH_MIN_ROWS`] rows or more. A lookup reads 1-2
+/// lines of each row at a position only its taps give, and the hardware prefetcher left
+/// most of those loads waiting on memory: IGEV's geometry lookups (8 rows of 48 and of
+/// 24 a pixel) ran 1.5-1.7x faster with this on 1 and 2 threads (AMD EPYC Zen 5). A
+/// one-row pixel (a correlation row) gained nothing. A prefetch never faults and changes
+/// no value.
+#[inline(always)]
+fn prefetch_pixel(rows: &[f32], taps: &[Tap], (c, w): (usize, usize)) {
+    #[cfg(target_arch = "x86_64")]
+    if c >= PREFETCH_MIN_ROWS {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        let at = |t: &Tap| match *t {
+            Tap::At(x, _) => Some(x),
+            _ => None,
+        };
+        let (Some(first), Some(last)) = (taps.iter().find_map(at), taps.iter().rev().find_map(at))
+        else {
+            return;
+        };
+        if w == 0 || rows.len() < c * w {
+            return;
+        }
+        let hi = w as isize - 1;
+        let (lo, hi) = (
+            first.clamp(0, hi) as usize,
+            (last + 1).clamp(0, hi) as usize,
+        );
+        for ci in 0..c {
+            let row = &rows[ci * w..(ci + 1) * w];
+            // SAFETY: SSE is part of x86-64; the addresses lie inside `row`.
+            unsafe {
+                _mm_prefetch::<_MM_HINT_T0>(row.as_ptr().add(lo) as *const i8);
+                _mm_prefetch::<_MM_HINT_T0>(row.as_ptr().add(hi) as *const i8);
+            }
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (rows, taps, c, w);
+}
+
 /// [`grid_sample_1d_forward`] with the output written channels-first into an NCHW map:
 /// pixel p = b * hw + j (input row block p of [P, C, W], taps xs[p]) gives element
 /// (b, ch0 + c * K + k, j) of out [B, CT, hw]. The same arithmetic, so the same bits, at
@@ -139,6 +186,11 @@ pub(crate) fn grid_sample_1d_to_nchw_forward(
             }
             let _ = wide;
             for i in 0..n {
+                let ahead = i + PREFETCH_AHEAD;
+                if ahead < n {
+                    let taps = &taps[ahead * k..(ahead + 1) * k];
+                    prefetch_pixel(&rows[ahead * c * w..(ahead + 1) * c * w], taps, (c, w));
+                }
                 let rows = &rows[i * c * w..(i + 1) * c * w];
                 sample_pixel(rows, &taps[i * k..(i + 1) * k], (c, w), |j, v| {
                     // SAFETY: j < c * k: a plane of this item's block (above).
@@ -209,6 +261,11 @@ mod x86 {
         let wi = w as isize;
         let taps_mask = span(0, k as isize);
         for i in 0..n {
+            let ahead = i + super::PREFETCH_AHEAD;
+            if ahead < n {
+                let pix = &taps[ahead * k..(ahead + 1) * k];
+                super::prefetch_pixel(&rows[ahead * c * w..(ahead + 1) * c * w], pix, (c, w));
+            }
             let pix = &taps[i * k..(i + 1) * k];
             let rows = &rows[i * c * w..(i + 1) * c * w];
             let out = &mut buf[i * ck..(i + 1) * ck];
@@ -234,11 +291,23 @@ mod x86 {
             // Lane kk reads row[x0 + kk] (a) and row[x0 + kk + 1] (b) where inside.
             let in_a = taps_mask & span(-x0, wi - x0);
             let in_b = taps_mask & span(-x0 - 1, wi - x0 - 1);
+            // Where 17 values from x0 lie inside the row, whole loads (the lanes past the
+            // taps are never stored): 13% faster than masked ones on Zen 5.
+            let whole = x0 >= 0 && x0 + 17 <= wi;
             for ci in 0..c {
                 let row = rows.as_ptr().add(ci * w);
-                // Masked lanes are not read, so the window may start before the row.
-                let a = _mm512_maskz_loadu_ps(in_a, row.wrapping_offset(x0));
-                let b = _mm512_maskz_loadu_ps(in_b, row.wrapping_offset(x0 + 1));
+                let (a, b) = if whole {
+                    (
+                        _mm512_loadu_ps(row.offset(x0)),
+                        _mm512_loadu_ps(row.offset(x0 + 1)),
+                    )
+                } else {
+                    // Masked lanes are not read, so the window may start before the row.
+                    (
+                        _mm512_maskz_loadu_ps(in_a, row.wrapping_offset(x0)),
+                        _mm512_maskz_loadu_ps(in_b, row.wrapping_offset(x0 + 1)),
+                    )
+                };
                 let v = _mm512_add_ps(_mm512_mul_ps(one_t, a), _mm512_mul_ps(tv, b));
                 _mm512_mask_storeu_ps(out.as_mut_ptr().add(ci * k), taps_mask, v);
             }

@@ -409,6 +409,53 @@ fn grid_sample_1d_to_nchw_is_the_permuted_lookup() {
     assert!(k::grid_sample_1d_to_nchw(&input, &xs, &mut Tensor::zeros(&[1, 6, 2, 2]), 0).is_err());
 }
 
+/// A stereo lookup's taps (x = d + j - r: consecutive left indices, one fraction a pixel)
+/// take the AVX-512 level's vector path: its masked loads (windows that start before or
+/// end past the row), its whole loads (windows inside) and the prefetch of the pixels
+/// ahead (pixels of 2+ rows) give the reference's bits; so do the other levels.
+#[test]
+fn grid_sample_1d_to_nchw_consecutive_taps_are_the_lookup() {
+    use great_tensor::ops;
+    let mut rng = Rng::new(41);
+    // (pixels, c, wi, k): level-0 and level-1 geometry rows, a correlation row, the
+    // widest tap count, a row narrower than a whole load.
+    for (isa, &(p, c, wi, k)) in k::Isa::available().into_iter().flat_map(|isa| {
+        [
+            (150, 8, 48, 9),
+            (97, 8, 24, 9),
+            (70, 1, 312, 9),
+            (80, 3, 40, 16),
+            (40, 2, 12, 9),
+        ]
+        .iter()
+        .map(move |case| (isa, case))
+    }) {
+        let input = rng.tensor(&[p, c, wi]);
+        let r = (k / 2) as f32;
+        // Disparities from well before the row to past its end; every 7th pixel on an
+        // integer (fraction 0), every 11th a NaN disparity.
+        let ds: Vec<f32> = (0..p)
+            .map(|i| match (i % 7, i % 11) {
+                (_, 10) => f32::NAN,
+                (0, _) => (rng.uniform() * (wi as f32 + 8.0) - 4.0).floor(),
+                _ => rng.uniform() * (wi as f32 + 8.0) - 4.0,
+            })
+            .collect();
+        let xs = Tensor::from_fn(&[p, k], |i| ds[i / k] + (i % k) as f32 - r);
+        let mut out = nan_poisoned(&[1, c * k, 1, p]);
+        k::grid_sample_1d_to_nchw_at(isa, &input, &xs, &mut out, 0).unwrap();
+        let want = k::grid_sample_1d(&input, &xs).unwrap();
+        let want = ops::permute(&want.reshape(&[1, 1, p, c * k]).unwrap(), &[0, 3, 1, 2]).unwrap();
+        for (i, (a, e)) in out.data().iter().zip(want.data()).enumerate() {
+            assert!(
+                a.to_bits() == e.to_bits(),
+                "{} p{p} c{c} w{wi} k{k} [{i}]: {a} vs {e}",
+                isa.name()
+            );
+        }
+    }
+}
+
 #[test]
 fn grid_sample_1d_fast_is_the_reference_bit_for_bit() {
     let mut rng = Rng::new(17);
