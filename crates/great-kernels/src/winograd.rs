@@ -1692,6 +1692,31 @@ unsafe fn block_avx2(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     block(job, s, blk)
 }
 
+/// Asks the cache for the lines of `len` floats from `p` (no access is made: a prefetch
+/// never faults and changes no value).
+#[inline(always)]
+fn prefetch_run(p: *const f32, len: usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        if len == 0 {
+            return;
+        }
+        // One prefetch per 16 floats and one for the last covers every line of the run,
+        // however it is aligned.
+        let mut off = 0;
+        while off < len {
+            // SAFETY: SSE is part of x86-64; a prefetch does not access memory.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(off) as *const i8) };
+            off += 16;
+        }
+        // SAFETY: as above.
+        unsafe { _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(len - 1) as *const i8) };
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (p, len);
+}
+
 /// One work block: input transform, kk GEMMs, output transform and store.
 #[inline(always)]
 fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
@@ -1835,6 +1860,22 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
             for (k, mk) in ms.iter_mut().enumerate().take(kk) {
                 let at = k * k_ld + oc * o_ld + m0 + tr * tx;
                 *mk = unsafe { std::slice::from_raw_parts(mp.add(at), tx) };
+            }
+            // The next (channel, tile row)'s kk runs of products, asked for while this
+            // one's are transformed: the vertical pass reads its kk short runs out of
+            // order (and in a shared product buffer far apart), which the hardware
+            // prefetcher did not follow; the pass had waited on their loads (perf), and
+            // the layers ran 3-20% faster with this (AMD EPYC Zen 5, same bits).
+            let (next_oc, next_tr) = if tr + 1 < nr {
+                (oc, tr + 1)
+            } else {
+                (oc + 1, 0)
+            };
+            if next_oc < o {
+                for k in 0..kk {
+                    let at = k * k_ld + next_oc * o_ld + m0 + next_tr * tx;
+                    prefetch_run(mp.wrapping_add(at), tx);
+                }
             }
             let (rs, ys) = s.out.split_at_mut(m * t * tx);
             // rs[a * t + j][tc]: output row a of the tile, tile column j.
