@@ -72,3 +72,29 @@ fn detect() -> Isa {
 fn detect() -> Isa {
     Isa::Portable
 }
+
+/// Asks the cache for the lines of `len` floats from `p`, for data a kernel will read soon
+/// in a pattern the hardware prefetcher does not follow (no access is made: a prefetch
+/// never faults and changes no value, so results stay bit for bit the same).
+#[inline(always)]
+pub(crate) fn prefetch_run(p: *const f32, len: usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        if len == 0 {
+            return;
+        }
+        // One prefetch per 16 floats and one for the last covers every line of the run,
+        // however it is aligned.
+        let mut off = 0;
+        while off < len {
+            // SAFETY: SSE is part of x86-64; a prefetch does not access memory.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(off) as *const i8) };
+            off += 16;
+        }
+        // SAFETY: as above.
+        unsafe { _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(len - 1) as *const i8) };
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (p, len);
+}

@@ -1692,31 +1692,6 @@ unsafe fn block_avx2(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     block(job, s, blk)
 }
 
-/// Asks the cache for the lines of `len` floats from `p` (no access is made: a prefetch
-/// never faults and changes no value).
-#[inline(always)]
-fn prefetch_run(p: *const f32, len: usize) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-        if len == 0 {
-            return;
-        }
-        // One prefetch per 16 floats and one for the last covers every line of the run,
-        // however it is aligned.
-        let mut off = 0;
-        while off < len {
-            // SAFETY: SSE is part of x86-64; a prefetch does not access memory.
-            unsafe { _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(off) as *const i8) };
-            off += 16;
-        }
-        // SAFETY: as above.
-        unsafe { _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(len - 1) as *const i8) };
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = (p, len);
-}
-
 /// One work block: input transform, kk GEMMs, output transform and store.
 #[inline(always)]
 fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
@@ -1874,7 +1849,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
             if next_oc < o {
                 for k in 0..kk {
                     let at = k * k_ld + next_oc * o_ld + m0 + next_tr * tx;
-                    prefetch_run(mp.wrapping_add(at), tx);
+                    crate::isa::prefetch_run(mp.wrapping_add(at), tx);
                 }
             }
             let (rs, ys) = s.out.split_at_mut(m * t * tx);
