@@ -433,15 +433,21 @@ fn grid_sample_1d_to_nchw_consecutive_taps_are_the_lookup() {
         let input = rng.tensor(&[p, c, wi]);
         let r = (k / 2) as f32;
         // Disparities from well before the row to past its end; every 7th pixel on an
-        // integer (fraction 0), every 11th a NaN disparity.
+        // integer (fraction 0), every 11th a NaN disparity, every 13th far outside.
         let ds: Vec<f32> = (0..p)
-            .map(|i| match (i % 7, i % 11) {
-                (_, 10) => f32::NAN,
-                (0, _) => (rng.uniform() * (wi as f32 + 8.0) - 4.0).floor(),
+            .map(|i| match (i % 7, i % 11, i % 13) {
+                (_, 10, _) => f32::NAN,
+                (_, _, 12) => [-100.0, 1e6, -2.5 - r, wi as f32 + 1.5 + r][i % 4],
+                (0, _, _) => (rng.uniform() * (wi as f32 + 8.0) - 4.0).floor(),
                 _ => rng.uniform() * (wi as f32 + 8.0) - 4.0,
             })
             .collect();
-        let xs = Tensor::from_fn(&[p, k], |i| ds[i / k] + (i % k) as f32 - r);
+        // Every 17th pixel's middle tap far away (a `Zero` amid taps inside the row: not
+        // a stereo window, so not the vector path's).
+        let xs = Tensor::from_fn(&[p, k], |i| match (i / k % 17, i % k == k / 2) {
+            (5, true) => 1e9,
+            _ => ds[i / k] + (i % k) as f32 - r,
+        });
         let mut out = nan_poisoned(&[1, c * k, 1, p]);
         k::grid_sample_1d_to_nchw_at(isa, &input, &xs, &mut out, 0).unwrap();
         let want = k::grid_sample_1d(&input, &xs).unwrap();
