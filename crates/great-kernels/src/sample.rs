@@ -242,8 +242,9 @@ mod x86 {
     /// sit at consecutive left indices x0, x0 + 1, .. (a stereo lookup's taps, d + j - r)
     /// reads each channel's window row[x0 .. x0 + k + 1] with two masked loads (zero
     /// outside the row, as `sample_with` reads it) and blends all taps at once as
-    /// `(1 - t) * a + t * b`; any other pixel (a `Zero` or `Nan` tap, or taps apart) runs
-    /// [`super::sample`] tap by tap. The same operations per output, so the same bits.
+    /// `(1 - t) * a + t * b`; a pixel whose taps are all `Zero` (far outside) gets zeros;
+    /// any other pixel (a `Zero` or `Nan` tap, or taps apart) runs [`super::sample`] tap
+    /// by tap. The same operations per output, so the same bits.
     ///
     /// # Safety
     /// AVX-512F; k <= 16; `rows` holds n x c x w floats, `taps` n x k, `buf` n x c x k,
@@ -269,6 +270,12 @@ mod x86 {
             let pix = &taps[i * k..(i + 1) * k];
             let rows = &rows[i * c * w..(i + 1) * c * w];
             let out = &mut buf[i * ck..(i + 1) * ck];
+            if pix.iter().all(|tap| matches!(tap, Tap::Zero)) {
+                // Every tap far outside the row: zeros, as `sample` gives them (tap by tap
+                // this had cost as much as a window inside).
+                out.fill(0.0);
+                continue;
+            }
             let mut t = [0f32; 16];
             let x0 = match pix[0] {
                 Tap::At(x0, _) => x0,
