@@ -101,45 +101,33 @@ const PREFETCH_AHEAD: usize = 4;
 const PREFETCH_MIN_ROWS: usize = 2;
 
 /// Asks the cache for the lines of the window each of a pixel's `c` rows (of width `w`,
-/// from `rows`) will be read at: from its first inside tap's left index to its last
-/// one's right one, when the pixel has [`PREFETCH_MIN_ROWS`] rows or more. A lookup reads 1-2
+/// from `rows`) will be read at, from its first inside tap's left index to its last one's
+/// right one, when the pixel has [`PREFETCH_MIN_ROWS`] rows or more. A lookup reads 1-2
 /// lines of each row at a position only its taps give, and the hardware prefetcher left
-/// most of those loads waiting on memory: IGEV's geometry lookups (8 rows of 48 and of
-/// 24 a pixel) ran 1.5-1.7x faster with this on 1 and 2 threads (AMD EPYC Zen 5). A
-/// one-row pixel (a correlation row) gained nothing. A prefetch never faults and changes
-/// no value.
+/// most of those loads waiting on memory: IGEV's geometry lookups (8 rows of 48 and of 24
+/// a pixel) ran 1.5-1.9x faster with this on 1 and 2 threads (AMD EPYC Zen 5). A one-row
+/// pixel (a correlation row) gained nothing.
 #[inline(always)]
 fn prefetch_pixel(rows: &[f32], taps: &[Tap], (c, w): (usize, usize)) {
-    #[cfg(target_arch = "x86_64")]
-    if c >= PREFETCH_MIN_ROWS {
-        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-        let at = |t: &Tap| match *t {
-            Tap::At(x, _) => Some(x),
-            _ => None,
-        };
-        let (Some(first), Some(last)) = (taps.iter().find_map(at), taps.iter().rev().find_map(at))
-        else {
-            return;
-        };
-        if w == 0 || rows.len() < c * w {
-            return;
-        }
-        let hi = w as isize - 1;
-        let (lo, hi) = (
-            first.clamp(0, hi) as usize,
-            (last + 1).clamp(0, hi) as usize,
-        );
-        for ci in 0..c {
-            let row = &rows[ci * w..(ci + 1) * w];
-            // SAFETY: SSE is part of x86-64; the addresses lie inside `row`.
-            unsafe {
-                _mm_prefetch::<_MM_HINT_T0>(row.as_ptr().add(lo) as *const i8);
-                _mm_prefetch::<_MM_HINT_T0>(row.as_ptr().add(hi) as *const i8);
-            }
-        }
+    if c < PREFETCH_MIN_ROWS || w == 0 || rows.len() < c * w {
+        return;
     }
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = (rows, taps, c, w);
+    let at = |t: &Tap| match *t {
+        Tap::At(x, _) => Some(x),
+        _ => None,
+    };
+    let (Some(first), Some(last)) = (taps.iter().find_map(at), taps.iter().rev().find_map(at))
+    else {
+        return;
+    };
+    // Taps in any order (not only a stereo window's) give a range from the lowest to the
+    // highest, inside the row.
+    let end = w as isize - 1;
+    let (lo, hi) = (first.min(last), first.max(last) + 1);
+    let (lo, hi) = (lo.clamp(0, end) as usize, hi.clamp(0, end) as usize);
+    for row in rows[..c * w].chunks_exact(w) {
+        crate::isa::prefetch_run(row[lo..].as_ptr(), hi + 1 - lo);
+    }
 }
 
 /// [`grid_sample_1d_forward`] with the output written channels-first into an NCHW map:
