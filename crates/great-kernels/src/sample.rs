@@ -107,11 +107,14 @@ const PREFETCH_MIN_ROWS: usize = 2;
 /// most of those loads waiting on memory: IGEV's geometry lookups (8 rows of 48 and of 24
 /// a pixel) ran 1.5-1.9x faster with this on 1 and 2 threads (AMD EPYC Zen 5). A one-row
 /// pixel (a correlation row) gained nothing.
+/// `rows` and `taps` are a block's (`c * w` floats and `k` taps a pixel); pixel `i` past
+/// the block is skipped.
 #[inline(always)]
-fn prefetch_pixel(rows: &[f32], taps: &[Tap], (c, w): (usize, usize)) {
-    if c < PREFETCH_MIN_ROWS || w == 0 || rows.len() < c * w {
+fn prefetch_pixel(rows: &[f32], taps: &[Tap], i: usize, (c, w, k): (usize, usize, usize)) {
+    if c < PREFETCH_MIN_ROWS || w == 0 || (i + 1) * k > taps.len() || (i + 1) * c * w > rows.len() {
         return;
     }
+    let (rows, taps) = (&rows[i * c * w..(i + 1) * c * w], &taps[i * k..(i + 1) * k]);
     let at = |t: &Tap| match *t {
         Tap::At(x, _) => Some(x),
         _ => None,
@@ -120,12 +123,12 @@ fn prefetch_pixel(rows: &[f32], taps: &[Tap], (c, w): (usize, usize)) {
     else {
         return;
     };
-    // Taps in any order (not only a stereo window's) give a range from the lowest to the
-    // highest, inside the row.
+    // From the lower to the higher of the two (a stereo window's ends; taps in another
+    // order still give a valid range, inside the row).
     let end = w as isize - 1;
     let (lo, hi) = (first.min(last), first.max(last) + 1);
     let (lo, hi) = (lo.clamp(0, end) as usize, hi.clamp(0, end) as usize);
-    for row in rows[..c * w].chunks_exact(w) {
+    for row in rows.chunks_exact(w) {
         crate::isa::prefetch_run(row[lo..].as_ptr(), hi + 1 - lo);
     }
 }
@@ -174,11 +177,7 @@ pub(crate) fn grid_sample_1d_to_nchw_forward(
             }
             let _ = wide;
             for i in 0..n {
-                let ahead = i + PREFETCH_AHEAD;
-                if ahead < n {
-                    let taps = &taps[ahead * k..(ahead + 1) * k];
-                    prefetch_pixel(&rows[ahead * c * w..(ahead + 1) * c * w], taps, (c, w));
-                }
+                prefetch_pixel(rows, taps, i + PREFETCH_AHEAD, (c, w, k));
                 let rows = &rows[i * c * w..(i + 1) * c * w];
                 sample_pixel(rows, &taps[i * k..(i + 1) * k], (c, w), |j, v| {
                     // SAFETY: j < c * k: a plane of this item's block (above).
@@ -250,11 +249,7 @@ mod x86 {
         let wi = w as isize;
         let taps_mask = span(0, k as isize);
         for i in 0..n {
-            let ahead = i + super::PREFETCH_AHEAD;
-            if ahead < n {
-                let pix = &taps[ahead * k..(ahead + 1) * k];
-                super::prefetch_pixel(&rows[ahead * c * w..(ahead + 1) * c * w], pix, (c, w));
-            }
+            super::prefetch_pixel(rows, taps, i + super::PREFETCH_AHEAD, (c, w, k));
             let pix = &taps[i * k..(i + 1) * k];
             let rows = &rows[i * c * w..(i + 1) * c * w];
             let out = &mut buf[i * ck..(i + 1) * ck];

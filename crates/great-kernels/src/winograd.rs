@@ -1831,10 +1831,11 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
             // other block reads or writes them.
             // Filled in a loop, not by `from_fn`, whose closure ran as a call (1.2% of a
             // GRU loop).
+            // Where the products of (position k, channel, tile row) start.
+            let run_at = |k: usize, oc: usize, tr: usize| k * k_ld + oc * o_ld + m0 + tr * tx;
             let mut ms: [&[f32]; 36] = [&[]; 36];
             for (k, mk) in ms.iter_mut().enumerate().take(kk) {
-                let at = k * k_ld + oc * o_ld + m0 + tr * tx;
-                *mk = unsafe { std::slice::from_raw_parts(mp.add(at), tx) };
+                *mk = unsafe { std::slice::from_raw_parts(mp.add(run_at(k, oc, tr)), tx) };
             }
             // The next (channel, tile row)'s kk runs of products, asked for while this
             // one's are transformed: the vertical pass reads its kk short runs out of
@@ -1848,8 +1849,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
             };
             if next_oc < o {
                 for k in 0..kk {
-                    let at = k * k_ld + next_oc * o_ld + m0 + next_tr * tx;
-                    crate::isa::prefetch_run(mp.wrapping_add(at), tx);
+                    crate::isa::prefetch_run(mp.wrapping_add(run_at(k, next_oc, next_tr)), tx);
                 }
             }
             let (rs, ys) = s.out.split_at_mut(m * t * tx);
