@@ -668,6 +668,12 @@ fn avg_pool_is_the_per_output_window_sum() {
         (5, 9, 4, 3, 2, false),
         (4, 2, 3, 2, 1, true),
         (3, 1, 2, 2, 1, false),
+        // Long rows: most windows inside, read through the column phases (odd and even
+        // widths, strides 2 and 3).
+        (6, 41, 3, 2, 1, true),
+        (7, 40, 3, 2, 1, false),
+        (5, 37, 4, 3, 2, true),
+        (4, 33, 3, 2, 0, true),
     ] {
         let x = rng.tensor(&[1, 2, h, w]);
         let p = Pool2d {

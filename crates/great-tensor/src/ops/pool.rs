@@ -54,11 +54,53 @@ pub fn avg_pool2d(x: &Tensor, p: Pool2d) -> Result<Tensor> {
         |&(x0, _, _, _): &(isize, isize, usize, usize)| x0 >= 0 && x0 as usize + p.kernel.1 <= w;
     let lo = cols.iter().position(inside).unwrap_or(ow);
     let hi = lo + cols[lo..].iter().take_while(|c| inside(c)).count();
+    // Each output column's window width: padded or clipped, as the divisor counts it.
+    let col_widths: Vec<f32> = cols
+        .iter()
+        .map(|&(x0, x1, cx0, cx1)| {
+            if p.count_include_pad {
+                (x1 - x0) as f32
+            } else {
+                (cx1 - cx0) as f32
+            }
+        })
+        .collect();
+    let sx = p.stride.1;
+    // Columns of one phase of a row in `phased` (see below).
+    let pl = w.div_ceil(sx);
     out.data_mut()
         .par_chunks_mut(oh * ow)
         .enumerate()
-        .for_each(|(plane, dst)| {
+        .for_each_init(Vec::new, |phased: &mut Vec<f32>, (plane, dst)| {
             let s = &src[plane * h * w..(plane + 1) * h * w];
+            // With a column stride, the inside windows' reads at stride `sx` are
+            // gathers the compiler leaves scalar (a 3x3 stride-2 pool2x was 2.2% of
+            // IGEV-Stereo's GRU loop). So each row is first split into its `sx` column
+            // phases (phase r holds columns r, r + sx, ...): every dx then adds one
+            // contiguous run, in the same order, so the sums are the same bits.
+            if sx > 1 {
+                phased.resize(h * sx * pl, 0.0);
+                for (srow, prow) in s.chunks_exact(w).zip(phased.chunks_exact_mut(sx * pl)) {
+                    if sx == 2 {
+                        // Pairs, which the compiler splits with vector shuffles.
+                        let (even, odd) = prow.split_at_mut(pl);
+                        let pairs = srow.chunks_exact(2);
+                        if let [last] = pairs.remainder() {
+                            even[pl - 1] = *last;
+                        }
+                        for ((e, o), pair) in even.iter_mut().zip(odd.iter_mut()).zip(pairs) {
+                            *e = pair[0];
+                            *o = pair[1];
+                        }
+                        continue;
+                    }
+                    for (r, phase) in prow.chunks_exact_mut(pl).enumerate() {
+                        for (d, &v) in phase.iter_mut().zip(srow.iter().skip(r).step_by(sx)) {
+                            *d = v;
+                        }
+                    }
+                }
+            }
             for oy in 0..oh {
                 let y0 = (oy * p.stride.0) as isize - p.padding.0 as isize;
                 let y1 = (y0 + p.kernel.0 as isize).min((h + p.padding.0) as isize);
@@ -73,9 +115,17 @@ pub fn avg_pool2d(x: &Tensor, p: Pool2d) -> Result<Tensor> {
                         // Inside [lo, hi) every window lies in the row: no checks.
                         let (head, rest) = row.split_at_mut(lo);
                         let (mid, tail) = rest.split_at_mut(hi - lo);
-                        let off = lo * p.stride.1 + dx - p.padding.1;
-                        for (i, sum) in mid.iter_mut().enumerate() {
-                            *sum += srow[off + i * p.stride.1];
+                        if !mid.is_empty() {
+                            let off = lo * sx + dx - p.padding.1;
+                            let run = if sx > 1 {
+                                let at = yy * sx * pl + (off % sx) * pl + off / sx;
+                                &phased[at..at + mid.len()]
+                            } else {
+                                &srow[off..off + mid.len()]
+                            };
+                            for (sum, &v) in mid.iter_mut().zip(run) {
+                                *sum += v;
+                            }
                         }
                         let edges = head
                             .iter_mut()
@@ -89,13 +139,15 @@ pub fn avg_pool2d(x: &Tensor, p: Pool2d) -> Result<Tensor> {
                         }
                     }
                 }
-                for (v, &(x0, x1, cx0, cx1)) in row.iter_mut().zip(&cols) {
-                    let div = if p.count_include_pad {
-                        ((y1 - y0) * (x1 - x0)) as f32
-                    } else {
-                        ((cy1 - cy0) * (cx1 - cx0)) as f32
-                    };
-                    *v /= div;
+                // The window's height times its width, as f32 products of small integers
+                // (exact, so the same divisors as the integer product's).
+                let rows_in = if p.count_include_pad {
+                    (y1 - y0) as f32
+                } else {
+                    (cy1 - cy0) as f32
+                };
+                for (v, &cw) in row.iter_mut().zip(&col_widths) {
+                    *v /= rows_in * cw;
                 }
             }
         });
