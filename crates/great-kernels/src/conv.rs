@@ -347,6 +347,20 @@ fn fill_patches(
                         if sw == 1 {
                             let s = (lo as isize + off) as usize;
                             d[lo..hi].copy_from_slice(&xr[s..s + hi - lo]);
+                        } else if sw == 2 {
+                            // Every second input: pairs, which the compiler splits with
+                            // vector shuffles (the indexed loop below stayed scalar: 4% of
+                            // a RAFT-Stereo pass through its encoders), the last read
+                            // alone when its pair would end past the row.
+                            let s = (lo as isize * 2 + off) as usize;
+                            let d = &mut d[lo..hi];
+                            let pairs = ((iw - s) / 2).min(d.len());
+                            for (v, p) in d.iter_mut().zip(xr[s..].chunks_exact(2)) {
+                                *v = p[0];
+                            }
+                            if pairs < d.len() {
+                                d[pairs] = xr[s + 2 * pairs];
+                            }
                         } else {
                             for (ox, v) in d[lo..hi].iter_mut().enumerate() {
                                 *v = xr[(((ox + lo) * sw) as isize + off) as usize];

@@ -57,8 +57,7 @@ impl NormedConv {
             return self.conv.forward_act(x, act);
         }
         let mut y = self.conv.forward(x)?;
-        ops::instance_norm_(&mut y, IN_EPS)?;
-        act.apply_(&mut y);
+        crate::layers::instance_norm_act_(&mut y, act)?;
         Ok(y)
     }
 }
@@ -163,8 +162,7 @@ impl ResidualBlock {
         let plane = h * w;
         for (at, conv) in &self.conv2_groups {
             let mut y = conv.forward(&y1)?;
-            ops::instance_norm_(&mut y, IN_EPS)?;
-            ops::relu_(&mut y);
+            crate::layers::instance_norm_act_(&mut y, Act::Relu)?;
             let len = y.dim(1)?;
             let dst = x.data_mut();
             for (b, src) in y.data().chunks_exact(len * plane).enumerate() {
@@ -196,13 +194,25 @@ impl ResidualBlock {
         // At full resolution each map is 64 x H x W: the first conv's output is dropped
         // as soon as the second has run, and the skip is added into the second's output
         // (x + y == y + x) instead of into a copy of x.
-        let mut y = {
-            let y1 = self.conv1.forward(x, Act::Relu)?;
+        let y1 = self.conv1.forward(x, Act::Relu)?;
+        let mut y = if self.conv2.instance {
+            self.conv2.conv.forward(&y1)?
+        } else {
             self.conv2.forward(&y1, Act::Relu)?
         };
-        match &self.downsample {
-            Some(d) => ops::add_relu_(&mut y, &d.forward(x, Act::None)?)?,
-            None => ops::add_relu_(&mut y, x)?,
+        drop(y1);
+        let ds = self
+            .downsample
+            .as_ref()
+            .map(|d| d.forward(x, Act::None))
+            .transpose()?;
+        let skip = ds.as_ref().unwrap_or(x);
+        if self.conv2.instance {
+            // relu(relu(norm2(y)) + skip) in the norm's pass: the same bits as the three
+            // steps, two passes over the map fewer.
+            ops::instance_norm_zip_(&mut y, IN_EPS, skip, |v, s| ops::relu_f(ops::relu_f(v) + s))?;
+        } else {
+            ops::add_relu_(&mut y, skip)?;
         }
         Ok(y)
     }

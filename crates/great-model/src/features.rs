@@ -6,7 +6,7 @@
 //! ([`IgevFrontOut::iterate`]).
 
 use crate::cost_volumes::LookupVolumes;
-use crate::layers::{BasicConv, Conv2d, IN_EPS};
+use crate::layers::{BasicConv, Conv2d};
 use crate::mobilenet::Mobilenetv2Encoder;
 use crate::network::{check_padded, normalize_image};
 use crate::trace::Trace;
@@ -27,8 +27,7 @@ impl Stem {
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut y = self.1.forward(&self.0.forward(x)?)?;
-        ops::instance_norm_(&mut y, IN_EPS)?;
-        ops::relu_(&mut y);
+        crate::layers::instance_norm_act_(&mut y, crate::layers::Act::Relu)?;
         Ok(y)
     }
 }

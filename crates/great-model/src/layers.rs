@@ -45,6 +45,25 @@ impl Act {
     }
 }
 
+/// InstanceNorm (no affine parameters, [`IN_EPS`]) then `act`; an activation that is a
+/// plain function of each value runs in the norm's own pass over the map (the same bits as
+/// the two passes, one read and write of the map fewer).
+pub fn instance_norm_act_(y: &mut Tensor, act: Act) -> Result<()> {
+    match act {
+        Act::None => ops::instance_norm_(y, IN_EPS)?,
+        Act::Relu => ops::instance_norm_map_(y, IN_EPS, ops::relu_f)?,
+        Act::Relu6 => ops::instance_norm_map_(y, IN_EPS, ops::relu6_f)?,
+        Act::Leaky => {
+            ops::instance_norm_map_(y, IN_EPS, |v| ops::leaky_relu_f(v, ops::LEAKY_SLOPE))?
+        }
+        Act::Silu | Act::Sigmoid | Act::Tanh => {
+            ops::instance_norm_(y, IN_EPS)?;
+            act.apply_(y);
+        }
+    }
+    Ok(())
+}
+
 /// `f` on pieces of `x` in parallel.
 fn par_slices(x: &mut Tensor, f: impl Fn(&mut [f32]) + Sync + Send) {
     use rayon::prelude::*;
@@ -756,11 +775,11 @@ impl BasicConv {
     /// `[N, Cin, (D,) H, W] -> [N, Cout, (D',) H', W']`
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut y = self.conv.forward(x)?;
+        let act = if self.relu { Act::Leaky } else { Act::None };
         if self.norm == Norm::Instance {
-            ops::instance_norm_(&mut y, IN_EPS)?;
-        }
-        if self.relu {
-            ops::leaky_relu_(&mut y, ops::LEAKY_SLOPE);
+            instance_norm_act_(&mut y, act)?;
+        } else {
+            act.apply_(&mut y);
         }
         Ok(y)
     }

@@ -137,8 +137,7 @@ impl AdaptiveGlobalRefiner {
     /// `[1, C, H, W] -> [1, C, H, W]`
     fn forward_one(&self, x: &Tensor) -> Result<Tensor> {
         let mut f = self.pre_channel_agg.forward(x)?;
-        ops::instance_norm_(&mut f, crate::layers::IN_EPS)?;
-        ops::relu_(&mut f);
+        crate::layers::instance_norm_act_(&mut f, crate::layers::Act::Relu)?;
         let cam = self.cam.forward(&f)?;
         ops::mul_(&mut f, &cam)?;
         let mask = self.sam.forward(&f)?;

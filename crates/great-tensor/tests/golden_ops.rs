@@ -720,6 +720,44 @@ fn avg_pool_is_the_per_output_window_sum() {
     }
 }
 
+/// The fused InstanceNorm passes give the bits of the separate steps: the norm then an
+/// activation (`instance_norm_map_`), and a residual block's norm, ReLU, skip sum and ReLU
+/// (`instance_norm_zip_`), on the golden inputs (NaN planes included, where the order of
+/// the steps would show) and on a batch of 5-D planes; a skip of another shape is refused.
+#[test]
+fn fused_instance_norms_are_the_separate_steps() {
+    let g = Goldens::load();
+    let mut rng = great_tensor::testing::Rng::new(43);
+    let bits = |t: &Tensor| t.data().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+    let mut inputs: Vec<Tensor> = ["4d", "5d", "offset", "big", "small_var"]
+        .iter()
+        .map(|tag| g.t(&format!("instance_norm.{tag}.x")).clone())
+        .collect();
+    let mut with_nan = rng.tensor(&[2, 3, 5, 7]);
+    with_nan.data_mut()[40] = f32::NAN;
+    inputs.push(with_nan);
+    inputs.push(rng.tensor(&[1, 4, 3, 5, 6]));
+    for (i, x) in inputs.iter().enumerate() {
+        let mut want = ops::instance_norm(x, 1e-5).unwrap();
+        ops::relu_(&mut want);
+        let mut got = x.clone();
+        ops::instance_norm_map_(&mut got, 1e-5, ops::relu_f).unwrap();
+        assert_eq!(bits(&got), bits(&want), "input {i}: norm then relu");
+
+        let skip = rng.tensor(x.shape());
+        ops::add_relu_(&mut want, &skip).unwrap();
+        let mut got = x.clone();
+        ops::instance_norm_zip_(&mut got, 1e-5, &skip, |v, s| {
+            ops::relu_f(ops::relu_f(v) + s)
+        })
+        .unwrap();
+        assert_eq!(bits(&got), bits(&want), "input {i}: norm, relu, skip, relu");
+    }
+    let mut x = rng.tensor(&[1, 2, 3, 4]);
+    let err = ops::instance_norm_zip_(&mut x, 1e-5, &rng.tensor(&[1, 2, 4, 3]), |v, _| v);
+    assert!(err.is_err(), "a skip of another shape");
+}
+
 /// cat, narrow and clone of tensors large enough for the parallel copy put every element
 /// where the index arithmetic says (the small cases above take the serial copy).
 #[test]

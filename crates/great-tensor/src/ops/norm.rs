@@ -60,6 +60,62 @@ pub fn instance_norm(x: &Tensor, eps: f32) -> Result<Tensor> {
 }
 
 pub fn instance_norm_(x: &mut Tensor, eps: f32) -> Result<()> {
+    instance_norm_map_(x, eps, |v| v)
+}
+
+/// [`instance_norm_`] with `f` applied to every normalised value in the same pass (the
+/// activation after a norm, `relu(norm(x))`): the same bits as the norm followed by `f`,
+/// with one pass over the map fewer (at full resolution a RAFT feature map is 245 MB, and
+/// the separate activation pass read and wrote all of it).
+pub fn instance_norm_map_(
+    x: &mut Tensor,
+    eps: f32,
+    f: impl Fn(f32) -> f32 + Sync + Send,
+) -> Result<()> {
+    let Some((inner, row)) = instance_planes(x)? else {
+        return Ok(());
+    };
+    x.data_mut().par_chunks_mut(inner).for_each(|plane| {
+        let (mean, inv) = plane_stats(plane, row).mean_inv(eps);
+        normalize_plane_map(plane, mean, inv, &f);
+    });
+    Ok(())
+}
+
+/// [`instance_norm_map_`] whose function also takes the element of `other` (same shape) at
+/// the same index: a residual block's `relu(relu(norm(y)) + skip)` in the norm's own pass,
+/// the same bits as the norm, the activation and the sum one after another.
+pub fn instance_norm_zip_(
+    x: &mut Tensor,
+    eps: f32,
+    other: &Tensor,
+    f: impl Fn(f32, f32) -> f32 + Sync + Send,
+) -> Result<()> {
+    if other.shape() != x.shape() {
+        return Err(TensorError::ShapeMismatch {
+            op: "instance_norm_zip_",
+            expected: format!("{:?}", x.shape()),
+            found: other.shape().to_vec(),
+        });
+    }
+    let Some((inner, row)) = instance_planes(x)? else {
+        return Ok(());
+    };
+    x.data_mut()
+        .par_chunks_mut(inner)
+        .zip(other.data().par_chunks(inner))
+        .for_each(|(plane, o)| {
+            let (mean, inv) = plane_stats(plane, row).mean_inv(eps);
+            for (v, &b) in plane.iter_mut().zip(o) {
+                *v = f(((*v as f64 - mean) * inv) as f32, b);
+            }
+        });
+    Ok(())
+}
+
+/// The plane size and row length of an InstanceNorm input (rank 3 or more); `None` for
+/// empty planes, which stay as they are.
+fn instance_planes(x: &Tensor) -> Result<Option<(usize, usize)>> {
     if x.rank() < 3 {
         return Err(TensorError::Rank {
             op: "instance_norm",
@@ -68,17 +124,15 @@ pub fn instance_norm_(x: &mut Tensor, eps: f32) -> Result<()> {
         });
     }
     let inner: usize = x.shape()[2..].iter().product();
-    if inner == 0 {
-        return Ok(());
-    }
     let row = x.shape()[x.rank() - 1].max(1);
-    x.data_mut().par_chunks_mut(inner).for_each(|plane| {
-        let mut stats = PlaneStats::default();
-        plane.chunks(row).for_each(|r| stats.push_row(r));
-        let (mean, inv) = stats.mean_inv(eps);
-        normalize_plane(plane, mean, inv);
-    });
-    Ok(())
+    Ok((inner > 0).then_some((inner, row)))
+}
+
+/// A plane's statistics fed row by row, as a banded caller feeds them ([`PlaneStats`]).
+fn plane_stats(plane: &[f32], row: usize) -> PlaneStats {
+    let mut stats = PlaneStats::default();
+    plane.chunks(row).for_each(|r| stats.push_row(r));
+    stats
 }
 
 /// InstanceNorm statistics of one plane, fed its rows in order: a plane computed a band of
@@ -128,9 +182,14 @@ impl PlaneStats {
 
 /// `(v - mean) * inv` over a plane (or a band of its rows), as [`instance_norm_`] does.
 pub fn normalize_plane(plane: &mut [f32], mean: f64, inv: f64) {
+    normalize_plane_map(plane, mean, inv, |v| v);
+}
+
+/// [`normalize_plane`], then `f` on each value in the same pass ([`instance_norm_map_`]).
+pub fn normalize_plane_map(plane: &mut [f32], mean: f64, inv: f64, f: impl Fn(f32) -> f32) {
     plane
         .iter_mut()
-        .for_each(|v| *v = ((*v as f64 - mean) * inv) as f32);
+        .for_each(|v| *v = f(((*v as f64 - mean) * inv) as f32));
 }
 
 /// Sum of f(x) over `x` in f64, element i in lane i % 4, lanes added in a fixed tree.
