@@ -167,11 +167,17 @@ impl ResidualBlock {
             let dst = x.data_mut();
             for (b, src) in y.data().chunks_exact(len * plane).enumerate() {
                 let to = (b * c + at) * plane;
-                // relu(y + x) as in forward (x + y == y + x).
+                // relu(y + x) as in forward (x + y == y + x), on all threads (at
+                // Middlebury-F a group is 16 planes of 6 M pixels).
+                use rayon::prelude::*;
                 dst[to..to + len * plane]
-                    .iter_mut()
-                    .zip(src)
-                    .for_each(|(d, &v)| *d = great_tensor::ops::relu_f(v + *d));
+                    .par_chunks_mut(1 << 16)
+                    .zip(src.par_chunks(1 << 16))
+                    .for_each(|(d, s)| {
+                        d.iter_mut()
+                            .zip(s)
+                            .for_each(|(d, &v)| *d = great_tensor::ops::relu_f(v + *d))
+                    });
             }
             debug_assert!(n * len * plane == y.len());
         }

@@ -150,10 +150,15 @@ fn normalize(y: &mut Tensor, norm: &[(f64, f64)], act: Act) -> Result<()> {
             norm.len()
         )));
     }
-    y.data_mut()
-        .par_chunks_mut(h * w)
-        .zip(norm)
-        .for_each(|(plane, &(mean, inv))| ops::normalize_plane(plane, mean, inv));
+    let planes = y.data_mut().par_chunks_mut(h * w).zip(norm);
+    if act == Act::Relu {
+        // The ReLU in the same pass (the same bits, one pass over the band fewer).
+        planes.for_each(|(plane, &(mean, inv))| {
+            ops::normalize_plane_map(plane, mean, inv, ops::relu_f)
+        });
+        return Ok(());
+    }
+    planes.for_each(|(plane, &(mean, inv))| ops::normalize_plane(plane, mean, inv));
     act.apply_(y);
     Ok(())
 }
