@@ -35,7 +35,8 @@ def timing(synth_net, pair):
 
 def interrupted_run(net, pair, iters, after):
     """Runs `net` with SIGINT sent `after` seconds in; returns (exception, seconds from the
-    signal to the exception, whole time)."""
+    signal to the exception, whole time), or (None, what happened, whole time) when the run
+    ended without one."""
     sent = []
 
     def fire():
@@ -53,9 +54,13 @@ def interrupted_run(net, pair, iters, after):
         t1 = time.perf_counter()
         timer.join()
         return e, t1 - sent[0], t1 - t0
+    ended = time.perf_counter()
     timer.cancel()
     timer.join()
-    return None, None, time.perf_counter() - t0
+    # No interrupt: say whether the signal had gone out before the run ended (a late
+    # timer thread is the test's problem, a signal the run ignored is the package's).
+    fired = f"signal sent {sent[0] - t0:.2f} s in" if sent else "no signal sent"
+    return None, f"{fired}, run ended {ended - t0:.2f} s in", ended - t0
 
 
 def test_ctrl_c_raises_keyboard_interrupt(synth_net, pair, timing):
@@ -65,7 +70,7 @@ def test_ctrl_c_raises_keyboard_interrupt(synth_net, pair, timing):
     iters = max(4, int(1.0 / per_iter))  # about a second of iterations
     full = fixed + iters * per_iter
     err, latency, whole = interrupted_run(net, pair, iters, after=min(0.3, fixed / 2 + 0.05))
-    assert isinstance(err, KeyboardInterrupt), "Ctrl-C did not interrupt the run"
+    assert isinstance(err, KeyboardInterrupt), f"Ctrl-C did not interrupt the run ({latency})"
     # Never later than the run would have ended (plus scheduling slack).
     assert whole < 2 * full + 2.0, (whole, full)
     # The network is unharmed.
@@ -81,7 +86,7 @@ def test_ctrl_c_stops_the_run_within_an_iteration(synth_net, pair, timing):
     full = fixed + iters * per_iter
     after = fixed + 4 * per_iter  # well inside the loop
     err, latency, _ = interrupted_run(net, pair, iters, after=after)
-    assert isinstance(err, KeyboardInterrupt)
+    assert isinstance(err, KeyboardInterrupt), f"Ctrl-C did not interrupt the run ({latency})"
     bound = max(1.0, 4 * per_iter)
     assert latency < bound, (
         f"KeyboardInterrupt {latency:.2f} s after the signal (bound {bound:.2f} s, "
