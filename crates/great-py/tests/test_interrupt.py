@@ -43,6 +43,10 @@ def interrupted_run(net, pair, iters, after):
         sent.append(time.perf_counter())
         os.kill(os.getpid(), signal.SIGINT)
 
+    # Python's own Ctrl-C handler, whatever this process inherited: a process started in
+    # the background by a shell without job control (`cmd &` in a script) has SIGINT
+    # ignored, and Python then leaves it so (both tests failed that way once).
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     timer = threading.Timer(after, fire)
     t0 = time.perf_counter()
     timer.start()
@@ -53,10 +57,12 @@ def interrupted_run(net, pair, iters, after):
     except KeyboardInterrupt as e:
         t1 = time.perf_counter()
         timer.join()
+        signal.signal(signal.SIGINT, previous)
         return e, t1 - sent[0], t1 - t0
     ended = time.perf_counter()
     timer.cancel()
     timer.join()
+    signal.signal(signal.SIGINT, previous)
     # No interrupt: say whether the signal had gone out before the run ended (a late
     # timer thread is the test's problem, a signal the run ignored is the package's).
     fired = f"signal sent {sent[0] - t0:.2f} s in" if sent else "no signal sent"
