@@ -199,6 +199,20 @@ pub(crate) fn depthwise_direct(
                             for (o, &xv) in orow[lo..hi].iter_mut().zip(src) {
                                 *o += xv * wv;
                             }
+                        } else if sw == 2 {
+                            // Every second input through pairs, which the compiler splits
+                            // with vector shuffles (the indexed loop below stays scalar:
+                            // MobileNetV2's stride-2 depthwise convs), the last input alone
+                            // where its pair would end past the row. The same products.
+                            let start = (lo as isize * 2 + off) as usize;
+                            let orow = &mut orow[lo..hi];
+                            let pairs = ((iw - start) / 2).min(orow.len());
+                            for (o, p) in orow.iter_mut().zip(xrow[start..].chunks_exact(2)) {
+                                *o += p[0] * wv;
+                            }
+                            if pairs < orow.len() {
+                                orow[pairs] += xrow[start + 2 * pairs] * wv;
+                            }
                         } else {
                             for (ox, o) in orow[lo..hi].iter_mut().enumerate() {
                                 let xi = ((ox + lo) * sw) as isize + off;
@@ -223,6 +237,56 @@ mod tests {
     use crate::geom::conv2d_geom;
     use crate::Conv2dParams;
     use great_tensor::testing::Rng;
+
+    /// The direct loop at stride 2 (and 3) is the per-output sum over the taps in (row,
+    /// column) order, then the bias, bit for bit: odd and even widths, padded or not, so
+    /// that the pairs path and its last lone input are both taken.
+    #[test]
+    fn strided_direct_loop_is_the_per_output_sum() {
+        let mut rng = Rng::new(32);
+        // (c, h, w, k, stride, pad)
+        for &(c, h, w, k, s, pd) in &[
+            (3, 9, 41, 3, 2, 1),
+            (2, 8, 40, 3, 2, 1),
+            (2, 7, 37, 5, 2, 2),
+            (2, 6, 30, 3, 2, 0),
+            (2, 7, 29, 3, 3, 1),
+        ] {
+            let x = rng.tensor(&[1, c, h, w]);
+            let wt = rng.tensor(&[c, 1, k, k]);
+            let b: Vec<f32> = (0..c).map(|_| rng.uniform()).collect();
+            let p = Conv2dParams::hw((s, s), (pd, pd)).groups(c);
+            let g = conv2d_geom(&x, &wt, Some(&b), &p).unwrap();
+            let (oh, ow) = (g.out[1], g.out[2]);
+            let mut got = vec![f32::NAN; c * oh * ow];
+            depthwise_direct(x.data(), wt.data(), Some(&b), &g, &mut got);
+            for (ch, &bias) in b.iter().enumerate() {
+                for y in 0..oh {
+                    for xo in 0..ow {
+                        let mut want = 0.0f32;
+                        for bb in 0..k {
+                            for e in 0..k {
+                                let yi = (y * s + bb) as isize - pd as isize;
+                                let xi = (xo * s + e) as isize - pd as isize;
+                                if yi < 0 || xi < 0 || yi >= h as isize || xi >= w as isize {
+                                    continue;
+                                }
+                                want += x.data()[(ch * h + yi as usize) * w + xi as usize]
+                                    * wt.data()[(ch * k + bb) * k + e];
+                            }
+                        }
+                        want += bias;
+                        let at = (ch * oh + y) * ow + xo;
+                        assert_eq!(
+                            got[at].to_bits(),
+                            want.to_bits(),
+                            "{c}x{h}x{w} k{k} s{s} p{pd} at {ch},{y},{xo}"
+                        );
+                    }
+                }
+            }
+        }
+    }
 
     /// The padded register-blocked path at every level gives the direct loop's bits
     /// (ragged rows, kernels 1 to 7, asymmetric padding, with and without bias, batch 2).
