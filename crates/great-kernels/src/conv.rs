@@ -299,6 +299,20 @@ pub(crate) fn valid_range(off: isize, s: usize, len: usize, nout: usize) -> (usi
     (lo, (hi.max(lo as isize)) as usize)
 }
 
+/// `f(dst[i], src[2 i])` for every i of `dst` (`src` holds at least 2 len - 1 values):
+/// through pairs of `src`, which the compiler splits with vector shuffles where an indexed
+/// stride-2 loop stays scalar, the last value alone when its pair would end past `src`.
+#[inline(always)]
+pub(crate) fn every_second(dst: &mut [f32], src: &[f32], mut f: impl FnMut(&mut f32, f32)) {
+    let pairs = (src.len() / 2).min(dst.len());
+    for (d, p) in dst.iter_mut().zip(src.chunks_exact(2)) {
+        f(d, p[0]);
+    }
+    if pairs < dst.len() {
+        f(&mut dst[pairs], src[2 * pairs]);
+    }
+}
+
 /// Fills the patch matrix [K, rows * OW] of output rows [y0, y0 + rows) of plane `z` for
 /// the channels `c0..c0 + cg` of batch `n`. Row r = ((ci * kd + a) * kh + b) * kw + e.
 #[allow(clippy::too_many_arguments)]
@@ -348,19 +362,10 @@ fn fill_patches(
                             let s = (lo as isize + off) as usize;
                             d[lo..hi].copy_from_slice(&xr[s..s + hi - lo]);
                         } else if sw == 2 {
-                            // Every second input: pairs, which the compiler splits with
-                            // vector shuffles (the indexed loop below stayed scalar: 4% of
-                            // a RAFT-Stereo pass through its encoders), the last read
-                            // alone when its pair would end past the row.
+                            // The indexed loop below stayed scalar: 4% of a RAFT-Stereo
+                            // pass through its encoders.
                             let s = (lo as isize * 2 + off) as usize;
-                            let d = &mut d[lo..hi];
-                            let pairs = ((iw - s) / 2).min(d.len());
-                            for (v, p) in d.iter_mut().zip(xr[s..].chunks_exact(2)) {
-                                *v = p[0];
-                            }
-                            if pairs < d.len() {
-                                d[pairs] = xr[s + 2 * pairs];
-                            }
+                            every_second(&mut d[lo..hi], &xr[s..], |v, x| *v = x);
                         } else {
                             for (ox, v) in d[lo..hi].iter_mut().enumerate() {
                                 *v = xr[(((ox + lo) * sw) as isize + off) as usize];

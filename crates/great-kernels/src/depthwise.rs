@@ -200,19 +200,12 @@ pub(crate) fn depthwise_direct(
                                 *o += xv * wv;
                             }
                         } else if sw == 2 {
-                            // Every second input through pairs, which the compiler splits
-                            // with vector shuffles (the indexed loop below stays scalar:
-                            // MobileNetV2's stride-2 depthwise convs), the last input alone
-                            // where its pair would end past the row. The same products.
+                            // MobileNetV2's stride-2 depthwise convs: the same products,
+                            // in vector code.
                             let start = (lo as isize * 2 + off) as usize;
-                            let orow = &mut orow[lo..hi];
-                            let pairs = ((iw - start) / 2).min(orow.len());
-                            for (o, p) in orow.iter_mut().zip(xrow[start..].chunks_exact(2)) {
-                                *o += p[0] * wv;
-                            }
-                            if pairs < orow.len() {
-                                orow[pairs] += xrow[start + 2 * pairs] * wv;
-                            }
+                            crate::conv::every_second(&mut orow[lo..hi], &xrow[start..], |o, x| {
+                                *o += x * wv
+                            });
                         } else {
                             for (ox, o) in orow[lo..hi].iter_mut().enumerate() {
                                 let xi = ((ox + lo) * sw) as isize + off;
@@ -244,14 +237,12 @@ mod tests {
     #[test]
     fn strided_direct_loop_is_the_per_output_sum() {
         let mut rng = Rng::new(32);
-        // (c, h, w, k, stride, pad)
-        for &(c, h, w, k, s, pd) in &[
-            (3, 9, 41, 3, 2, 1),
-            (2, 8, 40, 3, 2, 1),
-            (2, 7, 37, 5, 2, 2),
-            (2, 6, 30, 3, 2, 0),
-            (2, 7, 29, 3, 3, 1),
-        ] {
+        let (c, h) = (3, 7);
+        // (width, kernel, stride, padding)
+        for (w, k, s, pd) in [(41, 3, 2, 1), (40, 3, 2, 1), (37, 5, 2, 2), (30, 3, 2, 0)]
+            .into_iter()
+            .chain([(29, 3, 3, 1)])
+        {
             let x = rng.tensor(&[1, c, h, w]);
             let wt = rng.tensor(&[c, 1, k, k]);
             let b: Vec<f32> = (0..c).map(|_| rng.uniform()).collect();
