@@ -299,20 +299,6 @@ pub(crate) fn valid_range(off: isize, s: usize, len: usize, nout: usize) -> (usi
     (lo, (hi.max(lo as isize)) as usize)
 }
 
-/// `f(dst[i], src[2 i])` for every i of `dst` (`src` holds at least 2 len - 1 values):
-/// through pairs of `src`, which the compiler splits with vector shuffles where an indexed
-/// stride-2 loop stays scalar, the last value alone when its pair would end past `src`.
-#[inline(always)]
-pub(crate) fn every_second(dst: &mut [f32], src: &[f32], mut f: impl FnMut(&mut f32, f32)) {
-    let pairs = (src.len() / 2).min(dst.len());
-    for (d, p) in dst.iter_mut().zip(src.chunks_exact(2)) {
-        f(d, p[0]);
-    }
-    if pairs < dst.len() {
-        f(&mut dst[pairs], src[2 * pairs]);
-    }
-}
-
 /// Fills the patch matrix [K, rows * OW] of output rows [y0, y0 + rows) of plane `z` for
 /// the channels `c0..c0 + cg` of batch `n`. Row r = ((ci * kd + a) * kh + b) * kw + e.
 #[allow(clippy::too_many_arguments)]
@@ -365,7 +351,9 @@ fn fill_patches(
                             // The indexed loop below stayed scalar: 4% of a RAFT-Stereo
                             // pass through its encoders.
                             let s = (lo as isize * 2 + off) as usize;
-                            every_second(&mut d[lo..hi], &xr[s..], |v, x| *v = x);
+                            great_tensor::ops::every_second(&mut d[lo..hi], &xr[s..], |v, x| {
+                                *v = x
+                            });
                         } else {
                             for (ox, v) in d[lo..hi].iter_mut().enumerate() {
                                 *v = xr[(((ox + lo) * sw) as isize + off) as usize];

@@ -203,9 +203,11 @@ pub(crate) fn depthwise_direct(
                             // MobileNetV2's stride-2 depthwise convs: the same products,
                             // in vector code.
                             let start = (lo as isize * 2 + off) as usize;
-                            crate::conv::every_second(&mut orow[lo..hi], &xrow[start..], |o, x| {
-                                *o += x * wv
-                            });
+                            great_tensor::ops::every_second(
+                                &mut orow[lo..hi],
+                                &xrow[start..],
+                                |o, x| *o += x * wv,
+                            );
                         } else {
                             for (ox, o) in orow[lo..hi].iter_mut().enumerate() {
                                 let xi = ((ox + lo) * sw) as isize + off;

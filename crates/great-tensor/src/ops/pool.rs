@@ -82,16 +82,10 @@ pub fn avg_pool2d(x: &Tensor, p: Pool2d) -> Result<Tensor> {
                 phased.resize(h * sx * pl, 0.0);
                 for (srow, prow) in s.chunks_exact(w).zip(phased.chunks_exact_mut(sx * pl)) {
                     if sx == 2 {
-                        // Pairs, which the compiler splits with vector shuffles.
+                        // Through pairs (the step_by loop below stays scalar).
                         let (even, odd) = prow.split_at_mut(pl);
-                        let pairs = srow.chunks_exact(2);
-                        if let [last] = pairs.remainder() {
-                            even[pl - 1] = *last;
-                        }
-                        for ((e, o), pair) in even.iter_mut().zip(odd.iter_mut()).zip(pairs) {
-                            *e = pair[0];
-                            *o = pair[1];
-                        }
+                        super::every_second(even, srow, |d, v| *d = v);
+                        super::every_second(&mut odd[..w / 2], &srow[1..], |d, v| *d = v);
                         continue;
                     }
                     for (r, phase) in prow.chunks_exact_mut(pl).enumerate() {

@@ -351,3 +351,17 @@ pub fn crop2d(x: &Tensor, top: usize, left: usize, h: usize, w: usize) -> Result
     let y = narrow(x, r - 2, top, h)?;
     narrow(&y, r - 1, left, w)
 }
+
+/// `f(dst[i], src[2 i])` for every i of `dst` (`src` holds at least 2 len - 1 values):
+/// through pairs of `src`, which the compiler splits with vector shuffles where an indexed
+/// stride-2 loop stays scalar, the last value alone when its pair would end past `src`.
+#[inline(always)]
+pub fn every_second(dst: &mut [f32], src: &[f32], mut f: impl FnMut(&mut f32, f32)) {
+    let pairs = (src.len() / 2).min(dst.len());
+    for (d, p) in dst.iter_mut().zip(src.chunks_exact(2)) {
+        f(d, p[0]);
+    }
+    if pairs < dst.len() {
+        f(&mut dst[pairs], src[2 * pairs]);
+    }
+}
