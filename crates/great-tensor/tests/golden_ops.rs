@@ -674,6 +674,8 @@ fn avg_pool_is_the_per_output_window_sum() {
         (7, 40, 3, 2, 1, false),
         (5, 37, 4, 3, 2, true),
         (4, 33, 3, 2, 0, true),
+        // A zero-width map (kernel 2, padding 1 give one output column of padding only).
+        (3, 0, 2, 2, 1, true),
     ] {
         let x = rng.tensor(&[1, 2, h, w]);
         let p = Pool2d {

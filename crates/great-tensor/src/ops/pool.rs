@@ -78,7 +78,8 @@ pub fn avg_pool2d(x: &Tensor, p: Pool2d) -> Result<Tensor> {
             // IGEV-Stereo's GRU loop). So each row is first split into its `sx` column
             // phases (phase r holds columns r, r + sx, ...): every dx then adds one
             // contiguous run, in the same order, so the sums are the same bits.
-            if sx > 1 {
+            // (A zero-width map has no columns to split.)
+            if sx > 1 && w > 0 {
                 phased.resize(h * sx * pl, 0.0);
                 for (srow, prow) in s.chunks_exact(w).zip(phased.chunks_exact_mut(sx * pl)) {
                     if sx == 2 {
