@@ -57,12 +57,14 @@ def interrupted_run(net, pair, iters, after):
     except KeyboardInterrupt as e:
         t1 = time.perf_counter()
         timer.join()
-        signal.signal(signal.SIGINT, previous)
         return e, t1 - sent[0], t1 - t0
+    finally:
+        # On every path: the timer stopped (no signal after the run), the handler restored.
+        if timer.is_alive():
+            timer.cancel()
+            timer.join()
+        signal.signal(signal.SIGINT, previous)
     ended = time.perf_counter()
-    timer.cancel()
-    timer.join()
-    signal.signal(signal.SIGINT, previous)
     # No interrupt: say whether the signal had gone out before the run ended (a late
     # timer thread is the test's problem, a signal the run ignored is the package's).
     fired = f"signal sent {sent[0] - t0:.2f} s in" if sent else "no signal sent"
