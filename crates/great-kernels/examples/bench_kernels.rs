@@ -362,6 +362,22 @@ fn main() {
     ] {
         prepared_case(name, c, o, hh, ww, k::WinogradTile::F4, 3);
     }
+    // The same layers on F(6x6, 3x3) (the IGEV family's update block at AVX-512).
+    for (name, c, o, hh, ww) in [
+        ("prep_f6_3x3_384_384_zr", 384, 384, h4, w4),
+        ("prep_f6_3x3_384_256_zr", 384, 256, h4, w4),
+        ("prep_f6_3x3_384_128_gru", 384, 128, h4, w4),
+        ("prep_f6_3x3_256_128_gru", 256, 128, h4, w4),
+        ("prep_f6_3x3_128_256_head", 128, 256, h4, w4),
+        ("prep_f6_3x3_384_384_zr8", 384, 384, h4 / 2, w4 / 2),
+        ("prep_f6_3x3_384_128_q8", 384, 128, h4 / 2, w4 / 2),
+        ("prep_f6_3x3_256_384_zr16", 256, 384, h4 / 4, w4 / 4),
+        ("prep_f6_3x3_256_128_q16", 256, 128, h4 / 4, w4 / 4),
+        ("prep_f6_3x3_384_16_xin", 384, 16, h4, w4),
+        ("prep_f6_3x3_16_128_xout", 16, 128, h4, w4),
+    ] {
+        prepared_case(name, c, o, hh, ww, k::WinogradTile::F6, 3);
+    }
     // Transform-bound shapes: the input transform of a GRU layer (few outputs), its
     // output transform (few inputs).
     prepared_case(

@@ -57,10 +57,11 @@ impl GruProducts {
         let (n, kk) = (self.shape[0], self.kk);
         let (run, sty) = (rows * self.tx, w.tiles * self.tx);
         let mut buf = Vec::with_capacity(kk * self.o * n * run);
+        let k_ld = winograd::position_stride(self.o * n * sty);
         for k in 0..kk {
             for oc in 0..self.o {
                 for img in 0..n {
-                    let at = (k * self.o + oc) * n * sty + img * sty + sty - run;
+                    let at = k * k_ld + oc * n * sty + img * sty + sty - run;
                     buf.extend_from_slice(&self.buf[at..at + run]);
                 }
             }
@@ -239,7 +240,9 @@ impl GruConvs {
         let lead_rows = lead.map_or(0, |l| l.rows);
         let ty = window.map_or(g.i[1].div_ceil(tile.m()), |w| w.tiles);
         let o = self.q_x.rows();
-        let len = tile.kk() * o * g.n * (lead_rows + ty) * tx;
+        // Position k's products at k * k_ld ([`winograd::position_stride`]).
+        let k_ld = winograd::position_stride(o * g.n * (lead_rows + ty) * tx);
+        let len = tile.kk() * k_ld;
         let kept = SPARE.with(|s| {
             let mut s = s.borrow_mut();
             // The smallest that fits (the levels' sizes differ 4x each), else the largest,
@@ -270,7 +273,7 @@ impl GruConvs {
                 for oc in 0..o {
                     for img in 0..g.n {
                         let src = ((k * o + oc) * g.n + img) * run;
-                        let dst = (k * o + oc) * g.n * sty * tx + img * sty * tx;
+                        let dst = k * k_ld + oc * g.n * sty * tx + img * sty * tx;
                         buf[dst..dst + run].copy_from_slice(&l.buf[src..src + run]);
                     }
                 }

@@ -153,7 +153,8 @@ impl PreparedConv2d {
     }
 
     /// [`PreparedConv2d::new`] with the Winograd tile a layer should use if it runs on the
-    /// Winograd path (GREAT_KERNELS_WINOGRAD=2 / =4 override it for every layer).
+    /// Winograd path, as [`WinogradTile::running_at`] the kernel level gives it
+    /// (GREAT_KERNELS_WINOGRAD=2 / =4 / =6 override it for every layer).
     pub fn with_winograd_tile(
         weight: Tensor,
         bias: Option<Vec<f32>>,
@@ -178,7 +179,7 @@ impl PreparedConv2d {
         let g = geom::conv2d_geom_dims(&probe, &weight, bias.as_deref(), &params)?;
         // The strategy does not depend on the input's spatial size, so the probe decides.
         let winograd = conv::strategy(&g) == ConvStrategy::Winograd3x3;
-        let tile = winograd::effective_tile(tile);
+        let tile = tile.running_at(isa);
         let winograd_u =
             winograd.then(|| winograd::transform_weights_for(tile, isa, weight.data(), o, cg));
         let pointwise = (conv::strategy(&g) == ConvStrategy::Pointwise

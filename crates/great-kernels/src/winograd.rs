@@ -33,14 +33,30 @@ pub enum Tile {
     F2,
     /// F(4x4, 3x3): 6x6 input tiles, 36 GEMMs.
     F4,
+    /// F(6x6, 3x3): 8x8 input tiles, 64 GEMMs (1.27x fewer multiplies than F(4x4), about
+    /// twice its rounding; docs/numerics.md).
+    F6,
 }
 
 impl Tile {
     /// Outputs per tile side.
-    pub(crate) fn m(self) -> usize {
+    pub fn m(self) -> usize {
         match self {
             Tile::F2 => 2,
             Tile::F4 => 4,
+            Tile::F6 => 6,
+        }
+    }
+
+    /// The tile a layer that asks for this one runs on at kernel level `isa`: the
+    /// environment's choice if it makes one (GREAT_KERNELS_WINOGRAD), else this one, but
+    /// F(6x6) only at the AVX-512 level: its horizontal transforms gather columns 6
+    /// apart, which only the AVX-512 permutes do in registers; below that level F(4x4)
+    /// runs instead.
+    pub fn running_at(self, isa: Isa) -> Tile {
+        match forced_tile().unwrap_or(self) {
+            Tile::F6 if isa.min(Isa::detected()) < Isa::Avx512 => Tile::F4,
+            t => t,
         }
     }
 
@@ -71,12 +87,13 @@ impl Tile {
             Tile::F2 => 256,
             Tile::F4 if c * o >= 48 * 1024 && isa < Isa::Avx512 => 240,
             Tile::F4 => 112,
+            Tile::F6 => 104,
         }
     }
 }
 
-/// A tile forced for every layer: `GREAT_KERNELS_WINOGRAD=2` F(2x2, 3x3), `=4` F(4x4, 3x3)
-/// (for tests and comparisons); otherwise each layer gets what it asks for (F(2x2) unless
+/// A tile forced for every layer: `GREAT_KERNELS_WINOGRAD=2` F(2x2, 3x3), `=4` F(4x4, 3x3),
+/// `=6` F(6x6, 3x3) (for tests and comparisons; F(6x6) at the AVX-512 level only); otherwise each layer gets what it asks for (F(2x2) unless
 /// the model chose F(4x4) for it, see [`crate::PreparedConv2d::with_winograd_tile`]).
 fn forced_tile() -> Option<Tile> {
     static TILE: std::sync::OnceLock<Option<Tile>> = std::sync::OnceLock::new();
@@ -84,6 +101,7 @@ fn forced_tile() -> Option<Tile> {
         || match std::env::var("GREAT_KERNELS_WINOGRAD").as_deref() {
             Ok("2") => Some(Tile::F2),
             Ok("4") => Some(Tile::F4),
+            Ok("6") => Some(Tile::F6),
             _ => None,
         },
     )
@@ -119,6 +137,17 @@ fn g_rows(tile: Tile) -> &'static [[f64; 3]] {
             [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
             [0.0, 0.0, 1.0],
         ],
+        // The points 0, +-1, +-2, +-1/2 and infinity.
+        Tile::F6 => &[
+            [1.0, 0.0, 0.0],
+            [-2.0 / 9.0, -2.0 / 9.0, -2.0 / 9.0],
+            [-2.0 / 9.0, 2.0 / 9.0, -2.0 / 9.0],
+            [1.0 / 90.0, 1.0 / 45.0, 2.0 / 45.0],
+            [1.0 / 90.0, -1.0 / 45.0, 2.0 / 45.0],
+            [32.0 / 45.0, 16.0 / 45.0, 8.0 / 45.0],
+            [32.0 / 45.0, -16.0 / 45.0, 8.0 / 45.0],
+            [0.0, 0.0, 1.0],
+        ],
     }
 }
 
@@ -129,7 +158,7 @@ fn transform_kernel(tile: Tile, g: &[f32], u: &mut [f32]) {
     let rows = g_rows(tile);
     let t = rows.len();
     // s = G g: t x 3
-    let mut s = [[0f64; 3]; 6];
+    let mut s = [[0f64; 3]; MAX_T];
     for (i, r) in rows.iter().enumerate() {
         for j in 0..3 {
             s[i][j] = (0..3).map(|k| r[k] * g[k * 3 + j] as f64).sum();
@@ -341,12 +370,8 @@ impl WinogradWeights {
 /// The transformed kernels of weights [O, C, 3, 3] for the tile in use; computed once per
 /// layer by [`crate::PreparedConv2d`].
 pub(crate) fn transform_weights(w: &[f32], o: usize, c: usize) -> WinogradWeights {
-    transform_weights_for(effective_tile(Tile::F2), Isa::current(), w, o, c)
-}
-
-/// The tile a layer that asks for `wanted` gets: the environment's choice if it makes one.
-pub(crate) fn effective_tile(wanted: Tile) -> Tile {
-    forced_tile().unwrap_or(wanted)
+    let isa = Isa::current();
+    transform_weights_for(Tile::F2.running_at(isa), isa, w, o, c)
 }
 
 pub(crate) fn transform_weights_for(
@@ -378,7 +403,7 @@ pub(crate) fn transform_weights_for(
     (0..o.div_ceil(mr)).into_par_iter().for_each(|p| {
         let rows = mr.min(o - p * mr);
         let mut lanes = [[0f32; 9]; MAX_PANEL_ROWS];
-        let mut u = [[0f32; MAX_PANEL_ROWS]; 36];
+        let mut u = [[0f32; MAX_PANEL_ROWS]; MAX_KK];
         for ic in 0..c {
             for (r, lane) in lanes.iter_mut().enumerate().take(rows) {
                 let j = (p * mr + r) * c + ic;
@@ -414,6 +439,10 @@ pub(crate) fn transform_weights_for(
 /// The most rows a packed panel has at any level (8 for AVX-512).
 const MAX_PANEL_ROWS: usize = 8;
 
+/// The largest input tile side (F(6x6)'s 8) and its tile positions.
+const MAX_T: usize = 8;
+const MAX_KK: usize = MAX_T * MAX_T;
+
 /// [`transform_kernel`] for up to [`MAX_PANEL_ROWS`] kernels at once, lane by lane the same
 /// operations in the same order (so the same bits), laid out so the lanes vectorise:
 /// `u[k][lane]` is position k of kernel `lane`'s U. Lanes past the caller's kernels are
@@ -421,7 +450,7 @@ const MAX_PANEL_ROWS: usize = 8;
 fn transform_kernels(
     tile: Tile,
     g: &[[f32; 9]; MAX_PANEL_ROWS],
-    u: &mut [[f32; MAX_PANEL_ROWS]; 36],
+    u: &mut [[f32; MAX_PANEL_ROWS]; MAX_KK],
 ) {
     const L: usize = MAX_PANEL_ROWS;
     let rows = g_rows(tile);
@@ -434,7 +463,7 @@ fn transform_kernels(
     }
     // s = G g: t x 3 per lane; the sums start at -0.0 as `Iterator::sum` does, i.e.
     // they are ((a + b) + c).
-    let mut s = [[[0f64; L]; 3]; 6];
+    let mut s = [[[0f64; L]; 3]; MAX_T];
     for (i, r) in rows.iter().enumerate() {
         for j in 0..3 {
             for l in 0..L {
@@ -481,7 +510,7 @@ macro_rules! in_spans_of_16 {
 /// `wd` first so the loops carry no bounds checks and vectorise. (Spans of 16 as in the
 /// output transform measured slower here: the compiler's own loop over a whole row is kept.)
 #[inline(always)]
-fn input_rows(tile: Tile, rows: &[&[f32]; 6], out: &mut [f32], pw: usize, wd: usize) {
+fn input_rows(tile: Tile, rows: &[&[f32]; MAX_T], out: &mut [f32], pw: usize, wd: usize) {
     let mut outs = out.chunks_exact_mut(pw).map(|r| &mut r[1..wd + 1]);
     match tile {
         Tile::F2 => {
@@ -516,6 +545,34 @@ fn input_rows(tile: Tile, rows: &[&[f32]; 6], out: &mut [f32], pw: usize, wd: us
                 o3[i] = v[3];
                 o4[i] = v[4];
                 o5[i] = v[5];
+            }
+        }
+        Tile::F6 => {
+            let (d0, d1, d2, d3) = (
+                &rows[0][..wd],
+                &rows[1][..wd],
+                &rows[2][..wd],
+                &rows[3][..wd],
+            );
+            let (d4, d5, d6, d7) = (
+                &rows[4][..wd],
+                &rows[5][..wd],
+                &rows[6][..wd],
+                &rows[7][..wd],
+            );
+            let mut next = || &mut outs.next().unwrap()[..wd];
+            let (o0, o1, o2, o3) = (next(), next(), next(), next());
+            let (o4, o5, o6, o7) = (next(), next(), next(), next());
+            for i in 0..wd {
+                let v = bt8([d0[i], d1[i], d2[i], d3[i], d4[i], d5[i], d6[i], d7[i]]);
+                o0[i] = v[0];
+                o1[i] = v[1];
+                o2[i] = v[2];
+                o3[i] = v[3];
+                o4[i] = v[4];
+                o5[i] = v[5];
+                o6[i] = v[6];
+                o7[i] = v[7];
             }
         }
     }
@@ -554,6 +611,49 @@ fn rows_bt6(ti: &[f32], d: [&mut [f32]; 6], run: usize) {
             row[tc] = x;
         }
     }
+}
+
+/// [`rows_bt4`] for F(6x6): tile tc reads columns 6 tc .. 6 tc + 8.
+#[inline(always)]
+fn rows_bt8(ti: &[f32], d: [&mut [f32]; 8], run: usize) {
+    let ti = &ti[..6 * run + 2];
+    let [d0, d1, d2, d3, d4, d5, d6, d7] = d;
+    let (d0, d1, d2, d3) = (
+        &mut d0[..run],
+        &mut d1[..run],
+        &mut d2[..run],
+        &mut d3[..run],
+    );
+    let (d4, d5, d6, d7) = (
+        &mut d4[..run],
+        &mut d5[..run],
+        &mut d6[..run],
+        &mut d7[..run],
+    );
+    for tc in 0..run {
+        let e = &ti[6 * tc..6 * tc + 8];
+        let v = bt8([e[0], e[1], e[2], e[3], e[4], e[5], e[6], e[7]]);
+        d0[tc] = v[0];
+        d1[tc] = v[1];
+        d2[tc] = v[2];
+        d3[tc] = v[3];
+        d4[tc] = v[4];
+        d5[tc] = v[5];
+        d6[tc] = v[6];
+        d7[tc] = v[7];
+    }
+}
+
+/// [`rows_bt8`] at the level in use (16 tiles at a time in zmm registers at AVX-512).
+#[inline(always)]
+fn hz_bt8(isa: Isa, ti: &[f32], d: [&mut [f32]; 8], run: usize) {
+    // SAFETY: the level was detected on this CPU.
+    #[cfg(target_arch = "x86_64")]
+    if isa >= Isa::Avx512 {
+        return unsafe { outlined::hz_bt8_avx512(ti, d, run) };
+    }
+    let _ = isa;
+    rows_bt8(ti, d, run);
 }
 
 /// [`rows_bt4`], 8 tiles at a time in AVX2 registers where the level has them (the same
@@ -754,6 +854,160 @@ mod simd512 {
         let m = lanes(count);
         for (dj, oj) in d.into_iter().zip(o) {
             _mm512_mask_storeu_ps(dj, m, oj);
+        }
+    }
+
+    /// For column j (0..6) of 16 F(6x6) tiles (tile n reads ti[6n + j]): the index of
+    /// 6n + j within its 32-float pair of loads, and the lanes whose column lies in the
+    /// first pair (ti[0..32]) and in the second (ti[32..64]); the rest lie in the third.
+    const BT8_COLUMNS: [([i32; 16], u16, u16); 6] = {
+        let mut out = [([0i32; 16], 0u16, 0u16); 6];
+        let mut j = 0;
+        while j < 6 {
+            let mut n = 0;
+            while n < 16 {
+                let f = 6 * n + j;
+                out[j].0[n] = (f % 32) as i32;
+                if f < 32 {
+                    out[j].1 |= 1 << n;
+                } else if f < 64 {
+                    out[j].2 |= 1 << n;
+                }
+                n += 1;
+            }
+            j += 1;
+        }
+        out
+    };
+
+    /// F(6x6): tile n of 16 reads ti[6n .. 6n + 8]; writes d[j][0..count] = bt8 row j,
+    /// with the operations of [`super::bt8`] in its order. Columns 0..6 come from three
+    /// two-source permutes of ti[0..96] blended by lane, columns 6 and 7 are columns 0
+    /// and 1 one tile on.
+    ///
+    /// # Safety
+    /// AVX-512F enabled in the caller this is inlined into;
+    /// ti valid for 113 reads, each d[j] for `count` writes.
+    #[inline(always)]
+    pub(super) unsafe fn bt8_x16(ti: *const f32, d: [*mut f32; 8], count: usize) {
+        let z = [
+            _mm512_loadu_ps(ti),
+            _mm512_loadu_ps(ti.add(16)),
+            _mm512_loadu_ps(ti.add(32)),
+            _mm512_loadu_ps(ti.add(48)),
+            _mm512_loadu_ps(ti.add(64)),
+            _mm512_loadu_ps(ti.add(80)),
+        ];
+        let mut c = [_mm512_setzero_ps(); 8];
+        for (j, cj) in c.iter_mut().enumerate().take(6) {
+            let (idx, in_a, in_b) = &BT8_COLUMNS[j];
+            let idx = _mm512_loadu_si512(idx.as_ptr() as *const _);
+            let a = _mm512_permutex2var_ps(z[0], idx, z[1]);
+            let b = _mm512_permutex2var_ps(z[2], idx, z[3]);
+            let far = _mm512_permutex2var_ps(z[4], idx, z[5]);
+            *cj = _mm512_mask_blend_ps(*in_a, _mm512_mask_blend_ps(*in_b, far, b), a);
+        }
+        c[6] = next_tile(_mm512_loadu_ps(ti.add(96)), c[0]);
+        c[7] = next_tile(_mm512_loadu_ps(ti.add(97)), c[1]);
+        let k = |v: f32| _mm512_set1_ps(v);
+        let (mul, add, sub) = (_mm512_mul_ps, _mm512_add_ps, _mm512_sub_ps);
+        let e1 = sub(add(c[2], c[6]), mul(k(4.25), c[4]));
+        let o1 = sub(add(c[1], c[5]), mul(k(4.25), c[3]));
+        let e2 = sub(add(mul(k(0.25), c[2]), c[6]), mul(k(1.25), c[4]));
+        let o2 = sub(add(mul(k(0.5), c[1]), mul(k(2.0), c[5])), mul(k(2.5), c[3]));
+        let e3 = sub(add(mul(k(4.0), c[2]), c[6]), mul(k(5.0), c[4]));
+        let o3 = sub(add(mul(k(2.0), c[1]), mul(k(0.5), c[5])), mul(k(2.5), c[3]));
+        let o = [
+            add(sub(c[0], c[6]), mul(k(5.25), sub(c[4], c[2]))),
+            add(e1, o1),
+            sub(e1, o1),
+            add(e2, o2),
+            sub(e2, o2),
+            add(e3, o3),
+            sub(e3, o3),
+            add(sub(c[7], c[1]), mul(k(5.25), sub(c[3], c[5]))),
+        ];
+        let m = lanes(count);
+        for (dj, oj) in d.into_iter().zip(o) {
+            _mm512_mask_storeu_ps(dj, m, oj);
+        }
+    }
+
+    /// For output vector v (0..6) of 16 F(6x6) tiles' 96 outputs (y[6n + q]): for each
+    /// pair of rows (q0, q1), (q2, q3), (q4, q5) of at8, the two-source permute index
+    /// that puts tile n's value of the pair at its place, and the lanes the second and
+    /// third pairs fill.
+    const AT8_OUTPUTS: [([[i32; 16]; 3], u16, u16); 6] = {
+        let mut out = [([[0i32; 16]; 3], 0u16, 0u16); 6];
+        let mut v = 0;
+        while v < 6 {
+            let mut l = 0;
+            while l < 16 {
+                let e = 16 * v + l;
+                let (n, q) = (e / 6, e % 6);
+                out[v].0[q / 2][l] = (n + 16 * (q % 2)) as i32;
+                if q / 2 == 1 {
+                    out[v].1 |= 1 << l;
+                } else if q / 2 == 2 {
+                    out[v].2 |= 1 << l;
+                }
+                l += 1;
+            }
+            v += 1;
+        }
+        out
+    };
+
+    /// F(6x6)'s horizontal output transform on `count` (<= 16) tiles: y[6n + q] =
+    /// at8(r[.][n])[q] + bv with the operations of [`super::at8`] in its order (then ReLU
+    /// when `relu`); reads r[j][0..count], writes y[0..6 count].
+    ///
+    /// # Safety
+    /// AVX-512F enabled in the caller this is inlined into;
+    /// each r[j] valid for `count` reads, y for 6 `count` writes.
+    #[inline(always)]
+    pub(super) unsafe fn at8_x16(
+        r: [*const f32; 8],
+        y: *mut f32,
+        bv: f32,
+        relu: bool,
+        count: usize,
+    ) {
+        let mk = lanes(count);
+        let ld = |j: usize| _mm512_maskz_loadu_ps(mk, r[j]);
+        let m = [ld(0), ld(1), ld(2), ld(3), ld(4), ld(5), ld(6), ld(7)];
+        let (add, sub, mul) = (_mm512_add_ps, _mm512_sub_ps, _mm512_mul_ps);
+        let k = |v: f32| _mm512_set1_ps(v);
+        let (s12, d12) = (add(m[1], m[2]), sub(m[1], m[2]));
+        let (s34, d34) = (add(m[3], m[4]), sub(m[3], m[4]));
+        let (s56, d56) = (add(m[5], m[6]), sub(m[5], m[6]));
+        let b = k(bv);
+        let q = [
+            add(add(add(add(m[0], s12), s34), s56), b),
+            add(add(add(d12, mul(k(2.0), d34)), mul(k(0.5), d56)), b),
+            add(add(add(s12, mul(k(4.0), s34)), mul(k(0.25), s56)), b),
+            add(add(add(d12, mul(k(8.0), d34)), mul(k(0.125), d56)), b),
+            add(add(add(s12, mul(k(16.0), s34)), mul(k(0.0625), s56)), b),
+            add(
+                add(add(add(d12, mul(k(32.0), d34)), mul(k(0.03125), d56)), m[7]),
+                b,
+            ),
+        ];
+        let q = [
+            relu_if(relu, q[0]),
+            relu_if(relu, q[1]),
+            relu_if(relu, q[2]),
+            relu_if(relu, q[3]),
+            relu_if(relu, q[4]),
+            relu_if(relu, q[5]),
+        ];
+        for (v, (idx, second, third)) in AT8_OUTPUTS.iter().enumerate() {
+            let ix = |p: usize| _mm512_loadu_si512(idx[p].as_ptr() as *const _);
+            let p01 = _mm512_permutex2var_ps(q[0], ix(0), q[1]);
+            let p23 = _mm512_permutex2var_ps(q[2], ix(1), q[3]);
+            let p45 = _mm512_permutex2var_ps(q[4], ix(2), q[5]);
+            let yv = _mm512_mask_blend_ps(*third, _mm512_mask_blend_ps(*second, p01, p23), p45);
+            _mm512_mask_storeu_ps(y.add(16 * v), lanes((6 * count).saturating_sub(16 * v)), yv);
         }
     }
 
@@ -1093,6 +1347,35 @@ fn rows_at6(isa: Isa, r: [&[f32]; 6], y: &mut [f32], bv: f32, tx: usize, relu: b
     rows_at6_portable(r, y, bv, tx, relu)
 }
 
+/// [`rows_at4`] for F(6x6): 6 outputs per tile.
+#[inline(always)]
+fn rows_at8(isa: Isa, r: [&[f32]; 8], y: &mut [f32], bv: f32, tx: usize, relu: bool) {
+    // SAFETY: the level was detected on this CPU.
+    #[cfg(target_arch = "x86_64")]
+    if isa >= Isa::Avx512 {
+        return unsafe { outlined::rows_at8_avx512(r, y, bv, tx, relu) };
+    }
+    let _ = isa;
+    rows_at8_portable(r, y, bv, tx, relu)
+}
+
+/// [`rows_at8`] at the portable level, tile by tile.
+#[inline(always)]
+fn rows_at8_portable(r: [&[f32]; 8], y: &mut [f32], bv: f32, tx: usize, relu: bool) {
+    let y = &mut y[..6 * tx];
+    let [r0, r1, r2, r3, r4, r5, r6, r7] = r;
+    let (r0, r1, r2, r3) = (&r0[..tx], &r1[..tx], &r2[..tx], &r3[..tx]);
+    let (r4, r5, r6, r7) = (&r4[..tx], &r5[..tx], &r6[..tx], &r7[..tx]);
+    for tc in 0..tx {
+        let v = at8([
+            r0[tc], r1[tc], r2[tc], r3[tc], r4[tc], r5[tc], r6[tc], r7[tc],
+        ]);
+        for (q, x) in v.into_iter().enumerate() {
+            y[6 * tc + q] = relu_if(relu, x + bv);
+        }
+    }
+}
+
 /// [`rows_at6`] at the portable level, tile by tile.
 #[inline(always)]
 fn rows_at6_portable(r: [&[f32]; 6], y: &mut [f32], bv: f32, tx: usize, relu: bool) {
@@ -1203,6 +1486,16 @@ mod outlined {
         81
     );
     hz_row_loop!(
+        "[`hz_bt8`] at the AVX-512 level.",
+        hz_bt8_avx512,
+        "avx512f",
+        8,
+        6,
+        16,
+        simd512::bt8_x16,
+        113
+    );
+    hz_row_loop!(
         "[`hz_bt6`] at the AVX2 level.",
         hz_bt6_avx2,
         "avx2,fma",
@@ -1261,6 +1554,13 @@ mod outlined {
         6,
         4,
         simd512::at6_x16
+    );
+    rows_at_avx512!(
+        "[`rows_at8`] at the AVX-512 level.",
+        rows_at8_avx512,
+        8,
+        6,
+        simd512::at8_x16
     );
 
     /// [`rows_at4`] at the AVX2 level.
@@ -1357,6 +1657,49 @@ fn at6(m: [f32; 6]) -> [f32; 4] {
         d12 + 2.0 * d34,
         s12 + 4.0 * s34,
         d12 + 8.0 * d34 + m[5],
+    ]
+}
+
+/// B^T d for F(6x6, 3x3) (points 0, +-1, +-2, +-1/2, infinity):
+/// B^T = [[1,0,-21/4,0,21/4,0,-1,0], [0,1,1,-17/4,-17/4,1,1,0], [0,-1,1,17/4,-17/4,-1,1,0],
+/// [0,1/2,1/4,-5/2,-5/4,2,1,0], [0,-1/2,1/4,5/2,-5/4,-2,1,0], [0,2,4,-5/2,-5,1/2,1,0],
+/// [0,-2,4,5/2,-5,-1/2,1,0], [0,-1,0,21/4,0,-21/4,0,1]]; the rows in pairs that share
+/// their even and odd parts.
+#[inline(always)]
+fn bt8(d: [f32; 8]) -> [f32; 8] {
+    let e1 = d[2] + d[6] - 4.25 * d[4];
+    let o1 = d[1] + d[5] - 4.25 * d[3];
+    let e2 = 0.25 * d[2] + d[6] - 1.25 * d[4];
+    let o2 = 0.5 * d[1] + 2.0 * d[5] - 2.5 * d[3];
+    let e3 = 4.0 * d[2] + d[6] - 5.0 * d[4];
+    let o3 = 2.0 * d[1] + 0.5 * d[5] - 2.5 * d[3];
+    [
+        d[0] - d[6] + 5.25 * (d[4] - d[2]),
+        e1 + o1,
+        e1 - o1,
+        e2 + o2,
+        e2 - o2,
+        e3 + o3,
+        e3 - o3,
+        d[7] - d[1] + 5.25 * (d[3] - d[5]),
+    ]
+}
+
+/// A^T m for F(6x6, 3x3): A^T = [[1,1,1,1,1,1,1,0], [0,1,-1,2,-2,1/2,-1/2,0],
+/// [0,1,1,4,4,1/4,1/4,0], [0,1,-1,8,-8,1/8,-1/8,0], [0,1,1,16,16,1/16,1/16,0],
+/// [0,1,-1,32,-32,1/32,-1/32,1]].
+#[inline(always)]
+fn at8(m: [f32; 8]) -> [f32; 6] {
+    let (s12, d12) = (m[1] + m[2], m[1] - m[2]);
+    let (s34, d34) = (m[3] + m[4], m[3] - m[4]);
+    let (s56, d56) = (m[5] + m[6], m[5] - m[6]);
+    [
+        m[0] + s12 + s34 + s56,
+        d12 + 2.0 * d34 + 0.5 * d56,
+        s12 + 4.0 * s34 + 0.25 * s56,
+        d12 + 8.0 * d34 + 0.125 * d56,
+        s12 + 16.0 * s34 + 0.0625 * s56,
+        d12 + 32.0 * d34 + 0.03125 * d56 + m[7],
     ]
 }
 
@@ -1510,8 +1853,9 @@ pub(crate) enum Products<'a> {
     None,
     /// With the same transformed input, a second layer `side` that reads input channels
     /// `row0 .. row0 + side's C` only: its products are not transformed back but stored
-    /// in `buf` ([k][o'][tile], tiles over all images in row-major order: at least kk x
-    /// o' x tiles floats) for an `Accumulate` call to finish. With `lead` > 0 the
+    /// in `buf` ([k][o'][tile], tiles over all images in row-major order, position k
+    /// from k * [`position_stride`]`(o' x tiles)`: at least kk times that) for an
+    /// `Accumulate` call to finish. With `lead` > 0 the
     /// buffer holds `lead` more tile rows per image above this call's (products of the
     /// rows above, put there by the caller: a band's zr pass after the band above's).
     Store {
@@ -1583,7 +1927,7 @@ pub(crate) fn winograd_3x3_rows(
                 "side layer reads past the input"
             );
             let stored = g.n * (lead + window.tiles) * g.i[2].div_ceil(w.tile.m());
-            assert!(buf.len() >= w.tile.kk() * side.rows() * stored);
+            assert!(buf.len() >= w.tile.kk() * position_stride(side.rows() * stored));
             SharedProducts::Store(side, row0, SendPtr(buf.as_mut_ptr()), lead)
         }
         Products::Accumulate {
@@ -1596,7 +1940,7 @@ pub(crate) fn winograd_3x3_rows(
                 "products of other tiles"
             );
             let stored = g.n * store_ty * g.i[2].div_ceil(w.tile.m());
-            assert!(buf.len() >= w.tile.kk() * g.o * stored);
+            assert!(buf.len() >= w.tile.kk() * position_stride(g.o * stored));
             SharedProducts::Accumulate(SendPtr(buf.as_mut_ptr()), store_ty, rows_before)
         }
         Products::None => SharedProducts::None,
@@ -1648,17 +1992,17 @@ fn run(
         tx,
         blocks_per_img,
         products,
-        // + 96: the vector horizontal transforms read whole groups of tiles (AVX-512: 16
-        // tiles, F4 81 columns from a group's first), also past the last tile; the extra
-        // columns are zeros.
-        pw: m * tx + 96,
+        // + 112: the vector horizontal transforms read whole groups of tiles (AVX-512: 16
+        // tiles, F4 81 columns from a group's first, F6 113), also past the last tile;
+        // the extra columns are zeros.
+        pw: m * tx + 112,
         out: SendPtr(out.as_mut_ptr()),
     };
     let isa = w.isa();
     // v and m are used from a cache line on (see `line_offset`): + LINE floats of room.
     let sizes = [
         wd,
-        kk * c * cap_panels + LINE,
+        kk * position_stride(c * cap_panels) + LINE,
         kk * o * cap.next_multiple_of(LINE) + LINE,
         t * job.pw,
         (m * t + m * m) * tx,
@@ -1692,6 +2036,19 @@ unsafe fn block_avx2(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     block(job, s, blk)
 }
 
+/// The distance in floats between two tile positions' matrices in a block's transformed
+/// input, for matrices of `len` floats: rounded up to an odd number of cache lines. The
+/// input transform writes one run to each of the kk matrices per channel; at whole
+/// multiples of 4 KiB apart (which `c * panels * pn` nearly always is) all kk runs fell
+/// into the same L1 set (and, 64 KiB apart, the same L2 set), more of them than the
+/// caches have ways. The products shared between a GRU's zr and q passes
+/// ([`Products`]) are laid out the same way: position k's O x tiles matrix at k times
+/// this stride of O x tiles, the output transform reading kk runs at once.
+pub(crate) fn position_stride(len: usize) -> usize {
+    let lines = len.div_ceil(LINE);
+    (lines | 1) * LINE
+}
+
 /// One work block: input transform, kk GEMMs, output transform and store.
 #[inline(always)]
 fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
@@ -1706,7 +2063,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     // B's panel width for the GEMMs (the whole row at the portable level) and the stride
     // of one tile position's C x tb matrix in v.
     let pn = job.w.u[0].panel_width().unwrap_or(tb);
-    let ks = c * tb.div_ceil(pn) * pn;
+    let ks = position_stride(c * tb.div_ceil(pn) * pn);
     // Where v and m are used from: their first cache lines.
     let (v_at, m_at) = (line_offset(&s.v), line_offset(&s.m));
     // The block's own products' row length: whole lines, so the GEMMs' C tiles (whole
@@ -1725,7 +2082,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
         for tr in 0..nr {
             let y0 = (m * (job.tile0 + r0 + tr)) as isize - 1;
             // A loop, not `from_fn` (its closure ran as a call).
-            let mut input: [&[f32]; 6] = [&s.zero[..wd]; 6];
+            let mut input: [&[f32]; MAX_T] = [&s.zero[..wd]; MAX_T];
             for (dy, row) in input.iter_mut().enumerate().take(t) {
                 let yy = y0 + dy as isize;
                 if yy >= 0 && yy < full_h as isize {
@@ -1762,6 +2119,21 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                             [dst(0), dst(1), dst(2), dst(3), dst(4), dst(5)],
                             run,
                         ),
+                        Tile::F6 => hz_bt8(
+                            isa,
+                            ti,
+                            [
+                                dst(0),
+                                dst(1),
+                                dst(2),
+                                dst(3),
+                                dst(4),
+                                dst(5),
+                                dst(6),
+                                dst(7),
+                            ],
+                            run,
+                        ),
                     }
                 }
                 tc0 += run;
@@ -1786,9 +2158,15 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
         // p_t0 + tb.
         unsafe {
             match job.products {
-                SharedProducts::Accumulate(p, _, _) => {
-                    uk.gemm_panel_rows(tb, vk, c, 0, p.get().add(k * o * p_ld + p_t0), p_ld, true)
-                }
+                SharedProducts::Accumulate(p, _, _) => uk.gemm_panel_rows(
+                    tb,
+                    vk,
+                    c,
+                    0,
+                    p.get().add(k * position_stride(o * p_ld) + p_t0),
+                    p_ld,
+                    true,
+                ),
                 // The block's own products as [o][k][tile]: the output transform of one
                 // channel then reads one contiguous run of kk * tb floats.
                 _ => uk.gemm_panels(tb, vk, s.m[m_at..].as_mut_ptr().add(k * ldt), kk * ldt),
@@ -1800,7 +2178,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                     vk,
                     c,
                     row0,
-                    p.get().add(k * o2 * p_ld + p_t0),
+                    p.get().add(k * position_stride(o2 * p_ld) + p_t0),
                     p_ld,
                     false,
                 );
@@ -1818,7 +2196,9 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     // Where the output transform reads m[k]: (base, stride of k, stride of a channel,
     // first column).
     let (mp, k_ld, o_ld, m0) = match job.products {
-        SharedProducts::Accumulate(p, _, _) => (p.get() as *const f32, o * p_ld, p_ld, p_t0),
+        SharedProducts::Accumulate(p, _, _) => {
+            (p.get() as *const f32, position_stride(o * p_ld), p_ld, p_t0)
+        }
         _ => (s.m[m_at..].as_ptr(), ldt, kk * ldt, 0),
     };
     // Output transform A^T m A, bias, then the m output rows of each tile row are
@@ -1833,7 +2213,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
             // GRU loop).
             // Where the products of (position k, channel, tile row) start.
             let run_at = |k: usize, oc: usize, tr: usize| k * k_ld + oc * o_ld + m0 + tr * tx;
-            let mut ms: [&[f32]; 36] = [&[]; 36];
+            let mut ms: [&[f32]; MAX_KK] = [&[]; MAX_KK];
             for (k, mk) in ms.iter_mut().enumerate().take(kk) {
                 *mk = unsafe { std::slice::from_raw_parts(mp.add(run_at(k, oc, tr)), tx) };
             }
@@ -1888,6 +2268,40 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                         });
                     }
                 }
+                Tile::F6 => {
+                    for j in 0..8 {
+                        let (m0, m1) = (&ms[j][..tx], &ms[8 + j][..tx]);
+                        let (m2, m3) = (&ms[16 + j][..tx], &ms[24 + j][..tx]);
+                        let (m4, m5) = (&ms[32 + j][..tx], &ms[40 + j][..tx]);
+                        let (m6, m7) = (&ms[48 + j][..tx], &ms[56 + j][..tx]);
+                        // Rows j, 8 + j, .., 40 + j of rs (disjoint, each tx long).
+                        let mut dst = rs.chunks_exact_mut(tx).skip(j).step_by(8);
+                        let mut next = || &mut dst.next().unwrap()[..tx];
+                        let (r0, r1, r2) = (next(), next(), next());
+                        let (r3, r4, r5) = (next(), next(), next());
+                        in_spans_of_16!(tx, |lo, len| {
+                            let sp = lo..lo + len;
+                            let (m0, m1) = (&m0[sp.clone()], &m1[sp.clone()]);
+                            let (m2, m3) = (&m2[sp.clone()], &m3[sp.clone()]);
+                            let (m4, m5) = (&m4[sp.clone()], &m5[sp.clone()]);
+                            let (m6, m7) = (&m6[sp.clone()], &m7[sp.clone()]);
+                            let (r0, r1) = (&mut r0[sp.clone()], &mut r1[sp.clone()]);
+                            let (r2, r3) = (&mut r2[sp.clone()], &mut r3[sp.clone()]);
+                            let (r4, r5) = (&mut r4[sp.clone()], &mut r5[sp]);
+                            for tc in 0..len {
+                                let r = at8([
+                                    m0[tc], m1[tc], m2[tc], m3[tc], m4[tc], m5[tc], m6[tc], m7[tc],
+                                ]);
+                                r0[tc] = r[0];
+                                r1[tc] = r[1];
+                                r2[tc] = r[2];
+                                r3[tc] = r[3];
+                                r4[tc] = r[4];
+                                r5[tc] = r[5];
+                            }
+                        });
+                    }
+                }
             }
             // Each output row of the tile row goes straight into the output when the row is
             // whole tiles wide (ReLU fused); otherwise through `ys` and cut to width.
@@ -1905,6 +2319,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                 match tile {
                     Tile::F2 => rows_at4(isa, [r(0), r(1), r(2), r(3)], yrow, bv, tx, job.relu),
                     Tile::F4 => rows_at6(isa, std::array::from_fn(r), yrow, bv, tx, job.relu),
+                    Tile::F6 => rows_at8(isa, std::array::from_fn(r), yrow, bv, tx, job.relu),
                 }
                 if !whole {
                     dst.copy_from_slice(&ys[..wd]);
@@ -1947,10 +2362,10 @@ mod tests {
             }
         }
         for isa in Isa::available() {
-            for tile in [Tile::F2, Tile::F4] {
+            for tile in [Tile::F2, Tile::F4, Tile::F6] {
                 let kk = tile.kk();
                 let mut by_position = vec![0f32; kk * o * c];
-                let mut u = [0f32; 36];
+                let mut u = [0f32; MAX_KK];
                 for j in 0..o * c {
                     transform_kernel(tile, &w[j * 9..(j + 1) * 9], &mut u[..kk]);
                     for k in 0..kk {
@@ -2050,6 +2465,23 @@ mod tests {
                     let at = format!("{} run {run} skip {skip}", isa.name());
                     assert_eq!(bits(&got, skip), bits(&want, skip), "F4 {at}");
 
+                    let ti = values(6 * run + 107, run as u32 + 5);
+                    let mut want = rows_at(8, run, skip);
+                    let mut got = rows_at(8, run, skip);
+                    {
+                        let [a, b, c, d, e, f, g, h] = &mut want[..] else {
+                            unreachable!()
+                        };
+                        let r = [a, b, c, d, e, f, g, h].map(|r| &mut r[skip..]);
+                        rows_bt8(&ti, r, run);
+                        let [a, b, c, d, e, f, g, h] = &mut got[..] else {
+                            unreachable!()
+                        };
+                        let r = [a, b, c, d, e, f, g, h].map(|r| &mut r[skip..]);
+                        hz_bt8(isa, &ti, r, run);
+                    }
+                    assert_eq!(bits(&got, skip), bits(&want, skip), "F6 {at}");
+
                     let ti = values(2 * run + 47, run as u32 + 9);
                     let mut want = rows_at(4, run, skip);
                     let mut got = rows_at(4, run, skip);
@@ -2082,7 +2514,7 @@ mod tests {
         {
             for tx in [1, 7, 8, 9, 15, 16, 17, 23, 31, 32, 78] {
                 let mut r: Vec<Vec<f32>> =
-                    (0..6).map(|j| values(tx, (tx * 6 + j) as u32)).collect();
+                    (0..8).map(|j| values(tx, (tx * 8 + j) as u32)).collect();
                 r[2][tx / 2] = f32::NAN;
                 let rs: [&[f32]; 6] = std::array::from_fn(|j| &r[j][..]);
                 let mut want = vec![f32::NAN; 4 * tx];
@@ -2091,6 +2523,11 @@ mod tests {
                 rows_at6(isa, rs, &mut got, 0.37, tx, relu);
                 let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
                 assert_eq!(bits(&got), bits(&want), "F4 {} tx {tx}", isa.name());
+                let rs: [&[f32]; 8] = std::array::from_fn(|j| &r[j][..]);
+                let (mut want, mut got) = (vec![f32::NAN; 6 * tx], vec![f32::NAN; 6 * tx]);
+                rows_at8(Isa::Portable, rs, &mut want, 0.29, tx, relu);
+                rows_at8(isa, rs, &mut got, 0.29, tx, relu);
+                assert_eq!(bits(&got), bits(&want), "F6 {} tx {tx}", isa.name());
                 let rs: [&[f32]; 4] = std::array::from_fn(|j| &r[j][..]);
                 let (mut want, mut got) = (vec![f32::NAN; 2 * tx], vec![f32::NAN; 2 * tx]);
                 rows_at4(Isa::Portable, rs, &mut want, -0.61, tx, relu);

@@ -621,14 +621,15 @@ fn forward_cat_reads_channel_blocks_in_place() {
     assert!(conv.forward_cat(&[]).is_err());
 }
 
-/// Both Winograd tiles against the plain reference: F(2x2, 3x3) under FAST_VS_REFERENCE,
-/// F(4x4, 3x3) under its own WINOGRAD_F4 bound (docs/numerics.md), on sizes that are not
-/// multiples of either tile (clipped tiles), a 1x1 image, N = 3, no bias, more tiles than
-/// one work block of either size (F2: 256, F4: 112), and channel blocks read in place;
-/// at every kernel level this CPU runs (portable, AVX2+FMA, AVX-512).
+/// The Winograd tiles against the plain reference: F(2x2, 3x3) under FAST_VS_REFERENCE,
+/// F(4x4, 3x3) and F(6x6, 3x3) under their own bounds (docs/numerics.md), on sizes that
+/// are not multiples of any tile (clipped tiles), a 1x1 image, N = 3, no bias, more tiles
+/// than one work block of each size (F2: 256, F4: 112, F6: 104), and channel blocks read
+/// in place; at every kernel level this CPU runs (portable, AVX2+FMA, AVX-512; F(6x6)
+/// runs as F(4x4) below AVX-512, and the name says which ran).
 #[test]
 fn winograd_tiles_match_reference() {
-    use great_tensor::testing::WINOGRAD_F4;
+    use great_tensor::testing::{WINOGRAD_F4, WINOGRAD_F6};
     let mut rng = Rng::new(41);
     // (n, c, h, w, o, bias)
     let cases = [
@@ -649,6 +650,7 @@ fn winograd_tiles_match_reference() {
         for (tile, tol) in [
             (k::WinogradTile::F2, FAST_VS_REFERENCE),
             (k::WinogradTile::F4, WINOGRAD_F4),
+            (k::WinogradTile::F6, WINOGRAD_F6),
         ] {
             for isa in k::Isa::available() {
                 let conv =
@@ -679,10 +681,10 @@ fn winograd_tiles_match_reference() {
 /// The GRU pair's shared pass: zr has the bits of the stacked layer alone; q is conv_q of
 /// [rh, x] within the tile's bound of the plain reference, and the same bits again when
 /// its product buffer is reused (stale values from another size are overwritten), for
-/// both tiles at every kernel level, N = 2, clipped tiles and several work blocks.
+/// every tile at every kernel level, N = 2, clipped tiles and several work blocks.
 #[test]
 fn gru_convs_share_the_input_transform() {
-    use great_tensor::testing::WINOGRAD_F4;
+    use great_tensor::testing::{WINOGRAD_F4, WINOGRAD_F6};
     let mut rng = Rng::new(44);
     let (n, ch, cx) = (2, 24, 40);
     let c = ch + cx;
@@ -700,6 +702,7 @@ fn gru_convs_share_the_input_transform() {
         for (tile, tol) in [
             (k::WinogradTile::F2, FAST_VS_REFERENCE),
             (k::WinogradTile::F4, WINOGRAD_F4),
+            (k::WinogradTile::F6, WINOGRAD_F6),
         ] {
             for isa in k::Isa::available() {
                 let name = format!("{h}x{w} {tile:?} {}", isa.name());

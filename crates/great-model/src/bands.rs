@@ -59,10 +59,7 @@ impl RowConv {
             k: prepared.weight().shape()[2],
             s: params.stride.0,
             p: params.padding.0,
-            tile: prepared.winograd_tile().map(|t| match t {
-                WinogradTile::F2 => 2,
-                WinogradTile::F4 => 4,
-            }),
+            tile: prepared.winograd_tile().map(WinogradTile::m),
             window: false,
         }
     }

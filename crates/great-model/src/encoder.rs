@@ -6,6 +6,7 @@
 use crate::bands::{BandRows, Banding, RowConv};
 use crate::layers::{Act, Conv2d, Norm, IN_EPS};
 use crate::{ModelError, Result};
+use great_kernels::WinogradTile;
 use great_tensor::{ops, Tensor};
 use great_weights::WeightPath;
 
@@ -38,7 +39,7 @@ impl NormedConv {
 
     fn fast_winograd(self) -> Result<Self> {
         Ok(Self {
-            conv: self.conv.fast_winograd()?,
+            conv: self.conv.fast_winograd(WinogradTile::F4)?,
             ..self
         })
     }
@@ -142,7 +143,7 @@ impl ResidualBlock {
             conv2_groups: self
                 .conv2_groups
                 .into_iter()
-                .map(|(at, c)| Ok((at, c.fast_winograd()?)))
+                .map(|(at, c)| Ok((at, c.fast_winograd(WinogradTile::F4)?)))
                 .collect::<Result<_>>()?,
         })
     }

@@ -139,17 +139,19 @@ impl Conv2d {
         Self::load(vb, cin, cout, (k, k), Conv2dParams::new(s, p), bias)
     }
 
-    /// The same layer on Winograd F(4x4, 3x3) (when it runs on the Winograd path): 1.78x
-    /// fewer multiplies, about 10x the rounding of F(2x2). For the update block's layers,
-    /// whose error the iterations do not amplify; the feature and context networks'
-    /// errors are amplified by the attention and the cost volume, so they keep F(2x2)
-    /// (measured: docs/numerics.md).
-    pub fn fast_winograd(self) -> Result<Self> {
+    /// The same layer on the larger Winograd tile `tile` (F(4x4, 3x3) or F(6x6, 3x3), when
+    /// it runs on the Winograd path): 1.78x and 2.25x fewer multiplies than F(2x2), about
+    /// 10x and 20-30x its rounding. For the update block's layers, whose error the
+    /// iterations do not amplify; the feature and context networks' errors are amplified
+    /// by the attention and the cost volume, so they keep F(2x2) (measured:
+    /// docs/numerics.md). F(6x6) runs at the AVX-512 level only (F(4x4) below it, see
+    /// [`WinogradTile::running_at`]).
+    pub fn fast_winograd(self, tile: WinogradTile) -> Result<Self> {
         let conv = PreparedConv2d::with_winograd_tile(
             self.weight().clone(),
             self.bias().map(<[f32]>::to_vec),
             *self.conv.params(),
-            WinogradTile::F4,
+            tile,
         )?;
         Ok(Self { conv })
     }

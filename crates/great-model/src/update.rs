@@ -9,7 +9,7 @@ use crate::bands::{self, conv_band, Band, BandRows, Banding, RowConv};
 use crate::layers::{Act, Conv2d};
 use crate::trace::Trace;
 use crate::Result;
-use great_kernels::{GruConvs, GruProducts, LeadProducts};
+use great_kernels::{GruConvs, GruProducts, LeadProducts, WinogradTile};
 use great_tensor::ops::{self, Pool2d};
 use great_tensor::Tensor;
 use great_volume::{
@@ -66,6 +66,22 @@ pub fn interp(x: &Tensor, like: &Tensor) -> Result<Tensor> {
     Ok(ops::interpolate_bilinear_ac(x, h, w)?)
 }
 
+/// The Winograd tile each family's update block runs its 3x3 layers on (the GRUs, the
+/// motion encoder's, the disparity / flow head's first), measured on every golden
+/// (docs/numerics.md). F(6x6) for the IGEV family: its error there stays at F(4x4)'s
+/// (1.0-1.4x of it; the sampled geometry volume, not the update block, sets it). F(4x4)
+/// for the RAFT family, where F(6x6) raised the error 1.5-3x, up to 0.90 of the rule's
+/// limit on one case. F(6x6) runs at the AVX-512 level only (F(4x4) below it:
+/// [`WinogradTile::running_at`]).
+pub struct UpdateTiles;
+
+impl UpdateTiles {
+    /// IGEV-Stereo, Selective-IGEV, GREAT-IGEV, GREAT-Selective.
+    pub const IGEV: WinogradTile = WinogradTile::F6;
+    /// RAFT-Stereo (all three), GREAT-RAFT.
+    pub const RAFT: WinogradTile = WinogradTile::F4;
+}
+
 /// `ConvGRU(c, cin, kernel_size)` (IGEV, RAFT: with context biases cz, cr, cq) and
 /// `SelectiveConvGRU` (Selective: the same three convolutions, no context biases in the
 /// official code; here its context input's share becomes them, see [`SelectiveGru`]).
@@ -92,23 +108,37 @@ enum ZrBiases<'a> {
 }
 
 impl ConvGru {
-    /// 3x3 gates (`ConvGRU`'s default).
-    pub fn load(vb: &WeightPath<'_>, c: usize, cin: usize) -> Result<Self> {
-        Self::load_k(vb, c, cin, 3)
+    /// 3x3 gates (`ConvGRU`'s default) on the Winograd tile `tile` (see
+    /// [`UpdateTiles`]).
+    pub fn load(vb: &WeightPath<'_>, c: usize, cin: usize, tile: WinogradTile) -> Result<Self> {
+        Self::load_k(vb, c, cin, 3, tile)
     }
 
-    /// Gates with a `k`x`k` kernel, padding k / 2 (Selective's small branch: k = 1).
-    pub fn load_k(vb: &WeightPath<'_>, c: usize, cin: usize, k: usize) -> Result<Self> {
-        let (convzr, convq) = Self::load_convs(vb, c, cin, k)?;
+    /// Gates with a `k`x`k` kernel, padding k / 2 (Selective's small branch: k = 1); a
+    /// 3x3 kernel's on the Winograd tile `tile`.
+    pub fn load_k(
+        vb: &WeightPath<'_>,
+        c: usize,
+        cin: usize,
+        k: usize,
+        tile: WinogradTile,
+    ) -> Result<Self> {
+        let (convzr, convq) = Self::load_convs(vb, c, cin, k, tile)?;
         Self::new(convzr, convq)
     }
 
     /// (convz and convr stacked, convq).
-    fn load_convs(vb: &WeightPath<'_>, c: usize, cin: usize, k: usize) -> Result<(Conv2d, Conv2d)> {
+    fn load_convs(
+        vb: &WeightPath<'_>,
+        c: usize,
+        cin: usize,
+        k: usize,
+        tile: WinogradTile,
+    ) -> Result<(Conv2d, Conv2d)> {
         let conv = |n: &str| {
             let conv = Conv2d::square(&vb.pp(n), c + cin, c, k, 1, k / 2, true)?;
             if k == 3 {
-                conv.fast_winograd()
+                conv.fast_winograd(tile)
             } else {
                 Ok(conv)
             }
@@ -140,8 +170,9 @@ impl ConvGru {
         cin: usize,
         k: usize,
         (at, len): (usize, usize),
+        tile: WinogradTile,
     ) -> Result<(ConvGru, ConvGru)> {
-        let (convzr, convq) = Self::load_convs(vb, c, cin, k)?;
+        let (convzr, convq) = Self::load_convs(vb, c, cin, k, tile)?;
         let (zr, zr_part) = convzr.split_inputs(at, len)?;
         let (q, q_part) = convq.split_inputs(at, len)?;
         // The second reads the split-off channels alone (no h): no shared pass.
@@ -471,11 +502,20 @@ enum SmallBiases {
 }
 
 impl SelectiveGru {
-    /// `ctx_channels`: the context map's channels, the first of the `cin` inputs.
-    pub fn load(vb: &WeightPath<'_>, c: usize, cin: usize, ctx_channels: usize) -> Result<Self> {
+    /// `ctx_channels`: the context map's channels, the first of the `cin` inputs; the 3x3
+    /// branch on the Winograd tile `tile`.
+    pub fn load(
+        vb: &WeightPath<'_>,
+        c: usize,
+        cin: usize,
+        ctx_channels: usize,
+        tile: WinogradTile,
+    ) -> Result<Self> {
         let ctx = (c, ctx_channels);
-        let (small_gru, small_ctx) = ConvGru::load_split(&vb.pp("small_gru"), c, cin, 1, ctx)?;
-        let (large_gru, large_ctx) = ConvGru::load_split(&vb.pp("large_gru"), c, cin, 3, ctx)?;
+        let (small_gru, small_ctx) =
+            ConvGru::load_split(&vb.pp("small_gru"), c, cin, 1, ctx, tile)?;
+        let (large_gru, large_ctx) =
+            ConvGru::load_split(&vb.pp("large_gru"), c, cin, 3, ctx, tile)?;
         Ok(Self {
             small_gru,
             large_gru,
@@ -677,9 +717,10 @@ pub struct BasicMotionEncoder {
 }
 
 impl BasicMotionEncoder {
-    /// IGEV / Selective: `cv_channels` lookup features, 1-channel disparity.
-    pub fn load(vb: &WeightPath<'_>, cv_channels: usize) -> Result<Self> {
-        Self::load_named(vb, cv_channels, ("convd1", "convd2"), 1)
+    /// IGEV / Selective: `cv_channels` lookup features, 1-channel disparity; the 3x3
+    /// layers on the Winograd tile `tile`.
+    pub fn load(vb: &WeightPath<'_>, cv_channels: usize, tile: WinogradTile) -> Result<Self> {
+        Self::load_named(vb, cv_channels, ("convd1", "convd2"), 1, tile)
     }
 
     /// RAFT: `cv_channels` lookup features, 2-channel flow (`convf1`, `convf2`).
@@ -689,7 +730,8 @@ impl BasicMotionEncoder {
     /// all zeros, which leave each sum's bits as they are, and the 7x7 layer does half
     /// the work.
     pub fn load_raft(vb: &WeightPath<'_>, cv_channels: usize) -> Result<Self> {
-        let mut enc = Self::load_named(vb, cv_channels, ("convf1", "convf2"), 2)?;
+        let tile = UpdateTiles::RAFT;
+        let mut enc = Self::load_named(vb, cv_channels, ("convf1", "convf2"), 2, tile)?;
         enc.convd1 = enc.convd1.split_inputs(0, 1)?.1;
         enc.flow_x_only = true;
         Ok(enc)
@@ -700,14 +742,17 @@ impl BasicMotionEncoder {
         cv_channels: usize,
         (d1, d2): (&str, &str),
         flow: usize,
+        tile: WinogradTile,
     ) -> Result<Self> {
+        let c3 = |name: &str, cin: usize, cout: usize| {
+            Conv2d::square(&vb.pp(name), cin, cout, 3, 1, 1, true)?.fast_winograd(tile)
+        };
         Ok(Self {
             convc1: Conv2d::square(&vb.pp("convc1"), cv_channels, 64, 1, 1, 0, true)?,
-            convc2: Conv2d::square(&vb.pp("convc2"), 64, 64, 3, 1, 1, true)?.fast_winograd()?,
+            convc2: c3("convc2", 64, 64)?,
             convd1: Conv2d::square(&vb.pp(d1), flow, 64, 7, 1, 3, true)?,
-            convd2: Conv2d::square(&vb.pp(d2), 64, 64, 3, 1, 1, true)?.fast_winograd()?,
-            conv: Conv2d::square(&vb.pp("conv"), 128, 128 - flow, 3, 1, 1, true)?
-                .fast_winograd()?,
+            convd2: c3(d2, 64, 64)?,
+            conv: c3("conv", 128, 128 - flow)?,
             flow_x_only: false,
         })
     }
@@ -786,9 +831,17 @@ pub struct DispHead {
 }
 
 impl DispHead {
-    pub fn load(vb: &WeightPath<'_>, cin: usize, hidden: usize, out: usize) -> Result<Self> {
+    /// conv1 on the Winograd tile `tile`.
+    pub fn load(
+        vb: &WeightPath<'_>,
+        cin: usize,
+        hidden: usize,
+        out: usize,
+        tile: WinogradTile,
+    ) -> Result<Self> {
+        let conv1 = Conv2d::square(&vb.pp("conv1"), cin, hidden, 3, 1, 1, true)?;
         Ok(Self {
-            conv1: Conv2d::square(&vb.pp("conv1"), cin, hidden, 3, 1, 1, true)?.fast_winograd()?,
+            conv1: conv1.fast_winograd(tile)?,
             conv2: Conv2d::square(&vb.pp("conv2"), hidden, out, 3, 1, 1, true)?,
         })
     }
@@ -1149,6 +1202,7 @@ impl ContextGrus {
         levels: usize,
         c: usize,
         motion: usize,
+        tile: WinogradTile,
     ) -> Result<Self> {
         if !(2..=3).contains(&levels) {
             return Err(crate::ModelError::Input(format!(
@@ -1157,10 +1211,10 @@ impl ContextGrus {
         }
         let three = levels == 3;
         Ok(Self {
-            fine: ConvGru::load(&vb.pp(names[0]), c, motion + c)?,
-            mid: ConvGru::load(&vb.pp(names[1]), c, if three { 2 * c } else { c })?,
+            fine: ConvGru::load(&vb.pp(names[0]), c, motion + c, tile)?,
+            mid: ConvGru::load(&vb.pp(names[1]), c, if three { 2 * c } else { c }, tile)?,
             coarse: if three {
-                Some(ConvGru::load(&vb.pp(names[2]), c, c)?)
+                Some(ConvGru::load(&vb.pp(names[2]), c, c, tile)?)
             } else {
                 None
             },
@@ -1422,10 +1476,11 @@ pub struct BasicMultiUpdateBlock {
 
 impl BasicMultiUpdateBlock {
     pub fn load(vb: &WeightPath<'_>, c: usize, cv_channels: usize) -> Result<Self> {
+        let tile = UpdateTiles::IGEV;
         Ok(Self {
-            encoder: BasicMotionEncoder::load(&vb.pp("encoder"), cv_channels)?,
-            grus: ContextGrus::load(vb, GREAT_GRUS, 3, c, 128)?,
-            disp_head: DispHead::load(&vb.pp("disp_head"), c, 256, 1)?,
+            encoder: BasicMotionEncoder::load(&vb.pp("encoder"), cv_channels, tile)?,
+            grus: ContextGrus::load(vb, GREAT_GRUS, 3, c, 128, tile)?,
+            disp_head: DispHead::load(&vb.pp("disp_head"), c, 256, 1, tile)?,
             mask_feat_4: Conv2d::square(&vb.pp("mask_feat_4").pp(0), c, 32, 3, 1, 1, true)?,
         })
     }
@@ -1517,11 +1572,12 @@ impl BasicRaftMultiUpdateBlock {
         levels: usize,
     ) -> Result<Self> {
         let mask = vb.pp("mask");
+        let tile = UpdateTiles::RAFT;
         let (flow_head, flow_head_y) =
-            DispHead::load(&vb.pp("flow_head"), c, 256, 2)?.split_first_output()?;
+            DispHead::load(&vb.pp("flow_head"), c, 256, 2, tile)?.split_first_output()?;
         Ok(Self {
             encoder: BasicMotionEncoder::load_raft(&vb.pp("encoder"), cv_channels)?,
-            grus: ContextGrus::load(vb, gru_names, levels, c, 128)?,
+            grus: ContextGrus::load(vb, gru_names, levels, c, 128, tile)?,
             flow_head,
             flow_head_y,
             mask0: Conv2d::square(&mask.pp(0), c, 256, 3, 1, 1, true)?,
@@ -1652,12 +1708,13 @@ pub struct BasicSelectiveMultiUpdateBlock {
 
 impl BasicSelectiveMultiUpdateBlock {
     pub fn load(vb: &WeightPath<'_>, c: usize, cv_channels: usize) -> Result<Self> {
+        let tile = UpdateTiles::IGEV;
         Ok(Self {
-            encoder: BasicMotionEncoder::load(&vb.pp("encoder"), cv_channels)?,
-            gru04: SelectiveGru::load(&vb.pp("gru04"), c, 128 + 2 * c, c)?,
-            gru08: SelectiveGru::load(&vb.pp("gru08"), c, 3 * c, c)?,
-            gru16: SelectiveGru::load(&vb.pp("gru16"), c, 2 * c, c)?,
-            disp_head: DispHead::load(&vb.pp("disp_head"), c, 256, 1)?,
+            encoder: BasicMotionEncoder::load(&vb.pp("encoder"), cv_channels, tile)?,
+            gru04: SelectiveGru::load(&vb.pp("gru04"), c, 128 + 2 * c, c, tile)?,
+            gru08: SelectiveGru::load(&vb.pp("gru08"), c, 3 * c, c, tile)?,
+            gru16: SelectiveGru::load(&vb.pp("gru16"), c, 2 * c, c, tile)?,
+            disp_head: DispHead::load(&vb.pp("disp_head"), c, 256, 1, tile)?,
             mask_feat_4: Conv2d::square(&vb.pp("mask_feat_4").pp(0), c, 32, 3, 1, 1, true)?,
         })
     }

@@ -7,6 +7,7 @@
 //! 10-150x its f32 rounding (the script records both per case); pixels with variance near the
 //! LayerNorm eps exist; sizes are odd and non-square; the concat volume has D > W. The bound
 //! is `great_tensor::testing::BLOCK`, relative to the output's largest |value|.
+use great_kernels::WinogradTile;
 use great_model::attention::{
     AttentionLayer, FeedForwardLayer, OutlookAttentionLayer, TransformerBlock,
     VolumeAttentionLayer, VolumeTransformerBlock, WindowAttentionLayer,
@@ -16,10 +17,10 @@ use great_model::layers::{Act, Conv2x, Conv3d, Norm};
 use great_model::refiners::{
     AdaptiveGlobalRefiner, ExcitiveAttentionHourglassEncoder, GlobalAttentionFeatureRefiner,
 };
-use great_model::update::{BasicMotionEncoder, ConvGru};
+use great_model::update::{BasicMotionEncoder, ConvGru, UpdateTiles};
 use great_model::{Trace, IGEV_KEYS};
 use great_tensor::testing::{
-    assert_close, block_tolerance_fast_winograd, load_golden, testdata, Tolerance, BLOCK,
+    assert_close, block_tolerance_winograd, load_golden, testdata, Tolerance, BLOCK,
 };
 use great_tensor::{ops, Tensor};
 use great_weights::{synth::parse_key_list, Weights};
@@ -87,9 +88,12 @@ impl Case {
         }
     }
 
-    /// For blocks whose convolutions the model runs on Winograd F(4x4, 3x3).
-    fn with_fast_winograd(mut self) -> Self {
-        self.tolerance = block_tolerance_fast_winograd();
+    /// For blocks whose 3x3 convolutions the model runs on the Winograd tile `tile`
+    /// (the update blocks' gates, motion encoders and heads: [`UpdateTiles`]), held to
+    /// the bound of the tile the kernels run at this CPU's level.
+    fn with_winograd(mut self, tile: WinogradTile) -> Self {
+        let running = tile.running_at(great_kernels::Isa::current());
+        self.tolerance = block_tolerance_winograd(running.m());
         self
     }
 
@@ -413,13 +417,14 @@ fn residual_same() {
 
 #[test]
 fn conv_gru() {
-    let c = Case::new("conv_gru", "ConvGRU").with_fast_winograd();
+    let c = Case::new("conv_gru", "ConvGRU").with_winograd(UpdateTiles::IGEV);
     let h = c.input("h");
     let (x0, x1) = (c.input("x0"), c.input("x1"));
     let l = ConvGru::load(
         &weights().pp(c.prefix()),
         channels(h),
         channels(x0) + channels(x1),
+        UpdateTiles::IGEV,
     )
     .unwrap();
     let ctx = [
@@ -432,9 +437,10 @@ fn conv_gru() {
 
 #[test]
 fn motion_encoder() {
-    let c = Case::new("motion_encoder", "BasicMotionEncoder").with_fast_winograd();
+    let c = Case::new("motion_encoder", "BasicMotionEncoder").with_winograd(UpdateTiles::IGEV);
     let cv = c.input("cv");
-    let l = BasicMotionEncoder::load(&weights().pp(c.prefix()), channels(cv)).unwrap();
+    let l = BasicMotionEncoder::load(&weights().pp(c.prefix()), channels(cv), UpdateTiles::IGEV)
+        .unwrap();
     c.check(&[l.forward(c.input("disp"), cv).unwrap()]);
 }
 

@@ -10,6 +10,7 @@
 //! negative and beyond the row (zero padding); peaked cross-attention contexts (the +1e-6
 //! sink moves outputs far above f32 rounding); SelectiveGRU attention spanning (0, 1) so both
 //! branches count; per-pixel scales spanning decades where an InstanceNorm is involved.
+use great_kernels::WinogradTile;
 use great_model::context::SelectiveContext;
 use great_model::cost_volumes::MatchingAttention;
 use great_model::encoder::{BasicEncoder, ResidualBlock};
@@ -18,12 +19,12 @@ use great_model::layers::Norm;
 use great_model::refiners::{AdaptiveGlobalRefiner, ChannelAttention, SpatialAttention};
 use great_model::update::{
     BasicMotionEncoder, BasicRaftMultiUpdateBlock, BasicSelectiveMultiUpdateBlock, ConvGru, Lookup,
-    SelectiveGru,
+    SelectiveGru, UpdateTiles,
 };
 use great_model::upsample::convex_upsample;
 use great_model::Trace;
 use great_tensor::testing::{
-    assert_close, block_tolerance_fast_winograd, load_golden, testdata, Tolerance, BLOCK,
+    assert_close, block_tolerance_winograd, load_golden, testdata, Tolerance, BLOCK,
 };
 use great_tensor::{ops, Tensor};
 use great_volume::CorrPyramid;
@@ -98,10 +99,12 @@ impl Case {
         }
     }
 
-    /// For blocks whose 3x3 convolutions the model runs on Winograd F(4x4, 3x3) (the update
-    /// blocks' gates, motion encoders and heads).
-    fn with_fast_winograd(mut self) -> Self {
-        self.tolerance = block_tolerance_fast_winograd();
+    /// For blocks whose 3x3 convolutions the model runs on the Winograd tile `tile`
+    /// (the update blocks' gates, motion encoders and heads: [`UpdateTiles`]), held to
+    /// the bound of the tile the kernels run at this CPU's level.
+    fn with_winograd(mut self, tile: WinogradTile) -> Self {
+        let running = tile.running_at(great_kernels::Isa::current());
+        self.tolerance = block_tolerance_winograd(running.m());
         self
     }
 
@@ -241,7 +244,8 @@ fn raft_corr_pyramid_and_lookup() {
 #[test]
 fn raft_fnet_instance_norm() {
     // layer1 (full resolution) runs Winograd F(4x4).
-    let c = Case::new(raft(), "fnet", "BasicEncoder (instance norm)").with_fast_winograd();
+    let c =
+        Case::new(raft(), "fnet", "BasicEncoder (instance norm)").with_winograd(WinogradTile::F4);
     let l = BasicEncoder::load(&c.vb(), 96, Norm::Instance).unwrap();
     c.check(&[
         l.forward(c.input("left")).unwrap(),
@@ -291,7 +295,8 @@ fn raft_matching_refiner_four_blocks() {
 
 #[test]
 fn raft_motion_encoder() {
-    let c = Case::new(raft(), "motion_encoder", "RAFTMotionEncoder").with_fast_winograd();
+    let c =
+        Case::new(raft(), "motion_encoder", "RAFTMotionEncoder").with_winograd(UpdateTiles::RAFT);
     let cv = c.input("cv");
     let l = BasicMotionEncoder::load_raft(&c.vb(), channels(cv)).unwrap();
     c.check(&[l.forward(c.input("flow"), cv).unwrap()]);
@@ -299,9 +304,9 @@ fn raft_motion_encoder() {
 
 #[test]
 fn raft_conv_gru_with_context() {
-    let c = Case::new(raft(), "conv_gru16", "ConvGRU (one input)").with_fast_winograd();
+    let c = Case::new(raft(), "conv_gru16", "ConvGRU (one input)").with_winograd(UpdateTiles::RAFT);
     let (h, x0) = (c.input("h"), c.input("x0"));
-    let l = ConvGru::load(&c.vb(), channels(h), channels(x0)).unwrap();
+    let l = ConvGru::load(&c.vb(), channels(h), channels(x0), UpdateTiles::RAFT).unwrap();
     let ctx = [
         c.input("cz").clone(),
         c.input("cr").clone(),
@@ -312,7 +317,8 @@ fn raft_conv_gru_with_context() {
 
 #[test]
 fn raft_update_block() {
-    let c = Case::new(raft(), "update_block", "BasicRAFTMultiUpdateBlock").with_fast_winograd();
+    let c = Case::new(raft(), "update_block", "BasicRAFTMultiUpdateBlock")
+        .with_winograd(UpdateTiles::RAFT);
     let cv = c.input("cv");
     let l = BasicRaftMultiUpdateBlock::load(&c.vb(), 128, channels(cv), 4).unwrap();
     let mut net = [
@@ -387,9 +393,13 @@ fn selective_context_attention() {
 fn selective_conv_gru(name: &'static str, block: &str, k: usize) {
     let c = Case::new(selective(), name, block);
     // Only the 3x3 gates run on Winograd; the 1x1 branch is held to BLOCK.
-    let c = if k == 3 { c.with_fast_winograd() } else { c };
+    let c = if k == 3 {
+        c.with_winograd(UpdateTiles::IGEV)
+    } else {
+        c
+    };
     let (h, x) = (c.input("h"), c.input("x"));
-    let l = ConvGru::load_k(&c.vb(), channels(h), channels(x), k).unwrap();
+    let l = ConvGru::load_k(&c.vb(), channels(h), channels(x), k, UpdateTiles::IGEV).unwrap();
     c.check(&[l.forward(h, None, &[x]).unwrap()]);
 }
 
@@ -406,7 +416,14 @@ fn selective_conv_gru_large_3x3() {
 /// A SelectiveGRU whose first input (x0) is the context map, as in the model.
 fn selective_gru(c: &Case, h: &Tensor, xs: &[&Tensor]) -> SelectiveGru {
     let cin = xs.iter().map(|x| channels(x)).sum();
-    SelectiveGru::load(&c.vb(), channels(h), cin, channels(xs[0])).unwrap()
+    SelectiveGru::load(
+        &c.vb(),
+        channels(h),
+        cin,
+        channels(xs[0]),
+        UpdateTiles::IGEV,
+    )
+    .unwrap()
 }
 
 #[test]
@@ -416,7 +433,7 @@ fn selective_gru08_three_inputs() {
         "selective_gru08",
         "SelectiveGRU (three inputs)",
     )
-    .with_fast_winograd();
+    .with_winograd(UpdateTiles::IGEV);
     let h = c.input("h");
     let xs = [c.input("x0"), c.input("x1"), c.input("x2")];
     let l = selective_gru(&c, h, &xs);
@@ -429,8 +446,8 @@ fn selective_gru08_three_inputs() {
 
 #[test]
 fn selective_gru16_two_inputs() {
-    let c =
-        Case::new(selective(), "selective_gru16", "SelectiveGRU (two inputs)").with_fast_winograd();
+    let c = Case::new(selective(), "selective_gru16", "SelectiveGRU (two inputs)")
+        .with_winograd(UpdateTiles::IGEV);
     let h = c.input("h");
     let xs = [c.input("x0"), c.input("x1")];
     let l = selective_gru(&c, h, &xs);
@@ -448,9 +465,9 @@ fn selective_motion_encoder() {
         "motion_encoder",
         "BasicMotionEncoder (SelectiveMotionEncoder)",
     )
-    .with_fast_winograd();
+    .with_winograd(UpdateTiles::IGEV);
     let cv = c.input("cv");
-    let l = BasicMotionEncoder::load(&c.vb(), channels(cv)).unwrap();
+    let l = BasicMotionEncoder::load(&c.vb(), channels(cv), UpdateTiles::IGEV).unwrap();
     c.check(&[l.forward(c.input("disp"), cv).unwrap()]);
 }
 
@@ -461,7 +478,7 @@ fn selective_update_block() {
         "update_block",
         "BasicSelectiveMultiUpdateBlock",
     )
-    .with_fast_winograd();
+    .with_winograd(UpdateTiles::IGEV);
     let cv = c.input("cv");
     let l = BasicSelectiveMultiUpdateBlock::load(&c.vb(), 128, channels(cv)).unwrap();
     let get = |k: &str| -> [Tensor; 3] { [0, 1, 2].map(|i| c.input(&format!("{k}{i}")).clone()) };

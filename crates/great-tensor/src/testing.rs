@@ -72,6 +72,11 @@ pub const WINOGRAD_F4: Tolerance = Tolerance {
     abs: 5e-4,
     rel: 5e-4,
 };
+/// Winograd F(6x6, 3x3) against the plain f32 sum: [`WINOGRAD_F4`]'s bound, which it meets
+/// with the same margin on the kernel test cases (at most 4.2e-4 on outputs of scale ~10,
+/// 0.37 of the bound, against F(4x4)'s 2.3e-4 and 0.36): its rounding is 2-3x F(4x4)'s
+/// in absolute terms, still far below the O(1) error of a wrong coefficient.
+pub const WINOGRAD_F6: Tolerance = WINOGRAD_F4;
 /// A block whose convolutions run on F(4x4, 3x3) (the update block's layers, see
 /// great_model::layers::Conv2d::fast_winograd), against float64, `abs` in units of the
 /// block's largest |output| as for [`BLOCK`]: BLOCK's rule (2x the measured error)
@@ -82,13 +87,27 @@ pub const BLOCK_WINOGRAD_F4: Tolerance = Tolerance {
     rel: 2e-6,
 };
 
-/// The bound for a block whose convolutions the model runs on Winograd F(4x4, 3x3):
-/// [`BLOCK_WINOGRAD_F4`], unless the environment forces F(2x2) (or no Winograd) for every
-/// layer (`GREAT_KERNELS_WINOGRAD=2` or `0`), where [`BLOCK`] applies (CI runs both).
-pub fn block_tolerance_fast_winograd() -> Tolerance {
-    match std::env::var("GREAT_KERNELS_WINOGRAD").as_deref() {
-        Ok("0") | Ok("2") => BLOCK,
-        _ => BLOCK_WINOGRAD_F4,
+/// A block whose convolutions run on F(6x6, 3x3) (the IGEV family's update block at the
+/// AVX-512 level, see great_model::update::UpdateTiles), against float64, as
+/// [`BLOCK_WINOGRAD_F4`]: 2x the largest measured error, 2.55e-5 of the scale on
+/// Selective's 3x3 ConvGRU (F(4x4) there: 9.0e-6; F(6x6)'s transforms scale by up to
+/// 21/4 and 32 over eight terms a side, about 2-3x F(4x4)'s rounding on these blocks).
+pub const BLOCK_WINOGRAD_F6: Tolerance = Tolerance {
+    abs: 5.1e-5,
+    rel: 2e-6,
+};
+
+/// The bound for a block whose 3x3 convolutions run on the Winograd tile with `m`
+/// outputs a side (great_kernels::WinogradTile::m of the tile the kernels run, e.g.
+/// `UpdateTiles::IGEV.running_at(Isa::current())`): [`BLOCK_WINOGRAD_F4`] for 4,
+/// [`BLOCK_WINOGRAD_F6`] for 6, [`BLOCK`] for F(2x2) and where the environment turns
+/// Winograd off (`GREAT_KERNELS_WINOGRAD=0`; CI runs the model tests with `=2` too).
+pub fn block_tolerance_winograd(m: usize) -> Tolerance {
+    match (std::env::var("GREAT_KERNELS_WINOGRAD").as_deref(), m) {
+        (Ok("0"), _) => BLOCK,
+        (_, 6) => BLOCK_WINOGRAD_F6,
+        (_, 4) => BLOCK_WINOGRAD_F4,
+        _ => BLOCK,
     }
 }
 
