@@ -867,7 +867,9 @@ fn narrow_last_panels_have_the_full_kernels_bits() {
 fn bf16_packed_gemm_matches_rounded_operands() {
     use k::precision::{bf16_available, bf16_to_f32, f32_to_bf16};
     let mut rng = Rng::new(61);
-    let isa = k::Isa::detected();
+    // The level in use (GREAT_KERNELS_ISA may cap it below AVX-512, where bf16 is not
+    // available: with the detected level the test packed bf16 and then expected f32).
+    let isa = k::Isa::current();
     for &(m, kk, n) in &[
         (1, 1, 1),
         (8, 5, 32),

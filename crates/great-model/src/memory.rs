@@ -144,8 +144,11 @@ impl MemoryModel {
     /// great-igev, whole maps: refitted with Middlebury-F among the points (128x256,
     /// 192x448, 256x512, 384x1248 also at max_disp 768, 992x1472, 1988x2964; AMD EPYC Zen 5,
     /// within 11.5% at every point): the first fit, to 1.5 MP, was 15% high at 5.9 MP.
+    /// F(6x6)'s transformed kernels and block scratch: +55 MiB over the fit's fixed part
+    /// (257e6 B; 1 iteration at 128x256, AMD EPYC Zen 5, AVX-512; docs/performance.md); an
+    /// AVX2 or portable run (F(4x4)) holds that much less.
     pub const GREAT_IGEV: MemoryModel = MemoryModel {
-        fixed: 257e6,
+        fixed: 315e6,
         per_pixel: 1007.1,
         per_pixel_disparity: 1.144,
     };
@@ -172,8 +175,10 @@ impl MemoryModel {
     };
 
     /// great-selective, whole maps.
+    /// F(6x6)'s transformed kernels and block scratch: +87 MiB over the fit's fixed part
+    /// (277e6 B; 1 iteration at 128x256, AMD EPYC Zen 5, AVX-512; docs/performance.md).
     pub const GREAT_SELECTIVE: MemoryModel = MemoryModel {
-        fixed: 277e6,
+        fixed: 368e6,
         per_pixel: 1165.1,
         per_pixel_disparity: 0.960,
     };
@@ -188,8 +193,10 @@ impl MemoryModel {
     /// igev-stereo, whole maps: refitted with Middlebury-F among the points (128x256 to
     /// 1988x2964 and 384x1248 at max_disp 768, AMD EPYC Zen 5, within 11.2% at every
     /// point): the first fit was 16% high at 1.46 MP and 14% at 5.9 MP.
+    /// F(6x6)'s transformed kernels and block scratch: +57 MiB over the fit's fixed part
+    /// (227e6 B; 1 iteration at 128x256, AMD EPYC Zen 5, AVX-512; docs/performance.md).
     pub const IGEV_STEREO: MemoryModel = MemoryModel {
-        fixed: 227e6,
+        fixed: 287e6,
         per_pixel: 807.3,
         per_pixel_disparity: 1.422,
     };
@@ -241,8 +248,10 @@ impl MemoryModel {
     };
 
     /// selective-igev, whole maps.
+    /// F(6x6)'s transformed kernels and block scratch: +88 MiB over the fit's fixed part
+    /// (240e6 B; 1 iteration at 128x256, AMD EPYC Zen 5, AVX-512; docs/performance.md).
     pub const SELECTIVE_IGEV: MemoryModel = MemoryModel {
-        fixed: 240e6,
+        fixed: 332e6,
         per_pixel: 1055.0,
         per_pixel_disparity: 1.188,
     };
