@@ -613,34 +613,17 @@ fn rows_bt6(ti: &[f32], d: [&mut [f32]; 6], run: usize) {
     }
 }
 
-/// [`rows_bt4`] for F(6x6): tile tc reads columns 6 tc .. 6 tc + 8.
+/// [`rows_bt4`] for F(6x6): tile tc reads columns 6 tc .. 6 tc + 8 (the reference of
+/// the AVX-512 version; no level runs F(6x6) on it).
 #[inline(always)]
 fn rows_bt8(ti: &[f32], d: [&mut [f32]; 8], run: usize) {
     let ti = &ti[..6 * run + 2];
-    let [d0, d1, d2, d3, d4, d5, d6, d7] = d;
-    let (d0, d1, d2, d3) = (
-        &mut d0[..run],
-        &mut d1[..run],
-        &mut d2[..run],
-        &mut d3[..run],
-    );
-    let (d4, d5, d6, d7) = (
-        &mut d4[..run],
-        &mut d5[..run],
-        &mut d6[..run],
-        &mut d7[..run],
-    );
+    let mut d = d.map(|r| &mut r[..run]);
     for tc in 0..run {
-        let e = &ti[6 * tc..6 * tc + 8];
-        let v = bt8([e[0], e[1], e[2], e[3], e[4], e[5], e[6], e[7]]);
-        d0[tc] = v[0];
-        d1[tc] = v[1];
-        d2[tc] = v[2];
-        d3[tc] = v[3];
-        d4[tc] = v[4];
-        d5[tc] = v[5];
-        d6[tc] = v[6];
-        d7[tc] = v[7];
+        let v = bt8(std::array::from_fn(|j| ti[6 * tc + j]));
+        for (row, x) in d.iter_mut().zip(v) {
+            row[tc] = x;
+        }
     }
 }
 
@@ -1359,17 +1342,13 @@ fn rows_at8(isa: Isa, r: [&[f32]; 8], y: &mut [f32], bv: f32, tx: usize, relu: b
     rows_at8_portable(r, y, bv, tx, relu)
 }
 
-/// [`rows_at8`] at the portable level, tile by tile.
+/// [`rows_at8`] at the portable level, tile by tile (the AVX-512 version's reference).
 #[inline(always)]
 fn rows_at8_portable(r: [&[f32]; 8], y: &mut [f32], bv: f32, tx: usize, relu: bool) {
+    let r = r.map(|r| &r[..tx]);
     let y = &mut y[..6 * tx];
-    let [r0, r1, r2, r3, r4, r5, r6, r7] = r;
-    let (r0, r1, r2, r3) = (&r0[..tx], &r1[..tx], &r2[..tx], &r3[..tx]);
-    let (r4, r5, r6, r7) = (&r4[..tx], &r5[..tx], &r6[..tx], &r7[..tx]);
     for tc in 0..tx {
-        let v = at8([
-            r0[tc], r1[tc], r2[tc], r3[tc], r4[tc], r5[tc], r6[tc], r7[tc],
-        ]);
+        let v = at8(std::array::from_fn(|j| r[j][tc]));
         for (q, x) in v.into_iter().enumerate() {
             y[6 * tc + q] = relu_if(relu, x + bv);
         }
