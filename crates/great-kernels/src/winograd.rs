@@ -1,17 +1,19 @@
 //! Winograd convolution for 3x3, stride-1, padding-1, single-group 2-D convolutions
-//! (Lavin & Gray, "Fast Algorithms for Convolutional Neural Networks", 2016), in two tile
+//! (Lavin & Gray, "Fast Algorithms for Convolutional Neural Networks", 2016), in three tile
 //! sizes:
 //!
 //! - F(2x2, 3x3): each 2x2 block of outputs from a 4x4 input tile with 16 products per
 //!   (input, output) channel pair instead of 36 (2.25x fewer multiplies than direct);
-//! - F(4x4, 3x3): each 4x4 block from a 6x6 tile with 36 products instead of 144 (4x fewer).
+//! - F(4x4, 3x3): each 4x4 block from a 6x6 tile with 36 products instead of 144 (4x fewer);
+//! - F(6x6, 3x3): each 6x6 block from an 8x8 tile with 64 products instead of 324 (5.06x
+//!   fewer), at the AVX-512 level only ([`Tile::running_at`]).
 //!
 //! The kernel is transformed to U = G g G^T (once per layer, in f64), the input tile to
 //! V = B^T d B, the products become one GEMM over channels per tile position, and
 //! Y = A^T M A gives the outputs. The transforms only add, subtract and scale by small
-//! powers of two (F(4x4) also by 4, 5 and 8, all exact in f32), so the rounding that
-//! differs from the direct sum is a few ulps for F(2x2) and somewhat more for F(4x4);
-//! both are held to the torch goldens. [`Tile`] says which runs.
+//! powers of two (F(4x4) also by 4, 5 and 8, F(6x6) by up to 21/4 and 32, all exact in
+//! f32), so the rounding that differs from the direct sum is a few ulps for F(2x2) and
+//! more for the larger tiles; all are held to the torch goldens. [`Tile`] says which runs.
 //!
 //! Work is split into blocks of whole rows of output tiles of one image; each output
 //! element is produced in one block by a fixed sequence of operations, so results do not
@@ -26,7 +28,9 @@ use rayon::prelude::*;
 /// The output tile of a Winograd convolution. F(4x4) does 1.78x fewer multiplies than
 /// F(2x2) but rounds about 10x more (measured on 384-channel layers: 1.2e-5 against 1.1e-6
 /// of the output scale, where a direct f32 sum is a few 1e-6); the model uses it only in
-/// the update block, whose iterations do not amplify that error (docs/numerics.md).
+/// the update block, whose iterations do not amplify that error, and F(6x6) (1.27x fewer
+/// again, about twice F(4x4)'s rounding) in the IGEV family's update block
+/// (docs/numerics.md).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Tile {
     /// F(2x2, 3x3): 4x4 input tiles, 16 GEMMs.
