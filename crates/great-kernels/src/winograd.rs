@@ -604,31 +604,38 @@ fn rows_bt4(ti: &[f32], d: [&mut [f32]; 4], run: usize) {
     }
 }
 
-/// [`rows_bt4`] for F(4x4): tile tc reads columns 4 tc .. 4 tc + 6.
+/// The horizontal half of a larger tile's input transform for `run` tiles of one
+/// transformed row: tile tc reads columns m tc .. m tc + T (T = m + 2), which `bt` maps
+/// to its T values.
 #[inline(always)]
-fn rows_bt6(ti: &[f32], d: [&mut [f32]; 6], run: usize) {
-    let ti = &ti[..4 * run + 2];
+fn rows_bt<const T: usize>(
+    ti: &[f32],
+    d: [&mut [f32]; T],
+    run: usize,
+    bt: impl Fn([f32; T]) -> [f32; T],
+) {
+    let m = T - 2;
+    let ti = &ti[..m * run + 2];
     let mut d = d.map(|r| &mut r[..run]);
     for tc in 0..run {
-        let v = bt6(std::array::from_fn(|j| ti[4 * tc + j]));
+        let v = bt(std::array::from_fn(|j| ti[m * tc + j]));
         for (row, x) in d.iter_mut().zip(v) {
             row[tc] = x;
         }
     }
 }
 
-/// [`rows_bt4`] for F(6x6): tile tc reads columns 6 tc .. 6 tc + 8 (the reference of
-/// the AVX-512 version; no level runs F(6x6) on it).
+/// [`rows_bt`] for F(4x4): tile tc reads columns 4 tc .. 4 tc + 6.
+#[inline(always)]
+fn rows_bt6(ti: &[f32], d: [&mut [f32]; 6], run: usize) {
+    rows_bt(ti, d, run, bt6)
+}
+
+/// [`rows_bt`] for F(6x6): tile tc reads columns 6 tc .. 6 tc + 8 (the reference of the
+/// AVX-512 version; no level runs F(6x6) on it).
 #[inline(always)]
 fn rows_bt8(ti: &[f32], d: [&mut [f32]; 8], run: usize) {
-    let ti = &ti[..6 * run + 2];
-    let mut d = d.map(|r| &mut r[..run]);
-    for tc in 0..run {
-        let v = bt8(std::array::from_fn(|j| ti[6 * tc + j]));
-        for (row, x) in d.iter_mut().zip(v) {
-            row[tc] = x;
-        }
-    }
+    rows_bt(ti, d, run, bt8)
 }
 
 /// [`rows_bt8`] at the level in use (16 tiles at a time in zmm registers at AVX-512).
