@@ -97,8 +97,9 @@ impl Tile {
 }
 
 /// A tile forced for every layer: `GREAT_KERNELS_WINOGRAD=2` F(2x2, 3x3), `=4` F(4x4, 3x3),
-/// `=6` F(6x6, 3x3) (for tests and comparisons; F(6x6) at the AVX-512 level only); otherwise each layer gets what it asks for (F(2x2) unless
-/// the model chose F(4x4) for it, see [`crate::PreparedConv2d::with_winograd_tile`]).
+/// `=6` F(6x6, 3x3) (for tests and comparisons; F(6x6) at the AVX-512 level only);
+/// otherwise each layer gets the tile it asks for (F(2x2) unless the model chose a larger
+/// one, see [`crate::PreparedConv2d::with_winograd_tile`]), as [`Tile::running_at`] gives it.
 fn forced_tile() -> Option<Tile> {
     static TILE: std::sync::OnceLock<Option<Tile>> = std::sync::OnceLock::new();
     *TILE.get_or_init(
@@ -2140,23 +2141,19 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
         SharedProducts::None => (job.ty, 0),
     };
     let (p_ld, p_t0) = (sty * tx * job.n, (img * sty + before + r0) * tx);
+    // Shared products of O rows: position k's matrix from k * p_k (see `position_stride`).
+    let p_k = |rows: usize| position_stride(rows * p_ld);
     for (k, uk) in job.w.u.iter().enumerate() {
         let vk = s.v[v_at..].as_ptr().wrapping_add(k * ks);
         // SAFETY: v[k] holds ceil(tb / pn) panels of C x pn (inside the kk * ks buffer);
-        // m[k] is O x tb with rows kk * ldt apart; a shared product buffer holds kk x O x
-        // p_ld (checked by the callers) and this block alone touches its columns p_t0 ..
+        // m[k] is O x tb with rows kk * ldt apart; a shared product buffer holds kk x
+        // p_k(O) (checked by the callers) and this block alone touches its columns p_t0 ..
         // p_t0 + tb.
         unsafe {
             match job.products {
-                SharedProducts::Accumulate(p, _, _) => uk.gemm_panel_rows(
-                    tb,
-                    vk,
-                    c,
-                    0,
-                    p.get().add(k * position_stride(o * p_ld) + p_t0),
-                    p_ld,
-                    true,
-                ),
+                SharedProducts::Accumulate(p, _, _) => {
+                    uk.gemm_panel_rows(tb, vk, c, 0, p.get().add(k * p_k(o) + p_t0), p_ld, true)
+                }
                 // The block's own products as [o][k][tile]: the output transform of one
                 // channel then reads one contiguous run of kk * tb floats.
                 _ => uk.gemm_panels(tb, vk, s.m[m_at..].as_mut_ptr().add(k * ldt), kk * ldt),
@@ -2168,7 +2165,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                     vk,
                     c,
                     row0,
-                    p.get().add(k * position_stride(o2 * p_ld) + p_t0),
+                    p.get().add(k * p_k(o2) + p_t0),
                     p_ld,
                     false,
                 );
@@ -2186,9 +2183,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     // Where the output transform reads m[k]: (base, stride of k, stride of a channel,
     // first column).
     let (mp, k_ld, o_ld, m0) = match job.products {
-        SharedProducts::Accumulate(p, _, _) => {
-            (p.get() as *const f32, position_stride(o * p_ld), p_ld, p_t0)
-        }
+        SharedProducts::Accumulate(p, _, _) => (p.get() as *const f32, p_k(o), p_ld, p_t0),
         _ => (s.m[m_at..].as_ptr(), ldt, kk * ldt, 0),
     };
     // Output transform A^T m A, bias, then the m output rows of each tile row are

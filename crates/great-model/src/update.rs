@@ -69,7 +69,8 @@ pub fn interp(x: &Tensor, like: &Tensor) -> Result<Tensor> {
 /// The Winograd tile each family's update block runs its 3x3 layers on (the GRUs, the
 /// motion encoder's, the disparity / flow head's first), measured on every golden
 /// (docs/numerics.md). F(6x6) for the IGEV family: its error there stays at F(4x4)'s
-/// (1.0-1.4x of it; the sampled geometry volume, not the update block, sets it). F(4x4)
+/// (median 1.0x of it per statistic, 0.67-1.5x; the sampled geometry volume, not the
+/// update block, sets it). F(4x4)
 /// for the RAFT family, where F(6x6) raised the error 1.5-3x, up to 0.90 of the rule's
 /// limit on one case. F(6x6) runs at the AVX-512 level only (F(4x4) below it:
 /// [`WinogradTile::running_at`]).
