@@ -770,6 +770,7 @@ pub fn release_thread_buffers() {
         winograd::release_scratch();
         packed::release_bf16_buffer();
     });
+    winograd::release_shared();
 }
 
 /// Bytes of the buffers [`release_thread_buffers`] frees, summed over the threads of the
@@ -779,7 +780,8 @@ pub fn thread_buffer_bytes() -> usize {
         gru_convs::spare_product_bytes() + winograd::scratch_bytes() + packed::bf16_buffer_bytes()
     })
     .into_iter()
-    .sum()
+    .sum::<usize>()
+        + winograd::shared_bytes()
 }
 
 /// `f`'s results on every thread of the current pool, and on this thread when it is not

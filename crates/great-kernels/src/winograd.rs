@@ -17,7 +17,8 @@
 //!
 //! Work is split into blocks of whole rows of output tiles of one image; each output
 //! element is produced in one block by a fixed sequence of operations, so results do not
-//! depend on the thread count.
+//! depend on the thread count. A block is one thread's, or (F(6x6)) all the threads'
+//! at once, its input transform, GEMMs and output transform each split among them.
 
 use crate::gemm::SendPtr;
 use crate::geom::ConvGeom;
@@ -86,6 +87,17 @@ impl Tile {
     /// kernels': one row per block made the step 0.128-0.132 s against 0.141-0.142 s
     /// (the block's transformed input and products at 240 tiles, 13 + 9 MB a thread, did
     /// not stay in L3; AMD Zen 5).
+    /// Whether a layer's threads share its blocks (see `run`): F(6x6) only, whose 64
+    /// transformed kernels per channel pair (25 MB for a 384 -> 256 GRU layer) each block
+    /// streams from memory. Measured in one process, shared and own blocks alternating,
+    /// 30 calls each, on AMD EPYC Zen 5 at 2 threads: the GRU's F(6x6) layers' least time
+    /// 5-7% lower shared (medians within the VM's noise), the F(4x4) layers' the same
+    /// either way, a 128 -> 128 F(2x2) layer's 4% higher (its kernels are small; what the
+    /// phases cost is not).
+    fn shares_blocks(self) -> bool {
+        self == Tile::F6
+    }
+
     fn block_tiles(self, c: usize, o: usize, isa: Isa) -> usize {
         match self {
             Tile::F2 => 256,
@@ -1699,6 +1711,21 @@ pub(crate) fn release_scratch() {
     SCRATCH.with(|s| *s.borrow_mut() = Scratch::default());
 }
 
+/// The shared blocks' buffers are freed (see [`crate::release_thread_buffers`]), unless
+/// a call holds them now.
+pub(crate) fn release_shared() {
+    if let Ok(mut b) = SHARED.try_lock() {
+        *b = SharedBufs::default();
+    }
+}
+
+/// Bytes of the shared blocks' buffers (0 while a call holds them).
+pub(crate) fn shared_bytes() -> usize {
+    SHARED
+        .try_lock()
+        .map_or(0, |b| (b.v.capacity() + b.m.capacity()) * 4)
+}
+
 /// Bytes of block buffers this thread keeps.
 pub(crate) fn scratch_bytes() -> usize {
     SCRATCH.with(|s| {
@@ -1956,13 +1983,19 @@ fn run(
     let (h, wd) = (window.out_rows(tile), g.i[2]);
     let (ty, tx) = (window.tiles, wd.div_ceil(m));
     assert!(out.len() >= g.n * o * h * wd, "output of the window's rows");
-    let blocks_per_img = blocks_per_image(
-        ty,
-        tx,
-        tile.block_tiles(c, o, w.isa()),
-        g.n,
-        rayon::current_num_threads(),
-    );
+    let threads = rayon::current_num_threads();
+    // The threads share each block when the call's buffers are free (not taken by a
+    // call this one runs inside of): blocks `threads` times larger, so each block's
+    // transformed kernels stream from memory once for all of them, in the memory the
+    // threads' own blocks would take.
+    let shared = (threads > 1 && tile.shares_blocks())
+        .then(|| SHARED.try_lock().ok())
+        .flatten();
+    let (max_tiles, even_over) = match shared {
+        Some(_) => (threads * tile.block_tiles(c, o, w.isa()), 1),
+        None => (tile.block_tiles(c, o, w.isa()), threads),
+    };
+    let blocks_per_img = blocks_per_image(ty, tx, max_tiles, g.n, even_over);
     // The largest block's tiles.
     let cap = ty.div_ceil(blocks_per_img) * tx;
     // Room for the last, partial column panel of every tile position's v[k].
@@ -1998,33 +2031,126 @@ fn run(
         t * job.pw,
         (m * t + m * m) * tx,
     ];
-    (0..g.n * blocks_per_img).into_par_iter().for_each(|blk| {
+    let whole = BlockPart {
+        ics: 0..c,
+        ks: 0..kk,
+        ocs: 0..o,
+    };
+    // One part of a block on this thread, its v and m in `bufs` (or its own scratch).
+    let part_on_thread = |blk: usize, part: &BlockPart, bufs: Option<BlockBufs>| {
         SCRATCH.with(|cell| {
             let mut s = cell.borrow_mut();
-            s.reserve(sizes);
+            let s = &mut *s;
+            match bufs {
+                Some(_) => s.reserve([sizes[0], 0, 0, sizes[3], sizes[4]]),
+                None => s.reserve(sizes),
+            }
+            let bufs = bufs.unwrap_or_else(|| BlockBufs::of(&mut s.v, &mut s.m));
             match isa {
                 // SAFETY: the weights were packed for a level this CPU has
                 // (PackedMatrix::new lowers a higher request to the detected one).
                 #[cfg(target_arch = "x86_64")]
-                Isa::Avx512 => unsafe { block_avx512(&job, &mut s, blk) },
+                Isa::Avx512 => unsafe { block_avx512(&job, s, bufs, blk, part) },
                 #[cfg(target_arch = "x86_64")]
-                Isa::Avx2Fma => unsafe { block_avx2(&job, &mut s, blk) },
-                _ => block(&job, &mut s, blk),
+                Isa::Avx2Fma => unsafe { block_avx2(&job, s, bufs, blk, part) },
+                _ => block(&job, s, bufs, blk, part),
             }
         })
+    };
+    let Some(mut shared) = shared else {
+        (0..g.n * blocks_per_img)
+            .into_par_iter()
+            .for_each(|blk| part_on_thread(blk, &whole, None));
+        return;
+    };
+    let SharedBufs { v, m: mb } = &mut *shared;
+    for (buf, n) in [(&mut *v, sizes[1]), (&mut *mb, sizes[2])] {
+        if buf.len() < n {
+            buf.resize(n, 0.0);
+        }
+    }
+    let bufs = BlockBufs::of(v, mb);
+    // Each phase in more pieces than threads, so that a thread the host stalls holds
+    // the others up less at the phase's end.
+    let pieces = 2 * threads;
+    let split = |n: usize| -> Vec<std::ops::Range<usize>> {
+        (0..pieces)
+            .map(|i| i * n / pieces..(i + 1) * n / pieces)
+            .filter(|r| !r.is_empty())
+            .collect()
+    };
+    let (by_ic, by_k, by_oc) = (split(c), split(kk), split(o));
+    // The phases run from a worker of the pool (`scope` moves there): called from a
+    // thread outside it, each phase's end would wake that thread and the next phase
+    // wait for it (about 15 ms of a GRU step's 0.15 s in such wake-ups).
+    rayon::scope(|_| {
+        for blk in 0..g.n * blocks_per_img {
+            // The GEMMs read all of v, the output transform all of m: each phase ends
+            // before the next begins.
+            by_ic.par_iter().for_each(|ics| {
+                let part = BlockPart {
+                    ics: ics.clone(),
+                    ks: 0..0,
+                    ocs: 0..0,
+                };
+                part_on_thread(blk, &part, Some(bufs))
+            });
+            by_k.par_iter().for_each(|ks| {
+                let part = BlockPart {
+                    ics: 0..0,
+                    ks: ks.clone(),
+                    ocs: 0..0,
+                };
+                part_on_thread(blk, &part, Some(bufs))
+            });
+            by_oc.par_iter().for_each(|ocs| {
+                let part = BlockPart {
+                    ics: 0..0,
+                    ks: 0..0,
+                    ocs: ocs.clone(),
+                };
+                part_on_thread(blk, &part, Some(bufs))
+            });
+        }
     });
 }
 
+/// The buffers of the blocks a call's threads share (see `run`): one call at a time
+/// holds them; a call made while they are held (inside another's parallel work) gives
+/// each thread its own blocks instead.
+#[derive(Default)]
+struct SharedBufs {
+    v: Vec<f32>,
+    m: Vec<f32>,
+}
+
+static SHARED: std::sync::Mutex<SharedBufs> = std::sync::Mutex::new(SharedBufs {
+    v: Vec::new(),
+    m: Vec::new(),
+});
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn block_avx512(job: &Job<'_>, s: &mut Scratch, blk: usize) {
-    block(job, s, blk)
+unsafe fn block_avx512(
+    job: &Job<'_>,
+    s: &mut Scratch,
+    bufs: BlockBufs,
+    blk: usize,
+    part: &BlockPart,
+) {
+    block(job, s, bufs, blk, part)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn block_avx2(job: &Job<'_>, s: &mut Scratch, blk: usize) {
-    block(job, s, blk)
+unsafe fn block_avx2(
+    job: &Job<'_>,
+    s: &mut Scratch,
+    bufs: BlockBufs,
+    blk: usize,
+    part: &BlockPart,
+) {
+    block(job, s, bufs, blk, part)
 }
 
 /// The distance in floats between two tile positions' matrices in a block's transformed
@@ -2040,9 +2166,46 @@ pub(crate) fn position_stride(len: usize) -> usize {
     (lines | 1) * LINE
 }
 
-/// One work block: input transform, kk GEMMs, output transform and store.
+/// Where a work block's transformed input v (kk matrices, see [`position_stride`]) and
+/// its own products m are, each from its first cache line: a thread's [`Scratch`] for a
+/// block it computes alone, the call's [`SHARED`] buffers for a block its threads share.
+#[derive(Clone, Copy)]
+struct BlockBufs {
+    v: SendPtr<f32>,
+    v_len: usize,
+    m: SendPtr<f32>,
+    m_len: usize,
+}
+
+impl BlockBufs {
+    /// `v` and `m` from their first cache lines.
+    fn of(v: &mut [f32], m: &mut [f32]) -> Self {
+        let (v_at, m_at) = (line_offset(v), line_offset(m));
+        BlockBufs {
+            v: SendPtr(v[v_at..].as_mut_ptr()),
+            v_len: v.len() - v_at,
+            m: SendPtr(m[m_at..].as_mut_ptr()),
+            m_len: m.len() - m_at,
+        }
+    }
+}
+
+/// The parts of a work block one call computes: the input transform of channels `ics`,
+/// the GEMMs of tile positions `ks`, the output transform of output channels `ocs`. A
+/// block one thread computes alone is all three at once; a shared block runs each phase
+/// split over its threads, one phase after the other (each output element is still made
+/// by the same operations, so the bits do not change).
+#[derive(Clone)]
+struct BlockPart {
+    ics: std::ops::Range<usize>,
+    ks: std::ops::Range<usize>,
+    ocs: std::ops::Range<usize>,
+}
+
+/// One work block, or the part of it `part` names: input transform, kk GEMMs, output
+/// transform and store.
 #[inline(always)]
-fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
+fn block(job: &Job<'_>, s: &mut Scratch, bufs: BlockBufs, blk: usize, part: &BlockPart) {
     let tile = job.w.tile;
     let isa = job.w.isa();
     let (m, t, kk) = (tile.m(), tile.t(), tile.kk());
@@ -2055,20 +2218,20 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     // of one tile position's C x tb matrix in v.
     let pn = job.w.u[0].panel_width().unwrap_or(tb);
     let ks = position_stride(c * tb.div_ceil(pn) * pn);
-    // Where v and m are used from: their first cache lines.
-    let (v_at, m_at) = (line_offset(&s.v), line_offset(&s.m));
     // The block's own products' row length: whole lines, so the GEMMs' C tiles (whole
     // panels of columns) are stored on line boundaries.
     let ldt = tb.next_multiple_of(LINE);
     // The rows' padding (column 0 and the columns past the image) is zero for every
     // channel: the vertical pass writes columns 1 ..= wd only.
-    for buf in s.rows[..t * pw].chunks_exact_mut(pw) {
-        buf[0] = 0.0;
-        buf[wd + 1..].fill(0.0);
+    if !part.ics.is_empty() {
+        for buf in s.rows[..t * pw].chunks_exact_mut(pw) {
+            buf[0] = 0.0;
+            buf[wd + 1..].fill(0.0);
+        }
     }
     // Input transform: v[k] (C x tb) in column panels, tile = (tile row - r0) * tx + tile
     // column.
-    for ic in 0..c {
+    for ic in part.ics.clone() {
         let plane = job.x.plane(img, ic, full_h, wd);
         for tr in 0..nr {
             let y0 = (m * (job.tile0 + r0 + tr)) as isize - 1;
@@ -2086,8 +2249,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
             // Horizontal B over each tile's t columns (m*tc .. m*tc + t, padded), written
             // in the GEMM's column panels: tile j of position k at
             // k * ks + (j / pn) * c * pn + ic * pn + j % pn, one run per panel.
-            let vp = s.v[v_at..].as_mut_ptr();
-            let vlen = s.v.len() - v_at;
+            let (vp, vlen) = (bufs.v.get(), bufs.v_len);
             let mut tc0 = 0;
             while tc0 < tx {
                 let j0 = tr * tx + tc0;
@@ -2143,10 +2305,19 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
     let (p_ld, p_t0) = (sty * tx * job.n, (img * sty + before + r0) * tx);
     // Shared products of O rows: position k's matrix from k * p_k (see `position_stride`).
     let p_k = |rows: usize| position_stride(rows * p_ld);
-    for (k, uk) in job.w.u.iter().enumerate() {
-        let vk = s.v[v_at..].as_ptr().wrapping_add(k * ks);
+    assert!(part.ks.is_empty() || (kk * ks <= bufs.v_len && kk * o * ldt <= bufs.m_len));
+    for (k, uk) in job
+        .w
+        .u
+        .iter()
+        .enumerate()
+        .take(part.ks.end)
+        .skip(part.ks.start)
+    {
+        let vk = bufs.v.get().cast_const().wrapping_add(k * ks);
         // SAFETY: v[k] holds ceil(tb / pn) panels of C x pn (inside the kk * ks buffer);
-        // m[k] is O x tb with rows kk * ldt apart; a shared product buffer holds kk x
+        // m[k] is O x tb with rows kk * ldt apart (both inside, asserted above); a shared
+        // product buffer holds kk x
         // p_k(O) (checked by the callers) and this block alone touches its columns p_t0 ..
         // p_t0 + tb.
         unsafe {
@@ -2156,7 +2327,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
                 }
                 // The block's own products as [o][k][tile]: the output transform of one
                 // channel then reads one contiguous run of kk * tb floats.
-                _ => uk.gemm_panels(tb, vk, s.m[m_at..].as_mut_ptr().add(k * ldt), kk * ldt),
+                _ => uk.gemm_panels(tb, vk, bufs.m.get().add(k * ldt), kk * ldt),
             }
             if let SharedProducts::Store(side, row0, p, _) = job.products {
                 let o2 = side.u[k].rows();
@@ -2178,18 +2349,21 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
             SharedProducts::Store(side, _, _, _) => side.u[0].rows() * side.u[0].depth(),
             _ => 0,
         };
-    let executed = (kk * rows_depth * tb) as u64;
-    crate::counters::winograd(executed, (9 * m * m * rows_depth * tb) as u64);
+    // Counted once per block: by the part with its first GEMM.
+    if part.ks.contains(&0) {
+        let executed = (kk * rows_depth * tb) as u64;
+        crate::counters::winograd(executed, (9 * m * m * rows_depth * tb) as u64);
+    }
     // Where the output transform reads m[k]: (base, stride of k, stride of a channel,
     // first column).
     let (mp, k_ld, o_ld, m0) = match job.products {
         SharedProducts::Accumulate(p, _, _) => (p.get() as *const f32, p_k(o), p_ld, p_t0),
-        _ => (s.m[m_at..].as_ptr(), ldt, kk * ldt, 0),
+        _ => (bufs.m.get().cast_const(), ldt, kk * ldt, 0),
     };
     // Output transform A^T m A, bias, then the m output rows of each tile row are
     // stored. First r = A^T m down the tile (contiguous rows), then Y = r A across
     // with a stride of m.
-    for oc in 0..o {
+    for oc in part.ocs.clone() {
         let bv = job.bias.map_or(0.0, |b| b[oc]);
         for tr in 0..nr {
             // SAFETY: tx products of tile row tr for (k, oc), inside m[k] as above; no
@@ -2212,7 +2386,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, blk: usize) {
             } else {
                 (oc + 1, 0)
             };
-            if next_oc < o {
+            if next_oc < part.ocs.end {
                 for k in 0..kk {
                     crate::isa::prefetch_run(mp.wrapping_add(run_at(k, next_oc, next_tr)), tx);
                 }
@@ -2519,6 +2693,56 @@ mod tests {
                 rows_at4(isa, rs, &mut got, -0.61, tx, relu);
                 assert_eq!(bits(&got), bits(&want), "F2 {} tx {tx}", isa.name());
             }
+        }
+    }
+
+    /// A block the threads share gives the bits of a block one thread computes alone:
+    /// F(6x6) (the tile whose layers share blocks) at every level this CPU has, two
+    /// images whose sizes are not whole tiles, in pools of 1 thread (own blocks), 2 and
+    /// 3 (shared, the phases in pieces of uneven size) and 2 with the shared buffers held
+    /// (each thread its own blocks again). A planted wrong split (the GEMM phase's last
+    /// tile position dropped) made this fail.
+    #[test]
+    fn shared_blocks_give_the_bits_of_own_blocks() {
+        let (n, c, o, h, wd) = (2, 19, 21, 23, 29);
+        let x = values(n * c * h * wd, 5);
+        let w = great_tensor::Tensor::new(&[o, c, 3, 3], values(o * c * 9, 6)).unwrap();
+        let bias = values(o, 7);
+        let g = crate::geom::conv2d_geom_dims(
+            &[n, c, h, wd],
+            &w,
+            Some(&bias),
+            &crate::Conv2dParams::new(1, 1),
+        )
+        .unwrap();
+        for isa in Isa::available() {
+            let u = transform_weights_for(Tile::F6, isa, w.data(), o, c);
+            let conv = || {
+                let mut out = vec![f32::NAN; n * o * h * wd];
+                winograd_3x3_act(
+                    &Parts::new(vec![(&x, c)]),
+                    &u,
+                    Some(&bias),
+                    true,
+                    &g,
+                    &mut out,
+                );
+                out.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+            };
+            let pool = |t: usize| {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(t)
+                    .build()
+                    .unwrap()
+            };
+            let own = pool(1).install(conv);
+            release_shared();
+            assert_eq!(pool(2).install(conv), own, "2 threads, {}", isa.name());
+            assert!(shared_bytes() > 0, "the 2 threads shared blocks");
+            assert_eq!(pool(3).install(conv), own, "3 threads, {}", isa.name());
+            let held = SHARED.lock().unwrap();
+            assert_eq!(pool(2).install(conv), own, "buffers held, {}", isa.name());
+            drop(held);
         }
     }
 }
