@@ -362,7 +362,8 @@ fn main() {
     ] {
         prepared_case(name, c, o, hh, ww, k::WinogradTile::F4, 3);
     }
-    // The same layers on F(6x6, 3x3) (the IGEV family's update block at AVX-512).
+    // The same layers on F(6x6, 3x3) (the IGEV family's update block and the RAFT family's
+    // ConvGRUs at AVX-512).
     for (name, c, o, hh, ww) in [
         ("prep_f6_3x3_384_384_zr", 384, 384, h4, w4),
         ("prep_f6_3x3_384_256_zr", 384, 256, h4, w4),

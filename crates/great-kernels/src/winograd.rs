@@ -30,8 +30,8 @@ use rayon::prelude::*;
 /// F(2x2) but rounds about 10x more (measured on 384-channel layers: 1.2e-5 against 1.1e-6
 /// of the output scale, where a direct f32 sum is a few 1e-6); the model uses it only in
 /// the update block, whose iterations do not amplify that error, and F(6x6) (1.27x fewer
-/// again, about twice F(4x4)'s rounding) in the IGEV family's update block
-/// (docs/numerics.md).
+/// again, about twice F(4x4)'s rounding) in the IGEV family's update block and the RAFT
+/// family's ConvGRUs (docs/numerics.md).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Tile {
     /// F(2x2, 3x3): 4x4 input tiles, 16 GEMMs.

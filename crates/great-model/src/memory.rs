@@ -161,15 +161,20 @@ impl MemoryModel {
     };
 
     /// great-raft, whole maps.
+    /// F(6x6)'s transformed GRU kernels and block scratch (the RAFT family's ConvGRUs, from
+    /// issue 28's eighth round): +46 MiB over the fit's fixed part (232e6 B; 1 iteration
+    /// at 128x256, AMD EPYC Zen 5, AVX-512; docs/performance.md); an AVX2 or portable run
+    /// (F(4x4)) holds that much less.
     pub const GREAT_RAFT: MemoryModel = MemoryModel {
-        fixed: 232e6,
+        fixed: 280e6,
         per_pixel: 1104.2,
         per_pixel_disparity: 0.000,
     };
 
     /// great-raft, the lean plan.
+    /// The same +46 MiB of F(6x6) GRU kernels and scratch over the fit's 639e6 B.
     pub const GREAT_RAFT_LEAN: MemoryModel = MemoryModel {
-        fixed: 639e6,
+        fixed: 687e6,
         per_pixel: 349.9,
         per_pixel_disparity: 0.000,
     };
@@ -209,15 +214,20 @@ impl MemoryModel {
     };
 
     /// raft-stereo, whole maps.
+    /// F(6x6)'s transformed GRU kernels and block scratch (the RAFT family's ConvGRUs, from
+    /// issue 28's eighth round): +45 MiB over the fit's fixed part (221e6 B; 1 iteration
+    /// at 128x256, AMD EPYC Zen 5, AVX-512; docs/performance.md); an AVX2 or portable run
+    /// (F(4x4)) holds that much less.
     pub const RAFT_STEREO: MemoryModel = MemoryModel {
-        fixed: 221e6,
+        fixed: 268e6,
         per_pixel: 1131.0,
         per_pixel_disparity: 0.000,
     };
 
     /// raft-stereo, the lean plan.
+    /// The same +45 MiB of F(6x6) GRU kernels and scratch over the fit's 646e6 B.
     pub const RAFT_STEREO_LEAN: MemoryModel = MemoryModel {
-        fixed: 646e6,
+        fixed: 693e6,
         per_pixel: 350.8,
         per_pixel_disparity: 0.000,
     };
@@ -225,8 +235,9 @@ impl MemoryModel {
     /// raft-stereo-rvc, the lean plan (its InstanceNorm context network streams like the
     /// feature network: one more full-resolution map at a time than RAFT-Stereo's banded
     /// BatchNorm one). Whole maps: [`MemoryModel::RAFT_STEREO`].
+    /// The same +45 MiB of F(6x6) GRU kernels and scratch over the fit's 517e6 B.
     pub const RAFT_STEREO_RVC_LEAN: MemoryModel = MemoryModel {
-        fixed: 517e6,
+        fixed: 564e6,
         per_pixel: 421.1,
         per_pixel_disparity: 0.000,
     };
@@ -234,15 +245,20 @@ impl MemoryModel {
     /// raft-stereo-realtime, whole maps: refitted with Middlebury-F among the points
     /// (128x256 to 1988x2964, AMD EPYC Zen 5, within 10.3% at every point): the first fit,
     /// to 1.5 MP, was 32% high at 5.9 MP.
+    /// F(6x6)'s transformed GRU kernels and block scratch (the RAFT family's ConvGRUs, from
+    /// issue 28's eighth round): +37 MiB over the fit's fixed part (172e6 B; 1 iteration
+    /// at 128x256, AMD EPYC Zen 5, AVX-512; docs/performance.md); an AVX2 or portable run
+    /// (F(4x4)) holds that much less.
     pub const RAFT_STEREO_REALTIME: MemoryModel = MemoryModel {
-        fixed: 172e6,
+        fixed: 211e6,
         per_pixel: 292.4,
         per_pixel_disparity: 0.000,
     };
 
     /// raft-stereo-realtime, the lean plan.
+    /// The same +37 MiB of F(6x6) GRU kernels and scratch over the fit's 228e6 B.
     pub const RAFT_STEREO_REALTIME_LEAN: MemoryModel = MemoryModel {
-        fixed: 228e6,
+        fixed: 267e6,
         per_pixel: 177.5,
         per_pixel_disparity: 0.000,
     };

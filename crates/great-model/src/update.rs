@@ -70,17 +70,20 @@ pub fn interp(x: &Tensor, like: &Tensor) -> Result<Tensor> {
 /// motion encoder's, the disparity / flow head's first), measured on every golden
 /// (docs/numerics.md). F(6x6) for the IGEV family: its error there stays at F(4x4)'s
 /// (median 1.0x of it per statistic, 0.67-1.5x; the sampled geometry volume, not the
-/// update block, sets it). F(4x4)
-/// for the RAFT family, where F(6x6) raised the error 1.5-3x, up to 0.90 of the rule's
-/// limit on one case. F(6x6) runs at the AVX-512 level only (F(4x4) below it:
-/// [`WinogradTile::running_at`]).
+/// update block, sets it). In the RAFT family F(6x6) for the ConvGRUs (error median
+/// 1.00x of F(4x4)'s per statistic, 0.67-1.57x; the worst case 0.51 of its limit against
+/// 0.53) and F(4x4) for the motion encoder and the flow head (with them on F(6x6) too
+/// the median was 1.17x, up to 2.35x). F(6x6) runs at the AVX-512 level only (F(4x4)
+/// below it: [`WinogradTile::running_at`]).
 pub struct UpdateTiles;
 
 impl UpdateTiles {
-    /// IGEV-Stereo, Selective-IGEV, GREAT-IGEV, GREAT-Selective.
+    /// IGEV-Stereo, Selective-IGEV, GREAT-IGEV, GREAT-Selective: the whole update block.
     pub const IGEV: WinogradTile = WinogradTile::F6;
-    /// RAFT-Stereo (all three), GREAT-RAFT.
+    /// RAFT-Stereo (all three), GREAT-RAFT: the motion encoder and the flow head.
     pub const RAFT: WinogradTile = WinogradTile::F4;
+    /// RAFT-Stereo (all three), GREAT-RAFT: the ConvGRUs (every level).
+    pub const RAFT_GRUS: WinogradTile = WinogradTile::F6;
 }
 
 /// `ConvGRU(c, cin, kernel_size)` (IGEV, RAFT: with context biases cz, cr, cq) and
@@ -1578,7 +1581,7 @@ impl BasicRaftMultiUpdateBlock {
             DispHead::load(&vb.pp("flow_head"), c, 256, 2, tile)?.split_first_output()?;
         Ok(Self {
             encoder: BasicMotionEncoder::load_raft(&vb.pp("encoder"), cv_channels)?,
-            grus: ContextGrus::load(vb, gru_names, levels, c, 128, tile)?,
+            grus: ContextGrus::load(vb, gru_names, levels, c, 128, UpdateTiles::RAFT_GRUS)?,
             flow_head,
             flow_head_y,
             mask0: Conv2d::square(&mask.pp(0), c, 256, 3, 1, 1, true)?,

@@ -304,9 +304,10 @@ fn raft_motion_encoder() {
 
 #[test]
 fn raft_conv_gru_with_context() {
-    let c = Case::new(raft(), "conv_gru16", "ConvGRU (one input)").with_winograd(UpdateTiles::RAFT);
+    let c = Case::new(raft(), "conv_gru16", "ConvGRU (one input)")
+        .with_winograd(UpdateTiles::RAFT_GRUS);
     let (h, x0) = (c.input("h"), c.input("x0"));
-    let l = ConvGru::load(&c.vb(), channels(h), channels(x0), UpdateTiles::RAFT).unwrap();
+    let l = ConvGru::load(&c.vb(), channels(h), channels(x0), UpdateTiles::RAFT_GRUS).unwrap();
     let ctx = [
         c.input("cz").clone(),
         c.input("cr").clone(),
@@ -317,8 +318,9 @@ fn raft_conv_gru_with_context() {
 
 #[test]
 fn raft_update_block() {
+    // The GRUs' tile is the larger of the two the block runs (its bound the wider).
     let c = Case::new(raft(), "update_block", "BasicRAFTMultiUpdateBlock")
-        .with_winograd(UpdateTiles::RAFT);
+        .with_winograd(UpdateTiles::RAFT_GRUS);
     let cv = c.input("cv");
     let l = BasicRaftMultiUpdateBlock::load(&c.vb(), 128, channels(cv), 4).unwrap();
     let mut net = [
