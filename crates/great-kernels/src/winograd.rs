@@ -2031,13 +2031,8 @@ fn run(
         t * job.pw,
         (m * t + m * m) * tx,
     ];
-    let whole = BlockPart {
-        ics: 0..c,
-        ks: 0..kk,
-        ocs: 0..o,
-    };
     // One part of a block on this thread, its v and m in `bufs` (or its own scratch).
-    let part_on_thread = |blk: usize, part: &BlockPart, bufs: Option<BlockBufs>| {
+    let part_on_thread = |part: &BlockPart, bufs: Option<BlockBufs>| {
         SCRATCH.with(|cell| {
             let mut s = cell.borrow_mut();
             let s = &mut *s;
@@ -2050,17 +2045,23 @@ fn run(
                 // SAFETY: the weights were packed for a level this CPU has
                 // (PackedMatrix::new lowers a higher request to the detected one).
                 #[cfg(target_arch = "x86_64")]
-                Isa::Avx512 => unsafe { block_avx512(&job, s, bufs, blk, part) },
+                Isa::Avx512 => unsafe { block_avx512(&job, s, bufs, part) },
                 #[cfg(target_arch = "x86_64")]
-                Isa::Avx2Fma => unsafe { block_avx2(&job, s, bufs, blk, part) },
-                _ => block(&job, s, bufs, blk, part),
+                Isa::Avx2Fma => unsafe { block_avx2(&job, s, bufs, part) },
+                _ => block(&job, s, bufs, part),
             }
         })
     };
     let Some(mut shared) = shared else {
-        (0..g.n * blocks_per_img)
-            .into_par_iter()
-            .for_each(|blk| part_on_thread(blk, &whole, None));
+        (0..g.n * blocks_per_img).into_par_iter().for_each(|blk| {
+            let whole = BlockPart {
+                blk,
+                ics: 0..c,
+                ks: 0..kk,
+                ocs: 0..o,
+            };
+            part_on_thread(&whole, None)
+        });
         return;
     };
     let SharedBufs { v, m: mb } = &mut *shared;
@@ -2087,30 +2088,17 @@ fn run(
         for blk in 0..g.n * blocks_per_img {
             // The GEMMs read all of v, the output transform all of m: each phase ends
             // before the next begins.
-            by_ic.par_iter().for_each(|ics| {
-                let part = BlockPart {
-                    ics: ics.clone(),
-                    ks: 0..0,
-                    ocs: 0..0,
-                };
-                part_on_thread(blk, &part, Some(bufs))
-            });
-            by_k.par_iter().for_each(|ks| {
-                let part = BlockPart {
-                    ics: 0..0,
-                    ks: ks.clone(),
-                    ocs: 0..0,
-                };
-                part_on_thread(blk, &part, Some(bufs))
-            });
-            by_oc.par_iter().for_each(|ocs| {
-                let part = BlockPart {
-                    ics: 0..0,
-                    ks: 0..0,
-                    ocs: ocs.clone(),
-                };
-                part_on_thread(blk, &part, Some(bufs))
-            });
+            let run_part = |ics, ks, ocs| {
+                part_on_thread(&BlockPart { blk, ics, ks, ocs }, Some(bufs));
+            };
+            by_ic
+                .par_iter()
+                .for_each(|r| run_part(r.clone(), 0..0, 0..0));
+            by_k.par_iter()
+                .for_each(|r| run_part(0..0, r.clone(), 0..0));
+            by_oc
+                .par_iter()
+                .for_each(|r| run_part(0..0, 0..0, r.clone()));
         }
     });
 }
@@ -2131,26 +2119,14 @@ static SHARED: std::sync::Mutex<SharedBufs> = std::sync::Mutex::new(SharedBufs {
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn block_avx512(
-    job: &Job<'_>,
-    s: &mut Scratch,
-    bufs: BlockBufs,
-    blk: usize,
-    part: &BlockPart,
-) {
-    block(job, s, bufs, blk, part)
+unsafe fn block_avx512(job: &Job<'_>, s: &mut Scratch, bufs: BlockBufs, part: &BlockPart) {
+    block(job, s, bufs, part)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn block_avx2(
-    job: &Job<'_>,
-    s: &mut Scratch,
-    bufs: BlockBufs,
-    blk: usize,
-    part: &BlockPart,
-) {
-    block(job, s, bufs, blk, part)
+unsafe fn block_avx2(job: &Job<'_>, s: &mut Scratch, bufs: BlockBufs, part: &BlockPart) {
+    block(job, s, bufs, part)
 }
 
 /// The distance in floats between two tile positions' matrices in a block's transformed
@@ -2190,13 +2166,14 @@ impl BlockBufs {
     }
 }
 
-/// The parts of a work block one call computes: the input transform of channels `ics`,
-/// the GEMMs of tile positions `ks`, the output transform of output channels `ocs`. A
-/// block one thread computes alone is all three at once; a shared block runs each phase
-/// split over its threads, one phase after the other (each output element is still made
-/// by the same operations, so the bits do not change).
+/// The parts of work block `blk` one call computes: the input transform of channels
+/// `ics`, the GEMMs of tile positions `ks`, the output transform of output channels
+/// `ocs`. A block one thread computes alone is all three at once; a shared block runs
+/// each phase split over its threads, one phase after the other (each output element is
+/// still made by the same operations, so the bits do not change).
 #[derive(Clone)]
 struct BlockPart {
+    blk: usize,
     ics: std::ops::Range<usize>,
     ks: std::ops::Range<usize>,
     ocs: std::ops::Range<usize>,
@@ -2205,7 +2182,8 @@ struct BlockPart {
 /// One work block, or the part of it `part` names: input transform, kk GEMMs, output
 /// transform and store.
 #[inline(always)]
-fn block(job: &Job<'_>, s: &mut Scratch, bufs: BlockBufs, blk: usize, part: &BlockPart) {
+fn block(job: &Job<'_>, s: &mut Scratch, bufs: BlockBufs, part: &BlockPart) {
+    let blk = part.blk;
     let tile = job.w.tile;
     let isa = job.w.isa();
     let (m, t, kk) = (tile.m(), tile.t(), tile.kk());
