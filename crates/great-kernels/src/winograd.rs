@@ -1714,16 +1714,14 @@ pub(crate) fn release_scratch() {
 /// The shared blocks' buffers are freed (see [`crate::release_thread_buffers`]), unless
 /// a call holds them now.
 pub(crate) fn release_shared() {
-    if let Ok(mut b) = SHARED.try_lock() {
+    if let Some(mut b) = take_shared() {
         *b = SharedBufs::default();
     }
 }
 
 /// Bytes of the shared blocks' buffers (0 while a call holds them).
 pub(crate) fn shared_bytes() -> usize {
-    SHARED
-        .try_lock()
-        .map_or(0, |b| (b.v.capacity() + b.m.capacity()) * 4)
+    take_shared().map_or(0, |b| (b.v.capacity() + b.m.capacity()) * 4)
 }
 
 /// Bytes of block buffers this thread keeps.
@@ -1989,7 +1987,7 @@ fn run(
     // transformed kernels stream from memory once for all of them, in the memory the
     // threads' own blocks would take.
     let shared = (threads > 1 && tile.shares_blocks())
-        .then(|| SHARED.try_lock().ok())
+        .then(take_shared)
         .flatten();
     let (max_tiles, even_over) = match shared {
         Some(_) => (threads * tile.block_tiles(c, o, w.isa()), 1),
@@ -2116,6 +2114,16 @@ static SHARED: std::sync::Mutex<SharedBufs> = std::sync::Mutex::new(SharedBufs {
     v: Vec::new(),
     m: Vec::new(),
 });
+
+/// The shared buffers, unless a call holds them. A call that panicked while holding them
+/// (a bug) leaves them usable: every element a block reads it wrote first.
+fn take_shared() -> Option<std::sync::MutexGuard<'static, SharedBufs>> {
+    match SHARED.try_lock() {
+        Ok(b) => Some(b),
+        Err(std::sync::TryLockError::Poisoned(p)) => Some(p.into_inner()),
+        Err(std::sync::TryLockError::WouldBlock) => None,
+    }
+}
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
@@ -2678,8 +2686,9 @@ mod tests {
     /// F(6x6) (the tile whose layers share blocks) at every level this CPU has, two
     /// images whose sizes are not whole tiles, in pools of 1 thread (own blocks), 2 and
     /// 3 (shared, the phases in pieces of uneven size) and 2 with the shared buffers held
-    /// (each thread its own blocks again). A planted wrong split (the GEMM phase's last
-    /// tile position dropped) made this fail.
+    /// (each thread its own blocks again), and after a call panicked holding them (they
+    /// are used again). A planted wrong split (the GEMM phase's last tile position
+    /// dropped) made this fail.
     #[test]
     fn shared_blocks_give_the_bits_of_own_blocks() {
         let (n, c, o, h, wd) = (2, 19, 21, 23, 29);
@@ -2718,9 +2727,19 @@ mod tests {
             assert_eq!(pool(2).install(conv), own, "2 threads, {}", isa.name());
             assert!(shared_bytes() > 0, "the 2 threads shared blocks");
             assert_eq!(pool(3).install(conv), own, "3 threads, {}", isa.name());
-            let held = SHARED.lock().unwrap();
+            let held = SHARED.lock().unwrap_or_else(|p| p.into_inner());
             assert_eq!(pool(2).install(conv), own, "buffers held, {}", isa.name());
             drop(held);
+            // A call that panicked holding the buffers leaves them usable.
+            let _ = std::thread::spawn(|| {
+                let _held = SHARED.lock();
+                panic!("a call panicking while it holds the shared buffers");
+            })
+            .join();
+            assert!(SHARED.is_poisoned());
+            release_shared();
+            assert_eq!(pool(2).install(conv), own, "after a panic, {}", isa.name());
+            assert!(shared_bytes() > 0, "shared again after a panic");
         }
     }
 }
