@@ -75,6 +75,17 @@ impl Tile {
         self.t() * self.t()
     }
 
+    /// Whether a layer's threads share its blocks (see `run`): F(6x6) only, whose 64
+    /// transformed kernels per channel pair (25 MB for a 384 -> 256 GRU layer) each block
+    /// streams from memory. Measured in one process, shared and own blocks alternating,
+    /// 30 calls each, on AMD EPYC Zen 5 at 2 threads: the GRU's F(6x6) layers' least time
+    /// 5-7% lower shared (medians within the VM's noise), the F(4x4) layers' the same
+    /// either way, a 128 -> 128 F(2x2) layer's 4% higher (its kernels are small; what the
+    /// phases cost is not).
+    fn shares_blocks(self) -> bool {
+        self == Tile::F6
+    }
+
     /// Output tiles per work block for `c` inputs and `o` outputs at kernel level `isa`:
     /// the block's transformed input is kk * C * tiles floats (6 MiB at C = 384 for both
     /// sizes at the base size). Where the kk transformed kernels are large (F(4x4) at C *
@@ -87,17 +98,6 @@ impl Tile {
     /// kernels': one row per block made the step 0.128-0.132 s against 0.141-0.142 s
     /// (the block's transformed input and products at 240 tiles, 13 + 9 MB a thread, did
     /// not stay in L3; AMD Zen 5).
-    /// Whether a layer's threads share its blocks (see `run`): F(6x6) only, whose 64
-    /// transformed kernels per channel pair (25 MB for a 384 -> 256 GRU layer) each block
-    /// streams from memory. Measured in one process, shared and own blocks alternating,
-    /// 30 calls each, on AMD EPYC Zen 5 at 2 threads: the GRU's F(6x6) layers' least time
-    /// 5-7% lower shared (medians within the VM's noise), the F(4x4) layers' the same
-    /// either way, a 128 -> 128 F(2x2) layer's 4% higher (its kernels are small; what the
-    /// phases cost is not).
-    fn shares_blocks(self) -> bool {
-        self == Tile::F6
-    }
-
     fn block_tiles(self, c: usize, o: usize, isa: Isa) -> usize {
         match self {
             Tile::F2 => 256,
@@ -1761,10 +1761,15 @@ impl Scratch {
         .into_iter()
         .zip(sizes)
         {
-            if buf.len() < n {
-                buf.resize(n, 0.0);
-            }
+            grow(buf, n);
         }
+    }
+}
+
+/// `buf` grown to at least `n` floats (never shrunk: a block uses the prefix it needs).
+fn grow(buf: &mut Vec<f32>, n: usize) {
+    if buf.len() < n {
+        buf.resize(n, 0.0);
     }
 }
 
@@ -2063,11 +2068,8 @@ fn run(
         return;
     };
     let SharedBufs { v, m: mb } = &mut *shared;
-    for (buf, n) in [(&mut *v, sizes[1]), (&mut *mb, sizes[2])] {
-        if buf.len() < n {
-            buf.resize(n, 0.0);
-        }
-    }
+    grow(v, sizes[1]);
+    grow(mb, sizes[2]);
     let bufs = BlockBufs::of(v, mb);
     // Each phase in more pieces than threads, so that a thread the host stalls holds
     // the others up less at the phase's end.
@@ -2179,7 +2181,6 @@ impl BlockBufs {
 /// `ocs`. A block one thread computes alone is all three at once; a shared block runs
 /// each phase split over its threads, one phase after the other (each output element is
 /// still made by the same operations, so the bits do not change).
-#[derive(Clone)]
 struct BlockPart {
     blk: usize,
     ics: std::ops::Range<usize>,
@@ -2303,9 +2304,8 @@ fn block(job: &Job<'_>, s: &mut Scratch, bufs: BlockBufs, part: &BlockPart) {
         let vk = bufs.v.get().cast_const().wrapping_add(k * ks);
         // SAFETY: v[k] holds ceil(tb / pn) panels of C x pn (inside the kk * ks buffer);
         // m[k] is O x tb with rows kk * ldt apart (both inside, asserted above); a shared
-        // product buffer holds kk x
-        // p_k(O) (checked by the callers) and this block alone touches its columns p_t0 ..
-        // p_t0 + tb.
+        // product buffer holds kk x p_k(O) (checked by the callers) and this block alone
+        // touches its columns p_t0 .. p_t0 + tb.
         unsafe {
             match job.products {
                 SharedProducts::Accumulate(p, _, _) => {

@@ -89,8 +89,7 @@ pub const BLOCK_WINOGRAD_F4: Tolerance = Tolerance {
 
 /// A block whose convolutions run on F(6x6, 3x3) (the IGEV family's update block, the RAFT
 /// family's ConvGRUs, at the AVX-512 level, see great_model::update::UpdateTiles), against
-/// float64, as
-/// [`BLOCK_WINOGRAD_F4`]: 2x the largest measured error, 2.55e-5 of the scale on
+/// float64, as [`BLOCK_WINOGRAD_F4`]: 2x the largest measured error, 2.55e-5 of the scale on
 /// Selective's 3x3 ConvGRU (F(4x4) there: 9.0e-6; F(6x6)'s transforms scale by up to
 /// 21/4 and 32 over eight terms a side, about 2-3x F(4x4)'s rounding on these blocks).
 pub const BLOCK_WINOGRAD_F6: Tolerance = Tolerance {
