@@ -14,6 +14,12 @@ use great_kernels::{self as k, Conv2dParams, Conv3dParams, Tensor};
 use great_tensor::Tensor as T;
 use std::time::Instant;
 
+// The CLI's allocator: the large blocks on huge pages, so that the layers' buffers are
+// mapped as in a network run (a Winograd block writes its transformed input to 64
+// streams far apart, where 4 KiB pages add TLB misses the CLI does not have).
+#[global_allocator]
+static ALLOC: great_host::HugePageHint = great_host::HugePageHint;
+
 fn rand(shape: &[usize], seed: u64) -> Tensor {
     let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
     T::from_fn(shape, |_| {

@@ -651,15 +651,16 @@ fn rows_bt8(ti: &[f32], d: [&mut [f32]; 8], run: usize) {
     rows_bt(ti, d, run, bt8)
 }
 
-/// [`rows_bt8`] at the level in use (16 tiles at a time in zmm registers at AVX-512).
+/// [`rows_bt8`] at the level in use (16 tiles at a time in zmm registers at AVX-512,
+/// whole groups with non-temporal stores where `stream`).
 #[inline(always)]
-fn hz_bt8(isa: Isa, ti: &[f32], d: [&mut [f32]; 8], run: usize) {
+fn hz_bt8(isa: Isa, stream: bool, ti: &[f32], d: [&mut [f32]; 8], run: usize) {
     // SAFETY: the level was detected on this CPU.
     #[cfg(target_arch = "x86_64")]
     if isa >= Isa::Avx512 {
-        return unsafe { outlined::hz_bt8_avx512(ti, d, run) };
+        return unsafe { outlined::hz_bt8_avx512(ti, d, run, stream) };
     }
-    let _ = isa;
+    let _ = (isa, stream);
     rows_bt8(ti, d, run);
 }
 
@@ -892,11 +893,15 @@ mod simd512 {
     /// two-source permutes of ti[0..96] blended by lane, columns 6 and 7 are columns 0
     /// and 1 one tile on.
     ///
+    /// With `stream`, a whole group (16 tiles) whose destinations are all on cache-line
+    /// boundaries is written with non-temporal stores (see [`super::Job::stream_v`]); the
+    /// caller fences them before another thread reads them.
+    ///
     /// # Safety
     /// AVX-512F enabled in the caller this is inlined into;
     /// ti valid for 113 reads, each d[j] for `count` writes.
     #[inline(always)]
-    pub(super) unsafe fn bt8_x16(ti: *const f32, d: [*mut f32; 8], count: usize) {
+    pub(super) unsafe fn bt8_x16(ti: *const f32, d: [*mut f32; 8], count: usize, stream: bool) {
         let z = [
             _mm512_loadu_ps(ti),
             _mm512_loadu_ps(ti.add(16)),
@@ -934,6 +939,14 @@ mod simd512 {
             sub(e3, o3),
             add(sub(c[7], c[1]), mul(k(5.25), sub(c[3], c[5]))),
         ];
+        // A non-temporal store needs its 64-byte line whole and aligned (else it faults).
+        let lines = d.iter().fold(0, |a, &p| a | p as usize) % 64 == 0;
+        if stream && count == 16 && lines {
+            for (dj, oj) in d.into_iter().zip(o) {
+                _mm512_stream_ps(dj, oj);
+            }
+            return;
+        }
         let m = lanes(count);
         for (dj, oj) in d.into_iter().zip(o) {
             _mm512_mask_storeu_ps(dj, m, oj);
@@ -1488,16 +1501,26 @@ mod outlined {
         simd512::bt6_x16,
         81
     );
-    hz_row_loop!(
-        "[`hz_bt8`] at the AVX-512 level.",
-        hz_bt8_avx512,
-        "avx512f",
-        8,
-        6,
-        16,
-        simd512::bt8_x16,
-        113
-    );
+    /// [`hz_bt8`] at the AVX-512 level (`stream`: see [`simd512::bt8_x16`]).
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    #[inline(never)]
+    pub(super) unsafe fn hz_bt8_avx512(
+        ti: &[f32],
+        mut d: [&mut [f32]; 8],
+        run: usize,
+        stream: bool,
+    ) {
+        // A group from tile `at` reads ti[6 * at .. 6 * at + 113], `at` < run.
+        assert!(ti.len() >= 6 * run + 113 - 6);
+        // SAFETY: the level's features are enabled here; reads are in bounds (asserted).
+        let group = |at: usize, out: [*mut f32; 8], count: usize| unsafe {
+            simd512::bt8_x16(ti.as_ptr().add(6 * at), out, count, stream)
+        };
+        groups_of_16(&mut d, run, group)
+    }
     hz_row_loop!(
         "[`hz_bt6`] at the AVX2 level.",
         hz_bt6_avx2,
@@ -1830,6 +1853,15 @@ struct Job<'a> {
     tx: usize,
     blocks_per_img: usize,
     products: SharedProducts<'a>,
+    /// Whether the input transform writes v with non-temporal stores (F(6x6) at the
+    /// AVX-512 level, on calls of more than one block): v (20 MB a block for a
+    /// 384-channel GRU layer at 1/4 resolution) is far larger than L2, and written
+    /// through the caches each line was first read from memory and evicted other data;
+    /// streamed, the input transform of such a layer took 20-24% less time and the IGEV
+    /// GRU step 1.5-3% less (least of 60 alternating steps; medians 2-7%, three runs; AMD
+    /// EPYC Zen 5). A call of one block (the 1/8 and 1/16 levels) had no gain: its GEMMs
+    /// read v back from L3 at once.
+    stream_v: bool,
     /// Padded row length: one zero column left, and enough right for the last tile and
     /// the vector loads of the last group of tiles.
     pw: usize,
@@ -2019,6 +2051,7 @@ fn run(
         tx,
         blocks_per_img,
         products,
+        stream_v: tile == Tile::F6 && w.isa() >= Isa::Avx512 && g.n * blocks_per_img > 1,
         // + 112: the vector horizontal transforms read whole groups of tiles (AVX-512: 16
         // tiles, F4 81 columns from a group's first, F6 113), also past the last tile;
         // the extra columns are zeros.
@@ -2218,9 +2251,24 @@ fn block(job: &Job<'_>, s: &mut Scratch, bufs: BlockBufs, part: &BlockPart) {
     }
     // Input transform: v[k] (C x tb) in column panels, tile = (tile row - r0) * tx + tile
     // column.
+    // The block's input rows (of every channel): y_lo .. y_hi of the map.
+    let y_lo = (m * (job.tile0 + r0)).saturating_sub(1);
+    let y_hi = (m * (job.tile0 + r0 + nr) + 1).min(full_h);
     for ic in part.ics.clone() {
         let plane = job.x.plane(img, ic, full_h, wd);
+        // The next channel's rows are asked for a share per tile row, while this channel
+        // is transformed: the vertical pass reads t rows a plane's row apart, a pattern
+        // the hardware prefetcher followed too late (its loads were the pass's hottest
+        // instructions; AMD EPYC Zen 5).
+        let next = (ic + 1 < part.ics.end).then(|| job.x.plane(img, ic + 1, full_h, wd));
         for tr in 0..nr {
+            if let Some(next) = &next {
+                let span = y_hi - y_lo;
+                for y in y_lo + tr * span / nr..y_lo + (tr + 1) * span / nr {
+                    let row = next.row(y, wd);
+                    crate::isa::prefetch_run(row.as_ptr(), row.len());
+                }
+            }
             let y0 = (m * (job.tile0 + r0 + tr)) as isize - 1;
             // A loop, not `from_fn` (its closure ran as a call).
             let mut input: [&[f32]; MAX_T] = [&s.zero[..wd]; MAX_T];
@@ -2261,6 +2309,7 @@ fn block(job: &Job<'_>, s: &mut Scratch, bufs: BlockBufs, part: &BlockPart) {
                         ),
                         Tile::F6 => hz_bt8(
                             isa,
+                            job.stream_v,
                             ti,
                             [
                                 dst(0),
@@ -2279,6 +2328,13 @@ fn block(job: &Job<'_>, s: &mut Scratch, bufs: BlockBufs, part: &BlockPart) {
                 tc0 += run;
             }
         }
+    }
+    // The streamed stores are weakly ordered: they are made visible before the phase
+    // ends (the GEMMs of a shared block run on other threads).
+    #[cfg(target_arch = "x86_64")]
+    if job.stream_v && !part.ics.is_empty() {
+        // SAFETY: SSE is part of x86-64.
+        unsafe { std::arch::x86_64::_mm_sfence() };
     }
     // kk GEMMs: m[k] (O x tb) = U[k] (O x C) * v[k] (C x tb, in column panels). Shared
     // products ([k][o][tile] over all images, `sty` tile rows per image of which
@@ -2574,6 +2630,48 @@ mod tests {
         }
     }
 
+    /// F(6x6)'s horizontal input transform with non-temporal stores (destinations on
+    /// cache lines, as v's panels are) gives the bits of the plain one, before, at and
+    /// after the first line boundary.
+    #[test]
+    fn streamed_horizontal_transform_matches_scalar_bits() {
+        const STRIDE: usize = 256;
+        for isa in Isa::available() {
+            for run in [1usize, 15, 16, 17, 32, 33, 47, 64] {
+                for skip in [0usize, 1, 5, 15, 16, 17] {
+                    let ti = values(6 * run + 107, run as u32 + 3);
+                    let mut want: Vec<Vec<f32>> = (0..8).map(|_| vec![f32::NAN; run]).collect();
+                    {
+                        let [a, b, c, d, e, f, g, h] = &mut want[..] else {
+                            unreachable!()
+                        };
+                        rows_bt8(&ti, [a, b, c, d, e, f, g, h], run);
+                    }
+                    let mut buf = vec![f32::NAN; 8 * STRIDE + LINE];
+                    let base = line_offset(&buf);
+                    {
+                        let mut rows = buf[base..base + 8 * STRIDE]
+                            .chunks_exact_mut(STRIDE)
+                            .map(|r| &mut r[skip..skip + run]);
+                        let r: [&mut [f32]; 8] = std::array::from_fn(|_| rows.next().unwrap());
+                        hz_bt8(isa, true, &ti, r, run);
+                    }
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: SSE is part of x86-64.
+                    unsafe {
+                        std::arch::x86_64::_mm_sfence()
+                    };
+                    for (j, w) in want.iter().enumerate() {
+                        let at = base + j * STRIDE + skip;
+                        let got: Vec<u32> = buf[at..at + run].iter().map(|x| x.to_bits()).collect();
+                        let w: Vec<u32> = w.iter().map(|x| x.to_bits()).collect();
+                        assert_eq!(got, w, "{} run {run} skip {skip} row {j}", isa.name());
+                    }
+                }
+            }
+        }
+    }
+
     /// The vector horizontal transforms give the scalar ones' bits, for runs that are
     /// shorter than, equal to and not multiples of the 8-tile group.
     #[test]
@@ -2623,7 +2721,7 @@ mod tests {
                             unreachable!()
                         };
                         let r = [a, b, c, d, e, f, g, h].map(|r| &mut r[skip..]);
-                        hz_bt8(isa, &ti, r, run);
+                        hz_bt8(isa, false, &ti, r, run);
                     }
                     assert_eq!(bits(&got, skip), bits(&want, skip), "F6 {at}");
 
