@@ -125,6 +125,14 @@ unsafe fn row_body<const O: usize>(r: &Rows<'_>, dst: SendPtr<f32>) {
     };
     for ci in 0..c {
         let xc = &xs[ci * plane..(ci + 1) * plane];
+        // The next channel's rows are asked for while this one's are added: each
+        // channel's are a short run a plane away, whose first loads had waited on memory
+        // (the 256 -> 1 head conv at 96x312: 15-23% less time at every level, AMD EPYC
+        // Zen 5; asking two or three channels ahead was no better).
+        if ci + 1 < c {
+            let next = &xs[(ci + 1) * plane + yi_lo * iw..(ci + 1) * plane + yi_hi * iw];
+            crate::isa::prefetch_run(next.as_ptr(), next.len());
+        }
         for yi in yi_lo..yi_hi {
             let row = &xc[yi * iw..(yi + 1) * iw];
             // Outputs y with b = yi + ph - y in 0..kh.

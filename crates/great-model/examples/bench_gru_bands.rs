@@ -7,6 +7,9 @@
 //!
 //!     cargo run --release -p great-model --example bench_gru_bands -- [selective] [H W [REPS [ROWS..]]]
 //!
+//! GRU_KEEP_BUFFERS=1 keeps the kernels' buffers from step to step as the CLI's GRU loop
+//! does (by default each step starts without them, so that its transient counts them).
+//!
 //! H x W is the 1/4-resolution map (default 504 x 744, Middlebury-F padded to 2016 x 2976);
 //! ROWS the band rows to try (default 256 192 128).
 
@@ -174,7 +177,11 @@ fn main() {
         let mut peak = 0;
         for _ in 0..reps {
             let mut net: [Tensor; 3] = net0.clone().try_into().unwrap();
-            great_kernels::release_thread_buffers();
+            // GRU_KEEP_BUFFERS=1: the kernels' buffers kept from step to step, as the
+            // CLI's GRU loop keeps them (for times; the transient then leaves them out).
+            if std::env::var("GRU_KEEP_BUFFERS").as_deref() != Ok("1") {
+                great_kernels::release_thread_buffers();
+            }
             let held = held_now();
             let (t, c) = (Instant::now(), cpu_seconds());
             let delta = step(&mut net, &mut trace);
