@@ -23,6 +23,8 @@ pub enum ConvStrategy {
     /// scaled input rows (im2col's patch matrix would be nine times the input for a
     /// one-row GEMM).
     FewOutputs,
+    /// 3x3x3 stride-1 3-D with few channels at AVX-512: direct sums (`crate::direct3d`).
+    Direct3d,
     /// Patch matrix per output tile, then GEMM with the weights of the group.
     Im2colGemm,
     /// 3x3, stride 1, padding 1, one group, >= 16 channels each way: Winograd F(4x4, 3x3)
@@ -44,6 +46,8 @@ pub(crate) fn strategy(g: &ConvGeom) -> ConvStrategy {
         ConvStrategy::FewOutputs
     } else if crate::winograd::applies(g) && winograd_enabled() {
         ConvStrategy::Winograd3x3
+    } else if crate::direct3d::applies(g) {
+        ConvStrategy::Direct3d
     } else {
         ConvStrategy::Im2colGemm
     }
@@ -63,6 +67,7 @@ pub(crate) fn conv_forward(
         ConvStrategy::Depthwise => crate::depthwise::depthwise(x, w, bias, g, out),
         ConvStrategy::FewOutputs => crate::few_outputs::few_outputs(x, w, bias, g, out),
         ConvStrategy::Im2colGemm => im2col_gemm(x, w, bias, g, out),
+        ConvStrategy::Direct3d => crate::direct3d::direct3d(x, w, bias, g, out),
         ConvStrategy::Winograd3x3 => {
             let u = crate::winograd::transform_weights(w, g.o, g.c);
             let parts = crate::winograd::Parts::new(vec![(x, g.c)]);

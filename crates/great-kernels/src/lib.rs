@@ -26,6 +26,7 @@ mod attention;
 mod conv;
 pub mod counters;
 mod depthwise;
+mod direct3d;
 mod few_outputs;
 mod gemm;
 mod geom;

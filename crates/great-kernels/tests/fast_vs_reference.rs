@@ -136,6 +136,14 @@ fn conv3d_fast_matches_reference() {
         (1, 5, 5, 5, 7, 4, (3, 3, 3), (1, 2, 1), (0, 1, 2)),
         (1, 20, 4, 30, 60, 3, (3, 3, 3), (1, 1, 1), (1, 1, 1)),
         (1, 3, 3, 5, 6, 67, (3, 3, 3), (1, 1, 1), (1, 1, 1)),
+        // Output channels in 8s and rows of 16+ columns: the direct path at AVX-512 (one
+        // vector with both edges; a last vector moved back over the one before; one
+        // output depth and row, all edges; two images, two and three blocks of 8).
+        (1, 8, 4, 5, 16, 8, (3, 3, 3), (1, 1, 1), (1, 1, 1)),
+        (1, 8, 4, 5, 18, 8, (3, 3, 3), (1, 1, 1), (1, 1, 1)),
+        (2, 5, 3, 6, 37, 16, (3, 3, 3), (1, 1, 1), (1, 1, 1)),
+        (1, 3, 1, 1, 20, 8, (3, 3, 3), (1, 1, 1), (1, 1, 1)),
+        (1, 17, 5, 9, 50, 24, (3, 3, 3), (1, 1, 1), (1, 1, 1)),
     ];
     for (i, &(n, c, d, h, w, o, kk, s, p)) in cases.iter().enumerate() {
         let x = rng.tensor(&[n, c, d, h, w]);
@@ -145,6 +153,18 @@ fn conv3d_fast_matches_reference() {
             stride: s,
             padding: p,
         };
+        let direct = kk == (3, 3, 3)
+            && s == (1, 1, 1)
+            && p == (1, 1, 1)
+            && o % 8 == 0
+            && w >= 16
+            && c <= 64
+            && k::Isa::current() >= k::Isa::Avx512;
+        assert_eq!(
+            k::conv3d_strategy(&x, &wt, &prm).unwrap() == k::ConvStrategy::Direct3d,
+            direct,
+            "conv3d case {i}"
+        );
         for b in [Some(&bias[..]), None] {
             let slow = r::conv3d(&x, &wt, b, &prm).unwrap();
             let mut fast = nan_poisoned(slow.shape());

@@ -1,0 +1,203 @@
+//! 3x3x3, stride-1, padding-1 3-D convolutions with few channels (the cost-volume
+//! hourglasses' 8-, 16- and 32-channel layers) as direct sums, at the AVX-512 level.
+//!
+//! Through im2col such a layer built a patch matrix 27 times its input (an 8 -> 8 layer at
+//! 48 x 96 x 312: 216 rows of 1.4 M columns) for a GEMM too thin to hide it: 58 ms, 85
+//! GFLOP/s (AMD EPYC Zen 5, 2 threads). Here two vectors of 16 outputs along a row, of 8
+//! output channels, are 16 zmm accumulators; each in-range input row of each channel and
+//! kernel depth / row is loaded at three shifts (the columns outside the row masked off)
+//! and multiplied into all of them with broadcast weights, so the input is read in
+//! place, never copied: 16 ms for that layer (317 GFLOP/s); 16 -> 16 at 24 x 48 x 156
+//! 7.0 ms against 15.8, 32 -> 32 at 12 x 24 x 78 3.5 against 6.1.
+//!
+//! Each output is the sum over its in-range taps in (channel, kernel depth, kernel row,
+//! kernel column) order from +0 by fused multiply-adds, then the bias: one fixed sequence
+//! whatever the thread count. Its bits differ from the im2col path's (another summation
+//! order), which the other kernel levels keep.
+
+use crate::gemm::SendPtr;
+use crate::geom::ConvGeom;
+use crate::isa::Isa;
+use rayon::prelude::*;
+
+/// Output channels per accumulator block (8 zmm registers of 16 outputs).
+const OB: usize = 8;
+/// Outputs per vector.
+const LANES: usize = 16;
+
+/// Whether [`direct3d`] computes this convolution: 3x3x3, stride 1, padding 1, no
+/// dilation, one group, output channels a multiple of 8, rows of at least one vector, at
+/// the AVX-512 level.
+pub(crate) fn applies(g: &ConvGeom) -> bool {
+    Isa::current() >= Isa::Avx512
+        && g.k == [3, 3, 3]
+        && g.stride == [1, 1, 1]
+        && g.pad == [1, 1, 1]
+        && g.dil == [1, 1, 1]
+        && g.groups == 1
+        && g.o.is_multiple_of(OB)
+        && g.c <= 64
+        && g.out[2] >= LANES
+}
+
+/// Output rows per work item.
+const BAND_ROWS: usize = 8;
+
+pub(crate) fn direct3d(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &ConvGeom, out: &mut [f32]) {
+    debug_assert!(applies(g));
+    let [od, oh, _] = g.out;
+    let blocks = g.o / OB;
+    // The weights as [block][c][27 taps][8 outputs]: the 8 weights a tap multiplies into
+    // the 8 accumulators are contiguous.
+    let taps = 27;
+    let mut wr = vec![0f32; g.o * g.c * taps];
+    for o in 0..g.o {
+        for c in 0..g.c {
+            for t in 0..taps {
+                let (ob, ol) = (o / OB, o % OB);
+                wr[((ob * g.c + c) * taps + t) * OB + ol] = w[(o * g.c + c) * taps + t];
+            }
+        }
+    }
+    let band = crate::conv::rows_per_item(oh, g.n * blocks * od, BAND_ROWS);
+    let bands = oh.div_ceil(band);
+    let dst = SendPtr(out.as_mut_ptr());
+    (0..g.n * blocks * od * bands)
+        .into_par_iter()
+        .for_each(|item| {
+            let yb = item % bands;
+            let z = (item / bands) % od;
+            let ob = (item / (bands * od)) % blocks;
+            let n = item / (bands * od * blocks);
+            let rows = yb * band..((yb + 1) * band).min(oh);
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `applies` checked the AVX-512 level on this CPU; rows (n, ob's 8
+            // channels, z, rows) of the output belong to this item alone.
+            unsafe {
+                x86::rows_avx512(x, &wr, bias, g, (n, ob, z), rows, dst)
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            let _ = (n, ob, z, rows, &wr, dst);
+        });
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::{ConvGeom, SendPtr, LANES, OB};
+    use std::arch::x86_64::*;
+
+    /// `X` vectors of 16 outputs of 8 channels, from columns `x0`: the sum over `src`'s
+    /// rows (pointer, offset of the tap's 8 x 3 weights in `wb`) and the three columns of
+    /// each, then the bias; stored at `out(o) + x0`.
+    ///
+    /// # Safety
+    /// AVX-512F enabled in the caller; each row valid for its `ow` columns, x0 + 16 <= ow,
+    /// `out(o)` for columns x0 .. x0 + 16 of each vector.
+    #[inline(always)]
+    unsafe fn vectors<const X: usize>(
+        src: &[(*const f32, usize)],
+        wb: *const f32,
+        x0: [usize; X],
+        ow: usize,
+        bv: &[f32; OB],
+        out: impl Fn(usize) -> *mut f32,
+    ) {
+        // Lanes whose tap e lies in the row: all but lane 0 of a vector at column 0 for
+        // e = 0, all but lane 15 of one ending at the row's end for e = 2.
+        let mut masks = [[0xFFFFu16; 3]; X];
+        for (m, &xj) in masks.iter_mut().zip(&x0) {
+            if xj == 0 {
+                m[0] = 0xFFFE;
+            }
+            if xj + LANES == ow {
+                m[2] = 0x7FFF;
+            }
+        }
+        let mut acc = [[_mm512_setzero_ps(); X]; OB];
+        for &(r, t) in src {
+            let wt = wb.add(t);
+            for e in 0..3 {
+                let mut v = [_mm512_setzero_ps(); X];
+                for ((vj, &xj), m) in v.iter_mut().zip(&x0).zip(&masks) {
+                    // A masked-off lane is not read, so the column before the row's
+                    // first is never touched.
+                    let at = r.wrapping_offset(xj as isize + e as isize - 1);
+                    *vj = _mm512_maskz_loadu_ps(m[e], at);
+                }
+                for (o, ao) in acc.iter_mut().enumerate() {
+                    let wv = _mm512_set1_ps(*wt.add(e * OB + o));
+                    for (a, &vj) in ao.iter_mut().zip(&v) {
+                        *a = _mm512_fmadd_ps(wv, vj, *a);
+                    }
+                }
+            }
+        }
+        for (o, ao) in acc.iter().enumerate() {
+            for (a, &xj) in ao.iter().zip(&x0) {
+                _mm512_storeu_ps(out(o).add(xj), _mm512_add_ps(*a, _mm512_set1_ps(bv[o])));
+            }
+        }
+    }
+
+    /// Output rows `rows` of depth z, channels ob * 8 .. ob * 8 + 8, image n.
+    ///
+    /// # Safety
+    /// AVX-512F on this CPU; `wr` the weights as [`super::direct3d`] arranges them; `dst`
+    /// the [N, O, OD, OH, OW] output, whose rows named here no other thread writes.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn rows_avx512(
+        x: &[f32],
+        wr: &[f32],
+        bias: Option<&[f32]>,
+        g: &ConvGeom,
+        (n, ob, z): (usize, usize, usize),
+        rows: std::ops::Range<usize>,
+        dst: SendPtr<f32>,
+    ) {
+        let ([id, ih, iw], [od, oh, ow]) = (g.i, g.out);
+        let c = g.c;
+        assert!(x.len() >= g.n * c * id * ih * iw && wr.len() >= (ob + 1) * c * 27 * OB);
+        let bv: [f32; OB] = std::array::from_fn(|o| bias.map_or(0.0, |b| b[ob * OB + o]));
+        // The in-range taps' input rows: (channel, depth, row) with their tap index, in
+        // summation order.
+        for y in rows {
+            let mut src: Vec<(*const f32, usize)> = Vec::with_capacity(c * 9);
+            for ci in 0..c {
+                for a in 0..3 {
+                    let zi = z + a;
+                    if zi == 0 || zi > id {
+                        continue;
+                    }
+                    for b in 0..3 {
+                        let yi = y + b;
+                        if yi == 0 || yi > ih {
+                            continue;
+                        }
+                        let at = ((n * c + ci) * id + zi - 1) * ih * iw + (yi - 1) * iw;
+                        src.push((x.as_ptr().add(at), (ci * 27 + a * 9 + b * 3) * OB));
+                    }
+                }
+            }
+            let wb = wr.as_ptr().add(ob * c * 27 * OB);
+            let out_at = |o: usize| ((n * g.o + ob * OB + o) * od + z) * oh * ow + y * ow;
+            // Vectors of 16 outputs from column 0, the last moved back to end at the
+            // row's end (a column computed by two vectors gets the same value from both),
+            // two at a time so that each broadcast weight feeds two vectors. The taps
+            // left of column 0 and right of the last are masked-off lanes (zero, never
+            // read).
+            let count = ow.div_ceil(LANES);
+            let start = |v: usize| (v * LANES).min(ow - LANES);
+            let out = |o: usize| dst.get().add(out_at(o));
+            let mut v = 0;
+            while v < count {
+                if v + 1 < count {
+                    vectors::<2>(&src, wb, [start(v), start(v + 1)], ow, &bv, out);
+                    v += 2;
+                } else {
+                    vectors::<1>(&src, wb, [start(v)], ow, &bv, out);
+                    v += 1;
+                }
+            }
+        }
+    }
+}
