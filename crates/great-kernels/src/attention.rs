@@ -1,6 +1,6 @@
 //! Fast attention core: per (batch, block of queries), scores by GEMM, softmax in place,
 //! output by GEMM. Rows never depend on the block they are in, so the result does not
-//! depend on the thread count; memory is one [QB, Lk] score block per worker.
+//! depend on the thread count; memory is one block of scores (about 1 MiB) per worker.
 //!
 //! The operands may be strided ([`Strided`]): the same core runs on [B, L, D] tensors and
 //! on the rows of NCHW feature maps (GREAT's row attention), where a row's features are
@@ -11,8 +11,13 @@ use crate::geom::AttnGeom;
 use crate::vmath;
 use rayon::prelude::*;
 
-/// Queries per work item.
-const QB: usize = 64;
+/// Score floats per work item (1 MiB): the queries of an item are as many as fit, at
+/// least 64 and at most 512. matrixmultiply packs the keys (and values) once per call,
+/// so each item packs them once for its queries: a whole 312-pixel row per item instead
+/// of 64 queries made GREAT's row attention 11-18% faster (C = 128 and 256 at 96 x 312,
+/// AMD EPYC Zen 5); each query's row of scores is computed the same way in any block,
+/// so the same bits.
+const SCORE_FLOATS: usize = 1 << 18;
 
 /// Where element (b, i, l) of an operand lies: with b = outer * `per_outer` + inner, at
 /// outer * `outer` + inner * `inner` + i * `row` + l * `col`.
@@ -93,14 +98,15 @@ pub(crate) fn attention_forward(
     out: &mut [f32],
     out_at: Strided,
 ) {
-    let blocks = g.lq.div_ceil(QB);
+    let qb = (SCORE_FLOATS / g.lk.max(1)).clamp(64, 512);
+    let blocks = g.lq.div_ceil(qb);
     let optr = SendPtr(out.as_mut_ptr());
     (0..g.b * blocks)
         .into_par_iter()
         .for_each_init(Vec::<f32>::new, |s, t| {
             let (b, blk) = (t / blocks, t % blocks);
-            let q0 = blk * QB;
-            let nq = QB.min(g.lq - q0);
+            let q0 = blk * qb;
+            let nq = qb.min(g.lq - q0);
             s.clear();
             s.resize(nq * g.lk, 0.0);
             let (qa, ka, va, oa) = (q.at, k.at, v.at, out_at);
