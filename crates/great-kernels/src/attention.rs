@@ -8,6 +8,8 @@
 
 use crate::gemm::{sgemm_serial, SendPtr};
 use crate::geom::AttnGeom;
+use crate::isa::Isa;
+use crate::packed::PackedMatrix;
 use crate::vmath;
 use rayon::prelude::*;
 
@@ -160,4 +162,92 @@ pub(crate) fn attention_forward(
                 );
             }
         });
+}
+
+/// GREAT's row attention (see `crate::row_attention_nchw`: q [N, C, H, W], kv [N, 2C, H,
+/// W] keys then values, out [N, C, H, W]) on the packed micro-kernel, one image row per
+/// work item: S^T = K Q^T (keys x queries, in the B-panel layout of the next GEMM), the
+/// softmax down each query's column, then O^T = V^T S^T written straight into the
+/// output's planes. Every operand is packed from the maps' rows in runs (no strided
+/// GEMM); through matrixmultiply the same attention ran at 100-150 GFLOP/s (AMD EPYC
+/// Zen 5). Each output is one fixed sequence of operations per row: the bits do not
+/// depend on the thread count. Returns false (nothing written) at the portable level,
+/// which has no panels.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn row_attention_packed(
+    q: &[f32],
+    kv: &[f32],
+    (n, c, h, w): (usize, usize, usize, usize),
+    scale: f32,
+    sink_eps: Option<f32>,
+    out: &mut [f32],
+) -> bool {
+    let isa = Isa::current();
+    let Some((mr, nr)) = PackedMatrix::panels_at(isa) else {
+        return false;
+    };
+    let hw = h * w;
+    assert!(q.len() >= n * c * hw && kv.len() >= n * 2 * c * hw && out.len() >= n * c * hw);
+    let optr = SendPtr(out.as_mut_ptr());
+    let panels = w.div_ceil(nr);
+    (0..n * h)
+        .into_par_iter()
+        .for_each_init(Vec::<f32>::new, |st, b| {
+            let (img, y) = (b / h, b % h);
+            let q_row = |ch: usize| &q[((img * c + ch) * h + y) * w..][..w];
+            let kv_row = |ch: usize| &kv[((img * 2 * c + ch) * h + y) * w..][..w];
+            // A of S^T = K Q^T: the keys (w x c) in panels of mr keys, each column (a
+            // channel) a run of one key row.
+            let mut a1 = vec![0f32; PackedMatrix::packed_len(isa, w, c)];
+            for ch in 0..c {
+                let row = kv_row(ch);
+                for (p, keys) in row.chunks(mr).enumerate() {
+                    a1[(p * c + ch) * mr..][..keys.len()].copy_from_slice(keys);
+                }
+            }
+            let a1 = PackedMatrix::from_packed_f32(isa, w, c, a1);
+            // B: the queries transposed (c x w) in panels of nr queries.
+            let mut b1 = vec![0f32; panels * c * nr];
+            for ch in 0..c {
+                for (p, qs) in q_row(ch).chunks(nr).enumerate() {
+                    b1[(p * c + ch) * nr..][..qs.len()].copy_from_slice(qs);
+                }
+            }
+            // S^T panel by panel of nr queries ([key][query] within a panel), which is
+            // the B layout of O^T = V^T S^T. The last panel's unused columns stay zero.
+            st.clear();
+            st.resize(panels * w * nr, 0.0);
+            for p in 0..panels {
+                let cols = nr.min(w - p * nr);
+                // SAFETY: b1's panel p is c x nr; st's panel p is w x nr (ldc nr); a1 is
+                // w x c packed; all inside their buffers.
+                unsafe {
+                    a1.gemm_panels(
+                        cols,
+                        b1.as_ptr().add(p * c * nr),
+                        st.as_mut_ptr().add(p * w * nr),
+                        nr,
+                    )
+                };
+                crate::vmath::softmax_columns_(
+                    &mut st[p * w * nr..(p + 1) * w * nr],
+                    nr,
+                    scale,
+                    sink_eps,
+                );
+            }
+            // A of O^T: the values transposed (c x w) in panels of mr channels.
+            let mut a2 = vec![0f32; PackedMatrix::packed_len(isa, c, w)];
+            for ch in 0..c {
+                let (p, r) = (ch / mr, ch % mr);
+                for (l, &v) in kv_row(c + ch).iter().enumerate() {
+                    a2[(p * w + l) * mr + r] = v;
+                }
+            }
+            let a2 = PackedMatrix::from_packed_f32(isa, c, w, a2);
+            // SAFETY: st holds `panels` panels of w x nr; the output rows (img, ch, y)
+            // for every ch, hw apart, are this item's alone.
+            unsafe { a2.gemm_panels(w, st.as_ptr(), optr.get().add(img * c * hw + y * w), hw) };
+        });
+    true
 }

@@ -684,6 +684,16 @@ pub fn row_attention_nchw(
         });
     }
     let mut out = Tensor::zeros(&[n, c, h, w]);
+    if attention::row_attention_packed(
+        q.data(),
+        kv.data(),
+        (n, c, h, w),
+        scale,
+        sink_eps,
+        out.data_mut(),
+    ) {
+        return Ok(out);
+    }
     let g = geom::AttnGeom {
         b: n * h,
         lq: w,

@@ -143,6 +143,23 @@ impl PackedMatrix {
         Self::with_precision(isa, weight_precision(), m, k, data)
     }
 
+    /// [`PackedMatrix::from_packed`] in f32 whatever `--precision` says (operands made
+    /// at run time, such as attention's keys and values).
+    pub(crate) fn from_packed_f32(isa: Isa, m: usize, k: usize, data: Vec<f32>) -> Self {
+        let isa = isa.min(Isa::detected());
+        assert_eq!(data.len(), Self::packed_len(isa, m, k), "from_packed_f32");
+        Self::with_precision(isa, Precision::F32, m, k, data)
+    }
+
+    /// (rows per A panel, columns per B panel) at `isa` (lowered to what the CPU has), or
+    /// `None` at the portable level, which has no panels.
+    pub(crate) fn panels_at(isa: Isa) -> Option<(usize, usize)> {
+        match isa.min(Isa::detected()) {
+            Isa::Portable => None,
+            isa => Some(tile(isa)),
+        }
+    }
+
     pub fn isa(&self) -> Isa {
         self.isa
     }

@@ -154,6 +154,56 @@ fn sigmoid_add_body(x: &mut [f32], c: Option<&[f32]>) {
     }
 }
 
+/// [`softmax_`] of each column of `s` ([rows][cols], row-major) after scaling it by
+/// `scale`, for `cols` columns side by side (the vector lanes): each column's maximum,
+/// exponentials' sum and (with `sink_eps`) the sink's second sum run down its rows in
+/// order. The operations of [`softmax_`] per element, its sums in another order.
+pub fn softmax_columns_(s: &mut [f32], cols: usize, scale: f32, sink_eps: Option<f32>) {
+    per_isa!(
+        Isa::current(),
+        softmax_columns_body(s, cols, scale, sink_eps)
+    )
+}
+
+#[inline(always)]
+fn softmax_columns_body(s: &mut [f32], cols: usize, scale: f32, sink_eps: Option<f32>) {
+    const MAX_COLS: usize = 32;
+    assert!(cols <= MAX_COLS && cols > 0 && s.len().is_multiple_of(cols));
+    let mut m = [f32::NEG_INFINITY; MAX_COLS];
+    for row in s.chunks_exact_mut(cols) {
+        for (a, v) in m.iter_mut().zip(row.iter_mut()) {
+            *v *= scale;
+            *a = if *v > *a { *v } else { *a };
+        }
+    }
+    let mut sum = [0.0f32; MAX_COLS];
+    for row in s.chunks_exact_mut(cols) {
+        for ((a, v), &mx) in sum.iter_mut().zip(row.iter_mut()).zip(&m) {
+            *v = exp(*v - mx);
+            *a += *v;
+        }
+    }
+    for row in s.chunks_exact_mut(cols) {
+        for (v, &a) in row.iter_mut().zip(&sum) {
+            *v /= a;
+        }
+    }
+    if let Some(eps) = sink_eps {
+        let mut sum = [0.0f32; MAX_COLS];
+        for row in s.chunks_exact_mut(cols) {
+            for (a, v) in sum.iter_mut().zip(row.iter_mut()) {
+                *v += eps;
+                *a += *v;
+            }
+        }
+        for row in s.chunks_exact_mut(cols) {
+            for (v, &a) in row.iter_mut().zip(&sum) {
+                *v /= a;
+            }
+        }
+    }
+}
+
 /// Lanes of the interleaved sums and maxima (one AVX2 register; two SSE2 ones).
 const LANES: usize = 8;
 
@@ -251,6 +301,7 @@ mod x86 {
     wrap!(tanh_add_body(out: &mut [f32], x: &[f32], c: Option<&[f32]>));
     wrap!(silu_body(x: &mut [f32]));
     wrap!(softmax_body(x: &mut [f32], sink_eps: Option<f32>));
+    wrap!(softmax_columns_body(s: &mut [f32], cols: usize, scale: f32, sink_eps: Option<f32>));
 }
 
 #[cfg(test)]

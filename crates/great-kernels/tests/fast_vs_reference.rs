@@ -325,8 +325,16 @@ fn attention_fast_matches_reference() {
 fn row_attention_nchw_is_attention_over_rows() {
     use great_tensor::ops;
     let mut rng = Rng::new(23);
-    // (n, c, h, w): rows shorter and longer than a query block, odd channel counts.
-    for &(n, c, h, w) in &[(1, 3, 2, 5), (2, 13, 3, 70), (2, 8, 1, 129), (1, 1, 4, 1)] {
+    // (n, c, h, w): rows shorter and longer than a query block and than a B panel (16 or
+    // 32 queries), whole panels, odd channel counts and ones the A panels (6 or 8) divide.
+    for &(n, c, h, w) in &[
+        (1, 3, 2, 5),
+        (2, 13, 3, 70),
+        (2, 8, 1, 129),
+        (1, 1, 4, 1),
+        (1, 16, 2, 64),
+        (1, 40, 2, 33),
+    ] {
         let q = rng.tensor(&[n, c, h, w]);
         let kv = rng.tensor(&[n, 2 * c, h, w]);
         let rows = |t: &Tensor| {
