@@ -155,47 +155,75 @@ fn sigmoid_add_body(x: &mut [f32], c: Option<&[f32]>) {
 }
 
 /// [`softmax_`] of each column of `s` ([rows][cols], row-major) after scaling it by
-/// `scale`, for `cols` columns side by side (the vector lanes): each column's maximum,
-/// exponentials' sum and (with `sink_eps`) the sink's second sum run down its rows in
-/// order. The operations of [`softmax_`] per element, its sums in another order.
+/// `scale`, for `cols` (at most 32) columns side by side, the vector lanes: each column
+/// gets the bits [`softmax_`] gives it as a row (its sums kept in the same 8 interleaved
+/// partial sums, row i in lane i % 8, added in the same tree).
 pub fn softmax_columns_(s: &mut [f32], cols: usize, scale: f32, sink_eps: Option<f32>) {
-    per_isa!(
-        Isa::current(),
-        softmax_columns_body(s, cols, scale, sink_eps)
-    )
+    softmax_columns_at(Isa::current(), s, cols, scale, sink_eps)
 }
+
+/// [`softmax_columns_`] compiled for `isa` (lowered to what the CPU has), for tests.
+pub fn softmax_columns_at(isa: Isa, s: &mut [f32], cols: usize, scale: f32, sink_eps: Option<f32>) {
+    per_isa!(isa, softmax_columns_body(s, cols, scale, sink_eps))
+}
+
+/// Columns [`softmax_columns_`] takes at most.
+pub const SOFTMAX_COLUMNS: usize = 32;
 
 #[inline(always)]
 fn softmax_columns_body(s: &mut [f32], cols: usize, scale: f32, sink_eps: Option<f32>) {
-    const MAX_COLS: usize = 32;
-    assert!(cols <= MAX_COLS && cols > 0 && s.len().is_multiple_of(cols));
-    let mut m = [f32::NEG_INFINITY; MAX_COLS];
+    const C: usize = SOFTMAX_COLUMNS;
+    assert!(cols > 0 && cols <= C && s.len().is_multiple_of(cols));
+    let mut m = [f32::NEG_INFINITY; C];
     for row in s.chunks_exact_mut(cols) {
         for (a, v) in m.iter_mut().zip(row.iter_mut()) {
             *v *= scale;
             *a = if *v > *a { *v } else { *a };
         }
     }
-    let mut sum = [0.0f32; MAX_COLS];
-    for row in s.chunks_exact_mut(cols) {
-        for ((a, v), &mx) in sum.iter_mut().zip(row.iter_mut()).zip(&m) {
-            *v = exp(*v - mx);
-            *a += *v;
-        }
+    // x = f(x) down each column, with row i's value added to lane i % LANES of its
+    // column's sums; then each column's lane_sum. A macro, not a closure: a closure's
+    // body would not get the caller's target features (it ran as calls).
+    macro_rules! map_sums {
+        (|$v:ident, $j:ident| $f:expr) => {{
+            let mut lanes = [[0.0f32; C]; LANES];
+            let mut blocks = s.chunks_exact_mut(LANES * cols);
+            for block in &mut blocks {
+                for (acc, row) in lanes.iter_mut().zip(block.chunks_exact_mut(cols)) {
+                    for ($j, (a, x)) in acc.iter_mut().zip(row.iter_mut()).enumerate() {
+                        let $v = *x;
+                        *x = $f;
+                        *a += *x;
+                    }
+                }
+            }
+            let rest = blocks.into_remainder();
+            for (acc, row) in lanes.iter_mut().zip(rest.chunks_exact_mut(cols)) {
+                for ($j, (a, x)) in acc.iter_mut().zip(row.iter_mut()).enumerate() {
+                    let $v = *x;
+                    *x = $f;
+                    *a += *x;
+                }
+            }
+            let mut sums = [0.0f32; C];
+            for (j, sj) in sums.iter_mut().enumerate() {
+                let mut l = [0.0f32; LANES];
+                for (k, lk) in l.iter_mut().enumerate() {
+                    *lk = lanes[k][j];
+                }
+                *sj = lane_sum(&l);
+            }
+            sums
+        }};
     }
+    let sum = map_sums!(|v, j| exp(v - m[j]));
     for row in s.chunks_exact_mut(cols) {
         for (v, &a) in row.iter_mut().zip(&sum) {
             *v /= a;
         }
     }
     if let Some(eps) = sink_eps {
-        let mut sum = [0.0f32; MAX_COLS];
-        for row in s.chunks_exact_mut(cols) {
-            for (a, v) in sum.iter_mut().zip(row.iter_mut()) {
-                *v += eps;
-                *a += *v;
-            }
-        }
+        let sum = map_sums!(|v, _j| v + eps);
         for row in s.chunks_exact_mut(cols) {
             for (v, &a) in row.iter_mut().zip(&sum) {
                 *v /= a;
@@ -455,5 +483,40 @@ mod tests {
         let mut y = vec![0.5, f32::NAN, -1.0];
         softmax_(&mut y, None);
         assert!(y.iter().all(|v| v.is_nan()));
+    }
+
+    /// softmax_columns_ gives each column the bits softmax_ gives it as a row (scaled
+    /// first), at every level, for columns shorter and longer than the 8 lanes.
+    #[test]
+    fn softmax_columns_give_softmax_bits() {
+        for (rows, cols) in [
+            (1usize, 1usize),
+            (5, 3),
+            (8, 16),
+            (13, 32),
+            (312, 32),
+            (70, 7),
+        ] {
+            let x: Vec<f32> = (0..rows * cols)
+                .map(|i| ((i * 7919 + 13) % 997) as f32 * 0.021 - 9.0)
+                .collect();
+            for sink in [None, Some(1e-6f32)] {
+                for isa in Isa::available() {
+                    let mut s = x.clone();
+                    softmax_columns_at(isa, &mut s, cols, 0.7, sink);
+                    for j in 0..cols {
+                        let mut col: Vec<f32> = (0..rows).map(|i| x[i * cols + j] * 0.7).collect();
+                        softmax_at(isa, &mut col, sink);
+                        for (i, want) in col.iter().enumerate() {
+                            assert_eq!(
+                                s[i * cols + j].to_bits(),
+                                want.to_bits(),
+                                "{isa:?} {rows}x{cols} sink {sink:?} [{i}][{j}]"
+                            );
+                        }
+                    }
+                }
+            }
+        }
     }
 }
