@@ -173,7 +173,6 @@ pub(crate) fn attention_forward(
 /// Zen 5). Each output is one fixed sequence of operations per row: the bits do not
 /// depend on the thread count. Returns false (nothing written) at the portable level,
 /// which has no panels.
-#[allow(clippy::too_many_arguments)]
 pub(crate) fn row_attention_packed(
     q: &[f32],
     kv: &[f32],
@@ -192,7 +191,7 @@ pub(crate) fn row_attention_packed(
     let panels = w.div_ceil(nr);
     (0..n * h)
         .into_par_iter()
-        .for_each_init(Vec::<f32>::new, |st, b| {
+        .for_each_init(<(Vec<f32>, Vec<f32>)>::default, |(st, b1), b| {
             let (img, y) = (b / h, b % h);
             let q_row = |ch: usize| &q[((img * c + ch) * h + y) * w..][..w];
             let kv_row = |ch: usize| &kv[((img * 2 * c + ch) * h + y) * w..][..w];
@@ -206,8 +205,9 @@ pub(crate) fn row_attention_packed(
                 }
             }
             let a1 = PackedMatrix::from_packed_f32(isa, w, c, a1);
-            // B: the queries transposed (c x w) in panels of nr queries.
-            let mut b1 = vec![0f32; panels * c * nr];
+            // B: the queries transposed (c x w) in panels of nr queries (the last
+            // panel's unused lanes may hold anything: they reach no stored column).
+            b1.resize(panels * c * nr, 0.0);
             for ch in 0..c {
                 for (p, qs) in q_row(ch).chunks(nr).enumerate() {
                     b1[(p * c + ch) * nr..][..qs.len()].copy_from_slice(qs);

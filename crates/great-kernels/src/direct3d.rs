@@ -159,9 +159,10 @@ mod x86 {
         assert!(x.len() >= g.n * c * id * ih * iw && wr.len() >= (ob + 1) * c * 27 * OB);
         let bv: [f32; OB] = std::array::from_fn(|o| bias.map_or(0.0, |b| b[ob * OB + o]));
         // The in-range taps' input rows: (channel, depth, row) with their tap index, in
-        // summation order.
+        // summation order; refilled for each output row.
+        let mut src: Vec<(*const f32, usize)> = Vec::with_capacity(c * 9);
         for y in rows {
-            let mut src: Vec<(*const f32, usize)> = Vec::with_capacity(c * 9);
+            src.clear();
             for ci in 0..c {
                 for a in 0..3 {
                     let zi = z + a;

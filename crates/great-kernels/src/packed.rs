@@ -134,21 +134,23 @@ impl PackedMatrix {
     /// padding rows of the last panel zero). Panics if `data` is not
     /// [`PackedMatrix::packed_len`] long.
     pub fn from_packed(isa: Isa, m: usize, k: usize, data: Vec<f32>) -> Self {
+        Self::from_packed_in(isa, weight_precision(), m, k, data)
+    }
+
+    /// [`PackedMatrix::from_packed`] in f32 whatever `--precision` says (operands made
+    /// at run time, such as attention's keys and values).
+    pub(crate) fn from_packed_f32(isa: Isa, m: usize, k: usize, data: Vec<f32>) -> Self {
+        Self::from_packed_in(isa, Precision::F32, m, k, data)
+    }
+
+    fn from_packed_in(isa: Isa, precision: Precision, m: usize, k: usize, data: Vec<f32>) -> Self {
         let isa = isa.min(Isa::detected());
         assert_eq!(
             data.len(),
             Self::packed_len(isa, m, k),
             "PackedMatrix::from_packed: {m} x {k} at {isa:?}"
         );
-        Self::with_precision(isa, weight_precision(), m, k, data)
-    }
-
-    /// [`PackedMatrix::from_packed`] in f32 whatever `--precision` says (operands made
-    /// at run time, such as attention's keys and values).
-    pub(crate) fn from_packed_f32(isa: Isa, m: usize, k: usize, data: Vec<f32>) -> Self {
-        let isa = isa.min(Isa::detected());
-        assert_eq!(data.len(), Self::packed_len(isa, m, k), "from_packed_f32");
-        Self::with_precision(isa, Precision::F32, m, k, data)
+        Self::with_precision(isa, precision, m, k, data)
     }
 
     /// (rows per A panel, columns per B panel) at `isa` (lowered to what the CPU has), or

@@ -197,6 +197,8 @@ fn softmax_columns_body(s: &mut [f32], cols: usize, scale: f32, sink_eps: Option
                     }
                 }
             }
+            // The last, shorter block apart: one loop over `chunks_mut` (whole and
+            // short blocks alike) made the row attention 35% slower (AMD EPYC Zen 5).
             let rest = blocks.into_remainder();
             for (acc, row) in lanes.iter_mut().zip(rest.chunks_exact_mut(cols)) {
                 for ($j, (a, x)) in acc.iter_mut().zip(row.iter_mut()).enumerate() {

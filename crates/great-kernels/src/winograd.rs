@@ -1434,20 +1434,20 @@ mod outlined {
     /// `$group` (`$simd::$body`, `$t` destinations, `$lanes` tiles a group) over the run's
     /// groups, reading ti from `$m` columns a tile on.
     macro_rules! hz_row_loop {
-        ($doc:literal, $name:ident, $feature:literal, $t:literal, $m:literal, 16, $body:path, $reads:literal) => {
+        ($doc:literal, $name:ident, $feature:literal, $t:literal, $m:literal, 16, $body:path, $reads:literal $(, $arg:ident: $ty:ty)*) => {
             #[doc = $doc]
             ///
             /// # Safety
             /// The CPU must have the level's features.
             #[target_feature(enable = $feature)]
             #[inline(never)]
-            pub(super) unsafe fn $name(ti: &[f32], mut d: [&mut [f32]; $t], run: usize) {
+            pub(super) unsafe fn $name(ti: &[f32], mut d: [&mut [f32]; $t], run: usize $(, $arg: $ty)*) {
                 // A group from tile `at` reads ti[m * at .. m * at + $reads], `at` < run.
                 assert!(ti.len() >= $m * run + $reads - $m);
                 // SAFETY: the level's features are enabled here; reads are in bounds
                 // (asserted).
                 let group = |at: usize, out: [*mut f32; $t], count: usize| unsafe {
-                    $body(ti.as_ptr().add($m * at), out, count)
+                    $body(ti.as_ptr().add($m * at), out, count $(, $arg)*)
                 };
                 groups_of_16(&mut d, run, group)
             }
@@ -1501,26 +1501,17 @@ mod outlined {
         simd512::bt6_x16,
         81
     );
-    /// [`hz_bt8`] at the AVX-512 level (`stream`: see [`simd512::bt8_x16`]).
-    ///
-    /// # Safety
-    /// The CPU must have AVX-512F.
-    #[target_feature(enable = "avx512f")]
-    #[inline(never)]
-    pub(super) unsafe fn hz_bt8_avx512(
-        ti: &[f32],
-        mut d: [&mut [f32]; 8],
-        run: usize,
-        stream: bool,
-    ) {
-        // A group from tile `at` reads ti[6 * at .. 6 * at + 113], `at` < run.
-        assert!(ti.len() >= 6 * run + 113 - 6);
-        // SAFETY: the level's features are enabled here; reads are in bounds (asserted).
-        let group = |at: usize, out: [*mut f32; 8], count: usize| unsafe {
-            simd512::bt8_x16(ti.as_ptr().add(6 * at), out, count, stream)
-        };
-        groups_of_16(&mut d, run, group)
-    }
+    hz_row_loop!(
+        "[`hz_bt8`] at the AVX-512 level (`stream`: see [`simd512::bt8_x16`]).",
+        hz_bt8_avx512,
+        "avx512f",
+        8,
+        6,
+        16,
+        simd512::bt8_x16,
+        113,
+        stream: bool
+    );
     hz_row_loop!(
         "[`hz_bt6`] at the AVX2 level.",
         hz_bt6_avx2,
@@ -2261,9 +2252,9 @@ fn block(job: &Job<'_>, s: &mut Scratch, bufs: BlockBufs, part: &BlockPart) {
         // the hardware prefetcher followed too late (its loads were the pass's hottest
         // instructions; AMD EPYC Zen 5).
         let next = (ic + 1 < part.ics.end).then(|| job.x.plane(img, ic + 1, full_h, wd));
+        let span = y_hi - y_lo;
         for tr in 0..nr {
             if let Some(next) = &next {
-                let span = y_hi - y_lo;
                 for y in y_lo + tr * span / nr..y_lo + (tr + 1) * span / nr {
                     let row = next.row(y, wd);
                     crate::isa::prefetch_run(row.as_ptr(), row.len());
