@@ -6,8 +6,13 @@
 
 /// Peak resident set size in bytes (Linux: VmHWM of /proc/self/status).
 pub fn peak_rss_bytes() -> Option<u64> {
+    status_bytes("VmHWM:")
+}
+
+/// A size field of /proc/self/status ("VmHWM:", "VmRSS:"), in bytes.
+fn status_bytes(field: &str) -> Option<u64> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let line = s.lines().find(|l| l.starts_with(field))?;
     let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kb * 1024)
 }
@@ -32,15 +37,99 @@ const RETURN_FREED_MIN: usize = 1 << 20;
 /// For the lean plan: each new large block then costs its page faults (its huge pages,
 /// see [`HugePageHint`]): about 3% more time over a 3-iteration run there. Once set it
 /// stays for the process. Returns whether the allocator took it.
+///
+/// Undoes [`keep_freed_memory`] first ([`give_back_freed_memory`]).
 pub fn return_freed_blocks() -> bool {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
+        give_back_freed_memory();
         // SAFETY: mallopt only sets an allocator parameter.
         unsafe { libc::mallopt(libc::M_MMAP_THRESHOLD, RETURN_FREED_MIN as libc::c_int) == 1 }
     }
     #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
     {
         false
+    }
+}
+
+/// glibc's own defaults of the parameters [`keep_freed_memory`] changes.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+const GLIBC_DEFAULT_MMAP_MAX: libc::c_int = 65536;
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+const GLIBC_DEFAULT_TRIM_THRESHOLD: libc::c_int = 128 * 1024;
+
+/// Whether [`keep_freed_memory`] may act (`GREAT_KEEP_FREED`, read by [`configure_huge_pages`]).
+static KEEP_FREED_ON: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+/// Whether it did (until [`return_freed_blocks`]).
+static KEEP_FREED_SET: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Makes the C allocator (glibc) keep freed memory for the program's next blocks: no block
+/// gets a mapping of its own (by default every block over 32 MiB does, and goes back to
+/// the kernel when freed) and the heap is not trimmed. A network's tensors come and go by
+/// the hundred; each block that went back to the kernel comes back as fresh pages, which
+/// the kernel must fault in, clear and, for huge pages, often compact memory for. On the
+/// 2-core AMD EPYC Zen 5 VM a GREAT-IGEV pair at 384x1248 took 2.6 GB of fresh pages for
+/// a 0.9 GB peak (1041 huge-page faults), 0.9 GB when freed memory is kept (264), and its
+/// system time went from 2.8 to 0.8 s; the peak resident size moved by -1..+4%
+/// (docs/performance.md). For whole-map runs; the lean plan, which is about the peak,
+/// calls [`return_freed_blocks`] instead. `GREAT_KEEP_FREED=0` (or `off`) leaves glibc's
+/// defaults; [`give_back_freed_memory`] undoes it. Returns whether the allocator took it.
+pub fn keep_freed_memory() -> bool {
+    if !KEEP_FREED_ON.load(std::sync::atomic::Ordering::Relaxed) {
+        return false;
+    }
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        // SAFETY: mallopt only sets allocator parameters.
+        let set = unsafe {
+            libc::mallopt(libc::M_MMAP_MAX, 0) == 1
+                && libc::mallopt(libc::M_TRIM_THRESHOLD, libc::c_int::MAX) == 1
+        };
+        KEEP_FREED_SET.store(set, std::sync::atomic::Ordering::Relaxed);
+        set
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        false
+    }
+}
+
+/// Makes every thread allocate from glibc's one main heap instead of an arena of its own
+/// (glibc makes up to 8 a core), for a process that is ours alone (the CLI), before its
+/// threads start. With freed memory kept ([`keep_freed_memory`]), free memory in one
+/// thread's arena cannot serve another's blocks: GREAT-Selective's peak at 384x1248 was
+/// 973 MB with arenas, 939 with one heap (932 with glibc's defaults), and the run no
+/// slower (the kernels allocate outside their loops). Returns whether the allocator took it.
+pub fn use_one_heap() -> bool {
+    if !KEEP_FREED_ON.load(std::sync::atomic::Ordering::Relaxed) {
+        return false;
+    }
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        // SAFETY: mallopt only sets an allocator parameter.
+        unsafe { libc::mallopt(libc::M_ARENA_MAX, 1) == 1 }
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        false
+    }
+}
+
+/// Undoes [`keep_freed_memory`]: glibc's defaults again, and the free memory it kept given
+/// back to the kernel (malloc_trim). For a caller that goes on with other work after a
+/// pair (the Python package, whose process is the user's); nothing where it was not set.
+pub fn give_back_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        if KEEP_FREED_SET.swap(false, std::sync::atomic::Ordering::Relaxed) {
+            // SAFETY: mallopt only sets allocator parameters; malloc_trim only gives free
+            // memory of the heap back to the kernel.
+            unsafe {
+                libc::mallopt(libc::M_MMAP_MAX, GLIBC_DEFAULT_MMAP_MAX);
+                libc::mallopt(libc::M_TRIM_THRESHOLD, GLIBC_DEFAULT_TRIM_THRESHOLD);
+                libc::malloc_trim(0);
+            }
+        }
     }
 }
 
@@ -58,12 +147,14 @@ static HUGE_PAGES_ON: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicB
 
 /// Reads `GREAT_HUGE_PAGES` (`0` or `off` turns the huge-page hint off, to compare or
 /// where the kernel's compaction stalls), before any large allocation.
+/// `GREAT_KEEP_FREED` (`0` or `off`) likewise turns [`keep_freed_memory`] off.
 pub fn configure_huge_pages() {
-    let off = matches!(
-        std::env::var("GREAT_HUGE_PAGES").as_deref(),
-        Ok("0" | "off")
+    let off = |name| matches!(std::env::var(name).as_deref(), Ok("0" | "off"));
+    set_huge_pages(!off("GREAT_HUGE_PAGES"));
+    KEEP_FREED_ON.store(
+        !off("GREAT_KEEP_FREED"),
+        std::sync::atomic::Ordering::Relaxed,
     );
-    set_huge_pages(!off);
 }
 
 fn set_huge_pages(on: bool) {
@@ -188,7 +279,19 @@ pub fn available_memory() -> Option<u64> {
     take(meminfo_available());
     take(cgroup_headroom());
     take(address_space_headroom());
-    best
+    best.map(|b| b + kept_free_bytes())
+}
+
+/// Resident bytes the allocator keeps free for this process's next blocks
+/// ([`keep_freed_memory`]): the resident size less what the program holds (which also
+/// leaves the code and stacks in, a few MiB). Counted as available, so that in a batch a
+/// pair is not refused, or sent to the lean plan, for the memory the one before freed.
+fn kept_free_bytes() -> u64 {
+    if !KEEP_FREED_SET.load(std::sync::atomic::Ordering::Relaxed) {
+        return 0;
+    }
+    let held = HEAP_NOW.load(std::sync::atomic::Ordering::Relaxed) as u64;
+    status_bytes("VmRSS:").map_or(0, |r| r.saturating_sub(held))
 }
 
 /// The memory guard's decision, shared by the CLI and the Python package: the budget is
@@ -284,6 +387,47 @@ mod tests {
             }
         }
         panic!("no mapping holds {addr:#x}");
+    }
+
+    /// Minor page faults of the calling thread so far.
+    fn thread_minor_faults() -> i64 {
+        // SAFETY: getrusage writes the struct it is given.
+        unsafe {
+            let mut u: libc::rusage = std::mem::zeroed();
+            assert_eq!(libc::getrusage(libc::RUSAGE_THREAD, &mut u), 0);
+            u.ru_minflt
+        }
+    }
+
+    /// With freed memory kept, a large block freed and asked for again costs no fresh
+    /// pages; given back (glibc's defaults: its own mapping, unmapped when freed), each
+    /// round faults its pages in anew. Page faults of this thread only, so the other
+    /// test does not count.
+    #[cfg(target_env = "gnu")]
+    #[test]
+    fn kept_memory_comes_back_without_fresh_pages() {
+        let size = 48 << 20;
+        let round = || {
+            let before = thread_minor_faults();
+            // SAFETY: the block is written within its size, then freed once.
+            unsafe {
+                let p = libc::malloc(size) as *mut u8;
+                assert!(!p.is_null());
+                std::ptr::write_bytes(p, 1, size);
+                assert_eq!(*p.add(size - 1), 1);
+                libc::free(p as *mut libc::c_void);
+            }
+            thread_minor_faults() - before
+        };
+        assert!(keep_freed_memory(), "glibc took the parameters");
+        round();
+        let kept = round();
+        give_back_freed_memory();
+        round();
+        let given_back = round();
+        // 48 MiB is 12288 pages of 4 KiB (libc::malloc's blocks get no huge-page hint).
+        assert!(given_back >= 6000, "{given_back} faults after giving back");
+        assert!(kept < 100, "{kept} faults with freed memory kept");
     }
 
     /// A large block is marked (`hg`) and usable; a small one and, with the hint off, a

@@ -365,6 +365,9 @@ static ALLOC: memory::HugePageHint = memory::HugePageHint;
 
 fn main() {
     memory::configure_huge_pages();
+    // Whole-map runs reuse freed memory; a lean-plan pair undoes it (see `run`).
+    great_host::use_one_heap();
+    great_host::keep_freed_memory();
     install_signal_cleanup();
     if let Err(e) = run() {
         eprintln!("error: {}", error_message(&e));

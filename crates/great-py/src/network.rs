@@ -276,10 +276,14 @@ impl Network {
         if plan.is_lean() {
             // As the CLI: under the lean plan freed bands go back to the kernel.
             great_host::return_freed_blocks();
+        } else {
+            // As the CLI, freed memory is reused during the pair; unlike the CLI, the
+            // process is the caller's, so it goes back once the pair is done.
+            great_host::keep_freed_memory();
         }
         let cancel = Arc::new(AtomicBool::new(false));
         let token = cancel.clone();
-        run_released(py, &cancel, move || {
+        let out = run_released(py, &cancel, move || {
             self.install(move || {
                 let model = self.model_for(max_disp)?;
                 let mut trace = Trace::off().with_cancel(token).with_plan(plan);
@@ -287,7 +291,9 @@ impl Network {
                     .infer_owned(l, r, iters, &mut trace)
                     .map_err(errors::model)
             })
-        })
+        });
+        great_host::give_back_freed_memory();
+        out
     }
 
     /// The CLI's memory guard and plan: the first plan `memory_plan` allows whose
