@@ -25,6 +25,9 @@ pub enum ConvStrategy {
     FewOutputs,
     /// 3x3x3 stride-1 3-D with few channels at AVX-512: direct sums (`crate::direct3d`).
     Direct3d,
+    /// Square 3x3 / 5x5 2-D with padding k/2, stride 1 or 2, output channels in 8s,
+    /// at AVX-512, where Winograd does not take it: direct sums (`crate::direct2d`).
+    Direct2d,
     /// Patch matrix per output tile, then GEMM with the weights of the group.
     Im2colGemm,
     /// 3x3, stride 1, padding 1, one group, >= 16 channels each way: Winograd F(4x4, 3x3)
@@ -48,6 +51,8 @@ pub(crate) fn strategy(g: &ConvGeom) -> ConvStrategy {
         ConvStrategy::Winograd3x3
     } else if crate::direct3d::applies(g) {
         ConvStrategy::Direct3d
+    } else if crate::direct2d::applies(g) {
+        ConvStrategy::Direct2d
     } else {
         ConvStrategy::Im2colGemm
     }
@@ -68,6 +73,7 @@ pub(crate) fn conv_forward(
         ConvStrategy::FewOutputs => crate::few_outputs::few_outputs(x, w, bias, g, out),
         ConvStrategy::Im2colGemm => im2col_gemm(x, w, bias, g, out),
         ConvStrategy::Direct3d => crate::direct3d::direct3d(x, w, bias, g, out),
+        ConvStrategy::Direct2d => crate::direct2d::direct2d(x, w, bias, g, out),
         ConvStrategy::Winograd3x3 => {
             let u = crate::winograd::transform_weights(w, g.o, g.c);
             let parts = crate::winograd::Parts::new(vec![(x, g.c)]);

@@ -4,7 +4,8 @@
 //!
 //! Counted: every GEMM (matrixmultiply's, through [`crate::gemm`], and the packed
 //! microkernel of [`crate::packed`]), which is where the convolutions (im2col, pointwise,
-//! Winograd), the attention and the correlation lookups spend their multiply-adds. Not
+//! Winograd), the attention and the correlation lookups spend their multiply-adds, and the
+//! direct 2-D and 3-D convolutions (at their definition's count, as im2col's GEMM). Not
 //! counted: depthwise and few-output convolutions, sampling and elementwise work (they
 //! are memory-bound, and a small share of any network's multiply-adds).
 

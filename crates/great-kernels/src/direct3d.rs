@@ -45,7 +45,8 @@ const BAND_ROWS: usize = 8;
 
 pub(crate) fn direct3d(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &ConvGeom, out: &mut [f32]) {
     debug_assert!(applies(g));
-    let [od, oh, _] = g.out;
+    let [od, oh, ow] = g.out;
+    crate::counters::gemm(g.o, g.c * 27, g.n * od * oh * ow);
     let blocks = g.o / OB;
     // The weights as [block][c][27 taps][8 outputs]: the 8 weights a tap multiplies into
     // the 8 accumulators are contiguous.

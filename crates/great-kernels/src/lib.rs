@@ -17,7 +17,9 @@
 //! Hand-written SIMD lives in two places, chosen at run time from what the CPU has
 //! ([`Isa`]: AVX-512F, AVX2+FMA or portable; `GREAT_KERNELS_ISA` caps it): the GEMM
 //! micro-kernels over weights packed once at load ([`PackedMatrix`], used by the Winograd
-//! convolutions), and the Winograd block body, compiled once per level. Everything else is
+//! convolutions), and the Winograd block body, compiled once per level; at the AVX-512
+//! level also the direct 2-D and 3-D convolutions (`direct2d`: 3x3 / 5x5 layers Winograd
+//! does not take, `direct3d`: the volumes' few-channel 3x3x3 layers). Everything else is
 //! plain Rust, and matrixmultiply selects its own micro-kernel at run time, so a binary
 //! built for plain x86-64 still runs AVX-512 where it exists. docs/performance.md has
 //! the measurements.
@@ -26,6 +28,7 @@ mod attention;
 mod conv;
 pub mod counters;
 mod depthwise;
+mod direct2d;
 mod direct3d;
 mod few_outputs;
 mod gemm;

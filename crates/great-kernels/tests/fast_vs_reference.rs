@@ -93,6 +93,21 @@ fn conv2d_fast_matches_reference() {
         (1, 5, 4, 1, 2, 3, 3, (1, 1), (1, 1), 1, 1, true),
         (1, 6, 9, 12, 1, 3, 3, (2, 2), (1, 1), 1, 1, true),
         (1, 6, 9, 12, 2, 3, 3, (1, 1), (2, 2), 2, 1, true),
+        // Output channels in 8s and rows of 16+ outputs, 3x3 and 5x5 with padding k/2: the
+        // direct 2-D path at AVX-512. Stride 2 on even and odd widths (the last vector
+        // moved back; the permuted loads' far half past the row), 3 input channels (the
+        // stems), one output row, two images and three blocks of 8, 5x5 at strides 1 and 2
+        // (both edges masked), a 3x3 stride-1 layer Winograd does not take (c < 16); a
+        // 7x7 of the same kind stays im2col.
+        (1, 3, 9, 64, 8, 3, 3, (2, 2), (1, 1), 1, 1, true),
+        (2, 5, 7, 45, 24, 3, 3, (2, 2), (1, 1), 1, 1, false),
+        (1, 3, 1, 33, 8, 3, 3, (2, 2), (1, 1), 1, 1, true),
+        (1, 3, 11, 37, 16, 7, 7, (1, 1), (3, 3), 1, 1, true),
+        (1, 9, 6, 21, 16, 5, 5, (1, 1), (2, 2), 1, 1, true),
+        (1, 9, 1, 16, 8, 5, 5, (1, 1), (2, 2), 1, 1, false),
+        (1, 4, 10, 35, 8, 5, 5, (2, 2), (2, 2), 1, 1, false),
+        (2, 7, 5, 19, 8, 3, 3, (1, 1), (1, 1), 1, 1, true),
+        (1, 20, 6, 66, 32, 3, 3, (2, 2), (1, 1), 1, 1, true),
     ];
     for (i, &(n, c, h, w, o, kh, kw, s, p, d, g, b)) in cases.iter().enumerate() {
         let x = rng.tensor(&[n, c, h, w]);
@@ -112,6 +127,18 @@ fn conv2d_fast_matches_reference() {
             k::ConvStrategy::FewOutputs
         } else if (kh, kw, s, p, d, g) == (3, 3, (1, 1), (1, 1), 1, 1) && c >= 16 && o >= 16 {
             k::ConvStrategy::Winograd3x3
+        } else if k::Isa::current() >= k::Isa::Avx512
+            && kh == kw
+            && matches!(kh, 3 | 5)
+            && p == (kh / 2, kh / 2)
+            && s.0 == s.1
+            && matches!(s.0, 1 | 2)
+            && d == 1
+            && g == 1
+            && o % 8 == 0
+            && (w + 2 * p.1 - kw) / s.1 + 1 >= 16
+        {
+            k::ConvStrategy::Direct2d
         } else {
             k::ConvStrategy::Im2colGemm
         };
@@ -521,8 +548,32 @@ fn results_do_not_depend_on_the_thread_count() {
     let wt = rng.tensor(&[16, 8, 4, 4]);
     let a = rng.tensor(&[300, 200]);
     let b = rng.tensor(&[200, 250]);
+    // The direct 2-D (3x3 stride 2, 5x5) and 3-D paths at AVX-512.
+    let x3 = rng.tensor(&[2, 8, 9, 40]);
+    let w3 = rng.tensor(&[16, 8, 3, 3]);
+    let w5 = rng.tensor(&[8, 16, 5, 5]);
+    let x4 = rng.tensor(&[1, 8, 4, 6, 20]);
+    let w4 = rng.tensor(&[8, 8, 3, 3, 3]);
+    if k::Isa::current() >= k::Isa::Avx512 {
+        for (xx, ww, prm) in [
+            (&x3, &w3, Conv2dParams::new(2, 1)),
+            (&x2, &w5, Conv2dParams::new(1, 2)),
+        ] {
+            assert_eq!(
+                k::conv2d_strategy(xx, ww, &prm).unwrap(),
+                k::ConvStrategy::Direct2d
+            );
+        }
+        assert_eq!(
+            k::conv3d_strategy(&x4, &w4, &Conv3dParams::new(1, 1)).unwrap(),
+            k::ConvStrategy::Direct3d
+        );
+    }
     let run = || {
         vec![
+            k::conv2d(&x3, &w3, None, &Conv2dParams::new(2, 1)).unwrap(),
+            k::conv2d(&x2, &w5, None, &Conv2dParams::new(1, 2)).unwrap(),
+            k::conv3d(&x4, &w4, None, &Conv3dParams::new(1, 1)).unwrap(),
             k::conv3d(&x, &w, None, &Conv3dParams::new(1, 1)).unwrap(),
             k::conv2d(&x2, &w2, None, &Conv2dParams::new(1, 1)).unwrap(),
             k::conv2d(&x2, &wd, None, &Conv2dParams::new(1, 2).groups(16)).unwrap(),
