@@ -60,7 +60,7 @@ const GLIBC_DEFAULT_TRIM_THRESHOLD: libc::c_int = 128 * 1024;
 
 /// Whether [`keep_freed_memory`] may act (`GREAT_KEEP_FREED`, read by [`configure_huge_pages`]).
 static KEEP_FREED_ON: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
-/// Whether it did (until [`return_freed_blocks`]).
+/// Whether it did (until [`give_back_freed_memory`]).
 static KEEP_FREED_SET: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
 /// Makes the C allocator (glibc) keep freed memory for the program's next blocks: no block
@@ -69,10 +69,11 @@ static KEEP_FREED_SET: std::sync::atomic::AtomicBool = std::sync::atomic::Atomic
 /// the hundred; each block that went back to the kernel comes back as fresh pages, which
 /// the kernel must fault in, clear and, for huge pages, often compact memory for. On the
 /// 2-core AMD EPYC Zen 5 VM a GREAT-IGEV pair at 384x1248 took 2.6 GB of fresh pages for
-/// a 0.9 GB peak (1041 huge-page faults), 0.9 GB when freed memory is kept (264), and its
-/// system time went from 2.8 to 0.8 s; the peak resident size moved by -1..+4%
-/// (docs/performance.md). For whole-map runs; the lean plan, which is about the peak,
-/// calls [`return_freed_blocks`] instead. `GREAT_KEEP_FREED=0` (or `off`) leaves glibc's
+/// a 0.9 GB peak (1046 huge-page faults), 0.9 GB when freed memory is kept (270), and its
+/// system time went from 2.0-2.9 to 0.6-0.8 s; the peak resident size grew by 1-4% at
+/// that size, 8% for IGEV-Stereo at 1.5 MP (docs/performance.md, issue 28, tenth round).
+/// For whole-map runs; the lean plan, which is about the peak, calls
+/// [`return_freed_blocks`] instead. `GREAT_KEEP_FREED=0` (or `off`) leaves glibc's
 /// defaults; [`give_back_freed_memory`] undoes it. Returns whether the allocator took it.
 pub fn keep_freed_memory() -> bool {
     if !KEEP_FREED_ON.load(std::sync::atomic::Ordering::Relaxed) {
@@ -98,7 +99,7 @@ pub fn keep_freed_memory() -> bool {
 /// (glibc makes up to 8 a core), for a process that is ours alone (the CLI), before its
 /// threads start. With freed memory kept ([`keep_freed_memory`]), free memory in one
 /// thread's arena cannot serve another's blocks: GREAT-Selective's peak at 384x1248 was
-/// 973 MB with arenas, 939 with one heap (932 with glibc's defaults), and the run no
+/// 950 MiB with arenas, 917 with one heap (910 with glibc's defaults), and the run no
 /// slower (the kernels allocate outside their loops). Returns whether the allocator took it.
 pub fn use_one_heap() -> bool {
     if !KEEP_FREED_ON.load(std::sync::atomic::Ordering::Relaxed) {
@@ -115,8 +116,10 @@ pub fn use_one_heap() -> bool {
     }
 }
 
-/// Undoes [`keep_freed_memory`]: glibc's defaults again, and the free memory it kept given
-/// back to the kernel (malloc_trim). For a caller that goes on with other work after a
+/// Undoes [`keep_freed_memory`]: glibc's default mapping count and trim threshold again
+/// (its dynamic mmap threshold, which setting them turns off, stays off: blocks over the
+/// threshold it had get their own mappings), and the free memory it kept given back to
+/// the kernel (malloc_trim). For a caller that goes on with other work after a
 /// pair (the Python package, whose process is the user's); nothing where it was not set.
 pub fn give_back_freed_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
@@ -389,6 +392,14 @@ mod tests {
         panic!("no mapping holds {addr:#x}");
     }
 
+    /// Held by each test that changes the allocator's process-wide settings: with freed
+    /// memory kept, a block could reuse heap memory an earlier block had marked.
+    static ALLOCATOR_SETTINGS: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+    fn allocator_settings() -> std::sync::MutexGuard<'static, ()> {
+        ALLOCATOR_SETTINGS.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
     /// Minor page faults of the calling thread so far.
     fn thread_minor_faults() -> i64 {
         // SAFETY: getrusage writes the struct it is given.
@@ -406,6 +417,7 @@ mod tests {
     #[cfg(target_env = "gnu")]
     #[test]
     fn kept_memory_comes_back_without_fresh_pages() {
+        let _settings = allocator_settings();
         let size = 48 << 20;
         let round = || {
             let before = thread_minor_faults();
@@ -439,6 +451,7 @@ mod tests {
             return;
         }
         // The one test that switches the flag (this binary's other tests would see it).
+        let _settings = allocator_settings();
         let big = Layout::from_size_align(64 << 20, 64).unwrap();
         let small = Layout::from_size_align(1 << 20, 64).unwrap();
         for on in [true, false] {

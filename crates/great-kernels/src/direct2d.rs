@@ -23,10 +23,7 @@ use crate::geom::ConvGeom;
 use crate::isa::Isa;
 use rayon::prelude::*;
 
-/// Output channels per accumulator block (8 zmm registers of 16 outputs).
-const OB: usize = 8;
-/// Outputs per vector.
-const LANES: usize = 16;
+use crate::direct3d::{LANES, OB};
 
 /// Whether [`direct2d`] computes this convolution: 2-D, square kernel of 3 or 5 with
 /// padding k/2, stride 1 or 2 (3x3 stride 1 only where Winograd does not take it: the
@@ -56,18 +53,7 @@ pub(crate) fn direct2d(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &ConvGeom,
     debug_assert!(applies(g));
     let oh = g.out[1];
     crate::counters::gemm(g.o, g.c * g.k[1] * g.k[2], g.n * oh * g.out[2]);
-    // The weights as [block][c][k*k taps][8 outputs]: the 8 weights a tap multiplies into
-    // the 8 accumulators are contiguous.
-    let taps = g.k[1] * g.k[2];
-    let mut wr = vec![0f32; g.o * g.c * taps];
-    for o in 0..g.o {
-        for c in 0..g.c {
-            for t in 0..taps {
-                let (ob, ol) = (o / OB, o % OB);
-                wr[((ob * g.c + c) * taps + t) * OB + ol] = w[(o * g.c + c) * taps + t];
-            }
-        }
-    }
+    let wr = crate::direct3d::weights_by_block(w, g.o, g.c, g.k[1] * g.k[2]);
     // Items of output rows of one image, every block of 8 output channels in each: an
     // output row's input rows (C x K rows) are read from memory once and then from L2 for
     // the other blocks (blocks outermost made each item stream them from memory again).
@@ -108,6 +94,7 @@ fn lanes_inside(first: isize, len: usize) -> u16 {
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::{lanes_inside, ConvGeom, SendPtr, LANES, OB};
+    use crate::direct3d::x86::{fma_tap, store_biased};
     use std::arch::x86_64::*;
 
     /// `X` vectors of 16 outputs of 8 channels, from output columns `x0`: the sum over
@@ -170,19 +157,10 @@ mod x86 {
                         _mm512_permutex2var_ps(pair[j][0], odds, pair[j][1])
                     };
                 }
-                for (o, ao) in acc.iter_mut().enumerate() {
-                    let wv = _mm512_set1_ps(*wt.add(e * OB + o));
-                    for (a, &vj) in ao.iter_mut().zip(&v) {
-                        *a = _mm512_fmadd_ps(wv, vj, *a);
-                    }
-                }
+                fma_tap(&mut acc, wt.add(e * OB), &v);
             }
         }
-        for (o, ao) in acc.iter().enumerate() {
-            for (a, &xj) in ao.iter().zip(&x0) {
-                _mm512_storeu_ps(out(o).add(xj), _mm512_add_ps(*a, _mm512_set1_ps(bv[o])));
-            }
-        }
+        store_biased(&acc, x0, bv, out);
     }
 
     /// Output rows `rows` of image n, every output channel.
@@ -224,22 +202,12 @@ mod x86 {
                 let bv: [f32; OB] = std::array::from_fn(|o| bias.map_or(0.0, |b| b[ob * OB + o]));
                 let wb = wr.as_ptr().add(ob * c * taps * OB);
                 let out_at = |o: usize| ((n * g.o + ob * OB + o) * oh + y) * ow;
-                // Vectors of 16 outputs from column 0, the last moved back to end at the
-                // row's end (a column computed by two vectors gets the same value from
-                // both), two at a time so that each broadcast weight feeds two vectors.
-                let count = ow.div_ceil(LANES);
-                let start = |v: usize| (v * LANES).min(ow - LANES);
                 let out = |o: usize| dst.get().add(out_at(o));
-                let mut v = 0;
-                while v < count {
-                    if v + 1 < count {
-                        vectors::<K, S, 2>(&src, wb, [start(v), start(v + 1)], iw, &bv, out);
-                        v += 2;
-                    } else {
-                        vectors::<K, S, 1>(&src, wb, [start(v)], iw, &bv, out);
-                        v += 1;
-                    }
-                }
+                crate::direct3d::row_vectors(
+                    ow,
+                    |x0| vectors::<K, S, 2>(&src, wb, x0, iw, &bv, out),
+                    |x0| vectors::<K, S, 1>(&src, wb, x0, iw, &bv, out),
+                );
             }
         }
     }

@@ -21,9 +21,47 @@ use crate::isa::Isa;
 use rayon::prelude::*;
 
 /// Output channels per accumulator block (8 zmm registers of 16 outputs).
-const OB: usize = 8;
+pub(crate) const OB: usize = 8;
 /// Outputs per vector.
-const LANES: usize = 16;
+pub(crate) const LANES: usize = 16;
+
+/// The weights [O][C][taps] as [O / 8][C][taps][8]: the 8 weights a tap multiplies into
+/// a block's 8 accumulators are contiguous.
+pub(crate) fn weights_by_block(w: &[f32], o: usize, c: usize, taps: usize) -> Vec<f32> {
+    let mut wr = vec![0f32; o * c * taps];
+    for oc in 0..o {
+        for ci in 0..c {
+            for t in 0..taps {
+                let (ob, ol) = (oc / OB, oc % OB);
+                wr[((ob * c + ci) * taps + t) * OB + ol] = w[(oc * c + ci) * taps + t];
+            }
+        }
+    }
+    wr
+}
+
+/// An output row of `ow >= 16` columns in vectors of 16 from column 0, the last moved back
+/// to end at the row's end (a column computed by two vectors gets the same value from
+/// both), two at a time so that each broadcast weight feeds two vectors: `two` or `one`
+/// is called with the vectors' first columns.
+pub(crate) fn row_vectors(
+    ow: usize,
+    mut two: impl FnMut([usize; 2]),
+    mut one: impl FnMut([usize; 1]),
+) {
+    let count = ow.div_ceil(LANES);
+    let start = |v: usize| (v * LANES).min(ow - LANES);
+    let mut v = 0;
+    while v < count {
+        if v + 1 < count {
+            two([start(v), start(v + 1)]);
+            v += 2;
+        } else {
+            one([start(v)]);
+            v += 1;
+        }
+    }
+}
 
 /// Whether [`direct3d`] computes this convolution: 3x3x3, stride 1, padding 1, no
 /// dilation, one group, output channels a multiple of 8, rows of at least one vector, at
@@ -48,18 +86,7 @@ pub(crate) fn direct3d(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &ConvGeom,
     let [od, oh, ow] = g.out;
     crate::counters::gemm(g.o, g.c * 27, g.n * od * oh * ow);
     let blocks = g.o / OB;
-    // The weights as [block][c][27 taps][8 outputs]: the 8 weights a tap multiplies into
-    // the 8 accumulators are contiguous.
-    let taps = 27;
-    let mut wr = vec![0f32; g.o * g.c * taps];
-    for o in 0..g.o {
-        for c in 0..g.c {
-            for t in 0..taps {
-                let (ob, ol) = (o / OB, o % OB);
-                wr[((ob * g.c + c) * taps + t) * OB + ol] = w[(o * g.c + c) * taps + t];
-            }
-        }
-    }
+    let wr = weights_by_block(w, g.o, g.c, 27);
     let band = crate::conv::rows_per_item(oh, g.n * blocks * od, BAND_ROWS);
     let bands = oh.div_ceil(band);
     let dst = SendPtr(out.as_mut_ptr());
@@ -83,7 +110,7 @@ pub(crate) fn direct3d(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &ConvGeom,
 }
 
 #[cfg(target_arch = "x86_64")]
-mod x86 {
+pub(crate) mod x86 {
     use super::{ConvGeom, SendPtr, LANES, OB};
     use std::arch::x86_64::*;
 
@@ -125,17 +152,45 @@ mod x86 {
                     let at = r.wrapping_offset(xj as isize + e as isize - 1);
                     *vj = _mm512_maskz_loadu_ps(m[e], at);
                 }
-                for (o, ao) in acc.iter_mut().enumerate() {
-                    let wv = _mm512_set1_ps(*wt.add(e * OB + o));
-                    for (a, &vj) in ao.iter_mut().zip(&v) {
-                        *a = _mm512_fmadd_ps(wv, vj, *a);
-                    }
-                }
+                fma_tap(&mut acc, wt.add(e * OB), &v);
             }
         }
+        store_biased(&acc, x0, bv, out);
+    }
+
+    /// `acc[o][j] += w[o] * v[j]` for the 8 weights at `w` (one tap's, one per output
+    /// channel), broadcast.
+    ///
+    /// # Safety
+    /// AVX-512F enabled in the caller; `w` valid for 8 floats.
+    #[inline(always)]
+    pub(crate) unsafe fn fma_tap<const X: usize>(
+        acc: &mut [[__m512; X]; OB],
+        w: *const f32,
+        v: &[__m512; X],
+    ) {
+        for (o, ao) in acc.iter_mut().enumerate() {
+            let wv = _mm512_set1_ps(*w.add(o));
+            for (a, &vj) in ao.iter_mut().zip(v) {
+                *a = _mm512_fmadd_ps(wv, vj, *a);
+            }
+        }
+    }
+
+    /// Stores `acc[o][j] + bias[o]` at `out(o) + x0[j]`.
+    ///
+    /// # Safety
+    /// AVX-512F enabled in the caller; `out(o)` valid for columns x0[j] .. x0[j] + 16.
+    #[inline(always)]
+    pub(crate) unsafe fn store_biased<const X: usize>(
+        acc: &[[__m512; X]; OB],
+        x0: [usize; X],
+        bias: &[f32; OB],
+        out: impl Fn(usize) -> *mut f32,
+    ) {
         for (o, ao) in acc.iter().enumerate() {
             for (a, &xj) in ao.iter().zip(&x0) {
-                _mm512_storeu_ps(out(o).add(xj), _mm512_add_ps(*a, _mm512_set1_ps(bv[o])));
+                _mm512_storeu_ps(out(o).add(xj), _mm512_add_ps(*a, _mm512_set1_ps(bias[o])));
             }
         }
     }
@@ -182,24 +237,14 @@ mod x86 {
             }
             let wb = wr.as_ptr().add(ob * c * 27 * OB);
             let out_at = |o: usize| ((n * g.o + ob * OB + o) * od + z) * oh * ow + y * ow;
-            // Vectors of 16 outputs from column 0, the last moved back to end at the
-            // row's end (a column computed by two vectors gets the same value from both),
-            // two at a time so that each broadcast weight feeds two vectors. The taps
-            // left of column 0 and right of the last are masked-off lanes (zero, never
-            // read).
-            let count = ow.div_ceil(LANES);
-            let start = |v: usize| (v * LANES).min(ow - LANES);
+            // The taps left of column 0 and right of the last are masked-off lanes (zero,
+            // never read).
             let out = |o: usize| dst.get().add(out_at(o));
-            let mut v = 0;
-            while v < count {
-                if v + 1 < count {
-                    vectors::<2>(&src, wb, [start(v), start(v + 1)], ow, &bv, out);
-                    v += 2;
-                } else {
-                    vectors::<1>(&src, wb, [start(v)], ow, &bv, out);
-                    v += 1;
-                }
-            }
+            super::row_vectors(
+                ow,
+                |x0| vectors::<2>(&src, wb, x0, ow, &bv, out),
+                |x0| vectors::<1>(&src, wb, x0, ow, &bv, out),
+            );
         }
     }
 }
