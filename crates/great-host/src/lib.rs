@@ -58,7 +58,7 @@ const GLIBC_DEFAULT_MMAP_MAX: libc::c_int = 65536;
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 const GLIBC_DEFAULT_TRIM_THRESHOLD: libc::c_int = 128 * 1024;
 
-/// Whether [`keep_freed_memory`] may act (`GREAT_KEEP_FREED`, read by [`configure_huge_pages`]).
+/// Whether [`keep_freed_memory`] may act (`GREAT_KEEP_FREED`, read by [`configure_allocator`]).
 static KEEP_FREED_ON: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
 /// Whether it did (until [`give_back_freed_memory`]).
 static KEEP_FREED_SET: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
@@ -145,13 +145,14 @@ const HUGE_PAGE_HINT_MIN: usize = 4 << 20;
 #[cfg(target_os = "linux")]
 const HUGE_PAGE: usize = 2 << 20;
 
-/// Whether large blocks are marked; [`configure_huge_pages`] sets it once at start-up.
+/// Whether large blocks are marked; [`configure_allocator`] sets it once at start-up.
 static HUGE_PAGES_ON: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
 
-/// Reads `GREAT_HUGE_PAGES` (`0` or `off` turns the huge-page hint off, to compare or
-/// where the kernel's compaction stalls), before any large allocation.
-/// `GREAT_KEEP_FREED` (`0` or `off`) likewise turns [`keep_freed_memory`] off.
-pub fn configure_huge_pages() {
+/// The allocator's settings from the environment, before any large allocation:
+/// `GREAT_HUGE_PAGES` (`0` or `off` turns the huge-page hint off, to compare or where the
+/// kernel's compaction stalls) and `GREAT_KEEP_FREED` (`0` or `off` turns
+/// [`keep_freed_memory`] and [`use_one_heap`] off).
+pub fn configure_allocator() {
     let off = |name| matches!(std::env::var(name).as_deref(), Ok("0" | "off"));
     set_huge_pages(!off("GREAT_HUGE_PAGES"));
     KEEP_FREED_ON.store(

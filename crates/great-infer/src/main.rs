@@ -364,7 +364,7 @@ const DEFAULT_MAX_DISP: usize = 192;
 static ALLOC: memory::HugePageHint = memory::HugePageHint;
 
 fn main() {
-    memory::configure_huge_pages();
+    memory::configure_allocator();
     // Whole-map runs reuse freed memory; a lean-plan pair undoes it (see `run`).
     great_host::use_one_heap();
     great_host::keep_freed_memory();

@@ -23,7 +23,7 @@ use crate::geom::ConvGeom;
 use crate::isa::Isa;
 use rayon::prelude::*;
 
-use crate::direct3d::{LANES, OB};
+use crate::direct3d::{lanes_inside, LANES, OB};
 
 /// Whether [`direct2d`] computes this convolution: 2-D, square kernel of 3 or 5 with
 /// padding k/2, stride 1 or 2 (3x3 stride 1 only where Winograd does not take it: the
@@ -77,18 +77,6 @@ pub(crate) fn direct2d(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &ConvGeom,
         #[cfg(not(target_arch = "x86_64"))]
         let _ = (n, rows, &wr, dst);
     });
-}
-
-/// The lanes of a load of 16 columns from column `first` (maybe negative) that lie in a
-/// row of `len` columns.
-fn lanes_inside(first: isize, len: usize) -> u16 {
-    let lo = (-first).clamp(0, 16) as u32;
-    let hi = (len as isize - first).clamp(0, 16) as u32;
-    if hi <= lo {
-        return 0;
-    }
-    let upto = if hi == 16 { 0xFFFF } else { (1u32 << hi) - 1 };
-    (upto & !((1u32 << lo) - 1)) as u16
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -210,21 +198,5 @@ mod x86 {
                 );
             }
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::lanes_inside;
-
-    #[test]
-    fn lanes_inside_a_row() {
-        assert_eq!(lanes_inside(0, 100), 0xFFFF);
-        assert_eq!(lanes_inside(-1, 100), 0xFFFE);
-        assert_eq!(lanes_inside(-3, 100), 0xFFF8);
-        assert_eq!(lanes_inside(90, 100), 0x03FF);
-        assert_eq!(lanes_inside(-2, 5), 0b111_1100);
-        assert_eq!(lanes_inside(100, 100), 0);
-        assert_eq!(lanes_inside(-20, 100), 0);
     }
 }

@@ -40,6 +40,18 @@ pub(crate) fn weights_by_block(w: &[f32], o: usize, c: usize, taps: usize) -> Ve
     wr
 }
 
+/// The lanes of a load of 16 columns from column `first` (maybe negative) that lie in a
+/// row of `len` columns.
+pub(crate) fn lanes_inside(first: isize, len: usize) -> u16 {
+    let lo = (-first).clamp(0, 16) as u32;
+    let hi = (len as isize - first).clamp(0, 16) as u32;
+    if hi <= lo {
+        return 0;
+    }
+    let upto = if hi == 16 { 0xFFFF } else { (1u32 << hi) - 1 };
+    (upto & !((1u32 << lo) - 1)) as u16
+}
+
 /// An output row of `ow >= 16` columns in vectors of 16 from column 0, the last moved back
 /// to end at the row's end (a column computed by two vectors gets the same value from
 /// both), two at a time so that each broadcast weight feeds two vectors: `two` or `one`
@@ -111,7 +123,7 @@ pub(crate) fn direct3d(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &ConvGeom,
 
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod x86 {
-    use super::{ConvGeom, SendPtr, LANES, OB};
+    use super::{lanes_inside, ConvGeom, SendPtr, OB};
     use std::arch::x86_64::*;
 
     /// `X` vectors of 16 outputs of 8 channels, from columns `x0`: the sum over `src`'s
@@ -132,15 +144,9 @@ pub(crate) mod x86 {
     ) {
         // Lanes whose tap e lies in the row: all but lane 0 of a vector at column 0 for
         // e = 0, all but lane 15 of one ending at the row's end for e = 2.
-        let mut masks = [[0xFFFFu16; 3]; X];
-        for (m, &xj) in masks.iter_mut().zip(&x0) {
-            if xj == 0 {
-                m[0] = 0xFFFE;
-            }
-            if xj + LANES == ow {
-                m[2] = 0x7FFF;
-            }
-        }
+        let masks: [[u16; 3]; X] = std::array::from_fn(|j| {
+            std::array::from_fn(|e| lanes_inside(x0[j] as isize + e as isize - 1, ow))
+        });
         let mut acc = [[_mm512_setzero_ps(); X]; OB];
         for &(r, t) in src {
             let wt = wb.add(t);
@@ -246,5 +252,21 @@ pub(crate) mod x86 {
                 |x0| vectors::<1>(&src, wb, x0, ow, &bv, out),
             );
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::lanes_inside;
+
+    #[test]
+    fn lanes_inside_a_row() {
+        assert_eq!(lanes_inside(0, 100), 0xFFFF);
+        assert_eq!(lanes_inside(-1, 100), 0xFFFE);
+        assert_eq!(lanes_inside(-3, 100), 0xFFF8);
+        assert_eq!(lanes_inside(90, 100), 0x03FF);
+        assert_eq!(lanes_inside(-2, 5), 0b111_1100);
+        assert_eq!(lanes_inside(100, 100), 0);
+        assert_eq!(lanes_inside(-20, 100), 0);
     }
 }

@@ -65,8 +65,8 @@ fn write_disparity(py: Python<'_>, path: PathBuf, disparity: &Bound<'_, PyAny>) 
 #[pymodule]
 #[pyo3(name = "_native")]
 fn native(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    // GREAT_HUGE_PAGES=0 turns the hint off, as for the CLI.
-    great_host::configure_huge_pages();
+    // GREAT_HUGE_PAGES=0 / GREAT_KEEP_FREED=0 as for the CLI.
+    great_host::configure_allocator();
     let py = m.py();
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add("Error", py.get_type::<errors::Error>())?;
