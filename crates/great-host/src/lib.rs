@@ -145,45 +145,70 @@ const HUGE_PAGE_HINT_MIN: usize = 4 << 20;
 #[cfg(target_os = "linux")]
 const HUGE_PAGE: usize = 2 << 20;
 
-/// Whether large blocks are marked; [`configure_allocator`] sets it once at start-up.
-static HUGE_PAGES_ON: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+/// When large blocks are marked ([`configure_allocator`] sets it once at start-up):
+/// [`HUGE_PAGES_AUTO`] (while freed memory is not kept), always, or never.
+static HUGE_PAGES: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(HUGE_PAGES_AUTO);
+const HUGE_PAGES_AUTO: u8 = 0;
+const HUGE_PAGES_ALWAYS: u8 = 1;
+const HUGE_PAGES_NEVER: u8 = 2;
 
 /// The allocator's settings from the environment, before any large allocation:
-/// `GREAT_HUGE_PAGES` (`0` or `off` turns the huge-page hint off, to compare or where the
-/// kernel's compaction stalls) and `GREAT_KEEP_FREED` (`0` or `off` turns
-/// [`keep_freed_memory`] and [`use_one_heap`] off).
+/// `GREAT_HUGE_PAGES` (`1` or `on`: the huge-page hint on every large block; `0` or
+/// `off`: on none; unset: while freed memory is not kept, see [`HugePageHint`]) and
+/// `GREAT_KEEP_FREED` (`0` or `off` turns [`keep_freed_memory`] and [`use_one_heap`] off).
 pub fn configure_allocator() {
-    let off = |name| matches!(std::env::var(name).as_deref(), Ok("0" | "off"));
-    set_huge_pages(!off("GREAT_HUGE_PAGES"));
+    let var = |name| std::env::var(name).ok();
+    let off = |name| matches!(var(name).as_deref(), Some("0" | "off"));
+    let on = |name| matches!(var(name).as_deref(), Some("1" | "on"));
+    set_huge_pages(if on("GREAT_HUGE_PAGES") {
+        HUGE_PAGES_ALWAYS
+    } else if off("GREAT_HUGE_PAGES") {
+        HUGE_PAGES_NEVER
+    } else {
+        HUGE_PAGES_AUTO
+    });
     KEEP_FREED_ON.store(
         !off("GREAT_KEEP_FREED"),
         std::sync::atomic::Ordering::Relaxed,
     );
 }
 
-fn set_huge_pages(on: bool) {
-    HUGE_PAGES_ON.store(on, std::sync::atomic::Ordering::Relaxed);
+fn set_huge_pages(mode: u8) {
+    HUGE_PAGES.store(mode, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// Whether a large block handed out now gets the huge-page hint.
+fn huge_pages_now() -> bool {
+    use std::sync::atomic::Ordering::Relaxed;
+    match HUGE_PAGES.load(Relaxed) {
+        HUGE_PAGES_ALWAYS => true,
+        HUGE_PAGES_NEVER => false,
+        _ => !KEEP_FREED_SET.load(Relaxed),
+    }
 }
 
 /// The system allocator, with every block of [`HUGE_PAGE_HINT_MIN`] or more marked
-/// `MADV_HUGEPAGE` as it is handed out.
+/// `MADV_HUGEPAGE` as it is handed out while the process gives freed blocks back to the
+/// kernel (not after [`keep_freed_memory`]; `GREAT_HUGE_PAGES` overrides, see
+/// [`configure_allocator`]).
 ///
-/// Why: a fresh 4 KiB page costs the kernel a fault and a clear (about 3 us each on the
-/// 2-core AMD EPYC VM), and a GREAT-IGEV pair at 384x1248 touches 0.85 M of them (3.3 GB:
-/// the encoders' and attention's tensors come and go faster than any pool could keep
-/// them without raising the peak). A 2 MiB page costs one fault: 0.85 M -> 0.12 M faults,
-/// system time 2.7-3.3 -> 1.4 s. Only the huge pages wholly inside a block are marked, so
-/// no page outside a block is made resident and the peak stays where it was. Where THP
-/// is off (`never`) or not built into the kernel, the hint does nothing.
+/// Why: when freed blocks go back to the kernel, a pair's tensors come back as fresh
+/// pages again and again: a fresh 4 KiB page costs the kernel a fault and a clear (about
+/// 3 us each on the 2-core AMD EPYC Zen 2 VM), and a GREAT-IGEV pair at 384x1248 touched
+/// 0.85 M of them (3.3 GB); a 2 MiB page costs one fault: 0.85 M -> 0.12 M faults, system
+/// time 2.7-3.3 -> 1.4 s. With freed memory kept, a pair touches each page of its peak
+/// once, and on the Zen 5 VM (a guest whose free 2 MiB blocks go back to its host) a
+/// fresh huge page cost 1.6-3.1 ms per MiB against 0.5-0.6 for small pages: system time
+/// 2.0-2.8 -> 0.7-1.2 s a pair with the hint off, the kept memory no slower to compute on
+/// (docs/performance.md, issue 28, eleventh round). Only the huge pages wholly inside a
+/// block are marked, so no page outside a block is made resident and the peak stays where
+/// it was. Where THP is off (`never`) or not built into the kernel, the hint does nothing.
 pub struct HugePageHint;
 
 impl HugePageHint {
     #[cfg(target_os = "linux")]
     fn advise(p: *mut u8, size: usize) {
-        if p.is_null()
-            || size < HUGE_PAGE_HINT_MIN
-            || !HUGE_PAGES_ON.load(std::sync::atomic::Ordering::Relaxed)
-        {
+        if p.is_null() || size < HUGE_PAGE_HINT_MIN || !huge_pages_now() {
             return;
         }
         let start = (p as usize).next_multiple_of(HUGE_PAGE);
@@ -456,7 +481,11 @@ mod tests {
         let big = Layout::from_size_align(64 << 20, 64).unwrap();
         let small = Layout::from_size_align(1 << 20, 64).unwrap();
         for on in [true, false] {
-            set_huge_pages(on);
+            set_huge_pages(if on {
+                HUGE_PAGES_ALWAYS
+            } else {
+                HUGE_PAGES_NEVER
+            });
             // SAFETY: non-zero layouts; each block is written within its size and freed
             // with its own layout.
             unsafe {
@@ -485,6 +514,40 @@ mod tests {
                 HugePageHint.dealloc(r, Layout::from_size_align(2 * big.size(), 64).unwrap());
             }
         }
-        set_huge_pages(true);
+        set_huge_pages(HUGE_PAGES_AUTO);
+    }
+
+    /// By default a large block is marked while freed blocks go back to the kernel and
+    /// not while freed memory is kept (each page of the kept heap is fresh only once).
+    #[cfg(target_env = "gnu")]
+    #[test]
+    fn huge_pages_only_while_freed_memory_goes_back() {
+        if !std::path::Path::new("/sys/kernel/mm/transparent_hugepage").exists() {
+            eprintln!("this kernel has no transparent huge pages: nothing to check");
+            return;
+        }
+        let _settings = allocator_settings();
+        set_huge_pages(HUGE_PAGES_AUTO);
+        let big = Layout::from_size_align(64 << 20, 64).unwrap();
+        let marked = || {
+            // SAFETY: a non-zero layout; the block is written within its size and freed
+            // with its own layout.
+            unsafe {
+                let p = HugePageHint.alloc(big);
+                assert!(!p.is_null());
+                std::ptr::write_bytes(p, 3, big.size());
+                let hg = vm_flags(p as usize + big.size() / 2)
+                    .split(' ')
+                    .any(|f| f == "hg");
+                HugePageHint.dealloc(p, big);
+                hg
+            }
+        };
+        assert!(marked(), "freed blocks given back: marked");
+        assert!(keep_freed_memory(), "glibc took the parameters");
+        let while_kept = marked();
+        give_back_freed_memory();
+        assert!(!while_kept, "freed memory kept: not marked");
+        assert!(marked(), "given back again: marked");
     }
 }

@@ -359,7 +359,7 @@ struct SynthArgs {
 /// The official evaluators' maximum disparity.
 const DEFAULT_MAX_DISP: usize = 192;
 
-/// Large blocks get transparent huge pages (see [`memory::HugePageHint`]).
+/// Large blocks get transparent huge pages where freed memory is not kept (see [`memory::HugePageHint`]).
 #[global_allocator]
 static ALLOC: memory::HugePageHint = memory::HugePageHint;
 
