@@ -1,11 +1,14 @@
-//! 2-D convolutions with one or two output channels (the disparity / flow heads' last
-//! 3x3 conv, 256 -> 1 or 2, every GRU iteration): im2col built a [C * 9, pixels] patch
-//! matrix for a GEMM with one row. Here each output row accumulates every tap of every
-//! channel as a shifted, scaled input row, reading the input in place.
+//! Convolutions with one or two output channels (the disparity / flow heads' last 3x3
+//! conv, 256 -> 1 or 2, every GRU iteration; the IGEV family's 3-D classifier, 8 -> 1
+//! over the whole cost volume): im2col built a [C * taps, pixels] patch matrix for a GEMM
+//! with one row. Here each output row accumulates every tap of every channel as a
+//! shifted, scaled input row, reading the input in place. A 3-D convolution is, for each
+//! output depth, a 2-D one whose channels are (channel, kernel depth) pairs of input
+//! depth planes.
 //!
-//! Every output is the sum over its in-range taps in (channel, kernel row, kernel column)
-//! order from +0, then the bias: one fixed order whatever the thread count, no FMA, so
-//! every kernel level gives the same bits.
+//! Every output is the sum over its in-range taps in (channel, kernel depth, kernel row,
+//! kernel column) order from +0, then the bias: one fixed order whatever the thread
+//! count, no FMA, so every kernel level gives the same bits.
 
 use crate::conv::valid_range;
 use crate::gemm::SendPtr;
@@ -18,13 +21,7 @@ pub(crate) const MAX_OUTPUTS: usize = 2;
 
 /// Whether [`few_outputs`] computes this convolution.
 pub(crate) fn applies(g: &ConvGeom) -> bool {
-    (1..=MAX_OUTPUTS).contains(&g.o)
-        && g.groups == 1
-        && g.i[0] == 1
-        && g.k[0] == 1
-        && g.stride == [1, 1, 1]
-        && g.dil == [1, 1, 1]
-        && g.pad[0] == 0
+    (1..=MAX_OUTPUTS).contains(&g.o) && g.groups == 1 && g.stride == [1, 1, 1] && g.dil == [1, 1, 1]
 }
 
 pub(crate) fn few_outputs(
@@ -46,18 +43,20 @@ pub(crate) fn few_outputs_at(
     out: &mut [f32],
 ) {
     debug_assert!(applies(g));
-    let oh = g.out[1];
-    let band = crate::conv::rows_per_item(oh, g.n, BAND_ROWS);
+    let [od, oh, ow] = g.out;
+    crate::counters::gemm(g.o, g.c * g.k[0] * g.k[1] * g.k[2], g.n * od * oh * ow);
+    let band = crate::conv::rows_per_item(oh, g.n * od, BAND_ROWS);
     let bands = oh.div_ceil(band);
     let dst = SendPtr(out.as_mut_ptr());
-    (0..g.n * bands).into_par_iter().for_each(|item| {
-        let (n, b) = (item / bands, item % bands);
+    (0..g.n * od * bands).into_par_iter().for_each(|item| {
+        let (nz, b) = (item / bands, item % bands);
         let r = Rows {
             x,
             w,
             bias,
             g,
-            n,
+            n: nz / od,
+            z: nz % od,
             y0: b * band,
             y1: ((b + 1) * band).min(oh),
         };
@@ -84,13 +83,14 @@ pub(crate) fn few_outputs_at(
 /// kernel row (256 -> 1 at 96x312: 3 reads of a 31 MB input per call, memory-bound).
 const BAND_ROWS: usize = 8;
 
-/// A band of output rows: image n, rows y0 .. y1.
+/// A band of output rows: image n, output depth z, rows y0 .. y1.
 pub(crate) struct Rows<'a> {
     x: &'a [f32],
     w: &'a [f32],
     bias: Option<&'a [f32]>,
     g: &'a ConvGeom,
     n: usize,
+    z: usize,
     y0: usize,
     y1: usize,
 }
@@ -99,15 +99,25 @@ pub(crate) struct Rows<'a> {
 /// 256 -> 1 head conv took 12% longer).
 ///
 /// # Safety
-/// `dst` is the [N, O, OH, OW] output with O == `O`; rows (n, ., y0 .. y1) are the
-/// caller's alone.
+/// `dst` is the [N, O, OD, OH, OW] output with O == `O`; rows (n, ., z, y0 .. y1) are
+/// the caller's alone.
 #[inline(always)]
 unsafe fn row_body<const O: usize>(r: &Rows<'_>, dst: SendPtr<f32>) {
     let g = r.g;
-    let ([_, ih, iw], [_, kh, kw], [_, oh, ow]) = (g.i, g.k, g.out);
-    let (ph, pw) = (g.pad[1], g.pad[2]);
+    let ([id, ih, iw], [kd, kh, kw], [od, oh, ow]) = (g.i, g.k, g.out);
+    let (pd, ph, pw) = (g.pad[0], g.pad[1], g.pad[2]);
     let (c, plane) = (g.c, ih * iw);
-    let xs = &r.x[r.n * c * plane..(r.n + 1) * c * plane];
+    let xs = &r.x[r.n * c * id * plane..(r.n + 1) * c * id * plane];
+    // The input planes (channel ci, depth z + a - pd) this output depth reads, as
+    // (plane index among the image's C x ID, weight plane index ci * kd + a), in order.
+    let planes: Vec<(usize, usize)> = (0..c)
+        .flat_map(|ci| (0..kd).map(move |a| (ci, a)))
+        .filter_map(|(ci, a)| {
+            let zi = (r.z + a).checked_sub(pd).filter(|&zi| zi < id)?;
+            Some((ci * id + zi, ci * kd + a))
+        })
+        .collect();
+    let wplanes = c * kd;
     // The band's accumulators ([row][oc][ow]) stay in L1 while each input row of a channel
     // streams through once, in address order, into every output row it reaches (reading
     // a 32-output block's taps from all 256 channel planes at once was bound by memory
@@ -123,14 +133,14 @@ unsafe fn row_body<const O: usize>(r: &Rows<'_>, dst: SendPtr<f32>) {
     } else {
         None
     };
-    for ci in 0..c {
-        let xc = &xs[ci * plane..(ci + 1) * plane];
+    for (k, &(pi, wi)) in planes.iter().enumerate() {
+        let xc = &xs[pi * plane..(pi + 1) * plane];
         // The next channel's rows are asked for while this one's are added: each
         // channel's are a short run a plane away, whose first loads had waited on memory
         // (the 256 -> 1 head conv at 96x312: 15-23% less time at every level, AMD EPYC
         // Zen 5; asking two or three channels ahead was no better).
-        if ci + 1 < c {
-            let next = &xs[(ci + 1) * plane + yi_lo * iw..(ci + 1) * plane + yi_hi * iw];
+        if let Some(&(next, _)) = planes.get(k + 1) {
+            let next = &xs[next * plane + yi_lo * iw..next * plane + yi_hi * iw];
             crate::isa::prefetch_run(next.as_ptr(), next.len());
         }
         for yi in yi_lo..yi_hi {
@@ -142,7 +152,7 @@ unsafe fn row_body<const O: usize>(r: &Rows<'_>, dst: SendPtr<f32>) {
                 let b = yi + ph - y;
                 let accs = &mut acc[(y - y0) * O * ow..(y - y0 + 1) * O * ow];
                 if let Some(t3) = &taps3 {
-                    t3.add(accs, ow, row, r.w, ((ci * kh + b) * 3, c * kh * 3));
+                    t3.add(accs, ow, row, r.w, ((wi * kh + b) * 3, wplanes * kh * 3));
                     continue;
                 }
                 for e in 0..kw {
@@ -154,7 +164,7 @@ unsafe fn row_body<const O: usize>(r: &Rows<'_>, dst: SendPtr<f32>) {
                     let start = (lo as isize + off) as usize;
                     let src = &row[start..start + (hi - lo)];
                     for (oc, a) in accs.chunks_exact_mut(ow).enumerate() {
-                        let wv = r.w[((oc * c + ci) * kh + b) * kw + e];
+                        let wv = r.w[((oc * wplanes + wi) * kh + b) * kw + e];
                         for (s, &v) in a[lo..hi].iter_mut().zip(src) {
                             *s += v * wv;
                         }
@@ -169,7 +179,10 @@ unsafe fn row_body<const O: usize>(r: &Rows<'_>, dst: SendPtr<f32>) {
             let bv = r.bias.map_or(0.0, |b| b[oc]);
             // SAFETY: (n, oc, y, 0 .. ow) is inside the output and this band's.
             let o = unsafe {
-                std::slice::from_raw_parts_mut(dst.get().add(((r.n * O + oc) * oh + y) * ow), ow)
+                std::slice::from_raw_parts_mut(
+                    dst.get().add((((r.n * O + oc) * od + r.z) * oh + y) * ow),
+                    ow,
+                )
             };
             o.iter_mut().zip(a).for_each(|(o, &v)| *o = v + bv);
         }
@@ -342,6 +355,96 @@ mod tests {
                     .zip(&one)
                     .all(|(a, b)| a.to_bits() == b.to_bits()),
                 "case c{c} h{h}: one thread gives other bits"
+            );
+        }
+    }
+
+    /// 3-D convolutions (each output depth a 2-D one over (channel, kernel depth) planes)
+    /// against their float64 sums, at every level and on one thread: the same bits.
+    #[test]
+    fn few_outputs_3d_match_float64() {
+        let mut rng = Rng::new(41);
+        // (n, c, d, h, w, o, (kd, kh, kw), (pd, ph, pw))
+        for &(n, c, d, h, w, o, k, p) in &[
+            (1, 8, 6, 9, 40, 1, (3, 3, 3), (1, 1, 1)),
+            (2, 3, 1, 5, 9, 2, (3, 3, 3), (1, 1, 1)),
+            (1, 4, 7, 6, 11, 1, (5, 3, 3), (2, 1, 0)),
+            (1, 5, 4, 3, 8, 2, (3, 1, 3), (0, 0, 1)),
+        ] {
+            let x = rng.tensor(&[n, c, d, h, w]);
+            let wt = rng.tensor(&[o, c, k.0, k.1, k.2]);
+            let b: Vec<f32> = (0..o).map(|_| rng.uniform()).collect();
+            let prm = crate::Conv3dParams {
+                stride: (1, 1, 1),
+                padding: p,
+            };
+            let g = crate::geom::conv3d_geom(&x, &wt, Some(&b), &prm).unwrap();
+            assert!(applies(&g));
+            let [od, oh, ow] = g.out;
+            let run = |isa: Isa| {
+                let mut got = vec![f32::NAN; n * o * od * oh * ow];
+                few_outputs_at(isa, x.data(), wt.data(), Some(&b), &g, &mut got);
+                got
+            };
+            let first = run(Isa::Portable);
+            for (i, &v) in first.iter().enumerate() {
+                let xo = i % ow;
+                let y = (i / ow) % oh;
+                let z = (i / (ow * oh)) % od;
+                let oc = (i / (ow * oh * od)) % o;
+                let nn = i / (ow * oh * od * o);
+                let (mut want, mut mag) = (b[oc] as f64, 0.0f64);
+                for ci in 0..c {
+                    for a in 0..k.0 {
+                        for bb in 0..k.1 {
+                            for e in 0..k.2 {
+                                let zi = (z + a) as isize - p.0 as isize;
+                                let yi = (y + bb) as isize - p.1 as isize;
+                                let xi = (xo + e) as isize - p.2 as isize;
+                                if zi < 0 || yi < 0 || xi < 0 {
+                                    continue;
+                                }
+                                let (zi, yi, xi) = (zi as usize, yi as usize, xi as usize);
+                                if zi >= d || yi >= h || xi >= w {
+                                    continue;
+                                }
+                                let t = x.data()[(((nn * c + ci) * d + zi) * h + yi) * w + xi]
+                                    as f64
+                                    * wt.data()[(((oc * c + ci) * k.0 + a) * k.1 + bb) * k.2 + e]
+                                        as f64;
+                                want += t;
+                                mag += t.abs();
+                            }
+                        }
+                    }
+                }
+                let tol = (c * k.0 * k.1 * k.2 + 1) as f64 * f32::EPSILON as f64 * (mag + 1.0);
+                assert!(
+                    (v as f64 - want).abs() <= tol,
+                    "3-D c{c} d{d} o{o} [{i}]: {v} vs {want}"
+                );
+            }
+            for isa in Isa::available() {
+                let got = run(isa);
+                assert!(
+                    first
+                        .iter()
+                        .zip(&got)
+                        .all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{isa:?}: bits differ from the portable level"
+                );
+            }
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(1)
+                .build()
+                .unwrap();
+            let one = pool.install(|| run(Isa::detected()));
+            assert!(
+                first
+                    .iter()
+                    .zip(&one)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "3-D c{c} d{d}: one thread gives other bits"
             );
         }
     }

@@ -171,6 +171,18 @@ fn conv3d_fast_matches_reference() {
         (2, 5, 3, 6, 37, 16, (3, 3, 3), (1, 1, 1), (1, 1, 1)),
         (1, 3, 1, 1, 20, 8, (3, 3, 3), (1, 1, 1), (1, 1, 1)),
         (1, 17, 5, 9, 50, 24, (3, 3, 3), (1, 1, 1), (1, 1, 1)),
+        // One or two outputs at stride 1: the few-output path (the classifier's 8 -> 1;
+        // depth edges, one depth, 1x3x3 and 5x3x3 kernels, unpadded depth).
+        (1, 8, 6, 7, 40, 1, (3, 3, 3), (1, 1, 1), (1, 1, 1)),
+        (2, 3, 1, 5, 9, 2, (3, 3, 3), (1, 1, 1), (1, 1, 1)),
+        (1, 4, 7, 6, 11, 1, (5, 3, 3), (1, 1, 1), (2, 1, 0)),
+        (1, 5, 4, 3, 8, 2, (3, 1, 3), (1, 1, 1), (0, 0, 1)),
+        // 3x3x3 at stride 2, output channels in 8s, rows of 16+ outputs: the direct 2-D
+        // kernel's rows over (channel, kernel depth, kernel row) at AVX-512 (odd sizes,
+        // one output depth and row, two images, three blocks of 8).
+        (1, 8, 6, 9, 40, 16, (3, 3, 3), (2, 2, 2), (1, 1, 1)),
+        (2, 5, 5, 4, 33, 8, (3, 3, 3), (2, 2, 2), (1, 1, 1)),
+        (1, 3, 1, 1, 35, 24, (3, 3, 3), (2, 2, 2), (1, 1, 1)),
     ];
     for (i, &(n, c, d, h, w, o, kk, s, p)) in cases.iter().enumerate() {
         let x = rng.tensor(&[n, c, d, h, w]);
@@ -190,6 +202,22 @@ fn conv3d_fast_matches_reference() {
         assert_eq!(
             k::conv3d_strategy(&x, &wt, &prm).unwrap() == k::ConvStrategy::Direct3d,
             direct,
+            "conv3d case {i}"
+        );
+        assert_eq!(
+            k::conv3d_strategy(&x, &wt, &prm).unwrap() == k::ConvStrategy::FewOutputs,
+            o <= 2 && s == (1, 1, 1),
+            "conv3d case {i}"
+        );
+        let direct_s2 = kk == (3, 3, 3)
+            && s == (2, 2, 2)
+            && p == (1, 1, 1)
+            && o % 8 == 0
+            && (w - 1) / 2 + 1 >= 16
+            && k::Isa::current() >= k::Isa::Avx512;
+        assert_eq!(
+            k::conv3d_strategy(&x, &wt, &prm).unwrap() == k::ConvStrategy::Direct2d,
+            direct_s2,
             "conv3d case {i}"
         );
         for b in [Some(&bias[..]), None] {
@@ -554,6 +582,10 @@ fn results_do_not_depend_on_the_thread_count() {
     let w5 = rng.tensor(&[8, 16, 5, 5]);
     let x4 = rng.tensor(&[1, 8, 4, 6, 20]);
     let w4 = rng.tensor(&[8, 8, 3, 3, 3]);
+    // 3-D at stride 2 (the direct 2-D kernel's rows) and with one output (few outputs).
+    let x5 = rng.tensor(&[1, 8, 6, 10, 40]);
+    let w6 = rng.tensor(&[16, 8, 3, 3, 3]);
+    let w7 = rng.tensor(&[1, 8, 3, 3, 3]);
     if k::Isa::current() >= k::Isa::Avx512 {
         for (xx, ww, prm) in [
             (&x3, &w3, Conv2dParams::new(2, 1)),
@@ -568,12 +600,22 @@ fn results_do_not_depend_on_the_thread_count() {
             k::conv3d_strategy(&x4, &w4, &Conv3dParams::new(1, 1)).unwrap(),
             k::ConvStrategy::Direct3d
         );
+        assert_eq!(
+            k::conv3d_strategy(&x5, &w6, &Conv3dParams::new(2, 1)).unwrap(),
+            k::ConvStrategy::Direct2d
+        );
     }
+    assert_eq!(
+        k::conv3d_strategy(&x5, &w7, &Conv3dParams::new(1, 1)).unwrap(),
+        k::ConvStrategy::FewOutputs
+    );
     let run = || {
         vec![
             k::conv2d(&x3, &w3, None, &Conv2dParams::new(2, 1)).unwrap(),
             k::conv2d(&x2, &w5, None, &Conv2dParams::new(1, 2)).unwrap(),
             k::conv3d(&x4, &w4, None, &Conv3dParams::new(1, 1)).unwrap(),
+            k::conv3d(&x5, &w6, None, &Conv3dParams::new(2, 1)).unwrap(),
+            k::conv3d(&x5, &w7, None, &Conv3dParams::new(1, 1)).unwrap(),
             k::conv3d(&x, &w, None, &Conv3dParams::new(1, 1)).unwrap(),
             k::conv2d(&x2, &w2, None, &Conv2dParams::new(1, 1)).unwrap(),
             k::conv2d(&x2, &wd, None, &Conv2dParams::new(1, 2).groups(16)).unwrap(),
