@@ -30,6 +30,7 @@ pub mod counters;
 mod depthwise;
 mod direct2d;
 mod direct3d;
+mod direct_transpose;
 mod few_outputs;
 mod gemm;
 mod geom;
@@ -510,6 +511,31 @@ pub fn conv_transpose3d(
     let mut out = Tensor::zeros(&[g.n, g.o, g.out[0], g.out[1], g.out[2]]);
     transpose::conv_transpose_forward(x.data(), w.data(), bias, &g, out.data_mut());
     Ok(out)
+}
+
+/// Whether [`conv_transpose2d`] takes the direct path for these operands (kernel 4,
+/// stride 2, padding 1, output channels in 8s, at AVX-512) rather than the phase GEMMs.
+pub fn conv_transpose2d_is_direct(
+    x: &Tensor,
+    w: &Tensor,
+    stride: (usize, usize),
+    padding: (usize, usize),
+) -> Result<bool> {
+    Ok(direct_transpose::applies(&geom::trans2d_geom(
+        x, w, None, stride, padding,
+    )?))
+}
+
+/// [`conv_transpose2d_is_direct`] for [`conv_transpose3d`].
+pub fn conv_transpose3d_is_direct(
+    x: &Tensor,
+    w: &Tensor,
+    stride: (usize, usize, usize),
+    padding: (usize, usize, usize),
+) -> Result<bool> {
+    Ok(direct_transpose::applies(&geom::trans3d_geom(
+        x, w, None, stride, padding,
+    )?))
 }
 
 /// [`conv_transpose2d`] into a caller's tensor of the output shape (overwritten).

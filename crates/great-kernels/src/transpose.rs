@@ -48,6 +48,9 @@ pub(crate) fn conv_transpose_forward(
     g: &TransGeom,
     out: &mut [f32],
 ) {
+    if crate::direct_transpose::applies(g) {
+        return crate::direct_transpose::direct_transpose(x, w, bias, g, out);
+    }
     let [id, ih, iw] = g.i;
     let [kd, kh, kw] = g.k;
     let [od, oh, ow] = g.out;

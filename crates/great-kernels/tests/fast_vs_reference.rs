@@ -243,6 +243,11 @@ fn conv_transpose_fast_matches_reference() {
         (1, 4, 5, 4, 3, (3, 3), (2, 2), (1, 1)),
         (1, 3, 4, 5, 2, (3, 2), (1, 3), (0, 1)),
         (1, 3, 3, 4, 5, (2, 5), (3, 2), (2, 1)),
+        // Kernel 4, stride 2, padding 1, outputs in 8s, rows of 16+ inputs: the direct
+        // path at AVX-512 (a last vector moved back; one row; two images, two blocks).
+        (1, 6, 3, 37, 8, (4, 4), (2, 2), (1, 1)),
+        (2, 3, 1, 16, 16, (4, 4), (2, 2), (1, 1)),
+        (1, 17, 4, 20, 16, (4, 4), (2, 2), (1, 1)),
     ]
     .iter()
     .enumerate()
@@ -250,6 +255,15 @@ fn conv_transpose_fast_matches_reference() {
         let x = rng.tensor(&[n, c, h, w]);
         let wt = rng.tensor(&[c, o, kk.0, kk.1]);
         let bias: Vec<f32> = (0..o).map(|_| rng.uniform()).collect();
+        let direct = (kk, s, p) == ((4, 4), (2, 2), (1, 1))
+            && o % 8 == 0
+            && w >= 16
+            && k::Isa::current() >= k::Isa::Avx512;
+        assert_eq!(
+            k::conv_transpose2d_is_direct(&x, &wt, s, p).unwrap(),
+            direct,
+            "conv_transpose2d case {i}"
+        );
         for b in [Some(&bias[..]), None] {
             let slow = r::conv_transpose2d(&x, &wt, b, s, p).unwrap();
             let mut fast = nan_poisoned(slow.shape());
@@ -262,6 +276,10 @@ fn conv_transpose_fast_matches_reference() {
         (2, 5, 3, 4, 5, 3, (4, 4, 4), (2, 2, 2), (1, 1, 1)),
         (1, 12, 3, 5, 7, 9, (4, 4, 4), (2, 2, 2), (1, 1, 1)),
         (1, 3, 2, 3, 4, 2, (3, 4, 2), (2, 1, 3), (1, 0, 0)),
+        // The direct path (the hourglasses' conv*_up): odd sizes, one depth and row, two
+        // images and blocks.
+        (1, 6, 3, 5, 21, 8, (4, 4, 4), (2, 2, 2), (1, 1, 1)),
+        (2, 4, 1, 1, 16, 16, (4, 4, 4), (2, 2, 2), (1, 1, 1)),
     ]
     .iter()
     .enumerate()
@@ -269,6 +287,15 @@ fn conv_transpose_fast_matches_reference() {
         let x = rng.tensor(&[n, c, d, h, w]);
         let wt = rng.tensor(&[c, o, kk.0, kk.1, kk.2]);
         let bias: Vec<f32> = (0..o).map(|_| rng.uniform()).collect();
+        let direct = (kk, s, p) == ((4, 4, 4), (2, 2, 2), (1, 1, 1))
+            && o % 8 == 0
+            && w >= 16
+            && k::Isa::current() >= k::Isa::Avx512;
+        assert_eq!(
+            k::conv_transpose3d_is_direct(&x, &wt, s, p).unwrap(),
+            direct,
+            "conv_transpose3d case {i}"
+        );
         for b in [Some(&bias[..]), None] {
             let slow = r::conv_transpose3d(&x, &wt, b, s, p).unwrap();
             let mut fast = nan_poisoned(slow.shape());
@@ -586,6 +613,7 @@ fn results_do_not_depend_on_the_thread_count() {
     let x5 = rng.tensor(&[1, 8, 6, 10, 40]);
     let w6 = rng.tensor(&[16, 8, 3, 3, 3]);
     let w7 = rng.tensor(&[1, 8, 3, 3, 3]);
+    let w8 = rng.tensor(&[8, 16, 4, 4, 4]);
     if k::Isa::current() >= k::Isa::Avx512 {
         for (xx, ww, prm) in [
             (&x3, &w3, Conv2dParams::new(2, 1)),
@@ -604,6 +632,8 @@ fn results_do_not_depend_on_the_thread_count() {
             k::conv3d_strategy(&x5, &w6, &Conv3dParams::new(2, 1)).unwrap(),
             k::ConvStrategy::Direct2d
         );
+        assert!(k::conv_transpose3d_is_direct(&x5, &w8, (2, 2, 2), (1, 1, 1)).unwrap());
+        assert!(k::conv_transpose2d_is_direct(&x2, &wt, (2, 2), (1, 1)).unwrap());
     }
     assert_eq!(
         k::conv3d_strategy(&x5, &w7, &Conv3dParams::new(1, 1)).unwrap(),
@@ -616,6 +646,7 @@ fn results_do_not_depend_on_the_thread_count() {
             k::conv3d(&x4, &w4, None, &Conv3dParams::new(1, 1)).unwrap(),
             k::conv3d(&x5, &w6, None, &Conv3dParams::new(2, 1)).unwrap(),
             k::conv3d(&x5, &w7, None, &Conv3dParams::new(1, 1)).unwrap(),
+            k::conv_transpose3d(&x5, &w8, None, (2, 2, 2), (1, 1, 1)).unwrap(),
             k::conv3d(&x, &w, None, &Conv3dParams::new(1, 1)).unwrap(),
             k::conv2d(&x2, &w2, None, &Conv2dParams::new(1, 1)).unwrap(),
             k::conv2d(&x2, &wd, None, &Conv2dParams::new(1, 2).groups(16)).unwrap(),
