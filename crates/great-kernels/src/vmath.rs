@@ -1,6 +1,7 @@
 //! sigmoid, tanh and SiLU over slices, for the ConvGRU gates (32 iterations x 3 levels x
 //! every pixel and channel: libm's scalar expf / tanhf / expm1f were 6.6% of a GREAT-IGEV
-//! run) and the attention blocks' activations.
+//! run) and the attention blocks' activations; and GREAT's outlook attention core
+//! ([`outlook_attention`]), whose softmaxes are of rows of 9-49 logits.
 //!
 //! exp is evaluated as 2^n * p(r) with x = n ln2 + r, |r| <= ln2 / 2 (Cody-Waite split of
 //! ln2, round-to-nearest by the 1.5 * 2^23 trick) and tanh below 0.625 as an odd
@@ -309,6 +310,190 @@ fn tanh_add_body(out: &mut [f32], x: &[f32], c: Option<&[f32]>) {
     }
 }
 
+/// Where the attention logits of [`outlook_attention`] come from: `to_attn`, a 1x1
+/// convolution of the image's normalised features to k^4 channels.
+pub struct OutlookLogits<'a> {
+    /// The image's features `[C, H * W]`.
+    pub feats: &'a [f32],
+    pub channels: usize,
+    /// H * W.
+    pub positions: usize,
+    /// `to_attn`'s weights `[k^4, C]` and bias `[k^4]`.
+    pub weight: &'a [f32],
+    pub bias: Option<&'a [f32]>,
+}
+
+/// Positions handled by one work item of [`outlook_attention`].
+const OUTLOOK_BLOCK: usize = 16;
+
+/// GREAT's outlook attention core (`OutlookAttention` of the context refiner) for the
+/// positions `p0 .. p0 + P` of one image, P = `out.len() / (kk * c)`: the logits of
+/// position p are the floats p * kk^2 .. (p + 1) * kk^2 of the NCHW map `to_attn(feats)`
+/// (`[kk^2, H, W]`, read as `[kk, kk]`: the reshape without a permute the checkpoints
+/// were trained with), each row scaled by `scale` and softmaxed (with `sink_eps`, GREAT's
+/// sink competition), then multiplied by the position's value windows `v` (`[P, kk, c]`)
+/// into `out` (`[P, kk, c]`).
+///
+/// Computing each block of positions' logits as it is needed keeps the k^4-channel map
+/// (288 MB at 1/4 of 384x1248 for k = 7) from ever being made; the scale and softmax
+/// over it and the per-position 49 x 49 x c products had taken 195 and 128 ms there
+/// (1.47 M rows of 49 each a task of their own, libm's expf; small matmuls). Each logit
+/// is its C products summed in channel order from +0, then the bias; each output the
+/// kk products summed in order from +0; no FMA: the same bits at every kernel level and
+/// whatever the thread count or the positions' range.
+#[allow(clippy::too_many_arguments)]
+pub fn outlook_attention(
+    l: &OutlookLogits<'_>,
+    kk: usize,
+    p0: usize,
+    v: &[f32],
+    c: usize,
+    scale: f32,
+    sink_eps: Option<f32>,
+    out: &mut [f32],
+) {
+    outlook_attention_at(Isa::current(), l, kk, p0, v, c, scale, sink_eps, out)
+}
+
+/// [`outlook_attention`] compiled for `isa` (lowered to what the CPU has), for tests.
+#[allow(clippy::too_many_arguments)]
+pub fn outlook_attention_at(
+    isa: Isa,
+    l: &OutlookLogits<'_>,
+    kk: usize,
+    p0: usize,
+    v: &[f32],
+    c: usize,
+    scale: f32,
+    sink_eps: Option<f32>,
+    out: &mut [f32],
+) {
+    use rayon::prelude::*;
+    let per = kk * c;
+    if per == 0 {
+        return;
+    }
+    assert!(v.len() >= out.len() && out.len().is_multiple_of(per));
+    assert!(l.weight.len() >= kk * kk * l.channels && l.feats.len() >= l.channels * l.positions);
+    assert!((p0 + out.len() / per) * kk * kk <= kk * kk * l.positions);
+    out.par_chunks_mut(OUTLOOK_BLOCK * per)
+        .enumerate()
+        .for_each_init(Vec::new, |scratch, (b, o)| {
+            let first = b * OUTLOOK_BLOCK;
+            let at = OutlookAt {
+                kk,
+                p: p0 + first,
+                c,
+                scale,
+                sink_eps,
+            };
+            let vb = &v[first * per..first * per + o.len()];
+            per_isa!(isa, outlook_block_body(l, &at, vb, o, scratch))
+        });
+}
+
+/// One block's place and sizes (see [`outlook_attention`]).
+struct OutlookAt {
+    kk: usize,
+    /// The block's first position in the image.
+    p: usize,
+    c: usize,
+    scale: f32,
+    sink_eps: Option<f32>,
+}
+
+#[inline(always)]
+fn outlook_block_body(
+    l: &OutlookLogits<'_>,
+    at: &OutlookAt,
+    v: &[f32],
+    out: &mut [f32],
+    scratch: &mut Vec<f32>,
+) {
+    let (kk, c) = (at.kk, at.c);
+    let (k4, per) = (kk * kk, kk * c);
+    let count = out.len() / per;
+    // The block's logits: floats f0 .. f1 of the [k4, HW] map, in runs along one channel.
+    let (f0, f1) = (at.p * k4, (at.p + count) * k4);
+    scratch.clear();
+    scratch.resize(f1 - f0, 0.0);
+    let hw = l.positions;
+    let mut f = f0;
+    while f < f1 {
+        let (ch, q) = (f / hw, f % hw);
+        let run = (hw - q).min(f1 - f);
+        let dst = &mut scratch[f - f0..f - f0 + run];
+        for ci in 0..l.channels {
+            let w = l.weight[ch * l.channels + ci];
+            let src = &l.feats[ci * hw + q..ci * hw + q + run];
+            for (d, &x) in dst.iter_mut().zip(src) {
+                *d += w * x;
+            }
+        }
+        let b = l.bias.map_or(0.0, |b| b[ch]);
+        dst.iter_mut().for_each(|d| *d += b);
+        f += run;
+    }
+    softmax_rows(scratch, kk, at.scale, at.sink_eps);
+    for (i, (o, vp)) in out
+        .chunks_exact_mut(per)
+        .zip(v.chunks_exact(per))
+        .enumerate()
+    {
+        let a = &scratch[i * k4..(i + 1) * k4];
+        for (row, orow) in a.chunks_exact(kk).zip(o.chunks_exact_mut(c)) {
+            // 8 outputs at a time in a local vector (GREAT's layers have 8-48 channels:
+            // a loop of runtime length 8 ran the vectoriser's scalar remainder, and sums
+            // kept in `out` went through memory at every term).
+            let mut cc = 0;
+            while cc + 8 <= c {
+                let mut acc = [0.0f32; 8];
+                for (&aj, vj) in row.iter().zip(vp.chunks_exact(c)) {
+                    let v: &[f32; 8] = vj[cc..cc + 8].try_into().expect("8 values");
+                    for k in 0..8 {
+                        acc[k] += aj * v[k];
+                    }
+                }
+                orow[cc..cc + 8].copy_from_slice(&acc);
+                cc += 8;
+            }
+            for (k, o) in orow.iter_mut().enumerate().skip(cc) {
+                let mut acc = 0.0f32;
+                for (&aj, vj) in row.iter().zip(vp.chunks_exact(c)) {
+                    acc += aj * vj[k];
+                }
+                *o = acc;
+            }
+        }
+    }
+}
+
+/// The softmax of each row of `len` floats of `s` after scaling it by `scale`, with
+/// `sink_eps` GREAT's sink competition: [`softmax_body`]'s steps and sums (8 interleaved
+/// lanes, the same tree), but the scaling and the exponentials as passes over all the
+/// rows at once (inlined on rows of 49, the exponentials of [`softmax_body`] vectorised
+/// into 4-wide pieces with shuffles).
+#[inline(always)]
+fn softmax_rows(s: &mut [f32], len: usize, scale: f32, sink_eps: Option<f32>) {
+    s.iter_mut().for_each(|x| *x *= scale);
+    for row in s.chunks_exact_mut(len) {
+        let m = row
+            .iter()
+            .copied()
+            .fold(f32::NEG_INFINITY, |a, v| if v > a { v } else { a });
+        row.iter_mut().for_each(|x| *x -= m);
+    }
+    s.iter_mut().for_each(|x| *x = exp(*x));
+    for row in s.chunks_exact_mut(len) {
+        let sum = map_lane_sum(row, |v| v);
+        row.iter_mut().for_each(|v| *v /= sum);
+        if let Some(eps) = sink_eps {
+            let sum = map_lane_sum(row, |v| v + eps);
+            row.iter_mut().for_each(|v| *v /= sum);
+        }
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     /// target_feature copies of one body (the arithmetic is the same; only the vector
@@ -332,6 +517,13 @@ mod x86 {
     wrap!(silu_body(x: &mut [f32]));
     wrap!(softmax_body(x: &mut [f32], sink_eps: Option<f32>));
     wrap!(softmax_columns_body(s: &mut [f32], cols: usize, scale: f32, sink_eps: Option<f32>));
+    wrap!(outlook_block_body(
+        l: &crate::vmath::OutlookLogits<'_>,
+        at: &crate::vmath::OutlookAt,
+        v: &[f32],
+        out: &mut [f32],
+        scratch: &mut Vec<f32>
+    ));
 }
 
 #[cfg(test)]
@@ -518,6 +710,105 @@ mod tests {
                         }
                     }
                 }
+            }
+        }
+    }
+
+    /// The outlook attention core against float64 (logits by the quirk's mapping, softmax,
+    /// sink, product) for k = 3 and 5 with 8 and 12 channels: at every level the same
+    /// bits, on one thread and on three, and for positions taken in two ranges.
+    #[test]
+    fn outlook_attention_matches_float64() {
+        let mut seed = 0x1234_5678u32;
+        let mut rand = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 17;
+            seed ^= seed << 5;
+            (seed >> 8) as f32 / (1u32 << 24) as f32 * 2.0 - 1.0
+        };
+        for &(k, c, h, w, sink) in &[
+            (3usize, 8usize, 5usize, 7usize, None),
+            (5, 12, 4, 9, Some(1e-3f32)),
+        ] {
+            let (kk, hw) = (k * k, h * w);
+            let k4 = kk * kk;
+            let feats: Vec<f32> = (0..c * hw).map(|_| rand()).collect();
+            let weight: Vec<f32> = (0..k4 * c).map(|_| rand()).collect();
+            let bias: Vec<f32> = (0..k4).map(|_| rand()).collect();
+            let v: Vec<f32> = (0..hw * kk * c).map(|_| rand()).collect();
+            let scale = 0.7f32;
+            let l = OutlookLogits {
+                feats: &feats,
+                channels: c,
+                positions: hw,
+                weight: &weight,
+                bias: Some(&bias),
+            };
+            let run = |isa: Isa, p0: usize, n: usize| {
+                let mut out = vec![f32::NAN; n * kk * c];
+                let vv = &v[p0 * kk * c..(p0 + n) * kk * c];
+                outlook_attention_at(isa, &l, kk, p0, vv, c, scale, sink, &mut out);
+                out
+            };
+            let first = run(Isa::Portable, 0, hw);
+            for p in 0..hw {
+                // The quirk: position p's logits are floats p * k4 .. of the [k4, HW] map.
+                let logit = |f: usize| {
+                    let (ch, q) = (f / hw, f % hw);
+                    bias[ch] as f64
+                        + (0..c)
+                            .map(|ci| weight[ch * c + ci] as f64 * feats[ci * hw + q] as f64)
+                            .sum::<f64>()
+                };
+                for i in 0..kk {
+                    let z: Vec<f64> = (0..kk)
+                        .map(|j| logit(p * k4 + i * kk + j) * scale as f64)
+                        .collect();
+                    let m = z.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                    let e: Vec<f64> = z.iter().map(|x| (x - m).exp()).collect();
+                    let sum: f64 = e.iter().sum();
+                    let mut a: Vec<f64> = e.iter().map(|x| x / sum).collect();
+                    if let Some(eps) = sink {
+                        let s2: f64 = a.iter().map(|x| x + eps as f64).sum();
+                        a.iter_mut().for_each(|x| *x = (*x + eps as f64) / s2);
+                    }
+                    for cc in 0..c {
+                        let want: f64 = (0..kk)
+                            .map(|j| a[j] * v[(p * kk + j) * c + cc] as f64)
+                            .sum();
+                        let got = first[(p * kk + i) * c + cc] as f64;
+                        // Logits of ~c terms, a softmax of kk, a sum of kk terms each
+                        // below 1 in size: a few hundred f32 roundings at most.
+                        assert!(
+                            (got - want).abs() <= 2e-5 * (1.0 + want.abs()),
+                            "k{k} position {p} row {i} channel {cc}: {got} vs {want}"
+                        );
+                    }
+                }
+            }
+            let same =
+                |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+            for isa in Isa::available() {
+                assert!(same(&first, &run(isa, 0, hw)), "{isa:?}: other bits");
+            }
+            // Two ranges of positions (as the banded plan takes them): the same bits.
+            let split = hw / 3;
+            let mut parts = run(Isa::detected(), 0, split);
+            parts.extend(run(Isa::detected(), split, hw - split));
+            assert!(
+                same(&first, &parts),
+                "k{k}: a range of positions gives other bits"
+            );
+            for threads in [1, 3] {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                let got = pool.install(|| run(Isa::detected(), 0, hw));
+                assert!(
+                    same(&first, &got),
+                    "k{k}: {threads} threads give other bits"
+                );
             }
         }
     }

@@ -10,7 +10,7 @@ use crate::bands::{BandRows, RowConv};
 use crate::layers::{Act, Conv2d, LayerNorm, Linear};
 use crate::slabs;
 use crate::Result;
-use great_kernels::{attention, matmul, Conv2dParams};
+use great_kernels::{attention, Conv2dParams};
 use great_tensor::{ops, Tensor};
 use great_weights::WeightPath;
 use std::ops::Range;
@@ -269,36 +269,72 @@ impl OutlookAttentionLayer {
     /// # Shapes
     /// `[N, C, H, W] -> [N, C, H, W]` (the update)
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (n, _, h, w) = x.dims4("OutlookAttentionLayer")?;
+        let (n, c, h, w) = x.dims4("OutlookAttentionLayer")?;
         let (kk, hw) = (self.k * self.k, h * w);
         let feats = self.norm.forward(x, 1)?;
-        // value windows: [N*HW, kk, C] (unfold's windows, position-major; a padding that
-        // changes the map's size fails in the matmul below)
+        // value windows: [N*HW, kk, C] (unfold's windows, position-major)
         let v = ops::unfold_windows(&self.to_v.forward(&feats)?, self.k, self.pad)?;
-        // logits: the raw NCHW buffer [N, kk*kk, H, W] read as [N*HW, kk, kk] (the quirk).
-        let mut a = self.to_attn.forward(&feats)?.reshape(&[n * hw, kk, kk])?;
-        let s = self.scale;
-        a.map_inplace(move |v| v * s);
-        ops::softmax_with_(&mut a, 2, self.sink.then_some(SINK_EPS))?;
-        let o = matmul(&a, &v, false)?;
-        drop((a, v));
+        if v.shape() != [n * hw, kk, c] {
+            // A padding that changes the map's size (GREAT's layers keep it).
+            return Err(crate::ModelError::Input(format!(
+                "OutlookAttentionLayer: kernel {} with padding {} does not keep the map's \
+                 size ({:?} value windows for {n}x{h}x{w})",
+                self.k,
+                self.pad,
+                v.shape()
+            )));
+        }
+        let mut o = Tensor::zeros(&[n * hw, kk, c]);
+        let per = hw * kk * c;
+        for b in 0..n {
+            let at = b * per..(b + 1) * per;
+            self.core(&feats, b, 0, &v.data()[at.clone()], &mut o.data_mut()[at])?;
+        }
+        drop(v);
         let folded = ops::fold_windows(&o, n, h, w, self.k, self.pad)?;
         self.to_out.forward(&folded)
+    }
+
+    /// The attention of image b's positions p0 .. (`v` their value windows, `out` their
+    /// outputs, `[P, kk, C]`): logits of position p = floats p * k^4 .. (p + 1) * k^4 of the
+    /// image's raw NCHW `to_attn` map read as `[kk, kk]` (the quirk), scaled, softmaxed by
+    /// row, times the windows (`great_kernels::vmath::outlook_attention`: the map itself
+    /// is never made).
+    fn core(&self, feats: &Tensor, b: usize, p0: usize, v: &[f32], out: &mut [f32]) -> Result<()> {
+        let (_, c, h, w) = feats.dims4("OutlookAttentionLayer")?;
+        let hw = h * w;
+        let logits = great_kernels::vmath::OutlookLogits {
+            feats: &feats.data()[b * c * hw..(b + 1) * c * hw],
+            channels: c,
+            positions: hw,
+            weight: self.to_attn.weight().data(),
+            bias: self.to_attn.bias(),
+        };
+        let kk = self.k * self.k;
+        great_kernels::vmath::outlook_attention(
+            &logits,
+            kk,
+            p0,
+            v,
+            c,
+            self.scale,
+            self.sink.then_some(SINK_EPS),
+            out,
+        );
+        Ok(())
     }
 }
 
 impl OutlookAttentionLayer {
     /// [`OutlookAttentionLayer::forward`] image by image, in bands of `rows` output rows:
-    /// the k^4-channel attention logits (2401 channels for k = 7: 3.6 GB at 1/4 of
-    /// Middlebury's full size) are then computed for one band's positions at a time.
+    /// the value windows (k^2 times the values) are then made for one band's positions at
+    /// a time.
     ///
     /// A band of output rows is folded from the positions within `pad` rows of it, whose
     /// value windows come from the rows within `pad` of those, so every output row of the
-    /// band sums the whole map's terms in the whole map's order. The logits of position p
-    /// are the raw logit buffer's floats p * k^4 .. (p + 1) * k^4 (the quirk of
-    /// [`OutlookAttentionLayer`]): a band's positions read whole channels of `to_attn`
-    /// (rounded out to whole maps), computed alone ([`Conv2d::output_channels`]: the same
-    /// dot products). The same bits as the whole map (tests/memory_plan.rs).
+    /// band sums the whole map's terms in the whole map's order; each position's
+    /// attention is computed as on the whole map. The same bits as the whole map
+    /// (tests/memory_plan.rs).
     ///
     /// # Shapes
     /// `[N, C, H, W] -> [N, C, H, W]` (the update)
@@ -309,8 +345,7 @@ impl OutlookAttentionLayer {
             // Not a map-sized output (GREAT's layers all are): no rows to band.
             return self.forward(x);
         }
-        let (kk, hw) = (k * k, h * w);
-        let k4 = kk * kk;
+        let kk = k * k;
         let feats = self.norm.forward(x, 1)?;
         let values = self.to_v.forward(&feats)?;
         let mut folded = Tensor::zeros(&[n, c, h, w]);
@@ -319,7 +354,7 @@ impl OutlookAttentionLayer {
             let values = ops::narrow(&values, 0, b, 1)?;
             let mut out = Tensor::zeros(&[1, c, h, w]);
             for target in slabs::chunks(h, rows) {
-                let y = self.band(&feats, &values, target.clone(), (kk, k4, hw))?;
+                let y = self.band(&feats, &values, target.clone(), kk)?;
                 let p0 = target.start.saturating_sub(pad);
                 slabs::put_rows(&mut out, &y, p0, target)?;
             }
@@ -337,7 +372,7 @@ impl OutlookAttentionLayer {
         feats: &Tensor,
         values: &Tensor,
         target: Range<usize>,
-        (kk, k4, hw): (usize, usize, usize),
+        kk: usize,
     ) -> Result<Tensor> {
         let (_, _, h, w) = values.dims4("OutlookAttentionLayer")?;
         let (k, pad) = (self.k, self.pad);
@@ -349,19 +384,10 @@ impl OutlookAttentionLayer {
         let windows = ops::unfold_windows(&ops::narrow(values, 2, v0, v1 - v0)?, k, pad)?;
         let v = ops::narrow(&windows, 0, (p0 - v0) * w, positions)?;
         drop(windows);
-        // Logits: floats p0*W*k^4 .. p1*W*k^4 of the image's [k^4, H, W] buffer.
-        let (f0, f1) = (p0 * w * k4, p1 * w * k4);
-        let (c0, c1) = (f0 / hw, f1.div_ceil(hw));
-        let logits = self.to_attn.output_channels(c0, c1 - c0)?.forward(feats)?;
-        let mut data = logits.into_data();
-        data.truncate(f1 - c0 * hw);
-        data.drain(..f0 - c0 * hw);
-        let mut a = Tensor::new(&[positions, kk, kk], data)?;
-        let s = self.scale;
-        a.map_inplace(move |v| v * s);
-        ops::softmax_with_(&mut a, 2, self.sink.then_some(SINK_EPS))?;
-        let o = matmul(&a, &v, false)?;
-        drop((a, v));
+        let c = values.dims4("OutlookAttentionLayer")?.1;
+        let mut o = Tensor::zeros(&[positions, kk, c]);
+        self.core(feats, 0, p0 * w, v.data(), o.data_mut())?;
+        drop(v);
         Ok(ops::fold_windows(&o, 1, p1 - p0, w, k, pad)?)
     }
 }
