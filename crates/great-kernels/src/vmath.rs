@@ -310,10 +310,11 @@ fn tanh_add_body(out: &mut [f32], x: &[f32], c: Option<&[f32]>) {
     }
 }
 
-/// Where the attention logits of [`outlook_attention`] come from: `to_attn`, a 1x1
-/// convolution of the image's normalised features to k^4 channels.
+/// One image's outlook attention layer for [`outlook_attention`]: where its logits come
+/// from (`to_attn`, a 1x1 convolution of the normalised features to k^4 channels), its
+/// window and its softmax.
 pub struct OutlookLogits<'a> {
-    /// The image's features `[C, H * W]`.
+    /// The image's features `[C, H * W]`; the values have as many channels.
     pub feats: &'a [f32],
     pub channels: usize,
     /// H * W.
@@ -321,18 +322,23 @@ pub struct OutlookLogits<'a> {
     /// `to_attn`'s weights `[k^4, C]` and bias `[k^4]`.
     pub weight: &'a [f32],
     pub bias: Option<&'a [f32]>,
+    /// k^2, the window's size.
+    pub kk: usize,
+    /// The logits' scale, and GREAT's sink competition's epsilon.
+    pub scale: f32,
+    pub sink_eps: Option<f32>,
 }
 
 /// Positions handled by one work item of [`outlook_attention`].
 const OUTLOOK_BLOCK: usize = 16;
 
 /// GREAT's outlook attention core (`OutlookAttention` of the context refiner) for the
-/// positions `p0 .. p0 + P` of one image, P = `out.len() / (kk * c)`: the logits of
+/// positions `p0 .. p0 + P` of one image, P = `out.len() / (kk * C)`: the logits of
 /// position p are the floats p * kk^2 .. (p + 1) * kk^2 of the NCHW map `to_attn(feats)`
 /// (`[kk^2, H, W]`, read as `[kk, kk]`: the reshape without a permute the checkpoints
-/// were trained with), each row scaled by `scale` and softmaxed (with `sink_eps`, GREAT's
-/// sink competition), then multiplied by the position's value windows `v` (`[P, kk, c]`)
-/// into `out` (`[P, kk, c]`).
+/// were trained with), each row scaled and softmaxed (with GREAT's sink competition
+/// where `sink_eps` is given), then multiplied by the position's value windows `v`
+/// (`[P, kk, C]`) into `out` (`[P, kk, C]`).
 ///
 /// Computing each block of positions' logits as it is needed keeps the k^4-channel map
 /// (288 MB at 1/4 of 384x1248 for k = 7) from ever being made; the scale and softmax
@@ -341,34 +347,20 @@ const OUTLOOK_BLOCK: usize = 16;
 /// is its C products summed in channel order from +0, then the bias; each output the
 /// kk products summed in order from +0; no FMA: the same bits at every kernel level and
 /// whatever the thread count or the positions' range.
-#[allow(clippy::too_many_arguments)]
-pub fn outlook_attention(
-    l: &OutlookLogits<'_>,
-    kk: usize,
-    p0: usize,
-    v: &[f32],
-    c: usize,
-    scale: f32,
-    sink_eps: Option<f32>,
-    out: &mut [f32],
-) {
-    outlook_attention_at(Isa::current(), l, kk, p0, v, c, scale, sink_eps, out)
+pub fn outlook_attention(l: &OutlookLogits<'_>, p0: usize, v: &[f32], out: &mut [f32]) {
+    outlook_attention_at(Isa::current(), l, p0, v, out)
 }
 
 /// [`outlook_attention`] compiled for `isa` (lowered to what the CPU has), for tests.
-#[allow(clippy::too_many_arguments)]
 pub fn outlook_attention_at(
     isa: Isa,
     l: &OutlookLogits<'_>,
-    kk: usize,
     p0: usize,
     v: &[f32],
-    c: usize,
-    scale: f32,
-    sink_eps: Option<f32>,
     out: &mut [f32],
 ) {
     use rayon::prelude::*;
+    let (kk, c) = (l.kk, l.channels);
     let per = kk * c;
     if per == 0 {
         return;
@@ -380,41 +372,25 @@ pub fn outlook_attention_at(
         .enumerate()
         .for_each_init(Vec::new, |scratch, (b, o)| {
             let first = b * OUTLOOK_BLOCK;
-            let at = OutlookAt {
-                kk,
-                p: p0 + first,
-                c,
-                scale,
-                sink_eps,
-            };
             let vb = &v[first * per..first * per + o.len()];
-            per_isa!(isa, outlook_block_body(l, &at, vb, o, scratch))
+            per_isa!(isa, outlook_block_body(l, p0 + first, vb, o, scratch))
         });
 }
 
-/// One block's place and sizes (see [`outlook_attention`]).
-struct OutlookAt {
-    kk: usize,
-    /// The block's first position in the image.
-    p: usize,
-    c: usize,
-    scale: f32,
-    sink_eps: Option<f32>,
-}
-
+/// The positions `p ..` of one block of [`outlook_attention`].
 #[inline(always)]
 fn outlook_block_body(
     l: &OutlookLogits<'_>,
-    at: &OutlookAt,
+    p: usize,
     v: &[f32],
     out: &mut [f32],
     scratch: &mut Vec<f32>,
 ) {
-    let (kk, c) = (at.kk, at.c);
+    let (kk, c) = (l.kk, l.channels);
     let (k4, per) = (kk * kk, kk * c);
     let count = out.len() / per;
     // The block's logits: floats f0 .. f1 of the [k4, HW] map, in runs along one channel.
-    let (f0, f1) = (at.p * k4, (at.p + count) * k4);
+    let (f0, f1) = (p * k4, (p + count) * k4);
     scratch.clear();
     scratch.resize(f1 - f0, 0.0);
     let hw = l.positions;
@@ -434,7 +410,7 @@ fn outlook_block_body(
         dst.iter_mut().for_each(|d| *d += b);
         f += run;
     }
-    softmax_rows(scratch, kk, at.scale, at.sink_eps);
+    softmax_rows(scratch, kk, l.scale, l.sink_eps);
     for (i, (o, vp)) in out
         .chunks_exact_mut(per)
         .zip(v.chunks_exact(per))
@@ -519,7 +495,7 @@ mod x86 {
     wrap!(softmax_columns_body(s: &mut [f32], cols: usize, scale: f32, sink_eps: Option<f32>));
     wrap!(outlook_block_body(
         l: &crate::vmath::OutlookLogits<'_>,
-        at: &crate::vmath::OutlookAt,
+        p: usize,
         v: &[f32],
         out: &mut [f32],
         scratch: &mut Vec<f32>
@@ -743,11 +719,14 @@ mod tests {
                 positions: hw,
                 weight: &weight,
                 bias: Some(&bias),
+                kk,
+                scale,
+                sink_eps: sink,
             };
             let run = |isa: Isa, p0: usize, n: usize| {
                 let mut out = vec![f32::NAN; n * kk * c];
                 let vv = &v[p0 * kk * c..(p0 + n) * kk * c];
-                outlook_attention_at(isa, &l, kk, p0, vv, c, scale, sink, &mut out);
+                outlook_attention_at(isa, &l, p0, vv, &mut out);
                 out
             };
             let first = run(Isa::Portable, 0, hw);

@@ -303,24 +303,17 @@ impl OutlookAttentionLayer {
     fn core(&self, feats: &Tensor, b: usize, p0: usize, v: &[f32], out: &mut [f32]) -> Result<()> {
         let (_, c, h, w) = feats.dims4("OutlookAttentionLayer")?;
         let hw = h * w;
-        let logits = great_kernels::vmath::OutlookLogits {
+        let layer = great_kernels::vmath::OutlookLogits {
             feats: &feats.data()[b * c * hw..(b + 1) * c * hw],
             channels: c,
             positions: hw,
             weight: self.to_attn.weight().data(),
             bias: self.to_attn.bias(),
+            kk: self.k * self.k,
+            scale: self.scale,
+            sink_eps: self.sink.then_some(SINK_EPS),
         };
-        let kk = self.k * self.k;
-        great_kernels::vmath::outlook_attention(
-            &logits,
-            kk,
-            p0,
-            v,
-            c,
-            self.scale,
-            self.sink.then_some(SINK_EPS),
-            out,
-        );
+        great_kernels::vmath::outlook_attention(&layer, p0, v, out);
         Ok(())
     }
 }
