@@ -28,12 +28,23 @@ pub(crate) const LANES: usize = 16;
 /// The weights [O][C][taps] as [O / 8][C][taps][8]: the 8 weights a tap multiplies into
 /// a block's 8 accumulators are contiguous.
 pub(crate) fn weights_by_block(w: &[f32], o: usize, c: usize, taps: usize) -> Vec<f32> {
+    arrange_by_block(o, c, taps, |oc, ci, t| w[(oc * c + ci) * taps + t])
+}
+
+/// [`weights_by_block`] from any layout: `weight(oc, ci, t)` is output channel oc's weight
+/// of tap t of input channel ci (a transposed convolution's are [C][O][taps]).
+pub(crate) fn arrange_by_block(
+    o: usize,
+    c: usize,
+    taps: usize,
+    weight: impl Fn(usize, usize, usize) -> f32,
+) -> Vec<f32> {
     let mut wr = vec![0f32; o * c * taps];
     for oc in 0..o {
         for ci in 0..c {
             for t in 0..taps {
                 let (ob, ol) = (oc / OB, oc % OB);
-                wr[((ob * c + ci) * taps + t) * OB + ol] = w[(oc * c + ci) * taps + t];
+                wr[((ob * c + ci) * taps + t) * OB + ol] = weight(oc, ci, t);
             }
         }
     }

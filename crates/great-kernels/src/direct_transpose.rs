@@ -73,16 +73,11 @@ pub(crate) fn direct_transpose(
     // Each output takes 2 taps an axis (1 along a 2-D layer's depth), in range or not.
     let axes = if g.k[0] == 1 { 4 } else { 8 };
     crate::counters::gemm(g.o, g.c * axes, g.n * od * oh * ow);
-    // [block of 8 outputs][channel][kernel depth][kernel row][kernel column][8]
-    let mut wr = vec![0f32; g.o * g.c * taps_per];
-    for ci in 0..g.c {
-        for oc in 0..g.o {
-            for t in 0..taps_per {
-                let (ob, ol) = (oc / OB, oc % OB);
-                wr[((ob * g.c + ci) * taps_per + t) * OB + ol] = w[(ci * g.o + oc) * taps_per + t];
-            }
-        }
-    }
+    // [block of 8 outputs][channel][kernel depth][kernel row][kernel column][8], from
+    // PyTorch's [C][O][taps].
+    let wr = crate::direct3d::arrange_by_block(g.o, g.c, taps_per, |oc, ci, t| {
+        w[(ci * g.o + oc) * taps_per + t]
+    });
     let band = crate::conv::rows_per_item(oh, g.n * od, BAND_ROWS);
     let bands = oh.div_ceil(band);
     let dst = SendPtr(out.as_mut_ptr());

@@ -19,7 +19,8 @@
 //! micro-kernels over weights packed once at load ([`PackedMatrix`], used by the Winograd
 //! convolutions), and the Winograd block body, compiled once per level; at the AVX-512
 //! level also the direct 2-D and 3-D convolutions (`direct2d`: 3x3 / 5x5 layers Winograd
-//! does not take, `direct3d`: the volumes' few-channel 3x3x3 layers). Everything else is
+//! does not take and 3x3x3 stride-2 ones, `direct3d`: the volumes' few-channel 3x3x3
+//! layers, `direct_transpose`: k4 s2 p1 transposed layers). Everything else is
 //! plain Rust, and matrixmultiply selects its own micro-kernel at run time, so a binary
 //! built for plain x86-64 still runs AVX-512 where it exists. docs/performance.md has
 //! the measurements.

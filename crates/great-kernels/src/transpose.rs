@@ -6,7 +6,8 @@
 //! (gathering) convolution of the input with a sub-kernel of ceil((k - phi)/s) taps per
 //! axis, done here as patch matrix + GEMM per tile. Each output element belongs to exactly
 //! one class and one GEMM dot product, so there is no scatter-add, no race and no
-//! dependence on the thread count (the reference scatters instead).
+//! dependence on the thread count (the reference scatters instead). At the AVX-512 level
+//! the k4 s2 p1 layers with outputs in 8s are direct sums instead (`crate::direct_transpose`).
 
 use crate::gemm::{sgemm_serial, SendPtr};
 use crate::geom::TransGeom;

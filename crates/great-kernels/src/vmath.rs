@@ -261,6 +261,13 @@ fn softmax_body(x: &mut [f32], sink_eps: Option<f32>) {
         .copied()
         .fold(f32::NEG_INFINITY, f32::max);
     let sum = map_lane_sum(x, |v| exp(v - max));
+    normalise(x, sum, sink_eps);
+}
+
+/// The end of a softmax of `x` (its exponentials, summing to `sum`): divided by the sum,
+/// then with `sink_eps = Some(e)` the sink competition (+ e, divided by the new sum).
+#[inline(always)]
+fn normalise(x: &mut [f32], sum: f32, sink_eps: Option<f32>) {
     x.iter_mut().for_each(|v| *v /= sum);
     if let Some(eps) = sink_eps {
         let sum = map_lane_sum(x, |v| v + eps);
@@ -367,7 +374,7 @@ pub fn outlook_attention_at(
     }
     assert!(v.len() >= out.len() && out.len().is_multiple_of(per));
     assert!(l.weight.len() >= kk * kk * l.channels && l.feats.len() >= l.channels * l.positions);
-    assert!((p0 + out.len() / per) * kk * kk <= kk * kk * l.positions);
+    assert!(p0 + out.len() / per <= l.positions);
     out.par_chunks_mut(OUTLOOK_BLOCK * per)
         .enumerate()
         .for_each_init(Vec::new, |scratch, (b, o)| {
@@ -462,11 +469,7 @@ fn softmax_rows(s: &mut [f32], len: usize, scale: f32, sink_eps: Option<f32>) {
     s.iter_mut().for_each(|x| *x = exp(*x));
     for row in s.chunks_exact_mut(len) {
         let sum = map_lane_sum(row, |v| v);
-        row.iter_mut().for_each(|v| *v /= sum);
-        if let Some(eps) = sink_eps {
-            let sum = map_lane_sum(row, |v| v + eps);
-            row.iter_mut().for_each(|v| *v /= sum);
-        }
+        normalise(row, sum, sink_eps);
     }
 }
 

@@ -338,7 +338,6 @@ impl OutlookAttentionLayer {
             // Not a map-sized output (GREAT's layers all are): no rows to band.
             return self.forward(x);
         }
-        let kk = k * k;
         let feats = self.norm.forward(x, 1)?;
         let values = self.to_v.forward(&feats)?;
         let mut folded = Tensor::zeros(&[n, c, h, w]);
@@ -347,7 +346,7 @@ impl OutlookAttentionLayer {
             let values = ops::narrow(&values, 0, b, 1)?;
             let mut out = Tensor::zeros(&[1, c, h, w]);
             for target in slabs::chunks(h, rows) {
-                let y = self.band(&feats, &values, target.clone(), kk)?;
+                let y = self.band(&feats, &values, target.clone())?;
                 let p0 = target.start.saturating_sub(pad);
                 slabs::put_rows(&mut out, &y, p0, target)?;
             }
@@ -360,14 +359,8 @@ impl OutlookAttentionLayer {
 
     /// The fold of the positions within `pad` rows of `target` (rows p0 .. p1 of the
     /// map, p0 = target.start - pad clamped): `[1, C, p1 - p0, W]`, exact on `target`.
-    fn band(
-        &self,
-        feats: &Tensor,
-        values: &Tensor,
-        target: Range<usize>,
-        kk: usize,
-    ) -> Result<Tensor> {
-        let (_, _, h, w) = values.dims4("OutlookAttentionLayer")?;
+    fn band(&self, feats: &Tensor, values: &Tensor, target: Range<usize>) -> Result<Tensor> {
+        let (_, c, h, w) = values.dims4("OutlookAttentionLayer")?;
         let (k, pad) = (self.k, self.pad);
         let (p0, p1) = (target.start.saturating_sub(pad), (target.end + pad).min(h));
         let positions = (p1 - p0) * w;
@@ -377,8 +370,7 @@ impl OutlookAttentionLayer {
         let windows = ops::unfold_windows(&ops::narrow(values, 2, v0, v1 - v0)?, k, pad)?;
         let v = ops::narrow(&windows, 0, (p0 - v0) * w, positions)?;
         drop(windows);
-        let c = values.dims4("OutlookAttentionLayer")?.1;
-        let mut o = Tensor::zeros(&[positions, kk, c]);
+        let mut o = Tensor::zeros(&[positions, k * k, c]);
         self.core(feats, 0, p0 * w, v.data(), o.data_mut())?;
         drop(v);
         Ok(ops::fold_windows(&o, 1, p1 - p0, w, k, pad)?)
