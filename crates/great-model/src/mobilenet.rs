@@ -70,11 +70,16 @@ impl MbBlock {
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let h = match &self.conv_pw {
-            Some(pw) => pw.forward_act(x, Act::Relu6)?,
-            None => x.clone(),
+        // The depthwise-separable block reads its input as it is (a copy of the 2 x 32
+        // x H/2 x W/2 map had cost 3-8 ms at 384x1248).
+        let expanded = match &self.conv_pw {
+            Some(pw) => Some(pw.forward_act(x, Act::Relu6)?),
+            None => None,
         };
-        let h = self.conv_dw.forward_act(&h, Act::Relu6)?;
+        let h = self
+            .conv_dw
+            .forward_act(expanded.as_ref().unwrap_or(x), Act::Relu6)?;
+        drop(expanded);
         let mut y = self.conv_pwl.forward(&h)?;
         if self.residual {
             ops::add_(&mut y, x)?;
@@ -142,18 +147,33 @@ impl Mobilenetv2Encoder {
     /// `[N, 3, H, W]` (normalised to [-1, 1]) -> `[[N,48,H/4,W/4], [N,64,H/8,W/8],
     /// [N,192,H/16,W/16], [N,160,H/32,W/32]]`
     pub fn forward(&self, x: &Tensor, _trace: &mut Trace) -> Result<Vec<Tensor>> {
-        let mut outs = Vec::with_capacity(4);
-        let mut h = self.conv_stem.forward_act(x, Act::Relu6)?;
+        let mut outs: Vec<Tensor> = Vec::with_capacity(4);
+        // The map the next stage starts from, while it is not a pyramid level in `outs`
+        // (whose last element it then reads in place instead of a copy).
+        let mut held = Some(self.conv_stem.forward_act(x, Act::Relu6)?);
         for (i, stage) in self.blocks.iter().enumerate() {
-            for b in stage {
+            let (first, rest) = stage.split_first().ok_or_else(|| {
+                crate::ModelError::Input("MobileNetV2: a stage without blocks".into())
+            })?;
+            let input = match &held {
+                Some(t) => t,
+                None => outs.last().ok_or_else(|| {
+                    crate::ModelError::Input("MobileNetV2: no input to a stage".into())
+                })?,
+            };
+            let mut h = first.forward(input)?;
+            for b in rest {
                 h = b.forward(&h)?;
             }
             // The first stage's output (1/2 resolution) is not a pyramid level.
             if i > 0 {
-                outs.push(h.clone());
+                outs.push(h);
+                held = None;
+            } else {
+                held = Some(h);
             }
         }
-        drop(h);
+        drop(held);
         let [o4, o8, o16, o32]: [Tensor; 4] = outs
             .try_into()
             .map_err(|_| crate::ModelError::Input("MobileNetV2: five stages expected".into()))?;
