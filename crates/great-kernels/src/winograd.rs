@@ -562,6 +562,15 @@ fn input_rows(isa: Isa, tile: Tile, rows: &[&[f32]; MAX_T], out: &mut [f32], pw:
             // (sliced above).
             unsafe { outlined::rows_bt6_avx512(d, o, wd) }
         }
+        #[cfg(target_arch = "x86_64")]
+        Tile::F4 if wd >= 8 && isa >= Isa::Avx2Fma => {
+            let d: [*const f32; 6] = std::array::from_fn(|k| rows[k][..wd].as_ptr());
+            let mut next = || outs.next().unwrap()[..wd].as_mut_ptr();
+            let o: [*mut f32; 6] = std::array::from_fn(|_| next());
+            // SAFETY: the level was detected on this CPU; every row and output is wd long
+            // (sliced above).
+            unsafe { outlined::rows_bt6_avx2(d, o, wd) }
+        }
         Tile::F4 => {
             // Named slices of one length (not arrays of slices): only this form compiled
             // without bounds checks, to vector code.
@@ -781,6 +790,118 @@ fn groups_of_8<const R: usize>(
 /// instead of local buffers: the copies in and out of those buffers were the hottest
 /// instructions of the Winograd block (a store-forwarding stall), and a 1/4-resolution
 /// row of 78 tiles split into panels of 32 ends in a partial group at every panel edge.
+/// The vertical passes of the output (A^T m) and input (B^T d) transforms on one vector of
+/// tiles / columns, for a SIMD module: `$lanes` lanes of `$v` at once, each lane the
+/// scalar definition's operations ([`at8`], [`at6`], [`bt8`], [`bt6`]) in their order, so
+/// the same bits. Generated for the functions named after the lane count.
+#[cfg(target_arch = "x86_64")]
+macro_rules! vertical_columns {
+    ($v:ty, $load:ident, $store:ident, $add:ident, $sub:ident, $mul:ident, $set1:ident, $lanes:literal: $($f:ident)*) => {
+        $(vertical_columns!(@ $f, $v, $load, $store, $add, $sub, $mul, $set1, $lanes);)*
+    };
+    (@ col_at8, $v:ty, $load:ident, $store:ident, $add:ident, $sub:ident, $mul:ident, $set1:ident, $lanes:literal) => {
+        /// F(6x6)'s vertical output transform of one column j for `$lanes` tiles from `lo`:
+        /// out[a][lo..] = at8(m[j + 8i][lo..])[a].
+        ///
+        /// # Safety
+        /// The module's level enabled in the caller this is inlined into; each m[i] valid
+        /// for `$lanes` reads from `lo`, each out[a] for `$lanes` writes from `lo`.
+        #[inline(always)]
+        pub(super) unsafe fn col_at8(m: &[*const f32; 8], out: &[*mut f32; 6], lo: usize) {
+            let ld = |i: usize| $load(m[i].add(lo));
+            let (m0, m1, m2, m3) = (ld(0), ld(1), ld(2), ld(3));
+            let (m4, m5, m6, m7) = (ld(4), ld(5), ld(6), ld(7));
+            let (add, sub, mul) = ($add, $sub, $mul);
+            let k = |v: f32| $set1(v);
+            let (s12, d12) = (add(m1, m2), sub(m1, m2));
+            let (s34, d34) = (add(m3, m4), sub(m3, m4));
+            let (s56, d56) = (add(m5, m6), sub(m5, m6));
+            let st = |a: usize, v: $v| $store(out[a].add(lo), v);
+            st(0, add(add(add(m0, s12), s34), s56));
+            st(1, add(add(d12, mul(k(2.0), d34)), mul(k(0.5), d56)));
+            st(2, add(add(s12, mul(k(4.0), s34)), mul(k(0.25), s56)));
+            st(3, add(add(d12, mul(k(8.0), d34)), mul(k(0.125), d56)));
+            st(4, add(add(s12, mul(k(16.0), s34)), mul(k(0.0625), s56)));
+            st(5, add(add(add(d12, mul(k(32.0), d34)), mul(k(0.03125), d56)), m7));
+        }
+    };
+    (@ col_at6, $v:ty, $load:ident, $store:ident, $add:ident, $sub:ident, $mul:ident, $set1:ident, $lanes:literal) => {
+        /// F(4x4)'s vertical output transform of one column j for `$lanes` tiles from `lo`:
+        /// out[a][lo..] = at6(m[j + 6i][lo..])[a].
+        ///
+        /// # Safety
+        /// As `col_at8`, with six runs and four rows.
+        #[inline(always)]
+        pub(super) unsafe fn col_at6(m: &[*const f32; 6], out: &[*mut f32; 4], lo: usize) {
+            let ld = |i: usize| $load(m[i].add(lo));
+            let (m0, m1, m2) = (ld(0), ld(1), ld(2));
+            let (m3, m4, m5) = (ld(3), ld(4), ld(5));
+            let (add, sub, mul) = ($add, $sub, $mul);
+            let k = |v: f32| $set1(v);
+            let (s12, d12) = (add(m1, m2), sub(m1, m2));
+            let (s34, d34) = (add(m3, m4), sub(m3, m4));
+            let st = |a: usize, v: $v| $store(out[a].add(lo), v);
+            st(0, add(add(m0, s12), s34));
+            st(1, add(d12, mul(k(2.0), d34)));
+            st(2, add(s12, mul(k(4.0), s34)));
+            st(3, add(add(d12, mul(k(8.0), d34)), m5));
+        }
+    };
+    (@ col_bt8, $v:ty, $load:ident, $store:ident, $add:ident, $sub:ident, $mul:ident, $set1:ident, $lanes:literal) => {
+        /// F(6x6)'s vertical input transform of `$lanes` columns from `i`: out[a][i..] =
+        /// bt8(d[.][i..])[a].
+        ///
+        /// # Safety
+        /// The module's level enabled in the caller this is inlined into; each d[k] valid
+        /// for `$lanes` reads from `i`, each out[a] for `$lanes` writes from `i`.
+        #[inline(always)]
+        pub(super) unsafe fn col_bt8(d: &[*const f32; 8], out: &[*mut f32; 8], i: usize) {
+            let ld = |k: usize| $load(d[k].add(i));
+            let (d0, d1, d2, d3) = (ld(0), ld(1), ld(2), ld(3));
+            let (d4, d5, d6, d7) = (ld(4), ld(5), ld(6), ld(7));
+            let (add, sub, mul) = ($add, $sub, $mul);
+            let k = |v: f32| $set1(v);
+            let e1 = sub(add(d2, d6), mul(k(4.25), d4));
+            let o1 = sub(add(d1, d5), mul(k(4.25), d3));
+            let e2 = sub(add(mul(k(0.25), d2), d6), mul(k(1.25), d4));
+            let o2 = sub(add(mul(k(0.5), d1), mul(k(2.0), d5)), mul(k(2.5), d3));
+            let e3 = sub(add(mul(k(4.0), d2), d6), mul(k(5.0), d4));
+            let o3 = sub(add(mul(k(2.0), d1), mul(k(0.5), d5)), mul(k(2.5), d3));
+            let st = |a: usize, v: $v| $store(out[a].add(i), v);
+            st(0, add(sub(d0, d6), mul(k(5.25), sub(d4, d2))));
+            st(1, add(e1, o1));
+            st(2, sub(e1, o1));
+            st(3, add(e2, o2));
+            st(4, sub(e2, o2));
+            st(5, add(e3, o3));
+            st(6, sub(e3, o3));
+            st(7, add(sub(d7, d1), mul(k(5.25), sub(d3, d5))));
+        }
+    };
+    (@ col_bt6, $v:ty, $load:ident, $store:ident, $add:ident, $sub:ident, $mul:ident, $set1:ident, $lanes:literal) => {
+        /// F(4x4)'s vertical input transform of `$lanes` columns from `i`: out[a][i..] =
+        /// bt6(d[.][i..])[a].
+        ///
+        /// # Safety
+        /// As `col_bt8`, with six rows in and out.
+        #[inline(always)]
+        pub(super) unsafe fn col_bt6(d: &[*const f32; 6], out: &[*mut f32; 6], i: usize) {
+            let ld = |k: usize| $load(d[k].add(i));
+            let (d0, d1, d2) = (ld(0), ld(1), ld(2));
+            let (d3, d4, d5) = (ld(3), ld(4), ld(5));
+            let (add, sub, mul) = ($add, $sub, $mul);
+            let k = |v: f32| $set1(v);
+            let st = |a: usize, v: $v| $store(out[a].add(i), v);
+            st(0, add(sub(mul(k(4.0), d0), mul(k(5.0), d2)), d4));
+            st(1, add(add(sub(mul(k(-4.0), d1), mul(k(4.0), d2)), d3), d4));
+            st(2, add(sub(sub(mul(k(4.0), d1), mul(k(4.0), d2)), d3), d4));
+            st(3, add(add(sub(mul(k(-2.0), d1), d2), mul(k(2.0), d3)), d4));
+            st(4, add(sub(sub(mul(k(2.0), d1), d2), mul(k(2.0), d3)), d4));
+            st(5, add(sub(mul(k(4.0), d1), mul(k(5.0), d3)), d5));
+        }
+    };
+}
+
 #[cfg(target_arch = "x86_64")]
 mod simd512 {
     use std::arch::x86_64::*;
@@ -1055,107 +1176,7 @@ mod simd512 {
         }
     }
 
-    /// F(6x6)'s vertical output transform of one column j of a (channel, tile row) for 16
-    /// tiles from `lo`: out[a][lo..lo + 16] = at8(m[j + 8i][lo..lo + 16])[a], with the
-    /// operations of [`super::at8`] in its order.
-    ///
-    /// # Safety
-    /// AVX-512F enabled in the caller this is inlined into; each m[i] valid for 16 reads
-    /// from `lo`, each out[a] for 16 writes from `lo`.
-    #[inline(always)]
-    pub(super) unsafe fn col_at8_x16(m: &[*const f32; 8], out: &[*mut f32; 6], lo: usize) {
-        let ld = |i: usize| _mm512_loadu_ps(m[i].add(lo));
-        let (m0, m1, m2, m3) = (ld(0), ld(1), ld(2), ld(3));
-        let (m4, m5, m6, m7) = (ld(4), ld(5), ld(6), ld(7));
-        let (add, sub, mul) = (_mm512_add_ps, _mm512_sub_ps, _mm512_mul_ps);
-        let k = |v: f32| _mm512_set1_ps(v);
-        let (s12, d12) = (add(m1, m2), sub(m1, m2));
-        let (s34, d34) = (add(m3, m4), sub(m3, m4));
-        let (s56, d56) = (add(m5, m6), sub(m5, m6));
-        let st = |a: usize, v: __m512| _mm512_storeu_ps(out[a].add(lo), v);
-        st(0, add(add(add(m0, s12), s34), s56));
-        st(1, add(add(d12, mul(k(2.0), d34)), mul(k(0.5), d56)));
-        st(2, add(add(s12, mul(k(4.0), s34)), mul(k(0.25), s56)));
-        st(3, add(add(d12, mul(k(8.0), d34)), mul(k(0.125), d56)));
-        st(4, add(add(s12, mul(k(16.0), s34)), mul(k(0.0625), s56)));
-        st(
-            5,
-            add(add(add(d12, mul(k(32.0), d34)), mul(k(0.03125), d56)), m7),
-        );
-    }
-
-    /// F(4x4)'s vertical output transform of one column j for 16 tiles from `lo`:
-    /// out[a][lo..lo + 16] = at6(m[j + 6i][lo..lo + 16])[a], the operations of
-    /// [`super::at6`] in its order.
-    ///
-    /// # Safety
-    /// As [`col_at8_x16`], with six runs and four rows.
-    #[inline(always)]
-    pub(super) unsafe fn col_at6_x16(m: &[*const f32; 6], out: &[*mut f32; 4], lo: usize) {
-        let ld = |i: usize| _mm512_loadu_ps(m[i].add(lo));
-        let (m0, m1, m2) = (ld(0), ld(1), ld(2));
-        let (m3, m4, m5) = (ld(3), ld(4), ld(5));
-        let (add, sub, mul) = (_mm512_add_ps, _mm512_sub_ps, _mm512_mul_ps);
-        let k = |v: f32| _mm512_set1_ps(v);
-        let (s12, d12) = (add(m1, m2), sub(m1, m2));
-        let (s34, d34) = (add(m3, m4), sub(m3, m4));
-        let st = |a: usize, v: __m512| _mm512_storeu_ps(out[a].add(lo), v);
-        st(0, add(add(m0, s12), s34));
-        st(1, add(d12, mul(k(2.0), d34)));
-        st(2, add(s12, mul(k(4.0), s34)));
-        st(3, add(add(d12, mul(k(8.0), d34)), m5));
-    }
-
-    /// F(6x6)'s vertical input transform of 16 columns from `i`: out[a][i..i + 16] =
-    /// bt8(d[.][i..i + 16])[a], the operations of [`super::bt8`] in its order.
-    ///
-    /// # Safety
-    /// AVX-512F enabled in the caller this is inlined into; each d[k] valid for 16 reads
-    /// from `i`, each out[a] for 16 writes from `i`.
-    #[inline(always)]
-    pub(super) unsafe fn col_bt8_x16(d: &[*const f32; 8], out: &[*mut f32; 8], i: usize) {
-        let ld = |k: usize| _mm512_loadu_ps(d[k].add(i));
-        let (d0, d1, d2, d3) = (ld(0), ld(1), ld(2), ld(3));
-        let (d4, d5, d6, d7) = (ld(4), ld(5), ld(6), ld(7));
-        let (add, sub, mul) = (_mm512_add_ps, _mm512_sub_ps, _mm512_mul_ps);
-        let k = |v: f32| _mm512_set1_ps(v);
-        let e1 = sub(add(d2, d6), mul(k(4.25), d4));
-        let o1 = sub(add(d1, d5), mul(k(4.25), d3));
-        let e2 = sub(add(mul(k(0.25), d2), d6), mul(k(1.25), d4));
-        let o2 = sub(add(mul(k(0.5), d1), mul(k(2.0), d5)), mul(k(2.5), d3));
-        let e3 = sub(add(mul(k(4.0), d2), d6), mul(k(5.0), d4));
-        let o3 = sub(add(mul(k(2.0), d1), mul(k(0.5), d5)), mul(k(2.5), d3));
-        let st = |a: usize, v: __m512| _mm512_storeu_ps(out[a].add(i), v);
-        st(0, add(sub(d0, d6), mul(k(5.25), sub(d4, d2))));
-        st(1, add(e1, o1));
-        st(2, sub(e1, o1));
-        st(3, add(e2, o2));
-        st(4, sub(e2, o2));
-        st(5, add(e3, o3));
-        st(6, sub(e3, o3));
-        st(7, add(sub(d7, d1), mul(k(5.25), sub(d3, d5))));
-    }
-
-    /// F(4x4)'s vertical input transform of 16 columns from `i`: out[a][i..i + 16] =
-    /// bt6(d[.][i..i + 16])[a], the operations of [`super::bt6`] in its order.
-    ///
-    /// # Safety
-    /// As [`col_bt8_x16`], with six rows in and out.
-    #[inline(always)]
-    pub(super) unsafe fn col_bt6_x16(d: &[*const f32; 6], out: &[*mut f32; 6], i: usize) {
-        let ld = |k: usize| _mm512_loadu_ps(d[k].add(i));
-        let (d0, d1, d2) = (ld(0), ld(1), ld(2));
-        let (d3, d4, d5) = (ld(3), ld(4), ld(5));
-        let (add, sub, mul) = (_mm512_add_ps, _mm512_sub_ps, _mm512_mul_ps);
-        let k = |v: f32| _mm512_set1_ps(v);
-        let st = |a: usize, v: __m512| _mm512_storeu_ps(out[a].add(i), v);
-        st(0, add(sub(mul(k(4.0), d0), mul(k(5.0), d2)), d4));
-        st(1, add(add(sub(mul(k(-4.0), d1), mul(k(4.0), d2)), d3), d4));
-        st(2, add(sub(sub(mul(k(4.0), d1), mul(k(4.0), d2)), d3), d4));
-        st(3, add(add(sub(mul(k(-2.0), d1), d2), mul(k(2.0), d3)), d4));
-        st(4, add(sub(sub(mul(k(2.0), d1), d2), mul(k(2.0), d3)), d4));
-        st(5, add(sub(mul(k(4.0), d1), mul(k(5.0), d3)), d5));
-    }
+    vertical_columns!(__m512, _mm512_loadu_ps, _mm512_storeu_ps, _mm512_add_ps, _mm512_sub_ps, _mm512_mul_ps, _mm512_set1_ps, 16: col_at8 col_at6 col_bt8 col_bt6);
 
     /// ReLU with `relu_f`'s bits, as the AVX2 version.
     #[inline(always)]
@@ -1273,6 +1294,8 @@ mod simd512 {
 #[cfg(target_arch = "x86_64")]
 mod simd {
     use std::arch::x86_64::*;
+
+    vertical_columns!(__m256, _mm256_loadu_ps, _mm256_storeu_ps, _mm256_add_ps, _mm256_sub_ps, _mm256_mul_ps, _mm256_set1_ps, 8: col_at6 col_bt6);
 
     /// [ti[4a..4a+4] | ti[4b..4b+4]].
     #[inline(always)]
@@ -1684,90 +1707,106 @@ mod outlined {
             }
         };
     }
-    /// F(6x6)'s vertical input transform of a row of `wd` columns at the AVX-512 level:
-    /// out[a][..wd] = bt8 of rows[.][..wd], in spans of 16 columns (the last one moved
-    /// back to end at wd), the pointers computed once.
-    ///
-    /// # Safety
-    /// The CPU must have AVX-512F; wd >= 16, each row and output at least wd long.
-    #[target_feature(enable = "avx512f")]
-    #[inline(never)]
-    pub(super) unsafe fn rows_bt8_avx512(d: [*const f32; 8], out: [*mut f32; 8], wd: usize) {
-        let mut at = 0;
-        while at < wd {
-            let i = at.min(wd - 16);
-            // SAFETY: i + 16 <= wd (the caller's bounds).
-            unsafe { simd512::col_bt8_x16(&d, &out, i) };
-            at = i + 16;
-        }
-    }
-
-    /// [`rows_bt8_avx512`] for F(4x4): out[a][..wd] = bt6 of rows[.][..wd].
-    ///
-    /// # Safety
-    /// The CPU must have AVX-512F; wd >= 16, each row and output at least wd long.
-    #[target_feature(enable = "avx512f")]
-    #[inline(never)]
-    pub(super) unsafe fn rows_bt6_avx512(d: [*const f32; 6], out: [*mut f32; 6], wd: usize) {
-        let mut at = 0;
-        while at < wd {
-            let i = at.min(wd - 16);
-            // SAFETY: i + 16 <= wd (the caller's bounds).
-            unsafe { simd512::col_bt6_x16(&d, &out, i) };
-            at = i + 16;
-        }
-    }
-
-    /// F(4x4)'s vertical output transform of a (channel, tile row) at the AVX-512 level, as
-    /// [`cols_at8_avx512`]: rs row 6a + j = at6 of the runs ms[j + 6i], a in 0..4.
-    ///
-    /// # Safety
-    /// The CPU must have AVX-512F.
-    #[target_feature(enable = "avx512f")]
-    #[inline(never)]
-    pub(super) unsafe fn cols_at6_avx512(ms: &[&[f32]; MAX_KK], rs: &mut [f32], tx: usize) {
-        assert!(tx >= 16 && rs.len() >= 24 * tx && ms[..36].iter().all(|r| r.len() >= tx));
-        let base = rs.as_mut_ptr();
-        for j in 0..6 {
-            let m: [*const f32; 6] = std::array::from_fn(|i| ms[j + 6 * i].as_ptr());
-            let out: [*mut f32; 4] = std::array::from_fn(|a| base.add((6 * a + j) * tx));
-            let mut at = 0;
-            while at < tx {
-                let lo = at.min(tx - 16);
-                // SAFETY: lo + 16 <= tx: inside every run and every row (asserted).
-                unsafe { simd512::col_at6_x16(&m, &out, lo) };
-                at = lo + 16;
+    /// The drivers of the vertical passes at one SIMD level (`$feature`, `$lanes` lanes a
+    /// vector, the column functions of module `$m`): whole rows in spans of `$lanes` (the
+    /// last one moved back to end at the row's end, as `in_spans_of_16`), the pointers
+    /// computed once a column. The compiled slice loops they replace rebuilt their 12-16
+    /// slices for every vector (about 60 of 90 instructions a span were address
+    /// arithmetic and stack reloads): at AVX-512 the output phase ran 10-30% and the input
+    /// phase 15-43% faster this way, a GRU step 6-9% (AMD Zen 5), the same bits.
+    macro_rules! vertical_drivers {
+        ($feature:literal, $lanes:literal, $m:ident: $($what:ident $name:ident),*) => {
+            $(vertical_drivers!(@ $what, $name, $feature, $lanes, $m);)*
+        };
+        (@ cols_at8, $name:ident, $feature:literal, $lanes:literal, $m:ident) => {
+            /// F(6x6)'s vertical output transform of a (channel, tile row): rs row 8a + j
+            /// (tx long, row stride tx) = at8 of the runs ms[j + 8i], a in 0..6.
+            ///
+            /// # Safety
+            /// The CPU must have the level's features.
+            #[target_feature(enable = $feature)]
+            #[inline(never)]
+            pub(super) unsafe fn $name(ms: &[&[f32]; MAX_KK], rs: &mut [f32], tx: usize) {
+                assert!(tx >= $lanes && rs.len() >= 48 * tx && ms[..64].iter().all(|r| r.len() >= tx));
+                let base = rs.as_mut_ptr();
+                for j in 0..8 {
+                    let m: [*const f32; 8] = std::array::from_fn(|i| ms[j + 8 * i].as_ptr());
+                    let out: [*mut f32; 6] = std::array::from_fn(|a| base.add((8 * a + j) * tx));
+                    let mut at = 0;
+                    while at < tx {
+                        let lo = at.min(tx - $lanes);
+                        // SAFETY: lo + $lanes <= tx: inside every run and row (asserted).
+                        unsafe { $m::col_at8(&m, &out, lo) };
+                        at = lo + $lanes;
+                    }
+                }
             }
-        }
-    }
-
-    /// F(6x6)'s vertical output transform of a (channel, tile row) at the AVX-512 level:
-    /// rs row 8a + j (tx long, row stride tx) = at8 of the runs ms[j + 8i] (each tx long)
-    /// for a in 0..6, in spans of 16 tiles (the last one moved back to end at tx, as
-    /// `in_spans_of_16`), with the pointers computed once a column. The portable loop's
-    /// vector code rebuilt its 14 slices for every span (about 60 of its 90 instructions a
-    /// span were address arithmetic and stack reloads); this form made the output phase
-    /// 10-30% faster and a GRU step 6-9% (AMD Zen 5), the same bits.
-    ///
-    /// # Safety
-    /// The CPU must have AVX-512F.
-    #[target_feature(enable = "avx512f")]
-    #[inline(never)]
-    pub(super) unsafe fn cols_at8_avx512(ms: &[&[f32]; MAX_KK], rs: &mut [f32], tx: usize) {
-        assert!(tx >= 16 && rs.len() >= 48 * tx && ms[..64].iter().all(|r| r.len() >= tx));
-        let base = rs.as_mut_ptr();
-        for j in 0..8 {
-            let m: [*const f32; 8] = std::array::from_fn(|i| ms[j + 8 * i].as_ptr());
-            let out: [*mut f32; 6] = std::array::from_fn(|a| base.add((8 * a + j) * tx));
-            let mut at = 0;
-            while at < tx {
-                let lo = at.min(tx - 16);
-                // SAFETY: lo + 16 <= tx: inside every run and every row (asserted).
-                unsafe { simd512::col_at8_x16(&m, &out, lo) };
-                at = lo + 16;
+        };
+        (@ cols_at6, $name:ident, $feature:literal, $lanes:literal, $m:ident) => {
+            /// F(4x4)'s vertical output transform of a (channel, tile row): rs row 6a + j =
+            /// at6 of the runs ms[j + 6i], a in 0..4.
+            ///
+            /// # Safety
+            /// The CPU must have the level's features.
+            #[target_feature(enable = $feature)]
+            #[inline(never)]
+            pub(super) unsafe fn $name(ms: &[&[f32]; MAX_KK], rs: &mut [f32], tx: usize) {
+                assert!(tx >= $lanes && rs.len() >= 24 * tx && ms[..36].iter().all(|r| r.len() >= tx));
+                let base = rs.as_mut_ptr();
+                for j in 0..6 {
+                    let m: [*const f32; 6] = std::array::from_fn(|i| ms[j + 6 * i].as_ptr());
+                    let out: [*mut f32; 4] = std::array::from_fn(|a| base.add((6 * a + j) * tx));
+                    let mut at = 0;
+                    while at < tx {
+                        let lo = at.min(tx - $lanes);
+                        // SAFETY: lo + $lanes <= tx: inside every run and row (asserted).
+                        unsafe { $m::col_at6(&m, &out, lo) };
+                        at = lo + $lanes;
+                    }
+                }
             }
-        }
+        };
+        (@ rows_bt8, $name:ident, $feature:literal, $lanes:literal, $m:ident) => {
+            /// F(6x6)'s vertical input transform of a row of `wd` columns: out[a][..wd] =
+            /// bt8 of d[.][..wd].
+            ///
+            /// # Safety
+            /// The CPU must have the level's features; wd >= $lanes, each row and output
+            /// at least wd long.
+            #[target_feature(enable = $feature)]
+            #[inline(never)]
+            pub(super) unsafe fn $name(d: [*const f32; 8], out: [*mut f32; 8], wd: usize) {
+                let mut at = 0;
+                while at < wd {
+                    let i = at.min(wd - $lanes);
+                    // SAFETY: i + $lanes <= wd (the caller's bounds).
+                    unsafe { $m::col_bt8(&d, &out, i) };
+                    at = i + $lanes;
+                }
+            }
+        };
+        (@ rows_bt6, $name:ident, $feature:literal, $lanes:literal, $m:ident) => {
+            /// F(4x4)'s vertical input transform of a row of `wd` columns: out[a][..wd] =
+            /// bt6 of d[.][..wd].
+            ///
+            /// # Safety
+            /// As the F(6x6) one, with six rows in and out.
+            #[target_feature(enable = $feature)]
+            #[inline(never)]
+            pub(super) unsafe fn $name(d: [*const f32; 6], out: [*mut f32; 6], wd: usize) {
+                let mut at = 0;
+                while at < wd {
+                    let i = at.min(wd - $lanes);
+                    // SAFETY: i + $lanes <= wd (the caller's bounds).
+                    unsafe { $m::col_bt6(&d, &out, i) };
+                    at = i + $lanes;
+                }
+            }
+        };
     }
+    vertical_drivers!("avx512f", 16, simd512: cols_at8 cols_at8_avx512, cols_at6 cols_at6_avx512,
+        rows_bt8 rows_bt8_avx512, rows_bt6 rows_bt6_avx512);
+    vertical_drivers!("avx2,fma", 8, simd: cols_at6 cols_at6_avx2, rows_bt6 rows_bt6_avx2);
 
     rows_at_avx512!(
         "[`rows_at4`] at the AVX-512 level.",
@@ -2650,6 +2689,11 @@ fn block(job: &Job<'_>, s: &mut Scratch, bufs: BlockBufs, part: &BlockPart) {
                     // SAFETY: the level was detected on this CPU.
                     unsafe { outlined::cols_at6_avx512(&ms, rs, tx) }
                 }
+                #[cfg(target_arch = "x86_64")]
+                Tile::F4 if isa >= Isa::Avx2Fma && tx >= 8 => {
+                    // SAFETY: the level was detected on this CPU.
+                    unsafe { outlined::cols_at6_avx2(&ms, rs, tx) }
+                }
                 Tile::F4 => {
                     for j in 0..6 {
                         // Named slices of one length, as in input_rows.
@@ -2992,60 +3036,88 @@ mod tests {
         }
     }
 
-    /// The AVX-512 vertical passes (output: F(6x6) and F(4x4) columns of products into
-    /// the scratch rows; input: B^T down the input rows) give the scalar definitions'
-    /// bits, for row lengths of one span, one past it, and several with a last span moved
-    /// back over the one before (a NaN among the values).
+    /// The SIMD vertical passes (output: F(6x6) and F(4x4) columns of products into the
+    /// scratch rows; input: B^T down the input rows) give the scalar definitions' bits at
+    /// every level this CPU has (AVX-512: both tiles, AVX2: F(4x4), the tile it runs), for
+    /// row lengths of one vector, one past it, and several with a last span moved back
+    /// over the one before (a NaN among the values).
     #[test]
     fn vertical_transforms_match_scalar_bits() {
-        if !Isa::available().contains(&Isa::Avx512) {
-            return;
-        }
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-        for n in [16, 17, 31, 52, 77] {
-            let mut runs: Vec<Vec<f32>> = (0..64).map(|k| values(n, (n * 64 + k) as u32)).collect();
-            runs[9][n / 2] = f32::NAN;
-            let mut ms: [&[f32]; MAX_KK] = [&[]; MAX_KK];
-            for (mk, r) in ms.iter_mut().zip(&runs) {
-                *mk = r;
-            }
-            // Output, F(6x6): row 8a + j of rs.
-            let mut rs = vec![f32::NAN; 48 * n];
-            // SAFETY: this CPU has AVX-512F (checked above); n >= 16.
-            unsafe { outlined::cols_at8_avx512(&ms, &mut rs, n) };
-            let mut want = vec![f32::NAN; 48 * n];
-            for j in 0..8 {
-                for tc in 0..n {
-                    let v = at8(std::array::from_fn(|i| runs[j + 8 * i][tc]));
-                    for (a, x) in v.into_iter().enumerate() {
-                        want[(8 * a + j) * n + tc] = x;
+        let levels: Vec<Isa> = Isa::available()
+            .into_iter()
+            .filter(|&l| l >= Isa::Avx2Fma)
+            .collect();
+        for isa in levels {
+            for n in [8, 9, 16, 17, 31, 52, 77] {
+                let lanes = if isa >= Isa::Avx512 { 16 } else { 8 };
+                if n < lanes {
+                    continue;
+                }
+                let mut runs: Vec<Vec<f32>> =
+                    (0..64).map(|k| values(n, (n * 64 + k) as u32)).collect();
+                runs[9][n / 2] = f32::NAN;
+                let mut ms: [&[f32]; MAX_KK] = [&[]; MAX_KK];
+                for (mk, r) in ms.iter_mut().zip(&runs) {
+                    *mk = r;
+                }
+                let name = |what: &str| format!("{what}, {n} columns, {}", isa.name());
+                if isa >= Isa::Avx512 {
+                    // Output, F(6x6): row 8a + j of rs.
+                    let mut rs = vec![f32::NAN; 48 * n];
+                    // SAFETY: this CPU has AVX-512F; n >= 16.
+                    unsafe { outlined::cols_at8_avx512(&ms, &mut rs, n) };
+                    let mut want = vec![f32::NAN; 48 * n];
+                    for j in 0..8 {
+                        for tc in 0..n {
+                            let v = at8(std::array::from_fn(|i| runs[j + 8 * i][tc]));
+                            for (a, x) in v.into_iter().enumerate() {
+                                want[(8 * a + j) * n + tc] = x;
+                            }
+                        }
+                    }
+                    assert_eq!(bits(&rs), bits(&want), "{}", name("F6 output"));
+                }
+                // Output, F(4x4): row 6a + j.
+                let mut rs = vec![f32::NAN; 24 * n];
+                // SAFETY: the level is this CPU's; n >= its lanes.
+                unsafe {
+                    if isa >= Isa::Avx512 {
+                        outlined::cols_at6_avx512(&ms, &mut rs, n)
+                    } else {
+                        outlined::cols_at6_avx2(&ms, &mut rs, n)
+                    }
+                };
+                let mut want = vec![f32::NAN; 24 * n];
+                for j in 0..6 {
+                    for tc in 0..n {
+                        let v = at6(std::array::from_fn(|i| runs[j + 6 * i][tc]));
+                        for (a, x) in v.into_iter().enumerate() {
+                            want[(6 * a + j) * n + tc] = x;
+                        }
                     }
                 }
-            }
-            assert_eq!(bits(&rs), bits(&want), "F6 output columns, {n} tiles");
-            // Output, F(4x4): row 6a + j.
-            let mut rs = vec![f32::NAN; 24 * n];
-            // SAFETY: as above.
-            unsafe { outlined::cols_at6_avx512(&ms, &mut rs, n) };
-            let mut want = vec![f32::NAN; 24 * n];
-            for j in 0..6 {
-                for tc in 0..n {
-                    let v = at6(std::array::from_fn(|i| runs[j + 6 * i][tc]));
-                    for (a, x) in v.into_iter().enumerate() {
-                        want[(6 * a + j) * n + tc] = x;
-                    }
+                assert_eq!(bits(&rs), bits(&want), "{}", name("F4 output"));
+                // Input: `input_rows` at this level against the portable one.
+                let tiles: &[Tile] = if isa >= Isa::Avx512 {
+                    &[Tile::F4, Tile::F6]
+                } else {
+                    &[Tile::F4]
+                };
+                for &tile in tiles {
+                    let t = tile.t();
+                    let rows: [&[f32]; MAX_T] = std::array::from_fn(|k| &runs[k][..]);
+                    let pw = n + 2;
+                    let (mut got, mut want) = (vec![0f32; t * pw], vec![0f32; t * pw]);
+                    input_rows(isa, tile, &rows, &mut got, pw, n);
+                    input_rows(Isa::Portable, tile, &rows, &mut want, pw, n);
+                    assert_eq!(
+                        bits(&got),
+                        bits(&want),
+                        "{}",
+                        name(&format!("{tile:?} input"))
+                    );
                 }
-            }
-            assert_eq!(bits(&rs), bits(&want), "F4 output columns, {n} tiles");
-            // Input, both tiles: `input_rows` at AVX-512 against the portable level.
-            for tile in [Tile::F4, Tile::F6] {
-                let t = tile.t();
-                let rows: [&[f32]; MAX_T] = std::array::from_fn(|k| &runs[k % 64][..]);
-                let pw = n + 2;
-                let (mut got, mut want) = (vec![0f32; t * pw], vec![0f32; t * pw]);
-                input_rows(Isa::Avx512, tile, &rows, &mut got, pw, n);
-                input_rows(Isa::Portable, tile, &rows, &mut want, pw, n);
-                assert_eq!(bits(&got), bits(&want), "{tile:?} input rows, {n} columns");
             }
         }
     }
