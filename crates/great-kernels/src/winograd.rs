@@ -1715,98 +1715,61 @@ mod outlined {
     /// arithmetic and stack reloads): at AVX-512 the output phase ran 10-30% and the input
     /// phase 15-43% faster this way, a GRU step 6-9% (AMD Zen 5), the same bits.
     macro_rules! vertical_drivers {
-        ($feature:literal, $lanes:literal, $m:ident: $($what:ident $name:ident),*) => {
-            $(vertical_drivers!(@ $what, $name, $feature, $lanes, $m);)*
-        };
-        (@ cols_at8, $name:ident, $feature:literal, $lanes:literal, $m:ident) => {
-            /// F(6x6)'s vertical output transform of a (channel, tile row): rs row 8a + j
-            /// (tx long, row stride tx) = at8 of the runs ms[j + 8i], a in 0..6.
+        // Output: rs row t a + j (tx long, row stride tx) = the column function of the runs
+        // ms[j + t i] (tx long), for the tile's t columns j and `$outs` rows a.
+        (cols $name:ident, $feature:literal, $lanes:literal, $m:ident::$col:ident, $t:literal, $outs:literal) => {
+            /// A vertical output transform of a (channel, tile row) at one level (see
+            /// `vertical_drivers!`).
             ///
             /// # Safety
             /// The CPU must have the level's features.
             #[target_feature(enable = $feature)]
             #[inline(never)]
             pub(super) unsafe fn $name(ms: &[&[f32]; MAX_KK], rs: &mut [f32], tx: usize) {
-                assert!(tx >= $lanes && rs.len() >= 48 * tx && ms[..64].iter().all(|r| r.len() >= tx));
+                assert!(tx >= $lanes && rs.len() >= $t * $outs * tx);
+                assert!(ms[..$t * $t].iter().all(|r| r.len() >= tx));
                 let base = rs.as_mut_ptr();
-                for j in 0..8 {
-                    let m: [*const f32; 8] = std::array::from_fn(|i| ms[j + 8 * i].as_ptr());
-                    let out: [*mut f32; 6] = std::array::from_fn(|a| base.add((8 * a + j) * tx));
+                for j in 0..$t {
+                    let m: [*const f32; $t] = std::array::from_fn(|i| ms[j + $t * i].as_ptr());
+                    let out: [*mut f32; $outs] =
+                        std::array::from_fn(|a| base.add(($t * a + j) * tx));
                     let mut at = 0;
                     while at < tx {
                         let lo = at.min(tx - $lanes);
                         // SAFETY: lo + $lanes <= tx: inside every run and row (asserted).
-                        unsafe { $m::col_at8(&m, &out, lo) };
+                        unsafe { $m::$col(&m, &out, lo) };
                         at = lo + $lanes;
                     }
                 }
             }
         };
-        (@ cols_at6, $name:ident, $feature:literal, $lanes:literal, $m:ident) => {
-            /// F(4x4)'s vertical output transform of a (channel, tile row): rs row 6a + j =
-            /// at6 of the runs ms[j + 6i], a in 0..4.
+        // Input: out[a][..wd] = the column function of d[.][..wd], the tile's t rows.
+        (rows $name:ident, $feature:literal, $lanes:literal, $m:ident::$col:ident, $t:literal) => {
+            /// A vertical input transform of a row of `wd` columns at one level (see
+            /// `vertical_drivers!`).
             ///
             /// # Safety
-            /// The CPU must have the level's features.
+            /// The CPU must have the level's features; wd >= the level's lanes, each row
+            /// and output at least wd long.
             #[target_feature(enable = $feature)]
             #[inline(never)]
-            pub(super) unsafe fn $name(ms: &[&[f32]; MAX_KK], rs: &mut [f32], tx: usize) {
-                assert!(tx >= $lanes && rs.len() >= 24 * tx && ms[..36].iter().all(|r| r.len() >= tx));
-                let base = rs.as_mut_ptr();
-                for j in 0..6 {
-                    let m: [*const f32; 6] = std::array::from_fn(|i| ms[j + 6 * i].as_ptr());
-                    let out: [*mut f32; 4] = std::array::from_fn(|a| base.add((6 * a + j) * tx));
-                    let mut at = 0;
-                    while at < tx {
-                        let lo = at.min(tx - $lanes);
-                        // SAFETY: lo + $lanes <= tx: inside every run and row (asserted).
-                        unsafe { $m::col_at6(&m, &out, lo) };
-                        at = lo + $lanes;
-                    }
-                }
-            }
-        };
-        (@ rows_bt8, $name:ident, $feature:literal, $lanes:literal, $m:ident) => {
-            /// F(6x6)'s vertical input transform of a row of `wd` columns: out[a][..wd] =
-            /// bt8 of d[.][..wd].
-            ///
-            /// # Safety
-            /// The CPU must have the level's features; wd >= $lanes, each row and output
-            /// at least wd long.
-            #[target_feature(enable = $feature)]
-            #[inline(never)]
-            pub(super) unsafe fn $name(d: [*const f32; 8], out: [*mut f32; 8], wd: usize) {
+            pub(super) unsafe fn $name(d: [*const f32; $t], out: [*mut f32; $t], wd: usize) {
                 let mut at = 0;
                 while at < wd {
                     let i = at.min(wd - $lanes);
                     // SAFETY: i + $lanes <= wd (the caller's bounds).
-                    unsafe { $m::col_bt8(&d, &out, i) };
-                    at = i + $lanes;
-                }
-            }
-        };
-        (@ rows_bt6, $name:ident, $feature:literal, $lanes:literal, $m:ident) => {
-            /// F(4x4)'s vertical input transform of a row of `wd` columns: out[a][..wd] =
-            /// bt6 of d[.][..wd].
-            ///
-            /// # Safety
-            /// As the F(6x6) one, with six rows in and out.
-            #[target_feature(enable = $feature)]
-            #[inline(never)]
-            pub(super) unsafe fn $name(d: [*const f32; 6], out: [*mut f32; 6], wd: usize) {
-                let mut at = 0;
-                while at < wd {
-                    let i = at.min(wd - $lanes);
-                    // SAFETY: i + $lanes <= wd (the caller's bounds).
-                    unsafe { $m::col_bt6(&d, &out, i) };
+                    unsafe { $m::$col(&d, &out, i) };
                     at = i + $lanes;
                 }
             }
         };
     }
-    vertical_drivers!("avx512f", 16, simd512: cols_at8 cols_at8_avx512, cols_at6 cols_at6_avx512,
-        rows_bt8 rows_bt8_avx512, rows_bt6 rows_bt6_avx512);
-    vertical_drivers!("avx2,fma", 8, simd: cols_at6 cols_at6_avx2, rows_bt6 rows_bt6_avx2);
+    vertical_drivers!(cols cols_at8_avx512, "avx512f", 16, simd512::col_at8, 8, 6);
+    vertical_drivers!(cols cols_at6_avx512, "avx512f", 16, simd512::col_at6, 6, 4);
+    vertical_drivers!(rows rows_bt8_avx512, "avx512f", 16, simd512::col_bt8, 8);
+    vertical_drivers!(rows rows_bt6_avx512, "avx512f", 16, simd512::col_bt6, 6);
+    vertical_drivers!(cols cols_at6_avx2, "avx2,fma", 8, simd::col_at6, 6, 4);
+    vertical_drivers!(rows rows_bt6_avx2, "avx2,fma", 8, simd::col_bt6, 6);
 
     rows_at_avx512!(
         "[`rows_at4`] at the AVX-512 level.",
