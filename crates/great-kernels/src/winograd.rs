@@ -524,15 +524,16 @@ macro_rules! in_spans_of_16 {
 /// B^T applied down the columns of the tile's input rows (a zero row outside the image),
 /// element by element, into rows 0..t of `out` (row stride `pw`, each row written at
 /// offset 1: column 0 and the columns past the image stay zero). Every slice is cut to
-/// `wd` first so the loops carry no bounds checks and vectorise. At the AVX-512 level the
-/// F(4x4) and F(6x6) passes are explicit 16-column vectors instead (`rows_bt6_avx512`,
-/// `rows_bt8_avx512`, the same operations): the compiler's loop kept most of its 12-16
-/// row pointers on the stack and reloaded them every vector, and the input phase took
-/// 15-43% longer (AMD Zen 5). (Spans of 16 built as slices, as the portable output
-/// transform's, measured slower here: below AVX-512 the compiler's loop is kept.)
+/// `wd` first so the loops carry no bounds checks and vectorise. At AVX-512 (F(4x4),
+/// F(6x6)) and AVX2 (F(4x4)) the passes are explicit vectors instead (`rows_bt6_avx512`,
+/// `rows_bt8_avx512`, `rows_bt6_avx2`, the same operations): the compiler's loop kept
+/// most of its 12-16 row pointers on the stack and reloaded them every vector, and the
+/// input phase took 15-43% longer (AMD Zen 5). (Spans of 16 built as slices, as the
+/// portable output transform's, measured slower here: the portable level keeps the
+/// compiler's loop over the whole row.)
 #[inline(always)]
 fn input_rows(isa: Isa, tile: Tile, rows: &[&[f32]; MAX_T], out: &mut [f32], pw: usize, wd: usize) {
-    // The AVX-512 arms take `isa` (off x86-64 there are none).
+    // The SIMD arms take `isa` (off x86-64 there are none).
     let _ = isa;
     let mut outs = out.chunks_exact_mut(pw).map(|r| &mut r[1..wd + 1]);
     match tile {
