@@ -556,21 +556,13 @@ fn input_rows(isa: Isa, tile: Tile, rows: &[&[f32]; MAX_T], out: &mut [f32], pw:
         }
         #[cfg(target_arch = "x86_64")]
         Tile::F4 if wd >= 16 && isa >= Isa::Avx512 => {
-            let d: [*const f32; 6] = std::array::from_fn(|k| rows[k][..wd].as_ptr());
-            let mut next = || outs.next().unwrap()[..wd].as_mut_ptr();
-            let o: [*mut f32; 6] = std::array::from_fn(|_| next());
-            // SAFETY: the level was detected on this CPU; every row and output is wd long
-            // (sliced above).
-            unsafe { outlined::rows_bt6_avx512(d, o, wd) }
+            // SAFETY: the level was detected on this CPU.
+            unsafe { outlined::rows_bt6_avx512(rows, out, pw, wd) }
         }
         #[cfg(target_arch = "x86_64")]
         Tile::F4 if wd >= 8 && isa >= Isa::Avx2Fma => {
-            let d: [*const f32; 6] = std::array::from_fn(|k| rows[k][..wd].as_ptr());
-            let mut next = || outs.next().unwrap()[..wd].as_mut_ptr();
-            let o: [*mut f32; 6] = std::array::from_fn(|_| next());
-            // SAFETY: the level was detected on this CPU; every row and output is wd long
-            // (sliced above).
-            unsafe { outlined::rows_bt6_avx2(d, o, wd) }
+            // SAFETY: the level was detected on this CPU.
+            unsafe { outlined::rows_bt6_avx2(rows, out, pw, wd) }
         }
         Tile::F4 => {
             // Named slices of one length (not arrays of slices): only this form compiled
@@ -591,12 +583,8 @@ fn input_rows(isa: Isa, tile: Tile, rows: &[&[f32]; MAX_T], out: &mut [f32], pw:
         }
         #[cfg(target_arch = "x86_64")]
         Tile::F6 if wd >= 16 && isa >= Isa::Avx512 => {
-            let d: [*const f32; 8] = std::array::from_fn(|k| rows[k][..wd].as_ptr());
-            let mut next = || outs.next().unwrap()[..wd].as_mut_ptr();
-            let o: [*mut f32; 8] = std::array::from_fn(|_| next());
-            // SAFETY: the level was detected on this CPU; every row and output is wd long
-            // (sliced above).
-            unsafe { outlined::rows_bt8_avx512(d, o, wd) }
+            // SAFETY: the level was detected on this CPU.
+            unsafe { outlined::rows_bt8_avx512(rows, out, pw, wd) }
         }
         Tile::F6 => {
             let (d0, d1, d2, d3) = (
@@ -1744,21 +1732,31 @@ mod outlined {
                 }
             }
         };
-        // Input: out[a][..wd] = the column function of d[.][..wd], the tile's t rows.
+        // Input: the tile's t rows of `out` (row stride pw, each written at offset 1, as
+        // `input_rows` lays them out) = the column function of rows[.][..wd].
         (rows $name:ident, $feature:literal, $lanes:literal, $m:ident::$col:ident, $t:literal) => {
-            /// A vertical input transform of a row of `wd` columns at one level (see
+            /// A vertical input transform of rows of `wd` columns at one level (see
             /// `vertical_drivers!`).
             ///
             /// # Safety
-            /// The CPU must have the level's features; wd >= the level's lanes, each row
-            /// and output at least wd long.
+            /// The CPU must have the level's features.
             #[target_feature(enable = $feature)]
             #[inline(never)]
-            pub(super) unsafe fn $name(d: [*const f32; $t], out: [*mut f32; $t], wd: usize) {
+            pub(super) unsafe fn $name(
+                rows: &[&[f32]; MAX_T],
+                out: &mut [f32],
+                pw: usize,
+                wd: usize,
+            ) {
+                assert!(wd >= $lanes && pw > wd && out.len() >= $t * pw);
+                assert!(rows[..$t].iter().all(|r| r.len() >= wd));
+                let d: [*const f32; $t] = std::array::from_fn(|k| rows[k].as_ptr());
+                let base = out.as_mut_ptr();
+                let out: [*mut f32; $t] = std::array::from_fn(|a| base.add(a * pw + 1));
                 let mut at = 0;
                 while at < wd {
                     let i = at.min(wd - $lanes);
-                    // SAFETY: i + $lanes <= wd (the caller's bounds).
+                    // SAFETY: i + $lanes <= wd: inside every row and output (asserted).
                     unsafe { $m::$col(&d, &out, i) };
                     at = i + $lanes;
                 }

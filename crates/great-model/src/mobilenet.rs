@@ -155,12 +155,9 @@ impl Mobilenetv2Encoder {
             let (first, rest) = stage.split_first().ok_or_else(|| {
                 crate::ModelError::Input("MobileNetV2: a stage without blocks".into())
             })?;
-            let input = match &held {
-                Some(t) => t,
-                None => outs.last().ok_or_else(|| {
-                    crate::ModelError::Input("MobileNetV2: no input to a stage".into())
-                })?,
-            };
+            let input = held.as_ref().or(outs.last()).ok_or_else(|| {
+                crate::ModelError::Input("MobileNetV2: no input to a stage".into())
+            })?;
             let mut h = first.forward(input)?;
             for b in rest {
                 h = b.forward(&h)?;
